@@ -1,0 +1,1 @@
+"""Geometry: packed primitives, transforms, intersection kernels and accelerators."""

@@ -1,0 +1,67 @@
+"""Affine transforms as 4x4 float64 matrices (column vectors).
+
+Scene loaders build object-to-world matrices here; the packed scene stores them in
+float32 on the render device.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+
+
+def translation(t: Sequence[float]) -> torch.Tensor:
+    m = torch.eye(4, dtype=torch.float64)
+    m[:3, 3] = torch.as_tensor(t, dtype=torch.float64)
+    return m
+
+
+def scaling(s: Sequence[float]) -> torch.Tensor:
+    return torch.diag(torch.tensor([*map(float, s), 1.0], dtype=torch.float64))
+
+
+def rotation_x(deg: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    m = torch.eye(4, dtype=torch.float64)
+    m[1, 1], m[1, 2], m[2, 1], m[2, 2] = c, -s, s, c
+    return m
+
+
+def rotation_y(deg: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    m = torch.eye(4, dtype=torch.float64)
+    m[0, 0], m[0, 2], m[2, 0], m[2, 2] = c, s, -s, c
+    return m
+
+
+def rotation_z(deg: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    m = torch.eye(4, dtype=torch.float64)
+    m[0, 0], m[0, 1], m[1, 0], m[1, 1] = c, -s, s, c
+    return m
+
+
+def trs(translate: Sequence[float] = (0, 0, 0), rotate_deg: Sequence[float] = (0, 0, 0),
+        scale: Sequence[float] = (1, 1, 1)) -> torch.Tensor:
+    """Object-to-world matrix ``T · Rx · Ry · Rz · S`` (the ``.txt`` format's order).
+
+    Scale is applied first, then rotation about z, then y, then x, then translation.
+    Angles are in degrees. Returns a (4, 4) float64 tensor.
+    """
+    rx, ry, rz = (float(a) for a in rotate_deg)
+    return translation(translate) @ rotation_x(rx) @ rotation_y(ry) @ rotation_z(rz) @ scaling(scale)
+
+
+def transform_points(m: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Apply a (4, 4) affine matrix to points (..., 3)."""
+    m = m.to(p.dtype)
+    return p @ m[:3, :3].T + m[:3, 3]
+
+
+def transform_normals(m: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """Transform normals (..., 3) by the inverse transpose of ``m``; renormalised."""
+    inv_t = torch.linalg.inv(m[:3, :3].to(torch.float64)).T.to(n.dtype)
+    out = n @ inv_t.T
+    return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-30)

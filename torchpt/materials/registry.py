@@ -1,0 +1,149 @@
+"""Material types by name, with their documented parameters.
+
+Every material in a scene is one row of a :class:`~torchpt.scene.MaterialTable`.
+A type declares which user-facing parameters it takes and which table column each
+fills; everything else keeps the column default. Loaders call
+:func:`material_row` and turn its ``ValueError`` into a ``SceneError`` naming the
+file and line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+# Columns of the material table and their defaults. Colours are linear RGB.
+COLUMNS: dict[str, Any] = {
+    "base_color": (0.8, 0.8, 0.8),
+    "specular_color": (1.0, 1.0, 1.0),
+    "emission": (0.0, 0.0, 0.0),
+    "ior": 1.5,
+    "p_reflect": 0.0,
+    "p_refract": 0.0,
+    "schlick": 0.0,  # 1.0: Schlick's Fresnel approximation, 0.0: exact unpolarised Fresnel
+    "roughness": 0.5,
+    "metallic": 0.0,
+}
+
+
+@dataclass(frozen=True)
+class Param:
+    column: str
+    doc: str
+    check: Callable[[Any], Any]
+
+
+def _color(v: Any) -> tuple[float, float, float]:
+    if isinstance(v, (int, float)):
+        v = (v, v, v)
+    try:
+        vals = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"expected an RGB triple of numbers, got {v!r}") from None
+    if len(vals) != 3:
+        raise ValueError(f"expected 3 values (r g b), got {len(vals)}")
+    if any(x != x or x < 0 or x == float("inf") for x in vals):
+        raise ValueError(f"colour values must be finite and >= 0, got {vals}")
+    return vals
+
+
+def _unit_color(v: Any) -> tuple[float, float, float]:
+    vals = _color(v)
+    if any(x > 1.0 for x in vals):
+        raise ValueError(f"reflectance values must lie in [0, 1], got {vals}")
+    return vals
+
+
+def _probability(v: Any) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"expected a number, got {v!r}") from None
+    if not 0.0 <= x <= 1.0:
+        raise ValueError(f"expected a probability in [0, 1], got {x}")
+    return x
+
+
+def _ior(v: Any) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"expected a number, got {v!r}") from None
+    if not (x > 0.0 and x < float("inf")):
+        raise ValueError(f"index of refraction must be finite and > 0, got {x}")
+    return x
+
+
+def _fresnel(v: Any) -> float:
+    if v in ("exact", "schlick"):
+        return 1.0 if v == "schlick" else 0.0
+    raise ValueError(f"fresnel must be 'exact' or 'schlick', got {v!r}")
+
+
+@dataclass(frozen=True)
+class MaterialType:
+    name: str
+    kind: int  # row value of MaterialTable.kind; the integrator dispatches on it
+    doc: str
+    params: dict[str, Param] = field(default_factory=dict)
+    delta: bool = False  # every lobe is a Dirac delta (no light sampling possible)
+
+
+MATERIAL_TYPES: dict[str, MaterialType] = {}
+
+
+def register(mt: MaterialType) -> MaterialType:
+    MATERIAL_TYPES[mt.name] = mt
+    return mt
+
+
+EMITTER = register(MaterialType(
+    "emitter", 0, "A light: emits `emission` (linear RGB radiance) on both sides and reflects nothing.",
+    {"emission": Param("emission", "emitted radiance, linear RGB", _color)}))
+DIFFUSE = register(MaterialType(
+    "diffuse", 1, "Lambertian reflector, two-sided.",
+    {"color": Param("base_color", "albedo, linear RGB in [0, 1]", _unit_color)}))
+MIRROR = register(MaterialType(
+    "mirror", 2, "Perfect specular reflector, tinted by `color`.",
+    {"color": Param("specular_color", "tint, linear RGB in [0, 1]", _unit_color)}, delta=True))
+DIELECTRIC = register(MaterialType(
+    "dielectric", 3, "Smooth glass: Snell refraction and Fresnel reflection, tinted by `color`.",
+    {"ior": Param("ior", "index of refraction of the inside (outside is 1)", _ior),
+     "color": Param("specular_color", "tint of reflection and refraction, RGB in [0, 1]", _unit_color),
+     "fresnel": Param("schlick", "'exact' (default) or 'schlick'", _fresnel)}, delta=True))
+MIXTURE = register(MaterialType(
+    "mixture", 4,
+    "The .txt format's probabilistic mix: mirror with probability p_reflect (tinted by "
+    "specular_color), dielectric with probability p_refract, diffuse (color) otherwise.",
+    {"color": Param("base_color", "diffuse albedo, RGB in [0, 1]", _unit_color),
+     "specular_color": Param("specular_color", "mirror/glass tint, RGB in [0, 1]", _unit_color),
+     "p_reflect": Param("p_reflect", "probability of a mirror event", _probability),
+     "p_refract": Param("p_refract", "probability of a dielectric event", _probability),
+     "ior": Param("ior", "index of refraction of the inside", _ior),
+     "fresnel": Param("schlick", "'exact' (default) or 'schlick'", _fresnel)}))
+
+KIND_NAMES = {mt.kind: mt.name for mt in MATERIAL_TYPES.values()}
+
+
+def material_row(type_name: str, params: dict[str, Any]) -> dict[str, Any]:
+    """Validate a material description and return its full table row.
+
+    Raises ``ValueError`` naming the offending key; the caller adds file and line.
+    """
+    if type_name not in MATERIAL_TYPES:
+        raise ValueError(f"unknown material type {type_name!r}; known: {', '.join(sorted(MATERIAL_TYPES))}")
+    mt = MATERIAL_TYPES[type_name]
+    row = dict(COLUMNS)
+    row["kind"] = mt.kind
+    for key, value in params.items():
+        if key not in mt.params:
+            raise ValueError(f"unknown parameter {key!r} for material type {type_name!r}; "
+                             f"known: {', '.join(sorted(mt.params)) or 'none'}")
+        try:
+            row[mt.params[key].column] = mt.params[key].check(value)
+        except ValueError as e:
+            raise ValueError(f"{key}: {e}") from None
+    if type_name == "mixture" and row["p_reflect"] + row["p_refract"] > 1.0 + 1e-6:
+        raise ValueError(f"p_reflect + p_refract must not exceed 1, got "
+                         f"{row['p_reflect']} + {row['p_refract']}")
+    return row

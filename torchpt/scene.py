@@ -1,0 +1,382 @@
+"""The scene: packed structure-of-arrays tensors, built once and moved to a device.
+
+Loaders (``torchpt.io``) fill a :class:`SceneBuilder`; :meth:`SceneBuilder.build`
+packs everything into a :class:`Scene`. Cubes and meshes become world-space
+triangles with one AABB per object (for culling); spheres stay analytic, as a unit
+sphere of radius 0.5 under an affine transform (so non-uniform scale gives an
+ellipsoid, as in the ``.txt`` format).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import torch
+
+from torchpt.errors import SceneError
+from torchpt.geometry.transforms import transform_normals, transform_points
+from torchpt.materials.registry import COLUMNS, KIND_NAMES, material_row
+
+
+@dataclass
+class Camera:
+    """Pinhole or thin-lens camera.
+
+    ``fov_y`` is the full vertical field of view in degrees (the ``.txt`` loader
+    converts its FOVY quirk: ``fov_y = 2 * FOVY``). ``aperture`` is the lens radius
+    (0 = pinhole). ``focal_distance`` is measured along the view direction; ``None``
+    means the distance from ``eye`` to ``lookat``.
+    """
+
+    eye: tuple[float, float, float] = (0.0, 5.0, 10.5)
+    lookat: tuple[float, float, float] = (0.0, 5.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    fov_y: float = 90.0
+    width: int = 256
+    height: int = 256
+    aperture: float = 0.0
+    focal_distance: float | None = None
+
+    def __post_init__(self) -> None:
+        self.eye = tuple(float(x) for x in self.eye)
+        self.lookat = tuple(float(x) for x in self.lookat)
+        self.up = tuple(float(x) for x in self.up)
+        view = [l - e for l, e in zip(self.lookat, self.eye)]
+        if math.sqrt(sum(v * v for v in view)) == 0.0:
+            raise ValueError("camera eye and lookat coincide")
+        cross = [view[1] * self.up[2] - view[2] * self.up[1],
+                 view[2] * self.up[0] - view[0] * self.up[2],
+                 view[0] * self.up[1] - view[1] * self.up[0]]
+        if math.sqrt(sum(c * c for c in cross)) < 1e-12:
+            raise ValueError("camera up is parallel to the view direction (or zero)")
+        if not 0.0 < self.fov_y < 180.0:
+            raise ValueError(f"vertical field of view must lie in (0, 180) degrees, got {self.fov_y}")
+        if int(self.width) < 1 or int(self.height) < 1:
+            raise ValueError(f"resolution must be positive, got {self.width}x{self.height}")
+        self.width, self.height = int(self.width), int(self.height)
+        if self.aperture < 0:
+            raise ValueError(f"aperture must be >= 0, got {self.aperture}")
+        if self.focal_distance is not None and not self.focal_distance > 0:
+            raise ValueError(f"focal distance must be > 0, got {self.focal_distance}")
+
+    @property
+    def focus(self) -> float:
+        if self.focal_distance is not None:
+            return float(self.focal_distance)
+        return math.dist(self.eye, self.lookat)
+
+
+@dataclass
+class MaterialTable:
+    """One row per material id. Shapes: (M,) or (M, 3).
+
+    ``kind`` selects the BSDF (see ``torchpt.materials.registry``). The colour and
+    emission columns are the differentiable leaves reachable via ``Scene.parameters()``.
+    """
+
+    kind: torch.Tensor            # (M,) int64
+    base_color: torch.Tensor      # (M, 3)
+    specular_color: torch.Tensor  # (M, 3)
+    emission: torch.Tensor        # (M, 3)
+    ior: torch.Tensor             # (M,)
+    p_reflect: torch.Tensor       # (M,)
+    p_refract: torch.Tensor       # (M,)
+    schlick: torch.Tensor         # (M,) 1.0 = Schlick Fresnel
+    roughness: torch.Tensor       # (M,)
+    metallic: torch.Tensor        # (M,)
+    names: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.kind.shape[0])
+
+    def kinds_present(self) -> list[int]:
+        return sorted(set(self.kind.tolist()))
+
+
+@dataclass
+class Triangles:
+    """World-space triangle soup. T triangles.
+
+    ``vertices`` (T, 3, 3): corner positions. ``normals`` (T, 3, 3): per-corner
+    shading normals, or ``None`` when no mesh has vertex normals (the geometric
+    normal is used). ``uvs`` (T, 3, 2) or ``None``. ``material`` (T,) int64,
+    ``object`` (T,) int64: index into ``Scene.objects``.
+    """
+
+    vertices: torch.Tensor
+    normals: torch.Tensor | None
+    uvs: torch.Tensor | None
+    material: torch.Tensor
+    object: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.vertices.shape[0])
+
+
+@dataclass
+class TriangleObjects:
+    """Per-object triangle ranges and bounds for culling. K objects.
+
+    Object k owns triangles ``start[k] : start[k] + count[k]``. ``bbox_min`` and
+    ``bbox_max`` are (K, 3) world-space AABBs.
+    """
+
+    start: torch.Tensor
+    count: torch.Tensor
+    bbox_min: torch.Tensor
+    bbox_max: torch.Tensor
+    names: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.start.shape[0])
+
+
+@dataclass
+class Spheres:
+    """S spheres: the unit-diameter sphere (radius 0.5 at the origin) under an affine map.
+
+    ``to_world`` and ``to_object`` are (S, 3, 4) affine matrices ``[A | b]``.
+    ``material`` (S,) int64.
+    """
+
+    to_world: torch.Tensor
+    to_object: torch.Tensor
+    material: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.material.shape[0])
+
+
+@dataclass
+class Scene:
+    """Everything the integrator needs, as tensors on one device."""
+
+    name: str
+    camera: Camera
+    materials: MaterialTable
+    triangles: Triangles | None
+    objects: TriangleObjects | None
+    spheres: Spheres | None
+    spp: int = 16
+    max_depth: int = 8
+    source: str | None = None
+    background: Any = None  # environment / background (textures issue); None = black
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def device(self) -> torch.device:
+        return self.materials.kind.device
+
+    def to(self, device: str | torch.device, dtype: torch.dtype = torch.float32) -> "Scene":
+        """A copy of the scene with every tensor on ``device`` (floats as ``dtype``)."""
+
+        def move(obj: Any) -> Any:
+            if isinstance(obj, torch.Tensor):
+                if obj.is_floating_point():
+                    return obj.to(device=device, dtype=dtype)
+                return obj.to(device=device)
+            if dataclasses.is_dataclass(obj) and not isinstance(obj, type) and not isinstance(obj, Camera):
+                return dataclasses.replace(obj, **{f.name: move(getattr(obj, f.name))
+                                                   for f in dataclasses.fields(obj)})
+            return obj
+
+        return move(self)
+
+    def parameters(self) -> dict[str, torch.Tensor]:
+        """Differentiable leaves by name: ``materials.base_color`` etc. (Mitsuba's ``traverse``)."""
+        m = self.materials
+        return {"materials.base_color": m.base_color, "materials.specular_color": m.specular_color,
+                "materials.emission": m.emission}
+
+    def features(self) -> dict[str, bool]:
+        """What the scene contains; the integrator skips everything that is False."""
+        kinds = set(self.materials.kind.tolist())
+        return {
+            "triangles": self.triangles is not None and len(self.triangles) > 0,
+            "spheres": self.spheres is not None and len(self.spheres) > 0,
+            "vertex_normals": self.triangles is not None and self.triangles.normals is not None,
+            **{f"material:{KIND_NAMES[k]}": True for k in kinds},
+            "depth_of_field": self.camera.aperture > 0,
+            "background": self.background is not None,
+        }
+
+
+# Unit cube [-0.5, 0.5]^3: 12 triangles, counter-clockwise seen from outside.
+_CUBE_CORNERS = torch.tensor([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)],
+                             dtype=torch.float64)
+# Faces as quads of corner indices (index = 4*ix + 2*iy + iz), outward-ordered.
+_CUBE_QUADS = [(0, 1, 3, 2), (4, 6, 7, 5),  # -x, +x
+               (0, 4, 5, 1), (2, 3, 7, 6),  # -y, +y
+               (0, 2, 6, 4), (1, 5, 7, 3)]  # -z, +z
+_CUBE_FACES = torch.tensor([t for a, b, c, d in _CUBE_QUADS for t in ((a, b, c), (a, c, d))], dtype=torch.int64)
+_QUAD_UV = torch.tensor([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=torch.float64)
+_CUBE_UVS = torch.stack([torch.stack([_QUAD_UV[i] for i in t]) for _ in range(6) for t in ((0, 1, 2), (0, 2, 3))])
+
+
+def unit_cube() -> tuple[torch.Tensor, torch.Tensor]:
+    """Vertices (8, 3) and faces (12, 3) of the cube from -0.5 to 0.5."""
+    return _CUBE_CORNERS.clone(), _CUBE_FACES.clone()
+
+
+class SceneBuilder:
+    """Collects materials, objects and the camera, then packs them into a :class:`Scene`.
+
+    Methods raise ``ValueError`` on bad values; loaders attach file and line.
+    """
+
+    def __init__(self, name: str = "scene", source: str | None = None) -> None:
+        self.name = name
+        self.source = source
+        self.camera = Camera()
+        self.spp = 16
+        self.max_depth = 8
+        self.background: Any = None
+        self._materials: list[dict[str, Any]] = []
+        self._material_names: list[str] = []
+        self._tri_chunks: list[dict[str, Any]] = []
+        self._spheres: list[tuple[torch.Tensor, int]] = []
+        self.dropped_triangles = 0
+
+    # -- materials ---------------------------------------------------------------------------
+    def add_material(self, type_name: str, name: str | None = None, **params: Any) -> int:
+        """Add a material of a registered type; returns its id (ids count from 0)."""
+        self._materials.append(material_row(type_name, params))
+        self._material_names.append(name or f"material{len(self._materials) - 1}")
+        return len(self._materials) - 1
+
+    @property
+    def num_materials(self) -> int:
+        return len(self._materials)
+
+    def _check_material(self, material: int) -> None:
+        if not 0 <= int(material) < len(self._materials):
+            raise ValueError(f"material id {material} is not defined "
+                             f"({len(self._materials)} material(s) so far)")
+
+    # -- geometry ----------------------------------------------------------------------------
+    def add_sphere(self, to_world: torch.Tensor, material: int) -> None:
+        """A sphere of radius 0.5 at the origin, mapped by the (4, 4) object-to-world matrix."""
+        self._check_material(material)
+        m = torch.as_tensor(to_world, dtype=torch.float64)
+        if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-300:
+            raise ValueError("sphere transform is singular (a zero scale?)")
+        self._spheres.append((m, int(material)))
+
+    def add_cube(self, to_world: torch.Tensor, material: int, name: str = "cube") -> None:
+        """The unit cube from -0.5 to 0.5 on each axis, mapped by ``to_world`` (4, 4)."""
+        v, f = unit_cube()
+        self.add_mesh(v, f, to_world, material, uvs_per_corner=_CUBE_UVS, name=name)
+
+    def add_mesh(self, vertices: torch.Tensor, faces: torch.Tensor, to_world: torch.Tensor | None,
+                 material: int | torch.Tensor, normals: torch.Tensor | None = None,
+                 uvs: torch.Tensor | None = None, uvs_per_corner: torch.Tensor | None = None,
+                 name: str = "mesh") -> int:
+        """Add an indexed triangle mesh: vertices (V, 3), faces (F, 3) int.
+
+        ``normals`` (V, 3) and ``uvs`` (V, 2) are optional per-vertex attributes;
+        ``uvs_per_corner`` (F, 3, 2) overrides ``uvs``. ``material`` is one id or
+        (F,) ids. Degenerate faces (zero area or non-finite vertices) are dropped and
+        counted in ``dropped_triangles``. Returns the number of triangles kept.
+        """
+        v = torch.as_tensor(vertices, dtype=torch.float64).reshape(-1, 3)
+        f = torch.as_tensor(faces, dtype=torch.int64).reshape(-1, 3)
+        if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+            raise ValueError(f"face indices out of range for {v.shape[0]} vertices")
+        m = torch.eye(4, dtype=torch.float64) if to_world is None else torch.as_tensor(to_world, dtype=torch.float64)
+        vw = transform_points(m, v)
+        corners = vw[f]  # (F, 3, 3)
+        mat = torch.as_tensor(material, dtype=torch.int64)
+        mat = mat.expand(f.shape[0]).clone() if mat.ndim == 0 else mat.reshape(-1)
+        for mid in set(mat.tolist()):
+            self._check_material(mid)
+        area2 = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).norm(dim=-1)
+        scale = corners.abs().amax(dim=(1, 2)).clamp_min(1e-30)
+        keep = torch.isfinite(corners).all(dim=(1, 2)) & (area2 > 1e-14 * scale * scale)
+        n_corner = None
+        if normals is not None:
+            n = torch.as_tensor(normals, dtype=torch.float64).reshape(-1, 3)
+            if n.shape[0] != v.shape[0]:
+                raise ValueError(f"{n.shape[0]} vertex normals for {v.shape[0]} vertices")
+            n_corner = transform_normals(m, n)[f]
+            bad_n = ~torch.isfinite(n_corner).all(dim=(1, 2)) | (n_corner.norm(dim=-1) < 0.5).any(dim=1)
+            if bool(bad_n.any()):  # fall back to the face normal for broken vertex normals
+                gn = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+                gn = gn / gn.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+                n_corner = torch.where(bad_n[:, None, None], gn[:, None, :].expand(-1, 3, -1), n_corner)
+        uv_corner = None
+        if uvs_per_corner is not None:
+            uv_corner = torch.as_tensor(uvs_per_corner, dtype=torch.float64).reshape(-1, 3, 2)
+        elif uvs is not None:
+            uv = torch.as_tensor(uvs, dtype=torch.float64).reshape(-1, 2)
+            if uv.shape[0] != v.shape[0]:
+                raise ValueError(f"{uv.shape[0]} UVs for {v.shape[0]} vertices")
+            uv_corner = uv[f]
+        dropped = int((~keep).sum())
+        self.dropped_triangles += dropped
+        if dropped:
+            warnings.warn(f"{name}: dropped {dropped} degenerate triangle(s) (zero area or non-finite)")
+        if not bool(keep.any()):
+            return 0
+        self._tri_chunks.append({
+            "vertices": corners[keep], "normals": None if n_corner is None else n_corner[keep],
+            "uvs": None if uv_corner is None else uv_corner[keep], "material": mat[keep], "name": name})
+        return int(keep.sum())
+
+    # -- packing ------------------------------------------------------------------------------
+    def build(self) -> Scene:
+        if not self._materials:
+            raise ValueError("the scene defines no materials")
+        rows = self._materials
+        t = lambda key: torch.tensor([r[key] for r in rows], dtype=torch.float32)  # noqa: E731
+        materials = MaterialTable(kind=torch.tensor([r["kind"] for r in rows], dtype=torch.int64),
+                                  **{k: t(k) for k in COLUMNS}, names=list(self._material_names))
+        triangles = objects = None
+        if self._tri_chunks:
+            any_normals = any(c["normals"] is not None for c in self._tri_chunks)
+            any_uvs = any(c["uvs"] is not None for c in self._tri_chunks)
+            verts, norms, uvs, mats, objs, starts, counts, bmin, bmax = [], [], [], [], [], [], [], [], []
+            start = 0
+            for k, c in enumerate(self._tri_chunks):
+                cv = c["vertices"]
+                verts.append(cv)
+                if any_normals:
+                    if c["normals"] is None:
+                        gn = torch.linalg.cross(cv[:, 1] - cv[:, 0], cv[:, 2] - cv[:, 0])
+                        gn = gn / gn.norm(dim=-1, keepdim=True)
+                        norms.append(gn[:, None, :].expand(-1, 3, -1))
+                    else:
+                        norms.append(c["normals"])
+                if any_uvs:
+                    uvs.append(c["uvs"] if c["uvs"] is not None else torch.zeros(cv.shape[0], 3, 2, dtype=torch.float64))
+                mats.append(c["material"])
+                objs.append(torch.full((cv.shape[0],), k, dtype=torch.int64))
+                starts.append(start)
+                counts.append(cv.shape[0])
+                start += cv.shape[0]
+                bmin.append(cv.reshape(-1, 3).amin(0))
+                bmax.append(cv.reshape(-1, 3).amax(0))
+            triangles = Triangles(vertices=torch.cat(verts).float(),
+                                  normals=torch.cat(norms).float() if any_normals else None,
+                                  uvs=torch.cat(uvs).float() if any_uvs else None,
+                                  material=torch.cat(mats), object=torch.cat(objs))
+            objects = TriangleObjects(start=torch.tensor(starts), count=torch.tensor(counts),
+                                      bbox_min=torch.stack(bmin).float(), bbox_max=torch.stack(bmax).float(),
+                                      names=[c["name"] for c in self._tri_chunks])
+        spheres = None
+        if self._spheres:
+            to_world = torch.stack([m[:3, :] for m, _ in self._spheres])
+            to_object = torch.stack([torch.linalg.inv(m)[:3, :] for m, _ in self._spheres])
+            spheres = Spheres(to_world=to_world.float(), to_object=to_object.float(),
+                              material=torch.tensor([mid for _, mid in self._spheres], dtype=torch.int64))
+        if triangles is None and spheres is None:
+            raise ValueError("the scene has no objects")
+        return Scene(name=self.name, camera=self.camera, materials=materials, triangles=triangles,
+                     objects=objects, spheres=spheres, spp=int(self.spp), max_depth=int(self.max_depth),
+                     source=self.source, background=self.background,
+                     info={"dropped_triangles": self.dropped_triangles})
+
+
