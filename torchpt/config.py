@@ -1,0 +1,175 @@
+"""Settings dataclasses with documented defaults; YAML maps onto them one to one.
+
+Unknown keys are errors naming the key (and file). Command-line overrides use the
+``key=value`` form (``--set integrator.compact=false``) or the named flags.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from torchpt.errors import ConfigError
+
+
+@dataclass
+class RenderSettings:
+    """How to render; every field has a default.
+
+    spp: samples per pixel (None: the scene's ITERATIONS / render.spp).
+    max_depth: ray segments per path counted from the camera (None: the scene's DEPTH).
+    seed: the random streams are keyed by (seed, sample, pixel).
+    integrator: 'naive' (paths gather light only when they hit it).
+    sort_materials: group rays by material type with a sort (False: boolean masks).
+    compact: drop dead paths after each bounce (False: keep tracing them, for measurement).
+    russian_roulette / rr_depth: unbiased path termination from segment ``rr_depth`` on.
+    antialias: jitter primary rays inside the pixel (False: pixel centres).
+    batch_spp: samples per pixel per batch (None: from ``memory_budget_mb``).
+    memory_budget_mb: bounds a batch's working set (about 1 KiB per path in flight).
+    accel: ray-query accelerator: 'auto' or 'brute'.
+    dtype: 'float32' or 'float64' tracing.
+    """
+
+    spp: int | None = None
+    max_depth: int | None = None
+    seed: int = 0
+    integrator: str = "naive"
+    sort_materials: bool = True
+    compact: bool = True
+    russian_roulette: bool = False
+    rr_depth: int = 3
+    antialias: bool = True
+    batch_spp: int | None = None
+    memory_budget_mb: int = 1024
+    accel: str = "auto"
+    dtype: str = "float32"
+
+    def validate(self) -> "RenderSettings":
+        if self.spp is not None and int(self.spp) < 1:
+            raise ConfigError(f"spp must be >= 1, got {self.spp}")
+        if self.max_depth is not None and int(self.max_depth) < 1:
+            raise ConfigError(f"depth must be >= 1, got {self.max_depth}")
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError(f"unknown integrator {self.integrator!r}; known: {', '.join(INTEGRATORS)}")
+        if self.batch_spp is not None and int(self.batch_spp) < 1:
+            raise ConfigError(f"batch_spp must be >= 1, got {self.batch_spp}")
+        if self.rr_depth < 1:
+            raise ConfigError(f"rr_depth must be >= 1, got {self.rr_depth}")
+        if self.dtype not in ("float32", "float64"):
+            raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.memory_budget_mb < 1:
+            raise ConfigError(f"memory_budget_mb must be >= 1, got {self.memory_budget_mb}")
+        return self
+
+
+INTEGRATORS = ("naive",)
+
+
+@dataclass
+class OutputSettings:
+    """What to write. tonemap: 'clamp' | 'reinhard' | 'aces'; exposure in stops."""
+
+    out: str = "out"
+    name: str | None = None
+    tonemap: str = "clamp"
+    exposure: float = 0.0
+    aovs: bool = True
+
+
+@dataclass
+class RenderConfig:
+    """A render job, as in ``configs/render/*.yaml``."""
+
+    scene: str = "cornell"
+    device: str = "auto"
+    resolution: tuple[int, int] | None = None
+    render: RenderSettings = field(default_factory=RenderSettings)
+    output: OutputSettings = field(default_factory=OutputSettings)
+    denoise: dict[str, Any] | None = None  # None: off; a dict of denoiser settings: on
+
+
+def _coerce(value: Any, typ: Any, key: str) -> Any:
+    t = str(typ)
+    if value is None:
+        if "None" in t or typ is Any:
+            return None
+        raise ConfigError(f"{key}: null is not allowed")
+    try:
+        if "bool" in t and not isinstance(value, bool):
+            if isinstance(value, str) and value.lower() in ("true", "yes", "on", "1"):
+                return True
+            if isinstance(value, str) and value.lower() in ("false", "no", "off", "0"):
+                return False
+            raise ValueError
+        if "bool" in t:
+            return value
+        if "int" in t and "tuple" not in t:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return int(value)
+        if "float" in t:
+            return float(value)
+        if "tuple" in t:
+            if isinstance(value, str):
+                value = value.lower().replace("x", " ").split()
+            return tuple(int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: invalid value {value!r} (expected {t})") from None
+    return value
+
+
+def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
+    """Set dataclass fields of ``obj`` from ``data``, recursing into nested dataclasses."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in fields:
+            raise ConfigError(f"unknown key {full!r}; known: {', '.join(sorted(fields))}")
+        cur = getattr(obj, key)
+        if dataclasses.is_dataclass(cur):
+            apply_mapping(cur, value, full + ".")
+        elif key == "denoise":
+            if value is True:
+                value = {}
+            elif value is False:
+                value = None
+            elif value is not None and not isinstance(value, dict):
+                raise ConfigError(f"{full}: expected true/false or a mapping of denoiser settings")
+            setattr(obj, key, value)
+        else:
+            setattr(obj, key, _coerce(value, fields[key].type, full))
+
+
+def load_render_config(path: str | Path) -> RenderConfig:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: config file not found")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: invalid YAML: {e}") from None
+    cfg = RenderConfig()
+    try:
+        apply_mapping(cfg, data)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from None
+    return cfg
+
+
+def apply_override(cfg: Any, assignment: str) -> None:
+    """Apply one ``dotted.key=value`` override (value parsed as YAML)."""
+    if "=" not in assignment:
+        raise ConfigError(f"override {assignment!r} is not of the form key=value")
+    key, raw = assignment.split("=", 1)
+    value = yaml.safe_load(raw) if raw else None
+    parts = key.strip().split(".")
+    nested: Any = value
+    for part in reversed(parts):
+        nested = {part: nested}
+    apply_mapping(cfg, nested)

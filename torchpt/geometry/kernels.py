@@ -1,0 +1,80 @@
+"""Batched intersection kernels: ray-triangle, ray-sphere, ray-AABB.
+
+All kernels broadcast over leading dimensions, return ``inf`` for misses and never
+NaN, including for rays parallel to faces or slabs and rays along coordinate axes.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-1)
+
+
+def ray_triangle(o: torch.Tensor, d: torch.Tensor, v0: torch.Tensor, e1: torch.Tensor, e2: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Möller–Trumbore. o, d (..., 3); triangle v0 and edges e1 = v1 - v0, e2 = v2 - v0 (..., 3).
+
+    Returns (t, b1, b2) of shape (...): t = inf where the ray misses (or t <= 0), and
+    barycentrics of v1 and v2. Two-sided.
+    """
+    p = torch.linalg.cross(d, e2, dim=-1)
+    det = _dot(e1, p)
+    # A scale-free parallel test: det relative to |e1||e2| (|d| = 1).
+    parallel = det.abs() <= 1e-12 * (e1.norm(dim=-1) * e2.norm(dim=-1))
+    inv_det = 1.0 / torch.where(parallel, torch.ones_like(det), det)
+    s = o - v0
+    b1 = _dot(s, p) * inv_det
+    q = torch.linalg.cross(s, e1, dim=-1)
+    b2 = _dot(d, q) * inv_det
+    t = _dot(e2, q) * inv_det
+    ok = (~parallel) & (b1 >= 0) & (b2 >= 0) & (b1 + b2 <= 1) & (t > 0)
+    inf = torch.full_like(t, float("inf"))
+    return torch.where(ok, t, inf), torch.where(ok, b1, 0.0), torch.where(ok, b2, 0.0)
+
+
+def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Nearest t > 0 where o + t d meets the sphere |x| = 0.5 (object space), else inf.
+
+    ``d`` need not be unit length (it is the world direction mapped to object space,
+    so t is the world distance). Uses the stable form of Ray Tracing Gems ch. 7:
+    the discriminant from the ray's closest approach, and the root that avoids
+    cancellation. Rays starting inside return the exit distance.
+    """
+    a = _dot(d, d)
+    b = _dot(o, d)  # half of the usual b
+    a_safe = torch.where(a > 0, a, torch.ones_like(a))
+    closest = o - (b / a_safe)[..., None] * d
+    disc = a * (0.25 - _dot(closest, closest))
+    hit = (disc >= 0) & (a > 0)
+    sq = torch.sqrt(disc.clamp_min(0.0))
+    c = _dot(o, o) - 0.25
+    qq = -(b + torch.where(b >= 0, sq, -sq))
+    q_safe = torch.where(qq == 0, torch.ones_like(qq), qq)
+    t0 = c / q_safe
+    t1 = qq / a_safe
+    lo = torch.minimum(t0, t1)
+    hi = torch.maximum(t0, t1)
+    inf = torch.full_like(lo, float("inf"))
+    t = torch.where(lo > 0, lo, torch.where(hi > 0, hi, inf))
+    return torch.where(hit, t, inf)
+
+
+def ray_aabb(o: torch.Tensor, inv_d: torch.Tensor, bmin: torch.Tensor, bmax: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Slab test. o, inv_d = 1/d (..., 3); boxes bmin, bmax (..., 3).
+
+    Returns (t_near, t_far, hit). A zero direction component gives inf in ``inv_d``;
+    0 * inf (origin on a slab plane) would be NaN, so it is read as "inside that
+    slab". ``t_far`` is scaled by 1 + 2*gamma(3) (Ize 2013) so rounding never culls
+    a true hit.
+    """
+    t1 = (bmin - o) * inv_d
+    t2 = (bmax - o) * inv_d
+    lo = torch.fmin(t1, t2).nan_to_num(nan=-float("inf"))
+    hi = torch.fmax(t1, t2).nan_to_num(nan=float("inf"))
+    t_near = lo.amax(-1).clamp_min(0.0)
+    t_far = hi.amin(-1) * (1.0 + 2.0 * 3.0 * torch.finfo(o.dtype).eps)
+    return t_near, t_far, t_near <= t_far

@@ -1,0 +1,86 @@
+"""From hits to surfaces: position, normals, material and uv at each hit point."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torchpt.rays import HitBatch, SurfaceBatch
+from torchpt.scene import Scene
+
+
+def _normalize(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+
+
+class SurfaceEvaluator:
+    """Computes :class:`SurfaceBatch` for hit rays; knows the scene's packed primitives."""
+
+    def __init__(self, scene: Scene) -> None:
+        tri = scene.triangles
+        self.num_triangles = 0 if tri is None else len(tri)
+        self.has_triangles = self.num_triangles > 0
+        if self.has_triangles:
+            v = tri.vertices
+            self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+            self.tri_ng = _normalize(torch.linalg.cross(self.e1, self.e2))
+            self.tri_n = tri.normals
+            self.tri_uv = tri.uvs
+            self.tri_mat = tri.material
+        sph = scene.spheres
+        self.has_spheres = sph is not None and len(sph) > 0
+        if self.has_spheres:
+            self.s_A, self.s_b = sph.to_object[:, :, :3], sph.to_object[:, :, 3]
+            self.s_W, self.s_c = sph.to_world[:, :, :3], sph.to_world[:, :, 3]
+            self.s_mat = sph.material
+
+    def __call__(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch) -> SurfaceBatch:
+        """Surfaces of rays that hit (every ``hit.prim`` must be >= 0). Shapes (N, ...)."""
+        prim = hit.prim
+        parts = []
+        if self.has_triangles:
+            parts.append(self._triangles(prim.clamp(max=self.num_triangles - 1), hit.bary))
+        if self.has_spheres:
+            parts.append(self._spheres(origin, direction, hit.t, (prim - self.num_triangles).clamp_min(0)))
+        if len(parts) == 1:
+            p, ng, ns, mat, uv = parts[0]
+        else:
+            is_tri = (prim < self.num_triangles)
+            w = is_tri[:, None]
+            (pt, ngt, nst, mt, uvt), (ps, ngs, nss, ms, uvs) = parts
+            p, ng, ns = torch.where(w, pt, ps), torch.where(w, ngt, ngs), torch.where(w, nst, nss)
+            mat, uv = torch.where(is_tri, mt, ms), torch.where(w, uvt, uvs)
+        front = (direction * ng).sum(-1) < 0
+        return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv)
+
+    def _triangles(self, tri: torch.Tensor, bary: torch.Tensor):
+        b1, b2 = bary[:, 0:1], bary[:, 1:2]
+        # From barycentrics, not o + t d: the error then scales with the vertices only.
+        p = self.v0[tri] + b1 * self.e1[tri] + b2 * self.e2[tri]
+        ng = self.tri_ng[tri]
+        if self.tri_n is not None:
+            n = self.tri_n[tri]
+            ns = _normalize((1 - b1 - b2) * n[:, 0] + b1 * n[:, 1] + b2 * n[:, 2])
+            # An interpolated normal pointing into the surface would leak light: fall back.
+            ns = torch.where(((ns * ng).sum(-1, keepdim=True) > 0), ns, ng)
+        else:
+            ns = ng
+        if self.tri_uv is not None:
+            uvc = self.tri_uv[tri]
+            uv = (1 - b1 - b2) * uvc[:, 0] + b1 * uvc[:, 1] + b2 * uvc[:, 2]
+        else:
+            uv = torch.cat([b1, b2], dim=-1)
+        return p, ng, ns, self.tri_mat[tri], uv
+
+    def _spheres(self, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, s: torch.Tensor):
+        A, b = self.s_A[s], self.s_b[s]
+        tt = torch.where(torch.isfinite(t), t, torch.zeros_like(t))
+        po = torch.einsum("nij,nj->ni", A, o + tt[:, None] * d) + b
+        po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))  # reproject onto the sphere
+        p = torch.einsum("nij,nj->ni", self.s_W[s], po) + self.s_c[s]
+        # Normals map by the inverse transpose of to_world, i.e. the transpose of to_object.
+        ng = _normalize(torch.einsum("nji,nj->ni", A, po))
+        u = 0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi)
+        v = 0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi
+        return p, ng, ng, self.s_mat[s], torch.stack([u, v], -1)

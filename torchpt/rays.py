@@ -1,0 +1,110 @@
+"""Work items of the wavefront loop: rays, hits and surfaces as frozen dataclasses of tensors.
+
+Every ray carries the index of the path it belongs to (``path``), its pixel and its
+sample number; results go back to the film by these indices, never by row order,
+which sorting and compaction change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+
+
+def _take(obj, index: torch.Tensor):
+    """Rows ``index`` (an int64 index tensor or a bool mask) of every tensor field."""
+    return dataclasses.replace(obj, **{f.name: (v[index] if isinstance(v := getattr(obj, f.name), torch.Tensor) else v)
+                                       for f in dataclasses.fields(obj)})
+
+
+@dataclass(frozen=True)
+class RayBatch:
+    """N rays of live paths.
+
+    origin (N, 3), direction (N, 3) unit length, throughput (N, 3) path weight so far,
+    path (N,) int64 row of the batch's path table, pixel (N,) int64 flat pixel index
+    (row-major, row 0 = image top), sample (N,) int64 global sample number (with
+    ``pixel`` the key of the ray's random stream).
+    """
+
+    origin: torch.Tensor
+    direction: torch.Tensor
+    throughput: torch.Tensor
+    path: torch.Tensor
+    pixel: torch.Tensor
+    sample: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.origin.shape[0])
+
+    def select(self, index: torch.Tensor) -> "RayBatch":
+        """The rays at ``index`` (int64 indices or a bool mask), keeping their path/pixel keys."""
+        return _take(self, index)
+
+
+@dataclass(frozen=True)
+class HitBatch:
+    """Closest hits of N rays.
+
+    t (N,): distance along the ray, ``inf`` on a miss. prim (N,) int64: global
+    primitive id (triangles first, then spheres), ``-1`` on a miss. bary (N, 2):
+    barycentrics (b1, b2) of the hit on a triangle, 0 elsewhere.
+    """
+
+    t: torch.Tensor
+    prim: torch.Tensor
+    bary: torch.Tensor
+
+    @property
+    def hit(self) -> torch.Tensor:
+        return self.prim >= 0
+
+    def select(self, index: torch.Tensor) -> "HitBatch":
+        return _take(self, index)
+
+
+@dataclass(frozen=True)
+class SurfaceBatch:
+    """Local geometry at N hit points.
+
+    position (N, 3); geo_normal (N, 3) unit, outward (it does not depend on the ray);
+    shading_normal (N, 3) unit, outward (interpolated vertex normals where present);
+    front_face (N,) bool: the ray arrived from the outside; material (N,) int64;
+    uv (N, 2) surface parameterisation.
+    """
+
+    position: torch.Tensor
+    geo_normal: torch.Tensor
+    shading_normal: torch.Tensor
+    front_face: torch.Tensor
+    material: torch.Tensor
+    uv: torch.Tensor
+
+    def select(self, index: torch.Tensor) -> "SurfaceBatch":
+        return _take(self, index)
+
+
+# Wächter & Binder, "A Fast and Robust Method for Avoiding Self-Intersection"
+# (Ray Tracing Gems, ch. 6): move the origin a fixed number of float32 ulps off the
+# surface, so the offset scales with the hit point's magnitude, plus a small absolute
+# offset near the origin where ulps vanish.
+_ORIGIN = 1.0 / 32.0
+_FLOAT_SCALE = 1.0 / 65536.0
+_INT_SCALE = 256.0
+
+
+def offset_origin(p: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """Spawn point for a ray leaving ``p`` (N, 3) to the side of ``n`` (N, 3).
+
+    ``n`` is the geometric normal flipped to the side the new ray travels. float32
+    uses integer ulp offsets; other dtypes a relative offset of the same size.
+    """
+    if p.dtype == torch.float32:
+        of_i = (_INT_SCALE * n).to(torch.int32)
+        p_bits = p.view(torch.int32)
+        p_i = torch.where(p < 0, p_bits - of_i, p_bits + of_i).view(torch.float32)
+        return torch.where(p.abs() < _ORIGIN, p + _FLOAT_SCALE * n, p_i)
+    eps = torch.finfo(p.dtype).eps * _INT_SCALE
+    return p + n * (p.abs() * eps + _FLOAT_SCALE * torch.finfo(p.dtype).eps / torch.finfo(torch.float32).eps)
