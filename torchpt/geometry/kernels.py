@@ -73,8 +73,9 @@ def ray_aabb(o: torch.Tensor, inv_d: torch.Tensor, bmin: torch.Tensor, bmax: tor
     """
     t1 = (bmin - o) * inv_d
     t2 = (bmax - o) * inv_d
-    lo = torch.fmin(t1, t2).nan_to_num(nan=-float("inf"))
-    hi = torch.fmax(t1, t2).nan_to_num(nan=float("inf"))
+    on_plane = torch.isnan(t1) | torch.isnan(t2)  # parallel ray lying on a slab plane: inside it
+    lo = torch.where(on_plane, -float("inf"), torch.minimum(t1, t2))
+    hi = torch.where(on_plane, float("inf"), torch.maximum(t1, t2))
     t_near = lo.amax(-1).clamp_min(0.0)
     t_far = hi.amin(-1) * (1.0 + 2.0 * 3.0 * torch.finfo(o.dtype).eps)
     return t_near, t_far, t_near <= t_far

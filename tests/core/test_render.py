@@ -1,0 +1,123 @@
+"""End-to-end properties of the integrator on small scenes built in code."""
+
+import math
+
+import pytest
+import torch
+
+import torchpt
+from torchpt.config import RenderSettings
+from scenes_for_tests import cornell, furnace
+
+
+def _render(scene, spp, **kw):
+    seed = kw.pop("seed", 0)
+    return torchpt.render(scene, spp=spp, seed=seed, settings=RenderSettings(**kw))
+
+
+class TestFurnace:
+    """Closed forms: inside a uniform emitter of radiance L."""
+
+    def _centre_and_rim(self, img):
+        h, w = img.shape[:2]
+        return img[h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1], img[0, 0]
+
+    def test_diffuse_sphere_reflects_albedo_times_L(self):
+        r = _render(furnace("diffuse", albedo=0.5, radiance=2.0, depth=2), 64)
+        centre, rim = self._centre_and_rim(r.color)
+        # Convex: the sphere sees only the emitter, so L_o = a * L exactly, with no noise.
+        assert torch.allclose(centre, torch.full_like(centre, 1.0), atol=1e-4)
+        assert torch.allclose(rim, torch.full_like(rim, 2.0))
+
+    def test_depth_one_sees_only_lights(self):
+        r = _render(furnace("diffuse", depth=1), 4)
+        centre, rim = self._centre_and_rim(r.color)
+        assert (centre == 0).all() and torch.allclose(rim, torch.full_like(rim, 2.0))
+
+    def test_glass_sphere_is_invisible_for_unbounded_depth(self):
+        # Every path leaves the glass again; the eta^2 factors in and out cancel.
+        r = _render(furnace("dielectric", radiance=1.5, depth=64), 32)
+        assert torch.allclose(r.color, torch.full_like(r.color, 1.5), atol=2e-3)
+        assert r.nonfinite_paths == 0
+
+    def test_mirror_sphere_tints(self):
+        r = _render(furnace("mirror", albedo=0.25, radiance=2.0, depth=3), 4)
+        centre, _ = self._centre_and_rim(r.color)
+        assert torch.allclose(centre, torch.full_like(centre, 0.5), atol=1e-5)
+
+
+def test_image_orientation_red_wall_left_light_top():
+    r = _render(cornell(32, 32, depth=3), 16)
+    img = r.color
+    left, right = img[:, :4].mean((0, 1)), img[:, -4:].mean((0, 1))
+    assert left[0] > 1.5 * left[1] and right[1] > 1.5 * right[0]  # red left, green right
+    rows, cols = torch.nonzero(img.mean(-1) > 4.0, as_tuple=True)  # the light itself (radiance 5)
+    assert rows.numel() > 0 and rows.float().mean() < 12 and abs(cols.float().mean() - 15.5) < 2
+
+
+def test_same_seed_same_image_and_batching_does_not_matter():
+    scene = cornell(16, 16, glass=True)
+    a = _render(scene, 8, batch_spp=8)
+    b = _render(scene, 8, batch_spp=3)
+    c = _render(scene, 8, seed=1)
+    assert torch.allclose(a.color, b.color, atol=1e-5)
+    assert not torch.allclose(a.color, c.color)
+
+
+def test_sorting_and_compaction_do_not_change_the_image():
+    scene = cornell(16, 16, glass=True)
+    ref = _render(scene, 4)
+    for kw in ({"sort_materials": False}, {"compact": False}, {"sort_materials": False, "compact": False}):
+        other = _render(scene, 4, **kw)
+        assert torch.allclose(ref.color, other.color, atol=1e-5), kw
+
+
+def test_no_nan_or_inf_anywhere():
+    r = _render(cornell(24, 24, glass=True), 8)
+    assert torch.isfinite(r.color).all() and r.nonfinite_paths == 0
+    for name, aov in r.aovs.items():
+        assert torch.isfinite(aov).all(), name
+
+
+def test_russian_roulette_is_unbiased():
+    scene = cornell(8, 8, depth=6)
+    plain = _render(scene, 512)
+    rr = _render(scene, 512, russian_roulette=True, rr_depth=2)
+    diff = (plain.color - rr.color).mean()
+    se = math.sqrt(float((plain.variance + rr.variance).mean()) / 64)
+    assert abs(float(diff)) < 4 * se + 1e-4
+
+
+def test_gbuffer_contents():
+    r = _render(cornell(16, 16, depth=2), 2, antialias=False)
+    n, albedo, depth, mat = r.aovs["normal"], r.aovs["albedo"], r.aovs["depth"], r.aovs["material"]
+    inner = (slice(1, -1), slice(1, -1))  # the outermost ring looks past the open box: misses
+    assert torch.allclose(n[inner].norm(dim=-1), torch.ones(14, 14), atol=1e-4)
+    assert (n[0].norm(dim=-1) == 0).all() and (mat[0] == -1).all() and (depth[0] == 0).all()
+    # Bottom centre sees the floor: normal +y; the left column sees the red wall: normal +x.
+    assert n[-2, 8, 1] > 0.99 and n[8, 1, 0] > 0.99
+    assert torch.allclose(albedo[8, 1], torch.tensor([0.85, 0.35, 0.35]), atol=1e-5)
+    assert (depth[inner] > 5).all() and (depth[inner] < 16).all()
+    assert mat[8, 1, 0] == 2  # red is material 2 (light, white, red, ...)
+
+
+def test_differentiable_wrt_wall_albedo_matches_finite_difference():
+    scene = cornell(8, 8, depth=4, sphere=None)
+    red = 2
+    base = scene.materials.base_color.clone()
+
+    def mean_pixel(color_table):
+        scene.materials.base_color = color_table
+        return _render(scene, 32, seed=7).color.mean()
+
+    param = base.clone().requires_grad_(True)
+    mean_pixel(param).backward()
+    grad = param.grad[red, 0].item()
+    h = 0.02
+    plus, minus = base.clone(), base.clone()
+    plus[red, 0] += h
+    minus[red, 0] -= h
+    with torch.no_grad():
+        fd = (mean_pixel(plus) - mean_pixel(minus)).item() / (2 * h)
+    assert grad > 0
+    assert abs(grad - fd) < 0.02 * abs(fd) + 1e-6

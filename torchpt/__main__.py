@@ -1,0 +1,5 @@
+import sys
+
+from torchpt.cli import main
+
+sys.exit(main())

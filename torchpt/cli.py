@@ -1,0 +1,196 @@
+"""The ``torchpt`` command: ``render``, ``denoise``, ``scenes``.
+
+Errors a user can cause (bad scene, bad option, missing file) print one line and
+exit with status 2; they never show a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from torchpt.errors import ConfigError, TorchptError
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = text.lower().split("x")
+        w, h = int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 640x480, got {text!r}") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"resolution must be positive, got {text!r}")
+    return w, h
+
+
+def _add_render_parser(sub) -> None:
+    p = sub.add_parser(
+        "render", help="render a scene (default: the built-in Cornell box)",
+        description="Render a scene with the wavefront path tracer and write <out>/<name>.exr/.png plus the "
+                    "first-hit G-buffer (albedo, normal, position, depth, material) as EXR and PNG views.")
+    p.add_argument("scene", nargs="?", default=None,
+                   help="built-in scene name (cornell, cornell-spheres) or a .txt/.yaml scene file "
+                        "(default: cornell, or the config's scene)")
+    p.add_argument("--spp", type=int, help="samples per pixel (default: the scene's ITERATIONS / render.spp)")
+    p.add_argument("--out", help="output folder (default: ./out)")
+    p.add_argument("--name", help="output base name (default: the scene's FILE or name)")
+    p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default: auto = cuda if available)")
+    p.add_argument("--seed", type=int, help="random seed; the same seed gives the same image on the same device")
+    p.add_argument("--resolution", type=_resolution, metavar="WxH", help="override the scene's resolution")
+    p.add_argument("--depth", type=int, help="maximum ray segments per path (default: the scene's DEPTH)")
+    p.add_argument("--config", help="a render config YAML (configs/render/*.yaml); options given here override it")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, e.g. --set render.compact=false (repeatable)")
+    p.add_argument("--tonemap", choices=["clamp", "reinhard", "aces"], help="PNG tone mapping (default: clamp)")
+    p.add_argument("--exposure", type=float, help="PNG exposure in stops (default: 0)")
+    p.add_argument("--denoise", action="store_true", help="also write <name>.denoised.exr/.png (A-Trous, G-buffer guided)")
+    p.add_argument("--no-aovs", action="store_true", help="do not write the G-buffer images")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _build_config(args):
+    from torchpt.config import RenderConfig, apply_override, load_render_config
+
+    cfg = load_render_config(args.config) if args.config else RenderConfig()
+    if args.scene is not None:
+        cfg.scene = args.scene
+    if args.device is not None:
+        cfg.device = args.device
+    if args.resolution is not None:
+        cfg.resolution = args.resolution
+    r = cfg.render
+    if args.spp is not None:
+        r.spp = args.spp
+    if args.seed is not None:
+        r.seed = args.seed
+    if args.depth is not None:
+        r.max_depth = args.depth
+    o = cfg.output
+    if args.out is not None:
+        o.out = args.out
+    if args.name is not None:
+        o.name = args.name
+    if args.tonemap is not None:
+        o.tonemap = args.tonemap
+    if args.exposure is not None:
+        o.exposure = args.exposure
+    if args.no_aovs:
+        o.aovs = False
+    if args.denoise and cfg.denoise is None:
+        cfg.denoise = {}
+    for assignment in args.set:
+        apply_override(cfg, assignment)
+    r.validate()
+    return cfg
+
+
+def cmd_render(args) -> int:
+    import torch
+    from tqdm import tqdm
+
+    import torchpt
+    from torchpt.api import resolve_device
+
+    cfg = _build_config(args)
+    scene = torchpt.load_scene(cfg.scene)
+    if cfg.resolution is not None:
+        scene.camera.width, scene.camera.height = cfg.resolution
+    device = resolve_device(cfg.device)
+    spp = int(cfg.render.spp or scene.spp)
+    W, H = scene.camera.width, scene.camera.height
+    print(f"torchpt: rendering {scene.name} ({scene.source or 'built-in'}) at {W}x{H}, {spp} spp, "
+          f"depth {cfg.render.max_depth or scene.max_depth}, on {device}")
+    bar = None if args.no_progress else tqdm(total=spp, unit="spp", desc="render", dynamic_ncols=True,
+                                              file=sys.stderr)
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.update(done - bar.n)
+            bar.set_postfix_str(f"{done * W * H / max(bar.format_dict['elapsed'], 1e-9) / 1e6:.2f} Msamples/s")
+
+    t0 = time.perf_counter()
+    result = torchpt.render(scene, device=device, settings=cfg.render, progress=progress)
+    if bar is not None:
+        bar.close()
+    if result.interrupted:
+        print(f"torchpt: interrupted; saving the {result.spp} spp accumulated so far", file=sys.stderr)
+    if result.spp == 0:
+        print("torchpt: no sample finished; nothing written", file=sys.stderr)
+        return 130
+    name = cfg.output.name or scene.name
+    written = torchpt.save(result, cfg.output.out, name, tonemap=cfg.output.tonemap,
+                           exposure=cfg.output.exposure, aovs=cfg.output.aovs)
+    if cfg.denoise is not None:
+        from torchpt.denoise.render import denoise_result
+
+        written += denoise_result(result, cfg.output.out, name, cfg.denoise, tonemap=cfg.output.tonemap,
+                                  exposure=cfg.output.exposure)
+    wall = time.perf_counter() - t0
+    if result.nonfinite_paths:
+        print(f"torchpt: warning: {result.nonfinite_paths} path(s) gave non-finite radiance and were dropped",
+              file=sys.stderr)
+    print("torchpt: wrote")
+    for path in written:
+        print(f"  {path}")
+    rate = result.spp * W * H / max(result.time_seconds, 1e-9)
+    print(f"torchpt: {result.spp} spp in {result.time_seconds:.2f} s render, {wall:.2f} s wall "
+          f"({rate / 1e6:.3f} Msamples/s)")
+    if not result.interrupted:
+        print("torchpt: for a cleaner image ask for more samples or pixels, e.g. "
+              f"`torchpt render {cfg.scene} --spp {spp * 8} --resolution {W * 2}x{H * 2}`"
+              + ("" if device.type == "cuda" or not torch.cuda.is_available() else " --device cuda"))
+    return 130 if result.interrupted else 0
+
+
+def cmd_scenes(args) -> int:
+    from torchpt.io.loaders import list_builtin_scenes
+
+    for name in list_builtin_scenes():
+        print(name)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="torchpt", description="torchpt: a differentiable wavefront path tracer and A-Trous denoiser in PyTorch.")
+    parser.add_argument("--version", action="version", version=f"torchpt {__import__('torchpt').__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    _add_render_parser(sub)
+    try:
+        from torchpt.denoise.cli import add_parser as add_denoise_parser
+
+        add_denoise_parser(sub)
+    except ImportError:  # pragma: no cover - the denoiser ships with the package
+        pass
+    sub.add_parser("scenes", help="list the built-in scenes")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        args = parser.parse_args(["render", *(argv or [])])
+    try:
+        if args.command == "render":
+            return cmd_render(args)
+        if args.command == "scenes":
+            return cmd_scenes(args)
+        if args.command == "denoise":
+            from torchpt.denoise.cli import run
+
+            return run(args)
+    except TorchptError as e:
+        print(f"torchpt: error: {e}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as e:
+        print(f"torchpt: error: {e}", file=sys.stderr)
+        return 2
+    parser.print_help()
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
