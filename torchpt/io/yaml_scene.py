@@ -271,6 +271,9 @@ class _Reader:
         except yaml.YAMLError as e:
             mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
             problem = getattr(e, "problem", None) or str(e)
+            context, cmark = getattr(e, "context", None), getattr(e, "context_mark", None)
+            if context and cmark is not None and cmark is not mark:
+                problem += f" ({context} started on line {cmark.line + 1})"
             raise SceneError(f"invalid YAML: {problem}", self.label,
                              None if mark is None else mark.line + 1) from None
         if root is None:
