@@ -254,3 +254,31 @@ def test_every_bad_file_is_in_the_table():
 def test_missing_scene_file(tmp_path):
     with pytest.raises(SceneError, match="not found"):
         load_txt_scene(tmp_path / "nope.txt")
+
+
+# -- property: the separators between tokens do not matter -----------------------------------
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+_SEP = st.text(alphabet=" \t", min_size=1, max_size=4)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_whitespace_property(tmp_path, data):
+    out = []
+    for line in TINY.splitlines():
+        if not line or line.startswith("//"):
+            out.append(line)
+            continue
+        toks = line.split()
+        lead = data.draw(st.text(alphabet=" \t", max_size=2))
+        out.append(lead + toks[0] + "".join(data.draw(_SEP) + t for t in toks[1:]) + data.draw(_SEP))
+    b = load_txt_scene(write(tmp_path, "\n".join(out)))
+    a = load_txt_scene(DATA / "tiny.txt")
+    assert torch.equal(a.triangles.vertices, b.triangles.vertices) and a.camera == b.camera
+    assert torch.equal(a.materials.base_color, b.materials.base_color)
+
+
+def test_underscore_numbers_rejected(tmp_path):
+    with pytest.raises(SceneError, match="'1_0' is not an integer"):
+        load_txt_scene(write(tmp_path, TINY.replace("ITERATIONS 4", "ITERATIONS 1_0")))

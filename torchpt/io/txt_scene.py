@@ -142,6 +142,8 @@ class _Parser:
         out = []
         for tok in line.values:
             try:
+                if "_" in tok:  # Python's float() accepts 1_000; the format does not
+                    raise ValueError(tok)
                 x = float(tok)
             except ValueError:
                 raise self.error(f"{line.key}: {tok!r} is not a number", line.no) from None
@@ -155,6 +157,8 @@ class _Parser:
         out = []
         for tok in line.values:
             try:
+                if "_" in tok:
+                    raise ValueError(tok)
                 out.append(int(tok))
             except ValueError:
                 raise self.error(f"{line.key}: {tok!r} is not an integer", line.no) from None
