@@ -303,7 +303,8 @@ class _Reader:
             raise self.error(str(e)) from None
         scene.info["textures"] = textures
         scene.info["background"] = background
-        unsupported = [f"material {builder._material_names[mid]!r}: {', '.join(t)}" for mid, t in textures.items()]
+        names = {mid: name for name, mid in ids.items()}
+        unsupported = [f"material {names[mid]!r}: {', '.join(t)}" for mid, t in textures.items()]
         if background is not None:
             unsupported.append("background.image")
         if unsupported:
