@@ -132,7 +132,7 @@ def aov_preview(name: str, image: torch.Tensor) -> torch.Tensor:
         mask = d > 0
         hi = d.max().clamp_min(1e-12)
         lo = torch.where(mask, d, hi).min()
-        v = (1.0 - (d - lo) / (hi - lo).clamp_min(1e-12)).clamp(0, 1) * mask  # near = bright
+        v = (1.0 - 0.85 * (d - lo) / (hi - lo).clamp_min(1e-12)).clamp(0, 1) * mask  # near = bright, misses black
         return v[..., None].expand(*d.shape, 3)
     if name == "material":
         m = img[..., 0].long()
