@@ -23,7 +23,8 @@ class RenderSettings:
     spp: samples per pixel (None: the scene's ITERATIONS / render.spp).
     max_depth: ray segments per path counted from the camera (None: the scene's DEPTH).
     seed: the random streams are keyed by (seed, sample, pixel).
-    integrator: 'naive' (paths gather light only when they hit it).
+    integrator: 'nee' (next-event estimation with MIS, the default) or 'naive' (paths
+        gather light only when they hit it, as in the original tracer).
     sort_materials: group rays by material type with a sort (False: boolean masks).
     compact: drop dead paths after each bounce (False: keep tracing them, for measurement).
     russian_roulette / rr_depth: unbiased path termination from segment ``rr_depth`` on.
@@ -37,7 +38,7 @@ class RenderSettings:
     spp: int | None = None
     max_depth: int | None = None
     seed: int = 0
-    integrator: str = "naive"
+    integrator: str = "nee"
     sort_materials: bool = True
     compact: bool = True
     russian_roulette: bool = False
@@ -66,7 +67,7 @@ class RenderSettings:
         return self
 
 
-INTEGRATORS = ("naive",)
+INTEGRATORS = ("nee", "naive")
 
 
 @dataclass

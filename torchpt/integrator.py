@@ -3,7 +3,12 @@
 One batch of paths goes through named stages until every path is dead or DEPTH
 segments have been traced:
 
-    generate -> [intersect -> route -> shade:<type> -> compact] x DEPTH -> accumulate
+    generate -> [intersect -> route -> shade:<type> -> shadow -> compact] x DEPTH -> accumulate
+
+``nee`` (the default) samples a light at every non-delta vertex and traces a shadow
+ray; emitters found by BSDF sampling are weighted against that by the power
+heuristic (multiple importance sampling). ``naive`` only gathers light that paths
+happen to hit, like the original tracer.
 
 The integrator inspects the scene once (:class:`ScenePlan`) and afterwards launches
 nothing for absent features: no sphere or triangle test without such primitives,
@@ -12,6 +17,7 @@ no sort with one material type, no lens sampling for a pinhole camera.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -25,10 +31,11 @@ from torchpt.geometry.intersect import Intersector, make_intersector
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.rays import RayBatch, offset_origin
+from torchpt.lights import LightSampler
 from torchpt.sampling import SampleStream, orthonormal_basis
 from torchpt.scene import Scene
 
-STAGES = ("generate", "intersect", "route", "shade", "compact", "accumulate")
+STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
 
 
 class StageTimer:
@@ -122,6 +129,12 @@ class PathTracer:
         self.surfaces = SurfaceEvaluator(scene)
         self.plan = plan_scene(scene, settings)
         self.timer = StageTimer(profile_stages, scene.device)
+        self.lights = None
+        if settings.integrator == "nee" and self.plan.has_emitters:
+            lights = LightSampler(scene)
+            if lights.num_lights and any(BSDFS[k].has_smooth for k in self.plan.bsdf_kinds):
+                self.lights = lights  # otherwise there is nothing light sampling could do
+        self._holds_sample0 = False
 
     # ------------------------------------------------------------------------------------------
     def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False) -> BatchResult:
@@ -143,9 +156,10 @@ class PathTracer:
         with stage("generate"):
             rng = SampleStream(st.seed, sample, pixel)
             origin, direction = generate_rays(cam, pixel, rng, antialias=st.antialias, dtype=dtype)
-            rays = RayBatch(origin=origin, direction=direction,
-                            throughput=torch.ones(P, 3, device=device, dtype=dtype),
-                            path=torch.arange(P, device=device), pixel=pixel, sample=sample)
+            ones = torch.ones(P, device=device, dtype=dtype)
+            rays = RayBatch(origin=origin, direction=direction, throughput=torch.ones(P, 3, device=device, dtype=dtype),
+                            path=torch.arange(P, device=device), pixel=pixel, sample=sample, pdf=ones,
+                            delta=ones > 0)
             radiance = torch.zeros(P, 3, device=device, dtype=dtype)
             aov_sums: dict[str, torch.Tensor] = {}
             first_material = None
@@ -163,18 +177,28 @@ class PathTracer:
                 mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
                 if plan.has_emitters:
                     emitted = mat.emission[mid] * is_hit[:, None].to(dtype)
+                    if self.lights is not None:
+                        emitted = emitted * self._mis_weight_of_hit(rays, hit, surf)[:, None]
                     radiance = radiance.index_add(0, rays.path, rays.throughput * emitted)
                 if bounce == 0:
                     aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, HW)
                 if bounce == self.max_depth - 1:
                     break
                 route = torch.where(is_hit, plan.kind_of[mid], torch.full_like(mid, plan.route_terminate))
-            rays = self._shade_and_compact(rays, surf, mid, route, rng, bounce)
+            rays, radiance = self._shade_and_compact(rays, surf, mid, route, rng, bounce, radiance)
             rng = SampleStream(st.seed, rays.sample, rays.pixel)
 
         return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material)
 
     # ------------------------------------------------------------------------------------------
+    def _mis_weight_of_hit(self, rays: RayBatch, hit, surf) -> torch.Tensor:
+        """Power-heuristic weight (N,) of emitter hits found by BSDF sampling."""
+        p_light = self.lights.pdf(rays.origin, rays.direction, hit.t.nan_to_num(posinf=0.0), hit.prim,
+                                  surf.position, surf.geo_normal)
+        b2, l2 = rays.pdf * rays.pdf, p_light * p_light
+        w = b2 / (b2 + l2).clamp_min(1e-30)
+        return torch.where(rays.delta | (p_light <= 0), torch.ones_like(w), w)
+
     def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, HW):
         """Sums over samples of first-hit position, normal, albedo and z-depth, by pixel."""
         with torch.no_grad():
@@ -191,17 +215,18 @@ class PathTracer:
                 material[rays.pixel[first]] = torch.where(is_hit[first], mid[first], -1)
             return sums, material
 
-    def _shade_and_compact(self, rays: RayBatch, surf, mid, route, rng: SampleStream, bounce: int) -> RayBatch:
+    def _shade_and_compact(self, rays: RayBatch, surf, mid, route, rng: SampleStream, bounce: int,
+                           radiance: torch.Tensor):
         plan, st, stage = self.plan, self.settings, self.timer
         terminate = plan.route_terminate
+        shadows = []
         with stage("shade"):
             if plan.use_sort:
                 # One sort puts each material type in a contiguous run and the dead last.
                 order = torch.argsort(route)
                 counts = torch.bincount(route, minlength=terminate + 1).tolist()
-                rays, surf, mid, route = rays.select(order), surf.select(order), mid[order], route[order]
-                rng = rng.select(order)
-                u = rng.uniform(bounce + 1, 4, rays.origin.dtype)
+                rays, surf, mid = rays.select(order), surf.select(order), mid[order]
+                u = rng.select(order).uniform(bounce + 1, 7, rays.origin.dtype)
                 starts = [0]
                 for c in counts:
                     starts.append(starts[-1] + c)
@@ -210,72 +235,128 @@ class PathTracer:
                     sl = slice(starts[k], starts[k + 1])
                     if counts[k]:
                         with record_function(f"shade:{KIND_NAMES[k]}"):
-                            outs.append(self._scatter(k, rays.direction[sl], surf.select(sl), mid[sl], u[sl]))
+                            out = self._scatter(k, rays.select(sl), surf.select(sl), mid[sl], u[sl])
+                        outs.append(out)
+                        if "shadow" in out:
+                            shadows.append(out["shadow"])
                 n_live = starts[terminate]
-                direction = torch.cat([o[0] for o in outs]) if outs else rays.direction[:0]
-                origin = torch.cat([o[1] for o in outs]) if outs else rays.origin[:0]
-                weight = torch.cat([o[2] for o in outs]) if outs else rays.throughput[:0]
+                new = {key: torch.cat([o[key] for o in outs]) if outs else None
+                       for key in ("direction", "origin", "weight", "pdf", "delta")}
+                if not outs:
+                    new = {"direction": rays.direction[:0], "origin": rays.origin[:0], "weight": rays.throughput[:0],
+                           "pdf": rays.pdf[:0], "delta": rays.delta[:0]}
                 if not st.compact:  # keep the dead rows, weightless, to measure what compaction saves
-                    n_dead = len(rays) - n_live
-                    direction = torch.cat([direction, rays.direction[n_live:]])
-                    origin = torch.cat([origin, rays.origin[n_live:]])
-                    weight = torch.cat([weight, weight.new_zeros(n_dead, 3)])
+                    dead = slice(n_live, len(rays))
+                    new = {"direction": torch.cat([new["direction"], rays.direction[dead]]),
+                           "origin": torch.cat([new["origin"], rays.origin[dead]]),
+                           "weight": torch.cat([new["weight"], new["weight"].new_zeros(len(rays) - n_live, 3)]),
+                           "pdf": torch.cat([new["pdf"], rays.pdf[dead]]),
+                           "delta": torch.cat([new["delta"], rays.delta[dead]])}
                     n_live = len(rays)
-                rays = RayBatch(origin=origin, direction=direction, throughput=rays.throughput[:n_live] * weight,
-                                path=rays.path[:n_live], pixel=rays.pixel[:n_live], sample=rays.sample[:n_live])
-                u_rr = u[:n_live, 3]
+                keep = slice(0, n_live)
+                rays = RayBatch(origin=new["origin"], direction=new["direction"],
+                                throughput=rays.throughput[keep] * new["weight"], path=rays.path[keep],
+                                pixel=rays.pixel[keep], sample=rays.sample[keep], pdf=new["pdf"], delta=new["delta"])
+                u_rr = u[keep, 3]
                 alive = None
             else:
-                u = rng.uniform(bounce + 1, 4, rays.origin.dtype)
+                u = rng.uniform(bounce + 1, 7, rays.origin.dtype)
                 if len(plan.bsdf_kinds) == 1:
                     # One scattering type: shade every row, no grouping at all.
                     k = plan.bsdf_kinds[0]
                     with record_function(f"shade:{KIND_NAMES[k]}"):
-                        direction, origin, weight = self._scatter(k, rays.direction, surf, mid, u)
+                        new = self._scatter(k, rays, surf, mid, u, valid=route != terminate)
+                    if "shadow" in new:
+                        shadows.append(new["shadow"])
                 else:
-                    direction, origin = rays.direction, rays.origin
-                    weight = torch.zeros_like(rays.throughput)
+                    new = {"direction": rays.direction, "origin": rays.origin,
+                           "weight": torch.zeros_like(rays.throughput), "pdf": rays.pdf, "delta": rays.delta}
                     for k in plan.bsdf_kinds:
                         idx = (route == k).nonzero().squeeze(1)
                         with record_function(f"shade:{KIND_NAMES[k]}"):
-                            d_k, o_k, w_k = self._scatter(k, rays.direction[idx], surf.select(idx), mid[idx], u[idx])
-                        direction = direction.index_copy(0, idx, d_k)
-                        origin = origin.index_copy(0, idx, o_k)
-                        weight = weight.index_copy(0, idx, w_k)
+                            out = self._scatter(k, rays.select(idx), surf.select(idx), mid[idx], u[idx])
+                        for key in new:
+                            new[key] = new[key].index_copy(0, idx, out[key])
+                        if "shadow" in out:
+                            shadows.append(out["shadow"])
                 alive = route != terminate
-                weight = weight * alive[:, None].to(weight.dtype)
-                rays = RayBatch(origin=origin, direction=direction, throughput=rays.throughput * weight,
-                                path=rays.path, pixel=rays.pixel, sample=rays.sample)
+                weight = new["weight"] * alive[:, None].to(new["weight"].dtype)
+                rays = RayBatch(origin=new["origin"], direction=new["direction"], throughput=rays.throughput * weight,
+                                path=rays.path, pixel=rays.pixel, sample=rays.sample, pdf=new["pdf"],
+                                delta=new["delta"])
                 u_rr = u[:, 3]
+        if shadows:
+            with stage("shadow"):
+                radiance = self._trace_shadows(shadows, radiance)
         with stage("compact"):
             if st.russian_roulette and bounce + 1 >= st.rr_depth:
                 q = rays.throughput.detach().amax(-1).clamp(max=1.0)
                 survive = u_rr < q
                 q_safe = torch.where(survive, q, torch.ones_like(q))
-                rays = RayBatch(origin=rays.origin, direction=rays.direction,
-                                throughput=rays.throughput * (survive.to(q.dtype) / q_safe)[:, None],
-                                path=rays.path, pixel=rays.pixel, sample=rays.sample)
+                rays = dataclasses.replace(rays, throughput=rays.throughput * (survive.to(q.dtype) / q_safe)[:, None])
                 alive = survive if alive is None else (alive & survive)
             if st.compact and alive is not None:
                 rays = rays.select(alive.nonzero().squeeze(1))
-        return rays
+        return rays, radiance
 
-    def _scatter(self, kind: int, direction, surf, mid, u):
-        """Sample the BSDF of ``kind``; returns new (direction, origin, weight), each (n, 3)."""
+    def _scatter(self, kind: int, rays: RayBatch, surf, mid, u, valid: torch.Tensor | None = None) -> dict:
+        """Sample the BSDF of ``kind`` for n rays; with NEE also a light sample.
+
+        Returns new ``direction``, ``origin``, ``weight`` (n, 3), ``pdf`` (n,),
+        ``delta`` (n,) and, where light sampling applies, ``shadow``: the shadow rays'
+        (origin, direction, t_max, path, unoccluded contribution (m, 3)).
+        """
+        bsdf = BSDFS[kind]
+        mat = self.scene.materials
         n, ng = surf.shading_normal, surf.geo_normal
         s, t = orthonormal_basis(n)
-        wi_w = -direction
+        wi_w = -rays.direction
         wi = torch.stack([(wi_w * s).sum(-1), (wi_w * t).sum(-1), (wi_w * n).sum(-1)], dim=-1)
-        bs = BSDFS[kind].sample(self.scene.materials, mid, wi, u)
+        cos_i_geo = (wi_w * ng).sum(-1)
+        bs = bsdf.sample(mat, mid, wi, u)
         wo = bs.wo[:, 0:1] * s + bs.wo[:, 1:2] * t + bs.wo[:, 2:3] * n
         wo = wo / wo.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         # The shading frame may disagree with the true surface about which side wo is on;
         # such samples would leak light through the surface, so they carry no weight.
         cos_o_geo = (wo * ng).sum(-1)
-        crossing_local = bs.wo[:, 2] * wi[:, 2] < 0
-        crossing_geo = cos_o_geo * (wi_w * ng).sum(-1) < 0
-        ok = (crossing_local == crossing_geo) & (cos_o_geo != 0)
+        ok = ((bs.wo[:, 2] * wi[:, 2] < 0) == (cos_o_geo * cos_i_geo < 0)) & (cos_o_geo != 0)
         weight = torch.where(ok[:, None], bs.weight, torch.zeros_like(bs.weight))
         side = torch.where(cos_o_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
-        origin = offset_origin(surf.position, ng * side)
-        return wo, origin, weight
+        out = {"direction": wo, "origin": offset_origin(surf.position, ng * side), "weight": weight,
+               "pdf": bs.pdf, "delta": bs.delta}
+        if self.lights is not None and bsdf.has_smooth:
+            out["shadow"] = self._light_sample(bsdf, rays, surf, mid, wi, wi_w, cos_i_geo, s, t, u[:, 4:7], valid)
+        return out
+
+    def _light_sample(self, bsdf, rays, surf, mid, wi, wi_w, cos_i_geo, s, t, u, valid):
+        """Next-event estimation: one light sample per ray, weighted by the power heuristic."""
+        ls = self.lights.sample(surf.position, u)
+        n, ng = surf.shading_normal, surf.geo_normal
+        wl = ls.direction
+        wo = torch.stack([(wl * s).sum(-1), (wl * t).sum(-1), (wl * n).sum(-1)], dim=-1)
+        mat = self.scene.materials
+        f = bsdf.eval(mat, mid, wi, wo)
+        p_bsdf = bsdf.pdf(mat, mid, wi, wo)
+        l2, b2 = ls.pdf * ls.pdf, p_bsdf * p_bsdf
+        w_mis = l2 / (l2 + b2).clamp_min(1e-30)
+        cos_l_geo = (wl * ng).sum(-1)
+        # Same leak guard as for BSDF samples: reflection must stay on the incoming side.
+        geo_ok = (cos_l_geo * cos_i_geo > 0) == (wo[:, 2] * wi[:, 2] > 0)
+        usable = (ls.pdf > 0) & geo_ok
+        if valid is not None:
+            usable = usable & valid
+        contrib = rays.throughput * f * ls.radiance * (w_mis / ls.pdf.clamp_min(1e-30))[:, None]
+        usable = usable & (contrib.detach().abs().amax(-1) > 0)
+        idx = usable.nonzero().squeeze(1)
+        side = torch.where(cos_l_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
+        origin = offset_origin(surf.position[idx], (ng * side)[idx])
+        # Stop short of the light's own surface; the relative margin exceeds float error.
+        t_max = ls.distance[idx] * (1.0 - 1e-4)
+        return origin, wl[idx], t_max, rays.path[idx], contrib[idx]
+
+    def _trace_shadows(self, shadows, radiance):
+        origin, direction, t_max, path, contrib = (torch.cat(parts) for parts in zip(*shadows))
+        if origin.shape[0] == 0:
+            return radiance
+        blocked = self.accel.any_hit(origin, direction, t_max)
+        return radiance.index_add(0, path, contrib * (~blocked)[:, None].to(contrib.dtype))

@@ -26,7 +26,9 @@ class RayBatch:
     origin (N, 3), direction (N, 3) unit length, throughput (N, 3) path weight so far,
     path (N,) int64 row of the batch's path table, pixel (N,) int64 flat pixel index
     (row-major, row 0 = image top), sample (N,) int64 global sample number (with
-    ``pixel`` the key of the ray's random stream).
+    ``pixel`` the key of the ray's random stream). pdf (N,): solid-angle density with
+    which the BSDF sampled this direction; delta (N,) bool: it came from a Dirac lobe
+    or the camera (an emitter it hits then needs no MIS weight).
     """
 
     origin: torch.Tensor
@@ -35,6 +37,8 @@ class RayBatch:
     path: torch.Tensor
     pixel: torch.Tensor
     sample: torch.Tensor
+    pdf: torch.Tensor
+    delta: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.origin.shape[0])

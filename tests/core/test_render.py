@@ -23,10 +23,19 @@ class TestFurnace:
         return img[h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1], img[0, 0]
 
     def test_diffuse_sphere_reflects_albedo_times_L(self):
-        r = _render(furnace("diffuse", albedo=0.5, radiance=2.0, depth=2), 64)
+        r = _render(furnace("diffuse", albedo=0.5, radiance=2.0, depth=2), 64, integrator="naive")
         centre, rim = self._centre_and_rim(r.color)
         # Convex: the sphere sees only the emitter, so L_o = a * L exactly, with no noise.
         assert torch.allclose(centre, torch.full_like(centre, 1.0), atol=1e-4)
+        assert torch.allclose(rim, torch.full_like(rim, 2.0))
+
+    def test_diffuse_sphere_with_light_sampling_is_unbiased(self):
+        # With NEE the same closed form holds in expectation (area sampling from inside the light).
+        r = _render(furnace("diffuse", albedo=0.5, radiance=2.0, depth=2), 256, integrator="nee")
+        centre, rim = self._centre_and_rim(r.color)
+        h, w = r.color.shape[:2]
+        se = r.variance[h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1].mean().sqrt() / 2
+        assert abs(float(centre.mean()) - 1.0) < 4 * float(se) + 1e-4
         assert torch.allclose(rim, torch.full_like(rim, 2.0))
 
     def test_depth_one_sees_only_lights(self):

@@ -1,0 +1,150 @@
+"""Light sampling: solid-angle pdfs, closed-form irradiance, NEE vs naive agreement."""
+
+import math
+import warnings
+
+import pytest
+import torch
+
+import torchpt
+from torchpt.config import RenderSettings
+from torchpt.geometry.intersect import BruteForce
+from torchpt.geometry.surface import SurfaceEvaluator
+from torchpt.geometry.transforms import trs
+from torchpt.lights import LightSampler
+from torchpt.sampling import uniform_sphere
+from torchpt.scene import Camera, SceneBuilder
+from scenes_for_tests import cornell
+
+
+def _light_scene(kind, scale=(2, 2, 2), at=(0, 0, 5), radiance=3.0):
+    b = SceneBuilder()
+    em = b.add_material("emitter", emission=[radiance] * 3)
+    if kind == "sphere":
+        b.add_sphere(trs(at, (10, 20, 30), scale), em)
+    elif kind == "quad":
+        v = torch.tensor([[-1.0, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]) * torch.tensor(scale[:2] + (1,))
+        b.add_mesh(v, torch.tensor([[0, 1, 2], [0, 2, 3]]), trs(at, (10, 20, 30), (1, 1, 1)), em)
+    else:
+        b.add_cube(trs(at, (10, 20, 30), scale), em)
+    b.camera = Camera()
+    return b.build()
+
+
+@pytest.mark.parametrize("kind,scale", [("sphere", (2, 2, 2)), ("quad", (2, 1, 1))])
+def test_pdf_integrates_to_one_over_directions(kind, scale):
+    """For lights whose every sampled point is visible (a cap; a quad) the pdf integrates to 1."""
+    scene = _light_scene(kind, scale)
+    lights, acc, surf = LightSampler(scene), BruteForce(scene), SurfaceEvaluator(scene)
+    g = torch.Generator().manual_seed(0)
+    n = 400_000
+    d = uniform_sphere(torch.rand(n, 2, generator=g))
+    o = torch.zeros(n, 3)
+    hit = acc.closest_hit(o, d)
+    ok = hit.prim >= 0
+    s = surf(o[ok], d[ok], hit.select(ok))
+    pdf = lights.pdf(o[ok], d[ok], hit.t[ok], hit.prim[ok], s.position, s.geo_normal)
+    # Uniform directions: E[pdf * 4 pi] over the sphere of directions = integral of pdf = 1.
+    estimate = float(pdf.sum()) * 4 * math.pi / n
+    assert abs(estimate - 1.0) < 0.02
+
+
+@pytest.mark.parametrize("kind,scale", [("sphere", (2, 2, 2)), ("sphere", (1, 3, 2)), ("cube", (2, 1, 3))])
+def test_sample_pdf_matches_evaluated_pdf(kind, scale):
+    scene = _light_scene(kind, scale)
+    lights, acc, surf = LightSampler(scene), BruteForce(scene), SurfaceEvaluator(scene)
+    g = torch.Generator().manual_seed(1)
+    n = 2000
+    o = torch.randn(n, 3, generator=g) * 0.3
+    ls = lights.sample(o, torch.rand(n, 3, generator=g))
+    hit = acc.closest_hit(o, ls.direction)
+    assert (hit.prim >= 0).all()
+    s = surf(o, ls.direction, hit)
+    # Sampled points are on the near surface (cap) or anywhere (area): compare where unoccluded.
+    front = (hit.t - ls.distance).abs() < 1e-3 * ls.distance
+    pdf = lights.pdf(o, ls.direction, hit.t, hit.prim, s.position, s.geo_normal)
+    assert front.float().mean() > 0.3
+    rel = ((pdf[front] - ls.pdf[front]).abs() / ls.pdf[front])
+    # pdf ~ 1/cos at the light: grazing samples amplify float error, so bound the bulk tightly.
+    assert float(rel.quantile(0.95)) < 1e-3 and float(rel.median()) < 1e-5
+
+
+@pytest.mark.parametrize("kind,scale", [("sphere", (1, 3, 2)), ("cube", (2, 1, 3)), ("sphere", (2, 2, 2))])
+def test_light_sampling_irradiance_matches_bsdf_sampling(kind, scale):
+    """Area-sampled lights also put samples on their hidden side; shadow rays must remove
+    exactly those. Irradiance by light sampling equals irradiance by cosine sampling."""
+    from torchpt.sampling import cosine_hemisphere
+
+    scene = _light_scene(kind, scale, at=(0.3, -0.2, 4))
+    lights, acc = LightSampler(scene), BruteForce(scene)
+    g = torch.Generator().manual_seed(5)
+    n = 400_000
+    o = torch.zeros(n, 3)
+    ls = lights.sample(o, torch.rand(n, 3, generator=g))
+    blocked = acc.any_hit(o, ls.direction, ls.distance * (1 - 1e-4))
+    f = ls.radiance[:, 0] * ls.direction[:, 2].clamp_min(0) / ls.pdf.clamp_min(1e-30) * (~blocked)
+    # Reference: cosine-weighted directions about +z; E = pi * mean(L(hit)).
+    d = cosine_hemisphere(torch.rand(n, 2, generator=g))
+    hit = acc.closest_hit(o, d)
+    ref = math.pi * 3.0 * (hit.prim >= 0).float()
+    se = math.sqrt(float(f.var() + ref.var()) / n)
+    assert abs(float(f.mean() - ref.mean())) < 4 * se
+
+
+def test_sphere_light_irradiance_closed_form():
+    # A point at distance D facing a sphere of radius R and radiance L: E = pi L (R / D)^2.
+    R, D, L = 1.0, 4.0, 3.0
+    scene = _light_scene("sphere", (2 * R,) * 3, at=(0, 0, D), radiance=L)
+    lights = LightSampler(scene)
+    g = torch.Generator().manual_seed(2)
+    n = 100_000
+    ls = lights.sample(torch.zeros(n, 3), torch.rand(n, 3, generator=g))
+    E = (ls.radiance[:, 0] * ls.direction[:, 2].clamp_min(0) / ls.pdf).mean()
+    assert abs(float(E) - math.pi * L * (R / D) ** 2) < 2e-3 * math.pi * L * (R / D) ** 2
+
+
+def test_zero_area_lights_are_dropped_and_reported():
+    b = SceneBuilder("flat")
+    em = b.add_material("emitter", emission=[0, 0, 0])  # emits nothing: never sampled
+    em2 = b.add_material("emitter", emission=[1, 1, 1])
+    b.add_cube(trs((0, 0, 5), (0, 0, 0), (1, 1, 1)), em)
+    b.add_sphere(trs((0, 3, 5), (0, 0, 0), (1, 1, 1)), em2)
+    b.camera = Camera()
+    scene = b.build()
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        lights = LightSampler(scene)
+    assert lights.num_lights == 1 and lights.dropped == 12 and any("dropped" in str(x.message) for x in w)
+
+
+def _block_z(a, b, block=16):
+    h, w = a.color.shape[:2]
+    mean_a = a.color.reshape(h // block, block, w // block, block, 3).mean((1, 3))
+    mean_b = b.color.reshape(h // block, block, w // block, block, 3).mean((1, 3))
+    var = (a.variance + b.variance).reshape(h // block, block, w // block, block, 3).sum((1, 3)) / block**4
+    return (mean_a - mean_b).abs() / var.sqrt().clamp_min(1e-12)
+
+
+@pytest.mark.parametrize("glass", [False, True])
+def test_nee_and_naive_agree_within_noise(glass):
+    scene = cornell(32, 32, depth=4, glass=glass)
+    naive = torchpt.render(scene, spp=64, seed=11, settings=RenderSettings(integrator="naive"))
+    nee = torchpt.render(scene, spp=16, seed=12, settings=RenderSettings(integrator="nee"))
+    z = _block_z(naive, nee)
+    assert float(z.max()) < 3.0, z
+    # And NEE is far less noisy per sample on this small-light scene.
+    assert float(nee.variance.mean()) * 16 < 0.5 * float(naive.variance.mean()) * 64
+
+
+def test_no_nan_at_grazing_angles_and_on_the_light():
+    # A light lying on the floor plane (shading points on and next to it), grazing camera rays.
+    b = SceneBuilder("grazing")
+    em = b.add_material("emitter", emission=[4, 4, 4])
+    white = b.add_material("diffuse", color=0.8)
+    b.add_cube(trs((0, 0, 0), (0, 0, 0), (20, 0.01, 20)), white)
+    b.add_cube(trs((0, 0.005, 0), (0, 0, 0), (1, 1e-6, 1)), em)  # a very thin light on the floor
+    b.add_sphere(trs((0, 1e-3, 3), (0, 0, 0), (1, 1, 1)), em)
+    b.camera = Camera(eye=(0, 0.02, 8), lookat=(0, 0.02, 0), fov_y=40, width=16, height=16)
+    b.max_depth = 4
+    r = torchpt.render(b.build(), spp=8)
+    assert torch.isfinite(r.color).all() and r.nonfinite_paths == 0

@@ -1,0 +1,233 @@
+"""Emitters for next-event estimation: light selection by power and point sampling.
+
+Every primitive with an emitter material is a light. One is chosen with probability
+proportional to its emitted power (area x luminance), through a CDF searched on the
+device. Then a point on it is sampled:
+
+- triangles (and so cubes and emissive meshes): uniformly by area;
+- spheres under a uniform scale, seen from outside: uniformly in the visible cone
+  (the spherical cap), the lowest-variance choice;
+- ellipsoids, or a shading point inside the sphere: uniformly by area in object
+  space, with the exact Jacobian of the affine map.
+
+All pdfs are returned in solid angle at the shading point. ``pdf`` evaluates the
+same density for a direction that BSDF sampling found, for MIS.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+
+from torchpt.materials.registry import EMITTER
+from torchpt.sampling import orthonormal_basis
+from torchpt.scene import Scene
+
+
+def luminance(rgb: torch.Tensor) -> torch.Tensor:
+    return rgb[..., 0] * 0.2126 + rgb[..., 1] * 0.7152 + rgb[..., 2] * 0.0722
+
+
+@dataclass
+class LightSample:
+    """direction (N, 3) unit, towards the light; distance (N,) to the sampled point;
+    radiance (N, 3) emitted towards the shading point; pdf (N,) in solid angle
+    (0 where the sample is invalid); prim (N,) global primitive id."""
+
+    direction: torch.Tensor
+    distance: torch.Tensor
+    radiance: torch.Tensor
+    pdf: torch.Tensor
+    prim: torch.Tensor
+
+
+class LightSampler:
+    """Samples the scene's emitters. ``num_lights == 0`` means nothing to sample."""
+
+    def __init__(self, scene: Scene) -> None:
+        mat = scene.materials
+        device = mat.kind.device
+        dtype = mat.base_color.dtype
+        is_emitter = mat.kind == EMITTER.kind
+        self.num_triangles = 0 if scene.triangles is None else len(scene.triangles)
+        n_prims = self.num_triangles + (0 if scene.spheres is None else len(scene.spheres))
+        power = torch.zeros(n_prims, device=device, dtype=dtype)
+        self.area = torch.zeros(n_prims, device=device, dtype=dtype)
+        dropped = 0
+        if self.num_triangles:
+            v = scene.triangles.vertices
+            self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+            cross = torch.linalg.cross(self.e1, self.e2)
+            self.tri_ng = cross / cross.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+            area = 0.5 * cross.norm(dim=-1)
+            tri_em = is_emitter[scene.triangles.material]
+            self.area[: self.num_triangles] = area
+            power[: self.num_triangles] = torch.where(tri_em, area * luminance(mat.emission[scene.triangles.material]), 0.0)
+            self.tri_mat = scene.triangles.material
+        if scene.spheres is not None and len(scene.spheres):
+            sph = scene.spheres
+            A = sph.to_world[:, :, :3]
+            self.s_W, self.s_c = A, sph.to_world[:, :, 3]
+            self.s_Ainv = sph.to_object[:, :, :3]
+            self.s_det = torch.linalg.det(A.double()).abs().to(dtype)
+            # Uniform scale <=> A^T A = s^2 I: then the visible-cap sampler applies.
+            ata = A.transpose(1, 2) @ A
+            s2 = ata.diagonal(dim1=1, dim2=2).mean(-1)
+            self.s_radius = 0.5 * s2.sqrt()
+            eye = torch.eye(3, device=device, dtype=dtype)
+            self.s_uniform = ((ata - s2[:, None, None] * eye).abs().amax(dim=(1, 2)) <= 1e-5 * s2)
+            # Surface area of the ellipsoid (Knud Thomsen's formula); only used for selection.
+            sv = torch.linalg.svdvals(A.double()).to(dtype) * 0.5
+            p = 1.6075
+            a, b, c = sv[:, 0] ** p, sv[:, 1] ** p, sv[:, 2] ** p
+            s_area = 4 * math.pi * ((a * b + a * c + b * c) / 3) ** (1 / p)
+            self.area[self.num_triangles:] = s_area
+            s_em = is_emitter[sph.material]
+            power[self.num_triangles:] = torch.where(s_em, s_area * luminance(mat.emission[sph.material]), 0.0)
+            self.sph_mat = sph.material
+        self.has_spheres = scene.spheres is not None and len(scene.spheres) > 0
+        emitting = power > 0
+        # Lights of zero area or zero emission can never be hit or sampled: drop them.
+        prim_is_emitter = torch.zeros(n_prims, dtype=torch.bool, device=device)
+        if self.num_triangles:
+            prim_is_emitter[: self.num_triangles] = is_emitter[scene.triangles.material]
+        if self.has_spheres:
+            prim_is_emitter[self.num_triangles:] = is_emitter[scene.spheres.material]
+        dropped = int((prim_is_emitter & ~emitting).sum())
+        if dropped:
+            warnings.warn(f"{scene.name}: {dropped} emitter primitive(s) with zero area or zero emission "
+                          "cannot be sampled and were dropped from light sampling")
+        self.dropped = dropped
+        self.light_prims = emitting.nonzero().squeeze(1)
+        self.num_lights = int(self.light_prims.numel())
+        total = power.sum()
+        self.pmf = power / total if self.num_lights else power  # (T + S,) probability of each prim
+        self.cdf = torch.cumsum(self.pmf[self.light_prims], 0) if self.num_lights else None
+        self.emission = mat.emission
+
+    # ------------------------------------------------------------------------------------------
+    def sample(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
+        """Sample a light point for shading points ``p`` (N, 3) with randoms ``u`` (N, 3)."""
+        n = p.shape[0]
+        k = torch.searchsorted(self.cdf, (u[:, 0] * self.cdf[-1]).contiguous(), right=True).clamp(max=self.num_lights - 1)
+        prim = self.light_prims[k]
+        pmf = self.pmf[prim]
+        direction = torch.zeros_like(p)
+        distance = torch.zeros(n, device=p.device, dtype=p.dtype)
+        pdf = torch.zeros_like(distance)
+        radiance = torch.zeros_like(p)
+        parts = []
+        if self.num_triangles:
+            parts.append(("tri", prim < self.num_triangles))
+        if self.has_spheres:
+            parts.append(("sph", prim >= self.num_triangles))
+        for kind, sel in parts:
+            if len(parts) == 1:
+                d, dist, pdf_w, le = self._sample_tri(p, prim, u) if kind == "tri" else self._sample_sph(p, prim, u)
+                direction, distance, pdf, radiance = d, dist, pdf_w, le
+            else:
+                d, dist, pdf_w, le = (self._sample_tri(p, prim.clamp(max=self.num_triangles - 1), u) if kind == "tri"
+                                      else self._sample_sph(p, prim.clamp(min=self.num_triangles), u))
+                w = sel[:, None]
+                direction = torch.where(w, d, direction)
+                distance = torch.where(sel, dist, distance)
+                pdf = torch.where(sel, pdf_w, pdf)
+                radiance = torch.where(w, le, radiance)
+        pdf = pdf * pmf
+        ok = torch.isfinite(pdf) & (pdf > 0) & (distance > 0)
+        return LightSample(direction=direction, distance=torch.where(ok, distance, torch.zeros_like(distance)),
+                           radiance=torch.where(ok[:, None], radiance, torch.zeros_like(radiance)),
+                           pdf=torch.where(ok, pdf, torch.zeros_like(pdf)), prim=prim)
+
+    def pdf(self, origin: torch.Tensor, direction: torch.Tensor, t: torch.Tensor, prim: torch.Tensor,
+            hit_pos: torch.Tensor, hit_normal: torch.Tensor) -> torch.Tensor:
+        """Solid-angle density with which :meth:`sample` would pick the emitter point hit by
+        the rays (origin, direction) at distance t on ``prim``. Shapes (N, ...)."""
+        pmf = self.pmf[prim.clamp_min(0)]
+        cos_l = (direction * hit_normal).sum(-1).abs()
+        area_pdf = torch.zeros_like(t)
+        if self.num_triangles:
+            tri = prim.clamp(max=self.num_triangles - 1)
+            area_pdf = torch.where(prim < self.num_triangles, 1.0 / self.area[tri].clamp_min(1e-30), area_pdf)
+        result = pmf * area_pdf * t * t / cos_l.clamp_min(1e-12)
+        if self.has_spheres:
+            s = (prim - self.num_triangles).clamp_min(0)
+            is_s = prim >= self.num_triangles
+            cap, inside_or_ellipsoid = self._cap_pdf(origin, s)
+            area_w = self._sphere_area_pdf(hit_pos, s) * t * t / cos_l.clamp_min(1e-12)
+            sph_pdf = torch.where(inside_or_ellipsoid, area_w, cap)
+            result = torch.where(is_s, pmf * sph_pdf, result)
+        return torch.where(cos_l > 0, result, torch.zeros_like(result))
+
+    # ------------------------------------------------------------------------------------------
+    def _sample_tri(self, p, tri, u):
+        su = u[:, 1].sqrt()
+        b1 = (su * (1 - u[:, 2]))[:, None]
+        b2 = (su * u[:, 2])[:, None]
+        q = self.v0[tri] + b1 * self.e1[tri] + b2 * self.e2[tri]
+        d = q - p
+        dist = d.norm(dim=-1)
+        d = d / dist.clamp_min(1e-30)[:, None]
+        cos_l = (d * self.tri_ng[tri]).sum(-1).abs()
+        pdf = dist * dist / (self.area[tri].clamp_min(1e-30) * cos_l.clamp_min(1e-30))
+        pdf = torch.where(cos_l > 1e-7, pdf, torch.zeros_like(pdf))
+        return d, dist, pdf, self.emission[self.tri_mat[tri]]
+
+    def _cap_pdf(self, p, s):
+        """Cone pdf from p towards sphere s, and where the cone sampler does not apply."""
+        c, r = self.s_c[s], self.s_radius[s]
+        D2 = ((c - p) ** 2).sum(-1)
+        sin2 = (r * r / D2.clamp_min(1e-30)).clamp(max=1.0)
+        cos_max = (1 - sin2).sqrt()
+        one_minus = sin2 / (1 + cos_max)  # 1 - cos_max without cancellation
+        pdf = 1.0 / (2 * math.pi * one_minus.clamp_min(1e-30))
+        fallback = (~self.s_uniform[s]) | (D2 <= r * r * (1 + 1e-4))
+        return pdf, fallback
+
+    def _sphere_area_pdf(self, q, s):
+        """Area density at world point q on ellipsoid s for uniform object-space sampling."""
+        po = torch.einsum("nij,nj->ni", self.s_Ainv[s], q - self.s_c[s])
+        n_obj = po / po.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        # dA_world = |det A| |A^{-T} n| dA_obj; object sphere area = pi (radius 0.5).
+        scale = self.s_det[s] * torch.einsum("nji,nj->ni", self.s_Ainv[s], n_obj).norm(dim=-1)
+        return 1.0 / (math.pi * scale.clamp_min(1e-30))
+
+    def _sample_sph(self, p, prim, u):
+        s = prim - self.num_triangles
+        c, r = self.s_c[s], self.s_radius[s]
+        pdf_cap, fallback = self._cap_pdf(p, s)
+        # Cone sampling towards the centre.
+        to_c = c - p
+        D = to_c.norm(dim=-1)
+        w = to_c / D.clamp_min(1e-30)[:, None]
+        sin2max = (r * r / (D * D).clamp_min(1e-30)).clamp(max=1.0)
+        cos_max = (1 - sin2max).sqrt()
+        one_minus = sin2max / (1 + cos_max)
+        cos_t = 1 - u[:, 1] * one_minus
+        sin2_t = (1 - cos_t * cos_t).clamp_min(0)
+        phi = 2 * math.pi * u[:, 2]
+        tx, ty = orthonormal_basis(w)
+        sin_t = sin2_t.sqrt()
+        d_cap = (sin_t * torch.cos(phi))[:, None] * tx + (sin_t * torch.sin(phi))[:, None] * ty + cos_t[:, None] * w
+        dist_cap = D * cos_t - (r * r - D * D * sin2_t).clamp_min(0).sqrt()
+        # Object-space area sampling (ellipsoids, or p inside the sphere).
+        z = 1 - 2 * u[:, 1]
+        rr = (1 - z * z).clamp_min(0).sqrt()
+        po = 0.5 * torch.stack([rr * torch.cos(phi), rr * torch.sin(phi), z], -1)
+        q = torch.einsum("nij,nj->ni", self.s_W[s], po) + c
+        dq = q - p
+        dist_a = dq.norm(dim=-1)
+        d_a = dq / dist_a.clamp_min(1e-30)[:, None]
+        n_w = torch.einsum("nji,nj->ni", self.s_Ainv[s], po)
+        n_w = n_w / n_w.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        cos_l = (d_a * n_w).sum(-1).abs()
+        pdf_a = self._sphere_area_pdf(q, s) * dist_a * dist_a / cos_l.clamp_min(1e-30)
+        pdf_a = torch.where(cos_l > 1e-7, pdf_a, torch.zeros_like(pdf_a))
+        fb = fallback[:, None]
+        d = torch.where(fb, d_a, d_cap)
+        dist = torch.where(fallback, dist_a, dist_cap)
+        pdf = torch.where(fallback, pdf_a, pdf_cap)
+        return d, dist, pdf, self.emission[self.sph_mat[s]]
