@@ -1,0 +1,26 @@
+# The settings `torchpt render` uses when no config is given, spelled out.
+# Every key maps one-to-one onto torchpt.config.RenderConfig; unknown keys are errors.
+scene: cornell
+device: auto            # cpu | cuda | cuda:N | auto
+resolution: null        # [W, H] or "WxH"; null keeps the scene's
+render:
+  spp: null             # null: the scene's ITERATIONS / render.spp
+  max_depth: null       # null: the scene's DEPTH
+  seed: 0
+  integrator: nee       # nee (light sampling + MIS) | naive
+  sort_materials: true
+  compact: true
+  russian_roulette: false
+  rr_depth: 3
+  antialias: true
+  batch_spp: null
+  memory_budget_mb: 1024
+  accel: auto
+  dtype: float32
+output:
+  out: out
+  name: null
+  tonemap: clamp        # clamp | reinhard | aces
+  exposure: 0.0
+  aovs: true
+denoise: null           # null/false: off; true or a mapping of denoiser settings: on
