@@ -174,3 +174,36 @@ def save(result: RenderResult, out_dir: str | Path = "out", name: str | None = N
             write_image(path, aov_preview(aov, img).numpy())
             written.append(path)
     return written
+
+
+def denoise_result(result: RenderResult, out_dir: str | Path, name: str, settings: dict[str, Any] | None = None, *,
+                   tonemap: str = "clamp", exposure: float = 0.0) -> list[Path]:
+    """Denoise a render with its own first-hit G-buffer; writes ``<name>.denoised.exr/png``.
+
+    ``settings`` maps onto :class:`torchpt.denoise.DenoiseSettings` (strict keys).
+    The per-pixel variance goes along, for the variance-guided option.
+    """
+    from torchpt.denoise import DenoiseSettings, denoise_image
+    from torchpt.io.images import write_image
+    from torchpt.tonemap import tonemap as tonemap_fn
+
+    fields = {f.name for f in dataclasses.fields(DenoiseSettings)}
+    unknown = sorted(set(settings or {}) - fields)
+    if unknown:
+        raise ConfigError(f"unknown denoise key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+    ds = DenoiseSettings(**(settings or {}))
+    t0 = time.perf_counter()
+    aov = result.aovs
+    denoised = denoise_image(result.color.detach(), aov["normal"], aov["position"], albedo=aov["albedo"],
+                             variance=result.variance.detach().mean(-1, keepdim=True), settings=ds)
+    seconds = time.perf_counter() - t0
+    img = denoised.detach().float().cpu()
+    out = Path(out_dir)
+    meta = {"torchpt:spp": int(result.spp), "torchpt:seed": int(result.seed), "torchpt:scene": str(result.scene_name),
+            "torchpt:denoise_seconds": float(seconds),
+            **{f"torchpt:denoise:{k}": (v if isinstance(v, (int, float, str)) else str(v))
+               for k, v in ds.to_dict().items() if v is not None}}
+    paths = [out / f"{name}.denoised.exr", out / f"{name}.denoised.png"]
+    write_image(paths[0], img.numpy(), metadata=meta)
+    write_image(paths[1], tonemap_fn(img, mode=tonemap, exposure=exposure).numpy())
+    return paths

@@ -123,7 +123,7 @@ def cmd_render(args) -> int:
     written = torchpt.save(result, cfg.output.out, name, tonemap=cfg.output.tonemap,
                            exposure=cfg.output.exposure, aovs=cfg.output.aovs)
     if cfg.denoise is not None:
-        from torchpt.denoise.render import denoise_result
+        from torchpt.api import denoise_result
 
         written += denoise_result(result, cfg.output.out, name, cfg.denoise, tonemap=cfg.output.tonemap,
                                   exposure=cfg.output.exposure)
