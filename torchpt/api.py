@@ -12,6 +12,7 @@ from typing import Any, Callable
 import torch
 
 from torchpt.config import RenderSettings
+from torchpt.distributed import current_shard
 from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.integrator import PathTracer
@@ -88,21 +89,28 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     film = Film(W, H, dev, dtype)
     batch_spp = choose_batch_spp(W, H, total, settings)
     pixels = torch.arange(W * H, device=dev)
+    shard = current_shard()
     t0 = time.perf_counter()
-    done, interrupted = 0, False
+    done, interrupted, batch_index = 0, False, 0
     try:
         while done < total:
             n = min(batch_spp, total - done)
-            pixel = pixels.repeat(n)
-            sample = done + torch.arange(n, device=dev).repeat_interleave(W * H)
-            batch = tracer.trace(pixel, sample, holds_sample0=(done == 0))
-            with tracer.timer("accumulate"):
-                film.add(batch, n)
+            if shard.owns(batch_index):  # batch boundaries do not depend on the number of ranks
+                pixel = pixels.repeat(n)
+                sample = done + torch.arange(n, device=dev).repeat_interleave(W * H)
+                batch = tracer.trace(pixel, sample, holds_sample0=(done == 0))
+                with tracer.timer("accumulate"):
+                    film.add(batch, n)
+                if progress is not None:
+                    progress(min(total, done + n * shard.world_size), total)
             done += n
-            if progress is not None:
-                progress(done, total)
+            batch_index += 1
     except KeyboardInterrupt:
+        if shard.world_size > 1:
+            raise
         interrupted = True
+    if shard.world_size > 1:
+        film.reduce_across_ranks()
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     elapsed = time.perf_counter() - t0

@@ -48,6 +48,11 @@ def _add_render_parser(sub) -> None:
     p.add_argument("--denoise", action="store_true", help="also write <name>.denoised.exr/.png (A-Trous, G-buffer guided)")
     p.add_argument("--no-aovs", action="store_true", help="do not write the G-buffer images")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--distributed", action="store_true",
+                   help="split the samples over the processes of a torchrun job "
+                        "(torchrun --nproc_per_node N -m torchpt render --distributed ...); rank 0 writes")
+    p.add_argument("--dist-timeout", type=float, default=300.0, metavar="S",
+                   help="seconds a collective may wait for the other ranks before the job fails (default 300)")
 
 
 def _build_config(args):
@@ -94,14 +99,41 @@ def cmd_render(args) -> int:
     from torchpt.api import resolve_device
 
     cfg = _build_config(args)
+    shard = None
+    if getattr(args, "distributed", False):
+        from torchpt.distributed import init_from_env
+
+        shard, device = init_from_env(cfg.device, timeout_s=args.dist_timeout)
+        if not shard.is_main:
+            args.no_progress = True
     scene = torchpt.load_scene(cfg.scene)
     if cfg.resolution is not None:
         scene.camera.width, scene.camera.height = cfg.resolution
-    device = resolve_device(cfg.device)
+    if shard is None:
+        device = resolve_device(cfg.device)
+    try:
+        return _render_and_save(args, cfg, scene, device, shard)
+    finally:
+        if shard is not None:
+            import torch.distributed as dist
+
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
+
+def _render_and_save(args, cfg, scene, device, shard) -> int:
+    import torch
+    from tqdm import tqdm
+
+    import torchpt
+
+    quiet = shard is not None and not shard.is_main
     spp = int(cfg.render.spp or scene.spp)
     W, H = scene.camera.width, scene.camera.height
-    print(f"torchpt: rendering {scene.name} ({scene.source or 'built-in'}) at {W}x{H}, {spp} spp, "
-          f"depth {cfg.render.max_depth or scene.max_depth}, on {device}")
+    ranks = "" if shard is None else f" x {shard.world_size} ranks"
+    if not quiet:
+        print(f"torchpt: rendering {scene.name} ({scene.source or 'built-in'}) at {W}x{H}, {spp} spp, "
+              f"depth {cfg.render.max_depth or scene.max_depth}, on {device}{ranks}")
     bar = None if args.no_progress else tqdm(total=spp, unit="spp", desc="render", dynamic_ncols=True,
                                               file=sys.stderr)
 
@@ -111,9 +143,17 @@ def cmd_render(args) -> int:
             bar.set_postfix_str(f"{done * W * H / max(bar.format_dict['elapsed'], 1e-9) / 1e6:.2f} Msamples/s")
 
     t0 = time.perf_counter()
-    result = torchpt.render(scene, device=device, settings=cfg.render, progress=progress)
+    try:
+        result = torchpt.render(scene, device=device, settings=cfg.render, progress=progress)
+    except RuntimeError as e:
+        if shard is None:
+            raise
+        raise TorchptError(f"rank {shard.rank}/{shard.world_size}: the distributed render failed "
+                           f"(another rank died or timed out?): {str(e).splitlines()[0]}") from None
     if bar is not None:
         bar.close()
+    if quiet:
+        return 0
     if result.interrupted:
         print(f"torchpt: interrupted; saving the {result.spp} spp accumulated so far", file=sys.stderr)
     if result.spp == 0:

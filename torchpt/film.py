@@ -58,3 +58,17 @@ class Film:
         out["normal"] = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12) * (normal.norm(dim=-1, keepdim=True) > 1e-6)
         out["material"] = self.material.reshape(self.height, self.width, 1).to(self.sum.dtype)
         return out
+
+    def reduce_across_ranks(self) -> None:
+        """Sum every rank's partial film (torch.distributed must be initialised)."""
+        from torchpt.distributed import all_reduce_max, all_reduce_sum
+
+        names = list(self.aov_sums)
+        count = torch.tensor([float(self.samples)], device=self.sum.device)
+        reduced = all_reduce_sum([self.sum, self.sum_sq, self.nonfinite.to(self.sum.dtype), count,
+                                  *(self.aov_sums[k] for k in names)])
+        self.sum, self.sum_sq = reduced[0], reduced[1]
+        self.nonfinite = reduced[2].round().to(torch.int64)
+        self.samples = int(round(float(reduced[3])))
+        self.aov_sums = dict(zip(names, reduced[4:]))
+        self.material = all_reduce_max(self.material)  # only the rank holding sample 0 has ids >= 0
