@@ -1,0 +1,37 @@
+"""CPU and CUDA agree (run on a GPU machine with ``pytest -m cuda``)."""
+
+import pytest
+import torch
+
+import torchpt
+from torchpt.config import RenderSettings
+
+pytestmark = [pytest.mark.cuda,
+              pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")]
+
+
+@pytest.mark.parametrize("name", ["cornell", "cornell-spheres"])
+@pytest.mark.parametrize("integrator", ["nee", "naive"])
+def test_cuda_matches_cpu(name, integrator):
+    scene = torchpt.load_scene(name)
+    scene.camera.width = scene.camera.height = 32
+    settings = RenderSettings(integrator=integrator, max_depth=5)
+    cpu = torchpt.render(scene, spp=16, seed=2, device="cpu", settings=settings)
+    gpu = torchpt.render(scene, spp=16, seed=2, device="cuda", settings=settings)
+    g = gpu.color.cpu()
+    # The same random numbers on both devices: images agree except where float rounding
+    # sends a path down another branch.
+    close = torch.isclose(g, cpu.color, rtol=1e-3, atol=1e-3).all(-1)
+    assert close.float().mean() > 0.97
+    assert abs(float(g.mean() - cpu.color.mean())) < 0.01 * float(cpu.color.mean())
+    for k in ("normal", "albedo", "depth"):
+        assert torch.allclose(gpu.aovs[k].cpu(), cpu.aovs[k], atol=1e-3), k
+
+
+def test_gradients_on_cuda():
+    scene = torchpt.load_scene("cornell").to("cuda")
+    scene.camera.width = scene.camera.height = 16
+    p = scene.materials.base_color.clone().requires_grad_(True)
+    scene.materials.base_color = p
+    torchpt.render(scene, spp=4).color.mean().backward()
+    assert torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
