@@ -2,7 +2,6 @@
 # Prepare a bare GPU machine: install the carried wheels and lay out ../shared.
 set -e
 python -m pip install --no-index --no-deps -q .wheels/*.whl 2>&1 | grep -v -i warning || true
-python -m pip install --no-index --no-deps --no-build-isolation -q -e . 2>&1 | grep -v -i warning || true
 mkdir -p ../shared/assets ../shared/scenes
 cp -n .shared/assets/* ../shared/assets/ 2>/dev/null || true
 cp -n .shared/scenes/* ../shared/scenes/ 2>/dev/null || true
