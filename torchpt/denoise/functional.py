@@ -1,0 +1,571 @@
+"""Edge-avoiding À-Trous wavelet denoiser (Dammertz, Sewtz, Hanika, Lensch, HPG 2010).
+
+For levels i = 0 … L−1 with step s = 2^i and the 5×5 B3-spline kernel h = k kᵀ,
+k = (1/16, 1/4, 3/8, 1/4, 1/16)::
+
+    c_{i+1}(p) = Σ_q h(q) w(p,q) c_i(p + s·q) / Σ_q h(q) w(p,q)
+    w   = w_c · w_n · w_x
+    w_c = min(1, exp(−‖c_i(p) − c_i(p+s·q)‖² / φ_c,i)),  φ_c,i = φ_c · color_decay^i
+    w_n = min(1, exp(−(‖n(p) − n(p+s·q)‖² / s²) / φ_n))
+    w_x = min(1, exp(−‖x(p) − x(p+s·q)‖² / φ_x))
+
+All exponents are ≤ 0, so the three ``min(1, ·)`` are implied; the product of the three
+exponentials is evaluated as one ``exp`` of the summed exponent (one exp per tap instead
+of three), which is also what the fused CUDA kernel does.
+
+Implementation notes (why, not what):
+
+* Features are pre-scaled per level (n / (s·√φ_n), x / √φ_x, c / √φ_c,i) so a tap's
+  exponent is a single squared distance over the stacked feature channels.
+* Taps are accumulated from shifted *views* of one replicate-padded tensor per level;
+  the 25 shifted images are never materialised together.
+* Without autograd the image is processed in bands of rows so every per-tap temporary
+  stays in the CPU's L2 cache; on 2 cores this is ~3× faster than whole-image passes.
+* Half-precision inputs are filtered in float32 (exp of a large negative exponent
+  underflows cleanly to 0 there, never to NaN) and cast back at the end.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import NamedTuple, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from torchpt.errors import ConfigError, ShapeError
+
+__all__ = [
+    "atrous",
+    "atrous_level",
+    "levels_for_filter_size",
+    "filter_size_for_levels",
+    "count_nonfinite",
+    "NonFiniteInputWarning",
+    "B3_WEIGHTS",
+    "TAPS",
+    "DEFAULT_PHI_COLOR",
+    "DEFAULT_PHI_NORMAL",
+    "DEFAULT_PHI_POSITION",
+    "DEFAULT_SIGMA_LUMINANCE",
+]
+
+#: 1-D B3-spline weights; the 5×5 kernel is their outer product.
+B3_WEIGHTS = (1.0 / 16.0, 1.0 / 4.0, 3.0 / 8.0, 1.0 / 4.0, 1.0 / 16.0)
+#: The 25 taps as (dy, dx, h) with h = k[dy+2]·k[dx+2]; the centre tap is (0, 0, 9/64).
+TAPS: tuple[tuple[int, int, float], ...] = tuple(
+    (dy, dx, B3_WEIGHTS[dy + 2] * B3_WEIGHTS[dx + 2]) for dy in range(-2, 3) for dx in range(-2, 3)
+)
+
+# Defaults for torchpt's G-buffer: linear HDR colour around 0..1, unit normals, world
+# positions in a ~10-unit Cornell box (a pixel spans ~0.02 units at 512²). See docs/denoiser.md.
+DEFAULT_PHI_COLOR = 1.0
+DEFAULT_PHI_NORMAL = 0.1
+DEFAULT_PHI_POSITION = 0.1
+DEFAULT_SIGMA_LUMINANCE = 4.0
+
+_REC709 = (0.2126, 0.7152, 0.0722)
+# Rows per band in the no-grad CPU path are chosen so one band of one channel is about
+# this many pixels: per-tap temporaries (≈ 12 channels) then fit in a 2 MiB L2.
+_BAND_PIXELS = 24 * 1024
+
+
+class NonFiniteInputWarning(RuntimeWarning):
+    """Emitted when the colour input holds NaN/Inf pixels (they are masked, never spread)."""
+
+
+class _Result(NamedTuple):
+    output: torch.Tensor
+    levels: list[torch.Tensor]
+
+
+def levels_for_filter_size(filter_size: int) -> int:
+    """Smallest L with 4(2^L − 1) + 1 ≥ filter_size (the original UI's "filter size")."""
+    if isinstance(filter_size, bool) or not isinstance(filter_size, int) or filter_size < 1:
+        raise ConfigError(f"filter_size must be an integer >= 1, got {filter_size!r}")
+    levels = 0
+    while filter_size_for_levels(levels) < filter_size:
+        levels += 1
+    return levels
+
+
+def filter_size_for_levels(levels: int) -> int:
+    """Footprint in pixels of L levels: 4(2^L − 1) + 1."""
+    return 4 * (2**levels - 1) + 1
+
+
+def count_nonfinite(color: torch.Tensor) -> torch.Tensor:
+    """Number of pixels (over B×H×W) whose colour has any NaN/Inf channel; 0-d int64 tensor."""
+    return (~torch.isfinite(color).all(dim=1)).sum()
+
+
+# ---------------------------------------------------------------------------------------
+# input checking
+# ---------------------------------------------------------------------------------------
+
+
+def _check_image(name: str, t: object, ref: torch.Tensor | None, channels: Sequence[int] | None) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise ShapeError(f"{name}: expected a torch.Tensor B×C×H×W, got {type(t).__name__}")
+    if t.dim() != 4:
+        raise ShapeError(f"{name}: expected 4 dims B×C×H×W, got shape {tuple(t.shape)}")
+    if not t.is_floating_point():
+        raise ShapeError(f"{name}: expected a floating-point dtype, got {t.dtype}")
+    if channels is not None and t.shape[1] not in channels:
+        want = " or ".join(str(c) for c in channels)
+        raise ShapeError(f"{name}: expected {want} channels (B×C×H×W), got shape {tuple(t.shape)}")
+    if ref is not None:
+        b, _, h, w = ref.shape
+        if t.shape[0] != b or t.shape[2] != h or t.shape[3] != w:
+            raise ShapeError(
+                f"{name}: expected B×C×H×W with B={b}, H={h}, W={w} (as color), got shape {tuple(t.shape)}"
+            )
+        if t.device != ref.device:
+            raise ShapeError(f"{name}: expected device {ref.device} (as color), got {t.device}")
+
+
+def _per_level(name: str, phi: float | torch.Tensor, levels: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """φ as a (levels,) tensor: a scalar is broadcast, a (levels,) tensor is used per level."""
+    if isinstance(phi, torch.Tensor):
+        t = phi.to(device=device, dtype=dtype)
+        if t.dim() == 0 or t.numel() == 1:
+            return t.reshape(1).expand(levels)
+        if t.dim() != 1 or t.shape[0] < levels:
+            raise ShapeError(f"{name}: expected a scalar or a ({levels},) tensor, got shape {tuple(t.shape)}")
+        return t[:levels]
+    if isinstance(phi, bool) or not isinstance(phi, (int, float)):
+        raise ConfigError(f"{name} must be a positive number or tensor, got {phi!r}")
+    if not phi > 0 or not math.isfinite(phi):
+        raise ConfigError(f"{name} must be a positive finite number, got {phi!r}")
+    return torch.full((levels,), float(phi), device=device, dtype=dtype)
+
+
+def _luminance(c: torch.Tensor) -> torch.Tensor:
+    if c.shape[1] == 3:
+        r, g, b = c.unbind(1)
+        return (_REC709[0] * r + _REC709[1] * g + _REC709[2] * b).unsqueeze(1)
+    return c.mean(dim=1, keepdim=True)
+
+
+def _luminance_variance(v: torch.Tensor, channels: int) -> torch.Tensor:
+    """Per-channel variances → variance of the luminance (channels assumed independent)."""
+    if v.shape[1] == 1:
+        return v
+    if channels == 3:
+        r, g, b = v.unbind(1)
+        return (_REC709[0] ** 2 * r + _REC709[1] ** 2 * g + _REC709[2] ** 2 * b).unsqueeze(1)
+    return v.mean(dim=1, keepdim=True) / channels
+
+
+def _gauss3(v: torch.Tensor) -> torch.Tensor:
+    """3×3 binomial blur (SVGF prefilters the variance this way before taking its root)."""
+    k = torch.tensor([0.25, 0.5, 0.25], device=v.device, dtype=v.dtype)
+    vp = F.pad(v, (1, 1, 1, 1), mode="replicate")
+    h, w = v.shape[-2:]
+    rows = k[0] * vp[..., :, 0:w] + k[1] * vp[..., :, 1 : w + 1] + k[2] * vp[..., :, 2 : w + 2]
+    return k[0] * rows[..., 0:h, :] + k[1] * rows[..., 1 : h + 1, :] + k[2] * rows[..., 2 : h + 2, :]
+
+
+def _is_tracing() -> bool:
+    compiler = getattr(torch, "compiler", None)
+    if compiler is None:
+        return False
+    if getattr(compiler, "is_compiling", lambda: False)():
+        return True
+    return bool(getattr(compiler, "is_exporting", lambda: False)())
+
+
+# ---------------------------------------------------------------------------------------
+# one level (torch reference / CPU path)
+# ---------------------------------------------------------------------------------------
+
+
+def atrous_level(
+    color: torch.Tensor,
+    geometry: torch.Tensor,
+    step: int,
+    *,
+    color_scale: torch.Tensor | None,
+    lum_inv_scale: torch.Tensor | None = None,
+    variance: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """One edge-avoiding À-Trous level on pre-scaled features (torch path).
+
+    Args:
+        color: B×C×H×W colour c_i (finite; non-finite pixels already zeroed and masked).
+        geometry: B×G×H×W geometry features, already scaled so that their squared distance is
+            the normal+position exponent at this level, i.e. [n/(s√φ_n), x/√φ_x].
+        step: tap spacing s = 2^i.
+        color_scale: 0-d tensor 1/√φ_c,i (plain colour weight), or None in variance mode.
+        lum_inv_scale: B×1×H×W, 1/(σ_l·√(g₃(Var)) + ε) for the SVGF luminance weight, or None.
+        variance: B×1×H×W luminance variance of c_i to propagate, or None.
+        mask: B×1×H×W, 1 where c_i is valid, 0 where it was non-finite; None means all valid.
+
+    Returns:
+        (c_{i+1}: B×C×H×W, Σ h·w: B×1×H×W, propagated variance B×1×H×W or None)
+    """
+    b, nc, h, w = color.shape
+    pad = 2 * step
+    use_var = lum_inv_scale is not None
+    grad = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (color, geometry, color_scale, lum_inv_scale, variance)
+    )
+
+    # What the colour term of the exponent compares: scaled colour (plain) or luminance (SVGF).
+    if use_var:
+        cfeat = _luminance(color)
+    else:
+        assert color_scale is not None
+        cfeat = color * color_scale
+    if mask is None:
+        # Plain path: colour and geometry features stacked so one squared distance covers both.
+        feats = torch.cat([cfeat, geometry], dim=1) if not use_var else geometry
+    else:
+        feats = geometry
+    fp = F.pad(feats, (pad, pad, pad, pad), mode="replicate")
+    cp = F.pad(color, (pad, pad, pad, pad), mode="replicate")
+    # Separate colour features are needed when the colour term is not a plain squared
+    # distance (SVGF L1 term) or must be switched off for an invalid centre (mask).
+    sep = use_var or mask is not None
+    cfp = F.pad(cfeat, (pad, pad, pad, pad), mode="replicate") if sep else None
+    mp = F.pad(mask, (pad, pad, pad, pad), mode="replicate") if mask is not None else None
+    vp = F.pad(variance, (pad, pad, pad, pad), mode="replicate") if variance is not None else None
+
+    if grad or _is_tracing() or color.device.type != "cpu":
+        rows = h  # one band: autograd/compile want a simple graph, GPUs want big kernels
+    else:
+        rows = max(1, min(h, _BAND_PIXELS // max(1, w * b)))
+
+    outs, dens, vars_ = [], [], []
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        th = r1 - r0
+
+        def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
+            y = r0 + pad + dy * step
+            x = pad + dx * step
+            return t[:, :, y : y + th, x : x + w]
+
+        f_c = view(fp, 0, 0)
+        cf_c = view(cfp, 0, 0) if cfp is not None else None
+        m_c = view(mp, 0, 0) if mp is not None else None
+        li_c = lum_inv_scale[:, :, r0:r1, :] if use_var else None
+
+        num = torch.zeros((b, nc, th, w), device=color.device, dtype=color.dtype)
+        den = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype)
+        vnum = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype) if vp is not None else None
+        for dy, dx, hq in TAPS:
+            d = view(fp, dy, dx) - f_c
+            e = (d * d).sum(dim=1, keepdim=True)
+            if cf_c is not None:
+                dc = view(cfp, dy, dx) - cf_c
+                ec = dc.abs() * li_c if use_var else (dc * dc).sum(dim=1, keepdim=True)
+                if m_c is not None:
+                    # An invalid centre has no colour to compare; valid neighbours are
+                    # then weighted by geometry alone.
+                    ec = ec * m_c
+                e = e + ec
+            wq = torch.exp(-e) * hq
+            if mp is not None:
+                wq = wq * view(mp, dy, dx)  # invalid neighbours get weight 0
+            if grad:
+                den = den + wq
+                num = num + wq * view(cp, dy, dx)
+            else:
+                den += wq
+                num.addcmul_(wq, view(cp, dy, dx))
+            if vnum is not None:
+                assert vp is not None
+                vq = wq * wq * view(vp, dy, dx)
+                vnum = vnum + vq if grad else vnum.add_(vq)
+        # den ≥ 9/64 whenever the centre is valid; only an invalid centre with no valid
+        # neighbour reaches 0, and its numerator is 0 too, so the output is 0 there.
+        safe = den.clamp_min(1e-30)
+        outs.append(num / safe)
+        dens.append(den)
+        if vnum is not None:
+            vars_.append(vnum / (safe * safe))
+    if len(outs) == 1:
+        return outs[0], dens[0], (vars_[0] if vars_ else None)
+    return torch.cat(outs, 2), torch.cat(dens, 2), (torch.cat(vars_, 2) if vars_ else None)
+
+
+def _replicate_pad_into(fp: torch.Tensor, pad: int, h: int, w: int) -> None:
+    """Fill the border of ``fp`` (interior already written) by edge replication, in place."""
+    fp[..., pad : pad + h, :pad] = fp[..., pad : pad + h, pad : pad + 1]
+    fp[..., pad : pad + h, pad + w :] = fp[..., pad : pad + h, pad + w - 1 : pad + w]
+    fp[..., :pad, :] = fp[..., pad : pad + 1, :]
+    fp[..., pad + h :, :] = fp[..., pad + h - 1 : pad + h, :]
+
+
+def _level_banded_cpu(
+    color: torch.Tensor,
+    normal: torch.Tensor,
+    position: torch.Tensor,
+    step: int,
+    scales: tuple[float, float, float],
+    workspace: dict[str, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """No-grad CPU level: the same maths as :func:`atrous_level`, tuned for eager CPU.
+
+    Eager CPU kernels are memory-bound, so: features are scaled straight into one padded
+    buffer (no separate cat/pad passes), per-tap temporaries are L2-sized band buffers
+    reused through ``out=`` ops, the channel sum is a tiny GEMM, and the numerator
+    accumulates the *scaled* colour already in the feature buffer (divided out at the end).
+
+    Args:
+        color, normal, position: B×C×H×W, B×Gn×H×W, B×Gx×H×W (float32/64, finite).
+        scales: (1/√φ_c,i, 1/(s·√φ_n), 1/√φ_x) as Python floats.
+        workspace: dict reused across levels of one call. Fresh 100 MB allocations are
+            mmap'd and page-faulted on first touch, which cost more than a level's maths.
+    Returns:
+        (c_{i+1}: B×C×H×W, Σ h·w: B×1×H×W)
+    """
+    b, nc, h, w = color.shape
+    gn, gx = normal.shape[1], position.shape[1]
+    nf = nc + gn + gx
+    pad = 2 * step
+    dt = color.dtype
+    ws = {} if workspace is None else workspace
+
+    def buf(key: str, shape: tuple[int, ...]) -> torch.Tensor:
+        t = ws.get(key)
+        if t is None or t.dim() != len(shape) or any(a < b_ for a, b_ in zip(t.shape, shape)):
+            t = torch.empty(shape, dtype=dt)
+            ws[key] = t
+        return t[tuple(slice(0, n_) for n_ in shape)]
+
+    # Allocate the feature buffer once for the widest pad of the call, then view into it.
+    mp = max(pad, int(ws.get("max_pad", pad)))  # type: ignore[call-overload]
+    fp = buf("feats", (b, nf, h + 2 * mp, w + 2 * mp))[..., : h + 2 * pad, : w + 2 * pad]
+    inner = fp[..., pad : pad + h, pad : pad + w]
+    torch.mul(color, scales[0], out=inner[:, :nc])
+    torch.mul(normal, scales[1], out=inner[:, nc : nc + gn])
+    torch.mul(position, scales[2], out=inner[:, nc + gn :])
+    _replicate_pad_into(fp, pad, h, w)
+    # Ping-pong output buffers: the caller's input colour may be last level's output.
+    key = "out_b" if ws.get("last_out") == "out_a" else "out_a"
+    ws["last_out"] = key  # type: ignore[assignment]
+    out = buf(key, (b, nc, h, w))
+    den_all = buf("den", (b, 1, h, w))
+    rows = max(1, min(h, _BAND_PIXELS // w))
+    ones = torch.ones((1, nf), dtype=dt)
+    d = torch.empty((nf, rows, w), dtype=dt)
+    e = torch.empty((1, rows, w), dtype=dt)
+    num = torch.empty((nc, rows, w), dtype=dt)
+    den = torch.empty((1, rows, w), dtype=dt)
+    for bi in range(b):
+        for r0 in range(0, h, rows):
+            th = min(h, r0 + rows) - r0
+            dv, ev, nv, dnv = d[:, :th], e[:, :th], num[:, :th], den[:, :th]
+            y0 = r0 + pad
+            f_c = fp[bi, :, y0 : y0 + th, pad : pad + w]
+            nv.zero_()
+            dnv.zero_()
+            for dy, dx, hq in TAPS:
+                y = y0 + dy * step
+                x = pad + dx * step
+                f_q = fp[bi, :, y : y + th, x : x + w]
+                torch.sub(f_q, f_c, out=dv)
+                dv.mul_(dv)
+                torch.mm(ones, dv.view(nf, -1), out=ev.view(1, -1))
+                ev.neg_().exp_()
+                dnv.add_(ev, alpha=hq)
+                nv.addcmul_(ev, f_q[:nc], value=hq)
+            den_all[bi, :, r0 : r0 + th] = dnv
+            dnv.mul_(scales[0])  # undo the colour scaling of the numerator
+            torch.div(nv, dnv, out=out[bi, :, r0 : r0 + th])
+    return out, den_all
+
+
+# ---------------------------------------------------------------------------------------
+# full filter
+# ---------------------------------------------------------------------------------------
+
+
+def _triton_wanted(backend: str, tensors: Sequence[torch.Tensor | None]) -> bool:
+    if backend == "torch":
+        return False
+    ts = [t for t in tensors if t is not None]
+    on_cuda = all(t.is_cuda for t in ts)
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+    if backend == "triton":
+        if not on_cuda:
+            raise ConfigError("backend='triton' needs CUDA tensors")
+        if needs_grad:
+            raise ConfigError("backend='triton' has no backward; use backend='torch' for gradients")
+        from torchpt.denoise import triton_atrous
+
+        if not triton_atrous.available():
+            raise ConfigError("backend='triton' requested but triton is not importable")
+        return True
+    if backend != "auto":
+        raise ConfigError(f"backend must be 'auto', 'torch' or 'triton', got {backend!r}")
+    if not on_cuda or needs_grad or _is_tracing():
+        return False
+    from torchpt.denoise import triton_atrous
+
+    return triton_atrous.available()
+
+
+def atrous(
+    color: torch.Tensor,
+    normal: torch.Tensor,
+    position: torch.Tensor,
+    *,
+    albedo: torch.Tensor | None = None,
+    variance: torch.Tensor | None = None,
+    levels: int | None = None,
+    filter_size: int | None = None,
+    phi_color: float | torch.Tensor = DEFAULT_PHI_COLOR,
+    phi_normal: float | torch.Tensor = DEFAULT_PHI_NORMAL,
+    phi_position: float | torch.Tensor = DEFAULT_PHI_POSITION,
+    color_decay: float = 0.5,
+    sigma_luminance: float | torch.Tensor = DEFAULT_SIGMA_LUMINANCE,
+    albedo_eps: float = 1e-3,
+    return_levels: bool = False,
+    backend: str = "auto",
+    warn_nonfinite: bool = True,
+):
+    """Edge-avoiding À-Trous wavelet filter.
+
+    Args:
+        color: B×C×H×W linear colour (C ≥ 1, usually 3). NaN/Inf pixels are masked out.
+        normal: B×3×H×W first-hit normals (unit vectors; any channel count G_n works).
+        position: B×3×H×W first-hit world positions (any channel count G_x works).
+        albedo: optional B×C×H×W or B×1×H×W first-hit albedo. When given, the filter runs on
+            c / max(albedo, albedo_eps) and the result is multiplied back (keeps texture).
+        variance: optional B×1×H×W luminance variance, or B×C×H×W per-channel variance, of
+            the colour. When given, the colour weight is the SVGF luminance term
+            exp(−|l(p) − l(q)| / (σ_l·√(g₃(Var(p))) + ε)) and the variance is propagated
+            with squared weights per level; φ_c and color_decay are then unused.
+        levels: number of levels L (default 5). Mutually exclusive with ``filter_size``.
+        filter_size: picks the smallest L with 4(2^L − 1) + 1 ≥ filter_size.
+        phi_color, phi_normal, phi_position: φ_c, φ_n, φ_x > 0; a float, a 0-d tensor or an
+            (L,) tensor with one value per level (φ_c,i = phi_color[i] · color_decay^i).
+        color_decay: φ_c,i = φ_c · color_decay^i (0.5 as in the original; 1 keeps φ_c fixed).
+        sigma_luminance: σ_l of the variance-guided weight (SVGF uses 4).
+        albedo_eps: ε of the demodulation.
+        return_levels: also return the list [c_1, …, c_L] (each B×C×H×W, remodulated).
+        backend: 'auto' (fused Triton kernel on CUDA when importable and no gradient is
+            needed, else torch), 'torch' (always the reference path) or 'triton'.
+        warn_nonfinite: emit :class:`NonFiniteInputWarning` with the count of non-finite
+            colour pixels (eager mode only; it needs a device sync).
+
+    Returns:
+        B×C×H×W tensor in ``color``'s dtype, or ``(output, levels_list)`` if ``return_levels``.
+    """
+    _check_image("color", color, None, None)
+    _check_image("normal", normal, color, None)
+    _check_image("position", position, color, None)
+    if albedo is not None:
+        _check_image("albedo", albedo, color, (1, color.shape[1]))
+    if variance is not None:
+        _check_image("variance", variance, color, (1, color.shape[1]))
+    if levels is not None and filter_size is not None:
+        raise ConfigError("pass either levels or filter_size, not both")
+    if filter_size is not None:
+        levels = levels_for_filter_size(filter_size)
+    elif levels is None:
+        levels = 5
+    if isinstance(levels, bool) or not isinstance(levels, int) or levels < 0:
+        raise ConfigError(f"levels must be an integer >= 0, got {levels!r}")
+    if not (isinstance(color_decay, (int, float)) and color_decay > 0):
+        raise ConfigError(f"color_decay must be a positive number, got {color_decay!r}")
+
+    out_dtype = color.dtype
+    # float64 stays float64 (gradcheck); everything else is filtered in float32.
+    wdt = torch.float64 if color.dtype == torch.float64 else torch.float32
+    dev = color.device
+
+    c = color.to(wdt)
+    finite = torch.isfinite(c).all(dim=1, keepdim=True)
+    tracing = _is_tracing()
+    if tracing:
+        any_bad = True  # no data-dependent branch under compile/export: always mask level 0
+    else:
+        n_bad = int((~finite).sum())
+        any_bad = n_bad > 0
+        if any_bad and warn_nonfinite:
+            warnings.warn(
+                f"atrous: {n_bad} non-finite colour pixel(s) masked (weight 0 as neighbours, "
+                "filled from valid neighbours)",
+                NonFiniteInputWarning,
+                stacklevel=2,
+            )
+    c = torch.where(finite, c, torch.zeros((), device=dev, dtype=wdt)) if any_bad else c
+    mask = finite.to(wdt) if any_bad else None
+    n = torch.nan_to_num(normal.to(wdt), nan=0.0, posinf=0.0, neginf=0.0)
+    x = torch.nan_to_num(position.to(wdt), nan=0.0, posinf=0.0, neginf=0.0)
+
+    a = None
+    if albedo is not None:
+        a = torch.nan_to_num(albedo.to(wdt), nan=1.0, posinf=1.0, neginf=1.0).clamp_min(albedo_eps)
+        c = c / a
+
+    var = None
+    if variance is not None:
+        var = torch.nan_to_num(variance.to(wdt), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0.0)
+        if a is not None:
+            var = var / (a * a) if var.shape[1] == a.shape[1] else var / _luminance(a) ** 2
+        var = _luminance_variance(var, c.shape[1])
+        if mask is not None:
+            var = var * mask
+
+    if levels == 0:
+        out = c * a if a is not None else c
+        out = out.to(out_dtype)
+        return _Result(out, []) if return_levels else out
+
+    pc = _per_level("phi_color", phi_color, levels, dev, wdt)
+    pn = _per_level("phi_normal", phi_normal, levels, dev, wdt)
+    px = _per_level("phi_position", phi_position, levels, dev, wdt)
+    sl = _per_level("sigma_luminance", sigma_luminance, levels, dev, wdt)
+
+    if var is None and _triton_wanted(backend, (c, n, x, a)):
+        from torchpt.denoise import triton_atrous
+
+        results = triton_atrous.atrous_triton(c, n, x, pc, pn, px, color_decay, mask, return_levels)
+    else:
+        results = []
+        inv_sx = torch.rsqrt(px)
+        grad = torch.is_grad_enabled() and any(
+            t.requires_grad for t in (c, n, x, pc, pn, px, sl) + ((a,) if a is not None else ())
+        )
+        workspace: dict = {"max_pad": 2 ** levels}
+        banded = not grad and not tracing and dev.type == "cpu" and var is None
+        for i in range(levels):
+            s = 2**i
+            if banded and mask is None:
+                scales = (
+                    float(pc[i] * color_decay**i) ** -0.5,
+                    float(pn[i]) ** -0.5 / s,
+                    float(px[i]) ** -0.5,
+                )
+                c, _ = _level_banded_cpu(c, n, x, s, scales, workspace)
+                if return_levels:
+                    results.append(c.clone())
+                continue
+            geom = torch.cat([n * (torch.rsqrt(pn[i]) / s), x * inv_sx[i]], dim=1)
+            if var is None:
+                cs = torch.rsqrt(pc[i] * (color_decay**i))
+                c, _, _ = atrous_level(c, geom, s, color_scale=cs, mask=mask)
+            else:
+                lis = 1.0 / (sl[i] * torch.sqrt(_gauss3(var)) + 1e-6)
+                c, _, var = atrous_level(c, geom, s, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
+            mask = None  # after level 0 every pixel holds a finite (possibly 0) value
+            if return_levels:
+                results.append(c)
+        if not return_levels:
+            results = [c]
+
+    def finish(t: torch.Tensor) -> torch.Tensor:
+        t = t * a if a is not None else t
+        return t.to(out_dtype)
+
+    if return_levels:
+        lv = [finish(t) for t in results]
+        return _Result(lv[-1], lv)
+    return finish(results[-1])

@@ -1,0 +1,111 @@
+"""The À-Trous denoiser as an ``nn.Module`` whose φ's are learnable (stored in log space)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from torchpt.denoise.functional import (
+    DEFAULT_PHI_COLOR,
+    DEFAULT_PHI_NORMAL,
+    DEFAULT_PHI_POSITION,
+    DEFAULT_SIGMA_LUMINANCE,
+    atrous,
+    levels_for_filter_size,
+)
+from torchpt.errors import ConfigError
+
+__all__ = ["ATrous"]
+
+
+class ATrous(nn.Module):
+    """Edge-avoiding À-Trous wavelet denoiser; see :func:`torchpt.denoise.atrous`.
+
+    The Module holds only parameters: ``log_phi_color``, ``log_phi_normal``,
+    ``log_phi_position`` and ``log_sigma_luminance``, each of shape (1,) or, with
+    ``per_level=True``, (L,). Log space keeps every φ positive under any optimiser step.
+
+    Args:
+        levels / filter_size: as in :func:`atrous` (default 5 levels).
+        phi_color, phi_normal, phi_position, sigma_luminance: initial values.
+        color_decay: φ_c,i = φ_c,i⁽⁰⁾ · color_decay^i (a fixed hyper-parameter, not learned).
+        per_level: one φ set per level.
+        learnable: if False the φ's are buffers-like parameters with requires_grad=False.
+        backend: 'auto' | 'torch' | 'triton' (see :func:`atrous`).
+
+    Shapes in ``forward``: color B×C×H×W, normal B×Gn×H×W, position B×Gx×H×W,
+    albedo B×{1,C}×H×W, variance B×{1,C}×H×W → B×C×H×W in ``color``'s dtype.
+    """
+
+    def __init__(
+        self,
+        levels: int | None = None,
+        filter_size: int | None = None,
+        *,
+        phi_color: float = DEFAULT_PHI_COLOR,
+        phi_normal: float = DEFAULT_PHI_NORMAL,
+        phi_position: float = DEFAULT_PHI_POSITION,
+        color_decay: float = 0.5,
+        sigma_luminance: float = DEFAULT_SIGMA_LUMINANCE,
+        per_level: bool = False,
+        learnable: bool = True,
+        albedo_eps: float = 1e-3,
+        backend: str = "auto",
+    ) -> None:
+        super().__init__()
+        if levels is not None and filter_size is not None:
+            raise ConfigError("pass either levels or filter_size, not both")
+        if filter_size is not None:
+            levels = levels_for_filter_size(filter_size)
+        self.levels = 5 if levels is None else int(levels)
+        if self.levels < 0:
+            raise ConfigError(f"levels must be >= 0, got {levels!r}")
+        self.color_decay = float(color_decay)
+        self.albedo_eps = float(albedo_eps)
+        self.backend = backend
+        n = self.levels if per_level else 1
+        for name, value in (
+            ("phi_color", phi_color),
+            ("phi_normal", phi_normal),
+            ("phi_position", phi_position),
+            ("sigma_luminance", sigma_luminance),
+        ):
+            if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
+                raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+            p = nn.Parameter(torch.full((max(n, 1),), math.log(value)), requires_grad=learnable)
+            self.register_parameter("log_" + name, p)
+
+    def phis(self) -> dict[str, torch.Tensor]:
+        """Current φ's (positive), each of shape (1,) or (L,)."""
+        return {
+            "phi_color": self.log_phi_color.exp(),
+            "phi_normal": self.log_phi_normal.exp(),
+            "phi_position": self.log_phi_position.exp(),
+            "sigma_luminance": self.log_sigma_luminance.exp(),
+        }
+
+    def forward(
+        self,
+        color: torch.Tensor,
+        normal: torch.Tensor,
+        position: torch.Tensor,
+        albedo: torch.Tensor | None = None,
+        variance: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        return atrous(
+            color,
+            normal,
+            position,
+            albedo=albedo,
+            variance=variance,
+            levels=self.levels,
+            color_decay=self.color_decay,
+            albedo_eps=self.albedo_eps,
+            backend=self.backend,
+            **self.phis(),
+        )
+
+    def extra_repr(self) -> str:
+        return f"levels={self.levels}, color_decay={self.color_decay}, backend={self.backend!r}"

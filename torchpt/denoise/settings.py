@@ -1,0 +1,126 @@
+"""Denoiser settings as a dataclass (for the render config) and an H×W×C convenience call."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchpt.denoise.functional import (
+    DEFAULT_PHI_COLOR,
+    DEFAULT_PHI_NORMAL,
+    DEFAULT_PHI_POSITION,
+    DEFAULT_SIGMA_LUMINANCE,
+    atrous,
+)
+from torchpt.errors import ConfigError, ShapeError
+
+__all__ = ["DenoiseSettings", "denoise_image"]
+
+
+@dataclass(frozen=True)
+class DenoiseSettings:
+    """Parameters of the À-Trous denoiser; YAML keys map one-to-one onto these fields.
+
+    Attributes:
+        levels: number of levels L (used when ``filter_size`` is None). Default 5.
+        filter_size: if set, the smallest L with 4(2^L − 1) + 1 ≥ filter_size.
+        phi_color: φ_c, colour edge-stopping (squared linear-colour distance). Default 1.0.
+        phi_normal: φ_n, normal edge-stopping (squared unit-normal distance / s²). Default 0.1.
+        phi_position: φ_x, position edge-stopping (squared world distance). Default 0.1.
+        color_decay: φ_c,i = φ_c · color_decay^i. Default 0.5.
+        demodulate_albedo: filter colour / albedo and multiply back. Default True when an
+            albedo AOV is available (it keeps texture detail; see docs/denoiser.md).
+        use_variance: use the SVGF variance-guided colour weight when a variance AOV is given.
+        sigma_luminance: σ_l of that weight. Default 4.
+        backend: 'auto' | 'torch' | 'triton'.
+    """
+
+    levels: int = 5
+    filter_size: int | None = None
+    phi_color: float = DEFAULT_PHI_COLOR
+    phi_normal: float = DEFAULT_PHI_NORMAL
+    phi_position: float = DEFAULT_PHI_POSITION
+    color_decay: float = 0.5
+    demodulate_albedo: bool = True
+    use_variance: bool = False
+    sigma_luminance: float = DEFAULT_SIGMA_LUMINANCE
+    backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ConfigError(f"denoise.{name} must be a positive number, got {v!r}")
+        if isinstance(self.levels, bool) or not isinstance(self.levels, int) or self.levels < 0:
+            raise ConfigError(f"denoise.levels must be an integer >= 0, got {self.levels!r}")
+        if self.filter_size is not None and (
+            isinstance(self.filter_size, bool) or not isinstance(self.filter_size, int) or self.filter_size < 1
+        ):
+            raise ConfigError(f"denoise.filter_size must be an integer >= 1, got {self.filter_size!r}")
+        if self.backend not in ("auto", "torch", "triton"):
+            raise ConfigError(f"denoise.backend must be auto, torch or triton, got {self.backend!r}")
+
+    def to_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for :func:`atrous` (albedo/variance are passed separately)."""
+        kw: dict[str, Any] = {
+            "phi_color": float(self.phi_color),
+            "phi_normal": float(self.phi_normal),
+            "phi_position": float(self.phi_position),
+            "color_decay": float(self.color_decay),
+            "sigma_luminance": float(self.sigma_luminance),
+            "backend": self.backend,
+        }
+        if self.filter_size is not None:
+            kw["filter_size"] = self.filter_size
+        else:
+            kw["levels"] = self.levels
+        return kw
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _to_bchw(name: str, a, device, h: int | None, w: int | None) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(a) if not isinstance(a, torch.Tensor) else a)
+    if t.dim() == 2:
+        t = t.unsqueeze(-1)
+    if t.dim() != 3:
+        raise ShapeError(f"{name}: expected H×W×C, got shape {tuple(t.shape)}")
+    if h is not None and (t.shape[0] != h or t.shape[1] != w):
+        raise ShapeError(f"{name}: expected H×W×C with H={h}, W={w} (as color), got shape {tuple(t.shape)}")
+    if not t.is_floating_point():
+        t = t.float()
+    return t.to(device).permute(2, 0, 1).unsqueeze(0)
+
+
+def denoise_image(
+    color,
+    normal,
+    position,
+    albedo=None,
+    variance=None,
+    settings: DenoiseSettings | None = None,
+    device: str | torch.device | None = None,
+):
+    """Denoise one H×W×C image (numpy array or tensor); returns the same kind, H×W×C.
+
+    ``albedo`` is used only if ``settings.demodulate_albedo``; ``variance`` only if
+    ``settings.use_variance``.
+    """
+    settings = settings or DenoiseSettings()
+    is_np = not isinstance(color, torch.Tensor)
+    if device is None:
+        device = color.device if isinstance(color, torch.Tensor) else "cpu"
+    c = _to_bchw("color", color, device, None, None)
+    h, w = c.shape[-2:]
+    n = _to_bchw("normal", normal, device, h, w)
+    x = _to_bchw("position", position, device, h, w)
+    a = _to_bchw("albedo", albedo, device, h, w) if (albedo is not None and settings.demodulate_albedo) else None
+    v = _to_bchw("variance", variance, device, h, w) if (variance is not None and settings.use_variance) else None
+    with torch.no_grad():
+        out = atrous(c, n, x, albedo=a, variance=v, **settings.to_kwargs())
+    out = out[0].permute(1, 2, 0)
+    return out.cpu().numpy() if is_np else out
