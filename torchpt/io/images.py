@@ -1,0 +1,112 @@
+"""Image read/write through OpenImageIO (EXR float/half with metadata, PNG 8-bit).
+
+Writes are atomic: the image goes to a temporary file in the destination folder and is
+moved into place with ``os.replace``, so a crash never leaves a truncated EXR behind.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from torchpt.errors import ShapeError, TorchptError
+
+__all__ = ["read_image", "write_image"]
+
+_FLOAT_EXTS = {".exr", ".hdr", ".pfm", ".tif", ".tiff"}
+
+
+def _oiio():
+    try:
+        import OpenImageIO as oiio
+    except ImportError as e:  # pragma: no cover - dependency declared in pyproject
+        raise TorchptError("OpenImageIO is required for image I/O (pip install OpenImageIO)") from e
+    return oiio
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image as an H×W×C float32 array (8-bit formats scaled to [0, 1]).
+
+    Raises:
+        TorchptError: naming ``path`` if it is missing or cannot be decoded.
+    """
+    oiio = _oiio()
+    p = Path(path)
+    if not p.is_file():
+        raise TorchptError(f"{p}: image file not found")
+    inp = oiio.ImageInput.open(str(p))
+    if inp is None:
+        raise TorchptError(f"{p}: cannot open image: {oiio.geterror() or 'unknown format'}")
+    try:
+        spec = inp.spec()
+        data = inp.read_image(0, 0, 0, spec.nchannels, "float")
+        if data is None:
+            raise TorchptError(f"{p}: cannot read pixels: {inp.geterror()}")
+    finally:
+        inp.close()
+    arr = np.asarray(data, dtype=np.float32)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    return np.ascontiguousarray(arr.reshape(spec.height, spec.width, spec.nchannels))
+
+
+def write_image(
+    path: str | os.PathLike,
+    array,
+    metadata: dict | None = None,
+    *,
+    half: bool = False,
+) -> Path:
+    """Write an H×W×C (or H×W) image atomically.
+
+    EXR (and other float formats) are written as float32, or half with ``half=True``;
+    PNG/JPEG as 8-bit from values in [0, 1] (clipped, rounded; encode/tonemap first).
+    ``metadata`` maps names to str/int/float attributes stored in the header.
+    """
+    oiio = _oiio()
+    p = Path(path)
+    a = np.asarray(array.detach().cpu().numpy() if hasattr(array, "detach") else array)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    if a.ndim != 3 or a.shape[2] < 1:
+        raise ShapeError(f"{p}: expected an H×W×C image, got shape {a.shape}")
+    h, w, nc = a.shape
+    ext = p.suffix.lower()
+    if ext in _FLOAT_EXTS:
+        fmt = "half" if half else "float"
+        pix = np.ascontiguousarray(a, dtype=np.float32)
+    else:
+        fmt = "uint8"
+        pix = np.ascontiguousarray(np.round(np.clip(np.nan_to_num(a.astype(np.float32)), 0.0, 1.0) * 255.0).astype(np.uint8))
+    spec = oiio.ImageSpec(w, h, nc, fmt)
+    if nc in (3, 4):
+        spec.channelnames = ("R", "G", "B", "A")[:nc]
+    for k, v in (metadata or {}).items():
+        if isinstance(v, bool):
+            v = int(v)
+        if not isinstance(v, (str, int, float)):
+            raise TorchptError(f"{p}: metadata {k!r} must be str, int or float, got {type(v).__name__}")
+        spec.attribute(str(k), v)
+    if not p.parent.exists():
+        raise TorchptError(f"{p}: output folder {p.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
+    os.close(fd)
+    try:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise TorchptError(f"{p}: no writer for this format: {oiio.geterror()}")
+        if not out.open(tmp, spec):
+            raise TorchptError(f"{p}: cannot write: {out.geterror()}")
+        ok = out.write_image(pix)
+        out.close()
+        if not ok:
+            raise TorchptError(f"{p}: cannot write pixels: {out.geterror()}")
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return p
