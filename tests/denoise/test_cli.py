@@ -1,0 +1,85 @@
+"""``torchpt denoise`` subcommand, settings dataclass and H×W×C helper."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+
+from torchpt.denoise import DenoiseSettings, denoise_image
+from torchpt.denoise.cli import add_parser, main, run
+from torchpt.errors import ConfigError, ShapeError, TorchptError
+from torchpt.io.images import read_image, write_image
+
+
+def _gbuf(tmp_path, h=12, w=16, nch=3):
+    rng = np.random.default_rng(0)
+    c = rng.random((h, w, 3), dtype=np.float32)
+    n = np.zeros((h, w, 3), np.float32)
+    n[..., 2] = 1
+    x = rng.random((h, w, 3), dtype=np.float32)
+    paths = {}
+    for k, a in (("color", c), ("normal", n), ("position", x), ("albedo", np.full((h, w, 3), 0.5, np.float32))):
+        paths[k] = tmp_path / f"{k}.exr"
+        write_image(paths[k], a)
+    return paths, (c, n, x)
+
+
+def test_cli_writes_exr_and_png(tmp_path):
+    paths, (c, n, x) = _gbuf(tmp_path)
+    out = tmp_path / "out.exr"
+    rc = main(["denoise", str(paths["color"]), "--normal", str(paths["normal"]), "--position", str(paths["position"]),
+               "--albedo", str(paths["albedo"]), "--out", str(out), "--filter-size", "13", "--phi-color", "0.5"])  # fmt: skip
+    assert rc == 0
+    img = read_image(out)
+    assert img.shape == (12, 16, 3) and np.isfinite(img).all()
+    assert read_image(tmp_path / "out.png").shape == (12, 16, 3)
+    ref = denoise_image(c, n, x, np.full_like(c, 0.5), settings=DenoiseSettings(filter_size=13, phi_color=0.5))
+    np.testing.assert_allclose(img, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_cli_registers_on_subparsers():
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers(dest="cmd")
+    add_parser(sub)
+    args = parser.parse_args(["denoise", "c.exr", "--normal", "n.exr", "--position", "p.exr", "--out", "o.exr", "--levels", "3"])
+    assert args.func is run and args.levels == 3
+    with pytest.raises(SystemExit):
+        parser.parse_args(["denoise", "c.exr", "--normal", "n", "--position", "p", "--out", "o", "--levels", "3", "--filter-size", "9"])
+
+
+def test_cli_missing_and_mismatched_inputs(tmp_path):
+    paths, _ = _gbuf(tmp_path)
+    small = tmp_path / "small.exr"
+    write_image(small, np.zeros((5, 5, 3), np.float32))
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    base = [str(paths["color"]), "--out", str(tmp_path / "o.exr")]
+    args = parser.parse_args(["denoise", *base, "--normal", str(tmp_path / "nope.exr"), "--position", str(paths["position"])])
+    with pytest.raises(TorchptError, match="nope.exr: image file not found"):
+        run(args)
+    args = parser.parse_args(["denoise", *base, "--normal", str(small), "--position", str(paths["position"])])
+    with pytest.raises(ShapeError, match=r"--normal .*small.exr: expected 12x16 pixels .*got 5x5"):
+        run(args)
+    assert main(["denoise", *base, "--normal", str(small), "--position", str(paths["position"])]) == 2
+
+
+def test_settings_validation_and_kwargs():
+    s = DenoiseSettings(filter_size=40, phi_color=2.0)
+    kw = s.to_kwargs()
+    assert kw["filter_size"] == 40 and "levels" not in kw and kw["phi_color"] == 2.0
+    assert DenoiseSettings().to_kwargs()["levels"] == 5
+    with pytest.raises(ConfigError, match="denoise.phi_normal"):
+        DenoiseSettings(phi_normal=0)
+    with pytest.raises(ConfigError, match="denoise.backend"):
+        DenoiseSettings(backend="gpu")
+
+
+def test_denoise_image_shapes():
+    c = np.random.rand(8, 9, 3).astype(np.float32)
+    n = np.zeros_like(c)
+    with pytest.raises(ShapeError, match="position: expected H×W×C with H=8, W=9"):
+        denoise_image(c, n, np.zeros((8, 8, 3), np.float32))
+    out = denoise_image(c, n, n)
+    assert isinstance(out, np.ndarray) and out.shape == c.shape
