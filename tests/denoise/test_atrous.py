@@ -346,7 +346,7 @@ class TestModule:
         assert var.grad is not None and var.grad.abs().sum() > 0
 
     def test_gradcheck(self):
-        c, n, x = inputs(H=5, W=6, dtype=torch.float64)
+        c, n, x = inputs(H=4, W=5, dtype=torch.float64)
         pc = torch.tensor(0.8, dtype=torch.float64)
         pn = torch.tensor(0.5, dtype=torch.float64)
         px = torch.tensor(0.9, dtype=torch.float64)
