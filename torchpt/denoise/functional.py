@@ -28,6 +28,7 @@ Implementation notes (why, not what):
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from typing import NamedTuple, Sequence
 
@@ -392,7 +393,9 @@ def _triton_wanted(backend: str, tensors: Sequence[torch.Tensor | None]) -> bool
     on_cuda = all(t.is_cuda for t in ts)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in ts)
     if backend == "triton":
-        if not on_cuda:
+        # Triton's CPU interpreter (TRITON_INTERPRET=1) lets tests run the kernel on CPU.
+        interp = os.environ.get("TRITON_INTERPRET", "0") == "1"
+        if not on_cuda and not interp:
             raise ConfigError("backend='triton' needs CUDA tensors")
         if needs_grad:
             raise ConfigError("backend='triton' has no backward; use backend='torch' for gradients")

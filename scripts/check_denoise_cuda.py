@@ -1,0 +1,133 @@
+#!/usr/bin/env python
+"""Check on a CUDA machine that the fused Triton path equals the torch path to 1e-4 relative.
+
+Random inputs over several shapes (odd sizes, batch > 1, 4K), non-contiguous and
+channels-last layouts, fp32/fp16/bf16, per-level φ's, non-finite pixels, and the
+Module + albedo demodulation. Prints one PASS/FAIL line per case and exits 1 on failure.
+
+    python scripts/check_denoise_cuda.py
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+from pathlib import Path
+
+if "--interpret" in sys.argv:  # must precede the first triton import
+    os.environ["TRITON_INTERPRET"] = "1"
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from torchpt.denoise import ATrous, atrous, triton_atrous  # noqa: E402
+
+RTOL = 1e-4
+DEV = "cuda"
+
+
+def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.double(), b.double()
+    return float(((a - b).abs() / (b.abs() + 1e-3)).max())
+
+
+def make(shape, dtype, seed, layout="contiguous"):
+    b, h, w = shape
+    g = torch.Generator(device=DEV).manual_seed(seed)
+    c = torch.rand(b, 3, h, w, device=DEV, generator=g) * 3
+    n = torch.nn.functional.normalize(torch.randn(b, 3, h, w, device=DEV, generator=g), dim=1)
+    x = torch.rand(b, 3, h, w, device=DEV, generator=g) * 10
+    c, n, x = c.to(dtype), n.to(dtype), x.to(dtype)
+    if layout == "transposed":
+        c, n, x = (t.transpose(2, 3).contiguous().transpose(2, 3) for t in (c, n, x))
+    elif layout == "channels_last":
+        c, n, x = (t.contiguous(memory_format=torch.channels_last) for t in (c, n, x))
+    elif layout == "sliced":
+        c, n, x = (torch.cat([t, t], dim=3)[..., ::2] for t in (c, n, x))
+    return c, n, x
+
+
+def main() -> int:
+    global DEV
+    # --interpret: dry run of this script on CPU through TRITON_INTERPRET=1 (small shapes)
+    interpret = "--interpret" in sys.argv
+    if interpret:
+        DEV = "cpu"
+    if not interpret and not torch.cuda.is_available():
+        print("FAIL: CUDA is not available")
+        return 1
+    if not triton_atrous.available():
+        print("FAIL: triton is not importable")
+        return 1
+    print(f"device: {torch.cuda.get_device_name() if not interpret else 'cpu (triton interpreter)'}  torch {torch.__version__}")
+    cases = []
+    shapes = [(1, 64, 64), (2, 67, 131), (1, 1080, 1920), (1, 2160, 3840)]
+    for shape in shapes[:2] if interpret else shapes:
+        for dtype in (torch.float32, torch.float16, torch.bfloat16):
+            cases.append((shape, dtype, "contiguous", 5))
+    for layout in ("transposed", "channels_last", "sliced"):
+        cases.append(((2, 37, 53), torch.float32, layout, 8) if interpret else ((2, 97, 203), torch.float32, layout, 8))
+        cases.append(((1, 97, 203), torch.float16, layout, 3))
+    cases.append(((1, 33, 45), torch.float32, "contiguous", 8))  # steps larger than the image
+
+    failed = 0
+    with torch.no_grad():
+        for i, (shape, dtype, layout, levels) in enumerate(cases):
+            c, n, x = make(shape, dtype, i, layout)
+            a = atrous(c, n, x, levels=levels, backend="triton")
+            b = atrous(c, n, x, levels=levels, backend="torch")
+            e = rel_err(a, b) if dtype == torch.float32 else rel_err(a.float(), b.float())
+            # fp16/bf16 outputs are rounded from the same fp32 result: allow one ulp of the format
+            tol = RTOL if dtype == torch.float32 else {torch.float16: 1e-3, torch.bfloat16: 8e-3}[dtype]
+            ok = e <= tol and a.dtype == dtype and bool(torch.isfinite(a).all())
+            failed += not ok
+            print(f"{'PASS' if ok else 'FAIL'}: shape={shape} dtype={str(dtype)[6:]} layout={layout} L={levels} max rel err {e:.2e} (tol {tol:.0e})")
+
+        # per-level φ's, no decay
+        c, n, x = make((1, 120, 160), torch.float32, 100)
+        kw = dict(levels=4, phi_color=torch.tensor([0.3, 1.0, 2.0, 4.0], device=DEV),
+                  phi_normal=torch.tensor([0.1, 0.2, 0.05, 0.3], device=DEV), phi_position=0.5, color_decay=1.0)  # fmt: skip
+        e = rel_err(atrous(c, n, x, backend="triton", **kw), atrous(c, n, x, backend="torch", **kw))
+        failed += e > RTOL
+        print(f"{'PASS' if e <= RTOL else 'FAIL'}: per-level phis max rel err {e:.2e}")
+
+        # non-finite pixels (masked level 0)
+        c, n, x = make((2, 90, 111), torch.float32, 101)
+        c[0, :, 10, 10] = float("nan")
+        c[1, 2, 50:53, 7] = float("inf")
+        c[0, :, 0:5, 0:5] = float("nan")  # a centre whose whole level-0 footprint is invalid
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            a = atrous(c, n, x, levels=5, backend="triton")
+            b = atrous(c, n, x, levels=5, backend="torch")
+        e = rel_err(a, b)
+        ok = e <= RTOL and bool(torch.isfinite(a).all())
+        failed += not ok
+        print(f"{'PASS' if ok else 'FAIL'}: non-finite inputs max rel err {e:.2e}, finite={bool(torch.isfinite(a).all())}")
+
+        # module + albedo demodulation, auto backend picks triton on CUDA
+        c, n, x = make((1, 128, 128), torch.float32, 102)
+        alb = torch.rand(1, 3, 128, 128, device=DEV) * 0.9 + 0.05
+        m_auto = ATrous(levels=5).to(DEV)
+        m_torch = ATrous(levels=5, backend="torch").to(DEV)
+        e = rel_err(m_auto(c, n, x, albedo=alb), m_torch(c, n, x, albedo=alb))
+        failed += e > RTOL
+        print(f"{'PASS' if e <= RTOL else 'FAIL'}: ATrous module (auto) + albedo max rel err {e:.2e}")
+
+        # variance mode and autograd fall back to torch on CUDA and must still run
+        v = torch.rand(1, 1, 128, 128, device=DEV) * 0.1
+        ok = bool(torch.isfinite(m_auto(c, n, x, variance=v)).all())
+    cg = c.clone().requires_grad_(True)
+    m_auto(cg, n, x).sum().backward()
+    ok = ok and cg.grad is not None and bool(torch.isfinite(cg.grad).all())
+    failed += not ok
+    print(f"{'PASS' if ok else 'FAIL'}: variance mode + autograd on CUDA (torch fallback)")
+
+    print("PASS" if failed == 0 else f"FAIL ({failed} case(s))")
+    return 0 if failed == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
