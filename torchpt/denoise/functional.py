@@ -61,7 +61,7 @@ TAPS: tuple[tuple[int, int, float], ...] = tuple(
 
 # Defaults for torchpt's G-buffer: linear HDR colour around 0..1, unit normals, world
 # positions in a ~10-unit Cornell box (a pixel spans ~0.02 units at 512²). See docs/denoiser.md.
-DEFAULT_PHI_COLOR = 1.0
+DEFAULT_PHI_COLOR = 4.0
 DEFAULT_PHI_NORMAL = 0.1
 DEFAULT_PHI_POSITION = 0.1
 DEFAULT_SIGMA_LUMINANCE = 4.0

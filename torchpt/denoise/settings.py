@@ -27,7 +27,7 @@ class DenoiseSettings:
     Attributes:
         levels: number of levels L (used when ``filter_size`` is None). Default 5.
         filter_size: if set, the smallest L with 4(2^L − 1) + 1 ≥ filter_size.
-        phi_color: φ_c, colour edge-stopping (squared linear-colour distance). Default 1.0.
+        phi_color: φ_c, colour edge-stopping (squared linear-colour distance). Default 4.0.
         phi_normal: φ_n, normal edge-stopping (squared unit-normal distance / s²). Default 0.1.
         phi_position: φ_x, position edge-stopping (squared world distance). Default 0.1.
         color_decay: φ_c,i = φ_c · color_decay^i. Default 0.5.
