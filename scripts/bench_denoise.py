@@ -186,6 +186,7 @@ def main(argv=None) -> int:
     p.add_argument("--variance")
     p.add_argument("--skip-kornia", action="store_true")
     p.add_argument("--skip-4k", action="store_true")
+    p.add_argument("--compile", action="store_true", help="also time torch.compile (inductor) of the torch path, 1080p L=5")
     args = p.parse_args(argv)
 
     device = torch.device(args.device)
@@ -234,6 +235,19 @@ def main(argv=None) -> int:
                     row[f"{b}_ms"] = timeit(lambda: atrous(c, n, x, levels=L, backend=b), device, warm, r)
             res["calls"].append(row)
             print(f"{name:>6} {L:>2} {row['filter_size']:>5} " + " ".join(f"{row[b + '_ms']:>10.3f}" for b in backends))
+        del c, n, x
+    if args.compile:
+        h, w = SIZES["1080p"]
+        c, n, x = random_gbuffer(h, w, device)
+        t0 = time.perf_counter()
+        fn = torch.compile(lambda c, n, x: atrous(c, n, x, levels=5, backend="torch"))
+        with torch.no_grad():
+            fn(c, n, x)
+            compile_s = time.perf_counter() - t0
+            ms = timeit(lambda: fn(c, n, x), device, warm, reps)
+        res["compiled_torch_1080p_L5_ms"] = ms
+        res["compile_seconds"] = compile_s
+        print(f" 1080p  5   125  torch.compile(inductor): {ms:.3f} ms (compile {compile_s:.1f} s)")
         del c, n, x
     if not cuda:
         res["peak_rss_gb"] = peak_rss_gb()
