@@ -69,3 +69,16 @@ def test_triton_cuda_matches_torch():
     a = atrous(c, n, x, levels=6, backend="triton")
     b = atrous(c, n, x, levels=6, backend="torch")
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_triton_not_chosen_when_phis_need_grad(monkeypatch):
+    from torchpt.denoise import functional as Fn
+
+    t = torch.zeros(1, 3, 4, 4)
+    phi = torch.ones(1, requires_grad=True)
+    monkeypatch.setattr(torch.Tensor, "is_cuda", property(lambda self: True))
+    monkeypatch.setattr("torchpt.denoise.triton_atrous.available", lambda: True)
+    assert Fn._triton_wanted("auto", [t])
+    assert not Fn._triton_wanted("auto", [t, phi])
+    with torch.no_grad():
+        assert Fn._triton_wanted("auto", [t, phi])

@@ -527,7 +527,11 @@ def atrous(
     px = _per_level("phi_position", phi_position, levels, dev, wdt)
     sl = _per_level("sigma_luminance", sigma_luminance, levels, dev, wdt)
 
-    if var is None and _triton_wanted(backend, (c, n, x, a)):
+    three = c.shape[1] == 3 and n.shape[1] == 3 and x.shape[1] == 3
+    if backend == "triton" and (var is not None or not three):
+        raise ConfigError("backend='triton' covers 3-channel colour/normal/position without variance; use 'auto' or 'torch'")
+    # The φ's count for the gradient check: a learnable ATrous must not silently lose them.
+    if var is None and three and _triton_wanted(backend, (c, n, x, a, pc, pn, px)):
         from torchpt.denoise import triton_atrous
 
         results = triton_atrous.atrous_triton(c, n, x, pc, pn, px, color_decay, mask, return_levels)
