@@ -236,6 +236,21 @@ def main(argv=None) -> int:
             res["calls"].append(row)
             print(f"{name:>6} {L:>2} {row['filter_size']:>5} " + " ".join(f"{row[b + '_ms']:>10.3f}" for b in backends))
         del c, n, x
+    if have_triton:
+        # a small sweep of the tile shape, so the default can be checked on the target GPU
+        h, w = SIZES["1080p"]
+        c, n, x = random_gbuffer(h, w, device)
+        res["triton_blocks_1080p_L5"] = {}
+        default = triton_atrous.BLOCK
+        print("\n## Triton tile sweep, 1080p L=5 (BLOCK_H, BLOCK_W, num_warps)")
+        with torch.no_grad():
+            for blk in [(8, 32, 4), (16, 32, 4), (16, 64, 4), (32, 32, 8), (16, 128, 8), (8, 64, 2)]:
+                triton_atrous.BLOCK = blk
+                ms = timeit(lambda: atrous(c, n, x, levels=5, backend="triton"), device, warm, reps)
+                res["triton_blocks_1080p_L5"][str(blk)] = ms
+                print(f"{str(blk):>14}: {ms:.3f} ms")
+        triton_atrous.BLOCK = default
+        del c, n, x
     if args.compile:
         h, w = SIZES["1080p"]
         c, n, x = random_gbuffer(h, w, device)
@@ -311,6 +326,14 @@ def main(argv=None) -> int:
             res["roofline"][f"{b}_ms_1080p_L5"] = got[0]
             res["roofline"][f"{b}_fraction_of_floor"] = floor / got[0]
             print(f"{b}: {got[0]:.3f} ms = {100 * floor / got[0]:.1f}% of the floor")
+
+    if have_triton:
+        # kernels alone (no input checks, isfinite count + sync, nan_to_num of the G-buffer)
+        with torch.no_grad():
+            ms_k = timeit(lambda: triton_atrous.atrous_triton(c, n, x, pc[:5], pn[:5], px[:5], 0.5, None, False), device, warm, reps)
+        res["roofline"]["triton_kernels_only_ms_1080p_L5"] = ms_k
+        res["roofline"]["triton_kernels_only_fraction_of_floor"] = floor / ms_k
+        print(f"triton kernels only: {ms_k:.3f} ms = {100 * floor / ms_k:.1f}% of the floor")
 
     # -------------------------------- kornia peer ------------------------------------
     if not args.skip_kornia:

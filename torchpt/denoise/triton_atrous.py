@@ -32,6 +32,8 @@ except Exception:  # pragma: no cover - depends on the environment
 __all__ = ["available", "atrous_triton", "atrous_level_triton"]
 
 _DISABLE_ENV = "TORCHPT_DENOISE_NO_TRITON"
+#: (BLOCK_H, BLOCK_W, num_warps) of one program; scripts/bench_denoise.py sweeps a few.
+BLOCK: tuple[int, int, int] = (16, 32, 4)
 
 
 def available() -> bool:
@@ -148,7 +150,7 @@ def atrous_level_triton(
     level: int,
     mask: torch.Tensor | None = None,
     out: torch.Tensor | None = None,
-    block: tuple[int, int] = (16, 32),
+    block: tuple[int, int, int] | None = None,
 ) -> torch.Tensor:
     """One level with the fused kernel.
 
@@ -169,7 +171,7 @@ def atrous_level_triton(
     if out is None:
         out = torch.empty((b, 3, h, w), device=color.device, dtype=torch.float32)
     m = mask if mask is not None else color  # dummy pointer when HAS_MASK is False
-    bh, bw = block
+    bh, bw, nw = block if block is not None else BLOCK
     grid = (triton.cdiv(w, bw), triton.cdiv(h, bh), b)
     _atrous_level_kernel[grid](
         color, normal, position, m, out, coef,
@@ -178,7 +180,7 @@ def atrous_level_triton(
         m.stride(0), m.stride(-2), m.stride(-1),
         *out.stride(),
         HAS_MASK=mask is not None, BLOCK_H=bh, BLOCK_W=bw,
-        num_warps=4,
+        num_warps=nw,
     )  # fmt: skip
     return out
 
