@@ -103,6 +103,9 @@ class LightSampler:
         self.dropped = dropped
         self.light_prims = emitting.nonzero().squeeze(1)
         self.num_lights = int(self.light_prims.numel())
+        # Which primitive kinds actually carry lights: the other branch is never evaluated.
+        self.tri_lights = bool((self.light_prims < self.num_triangles).any())
+        self.sphere_lights = bool((self.light_prims >= self.num_triangles).any())
         total = power.sum()
         self.pmf = power / total if self.num_lights else power  # (T + S,) probability of each prim
         self.cdf = torch.cumsum(self.pmf[self.light_prims], 0) if self.num_lights else None
@@ -120,9 +123,9 @@ class LightSampler:
         pdf = torch.zeros_like(distance)
         radiance = torch.zeros_like(p)
         parts = []
-        if self.num_triangles:
+        if self.tri_lights:
             parts.append(("tri", prim < self.num_triangles))
-        if self.has_spheres:
+        if self.sphere_lights:
             parts.append(("sph", prim >= self.num_triangles))
         for kind, sel in parts:
             if len(parts) == 1:
@@ -149,11 +152,11 @@ class LightSampler:
         pmf = self.pmf[prim.clamp_min(0)]
         cos_l = (direction * hit_normal).sum(-1).abs()
         area_pdf = torch.zeros_like(t)
-        if self.num_triangles:
+        if self.tri_lights:
             tri = prim.clamp(max=self.num_triangles - 1)
             area_pdf = torch.where(prim < self.num_triangles, 1.0 / self.area[tri].clamp_min(1e-30), area_pdf)
         result = pmf * area_pdf * t * t / cos_l.clamp_min(1e-12)
-        if self.has_spheres:
+        if self.sphere_lights:
             s = (prim - self.num_triangles).clamp_min(0)
             is_s = prim >= self.num_triangles
             cap, inside_or_ellipsoid = self._cap_pdf(origin, s)
