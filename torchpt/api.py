@@ -184,6 +184,17 @@ def save(result: RenderResult, out_dir: str | Path = "out", name: str | None = N
     return written
 
 
+def denoise_settings(settings: dict[str, Any] | None):
+    """:class:`torchpt.denoise.DenoiseSettings` from a config mapping, with strict keys."""
+    from torchpt.denoise import DenoiseSettings
+
+    fields = {f.name for f in dataclasses.fields(DenoiseSettings)}
+    unknown = sorted(set(settings or {}) - fields)
+    if unknown:
+        raise ConfigError(f"unknown denoise key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+    return DenoiseSettings(**(settings or {}))
+
+
 def denoise_result(result: RenderResult, out_dir: str | Path, name: str, settings: dict[str, Any] | None = None, *,
                    tonemap: str = "clamp", exposure: float = 0.0) -> list[Path]:
     """Denoise a render with its own first-hit G-buffer; writes ``<name>.denoised.exr/png``.
@@ -191,15 +202,11 @@ def denoise_result(result: RenderResult, out_dir: str | Path, name: str, setting
     ``settings`` maps onto :class:`torchpt.denoise.DenoiseSettings` (strict keys).
     The per-pixel variance goes along, for the variance-guided option.
     """
-    from torchpt.denoise import DenoiseSettings, denoise_image
+    from torchpt.denoise import denoise_image
     from torchpt.io.images import write_image
     from torchpt.tonemap import tonemap as tonemap_fn
 
-    fields = {f.name for f in dataclasses.fields(DenoiseSettings)}
-    unknown = sorted(set(settings or {}) - fields)
-    if unknown:
-        raise ConfigError(f"unknown denoise key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
-    ds = DenoiseSettings(**(settings or {}))
+    ds = denoise_settings(settings)
     t0 = time.perf_counter()
     aov = result.aovs
     denoised = denoise_image(result.color.detach(), aov["normal"], aov["position"], albedo=aov["albedo"],

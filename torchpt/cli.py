@@ -88,6 +88,10 @@ def _build_config(args):
     for assignment in args.set:
         apply_override(cfg, assignment)
     r.validate()
+    if cfg.denoise is not None:  # fail before rendering, not after
+        from torchpt.api import denoise_settings
+
+        denoise_settings(cfg.denoise)
     return cfg
 
 

@@ -79,3 +79,25 @@ def test_help_lists_every_option():
     text = subprocess.run([sys.executable, "-m", "torchpt", "render", "--help"], capture_output=True, text=True).stdout
     for flag in ("--spp", "--out", "--device", "--seed", "--resolution", "--depth", "--config", "--denoise"):
         assert flag in text
+
+
+def test_render_denoise_writes_denoised_images(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("denoise:\n  levels: 3\n  phi_color: 2.0\n")
+    rc = main(["render", "cornell", "--spp", "2", "--resolution", "16x16", "--out", str(tmp_path), "--no-progress",
+               "--no-aovs", "--config", str(cfg)])
+    assert rc == 0
+    noisy = read_image(tmp_path / "cornell.exr")
+    den = read_image(tmp_path / "cornell.denoised.exr")
+    assert den.shape == noisy.shape and np.isfinite(den).all()
+    # A smoothing filter: the denoised image varies less from pixel to pixel.
+    assert np.abs(np.diff(den, axis=1)).mean() < np.abs(np.diff(noisy, axis=1)).mean()
+    assert (tmp_path / "cornell.denoised.png").is_file()
+
+
+def test_bad_denoise_key_is_an_error(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("denoise:\n  levls: 3\n")
+    assert main(["render", "cornell", "--spp", "1", "--resolution", "8x8", "--out", str(tmp_path), "--no-progress",
+                 "--config", str(cfg)]) == 2
+    assert "levls" in capsys.readouterr().err
