@@ -32,10 +32,53 @@ def _empty_hits(n: int, device, dtype) -> HitBatch:
                     bary=torch.zeros(n, 2, device=device, dtype=dtype))
 
 
-class BruteForce:
-    """Reference intersector. ``pair_budget`` bounds the (ray, primitive) pairs in flight."""
+class SphereSet:
+    """The analytic spheres of a scene, tested against every ray (scenes hold few).
 
-    def __init__(self, scene: Scene, pair_budget: int = 1 << 23) -> None:
+    Shared by all intersectors: the accelerators cover triangles only and merge this
+    result in, so sphere hits are identical whichever accelerator runs.
+    """
+
+    def __init__(self, to_object: torch.Tensor, pair_budget: int = 1 << 23) -> None:
+        self.A, self.b = to_object[:, :, :3], to_object[:, :, 3]  # (S, 3, 3), (S, 3)
+        self.pair_budget = int(pair_budget)
+
+    @classmethod
+    def from_scene(cls, scene: Scene, pair_budget: int = 1 << 23) -> "SphereSet | None":
+        sph = scene.spheres
+        return cls(sph.to_object, pair_budget) if sph is not None and len(sph) > 0 else None
+
+    def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rays (N, 3) -> (t (N,), local sphere index (N,) int64, -1 on a miss)."""
+        S = self.A.shape[0]
+        step = max(1, self.pair_budget // S)
+        ts, ids = [], []
+        for i in range(0, o.shape[0], step):
+            oc, dc = o[i:i + step], d[i:i + step]
+            o_obj = torch.einsum("sij,nj->nsi", self.A, oc) + self.b
+            d_obj = torch.einsum("sij,nj->nsi", self.A, dc)
+            t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
+            tmin, arg = t.min(dim=1)
+            ts.append(tmin)
+            ids.append(torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1)))
+        return torch.cat(ts), torch.cat(ids)
+
+    def merge_closest(self, best: HitBatch, o: torch.Tensor, d: torch.Tensor, num_triangles: int) -> HitBatch:
+        """``best`` with each ray's hit replaced by a strictly nearer sphere hit (ids offset by T)."""
+        t_s, idx_s = self.closest(o, d)
+        closer = t_s < best.t
+        return HitBatch(t=torch.where(closer, t_s, best.t),
+                        prim=torch.where(closer, idx_s + num_triangles, best.prim),
+                        bary=torch.where(closer[:, None], torch.zeros_like(best.bary), best.bary))
+
+
+class BruteForce:
+    """Reference intersector. ``pair_budget`` bounds the (ray, primitive) pairs in flight.
+
+    ``watertight`` uses :func:`kernels.ray_triangle_watertight` instead of Möller–Trumbore.
+    """
+
+    def __init__(self, scene: Scene, pair_budget: int = 1 << 23, watertight: bool = False) -> None:
         self.pair_budget = int(pair_budget)
         tri = scene.triangles
         self.num_triangles = 0 if tri is None else len(tri)
@@ -46,10 +89,9 @@ class BruteForce:
             obj = scene.objects
             self.obj_start, self.obj_count = obj.start.to(v.device), obj.count.to(v.device)
             self.obj_min, self.obj_max = obj.bbox_min, obj.bbox_max
-        sph = scene.spheres
-        self.has_spheres = sph is not None and len(sph) > 0
-        if self.has_spheres:
-            self.sph_A, self.sph_b = sph.to_object[:, :, :3], sph.to_object[:, :, 3]
+        self.spheres = SphereSet.from_scene(scene, self.pair_budget)
+        self.has_spheres = self.spheres is not None
+        self.watertight = bool(watertight)
 
     # ------------------------------------------------------------------------------------------
     def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor) -> HitBatch:
@@ -60,11 +102,7 @@ class BruteForce:
         if self.has_triangles:
             best = self._triangles_closest(origin, direction)
         if self.has_spheres:
-            t_s, idx_s = self._spheres_closest(origin, direction)
-            closer = t_s < best.t
-            best = HitBatch(t=torch.where(closer, t_s, best.t),
-                            prim=torch.where(closer, idx_s + self.num_triangles, best.prim),
-                            bary=torch.where(closer[:, None], torch.zeros_like(best.bary), best.bary))
+            best = self.spheres.merge_closest(best, origin, direction, self.num_triangles)
         return best
 
     def any_hit(self, origin: torch.Tensor, direction: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
@@ -72,19 +110,11 @@ class BruteForce:
         return self.closest_hit(origin, direction).t < t_max
 
     # ------------------------------------------------------------------------------------------
-    def _spheres_closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        S = self.sph_A.shape[0]
-        step = max(1, self.pair_budget // S)
-        ts, ids = [], []
-        for i in range(0, o.shape[0], step):
-            oc, dc = o[i:i + step], d[i:i + step]
-            o_obj = torch.einsum("sij,nj->nsi", self.sph_A, oc) + self.sph_b
-            d_obj = torch.einsum("sij,nj->nsi", self.sph_A, dc)
-            t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
-            tmin, arg = t.min(dim=1)
-            ts.append(tmin)
-            ids.append(torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1)))
-        return torch.cat(ts), torch.cat(ids)
+    def _tri(self, o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor):
+        if self.watertight:
+            v0 = self.v0[tri]
+            return kernels.ray_triangle_watertight(o, d, v0, v0 + self.e1[tri], v0 + self.e2[tri])
+        return kernels.ray_triangle(o, d, self.v0[tri], self.e1[tri], self.e2[tri])
 
     def _triangles_closest(self, o: torch.Tensor, d: torch.Tensor) -> HitBatch:
         n = o.shape[0]
@@ -106,21 +136,64 @@ class BruteForce:
             first = torch.cumsum(counts, 0) - counts
             tri = self.obj_start[obj_idx][pair] + (torch.arange(total, device=o.device) - first[pair])
             ray = ray_idx[pair] + i
-            t, _, _ = kernels.ray_triangle(o[ray], d[ray], self.v0[tri], self.e1[tri], self.e2[tri])
+            t, _, _ = self._tri(o[ray], d[ray], tri)
             best_t = best_t.scatter_reduce(0, ray, t, reduce="amin")
             winner = (t == best_t[ray]) & torch.isfinite(t)
             best_tri = best_tri.scatter_reduce(0, ray[winner], tri[winner], reduce="amax")
         hit = best_tri >= 0
         tri = best_tri.clamp_min(0)
-        _, b1, b2 = kernels.ray_triangle(o, d, self.v0[tri], self.e1[tri], self.e2[tri])
+        _, b1, b2 = self._tri(o, d, tri)
         zero = torch.zeros_like(b1)
         return HitBatch(t=best_t, prim=best_tri,
                         bary=torch.stack([torch.where(hit, b1, zero), torch.where(hit, b2, zero)], -1))
 
 
-def make_intersector(scene: Scene, accel: str = "auto") -> Intersector:
-    """The accelerator named by ``accel`` (``brute`` | ``auto``)."""
-    if accel in ("auto", "brute", "bruteforce"):
-        return BruteForce(scene)
+ACCELERATORS = ("auto", "brute", "torch", "embree", "triton")
+# Below this many triangles a BVH buys nothing over testing everything.
+BRUTE_FORCE_BELOW = 64
+
+
+def resolve_accel(accel: str, num_triangles: int, device: torch.device | str) -> str:
+    """The concrete backend ``accel`` means for a scene of ``num_triangles`` on ``device``.
+
+    ``auto``: brute force under :data:`BRUTE_FORCE_BELOW` triangles; else Triton on CUDA
+    when ``triton`` imports; else Embree on CPU when ``embreex`` imports; else the torch BVH.
+    """
     from torchpt.errors import ConfigError
-    raise ConfigError(f"unknown accelerator {accel!r}; known: auto, brute")
+    if accel == "bruteforce":
+        accel = "brute"
+    if accel not in ACCELERATORS:
+        raise ConfigError(f"unknown accelerator {accel!r}; known: {', '.join(ACCELERATORS)}")
+    if accel != "auto":
+        return accel
+    dev = torch.device(device)
+    if num_triangles < BRUTE_FORCE_BELOW:
+        return "brute"
+    if dev.type == "cuda":
+        from torchpt.geometry import bvh_triton
+        return "triton" if bvh_triton.available() else "torch"
+    if dev.type == "cpu":
+        from torchpt.geometry import embree
+        if embree.available():
+            return "embree"
+    return "torch"
+
+
+def make_intersector(scene: Scene, accel: str = "auto", watertight: bool = False) -> Intersector:
+    """The accelerator named by ``accel``: ``auto`` | ``brute`` | ``torch`` | ``embree`` | ``triton``.
+
+    See :func:`resolve_accel` for what ``auto`` picks. ``watertight`` selects the
+    Woop–Benthin–Wald triangle test (brute, torch and triton; Embree keeps its own test).
+    """
+    n_tri = 0 if scene.triangles is None else len(scene.triangles)
+    kind = resolve_accel(accel, n_tri, scene.device)
+    if kind == "brute" or n_tri == 0:
+        return BruteForce(scene, watertight=watertight)
+    if kind == "torch":
+        from torchpt.geometry.bvh import BVHIntersector
+        return BVHIntersector(scene, watertight=watertight)
+    if kind == "embree":
+        from torchpt.geometry.embree import EmbreeIntersector
+        return EmbreeIntersector(scene)
+    from torchpt.geometry.bvh_triton import TritonBVHIntersector
+    return TritonBVHIntersector(scene, watertight=watertight)

@@ -79,3 +79,51 @@ def ray_aabb(o: torch.Tensor, inv_d: torch.Tensor, bmin: torch.Tensor, bmax: tor
     t_near = lo.amax(-1).clamp_min(0.0)
     t_far = hi.amin(-1) * (1.0 + 2.0 * 3.0 * torch.finfo(o.dtype).eps)
     return t_near, t_far, t_near <= t_far
+
+
+def ray_triangle_watertight(o: torch.Tensor, d: torch.Tensor, p0: torch.Tensor, p1: torch.Tensor,
+                            p2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Watertight ray-triangle test (Woop, Benthin, Wald 2013; pbrt-v4 ``IntersectTriangle``).
+
+    o, d (..., 3); corners p0, p1, p2 (..., 3), broadcasting. Returns (t, b1, b2) like
+    :func:`ray_triangle`. The ray is moved to the origin and sheared so it points along
+    +z; the hit test is then three 2D edge functions. A shared edge gets exactly
+    negated edge functions in its two triangles (same products, swapped operands), so a
+    ray never slips between them. Edge functions that round to 0 in float32 are redone in
+    float64, as pbrt does, so edge and vertex hits are decided consistently.
+    """
+    shape = torch.broadcast_shapes(o.shape, d.shape, p0.shape, p1.shape, p2.shape)
+    # Axis order: z = the dominant direction axis; x, y swapped when d_z < 0 to keep winding.
+    kz = d.abs().argmax(-1)
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    dz_signed = d.gather(-1, kz[..., None]).squeeze(-1)
+    neg = dz_signed < 0
+    kx, ky = torch.where(neg, ky, kx), torch.where(neg, kx, ky)
+    idx = torch.stack([kx, ky, kz], -1).expand(shape)
+    dp = d.expand(shape).gather(-1, idx)
+    sx, sy, sz = -dp[..., 0] / dp[..., 2], -dp[..., 1] / dp[..., 2], 1.0 / dp[..., 2]
+
+    def local(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q = (p - o).expand(shape).gather(-1, idx)
+        return q[..., 0] + sx * q[..., 2], q[..., 1] + sy * q[..., 2], q[..., 2]
+
+    (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = local(p0), local(p1), local(p2)
+
+    def edges(x0, y0, x1, y1, x2, y2):
+        return x1 * y2 - y1 * x2, x2 * y0 - y2 * x0, x0 * y1 - y0 * x1
+
+    w0, w1, w2 = edges(x0, y0, x1, y1, x2, y2)
+    if o.dtype != torch.float64:
+        zero = (w0 == 0) | (w1 == 0) | (w2 == 0)
+        if bool(zero.any()):
+            dd = [a.double() for a in (x0, y0, x1, y1, x2, y2)]
+            w0, w1, w2 = (torch.where(zero, wd.to(w.dtype), w) for w, wd in zip((w0, w1, w2), edges(*dd)))
+    inside = ~(((w0 < 0) | (w1 < 0) | (w2 < 0)) & ((w0 > 0) | (w1 > 0) | (w2 > 0)))
+    det = w0 + w1 + w2
+    t_scaled = (w0 * z0 + w1 * z1 + w2 * z2) * sz
+    ok = inside & (det != 0) & (t_scaled * torch.sign(det) > 0) & torch.isfinite(sz)
+    det_safe = torch.where(det != 0, det, torch.ones_like(det))
+    inf = torch.full_like(det, float("inf"))
+    t = torch.where(ok, t_scaled / det_safe, inf)
+    return t, torch.where(ok, w1 / det_safe, 0.0), torch.where(ok, w2 / det_safe, 0.0)

@@ -1,0 +1,393 @@
+"""Binned-SAH BVH over triangles, flattened to SoA tensors, and its torch traversal.
+
+Build (pbrt-v4 ``cpu/aggregates.cpp``, binned SAH): nodes are split top-down, but a
+whole *level* at a time, so the work is a handful of segment ops over all triangles
+of all nodes of that level (no Python loop per node). Per level:
+
+1. every triangle still in an open node is binned on all three axes by its centroid
+   into ``bins`` equal slots of its node's centroid bounds;
+2. per (node, axis, bin) counts and boxes come from one ``scatter_reduce`` each;
+3. a prefix/suffix sweep (cumsum, cummin/cummax) gives the SAH cost of every split
+   plane; the cheapest plane over the three axes wins;
+4. a node becomes a leaf when it is small and a leaf is no dearer than the split (or
+   when it cannot be split); otherwise its triangle range is stably partitioned in
+   place with a segmented cumsum, and its two children are appended as a pair.
+
+Leaves are contiguous ranges ``prim_index[leaf_start : leaf_start + leaf_count]``.
+Children of node i are ``left[i]`` and ``left[i] + 1`` (``left = -1`` for a leaf).
+
+The build runs in torch on the triangles' device, so the same code builds on CUDA.
+
+Traversal (:class:`BVHIntersector`): a wavefront over rays with a per-ray stack tensor
+(N, depth) of (node, t_near); every iteration pops one entry per live ray, prunes it
+by the ray's best t, tests the two children of an inner node (pushing the far one
+first so the near one is popped next) or all triangles of a leaf, and drops rays whose
+stacks are empty. There is no Python loop over rays or nodes, only over iterations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from torchpt.geometry import kernels
+
+# SAH constants (pbrt-v4): intersecting a triangle costs 1, a traversal step 1/2.
+TRAVERSAL_COST = 0.5
+
+
+@dataclass
+class BVH:
+    """A flattened BVH with Nn nodes over T triangles.
+
+    node_min, node_max (Nn, 3): node boxes. left (Nn,) int64: first child (the second is
+    ``left + 1``), -1 for leaves. leaf_start, leaf_count (Nn,) int64: the leaf's range in
+    ``prim_index`` (count 0 for inner nodes). prim_index (T,) int64: triangle ids in leaf
+    order. depth: levels (root = 1), which bounds the traversal stack.
+    """
+
+    node_min: torch.Tensor
+    node_max: torch.Tensor
+    left: torch.Tensor
+    leaf_start: torch.Tensor
+    leaf_count: torch.Tensor
+    prim_index: torch.Tensor
+    depth: int
+    max_leaf: int
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.left.shape[0])
+
+    def sah_cost(self) -> float:
+        """pbrt's SAH cost of the tree, relative to the root area."""
+        ext = (self.node_max - self.node_min).clamp_min(0).double()
+        area = 2 * (ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0])
+        root = area[0].clamp_min(1e-300)
+        inner = self.left >= 0
+        return float((TRAVERSAL_COST * area[inner]).sum() / root
+                     + (area[~inner] * self.leaf_count[~inner].double()).sum() / root)
+
+
+def _area(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Surface area of boxes (..., 3); 0 for empty boxes (lo > hi)."""
+    e = (hi - lo).clamp_min(0)
+    return 2 * (e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0])
+
+
+def build_bvh(vertices: torch.Tensor, bins: int = 16, max_leaf: int = 4, all_axes: bool = False,
+              check: bool = False) -> BVH:
+    """Binned-SAH BVH over triangles ``vertices`` (T, 3, 3), on their device.
+
+    ``bins`` split candidates per axis, leaves of at most ``max_leaf`` triangles (more
+    only where centroids coincide and no split separates them; then the range is split
+    at its middle instead, so leaves still never exceed ``max_leaf``). ``all_axes`` bins
+    on all three axes instead of only the widest centroid extent (pbrt's choice): a
+    slightly lower SAH cost for about twice the build time. ``check`` runs
+    :func:`check_invariants` after the build.
+    """
+    dev = vertices.device
+    T = int(vertices.shape[0])
+    if T == 0:
+        raise ValueError("build_bvh needs at least one triangle")
+    # Boxes are min/max of the vertices themselves (exact, any dtype); binning needs no precision.
+    tmin = vertices.amin(1)
+    tmax = vertices.amax(1)
+    cen = (0.5 * (tmin + tmax)).float()
+    inf = float("inf")
+
+    perm = torch.arange(T, device=dev)
+    # Per-node outputs, appended level by level (lists of tensors, concatenated at the end).
+    out_min, out_max, out_left, out_start, out_count = [], [], [], [], []
+    # Open nodes of the current level: their ranges in ``perm`` and their global ids.
+    lvl_start = torch.zeros(1, dtype=torch.int64, device=dev)
+    lvl_count = torch.full((1,), T, dtype=torch.int64, device=dev)
+    next_id = 1  # node ids given so far (the root is 0)
+    depth = 0
+    while lvl_start.numel():
+        depth += 1
+        A = lvl_start.numel()
+        # -- which node each triangle of the level belongs to -------------------------------
+        M = int(lvl_count.sum())
+        # Bins per level: ``bins`` while nodes are big, fewer once they hold only a few
+        # triangles each, so the (node, axis, bin) tables never outgrow the triangles.
+        B = max(4, min(int(bins), M // A))
+        node_of = torch.repeat_interleave(torch.arange(A, device=dev), lvl_count, output_size=M)
+        seg_first = torch.cumsum(lvl_count, 0) - lvl_count
+        pos = lvl_start[node_of] + (torch.arange(M, device=dev) - seg_first[node_of])
+        tri = perm[pos]
+        c = cen[tri]  # (M, 3)
+        # -- centroid bounds per node, bins on all three axes -------------------------------
+        cmin = torch.full((A, 3), inf, device=dev).scatter_reduce(0, node_of[:, None].expand(-1, 3), c, "amin")
+        cmax = torch.full((A, 3), -inf, device=dev).scatter_reduce(0, node_of[:, None].expand(-1, 3), c, "amax")
+        ext = cmax - cmin
+        # Candidate axes: the largest centroid extent (pbrt) or all three (a little better SAH).
+        ax = torch.arange(3, device=dev).expand(A, 3) if all_axes else ext.argmax(1, keepdim=True)  # (A, K)
+        K = ax.shape[1]
+        e_ax = ext.gather(1, ax)
+        scale = torch.where(e_ax > 0, B / e_ax.clamp_min(1e-38), torch.zeros_like(e_ax))
+        b = ((c.gather(1, ax[node_of]) - cmin.gather(1, ax)[node_of]) * scale[node_of]).long().clamp_(0, B - 1)
+        # Tables are bin-major (B, A, K, ...) so the sweep below walks contiguous slices.
+        key = ((b * A + node_of[:, None]) * K + torch.arange(K, device=dev)).reshape(-1)  # (M*K,)
+        cnt = torch.bincount(key, minlength=B * A * K).reshape(B, A, K)
+        lo_v, hi_v = tmin[tri], tmax[tri]
+        if K > 1:
+            lo_v = lo_v[:, None, :].expand(-1, K, -1).reshape(-1, 3)
+            hi_v = hi_v[:, None, :].expand(-1, K, -1).reshape(-1, 3)
+        k3 = key[:, None].expand(-1, 3)
+        bmin = torch.full((B * A * K, 3), inf, device=dev, dtype=tmin.dtype).scatter_reduce(0, k3, lo_v, "amin")
+        bmax = torch.full((B * A * K, 3), -inf, device=dev, dtype=tmin.dtype).scatter_reduce(0, k3, hi_v, "amax")
+        bmin, bmax = bmin.reshape(B, A, K, 3), bmax.reshape(B, A, K, 3)
+        # The node box is the union of its bins on any one axis.
+        nmin, nmax = bmin[:, :, 0].amin(0), bmax[:, :, 0].amax(0)  # (A, 3)
+        # -- SAH sweep: plane s splits bins [0, s] | [s+1, B) (a loop over bins, not nodes) --
+        lmin, lmax, rmin, rmax = [bmin[0]], [bmax[0]], [bmin[B - 1]], [bmax[B - 1]]
+        for i in range(1, B - 1):
+            lmin.append(torch.minimum(lmin[-1], bmin[i]))
+            lmax.append(torch.maximum(lmax[-1], bmax[i]))
+            rmin.append(torch.minimum(rmin[-1], bmin[B - 1 - i]))
+            rmax.append(torch.maximum(rmax[-1], bmax[B - 1 - i]))
+        lmin, lmax = torch.stack(lmin), torch.stack(lmax)  # (B-1, A, K, 3): bins [0, s]
+        rmin, rmax = torch.stack(rmin[::-1]), torch.stack(rmax[::-1])  # bins [s+1, B)
+        nl = torch.cumsum(cnt, 0)[:-1]
+        nr = lvl_count[None, :, None] - nl
+        cost = nl * _area(lmin, lmax) + nr * _area(rmin, rmax)
+        cost = torch.where((nl > 0) & (nr > 0), cost, torch.full_like(cost, inf)).permute(1, 2, 0).reshape(A, -1)
+        best_cost, best = cost.min(1)
+        kbest, plane = best // (B - 1), best % (B - 1)
+        best_cost = best_cost.double()
+        node_area = _area(nmin, nmax).double()
+        split_cost = TRAVERSAL_COST + best_cost / node_area.clamp_min(1e-300)
+        splittable = torch.isfinite(best_cost)
+        n = lvl_count
+        # Flat boxes (zero area) give NaN/inf ratios; the count rule still decides for them.
+        leaf = (n == 1) | ((n <= max_leaf) & ~(split_cost < n.double()))
+        # Ranges that no plane separates (coinciding centroids) and are too big: middle split.
+        middle = ~leaf & ~splittable
+        split = ~leaf
+        # -- children: partition each split node's range in place ---------------------------
+        S = int(split.sum())
+        left = torch.full((A,), -1, dtype=torch.int64, device=dev)
+        left[split] = next_id + 2 * torch.arange(S, device=dev)
+        out_min.append(nmin)
+        out_max.append(nmax)
+        out_left.append(left)
+        out_start.append(torch.where(leaf, lvl_start, 0))
+        out_count.append(torch.where(leaf, lvl_count, 0))
+        next_id += 2 * S
+        if S == 0:
+            break
+        in_split = split[node_of]
+        go_left = b.gather(1, kbest[node_of][:, None]).squeeze(1) <= plane[node_of]
+        rank = torch.arange(M, device=dev) - seg_first[node_of]
+        go_left = torch.where(middle[node_of], rank < lvl_count[node_of] // 2, go_left)
+        # Stable partition: left ones keep their relative order at the front of the range.
+        gl = go_left.long()
+        csum_l = torch.cumsum(gl, 0)
+        before_l = csum_l - gl - (csum_l - gl)[seg_first][node_of]  # lefts before me in my node
+        n_left = torch.zeros(A, dtype=torch.int64, device=dev).index_add_(0, node_of, gl)
+        before_r = rank - before_l  # rights before me
+        new_pos = lvl_start[node_of] + torch.where(go_left, before_l, n_left[node_of] + before_r)
+        sel = in_split
+        perm[new_pos[sel]] = tri[sel]
+        s_start, s_count, s_nl = lvl_start[split], lvl_count[split], n_left[split]
+        lvl_start = torch.stack([s_start, s_start + s_nl], 1).reshape(-1)
+        lvl_count = torch.stack([s_nl, s_count - s_nl], 1).reshape(-1)
+    bvh = BVH(node_min=torch.cat(out_min), node_max=torch.cat(out_max), left=torch.cat(out_left),
+              leaf_start=torch.cat(out_start), leaf_count=torch.cat(out_count), prim_index=perm,
+              depth=depth, max_leaf=int(max(max_leaf, int(torch.cat(out_count).max()))))
+    if check:
+        check_invariants(bvh, vertices)
+    return bvh
+
+
+def check_invariants(bvh: BVH, vertices: torch.Tensor) -> None:
+    """Raise ``AssertionError`` unless the tree is sound.
+
+    Every triangle appears exactly once in ``prim_index`` and the leaf ranges tile it;
+    every child box lies inside its parent's; every leaf box contains its triangles.
+    """
+    T = int(vertices.shape[0])
+    Nn = bvh.num_nodes
+    dev = vertices.device
+    assert bvh.prim_index.shape == (T,)
+    assert torch.equal(torch.sort(bvh.prim_index).values, torch.arange(T, device=dev)), "triangle not referenced once"
+    inner = bvh.left >= 0
+    leaf = ~inner
+    assert bool((bvh.leaf_count[leaf] > 0).all()), "empty leaf"
+    assert bool((bvh.leaf_count[inner] == 0).all())
+    # Leaf ranges tile [0, T): sorted by start, each starts where the previous ended.
+    st, order = torch.sort(bvh.leaf_start[leaf])
+    ct = bvh.leaf_count[leaf][order]
+    assert int(st[0]) == 0 and int(st[-1] + ct[-1]) == T and torch.equal(st[1:], (st + ct)[:-1]), "leaf ranges overlap"
+    # Each non-root node is the child of exactly one parent.
+    ch = torch.cat([bvh.left[inner], bvh.left[inner] + 1])
+    assert int(ch.max()) < Nn and torch.equal(torch.sort(ch).values, torch.arange(1, Nn, device=dev)), "bad child links"
+    par = torch.nonzero(inner).squeeze(1).repeat(2)
+    assert bool((bvh.node_min[ch] >= bvh.node_min[par]).all() and (bvh.node_max[ch] <= bvh.node_max[par]).all()), \
+        "child box outside parent"
+    li = torch.nonzero(leaf).squeeze(1)
+    node = torch.repeat_interleave(li, bvh.leaf_count[li])
+    first = torch.cumsum(bvh.leaf_count[li], 0) - bvh.leaf_count[li]
+    pos = bvh.leaf_start[node] + torch.arange(T, device=dev) - torch.repeat_interleave(first, bvh.leaf_count[li])
+    tri = bvh.prim_index[pos]
+    assert bool((vertices[tri].amin(1) >= bvh.node_min[node]).all()
+                and (vertices[tri].amax(1) <= bvh.node_max[node]).all()), "triangle outside its leaf box"
+
+
+# ----------------------------------------------------------------------------------------------
+# Traversal
+# ----------------------------------------------------------------------------------------------
+class TriangleBVH:
+    """Closest- and any-hit queries against triangles through a :class:`BVH` (torch).
+
+    Triangles are stored in leaf order (v0 and edges), so a leaf is a contiguous slice.
+    ``watertight`` selects the Woop–Benthin–Wald test over Möller–Trumbore.
+    """
+
+    def __init__(self, vertices: torch.Tensor, bvh: BVH | None = None, watertight: bool = False,
+                 **build_kw) -> None:
+        self.bvh = bvh if bvh is not None else build_bvh(vertices, **build_kw)
+        v = vertices[self.bvh.prim_index]
+        self.v = v  # (T, 3, 3) in leaf order; the watertight test wants the corners themselves
+        self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+        self.watertight = watertight
+        self.T = int(vertices.shape[0])
+
+    def _tri(self, o, d, j):
+        """(t, b1, b2) of rays o, d (n, 1, 3) against leaf-order triangles j (n, L)."""
+        if self.watertight:
+            return kernels.ray_triangle_watertight(o, d, self.v[j, 0], self.v[j, 1], self.v[j, 2])
+        return kernels.ray_triangle(o, d, self.v0[j], self.e1[j], self.e2[j])
+
+    def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Rays o, d (N, 3) -> (t (N,), tri (N,) int64 original id or -1, bary (N, 2)).
+
+        Closest hit within (0, t_max) (t_max None: unbounded). With ``any_hit`` the ray
+        stops at its first hit found (t and tri then name *a* hit, not the closest).
+        """
+        bvh = self.bvh
+        N = o.shape[0]
+        dev, dt = o.device, o.dtype
+        best_t = torch.full((N,), float("inf"), device=dev, dtype=dt) if t_max is None else t_max.to(dt).clone()
+        best_j = torch.full((N,), -1, device=dev, dtype=torch.int64)
+        best_b = torch.zeros(N, 2, device=dev, dtype=dt)
+        if N == 0:
+            return best_t, best_j, best_b
+        inv_d = 1.0 / d
+        D = bvh.depth + 2
+        stack = torch.zeros(N, D, dtype=torch.int64, device=dev)
+        stack_t = torch.zeros(N, D, dtype=dt, device=dev)
+        sp = torch.zeros(N, dtype=torch.int64, device=dev)
+        tn, _, h = kernels.ray_aabb(o, inv_d, bvh.node_min[0], bvh.node_max[0])
+        h = h & (tn < best_t)
+        stack_t[:, 0] = tn
+        sp[h] = 1
+        live = torch.nonzero(h).squeeze(1)
+        L = bvh.max_leaf
+        ar_L = torch.arange(L, device=dev)
+        nmin, nmax, left = bvh.node_min, bvh.node_max, bvh.left
+        lstart, lcount = bvh.leaf_start, bvh.leaf_count
+        Tm1 = self.T - 1
+        while live.numel():
+            # -- pop one entry per live ray, drop it if the ray found something nearer ----------
+            s = sp[live] - 1
+            sp[live] = s
+            node = stack[live, s]
+            keep = stack_t[live, s] < best_t[live]
+            r, node = live[keep], node[keep]
+            is_leaf = left[node] < 0
+            # -- leaves: all (up to L) triangles at once ---------------------------------------
+            rl, nl = r[is_leaf], node[is_leaf]
+            if rl.numel():
+                j = lstart[nl, None] + ar_L
+                valid = ar_L < lcount[nl, None]
+                j = torch.where(valid, j, 0).clamp_max(Tm1)
+                t, b1, b2 = self._tri(o[rl, None], d[rl, None], j)
+                t = torch.where(valid, t, float("inf"))
+                tmin, k = t.min(1)
+                better = tmin < best_t[rl]
+                rb = rl[better]
+                kb = k[better, None]
+                best_t[rb] = tmin[better]
+                best_j[rb] = j[better].gather(1, kb).squeeze(1)
+                best_b[rb] = torch.stack([b1[better].gather(1, kb).squeeze(1), b2[better].gather(1, kb).squeeze(1)], 1)
+                if any_hit:
+                    sp[rb] = 0
+            # -- inner nodes: test both children, push far then near ---------------------------
+            ri, ni = r[~is_leaf], node[~is_leaf]
+            if ri.numel():
+                c0 = left[ni]
+                c = torch.stack([c0, c0 + 1], 1)  # (m, 2)
+                t0, _, hc = kernels.ray_aabb(o[ri, None], inv_d[ri, None], nmin[c], nmax[c])
+                hc = hc & (t0 < best_t[ri, None])
+                near_first = t0[:, 0] <= t0[:, 1]
+                far = torch.where(near_first, 1, 0)
+                for k_sel in (far, 1 - far):  # far pushed first, so the near child pops next
+                    hk = hc.gather(1, k_sel[:, None]).squeeze(1)
+                    rk = ri[hk]
+                    spk = sp[rk]
+                    stack[rk, spk] = c.gather(1, k_sel[:, None]).squeeze(1)[hk]
+                    stack_t[rk, spk] = t0.gather(1, k_sel[:, None]).squeeze(1)[hk]
+                    sp[rk] = spk + 1
+            live = live[sp[live] > 0]
+        hit = best_j >= 0
+        tri = torch.where(hit, self.bvh.prim_index[best_j.clamp_min(0)], -1)
+        if t_max is not None:
+            best_t = torch.where(hit, best_t, float("inf"))
+        return best_t, tri, best_b
+
+
+class BVHIntersector:
+    """The :class:`~torchpt.geometry.intersect.Intersector` over a torch-traversed BVH.
+
+    Triangles go through the BVH, spheres through the shared brute-force
+    :class:`~torchpt.geometry.intersect.SphereSet`, exactly as in ``BruteForce``.
+    ``chunk`` bounds the rays traversed at once (the stack is (chunk, depth)).
+    """
+
+    def __init__(self, scene, watertight: bool = False, chunk: int = 1 << 20, **build_kw) -> None:
+        from torchpt.geometry.intersect import SphereSet
+        tri = scene.triangles
+        self.num_triangles = 0 if tri is None else len(tri)
+        self.tris = TriangleBVH(tri.vertices, watertight=watertight, **build_kw) if self.num_triangles else None
+        self.spheres = SphereSet.from_scene(scene)
+        self.chunk = int(chunk)
+
+    @property
+    def bvh(self) -> BVH | None:
+        return None if self.tris is None else self.tris.bvh
+
+    def _run(self, o, d, t_max, any_hit):
+        outs = [self.tris.query(o[i:i + self.chunk], d[i:i + self.chunk],
+                                None if t_max is None else t_max[i:i + self.chunk], any_hit)
+                for i in range(0, o.shape[0], self.chunk)]
+        if len(outs) == 1:
+            return outs[0]
+        return tuple(torch.cat(x) for x in zip(*outs))
+
+    def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor):
+        from torchpt.geometry.intersect import _empty_hits
+        from torchpt.rays import HitBatch
+        best = _empty_hits(origin.shape[0], origin.device, origin.dtype)
+        if origin.shape[0] == 0:
+            return best
+        if self.tris is not None:
+            t, tri, bary = self._run(origin, direction, None, False)
+            best = HitBatch(t=t, prim=tri, bary=bary)
+        if self.spheres is not None:
+            best = self.spheres.merge_closest(best, origin, direction, self.num_triangles)
+        return best
+
+    def any_hit(self, origin: torch.Tensor, direction: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        """True where something lies strictly between the origin and ``t_max`` (N,)."""
+        hit = torch.zeros(origin.shape[0], dtype=torch.bool, device=origin.device)
+        if origin.shape[0] == 0:
+            return hit
+        if self.tris is not None:
+            hit = self._run(origin, direction, t_max, True)[1] >= 0
+        if self.spheres is not None:
+            hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
+        return hit
