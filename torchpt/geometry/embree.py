@@ -1,0 +1,89 @@
+"""Embree backend (CPU) through ``embreex``: triangles in Embree, spheres in :class:`SphereSet`.
+
+Embree's ``u, v`` are the barycentrics of the second and third corners, the same
+(b1, b2) convention as :func:`torchpt.geometry.kernels.ray_triangle` (checked in
+``tests/geometry/test_embree.py``). Embree works in float32; results are cast back to
+the rays' dtype. A miss comes back as ``tfar = 1e37`` / ``primID = -1`` and is mapped to
+``inf`` / ``-1``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from torchpt.rays import HitBatch
+
+
+def available() -> bool:
+    try:
+        import embreex.mesh_construction  # noqa: F401
+        import embreex.rtcore_scene  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+class EmbreeTriangles:
+    """An Embree scene over triangles ``vertices`` (T, 3, 3); numpy float32 in and out."""
+
+    def __init__(self, vertices: torch.Tensor) -> None:
+        from embreex import mesh_construction, rtcore_scene
+        self.scene = rtcore_scene.EmbreeScene()
+        v = np.ascontiguousarray(vertices.detach().cpu().numpy(), dtype=np.float32)
+        self.mesh = mesh_construction.TriangleMesh(self.scene, v)
+
+    def closest(self, o: np.ndarray, d: np.ndarray) -> dict:
+        """o, d (N, 3) float32 -> embreex's dict: tfar, primID, u, v (each (N,))."""
+        return self.scene.run(o, d, output=1)
+
+    def occluded(self, o: np.ndarray, d: np.ndarray, t_max: np.ndarray) -> np.ndarray:
+        """(N,) bool: some triangle lies within [0, t_max]."""
+        return self.scene.run(o, d, dists=t_max, query="OCCLUDED") != -1
+
+
+def _np32(x: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
+
+
+class EmbreeIntersector:
+    """:class:`~torchpt.geometry.intersect.Intersector` backed by Embree (CPU tensors)."""
+
+    def __init__(self, scene) -> None:
+        from torchpt.geometry.intersect import SphereSet
+        tri = scene.triangles
+        self.num_triangles = 0 if tri is None else len(tri)
+        self.tris = EmbreeTriangles(tri.vertices) if self.num_triangles else None
+        self.spheres = SphereSet.from_scene(scene)
+
+    def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor) -> HitBatch:
+        from torchpt.geometry.intersect import _empty_hits
+        n, dev, dt = origin.shape[0], origin.device, origin.dtype
+        best = _empty_hits(n, dev, dt)
+        if n == 0:
+            return best
+        if self.tris is not None:
+            r = self.tris.closest(_np32(origin), _np32(direction))
+            prim = torch.from_numpy(r["primID"].astype(np.int64)).to(dev)
+            hit = prim >= 0
+            t = torch.from_numpy(r["tfar"]).to(dev, dt)
+            bary = torch.from_numpy(np.stack([r["u"], r["v"]], 1)).to(dev, dt)
+            best = HitBatch(t=torch.where(hit, t, float("inf")), prim=prim,
+                            bary=torch.where(hit[:, None], bary, 0.0))
+        if self.spheres is not None:
+            best = self.spheres.merge_closest(best, origin, direction, self.num_triangles)
+        return best
+
+    def any_hit(self, origin: torch.Tensor, direction: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        n = origin.shape[0]
+        hit = torch.zeros(n, dtype=torch.bool, device=origin.device)
+        if n == 0:
+            return hit
+        if self.tris is not None:
+            # Embree accepts t <= tfar; ours is strict, so hand it the float just below t_max.
+            tm = np.nextafter(_np32(t_max), np.float32(0))
+            tm = np.where(np.isfinite(tm), tm, np.float32(3e38)).astype(np.float32)
+            hit = torch.from_numpy(self.tris.occluded(_np32(origin), _np32(direction), tm)).to(origin.device)
+        if self.spheres is not None:
+            hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
+        return hit
