@@ -223,7 +223,7 @@ def check_invariants(bvh: BVH, vertices: torch.Tensor) -> None:
     assert int(st[0]) == 0 and int(st[-1] + ct[-1]) == T and torch.equal(st[1:], (st + ct)[:-1]), "leaf ranges overlap"
     # Each non-root node is the child of exactly one parent.
     ch = torch.cat([bvh.left[inner], bvh.left[inner] + 1])
-    assert int(ch.max()) < Nn and torch.equal(torch.sort(ch).values, torch.arange(1, Nn, device=dev)), "bad child links"
+    assert torch.equal(torch.sort(ch).values, torch.arange(1, Nn, device=dev)), "bad child links"
     par = torch.nonzero(inner).squeeze(1).repeat(2)
     assert bool((bvh.node_min[ch] >= bvh.node_min[par]).all() and (bvh.node_max[ch] <= bvh.node_max[par]).all()), \
         "child box outside parent"

@@ -85,6 +85,7 @@ class BruteForce:
         self.has_triangles = self.num_triangles > 0
         if self.has_triangles:
             v = tri.vertices
+            self.v = v
             self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
             obj = scene.objects
             self.obj_start, self.obj_count = obj.start.to(v.device), obj.count.to(v.device)
@@ -112,8 +113,10 @@ class BruteForce:
     # ------------------------------------------------------------------------------------------
     def _tri(self, o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor):
         if self.watertight:
-            v0 = self.v0[tri]
-            return kernels.ray_triangle_watertight(o, d, v0, v0 + self.e1[tri], v0 + self.e2[tri])
+            # The corners themselves: v0 + e1 is not v1 in floating point, and the watertight
+            # guarantee needs shared corners bit-identical in both triangles.
+            v = self.v[tri]
+            return kernels.ray_triangle_watertight(o, d, v[..., 0, :], v[..., 1, :], v[..., 2, :])
         return kernels.ray_triangle(o, d, self.v0[tri], self.e1[tri], self.e2[tri])
 
     def _triangles_closest(self, o: torch.Tensor, d: torch.Tensor) -> HitBatch:

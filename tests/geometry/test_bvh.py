@@ -1,0 +1,188 @@
+"""BVH build invariants and torch traversal against the brute-force reference."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchpt.geometry.accel_testing import (camera_rays, compare_hits, load_mesh_scene, mesh_scene,
+                                            random_rays, scene_bounds)
+from torchpt.geometry.bvh import BVHIntersector, build_bvh, check_invariants
+from torchpt.geometry.intersect import BruteForce, make_intersector, resolve_accel
+from torchpt.geometry.transforms import trs
+from torchpt.scene import SceneBuilder
+
+ASSETS = Path(__file__).resolve().parents[2].parent / "shared" / "assets"
+BUNNY = ASSETS / "bunny.obj"
+
+
+def soup(n=300, seed=1):
+    """Random triangles of mixed sizes in the unit cube (overlapping, intersecting)."""
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(n, 1, 3, generator=g, dtype=torch.float64)
+    size = 0.02 + 0.2 * torch.rand(n, 1, 1, generator=g, dtype=torch.float64) ** 2
+    v = c + size * torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
+    return v.reshape(-1, 3), torch.arange(3 * n).reshape(n, 3)
+
+
+@pytest.fixture(scope="module")
+def bunny():
+    if not BUNNY.is_file():
+        pytest.skip("bunny.obj is not present")
+    return load_mesh_scene(BUNNY)
+
+
+@pytest.fixture(scope="module")
+def soup_scene():
+    return mesh_scene(*soup())
+
+
+def flat_grid(n=8):
+    """An n x n grid of squares in the plane z = 0: every node box has zero z extent."""
+    xs = torch.linspace(0, 1, n + 1, dtype=torch.float64)
+    X, Y = torch.meshgrid(xs, xs, indexing="ij")
+    v = torch.stack([X.reshape(-1), Y.reshape(-1), torch.zeros((n + 1) ** 2, dtype=torch.float64)], 1)
+    i = torch.arange(n)
+    a = (i[:, None] * (n + 1) + i[None, :]).reshape(-1)
+    f = torch.cat([torch.stack([a, a + n + 1, a + n + 2], 1), torch.stack([a, a + n + 2, a + 1], 1)])
+    return v, f
+
+
+class TestBuild:
+    @pytest.mark.parametrize("max_leaf,bins,all_axes", [(4, 16, False), (8, 32, True), (1, 4, False)])
+    def test_invariants_soup(self, max_leaf, bins, all_axes):
+        v, f = soup(500)
+        tri = v[f].float()
+        bvh = build_bvh(tri, bins=bins, max_leaf=max_leaf, all_axes=all_axes)
+        check_invariants(bvh, tri)
+        assert int(bvh.leaf_count.max()) <= max_leaf
+
+    def test_invariants_bunny(self, bunny):
+        tri = bunny.triangles.vertices
+        bvh = build_bvh(tri, check=True)
+        assert bvh.depth < 40
+        # SAH is far below a single leaf's (the triangle count).
+        assert bvh.sah_cost() < 0.02 * tri.shape[0]
+
+    def test_single_triangle(self):
+        tri = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
+        bvh = build_bvh(tri, check=True)
+        assert bvh.num_nodes == 1 and int(bvh.leaf_count[0]) == 1
+
+    def test_coincident_centroids(self):
+        # 40 copies of one triangle: no plane separates them; middle splits keep leaves small.
+        tri = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]]).repeat(40, 1, 1)
+        bvh = build_bvh(tri, max_leaf=4, check=True)
+        assert int(bvh.leaf_count.max()) <= 4
+
+    def test_flat_mesh(self):
+        v, f = flat_grid()
+        tri = v[f].float()
+        bvh = build_bvh(tri, check=True)
+        assert bool((bvh.node_max[:, 2] == bvh.node_min[:, 2]).all())  # zero-extent boxes
+        assert torch.isfinite(torch.tensor(bvh.sah_cost()))
+
+    def test_empty_raises(self):
+        with pytest.raises(ValueError):
+            build_bvh(torch.zeros(0, 3, 3))
+
+
+def _check(scene, o, d, watertight=False):
+    ref = BruteForce(scene, watertight=watertight).closest_hit(o, d)
+    got = BVHIntersector(scene, watertight=watertight).closest_hit(o, d)
+    r = compare_hits(ref, got)
+    assert r["ok"], r
+    assert torch.equal(ref.bary[ref.prim == got.prim], got.bary[ref.prim == got.prim]) or \
+        torch.allclose(ref.bary, got.bary, atol=1e-5)
+    return ref, got
+
+
+class TestTraversal:
+    def test_bunny_random(self, bunny):
+        lo, hi = scene_bounds(bunny)
+        ref, _ = _check(bunny, *random_rays(lo, hi, 1000, seed=2))
+        assert 0 < int(ref.hit.sum()) < 1500
+
+    def test_bunny_camera(self, bunny):
+        lo, hi = scene_bounds(bunny)
+        ref, _ = _check(bunny, *camera_rays(lo, hi, 24))
+        assert int(ref.hit.sum()) > 150  # the bunny fills the frame
+
+    @pytest.mark.parametrize("watertight", [False, True])
+    def test_soup(self, soup_scene, watertight):
+        lo, hi = scene_bounds(soup_scene)
+        _check(soup_scene, *random_rays(lo - 0.2, hi + 0.2, 2000, seed=3), watertight=watertight)
+        _check(soup_scene, *camera_rays(lo, hi, 32), watertight=watertight)
+
+    def test_float64(self):
+        sc = mesh_scene(*soup(200), dtype=torch.float64)
+        lo, hi = scene_bounds(sc)
+        o, d = random_rays(lo, hi, 2000, seed=4)
+        _check(sc, o, d)
+
+    def test_flat_mesh_and_axis_rays(self):
+        """Zero-thickness boxes; rays along the axes, in the plane, and grazing it: no NaN."""
+        sc = mesh_scene(*flat_grid())
+        o = torch.tensor([[0.3, 0.3, 1.0], [0.5, 0.5, -1], [-1, 0.5, 0.0], [0.25, 0.25, 0.0],
+                          [0.125, 0.125, 1.0], [0.5, -1, 0.0], [2.0, 2.0, 1e-7]])
+        d = torch.tensor([[0.0, 0, -1], [0, 0, 1], [1, 0, 0], [0, 1, 0], [0, 0, -1], [0, 1, 0], [-1, -1, 0.0]])
+        d = torch.nn.functional.normalize(d, dim=1)
+        ref, got = _check(sc, o, d)
+        assert bool(got.hit[[0, 1, 4]].all())
+        lo, hi = scene_bounds(sc)
+        _check(sc, *random_rays(lo - 0.5, hi + 0.5, 3000, seed=5))
+
+    def test_closest_vs_any(self, bunny):
+        lo, hi = scene_bounds(bunny)
+        o, d = random_rays(lo, hi, 800, seed=6)
+        acc = BVHIntersector(bunny)
+        h = acc.closest_hit(o, d)
+        inf = torch.full_like(h.t, float("inf"))
+        assert torch.equal(acc.any_hit(o, d, inf), h.hit)
+        # Nothing strictly before the closest hit; something just after it.
+        assert not bool(acc.any_hit(o, d, torch.where(h.hit, h.t * (1 - 1e-4), inf))[h.hit].any())
+        assert bool(acc.any_hit(o, d, h.t * (1 + 1e-4))[h.hit].all())
+        tm = torch.rand(800, generator=torch.Generator().manual_seed(7)) * float((hi - lo).norm())
+        assert torch.equal(acc.any_hit(o, d, tm), BruteForce(bunny).any_hit(o, d, tm))
+
+    def test_spheres_and_triangles(self):
+        b = SceneBuilder()
+        m = b.add_material("diffuse", color=0.5)
+        v, f = soup(150)
+        b.add_mesh(v, f, None, m)
+        b.add_sphere(trs((0.5, 0.5, 0.5), (0, 0, 0), (0.4, 0.4, 0.4)), m)
+        b.add_sphere(trs((0.1, 0.9, 0.2), (0, 0, 0), (0.3, 0.3, 0.3)), m)
+        sc = b.build().to("cpu")
+        lo, hi = scene_bounds(sc)
+        o, d = random_rays(lo - 0.3, hi + 0.3, 1500, seed=8)
+        ref, got = _check(sc, o, d)
+        assert bool((got.prim >= sc.triangles.vertices.shape[0]).any())  # some sphere hits
+        tm = torch.rand(1500, generator=torch.Generator().manual_seed(9)) * 2
+        assert torch.equal(BVHIntersector(sc).any_hit(o, d, tm), BruteForce(sc).any_hit(o, d, tm))
+
+    def test_empty_batch(self, soup_scene):
+        acc = BVHIntersector(soup_scene)
+        h = acc.closest_hit(torch.zeros(0, 3), torch.zeros(0, 3))
+        assert h.t.shape == (0,) and acc.any_hit(torch.zeros(0, 3), torch.zeros(0, 3), torch.zeros(0)).shape == (0,)
+
+    def test_chunked(self, soup_scene):
+        lo, hi = scene_bounds(soup_scene)
+        o, d = random_rays(lo, hi, 300, seed=10)
+        a = BVHIntersector(soup_scene).closest_hit(o, d)
+        b = BVHIntersector(soup_scene, chunk=128).closest_hit(o, d)
+        assert torch.equal(a.t, b.t) and torch.equal(a.prim, b.prim)
+
+
+class TestSelection:
+    def test_auto(self, soup_scene):
+        from torchpt.geometry import embree
+        assert resolve_accel("auto", 10, "cpu") == "brute"
+        assert resolve_accel("auto", 1000, "cpu") == ("embree" if embree.available() else "torch")
+        assert resolve_accel("torch", 10, "cpu") == "torch"
+        assert isinstance(make_intersector(soup_scene, "torch"), BVHIntersector)
+        assert isinstance(make_intersector(soup_scene, "brute"), BruteForce)
+
+    def test_unknown(self, soup_scene):
+        from torchpt.errors import ConfigError
+        with pytest.raises(ConfigError, match="known"):
+            make_intersector(soup_scene, "kdtree")

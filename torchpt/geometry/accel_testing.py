@@ -1,0 +1,93 @@
+"""Meshes, ray sets and hit comparisons shared by the accelerator tests, checks and benchmarks.
+
+Kept in the package (not under ``tests/``) so ``scripts/check_accel_cuda.py`` and
+``scripts/bench_accel.py`` use exactly the rays and tolerances the tests use.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from torchpt.rays import HitBatch
+from torchpt.scene import Scene, SceneBuilder
+
+
+def mesh_scene(vertices, faces, device="cpu", dtype=torch.float32, name="mesh") -> Scene:
+    """A scene holding one diffuse mesh: vertices (V, 3), faces (F, 3)."""
+    b = SceneBuilder(name)
+    mat = b.add_material("diffuse", color=0.5)
+    b.add_mesh(torch.as_tensor(vertices, dtype=torch.float64), torch.as_tensor(faces, dtype=torch.int64), None,
+               mat, name=name)
+    return b.build().to(device, dtype)
+
+
+def load_mesh_scene(path, device="cpu", dtype=torch.float32) -> Scene:
+    """A mesh file (anything trimesh reads: .obj, .ply) as a one-mesh scene."""
+    import numpy as np
+    import trimesh
+    m = trimesh.load(str(path), force="mesh", process=False)
+    return mesh_scene(np.asarray(m.vertices), np.asarray(m.faces), device, dtype, name=str(path))
+
+
+def scene_bounds(scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
+    v = scene.triangles.vertices.reshape(-1, 3)
+    return v.amin(0), v.amax(0)
+
+
+def random_rays(lo: torch.Tensor, hi: torch.Tensor, n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Incoherent rays: origins uniform in the box [lo, hi] (3,), directions uniform on the sphere."""
+    g = torch.Generator().manual_seed(seed)
+    o = lo.cpu() + (hi - lo).cpu() * torch.rand(n, 3, generator=g, dtype=lo.dtype)
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=lo.dtype), dim=1)
+    return o.to(lo.device), d.to(lo.device)
+
+
+def camera_rays(lo: torch.Tensor, hi: torch.Tensor, width: int, height: int | None = None,
+                view=(0.3, 0.2, 1.0)) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pinhole rays through pixel centres, framed so the box [lo, hi] fills the view.
+
+    The eye looks at the box centre from direction ``view``, at the distance where the
+    box's bounding sphere just fits a 40 degree field of view.
+    """
+    height = height or width
+    dev, dt = lo.device, lo.dtype
+    c = 0.5 * (lo + hi)
+    r = 0.5 * float((hi - lo).norm())
+    fov = math.radians(40.0)
+    w = torch.nn.functional.normalize(torch.tensor(view, dtype=dt, device=dev), dim=0)
+    eye = c + w * (r / math.sin(fov / 2)) * 0.8  # a little closer: the mesh fills the frame
+    fwd = -w
+    up0 = torch.tensor([0.0, 1.0, 0.0], dtype=dt, device=dev)
+    right = torch.nn.functional.normalize(torch.linalg.cross(fwd, up0), dim=0)
+    up = torch.linalg.cross(right, fwd)
+    tan = math.tan(fov / 2)
+    ys = (1 - 2 * (torch.arange(height, device=dev, dtype=dt) + 0.5) / height) * tan
+    xs = (2 * (torch.arange(width, device=dev, dtype=dt) + 0.5) / width - 1) * tan * width / height
+    d = fwd + xs[None, :, None] * right + ys[:, None, None] * up
+    d = torch.nn.functional.normalize(d.reshape(-1, 3), dim=1)
+    return eye.expand_as(d).contiguous(), d
+
+
+def compare_hits(ref: HitBatch, got: HitBatch, rtol: float = 1e-5) -> dict:
+    """How ``got`` differs from ``ref``: mask mismatches, worst relative t error, id differences.
+
+    An id difference counts only where the two t's differ (an exact tie between two
+    triangles may legitimately pick either). Returns a dict; ``ok`` says all is within
+    ``rtol``.
+    """
+    mask_diff = int((ref.hit != got.hit).sum())
+    both = ref.hit & got.hit
+    rel = ((ref.t - got.t).abs() / ref.t.abs().clamp_min(1e-30))[both]
+    worst = float(rel.max()) if rel.numel() else 0.0
+    id_diff = int(((ref.prim != got.prim) & both).sum())
+    id_diff_not_tie = int(((ref.prim != got.prim) & both & (rel_full(ref, got) > rtol)).sum())
+    finite = bool(torch.isfinite(got.bary).all()) and not bool(torch.isnan(got.t).any())
+    return {"mask_diff": mask_diff, "t_rel": worst, "id_diff": id_diff, "id_diff_not_tie": id_diff_not_tie,
+            "finite": finite, "hits": int(ref.hit.sum()), "n": int(ref.t.shape[0]),
+            "ok": mask_diff == 0 and worst <= rtol and id_diff_not_tie == 0 and finite}
+
+
+def rel_full(ref: HitBatch, got: HitBatch) -> torch.Tensor:
+    return (ref.t - got.t).abs() / ref.t.abs().clamp_min(1e-30)
