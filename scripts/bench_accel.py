@@ -1,0 +1,206 @@
+#!/usr/bin/env python
+"""Ray-query throughput (Mrays/s) and build time per accelerator and mesh size.
+
+Backends: brute (small meshes only, on a ray subsample), torch BVH, embree (CPU, through
+the torchpt intersector) and raw embreex (the same Embree scene called directly on numpy
+arrays, to show the torch-side overhead), triton (CUDA). Ray sets: primary rays (a
+pinhole camera framing the mesh, RES x RES) and incoherent rays (origins uniform in the
+mesh's box, uniform directions). Closest hit throughout.
+
+    python scripts/bench_accel.py --device cpu --quick --out bench_accel_cpu.json
+    python scripts/bench_accel.py --device cuda --quick --out bench_accel_cuda.json
+
+Prints a table; writes JSON with --out and a log-log plot (time per ray vs triangle
+count) with --plot when matplotlib imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+from torchpt.geometry.accel_testing import camera_rays, load_mesh_scene, random_rays, scene_bounds  # noqa: E402
+
+ASSETS = ROOT.parent / "shared" / "assets"
+MESHES = {"bunny": "bunny.obj", "dragon_11k": "dragon_11k.ply", "dragon_48k": "dragon_48k.ply",
+          "dragon_202k": "dragon_202k.ply", "dragon_871k": "dragon_871k.ply"}
+
+
+def sync(dev):
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def timed(fn, dev, reps):
+    """Best wall time of ``reps`` calls after one warm-up call."""
+    fn()
+    sync(dev)
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        sync(dev)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--quick", action="store_true", help="fewer rays / repetitions (CPU: smaller ray sets)")
+    ap.add_argument("--meshes", default=",".join(MESHES), help="comma-separated subset of " + ",".join(MESHES))
+    ap.add_argument("--backends", default="brute,torch,embree,embreex,triton")
+    ap.add_argument("--res", type=int, default=None, help="primary rays RES x RES (default 1024; CPU quick 256)")
+    ap.add_argument("--incoherent", type=int, default=None, help="incoherent ray count (default 2^20)")
+    ap.add_argument("--reps", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
+    ap.add_argument("--brute-pairs", type=float, default=None, help="max (ray, triangle) pairs for brute force")
+    ap.add_argument("--out", default=None, help="JSON results")
+    ap.add_argument("--plot", default=None, help="PNG: time per ray vs triangle count (needs matplotlib)")
+    a = ap.parse_args(argv)
+    dev = torch.device(a.device)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    cpu = dev.type == "cpu"
+    res = a.res or (256 if cpu and a.quick else 1024)
+    n_inc = a.incoherent or ((1 << 16) if cpu and a.quick else 1 << 20)
+    reps = a.reps or (1 if a.quick else 3)
+    brute_pairs = a.brute_pairs or (1e7 if cpu else 2e10)
+    backends = a.backends.split(",")
+    if cpu:
+        backends = [b for b in backends if b != "triton"]
+    else:
+        backends = [b for b in backends if b not in ("embree", "embreex")]
+    if "triton" in backends:
+        from torchpt.geometry import bvh_triton
+        if not bvh_triton.available():
+            backends.remove("triton")
+    if "embree" in backends or "embreex" in backends:
+        from torchpt.geometry import embree
+        if not embree.available():
+            backends = [b for b in backends if b not in ("embree", "embreex")]
+
+    from torchpt.geometry.bvh import BVHIntersector, build_bvh
+    from torchpt.geometry.intersect import BruteForce
+
+    rows = []
+    for name in a.meshes.split(","):
+        path = ASSETS / MESHES[name]
+        if not path.is_file():
+            print(f"skip {name}: {path} not found")
+            continue
+        sc = load_mesh_scene(path, device=dev)
+        T = len(sc.triangles)
+        lo, hi = scene_bounds(sc)
+        ray_sets = {"primary": camera_rays(lo, hi, res), "incoherent": random_rays(lo, hi, n_inc, seed=0)}
+        for backend in backends:
+            build_s = 0.0
+            if backend == "brute":
+                acc = BruteForce(sc)
+                query = acc.closest_hit
+            elif backend in ("torch", "triton"):
+                sync(dev)
+                t0 = time.perf_counter()
+                bvh = build_bvh(sc.triangles.vertices)
+                sync(dev)
+                build_s = time.perf_counter() - t0
+                if backend == "torch":
+                    from torchpt.geometry.bvh import TriangleBVH
+                    acc = BVHIntersector.__new__(BVHIntersector)
+                    acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 20
+                    acc.tris = TriangleBVH(sc.triangles.vertices, bvh=bvh)
+                else:
+                    from torchpt.geometry.bvh_triton import TritonTriangles
+                    acc = BVHIntersector.__new__(BVHIntersector)
+                    acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 22
+                    acc.tris = TritonTriangles(sc.triangles.vertices, bvh)
+                query = acc.closest_hit
+                extra = {"nodes": bvh.num_nodes, "depth": bvh.depth, "sah": round(bvh.sah_cost(), 2)}
+            elif backend in ("embree", "embreex"):
+                import numpy as np
+                from torchpt.geometry.embree import EmbreeIntersector
+                t0 = time.perf_counter()
+                acc = EmbreeIntersector(sc)
+                acc.closest_hit(lo[None].cpu(), torch.tensor([[0.0, 0.0, 1.0]]))  # Embree commits lazily
+                build_s = time.perf_counter() - t0
+                if backend == "embree":
+                    query = acc.closest_hit
+                else:
+                    raw = acc.tris
+                    query = None
+            for kind, (o, d) in ray_sets.items():
+                n = o.shape[0]
+                if backend == "brute":
+                    n = min(n, int(brute_pairs // T))
+                    if n < 256:
+                        continue
+                    idx = torch.linspace(0, o.shape[0] - 1, n, device=dev).long()  # spread over the image
+                    o, d = o[idx], d[idx]
+                if backend == "embreex":
+                    on = np.ascontiguousarray(o.cpu().numpy(), dtype=np.float32)
+                    dn = np.ascontiguousarray(d.cpu().numpy(), dtype=np.float32)
+                    secs = timed(lambda: raw.closest(on, dn), dev, reps)
+                else:
+                    secs = timed(lambda: query(o, d), dev, reps)
+                row = {"mesh": name, "triangles": T, "backend": backend, "rays": kind, "n_rays": n,
+                       "build_s": round(build_s, 4), "seconds": secs, "mrays_s": n / secs / 1e6,
+                       "ns_per_ray": secs / n * 1e9}
+                if backend in ("torch", "triton"):
+                    row.update(extra)
+                rows.append(row)
+                print(f"{name:12s} {T:8d} {backend:8s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "
+                      f"{row['mrays_s']:9.3f} Mrays/s", flush=True)
+            del acc
+        del sc
+        if dev.type == "cuda":
+            torch.cuda.empty_cache()
+
+    # -- table ------------------------------------------------------------------------------
+    devname = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads)"
+    print(f"\ndevice: {devname}; torch {torch.__version__}")
+    print("| mesh | triangles | backend | rays | n rays | build s | Mrays/s | ns/ray |")
+    print("|---|---:|---|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['mesh']} | {r['triangles']} | {r['backend']} | {r['rays']} | {r['n_rays']} | "
+              f"{r['build_s']:.3f} | {r['mrays_s']:.3f} | {r['ns_per_ray']:.0f} |")
+    if a.out:
+        Path(a.out).write_text(json.dumps({"device": devname, "torch": torch.__version__, "argv": sys.argv[1:],
+                                           "rows": rows}, indent=1))
+        print(f"wrote {a.out}")
+    if a.plot:
+        try:
+            import matplotlib
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except Exception:
+            print("matplotlib is not importable: no plot")
+            return 0
+        fig, ax = plt.subplots(figsize=(7, 5))
+        for b in sorted({r["backend"] for r in rows}):
+            for k, ls in (("primary", "-"), ("incoherent", "--")):
+                pts = sorted((r["triangles"], r["ns_per_ray"]) for r in rows if r["backend"] == b and r["rays"] == k)
+                if pts:
+                    ax.plot(*zip(*pts), ls, marker="o", label=f"{b} {k}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("triangles")
+        ax.set_ylabel("ns per ray")
+        ax.set_title(devname)
+        ax.legend(fontsize=7)
+        fig.savefig(a.plot, dpi=120, bbox_inches="tight")
+        print(f"wrote {a.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
