@@ -254,6 +254,11 @@ class TriangleBVH:
         self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.watertight = watertight
         self.T = int(vertices.shape[0])
+        # Both children's boxes stored with the parent: one gather per inner-node visit.
+        b = self.bvh
+        kids = torch.where(b.left >= 0, b.left, 0)[:, None] + torch.arange(2, device=vertices.device)
+        kids = kids.clamp_max(b.num_nodes - 1)
+        self.child_min, self.child_max = b.node_min[kids], b.node_max[kids]  # (Nn, 2, 3)
 
     def _tri(self, o, d, j):
         """(t, b1, b2) of rays o, d (n, 1, 3) against leaf-order triangles j (n, L)."""
@@ -281,26 +286,23 @@ class TriangleBVH:
         stack = torch.zeros(N, D, dtype=torch.int64, device=dev)
         stack_t = torch.zeros(N, D, dtype=dt, device=dev)
         sp = torch.zeros(N, dtype=torch.int64, device=dev)
+        # Each live ray has a current node; it descends straight into the nearer child hit
+        # and pushes only the farther one, so the stack is touched once per fork, not per node.
+        cur = torch.zeros(N, dtype=torch.int64, device=dev)
         tn, _, h = kernels.ray_aabb(o, inv_d, bvh.node_min[0], bvh.node_max[0])
-        h = h & (tn < best_t)
-        stack_t[:, 0] = tn
-        sp[h] = 1
-        live = torch.nonzero(h).squeeze(1)
+        live = torch.nonzero(h & (tn < best_t)).squeeze(1)
         L = bvh.max_leaf
         ar_L = torch.arange(L, device=dev)
-        nmin, nmax, left = bvh.node_min, bvh.node_max, bvh.left
-        lstart, lcount = bvh.leaf_start, bvh.leaf_count
+        cmin, cmax = self.child_min, self.child_max
+        left, lstart, lcount = bvh.left, bvh.leaf_start, bvh.leaf_count
         Tm1 = self.T - 1
         while live.numel():
-            # -- pop one entry per live ray, drop it if the ray found something nearer ----------
-            s = sp[live] - 1
-            sp[live] = s
-            node = stack[live, s]
-            keep = stack_t[live, s] < best_t[live]
-            r, node = live[keep], node[keep]
-            is_leaf = left[node] < 0
-            # -- leaves: all (up to L) triangles at once ---------------------------------------
-            rl, nl = r[is_leaf], node[is_leaf]
+            node = cur[live]
+            lft = left[node]
+            is_leaf = lft < 0
+            # -- leaves: all (up to L) triangles at once; then the ray pops -------------------
+            rl, nl = live[is_leaf], node[is_leaf]
+            pop = [rl]
             if rl.numel():
                 j = lstart[nl, None] + ar_L
                 valid = ar_L < lcount[nl, None]
@@ -316,23 +318,41 @@ class TriangleBVH:
                 best_b[rb] = torch.stack([b1[better].gather(1, kb).squeeze(1), b2[better].gather(1, kb).squeeze(1)], 1)
                 if any_hit:
                     sp[rb] = 0
-            # -- inner nodes: test both children, push far then near ---------------------------
-            ri, ni = r[~is_leaf], node[~is_leaf]
+            # -- inner nodes: both children; go to the near one, push the far one ------------
+            inner = ~is_leaf
+            ri, c0 = live[inner], lft[inner]
             if ri.numel():
-                c0 = left[ni]
-                c = torch.stack([c0, c0 + 1], 1)  # (m, 2)
-                t0, _, hc = kernels.ray_aabb(o[ri, None], inv_d[ri, None], nmin[c], nmax[c])
+                ni = node[inner]
+                t0, _, hc = kernels.ray_aabb(o[ri, None], inv_d[ri, None], cmin[ni], cmax[ni])  # (m, 2)
                 hc = hc & (t0 < best_t[ri, None])
-                near_first = t0[:, 0] <= t0[:, 1]
-                far = torch.where(near_first, 1, 0)
-                for k_sel in (far, 1 - far):  # far pushed first, so the near child pops next
-                    hk = hc.gather(1, k_sel[:, None]).squeeze(1)
-                    rk = ri[hk]
-                    spk = sp[rk]
-                    stack[rk, spk] = c.gather(1, k_sel[:, None]).squeeze(1)[hk]
-                    stack_t[rk, spk] = t0.gather(1, k_sel[:, None]).squeeze(1)[hk]
-                    sp[rk] = spk + 1
-            live = live[sp[live] > 0]
+                first = torch.where(hc[:, 0] & hc[:, 1], (t0[:, 1] < t0[:, 0]).long(), (~hc[:, 0]).long())
+                go = hc[:, 0] | hc[:, 1]
+                cur[ri[go]] = (c0 + first)[go]
+                both = hc[:, 0] & hc[:, 1]
+                rk = ri[both]
+                spk = sp[rk]
+                stack[rk, spk] = (c0 + 1 - first)[both]
+                stack_t[rk, spk] = t0.gather(1, (1 - first)[:, None]).squeeze(1)[both]
+                sp[rk] = spk + 1
+                pop.append(ri[~go])
+                nxt = [ri[go]]
+            else:
+                nxt = []
+            # -- pop for rays that finished a leaf or missed both children --------------------
+            # Entries no nearer than the best hit so far are skipped in the same iteration.
+            rp = torch.cat(pop)
+            while rp.numel():
+                rp = rp[sp[rp] > 0]
+                if not rp.numel():
+                    break
+                s_ = sp[rp] - 1
+                sp[rp] = s_
+                ok = stack_t[rp, s_] < best_t[rp]
+                ro = rp[ok]
+                cur[ro] = stack[ro, s_[ok]]
+                nxt.append(ro)
+                rp = rp[~ok]
+            live = torch.cat(nxt) if nxt else live[:0]
         hit = best_j >= 0
         tri = torch.where(hit, self.bvh.prim_index[best_j.clamp_min(0)], -1)
         if t_max is not None:
