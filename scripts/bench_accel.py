@@ -174,6 +174,7 @@ def main(argv=None):
         print(f"| {r['mesh']} | {r['triangles']} | {r['backend']} | {r['rays']} | {r['n_rays']} | "
               f"{r['build_s']:.3f} | {r['mrays_s']:.3f} | {r['ns_per_ray']:.0f} |")
     if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"device": devname, "torch": torch.__version__, "argv": sys.argv[1:],
                                            "rows": rows}, indent=1))
         print(f"wrote {a.out}")

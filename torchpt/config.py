@@ -30,7 +30,12 @@ class RenderSettings:
     antialias: jitter primary rays inside the pixel (False: pixel centres).
     batch_spp: samples per pixel per batch (None: from ``memory_budget_mb``).
     memory_budget_mb: bounds a batch's working set (about 1 KiB per path in flight).
-    accel: ray-query accelerator: 'auto' or 'brute'.
+    accel: ray-query accelerator: 'auto' | 'brute' | 'torch' | 'embree' | 'triton'.
+        'brute' tests every triangle (reference); 'torch' is the binned-SAH BVH with torch
+        traversal (any device); 'embree' uses Embree through embreex (CPU only);
+        'triton' is the BVH with a Triton traversal kernel (CUDA). 'auto': brute force
+        below 64 triangles, else triton on CUDA if triton imports, embree on CPU if
+        embreex imports, else torch. See docs/accel.md.
     dtype: 'float32' or 'float64' tracing.
     """
 
@@ -61,6 +66,9 @@ class RenderSettings:
             raise ConfigError(f"rr_depth must be >= 1, got {self.rr_depth}")
         if self.dtype not in ("float32", "float64"):
             raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        from torchpt.geometry.intersect import ACCELERATORS
+        if self.accel not in ACCELERATORS + ("bruteforce",):
+            raise ConfigError(f"unknown accel {self.accel!r}; known: {', '.join(ACCELERATORS)}")
         if self.memory_budget_mb < 1:
             raise ConfigError(f"memory_budget_mb must be >= 1, got {self.memory_budget_mb}")
         return self
