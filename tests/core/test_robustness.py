@@ -101,7 +101,9 @@ def _count_calls(monkeypatch):
 
 def test_absent_features_cost_nothing(monkeypatch):
     calls = _count_calls(monkeypatch)
-    torchpt.render(cornell(8, 8, sphere=None, depth=3), spp=2)  # triangles, diffuse + emitter only
+    # accel='brute': the counters watch the torch kernels, which Embree ('auto' on CPU) bypasses.
+    torchpt.render(cornell(8, 8, sphere=None, depth=3), spp=2,
+                   settings=RenderSettings(accel="brute"))  # triangles, diffuse + emitter only
     assert calls["sphere"].calls == 0 and calls["refraction"].calls == 0
     assert calls["lens"].calls == 0 and calls["sort"].calls == 0  # one scattering type: no sort
     assert calls["triangle"].calls > 0
@@ -111,7 +113,7 @@ def test_present_features_are_used(monkeypatch):
     calls = _count_calls(monkeypatch)
     scene = cornell(8, 8, glass=True, depth=3)
     scene.camera.aperture = 0.1
-    torchpt.render(scene, spp=2)
+    torchpt.render(scene, spp=2, settings=RenderSettings(accel="brute"))  # brute: see above
     assert all(c.calls > 0 for c in calls.values()), {k: c.calls for k, c in calls.items()}
 
 
