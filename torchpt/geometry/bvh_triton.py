@@ -1,9 +1,10 @@
 """Triton BVH traversal: one kernel, one program lane per ray, a per-ray stack.
 
 The tree is the one :func:`torchpt.geometry.bvh.build_bvh` makes; traversal mirrors
-:meth:`torchpt.geometry.bvh.TriangleBVH.query` step for step (pop, prune by best t,
-test both children and push the far one first, or test a leaf's triangles with
-Möller–Trumbore), so the two agree exactly on hit masks and up to float rounding on t.
+:meth:`torchpt.geometry.bvh.TriangleBVH.query` step for step (test both children of the
+current node, descend into the nearer one hit and push the farther one, or test a leaf's
+triangles with Möller–Trumbore; pop, skipping entries pruned by the best t), so the two
+visit nodes in the same order and agree on hits, up to float rounding on t.
 The stack lives in a global scratch buffer (N, depth) of int32 node ids plus float32
 t_near: each lane indexes its own row, which the GPU keeps in L1 like local memory.
 
@@ -71,18 +72,16 @@ if triton is not None:
         row = ray.to(tl.int64) * D
         tn, h = _slab(ox, oy, oz, ix, iy, iz, n_ptr, tl.zeros((BLOCK,), tl.int32), live)
         h = h & (tn < best_t)
-        tl.store(stk_ptr + row, tl.zeros((BLOCK,), tl.int32), mask=h)
-        tl.store(stkt_ptr + row, tn, mask=h)
-        sp = h.to(tl.int32)
-        while tl.max(sp, axis=0) > 0:
-            act = sp > 0
-            sp = sp - act.to(tl.int32)
-            node = tl.load(stk_ptr + row + sp, mask=act, other=0)
-            tpop = tl.load(stkt_ptr + row + sp, mask=act, other=3.0e38)
-            act = act & (tpop < best_t)
-            lft = tl.load(left_ptr + node, mask=act, other=-1)
-            leaf = act & (lft < 0)
-            inner = act & (lft >= 0)
+        # Each lane has a current node; it descends into the nearer child hit and pushes the
+        # farther one only when both are hit (as the torch traversal does).
+        cur = tl.zeros((BLOCK,), tl.int32)
+        alive = h
+        sp = tl.zeros((BLOCK,), tl.int32)
+        while tl.max(alive.to(tl.int32), axis=0) > 0:
+            node = cur
+            lft = tl.load(left_ptr + node, mask=alive, other=-1)
+            leaf = alive & (lft < 0)
+            inner = alive & (lft >= 0)
             # -- leaf: Möller–Trumbore against each of its triangles ---------------------------
             start = tl.load(lstart_ptr + node, mask=leaf, other=0)
             cnt = tl.load(lcount_ptr + node, mask=leaf, other=0)
@@ -119,27 +118,33 @@ if triton is not None:
                 best_j = tl.where(ok, j, best_j)
                 best_u = tl.where(ok, b1, best_u)
                 best_v = tl.where(ok, b2, best_v)
-                if ANY_HIT:
-                    sp = tl.where(ok, 0, sp)
-            # -- inner: both children, far pushed first so the near one pops next ------------
+            # -- inner: both children; go to the near one, push the far one -----------------
             c0 = tl.where(inner, lft, 0)
             t0, h0 = _slab(ox, oy, oz, ix, iy, iz, n_ptr, c0, inner)
             t1, h1 = _slab(ox, oy, oz, ix, iy, iz, n_ptr, c0 + 1, inner)
             h0 = h0 & (t0 < best_t)
             h1 = h1 & (t1 < best_t)
-            near0 = t0 <= t1
-            far_c = tl.where(near0, c0 + 1, c0)
-            far_t = tl.where(near0, t1, t0)
-            far_h = tl.where(near0, h1, h0)
-            near_c = tl.where(near0, c0, c0 + 1)
-            near_t = tl.where(near0, t0, t1)
-            near_h = tl.where(near0, h0, h1)
-            tl.store(stk_ptr + row + sp, far_c, mask=far_h)
-            tl.store(stkt_ptr + row + sp, far_t, mask=far_h)
-            sp = sp + far_h.to(tl.int32)
-            tl.store(stk_ptr + row + sp, near_c, mask=near_h)
-            tl.store(stkt_ptr + row + sp, near_t, mask=near_h)
-            sp = sp + near_h.to(tl.int32)
+            both = h0 & h1
+            go = h0 | h1
+            first = tl.where(both, (t1 < t0).to(tl.int32), (~h0).to(tl.int32))
+            cur = tl.where(go, c0 + first, cur)
+            tl.store(stk_ptr + row + sp, c0 + 1 - first, mask=both)
+            tl.store(stkt_ptr + row + sp, tl.where(first == 1, t0, t1), mask=both)
+            sp = sp + both.to(tl.int32)
+            # -- pop after a leaf or a miss of both children, skipping pruned entries --------
+            need = leaf | (inner & ~go)
+            if ANY_HIT:
+                alive = alive & (best_j < 0)
+                need = need & alive
+            while tl.max(need.to(tl.int32), axis=0) > 0:
+                can = need & (sp > 0)
+                alive = alive & ~(need & (sp == 0))  # empty stack: done
+                sp = sp - can.to(tl.int32)
+                e = tl.load(stk_ptr + row + sp, mask=can, other=0)
+                te = tl.load(stkt_ptr + row + sp, mask=can, other=3.0e38)
+                ok = can & (te < best_t)
+                cur = tl.where(ok, e, cur)
+                need = can & ~ok
         tl.store(out_t_ptr + ray, best_t, mask=live)
         tl.store(out_j_ptr + ray, best_j, mask=live)
         tl.store(out_b_ptr + ray * 2 + 0, best_u, mask=live)
