@@ -75,7 +75,7 @@ def main(argv=None):
     res = a.res or (256 if cpu and a.quick else 1024)
     n_inc = a.incoherent or ((1 << 16) if cpu and a.quick else 1 << 20)
     reps = a.reps or (1 if a.quick else 3)
-    brute_pairs = a.brute_pairs or (1e7 if cpu else 2e10)
+    brute_pairs = a.brute_pairs or (1e7 if cpu else (2e9 if a.quick else 2e10))
     backends = a.backends.split(",")
     if cpu:
         backends = [b for b in backends if b != "triton"]
