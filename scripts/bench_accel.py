@@ -1,7 +1,9 @@
 #!/usr/bin/env python
 """Ray-query throughput (Mrays/s) and build time per accelerator and mesh size.
 
-Backends: brute (small meshes only, on a ray subsample), torch BVH, embree (CPU, through
+Backends: brute (small meshes only, on a ray subsample), torch BVH (``torch``: the
+device's default traversal variant, masked on CUDA and subsets on CPU; ``torch_subset``
+and ``torch_masked`` force one), embree (CPU, through
 the torchpt intersector) and raw embreex (the same Embree scene called directly on numpy
 arrays, to show the torch-side overhead), triton (CUDA). Ray sets: primary rays (a
 pinhole camera framing the mesh, RES x RES) and incoherent rays (origins uniform in the
@@ -108,17 +110,19 @@ def main(argv=None):
             if backend == "brute":
                 acc = BruteForce(sc)
                 query = acc.closest_hit
-            elif backend in ("torch", "triton"):
+            elif backend in ("torch", "torch_subset", "torch_masked", "triton"):
                 sync(dev)
                 t0 = time.perf_counter()
                 bvh = build_bvh(sc.triangles.vertices)
                 sync(dev)
                 build_s = time.perf_counter() - t0
-                if backend == "torch":
+                if backend.startswith("torch"):
                     from torchpt.geometry.bvh import TriangleBVH
                     acc = BVHIntersector.__new__(BVHIntersector)
                     acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 20
                     acc.tris = TriangleBVH(sc.triangles.vertices, bvh=bvh)
+                    # torch: the device's default variant; torch_subset / torch_masked force one.
+                    acc.tris.masked = {"torch_subset": False, "torch_masked": True}.get(backend)
                 else:
                     from torchpt.geometry.bvh_triton import TritonTriangles
                     acc = BVHIntersector.__new__(BVHIntersector)
@@ -155,7 +159,7 @@ def main(argv=None):
                 row = {"mesh": name, "triangles": T, "backend": backend, "rays": kind, "n_rays": n,
                        "build_s": round(build_s, 4), "seconds": secs, "mrays_s": n / secs / 1e6,
                        "ns_per_ray": secs / n * 1e9}
-                if backend in ("torch", "triton"):
+                if backend.startswith("torch") or backend == "triton":
                     row.update(extra)
                 rows.append(row)
                 print(f"{name:12s} {T:8d} {backend:8s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "

@@ -160,6 +160,18 @@ class TestTraversal:
         tm = torch.rand(1500, generator=torch.Generator().manual_seed(9)) * 2
         assert torch.equal(BVHIntersector(sc).any_hit(o, d, tm), BruteForce(sc).any_hit(o, d, tm))
 
+    @pytest.mark.parametrize("any_hit", [False, True])
+    def test_masked_equals_subset(self, bunny, any_hit):
+        """The GPU-default masked traversal returns exactly what the subset one does."""
+        from torchpt.geometry.bvh import TriangleBVH
+        tb = TriangleBVH(bunny.triangles.vertices)
+        lo, hi = scene_bounds(bunny)
+        for o, d in (random_rays(lo, hi, 1500, seed=13), camera_rays(lo, hi, 24)):
+            tm = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(14)) * 5 if any_hit else None
+            a = tb.query(o, d, tm, any_hit, masked=False)
+            b = tb.query(o, d, tm, any_hit, masked=True)
+            assert all(torch.equal(x, y) for x, y in zip(a, b))
+
     def test_empty_batch(self, soup_scene):
         acc = BVHIntersector(soup_scene)
         h = acc.closest_hit(torch.zeros(0, 3), torch.zeros(0, 3))

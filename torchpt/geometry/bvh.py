@@ -254,6 +254,7 @@ class TriangleBVH:
         self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.watertight = watertight
         self.T = int(vertices.shape[0])
+        self.masked: bool | None = None  # traversal variant; None: masked on GPU, subsets on CPU
         # Both children's boxes stored with the parent: one gather per inner-node visit.
         b = self.bvh
         kids = torch.where(b.left >= 0, b.left, 0)[:, None] + torch.arange(2, device=vertices.device)
@@ -266,13 +267,22 @@ class TriangleBVH:
             return kernels.ray_triangle_watertight(o, d, self.v[j, 0], self.v[j, 1], self.v[j, 2])
         return kernels.ray_triangle(o, d, self.v0[j], self.e1[j], self.e2[j])
 
-    def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False,
+              masked: bool | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Rays o, d (N, 3) -> (t (N,), tri (N,) int64 original id or -1, bary (N, 2)).
 
         Closest hit within (0, t_max) (t_max None: unbounded). With ``any_hit`` the ray
         stops at its first hit found (t and tri then name *a* hit, not the closest).
+        ``masked`` picks the variant: the masked one (default on CUDA) keeps every live
+        ray in fixed-shape tensors and syncs once per iteration; the subset one (default
+        on CPU) gathers only the rays each branch needs. Both visit the same nodes in
+        the same order and return identical results.
         """
+        if masked is None:
+            masked = self.masked if self.masked is not None else o.device.type != "cpu"
+        if masked:
+            best_t, best_j, best_b = self._query_masked(o, d, t_max, any_hit)
+            return self._finish(best_t, best_j, best_b, t_max)
         bvh = self.bvh
         N = o.shape[0]
         dev, dt = o.device, o.dtype
@@ -353,6 +363,10 @@ class TriangleBVH:
                 nxt.append(ro)
                 rp = rp[~ok]
             live = torch.cat(nxt) if nxt else live[:0]
+        return self._finish(best_t, best_j, best_b, t_max)
+
+    def _finish(self, best_t, best_j, best_b, t_max):
+        """Leaf-order triangle index -> original id; t back to inf where nothing was hit."""
         hit = best_j >= 0
         tri = torch.where(hit, self.bvh.prim_index[best_j.clamp_min(0)], -1)
         if t_max is not None:
@@ -411,3 +425,96 @@ class BVHIntersector:
         if self.spheres is not None:
             hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
         return hit
+
+
+def _masked_query(self: TriangleBVH, o, d, t_max, any_hit):
+    """The traversal of :meth:`TriangleBVH.query` with masks instead of per-branch subsets.
+
+    State of the live rays is kept compacted (rows of ``ids``); every row runs both
+    branches (leaf triangles and child boxes) and keeps the one its node needs, so there
+    are no ``nonzero`` syncs inside an iteration, only the live count once per
+    iteration (compaction happens when fewer than 60 % of the rows are live). A ray that
+    finished a leaf or missed both children pops one entry per iteration; a pruned entry
+    leaves it pending for the next.
+    """
+    bvh = self.bvh
+    N = o.shape[0]
+    dev, dt = o.device, o.dtype
+    best_t = torch.full((N,), float("inf"), device=dev, dtype=dt) if t_max is None else t_max.to(dt).clone()
+    best_j = torch.full((N,), -1, device=dev, dtype=torch.int64)
+    best_b = torch.zeros(N, 2, device=dev, dtype=dt)
+    if N == 0:
+        return best_t, best_j, best_b
+    inv_d = 1.0 / d
+    tn, _, h = kernels.ray_aabb(o, inv_d, bvh.node_min[0], bvh.node_max[0])
+    ids = torch.nonzero(h & (tn < best_t)).squeeze(1)
+    O, Dr, I = o[ids], d[ids], inv_d[ids]
+    BT, BJ, BB = best_t[ids], best_j[ids], best_b[ids]
+    m = ids.numel()
+    D = bvh.depth + 2
+    CUR = torch.zeros(m, dtype=torch.int64, device=dev)
+    SP = torch.zeros(m, dtype=torch.int64, device=dev)
+    STK = torch.zeros(m, D, dtype=torch.int64, device=dev)
+    STKT = torch.zeros(m, D, dtype=dt, device=dev)
+    PEND = torch.zeros(m, dtype=torch.bool, device=dev)
+    ALIVE = torch.ones(m, dtype=torch.bool, device=dev)
+    L = bvh.max_leaf
+    ar_L = torch.arange(L, device=dev)
+    Tm1 = self.T - 1
+    inf = float("inf")
+    while m:
+        work = ALIVE & ~PEND
+        lft = bvh.left[CUR]
+        leaf = work & (lft < 0)
+        inner = work & (lft >= 0)
+        # -- leaf branch -----------------------------------------------------------------------
+        valid = leaf[:, None] & (ar_L < bvh.leaf_count[CUR][:, None])
+        j = torch.where(valid, bvh.leaf_start[CUR][:, None] + ar_L, 0).clamp_max(Tm1)
+        t, b1, b2 = self._tri(O[:, None], Dr[:, None], j)
+        t = torch.where(valid, t, inf)
+        tmin, k = t.min(1)
+        better = tmin < BT
+        BT = torch.where(better, tmin, BT)
+        BJ = torch.where(better, j.gather(1, k[:, None]).squeeze(1), BJ)
+        BB = torch.where(better[:, None], torch.stack([b1.gather(1, k[:, None]).squeeze(1),
+                                                       b2.gather(1, k[:, None]).squeeze(1)], 1), BB)
+        # -- inner branch: near child next, far child pushed when both are hit ---------------
+        t0, _, hc = kernels.ray_aabb(O[:, None], I[:, None], self.child_min[CUR], self.child_max[CUR])
+        hc = hc & (t0 < BT[:, None]) & inner[:, None]
+        both = hc[:, 0] & hc[:, 1]
+        go = hc[:, 0] | hc[:, 1]
+        first = torch.where(both, (t0[:, 1] < t0[:, 0]).long(), (~hc[:, 0]).long())
+        c0 = lft.clamp_min(0)
+        CUR = torch.where(go, c0 + first, CUR)
+        slot = SP[:, None]
+        STK.scatter_(1, slot, torch.where(both, c0 + 1 - first, STK.gather(1, slot).squeeze(1))[:, None])
+        far_t = t0.gather(1, (1 - first)[:, None]).squeeze(1)
+        STKT.scatter_(1, slot, torch.where(both, far_t, STKT.gather(1, slot).squeeze(1))[:, None])
+        SP = SP + both.long()
+        # -- pop: one attempt per pending ray -------------------------------------------------
+        PEND = PEND | leaf | (inner & ~go)
+        if any_hit:
+            ALIVE = ALIVE & (BJ < 0)
+        ALIVE = ALIVE & ~(PEND & (SP == 0))
+        can = PEND & ALIVE
+        SP = SP - can.long()
+        slot = SP.clamp_min(0)[:, None]
+        e = STK.gather(1, slot).squeeze(1)
+        ok = can & (STKT.gather(1, slot).squeeze(1) < BT)
+        CUR = torch.where(ok, e, CUR)
+        PEND = can & ~ok
+        # -- retire finished rays; compact when the rows are mostly dead ----------------------
+        n_live = int(ALIVE.sum())
+        if n_live < 0.6 * m:
+            dead = ~ALIVE
+            best_t[ids[dead]], best_j[ids[dead]], best_b[ids[dead]] = BT[dead], BJ[dead], BB[dead]
+            keep = torch.nonzero(ALIVE).squeeze(1)
+            ids, O, Dr, I, BT, BJ, BB = ids[keep], O[keep], Dr[keep], I[keep], BT[keep], BJ[keep], BB[keep]
+            CUR, SP, STK, STKT, PEND = CUR[keep], SP[keep], STK[keep], STKT[keep], PEND[keep]
+            ALIVE = ALIVE[keep]
+            m = n_live
+    best_t[ids], best_j[ids], best_b[ids] = BT, BJ, BB
+    return best_t, best_j, best_b
+
+
+TriangleBVH._query_masked = _masked_query
