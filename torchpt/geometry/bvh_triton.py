@@ -168,7 +168,7 @@ class TritonTriangles:
         self.D = bvh.depth + 2
 
     def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False,
-              block: int = 64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+              block: int = 128, num_warps: int = 4) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Same contract as :meth:`torchpt.geometry.bvh.TriangleBVH.query`."""
         N = o.shape[0]
         dev, dt = o.device, o.dtype
@@ -184,7 +184,7 @@ class TritonTriangles:
             grid = (triton.cdiv(N, block),)
             _bvh_kernel[grid](o32, d32, tm, self.nodes, self.left, self.lstart, self.lcount, self.v,
                               stk, stkt, out_t, out_j, out_b, N, D=self.D, MAX_LEAF=self.bvh.max_leaf,
-                              ANY_HIT=bool(any_hit), BLOCK=block)
+                              ANY_HIT=bool(any_hit), BLOCK=block, num_warps=num_warps)
         j = out_j.long()
         hit = j >= 0
         tri = torch.where(hit, self.prim_index[j.clamp_min(0)], -1)
@@ -201,6 +201,7 @@ class TritonBVHIntersector:
 
     def __init__(self, scene, watertight: bool = False, **kw) -> None:
         from torchpt.geometry.bvh import BVHIntersector
+        kw.setdefault("chunk", 1 << 22)  # the kernel needs no chunking; this only bounds the stack buffer
         self.base = BVHIntersector(scene, watertight=watertight, **kw)
         self.num_triangles = self.base.num_triangles
         self.kernel = None
