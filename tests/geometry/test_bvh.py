@@ -132,6 +132,28 @@ class TestTraversal:
         lo, hi = scene_bounds(sc)
         _check(sc, *random_rays(lo - 0.5, hi + 0.5, 3000, seed=5))
 
+    @pytest.mark.parametrize("watertight", [False, True])
+    def test_degenerate_triangles_never_hit(self, watertight):
+        """Zero-area triangles (bypassing SceneBuilder, which drops them) build and never hit."""
+        from torchpt.geometry.bvh import TriangleBVH
+        v, f = soup(100)
+        good = v[f].float()
+        p = torch.rand(30, 1, 3, generator=torch.Generator().manual_seed(15))
+        # Exactly collinear corners (powers of two scale exactly; 3 * p would round into a
+        # genuine, if thin, sliver that may rightly be hit).
+        line = torch.cat([p, 2 * p, 4 * p], 1)
+        point = p.expand(-1, 3, -1)  # all three corners equal
+        tri = torch.cat([good, line, point])
+        tb = TriangleBVH(tri, watertight=watertight)
+        check_invariants(tb.bvh, tri)
+        # Rays aimed straight at the degenerate triangles' corners.
+        o = torch.rand(600, 3, generator=torch.Generator().manual_seed(16)) * 4 - 2
+        target = torch.cat([line.reshape(-1, 3), point.reshape(-1, 3)])[torch.arange(600) % 120]
+        d = torch.nn.functional.normalize(target - o, dim=1)
+        t, j, b = tb.query(o, d)
+        assert not bool(torch.isnan(t).any() or torch.isnan(b).any())
+        assert not bool((j >= good.shape[0]).any())
+
     def test_closest_vs_any(self, bunny):
         lo, hi = scene_bounds(bunny)
         o, d = random_rays(lo, hi, 800, seed=6)

@@ -254,6 +254,7 @@ class TriangleBVH:
         self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.watertight = watertight
         self.T = int(vertices.shape[0])
+        self.degenerate = kernels.degenerate_triangles(v)  # (T,) leaf order: never hit
         self.masked: bool | None = None  # traversal variant; None: masked on GPU, subsets on CPU
         # Both children's boxes stored with the parent: one gather per inner-node visit.
         b = self.bvh
@@ -317,6 +318,7 @@ class TriangleBVH:
                 j = lstart[nl, None] + ar_L
                 valid = ar_L < lcount[nl, None]
                 j = torch.where(valid, j, 0).clamp_max(Tm1)
+                valid = valid & ~self.degenerate[j]
                 t, b1, b2 = self._tri(o[rl, None], d[rl, None], j)
                 t = torch.where(valid, t, float("inf"))
                 tmin, k = t.min(1)
@@ -470,6 +472,7 @@ def _masked_query(self: TriangleBVH, o, d, t_max, any_hit):
         # -- leaf branch -----------------------------------------------------------------------
         valid = leaf[:, None] & (ar_L < bvh.leaf_count[CUR][:, None])
         j = torch.where(valid, bvh.leaf_start[CUR][:, None] + ar_L, 0).clamp_max(Tm1)
+        valid = valid & ~self.degenerate[j]
         t, b1, b2 = self._tri(O[:, None], Dr[:, None], j)
         t = torch.where(valid, t, inf)
         tmin, k = t.min(1)

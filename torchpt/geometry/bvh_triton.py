@@ -163,7 +163,12 @@ class TritonTriangles:
         self.left = bvh.left.to(torch.int32).contiguous()
         self.lstart = bvh.leaf_start.to(torch.int32).contiguous()
         self.lcount = bvh.leaf_count.to(torch.int32).contiguous()
-        self.v = vertices[bvh.prim_index].to(f32).reshape(-1, 9).contiguous()  # leaf order
+        from torchpt.geometry.kernels import degenerate_triangles
+        v = vertices[bvh.prim_index]
+        # Degenerate triangles get NaN corners: every comparison in the hit test is then
+        # false, so they are never hit (the torch traversal masks them out instead).
+        v = torch.where(degenerate_triangles(v)[:, None, None], float("nan"), v)
+        self.v = v.to(f32).reshape(-1, 9).contiguous()  # leaf order
         self.prim_index = bvh.prim_index
         self.D = bvh.depth + 2
 

@@ -86,6 +86,7 @@ class BruteForce:
         if self.has_triangles:
             v = tri.vertices
             self.v = v
+            self.degenerate = kernels.degenerate_triangles(v)
             self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
             obj = scene.objects
             self.obj_start, self.obj_count = obj.start.to(v.device), obj.count.to(v.device)
@@ -112,6 +113,11 @@ class BruteForce:
 
     # ------------------------------------------------------------------------------------------
     def _tri(self, o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor):
+        t, b1, b2 = self._tri_test(o, d, tri)
+        deg = self.degenerate[tri]
+        return torch.where(deg, float("inf"), t), torch.where(deg, 0.0, b1), torch.where(deg, 0.0, b2)
+
+    def _tri_test(self, o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor):
         if self.watertight:
             # The corners themselves: v0 + e1 is not v1 in floating point, and the watertight
             # guarantee needs shared corners bit-identical in both triangles.

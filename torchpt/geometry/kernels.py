@@ -127,3 +127,16 @@ def ray_triangle_watertight(o: torch.Tensor, d: torch.Tensor, p0: torch.Tensor, 
     inf = torch.full_like(det, float("inf"))
     t = torch.where(ok, t_scaled / det_safe, inf)
     return t, torch.where(ok, w1 / det_safe, 0.0), torch.where(ok, w2 / det_safe, 0.0)
+
+
+def degenerate_triangles(v: torch.Tensor, sin_tol: float = 1e-6) -> torch.Tensor:
+    """(T,) bool: triangles ``v`` (T, 3, 3) with (near-)collinear or coincident corners.
+
+    |e1 x e2| <= sin_tol |e1| |e2| (in float64): the corners are collinear to within
+    what float32 can resolve. The accelerators never report hits on these, so a
+    zero-area triangle that bypassed ``SceneBuilder``'s filter stays invisible in every
+    backend alike.
+    """
+    v = v.double()
+    e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+    return torch.linalg.cross(e1, e2).norm(dim=-1) <= sin_tol * e1.norm(dim=-1) * e2.norm(dim=-1)
