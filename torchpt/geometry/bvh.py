@@ -18,11 +18,13 @@ Children of node i are ``left[i]`` and ``left[i] + 1`` (``left = -1`` for a leaf
 
 The build runs in torch on the triangles' device, so the same code builds on CUDA.
 
-Traversal (:class:`BVHIntersector`): a wavefront over rays with a per-ray stack tensor
-(N, depth) of (node, t_near); every iteration pops one entry per live ray, prunes it
-by the ray's best t, tests the two children of an inner node (pushing the far one
-first so the near one is popped next) or all triangles of a leaf, and drops rays whose
-stacks are empty. There is no Python loop over rays or nodes, only over iterations.
+Traversal (:class:`BVHIntersector`): a wavefront over rays, each with a current node and
+a stack tensor (N, depth) of (node, t_near). Every iteration each live ray handles its
+node: an inner node's two child boxes are tested (pruned by the ray's best t), the ray
+moves to the nearer child hit and pushes the farther one; a leaf's triangles are tested
+together. After a leaf or a double miss the ray pops, skipping entries no nearer than
+its best hit; rays with empty stacks drop out. There is no Python loop over rays or
+nodes, only over iterations. Degenerate triangles (collinear corners) are never hit.
 """
 
 from __future__ import annotations
