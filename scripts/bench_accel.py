@@ -33,7 +33,10 @@ import torch  # noqa: E402
 
 from torchpt.geometry.accel_testing import camera_rays, load_mesh_scene, random_rays, scene_bounds  # noqa: E402
 
-ASSETS = ROOT.parent / "shared" / "assets"
+# Meshes: $TORCHPT_ASSETS, else ../shared/assets next to the checkout, else ./shared/assets.
+ASSETS = Path(os.environ.get("TORCHPT_ASSETS") or next(
+    (p for p in (ROOT.parent / "shared" / "assets", ROOT / "shared" / "assets") if p.is_dir()),
+    ROOT.parent / "shared" / "assets"))
 MESHES = {"bunny": "bunny.obj", "dragon_11k": "dragon_11k.ply", "dragon_48k": "dragon_48k.ply",
           "dragon_202k": "dragon_202k.ply", "dragon_871k": "dragon_871k.ply"}
 

@@ -13,6 +13,7 @@ check and exits non-zero on any FAIL.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,7 +27,10 @@ from torchpt.geometry.accel_testing import camera_rays, compare_hits, load_mesh_
 from torchpt.geometry.bvh import BVHIntersector, check_invariants  # noqa: E402
 from torchpt.geometry.intersect import BruteForce, make_intersector  # noqa: E402
 
-ASSETS = ROOT.parent / "shared" / "assets"
+# Meshes: $TORCHPT_ASSETS, else ../shared/assets next to the checkout, else ./shared/assets.
+ASSETS = Path(os.environ.get("TORCHPT_ASSETS") or next(
+    (p for p in (ROOT.parent / "shared" / "assets", ROOT / "shared" / "assets") if p.is_dir()),
+    ROOT.parent / "shared" / "assets"))
 failures = []
 
 
