@@ -30,7 +30,7 @@ from torchpt.config import RenderSettings
 from torchpt.geometry.intersect import Intersector, make_intersector
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
-from torchpt.rays import RayBatch, offset_origin
+from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
 from torchpt.sampling import SampleStream, orthonormal_basis
 from torchpt.scene import Scene
@@ -176,7 +176,7 @@ class PathTracer:
                 surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
                 if plan.has_emitters:
-                    emitted = mat.emission[mid] * is_hit[:, None].to(dtype)
+                    emitted = rows(mat.emission, mid) * is_hit[:, None].to(dtype)
                     if self.lights is not None:
                         emitted = emitted * self._mis_weight_of_hit(rays, hit, surf)[:, None]
                     radiance = radiance.index_add(0, rays.path, rays.throughput * emitted)
@@ -184,7 +184,7 @@ class PathTracer:
                     aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, HW)
                 if bounce == self.max_depth - 1:
                     break
-                route = torch.where(is_hit, plan.kind_of[mid], torch.full_like(mid, plan.route_terminate))
+                route = torch.where(is_hit, rows(plan.kind_of, mid), torch.full_like(mid, plan.route_terminate))
             rays, radiance = self._shade_and_compact(rays, surf, mid, route, rng, bounce, radiance)
             rng = SampleStream(st.seed, rays.sample, rays.pixel)
 
@@ -205,7 +205,7 @@ class PathTracer:
             w = is_hit[:, None].to(surf.position.dtype)
             depth = hit.t.nan_to_num(posinf=0.0)[:, None] * (rays.direction @ self.plan.view)[:, None]
             vals = {"position": surf.position * w, "normal": surf.shading_normal * w,
-                    "albedo": self.plan.albedo[mid] * w, "depth": depth * w}
+                    "albedo": rows(self.plan.albedo, mid) * w, "depth": depth * w}
             sums = {k: torch.zeros(HW, v.shape[1], device=v.device, dtype=v.dtype).index_add_(0, rays.pixel, v)
                     for k, v in vals.items()}
             material = None
@@ -225,7 +225,7 @@ class PathTracer:
                 # One sort puts each material type in a contiguous run and the dead last.
                 order = torch.argsort(route)
                 counts = torch.bincount(route, minlength=terminate + 1).tolist()
-                rays, surf, mid = rays.select(order), surf.select(order), mid[order]
+                rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)
                 u = rng.select(order).uniform(bounce + 1, 7, rays.origin.dtype)
                 starts = [0]
                 for c in counts:
@@ -274,7 +274,7 @@ class PathTracer:
                     for k in plan.bsdf_kinds:
                         idx = (route == k).nonzero().squeeze(1)
                         with record_function(f"shade:{KIND_NAMES[k]}"):
-                            out = self._scatter(k, rays.select(idx), surf.select(idx), mid[idx], u[idx])
+                            out = self._scatter(k, rays.select(idx), surf.select(idx), rows(mid, idx), rows(u, idx))
                         for key in new:
                             new[key] = new[key].index_copy(0, idx, out[key])
                         if "shadow" in out:
@@ -349,10 +349,10 @@ class PathTracer:
         usable = usable & (contrib.detach().abs().amax(-1) > 0)
         idx = usable.nonzero().squeeze(1)
         side = torch.where(cos_l_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
-        origin = offset_origin(surf.position[idx], (ng * side)[idx])
+        origin = offset_origin(rows(surf.position, idx), rows(ng * side, idx))
         # Stop short of the light's own surface; the relative margin exceeds float error.
-        t_max = ls.distance[idx] * (1.0 - 1e-4)
-        return origin, wl[idx], t_max, rays.path[idx], contrib[idx]
+        t_max = rows(ls.distance, idx) * (1.0 - 1e-4)
+        return origin, rows(wl, idx), t_max, rows(rays.path, idx), rows(contrib, idx)
 
     def _trace_shadows(self, shadows, radiance):
         origin, direction, t_max, path, contrib = (torch.cat(parts) for parts in zip(*shadows))

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import torch
 
+from torchpt.rays import rows
+
 from torchpt.materials.registry import EMITTER
 from torchpt.sampling import orthonormal_basis
 from torchpt.scene import Scene
@@ -116,8 +118,8 @@ class LightSampler:
         """Sample a light point for shading points ``p`` (N, 3) with randoms ``u`` (N, 3)."""
         n = p.shape[0]
         k = torch.searchsorted(self.cdf, (u[:, 0] * self.cdf[-1]).contiguous(), right=True).clamp(max=self.num_lights - 1)
-        prim = self.light_prims[k]
-        pmf = self.pmf[prim]
+        prim = rows(self.light_prims, k)
+        pmf = rows(self.pmf, prim)
         direction = torch.zeros_like(p)
         distance = torch.zeros(n, device=p.device, dtype=p.dtype)
         pdf = torch.zeros_like(distance)
@@ -153,8 +155,8 @@ class LightSampler:
         cos_l = (direction * hit_normal).sum(-1).abs()
         area_pdf = torch.zeros_like(t)
         if self.tri_lights:
-            tri = prim.clamp(max=self.num_triangles - 1)
-            area_pdf = torch.where(prim < self.num_triangles, 1.0 / self.area[tri].clamp_min(1e-30), area_pdf)
+            tri = prim.clamp(0, self.num_triangles - 1)
+            area_pdf = torch.where(prim < self.num_triangles, 1.0 / rows(self.area, tri).clamp_min(1e-30), area_pdf)
         result = pmf * area_pdf * t * t / cos_l.clamp_min(1e-12)
         if self.sphere_lights:
             s = (prim - self.num_triangles).clamp_min(0)
@@ -170,37 +172,37 @@ class LightSampler:
         su = u[:, 1].sqrt()
         b1 = (su * (1 - u[:, 2]))[:, None]
         b2 = (su * u[:, 2])[:, None]
-        q = self.v0[tri] + b1 * self.e1[tri] + b2 * self.e2[tri]
+        q = rows(self.v0, tri) + b1 * rows(self.e1, tri) + b2 * rows(self.e2, tri)
         d = q - p
         dist = d.norm(dim=-1)
         d = d / dist.clamp_min(1e-30)[:, None]
-        cos_l = (d * self.tri_ng[tri]).sum(-1).abs()
-        pdf = dist * dist / (self.area[tri].clamp_min(1e-30) * cos_l.clamp_min(1e-30))
+        cos_l = (d * rows(self.tri_ng, tri)).sum(-1).abs()
+        pdf = dist * dist / (rows(self.area, tri).clamp_min(1e-30) * cos_l.clamp_min(1e-30))
         pdf = torch.where(cos_l > 1e-7, pdf, torch.zeros_like(pdf))
-        return d, dist, pdf, self.emission[self.tri_mat[tri]]
+        return d, dist, pdf, self.emission[rows(self.tri_mat, tri)]
 
     def _cap_pdf(self, p, s):
         """Cone pdf from p towards sphere s, and where the cone sampler does not apply."""
-        c, r = self.s_c[s], self.s_radius[s]
+        c, r = rows(self.s_c, s), rows(self.s_radius, s)
         D2 = ((c - p) ** 2).sum(-1)
         sin2 = (r * r / D2.clamp_min(1e-30)).clamp(max=1.0)
         cos_max = (1 - sin2).sqrt()
         one_minus = sin2 / (1 + cos_max)  # 1 - cos_max without cancellation
         pdf = 1.0 / (2 * math.pi * one_minus.clamp_min(1e-30))
-        fallback = (~self.s_uniform[s]) | (D2 <= r * r * (1 + 1e-4))
+        fallback = (~rows(self.s_uniform, s)) | (D2 <= r * r * (1 + 1e-4))
         return pdf, fallback
 
     def _sphere_area_pdf(self, q, s):
         """Area density at world point q on ellipsoid s for uniform object-space sampling."""
-        po = torch.einsum("nij,nj->ni", self.s_Ainv[s], q - self.s_c[s])
+        po = torch.einsum("nij,nj->ni", rows(self.s_Ainv, s), q - rows(self.s_c, s))
         n_obj = po / po.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         # dA_world = |det A| |A^{-T} n| dA_obj; object sphere area = pi (radius 0.5).
-        scale = self.s_det[s] * torch.einsum("nji,nj->ni", self.s_Ainv[s], n_obj).norm(dim=-1)
+        scale = rows(self.s_det, s) * torch.einsum("nji,nj->ni", rows(self.s_Ainv, s), n_obj).norm(dim=-1)
         return 1.0 / (math.pi * scale.clamp_min(1e-30))
 
     def _sample_sph(self, p, prim, u):
         s = prim - self.num_triangles
-        c, r = self.s_c[s], self.s_radius[s]
+        c, r = rows(self.s_c, s), rows(self.s_radius, s)
         pdf_cap, fallback = self._cap_pdf(p, s)
         # Cone sampling towards the centre.
         to_c = c - p
@@ -220,11 +222,11 @@ class LightSampler:
         z = 1 - 2 * u[:, 1]
         rr = (1 - z * z).clamp_min(0).sqrt()
         po = 0.5 * torch.stack([rr * torch.cos(phi), rr * torch.sin(phi), z], -1)
-        q = torch.einsum("nij,nj->ni", self.s_W[s], po) + c
+        q = torch.einsum("nij,nj->ni", rows(self.s_W, s), po) + c
         dq = q - p
         dist_a = dq.norm(dim=-1)
         d_a = dq / dist_a.clamp_min(1e-30)[:, None]
-        n_w = torch.einsum("nji,nj->ni", self.s_Ainv[s], po)
+        n_w = torch.einsum("nji,nj->ni", rows(self.s_Ainv, s), po)
         n_w = n_w / n_w.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         cos_l = (d_a * n_w).sum(-1).abs()
         pdf_a = self._sphere_area_pdf(q, s) * dist_a * dist_a / cos_l.clamp_min(1e-30)
@@ -233,4 +235,4 @@ class LightSampler:
         d = torch.where(fb, d_a, d_cap)
         dist = torch.where(fallback, dist_a, dist_cap)
         pdf = torch.where(fallback, pdf_a, pdf_cap)
-        return d, dist, pdf, self.emission[self.sph_mat[s]]
+        return d, dist, pdf, self.emission[rows(self.sph_mat, s)]

@@ -13,10 +13,22 @@ from dataclasses import dataclass
 import torch
 
 
-def _take(obj, index: torch.Tensor):
-    """Rows ``index`` (an int64 index tensor or a bool mask) of every tensor field."""
-    return dataclasses.replace(obj, **{f.name: (v[index] if isinstance(v := getattr(obj, f.name), torch.Tensor) else v)
-                                       for f in dataclasses.fields(obj)})
+def rows(t: torch.Tensor, index) -> torch.Tensor:
+    """``t[index]`` for a row index: ``index_select`` for int64 indices (several times
+    faster than advanced indexing on the CPU, and differentiable), views for slices."""
+    if isinstance(index, torch.Tensor):
+        if index.dtype == torch.bool:
+            index = index.nonzero().squeeze(1)
+        return t.index_select(0, index)
+    return t[index]
+
+
+def _take(obj, index):
+    """Rows ``index`` (int64 indices, a bool mask or a slice) of every tensor field."""
+    if isinstance(index, torch.Tensor) and index.dtype == torch.bool:
+        index = index.nonzero().squeeze(1)
+    return dataclasses.replace(obj, **{f.name: (rows(v, index) if isinstance(v := getattr(obj, f.name), torch.Tensor)
+                                                else v) for f in dataclasses.fields(obj)})
 
 
 @dataclass(frozen=True)

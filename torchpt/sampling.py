@@ -51,7 +51,7 @@ class SampleStream:
         return s
 
     def select(self, index: torch.Tensor) -> "SampleStream":
-        return SampleStream.from_key(self.key[index])
+        return SampleStream.from_key(self.key.index_select(0, index) if isinstance(index, torch.Tensor) else self.key[index])
 
     def uniform(self, bounce: int, dims: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         base = mix(self.key, (bounce * 0x9E3779B9 + 0x632BE5AB) & _MASK)

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from torchpt.rays import HitBatch, SurfaceBatch
+from torchpt.rays import rows, HitBatch, SurfaceBatch
 from torchpt.scene import Scene
 
 
@@ -40,7 +40,7 @@ class SurfaceEvaluator:
         prim = hit.prim
         parts = []
         if self.has_triangles:
-            parts.append(self._triangles(prim.clamp(max=self.num_triangles - 1), hit.bary))
+            parts.append(self._triangles(prim.clamp(0, self.num_triangles - 1), hit.bary))
         if self.has_spheres:
             parts.append(self._spheres(origin, direction, hit.t, (prim - self.num_triangles).clamp_min(0)))
         if len(parts) == 1:
@@ -57,30 +57,30 @@ class SurfaceEvaluator:
     def _triangles(self, tri: torch.Tensor, bary: torch.Tensor):
         b1, b2 = bary[:, 0:1], bary[:, 1:2]
         # From barycentrics, not o + t d: the error then scales with the vertices only.
-        p = self.v0[tri] + b1 * self.e1[tri] + b2 * self.e2[tri]
-        ng = self.tri_ng[tri]
+        p = rows(self.v0, tri) + b1 * rows(self.e1, tri) + b2 * rows(self.e2, tri)
+        ng = rows(self.tri_ng, tri)
         if self.tri_n is not None:
-            n = self.tri_n[tri]
+            n = rows(self.tri_n, tri)
             ns = _normalize((1 - b1 - b2) * n[:, 0] + b1 * n[:, 1] + b2 * n[:, 2])
             # An interpolated normal pointing into the surface would leak light: fall back.
             ns = torch.where(((ns * ng).sum(-1, keepdim=True) > 0), ns, ng)
         else:
             ns = ng
         if self.tri_uv is not None:
-            uvc = self.tri_uv[tri]
+            uvc = rows(self.tri_uv, tri)
             uv = (1 - b1 - b2) * uvc[:, 0] + b1 * uvc[:, 1] + b2 * uvc[:, 2]
         else:
             uv = torch.cat([b1, b2], dim=-1)
-        return p, ng, ns, self.tri_mat[tri], uv
+        return p, ng, ns, rows(self.tri_mat, tri), uv
 
     def _spheres(self, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, s: torch.Tensor):
-        A, b = self.s_A[s], self.s_b[s]
+        A, b = rows(self.s_A, s), rows(self.s_b, s)
         tt = torch.where(torch.isfinite(t), t, torch.zeros_like(t))
         po = torch.einsum("nij,nj->ni", A, o + tt[:, None] * d) + b
         po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))  # reproject onto the sphere
-        p = torch.einsum("nij,nj->ni", self.s_W[s], po) + self.s_c[s]
+        p = torch.einsum("nij,nj->ni", rows(self.s_W, s), po) + rows(self.s_c, s)
         # Normals map by the inverse transpose of to_world, i.e. the transpose of to_object.
         ng = _normalize(torch.einsum("nji,nj->ni", A, po))
         u = 0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi)
         v = 0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi
-        return p, ng, ng, self.s_mat[s], torch.stack([u, v], -1)
+        return p, ng, ng, rows(self.s_mat, s), torch.stack([u, v], -1)

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from torchpt.rays import rows
+
 if TYPE_CHECKING:
     from torchpt.scene import MaterialTable
 
@@ -53,7 +55,7 @@ class BSDF:
 
     def albedo(self, mat: MaterialTable, mid: torch.Tensor) -> torch.Tensor:
         """The colour a G-buffer shows for this material (N, 3)."""
-        return mat.base_color[mid]
+        return rows(mat.base_color, mid)
 
 
 def reflect_local(wi: torch.Tensor) -> torch.Tensor:

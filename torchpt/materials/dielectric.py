@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from torchpt.rays import rows
+
 from torchpt.materials.base import BSDF, BSDFSample, reflect_local
 from torchpt.materials.fresnel import fresnel_dielectric, fresnel_schlick
 from torchpt.materials.registry import DIELECTRIC
@@ -43,7 +45,7 @@ class Dielectric(BSDF):
     has_delta, has_smooth = True, False
 
     def sample(self, mat, mid, wi, u):
-        return dielectric_sample(mat.specular_color[mid], mat.ior[mid], mat.schlick[mid], wi, u[:, 0])
+        return dielectric_sample(rows(mat.specular_color, mid), rows(mat.ior, mid), rows(mat.schlick, mid), wi, u[:, 0])
 
     def albedo(self, mat, mid):
-        return mat.specular_color[mid]
+        return rows(mat.specular_color, mid)

@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from torchpt.rays import rows
+
 from torchpt.materials.base import BSDF, BSDFSample, same_hemisphere
 from torchpt.materials.registry import DIFFUSE
 from torchpt.sampling import cosine_hemisphere
@@ -36,10 +38,10 @@ class Diffuse(BSDF):
     name, kind = DIFFUSE.name, DIFFUSE.kind
 
     def sample(self, mat, mid, wi, u):
-        return diffuse_sample(mat.base_color[mid], wi, u[:, 1:3])
+        return diffuse_sample(rows(mat.base_color, mid), wi, u[:, 1:3])
 
     def eval(self, mat, mid, wi, wo):
-        return diffuse_eval(mat.base_color[mid], wi, wo)
+        return diffuse_eval(rows(mat.base_color, mid), wi, wo)
 
     def pdf(self, mat, mid, wi, wo):
         return diffuse_pdf(wi, wo)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from torchpt.rays import rows
+
 from torchpt.materials.base import BSDF, BSDFSample, reflect_local
 from torchpt.materials.registry import MIRROR
 
@@ -19,7 +21,7 @@ class Mirror(BSDF):
     has_delta, has_smooth = True, False
 
     def sample(self, mat, mid, wi, u):
-        return mirror_sample(mat.specular_color[mid], wi)
+        return mirror_sample(rows(mat.specular_color, mid), wi)
 
     def albedo(self, mat, mid):
-        return mat.specular_color[mid]
+        return rows(mat.specular_color, mid)
