@@ -1,0 +1,1 @@
+"""Benchmarks: run time against error, Mitsuba comparison, numerical stress."""
