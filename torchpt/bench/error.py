@@ -1,0 +1,609 @@
+"""Run time against error: an spp ladder per variant, scored against a cached reference.
+
+A benchmark config (``configs/bench/*.yaml``) names scenes, resolution, device, an spp
+ladder and the variants; see :class:`BenchConfig`. For every scene a converged
+reference is rendered once with torchpt itself and cached under a content hash of
+the scene and the reference settings (:func:`reference_image`). Every (scene,
+variant, spp) point records render and denoise wall-clock seconds (device
+synchronised) and the errors against the reference: relMSE on linear HDR, PSNR and
+SSIM (``kornia.metrics``) on tone-mapped sRGB, and FLIP when the optional
+``flip-evaluator`` package is importable.
+
+Outputs (:func:`write_outputs`): ``points.json``, ``points.csv``, one log-log plot
+``<scene>.png`` of relMSE against time per scene (matplotlib optional), and
+``summary.md`` with the equal-time and equal-error read-offs against the baseline.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import datetime
+import hashlib
+import json
+import math
+import os
+import platform
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import yaml
+
+from torchpt.config import RenderSettings, apply_mapping
+from torchpt.errors import ConfigError
+from torchpt.scene import Scene
+
+CACHE_VERSION = 1
+RELMSE_EPS = 1e-2  # relMSE = mean((x - ref)^2 / (ref^2 + eps)), Rousselle et al. 2011
+
+
+# ---------------------------------------------------------------------------- config
+@dataclass
+class ReferenceSpec:
+    """How the converged reference is rendered: spp, integrator, seed, cache folder."""
+
+    spp: int = 4096
+    integrator: str = "nee"
+    seed: int = 1_000_003
+    cache: str = "bench_out/reference_cache"
+    batch_spp: int | None = None
+
+
+@dataclass
+class BenchConfig:
+    """One benchmark run, as in ``configs/bench/*.yaml``.
+
+    scenes: builtin names or scene files. resolution: [W, H] (None: the scene's).
+    device: 'auto' | 'cpu' | 'cuda'. max_depth: None = the scene's DEPTH. spp: the
+    ladder. repeats: timed runs per point (the median is reported; errors come from
+    the first). variants: name -> RenderSettings fields plus optional ``denoise``
+    (a mapping of ``torchpt.denoise.atrous`` keyword arguments, or true).
+    baseline: the variant the read-offs compare against. stress / mitsuba: optional
+    sections run by ``torchpt bench`` as well (see ``stress.py``, ``compare.py``).
+    """
+
+    name: str = "bench"
+    scenes: list[str] = field(default_factory=lambda: ["cornell", "cornell-spheres"])
+    resolution: tuple[int, int] | None = None
+    device: str = "auto"
+    max_depth: int | None = None
+    spp: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16])
+    repeats: int = 1
+    seed: int = 1
+    warmup: bool = True
+    baseline: str = "naive"
+    tonemap: str = "clamp"
+    flip: bool = True
+    plots: bool = True
+    out: str | None = None
+    reference: ReferenceSpec = field(default_factory=ReferenceSpec)
+    variants: dict[str, dict[str, Any]] = field(default_factory=lambda: {"naive": {"integrator": "naive"},
+                                                                          "nee": {"integrator": "nee"}})
+    stress: dict[str, Any] | None = None
+    mitsuba: dict[str, Any] | None = None
+
+    @property
+    def out_dir(self) -> Path:
+        return Path(self.out or f"bench_out/{self.name}")
+
+
+_TOP_KEYS = {f.name for f in dataclasses.fields(BenchConfig)}
+
+
+def parse_bench_config(data: dict[str, Any], source: str = "config") -> BenchConfig:
+    """A :class:`BenchConfig` from a mapping; unknown keys are errors naming the key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping")
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(_TOP_KEYS))}")
+    cfg = BenchConfig()
+    for key, value in data.items():
+        if key == "reference":
+            ref = ReferenceSpec()
+            ref_keys = {f.name for f in dataclasses.fields(ReferenceSpec)}
+            bad = set(value or {}) - ref_keys
+            if bad:
+                raise ConfigError(f"{source}: unknown reference key(s) {sorted(bad)}; known: {sorted(ref_keys)}")
+            cfg.reference = dataclasses.replace(ref, **(value or {}))
+        elif key == "resolution" and value is not None:
+            cfg.resolution = (int(value), int(value)) if isinstance(value, int) else tuple(int(v) for v in value)
+        elif key == "spp":
+            cfg.spp = sorted(int(v) for v in value)
+        elif key == "variants":
+            if not isinstance(value, dict) or not value:
+                raise ConfigError(f"{source}: variants must be a non-empty mapping name -> settings")
+            cfg.variants = {str(k): dict(v or {}) for k, v in value.items()}
+            for k, v in cfg.variants.items():
+                variant_settings(v, f"{source}: variants.{k}")  # validate now
+        else:
+            setattr(cfg, key, value)
+    if cfg.baseline not in cfg.variants:
+        raise ConfigError(f"{source}: baseline {cfg.baseline!r} is not one of the variants {list(cfg.variants)}")
+    if not cfg.spp or min(cfg.spp) < 1:
+        raise ConfigError(f"{source}: spp ladder must be non-empty and >= 1")
+    return cfg
+
+
+def load_bench_config(path: str | Path) -> BenchConfig:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: config file not found")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: invalid YAML: {e}") from None
+    return parse_bench_config(data, str(p))
+
+
+def variant_settings(spec: dict[str, Any], where: str = "variant",
+                     max_depth: int | None = None) -> tuple[RenderSettings, dict[str, Any] | None]:
+    """RenderSettings and denoiser kwargs (None: off) of a variant mapping."""
+    spec = dict(spec)
+    den = spec.pop("denoise", None)
+    if den is True:
+        den = {}
+    elif den is False:
+        den = None
+    settings = RenderSettings(max_depth=max_depth)
+    try:
+        apply_mapping(settings, spec)
+        settings.validate()
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    return settings, den
+
+
+# ---------------------------------------------------------------------------- timing
+def synchronize(device: torch.device | str) -> None:
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+
+
+def prepare_scene(name: str, resolution: tuple[int, int] | None = None) -> Scene:
+    from torchpt.io.loaders import load_scene
+
+    scene = load_scene(name)
+    if resolution is not None:
+        scene.camera.width, scene.camera.height = int(resolution[0]), int(resolution[1])
+    return scene
+
+
+def timed_render(scene: Scene, spp: int, seed: int, device: str | torch.device, settings: RenderSettings):
+    """(RenderResult, wall seconds) with the device synchronised before and after."""
+    from torchpt.api import render
+
+    synchronize(device)
+    t0 = time.perf_counter()
+    res = render(scene, spp=spp, seed=seed, device=device, settings=settings)
+    synchronize(device)
+    return res, time.perf_counter() - t0
+
+
+def get_atrous() -> Callable[..., torch.Tensor] | None:
+    """``torchpt.denoise.atrous`` if the denoiser is merged, else None."""
+    try:
+        import torchpt.denoise as den  # noqa: PLC0415
+    except Exception:  # noqa: BLE001 - any import problem means "no denoiser"
+        return None
+    return getattr(den, "atrous", None)
+
+
+def _bchw(x: torch.Tensor) -> torch.Tensor:
+    return x.permute(2, 0, 1)[None].contiguous()
+
+
+def denoise_image(result, params: dict[str, Any], dtype: torch.dtype | None = None):
+    """Denoise a RenderResult's colour with its normal/position AOVs.
+
+    ``params`` are keyword arguments of ``atrous`` (levels, phi_color, ...), plus
+    ``use_albedo`` / ``use_variance`` (pass the albedo AOV / the pixel variance).
+
+    Returns (H, W, 3) float32 and the synchronised wall seconds, or raises
+    RuntimeError when ``torchpt.denoise.atrous`` is unavailable.
+    """
+    atrous = get_atrous()
+    if atrous is None:
+        raise RuntimeError("torchpt.denoise.atrous is not available")
+    params = dict(params)
+    extra: dict[str, torch.Tensor] = {}
+    if params.pop("use_albedo", False):
+        extra["albedo"] = _bchw(result.aovs["albedo"])
+    if params.pop("use_variance", False):  # luminance-ish variance of the pixel mean, B×1×H×W
+        extra["variance"] = _bchw(result.variance).mean(1, keepdim=True)
+    color = _bchw(result.color)
+    normal = _bchw(result.aovs["normal"])
+    position = _bchw(result.aovs["position"])
+    if dtype is not None:
+        color, normal, position = color.to(dtype), normal.to(dtype), position.to(dtype)
+        extra = {k: v.to(dtype) for k, v in extra.items()}
+    synchronize(color.device)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        out = atrous(color, normal, position, **extra, **params)
+    synchronize(color.device)
+    return out[0].permute(1, 2, 0).float(), time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------------------- metrics
+def relmse(x: torch.Tensor, ref: torch.Tensor, eps: float = RELMSE_EPS) -> float:
+    """Mean over pixels and channels of (x - ref)^2 / (ref^2 + eps), on linear HDR."""
+    x, ref = x.double().cpu(), ref.double().cpu()
+    return float(((x - ref) ** 2 / (ref ** 2 + eps)).mean())
+
+
+def _srgb_bchw(img: torch.Tensor, mode: str) -> torch.Tensor:
+    from torchpt.tonemap import tonemap
+
+    return tonemap(img.detach().float().cpu(), mode=mode).permute(2, 0, 1)[None]
+
+
+def psnr_ssim(x: torch.Tensor, ref: torch.Tensor, mode: str = "clamp") -> tuple[float, float]:
+    """PSNR (dB) and mean SSIM (11x11 window) on tone-mapped sRGB, via kornia.metrics."""
+    import kornia.metrics as km
+
+    a, b = _srgb_bchw(x, mode), _srgb_bchw(ref, mode)
+    psnr = float(km.psnr(a, b, 1.0))
+    win = 11 if min(a.shape[-2:]) >= 11 else (min(a.shape[-2:]) // 2) * 2 - 1
+    ssim = float(km.ssim(a, b, max(win, 1), max_val=1.0).mean())
+    return psnr, ssim
+
+
+def flip_error(x: torch.Tensor, ref: torch.Tensor, mode: str = "clamp") -> float | None:
+    """Mean LDR-FLIP (NVIDIA ``flip-evaluator``) on tone-mapped sRGB, or None if not installed."""
+    try:
+        import flip_evaluator as flip  # noqa: PLC0415
+    except Exception:  # noqa: BLE001
+        return None
+    a = _srgb_bchw(x, mode)[0].permute(1, 2, 0).numpy().astype(np.float32)
+    b = _srgb_bchw(ref, mode)[0].permute(1, 2, 0).numpy().astype(np.float32)
+    try:
+        _, mean, _ = flip.evaluate(b, a, "LDR")
+    except Exception:  # noqa: BLE001 - an API change must not break the benchmark
+        return None
+    return float(mean)
+
+
+def metrics(x: torch.Tensor, ref: torch.Tensor, mode: str = "clamp", use_flip: bool = True) -> dict[str, Any]:
+    psnr, ssim = psnr_ssim(x, ref, mode)
+    return {"relmse": relmse(x, ref), "psnr": psnr, "ssim": ssim,
+            "flip": flip_error(x, ref, mode) if use_flip else None}
+
+
+# ---------------------------------------------------------------------------- reference cache
+def _hash_tensor(h: "hashlib._Hash", t: Any) -> None:
+    if t is None:
+        h.update(b"none")
+        return
+    if isinstance(t, torch.Tensor):
+        a = t.detach().cpu().contiguous()
+        h.update(f"{tuple(a.shape)}:{a.dtype}".encode())
+        h.update(a.numpy().tobytes())
+    else:
+        h.update(repr(t).encode())
+
+
+def scene_hash(scene: Scene) -> str:
+    """sha256 over everything that changes the image: geometry, materials, camera, depth."""
+    h = hashlib.sha256()
+    for part in (scene.triangles, scene.spheres, scene.materials):
+        if part is None:
+            h.update(b"none")
+            continue
+        for f in dataclasses.fields(part):
+            if f.name in ("names", "object", "to_object"):
+                continue
+            h.update(f.name.encode())
+            _hash_tensor(h, getattr(part, f.name))
+    h.update(repr(dataclasses.asdict(scene.camera)).encode())
+    h.update(f"depth={scene.max_depth}".encode())
+    _hash_tensor(h, scene.background)
+    return h.hexdigest()
+
+
+def reference_key(scene: Scene, ref: ReferenceSpec, max_depth: int | None) -> str:
+    h = hashlib.sha256()
+    h.update(scene_hash(scene).encode())
+    h.update(json.dumps({"v": CACHE_VERSION, "spp": ref.spp, "integrator": ref.integrator, "seed": ref.seed,
+                         "max_depth": max_depth}, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def reference_image(scene: Scene, ref: ReferenceSpec, device: str | torch.device, max_depth: int | None = None,
+                    log: Callable[[str], None] = print) -> tuple[torch.Tensor, dict[str, Any]]:
+    """The converged reference (H, W, 3) float32 on the CPU and its metadata.
+
+    Cached as ``<cache>/<scene>-<key16>.npz`` keyed by :func:`reference_key`; the
+    metadata says whether it was a cache hit.
+    """
+    key = reference_key(scene, ref, max_depth)
+    cache = Path(ref.cache)
+    path = cache / f"{scene.name}-{key[:16]}.npz"
+    if path.is_file():
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            meta["cache_hit"] = True
+            return torch.from_numpy(z["color"]).float(), meta
+    log(f"  reference {scene.name}: rendering {ref.spp} spp ({ref.integrator}) -> {path}")
+    settings = RenderSettings(integrator=ref.integrator, max_depth=max_depth, batch_spp=ref.batch_spp)
+    res, wall = timed_render(scene, ref.spp, ref.seed, device, settings)
+    color = res.color.detach().float().cpu()
+    meta = {"key": key, "scene": scene.name, "spp": ref.spp, "integrator": ref.integrator, "seed": ref.seed,
+            "seconds": wall, "device": str(device), "nonfinite_paths": res.nonfinite_paths,
+            "mean_rel_stderr": float((res.variance.double().cpu().clamp_min(0).sqrt() /
+                                      (res.color.double().cpu().abs() + 1e-2)).mean()),
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, color=color.numpy(), variance=res.variance.detach().float().cpu().numpy(),
+                        meta=np.array(json.dumps(meta)))
+    os.replace(tmp, path)
+    meta["cache_hit"] = False
+    return color, meta
+
+
+# ---------------------------------------------------------------------------- the ladder
+def machine_info(device: str | torch.device) -> dict[str, Any]:
+    dev = torch.device(device)
+    info = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
+            "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(), "device": str(dev)}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["cpu"] = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    if dev.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(dev)
+    return info
+
+
+def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Render every (scene, variant, spp) point; returns ``{"points", "references", "skipped", "machine"}``."""
+    from torchpt.api import resolve_device
+
+    device = resolve_device(cfg.device)
+    points: list[dict[str, Any]] = []
+    skipped: dict[str, str] = {}
+    refs: dict[str, Any] = {}
+    has_denoiser = get_atrous() is not None
+    for scene_name in cfg.scenes:
+        scene = prepare_scene(scene_name, cfg.resolution)
+        depth = cfg.max_depth if cfg.max_depth is not None else scene.max_depth
+        ref, ref_meta = reference_image(scene, cfg.reference, device, depth, log)
+        refs[scene.name] = ref_meta
+        log(f"scene {scene.name}: {scene.camera.width}x{scene.camera.height}, depth {depth}, reference "
+            f"{'cached' if ref_meta['cache_hit'] else 'rendered'} ({ref_meta['spp']} spp)")
+        for vname, spec in cfg.variants.items():
+            settings, den = variant_settings(spec, f"variants.{vname}", depth)
+            if den is not None and not has_denoiser:
+                skipped[vname] = "torchpt.denoise.atrous is not available"
+                continue
+            if cfg.warmup:  # first-call costs (allocator, BVH build paths, kernel caches) off the clock
+                timed_render(scene, 1, cfg.seed + 7919, device, settings)
+            for spp in cfg.spp:
+                times, dtimes, first = [], [], None
+                for rep in range(max(1, int(cfg.repeats))):
+                    res, wall = timed_render(scene, spp, cfg.seed, device, settings)
+                    img, dt = res.color, 0.0
+                    if den is not None:
+                        try:
+                            img, dt = denoise_image(res, den)
+                        except (TypeError, RuntimeError) as e:
+                            skipped[vname] = f"denoiser failed: {e}"
+                            break
+                    times.append(res.time_seconds)
+                    dtimes.append(dt)
+                    if first is None:
+                        first = (res, img, wall)
+                if first is None:
+                    break
+                res, img, wall = first
+                render_s, denoise_s = statistics.median(times), statistics.median(dtimes)
+                m = metrics(img.detach().cpu(), ref, cfg.tonemap, cfg.flip)
+                n_paths = spp * scene.camera.width * scene.camera.height
+                p = {"scene": scene.name, "variant": vname, "spp": spp, "render_s": render_s,
+                     "denoise_s": denoise_s, "time_s": render_s + denoise_s, "wall_s": wall,
+                     "samples_per_s": n_paths / max(render_s, 1e-12), **m,
+                     "nonfinite_paths": int(res.nonfinite_paths), "device": str(device),
+                     "denoise": json.dumps(den) if den is not None else ""}
+                points.append(p)
+                log(f"  {vname:>16s} spp {spp:5d}: {p['time_s'] * 1e3:9.1f} ms  relMSE {m['relmse']:.3e}  "
+                    f"PSNR {m['psnr']:.2f}  SSIM {m['ssim']:.4f}")
+    return {"config": cfg.name, "points": points, "references": refs, "skipped": skipped,
+            "machine": machine_info(device)}
+
+
+# ---------------------------------------------------------------------------- read-offs
+def _curve(points: list[dict[str, Any]], scene: str, variant: str, metric: str = "relmse"):
+    pts = sorted((p for p in points if p["scene"] == scene and p["variant"] == variant), key=lambda p: p["spp"])
+    return [(float(p["time_s"]), float(p[metric]), int(p["spp"])) for p in pts]
+
+
+def time_at_error(curve: list[tuple[float, float, int]], err: float) -> tuple[float, str]:
+    """Time at which ``curve`` (sorted by spp) reaches ``err``, log-log interpolated.
+
+    The flag is '' (interpolated), '<=' (already reached at the first point: an upper
+    bound) or '~' (extrapolated past the last point with error ∝ 1/time, the Monte
+    Carlo rate).
+    """
+    if not curve:
+        return math.nan, "n/a"
+    t0, e0, _ = curve[0]
+    if e0 <= err:
+        return t0, "<="
+    for (ta, ea, _), (tb, eb, _) in zip(curve, curve[1:]):
+        if eb <= err < ea and ea > 0 and eb > 0:
+            f = (math.log(err) - math.log(ea)) / (math.log(eb) - math.log(ea))
+            return math.exp(math.log(ta) + f * (math.log(tb) - math.log(ta))), ""
+    tl, el, _ = curve[-1]
+    return tl * el / err, "~"
+
+
+def error_at_time(curve: list[tuple[float, float, int]], t: float) -> tuple[float, str]:
+    """Error of ``curve`` at time ``t``, log-log interpolated; '~' = extrapolated with error ∝ 1/time."""
+    if not curve:
+        return math.nan, "n/a"
+    by_t = sorted(curve)
+    if t < by_t[0][0]:
+        return by_t[0][1] * by_t[0][0] / t, "~"
+    for (ta, ea, _), (tb, eb, _) in zip(by_t, by_t[1:]):
+        if ta <= t <= tb and ta > 0 and ea > 0 and eb > 0:
+            f = 0.0 if tb == ta else (math.log(t) - math.log(ta)) / (math.log(tb) - math.log(ta))
+            return math.exp(math.log(ea) + f * (math.log(eb) - math.log(ea))), ""
+    tl, el, _ = by_t[-1]
+    return el * tl / t, "~" if t > tl else ""
+
+
+def readoffs(points: list[dict[str, Any]], baseline: str, metric: str = "relmse") -> list[dict[str, Any]]:
+    """Per scene and variant: equal-time error ratio and equal-error speed-up against ``baseline``.
+
+    The baseline's last ladder point (highest spp) sets the target time T and error E.
+    """
+    rows = []
+    for scene in dict.fromkeys(p["scene"] for p in points):
+        base = _curve(points, scene, baseline, metric)
+        if not base:
+            continue
+        t_b, e_b, spp_b = base[-1]
+        for variant in dict.fromkeys(p["variant"] for p in points if p["scene"] == scene):
+            cur = _curve(points, scene, variant, metric)
+            t_v, ft = time_at_error(cur, e_b)
+            e_v, fe = error_at_time(cur, t_b)
+            rows.append({"scene": scene, "variant": variant, "baseline": baseline, "baseline_spp": spp_b,
+                         "baseline_time_s": t_b, "baseline_error": e_b, "error_at_equal_time": e_v,
+                         "error_flag": fe, "error_ratio": e_b / e_v if e_v > 0 else math.inf,
+                         "time_at_equal_error_s": t_v, "time_flag": ft,
+                         "speedup": t_b / t_v if t_v > 0 else math.inf,
+                         "last_spp": cur[-1][2], "last_time_s": cur[-1][0], "last_error": cur[-1][1]})
+    return rows
+
+
+# ---------------------------------------------------------------------------- outputs
+def _ms(s: float) -> str:
+    return f"{s * 1e3:.1f} ms" if s < 10 else f"{s:.1f} s"
+
+
+def _bound(time_flag: str) -> str:
+    """Speed-up qualifier: a time that is an upper bound makes the speed-up a lower bound."""
+    return {"<=": "≥", "~": "~"}.get(time_flag, "")
+
+
+def summary_markdown(result: dict[str, Any], baseline: str) -> str:
+    pts = result["points"]
+    rows = readoffs(pts, baseline)
+    m = result["machine"]
+    out = [f"# Benchmark `{result['config']}`: time against error", "",
+           f"Machine: {m.get('gpu') or m['cpu']} ({m['device']}, {m['cpu_count']} CPU cores, torch "
+           f"{m['torch']}, {m['torch_threads']} threads), {m['date']}.", "",
+           "relMSE on linear HDR against the cached torchpt reference; PSNR/SSIM on clamp-tone-mapped sRGB. "
+           f"Read-offs against `{baseline}` at its highest spp: *equal time* = the variant's relMSE at the "
+           "baseline's time (× lower); *equal error* = the variant's time to the baseline's relMSE "
+           "(× faster). `~` = extrapolated with relMSE ∝ 1/time, `<=` = reached already at 1 spp.", ""]
+    for scene in dict.fromkeys(p["scene"] for p in pts):
+        ref = result["references"].get(scene, {})
+        out += [f"## {scene}", "", f"Reference: {ref.get('spp')} spp {ref.get('integrator')} "
+                f"(key `{str(ref.get('key', ''))[:16]}`).", "",
+                "| variant | spp | time | relMSE | PSNR | SSIM | samples/s | relMSE at equal time | × lower "
+                "| time to equal error | × faster |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        last = {}
+        for p in pts:
+            if p["scene"] == scene:
+                last[p["variant"]] = p
+        sentences = []
+        for r in (r for r in rows if r["scene"] == scene):
+            p = last[r["variant"]]
+            out.append(f"| {r['variant']} | {p['spp']} | {_ms(p['time_s'])} | {p['relmse']:.3e} | {p['psnr']:.2f} "
+                       f"| {p['ssim']:.4f} | {p['samples_per_s']:.3g} | {r['error_flag']}{r['error_at_equal_time']:.3e} "
+                       f"| {r['error_ratio']:.2f}× | {r['time_flag']}{_ms(r['time_at_equal_error_s'])} "
+                       f"| {_bound(r['time_flag'])}{r['speedup']:.2f}× |")
+            if r["variant"] != baseline:
+                sentences.append(f"- **{r['variant']}** reaches the error of {baseline} at {r['baseline_spp']} spp "
+                                 f"({r['baseline_error']:.3e}, {_ms(r['baseline_time_s'])}) in "
+                                 f"{r['time_flag']}{_ms(r['time_at_equal_error_s'])}, a {_bound(r['time_flag'])}{r['speedup']:.2f}× "
+                                 f"speed-up; at equal time its relMSE is {r['error_ratio']:.2f}× lower.")
+        out += [""] + sentences + [""]
+        if (Path(result.get("out_dir", ".")) / f"{scene}.png").is_file():
+            out += [f"![{scene}]({scene}.png)", ""]
+    if result.get("skipped"):
+        out += ["Skipped variants:", ""] + [f"- {k}: {v}" for k, v in result["skipped"].items()] + [""]
+    return "\n".join(out)
+
+
+def plot_scene(points: list[dict[str, Any]], scene: str, baseline: str, path: Path) -> bool:
+    """Log-log relMSE vs time, one curve per variant, with the read-off lines; False without matplotlib."""
+    try:
+        import matplotlib  # noqa: PLC0415
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt  # noqa: PLC0415
+    except Exception:  # noqa: BLE001
+        return False
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
+    variants = list(dict.fromkeys(p["variant"] for p in points if p["scene"] == scene))
+    for v in variants:
+        c = _curve(points, scene, v)
+        ax.loglog([x[0] for x in c], [x[1] for x in c], "o-", label=v, lw=2 if v == baseline else 1.2)
+        for t, e, s in c:
+            ax.annotate(str(s), (t, e), fontsize=6, xytext=(2, 2), textcoords="offset points")
+    rows = [r for r in readoffs(points, baseline) if r["scene"] == scene]
+    if rows:
+        t_b, e_b = rows[0]["baseline_time_s"], rows[0]["baseline_error"]
+        ax.axhline(e_b, color="gray", ls="--", lw=0.8, label=f"equal error ({baseline} @ {rows[0]['baseline_spp']} spp)")
+        ax.axvline(t_b, color="gray", ls=":", lw=0.8, label="equal time")
+        for r in rows:
+            if r["variant"] != baseline:
+                ax.plot([r["time_at_equal_error_s"]], [e_b], "kx", ms=6)
+                ax.plot([t_b], [r["error_at_equal_time"]], "k+", ms=8)
+    ax.set_xlabel("time per image (s, render + denoise)")
+    ax.set_ylabel("relMSE vs reference")
+    ax.set_title(f"{scene}: error vs time")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def write_outputs(result: dict[str, Any], out_dir: Path, baseline: str, plots: bool = True) -> list[Path]:
+    """points.json, points.csv, <scene>.png (optional), summary.md."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result["out_dir"] = str(out_dir)
+    result["readoffs"] = readoffs(result["points"], baseline)
+    written = []
+    p = out_dir / "points.json"
+    p.write_text(json.dumps(result, indent=2, default=str))
+    written.append(p)
+    p = out_dir / "points.csv"
+    if result["points"]:
+        with p.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(result["points"][0]))
+            w.writeheader()
+            w.writerows(result["points"])
+        written.append(p)
+    if plots:
+        for scene in dict.fromkeys(q["scene"] for q in result["points"]):
+            png = out_dir / f"{scene}.png"
+            if plot_scene(result["points"], scene, baseline, png):
+                written.append(png)
+    p = out_dir / "summary.md"
+    p.write_text(summary_markdown(result, baseline))
+    written.append(p)
+    return written
+
+
+def run_bench(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """The ladder plus outputs; returns the result dict (with ``written`` paths)."""
+    result = run_ladder(cfg, log)
+    result["written"] = [str(p) for p in write_outputs(result, cfg.out_dir, cfg.baseline, cfg.plots)]
+    return result
