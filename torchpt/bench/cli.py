@@ -1,0 +1,149 @@
+"""The ``torchpt bench`` subcommand and the entry points of ``scripts/bench_*.py``.
+
+``add_parser(subparsers)`` registers ``bench`` on the main CLI's subparsers;
+``run(args)`` executes it. A config's optional ``stress:`` and ``mitsuba:``
+sections run the stress part and the Mitsuba comparison after the ladder:
+
+    torchpt bench --config configs/bench/cpu-smoke.yaml
+    torchpt bench --config configs/bench/gpu-full.yaml --out bench_out/gpu
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from torchpt.errors import TorchptError
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    parts = text.lower().replace("x", " ").split()
+    vals = tuple(int(p) for p in parts)
+    return (vals[0], vals[0]) if len(vals) == 1 else (vals[0], vals[1])
+
+
+def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    p.add_argument("--config", required=True, help="a configs/bench/*.yaml file")
+    p.add_argument("--out", help="output folder (default: the config's out, or bench_out/<name>)")
+    p.add_argument("--device", help="override the config's device (cpu, cuda, auto)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--skip-ladder", action="store_true", help="only run the stress / mitsuba sections")
+    p.add_argument("--skip-stress", action="store_true")
+    p.add_argument("--skip-mitsuba", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``bench`` on an ``argparse`` subparsers object; returns its parser."""
+    p = subparsers.add_parser("bench", help="run time against error (spp ladder, reference, plots, summary)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _fill_bench(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a benchmark config; returns the exit status."""
+    from torchpt.bench.error import load_bench_config, run_bench
+
+    log = (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))
+    cfg = load_bench_config(args.config)
+    if args.out:
+        cfg.out = args.out
+    if args.device:
+        cfg.device = args.device
+    if args.no_plots:
+        cfg.plots = False
+    out = cfg.out_dir
+    if not args.skip_ladder:
+        result = run_bench(cfg, log)
+        log(f"wrote {', '.join(result['written'])}")
+    if cfg.stress and not args.skip_stress:
+        from torchpt.bench.stress import run_stress
+
+        st = dict(cfg.stress)
+        st.setdefault("device", cfg.device)
+        res = run_stress(out_dir=out / "stress", log=log, **st)
+        log(res["markdown"])
+    if cfg.mitsuba and not args.skip_mitsuba:
+        try:
+            import mitsuba  # noqa: F401
+        except ImportError:
+            log("mitsuba section skipped: `pip install torchpt[compare]` (mitsuba) is not installed")
+        else:
+            from torchpt.bench.compare import run_compare
+
+            mc = dict(cfg.mitsuba)
+            mc.setdefault("device", cfg.device if cfg.device != "auto" else _auto())
+            mc.setdefault("scenes", cfg.scenes)
+            mc["resolution"] = _resolution(str(mc.get("resolution", 64))) if not isinstance(
+                mc.get("resolution"), (list, tuple)) else tuple(mc["resolution"])
+            res = run_compare(out_dir=out / "mitsuba", log=log, **mc)
+            log(res["markdown"])
+    return 0
+
+
+def _auto() -> str:
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _fill_bench(argparse.ArgumentParser(prog="bench_error", description=__doc__,
+                                            formatter_class=argparse.RawDescriptionHelpFormatter))
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except TorchptError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def main_compare(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="compare_mitsuba", description="torchpt vs Mitsuba 3 (scalar_rgb)")
+    p.add_argument("--scenes", nargs="+", default=["cornell", "cornell-spheres"])
+    p.add_argument("--resolution", type=_resolution, default=(64, 64), metavar="WxH")
+    p.add_argument("--spp", type=int, default=256, help="total spp per renderer (split into chunks)")
+    p.add_argument("--chunks", type=int, default=8, help="independent renders per renderer (noise estimate)")
+    p.add_argument("--ref-spp", type=int, default=4096, help="spp of the Mitsuba reference for relMSE")
+    p.add_argument("--depth", type=int, default=None, help="max depth (default: the scene's)")
+    p.add_argument("--integrator", default="nee")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--mitsuba-threads", type=int, default=None)
+    p.add_argument("--out", default="bench_out/mitsuba")
+    args = p.parse_args(argv)
+    try:
+        import mitsuba  # noqa: F401
+    except ImportError:
+        print("error: mitsuba is not installed: pip install 'torchpt[compare]'", file=sys.stderr)
+        return 2
+    from torchpt.bench.compare import run_compare
+
+    res = run_compare(args.scenes, args.resolution, args.spp, args.chunks, args.ref_spp, Path(args.out),
+                      device=args.device, max_depth=args.depth, integrator=args.integrator,
+                      mitsuba_threads=args.mitsuba_threads)
+    print(res["markdown"])
+    return 0
+
+
+def main_stress(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_stress", description="numerical stress figures")
+    p.add_argument("--scene", default="cornell-spheres")
+    p.add_argument("--resolution", type=int, default=32)
+    p.add_argument("--spp", type=int, default=16)
+    p.add_argument("--depth", type=int, default=None)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default="bench_out/stress")
+    args = p.parse_args(argv)
+    from torchpt.bench.stress import run_stress
+
+    res = run_stress(scene=args.scene, resolution=args.resolution, spp=args.spp, max_depth=args.depth,
+                     device=args.device, out_dir=Path(args.out))
+    print(res["markdown"])
+    print(json.dumps({k: v for k, v in res.items() if k != "markdown"}, indent=1, default=str)[:4000])
+    return 0
