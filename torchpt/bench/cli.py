@@ -29,6 +29,8 @@ def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="a configs/bench/*.yaml file")
     p.add_argument("--out", help="output folder (default: the config's out, or bench_out/<name>)")
     p.add_argument("--device", help="override the config's device (cpu, cuda, auto)")
+    p.add_argument("--scenes", nargs="+", help="run only these scenes (override the config's list)")
+    p.add_argument("--variants", nargs="+", help="run only these variants (the baseline is always kept)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--skip-ladder", action="store_true", help="only run the stress / mitsuba sections")
     p.add_argument("--skip-stress", action="store_true")
@@ -58,6 +60,14 @@ def run(args: argparse.Namespace) -> int:
         cfg.device = args.device
     if args.no_plots:
         cfg.plots = False
+    if getattr(args, "scenes", None):
+        cfg.scenes = list(args.scenes)
+    if getattr(args, "variants", None):
+        unknown = set(args.variants) - set(cfg.variants)
+        if unknown:
+            raise TorchptError(f"unknown variant(s) {sorted(unknown)}; the config has {list(cfg.variants)}")
+        keep = set(args.variants) | {cfg.baseline}
+        cfg.variants = {k: v for k, v in cfg.variants.items() if k in keep}
     out = cfg.out_dir
     if not args.skip_ladder:
         result = run_bench(cfg, log)

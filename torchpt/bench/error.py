@@ -62,7 +62,8 @@ class BenchConfig:
     device: 'auto' | 'cpu' | 'cuda'. max_depth: None = the scene's DEPTH. spp: the
     ladder. repeats: timed runs per point (the median is reported; errors come from
     the first). variants: name -> RenderSettings fields plus optional ``denoise``
-    (a mapping of ``torchpt.denoise.atrous`` keyword arguments, or true).
+    (a mapping of ``torchpt.denoise.atrous`` keyword arguments, or true) and
+    ``max_spp`` (cap the ladder of a slow variant).
     baseline: the variant the read-offs compare against. stress / mitsuba: optional
     sections run by ``torchpt bench`` as well (see ``stress.py``, ``compare.py``).
     """
@@ -145,6 +146,7 @@ def variant_settings(spec: dict[str, Any], where: str = "variant",
                      max_depth: int | None = None) -> tuple[RenderSettings, dict[str, Any] | None]:
     """RenderSettings and denoiser kwargs (None: off) of a variant mapping."""
     spec = dict(spec)
+    spec.pop("max_spp", None)  # caps this variant's ladder (read by run_ladder)
     den = spec.pop("denoise", None)
     if den is True:
         den = {}
@@ -391,6 +393,8 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
             if cfg.warmup:  # first-call costs (allocator, BVH build paths, kernel caches) off the clock
                 timed_render(scene, 1, cfg.seed + 7919, device, settings)
             for spp in cfg.spp:
+                if spec.get("max_spp") is not None and spp > int(spec["max_spp"]):
+                    break
                 times, dtimes, first = [], [], None
                 for rep in range(max(1, int(cfg.repeats))):
                     res, wall = timed_render(scene, spp, cfg.seed, device, settings)

@@ -1,0 +1,134 @@
+"""The error ladder: metrics, read-offs, config, reference cache, outputs."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchpt.bench import error as E
+from torchpt.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def tiny_config(tmp_path: Path, **over) -> E.BenchConfig:
+    data = {"name": "tiny", "device": "cpu", "scenes": ["cornell"], "resolution": [8, 8], "max_depth": 3,
+            "spp": [1, 2], "warmup": False, "baseline": "naive", "plots": False, "flip": False,
+            "reference": {"spp": 8, "cache": str(tmp_path / "cache")}, "out": str(tmp_path / "out"),
+            "variants": {"naive": {"integrator": "naive"}, "nee": {"integrator": "nee"}}}
+    data.update(over)
+    return E.parse_bench_config(data, "tiny")
+
+
+class TestMetrics:
+    def test_relmse(self):
+        ref = torch.full((4, 4, 3), 1.0)
+        assert E.relmse(ref, ref) == 0.0
+        assert E.relmse(ref * 1.1, ref) == pytest.approx(0.01 / (1 + E.RELMSE_EPS), rel=1e-6)
+
+    def test_psnr_ssim(self):
+        ref = torch.rand(16, 16, 3, generator=torch.Generator().manual_seed(0))
+        psnr, ssim = E.psnr_ssim(ref + 0.01, ref)
+        assert 30 < psnr < 50 and 0.9 < ssim <= 1.0
+        psnr2, ssim2 = E.psnr_ssim(ref + 0.1, ref)
+        assert psnr2 < psnr and ssim2 < ssim
+
+    def test_metrics_dict(self):
+        ref = torch.rand(12, 12, 3, generator=torch.Generator().manual_seed(1))
+        m = E.metrics(ref * 0.9, ref, use_flip=False)
+        assert set(m) == {"relmse", "psnr", "ssim", "flip"} and m["flip"] is None
+
+
+class TestReadoffs:
+    @staticmethod
+    def points():
+        pts = []
+        for spp in (1, 2, 4, 8):  # baseline: error 1/spp, 1 s per spp; fast: 4x cheaper, same error per spp
+            pts.append({"scene": "s", "variant": "base", "spp": spp, "time_s": float(spp), "relmse": 1.0 / spp})
+            pts.append({"scene": "s", "variant": "fast", "spp": spp, "time_s": spp / 4.0, "relmse": 1.0 / spp})
+        return pts
+
+    def test_speedup_and_error_ratio(self):
+        rows = {r["variant"]: r for r in E.readoffs(self.points(), "base")}
+        assert rows["base"]["speedup"] == pytest.approx(1.0)
+        fast = rows["fast"]
+        assert fast["speedup"] == pytest.approx(4.0)
+        assert fast["time_flag"] == ""
+        assert fast["error_ratio"] == pytest.approx(4.0)  # at 8 s the fast variant is extrapolated
+        assert fast["error_flag"] == "~"
+
+    def test_flags(self):
+        curve = [(1.0, 1.0, 1), (2.0, 0.5, 2)]
+        assert E.time_at_error(curve, 2.0) == (1.0, "<=")
+        t, f = E.time_at_error(curve, 0.25)
+        assert f == "~" and t == pytest.approx(4.0)
+        t, f = E.time_at_error(curve, 0.7071067811865476)
+        assert f == "" and t == pytest.approx(math.sqrt(2))
+
+    def test_summary_sentence(self):
+        res = {"config": "c", "points": [dict(p, psnr=1.0, ssim=0.5, samples_per_s=1.0) for p in self.points()],
+               "references": {}, "skipped": {}, "machine": E.machine_info("cpu")}
+        md = E.summary_markdown(res, "base")
+        assert "**fast** reaches the error of base at 8 spp" in md and "4.00× speed-up" in md
+
+
+class TestConfig:
+    def test_unknown_key(self, tmp_path):
+        with pytest.raises(ConfigError, match="unknown key"):
+            E.parse_bench_config({"scenes": ["cornell"], "bogus": 1})
+
+    def test_bad_variant_and_baseline(self):
+        with pytest.raises(ConfigError, match="variants.x"):
+            E.parse_bench_config({"variants": {"x": {"integrator": "magic"}}, "baseline": "x"})
+        with pytest.raises(ConfigError, match="baseline"):
+            E.parse_bench_config({"variants": {"nee": {}}, "baseline": "naive"})
+
+    @pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs" / "bench").glob("*.yaml")))
+    def test_shipped_configs_parse(self, name):
+        cfg = E.load_bench_config(ROOT / "configs" / "bench" / name)
+        assert cfg.spp == sorted(cfg.spp) and cfg.baseline in cfg.variants
+
+    def test_denoise_variant(self):
+        s, den = E.variant_settings({"integrator": "nee", "denoise": {"levels": 3}, "sort_materials": False})
+        assert s.integrator == "nee" and not s.sort_materials and den == {"levels": 3}
+        assert E.variant_settings({"denoise": True})[1] == {}
+
+
+class TestReference:
+    def test_cache_hit_and_key(self, tmp_path):
+        scene = E.prepare_scene("cornell", (6, 6))
+        ref = E.ReferenceSpec(spp=2, cache=str(tmp_path))
+        img, meta = E.reference_image(scene, ref, "cpu", 2, log=lambda s: None)
+        assert not meta["cache_hit"] and img.shape == (6, 6, 3)
+        img2, meta2 = E.reference_image(scene, ref, "cpu", 2, log=lambda s: None)
+        assert meta2["cache_hit"] and torch.equal(img, img2)
+        k = E.reference_key(scene, ref, 2)
+        assert E.reference_key(scene, E.ReferenceSpec(spp=4), 2) != k
+        assert E.reference_key(scene, ref, 3) != k
+        scene.materials.base_color[1, 0] = 0.5
+        assert E.reference_key(scene, ref, 2) != k
+        other = E.prepare_scene("cornell", (6, 7))
+        assert E.scene_hash(other) != E.scene_hash(E.prepare_scene("cornell", (6, 6)))
+
+
+def test_run_bench_writes_outputs(tmp_path):
+    cfg = tiny_config(tmp_path, variants={"naive": {"integrator": "naive"}, "nee": {"integrator": "nee"},
+                                          "nee+dn": {"integrator": "nee", "denoise": {}}})
+    res = E.run_bench(cfg, log=lambda s: None)
+    out = Path(cfg.out)
+    pts = json.loads((out / "points.json").read_text())["points"]
+    n_variants = 3 if E.get_atrous() is not None else 2
+    assert len(pts) == 2 * n_variants
+    for p in pts:
+        assert p["time_s"] == pytest.approx(p["render_s"] + p["denoise_s"])
+        assert p["relmse"] >= 0 and math.isfinite(p["psnr"]) and p["nonfinite_paths"] == 0
+    header = (out / "points.csv").read_text().splitlines()[0]
+    assert "relmse" in header and "denoise_s" in header
+    md = (out / "summary.md").read_text()
+    assert "## cornell" in md and "× faster" in md
+    if n_variants == 2:
+        assert "nee+dn" in res["skipped"]
