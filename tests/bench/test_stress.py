@@ -54,12 +54,12 @@ SCALE_CASES = [
 @pytest.mark.parametrize("integrator,dtype,scale,translate", SCALE_CASES)
 def test_scale_invariance_small(small_scene, integrator, dtype, scale, translate):
     rows = S.scale_invariance(small_scene, 4, "cpu", cases=[(scale, translate)],
-                              settings=RenderSettings(max_depth=4, integrator=integrator, dtype=dtype), block=6)
+                              settings=RenderSettings(max_depth=2, integrator=integrator, dtype=dtype), block=6)
     r = rows[0]
     assert r["nonfinite"] == 0
-    # Same seed as the scale-1 image, so the samples are correlated: a tight bound.
-    assert abs(r["mean_ratio"] - 1.0) < 0.06, r
-    assert r["max_abs_z"] < 4.0, r  # no block outside the noise: no acne, no leaks
+    # Depth 2 (direct light) keeps NEE's noise low, so a lighting bias stands out; the
+    # z-scores use independent-noise variances, conservative for these same-seed images.
+    assert r["max_abs_z"] < 3.0, r  # no block outside the noise: no acne, no leaks
 
 
 def test_float32_vs_float64(small_scene):

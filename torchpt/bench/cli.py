@@ -125,6 +125,8 @@ def main_compare(argv: list[str] | None = None) -> int:
     p.add_argument("--integrator", default="nee")
     p.add_argument("--device", default="cpu")
     p.add_argument("--mitsuba-threads", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads for both renderers (torch.set_num_threads and Mitsuba's pool)")
     p.add_argument("--out", default="bench_out/mitsuba")
     args = p.parse_args(argv)
     try:
@@ -134,6 +136,11 @@ def main_compare(argv: list[str] | None = None) -> int:
         return 2
     from torchpt.bench.compare import run_compare
 
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        args.mitsuba_threads = args.mitsuba_threads or args.threads
     res = run_compare(args.scenes, args.resolution, args.spp, args.chunks, args.ref_spp, Path(args.out),
                       device=args.device, max_depth=args.depth, integrator=args.integrator,
                       mitsuba_threads=args.mitsuba_threads)

@@ -91,7 +91,8 @@ def compare_scene(scene_name: str, resolution: tuple[int, int], spp: int, chunks
         res, wall = timed_render(scene, per, seed + k, device, settings)
         t_imgs.append(res.color.double().cpu().numpy())
         t_times.append(wall)
-    log(f"  torchpt  {scene.name}: {chunks}x{per} spp in {sum(t_times):.1f} s")
+    log(f"  torchpt  {scene.name}: {chunks}x{per} spp in {sum(t_times):.1f} s "
+        f"(chunks {', '.join(f'{t:.1f}' for t in t_times)})")
     # -- mitsuba chunks (scene construction off the clock, as torchpt's scene load is)
     t0 = time.perf_counter()
     mscene = load_mitsuba_scene(scene, spp=per, max_depth=depth)
@@ -140,7 +141,8 @@ def compare_scene(scene_name: str, resolution: tuple[int, int], spp: int, chunks
 
 def comparison_markdown(results: list[dict[str, Any]], machine: dict[str, Any]) -> str:
     lines = [f"Machine: {machine.get('gpu') or machine['cpu']}, {machine['cpu_count']} CPU cores, torch "
-             f"{machine['torch']} ({machine['torch_threads']} threads), {machine['date']}.", "",
+             f"{machine['torch']} ({machine['torch_threads']} threads), Mitsuba threads "
+             f"{machine.get('mitsuba_threads', '?')}, {machine['date']}.", "",
              "| scene | res | spp (chunks) | depth | torchpt mean | Mitsuba mean | Δ mean (±1σ) | 16×16 blocks | "
              "mean z² (expect) | max abs z | frac abs z>3 |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
@@ -168,6 +170,11 @@ def run_compare(scenes: list[str], resolution: tuple[int, int], spp: int, chunks
     results = [compare_scene(s, resolution, spp, chunks, ref_spp, max_depth, integrator, device,
                              mitsuba_threads=mitsuba_threads, out_dir=out_dir, log=log) for s in scenes]
     machine = machine_info(device)
+    try:
+        import drjit as dr
+        machine["mitsuba_threads"] = int(dr.thread_count())
+    except Exception:  # noqa: BLE001
+        pass
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "compare_mitsuba.json").write_text(json.dumps({"machine": machine, "results": results}, indent=2))
     md = comparison_markdown(results, machine)

@@ -98,7 +98,9 @@ def scale_invariance(scene: Scene, spp: int, device: str = "cpu", seed: int = 5,
         res, wall = (base, 0.0) if (s, t) == (1.0, 0.0) else timed_render(transform_scene(scene, s, t), spp, seed,
                                                                        device, settings)
         col, var = res.color.double().cpu().numpy(), res.variance.double().cpu().numpy()
+        z_mean = (col.mean() - b_col.mean()) / max(math.sqrt((var.sum() + b_var.sum())) / col.size, 1e-30)
         rows.append({"scale": s, "translate": t, "mean": float(col.mean()), "mean_ratio": float(col.mean() / b_col.mean()),
+                     "z_mean": float(z_mean),
                      "max_abs_diff": float(np.abs(col - b_col).max()),
                      "nonfinite": _nonfinite(res), **block_z(col, b_col, var, b_var, block)})
     return rows
@@ -221,11 +223,11 @@ def denoise_precision(scene: Scene, spp: int, device: str = "cpu", params: dict[
 # ---------------------------------------------------------------------------- report
 def stress_markdown(r: dict[str, Any]) -> str:
     lines = [f"Scene `{r['scene']}` at {r['resolution']}×{r['resolution']}, {r['spp']} spp, device {r['device']}.", "",
-             "| scale | translate | mean | mean ratio | max abs z (16×16 blocks) | mean z² | NaN/Inf |",
-             "|---|---|---|---|---|---|---|"]
+             "| scale | translate | mean | mean ratio | z of the mean | max abs z (16×16 blocks) | mean z² | NaN/Inf |",
+             "|---|---|---|---|---|---|---|---|"]
     for row in r["scale"]:
-        lines.append(f"| {row['scale']:g} | {row['translate']:g} | {row['mean']:.5f} | {row['mean_ratio']:.5f} | "
-                     f"{row['max_abs_z']:.2f} | {row['mean_z2']:.3f} | {row['nonfinite']} |")
+        lines.append(f"| {row['scale']:g} | {row['translate']:g} | {row['mean']:.5f} | {row['mean_ratio']:.4f} | "
+                     f"{row['z_mean']:+.2f} | {row['max_abs_z']:.2f} | {row['mean_z2']:.3f} | {row['nonfinite']} |")
     p = r["precision"]
     lines += ["", f"float32 vs float64, same paths: max |Δ| = {p['max_abs_diff']:.3e}, mean |Δ| = "
               f"{p['mean_abs_diff']:.3e} ({100 * p['rel_mean_abs_diff']:.4f}% of the mean), pixels with "
