@@ -35,6 +35,7 @@ def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--skip-ladder", action="store_true", help="only run the stress / mitsuba sections")
     p.add_argument("--skip-stress", action="store_true")
     p.add_argument("--skip-mitsuba", action="store_true")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (torch.set_num_threads)")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -54,6 +55,10 @@ def run(args: argparse.Namespace) -> int:
 
     log = (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))
     cfg = load_bench_config(args.config)
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
     if args.out:
         cfg.out = args.out
     if args.device:
@@ -156,7 +161,12 @@ def main_stress(argv: list[str] | None = None) -> int:
     p.add_argument("--depth", type=int, default=None)
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default="bench_out/stress")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = p.parse_args(argv)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     from torchpt.bench.stress import run_stress
 
     res = run_stress(scene=args.scene, resolution=args.resolution, spp=args.spp, max_depth=args.depth,

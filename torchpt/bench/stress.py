@@ -115,6 +115,7 @@ def precision(scene: Scene, spp: int, device: str = "cpu", seed: int = 3,
     a, b = r32.color.double().cpu(), r64.color.double().cpu()
     d = (a - b).abs()
     return {"max_abs_diff": float(d.max()), "mean_abs_diff": float(d.mean()), "mean_f64": float(b.mean()),
+            "mean_f32": float(a.mean()), "p99_abs_diff": float(d.flatten().quantile(0.99)),
             "rel_mean_abs_diff": float(d.mean() / b.mean()),
             "frac_pixels_diff_gt_1e-3": float((d.amax(-1) > 1e-3).double().mean()),
             "seconds_f32": t32, "seconds_f64": t64, "nonfinite": _nonfinite(r32) + _nonfinite(r64)}
@@ -230,7 +231,8 @@ def stress_markdown(r: dict[str, Any]) -> str:
                      f"{row['z_mean']:+.2f} | {row['max_abs_z']:.2f} | {row['mean_z2']:.3f} | {row['nonfinite']} |")
     p = r["precision"]
     lines += ["", f"float32 vs float64, same paths: max |Δ| = {p['max_abs_diff']:.3e}, mean |Δ| = "
-              f"{p['mean_abs_diff']:.3e} ({100 * p['rel_mean_abs_diff']:.4f}% of the mean), pixels with "
+              f"{p['mean_abs_diff']:.3e} ({100 * p['rel_mean_abs_diff']:.4f}% of the mean), 99th percentile "
+              f"{p['p99_abs_diff']:.3e}; image means f32 {p['mean_f32']:.5f} / f64 {p['mean_f64']:.5f}; pixels with "
               f"|Δ| > 1e-3: {100 * p['frac_pixels_diff_gt_1e-3']:.2f}%.", "",
               "| scene | integrator | samples | NaN/Inf paths | NaN/Inf pixels |", "|---|---|---|---|---|"]
     for row in r["nonfinite"]:
