@@ -61,6 +61,14 @@ class TestReadoffs:
         assert fast["error_ratio"] == pytest.approx(4.0)  # at 8 s the fast variant is extrapolated
         assert fast["error_flag"] == "~"
 
+    def test_fit_time_smooths_noise(self):
+        a, b = E.fit_time([1, 2, 4, 8], [1.1, 1.9, 4.2, 7.9])
+        assert a >= 0 and b == pytest.approx(1.0, rel=0.1)
+        pts = [{"scene": "s", "variant": "v", "spp": n, "time_s": t, "relmse": 1.0 / n}
+               for n, t in ((1, 0.5), (2, 0.2), (4, 0.9), (8, 1.6))]
+        times = [c[0] for c in E._curve(pts, "s", "v")]
+        assert times == sorted(times)
+
     def test_flags(self):
         curve = [(1.0, 1.0, 1), (2.0, 0.5, 2)]
         assert E.time_at_error(curve, 2.0) == (1.0, "<=")

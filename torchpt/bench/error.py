@@ -428,9 +428,28 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
 
 
 # ---------------------------------------------------------------------------- read-offs
-def _curve(points: list[dict[str, Any]], scene: str, variant: str, metric: str = "relmse"):
+def fit_time(spp: list[int], times: list[float]) -> tuple[float, float]:
+    """Least-squares ``time = a + b * spp`` with a, b >= 0 (fixed cost + per-sample cost)."""
+    x, y = np.asarray(spp, np.float64), np.asarray(times, np.float64)
+    if len(x) < 2 or np.ptp(x) == 0:
+        return 0.0, float(y.mean() / max(x.mean(), 1.0))
+    b, a = np.polyfit(x, y, 1)
+    if a < 0:  # through the origin
+        a, b = 0.0, float((x * y).sum() / (x * x).sum())
+    if b < 0:
+        a, b = float(y.mean()), 0.0
+    return float(a), float(b)
+
+
+def _curve(points: list[dict[str, Any]], scene: str, variant: str, metric: str = "relmse", smooth: bool = True):
+    """[(time, error, spp)] sorted by spp. ``smooth``: times from :func:`fit_time`, so
+    that timing noise (a busy machine) cannot make the curve run backwards in time."""
     pts = sorted((p for p in points if p["scene"] == scene and p["variant"] == variant), key=lambda p: p["spp"])
-    return [(float(p["time_s"]), float(p[metric]), int(p["spp"])) for p in pts]
+    times = [float(p["time_s"]) for p in pts]
+    if smooth and len(pts) >= 2:
+        a, b = fit_time([p["spp"] for p in pts], times)
+        times = [a + b * p["spp"] for p in pts]
+    return [(t, float(p[metric]), int(p["spp"])) for t, p in zip(times, pts)]
 
 
 def time_at_error(curve: list[tuple[float, float, int]], err: float) -> tuple[float, str]:
@@ -468,19 +487,21 @@ def error_at_time(curve: list[tuple[float, float, int]], t: float) -> tuple[floa
     return el * tl / t, "~" if t > tl else ""
 
 
-def readoffs(points: list[dict[str, Any]], baseline: str, metric: str = "relmse") -> list[dict[str, Any]]:
+def readoffs(points: list[dict[str, Any]], baseline: str, metric: str = "relmse",
+             smooth: bool = True) -> list[dict[str, Any]]:
     """Per scene and variant: equal-time error ratio and equal-error speed-up against ``baseline``.
 
     The baseline's last ladder point (highest spp) sets the target time T and error E.
+    With ``smooth`` the times are the fitted ``a + b * spp`` of each variant.
     """
     rows = []
     for scene in dict.fromkeys(p["scene"] for p in points):
-        base = _curve(points, scene, baseline, metric)
+        base = _curve(points, scene, baseline, metric, smooth)
         if not base:
             continue
         t_b, e_b, spp_b = base[-1]
         for variant in dict.fromkeys(p["variant"] for p in points if p["scene"] == scene):
-            cur = _curve(points, scene, variant, metric)
+            cur = _curve(points, scene, variant, metric, smooth)
             t_v, ft = time_at_error(cur, e_b)
             e_v, fe = error_at_time(cur, t_b)
             rows.append({"scene": scene, "variant": variant, "baseline": baseline, "baseline_spp": spp_b,
@@ -512,7 +533,9 @@ def summary_markdown(result: dict[str, Any], baseline: str) -> str:
            "relMSE on linear HDR against the cached torchpt reference; PSNR/SSIM on clamp-tone-mapped sRGB. "
            f"Read-offs against `{baseline}` at its highest spp: *equal time* = the variant's relMSE at the "
            "baseline's time (× lower); *equal error* = the variant's time to the baseline's relMSE "
-           "(× faster). `~` = extrapolated with relMSE ∝ 1/time, `<=` = reached already at 1 spp.", ""]
+           "(× faster). Read-off times come from a least-squares fit time = a + b·spp per variant (fixed cost "
+           "+ per-sample cost), so timing noise cannot reverse a curve; the table's time column is measured. "
+           "`~` = extrapolated with relMSE ∝ 1/time, `<=` = reached already at the first ladder point.", ""]
     for scene in dict.fromkeys(p["scene"] for p in pts):
         ref = result["references"].get(scene, {})
         out += [f"## {scene}", "", f"Reference: {ref.get('spp')} spp {ref.get('integrator')} "
@@ -555,8 +578,11 @@ def plot_scene(points: list[dict[str, Any]], scene: str, baseline: str, path: Pa
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
     variants = list(dict.fromkeys(p["variant"] for p in points if p["scene"] == scene))
     for v in variants:
-        c = _curve(points, scene, v)
-        ax.loglog([x[0] for x in c], [x[1] for x in c], "o-", label=v, lw=2 if v == baseline else 1.2)
+        c = _curve(points, scene, v, smooth=False)
+        fit = _curve(points, scene, v)
+        line = ax.loglog([x[0] for x in c], [x[1] for x in c], "o", label=v, ms=5 if v == baseline else 4)[0]
+        ax.loglog([x[0] for x in fit], [x[1] for x in fit], "-", color=line.get_color(), lw=2 if v == baseline else 1.2,
+                  alpha=0.7)
         for t, e, s in c:
             ax.annotate(str(s), (t, e), fontsize=6, xytext=(2, 2), textcoords="offset points")
     rows = [r for r in readoffs(points, baseline) if r["scene"] == scene]
@@ -568,7 +594,7 @@ def plot_scene(points: list[dict[str, Any]], scene: str, baseline: str, path: Pa
             if r["variant"] != baseline:
                 ax.plot([r["time_at_equal_error_s"]], [e_b], "kx", ms=6)
                 ax.plot([t_b], [r["error_at_equal_time"]], "k+", ms=8)
-    ax.set_xlabel("time per image (s, render + denoise)")
+    ax.set_xlabel("time per image (s, render + denoise; dots measured, lines fitted a + b·spp)")
     ax.set_ylabel("relMSE vs reference")
     ax.set_title(f"{scene}: error vs time")
     ax.grid(True, which="both", alpha=0.3)
