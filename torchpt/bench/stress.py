@@ -114,7 +114,9 @@ def precision(scene: Scene, spp: int, device: str = "cpu", seed: int = 3,
     r64, t64 = timed_render(scene, spp, seed, device, dataclasses.replace(settings, dtype="float64"))
     a, b = r32.color.double().cpu(), r64.color.double().cpu()
     d = (a - b).abs()
-    return {"max_abs_diff": float(d.max()), "mean_abs_diff": float(d.mean()), "mean_f64": float(b.mean()),
+    var = r32.variance.double().cpu().sum() + r64.variance.double().cpu().sum()
+    z_mean = float((a.mean() - b.mean()) / (var.sqrt() / a.numel()).clamp_min(1e-30))
+    return {"z_mean": z_mean, "max_abs_diff": float(d.max()), "mean_abs_diff": float(d.mean()), "mean_f64": float(b.mean()),
             "mean_f32": float(a.mean()), "p99_abs_diff": float(d.flatten().quantile(0.99)),
             "rel_mean_abs_diff": float(d.mean() / b.mean()),
             "frac_pixels_diff_gt_1e-3": float((d.amax(-1) > 1e-3).double().mean()),
@@ -232,7 +234,8 @@ def stress_markdown(r: dict[str, Any]) -> str:
     p = r["precision"]
     lines += ["", f"float32 vs float64, same paths: max |Δ| = {p['max_abs_diff']:.3e}, mean |Δ| = "
               f"{p['mean_abs_diff']:.3e} ({100 * p['rel_mean_abs_diff']:.4f}% of the mean), 99th percentile "
-              f"{p['p99_abs_diff']:.3e}; image means f32 {p['mean_f32']:.5f} / f64 {p['mean_f64']:.5f}; pixels with "
+              f"{p['p99_abs_diff']:.3e}; image means f32 {p['mean_f32']:.5f} / f64 {p['mean_f64']:.5f} "
+              f"(z {p['z_mean']:+.2f}, independent-noise bound); pixels with "
               f"|Δ| > 1e-3: {100 * p['frac_pixels_diff_gt_1e-3']:.2f}%.", "",
               "| scene | integrator | samples | NaN/Inf paths | NaN/Inf pixels |", "|---|---|---|---|---|"]
     for row in r["nonfinite"]:
