@@ -83,6 +83,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if scene.device != dev or scene.materials.base_color.dtype != dtype:
         scene = scene.to(dev, dtype)
     total = int(settings.spp or scene.spp)
+    scene, shift = scene.recentered()  # far-away scenes are traced near the origin
     cam = scene.camera
     W, H = cam.width, cam.height
     tracer = PathTracer(scene, settings, profile_stages=profile_stages)
@@ -114,7 +115,11 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     elapsed = time.perf_counter() - t0
-    return RenderResult(color=film.color(), variance=film.variance(), aovs=film.aovs(), spp=film.samples,
+    aovs = film.aovs()
+    if bool(shift.abs().max() > 0):
+        hit = aovs["depth"] > 0
+        aovs["position"] = torch.where(hit, aovs["position"] + shift.to(aovs["position"]), aovs["position"])
+    return RenderResult(color=film.color(), variance=film.variance(), aovs=aovs, spp=film.samples,
                         seed=settings.seed, scene_name=scene.name, time_seconds=elapsed, interrupted=interrupted,
                         nonfinite_paths=int(film.nonfinite), stage_seconds=dict(tracer.timer.seconds),
                         settings={**dataclasses.asdict(settings), "spp": total, "batch_spp": batch_spp,

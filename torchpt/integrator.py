@@ -129,6 +129,7 @@ class PathTracer:
         self.surfaces = SurfaceEvaluator(scene)
         self.plan = plan_scene(scene, settings)
         self.timer = StageTimer(profile_stages, scene.device)
+        self.extent = scene.extent()
         self.lights = None
         if settings.integrator == "nee" and self.plan.has_emitters:
             lights = LightSampler(scene)
@@ -322,7 +323,7 @@ class PathTracer:
         ok = ((bs.wo[:, 2] * wi[:, 2] < 0) == (cos_o_geo * cos_i_geo < 0)) & (cos_o_geo != 0)
         weight = torch.where(ok[:, None], bs.weight, torch.zeros_like(bs.weight))
         side = torch.where(cos_o_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
-        out = {"direction": wo, "origin": offset_origin(surf.position, ng * side), "weight": weight,
+        out = {"direction": wo, "origin": offset_origin(surf.position, ng * side, self.extent), "weight": weight,
                "pdf": bs.pdf, "delta": bs.delta}
         if self.lights is not None and bsdf.has_smooth:
             out["shadow"] = self._light_sample(bsdf, rays, surf, mid, wi, wi_w, cos_i_geo, s, t, u[:, 4:7], valid)
@@ -349,7 +350,7 @@ class PathTracer:
         usable = usable & (contrib.detach().abs().amax(-1) > 0)
         idx = usable.nonzero().squeeze(1)
         side = torch.where(cos_l_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
-        origin = offset_origin(rows(surf.position, idx), rows(ng * side, idx))
+        origin = offset_origin(rows(surf.position, idx), rows(ng * side, idx), self.extent)
         # Stop short of the light's own surface; the relative margin exceeds float error.
         t_max = rows(ls.distance, idx) * (1.0 - 1e-4)
         return origin, rows(wl, idx), t_max, rows(rays.path, idx), rows(contrib, idx)

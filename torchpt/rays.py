@@ -105,22 +105,28 @@ class SurfaceBatch:
 # Wächter & Binder, "A Fast and Robust Method for Avoiding Self-Intersection"
 # (Ray Tracing Gems, ch. 6): move the origin a fixed number of float32 ulps off the
 # surface, so the offset scales with the hit point's magnitude, plus a small absolute
-# offset near the origin where ulps vanish.
+# offset near the origin where ulps vanish. One change: the absolute part scales with
+# the scene's extent (their 1/65536 assumes unit-sized scenes and jumps through the
+# 1e-5-thick walls of a Cornell box scaled by 1e-3). 256 ulps can exceed a thin wall
+# far from the origin; the renderer therefore traces far-away scenes recentred
+# (``Scene.recentered``), where the same walls are thousands of ulps thick.
 _ORIGIN = 1.0 / 32.0
 _FLOAT_SCALE = 1.0 / 65536.0
 _INT_SCALE = 256.0
 
 
-def offset_origin(p: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+def offset_origin(p: torch.Tensor, n: torch.Tensor, extent: float = 1.0) -> torch.Tensor:
     """Spawn point for a ray leaving ``p`` (N, 3) to the side of ``n`` (N, 3).
 
-    ``n`` is the geometric normal flipped to the side the new ray travels. float32
-    uses integer ulp offsets; other dtypes a relative offset of the same size.
+    ``n`` is the geometric normal flipped to the side the new ray travels; ``extent``
+    the scene's size (the largest side of its bounding box). float32 uses integer ulp
+    offsets; other dtypes a relative offset of the same size.
     """
+    absolute = _FLOAT_SCALE * extent
     if p.dtype == torch.float32:
         of_i = (_INT_SCALE * n).to(torch.int32)
         p_bits = p.view(torch.int32)
         p_i = torch.where(p < 0, p_bits - of_i, p_bits + of_i).view(torch.float32)
-        return torch.where(p.abs() < _ORIGIN, p + _FLOAT_SCALE * n, p_i)
+        return torch.where(p.abs() < _ORIGIN * extent, p + absolute * n, p_i)
     eps = torch.finfo(p.dtype).eps * _INT_SCALE
-    return p + n * (p.abs() * eps + _FLOAT_SCALE * torch.finfo(p.dtype).eps / torch.finfo(torch.float32).eps)
+    return p + n * (p.abs() * eps + absolute * torch.finfo(p.dtype).eps / torch.finfo(torch.float32).eps)

@@ -184,7 +184,63 @@ class Scene:
                                                    for f in dataclasses.fields(obj)})
             return obj
 
-        return move(self)
+        out = move(self)
+        if out.spheres is not None and dtype != torch.float32:
+            # The stored inverse was rounded to float32; rounding errors of 1e-7 between
+            # to_world and to_object would dwarf a float64 spawn offset (self-hits).
+            tw = out.spheres.to_world
+            full = torch.cat([tw, torch.tensor([0, 0, 0, 1], dtype=dtype, device=tw.device).expand(len(tw), 1, 4)], 1)
+            out.spheres = dataclasses.replace(out.spheres, to_object=torch.linalg.inv(full)[:, :3, :])
+        return out
+
+    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """World AABB (min (3,), max (3,)) of all geometry, float64 on the CPU."""
+        lo, hi = [], []
+        if self.objects is not None and len(self.objects):
+            lo.append(self.objects.bbox_min.double().amin(0).cpu())
+            hi.append(self.objects.bbox_max.double().amax(0).cpu())
+        if self.spheres is not None and len(self.spheres):
+            # |A x| <= 0.5 * row norms of A for |x| <= 0.5: the ellipsoid's exact AABB.
+            A = self.spheres.to_world[:, :, :3].double().cpu()
+            c = self.spheres.to_world[:, :, 3].double().cpu()
+            half = 0.5 * A.norm(dim=2)
+            lo.append((c - half).amin(0))
+            hi.append((c + half).amax(0))
+        return torch.stack(lo).amin(0), torch.stack(hi).amax(0)
+
+    def extent(self) -> float:
+        """Largest side of the scene's bounding box (a length scale for epsilons)."""
+        lo, hi = self.bounds()
+        return max(float((hi - lo).max()), 1e-30)
+
+    def recentered(self) -> tuple["Scene", torch.Tensor]:
+        """A copy moved so its bounding box is centred on the origin, and the shift (3,).
+
+        float32 ulps grow with distance from the origin; tracing a scene that lies far
+        away (say at 1e4) in recentred coordinates keeps thin walls many ulps thick.
+        """
+        lo, hi = self.bounds()
+        shift = (0.5 * (lo + hi)).to(torch.float32).double()  # representable: exact to subtract
+        if float(shift.abs().max()) <= 4 * self.extent():
+            return self, torch.zeros(3, dtype=torch.float64)
+        dev, dt = self.materials.base_color.device, self.materials.base_color.dtype
+        sh = shift.to(device=dev, dtype=dt)
+        tri = obj = sph = None
+        if self.triangles is not None:
+            tri = dataclasses.replace(self.triangles, vertices=self.triangles.vertices - sh)
+            obj = dataclasses.replace(self.objects, bbox_min=self.objects.bbox_min - sh,
+                                      bbox_max=self.objects.bbox_max - sh)
+        if self.spheres is not None:
+            tw, to = self.spheres.to_world.clone(), self.spheres.to_object.clone()
+            tw[:, :, 3] = (self.spheres.to_world[:, :, 3].double() - shift.to(dev)).to(dt)
+            # to_object(x + shift) must equal the old to_object(x): b' = b + A_inv @ shift.
+            to[:, :, 3] = (self.spheres.to_object[:, :, 3].double()
+                           + self.spheres.to_object[:, :, :3].double() @ shift.to(dev)).to(dt)
+            sph = dataclasses.replace(self.spheres, to_world=tw, to_object=to)
+        s = shift.tolist()
+        cam = dataclasses.replace(self.camera, eye=tuple(e - o for e, o in zip(self.camera.eye, s)),
+                                  lookat=tuple(e - o for e, o in zip(self.camera.lookat, s)))
+        return dataclasses.replace(self, triangles=tri, objects=obj, spheres=sph, camera=cam), shift
 
     def parameters(self) -> dict[str, torch.Tensor]:
         """Differentiable leaves by name: ``materials.base_color`` etc. (Mitsuba's ``traverse``)."""

@@ -35,15 +35,13 @@ def test_block_z():
     assert S.block_z(a * 1.1, a, v, v, 4)["max_abs_z"] > 3
 
 
-# Measured on this branch: float32 NEE loses ~17% of the light at scale 1e-3 and at
-# 1e4 from the origin, while naive paths and float64 NEE are unchanged (docs/ACCURACY.md).
-# The strict xfail turns into a failure once the tracer is fixed: then drop the marker.
-NEE32_BUG = pytest.mark.xfail(strict=True, reason="float32 NEE darkens at scale 1e-3 / translate 1e4")
+# These two float32 NEE cases once lost ~13% of the light: an absolute spawn offset
+# thicker than the walls at scale 1e-3, and 256-ulp offsets at 1e4 from the origin.
 SCALE_CASES = [
-    pytest.param("nee", "float32", 1e-3, 0.0, marks=NEE32_BUG),
+    pytest.param("nee", "float32", 1e-3, 0.0),
     pytest.param("nee", "float32", 1e3, 0.0),
     pytest.param("nee", "float32", 1e4, 0.0),
-    pytest.param("nee", "float32", 1.0, 1e4, marks=NEE32_BUG),
+    pytest.param("nee", "float32", 1.0, 1e4),
     pytest.param("naive", "float32", 1e-3, 0.0),
     pytest.param("naive", "float32", 1.0, 1e4),
     pytest.param("nee", "float64", 1e-3, 0.0),

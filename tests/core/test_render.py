@@ -130,3 +130,14 @@ def test_differentiable_wrt_wall_albedo_matches_finite_difference():
         fd = (mean_pixel(plus) - mean_pixel(minus)).item() / (2 * h)
     assert grad > 0
     assert abs(grad - fd) < 0.02 * abs(fd) + 1e-6
+
+
+def test_float64_tracing_matches_float32():
+    # The same paths in both precisions: only rounding-level differences (auto accelerator).
+    scene = torchpt.load_scene("cornell-spheres")
+    scene.camera.width = scene.camera.height = 16
+    a = _render(scene, 16, dtype="float32", max_depth=6)
+    b = _render(scene, 16, dtype="float64", max_depth=6)
+    assert abs(float(a.color.mean()) - float(b.color.mean())) < 0.01 * float(a.color.mean())
+    close = torch.isclose(a.color.double(), b.color, rtol=1e-3, atol=1e-3).all(-1)
+    assert close.float().mean() > 0.9

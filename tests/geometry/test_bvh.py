@@ -5,6 +5,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchpt.errors import TorchptError
+
 from torchpt.geometry.accel_testing import (camera_rays, compare_hits, load_mesh_scene, mesh_scene,
                                             random_rays, scene_bounds)
 from torchpt.geometry.bvh import BVHIntersector, build_bvh, check_invariants
@@ -213,6 +215,10 @@ class TestSelection:
         assert resolve_accel("auto", 10, "cpu") == "brute"
         assert resolve_accel("auto", 1000, "cpu") == ("embree" if embree.available() else "torch")
         assert resolve_accel("torch", 10, "cpu") == "torch"
+        # Embree and Triton trace in float32: float64 scenes go to the torch BVH.
+        assert resolve_accel("auto", 1000, "cpu", torch.float64) == "torch"
+        with pytest.raises(TorchptError, match="float32"):
+            resolve_accel("embree", 1000, "cpu", torch.float64)
         assert isinstance(make_intersector(soup_scene, "torch"), BVHIntersector)
         assert isinstance(make_intersector(soup_scene, "brute"), BruteForce)
 

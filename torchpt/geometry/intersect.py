@@ -162,22 +162,29 @@ ACCELERATORS = ("auto", "brute", "torch", "embree", "triton")
 BRUTE_FORCE_BELOW = 64
 
 
-def resolve_accel(accel: str, num_triangles: int, device: torch.device | str) -> str:
+def resolve_accel(accel: str, num_triangles: int, device: torch.device | str,
+                  dtype: torch.dtype = torch.float32) -> str:
     """The concrete backend ``accel`` means for a scene of ``num_triangles`` on ``device``.
 
     ``auto``: brute force under :data:`BRUTE_FORCE_BELOW` triangles; else Triton on CUDA
     when ``triton`` imports; else Embree on CPU when ``embreex`` imports; else the torch BVH.
+    Embree and the Triton kernel trace in float32, so float64 scenes use the torch BVH
+    (their float32 hits would undo float64's tiny spawn offsets: self-intersections).
     """
     from torchpt.errors import ConfigError
     if accel == "bruteforce":
         accel = "brute"
     if accel not in ACCELERATORS:
         raise ConfigError(f"unknown accelerator {accel!r}; known: {', '.join(ACCELERATORS)}")
+    if accel in ("embree", "triton") and dtype != torch.float32:
+        raise ConfigError(f"accel {accel!r} traces in float32; use accel 'torch' or 'brute' for {dtype}")
     if accel != "auto":
         return accel
     dev = torch.device(device)
     if num_triangles < BRUTE_FORCE_BELOW:
         return "brute"
+    if dtype != torch.float32:
+        return "torch"
     if dev.type == "cuda":
         from torchpt.geometry import bvh_triton
         return "triton" if bvh_triton.available() else "torch"
@@ -195,7 +202,7 @@ def make_intersector(scene: Scene, accel: str = "auto", watertight: bool = False
     Woop–Benthin–Wald triangle test (brute, torch and triton; Embree keeps its own test).
     """
     n_tri = 0 if scene.triangles is None else len(scene.triangles)
-    kind = resolve_accel(accel, n_tri, scene.device)
+    kind = resolve_accel(accel, n_tri, scene.device, scene.materials.base_color.dtype)
     if kind == "brute" or n_tri == 0:
         return BruteForce(scene, watertight=watertight)
     if kind == "torch":
