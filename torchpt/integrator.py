@@ -10,6 +10,14 @@ ray; emitters found by BSDF sampling are weighted against that by the power
 heuristic (multiple importance sampling). ``naive`` only gathers light that paths
 happen to hit, like the original tracer.
 
+Textures (``scene.textures``) enter through one gathering step per shaded batch:
+:meth:`PathTracer._shading_inputs` reads each ray's material row, multiplies in the
+texels at its uv and perturbs the shading normal by the normal map, and hands the
+BSDF a per-ray :class:`ShadingView` (with local ids ``arange(n)``), so every BSDF works
+unchanged. Scenes without textures never build one. Rays that miss take radiance
+from ``scene.background`` (an :class:`~torchpt.environment.Environment`), weighted
+by MIS against environment sampling in NEE.
+
 The integrator inspects the scene once (:class:`ScenePlan`) and afterwards launches
 nothing for absent features: no sphere or triangle test without such primitives,
 no sort with one material type, no lens sampling for a pinhole camera.
@@ -34,6 +42,9 @@ from torchpt.rays import RayBatch, offset_origin
 from torchpt.lights import LightSampler
 from torchpt.sampling import SampleStream, orthonormal_basis
 from torchpt.scene import Scene
+from torchpt.environment import Environment
+from torchpt.materials.registry import COLUMNS
+from torchpt.textures import apply_normal_map
 
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
 
@@ -76,6 +87,10 @@ class ScenePlan:
     kind_of: torch.Tensor      # (M,) material id -> route code (emitters -> terminate)
     albedo: torch.Tensor       # (M, 3) G-buffer albedo per material
     view: torch.Tensor         # (3,) camera view direction, for z-depth
+    has_emission: bool = False  # emitters, emissive pbr materials or emission textures
+    has_textures: bool = False
+    has_normal_maps: bool = False
+    has_emission_textures: bool = False
     info: dict = field(default_factory=dict)
 
 
@@ -93,10 +108,34 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
             a = mat.emission.clamp(0, 1) if k == EMITTER_KIND else BSDFS[k].albedo(mat, mid)
             albedo = torch.where(sel[:, None], a, albedo)
     view, _, _ = camera_frame(scene.camera, mat.kind.device, mat.base_color.dtype)
+    feats = scene.features()
+    has_tex = feats["textures"] and scene.textures is not None
+    em_tex = has_tex and bool((mat.tex_emission >= 0).any())
+    has_emission = (EMITTER_KIND in kinds) or bool((mat.emission.detach() > 0).any()) or em_tex
     return ScenePlan(bsdf_kinds=bsdf_kinds, has_emitters=EMITTER_KIND in kinds,
                      has_background=scene.background is not None, route_terminate=terminate,
                      use_sort=settings.sort_materials and len(bsdf_kinds) > 1, kind_of=kind_of,
-                     albedo=albedo, view=view)
+                     albedo=albedo, view=view, has_emission=has_emission, has_textures=has_tex,
+                     has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex)
+
+
+@dataclass
+class ShadingView:
+    """Per-ray material parameters (n, ...) with textures applied; index it with arange(n).
+
+    Has the columns of :class:`~torchpt.scene.MaterialTable` that BSDFs read.
+    """
+
+    kind: torch.Tensor
+    base_color: torch.Tensor
+    specular_color: torch.Tensor
+    emission: torch.Tensor
+    ior: torch.Tensor
+    p_reflect: torch.Tensor
+    p_refract: torch.Tensor
+    schlick: torch.Tensor
+    roughness: torch.Tensor
+    metallic: torch.Tensor
 
 
 AOV_CHANNELS = {"position": 3, "normal": 3, "albedo": 3, "depth": 1}
@@ -126,11 +165,12 @@ class PathTracer:
         self.settings = settings.validate()
         self.max_depth = int(settings.max_depth or scene.max_depth)
         self.accel = intersector or make_intersector(scene, settings.accel)
-        self.surfaces = SurfaceEvaluator(scene)
         self.plan = plan_scene(scene, settings)
+        self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps)
+        self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.lights = None
-        if settings.integrator == "nee" and self.plan.has_emitters:
+        if settings.integrator == "nee" and (self.plan.has_emitters or self.env is not None):
             lights = LightSampler(scene)
             if lights.num_lights and any(BSDFS[k].has_smooth for k in self.plan.bsdf_kinds):
                 self.lights = lights  # otherwise there is nothing light sampling could do
@@ -175,11 +215,24 @@ class PathTracer:
                 is_hit = hit.prim >= 0
                 surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
-                if plan.has_emitters:
+                if plan.has_emission:
                     emitted = mat.emission[mid] * is_hit[:, None].to(dtype)
+                    if plan.has_emission_textures:
+                        emitted = emitted * scene.textures.lookup(mat.tex_emission[mid], surf.uv)
                     if self.lights is not None:
                         emitted = emitted * self._mis_weight_of_hit(rays, hit, surf)[:, None]
                     radiance = radiance.index_add(0, rays.path, rays.throughput * emitted)
+                if self.env is not None:
+                    miss = (~is_hit).nonzero().squeeze(1)
+                    if miss.numel():
+                        d = rays.direction[miss]
+                        le = self.env.eval(d)
+                        if self.lights is not None and self.lights.env is not None:
+                            b2 = rays.pdf[miss] ** 2
+                            l2 = self.lights.env_pdf(d) ** 2
+                            w = torch.where(rays.delta[miss], torch.ones_like(b2), b2 / (b2 + l2).clamp_min(1e-30))
+                            le = le * w[:, None]
+                        radiance = radiance.index_add(0, rays.path[miss], rays.throughput[miss] * le)
                 if bounce == 0:
                     aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, HW)
                 if bounce == self.max_depth - 1:
@@ -309,6 +362,8 @@ class PathTracer:
         bsdf = BSDFS[kind]
         mat = self.scene.materials
         n, ng = surf.shading_normal, surf.geo_normal
+        if self.plan.has_textures:
+            mat, mid, n = self._shading_inputs(mid, surf)
         s, t = orthonormal_basis(n)
         wi_w = -rays.direction
         wi = torch.stack([(wi_w * s).sum(-1), (wi_w * t).sum(-1), (wi_w * n).sum(-1)], dim=-1)
@@ -325,16 +380,39 @@ class PathTracer:
         out = {"direction": wo, "origin": offset_origin(surf.position, ng * side), "weight": weight,
                "pdf": bs.pdf, "delta": bs.delta}
         if self.lights is not None and bsdf.has_smooth:
-            out["shadow"] = self._light_sample(bsdf, rays, surf, mid, wi, wi_w, cos_i_geo, s, t, u[:, 4:7], valid)
+            out["shadow"] = self._light_sample(bsdf, rays, surf, mat, mid, n, wi, cos_i_geo, s, t, u[:, 4:7],
+                                               valid)
         return out
 
-    def _light_sample(self, bsdf, rays, surf, mid, wi, wi_w, cos_i_geo, s, t, u, valid):
+    def _shading_inputs(self, mid, surf):
+        """(ShadingView, arange(n), shading normal): the table rows of ``mid`` with textures applied."""
+        mat, tex = self.scene.materials, self.scene.textures
+        uv = surf.uv
+        cols = {k: getattr(mat, k)[mid] for k in COLUMNS}
+        tb = mat.tex_base_color[mid]
+        if bool((tb >= 0).any()):
+            cols["base_color"] = cols["base_color"] * tex.lookup(tb, uv)
+        trm = mat.tex_roughness_metallic[mid]
+        if bool((trm >= 0).any()):
+            rm = tex.lookup(trm, uv)  # glTF: G = roughness, B = metallic (factors multiply)
+            cols["roughness"] = cols["roughness"] * rm[:, 1]
+            cols["metallic"] = cols["metallic"] * rm[:, 2]
+        n = surf.shading_normal
+        tn = mat.tex_normal[mid]
+        if self.plan.has_normal_maps and surf.tangent is not None:
+            has = tn >= 0
+            if bool(has.any()):
+                texel = tex.lookup(tn, uv, default=torch.tensor([0.5, 0.5, 1.0], dtype=n.dtype, device=n.device))
+                n = torch.where(has[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
+        view = ShadingView(kind=mat.kind[mid], **cols)
+        return view, torch.arange(mid.shape[0], device=mid.device), n
+
+    def _light_sample(self, bsdf, rays, surf, mat, mid, n, wi, cos_i_geo, s, t, u, valid):
         """Next-event estimation: one light sample per ray, weighted by the power heuristic."""
         ls = self.lights.sample(surf.position, u)
-        n, ng = surf.shading_normal, surf.geo_normal
+        ng = surf.geo_normal
         wl = ls.direction
         wo = torch.stack([(wl * s).sum(-1), (wl * t).sum(-1), (wl * n).sum(-1)], dim=-1)
-        mat = self.scene.materials
         f = bsdf.eval(mat, mid, wi, wo)
         p_bsdf = bsdf.pdf(mat, mid, wi, wo)
         l2, b2 = ls.pdf * ls.pdf, p_bsdf * p_bsdf

@@ -12,6 +12,13 @@ device. Then a point on it is sampled:
 
 All pdfs are returned in solid angle at the shading point. ``pdf`` evaluates the
 same density for a direction that BSDF sampling found, for MIS.
+
+An :class:`~torchpt.environment.Environment` (``scene.background``) is one more
+light: it is chosen with probability ``p_env`` (from its estimated power against the
+emitters', kept within [0.1, 0.9] when both exist), then sampled by its own
+luminance distribution; ``env_pdf`` gives the density of a direction that escaped.
+Emitters with an emission texture are not light-sampled (their pmf is 0, so hits on
+them take MIS weight 1).
 """
 
 from __future__ import annotations
@@ -44,6 +51,22 @@ class LightSample:
     prim: torch.Tensor
 
 
+def _scene_bounds(scene: Scene):
+    los, his = [], []
+    if scene.triangles is not None and len(scene.triangles):
+        v = scene.triangles.vertices.reshape(-1, 3)
+        los.append(v.amin(0))
+        his.append(v.amax(0))
+    if scene.spheres is not None and len(scene.spheres):
+        c = scene.spheres.to_world[:, :, 3]
+        r = 0.5 * scene.spheres.to_world[:, :, :3].norm(dim=1).amax(-1, keepdim=True)
+        los.append((c - r).amin(0))
+        his.append((c + r).amax(0))
+    if not los:
+        return None, None
+    return torch.stack(los).amin(0), torch.stack(his).amax(0)
+
+
 class LightSampler:
     """Samples the scene's emitters. ``num_lights == 0`` means nothing to sample."""
 
@@ -52,6 +75,8 @@ class LightSampler:
         device = mat.kind.device
         dtype = mat.base_color.dtype
         is_emitter = mat.kind == EMITTER.kind
+        if mat.tex_emission is not None:  # textured emitters are found by BSDF sampling only
+            is_emitter = is_emitter & (mat.tex_emission < 0)
         self.num_triangles = 0 if scene.triangles is None else len(scene.triangles)
         n_prims = self.num_triangles + (0 if scene.spheres is None else len(scene.spheres))
         power = torch.zeros(n_prims, device=device, dtype=dtype)
@@ -102,17 +127,61 @@ class LightSampler:
                           "cannot be sampled and were dropped from light sampling")
         self.dropped = dropped
         self.light_prims = emitting.nonzero().squeeze(1)
-        self.num_lights = int(self.light_prims.numel())
+        self.num_area_lights = int(self.light_prims.numel())
         total = power.sum()
-        self.pmf = power / total if self.num_lights else power  # (T + S,) probability of each prim
-        self.cdf = torch.cumsum(self.pmf[self.light_prims], 0) if self.num_lights else None
+        # -- the environment ---------------------------------------------------------------------
+        from torchpt.environment import Environment
+
+        env = getattr(scene, "background", None)
+        self.env = env if isinstance(env, Environment) and env.mean_luminance() > 0 else None
+        self.p_env = 0.0
+        if self.env is not None:
+            if self.num_area_lights == 0:
+                self.p_env = 1.0
+            else:
+                lo, hi = _scene_bounds(scene)
+                radius = 0.5 * float((hi - lo).norm()) if lo is not None else 1.0
+                env_power = self.env.mean_luminance() * 4 * math.pi * math.pi * radius * radius
+                area_power = math.pi * float(total)
+                self.p_env = min(0.9, max(0.1, env_power / max(env_power + area_power, 1e-30)))
+        self.num_lights = self.num_area_lights + (1 if self.env is not None else 0)
+        pmf = power / total if self.num_area_lights else power
+        self.pmf = pmf * (1.0 - self.p_env)  # (T + S,) probability of each prim
+        self.cdf = torch.cumsum(self.pmf[self.light_prims], 0) if self.num_area_lights else None
         self.emission = mat.emission
+
+    def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:
+        """Solid-angle density (N,) of sampling the environment along ``direction``."""
+        if self.env is None:
+            return torch.zeros_like(direction[:, 0])
+        return self.p_env * self.env.pdf(direction)
 
     # ------------------------------------------------------------------------------------------
     def sample(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
         """Sample a light point for shading points ``p`` (N, 3) with randoms ``u`` (N, 3)."""
+        if self.env is None:
+            return self._sample_area(p, u)
+        d_env, pdf_env = self.env.sample(u[:, 1:3])
+        le = self.env.eval(d_env)
+        inf = torch.full_like(pdf_env, float("inf"))
+        env = LightSample(direction=d_env, distance=inf, radiance=le, pdf=pdf_env * self.p_env,
+                          prim=torch.full_like(p[:, 0], -1, dtype=torch.int64))
+        if self.num_area_lights == 0:
+            return env
+        pick_env = u[:, 0] < self.p_env
+        u_area = torch.cat([((u[:, :1] - self.p_env) / (1 - self.p_env)).clamp(0, 1 - 2**-24), u[:, 1:]], 1)
+        area = self._sample_area(p, u_area)
+        w = pick_env[:, None]
+        return LightSample(direction=torch.where(w, env.direction, area.direction),
+                           distance=torch.where(pick_env, env.distance, area.distance),
+                           radiance=torch.where(w, env.radiance, area.radiance),
+                           pdf=torch.where(pick_env, env.pdf, area.pdf),
+                           prim=torch.where(pick_env, env.prim, area.prim))
+
+    def _sample_area(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
         n = p.shape[0]
-        k = torch.searchsorted(self.cdf, (u[:, 0] * self.cdf[-1]).contiguous(), right=True).clamp(max=self.num_lights - 1)
+        k = torch.searchsorted(self.cdf, (u[:, 0] * self.cdf[-1]).contiguous(),
+                               right=True).clamp(max=self.num_area_lights - 1)
         prim = self.light_prims[k]
         pmf = self.pmf[prim]
         direction = torch.zeros_like(p)

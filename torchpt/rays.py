@@ -76,7 +76,9 @@ class SurfaceBatch:
     position (N, 3); geo_normal (N, 3) unit, outward (it does not depend on the ray);
     shading_normal (N, 3) unit, outward (interpolated vertex normals where present);
     front_face (N,) bool: the ray arrived from the outside; material (N,) int64;
-    uv (N, 2) surface parameterisation.
+    uv (N, 2) surface parameterisation; tangent (N, 4) or None: dP/du (xyz, not yet
+    orthogonal to the shading normal) and the bitangent sign, computed only for
+    scenes with normal maps.
     """
 
     position: torch.Tensor
@@ -85,6 +87,7 @@ class SurfaceBatch:
     front_face: torch.Tensor
     material: torch.Tensor
     uv: torch.Tensor
+    tangent: torch.Tensor | None = None
 
     def select(self, index: torch.Tensor) -> "SurfaceBatch":
         return _take(self, index)

@@ -19,7 +19,8 @@ import torch
 
 from torchpt.errors import SceneError
 from torchpt.geometry.transforms import transform_normals, transform_points
-from torchpt.materials.registry import COLUMNS, KIND_NAMES, material_row
+from torchpt.materials.registry import COLUMNS, KIND_NAMES, TEXTURE_COLUMNS, material_row
+from torchpt.textures import TextureSet
 
 
 @dataclass
@@ -88,7 +89,16 @@ class MaterialTable:
     schlick: torch.Tensor         # (M,) 1.0 = Schlick Fresnel
     roughness: torch.Tensor       # (M,)
     metallic: torch.Tensor        # (M,)
+    # Texture ids (M,) int64 into Scene.textures, -1 = none (see torchpt.textures).
+    tex_base_color: torch.Tensor | None = None
+    tex_normal: torch.Tensor | None = None
+    tex_roughness_metallic: torch.Tensor | None = None
+    tex_emission: torch.Tensor | None = None
     names: list[str] = field(default_factory=list)
+
+    def has_textures(self) -> bool:
+        return any(t is not None and bool((t >= 0).any()) for t in
+                   (self.tex_base_color, self.tex_normal, self.tex_roughness_metallic, self.tex_emission))
 
     def __len__(self) -> int:
         return int(self.kind.shape[0])
@@ -112,6 +122,7 @@ class Triangles:
     uvs: torch.Tensor | None
     material: torch.Tensor
     object: torch.Tensor
+    tangents: torch.Tensor | None = None  # (T, 3, 4) per-corner (tangent xyz, bitangent sign), from UVs
 
     def __len__(self) -> int:
         return int(self.vertices.shape[0])
@@ -164,8 +175,9 @@ class Scene:
     spp: int = 16
     max_depth: int = 8
     source: str | None = None
-    background: Any = None  # environment / background (textures issue); None = black
+    background: Any = None  # a torchpt.environment.Environment, or None = black
     info: dict[str, Any] = field(default_factory=dict)
+    textures: Any = None    # a torchpt.textures.TextureSet, or None without textures
 
     @property
     def device(self) -> torch.device:
@@ -175,6 +187,8 @@ class Scene:
         """A copy of the scene with every tensor on ``device`` (floats as ``dtype``)."""
 
         def move(obj: Any) -> Any:
+            if isinstance(obj, list):
+                return [move(x) for x in obj]
             if isinstance(obj, torch.Tensor):
                 if obj.is_floating_point():
                     return obj.to(device=device, dtype=dtype)
@@ -189,8 +203,14 @@ class Scene:
     def parameters(self) -> dict[str, torch.Tensor]:
         """Differentiable leaves by name: ``materials.base_color`` etc. (Mitsuba's ``traverse``)."""
         m = self.materials
-        return {"materials.base_color": m.base_color, "materials.specular_color": m.specular_color,
-                "materials.emission": m.emission}
+        out = {"materials.base_color": m.base_color, "materials.specular_color": m.specular_color,
+               "materials.emission": m.emission, "materials.roughness": m.roughness,
+               "materials.metallic": m.metallic}
+        if self.textures is not None:
+            out.update({f"textures.{i}": im for i, im in enumerate(self.textures.images)})
+        if self.background is not None and getattr(self.background, "image", None) is not None:
+            out["background.image"] = self.background.image
+        return out
 
     def features(self) -> dict[str, bool]:
         """What the scene contains; the integrator skips everything that is False."""
@@ -202,6 +222,8 @@ class Scene:
             **{f"material:{KIND_NAMES[k]}": True for k in kinds},
             "depth_of_field": self.camera.aperture > 0,
             "background": self.background is not None,
+            "textures": self.materials.has_textures(),
+            "normal_maps": self.materials.tex_normal is not None and bool((self.materials.tex_normal >= 0).any()),
         }
 
 
@@ -234,7 +256,9 @@ class SceneBuilder:
         self.camera = Camera()
         self.spp = 16
         self.max_depth = 8
-        self.background: Any = None
+        self.background: Any = None  # an Environment, or None
+        self.textures = TextureSet()
+        self._texture_ids: dict[tuple, int] = {}
         self._materials: list[dict[str, Any]] = []
         self._material_names: list[str] = []
         self._tri_chunks: list[dict[str, Any]] = []
@@ -247,6 +271,31 @@ class SceneBuilder:
         self._materials.append(material_row(type_name, params))
         self._material_names.append(name or f"material{len(self._materials) - 1}")
         return len(self._materials) - 1
+
+    def add_texture(self, source: Any, slot: str = "base_color", mode: str = "wrap") -> int:
+        """A texture from a file path (decoded per ``slot``: colours from sRGB, data maps
+        linear; see ``torchpt.textures``) or an (H, W, 3) linear tensor; returns its id.
+        The same file in the same slot kind and mode is loaded once."""
+        from torchpt.textures import DATA_SLOTS, load_texture
+
+        if isinstance(source, torch.Tensor):
+            return self.textures.add(source.float(), "<tensor>", mode, True)
+        srgb = slot not in DATA_SLOTS
+        key = (str(source), srgb, mode)
+        if key not in self._texture_ids:
+            image, is_float = load_texture(source, srgb=srgb)
+            self._texture_ids[key] = self.textures.add(image, str(source), mode, is_float)
+        return self._texture_ids[key]
+
+    def set_texture(self, material: int, slot: str, source: Any, mode: str = "wrap") -> int:
+        """Give material ``material`` a texture in ``slot`` (base_color, normal,
+        roughness_metallic, emission); returns the texture id."""
+        self._check_material(material)
+        if slot not in TEXTURE_COLUMNS:
+            raise ValueError(f"unknown texture slot {slot!r}; known: {', '.join(TEXTURE_COLUMNS)}")
+        tid = self.add_texture(source, slot, mode)
+        self._materials[material][TEXTURE_COLUMNS[slot]] = tid
+        return tid
 
     @property
     def num_materials(self) -> int:
@@ -315,6 +364,19 @@ class SceneBuilder:
             if uv.shape[0] != v.shape[0]:
                 raise ValueError(f"{uv.shape[0]} UVs for {v.shape[0]} vertices")
             uv_corner = uv[f]
+        tan_corner = None
+        if uv_corner is not None:
+            from torchpt.geometry.tangents import corner_tangents, vertex_tangents
+            if n_corner is not None and uvs_per_corner is None:
+                n_v = transform_normals(m, torch.as_tensor(normals, dtype=torch.float64).reshape(-1, 3))
+                n_v = n_v / n_v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+                tan_corner = vertex_tangents(vw, f, n_v, torch.as_tensor(uvs, dtype=torch.float64).reshape(-1, 2))[f]
+            else:
+                gn = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+                gn = gn / gn.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+                n_c = n_corner if n_corner is not None else gn[:, None, :].expand(-1, 3, -1)
+                tan_corner = corner_tangents(corners, n_c, uv_corner)
+            tan_corner = torch.nan_to_num(tan_corner)
         dropped = int((~keep).sum())
         self.dropped_triangles += dropped
         if dropped:
@@ -323,7 +385,8 @@ class SceneBuilder:
             return 0
         self._tri_chunks.append({
             "vertices": corners[keep], "normals": None if n_corner is None else n_corner[keep],
-            "uvs": None if uv_corner is None else uv_corner[keep], "material": mat[keep], "name": name})
+            "uvs": None if uv_corner is None else uv_corner[keep], "material": mat[keep], "name": name,
+            "tangents": None if tan_corner is None else tan_corner[keep]})
         return int(keep.sum())
 
     # -- packing ------------------------------------------------------------------------------
@@ -332,13 +395,16 @@ class SceneBuilder:
             raise ValueError("the scene defines no materials")
         rows = self._materials
         t = lambda key: torch.tensor([r[key] for r in rows], dtype=torch.float32)  # noqa: E731
+        ti = lambda key: torch.tensor([r[key] for r in rows], dtype=torch.int64)  # noqa: E731
         materials = MaterialTable(kind=torch.tensor([r["kind"] for r in rows], dtype=torch.int64),
-                                  **{k: t(k) for k in COLUMNS}, names=list(self._material_names))
+                                  **{k: t(k) for k in COLUMNS}, **{c: ti(c) for c in TEXTURE_COLUMNS.values()},
+                                  names=list(self._material_names))
         triangles = objects = None
         if self._tri_chunks:
             any_normals = any(c["normals"] is not None for c in self._tri_chunks)
             any_uvs = any(c["uvs"] is not None for c in self._tri_chunks)
             verts, norms, uvs, mats, objs, starts, counts, bmin, bmax = [], [], [], [], [], [], [], [], []
+            tans = []
             start = 0
             for k, c in enumerate(self._tri_chunks):
                 cv = c["vertices"]
@@ -352,6 +418,8 @@ class SceneBuilder:
                         norms.append(c["normals"])
                 if any_uvs:
                     uvs.append(c["uvs"] if c["uvs"] is not None else torch.zeros(cv.shape[0], 3, 2, dtype=torch.float64))
+                    tans.append(c["tangents"] if c["tangents"] is not None
+                                else torch.zeros(cv.shape[0], 3, 4, dtype=torch.float64))
                 mats.append(c["material"])
                 objs.append(torch.full((cv.shape[0],), k, dtype=torch.int64))
                 starts.append(start)
@@ -362,7 +430,8 @@ class SceneBuilder:
             triangles = Triangles(vertices=torch.cat(verts).float(),
                                   normals=torch.cat(norms).float() if any_normals else None,
                                   uvs=torch.cat(uvs).float() if any_uvs else None,
-                                  material=torch.cat(mats), object=torch.cat(objs))
+                                  material=torch.cat(mats), object=torch.cat(objs),
+                                  tangents=torch.cat(tans).float() if any_uvs else None)
             objects = TriangleObjects(start=torch.tensor(starts), count=torch.tensor(counts),
                                       bbox_min=torch.stack(bmin).float(), bbox_max=torch.stack(bmax).float(),
                                       names=[c["name"] for c in self._tri_chunks])
@@ -377,6 +446,7 @@ class SceneBuilder:
         return Scene(name=self.name, camera=self.camera, materials=materials, triangles=triangles,
                      objects=objects, spheres=spheres, spp=int(self.spp), max_depth=int(self.max_depth),
                      source=self.source, background=self.background,
-                     info={"dropped_triangles": self.dropped_triangles})
+                     info={"dropped_triangles": self.dropped_triangles},
+                     textures=self.textures if len(self.textures) else None)
 
 

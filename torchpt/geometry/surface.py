@@ -17,7 +17,8 @@ def _normalize(v: torch.Tensor) -> torch.Tensor:
 class SurfaceEvaluator:
     """Computes :class:`SurfaceBatch` for hit rays; knows the scene's packed primitives."""
 
-    def __init__(self, scene: Scene) -> None:
+    def __init__(self, scene: Scene, tangents: bool = False) -> None:
+        self.want_tangents = tangents
         tri = scene.triangles
         self.num_triangles = 0 if tri is None else len(tri)
         self.has_triangles = self.num_triangles > 0
@@ -28,12 +29,14 @@ class SurfaceEvaluator:
             self.tri_n = tri.normals
             self.tri_uv = tri.uvs
             self.tri_mat = tri.material
+            self.tri_tan = tri.tangents
         sph = scene.spheres
         self.has_spheres = sph is not None and len(sph) > 0
         if self.has_spheres:
             self.s_A, self.s_b = sph.to_object[:, :, :3], sph.to_object[:, :, 3]
             self.s_W, self.s_c = sph.to_world[:, :, :3], sph.to_world[:, :, 3]
             self.s_mat = sph.material
+            self.s_sign = torch.where(torch.linalg.det(self.s_W) < 0, -1.0, 1.0).to(self.s_W.dtype)
 
     def __call__(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch) -> SurfaceBatch:
         """Surfaces of rays that hit (every ``hit.prim`` must be >= 0). Shapes (N, ...)."""
@@ -44,15 +47,17 @@ class SurfaceEvaluator:
         if self.has_spheres:
             parts.append(self._spheres(origin, direction, hit.t, (prim - self.num_triangles).clamp_min(0)))
         if len(parts) == 1:
-            p, ng, ns, mat, uv = parts[0]
+            p, ng, ns, mat, uv, tan = parts[0]
         else:
             is_tri = (prim < self.num_triangles)
             w = is_tri[:, None]
-            (pt, ngt, nst, mt, uvt), (ps, ngs, nss, ms, uvs) = parts
+            (pt, ngt, nst, mt, uvt, tt), (ps, ngs, nss, ms, uvs, ts) = parts
             p, ng, ns = torch.where(w, pt, ps), torch.where(w, ngt, ngs), torch.where(w, nst, nss)
             mat, uv = torch.where(is_tri, mt, ms), torch.where(w, uvt, uvs)
+            tan = None if tt is None else torch.where(w, tt, ts)
         front = (direction * ng).sum(-1) < 0
-        return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv)
+        return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv,
+                            tangent=tan)
 
     def _triangles(self, tri: torch.Tensor, bary: torch.Tensor):
         b1, b2 = bary[:, 0:1], bary[:, 1:2]
@@ -71,7 +76,15 @@ class SurfaceEvaluator:
             uv = (1 - b1 - b2) * uvc[:, 0] + b1 * uvc[:, 1] + b2 * uvc[:, 2]
         else:
             uv = torch.cat([b1, b2], dim=-1)
-        return p, ng, ns, self.tri_mat[tri], uv
+        tan = None
+        if self.want_tangents:
+            if self.tri_tan is not None:
+                tc = self.tri_tan[tri]
+                tan = (1 - b1 - b2) * tc[:, 0] + b1 * tc[:, 1] + b2 * tc[:, 2]
+                tan = torch.cat([tan[:, :3], torch.where(tc[:, 0, 3:] < 0, -1.0, 1.0).to(tan.dtype)], -1)
+            else:
+                tan = torch.zeros(tri.shape[0], 4, device=tri.device, dtype=p.dtype)
+        return p, ng, ns, self.tri_mat[tri], uv, tan
 
     def _spheres(self, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, s: torch.Tensor):
         A, b = self.s_A[s], self.s_b[s]
@@ -83,4 +96,8 @@ class SurfaceEvaluator:
         ng = _normalize(torch.einsum("nji,nj->ni", A, po))
         u = 0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi)
         v = 0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi
-        return p, ng, ng, self.s_mat[s], torch.stack([u, v], -1)
+        tan = None
+        if self.want_tangents:  # dP/du of the lat-long map: along (z, 0, -x) in object space
+            t_obj = torch.stack([po[:, 2], torch.zeros_like(po[:, 0]), -po[:, 0]], -1)
+            tan = torch.cat([torch.einsum("nij,nj->ni", self.s_W[s], t_obj), self.s_sign[s][:, None]], -1)
+        return p, ng, ng, self.s_mat[s], torch.stack([u, v], -1), tan

@@ -14,7 +14,7 @@ import numpy as np
 
 from torchpt.errors import ShapeError, TorchptError
 
-__all__ = ["read_image", "write_image"]
+__all__ = ["read_image", "read_image_info", "write_image"]
 
 _FLOAT_EXTS = {".exr", ".hdr", ".pfm", ".tif", ".tiff"}
 
@@ -33,6 +33,12 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     Raises:
         TorchptError: naming ``path`` if it is missing or cannot be decoded.
     """
+    return read_image_info(path)[0]
+
+
+def read_image_info(path: str | os.PathLike) -> tuple[np.ndarray, bool]:
+    """Like :func:`read_image`, plus whether the file stores floating-point pixels
+    (EXR, HDR, float TIFF: linear data) rather than integers (PNG, JPEG: encoded)."""
     oiio = _oiio()
     p = Path(path)
     if not p.is_file():
@@ -42,6 +48,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise TorchptError(f"{p}: cannot open image: {oiio.geterror() or 'unknown format'}")
     try:
         spec = inp.spec()
+        is_float = str(spec.format).lower() in ("float", "half", "double")
         data = inp.read_image(0, 0, 0, spec.nchannels, "float")
         if data is None:
             raise TorchptError(f"{p}: cannot read pixels: {inp.geterror()}")
@@ -50,7 +57,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     arr = np.asarray(data, dtype=np.float32)
     if arr.ndim == 2:
         arr = arr[:, :, None]
-    return np.ascontiguousarray(arr.reshape(spec.height, spec.width, spec.nchannels))
+    return np.ascontiguousarray(arr.reshape(spec.height, spec.width, spec.nchannels)), is_float
 
 
 def write_image(

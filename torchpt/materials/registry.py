@@ -25,6 +25,15 @@ COLUMNS: dict[str, Any] = {
     "metallic": 0.0,
 }
 
+#: Integer columns: texture ids into the scene's TextureSet (-1 = no texture). The
+#: slot names are those of ``scene.info['textures']`` and the YAML ``textures:`` key.
+TEXTURE_COLUMNS: dict[str, str] = {
+    "base_color": "tex_base_color",
+    "normal": "tex_normal",
+    "roughness_metallic": "tex_roughness_metallic",
+    "emission": "tex_emission",
+}
+
 
 @dataclass(frozen=True)
 class Param:
@@ -122,6 +131,18 @@ MIXTURE = register(MaterialType(
      "ior": Param("ior", "index of refraction of the inside", _ior),
      "fresnel": Param("schlick", "'exact' (default) or 'schlick'", _fresnel)}))
 
+PBR = register(MaterialType(
+    "pbr", 5,
+    "The glTF 2.0 metallic-roughness model: GGX specular (alpha = roughness^2, Smith "
+    "masking-shadowing, visible-normal sampling) with F0 = 0.04 for the dielectric part "
+    "and F0 = color for metals, plus an energy-preserving diffuse lobe for the "
+    "dielectric part; optionally emissive. Every parameter can be textured.",
+    {"color": Param("base_color", "base colour, linear RGB in [0, 1]", _unit_color),
+     "metallic": Param("metallic", "metalness in [0, 1] (default 0)", _probability),
+     "roughness": Param("roughness", "perceptual roughness in [0, 1] (default 0.5); alpha = roughness^2",
+                        _probability),
+     "emission": Param("emission", "emitted radiance, linear RGB (default 0)", _color)}))
+
 KIND_NAMES = {mt.kind: mt.name for mt in MATERIAL_TYPES.values()}
 
 
@@ -134,6 +155,7 @@ def material_row(type_name: str, params: dict[str, Any]) -> dict[str, Any]:
         raise ValueError(f"unknown material type {type_name!r}; known: {', '.join(sorted(MATERIAL_TYPES))}")
     mt = MATERIAL_TYPES[type_name]
     row = dict(COLUMNS)
+    row.update({col: -1 for col in TEXTURE_COLUMNS.values()})
     row["kind"] = mt.kind
     for key, value in params.items():
         if key not in mt.params:

@@ -1,0 +1,169 @@
+"""GGX (Trowbridge–Reitz) microfacet helpers, isotropic, in the local frame (+z = normal).
+
+- ``ggx_d``: the normal distribution D(h) for roughness ``alpha``;
+- ``smith_lambda``, ``smith_g1``, ``smith_g2``: Smith masking and height-correlated
+  masking-shadowing;
+- ``sample_vndf``: Heitz 2018, "Sampling the GGX Distribution of Visible Normals"
+  (JCGT 7(4)): h is distributed as D_wi(h) = G1(wi) max(0, wi.h) D(h) / wi.z;
+- ``vndf_reflect_pdf``: the solid-angle pdf of the reflected direction,
+  G1(wi) D(h) / (4 wi.z);
+- ``specular_albedo``: a small table of the directional albedo of the GGX lobe with
+  Schlick's Fresnel, E(mu, alpha; F0) = F0 * A(mu, alpha) + B(mu, alpha), computed
+  once by stratified quadrature over visible normals. The pbr BSDF uses it to scale its
+  diffuse lobe so that the total albedo never exceeds 1 (after Kulla & Conty 2017).
+
+All functions expect wi.z > 0 (callers mirror two-sided shading onto the upper side).
+``alpha`` is clamped to ``ALPHA_MIN`` so D stays finite in float32.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+ALPHA_MIN = 1e-3
+
+
+def ggx_d(h: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """D(h) (N,) for unit half vectors h (N, 3) and alpha (N,).
+
+    Written as 1 / (pi a^2 ((hx^2 + hy^2) / a^2 + hz^2)^2), which stays accurate for tiny alpha.
+    """
+    a2 = alpha * alpha
+    t = (h[:, 0] ** 2 + h[:, 1] ** 2) / a2 + h[:, 2] ** 2
+    d = 1.0 / (math.pi * a2 * (t * t).clamp_min(1e-30))
+    return torch.where(h[:, 2] > 0, d, torch.zeros_like(d))
+
+
+def smith_lambda(w: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    z2 = (w[:, 2] ** 2).clamp_min(1e-30)
+    tan2 = (w[:, 0] ** 2 + w[:, 1] ** 2) / z2
+    return 0.5 * (torch.sqrt(1.0 + alpha * alpha * tan2) - 1.0)
+
+
+def smith_g1(w: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    return 1.0 / (1.0 + smith_lambda(w, alpha))
+
+
+def smith_g2(wi: torch.Tensor, wo: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """Height-correlated masking-shadowing."""
+    return 1.0 / (1.0 + smith_lambda(wi, alpha) + smith_lambda(wo, alpha))
+
+
+def sample_vndf(wi: torch.Tensor, alpha: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """A visible microfacet normal (N, 3) for wi (N, 3) with wi.z > 0; u (N, 2) uniform."""
+    a = alpha[:, None]
+    vh = torch.cat([wi[:, :2] * a, wi[:, 2:3]], dim=-1)
+    vh = vh / vh.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    lensq = vh[:, 0] ** 2 + vh[:, 1] ** 2
+    inv = torch.rsqrt(lensq.clamp_min(1e-30))
+    has = lensq > 1e-14
+    zero = torch.zeros_like(lensq)
+    t1 = torch.stack([torch.where(has, -vh[:, 1] * inv, torch.ones_like(zero)),
+                      torch.where(has, vh[:, 0] * inv, zero), zero], dim=-1)
+    t2 = torch.linalg.cross(vh, t1)
+    r = u[:, 0].sqrt()
+    phi = 2.0 * math.pi * u[:, 1]
+    p1, p2 = r * torch.cos(phi), r * torch.sin(phi)
+    s = 0.5 * (1.0 + vh[:, 2])
+    p2 = (1.0 - s) * (1.0 - p1 * p1).clamp_min(0).sqrt() + s * p2
+    p3 = (1.0 - p1 * p1 - p2 * p2).clamp_min(0).sqrt()
+    nh = p1[:, None] * t1 + p2[:, None] * t2 + p3[:, None] * vh
+    ne = torch.cat([nh[:, :2] * a, nh[:, 2:3].clamp_min(0)], dim=-1)
+    return ne / ne.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+
+
+def reflect(w: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    return 2.0 * (w * h).sum(-1, keepdim=True) * h - w
+
+
+def half_vector(wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
+    h = wi + wo
+    return h / h.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+
+
+def vndf_reflect_pdf(wi: torch.Tensor, h: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    """Solid-angle pdf of wo = reflect(wi, h) for h from :func:`sample_vndf`."""
+    p = smith_g1(wi, alpha) * ggx_d(h, alpha) / (4.0 * wi[:, 2].clamp_min(1e-30))
+    return torch.where((wi * h).sum(-1) > 0, p, torch.zeros_like(p))
+
+
+def schlick_weight(cos: torch.Tensor) -> torch.Tensor:
+    """(1 - cos)^5: Schlick's F = F0 + (1 - F0) * w."""
+    return (1.0 - cos.clamp(0.0, 1.0)) ** 5
+
+
+# ---- directional albedo table -----------------------------------------------------------------
+LUT_SIZE = 32     # mu and roughness each sampled at LUT_SIZE points in [0, 1]
+LUT_STRATA = 16   # LUT_STRATA^2 stratified visible-normal samples per entry
+_LUT: dict[tuple, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+
+
+def _build_lut(device, dtype):
+    n, k = LUT_SIZE, LUT_STRATA
+    mu = torch.linspace(0, 1, n, dtype=torch.float64).clamp_min(1e-3)
+    rough = torch.linspace(0, 1, n, dtype=torch.float64)
+    alpha = (rough * rough).clamp_min(ALPHA_MIN)
+    s = (torch.arange(k, dtype=torch.float64) + 0.5) / k
+    u = torch.stack(torch.meshgrid(s, s, indexing="ij"), -1).reshape(-1, 2)
+    M, R, U = torch.meshgrid(torch.arange(n), torch.arange(n), torch.arange(k * k), indexing="ij")
+    m, a, uu = mu[M.reshape(-1)], alpha[R.reshape(-1)], u[U.reshape(-1)]
+    wi = torch.stack([(1 - m * m).clamp_min(0).sqrt(), torch.zeros_like(m), m], -1)
+    h = sample_vndf(wi, a, uu)
+    wo = reflect(wi, h)
+    ok = wo[:, 2] > 0
+    # weight of a VNDF sample with F = 1: G2 / G1.
+    w = torch.where(ok, smith_g2(wi, wo, a) / smith_g1(wi, a), torch.zeros_like(m))
+    sw = schlick_weight((wi * h).sum(-1))
+    A = (w * (1 - sw)).reshape(n, n, -1).mean(-1)  # (mu, roughness)
+    B = (w * sw).reshape(n, n, -1).mean(-1)
+    # Cosine-weighted averages over mu: E_avg = 2 int E(mu) mu dmu (trapezoid on the grid).
+    mu_g = torch.linspace(0, 1, n, dtype=torch.float64)
+    wts = torch.full((n,), 1.0 / (n - 1), dtype=torch.float64)
+    wts[0] = wts[-1] = 0.5 / (n - 1)
+    A_avg = 2 * (A * (mu_g * wts)[:, None]).sum(0)
+    B_avg = 2 * (B * (mu_g * wts)[:, None]).sum(0)
+    return tuple(x.to(device=device, dtype=dtype) for x in (A, B, A_avg, B_avg))
+
+
+def _lut(device, dtype):
+    key = (str(device), dtype)
+    if key not in _LUT:
+        _LUT[key] = _build_lut(device, dtype)
+    return _LUT[key]
+
+
+def _lerp2(table: torch.Tensor, mu: torch.Tensor, rough: torch.Tensor) -> torch.Tensor:
+    n = table.shape[0]
+    x = mu.clamp(0, 1) * (n - 1)
+    y = rough.clamp(0, 1) * (n - 1)
+    x0 = x.floor().long().clamp(max=n - 2)
+    y0 = y.floor().long().clamp(max=n - 2)
+    fx, fy = x - x0, y - y0
+    t = table
+    return ((t[x0, y0] * (1 - fx) + t[x0 + 1, y0] * fx) * (1 - fy)
+            + (t[x0, y0 + 1] * (1 - fx) + t[x0 + 1, y0 + 1] * fx) * fy)
+
+
+def _lerp1(table: torch.Tensor, rough: torch.Tensor) -> torch.Tensor:
+    n = table.shape[0]
+    y = rough.clamp(0, 1) * (n - 1)
+    y0 = y.floor().long().clamp(max=n - 2)
+    fy = y - y0
+    return table[y0] * (1 - fy) + table[y0 + 1] * fy
+
+
+def specular_albedo(mu: torch.Tensor, rough: torch.Tensor, f0: torch.Tensor | float) -> torch.Tensor:
+    """E(mu; F0) = F0 A + B (N,) or (N, 3) for scalar or RGB ``f0``; mu = cos(theta_i)."""
+    A, B, _, _ = _lut(mu.device, mu.dtype)
+    a, b = _lerp2(A, mu, rough), _lerp2(B, mu, rough)
+    if isinstance(f0, torch.Tensor) and f0.ndim == 2:
+        return f0 * a[:, None] + b[:, None]
+    return f0 * a + b
+
+
+def specular_albedo_avg(rough: torch.Tensor, f0: float) -> torch.Tensor:
+    """Cosine-weighted hemispherical average of :func:`specular_albedo` (N,)."""
+    _, _, A_avg, B_avg = _lut(rough.device, rough.dtype)
+    return f0 * _lerp1(A_avg, rough) + _lerp1(B_avg, rough)
