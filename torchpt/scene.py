@@ -297,6 +297,12 @@ class SceneBuilder:
         self._materials[material][TEXTURE_COLUMNS[slot]] = tid
         return tid
 
+    def set_emission(self, material: int, rgb) -> None:
+        """Make material ``material`` emissive (any type; emitters use their own ``emission``)."""
+        self._check_material(material)
+        from torchpt.materials.registry import _color
+        self._materials[material]["emission"] = _color(rgb)
+
     @property
     def num_materials(self) -> int:
         return len(self._materials)

@@ -185,18 +185,47 @@ def test_relative_paths_from_scene_folder(tmp_path):
     assert s.triangles.vertices.abs().max().item() == pytest.approx(2.0)
 
 
-def test_textures_and_background_recorded_with_one_warning(tmp_path):
+def _png(path, value=0.5, size=(4, 4)):
+    import numpy as np
+
+    from torchpt.io.images import write_image
+    write_image(path, np.full((*size, 3), value, dtype=np.float32))
+
+
+def test_textures_and_background_loaded(tmp_path):
+    import warnings as w
+
+    from torchpt.environment import Environment
     for f in ("wood.png", "bump.png", "sky.png"):
-        (tmp_path / f).write_bytes(b"\x89PNG")
+        _png(tmp_path / f)
     text = (material_block(0, extra="COLORMAP wood.png\nNORMALMAP bump.png") + material_block(1, extra="EMITMAP wood.png")
             + CAMERA + SPHERE + "\nBACK 0\nIMG ../scenes/sky.png\n")
-    with pytest.warns(UserWarning, match="textures/background not supported yet") as rec:
+    with w.catch_warnings():
+        w.simplefilter("error")
         s = load_txt_scene(write(tmp_path, text))
-    assert len([w for w in rec if "not supported yet" in str(w.message)]) == 1
     assert s.info["textures"] == {0: {"base_color": tmp_path / "wood.png", "normal": tmp_path / "bump.png"},
                                   1: {"emission": tmp_path / "wood.png"}}
     assert s.info["background"] == {"image": tmp_path / "sky.png"}
-    assert s.background is None  # not handed to the renderer yet
+    assert isinstance(s.background, Environment) and s.background.image.shape == (4, 4, 3)
+    m = s.materials
+    # wood.png twice: one colour texture (sRGB-decoded), one data map (normal, linear)
+    assert len(s.textures) == 2 and m.tex_base_color[0] == m.tex_emission[1] != m.tex_normal[0]
+    assert m.tex_base_color[1] == -1 and m.tex_roughness_metallic.eq(-1).all()
+    srgb_half = ((0.5 * 255 / 255 + 0.055) / 1.055) ** 2.4
+    assert s.textures.images[int(m.tex_base_color[0])][0, 0, 0].item() == pytest.approx(srgb_half, abs=3e-3)
+    assert s.textures.images[int(m.tex_normal[0])][0, 0, 0].item() == pytest.approx(128 / 255, abs=1e-6)
+    assert m.emission[1].tolist() == [1.0, 1.0, 1.0]  # EMITMAP without EMITTANCE: texture x 1
+
+
+def test_roughmap_makes_diffuse_pbr_and_bad_texture_names_line(tmp_path):
+    from torchpt.materials.registry import KIND_NAMES
+    _png(tmp_path / "rm.png")
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG")
+    s = load_txt_scene(write(tmp_path, material_block(0, extra="ROUGHMAP rm.png") + CAMERA + SPHERE))
+    assert KIND_NAMES[int(s.materials.kind[0])] == "pbr" and s.materials.tex_roughness_metallic[0] == 0
+    with pytest.raises(SceneError, match="cannot use texture 'broken.png'") as e:
+        load_txt_scene(write(tmp_path, material_block(0, extra="COLORMAP broken.png") + CAMERA + SPHERE))
+    assert e.value.line is not None
 
 
 # -- malformed files --------------------------------------------------------------------------

@@ -58,17 +58,33 @@ def test_defaults_scalar_scale_and_names(tmp_path):
 
 
 def test_mesh_textures_background(tmp_path, shared):
-    (tmp_path / "wood.png").write_bytes(b"\x89PNG")
+    import numpy as np
+
+    from torchpt.io.images import write_image
+    write_image(tmp_path / "wood.png", np.full((2, 2, 3), 0.5, dtype=np.float32))
     bunny = shared / "assets" / "bunny.obj"
     p = tmp_path / "s.yaml"
     p.write_text(f"materials:\n  m: {{type: diffuse, textures: {{base_color: wood.png}}}}\n"
                  f"objects:\n  - {{type: mesh, file: '{bunny}', material: m, rotate: [0, 20, 0], scale: 0.5}}\n"
                  "background: {image: wood.png}\n")
-    with pytest.warns(UserWarning, match="not supported yet"):
-        s = load_yaml_scene(p)
+    s = load_yaml_scene(p)
     assert len(s.triangles) == 3674
     assert s.info["textures"] == {0: {"base_color": tmp_path / "wood.png"}}
     assert s.info["background"] == {"image": tmp_path / "wood.png"}
+    assert s.materials.tex_base_color.tolist() == [0] and s.background.image.shape == (2, 2, 3)
+
+
+def test_constant_background_and_pbr(tmp_path):
+    p = tmp_path / "s.yaml"
+    p.write_text("materials:\n  m: {type: pbr, color: [0.9, 0.5, 0.1], metallic: 1, roughness: 0.3}\n"
+                 "objects:\n  - {type: sphere, material: m}\nbackground: {color: [1, 2, 3], scale: 0.5}\n")
+    s = load_yaml_scene(p)
+    assert s.background.is_constant and s.background.color.tolist() == [0.5, 1.0, 1.5]
+    assert s.materials.metallic.tolist() == [1.0] and s.materials.roughness[0].item() == pytest.approx(0.3)
+    p.write_text("materials:\n  m: {type: diffuse}\nobjects:\n  - {type: sphere, material: m}\n"
+                 "background: {scale: 2}\n")
+    with pytest.raises(SceneError, match="exactly one of"):
+        load_yaml_scene(p)
 
 
 BAD_YAML = [

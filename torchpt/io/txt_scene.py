@@ -36,11 +36,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchpt.errors import SceneError
+from torchpt.environment import Environment
+from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
 from torchpt.io.mesh import MeshData, load_mesh
 from torchpt.io.paths import resolve_asset
 from torchpt.scene import Camera, Scene, SceneBuilder
+from torchpt.textures import load_texture
 
 BLOCK_KEYWORDS = ("MATERIAL", "CAMERA", "OBJECT", "BACK")
 
@@ -253,10 +255,32 @@ class _Parser:
                 if refr > 0:
                     params["ior"] = ior
         textures = {}
+        tex_lines = {}
         for k, slot in TEXTURE_KEYWORDS.items():
             if k in lines:
                 textures[slot] = self.find_file(lines[k], self.path_value(lines[k]), f"{k} texture")
-        return {"id": mid, "line": block.header.no, "type": type_name, "params": params, "textures": textures}
+                tex_lines[slot] = lines[k].no
+        emission = None
+        if "emission" in textures:
+            # EMITMAP: emitted radiance = texture colour x EMITTANCE (or x 1 when EMITTANCE is 0).
+            if emittance > 0:
+                params = {"emission": (emittance,) * 3}
+            else:
+                emission = (1.0, 1.0, 1.0)
+        if "roughness_metallic" in textures and type_name == "diffuse":
+            # A metallic-roughness map needs the pbr model; the map's G and B are the
+            # roughness and metallic values (glTF factors of 1).
+            type_name, params = "pbr", {"color": tuple(rgb), "roughness": 1.0, "metallic": 1.0}
+        elif "roughness_metallic" in textures and type_name != "emitter":
+            warnings.warn(f"{self.label}:{tex_lines['roughness_metallic']}: ROUGHMAP is ignored for a "
+                          f"{type_name} material (REFL or REFR > 0); only diffuse materials become pbr",
+                          stacklevel=2)
+            textures.pop("roughness_metallic")
+        if type_name == "emitter":
+            for slot in ("base_color", "normal", "roughness_metallic"):
+                textures.pop(slot, None)
+        return {"id": mid, "line": block.header.no, "type": type_name, "params": params, "textures": textures,
+                "texture_lines": tex_lines, "emission": emission}
 
     def camera(self, block: _Block) -> tuple[Camera, int, int, str]:
         lines = self.keyed(block, CAMERA_KEYWORDS, "CAMERA")
@@ -379,11 +403,13 @@ def _mesh_cached(cache: dict[Path, MeshData], path: Path) -> MeshData:
 def load_txt_scene(path: str | Path) -> Scene:
     """Load a ``.txt`` scene. Raises :class:`SceneError` naming file and line on any problem.
 
-    Textures (COLORMAP, NORMALMAP, ROUGHMAP, EMITMAP) and the BACK image are checked to
-    exist and recorded in ``scene.info['textures']`` (``{material_id: {slot: Path}}``,
-    slots ``base_color``, ``normal``, ``roughness_metallic``, ``emission``) and
-    ``scene.info['background']`` (``{'image': Path}`` or ``None``), with one warning per
-    scene: rendering ignores them for now.
+    Textures (COLORMAP, NORMALMAP, ROUGHMAP, EMITMAP) are loaded into ``scene.textures``
+    and the BACK image becomes ``scene.background`` (a lat-long
+    :class:`~torchpt.environment.Environment`); their paths are also recorded in
+    ``scene.info['textures']`` (``{material_id: {slot: Path}}``, slots ``base_color``,
+    ``normal``, ``roughness_metallic``, ``emission``) and ``scene.info['background']``
+    (``{'image': Path}`` or ``None``). A diffuse material with a ROUGHMAP becomes
+    ``pbr`` (see ``docs/materials.md``); every other material keeps its mapping.
     """
     path = Path(path)
     if not path.is_file():
@@ -400,9 +426,17 @@ def load_txt_scene(path: str | Path) -> Scene:
     builder.camera, builder.spp, builder.max_depth = camera, spp, depth
     for m in rec["materials"]:
         try:
-            builder.add_material(m["type"], name=f"material{m['id']}", **m["params"])
+            mid = builder.add_material(m["type"], name=f"material{m['id']}", **m["params"])
         except ValueError as e:  # the parser's checks should have caught it; keep the line anyway
             raise p.error(f"MATERIAL {m['id']}: {e}", m["line"]) from None
+        if m["emission"] is not None:
+            builder.set_emission(mid, m["emission"])
+        for slot, tpath in m["textures"].items():
+            try:
+                builder.set_texture(mid, slot, tpath)
+            except TorchptError as e:
+                raise p.error(f"MATERIAL {m['id']}: cannot use texture {tpath.name!r}: {e}",
+                              m["texture_lines"][slot]) from None
     n_mat = len(rec["materials"])
     meshes: dict[Path, MeshData] = {}
     for o in rec["objects"]:
@@ -426,6 +460,12 @@ def load_txt_scene(path: str | Path) -> Scene:
         except ValueError as e:
             at = o["lines"]["SCALE"] if "singular" in str(e) else o["line"]
             raise p.error(f"{where}: {e}", at) from None
+    if rec["back"] is not None:
+        try:
+            image, _ = load_texture(rec["back"]["image"], srgb=True)
+        except TorchptError as e:
+            raise p.error(f"BACK 0: cannot use image {rec['back']['image'].name!r}: {e}", rec["back"]["line"]) from None
+        builder.background = Environment.from_image(image, source=str(rec["back"]["image"]))
     try:
         scene = builder.build()
     except ValueError as e:
@@ -434,10 +474,4 @@ def load_txt_scene(path: str | Path) -> Scene:
     textures = {m["id"]: m["textures"] for m in rec["materials"] if m["textures"]}
     scene.info["textures"] = textures
     scene.info["background"] = None if rec["back"] is None else {"image": rec["back"]["image"]}
-    unsupported = [f"MATERIAL {mid}: {', '.join(t)}" for mid, t in textures.items()]
-    if rec["back"] is not None:
-        unsupported.append("BACK 0: IMG")
-    if unsupported:
-        warnings.warn(f"{path}: textures/background not supported yet: {'; '.join(unsupported)} "
-                      "(recorded in scene.info, ignored when rendering)", stacklevel=2)
     return scene

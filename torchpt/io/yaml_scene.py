@@ -22,7 +22,7 @@ Shape (defaults in brackets)::
     objects:                            # required, a list
       - {type: cube, material: light, translate: [0, 10, 0], rotate: [0, 0, 0], scale: [3, 0.3, 3]}
       - {type: mesh, file: ../assets/bunny.obj, material: white, scale: 0.5, name: bunny}
-    background: {image: sky.hdr}        # [none = black]
+    background: {image: sky.hdr, scale: 1.0}   # or {color: [r, g, b]}; [none = black]
 """
 
 from __future__ import annotations
@@ -32,14 +32,17 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
-from torchpt.errors import SceneError
+from torchpt.environment import Environment
+from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
 from torchpt.io.mesh import MeshData, load_mesh
 from torchpt.io.paths import resolve_asset
 from torchpt.scene import Camera, Scene, SceneBuilder
+from torchpt.textures import load_texture
 
 TOP_KEYS = ("name", "camera", "render", "materials", "objects", "background")
 CAMERA_KEYS = ("eye", "lookat", "up", "fov_y", "resolution", "aperture", "focal_distance")
@@ -47,7 +50,7 @@ RENDER_KEYS = ("spp", "depth")
 OBJECT_KEYS = ("type", "material", "file", "translate", "rotate", "scale", "name")
 OBJECT_TYPES = ("cube", "sphere", "mesh")
 TEXTURE_SLOTS = ("base_color", "normal", "roughness_metallic", "emission")
-BACKGROUND_KEYS = ("image",)
+BACKGROUND_KEYS = ("image", "color", "scale")
 
 _constructor = yaml.constructor.SafeConstructor()
 
@@ -205,6 +208,12 @@ class _Reader:
             if "textures" in keys:
                 tkeys = self.mapping(keys["textures"][1], f"{where}: textures", TEXTURE_SLOTS)
                 textures[mid] = {slot: self.file(v, f"{where}: textures.{slot}") for slot, (_, v) in tkeys.items()}
+                for slot, (_, v) in tkeys.items():
+                    try:
+                        builder.set_texture(mid, slot, textures[mid][slot])
+                    except TorchptError as e:
+                        raise self.error(f"{where}: textures.{slot}: cannot use {textures[mid][slot].name!r}: {e}",
+                                         v) from None
         return ids, textures
 
     def objects(self, node: Node, builder: SceneBuilder, ids: dict[str, int]) -> None:
@@ -293,23 +302,39 @@ class _Reader:
         self.objects(top["objects"][1], builder, ids)
         background = None
         if "background" in top:
-            bkeys = self.mapping(top["background"][1], "background", BACKGROUND_KEYS)
-            if "image" not in bkeys:
-                raise self.error("background lacks 'image'", top["background"][1])
-            background = {"image": self.file(bkeys["image"][1], "background.image")}
+            bnode = top["background"][1]
+            bkeys = self.mapping(bnode, "background", BACKGROUND_KEYS)
+            if ("image" in bkeys) == ("color" in bkeys):
+                raise self.error("background needs exactly one of 'image' (a lat-long map) or 'color'", bnode)
+            scale = 1.0
+            if "scale" in bkeys:
+                self._no_bools(bkeys["scale"][1], "background.scale")
+                scale = self.plain(bkeys["scale"][1])
+            try:
+                if "image" in bkeys:
+                    bpath = self.file(bkeys["image"][1], "background.image")
+                    background = {"image": bpath}
+                    try:
+                        image, _ = load_texture(bpath, srgb=True)
+                    except TorchptError as e:
+                        raise self.error(f"background.image: cannot use {bpath.name!r}: {e}", bkeys["image"][1]) from None
+                    builder.background = Environment.from_image(image, scale, source=str(bpath))
+                else:
+                    self._no_bools(bkeys["color"][1], "background.color")
+                    color = self.plain(bkeys["color"][1])
+                    background = {"color": color}
+                    c = torch.as_tensor(color, dtype=torch.float32) * torch.as_tensor(scale, dtype=torch.float32)
+                    builder.background = Environment.constant(c)
+            except (ValueError, TypeError) as e:
+                if isinstance(e, SceneError):
+                    raise
+                raise self.error(f"background: {e}", bnode) from None
         try:
             scene = builder.build()
         except ValueError as e:
             raise self.error(str(e)) from None
         scene.info["textures"] = textures
         scene.info["background"] = background
-        names = {mid: name for name, mid in ids.items()}
-        unsupported = [f"material {names[mid]!r}: {', '.join(t)}" for mid, t in textures.items()]
-        if background is not None:
-            unsupported.append("background.image")
-        if unsupported:
-            warnings.warn(f"{self.path}: textures/background not supported yet: {'; '.join(unsupported)} "
-                          "(recorded in scene.info, ignored when rendering)", stacklevel=3)
         return scene
 
 
