@@ -8,11 +8,11 @@ render: {spp: 64, depth: 6}
 background: {image: textures/sky.exr, scale: 1.0}
 materials:
   floor: {type: pbr, color: 1, roughness: 0.8, textures: {base_color: textures/checker.png}}
-  m0: {type: pbr, color: [0.95, 0.64, 0.54], metallic: 1, roughness: 0.05}
-  m1: {type: pbr, color: [0.95, 0.64, 0.54], metallic: 1, roughness: 0.25}
-  m2: {type: pbr, color: [0.95, 0.64, 0.54], metallic: 1, roughness: 0.5}
-  m3: {type: pbr, color: [0.95, 0.64, 0.54], metallic: 1, roughness: 0.75}
-  m4: {type: pbr, color: [0.95, 0.64, 0.54], metallic: 1, roughness: 1.0}
+  m0: {type: pbr, color: [1.0, 0.71, 0.29], metallic: 1, roughness: 0.05}
+  m1: {type: pbr, color: [1.0, 0.71, 0.29], metallic: 1, roughness: 0.25}
+  m2: {type: pbr, color: [1.0, 0.71, 0.29], metallic: 1, roughness: 0.5}
+  m3: {type: pbr, color: [1.0, 0.71, 0.29], metallic: 1, roughness: 0.75}
+  m4: {type: pbr, color: [1.0, 0.71, 0.29], metallic: 1, roughness: 1.0}
   d0: {type: pbr, color: [0.1, 0.3, 0.8], roughness: 0.05}
   d1: {type: pbr, color: [0.1, 0.3, 0.8], roughness: 0.25}
   d2: {type: pbr, color: [0.1, 0.3, 0.8], roughness: 0.5}
