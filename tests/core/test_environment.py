@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -118,3 +119,35 @@ def test_environment_in_light_sampler_with_area_lights():
     is_env = torch.isinf(s.distance)
     assert 0 < is_env.float().mean().item() < 1
     assert torch.allclose(s.pdf[is_env], ls.env_pdf(s.direction[is_env]))
+
+
+def test_camera_looking_down_minus_z_sees_the_image_centre():
+    H, W = 8, 16
+    img = torch.zeros(H, W, 3)
+    img[:, W // 2 - 1: W // 2 + 1] = torch.tensor([1.0, 0.0, 0.0])  # centre columns: red
+    img[0] = torch.tensor([0.0, 0.0, 1.0])                            # top row (zenith): blue
+    b = SceneBuilder()
+    m = b.add_material("diffuse")
+    b.add_sphere(trs((0, 0, 50), (0, 0, 0), (1, 1, 1)), m)  # behind the camera
+    b.camera = Camera(eye=(0, 0, 0), lookat=(0, 0, -1), width=5, height=5, fov_y=10)
+    b.background = Environment.from_image(img)
+    out = torchpt.render(b.build(), spp=1, settings=RenderSettings(antialias=False)).color
+    assert out[2, 2].tolist() == pytest.approx([1.0, 0.0, 0.0], abs=1e-4)
+    b.camera = Camera(eye=(0, 0, 0), lookat=(0, 1, 0), up=(0, 0, -1), width=3, height=3, fov_y=5)
+    up = torchpt.render(b.build(), spp=1, settings=RenderSettings(antialias=False)).color
+    assert up[1, 1, 2].item() == pytest.approx(1.0, abs=1e-3)
+
+
+def test_normal_mapped_furnace_does_not_gain_energy():
+    from torchpt.textures import load_texture
+    normal, _ = load_texture(Path(__file__).resolve().parents[2] / "examples" / "textures" / "brick_normal.png",
+                             srgb=False)
+    b = SceneBuilder()
+    m = b.add_material("diffuse", color=1.0)
+    b.set_texture(m, "normal", normal)
+    b.add_sphere(trs((0, 0, 0), (0, 0, 0), (2, 2, 2)), m)
+    b.camera = Camera(eye=(0, 0, 3), lookat=(0, 0, 0), width=8, height=8, fov_y=30)
+    b.background = Environment.constant(1.0)
+    b.max_depth = 16
+    out = torchpt.render(b.build(), spp=8, settings=RenderSettings(integrator="naive", russian_roulette=False)).color
+    assert out.max().item() <= 1.0 + 1e-5 and out.mean().item() > 0.8
