@@ -143,6 +143,15 @@ PBR = register(MaterialType(
                         _probability),
      "emission": Param("emission", "emitted radiance, linear RGB (default 0)", _color)}))
 
+ROUGH_DIELECTRIC = register(MaterialType(
+    "rough_dielectric", 6,
+    "Rough glass: GGX microfacet reflection and refraction (Walter et al. 2007), "
+    "visible-normal sampling, exact Fresnel, tinted by `color`.",
+    {"ior": Param("ior", "index of refraction of the inside (outside is 1)", _ior),
+     "roughness": Param("roughness", "perceptual roughness in [0, 1] (default 0.5); alpha = roughness^2",
+                        _probability),
+     "color": Param("specular_color", "tint of reflection and refraction, RGB in [0, 1]", _unit_color)}))
+
 KIND_NAMES = {mt.kind: mt.name for mt in MATERIAL_TYPES.values()}
 
 
