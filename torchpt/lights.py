@@ -17,8 +17,8 @@ An :class:`~torchpt.environment.Environment` (``scene.background``) is one more
 light: it is chosen with probability ``p_env`` (from its estimated power against the
 emitters', kept within [0.1, 0.9] when both exist), then sampled by its own
 luminance distribution; ``env_pdf`` gives the density of a direction that escaped.
-Emitters with an emission texture are not light-sampled (their pmf is 0, so hits on
-them take MIS weight 1).
+Emitters with an emission texture are selected by area x luminance of emission x the
+texture's mean colour, and a sampled point's radiance is looked up at its uv.
 """
 
 from __future__ import annotations
@@ -75,8 +75,17 @@ class LightSampler:
         device = mat.kind.device
         dtype = mat.base_color.dtype
         is_emitter = mat.kind == EMITTER.kind
-        if mat.tex_emission is not None:  # textured emitters are found by BSDF sampling only
-            is_emitter = is_emitter & (mat.tex_emission < 0)
+        # Emission textures: the radiance of a sampled point is looked up at its uv; the
+        # selection power uses each texture's mean colour.
+        self.textures = getattr(scene, "textures", None)
+        self.tex_emission = None
+        power_emission = mat.emission
+        if self.textures is not None and mat.tex_emission is not None and bool((mat.tex_emission >= 0).any()):
+            self.tex_emission = mat.tex_emission
+            means = torch.stack([im.reshape(-1, 3).mean(0) for im in self.textures.images]).to(dtype)
+            tex_mean = torch.where((mat.tex_emission >= 0)[:, None], means[mat.tex_emission.clamp_min(0)],
+                                   torch.ones_like(mat.emission))
+            power_emission = mat.emission * tex_mean
         self.num_triangles = 0 if scene.triangles is None else len(scene.triangles)
         n_prims = self.num_triangles + (0 if scene.spheres is None else len(scene.spheres))
         power = torch.zeros(n_prims, device=device, dtype=dtype)
@@ -90,8 +99,9 @@ class LightSampler:
             area = 0.5 * cross.norm(dim=-1)
             tri_em = is_emitter[scene.triangles.material]
             self.area[: self.num_triangles] = area
-            power[: self.num_triangles] = torch.where(tri_em, area * luminance(mat.emission[scene.triangles.material]), 0.0)
+            power[: self.num_triangles] = torch.where(tri_em, area * luminance(power_emission[scene.triangles.material]), 0.0)
             self.tri_mat = scene.triangles.material
+            self.tri_uv = scene.triangles.uvs
         if scene.spheres is not None and len(scene.spheres):
             sph = scene.spheres
             A = sph.to_world[:, :, :3]
@@ -111,7 +121,7 @@ class LightSampler:
             s_area = 4 * math.pi * ((a * b + a * c + b * c) / 3) ** (1 / p)
             self.area[self.num_triangles:] = s_area
             s_em = is_emitter[sph.material]
-            power[self.num_triangles:] = torch.where(s_em, s_area * luminance(mat.emission[sph.material]), 0.0)
+            power[self.num_triangles:] = torch.where(s_em, s_area * luminance(power_emission[sph.material]), 0.0)
             self.sph_mat = sph.material
         self.has_spheres = scene.spheres is not None and len(scene.spheres) > 0
         emitting = power > 0
@@ -243,7 +253,16 @@ class LightSampler:
         cos_l = (d * self.tri_ng[tri]).sum(-1).abs()
         pdf = dist * dist / (self.area[tri].clamp_min(1e-30) * cos_l.clamp_min(1e-30))
         pdf = torch.where(cos_l > 1e-7, pdf, torch.zeros_like(pdf))
-        return d, dist, pdf, self.emission[self.tri_mat[tri]]
+        le = self.emission[self.tri_mat[tri]]
+        if self.tex_emission is not None:
+            tid = self.tex_emission[self.tri_mat[tri]]
+            uvs = self.tri_uv[tri] if self.tri_uv is not None else None
+            if uvs is None:
+                uv = torch.cat([b1, b2], -1)
+            else:
+                uv = (1 - b1 - b2) * uvs[:, 0] + b1 * uvs[:, 1] + b2 * uvs[:, 2]
+            le = le * self.textures.lookup(tid, uv)
+        return d, dist, pdf, le
 
     def _cap_pdf(self, p, s):
         """Cone pdf from p towards sphere s, and where the cone sampler does not apply."""
@@ -299,4 +318,12 @@ class LightSampler:
         d = torch.where(fb, d_a, d_cap)
         dist = torch.where(fallback, dist_a, dist_cap)
         pdf = torch.where(fallback, pdf_a, pdf_cap)
-        return d, dist, pdf, self.emission[self.sph_mat[s]]
+        le = self.emission[self.sph_mat[s]]
+        if self.tex_emission is not None:  # lat-long uv of the sampled point, as in geometry.surface
+            q = p + d * dist[:, None]
+            po = torch.einsum("nij,nj->ni", self.s_Ainv[s], q - c)
+            po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))
+            uv = torch.stack([0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi),
+                              0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi], -1)
+            le = le * self.textures.lookup(self.tex_emission[self.sph_mat[s]], uv)
+        return d, dist, pdf, le

@@ -163,3 +163,24 @@ def test_no_textures_no_lookups(monkeypatch):
     assert not calls
     torchpt.render(_quad_scene(color_map=torch.ones(2, 2, 3)), spp=1)
     assert calls
+
+
+@pytest.mark.parametrize("lamp", ["cube", "sphere"])
+def test_textured_emitter_nee_agrees_with_naive(lamp):
+    img = torch.zeros(4, 4, 3)
+    img[:2] = torch.tensor([4.0, 2.0, 1.0])  # top half of the texture glows
+    b = SceneBuilder()
+    light = b.add_material("emitter", emission=2.0)
+    b.set_texture(light, "emission", img)
+    m = b.add_material("diffuse", color=0.8)
+    b.add_cube(trs((0, 0, 0), (0, 0, 0), (6, 0.1, 6)), m)
+    shape = trs((0, 2.5, 0), (30, 0, 20), (1.5, 1.5, 1.5))
+    b.add_cube(shape, light) if lamp == "cube" else b.add_sphere(shape, light)
+    b.camera = Camera(eye=(0, 2, 5), lookat=(0, 0, 0), width=8, height=6, fov_y=60)
+    b.max_depth = 2
+    scene = b.build()
+    from torchpt.lights import LightSampler
+    assert LightSampler(scene).num_lights > 0
+    nee = torchpt.render(scene, spp=768, settings=RenderSettings(integrator="nee", seed=1)).color
+    naive = torchpt.render(scene, spp=768, settings=RenderSettings(integrator="naive", seed=2)).color
+    assert nee.mean().item() == pytest.approx(naive.mean().item(), rel=0.04)
