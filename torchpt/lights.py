@@ -12,6 +12,13 @@ device. Then a point on it is sampled:
 
 All pdfs are returned in solid angle at the shading point. ``pdf`` evaluates the
 same density for a direction that BSDF sampling found, for MIS.
+
+An :class:`~torchpt.environment.Environment` (``scene.background``) is one more
+light: it is chosen with probability ``p_env`` (from its estimated power against the
+emitters', kept within [0.1, 0.9] when both exist), then sampled by its own
+luminance distribution; ``env_pdf`` gives the density of a direction that escaped.
+Emitters with an emission texture are selected by area x luminance of emission x the
+texture's mean colour, and a sampled point's radiance is looked up at its uv.
 """
 
 from __future__ import annotations
@@ -46,6 +53,22 @@ class LightSample:
     prim: torch.Tensor
 
 
+def _scene_bounds(scene: Scene):
+    los, his = [], []
+    if scene.triangles is not None and len(scene.triangles):
+        v = scene.triangles.vertices.reshape(-1, 3)
+        los.append(v.amin(0))
+        his.append(v.amax(0))
+    if scene.spheres is not None and len(scene.spheres):
+        c = scene.spheres.to_world[:, :, 3]
+        r = 0.5 * scene.spheres.to_world[:, :, :3].norm(dim=1).amax(-1, keepdim=True)
+        los.append((c - r).amin(0))
+        his.append((c + r).amax(0))
+    if not los:
+        return None, None
+    return torch.stack(los).amin(0), torch.stack(his).amax(0)
+
+
 class LightSampler:
     """Samples the scene's emitters. ``num_lights == 0`` means nothing to sample."""
 
@@ -54,6 +77,17 @@ class LightSampler:
         device = mat.kind.device
         dtype = mat.base_color.dtype
         is_emitter = mat.kind == EMITTER.kind
+        # Emission textures: the radiance of a sampled point is looked up at its uv; the
+        # selection power uses each texture's mean colour.
+        self.textures = getattr(scene, "textures", None)
+        self.tex_emission = None
+        power_emission = mat.emission
+        if self.textures is not None and mat.tex_emission is not None and bool((mat.tex_emission >= 0).any()):
+            self.tex_emission = mat.tex_emission
+            means = torch.stack([im.reshape(-1, 3).mean(0) for im in self.textures.images]).to(dtype)
+            tex_mean = torch.where((mat.tex_emission >= 0)[:, None], means[mat.tex_emission.clamp_min(0)],
+                                   torch.ones_like(mat.emission))
+            power_emission = mat.emission * tex_mean
         self.num_triangles = 0 if scene.triangles is None else len(scene.triangles)
         n_prims = self.num_triangles + (0 if scene.spheres is None else len(scene.spheres))
         power = torch.zeros(n_prims, device=device, dtype=dtype)
@@ -67,8 +101,9 @@ class LightSampler:
             area = 0.5 * cross.norm(dim=-1)
             tri_em = is_emitter[scene.triangles.material]
             self.area[: self.num_triangles] = area
-            power[: self.num_triangles] = torch.where(tri_em, area * luminance(mat.emission[scene.triangles.material]), 0.0)
+            power[: self.num_triangles] = torch.where(tri_em, area * luminance(power_emission[scene.triangles.material]), 0.0)
             self.tri_mat = scene.triangles.material
+            self.tri_uv = scene.triangles.uvs
         if scene.spheres is not None and len(scene.spheres):
             sph = scene.spheres
             A = sph.to_world[:, :, :3]
@@ -88,7 +123,7 @@ class LightSampler:
             s_area = 4 * math.pi * ((a * b + a * c + b * c) / 3) ** (1 / p)
             self.area[self.num_triangles:] = s_area
             s_em = is_emitter[sph.material]
-            power[self.num_triangles:] = torch.where(s_em, s_area * luminance(mat.emission[sph.material]), 0.0)
+            power[self.num_triangles:] = torch.where(s_em, s_area * luminance(power_emission[sph.material]), 0.0)
             self.sph_mat = sph.material
         self.has_spheres = scene.spheres is not None and len(scene.spheres) > 0
         emitting = power > 0
@@ -104,22 +139,66 @@ class LightSampler:
                           "cannot be sampled and were dropped from light sampling")
         self.dropped = dropped
         self.light_prims = emitting.nonzero().squeeze(1)
-        self.num_lights = int(self.light_prims.numel())
+        self.num_area_lights = int(self.light_prims.numel())
         # Which primitive kinds actually carry lights: the other branch is never evaluated.
         self.tri_lights = bool((self.light_prims < self.num_triangles).any())
         self.sphere_lights = bool((self.light_prims >= self.num_triangles).any())
         total = power.sum()
-        self.pmf = power / total if self.num_lights else power  # (T + S,) probability of each prim
-        self.cdf = torch.cumsum(self.pmf[self.light_prims], 0) if self.num_lights else None
+        # -- the environment ---------------------------------------------------------------------
+        from torchpt.environment import Environment
+
+        env = getattr(scene, "background", None)
+        self.env = env if isinstance(env, Environment) and env.mean_luminance() > 0 else None
+        self.p_env = 0.0
+        if self.env is not None:
+            if self.num_area_lights == 0:
+                self.p_env = 1.0
+            else:
+                lo, hi = _scene_bounds(scene)
+                radius = 0.5 * float((hi - lo).norm()) if lo is not None else 1.0
+                env_power = self.env.mean_luminance() * 4 * math.pi * math.pi * radius * radius
+                area_power = math.pi * float(total)
+                self.p_env = min(0.9, max(0.1, env_power / max(env_power + area_power, 1e-30)))
+        self.num_lights = self.num_area_lights + (1 if self.env is not None else 0)
+        pmf = power / total if self.num_area_lights else power
+        self.pmf = pmf * (1.0 - self.p_env)  # (T + S,) probability of each prim
+        self.cdf = torch.cumsum(self.pmf[self.light_prims], 0) if self.num_area_lights else None
         self.emission = mat.emission
+
+    def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:
+        """Solid-angle density (N,) of sampling the environment along ``direction``."""
+        if self.env is None:
+            return torch.zeros_like(direction[:, 0])
+        return self.p_env * self.env.pdf(direction)
 
     # ------------------------------------------------------------------------------------------
     def sample(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
         """Sample a light point for shading points ``p`` (N, 3) with randoms ``u`` (N, 3)."""
+        if self.env is None:
+            return self._sample_area(p, u)
+        d_env, pdf_env = self.env.sample(u[:, 1:3])
+        le = self.env.eval(d_env)
+        inf = torch.full_like(pdf_env, float("inf"))
+        env = LightSample(direction=d_env, distance=inf, radiance=le, pdf=pdf_env * self.p_env,
+                          prim=torch.full_like(p[:, 0], -1, dtype=torch.int64))
+        if self.num_area_lights == 0:
+            return env
+        pick_env = u[:, 0] < self.p_env
+        u_area = torch.cat([((u[:, :1] - self.p_env) / (1 - self.p_env)).clamp(0, 1 - 2**-24), u[:, 1:]], 1)
+        area = self._sample_area(p, u_area)
+        w = pick_env[:, None]
+        return LightSample(direction=torch.where(w, env.direction, area.direction),
+                           distance=torch.where(pick_env, env.distance, area.distance),
+                           radiance=torch.where(w, env.radiance, area.radiance),
+                           pdf=torch.where(pick_env, env.pdf, area.pdf),
+                           prim=torch.where(pick_env, env.prim, area.prim))
+
+    def _sample_area(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
         n = p.shape[0]
-        k = torch.searchsorted(self.cdf, (u[:, 0] * self.cdf[-1]).contiguous(), right=True).clamp(max=self.num_lights - 1)
-        prim = rows(self.light_prims, k)
-        pmf = rows(self.pmf, prim)
+        k = torch.searchsorted(self.cdf, (u[:, 0] * self.cdf[-1]).contiguous(),
+                               right=True).clamp(max=self.num_area_lights - 1)
+        prim = self.light_prims[k]
+        pmf = self.pmf[prim]
         direction = torch.zeros_like(p)
         distance = torch.zeros(n, device=p.device, dtype=p.dtype)
         pdf = torch.zeros_like(distance)
@@ -179,7 +258,16 @@ class LightSampler:
         cos_l = (d * rows(self.tri_ng, tri)).sum(-1).abs()
         pdf = dist * dist / (rows(self.area, tri).clamp_min(1e-30) * cos_l.clamp_min(1e-30))
         pdf = torch.where(cos_l > 1e-7, pdf, torch.zeros_like(pdf))
-        return d, dist, pdf, self.emission[rows(self.tri_mat, tri)]
+        le = self.emission[self.tri_mat[tri]]
+        if self.tex_emission is not None:
+            tid = self.tex_emission[self.tri_mat[tri]]
+            uvs = self.tri_uv[tri] if self.tri_uv is not None else None
+            if uvs is None:
+                uv = torch.cat([b1, b2], -1)
+            else:
+                uv = (1 - b1 - b2) * uvs[:, 0] + b1 * uvs[:, 1] + b2 * uvs[:, 2]
+            le = le * self.textures.lookup(tid, uv)
+        return d, dist, pdf, le
 
     def _cap_pdf(self, p, s):
         """Cone pdf from p towards sphere s, and where the cone sampler does not apply."""
@@ -235,4 +323,12 @@ class LightSampler:
         d = torch.where(fb, d_a, d_cap)
         dist = torch.where(fallback, dist_a, dist_cap)
         pdf = torch.where(fallback, pdf_a, pdf_cap)
-        return d, dist, pdf, self.emission[rows(self.sph_mat, s)]
+        le = self.emission[self.sph_mat[s]]
+        if self.tex_emission is not None:  # lat-long uv of the sampled point, as in geometry.surface
+            q = p + d * dist[:, None]
+            po = torch.einsum("nij,nj->ni", self.s_Ainv[s], q - c)
+            po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))
+            uv = torch.stack([0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi),
+                              0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi], -1)
+            le = le * self.textures.lookup(self.tex_emission[self.sph_mat[s]], uv)
+        return d, dist, pdf, le
