@@ -7,8 +7,8 @@ camera:
   lookat: [0, 5, 0]
   up: [0, 1, 0]
   fov_y: 90
-  resolution: [256, 256]
-render: {spp: 16, depth: 8}
+  resolution: [384, 384]
+render: {spp: 32, depth: 8}
 materials:
   light:  {type: emitter, emission: [5, 5, 5]}
   white:  {type: diffuse, color: [0.98, 0.98, 0.98]}
