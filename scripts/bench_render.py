@@ -52,7 +52,7 @@ def main() -> None:
     ap.add_argument("--depth", type=int, default=8)
     ap.add_argument("--scenes", nargs="*", default=None)
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--integrator", default="naive")
+    ap.add_argument("--integrator", default="nee")
     ap.add_argument("--out", default="bench_out")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs per variant (median)")
     args = ap.parse_args()

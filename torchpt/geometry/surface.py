@@ -41,20 +41,21 @@ class SurfaceEvaluator:
     def __call__(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch) -> SurfaceBatch:
         """Surfaces of rays that hit (every ``hit.prim`` must be >= 0). Shapes (N, ...)."""
         prim = hit.prim
-        parts = []
-        if self.has_triangles:
-            parts.append(self._triangles(prim.clamp(0, self.num_triangles - 1), hit.bary))
-        if self.has_spheres:
-            parts.append(self._spheres(origin, direction, hit.t, (prim - self.num_triangles).clamp_min(0)))
-        if len(parts) == 1:
-            p, ng, ns, mat, uv, tan = parts[0]
+        if self.has_triangles and self.has_spheres:
+            # Triangles for every row (cheap gathers), the sphere branch (object-space
+            # transforms, trigonometry) only for the rows that hit a sphere.
+            p, ng, ns, mat, uv, tan = self._triangles(prim.clamp(0, self.num_triangles - 1), hit.bary)
+            idx = (prim >= self.num_triangles).nonzero().squeeze(1)
+            if idx.numel():
+                sp = self._spheres(rows(origin, idx), rows(direction, idx), rows(hit.t, idx),
+                                   rows(prim, idx) - self.num_triangles)
+                p, ng, ns, mat, uv = (a.index_copy(0, idx, b) for a, b in zip((p, ng, ns, mat, uv), sp[:5]))
+                if tan is not None:
+                    tan = tan.index_copy(0, idx, sp[5])
+        elif self.has_triangles:
+            p, ng, ns, mat, uv, tan = self._triangles(prim.clamp(0, self.num_triangles - 1), hit.bary)
         else:
-            is_tri = (prim < self.num_triangles)
-            w = is_tri[:, None]
-            (pt, ngt, nst, mt, uvt, tt), (ps, ngs, nss, ms, uvs, ts) = parts
-            p, ng, ns = torch.where(w, pt, ps), torch.where(w, ngt, ngs), torch.where(w, nst, nss)
-            mat, uv = torch.where(is_tri, mt, ms), torch.where(w, uvt, uvs)
-            tan = None if tt is None else torch.where(w, tt, ts)
+            p, ng, ns, mat, uv, tan = self._spheres(origin, direction, hit.t, prim.clamp_min(0))
         front = (direction * ng).sum(-1) < 0
         return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv,
                             tangent=tan)
