@@ -1,4 +1,4 @@
-"""The ``torchpt`` command: ``render``, ``denoise``, ``scenes``.
+"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``scenes``.
 
 Errors a user can cause (bad scene, bad option, missing file) print one line and
 exit with status 2; they never show a traceback.
@@ -208,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
         add_denoise_parser(sub)
     except ImportError:  # pragma: no cover - the denoiser ships with the package
         pass
+    from torchpt.bench.cli import add_parser as add_bench_parser
+
+    add_bench_parser(sub)
     sub.add_parser("scenes", help="list the built-in scenes")
     return parser
 
@@ -226,6 +229,10 @@ def main(argv: list[str] | None = None) -> int:
             from torchpt.denoise.cli import run
 
             return run(args)
+        if args.command == "bench":
+            from torchpt.bench.cli import run as run_bench
+
+            return run_bench(args)
     except TorchptError as e:
         print(f"torchpt: error: {e}", file=sys.stderr)
         return 2
