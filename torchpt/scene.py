@@ -245,12 +245,13 @@ class Scene:
             obj = dataclasses.replace(self.objects, bbox_min=self.objects.bbox_min - sh,
                                       bbox_max=self.objects.bbox_max - sh)
         if self.spheres is not None:
-            tw, to = self.spheres.to_world.clone(), self.spheres.to_object.clone()
-            tw[:, :, 3] = (self.spheres.to_world[:, :, 3].double() - shift.to(dev)).to(dt)
-            # to_object(x + shift) must equal the old to_object(x): b' = b + A_inv @ shift.
-            to[:, :, 3] = (self.spheres.to_object[:, :, 3].double()
-                           + self.spheres.to_object[:, :, :3].double() @ shift.to(dev)).to(dt)
-            sph = dataclasses.replace(self.spheres, to_world=tw, to_object=to)
+            tw = self.spheres.to_world.double().clone()
+            tw[:, :, 3] = tw[:, :, 3] - shift.to(dev)
+            # Invert the moved map afresh in float64: the stored inverse's translation was
+            # rounded at the old, large magnitude, which would put the surface the
+            # intersector sees and the one the hit point is projected onto ulps apart.
+            full = torch.cat([tw, torch.tensor([0, 0, 0, 1.0], dtype=torch.float64, device=dev).expand(len(tw), 1, 4)], 1)
+            sph = dataclasses.replace(self.spheres, to_world=tw.to(dt), to_object=torch.linalg.inv(full)[:, :3, :].to(dt))
         s = shift.tolist()
         cam = dataclasses.replace(self.camera, eye=tuple(e - o for e, o in zip(self.camera.eye, s)),
                                   lookat=tuple(e - o for e, o in zip(self.camera.lookat, s)))

@@ -80,3 +80,11 @@ def test_denoiser_half_precision():
     for k in ("fp16", "bf16"):
         if d.get(f"psnr_{k}") is not None:
             assert d[f"psnr_{k}"] > 30.0, d
+
+
+def test_far_from_origin_with_deep_specular_paths(small_scene):
+    # Mirror and glass spheres 1e4 from the origin: the recentred sphere transforms must be
+    # inverted afresh, or their stale float32 inverses cause self-intersections (~6% dark).
+    rows = S.scale_invariance(small_scene, 8, "cpu", cases=[(1.0, 1e4)],
+                              settings=RenderSettings(max_depth=6), block=6)
+    assert abs(rows[0]["mean_ratio"] - 1.0) < 0.01 and rows[0]["max_abs_z"] < 3.0, rows[0]
