@@ -1,0 +1,18 @@
+# Next-event estimation against the naive tracer on the CPU, at a resolution where
+# per-call overheads no longer dominate (about 2 minutes on 2 idle cores).
+#   torchpt bench --config configs/bench/cpu-nee.yaml
+name: cpu-nee
+device: cpu
+scenes: [cornell, cornell-spheres, ../shared/scenes/cornell_bunny.txt]
+resolution: [128, 128]
+max_depth: 8
+spp: [1, 2, 4, 8, 16, 32]
+repeats: 1
+warmup: true
+baseline: naive
+reference: {spp: 512, integrator: nee, cache: bench_out/reference_cache}
+out: bench_out/cpu-nee
+variants:
+  naive: {integrator: naive}
+  nee: {integrator: nee}
+  nee+denoise: {integrator: nee, denoise: {}}
