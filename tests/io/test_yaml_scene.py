@@ -36,7 +36,7 @@ def test_builtin_equals_txt(shared, builtin, txt):
     y = load_scene(builtin)
     t = load_txt_scene(shared / "scenes" / txt)
     assert_same_scene(y, t)
-    assert (y.camera.width, y.camera.height, y.spp, y.max_depth) == (256, 256, 16, 8)
+    assert (y.camera.width, y.camera.height, y.spp, y.max_depth) == (384, 384, 32, 8)
     assert y.name == builtin
 
 
