@@ -9,9 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-from torchpt.errors import ConfigError, TorchptError
+from torchpt.errors import TorchptError
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -96,9 +95,6 @@ def _build_config(args):
 
 
 def cmd_render(args) -> int:
-    import torch
-    from tqdm import tqdm
-
     import torchpt
     from torchpt.api import resolve_device
 

@@ -155,7 +155,8 @@ def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
             setattr(obj, key, _coerce(value, fields[key].type, full))
 
 
-def load_render_config(path: str | Path) -> RenderConfig:
+def read_yaml_file(path: str | Path) -> dict[str, Any]:
+    """The mapping in a YAML config file; ConfigError naming the file if it is missing or invalid."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
@@ -163,6 +164,14 @@ def load_render_config(path: str | Path) -> RenderConfig:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{p}: invalid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def load_render_config(path: str | Path) -> RenderConfig:
+    p = Path(path)
+    data = read_yaml_file(p)
     cfg = RenderConfig()
     try:
         apply_mapping(cfg, data)

@@ -13,11 +13,10 @@ import dataclasses
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 
-from torchpt.errors import SceneError
 from torchpt.geometry.transforms import transform_normals, transform_points
 from torchpt.materials.registry import COLUMNS, KIND_NAMES, TEXTURE_COLUMNS, material_row
 from torchpt.textures import TextureSet

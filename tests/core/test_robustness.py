@@ -1,6 +1,5 @@
 """Spawn offsets, camera framing, and the skip-what-isn't-needed contract."""
 
-import math
 
 import pytest
 import torch

@@ -25,7 +25,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from torchpt.bench.error import error_at_time, machine_info, prepare_scene, relmse, time_at_error, timed_render
+from torchpt.bench.error import machine_info, prepare_scene, relmse, time_at_error, timed_render
 from torchpt.config import RenderSettings
 
 

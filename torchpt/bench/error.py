@@ -32,7 +32,6 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-import yaml
 
 from torchpt.config import RenderSettings, apply_mapping
 from torchpt.errors import ConfigError
@@ -132,14 +131,9 @@ def parse_bench_config(data: dict[str, Any], source: str = "config") -> BenchCon
 
 
 def load_bench_config(path: str | Path) -> BenchConfig:
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"{p}: config file not found")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: invalid YAML: {e}") from None
-    return parse_bench_config(data, str(p))
+    from torchpt.config import read_yaml_file
+
+    return parse_bench_config(read_yaml_file(path), str(path))
 
 
 def variant_settings(spec: dict[str, Any], where: str = "variant",

@@ -72,6 +72,12 @@ class BVH:
                      + (area[~inner] * self.leaf_count[~inner].double()).sum() / root)
 
 
+
+def _no_hits(N, t_max, dev, dt):
+    """Initial traversal state: best t (t_max or inf), triangle -1, barycentrics 0."""
+    best_t = torch.full((N,), float("inf"), device=dev, dtype=dt) if t_max is None else t_max.to(dt).clone()
+    return best_t, torch.full((N,), -1, device=dev, dtype=torch.int64), torch.zeros(N, 2, device=dev, dtype=dt)
+
 def _area(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     """Surface area of boxes (..., 3); 0 for empty boxes (lo > hi)."""
     e = (hi - lo).clamp_min(0)
@@ -289,9 +295,7 @@ class TriangleBVH:
         bvh = self.bvh
         N = o.shape[0]
         dev, dt = o.device, o.dtype
-        best_t = torch.full((N,), float("inf"), device=dev, dtype=dt) if t_max is None else t_max.to(dt).clone()
-        best_j = torch.full((N,), -1, device=dev, dtype=torch.int64)
-        best_b = torch.zeros(N, 2, device=dev, dtype=dt)
+        best_t, best_j, best_b = _no_hits(N, t_max, dev, dt)
         if N == 0:
             return best_t, best_j, best_b
         inv_d = 1.0 / d
@@ -444,9 +448,7 @@ def _masked_query(self: TriangleBVH, o, d, t_max, any_hit):
     bvh = self.bvh
     N = o.shape[0]
     dev, dt = o.device, o.dtype
-    best_t = torch.full((N,), float("inf"), device=dev, dtype=dt) if t_max is None else t_max.to(dt).clone()
-    best_j = torch.full((N,), -1, device=dev, dtype=torch.int64)
-    best_b = torch.zeros(N, 2, device=dev, dtype=dt)
+    best_t, best_j, best_b = _no_hits(N, t_max, dev, dt)
     if N == 0:
         return best_t, best_j, best_b
     inv_d = 1.0 / d

@@ -28,7 +28,6 @@ Shape (defaults in brackets)::
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
