@@ -91,6 +91,8 @@ class ScenePlan:
     has_textures: bool = False
     has_normal_maps: bool = False
     has_emission_textures: bool = False
+    has_color_textures: bool = False       # some material has a base-colour texture
+    has_rm_textures: bool = False          # some material has a roughness/metallic texture
     info: dict = field(default_factory=dict)
 
 
@@ -116,7 +118,9 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
                      has_background=scene.background is not None, route_terminate=terminate,
                      use_sort=settings.sort_materials and len(bsdf_kinds) > 1, kind_of=kind_of,
                      albedo=albedo, view=view, has_emission=has_emission, has_textures=has_tex,
-                     has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex)
+                     has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex,
+                     has_color_textures=has_tex and bool((mat.tex_base_color >= 0).any()),
+                     has_rm_textures=has_tex and bool((mat.tex_roughness_metallic >= 0).any()))
 
 
 @dataclass
@@ -217,7 +221,7 @@ class PathTracer:
                 surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
                 if plan.has_emission:
-                    emitted = mat.emission[mid] * is_hit[:, None].to(dtype)
+                    emitted = rows(mat.emission, mid) * is_hit[:, None].to(dtype)
                     if plan.has_emission_textures:
                         emitted = emitted * scene.textures.lookup(mat.tex_emission[mid], surf.uv)
                     if self.lights is not None:
@@ -389,23 +393,22 @@ class PathTracer:
         """(ShadingView, arange(n), shading normal): the table rows of ``mid`` with textures applied."""
         mat, tex = self.scene.materials, self.scene.textures
         uv = surf.uv
-        cols = {k: getattr(mat, k)[mid] for k in COLUMNS}
-        tb = mat.tex_base_color[mid]
-        if bool((tb >= 0).any()):
-            cols["base_color"] = cols["base_color"] * tex.lookup(tb, uv)
-        trm = mat.tex_roughness_metallic[mid]
-        if bool((trm >= 0).any()):
-            rm = tex.lookup(trm, uv)  # glTF: G = roughness, B = metallic (factors multiply)
+        # Which texture kinds exist is decided once per scene (the plan); rows without a
+        # texture get the lookup's neutral default, so no per-batch presence check (a
+        # host sync) is needed here.
+        cols = {k: rows(getattr(mat, k), mid) for k in COLUMNS}
+        if self.plan.has_color_textures:
+            cols["base_color"] = cols["base_color"] * tex.lookup(rows(mat.tex_base_color, mid), uv)
+        if self.plan.has_rm_textures:
+            rm = tex.lookup(rows(mat.tex_roughness_metallic, mid), uv)  # glTF: G = roughness, B = metallic
             cols["roughness"] = cols["roughness"] * rm[:, 1]
             cols["metallic"] = cols["metallic"] * rm[:, 2]
         n = surf.shading_normal
-        tn = mat.tex_normal[mid]
         if self.plan.has_normal_maps and surf.tangent is not None:
-            has = tn >= 0
-            if bool(has.any()):
-                texel = tex.lookup(tn, uv, default=torch.tensor([0.5, 0.5, 1.0], dtype=n.dtype, device=n.device))
-                n = torch.where(has[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
-        view = ShadingView(kind=mat.kind[mid], **cols)
+            tn = rows(mat.tex_normal, mid)
+            texel = tex.lookup(tn, uv, default=torch.tensor([0.5, 0.5, 1.0], dtype=n.dtype, device=n.device))
+            n = torch.where((tn >= 0)[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
+        view = ShadingView(kind=rows(mat.kind, mid), **cols)
         return view, torch.arange(mid.shape[0], device=mid.device), n
 
     def _light_sample(self, bsdf, rays, surf, mat, mid, n, wi, cos_i_geo, s, t, u, valid):
