@@ -180,6 +180,9 @@ class PathTracer:
             if lights.num_lights and any(BSDFS[k].has_smooth for k in self.plan.bsdf_kinds):
                 self.lights = lights  # otherwise there is nothing light sampling could do
         self._holds_sample0 = False
+        # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
+        # sample. Dimensions nobody reads are not hashed.
+        self.dims = 7 if self.lights is not None else 4
 
     # ------------------------------------------------------------------------------------------
     def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False) -> BatchResult:
@@ -204,7 +207,7 @@ class PathTracer:
             ones = torch.ones(P, device=device, dtype=dtype)
             rays = RayBatch(origin=origin, direction=direction, throughput=torch.ones(P, 3, device=device, dtype=dtype),
                             path=torch.arange(P, device=device), pixel=pixel, sample=sample, pdf=ones,
-                            delta=ones > 0)
+                            delta=ones > 0, key=rng.key)
             radiance = torch.zeros(P, 3, device=device, dtype=dtype)
             aov_sums: dict[str, torch.Tensor] = {}
             first_material = None
@@ -243,8 +246,7 @@ class PathTracer:
                 if bounce == self.max_depth - 1:
                     break
                 route = torch.where(is_hit, rows(plan.kind_of, mid), torch.full_like(mid, plan.route_terminate))
-            rays, radiance = self._shade_and_compact(rays, surf, mid, route, rng, bounce, radiance)
-            rng = SampleStream(st.seed, rays.sample, rays.pixel)
+            rays, radiance = self._shade_and_compact(rays, surf, mid, route, bounce, radiance)
 
         return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material)
 
@@ -273,8 +275,7 @@ class PathTracer:
                 material[rays.pixel[first]] = torch.where(is_hit[first], mid[first], -1)
             return sums, material
 
-    def _shade_and_compact(self, rays: RayBatch, surf, mid, route, rng: SampleStream, bounce: int,
-                           radiance: torch.Tensor):
+    def _shade_and_compact(self, rays: RayBatch, surf, mid, route, bounce: int, radiance: torch.Tensor):
         plan, st, stage = self.plan, self.settings, self.timer
         terminate = plan.route_terminate
         shadows = []
@@ -284,7 +285,7 @@ class PathTracer:
                 order = torch.argsort(route)
                 counts = torch.bincount(route, minlength=terminate + 1).tolist()
                 rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)
-                u = rng.select(order).uniform(bounce + 1, 7, rays.origin.dtype)
+                u = SampleStream.from_key(rays.key).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 starts = [0]
                 for c in counts:
                     starts.append(starts[-1] + c)
@@ -314,11 +315,12 @@ class PathTracer:
                 keep = slice(0, n_live)
                 rays = RayBatch(origin=new["origin"], direction=new["direction"],
                                 throughput=rays.throughput[keep] * new["weight"], path=rays.path[keep],
-                                pixel=rays.pixel[keep], sample=rays.sample[keep], pdf=new["pdf"], delta=new["delta"])
+                                pixel=rays.pixel[keep], sample=rays.sample[keep], pdf=new["pdf"], delta=new["delta"],
+                                key=rays.key[keep])
                 u_rr = u[keep, 3]
                 alive = None
             else:
-                u = rng.uniform(bounce + 1, 7, rays.origin.dtype)
+                u = SampleStream.from_key(rays.key).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 if len(plan.bsdf_kinds) == 1:
                     # One scattering type: shade every row, no grouping at all.
                     k = plan.bsdf_kinds[0]
@@ -341,7 +343,7 @@ class PathTracer:
                 weight = new["weight"] * alive[:, None].to(new["weight"].dtype)
                 rays = RayBatch(origin=new["origin"], direction=new["direction"], throughput=rays.throughput * weight,
                                 path=rays.path, pixel=rays.pixel, sample=rays.sample, pdf=new["pdf"],
-                                delta=new["delta"])
+                                delta=new["delta"], key=rays.key)
                 u_rr = u[:, 3]
         if shadows:
             with stage("shadow"):

@@ -13,6 +13,14 @@ device. Then a point on it is sampled:
 All pdfs are returned in solid angle at the shading point. ``pdf`` evaluates the
 same density for a direction that BSDF sampling found, for MIS.
 
+Closed convex emitters (a cube light, a convex emissive mesh of up to
+``MAX_CULLED_GROUP`` triangles) are one *light group*: the group is chosen by its
+power, then one of its triangles that faces the shading point, by power. From outside
+a convex solid the faces turned away are hidden behind the solid itself, so they
+would only waste shadow rays (the Cornell box's cube light pokes through the ceiling:
+its top face is 42 % of its area and never visible). From inside (no face turned
+towards the point) every face is a candidate, as emission is two-sided.
+
 An :class:`~torchpt.environment.Environment` (``scene.background``) is one more
 light: it is chosen with probability ``p_env`` (from its estimated power against the
 emitters', kept within [0.1, 0.9] when both exist), then sampled by its own
@@ -51,6 +59,74 @@ class LightSample:
     radiance: torch.Tensor
     pdf: torch.Tensor
     prim: torch.Tensor
+
+
+MAX_CULLED_GROUP = 64   # triangles; larger convex emitters are sampled by power alone
+MAX_PLANES = 8          # distinct face planes of a culled group (2^P table rows)
+MAX_CULLED_GROUPS = 64
+
+
+def _alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Walker/Vose alias table of the distribution p (K,): (threshold (K,), alias (K,) int64).
+    Column k keeps itself when the uniform fraction is below threshold[k]."""
+    K = p.shape[0]
+    scaled = (p * K).tolist()
+    prob, alias = [1.0] * K, list(range(K))
+    small = [k for k in range(K) if scaled[k] < 1.0]
+    large = [k for k in range(K) if scaled[k] >= 1.0]
+    while small and large:
+        s_, l_ = small.pop(), large[-1]
+        prob[s_], alias[s_] = scaled[s_], l_
+        scaled[l_] -= 1.0 - scaled[s_]
+        if scaled[l_] < 1.0:
+            small.append(large.pop())
+    for k in small:  # float round-off leftovers: keep themselves
+        prob[k] = 1.0 if p[k] > 0 else 0.0
+        if p[k] <= 0:
+            alias[k] = int(torch.argmax(p))
+    return torch.tensor(prob, dtype=torch.float64), torch.tensor(alias, dtype=torch.int64)
+
+
+def _closed_convex_planes(v: torch.Tensor, tol: float = 1e-6):
+    """The distinct face planes of triangles v (T, 3, 3) if they bound a closed convex
+    solid, else None: outward unit normals (P, 3), offsets (P,), and the plane of each
+    triangle (T,) int64.
+
+    Closed: after welding corners that coincide (to ``tol`` of the diagonal), every
+    edge is shared by exactly two triangles. Convex: no corner lies in front of any
+    triangle's plane. Normals are turned outwards, away from the centroid.
+    """
+    pts = v.reshape(-1, 3).double()
+    lo, hi = pts.amin(0), pts.amax(0)
+    diag = float((hi - lo).norm())
+    if not diag > 0:
+        return None
+    q = torch.round((pts - lo) / (diag * tol)).long()
+    _, vid = torch.unique(q, dim=0, return_inverse=True)
+    tri = vid.reshape(-1, 3)
+    edges = torch.cat([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]).sort(1).values
+    _, counts = torch.unique(edges, dim=0, return_counts=True)
+    if not bool((counts == 2).all()):
+        return None
+    vd = v.double()
+    n = torch.linalg.cross(vd[:, 1] - vd[:, 0], vd[:, 2] - vd[:, 0])
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    n = torch.where(((vd[:, 0] - pts.mean(0)) * n).sum(-1, keepdim=True) < 0, -n, n)
+    off = (n * vd[:, 0]).sum(-1)
+    if bool((pts @ n.T - off > 1e2 * tol * diag).any()):
+        return None
+    # Coplanar triangles (a cube's two per face) share one plane.
+    plane_of, reps = [], []
+    for i in range(n.shape[0]):
+        for j, r in enumerate(reps):
+            if float((n[i] - n[r]).abs().max()) < 1e-6 and abs(float(off[i] - off[r])) < 1e2 * tol * diag:
+                plane_of.append(j)
+                break
+        else:
+            plane_of.append(len(reps))
+            reps.append(i)
+    reps_t = torch.tensor(reps)
+    return n[reps_t], off[reps_t], torch.tensor(plane_of, dtype=torch.int64)
 
 
 def _scene_bounds(scene: Scene):
@@ -161,9 +237,99 @@ class LightSampler:
                 self.p_env = min(0.9, max(0.1, env_power / max(env_power + area_power, 1e-30)))
         self.num_lights = self.num_area_lights + (1 if self.env is not None else 0)
         pmf = power / total if self.num_area_lights else power
-        self.pmf = pmf * (1.0 - self.p_env)  # (T + S,) probability of each prim
-        self.cdf = torch.cumsum(self.pmf[self.light_prims], 0) if self.num_area_lights else None
+        self.pmf = pmf * (1.0 - self.p_env)  # (T + S,) probability of each prim (groups: of the group)
         self.emission = mat.emission
+        self._build_groups(scene, power)
+        self.cdf = torch.cumsum(self.group_pmf, 0) if self.num_area_lights else None
+
+    def _build_groups(self, scene: Scene, power: torch.Tensor) -> None:
+        """Light groups: a closed convex emitter object is one group, every other light
+        prim a group of its own. ``group_pmf`` (G,) is selection by power and group g's
+        first prim is ``group_prim[g]``.
+
+        A culled group c has P <= ``MAX_PLANES`` distinct face planes. Which of them
+        face a point is a P-bit code; for each code a table row holds the faces' pmf
+        and an alias table, so choosing a face costs O(1) per ray: ``plane_n`` (C, P, 3),
+        ``plane_off`` (C, P), ``code_base`` (C,), ``face_pmf``/``alias_prob``/``alias_col``
+        (R, K), ``cull_prim`` (C, K) (-1 padded); every prim knows ``prim_slot`` and
+        ``prim_col`` (-1: not culled).
+        """
+        device, dtype = power.device, power.dtype
+        n_prims = power.shape[0]
+        prims = self.light_prims
+        group_of = prims.clone()  # group key per light prim: its own id, or its group's first prim
+        self.prim_slot = torch.full((n_prims,), -1, dtype=torch.int64, device=device)
+        self.prim_col = torch.full((n_prims,), -1, dtype=torch.int64, device=device)
+        groups = []
+        if self.tri_lights and scene.triangles is not None:
+            tri_light = prims[prims < self.num_triangles]
+            obj = scene.triangles.object[tri_light]
+            for o in torch.unique(obj).tolist():
+                if len(groups) >= MAX_CULLED_GROUPS:
+                    break
+                members = tri_light[obj == o]
+                whole = int((scene.triangles.object == o).sum())
+                # The whole object must emit (a partly emissive mesh is not a solid light).
+                if members.numel() < 4 or members.numel() > MAX_CULLED_GROUP or members.numel() != whole:
+                    continue
+                planes = _closed_convex_planes(scene.triangles.vertices[members].cpu())
+                if planes is None or planes[0].shape[0] > MAX_PLANES:
+                    continue
+                groups.append((members, *planes))
+                group_of[torch.isin(prims, members)] = members[0]
+        self.culled_groups = len(groups)
+        if self.culled_groups:
+            C = len(groups)
+            K = max(g[0].numel() for g in groups)
+            P = max(g[1].shape[0] for g in groups)
+            self.cull_prim = torch.full((C, K), -1, dtype=torch.int64)
+            plane_n = torch.zeros(C, P, 3, dtype=torch.float64)
+            plane_off = torch.ones(C, P, dtype=torch.float64)  # padding: never faces anything
+            bases, pmf_rows, prob_rows, col_rows = [], [], [], []
+            pw_all = power.detach().double().cpu()
+            for c, (m, n, off, tri_plane) in enumerate(groups):
+                k, p_c = m.numel(), n.shape[0]
+                self.cull_prim[c, :k] = m.cpu()
+                plane_n[c, :p_c], plane_off[c, :p_c] = n, off
+                pw = torch.zeros(K, dtype=torch.float64)
+                pw[:k] = pw_all[m.cpu()]
+                bases.append(len(pmf_rows))
+                for code in range(1 << p_c):
+                    facing = torch.tensor([(code >> j) & 1 for j in range(p_c)], dtype=torch.bool)
+                    w = torch.zeros(K, dtype=torch.float64)
+                    w[:k] = torch.where(facing[tri_plane], pw[:k], 0.0)
+                    if not w.sum() > 0:  # inside the solid: every face is seen from behind
+                        w = pw.clone()
+                    w = w / w.sum()
+                    prob, col = _alias_table(w)
+                    pmf_rows.append(w)
+                    prob_rows.append(prob)
+                    col_rows.append(col)
+                self.prim_slot[m] = c
+                self.prim_col[m] = torch.arange(k, device=device)
+            self.cull_prim = self.cull_prim.to(device)
+            self.plane_n, self.plane_off = plane_n.to(device, dtype), plane_off.to(device, dtype)
+            self.plane_bit = (1 << torch.arange(P, device=device)).to(torch.int64)
+            self.code_base = torch.tensor(bases, dtype=torch.int64, device=device)
+            self.face_pmf = torch.stack(pmf_rows).to(device, dtype)
+            self.alias_prob = torch.stack(prob_rows).to(device, dtype)
+            self.alias_col = torch.stack(col_rows).to(device)
+        keys, inverse = torch.unique(group_of, return_inverse=True)
+        gp = torch.zeros(keys.numel(), device=device, dtype=dtype).index_add_(0, inverse, self.pmf[prims])
+        self.group_prim = keys  # (G,) the group's first prim
+        self.group_pmf = gp     # (G,) selection probability (env share already taken out)
+        self.prim_group_pmf = torch.zeros(n_prims, device=device, dtype=dtype)
+        self.prim_group_pmf[prims] = gp[inverse]
+
+    def _face_row(self, p: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
+        """Table row (N,) of culled group ``slot`` (N,) for points p (N, 3): which planes face p."""
+        C, P = self.plane_off.shape
+        # One small matmul gives every plane's signed distance; few groups, few planes.
+        dist = (p @ self.plane_n.reshape(C * P, 3).T - self.plane_off.reshape(C * P)).reshape(-1, C, P)
+        if C > 1:
+            dist = dist.gather(1, slot[:, None, None].expand(-1, 1, P))
+        code = ((dist[:, 0] > 0).long() * self.plane_bit).sum(-1)
+        return rows(self.code_base, slot) + code
 
     def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:
         """Solid-angle density (N,) of sampling the environment along ``direction``."""
@@ -195,10 +361,29 @@ class LightSampler:
 
     def _sample_area(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
         n = p.shape[0]
-        k = torch.searchsorted(self.cdf, (u[:, 0] * self.cdf[-1]).contiguous(),
-                               right=True).clamp(max=self.num_area_lights - 1)
-        prim = self.light_prims[k]
+        G = self.group_pmf.shape[0]
+        x = (u[:, 0] * self.cdf[-1]).contiguous()
+        g = torch.searchsorted(self.cdf, x, right=True).clamp(max=G - 1)
+        prim = self.group_prim[g]
         pmf = self.pmf[prim]
+        if self.culled_groups:
+            # Reuse u0 within the chosen group's stretch of the CDF for the face choice.
+            lo = torch.where(g > 0, self.cdf[(g - 1).clamp_min(0)], torch.zeros_like(x))
+            v = ((x - lo) / rows(self.group_pmf, g).clamp_min(1e-30)).clamp(0, 1 - 2**-24)
+            slot = rows(self.prim_slot, prim)
+            culled = slot >= 0
+            slot = slot.clamp_min(0)
+            row = self._face_row(p, slot)
+            K = self.cull_prim.shape[1]
+            xk = v * K
+            col = xk.long().clamp(max=K - 1)
+            at = row * K + col
+            keep = (xk - col) < rows(self.alias_prob.reshape(-1), at)
+            col = torch.where(keep, col, rows(self.alias_col.reshape(-1), at))
+            face = rows(self.cull_prim.reshape(-1), slot * K + col)
+            p_face = rows(self.face_pmf.reshape(-1), row * K + col)
+            prim = torch.where(culled, face, prim)
+            pmf = torch.where(culled, rows(self.group_pmf, g) * p_face, pmf)
         direction = torch.zeros_like(p)
         distance = torch.zeros(n, device=p.device, dtype=p.dtype)
         pdf = torch.zeros_like(distance)
@@ -231,6 +416,14 @@ class LightSampler:
         """Solid-angle density with which :meth:`sample` would pick the emitter point hit by
         the rays (origin, direction) at distance t on ``prim``. Shapes (N, ...)."""
         pmf = self.pmf[prim.clamp_min(0)]
+        if self.culled_groups:
+            pc = prim.clamp_min(0)
+            slot = rows(self.prim_slot, pc)
+            culled = slot >= 0
+            row = self._face_row(origin, slot.clamp_min(0))
+            col = rows(self.prim_col, pc).clamp_min(0)
+            p_face = rows(self.face_pmf.reshape(-1), row * self.cull_prim.shape[1] + col)
+            pmf = torch.where(culled, rows(self.prim_group_pmf, pc) * p_face, pmf)
         cos_l = (direction * hit_normal).sum(-1).abs()
         area_pdf = torch.zeros_like(t)
         if self.tri_lights:

@@ -15,9 +15,10 @@ _MASK = 0xFFFFFFFF
 
 
 def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
-    # x * c mod 2^32 without int64 overflow: split c into 16-bit halves.
-    lo, hi = c & 0xFFFF, c >> 16
-    return (x * lo + (((x * hi) & 0xFFFF) << 16)) & _MASK
+    # x * c mod 2^32 for x in [0, 2^32), in int64 without overflow: a constant above
+    # 2^31 is replaced by c - 2^32 (the same residue), so |x * c| < 2^63, and the mask
+    # takes the low 32 bits of the two's-complement product. One multiply, one and.
+    return (x * (c - (1 << 32) if c >= (1 << 31) else c)) & _MASK
 
 
 def hash32(x: torch.Tensor) -> torch.Tensor:

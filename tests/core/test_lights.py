@@ -148,3 +148,73 @@ def test_no_nan_at_grazing_angles_and_on_the_light():
     b.max_depth = 4
     r = torchpt.render(b.build(), spp=8)
     assert torch.isfinite(r.color).all() and r.nonfinite_paths == 0
+
+
+# -- closed convex emitters: faces turned away are never chosen ---------------------------------
+def _cube_light_sampler(at=(0.0, 0.0, 5.0), rot=(10, 20, 30), scale=(2, 1, 3)):
+    scene = _light_scene("cube", scale, at=at)
+    return scene, LightSampler(scene)
+
+
+def test_cube_light_is_one_culled_group_with_six_planes():
+    _, lights = _cube_light_sampler()
+    assert lights.culled_groups == 1 and lights.plane_n.shape == (1, 6, 3)
+    # Every table row is a distribution, and a face facing nothing has probability 0.
+    assert torch.allclose(lights.face_pmf.sum(-1), torch.ones(64, dtype=lights.face_pmf.dtype))
+
+
+def test_culled_faces_face_the_point_and_sampling_stays_unbiased():
+    scene, lights = _cube_light_sampler()
+    acc = BruteForce(scene)
+    g = torch.Generator().manual_seed(3)
+    n = 200_000
+    o = torch.zeros(n, 3)
+    ls = lights.sample(o, torch.rand(n, 3, generator=g))
+    # Every sample lies on a face whose outward normal points towards o: none is occluded
+    # by the cube itself, so no shadow ray is wasted.
+    blocked = acc.any_hit(o, ls.direction, ls.distance * (1 - 1e-4))
+    assert float(blocked.float().mean()) < 1e-3
+    # Versus the power-only choice, which spends about half its samples on hidden faces.
+    lights_all = LightSampler(scene)
+    lights_all.culled_groups = 0
+    ls_all = lights_all.sample(o, torch.rand(n, 3, generator=g))
+    assert float(acc.any_hit(o, ls_all.direction, ls_all.distance * (1 - 1e-4)).float().mean()) > 0.3
+
+
+def test_point_inside_a_closed_light_sees_every_face():
+    # From the cube's centre every face is behind its plane: all are candidates, and the
+    # irradiance through a hemisphere equals that by cosine sampling (pi * L).
+    scene, lights = _cube_light_sampler(at=(0.0, 0.0, 0.0))
+    g = torch.Generator().manual_seed(4)
+    n = 200_000
+    ls = lights.sample(torch.zeros(n, 3), torch.rand(n, 3, generator=g))
+    assert torch.unique(ls.prim).numel() == 12
+    E = (ls.radiance[:, 0] * ls.direction[:, 2].clamp_min(0) / ls.pdf.clamp_min(1e-30)).mean()
+    assert abs(float(E) - math.pi * 3.0) < 0.02 * math.pi * 3.0
+
+
+def _mesh_light(v, f):
+    b = SceneBuilder()
+    em = b.add_material("emitter", emission=[1, 1, 1])
+    b.add_mesh(torch.as_tensor(v, dtype=torch.float64), torch.as_tensor(f), None, em)
+    b.camera = Camera()
+    return LightSampler(b.build())
+
+
+def test_open_or_concave_emitters_are_not_culled():
+    # An open box (a cube without its top): from above, inner faces are visible.
+    from torchpt.scene import unit_cube
+
+    v, f = unit_cube()
+    top = (v[f][:, :, 2] > 0.49).all(-1)
+    assert _mesh_light(v, f[~top]).culled_groups == 0
+    assert _mesh_light(v, f).culled_groups == 1
+    # A closed but concave solid: the cube with its top pushed in to a pyramid-shaped dent.
+    keep = f[~top]
+    top_ring = [i for i in range(v.shape[0]) if v[i, 2] > 0.49]
+    ring = sorted(top_ring, key=lambda i: math.atan2(float(v[i, 1]), float(v[i, 0])))
+    dent = torch.cat([v, torch.tensor([[0.0, 0.0, 0.2]], dtype=v.dtype)])
+    c = dent.shape[0] - 1
+    tris = [[ring[k], ring[(k + 1) % 4], c] for k in range(4)]
+    faces = torch.cat([keep, torch.tensor(tris)])
+    assert _mesh_light(dent, faces).culled_groups == 0
