@@ -93,6 +93,7 @@ class ScenePlan:
     has_emission_textures: bool = False
     has_color_textures: bool = False       # some material has a base-colour texture
     has_rm_textures: bool = False          # some material has a roughness/metallic texture
+    emissive: torch.Tensor | None = None   # (M,) bool: hits on this material can gather emission
     info: dict = field(default_factory=dict)
 
 
@@ -114,13 +115,19 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
     has_tex = feats["textures"] and scene.textures is not None
     em_tex = has_tex and bool((mat.tex_emission >= 0).any())
     has_emission = (EMITTER_KIND in kinds) or bool((mat.emission.detach() > 0).any()) or em_tex
+    # A differentiable emission keeps every material's rows, so zero emission still gets a gradient.
+    emissive = ((mat.kind == EMITTER_KIND) | (mat.emission.detach() > 0).any(-1)
+                | torch.full_like(mat.kind, bool(mat.emission.requires_grad), dtype=torch.bool))
+    if mat.tex_emission is not None:
+        emissive = emissive | (mat.tex_emission >= 0)
     return ScenePlan(bsdf_kinds=bsdf_kinds, has_emitters=EMITTER_KIND in kinds,
                      has_background=scene.background is not None, route_terminate=terminate,
                      use_sort=settings.sort_materials and len(bsdf_kinds) > 1, kind_of=kind_of,
                      albedo=albedo, view=view, has_emission=has_emission, has_textures=has_tex,
                      has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex,
                      has_color_textures=has_tex and bool((mat.tex_base_color >= 0).any()),
-                     has_rm_textures=has_tex and bool((mat.tex_roughness_metallic >= 0).any()))
+                     has_rm_textures=has_tex and bool((mat.tex_roughness_metallic >= 0).any()),
+                     emissive=emissive)
 
 
 @dataclass
@@ -224,12 +231,17 @@ class PathTracer:
                 surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
                 if plan.has_emission:
-                    emitted = rows(mat.emission, mid) * is_hit[:, None].to(dtype)
-                    if plan.has_emission_textures:
-                        emitted = emitted * scene.textures.lookup(mat.tex_emission[mid], surf.uv)
-                    if self.lights is not None:
-                        emitted = emitted * self._mis_weight_of_hit(rays, hit, surf)[:, None]
-                    radiance = radiance.index_add(0, rays.path, rays.throughput * emitted)
+                    # Only rows that hit something emissive: few, and the MIS pdf is costly.
+                    lit = (is_hit & rows(plan.emissive, mid)).nonzero().squeeze(1)
+                    if lit.numel():
+                        m_lit = rows(mid, lit)
+                        emitted = rows(mat.emission, m_lit)
+                        if plan.has_emission_textures:
+                            emitted = emitted * scene.textures.lookup(rows(mat.tex_emission, m_lit), rows(surf.uv, lit))
+                        if self.lights is not None:
+                            emitted = emitted * self._mis_weight_of_hit(rays.select(lit), hit.select(lit),
+                                                                        surf.select(lit))[:, None]
+                        radiance = radiance.index_add(0, rows(rays.path, lit), rows(rays.throughput, lit) * emitted)
                 if self.env is not None:
                     miss = (~is_hit).nonzero().squeeze(1)
                     if miss.numel():

@@ -257,6 +257,13 @@ class LightSampler:
         device, dtype = power.device, power.dtype
         n_prims = power.shape[0]
         prims = self.light_prims
+        # Light triangles' geometry packed (L, 13): v0, e1, e2, unit normal, area.
+        self.light_local = torch.zeros(n_prims, dtype=torch.int64, device=device)
+        self.light_local[prims] = torch.arange(prims.numel(), device=device)
+        if self.tri_lights:
+            lt = prims.clamp(max=self.num_triangles - 1)
+            self.tri_pack = torch.cat([self.v0[lt], self.e1[lt], self.e2[lt], self.tri_ng[lt],
+                                       self.area[lt, None]], 1)
         group_of = prims.clone()  # group key per light prim: its own id, or its group's first prim
         self.prim_slot = torch.full((n_prims,), -1, dtype=torch.int64, device=device)
         self.prim_col = torch.full((n_prims,), -1, dtype=torch.int64, device=device)
@@ -309,7 +316,7 @@ class LightSampler:
                 self.prim_col[m] = torch.arange(k, device=device)
             self.cull_prim = self.cull_prim.to(device)
             self.plane_n, self.plane_off = plane_n.to(device, dtype), plane_off.to(device, dtype)
-            self.plane_bit = (1 << torch.arange(P, device=device)).to(torch.int64)
+            self.plane_bit = (2.0 ** torch.arange(P, device=device)).to(dtype)
             self.code_base = torch.tensor(bases, dtype=torch.int64, device=device)
             self.face_pmf = torch.stack(pmf_rows).to(device, dtype)
             self.alias_prob = torch.stack(prob_rows).to(device, dtype)
@@ -328,7 +335,8 @@ class LightSampler:
         dist = (p @ self.plane_n.reshape(C * P, 3).T - self.plane_off.reshape(C * P)).reshape(-1, C, P)
         if C > 1:
             dist = dist.gather(1, slot[:, None, None].expand(-1, 1, P))
-        code = ((dist[:, 0] > 0).long() * self.plane_bit).sum(-1)
+        # The facing bits weighted by 2^j through one small matmul (exact in float).
+        code = ((dist[:, 0] > 0).to(self.plane_bit.dtype) @ self.plane_bit).long()
         return rows(self.code_base, slot) + code
 
     def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:
@@ -362,14 +370,19 @@ class LightSampler:
     def _sample_area(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
         n = p.shape[0]
         G = self.group_pmf.shape[0]
-        x = (u[:, 0] * self.cdf[-1]).contiguous()
-        g = torch.searchsorted(self.cdf, x, right=True).clamp(max=G - 1)
-        prim = self.group_prim[g]
-        pmf = self.pmf[prim]
+        if G == 1:  # one light (group): nothing to choose at the top level
+            g = torch.zeros(n, dtype=torch.int64, device=p.device)
+            v = u[:, 0]
+        else:
+            x = (u[:, 0] * self.cdf[-1]).contiguous()
+            g = torch.searchsorted(self.cdf, x, right=True).clamp(max=G - 1)
+            if self.culled_groups:
+                # Reuse u0 within the chosen group's stretch of the CDF for the face choice.
+                lo = torch.where(g > 0, self.cdf[(g - 1).clamp_min(0)], torch.zeros_like(x))
+                v = ((x - lo) / rows(self.group_pmf, g).clamp_min(1e-30)).clamp(0, 1 - 2**-24)
+        prim = rows(self.group_prim, g)
+        pmf = rows(self.pmf, prim)
         if self.culled_groups:
-            # Reuse u0 within the chosen group's stretch of the CDF for the face choice.
-            lo = torch.where(g > 0, self.cdf[(g - 1).clamp_min(0)], torch.zeros_like(x))
-            v = ((x - lo) / rows(self.group_pmf, g).clamp_min(1e-30)).clamp(0, 1 - 2**-24)
             slot = rows(self.prim_slot, prim)
             culled = slot >= 0
             slot = slot.clamp_min(0)
@@ -444,16 +457,20 @@ class LightSampler:
         su = u[:, 1].sqrt()
         b1 = (su * (1 - u[:, 2]))[:, None]
         b2 = (su * u[:, 2])[:, None]
-        q = rows(self.v0, tri) + b1 * rows(self.e1, tri) + b2 * rows(self.e2, tri)
+        # One gather of the light triangles' packed geometry instead of five.
+        g = rows(self.tri_pack, rows(self.light_local, tri))
+        v0, e1, e2, ng, area = g[:, 0:3], g[:, 3:6], g[:, 6:9], g[:, 9:12], g[:, 12]
+        q = v0 + b1 * e1 + b2 * e2
         d = q - p
         dist = d.norm(dim=-1)
         d = d / dist.clamp_min(1e-30)[:, None]
-        cos_l = (d * rows(self.tri_ng, tri)).sum(-1).abs()
-        pdf = dist * dist / (rows(self.area, tri).clamp_min(1e-30) * cos_l.clamp_min(1e-30))
+        cos_l = (d * ng).sum(-1).abs()
+        pdf = dist * dist / (area.clamp_min(1e-30) * cos_l.clamp_min(1e-30))
         pdf = torch.where(cos_l > 1e-7, pdf, torch.zeros_like(pdf))
-        le = self.emission[self.tri_mat[tri]]
+        m = rows(self.tri_mat, tri)
+        le = rows(self.emission, m)
         if self.tex_emission is not None:
-            tid = self.tex_emission[self.tri_mat[tri]]
+            tid = rows(self.tex_emission, m)
             uvs = self.tri_uv[tri] if self.tri_uv is not None else None
             if uvs is None:
                 uv = torch.cat([b1, b2], -1)
