@@ -29,6 +29,9 @@ class RenderSettings:
     compact: drop dead paths after each bounce (False: keep tracing them, for measurement).
     russian_roulette / rr_depth: unbiased path termination from segment ``rr_depth`` on.
     antialias: jitter primary rays inside the pixel (False: pixel centres).
+    sampler: 'independent' (every dimension hashed) or 'sobol' (the camera's and the
+        first vertex's 2D choices stratified over each pixel's samples by a scrambled
+        Sobol sequence; the rest hashed). Both are unbiased.
     batch_spp: samples per pixel per batch (None: from ``memory_budget_mb``).
     memory_budget_mb: bounds a batch's working set (about 1 KiB per path in flight).
     accel: ray-query accelerator: 'auto' | 'brute' | 'torch' | 'embree' | 'triton'.
@@ -49,6 +52,7 @@ class RenderSettings:
     russian_roulette: bool = False
     rr_depth: int = 3
     antialias: bool = True
+    sampler: str = "sobol"
     batch_spp: int | None = None
     memory_budget_mb: int = 1024
     accel: str = "auto"
@@ -61,6 +65,8 @@ class RenderSettings:
             raise ConfigError(f"depth must be >= 1, got {self.max_depth}")
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator {self.integrator!r}; known: {', '.join(INTEGRATORS)}")
+        if self.sampler not in SAMPLERS:
+            raise ConfigError(f"unknown sampler {self.sampler!r}; known: {', '.join(SAMPLERS)}")
         if self.batch_spp is not None and int(self.batch_spp) < 1:
             raise ConfigError(f"batch_spp must be >= 1, got {self.batch_spp}")
         if self.rr_depth < 1:
@@ -76,6 +82,7 @@ class RenderSettings:
 
 
 INTEGRATORS = ("nee", "naive")
+SAMPLERS = ("independent", "sobol")
 
 
 @dataclass

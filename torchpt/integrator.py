@@ -46,6 +46,7 @@ from torchpt.environment import Environment
 from torchpt.materials.registry import COLUMNS
 from torchpt.textures import apply_normal_map
 
+STRATIFIED_BOUNCES = 2  # the camera and the first vertex: deeper ones measured no better
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
 
 
@@ -190,6 +191,12 @@ class PathTracer:
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
+        # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
+        # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
+        # with light choice. Deeper vertices gain little for the cost of the scrambles.
+        self.strata = None
+        if settings.sampler == "sobol":
+            self.strata = {0: ((0, 1), (2, 3)), **{b: ((1, 2), (5, 6), (0, 4)) for b in range(1, STRATIFIED_BOUNCES)}}
 
     # ------------------------------------------------------------------------------------------
     def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False) -> BatchResult:
@@ -209,7 +216,7 @@ class PathTracer:
 
         # ---- generate --------------------------------------------------------------------------
         with stage("generate"):
-            rng = SampleStream(st.seed, sample, pixel)
+            rng = SampleStream(st.seed, sample, pixel, strata=self.strata)
             origin, direction = generate_rays(cam, pixel, rng, antialias=st.antialias, dtype=dtype)
             ones = torch.ones(P, device=device, dtype=dtype)
             rays = RayBatch(origin=origin, direction=direction, throughput=torch.ones(P, 3, device=device, dtype=dtype),
@@ -262,6 +269,9 @@ class PathTracer:
 
         return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material)
 
+    def _stream(self, rays: RayBatch) -> SampleStream:
+        return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata)
+
     # ------------------------------------------------------------------------------------------
     def _mis_weight_of_hit(self, rays: RayBatch, hit, surf) -> torch.Tensor:
         """Power-heuristic weight (N,) of emitter hits found by BSDF sampling."""
@@ -297,7 +307,7 @@ class PathTracer:
                 order = torch.argsort(route)
                 counts = torch.bincount(route, minlength=terminate + 1).tolist()
                 rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)
-                u = SampleStream.from_key(rays.key).uniform(bounce + 1, self.dims, rays.origin.dtype)
+                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 starts = [0]
                 for c in counts:
                     starts.append(starts[-1] + c)
@@ -332,7 +342,7 @@ class PathTracer:
                 u_rr = u[keep, 3]
                 alive = None
             else:
-                u = SampleStream.from_key(rays.key).uniform(bounce + 1, self.dims, rays.origin.dtype)
+                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 if len(plan.bsdf_kinds) == 1:
                     # One scattering type: shade every row, no grouping at all.
                     k = plan.bsdf_kinds[0]

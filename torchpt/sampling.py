@@ -38,28 +38,134 @@ class SampleStream:
     """Random numbers for a set of rays, keyed by (seed, sample, pixel).
 
     ``uniform(bounce, dims)`` returns (N, dims) floats in [0, 1) that depend only on
-    the keys, the bounce and the dimension index.
+    the keys, the bounce and the dimension index. ``strata`` maps a bounce to the
+    dimension pairs that are stratified over each pixel's samples instead (a scrambled
+    Sobol sequence, :func:`stratify`); they need the rays' ``sample`` and ``pixel``.
     """
 
-    def __init__(self, seed: int, sample: torch.Tensor, pixel: torch.Tensor) -> None:
+    def __init__(self, seed: int, sample: torch.Tensor, pixel: torch.Tensor,
+                 strata: dict[int, tuple[tuple[int, int], ...]] | None = None) -> None:
         h = hash32(torch.full_like(sample, int(seed) & _MASK))
         self.key = mix(mix(h, sample), pixel)
+        self.seed, self.sample, self.pixel, self.strata = seed, sample, pixel, strata
 
     @classmethod
-    def from_key(cls, key: torch.Tensor) -> "SampleStream":
+    def from_key(cls, key: torch.Tensor, seed: int = 0, sample: torch.Tensor | None = None,
+                 pixel: torch.Tensor | None = None,
+                 strata: dict[int, tuple[tuple[int, int], ...]] | None = None) -> "SampleStream":
         s = cls.__new__(cls)
         s.key = key
+        s.seed, s.sample, s.pixel, s.strata = seed, sample, pixel, strata
         return s
 
     def select(self, index: torch.Tensor) -> "SampleStream":
-        return SampleStream.from_key(self.key.index_select(0, index) if isinstance(index, torch.Tensor) else self.key[index])
+        take = (lambda t: None if t is None else t.index_select(0, index)) if isinstance(index, torch.Tensor) \
+            else (lambda t: None if t is None else t[index])
+        return SampleStream.from_key(take(self.key), self.seed, take(self.sample), take(self.pixel), self.strata)
 
     def uniform(self, bounce: int, dims: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         base = mix(self.key, (bounce * 0x9E3779B9 + 0x632BE5AB) & _MASK)
         d = torch.arange(1, dims + 1, device=self.key.device, dtype=torch.int64) * 0x85EBCA6B & _MASK
         bits = hash32((base[:, None] ^ d) & _MASK)
         # 24 high bits: exactly representable in float32, strictly below 1.
-        return ((bits >> 8).to(dtype)) * (1.0 / 16777216.0)
+        u = ((bits >> 8).to(dtype)) * (1.0 / 16777216.0)
+        if self.strata and bounce in self.strata:
+            u = stratify(u, self.seed, self.sample, self.pixel, bounce, self.strata[bounce])
+        return u
+
+
+def pixel_key(seed: int, pixel: torch.Tensor) -> torch.Tensor:
+    """The stream key (N,) of a pixel alone, for samplers that stratify across its samples."""
+    return mix(hash32(torch.full_like(pixel, int(seed) & _MASK)), pixel ^ 0x5BD1E995)
+
+
+def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tensor, bounce: int,
+             pairs: tuple[tuple[int, int], ...]) -> torch.Tensor:
+    """``u`` (N, dims) with the columns of each pair (a, b) replaced by a stratified pair:
+    over a pixel's samples they form a scrambled Sobol sequence (see :func:`stratified_pair`)."""
+    pairs = tuple(p for p in pairs if max(p) < u.shape[1])
+    if not pairs:
+        return u
+    key = pixel_key(seed, pixel)
+    cols = list(u.unbind(1))
+    for a, b in pairs:
+        xy = stratified_pair(sample, key, (bounce * 0x68E31DA4 + a * 0xB5297A4D + b * 0x1B56C4E9) & _MASK, u.dtype)
+        cols[a], cols[b] = xy[:, 0], xy[:, 1]
+    return torch.stack(cols, 1)
+
+
+# -- stratified (quasi-Monte Carlo) pairs ---------------------------------------------------------
+# An Owen-scrambled Sobol (0,2)-sequence per pixel and dimension pair, with the sample
+# index shuffled by a nested uniform scramble (Burley 2020, "Practical Hash-based Owen
+# Scrambling"). The shuffle maps aligned blocks of 2^k indices onto aligned blocks, so
+# the first 2^k samples of a pixel form a (0,k,2)-net; independent seeds per pair keep
+# pairs uncorrelated. The scramble is a Laine-Karras style hash on bit-reversed
+# values: with even multipliers, output bit j depends only on input bits <= j.
+_LK_MULTIPLIERS = (0x6C50B47C, 0xB82F1E52, 0xC7AFE638, 0x8D22F6E6)
+
+
+def reverse_bits32(x: torch.Tensor) -> torch.Tensor:
+    """Bit reversal of 32-bit values held in int64 (N,)."""
+    x = ((x >> 1) & 0x55555555) | ((x & 0x55555555) << 1)
+    x = ((x >> 2) & 0x33333333) | ((x & 0x33333333) << 2)
+    x = ((x >> 4) & 0x0F0F0F0F) | ((x & 0x0F0F0F0F) << 4)
+    x = ((x >> 8) & 0x00FF00FF) | ((x & 0x00FF00FF) << 8)
+    return ((x >> 16) & 0xFFFF) | ((x & 0xFFFF) << 16)
+
+
+def _lk_permute(x: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
+    x = (x + seed) & _MASK
+    for c in _LK_MULTIPLIERS:
+        x = x ^ _mul32(x, c)
+    return x
+
+
+def owen_scramble32(v: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
+    """Nested uniform (Owen) scramble of 32-bit fixed-point values v (N,) by seeds (N,)."""
+    return reverse_bits32(_lk_permute(reverse_bits32(v), seed))
+
+
+def _sobol1_tables() -> torch.Tensor:
+    # Second Sobol dimension: direction numbers v_0 = 2^31, v_k = v_{k-1} ^ (v_{k-1} >> 1);
+    # tables (4, 256) XOR the numbers of each byte's set bits.
+    v = [1 << 31]
+    for _ in range(31):
+        v.append(v[-1] ^ (v[-1] >> 1))
+    t = [[0] * 256 for _ in range(4)]
+    for b in range(4):
+        for j in range(256):
+            acc = 0
+            for bit in range(8):
+                if (j >> bit) & 1:
+                    acc ^= v[8 * b + bit]
+            t[b][j] = acc
+    return torch.tensor(t, dtype=torch.int64)
+
+
+_SOBOL1 = _sobol1_tables()
+_SOBOL1_BY_DEVICE: dict[torch.device, torch.Tensor] = {}
+
+
+def _sobol1(i: torch.Tensor) -> torch.Tensor:
+    tab = _SOBOL1_BY_DEVICE.get(i.device)
+    if tab is None:
+        tab = _SOBOL1_BY_DEVICE.setdefault(i.device, _SOBOL1.to(i.device).reshape(-1))
+    x = tab.index_select(0, i & 255)
+    for b in range(1, 4):
+        x = x ^ tab.index_select(0, ((i >> (8 * b)) & 255) + 256 * b)
+    return x
+
+
+def stratified_pair(index: torch.Tensor, key: torch.Tensor, salt: int,
+                    dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(N, 2) points in [0, 1)^2: sample ``index`` (N,) of the scrambled Sobol pair keyed by
+    ``key`` (N,) (a pixel's stream, without the sample) and ``salt`` (the pair's name)."""
+    h = mix(key, salt & _MASK)
+    shuffled = owen_scramble32(index & _MASK, mix(h, 0x1B873593))
+    # Dimension 0 is the bit-reversed index: owen(rev(i)) = rev(lk(i)), one reversal less.
+    x0 = reverse_bits32(_lk_permute(shuffled, mix(h, 0xCC9E2D51)))
+    x1 = owen_scramble32(_sobol1(shuffled), mix(h, 0xE6546B64))
+    return (torch.stack([x0, x1], 1) >> 8).to(dtype) * (1.0 / 16777216.0)
 
 
 def concentric_disk(u: torch.Tensor) -> torch.Tensor:

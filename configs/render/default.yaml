@@ -13,6 +13,7 @@ render:
   russian_roulette: false
   rr_depth: 3
   antialias: true
+  sampler: sobol         # sobol (stratified camera + first vertex) | independent
   batch_spp: null
   memory_budget_mb: 1024
   accel: auto

@@ -1,0 +1,18 @@
+# Next-event estimation against the naive tracer on one GPU, the three scenes of the
+# target, in about three minutes on an H100 (the 4096-spp references dominate).
+#   torchpt bench --config configs/bench/gpu-nee.yaml
+name: gpu-nee
+device: cuda
+scenes: [cornell, cornell-spheres, ../shared/scenes/cornell_bunny.txt]
+resolution: [256, 256]
+max_depth: 8
+spp: [1, 2, 4, 8, 16, 32, 64, 128, 256]
+repeats: 2
+warmup: true
+baseline: naive
+reference: {spp: 4096, integrator: nee, cache: bench_out/reference_cache}
+out: bench_out/gpu-nee
+variants:
+  naive: {integrator: naive}
+  nee: {integrator: nee}
+  nee+denoise: {integrator: nee, denoise: {}}
