@@ -295,6 +295,14 @@ _QUAD_UV = torch.tensor([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=torch.float64)
 _CUBE_UVS = torch.stack([torch.stack([_QUAD_UV[i] for i in t]) for _ in range(6) for t in ((0, 1, 2), (0, 2, 3))])
 
 
+def valid_triangles(corners: torch.Tensor) -> torch.Tensor:
+    """(F,) bool: the triangles with corners (F, 3, 3) that are finite and have a non-zero area
+    (relative to their magnitude, so the test is the same at every scene scale)."""
+    area2 = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).norm(dim=-1)
+    scale = corners.abs().amax(dim=(1, 2)).clamp_min(1e-30)
+    return torch.isfinite(corners).all(dim=(1, 2)) & (area2 > 1e-14 * scale * scale)
+
+
 def unit_cube() -> tuple[torch.Tensor, torch.Tensor]:
     """Vertices (8, 3) and faces (12, 3) of the cube from -0.5 to 0.5."""
     return _CUBE_CORNERS.clone(), _CUBE_FACES.clone()
@@ -328,28 +336,40 @@ class SceneBuilder:
         self._material_names.append(name or f"material{len(self._materials) - 1}")
         return len(self._materials) - 1
 
-    def add_texture(self, source: Any, slot: str = "base_color", mode: str = "wrap") -> int:
-        """A texture from a file path (decoded per ``slot``: colours from sRGB, data maps
-        linear; see ``torchpt.textures``) or an (H, W, 3) linear tensor; returns its id.
-        The same file in the same slot kind and mode is loaded once."""
+    def add_texture(self, source: Any, slot: str = "base_color", mode: str = "wrap",
+                    label: str | None = None) -> int:
+        """A texture from a file path or the bytes of an encoded image (decoded per
+        ``slot``: colours from sRGB, data maps linear; see ``torchpt.textures``), or an
+        (H, W, 3) linear tensor; returns its id. ``label`` names the source (bytes and
+        tensors have no path). The same source (path or label) in the same slot kind and
+        mode is loaded once; an unlabelled tensor is always added."""
         from torchpt.textures import DATA_SLOTS, load_texture
 
-        if isinstance(source, torch.Tensor):
-            return self.textures.add(source.float(), "<tensor>", mode, True)
+        if isinstance(source, (bytes, bytearray)) and label is None:
+            raise ValueError("a texture given as bytes needs a label")
         srgb = slot not in DATA_SLOTS
-        key = (str(source), srgb, mode)
+        key = (label if label is not None else str(source), srgb, mode)
+        if isinstance(source, torch.Tensor):
+            if label is None:
+                return self.textures.add(source.float(), "<tensor>", mode, True)
+            key = (label, "tensor", mode)
         if key not in self._texture_ids:
-            image, is_float = load_texture(source, srgb=srgb)
-            self._texture_ids[key] = self.textures.add(image, str(source), mode, is_float)
+            if isinstance(source, torch.Tensor):
+                image, is_float = source.float(), True
+            else:
+                image, is_float = load_texture(source, srgb=srgb)
+            self._texture_ids[key] = self.textures.add(image, key[0], mode, is_float)
         return self._texture_ids[key]
 
-    def set_texture(self, material: int, slot: str, source: Any, mode: str = "wrap") -> int:
+    def set_texture(self, material: int, slot: str, source: Any, mode: str = "wrap",
+                    label: str | None = None) -> int:
         """Give material ``material`` a texture in ``slot`` (base_color, normal,
-        roughness_metallic, emission); returns the texture id."""
+        roughness_metallic, emission); returns the texture id. ``source`` and ``label``
+        as for :meth:`add_texture`."""
         self._check_material(material)
         if slot not in TEXTURE_COLUMNS:
             raise ValueError(f"unknown texture slot {slot!r}; known: {', '.join(TEXTURE_COLUMNS)}")
-        tid = self.add_texture(source, slot, mode)
+        tid = self.add_texture(source, slot, mode, label)
         self._materials[material][TEXTURE_COLUMNS[slot]] = tid
         return tid
 
@@ -385,11 +405,14 @@ class SceneBuilder:
     def add_mesh(self, vertices: torch.Tensor, faces: torch.Tensor, to_world: torch.Tensor | None,
                  material: int | torch.Tensor, normals: torch.Tensor | None = None,
                  uvs: torch.Tensor | None = None, uvs_per_corner: torch.Tensor | None = None,
-                 name: str = "mesh") -> int:
+                 name: str = "mesh", tangents: torch.Tensor | None = None) -> int:
         """Add an indexed triangle mesh: vertices (V, 3), faces (F, 3) int.
 
         ``normals`` (V, 3) and ``uvs`` (V, 2) are optional per-vertex attributes;
-        ``uvs_per_corner`` (F, 3, 2) overrides ``uvs``. ``material`` is one id or
+        ``uvs_per_corner`` (F, 3, 2) overrides ``uvs``. ``tangents`` (V, 4) are the
+        file's own tangent frames (xyz, bitangent sign; glTF ``TANGENT``), used with
+        ``uvs`` wherever they are finite; elsewhere tangents are computed from the UVs.
+        Non-finite normals fall back to the face normal. ``material`` is one id or
         (F,) ids. Degenerate faces (zero area or non-finite vertices) are dropped and
         counted in ``dropped_triangles``. Returns the number of triangles kept.
         """
@@ -404,9 +427,7 @@ class SceneBuilder:
         mat = mat.expand(f.shape[0]).clone() if mat.ndim == 0 else mat.reshape(-1)
         for mid in set(mat.tolist()):
             self._check_material(mid)
-        area2 = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]).norm(dim=-1)
-        scale = corners.abs().amax(dim=(1, 2)).clamp_min(1e-30)
-        keep = torch.isfinite(corners).all(dim=(1, 2)) & (area2 > 1e-14 * scale * scale)
+        keep = valid_triangles(corners)
         n_corner = None
         if normals is not None:
             n = torch.as_tensor(normals, dtype=torch.float64).reshape(-1, 3)
@@ -431,13 +452,17 @@ class SceneBuilder:
             from torchpt.geometry.tangents import corner_tangents, vertex_tangents
             if n_corner is not None and uvs_per_corner is None:
                 n_v = transform_normals(m, torch.as_tensor(normals, dtype=torch.float64).reshape(-1, 3))
-                n_v = n_v / n_v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+                # A vertex without a normal (NaN: a part of the file had none) gets a zero one,
+                # so its tangent is still the UV gradient rather than NaN.
+                n_v = torch.nan_to_num(n_v / n_v.norm(dim=-1, keepdim=True).clamp_min(1e-30), nan=0.0)
                 tan_corner = vertex_tangents(vw, f, n_v, torch.as_tensor(uvs, dtype=torch.float64).reshape(-1, 2))[f]
             else:
                 gn = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
                 gn = gn / gn.norm(dim=-1, keepdim=True).clamp_min(1e-300)
                 n_c = n_corner if n_corner is not None else gn[:, None, :].expand(-1, 3, -1)
                 tan_corner = corner_tangents(corners, n_c, uv_corner)
+            if tangents is not None and uvs_per_corner is None:
+                tan_corner = self._file_tangents(tangents, m, f, v.shape[0], tan_corner)
             tan_corner = torch.nan_to_num(tan_corner)
         dropped = int((~keep).sum())
         self.dropped_triangles += dropped
@@ -450,6 +475,23 @@ class SceneBuilder:
             "uvs": None if uv_corner is None else uv_corner[keep], "material": mat[keep], "name": name,
             "tangents": None if tan_corner is None else tan_corner[keep]})
         return int(keep.sum())
+
+    @staticmethod
+    def _file_tangents(tangents: torch.Tensor, m: torch.Tensor, f: torch.Tensor, num_vertices: int,
+                       computed: torch.Tensor) -> torch.Tensor:
+        """Per-corner (F, 3, 4) world tangents from the file's (V, 4), ``computed`` where they are unusable."""
+        tv = torch.as_tensor(tangents, dtype=torch.float64).reshape(-1, 4)
+        if tv.shape[0] != num_vertices:
+            raise ValueError(f"{tv.shape[0]} tangents for {num_vertices} vertices")
+        lin = m[:3, :3]
+        # Tangents are directions in the surface: they map with the matrix itself (not the
+        # inverse transpose). A mirroring map flips the frame's handedness, so the sign too.
+        t = tv[:, :3] @ lin.T
+        length = t.norm(dim=-1, keepdim=True)
+        sign = torch.where(tv[:, 3:] < 0, -1.0, 1.0).to(t.dtype) * torch.sign(torch.linalg.det(lin))
+        ok = (torch.isfinite(t).all(-1) & (length[:, 0] > 0) & torch.isfinite(tv[:, 3]))[f]
+        world = torch.cat([t / length.clamp_min(1e-300), sign], -1)[f]
+        return torch.where(ok[..., None], world, computed)
 
     # -- packing ------------------------------------------------------------------------------
     def build(self) -> Scene:

@@ -47,8 +47,8 @@ def to_rgb(arr: np.ndarray) -> np.ndarray:
     return arr[:, :, :3]
 
 
-def load_texture(path: str | os.PathLike, srgb: bool = True) -> tuple[torch.Tensor, bool]:
-    """Read an image file as an (H, W, 3) float32 linear tensor.
+def load_texture(path: str | os.PathLike | bytes, srgb: bool = True) -> tuple[torch.Tensor, bool]:
+    """Read an image file (or the bytes of an encoded image) as an (H, W, 3) float32 linear tensor.
 
     ``srgb``: decode 8-bit images from sRGB (colour maps); ignored for float files.
     Returns (tensor, is_float_file).
@@ -180,3 +180,24 @@ def apply_normal_map(n: torch.Tensor, ng: torch.Tensor, tangent: torch.Tensor, t
     p = torch.where(c < HORIZON_COS, fixed, p)
     flat = (m[:, 0] == 0) & (m[:, 1] == 0) & (m[:, 2] > 0)
     return torch.where(flat[:, None], n, p)
+
+
+def height_to_normal(height: torch.Tensor, scale: float = 1.0, mode: str = WRAP) -> torch.Tensor:
+    """A tangent-space normal map (H, W, 3) in [0, 1] from a height map ``height`` (H, W).
+
+    For meshes whose material has a bump (height) map only (OBJ ``map_bump``). Central
+    differences per texel, n = normalise(-scale dh/dx, -scale dh/dy, 1), with x to the
+    right (+u) and y up (+v, towards row 0), the OpenGL convention of
+    :func:`apply_normal_map`. The slope is per texel, as in the usual height-to-normal
+    tools, so the result depends on the texture's resolution (a true bump map would
+    scale it by the surface's dP/du). ``mode`` ``wrap`` differences across the edges,
+    ``clamp`` repeats the edge texels. A flat height map gives (0.5, 0.5, 1) exactly.
+    """
+    if mode not in MODES:
+        raise ValueError(f"texture mode must be one of {MODES}, got {mode!r}")
+    h = torch.nn.functional.pad(height[None, None].float(), (1, 1, 1, 1),
+                                mode="circular" if mode == WRAP else "replicate")[0, 0]
+    dx = 0.5 * (h[1:-1, 2:] - h[1:-1, :-2])
+    dy = 0.5 * (h[:-2, 1:-1] - h[2:, 1:-1])  # the row above minus the row below: +v
+    n = torch.stack([-scale * dx, -scale * dy, torch.ones_like(dx)], dim=-1)
+    return 0.5 * n / n.norm(dim=-1, keepdim=True) + 0.5

@@ -36,9 +36,14 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     return read_image_info(path)[0]
 
 
-def read_image_info(path: str | os.PathLike) -> tuple[np.ndarray, bool]:
+def read_image_info(path: str | os.PathLike | bytes) -> tuple[np.ndarray, bool]:
     """Like :func:`read_image`, plus whether the file stores floating-point pixels
-    (EXR, HDR, float TIFF: linear data) rather than integers (PNG, JPEG: encoded)."""
+    (EXR, HDR, float TIFF: linear data) rather than integers (PNG, JPEG: encoded).
+
+    ``path`` may also be the bytes of an encoded image (one embedded in a GLB, say).
+    """
+    if isinstance(path, (bytes, bytearray, memoryview)):
+        return _read_image_bytes(bytes(path))
     oiio = _oiio()
     p = Path(path)
     if not p.is_file():
@@ -58,6 +63,21 @@ def read_image_info(path: str | os.PathLike) -> tuple[np.ndarray, bool]:
     if arr.ndim == 2:
         arr = arr[:, :, None]
     return np.ascontiguousarray(arr.reshape(spec.height, spec.width, spec.nchannels)), is_float
+
+
+def _read_image_bytes(data: bytes) -> tuple[np.ndarray, bool]:
+    # OpenImageIO's Python binding reads files only, so the bytes go through a temporary
+    # file; its readers identify the format from the content, whatever the suffix.
+    fd, tmp = tempfile.mkstemp(prefix=".torchpt-image.", suffix=".img")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        try:
+            return read_image_info(tmp)
+        except TorchptError as e:
+            raise TorchptError(str(e).replace(tmp, f"<{len(data)} embedded bytes>")) from None
+    finally:
+        os.unlink(tmp)
 
 
 def write_image(
