@@ -19,7 +19,9 @@ Choices where the contract is silent (all documented in ``docs/scenes.md``):
   optional and may appear anywhere in the block;
 * CAMERA needs RES, FOVY, ITERATIONS, DEPTH, FILE, EYE, LOOKAT and UP; APERTURE and
   FOCALDIST are optional;
-* an OBJECT needs its shape line, ``material``, TRANS, ROTAT and SCALE;
+* an OBJECT needs its shape line, ``material``, TRANS, ROTAT and SCALE; a mesh object may
+  add ``FILEMATERIALS`` (torchpt's extension): its faces keep the file's own materials
+  (MTL, glTF) and ``material`` covers only the faces the file gives none;
 * a block keyword directly after a block (no blank line in between) also ends it;
 * a keyword given twice in one block is an error; so is a second CAMERA or BACK;
 * only whole lines starting with ``//`` are comments;
@@ -39,6 +41,7 @@ from typing import Any
 from torchpt.environment import Environment
 from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
+from torchpt.io.imported import MeshImporter, problem_in
 from torchpt.io.mesh import MeshData, load_mesh
 from torchpt.io.paths import resolve_asset
 from torchpt.scene import Camera, Scene, SceneBuilder
@@ -56,10 +59,12 @@ CAMERA_KEYWORDS = {"RES": 2, "FOVY": 1, "ITERATIONS": 1, "DEPTH": 1, "FILE": 1, 
 CAMERA_REQUIRED = ("RES", "FOVY", "ITERATIONS", "DEPTH", "FILE", "EYE", "LOOKAT", "UP")
 SHAPES = ("cube", "sphere", "mesh")
 OBJECT_KEYWORDS = {"material": 1, "TRANS": 3, "ROTAT": 3, "SCALE": 3}
+# Optional in an OBJECT (torchpt's extension): a mesh keeps the materials of its file.
+OBJECT_OPTIONAL = {"FILEMATERIALS": 0}
 BACK_KEYWORDS = ("IMG",)
 
 _ALL_KEYWORDS = (set(BLOCK_KEYWORDS) | set(MATERIAL_KEYWORDS) | set(TEXTURE_KEYWORDS) | set(CAMERA_KEYWORDS)
-                 | set(SHAPES) | set(OBJECT_KEYWORDS) | set(BACK_KEYWORDS))
+                 | set(SHAPES) | set(OBJECT_KEYWORDS) | set(OBJECT_OPTIONAL) | set(BACK_KEYWORDS))
 
 
 @dataclass
@@ -332,7 +337,7 @@ class _Parser:
             raise self.error(f"{where} has two shape lines ({a.key!r} on line {a.no}, {b.key!r} on line {b.no})",
                              b.no)
         shape = shape_lines[0]
-        lines = self.keyed(block, OBJECT_KEYWORDS, where, extra=SHAPES)
+        lines = self.keyed(block, {**OBJECT_KEYWORDS, **OBJECT_OPTIONAL}, where, extra=SHAPES)
         missing = [k for k in OBJECT_KEYWORDS if k not in lines]
         if missing:
             raise self.error(f"{where} lacks {', '.join(missing)}", block.header.no)
@@ -344,6 +349,12 @@ class _Parser:
             rec["raw"] = raw
         elif shape.values:
             raise self.error(f"{shape.key} expects no values, got {len(shape.values)}", shape.no)
+        rec["file_materials"] = "FILEMATERIALS" in lines
+        if rec["file_materials"]:
+            self.count(lines["FILEMATERIALS"], 0)
+            if shape.key != "mesh":
+                raise self.error(f"FILEMATERIALS is only for mesh objects, not {shape.key}",
+                                 lines["FILEMATERIALS"].no)
         (rec["material"],) = self.ints(lines["material"], 1)
         rec["translate"] = self.floats(lines["TRANS"], 3)
         rec["rotate"] = self.floats(lines["ROTAT"], 3)
@@ -439,6 +450,7 @@ def load_txt_scene(path: str | Path) -> Scene:
                               m["texture_lines"][slot]) from None
     n_mat = len(rec["materials"])
     meshes: dict[Path, MeshData] = {}
+    importer = MeshImporter(builder)
     for o in rec["objects"]:
         where = f"OBJECT {o['id']}"
         if not 0 <= o["material"] < n_mat:
@@ -454,9 +466,14 @@ def load_txt_scene(path: str | Path) -> Scene:
                 try:
                     mesh = _mesh_cached(meshes, o["file"])
                 except SceneError as e:
-                    raise p.error(f"{where}: cannot use mesh {o['raw']!r}: {e.problem}", o["shape_line"]) from None
-                builder.add_mesh(mesh.vertices, mesh.faces, m, o["material"], normals=mesh.normals,
-                                 uvs=mesh.uvs, name=f"object{o['id']}:{o['file'].name}")
+                    raise p.error(f"{where}: cannot use mesh {o['raw']!r}: {problem_in(e, o['file'])}",
+                                  o["shape_line"]) from None
+                try:
+                    importer.add(mesh, m, o["material"], f"object{o['id']}:{o['file'].name}",
+                                 file_materials=o["file_materials"])
+                except SceneError as e:
+                    raise p.error(f"{where}: cannot use the materials of {o['raw']!r}: {problem_in(e, o['file'])}",
+                                  o["lines"].get("FILEMATERIALS", o["shape_line"])) from None
         except ValueError as e:
             at = o["lines"]["SCALE"] if "singular" in str(e) else o["line"]
             raise p.error(f"{where}: {e}", at) from None
@@ -472,6 +489,7 @@ def load_txt_scene(path: str | Path) -> Scene:
         raise p.error(str(e)) from None
 
     textures = {m["id"]: m["textures"] for m in rec["materials"] if m["textures"]}
+    textures.update(importer.textures)
     scene.info["textures"] = textures
     scene.info["background"] = None if rec["back"] is None else {"image": rec["back"]["image"]}
     return scene

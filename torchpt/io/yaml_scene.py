@@ -38,6 +38,7 @@ from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 from torchpt.environment import Environment
 from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
+from torchpt.io.imported import MeshImporter, problem_in
 from torchpt.io.mesh import MeshData, load_mesh
 from torchpt.io.paths import resolve_asset
 from torchpt.scene import Camera, Scene, SceneBuilder
@@ -50,6 +51,8 @@ OBJECT_KEYS = ("type", "material", "file", "translate", "rotate", "scale", "name
 OBJECT_TYPES = ("cube", "sphere", "mesh")
 TEXTURE_SLOTS = ("base_color", "normal", "roughness_metallic", "emission")
 BACKGROUND_KEYS = ("image", "color", "scale")
+#: ``material: from_file`` (or no ``material``) on a mesh: the file's own materials.
+FROM_FILE = "from_file"
 
 _constructor = yaml.constructor.SafeConstructor()
 
@@ -178,8 +181,11 @@ class _Reader:
             raise self.error("materials must define at least one material", node)
         ids: dict[str, int] = {}
         textures: dict[int, dict[str, Path]] = {}
-        for name, (_, mnode) in entries.items():
+        for name, (knode, mnode) in entries.items():
             where = f"material {name!r}"
+            if name == FROM_FILE:
+                raise self.error(f"{FROM_FILE!r} is reserved (material: {FROM_FILE} selects a mesh file's own "
+                                 "materials); choose another material name", knode)
             keys = self.mapping(mnode, where, None)
             if "type" not in keys:
                 raise self.error(f"{where} lacks 'type'", mnode)
@@ -215,16 +221,16 @@ class _Reader:
                                          v) from None
         return ids, textures
 
-    def objects(self, node: Node, builder: SceneBuilder, ids: dict[str, int]) -> None:
+    def objects(self, node: Node, builder: SceneBuilder, ids: dict[str, int]) -> MeshImporter:
         if not isinstance(node, SequenceNode) or not node.value:
             raise self.error("objects must be a non-empty list", node)
         meshes: dict[Path, MeshData] = {}
+        importer = MeshImporter(builder)
         for i, onode in enumerate(node.value):
             where = f"objects[{i}]"
             keys = self.mapping(onode, where, OBJECT_KEYS)
-            for req in ("type", "material"):
-                if req not in keys:
-                    raise self.error(f"{where} lacks {req!r}", onode)
+            if "type" not in keys:
+                raise self.error(f"{where} lacks 'type'", onode)
             tnode = keys["type"][1]
             kind = self.string(tnode, f"{where}.type")
             if kind not in OBJECT_TYPES:
@@ -233,10 +239,15 @@ class _Reader:
                 raise self.error(f"{where}: a mesh needs 'file'", onode)
             if kind != "mesh" and "file" in keys:
                 raise self.error(f"{where}: 'file' is only for type mesh", keys["file"][0])
-            mnode = keys["material"][1]
-            mname = self.string(mnode, f"{where}.material")
-            if mname not in ids:
-                raise self.error(f"{where}: material {mname!r} is not defined; defined: {', '.join(ids)}", mnode)
+            if "material" not in keys and kind != "mesh":
+                raise self.error(f"{where} lacks 'material'", onode)
+            mnode = keys["material"][1] if "material" in keys else onode
+            mname = self.string(mnode, f"{where}.material") if "material" in keys else FROM_FILE
+            if mname == FROM_FILE and kind != "mesh":
+                raise self.error(f"{where}: material {FROM_FILE} is only for meshes", mnode)
+            if mname not in ids and mname != FROM_FILE:
+                raise self.error(f"{where}: material {mname!r} is not defined; defined: "
+                                 f"{', '.join(ids) or 'none'} (or {FROM_FILE} for a mesh)", mnode)
             translate = self.vector(keys["translate"][1], f"{where}.translate") if "translate" in keys else (0, 0, 0)
             rotate = self.vector(keys["rotate"][1], f"{where}.rotate") if "rotate" in keys else (0, 0, 0)
             scale: tuple[float, ...] = (1.0, 1.0, 1.0)
@@ -261,13 +272,18 @@ class _Reader:
                         try:
                             meshes[key] = load_mesh(fpath)
                         except SceneError as e:
-                            raise self.error(f"{where}: cannot use mesh {fpath.name!r}: {e.problem}", fnode) from None
-                    mesh = meshes[key]
-                    builder.add_mesh(mesh.vertices, mesh.faces, m, ids[mname], normals=mesh.normals,
-                                     uvs=mesh.uvs, name=name)
+                            raise self.error(f"{where}: cannot use mesh {fpath.name!r}: {problem_in(e, fpath)}",
+                                             fnode) from None
+                    try:
+                        from_file = mname == FROM_FILE
+                        importer.add(meshes[key], m, None if from_file else ids[mname], name, file_materials=from_file)
+                    except SceneError as e:
+                        raise self.error(f"{where}: cannot use the materials of {fpath.name!r}: "
+                                         f"{problem_in(e, fpath)}", mnode) from None
             except ValueError as e:
                 at = keys["scale"][1] if "singular" in str(e) and "scale" in keys else onode
                 raise self.error(f"{where}: {e}", at) from None
+        return importer
 
     # -- the whole file -------------------------------------------------------------------
     def load(self) -> Scene:
@@ -287,9 +303,8 @@ class _Reader:
         if root is None:
             raise self.error("the scene file is empty")
         top = self.mapping(root, "the scene", TOP_KEYS)
-        for req in ("materials", "objects"):
-            if req not in top:
-                raise self.error(f"the scene lacks {req!r}", root)
+        if "objects" not in top:
+            raise self.error("the scene lacks 'objects'", root)
         builder = SceneBuilder(name=self.path.stem, source=str(self.path))
         if "name" in top:
             builder.name = self.string(top["name"][1], "name")
@@ -297,8 +312,8 @@ class _Reader:
             builder.camera = self.camera(top["camera"][1])
         if "render" in top:
             self.render(top["render"][1], builder)
-        ids, textures = self.materials(top["materials"][1], builder)
-        self.objects(top["objects"][1], builder, ids)
+        ids, textures = self.materials(top["materials"][1], builder) if "materials" in top else ({}, {})
+        textures.update(self.objects(top["objects"][1], builder, ids).textures)
         background = None
         if "background" in top:
             bnode = top["background"][1]
