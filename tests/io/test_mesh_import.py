@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -399,3 +402,20 @@ def test_height_to_normal():
     ramp_v = torch.arange(3.0).flip(0)[:, None].expand(3, 4)  # row 0 (the top, +v) is highest
     n = 2 * height_to_normal(ramp_v, 1.0) - 1
     assert n[1, 0, 1] < 0 and n[1, 0, 0] == 0  # tilted away from +v
+
+
+def test_import_without_pillow(tmp_path):
+    """trimesh needs Pillow for OBJ and glTF textures; torchpt's import does not."""
+    write_png(tmp_path / "tex.png", [[[1, 1, 1]]])
+    obj = quad_obj(tmp_path, "newmtl red\nKd 1 0 0\nmap_Kd tex.png\nnewmtl shiny\nKd 0 1 0\n")
+    glb = textured_gltf(tmp_path, glb=True)
+    code = ("import sys; sys.modules['PIL'] = None\n"  # any `import PIL` now fails
+            "from torchpt.io.mesh import load_mesh\n"
+            f"a, b = load_mesh({str(obj)!r}), load_mesh({str(glb)!r})\n"
+            "print(sorted(set(a.material.tolist())), a.uvs is not None, b.material.tolist(), b.uvs is not None,\n"
+            "      sorted(b.materials[0].textures))\n")
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(root)})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[0] == "[-1, 0, 1] True [0, 0, 1] True ['base_color', 'normal', 'roughness_metallic']"

@@ -88,6 +88,8 @@ class _Reader:
         self._images: dict[int, TextureRef] = {}
         self.gltf = self._header(path.read_bytes())
         self.notes: list[str] = []  # file-level things that were ignored (reported with the materials)
+        if "KHR_lights_punctual" in self.gltf.get("extensionsUsed", []):
+            self._note("KHR_lights_punctual lights ignored (emissive materials are lights)")
 
     def error(self, message: str) -> SceneError:
         return SceneError(message, self.path)
