@@ -15,7 +15,8 @@ from torchpt.io.loaders import load_scene
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
-@pytest.mark.parametrize("name", ["pbr_showcase.yaml", "textured_torus.yaml", "textured_room.txt"])
+@pytest.mark.parametrize("name", ["pbr_showcase.yaml", "textured_torus.yaml", "textured_room.txt",
+                                  "imported_materials.yaml"])
 def test_example_renders(name):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
