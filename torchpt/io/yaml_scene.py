@@ -16,12 +16,14 @@ Shape (defaults in brackets)::
       aperture: 0.0                     # [0] thin-lens radius
       focal_distance: null              # [null = |lookat - eye|]
     render: {spp: 16, depth: 8}         # [16, 8]
-    materials:                          # required; name -> {type: <registry type>, params...}
+    materials:                          # name -> {type: <registry type>, params...}; optional
+                                        # when every mesh keeps its file's materials
       light: {type: emitter, emission: [5, 5, 5]}
       white: {type: diffuse, color: 0.98, textures: {base_color: wood.png}}
     objects:                            # required, a list
       - {type: cube, material: light, translate: [0, 10, 0], rotate: [0, 0, 0], scale: [3, 0.3, 3]}
       - {type: mesh, file: ../assets/bunny.obj, material: white, scale: 0.5, name: bunny}
+      - {type: mesh, file: chair.glb}   # no material (or material: from_file): the file's own
     background: {image: sky.hdr, scale: 1.0}   # or {color: [r, g, b]}; [none = black]
 """
 
