@@ -111,7 +111,8 @@ class TestObjMtl:
 
     def test_texture_options_and_bump(self, tmp_path):
         p = tmp_path / "m.mtl"
-        p.write_text("newmtl m\nKd 1 1 1\nmap_Kd -clamp on -o 0 0 tex dir\\tex.png\nmap_bump -bm 0.5 -imfchan g h.png\n")
+        p.write_text("newmtl m\nKd 1 1 1\nmap_Kd -clamp on -o 0 0 tex dir\\tex.png\n"
+                     "map_bump -bm 0.5 -imfchan g h.png\n")
         m = read_libraries([p])[0]["m"]
         base, normal = m.textures["base_color"], m.textures["normal"]
         assert base.mode == "clamp" and base.path == tmp_path / "tex dir" / "tex.png"  # backslashes, spaces
@@ -137,7 +138,8 @@ class TestObjMtl:
         m = quiet_load(quad_obj(tmp_path, "newmtl red\nKd 1 0 0\n", name="half"))
         assert len(m.material_warnings) == 1 and "'shiny' not defined" in m.material_warnings[0]
         centre = m.vertices[m.faces].mean(1)
-        assert m.material[centre[:, 0] > 1].eq(-1).all() and m.material[(centre[:, 0] < 1) & (centre[:, 1] < 1)].eq(0).all()
+        assert m.material[centre[:, 0] > 1].eq(-1).all()
+        assert m.material[(centre[:, 0] < 1) & (centre[:, 1] < 1)].eq(0).all()
 
     def test_every_mtllib_is_read(self, tmp_path):
         (tmp_path / "a.mtl").write_text("newmtl red\nKd 1 0 0\n")
@@ -351,7 +353,8 @@ def test_short_vertex_names_line(tmp_path):
     (lambda d: "{ not json", "invalid glTF JSON: .* \\(line 1, column 3\\)"),
     (lambda d: json.dumps({**d, "asset": {"version": "1.0"}}), "glTF version 1.0 is not supported"),
     (lambda d: json.dumps({**d, "extensionsRequired": ["KHR_draco_mesh_compression"]}), "KHR_draco_mesh_compression"),
-    (lambda d: json.dumps({**d, "buffers": [{"uri": "gone.bin", "byteLength": 8}]}), "buffer 0: file not found: .*gone.bin"),
+    (lambda d: json.dumps({**d, "buffers": [{"uri": "gone.bin", "byteLength": 8}]}),
+     "buffer 0: file not found: .*gone.bin"),
     (lambda d: json.dumps({**d, "buffers": [{**d["buffers"][0], "byteLength": 10 ** 6}]}), "buffer 0 is truncated"),
     (lambda d: json.dumps({k: v for k, v in d.items() if k != "accessors"}), "malformed glTF: missing key 'accessors'"),
 ])
