@@ -16,3 +16,5 @@ variants:
   naive: {integrator: naive}
   nee: {integrator: nee}
   nee+denoise: {integrator: nee, denoise: {}}
+  naive-independent: {integrator: naive, sampler: independent}
+  nee-independent: {integrator: nee, sampler: independent}
