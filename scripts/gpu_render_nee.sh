@@ -19,10 +19,6 @@ for s in cornell cornell_dragon; do
     echo "$s rep$rep rc=$? wall $(python -c "print(round($(date +%s.%N) - $t0, 2))") s; $(tail -1 "$OUT/e2e_$s.txt")"
   done
 done
-step bench-render 150 python scripts/bench_render.py --device cuda --resolution 512 --spp 64 --repeats 2 \
-  --variants sort+compact --scenes ../shared/scenes/cornell.txt ../shared/scenes/cornell_dragon.txt \
-  --out "$OUT" > "$OUT/bench_render.txt" 2>&1
-grep "^|" "$OUT/bench_render.txt"
 step bench-nee 330 python -m torchpt bench --config configs/bench/gpu-nee.yaml --out "$OUT/gpu-nee" --no-plots \
   > "$OUT/bench_nee.txt" 2>&1
 tail -40 "$OUT/bench_nee.txt"
