@@ -54,13 +54,34 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
     return dev
 
 
-def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings) -> int:
-    """Samples per pixel per batch: bounded by the memory budget, and at most an eighth
-    of the total so progress (and an interrupted render) has a fine grain."""
+# Paths per batch below which a device is mostly waiting on per-launch overheads: a
+# bounce costs about the same on an H100 from 65k to 1M paths.
+MIN_BATCH_PATHS = {"cpu": 1 << 18, "cuda": 1 << 22}
+
+
+def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu") -> int:
+    """The batch working-set budget: the setting, or by default 1 GiB on the CPU and an
+    eighth of the GPU's memory (at most 16 GiB) on CUDA."""
+    if settings.memory_budget_mb is not None:
+        return int(settings.memory_budget_mb)
+    dev = torch.device(device)
+    if dev.type == "cuda" and torch.cuda.is_available():
+        total = torch.cuda.get_device_properties(dev).total_memory
+        return int(min(16384, max(1024, total // 8 // 2**20)))
+    return 1024
+
+
+def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings,
+                     device: torch.device | str = "cpu") -> int:
+    """Samples per pixel per batch: bounded by the memory budget; otherwise an eighth of
+    the total, so progress (and an interrupted render) has a fine grain, unless that
+    leaves batches too small to keep the device busy."""
     if settings.batch_spp is not None:
         return max(1, min(int(settings.batch_spp), spp))
-    by_memory = settings.memory_budget_mb * 2**20 // (BYTES_PER_PATH * width * height)
-    return int(max(1, min(by_memory, math.ceil(spp / 8), spp)))
+    by_memory = memory_budget_mb(settings, device) * 2**20 // (BYTES_PER_PATH * width * height)
+    min_paths = MIN_BATCH_PATHS.get(torch.device(device).type, MIN_BATCH_PATHS["cpu"])
+    wanted = max(math.ceil(spp / 8), math.ceil(min_paths / (width * height)))
+    return int(max(1, min(by_memory, wanted, spp)))
 
 
 def render(scene: Scene, spp: int | None = None, seed: int | None = None, device: str | torch.device | None = None,
@@ -88,7 +109,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     W, H = cam.width, cam.height
     tracer = PathTracer(scene, settings, profile_stages=profile_stages)
     film = Film(W, H, dev, dtype)
-    batch_spp = choose_batch_spp(W, H, total, settings)
+    batch_spp = choose_batch_spp(W, H, total, settings, dev)
     pixels = torch.arange(W * H, device=dev)
     shard = current_shard()
     t0 = time.perf_counter()

@@ -33,7 +33,8 @@ class RenderSettings:
         first vertex's 2D choices stratified over each pixel's samples by a scrambled
         Sobol sequence; the rest hashed). Both are unbiased.
     batch_spp: samples per pixel per batch (None: from ``memory_budget_mb``).
-    memory_budget_mb: bounds a batch's working set (about 1 KiB per path in flight).
+    memory_budget_mb: bounds a batch's working set (about 1 KiB per path in flight);
+        None: 1024 on the CPU, an eighth of the GPU's memory (at most 16384) on CUDA.
     accel: ray-query accelerator: 'auto' | 'brute' | 'torch' | 'embree' | 'triton'.
         'brute' tests every triangle (reference); 'torch' is the binned-SAH BVH with torch
         traversal (any device); 'embree' uses Embree through embreex (CPU only);
@@ -54,7 +55,7 @@ class RenderSettings:
     antialias: bool = True
     sampler: str = "sobol"
     batch_spp: int | None = None
-    memory_budget_mb: int = 1024
+    memory_budget_mb: int | None = None
     accel: str = "auto"
     dtype: str = "float32"
 
@@ -76,7 +77,7 @@ class RenderSettings:
         from torchpt.geometry.intersect import ACCELERATORS
         if self.accel not in ACCELERATORS + ("bruteforce",):
             raise ConfigError(f"unknown accel {self.accel!r}; known: {', '.join(ACCELERATORS)}")
-        if self.memory_budget_mb < 1:
+        if self.memory_budget_mb is not None and self.memory_budget_mb < 1:
             raise ConfigError(f"memory_budget_mb must be >= 1, got {self.memory_budget_mb}")
         return self
 

@@ -15,7 +15,7 @@ render:
   antialias: true
   sampler: sobol         # sobol (stratified camera + first vertex) | independent
   batch_spp: null
-  memory_budget_mb: 1024
+  memory_budget_mb: null  # null: 1024 on CPU, 1/8 of GPU memory (<= 16384) on CUDA
   accel: auto
   dtype: float32
 output:
