@@ -427,7 +427,10 @@ class LightSampler:
     def pdf(self, origin: torch.Tensor, direction: torch.Tensor, t: torch.Tensor, prim: torch.Tensor,
             hit_pos: torch.Tensor, hit_normal: torch.Tensor) -> torch.Tensor:
         """Solid-angle density with which :meth:`sample` would pick the emitter point hit by
-        the rays (origin, direction) at distance t on ``prim``. Shapes (N, ...)."""
+        the rays (origin, direction) at distance t on ``prim``. Shapes (N, ...).
+        Instance triangles (ids past ``T + S``) are never emitters: density 0."""
+        outside = prim >= self.pmf.shape[0]
+        prim = torch.where(outside, torch.full_like(prim, -1), prim)
         pmf = self.pmf[prim.clamp_min(0)]
         if self.culled_groups:
             pc = prim.clamp_min(0)
@@ -450,7 +453,7 @@ class LightSampler:
             area_w = self._sphere_area_pdf(hit_pos, s) * t * t / cos_l.clamp_min(1e-12)
             sph_pdf = torch.where(inside_or_ellipsoid, area_w, cap)
             result = torch.where(is_s, pmf * sph_pdf, result)
-        return torch.where(cos_l > 0, result, torch.zeros_like(result))
+        return torch.where((cos_l > 0) & ~outside, result, torch.zeros_like(result))
 
     # ------------------------------------------------------------------------------------------
     def _sample_tri(self, p, tri, u):

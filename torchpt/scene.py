@@ -162,8 +162,81 @@ class Spheres:
 
 
 @dataclass
+class Instances:
+    """Meshes stored once in object space (the bottom level) and the instances placing them.
+
+    Bottom level, B meshes of Tb triangles in all: ``vertices`` (Tb, 3, 3), ``normals``
+    (Tb, 3, 3) or ``None``, ``uvs`` (Tb, 3, 2) or ``None``, ``tangents`` (Tb, 3, 4) or
+    ``None``, ``material`` (Tb,) int64, all in object space; mesh b owns rows
+    ``start[b] : start[b] + count[b]``.
+
+    Top level, K instances: ``to_world`` / ``to_object`` (K, 3, 4) affine ``[A | b]``,
+    ``mesh`` (K,) the bottom-level mesh, ``material`` (K,) a material id replacing the
+    mesh's face materials or -1, ``offset`` (K,) the first global primitive id of the
+    instance relative to ``Scene.num_flat_prims`` (instance k's local triangle j is
+    primitive ``num_flat_prims + offset[k] + j``), ``bbox_min`` / ``bbox_max`` (K, 3)
+    its exact world AABB.
+    """
+
+    vertices: torch.Tensor
+    normals: torch.Tensor | None
+    uvs: torch.Tensor | None
+    tangents: torch.Tensor | None
+    face_material: torch.Tensor
+    start: torch.Tensor
+    count: torch.Tensor
+    to_world: torch.Tensor
+    to_object: torch.Tensor
+    mesh: torch.Tensor
+    material: torch.Tensor
+    offset: torch.Tensor
+    bbox_min: torch.Tensor
+    bbox_max: torch.Tensor
+    names: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return int(self.mesh.shape[0])
+
+    @property
+    def num_meshes(self) -> int:
+        return int(self.start.shape[0])
+
+    @property
+    def num_prims(self) -> int:
+        """Triangles the instances place in the world (each instance counts its mesh)."""
+        return int(self.count[self.mesh].sum())
+
+    def moved(self, to_world: torch.Tensor) -> "Instances":
+        """These instances under new (K, 3, 4) maps: inverses and world boxes recomputed in float64."""
+        dt = self.to_world.dtype
+        tw = to_world.double()
+        full = torch.cat([tw, torch.tensor([0, 0, 0, 1.0], dtype=torch.float64, device=tw.device)
+                          .expand(len(tw), 1, 4)], 1)
+        lo, hi = instance_bounds(self.vertices, self.start, self.count, self.mesh, tw)
+        return dataclasses.replace(self, to_world=tw.to(dt), to_object=torch.linalg.inv(full)[:, :3, :].to(dt),
+                                   bbox_min=lo.to(dt), bbox_max=hi.to(dt))
+
+
+def instance_bounds(vertices: torch.Tensor, start: torch.Tensor, count: torch.Tensor, mesh: torch.Tensor,
+                    to_world: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact world AABBs (K, 3) of instances: their mesh's corners mapped by ``to_world`` (K, 3, 4),
+    in float64 (one instance at a time, so memory stays at one mesh)."""
+    lo, hi = [], []
+    for k, b in enumerate(mesh.tolist()):
+        s, c = int(start[b]), int(count[b])
+        p = transform_points(to_world[k].double(), vertices[s:s + c].reshape(-1, 3).double())
+        lo.append(p.amin(0))
+        hi.append(p.amax(0))
+    return torch.stack(lo), torch.stack(hi)
+
+
+@dataclass
 class Scene:
-    """Everything the integrator needs, as tensors on one device."""
+    """Everything the integrator needs, as tensors on one device.
+
+    Global primitive ids: ``triangles`` first, then ``spheres``, then the triangles of
+    ``instances`` (see :class:`Instances`).
+    """
 
     name: str
     camera: Camera
@@ -177,6 +250,12 @@ class Scene:
     background: Any = None  # a torchpt.environment.Environment, or None = black
     info: dict[str, Any] = field(default_factory=dict)
     textures: Any = None    # a torchpt.textures.TextureSet, or None without textures
+    instances: Instances | None = None  # meshes a scene uses several times, stored once
+
+    @property
+    def num_flat_prims(self) -> int:
+        """World-space triangles plus spheres: where the instances' primitive ids start."""
+        return (0 if self.triangles is None else len(self.triangles)) + (0 if self.spheres is None else len(self.spheres))
 
     @property
     def device(self) -> torch.device:
@@ -204,6 +283,8 @@ class Scene:
             tw = out.spheres.to_world
             full = torch.cat([tw, torch.tensor([0, 0, 0, 1], dtype=dtype, device=tw.device).expand(len(tw), 1, 4)], 1)
             out.spheres = dataclasses.replace(out.spheres, to_object=torch.linalg.inv(full)[:, :3, :])
+        if out.instances is not None and dtype != torch.float32:
+            out.instances = out.instances.moved(self.instances.to_world.to(device))  # the same, for instances
         return out
 
     def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,6 +300,9 @@ class Scene:
             half = 0.5 * A.norm(dim=2)
             lo.append((c - half).amin(0))
             hi.append((c + half).amax(0))
+        if self.instances is not None and len(self.instances):
+            lo.append(self.instances.bbox_min.double().amin(0).cpu())
+            hi.append(self.instances.bbox_max.double().amax(0).cpu())
         return torch.stack(lo).amin(0), torch.stack(hi).amax(0)
 
     def extent(self) -> float:
@@ -238,7 +322,11 @@ class Scene:
             return self, torch.zeros(3, dtype=torch.float64)
         dev, dt = self.materials.base_color.device, self.materials.base_color.dtype
         sh = shift.to(device=dev, dtype=dt)
-        tri = obj = sph = None
+        tri = obj = sph = inst = None
+        if self.instances is not None:
+            tw = self.instances.to_world.double().clone()
+            tw[:, :, 3] = tw[:, :, 3] - shift.to(dev)
+            inst = self.instances.moved(tw)
         if self.triangles is not None:
             tri = dataclasses.replace(self.triangles, vertices=self.triangles.vertices - sh)
             obj = dataclasses.replace(self.objects, bbox_min=self.objects.bbox_min - sh,
@@ -254,7 +342,7 @@ class Scene:
         s = shift.tolist()
         cam = dataclasses.replace(self.camera, eye=tuple(e - o for e, o in zip(self.camera.eye, s)),
                                   lookat=tuple(e - o for e, o in zip(self.camera.lookat, s)))
-        return dataclasses.replace(self, triangles=tri, objects=obj, spheres=sph, camera=cam), shift
+        return dataclasses.replace(self, triangles=tri, objects=obj, spheres=sph, camera=cam, instances=inst), shift
 
     def parameters(self) -> dict[str, torch.Tensor]:
         """Differentiable leaves by name: ``materials.base_color`` etc. (Mitsuba's ``traverse``)."""
@@ -271,10 +359,13 @@ class Scene:
     def features(self) -> dict[str, bool]:
         """What the scene contains; the integrator skips everything that is False."""
         kinds = set(self.materials.kind.tolist())
+        inst = self.instances is not None and len(self.instances) > 0
         return {
-            "triangles": self.triangles is not None and len(self.triangles) > 0,
+            "triangles": (self.triangles is not None and len(self.triangles) > 0) or inst,
             "spheres": self.spheres is not None and len(self.spheres) > 0,
-            "vertex_normals": self.triangles is not None and self.triangles.normals is not None,
+            "instances": inst,
+            "vertex_normals": ((self.triangles is not None and self.triangles.normals is not None)
+                               or (inst and self.instances.normals is not None)),
             **{f"material:{KIND_NAMES[k]}": True for k in kinds},
             "depth_of_field": self.camera.aperture > 0,
             "background": self.background is not None,
@@ -303,6 +394,36 @@ def valid_triangles(corners: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(corners).all(dim=(1, 2)) & (area2 > 1e-14 * scale * scale)
 
 
+def _pack(chunks: list[dict[str, Any]], any_normals: bool, any_uvs: bool) -> dict[str, torch.Tensor | None]:
+    """Chunks (per mesh: corners (F, 3, 3), normals, uvs, tangents, material) concatenated in
+    float32, with per-chunk ranges and boxes; normals and uvs filled in where a chunk lacks them."""
+    verts, norms, uvs, tans, mats, objs, counts, bmin, bmax = [], [], [], [], [], [], [], [], []
+    for k, c in enumerate(chunks):
+        cv = c["vertices"]
+        verts.append(cv)
+        if any_normals:
+            if c["normals"] is None:
+                gn = torch.linalg.cross(cv[:, 1] - cv[:, 0], cv[:, 2] - cv[:, 0])
+                gn = gn / gn.norm(dim=-1, keepdim=True)
+                norms.append(gn[:, None, :].expand(-1, 3, -1))
+            else:
+                norms.append(c["normals"])
+        if any_uvs:
+            uvs.append(c["uvs"] if c["uvs"] is not None else torch.zeros(cv.shape[0], 3, 2, dtype=torch.float64))
+            tans.append(c["tangents"] if c["tangents"] is not None
+                        else torch.zeros(cv.shape[0], 3, 4, dtype=torch.float64))
+        mats.append(c["material"])
+        objs.append(torch.full((cv.shape[0],), k, dtype=torch.int64))
+        counts.append(cv.shape[0])
+        bmin.append(cv.reshape(-1, 3).amin(0))
+        bmax.append(cv.reshape(-1, 3).amax(0))
+    count = torch.tensor(counts)
+    return {"vertices": torch.cat(verts).float(), "normals": torch.cat(norms).float() if any_normals else None,
+            "uvs": torch.cat(uvs).float() if any_uvs else None, "tangents": torch.cat(tans).float() if any_uvs else None,
+            "material": torch.cat(mats), "object": torch.cat(objs), "start": torch.cumsum(count, 0) - count,
+            "count": count, "bbox_min": torch.stack(bmin).float(), "bbox_max": torch.stack(bmax).float()}
+
+
 def unit_cube() -> tuple[torch.Tensor, torch.Tensor]:
     """Vertices (8, 3) and faces (12, 3) of the cube from -0.5 to 0.5."""
     return _CUBE_CORNERS.clone(), _CUBE_FACES.clone()
@@ -314,8 +435,10 @@ class SceneBuilder:
     Methods raise ``ValueError`` on bad values; loaders attach file and line.
     """
 
-    def __init__(self, name: str = "scene", source: str | None = None) -> None:
+    def __init__(self, name: str = "scene", source: str | None = None, instancing: bool = True) -> None:
         self.name = name
+        self.instancing = bool(instancing)  # False: every mesh is flattened, whatever its instance_key
+        self._shared: dict[Any, dict[str, Any]] = {}  # instance_key -> the mesh's arrays (first use)
         self.source = source
         self.camera = Camera()
         self.spp = 16
@@ -405,7 +528,7 @@ class SceneBuilder:
     def add_mesh(self, vertices: torch.Tensor, faces: torch.Tensor, to_world: torch.Tensor | None,
                  material: int | torch.Tensor, normals: torch.Tensor | None = None,
                  uvs: torch.Tensor | None = None, uvs_per_corner: torch.Tensor | None = None,
-                 name: str = "mesh", tangents: torch.Tensor | None = None) -> int:
+                 name: str = "mesh", tangents: torch.Tensor | None = None, instance_key: Any = None) -> int:
         """Add an indexed triangle mesh: vertices (V, 3), faces (F, 3) int.
 
         ``normals`` (V, 3) and ``uvs`` (V, 2) are optional per-vertex attributes;
@@ -415,7 +538,41 @@ class SceneBuilder:
         Non-finite normals fall back to the face normal. ``material`` is one id or
         (F,) ids. Degenerate faces (zero area or non-finite vertices) are dropped and
         counted in ``dropped_triangles``. Returns the number of triangles kept.
+
+        ``instance_key`` (any hashable) names the mesh's geometry: calls with the same key
+        must pass the same arrays (only ``to_world``, ``material`` and ``name`` may differ;
+        the first call's arrays are kept). :meth:`build` then stores the mesh once, in
+        object space, and places it by instances, when at least two of its uses are
+        non-emissive and share the first use's face materials or each give one material
+        (see :meth:`build`); every other use is flattened into world-space triangles as
+        without a key. ``SceneBuilder(instancing=False)`` ignores keys.
         """
+        if instance_key is None or not self.instancing:
+            chunk, _ = self._mesh_chunk(vertices, faces, to_world, material, normals, uvs, uvs_per_corner, name,
+                                        tangents)
+            if chunk is not None:
+                self._tri_chunks.append(chunk)
+            return 0 if chunk is None else int(chunk["material"].shape[0])
+        if instance_key not in self._shared:
+            v = torch.as_tensor(vertices, dtype=torch.float64).reshape(-1, 3)
+            f = torch.as_tensor(faces, dtype=torch.int64).reshape(-1, 3)
+            if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+                raise ValueError(f"face indices out of range for {v.shape[0]} vertices")
+            self._shared[instance_key] = {
+                "vertices": v, "faces": f, "normals": normals, "uvs": uvs, "uvs_per_corner": uvs_per_corner,
+                "tangents": tangents, "material": material, "kept": int(valid_triangles(v[f]).sum())}
+        shared = self._shared[instance_key]
+        mat = torch.as_tensor(material, dtype=torch.int64)
+        for mid in set(mat.reshape(-1).tolist()):
+            self._check_material(mid)
+        m = torch.eye(4, dtype=torch.float64) if to_world is None else torch.as_tensor(to_world, dtype=torch.float64)
+        self._tri_chunks.append({"use": instance_key, "to_world": m, "material": material, "name": name})
+        return shared["kept"]
+
+    def _mesh_chunk(self, vertices, faces, to_world, material, normals=None, uvs=None, uvs_per_corner=None,
+                    name="mesh", tangents=None) -> tuple[dict[str, Any] | None, int]:
+        """The packed triangles of one mesh under ``to_world`` (None: object space), and the
+        number of degenerate faces dropped (also added to ``dropped_triangles``)."""
         v = torch.as_tensor(vertices, dtype=torch.float64).reshape(-1, 3)
         f = torch.as_tensor(faces, dtype=torch.int64).reshape(-1, 3)
         if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
@@ -469,12 +626,11 @@ class SceneBuilder:
         if dropped:
             warnings.warn(f"{name}: dropped {dropped} degenerate triangle(s) (zero area or non-finite)")
         if not bool(keep.any()):
-            return 0
-        self._tri_chunks.append({
+            return None, dropped
+        return {
             "vertices": corners[keep], "normals": None if n_corner is None else n_corner[keep],
             "uvs": None if uv_corner is None else uv_corner[keep], "material": mat[keep], "name": name,
-            "tangents": None if tan_corner is None else tan_corner[keep]})
-        return int(keep.sum())
+            "tangents": None if tan_corner is None else tan_corner[keep]}, dropped
 
     @staticmethod
     def _file_tangents(tangents: torch.Tensor, m: torch.Tensor, f: torch.Tensor, num_vertices: int,
@@ -503,54 +659,100 @@ class SceneBuilder:
         materials = MaterialTable(kind=torch.tensor([r["kind"] for r in rows], dtype=torch.int64),
                                   **{k: t(k) for k in COLUMNS}, **{c: ti(c) for c in TEXTURE_COLUMNS.values()},
                                   names=list(self._material_names))
-        triangles = objects = None
-        if self._tri_chunks:
-            any_normals = any(c["normals"] is not None for c in self._tri_chunks)
-            any_uvs = any(c["uvs"] is not None for c in self._tri_chunks)
-            verts, norms, uvs, mats, objs, starts, counts, bmin, bmax = [], [], [], [], [], [], [], [], []
-            tans = []
-            start = 0
-            for k, c in enumerate(self._tri_chunks):
-                cv = c["vertices"]
-                verts.append(cv)
-                if any_normals:
-                    if c["normals"] is None:
-                        gn = torch.linalg.cross(cv[:, 1] - cv[:, 0], cv[:, 2] - cv[:, 0])
-                        gn = gn / gn.norm(dim=-1, keepdim=True)
-                        norms.append(gn[:, None, :].expand(-1, 3, -1))
-                    else:
-                        norms.append(c["normals"])
-                if any_uvs:
-                    uvs.append(c["uvs"] if c["uvs"] is not None else torch.zeros(cv.shape[0], 3, 2, dtype=torch.float64))
-                    tans.append(c["tangents"] if c["tangents"] is not None
-                                else torch.zeros(cv.shape[0], 3, 4, dtype=torch.float64))
-                mats.append(c["material"])
-                objs.append(torch.full((cv.shape[0],), k, dtype=torch.int64))
-                starts.append(start)
-                counts.append(cv.shape[0])
-                start += cv.shape[0]
-                bmin.append(cv.reshape(-1, 3).amin(0))
-                bmax.append(cv.reshape(-1, 3).amax(0))
-            triangles = Triangles(vertices=torch.cat(verts).float(),
-                                  normals=torch.cat(norms).float() if any_normals else None,
-                                  uvs=torch.cat(uvs).float() if any_uvs else None,
-                                  material=torch.cat(mats), object=torch.cat(objs),
-                                  tangents=torch.cat(tans).float() if any_uvs else None)
-            objects = TriangleObjects(start=torch.tensor(starts), count=torch.tensor(counts),
-                                      bbox_min=torch.stack(bmin).float(), bbox_max=torch.stack(bmax).float(),
-                                      names=[c["name"] for c in self._tri_chunks])
+        dropped_before = self.dropped_triangles  # build() may run again: count drops per build
+        chunks, inst = self._resolve_uses()
+        blas = [c for c in inst["meshes"]] if inst else []
+        any_normals = any(c["normals"] is not None for c in chunks + blas)
+        any_uvs = any(c["uvs"] is not None for c in chunks + blas)
+        triangles = objects = instances = None
+        if chunks:
+            p = _pack(chunks, any_normals, any_uvs)
+            triangles = Triangles(vertices=p["vertices"], normals=p["normals"], uvs=p["uvs"],
+                                  material=p["material"], object=p["object"], tangents=p["tangents"])
+            objects = TriangleObjects(start=p["start"], count=p["count"], bbox_min=p["bbox_min"],
+                                      bbox_max=p["bbox_max"], names=[c["name"] for c in chunks])
+        if blas:
+            p = _pack(blas, any_normals, any_uvs)
+            tw = torch.stack([m[:3, :] for m in inst["to_world"]])
+            mesh = torch.tensor(inst["mesh"], dtype=torch.int64)
+            counts = p["count"][mesh]
+            lo, hi = instance_bounds(p["vertices"], p["start"], p["count"], mesh, tw)
+            instances = Instances(vertices=p["vertices"], normals=p["normals"], uvs=p["uvs"], tangents=p["tangents"],
+                                  face_material=p["material"], start=p["start"], count=p["count"],
+                                  to_world=tw.float(), to_object=torch.stack([torch.linalg.inv(m)[:3, :]
+                                                                              for m in inst["to_world"]]).float(),
+                                  mesh=mesh, material=torch.tensor(inst["material"], dtype=torch.int64),
+                                  offset=torch.cumsum(counts, 0) - counts, bbox_min=lo.float(), bbox_max=hi.float(),
+                                  names=inst["names"])
         spheres = None
         if self._spheres:
             to_world = torch.stack([m[:3, :] for m, _ in self._spheres])
             to_object = torch.stack([torch.linalg.inv(m)[:3, :] for m, _ in self._spheres])
             spheres = Spheres(to_world=to_world.float(), to_object=to_object.float(),
                               material=torch.tensor([mid for _, mid in self._spheres], dtype=torch.int64))
-        if triangles is None and spheres is None:
+        if triangles is None and spheres is None and instances is None:
             raise ValueError("the scene has no objects")
+        info: dict[str, Any] = {"dropped_triangles": self.dropped_triangles}
+        if instances is not None:
+            info["instances"] = {"meshes": instances.num_meshes, "instances": len(instances),
+                                 "triangles_stored": len(instances.face_material),
+                                 "triangles_placed": instances.num_prims, "names": list(instances.names)}
+        self.dropped_triangles = dropped_before
         return Scene(name=self.name, camera=self.camera, materials=materials, triangles=triangles,
                      objects=objects, spheres=spheres, spp=int(self.spp), max_depth=int(self.max_depth),
-                     source=self.source, background=self.background,
-                     info={"dropped_triangles": self.dropped_triangles},
-                     textures=self.textures if len(self.textures) else None)
+                     source=self.source, background=self.background, info=info,
+                     textures=self.textures if len(self.textures) else None, instances=instances)
+
+    def _emissive(self, mid: int) -> bool:
+        r = self._materials[mid]
+        return any(float(x) > 0 for x in r["emission"]) or r[TEXTURE_COLUMNS["emission"]] >= 0 \
+            or KIND_NAMES[r["kind"]] == "emitter"
+
+    def _resolve_uses(self) -> tuple[list[dict[str, Any]], dict[str, list] | None]:
+        """World-space chunks in order (keyed uses that are not instanced flattened in place) and
+        the instances: bottom-level meshes, and per instance its map, mesh, material and name.
+
+        A keyed mesh is instanced when at least two of its uses qualify: not emissive (light
+        sampling reads world-space emitter triangles) and either the first use's face
+        materials or one material id (which then replaces them). The rest are flattened.
+        """
+        uses: dict[Any, list[int]] = {}
+        for i, c in enumerate(self._tri_chunks):
+            if "use" in c:
+                uses.setdefault(c["use"], []).append(i)
+        out: list[dict[str, Any] | None] = list(self._tri_chunks)
+        inst: dict[str, list] = {"meshes": [], "to_world": [], "mesh": [], "material": [], "names": []}
+        for key, idx in uses.items():
+            sh = self._shared[key]
+            first = torch.as_tensor(sh["material"], dtype=torch.int64)
+            ok = []
+            for i in idx:
+                mat = torch.as_tensor(self._tri_chunks[i]["material"], dtype=torch.int64)
+                same = mat.ndim == 0 or (mat.shape == first.shape and bool((mat == first).all()))
+                if same and not any(self._emissive(m) for m in set(mat.reshape(-1).tolist())):
+                    ok.append(i)
+            if len(ok) >= 2:
+                chunk, dropped = self._mesh_chunk(sh["vertices"], sh["faces"], None, first if first.ndim else
+                                                  first.expand(sh["faces"].shape[0]), sh["normals"], sh["uvs"],
+                                                  sh["uvs_per_corner"], self._tri_chunks[ok[0]]["name"], sh["tangents"])
+                self.dropped_triangles += dropped * (len(ok) - 1)
+                if chunk is not None:
+                    inst["meshes"].append(chunk)
+                    for i in ok:
+                        c = self._tri_chunks[i]
+                        mat = torch.as_tensor(c["material"], dtype=torch.int64)
+                        inst["to_world"].append(c["to_world"])
+                        inst["mesh"].append(len(inst["meshes"]) - 1)
+                        inst["material"].append(int(mat) if mat.ndim == 0 else -1)
+                        inst["names"].append(c["name"])
+                for i in ok:
+                    out[i] = None
+            for i in idx:
+                if len(ok) >= 2 and i in ok:
+                    continue
+                c = self._tri_chunks[i]
+                out[i], _ = self._mesh_chunk(sh["vertices"], sh["faces"], c["to_world"], c["material"], sh["normals"],
+                                             sh["uvs"], sh["uvs_per_corner"], c["name"], sh["tangents"])
+        return [c for c in out if c is not None], (inst if inst["meshes"] else None)
 
 

@@ -200,7 +200,18 @@ def make_intersector(scene: Scene, accel: str = "auto", watertight: bool = False
 
     See :func:`resolve_accel` for what ``auto`` picks. ``watertight`` selects the
     Woop–Benthin–Wald triangle test (brute, torch and triton; Embree keeps its own test).
+    A scene with instances gets an :class:`~torchpt.geometry.instancing.InstancedIntersector`:
+    this choice for its world-space part and for each of its bottom-level meshes.
     """
+    flat = flat_intersector(scene, accel, watertight)
+    if scene.instances is None or len(scene.instances) == 0:
+        return flat
+    from torchpt.geometry.instancing import InstancedIntersector
+    return InstancedIntersector(scene, flat, accel, watertight)
+
+
+def flat_intersector(scene: Scene, accel: str = "auto", watertight: bool = False) -> Intersector:
+    """:func:`make_intersector` for the world-space triangles and spheres of ``scene`` alone."""
     n_tri = 0 if scene.triangles is None else len(scene.triangles)
     kind = resolve_accel(accel, n_tri, scene.device, scene.materials.base_color.dtype)
     if kind == "brute" or n_tri == 0:

@@ -1,4 +1,9 @@
-"""From hits to surfaces: position, normals, material and uv at each hit point."""
+"""From hits to surfaces: position, normals, material and uv at each hit point.
+
+Primitive ids: world-space triangles, then spheres, then the triangles of instances
+(``Scene.instances``), whose object-space attributes are mapped to world space here:
+points by ``to_world``, normals by its inverse transpose, tangents by its linear part.
+"""
 
 from __future__ import annotations
 
@@ -37,9 +42,34 @@ class SurfaceEvaluator:
             self.s_W, self.s_c = sph.to_world[:, :, :3], sph.to_world[:, :, 3]
             self.s_mat = sph.material
             self.s_sign = torch.where(torch.linalg.det(self.s_W) < 0, -1.0, 1.0).to(self.s_W.dtype)
+        inst = scene.instances
+        self.base = scene.num_flat_prims
+        self.has_instances = inst is not None and len(inst) > 0
+        if self.has_instances:
+            v = inst.vertices
+            self.i_v0, self.i_e1, self.i_e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+            self.i_ng = _normalize(torch.linalg.cross(self.i_e1, self.i_e2))
+            self.i_n, self.i_uv, self.i_tan, self.i_mat = inst.normals, inst.uvs, inst.tangents, inst.face_material
+            self.i_offset, self.i_first = inst.offset, inst.start[inst.mesh]
+            self.i_override = inst.material
+            self.i_W, self.i_c = inst.to_world[:, :, :3], inst.to_world[:, :, 3]
+            self.i_A = inst.to_object[:, :, :3]
+            # A mirroring map turns the edges' winding: the world geometric normal is the
+            # cross product of the world edges, as for flattened triangles.
+            self.i_sign = torch.where(torch.linalg.det(self.i_W) < 0, -1.0, 1.0).to(self.i_W.dtype)
 
     def __call__(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch) -> SurfaceBatch:
         """Surfaces of rays that hit (every ``hit.prim`` must be >= 0). Shapes (N, ...)."""
+        if self.has_instances:
+            p, ng, ns, mat, uv, tan = self._with_instances(origin, direction, hit)
+        else:
+            p, ng, ns, mat, uv, tan = self._flat(origin, direction, hit)
+        front = (direction * ng).sum(-1) < 0
+        return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv,
+                            tangent=tan)
+
+    def _flat(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch):
+        """(position, geo normal, shading normal, material, uv, tangent) on world triangles and spheres."""
         prim = hit.prim
         if self.has_triangles and self.has_spheres:
             # Triangles for every row (cheap gathers), the sphere branch (object-space
@@ -56,9 +86,61 @@ class SurfaceEvaluator:
             p, ng, ns, mat, uv, tan = self._triangles(prim.clamp(0, self.num_triangles - 1), hit.bary)
         else:
             p, ng, ns, mat, uv, tan = self._spheres(origin, direction, hit.t, prim.clamp_min(0))
-        front = (direction * ng).sum(-1) < 0
-        return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv,
-                            tangent=tan)
+        return p, ng, ns, mat, uv, tan
+
+    def _with_instances(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch):
+        """:meth:`_flat` for rows below ``base`` (and misses), :meth:`_instances` for the rest."""
+        prim = hit.prim
+        idx = (prim >= self.base).nonzero().squeeze(1)
+        flat = (prim < self.base).nonzero().squeeze(1)
+        n = prim.shape[0]
+        ip = rows(prim, idx) - self.base
+        p, ng, ns, mat, uv, tan = self._instances(ip, rows(hit.bary, idx))
+        out = [torch.zeros((n,) + a.shape[1:], dtype=a.dtype, device=a.device).index_copy(0, idx, a)
+               if a is not None else None for a in (p, ng, ns, mat, uv, tan)]
+        if flat.numel() and (self.has_triangles or self.has_spheres):
+            fl = self._flat(rows(origin, flat), rows(direction, flat), hit.select(flat))
+            out = [a.index_copy(0, flat, b) if a is not None else None for a, b in zip(out, fl)]
+        return tuple(out)
+
+    def _instances(self, ip: torch.Tensor, bary: torch.Tensor):
+        """Surfaces at instance primitives ``ip`` (relative to ``base``): object-space attributes
+        interpolated as for flat triangles, then mapped to world space."""
+        k = torch.searchsorted(self.i_offset, ip, right=True) - 1
+        tri = rows(self.i_first, k) + ip - rows(self.i_offset, k)
+        b1, b2 = bary[:, 0:1], bary[:, 1:2]
+        W, A = rows(self.i_W, k), rows(self.i_A, k)
+        p_obj = rows(self.i_v0, tri) + b1 * rows(self.i_e1, tri) + b2 * rows(self.i_e2, tri)
+        p = torch.einsum("nij,nj->ni", W, p_obj) + rows(self.i_c, k)
+        # Normals map by the inverse transpose of to_world: the transpose of to_object.
+        normal = lambda x: _normalize(torch.einsum("nji,n...j->n...i", A, x))  # noqa: E731
+        ng = normal(rows(self.i_ng, tri)) * rows(self.i_sign, k)[:, None]
+        if self.i_n is not None:
+            n = normal(rows(self.i_n, tri))  # per corner, as the flattened mesh stores them
+            ns = _normalize((1 - b1 - b2) * n[:, 0] + b1 * n[:, 1] + b2 * n[:, 2])
+            ns = torch.where(((ns * ng).sum(-1, keepdim=True) > 0), ns, ng)
+        else:
+            ns = ng
+        if self.i_uv is not None:
+            uvc = rows(self.i_uv, tri)
+            uv = (1 - b1 - b2) * uvc[:, 0] + b1 * uvc[:, 1] + b2 * uvc[:, 2]
+        else:
+            uv = torch.cat([b1, b2], dim=-1)
+        tan = None
+        if self.want_tangents:
+            if self.i_tan is not None:
+                tc = rows(self.i_tan, tri)
+                # Tangents lie in the surface: they map by to_world's linear part, per corner.
+                t_w = torch.einsum("nij,ncj->nci", W, tc[..., :3])
+                t_w = t_w / t_w.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+                tan = (1 - b1 - b2) * t_w[:, 0] + b1 * t_w[:, 1] + b2 * t_w[:, 2]
+                sign = torch.where(tc[:, 0, 3:] < 0, -1.0, 1.0).to(tan.dtype) * rows(self.i_sign, k)[:, None]
+                tan = torch.cat([tan, sign], -1)
+            else:
+                tan = torch.zeros(tri.shape[0], 4, device=tri.device, dtype=p.dtype)
+        override = rows(self.i_override, k)
+        mat = torch.where(override >= 0, override, rows(self.i_mat, tri))
+        return p, ng, ns, mat, uv, tan
 
     def _triangles(self, tri: torch.Tensor, bary: torch.Tensor):
         b1, b2 = bary[:, 0:1], bary[:, 1:2]

@@ -85,6 +85,9 @@ def clamp_unit(rgb, what: str, notes: list[str]) -> tuple[float, float, float]:
 class MeshImporter:
     """Adds meshes to one scene builder; shares file materials between the objects of the scene.
 
+    Every mesh goes in with an ``instance_key`` naming its file, so a file the scene uses
+    several times is stored once and instanced (see :meth:`SceneBuilder.add_mesh`).
+
     ``textures`` collects ``{material_id: {slot: source}}`` for the file materials
     added (the paths, or labels of embedded images), for ``scene.info['textures']``.
     """
@@ -113,8 +116,12 @@ class MeshImporter:
         else:
             face_material = material
         self.builder.dropped_triangles += mesh.dropped
+        # The same file in the scene again is the same geometry: the builder instances it
+        # (a scene material per use replaces the faces' materials; file materials are keyed
+        # by the material covering the faces the file leaves without one).
+        key = ("mesh", str(mesh.path), "file", material) if file_materials else ("mesh", str(mesh.path), "scene")
         return self.builder.add_mesh(mesh.vertices, mesh.faces, to_world, face_material, normals=mesh.normals,
-                                     uvs=mesh.uvs, tangents=mesh.tangents, name=name)
+                                     uvs=mesh.uvs, tangents=mesh.tangents, name=name, instance_key=key)
 
     # -- file materials ---------------------------------------------------------------------
     def _face_materials(self, mesh: "MeshData", fallback: int | None) -> torch.Tensor:
