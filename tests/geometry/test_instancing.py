@@ -207,3 +207,20 @@ def _moved(scene, offset):
         itw[:, :, 3] += sh.double()
         inst = inst.moved(itw)
     return dataclasses.replace(scene, triangles=tri, objects=obj, spheres=sph, instances=inst)
+
+
+def test_gradients_match_flattened():
+    """Material gradients flow through instance hits (emission too: every row then asks the
+    light sampler for the pdf of what it hit, instance triangles included)."""
+    grads = []
+    for instancing in (True, False):
+        s = build(instancing)
+        s.camera.width, s.camera.height = 12, 9
+        for key in ("materials.base_color", "materials.emission"):
+            s.parameters()[key].requires_grad_(True)
+        out = render(s, spp=2, seed=1, settings=RenderSettings(accel="brute", max_depth=3)).color
+        out.sum().backward()
+        grads.append([s.parameters()[k].grad for k in ("materials.base_color", "materials.emission")])
+    (bi, ei), (bf, ef) = grads
+    assert float(bi[2].abs().sum()) > 0 and float(bi[1].abs().sum()) > 0  # override and face materials
+    assert torch.allclose(bi, bf, rtol=0.05, atol=1e-3) and torch.allclose(ei, ef, rtol=0.05, atol=1e-3)

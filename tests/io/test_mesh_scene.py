@@ -46,11 +46,15 @@ def load_recording(path):
 
 
 def faces_by_centre(scene):
-    """Material ids of the triangles of the first object, keyed by region (red, shiny, bare)."""
-    tri = scene.triangles
-    first = tri.object == 0
-    c = tri.vertices[first].mean(1)
-    mat = tri.material[first]
+    """Material ids of the triangles of the first object, keyed by region (red, shiny, bare);
+    of the instanced mesh when the scene instances its mesh."""
+    if scene.instances is not None:
+        c, mat = scene.instances.vertices.mean(1), scene.instances.face_material
+    else:
+        tri = scene.triangles
+        first = tri.object == 0
+        c = tri.vertices[first].mean(1)
+        mat = tri.material[first]
     return {"red": mat[(c[:, 0] < 1) & (c[:, 1] < 1)].unique().tolist(), "shiny": mat[c[:, 0] > 1].unique().tolist(),
             "bare": mat[c[:, 1] > 1].unique().tolist()}
 
@@ -68,7 +72,8 @@ class TestYaml:
         assert s.materials.names == ["white", "quads.obj:default", "quads.obj:red", "quads.obj:shiny"]
         assert s.materials.kind.tolist() == [KIND["diffuse"], KIND["diffuse"], KIND["diffuse"], KIND["pbr"]]
         assert faces_by_centre(s) == {"red": [2], "shiny": [3], "bare": [1]}
-        assert torch.equal(s.triangles.material[s.triangles.object == 0], s.triangles.material[s.triangles.object == 1])
+        # The file twice, both with its own materials: one mesh, two instances keeping them.
+        assert s.triangles is None and s.instances.material.tolist() == [-1, -1]
         assert torch.allclose(s.materials.base_color[2], torch.tensor([0.9, 0.05, 0.05]))
         assert s.materials.roughness[3].item() == pytest.approx((2 / 100) ** 0.25)
         assert s.materials.tex_base_color.tolist() == [-1, -1, -1, 0] and len(s.textures) == 1
@@ -203,8 +208,9 @@ def test_degenerate_triangles_counted_per_object_and_never_nan(tmp_path):
                    materials="  white: {type: diffuse, color: 0.8}\n", extra="background: {color: [1, 1, 1]}\n")
     s, messages = load_recording(p)
     assert messages == [f"{tmp_path / 'bad.obj'}: dropped 2 degenerate triangle(s) (zero area or non-finite vertices)"]
-    assert s.info["dropped_triangles"] == 4 and len(s.triangles) == 4
-    assert torch.isfinite(s.triangles.vertices).all()
+    assert s.info["dropped_triangles"] == 4 and s.triangles is None  # the file twice: instanced
+    assert len(s.instances.face_material) == 2 and s.instances.num_prims == 4
+    assert torch.isfinite(s.instances.vertices).all()
     out = torchpt.render(s, spp=2, settings=RenderSettings(max_depth=3, seed=0)).color
     assert torch.isfinite(out).all()
 
@@ -247,3 +253,53 @@ def test_builder_file_tangents_follow_a_mirroring_transform():
     assert torch.allclose(t[:2], torch.tensor([0, -1, 0, -1.0]))
     # corner 2 has no file tangent: computed from the UVs, dP/du = (1, 0, 0)
     assert torch.allclose(t[2, :3], torch.tensor([1.0, 0, 0]))
+
+
+# -- instancing ---------------------------------------------------------------------------------------
+class TestInstancing:
+    """A mesh file used several times is stored once and instanced (``docs/scenes.md``)."""
+
+    def test_yaml_same_file_twice_and_once(self, tmp_path):
+        quad_obj(tmp_path, None)
+        p = yaml_scene(tmp_path, "  - {type: mesh, file: quads.obj, material: white, name: a}\n"
+                                 "  - {type: mesh, file: quads.obj, material: grey, translate: [0, 0, -3], name: b}\n"
+                                 "  - {type: mesh, file: quads.obj, material: white, scale: [1, 2, 1], name: c}\n"
+                                 "  - {type: cube, material: white}\n",
+                       materials="  white: {type: diffuse, color: 1}\n  grey: {type: diffuse, color: 0.5}\n")
+        s = load_scene(p)
+        n = len(s.instances.face_material)
+        assert s.info["instances"] == {"meshes": 1, "instances": 3, "triangles_stored": n, "triangles_placed": 3 * n,
+                                       "names": ["a", "b", "c"]}
+        assert s.instances.material.tolist() == [0, 1, 0] and len(s.triangles) == 12  # the cube stays flat
+        out = torchpt.render(s, spp=1, settings=RenderSettings(max_depth=2, seed=0)).color
+        assert torch.isfinite(out).all()
+        once = load_scene(yaml_scene(tmp_path, "  - {type: mesh, file: quads.obj, material: white}\n",
+                                     materials="  white: {type: diffuse, color: 1}\n"))
+        assert once.instances is None and "instances" not in once.info
+
+    def test_txt_same_file_twice(self, tmp_path):
+        quad_obj(tmp_path, None)
+        p = txt_scene(tmp_path, "\nOBJECT 1\nmesh quads.obj\nmaterial 0\nTRANS 0 0 -2\nROTAT 0 45 0\nSCALE 1 1 1\n")
+        s = load_scene(p)
+        assert len(s.instances) == 2 and s.triangles is None
+        assert s.instances.names == ["object0:quads.obj", "object1:quads.obj"]
+
+    def test_emissive_uses_stay_flat(self, tmp_path):
+        quad_obj(tmp_path, None)
+        p = yaml_scene(tmp_path, "  - {type: mesh, file: quads.obj, material: lamp}\n"
+                                 "  - {type: mesh, file: quads.obj, material: lamp, translate: [0, 0, -3]}\n",
+                       materials="  lamp: {type: emitter, emission: 2}\n")
+        s = load_scene(p)
+        assert s.instances is None and len(s.objects) == 2  # light sampling reads world triangles
+
+    @pytest.mark.parametrize("glb", [False, True])
+    def test_gltf_scene_as_one_object_twice(self, tmp_path, glb):
+        path = textured_gltf(tmp_path, glb=glb)
+        uses = (f"  - {{type: mesh, file: {path.name}, scale: 0.1, material: MAT}}\n"
+                f"  - {{type: mesh, file: {path.name}, scale: 0.1, translate: [0, 0, -2], material: MAT}}\n")
+        white = "  white: {type: diffuse, color: 1}\n"
+        s = load_scene(yaml_scene(tmp_path, uses.replace("MAT", "white"), materials=white))
+        assert len(s.instances) == 2 and s.instances.material.tolist() == [0, 0] and s.triangles is None
+        # Its own materials include an emissive one ('painted'): flattened, for light sampling.
+        s = load_scene(yaml_scene(tmp_path, uses.replace("MAT", "from_file"), materials=white))
+        assert s.instances is None and len(s.objects) == 2
