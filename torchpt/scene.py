@@ -722,6 +722,7 @@ class SceneBuilder:
                 uses.setdefault(c["use"], []).append(i)
         out: list[dict[str, Any] | None] = list(self._tri_chunks)
         inst: dict[str, list] = {"meshes": [], "to_world": [], "mesh": [], "material": [], "names": []}
+        placed: list[tuple[int, int, int]] = []  # (use, mesh, material override)
         for key, idx in uses.items():
             sh = self._shared[key]
             first = torch.as_tensor(sh["material"], dtype=torch.int64)
@@ -739,12 +740,8 @@ class SceneBuilder:
                 if chunk is not None:
                     inst["meshes"].append(chunk)
                     for i in ok:
-                        c = self._tri_chunks[i]
-                        mat = torch.as_tensor(c["material"], dtype=torch.int64)
-                        inst["to_world"].append(c["to_world"])
-                        inst["mesh"].append(len(inst["meshes"]) - 1)
-                        inst["material"].append(int(mat) if mat.ndim == 0 else -1)
-                        inst["names"].append(c["name"])
+                        mat = torch.as_tensor(self._tri_chunks[i]["material"], dtype=torch.int64)
+                        placed.append((i, len(inst["meshes"]) - 1, int(mat) if mat.ndim == 0 else -1))
                 for i in ok:
                     out[i] = None
             for i in idx:
@@ -753,6 +750,11 @@ class SceneBuilder:
                 c = self._tri_chunks[i]
                 out[i], _ = self._mesh_chunk(sh["vertices"], sh["faces"], c["to_world"], c["material"], sh["normals"],
                                              sh["uvs"], sh["uvs_per_corner"], c["name"], sh["tangents"])
+        for i, mesh, mat in sorted(placed):  # instances in the order of the scene's objects
+            inst["to_world"].append(self._tri_chunks[i]["to_world"])
+            inst["mesh"].append(mesh)
+            inst["material"].append(mat)
+            inst["names"].append(self._tri_chunks[i]["name"])
         return [c for c in out if c is not None], (inst if inst["meshes"] else None)
 
 

@@ -56,6 +56,34 @@ def build(instancing: bool = True, emissive_mesh: bool = False):
     return b.build()
 
 
+def test_two_meshes_in_ray_chunks():
+    """Two bottom-level meshes with their instances interleaved, and (ray, instance) tests in chunks."""
+    scenes = []
+    for instancing in (True, False):
+        b = SceneBuilder("two", instancing=instancing)
+        m = b.add_material("diffuse")
+        for i in range(6):
+            v, f, n, uv = uv_sphere(*((8, 12) if i % 2 else (4, 7)))
+            b.add_mesh(v, f, trs((i - 2.5, 0.3 * i, 0), (10 * i, 0, 0), (1, 1 + 0.1 * i, 1)), m, normals=n,
+                       name=f"m{i}", instance_key=i % 2)
+        scenes.append(b.build())
+    inst, flat = scenes
+    assert inst.instances.num_meshes == 2 and inst.instances.mesh.tolist() == [0, 1, 0, 1, 0, 1]
+    o, d = rays(flat, 3000)
+    ref = BruteForce(flat).closest_hit(o, d)
+    for accel in ("brute", "torch"):
+        ix = make_intersector(inst, accel)
+        ix.pair_budget = 1000  # many ray chunks
+        got = ix.closest_hit(o, d)
+        # Some random origins lie a few thousandths from a surface: there float32 rounding of
+        # the world positions (~4e-7 absolute) is 1e-4 of t.
+        r = compare_hits(ref, HitBatch(t=got.t, prim=flat_ids(inst, flat, got.prim), bary=got.bary), rtol=1e-4)
+        assert r["ok"] and r["hits"] > 500, (accel, str(r))
+        t_max = torch.where(ref.hit, ref.t * 0.5, 3.0)
+        assert torch.equal(ix.any_hit(o, d, t_max), BruteForce(flat).any_hit(o, d, t_max))
+        assert torch.equal(ix.any_hit(o, d, torch.where(ref.hit, ref.t * 1.01, 3.0)), ref.hit)
+
+
 @pytest.fixture(scope="module")
 def scenes():
     return build(True), build(False)
@@ -65,13 +93,13 @@ def flat_ids(inst, flat, prim: torch.Tensor) -> torch.Tensor:
     """Ids of the instanced scene's hits in the flattened scene's numbering (by object name)."""
     start = dict(zip(flat.objects.names, flat.objects.start.tolist()))
     out = torch.full_like(prim, -1)
-    T = len(inst.triangles)
-    for k, name in enumerate(inst.objects.names):
+    T = 0 if inst.triangles is None else len(inst.triangles)
+    for k, name in enumerate([] if inst.objects is None else inst.objects.names):
         s, c = int(inst.objects.start[k]), int(inst.objects.count[k])
         sel = (prim >= s) & (prim < s + c)
         out = torch.where(sel, prim - s + start[name], out)
     sph = (prim >= T) & (prim < inst.num_flat_prims)
-    out = torch.where(sph, prim - T + len(flat.triangles), out)
+    out = torch.where(sph, prim - T + len(flat.triangles), out) if inst.spheres is not None else out
     I = inst.instances
     for k, name in enumerate(I.names):
         s = inst.num_flat_prims + int(I.offset[k])
@@ -138,7 +166,9 @@ class TestInstances:
         assert int(same.sum()) > 1000 and bool((hi.prim[same] >= inst.num_flat_prims).any())
         si = SurfaceEvaluator(inst, tangents=True)(o, d, hi).select(same)
         sf = SurfaceEvaluator(flat, tangents=True)(o, d, hf).select(same)
-        assert torch.allclose(si.position, sf.position, atol=1e-5)
+        # Flattened corners were mapped in float64 and rounded once; an instance's are rounded in
+        # object space and mapped in float32 at the hit: a few ulps of the world position apart.
+        assert torch.allclose(si.position, sf.position, atol=3e-5)
         assert torch.allclose(si.geo_normal, sf.geo_normal, atol=1e-5)
         assert torch.allclose(si.shading_normal, sf.shading_normal, atol=1e-5)
         assert torch.allclose(si.uv, sf.uv, atol=1e-5)  # barycentrics of the mapped ray: rounding

@@ -3,15 +3,17 @@
 Each bottom-level mesh of :class:`~torchpt.scene.Instances` gets its own accelerator,
 built once by the same rules as the flat part (:func:`~torchpt.geometry.intersect.make_intersector`:
 brute force, torch BVH, Embree or Triton), however many instances place it. A query
-first answers the flat part (world triangles and spheres), then, per instance (a Python
-loop over instances, never over rays): the rays entering the instance's world AABB no
-farther than their best hit so far are mapped into object space by the instance's
-``to_object`` *without* renormalising the direction, so the object-space ``t`` is the
-world-space ``t``; the bottom-level answer replaces a ray's hit only where it is
-strictly nearer (any-hit: OR). The result is that of the flattened scene, up to
+first answers the flat part (world triangles and spheres), then
+every (ray, instance) pair whose world AABB the ray enters before its best hit so far
+(one batched slab test over all instances), grouped by bottom-level mesh: each pair's
+ray is mapped into object space by its instance's ``to_object`` *without* renormalising
+the direction, so the object-space ``t`` is the world-space ``t``, and all pairs of a
+mesh go to its accelerator in one query. Per ray the nearest pair hit replaces its hit
+where strictly nearer (any-hit: OR). The result is that of the flattened scene, up to
 rounding of the mapped rays.
 
-Each instance costs one ``nonzero`` over the rays (a device sync on CUDA) per query.
+The Python loops are over ray chunks (``pair_budget``) and bottom-level meshes, never
+over rays or instances; each costs a ``nonzero`` (a device sync on CUDA) per query.
 """
 
 from __future__ import annotations
@@ -42,9 +44,10 @@ class InstancedIntersector:
 
     ``accel`` and ``watertight`` choose each bottom-level accelerator as
     :func:`~torchpt.geometry.intersect.make_intersector` does for a scene of that mesh alone.
+    ``pair_budget`` bounds the (ray, instance) box tests in flight.
     """
 
-    def __init__(self, scene, flat, accel: str = "auto", watertight: bool = False) -> None:
+    def __init__(self, scene, flat, accel: str = "auto", watertight: bool = False, pair_budget: int = 1 << 22) -> None:
         from torchpt.geometry.intersect import flat_intersector
         self.flat = flat
         self.num_triangles = flat.num_triangles
@@ -52,36 +55,55 @@ class InstancedIntersector:
         inst = scene.instances
         self.meshes = [flat_intersector(_mesh_scene(scene, inst.vertices[s:s + c]), accel, watertight)
                        for s, c in zip(inst.start.tolist(), inst.count.tolist())]
-        self.mesh = inst.mesh.tolist()
-        self.offset = inst.offset.tolist()
+        self.mesh, self.offset = inst.mesh, inst.offset
         self.A, self.b = inst.to_object[:, :, :3], inst.to_object[:, :, 3]
         self.box_min, self.box_max = inst.bbox_min, inst.bbox_max
+        self.pair_budget = int(pair_budget)
 
-    def _candidates(self, o, inv_d, k: int, t_limit: torch.Tensor) -> torch.Tensor:
-        """Rows of the rays that enter instance k's world box before ``t_limit``."""
-        t_near, _, hit = kernels.ray_aabb(o, inv_d, self.box_min[k], self.box_max[k])
-        return (hit & (t_near < t_limit)).nonzero().squeeze(1)
-
-    def _to_object(self, k: int, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        A = self.A[k]
-        return o @ A.T + self.b[k], d @ A.T  # d not renormalised: t stays the world t
+    def _pairs(self, o: torch.Tensor, d: torch.Tensor, t_limit: torch.Tensor):
+        """Per bottom-level mesh: (ray rows, instances) of the rays entering an instance's world
+        box before ``t_limit``, in (ray, instance) order, and those rays in object space."""
+        K = self.A.shape[0]
+        inv_d = 1.0 / d
+        step = max(1, self.pair_budget // K)
+        ray, inst = [], []
+        for i in range(0, o.shape[0], step):
+            t_near, _, hit = kernels.ray_aabb(o[i:i + step, None], inv_d[i:i + step, None], self.box_min, self.box_max)
+            r, k = (hit & (t_near < t_limit[i:i + step, None])).nonzero(as_tuple=True)
+            ray.append(r + i)
+            inst.append(k)
+        ray, inst = torch.cat(ray), torch.cat(inst)
+        for m, accel in enumerate(self.meshes):
+            if len(self.meshes) > 1:
+                sel = (self.mesh[inst] == m).nonzero().squeeze(1)
+                r, k = ray[sel], inst[sel]
+            else:
+                r, k = ray, inst
+            if r.numel() == 0:
+                continue
+            A = self.A[k]
+            # d is not renormalised: the object-space t is the world t.
+            o_obj = torch.einsum("pij,pj->pi", A, o[r]) + self.b[k]
+            yield accel, r, k, o_obj, torch.einsum("pij,pj->pi", A, d[r])
 
     def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor) -> HitBatch:
         best = self.flat.closest_hit(origin, direction)
         if origin.shape[0] == 0:
             return best
-        inv_d = 1.0 / direction
         t, prim, bary = best.t, best.prim, best.bary
-        for k, m in enumerate(self.mesh):
-            idx = self._candidates(origin, inv_d, k, t)
-            if idx.numel() == 0:
-                continue
-            h = self.meshes[m].closest_hit(*self._to_object(k, origin[idx], direction[idx]))
-            closer = h.t < t[idx]
-            sel = idx[closer]
-            t = t.index_put((sel,), h.t[closer])
-            prim = prim.index_put((sel,), h.prim[closer] + (self.base + self.offset[k]))
-            bary = bary.index_put((sel,), h.bary[closer])
+        for accel, r, k, o_obj, d_obj in self._pairs(origin, direction, t):
+            h = accel.closest_hit(o_obj, d_obj)
+            # Per ray the nearest of its pairs, where strictly nearer than its best so far;
+            # among equal t the first pair (the lowest instance) wins.
+            t_new = t.scatter_reduce(0, r, h.t, reduce="amin")
+            win = (h.t == t_new[r]) & (h.t < t[r])
+            pair = torch.arange(r.shape[0], device=r.device)
+            first = torch.full_like(prim, r.shape[0]).scatter_reduce(0, r[win], pair[win], reduce="amin")
+            rows = (first < r.shape[0]).nonzero().squeeze(1)
+            p = first[rows]
+            t = t.index_put((rows,), h.t[p])
+            prim = prim.index_put((rows,), h.prim[p] + self.offset[k[p]] + self.base)
+            bary = bary.index_put((rows,), h.bary[p])
         return HitBatch(t=t, prim=prim, bary=bary)
 
     def any_hit(self, origin: torch.Tensor, direction: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
@@ -89,12 +111,9 @@ class InstancedIntersector:
         hit = self.flat.any_hit(origin, direction, t_max)
         if origin.shape[0] == 0:
             return hit
-        inv_d = 1.0 / direction
-        for k, m in enumerate(self.mesh):
-            # Rays already blocked need no further test: their limit becomes 0.
-            idx = self._candidates(origin, inv_d, k, torch.where(hit, torch.zeros_like(t_max), t_max))
-            if idx.numel() == 0:
-                continue
-            h = self.meshes[m].any_hit(*self._to_object(k, origin[idx], direction[idx]), t_max[idx])
-            hit = hit.index_put((idx,), h | hit[idx])
+        # Rays already blocked need no further test: their limit becomes 0.
+        limit = torch.where(hit, torch.zeros_like(t_max), t_max)
+        for accel, r, _, o_obj, d_obj in self._pairs(origin, direction, limit):
+            h = accel.any_hit(o_obj, d_obj, t_max[r])
+            hit = hit.index_put((r[h],), torch.ones_like(r[h], dtype=torch.bool))
         return hit

@@ -19,6 +19,22 @@ def _normalize(v: torch.Tensor) -> torch.Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-30)
 
 
+def _lerp(c: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
+    """Per-corner values c (N, 3, ...) at barycentrics (b1, b2) (N, 1)."""
+    return (1 - b1 - b2) * c[:, 0] + b1 * c[:, 1] + b2 * c[:, 2]
+
+
+def _shading(ng, normals, uvs, b1, b2):
+    """Shading normal and uv from per-corner normals (N, 3, 3) and uvs (N, 3, 2), either None."""
+    ns = ng
+    if normals is not None:
+        ns = _normalize(_lerp(normals, b1, b2))
+        # An interpolated normal pointing into the surface would leak light: fall back.
+        ns = torch.where(((ns * ng).sum(-1, keepdim=True) > 0), ns, ng)
+    uv = torch.cat([b1, b2], dim=-1) if uvs is None else _lerp(uvs, b1, b2)
+    return ns, uv
+
+
 class SurfaceEvaluator:
     """Computes :class:`SurfaceBatch` for hit rays; knows the scene's packed primitives."""
 
@@ -115,17 +131,9 @@ class SurfaceEvaluator:
         # Normals map by the inverse transpose of to_world: the transpose of to_object.
         normal = lambda x: _normalize(torch.einsum("nji,n...j->n...i", A, x))  # noqa: E731
         ng = normal(rows(self.i_ng, tri)) * rows(self.i_sign, k)[:, None]
-        if self.i_n is not None:
-            n = normal(rows(self.i_n, tri))  # per corner, as the flattened mesh stores them
-            ns = _normalize((1 - b1 - b2) * n[:, 0] + b1 * n[:, 1] + b2 * n[:, 2])
-            ns = torch.where(((ns * ng).sum(-1, keepdim=True) > 0), ns, ng)
-        else:
-            ns = ng
-        if self.i_uv is not None:
-            uvc = rows(self.i_uv, tri)
-            uv = (1 - b1 - b2) * uvc[:, 0] + b1 * uvc[:, 1] + b2 * uvc[:, 2]
-        else:
-            uv = torch.cat([b1, b2], dim=-1)
+        # Corner normals mapped one by one, as the flattened mesh stores them.
+        ns, uv = _shading(ng, None if self.i_n is None else normal(rows(self.i_n, tri)),
+                          None if self.i_uv is None else rows(self.i_uv, tri), b1, b2)
         tan = None
         if self.want_tangents:
             if self.i_tan is not None:
@@ -133,7 +141,7 @@ class SurfaceEvaluator:
                 # Tangents lie in the surface: they map by to_world's linear part, per corner.
                 t_w = torch.einsum("nij,ncj->nci", W, tc[..., :3])
                 t_w = t_w / t_w.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-                tan = (1 - b1 - b2) * t_w[:, 0] + b1 * t_w[:, 1] + b2 * t_w[:, 2]
+                tan = _lerp(t_w, b1, b2)
                 sign = torch.where(tc[:, 0, 3:] < 0, -1.0, 1.0).to(tan.dtype) * rows(self.i_sign, k)[:, None]
                 tan = torch.cat([tan, sign], -1)
             else:
@@ -147,23 +155,13 @@ class SurfaceEvaluator:
         # From barycentrics, not o + t d: the error then scales with the vertices only.
         p = rows(self.v0, tri) + b1 * rows(self.e1, tri) + b2 * rows(self.e2, tri)
         ng = rows(self.tri_ng, tri)
-        if self.tri_n is not None:
-            n = rows(self.tri_n, tri)
-            ns = _normalize((1 - b1 - b2) * n[:, 0] + b1 * n[:, 1] + b2 * n[:, 2])
-            # An interpolated normal pointing into the surface would leak light: fall back.
-            ns = torch.where(((ns * ng).sum(-1, keepdim=True) > 0), ns, ng)
-        else:
-            ns = ng
-        if self.tri_uv is not None:
-            uvc = rows(self.tri_uv, tri)
-            uv = (1 - b1 - b2) * uvc[:, 0] + b1 * uvc[:, 1] + b2 * uvc[:, 2]
-        else:
-            uv = torch.cat([b1, b2], dim=-1)
+        ns, uv = _shading(ng, None if self.tri_n is None else rows(self.tri_n, tri),
+                          None if self.tri_uv is None else rows(self.tri_uv, tri), b1, b2)
         tan = None
         if self.want_tangents:
             if self.tri_tan is not None:
                 tc = self.tri_tan[tri]
-                tan = (1 - b1 - b2) * tc[:, 0] + b1 * tc[:, 1] + b2 * tc[:, 2]
+                tan = _lerp(tc, b1, b2)
                 tan = torch.cat([tan[:, :3], torch.where(tc[:, 0, 3:] < 0, -1.0, 1.0).to(tan.dtype)], -1)
             else:
                 tan = torch.zeros(tri.shape[0], 4, device=tri.device, dtype=p.dtype)
