@@ -344,6 +344,56 @@ class Scene:
                                   lookat=tuple(e - o for e, o in zip(self.camera.lookat, s)))
         return dataclasses.replace(self, triangles=tri, objects=obj, spheres=sph, camera=cam, instances=inst), shift
 
+    def flattened(self) -> "Scene":
+        """This scene with its instances expanded into world-space triangles, after the scene's
+        own (one object per instance), for code that reads ``triangles`` only (exporters,
+        transforms); the scene itself when it has none. Renders the same."""
+        inst = self.instances
+        if inst is None or len(inst) == 0:
+            return self
+        dev = inst.vertices.device
+        counts = inst.count[inst.mesh]
+        k = torch.repeat_interleave(torch.arange(len(inst), device=dev), counts)
+        tri = inst.start[inst.mesh][k] + torch.arange(int(counts.sum()), device=dev) - inst.offset[k]
+        W, A = inst.to_world[k], inst.to_object[k][:, :, :3]
+        lin = W[:, :, :3]
+        unit = lambda x: x / x.norm(dim=-1, keepdim=True).clamp_min(1e-30)  # noqa: E731
+        v = torch.einsum("pij,pcj->pci", lin, inst.vertices[tri]) + W[:, None, :, 3]
+        override = inst.material[k]
+        parts = {"vertices": v, "material": torch.where(override >= 0, override, inst.face_material[tri]),
+                 "normals": None if inst.normals is None else unit(torch.einsum("pji,pcj->pci", A, inst.normals[tri])),
+                 "uvs": None if inst.uvs is None else inst.uvs[tri], "tangents": None}
+        if inst.tangents is not None:
+            t = inst.tangents[tri]
+            sign = torch.where(torch.linalg.det(lin) < 0, -1.0, 1.0).to(t.dtype)[:, None, None]
+            parts["tangents"] = torch.cat([unit(torch.einsum("pij,pcj->pci", lin, t[..., :3])), t[..., 3:] * sign], -1)
+        old = self.triangles
+        n_old = 0 if old is None else len(old)
+        if old is not None:
+            for key in ("normals", "uvs", "tangents"):  # a table either side lacks: as SceneBuilder fills it
+                a, b = getattr(old, key), parts[key]
+                if (a is None) != (b is None):
+                    fill = lambda x, like: (_face_normals(x) if key == "normals"  # noqa: E731
+                                            else torch.zeros(x.shape[:2] + like.shape[2:], dtype=x.dtype, device=dev))
+                    a = fill(old.vertices, b) if a is None else a
+                    parts[key] = fill(v, a) if b is None else b
+                parts[key] = None if parts[key] is None else torch.cat([a, parts[key]])
+            parts["vertices"] = torch.cat([old.vertices, v])
+            parts["material"] = torch.cat([old.material, parts["material"]])
+        n_obj = 0 if self.objects is None else len(self.objects)
+        obj = torch.cat([torch.zeros(0, dtype=torch.int64, device=dev) if old is None else old.object, k + n_obj])
+        start = inst.offset + n_old
+        prev = self.objects
+        cat = lambda a, b: b if prev is None else torch.cat([a, b])  # noqa: E731
+        objects = TriangleObjects(start=cat(getattr(prev, "start", None), start),
+                                  count=cat(getattr(prev, "count", None), counts),
+                                  bbox_min=cat(getattr(prev, "bbox_min", None), inst.bbox_min),
+                                  bbox_max=cat(getattr(prev, "bbox_max", None), inst.bbox_max),
+                                  names=([] if prev is None else list(prev.names)) + list(inst.names))
+        triangles = Triangles(vertices=parts["vertices"], normals=parts["normals"], uvs=parts["uvs"],
+                              material=parts["material"], object=obj, tangents=parts["tangents"])
+        return dataclasses.replace(self, triangles=triangles, objects=objects, instances=None)
+
     def parameters(self) -> dict[str, torch.Tensor]:
         """Differentiable leaves by name: ``materials.base_color`` etc. (Mitsuba's ``traverse``)."""
         m = self.materials
@@ -394,6 +444,12 @@ def valid_triangles(corners: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(corners).all(dim=(1, 2)) & (area2 > 1e-14 * scale * scale)
 
 
+def _face_normals(corners: torch.Tensor) -> torch.Tensor:
+    """Per-corner (T, 3, 3) copies of the unit face normals of triangles ``corners`` (T, 3, 3)."""
+    gn = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    return (gn / gn.norm(dim=-1, keepdim=True))[:, None, :].expand(-1, 3, -1)
+
+
 def _pack(chunks: list[dict[str, Any]], any_normals: bool, any_uvs: bool) -> dict[str, torch.Tensor | None]:
     """Chunks (per mesh: corners (F, 3, 3), normals, uvs, tangents, material) concatenated in
     float32, with per-chunk ranges and boxes; normals and uvs filled in where a chunk lacks them."""
@@ -402,12 +458,7 @@ def _pack(chunks: list[dict[str, Any]], any_normals: bool, any_uvs: bool) -> dic
         cv = c["vertices"]
         verts.append(cv)
         if any_normals:
-            if c["normals"] is None:
-                gn = torch.linalg.cross(cv[:, 1] - cv[:, 0], cv[:, 2] - cv[:, 0])
-                gn = gn / gn.norm(dim=-1, keepdim=True)
-                norms.append(gn[:, None, :].expand(-1, 3, -1))
-            else:
-                norms.append(c["normals"])
+            norms.append(_face_normals(cv) if c["normals"] is None else c["normals"])
         if any_uvs:
             uvs.append(c["uvs"] if c["uvs"] is not None else torch.zeros(cv.shape[0], 3, 2, dtype=torch.float64))
             tans.append(c["tangents"] if c["tangents"] is not None

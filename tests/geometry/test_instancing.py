@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from torchpt.api import render
+from torchpt.bench.stress import transform_scene
 from torchpt.config import RenderSettings
 from torchpt.geometry import embree
 from torchpt.geometry.accel_testing import camera_rays, compare_hits, random_rays
@@ -199,7 +200,7 @@ class TestInstances:
                          _mapped(inst, flat, make_intersector(i64, "torch").closest_hit(o.double(), d.double())),
                          rtol=1e-5)  # both were rounded to float32 at build, in different spaces
         assert r["ok"], r
-        far_i, far_f = (_moved(build(inst_), (3e4, 0, 0)) for inst_ in (True, False))
+        far_i, far_f = (transform_scene(build(inst_), 1.0, (3e4, 0, 0)) for inst_ in (True, False))
         (ci, shift), (cf, shift_f) = far_i.recentered(), far_f.recentered()
         assert torch.equal(shift, shift_f) and float(shift[0]) != 0
         assert torch.allclose(torch.stack(ci.bounds()), torch.stack(cf.bounds()), atol=1e-3)
@@ -221,24 +222,6 @@ def _mapped(inst, flat, h: HitBatch) -> HitBatch:
     return HitBatch(t=h.t, prim=flat_ids(inst, flat, h.prim), bary=h.bary)
 
 
-def _moved(scene, offset):
-    """``scene`` with everything translated by ``offset`` (world triangles, spheres, instances)."""
-    import dataclasses
-    sh = torch.tensor(offset, dtype=torch.float32)
-    tri = dataclasses.replace(scene.triangles, vertices=scene.triangles.vertices + sh)
-    obj = dataclasses.replace(scene.objects, bbox_min=scene.objects.bbox_min + sh, bbox_max=scene.objects.bbox_max + sh)
-    tw = scene.spheres.to_world.clone()
-    tw[:, :, 3] += sh
-    full = torch.cat([tw.double(), torch.tensor([0, 0, 0, 1.0], dtype=torch.float64).expand(len(tw), 1, 4)], 1)
-    sph = dataclasses.replace(scene.spheres, to_world=tw, to_object=torch.linalg.inv(full)[:, :3].float())
-    inst = scene.instances
-    if inst is not None:
-        itw = inst.to_world.double().clone()
-        itw[:, :, 3] += sh.double()
-        inst = inst.moved(itw)
-    return dataclasses.replace(scene, triangles=tri, objects=obj, spheres=sph, instances=inst)
-
-
 def test_gradients_match_flattened():
     """Material gradients flow through instance hits (emission too: every row then asks the
     light sampler for the pdf of what it hit, instance triangles included)."""
@@ -254,3 +237,22 @@ def test_gradients_match_flattened():
     (bi, ei), (bf, ef) = grads
     assert float(bi[2].abs().sum()) > 0 and float(bi[1].abs().sum()) > 0  # override and face materials
     assert torch.allclose(bi, bf, rtol=0.05, atol=1e-3) and torch.allclose(ei, ef, rtol=0.05, atol=1e-3)
+
+
+def test_flattened_renders_as_built_flat(scenes):
+    """``Scene.flattened()`` expands the instances into world triangles: the same hits and image
+    as the scene built flat (tools that read ``triangles`` only use it)."""
+    inst, flat = scenes
+    ex = inst.flattened()
+    assert ex.instances is None and len(ex.triangles) == len(flat.triangles)
+    assert sorted(ex.objects.names) == sorted(flat.objects.names)
+    o, d = rays(flat, 2000)
+    a, b = BruteForce(ex).closest_hit(o, d), make_intersector(inst, "brute").closest_hit(o, d)
+    assert torch.equal(a.hit, b.hit) and torch.allclose(a.t, b.t, rtol=1e-5, atol=1e-6)
+    sa, sb = (SurfaceEvaluator(s, tangents=True)(o, d, h).select(a.hit) for s, h in ((ex, a), (inst, b)))
+    assert torch.allclose(sa.shading_normal, sb.shading_normal, atol=1e-4)
+    assert torch.equal(sa.material, sb.material) and torch.allclose(sa.uv, sb.uv, atol=1e-4)
+    assert torch.allclose(sa.tangent, sb.tangent, atol=1e-4)
+    s = RenderSettings(accel="brute")
+    ia, fa = render(ex, spp=2, seed=2, settings=s).color, render(flat, spp=2, seed=2, settings=s).color
+    assert float((ia - fa).abs().mean()) < 2e-3

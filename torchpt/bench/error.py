@@ -288,7 +288,8 @@ def _hash_tensor(h: "hashlib._Hash", t: Any) -> None:
 def scene_hash(scene: Scene) -> str:
     """sha256 over everything that changes the image: geometry, materials, camera, depth."""
     h = hashlib.sha256()
-    for part in (scene.triangles, scene.spheres, scene.materials):
+    # Instances only where present, so the hashes of scenes without them stay as they were.
+    for part in (scene.triangles, scene.spheres, scene.materials) + ((scene.instances,) if scene.instances is not None else ()):
         if part is None:
             h.update(b"none")
             continue

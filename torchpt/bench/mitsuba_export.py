@@ -135,6 +135,7 @@ def _material(mt: Any, i: int) -> dict[str, Any]:
 
 def describe(scene: Scene, max_depth: int | None = None) -> dict[str, Any]:
     """A plain (numpy) description of ``scene`` for Mitsuba; no Mitsuba import."""
+    scene = scene.flattened()  # instances as world triangles
     cam = scene.camera
     materials = [_material(scene.materials, i) for i in range(len(scene.materials))]
     shapes: list[dict[str, Any]] = []

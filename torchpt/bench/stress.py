@@ -54,13 +54,19 @@ def transform_scene(scene: Scene, scale: float = 1.0, translate: float | tuple[f
         full = torch.cat([tw, torch.tensor([0, 0, 0, 1.0], dtype=torch.float64).expand(tw.shape[0], 1, 4)], 1)
         to_obj = torch.linalg.inv(full)[:, :3, :]
         sph = dataclasses.replace(sph, to_world=tw.to(sph.to_world.dtype), to_object=to_obj.to(sph.to_world.dtype))
+    inst = scene.instances
+    if inst is not None:  # the instances' maps, as the spheres'
+        itw = inst.to_world.double().clone()
+        itw[:, :, :3] *= s
+        itw[:, :, 3] = itw[:, :, 3] * s + t
+        inst = inst.moved(itw)
     c = scene.camera
     tt = t.tolist()
     cam = dataclasses.replace(c, eye=tuple(e * s + o for e, o in zip(c.eye, tt)),
                               lookat=tuple(e * s + o for e, o in zip(c.lookat, tt)),
                               aperture=c.aperture * s,
                               focal_distance=None if c.focal_distance is None else c.focal_distance * s)
-    return dataclasses.replace(scene, triangles=tris, objects=objs, spheres=sph, camera=cam,
+    return dataclasses.replace(scene, triangles=tris, objects=objs, spheres=sph, camera=cam, instances=inst,
                                name=f"{scene.name}@s{s:g}+t{tt[0]:g}")
 
 
