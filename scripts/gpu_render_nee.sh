@@ -8,17 +8,22 @@ mkdir -p "$OUT"
 export PYTHONPATH=$PWD
 bash scripts/gpu_env.sh > "$OUT/env.txt" 2>&1; tail -2 "$OUT/env.txt"
 step() { local name=$1; shift; echo "=== $name"; timeout "$@"; echo "=== $name rc=$?"; }
-step pytest-cuda 120 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
-  > "$OUT/pytest_cuda.txt" 2>&1; tail -3 "$OUT/pytest_cuda.txt"
+if [ "${SKIP_TESTS:-0}" != 1 ]; then
+  step pytest-cuda 120 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
+    > "$OUT/pytest_cuda.txt" 2>&1; tail -3 "$OUT/pytest_cuda.txt"
+fi
 # End to end, wall time of the whole command (load, BVH build, render, write), 512x512, 64 spp.
 for s in cornell cornell_dragon; do
   for rep in 1 2; do
     t0=$(date +%s.%N)
     python -m torchpt render ../shared/scenes/$s.txt --spp 64 --resolution 512x512 --out "$OUT/e2e" \
       --no-progress --no-aovs > "$OUT/e2e_$s.txt" 2>&1
-    echo "$s rep$rep rc=$? wall $(python -c "print(round($(date +%s.%N) - $t0, 2))") s; $(tail -1 "$OUT/e2e_$s.txt")"
+    echo "$s rep$rep rc=$? wall $(python -c "print(round($(date +%s.%N) - $t0, 2))") s; $(grep "render," "$OUT/e2e_$s.txt")"
   done
 done
+step bench-render 100 python scripts/bench_render.py --device cuda --resolution 512 --spp 64 --repeats 2 \
+  --variants sort+compact --scenes cornell cornell-spheres --out "$OUT" > "$OUT/bench_render.txt" 2>&1
+grep "^|" "$OUT/bench_render.txt"
 step bench-nee 330 python -m torchpt bench --config configs/bench/gpu-nee.yaml --out "$OUT/gpu-nee" --no-plots \
   > "$OUT/bench_nee.txt" 2>&1
 tail -40 "$OUT/bench_nee.txt"
