@@ -247,6 +247,24 @@ def check_invariants(bvh: BVH, vertices: torch.Tensor) -> None:
 # ----------------------------------------------------------------------------------------------
 # Traversal
 # ----------------------------------------------------------------------------------------------
+VARIANTS = ("wavefront", "sweep", "subset", "masked")
+
+
+def default_variant(device) -> str:
+    """The traversal :meth:`TriangleBVH.query` uses on ``device`` unless told otherwise.
+
+    ``wavefront`` everywhere: on the CPU it is 2-4x faster than ``subset`` (the best of
+    the per-node traversals there), on CUDA it needs ~60x fewer launches and host syncs
+    than ``masked`` (docs/PERFORMANCE_accel.md).
+    """
+    return "wavefront"
+
+
+def default_width(device) -> int:
+    """Wide-node width of the wavefront traversals on ``device`` (docs/accel.md)."""
+    return 4
+
+
 class TriangleBVH:
     """Closest- and any-hit queries against triangles through a :class:`BVH` (torch).
 
@@ -263,7 +281,10 @@ class TriangleBVH:
         self.watertight = watertight
         self.T = int(vertices.shape[0])
         self.degenerate = kernels.degenerate_triangles(v)  # (T,) leaf order: never hit
-        self.masked: bool | None = None  # traversal variant; None: masked on GPU, subsets on CPU
+        self.masked: bool | None = None  # legacy switch: True = "masked", False = "subset"
+        self.variant: str | None = None  # traversal (see VARIANTS); None: the device's default
+        self.width: int | None = None  # wide-node width of "wavefront"/"sweep"; None: the device's default
+        self._wide: dict = {}  # width -> WideBVH, collapsed on first use
         # Both children's boxes stored with the parent: one gather per inner-node visit.
         b = self.bvh
         kids = torch.where(b.left >= 0, b.left, 0)[:, None] + torch.arange(2, device=vertices.device)
@@ -276,20 +297,45 @@ class TriangleBVH:
             return kernels.ray_triangle_watertight(o, d, self.v[j, 0], self.v[j, 1], self.v[j, 2])
         return kernels.ray_triangle(o, d, self.v0[j], self.e1[j], self.e2[j])
 
+    def wide(self, width: int) -> "WideBVH":
+        """The ``width``-wide collapse of the tree (built once per width)."""
+        from torchpt.geometry.bvh_wide import collapse
+        if width not in self._wide:
+            self._wide[width] = collapse(self.bvh, self.v, width)
+        return self._wide[width]
+
     def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False,
-              masked: bool | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+              masked: bool | None = None, variant: str | None = None, width: int | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Rays o, d (N, 3) -> (t (N,), tri (N,) int64 original id or -1, bary (N, 2)).
 
         Closest hit within (0, t_max) (t_max None: unbounded). With ``any_hit`` the ray
         stops at its first hit found (t and tri then name *a* hit, not the closest).
-        ``masked`` picks the variant: the masked one (default on CUDA) keeps every live
-        ray in fixed-shape tensors and syncs once per iteration; the subset one (default
-        on CPU) gathers only the rays each branch needs. Both visit the same nodes in
-        the same order and return identical results.
+        ``variant`` picks the traversal (:data:`VARIANTS`; default :func:`default_variant`
+        of the device): ``wavefront`` and ``sweep`` walk (ray, node) pairs of the
+        ``width``-wide collapse (:mod:`torchpt.geometry.bvh_wide`) with and without the
+        depth-first probe; ``subset`` and ``masked`` walk the binary tree one node per ray
+        per iteration (the masked one in fixed-shape tensors, one sync per iteration;
+        the subset one gathering only the rays each branch needs; these two visit the
+        same nodes in the same order and return identical results). ``masked`` (bool)
+        is the older switch between the last two.
         """
-        if masked is None:
-            masked = self.masked if self.masked is not None else o.device.type != "cpu"
-        if masked:
+        if variant is None and masked is not None:
+            variant = "masked" if masked else "subset"
+        if variant is None:
+            variant = self.variant
+        if variant is None and self.masked is not None:
+            variant = "masked" if self.masked else "subset"
+        variant = variant or default_variant(o.device)
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown BVH traversal {variant!r}; known: {', '.join(VARIANTS)}")
+        if variant in ("wavefront", "sweep"):
+            from torchpt.geometry.bvh_wide import wavefront_query
+            w = width or self.width or default_width(o.device)
+            best_t, best_j, best_b = wavefront_query(self, self.wide(w), o, d, t_max, any_hit,
+                                                     probe=variant == "wavefront")
+            return self._finish(best_t, best_j, best_b, t_max)
+        if variant == "masked":
             best_t, best_j, best_b = self._query_masked(o, d, t_max, any_hit)
             return self._finish(best_t, best_j, best_b, t_max)
         bvh = self.bvh

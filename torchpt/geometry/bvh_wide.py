@@ -1,0 +1,245 @@
+"""A wide (W-ary) BVH collapsed from the binary one, and its wavefront traversal in torch.
+
+Collapse (:func:`collapse`): first every leaf of the binary tree is split until it
+holds one triangle (halves of its range, boxes from the triangles' own boxes). Then,
+top-down one level at a time, each wide node starts from its binary node's two
+children and repeatedly opens the inner child of largest surface area, replacing it by
+its two children, until it has W slots (Ylitie, Karras and Laine 2017 collapse the same
+way). A slot holds an inner node (the id of a wide node of the next level), a
+triangle (its position in leaf order), or nothing (box [inf, inf], which no ray hits:
+its entry distance is inf). Wide nodes are numbered level by level.
+
+Storage is SoA and *column-major*: ``box`` (2*3*W, Nw) holds the row (min/max, axis,
+slot) for every node, ``ref`` (W, Nw) the slots' references. The traversal gathers
+columns for a batch of (ray, node) pairs, so every arithmetic op afterwards runs over
+long contiguous rows (pairs innermost) instead of a tiny trailing dimension.
+
+Traversal (:func:`wavefront_query`): a wavefront of (ray, node) *pairs*. Each step
+tests all W child boxes of every pair at once (slab test, culled by the ray's best t
+so far), tests the triangles of the hit triangle slots (one triangle per pair, no
+padding) and lowers each ray's best t with ``scatter_reduce('amin')``, then emits a
+pair for every hit inner child still nearer than that best t. So the number of steps is
+about the tree depth (~15 for 4-wide over 871k triangles), not the number of nodes a
+ray visits. Two phases (``probe=True``):
+
+1. *probe*: every ray follows only its nearest hit inner child (one pair per ray) and
+   defers the others, with their entry distance; this is a greedy depth-first descent
+   that finds a first hit for many rays and so a bound for culling;
+2. *sweep*: the deferred pairs still nearer than their ray's best t, breadth first
+   until none is left.
+
+``probe=False`` is the plain breadth-first sweep from the root (fewer steps, more
+pairs). Any-hit stops a ray at its first hit: its culling bound drops to 0.
+Host syncs: the ``nonzero`` calls, three or four per step, none per node visited.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+INF = float("inf")
+
+
+@dataclass
+class WideBVH:
+    """A W-wide BVH of Nw nodes (root 0) over triangles in leaf order.
+
+    box (2*3*W, Nw): child boxes, row ``(m * 3 + axis) * W + slot`` for m = 0 (min) and
+    1 (max); empty slots are [inf, inf]. ref (W, Nw) int64: ``k >= 0`` inner child (wide
+    node k), ``k <= -2`` triangle ``-2 - k`` (leaf order), ``-1`` empty. depth: levels.
+    """
+
+    box: torch.Tensor
+    ref: torch.Tensor
+    width: int
+    depth: int
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.ref.shape[1])
+
+
+def _single_triangle_leaves(bvh, v):
+    """The binary tree of ``bvh`` with every leaf split (in halves) down to one triangle.
+
+    ``v`` (T, 3, 3): the triangles in leaf order (``vertices[bvh.prim_index]``).
+
+    Returns (left, start, node_min, node_max): ``left`` -1 for leaves, ``start`` the
+    leaf's triangle position in leaf order. New nodes are appended as sibling pairs.
+    """
+    left, start, count = bvh.left.clone(), bvh.leaf_start.clone(), bvh.leaf_count.clone()
+    nmin, nmax = bvh.node_min, bvh.node_max
+    tmin, tmax = v.amin(1).to(nmin.dtype), v.amax(1).to(nmin.dtype)
+    dev = left.device
+    mins, maxs = [nmin], [nmax]
+    while True:
+        big = torch.nonzero(count > 1).squeeze(1)
+        if not big.numel():
+            break
+        n0, S = left.numel(), big.numel()
+        c, s = count[big], start[big]
+        h = c // 2
+        left[big] = n0 + 2 * torch.arange(S, device=dev)
+        cs = torch.stack([s, s + h], 1).reshape(-1)
+        cc = torch.stack([h, c - h], 1).reshape(-1)
+        ar = torch.arange(int(cc.max()), device=dev)
+        idx = (cs[:, None] + ar).clamp_max(tmin.shape[0] - 1)
+        valid = (ar < cc[:, None])[..., None]
+        mins.append(torch.where(valid, tmin[idx], INF).amin(1))
+        maxs.append(torch.where(valid, tmax[idx], -INF).amax(1))
+        count[big] = 0
+        left = torch.cat([left, torch.full((2 * S,), -1, dtype=left.dtype, device=dev)])
+        start = torch.cat([start, cs])
+        count = torch.cat([count, cc])
+    return left, start, torch.cat(mins), torch.cat(maxs)
+
+
+def collapse(bvh, leaf_vertices: torch.Tensor, width: int = 4) -> WideBVH:
+    """The W-wide BVH (``width`` >= 2) over the leaf order of the binary ``bvh``.
+
+    ``leaf_vertices`` (T, 3, 3): the triangles in leaf order (``vertices[bvh.prim_index]``).
+    """
+    from torchpt.geometry.bvh import _area
+    W = int(width)
+    if W < 2:
+        raise ValueError(f"collapse: width must be at least 2, got {W}")
+    left, start, nmin, nmax = _single_triangle_leaves(bvh, leaf_vertices)
+    dev = left.device
+    inner = left >= 0
+    area = _area(nmin, nmax)
+    levels = []
+    if not bool(inner[0]):  # a one-triangle tree: the root holds that triangle
+        levels.append(torch.tensor([[0] + [-1] * (W - 1)], device=dev))
+    else:
+        frontier = torch.zeros(1, dtype=torch.int64, device=dev)
+        while frontier.numel():
+            A = frontier.numel()
+            slots = torch.full((A, W), -1, dtype=torch.int64, device=dev)
+            slots[:, 0] = left[frontier]
+            slots[:, 1] = left[frontier] + 1
+            for n in range(2, W):
+                # Open the inner slot of largest area (its two children take its slot and slot n).
+                s = slots.clamp_min(0)
+                openable = (slots >= 0) & inner[s]
+                pick = torch.where(openable, area[s], -1).argmax(1, keepdim=True)
+                can = openable.gather(1, pick)
+                c = slots.gather(1, pick)
+                lc = left[c.clamp_min(0)]
+                slots.scatter_(1, pick, torch.where(can, lc, c))
+                slots[:, n:n + 1] = torch.where(can, lc + 1, -1)
+            levels.append(slots)
+            s = slots.clamp_min(0)
+            frontier = slots[(slots >= 0) & inner[s]]  # row-major: the next level's numbering
+    refs, lo, hi = [], [], []
+    first = 0
+    for slots in levels:
+        A = slots.shape[0]
+        s = slots.clamp_min(0)
+        is_inner = (slots >= 0) & inner[s]
+        node_id = first + A + torch.cumsum(is_inner.reshape(-1), 0).reshape(A, W) - 1
+        refs.append(torch.where(is_inner, node_id, torch.where(slots >= 0, -2 - start[s], -1)))
+        empty = (slots < 0)[..., None]
+        lo.append(torch.where(empty, INF, nmin[s]))  # (A, W, 3)
+        hi.append(torch.where(empty, INF, nmax[s]))
+        first += A
+    box = torch.stack([torch.cat(lo), torch.cat(hi)])  # (2, Nw, W, 3)
+    Nw = box.shape[1]
+    box = box.permute(0, 3, 2, 1).reshape(2 * 3 * W, Nw).contiguous()
+    return WideBVH(box=box, ref=torch.cat(refs).t().contiguous(), width=W, depth=len(levels))
+
+
+def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None,
+                    any_hit: bool = False, probe: bool = True):
+    """Closest (or any) hit of rays o, d (N, 3) through ``wide``, triangles of ``tris``.
+
+    ``tris`` is the :class:`~torchpt.geometry.bvh.TriangleBVH` (its ``_tri`` test, the
+    degenerate mask, leaf order). Returns (best_t, best_j, best_b) with leaf-order
+    triangle ids, as the other traversals of ``TriangleBVH`` do.
+    """
+    from torchpt.geometry.bvh import _no_hits
+    N = o.shape[0]
+    dev, dt = o.device, o.dtype
+    best_t, best_j, best_b = _no_hits(N, t_max, dev, dt)
+    if N == 0:
+        return best_t, best_j, best_b
+    W = wide.width
+    box = wide.box if wide.box.dtype == dt else wide.box.to(dt)
+    ref = wide.ref
+    inv = 1.0 / d
+    oT, iT = o.t().contiguous(), inv.t().contiguous()
+    # A direction component 0 gives (b - o) * inf = NaN where the origin lies on a slab
+    # plane; that slab then counts as "inside" (as in kernels.ray_aabb). Only then is the
+    # NaN-scrubbing pass paid for.
+    on_plane_possible = bool((d == 0).any())
+    scale = 1.0 + 2.0 * 3.0 * torch.finfo(dt).eps  # t_far rounding margin (Ize 2013), as ray_aabb
+    # Culling bound: best t for closest hit; for any-hit it drops to 0 once a ray has a hit.
+    bound = best_t if not any_hit else best_t.clone()
+    neg_inf = torch.tensor(-INF, device=dev, dtype=dt)
+
+    def step(pr, pn, nearest):
+        """Expand pairs (pr ray, pn node): test child boxes and triangles; return the new pairs."""
+        P = pr.numel()
+        b = box.index_select(1, pn).view(2, 3, W, P)
+        b.sub_(oT.index_select(1, pr).view(1, 3, 1, P)).mul_(iT.index_select(1, pr).view(1, 3, 1, P))
+        lo = torch.minimum(b[0], b[1])
+        hi = torch.maximum(b[0], b[1], out=b[0])
+        if on_plane_possible:
+            lo.nan_to_num_(nan=-INF, posinf=INF, neginf=-INF)
+            hi.nan_to_num_(nan=INF, posinf=INF, neginf=-INF)
+        tn = lo.amax(0).clamp_min_(0)  # (W, P)
+        # tn <= t_far * scale and tn < bound, as one comparison.
+        tf = torch.minimum(hi.amin(0).mul_(scale), torch.nextafter(bound.index_select(0, pr), neg_inf))
+        hit = tn <= tf
+        r = ref.index_select(1, pn)
+        if nearest:  # the nearest hit inner child of each pair (one pair per ray in the probe)
+            k = torch.where(hit & (r >= 0), tn, INF).argmin(0)
+        f = hit.view(-1).nonzero().squeeze(1)  # hit slots, slot-major
+        p = f % P
+        fr = pr.index_select(0, p)
+        fref = r.view(-1).index_select(0, f)
+        # -- triangles of the hit triangle slots -------------------------------------------
+        lt = (fref <= -2).nonzero().squeeze(1)
+        if lt.numel():
+            lr = fr.index_select(0, lt)
+            j = -2 - fref.index_select(0, lt)
+            t, _, _ = tris._tri(o.index_select(0, lr), d.index_select(0, lr), j)
+            # Strictly nearer than the best so far (or t_max); degenerate triangles never hit.
+            ok = (t < best_t.index_select(0, lr)) & ~tris.degenerate.index_select(0, j)
+            lr, j, t = lr[ok], j[ok], t[ok]
+            best_t.scatter_reduce_(0, lr, t, "amin")
+            won = t == best_t.index_select(0, lr)
+            best_j.index_put_((lr[won],), j[won])  # ties: any one of the equal hits
+            if any_hit:
+                bound.index_fill_(0, lr, 0.0)
+        # -- inner children still nearer than their ray's bound -----------------------------
+        keep = (fref >= 0) & (tn.view(-1).index_select(0, f) < bound.index_select(0, fr))
+        if not nearest:
+            i = keep.nonzero().squeeze(1)
+            return fr.index_select(0, i), fref.index_select(0, i), None
+        chosen = f // P == k.index_select(0, p)
+        i = (keep & chosen).nonzero().squeeze(1)
+        dfr = (keep & ~chosen).nonzero().squeeze(1)
+        later = (fr.index_select(0, dfr), fref.index_select(0, dfr), tn.view(-1).index_select(0, f.index_select(0, dfr)))
+        return fr.index_select(0, i), fref.index_select(0, i), later
+
+    pr = torch.arange(N, device=dev)
+    pn = torch.zeros(N, dtype=torch.int64, device=dev)
+    if probe:
+        deferred = []
+        while pr.numel():
+            pr, pn, later = step(pr, pn, True)
+            deferred.append(later)
+        pr, pn, tn = (torch.cat(x) for x in zip(*deferred))
+        i = (tn < bound.index_select(0, pr)).nonzero().squeeze(1)
+        pr, pn = pr.index_select(0, i), pn.index_select(0, i)
+    while pr.numel():
+        pr, pn, _ = step(pr, pn, False)
+    hit = best_j >= 0
+    if bool(hit.any()):
+        # Barycentrics of the winning triangle (the same test, so they match its t).
+        rh = hit.nonzero().squeeze(1)
+        _, b1, b2 = tris._tri(o.index_select(0, rh), d.index_select(0, rh), best_j.index_select(0, rh))
+        best_b[rh] = torch.stack([b1, b2], 1)
+    return best_t, best_j, best_b
