@@ -2,8 +2,9 @@
 """Ray-query throughput (Mrays/s) and build time per accelerator and mesh size.
 
 Backends: brute (small meshes only, on a ray subsample), torch BVH (``torch``: the
-device's default traversal variant, masked on CUDA and subsets on CPU; ``torch_subset``
-and ``torch_masked`` force one), embree (CPU, through
+device's default traversal, ``bvh.default_variant``; ``torch_wavefront``,
+``torch_sweep``, ``torch_subset`` and ``torch_masked`` force one, ``--width`` sets the
+wide-node width of the first two), embree (CPU, through
 the torchpt intersector) and raw embreex (the same Embree scene called directly on numpy
 arrays, to show the torch-side overhead), triton (CUDA). Ray sets: primary rays (a
 pinhole camera framing the mesh, RES x RES) and incoherent rays (origins uniform in the
@@ -11,6 +12,7 @@ mesh's box, uniform directions). Closest hit throughout.
 
     python scripts/bench_accel.py --device cpu --quick --out bench_accel_cpu.json
     python scripts/bench_accel.py --device cuda --quick --out bench_accel_cuda.json
+    python scripts/bench_accel.py --device cuda --meshes dragon_871k --backends torch_wavefront,torch_sweep --width 8
 
 Prints a table; writes JSON with --out and a log-log plot (time per ray vs triangle
 count) with --plot when matplotlib imports.
@@ -69,6 +71,8 @@ def main(argv=None):
     ap.add_argument("--incoherent", type=int, default=None, help="incoherent ray count (default 2^20)")
     ap.add_argument("--reps", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
+    ap.add_argument("--width", type=int, default=None,
+                    help="wide-node width of torch_wavefront / torch_sweep (default: bvh.default_width)")
     ap.add_argument("--brute-pairs", type=float, default=None, help="max (ray, triangle) pairs for brute force")
     ap.add_argument("--out", default=None, help="JSON results")
     ap.add_argument("--plot", default=None, help="PNG: time per ray vs triangle count (needs matplotlib)")
@@ -95,7 +99,7 @@ def main(argv=None):
         if not embree.available():
             backends = [b for b in backends if b not in ("embree", "embreex")]
 
-    from torchpt.geometry.bvh import BVHIntersector, build_bvh
+    from torchpt.geometry.bvh import BVHIntersector, build_bvh, default_variant, default_width
     from torchpt.geometry.intersect import BruteForce
 
     rows = []
@@ -113,7 +117,7 @@ def main(argv=None):
             if backend == "brute":
                 acc = BruteForce(sc)
                 query = acc.closest_hit
-            elif backend in ("torch", "torch_subset", "torch_masked", "triton"):
+            elif backend in ("torch", "torch_wavefront", "torch_sweep", "torch_subset", "torch_masked", "triton"):
                 sync(dev)
                 t0 = time.perf_counter()
                 bvh = build_bvh(sc.triangles.vertices)
@@ -124,8 +128,16 @@ def main(argv=None):
                     acc = BVHIntersector.__new__(BVHIntersector)
                     acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 20
                     acc.tris = TriangleBVH(sc.triangles.vertices, bvh=bvh)
-                    # torch: the device's default variant; torch_subset / torch_masked force one.
-                    acc.tris.masked = {"torch_subset": False, "torch_masked": True}.get(backend)
+                    # torch: the device's default variant; torch_<variant> forces one.
+                    acc.tris.variant = None if backend == "torch" else backend[len("torch_"):]
+                    acc.tris.width = a.width
+                    if (acc.tris.variant or default_variant(dev)) in ("wavefront", "sweep"):
+                        # The wide collapse is part of the build.
+                        sync(dev)
+                        t0 = time.perf_counter()
+                        acc.tris.wide(a.width or default_width(dev))
+                        sync(dev)
+                        build_s += time.perf_counter() - t0
                 else:
                     from torchpt.geometry.bvh_triton import TritonTriangles
                     acc = BVHIntersector.__new__(BVHIntersector)
@@ -133,6 +145,10 @@ def main(argv=None):
                     acc.tris = TritonTriangles(sc.triangles.vertices, bvh)
                 query = acc.closest_hit
                 extra = {"nodes": bvh.num_nodes, "depth": bvh.depth, "sah": round(bvh.sah_cost(), 2)}
+                if backend.startswith("torch"):
+                    extra["variant"] = acc.tris.variant or default_variant(dev)
+                    if extra["variant"] in ("wavefront", "sweep"):
+                        extra["width"] = a.width or default_width(dev)
             elif backend in ("embree", "embreex"):
                 import numpy as np
                 from torchpt.geometry.embree import EmbreeIntersector
@@ -165,7 +181,7 @@ def main(argv=None):
                 if backend.startswith("torch") or backend == "triton":
                     row.update(extra)
                 rows.append(row)
-                print(f"{name:12s} {T:8d} {backend:8s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "
+                print(f"{name:12s} {T:8d} {backend:15s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "
                       f"{row['mrays_s']:9.3f} Mrays/s", flush=True)
             del acc
         del sc

@@ -1,18 +1,22 @@
 #!/usr/bin/env python
-"""On CUDA: Triton traversal == torch BVH traversal == brute force, for real meshes.
+"""On CUDA: Triton traversal == torch BVH traversals == brute force, for real meshes.
 
 For the bunny and dragon_48k, with random (incoherent) rays and camera rays: the GPU
 build passes ``check_invariants``; closest hits agree (identical hit masks, t to 1e-5
 relative, triangle ids equal except exact ties; Triton vs torch: at most 2 rays per
 100k may differ, from FMA rounding at shared edges);
-any-hit agrees; ``make_intersector(scene, 'auto')`` picks Triton. Prints PASS/FAIL per
-check and exits non-zero on any FAIL.
+any-hit agrees; ``make_intersector(scene, 'auto')`` picks Triton. Every torch traversal
+(``--variants``, default: wavefront and sweep at widths 4 and 8, and masked) is checked
+against brute force (closest and any-hit, on a subsample) and against the device's
+default traversal (all rays), and timed. Prints PASS/FAIL per check and exits non-zero
+on any FAIL.
 
     python scripts/check_accel_cuda.py            # ~1 min on an H100, most of it Triton JIT + loading
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import sys
 import time
@@ -48,6 +52,8 @@ def main():
     ap.add_argument("--res", type=int, default=512)
     ap.add_argument("--brute", type=int, default=16384, help="rays checked against brute force")
     ap.add_argument("--meshes", default="bunny.obj,dragon_48k.ply")
+    ap.add_argument("--variants", default="wavefront:4,wavefront:8,sweep:4,sweep:8,masked",
+                    help="torch traversals to check, VARIANT[:WIDTH] (see bvh.VARIANTS)")
     a = ap.parse_args()
     dev = torch.device(a.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
@@ -108,7 +114,22 @@ def main():
             report(f"{mesh} {kind} any-hit(inf) == closest hit mask",
                    torch.equal(tri.any_hit(o, d, torch.full_like(tm, float("inf"))), h_tri.hit))
             n = o.shape[0]
-            for name, q in (("torch", tor), ("triton", tri)):
+            variants = []
+            for v in a.variants.split(","):
+                name, _, width = v.partition(":")
+                acc = copy.copy(tor)  # same tree, same spheres; only the traversal differs
+                acc.tris = copy.copy(tor.tris)
+                acc.tris.variant, acc.tris.width = name, int(width) if width else None
+                variants.append((f"torch {v}", acc))
+                h = acc.closest_hit(o, d)
+                r = compare_hits(h_tor, h)
+                report(f"{mesh} {kind} torch {v} == torch default (closest)", r["ok"], str(r))
+                r = compare_hits(h_bf, h.select(sub))
+                report(f"{mesh} {kind} torch {v} == brute (closest, subsample)", r["ok"], str(r))
+                a_v = acc.any_hit(o, d, tm)
+                report(f"{mesh} {kind} torch {v} any-hit == brute", torch.equal(a_bf, a_v[sub]),
+                       f"{int((a_bf != a_v[sub]).sum())} differ")
+            for name, q in [("torch", tor), ("triton", tri)] + variants:
                 sync()
                 t0 = time.perf_counter()
                 q.closest_hit(o, d)

@@ -277,10 +277,15 @@ class TriangleBVH:
         self.bvh = bvh if bvh is not None else build_bvh(vertices, **build_kw)
         v = vertices[self.bvh.prim_index]
         self.v = v  # (T, 3, 3) in leaf order; the watertight test wants the corners themselves
-        self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.watertight = watertight
         self.T = int(vertices.shape[0])
         self.degenerate = kernels.degenerate_triangles(v)  # (T,) leaf order: never hit
+        # What the triangle test reads, one row per triangle (leaf order) so a test gathers
+        # one row: the corners (watertight) or v0 and the edges e1, e2 (Moller-Trumbore).
+        # Degenerate triangles get NaN rows: every comparison of either test is then false,
+        # so they are never hit even where no mask is applied (as in the Triton kernel).
+        rows = v.reshape(-1, 9) if watertight else torch.cat([v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]], 1)
+        self.tri_rows = torch.where(self.degenerate[:, None], float("nan"), rows).contiguous()
         self.masked: bool | None = None  # legacy switch: True = "masked", False = "subset"
         self.variant: str | None = None  # traversal (see VARIANTS); None: the device's default
         self.width: int | None = None  # wide-node width of "wavefront"/"sweep"; None: the device's default
@@ -292,10 +297,10 @@ class TriangleBVH:
         self.child_min, self.child_max = b.node_min[kids], b.node_max[kids]  # (Nn, 2, 3)
 
     def _tri(self, o, d, j):
-        """(t, b1, b2) of rays o, d (n, 1, 3) against leaf-order triangles j (n, L)."""
-        if self.watertight:
-            return kernels.ray_triangle_watertight(o, d, self.v[j, 0], self.v[j, 1], self.v[j, 2])
-        return kernels.ray_triangle(o, d, self.v0[j], self.e1[j], self.e2[j])
+        """(t, b1, b2) of rays o, d (..., 3) against leaf-order triangles j (...), e.g. (n, 1, 3) and (n, L)."""
+        r = self.tri_rows.index_select(0, j.reshape(-1)).view(*j.shape, 9)
+        test = kernels.ray_triangle_watertight if self.watertight else kernels.ray_triangle
+        return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
 
     def wide(self, width: int) -> "WideBVH":
         """The ``width``-wide collapse of the tree (built once per width)."""

@@ -42,6 +42,19 @@ import torch
 INF = float("inf")
 
 
+def _nonzero(mask: torch.Tensor) -> torch.Tensor:
+    """Flat indices (int64) of the True entries of ``mask``, in order.
+
+    On the CPU through numpy: ``torch.nonzero`` there costs ~4 ns per input element
+    (torch 2.13, one thread), ``numpy.flatnonzero`` ~0.6 ns, and the traversal compacts
+    a few masks per step. On other devices ``torch.nonzero`` (one host sync).
+    """
+    if mask.device.type == "cpu":
+        import numpy as np
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return mask.reshape(-1).nonzero().squeeze(1)
+
+
 @dataclass
 class WideBVH:
     """A W-wide BVH of Nw nodes (root 0) over triangles in leaf order.
@@ -167,6 +180,7 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     W = wide.width
     box = wide.box if wide.box.dtype == dt else wide.box.to(dt)
     ref = wide.ref
+    Nw = wide.num_nodes
     inv = 1.0 / d
     oT, iT = o.t().contiguous(), inv.t().contiguous()
     # A direction component 0 gives (b - o) * inf = NaN where the origin lies on a slab
@@ -181,6 +195,7 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     def step(pr, pn, nearest):
         """Expand pairs (pr ray, pn node): test child boxes and triangles; return the new pairs."""
         P = pr.numel()
+        # -- all W child boxes of every pair (in place where possible: fewer fresh pages) ----
         b = box.index_select(1, pn).view(2, 3, W, P)
         b.sub_(oT.index_select(1, pr).view(1, 3, 1, P)).mul_(iT.index_select(1, pr).view(1, 3, 1, P))
         lo = torch.minimum(b[0], b[1])
@@ -189,39 +204,43 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
             lo.nan_to_num_(nan=-INF, posinf=INF, neginf=-INF)
             hi.nan_to_num_(nan=INF, posinf=INF, neginf=-INF)
         tn = lo.amax(0).clamp_min_(0)  # (W, P)
+        tf = hi.amin(0).mul_(scale)
         # tn <= t_far * scale and tn < bound, as one comparison.
-        tf = torch.minimum(hi.amin(0).mul_(scale), torch.nextafter(bound.index_select(0, pr), neg_inf))
-        hit = tn <= tf
-        r = ref.index_select(1, pn)
-        if nearest:  # the nearest hit inner child of each pair (one pair per ray in the probe)
-            k = torch.where(hit & (r >= 0), tn, INF).argmin(0)
-        f = hit.view(-1).nonzero().squeeze(1)  # hit slots, slot-major
-        p = f % P
+        torch.minimum(tf, torch.nextafter(bound.index_select(0, pr), neg_inf), out=tf)
+        f = _nonzero(tn <= tf)  # hit slots, slot-major: f = slot * P + pair
+        slot = f // P
+        p = f - slot * P
         fr = pr.index_select(0, p)
-        fref = r.view(-1).index_select(0, f)
+        fn = pn.index_select(0, p)
+        fref = ref.view(-1).index_select(0, slot * Nw + fn)  # only the hit slots' references
+        ftn = tn.view(-1).index_select(0, f)
         # -- triangles of the hit triangle slots -------------------------------------------
-        lt = (fref <= -2).nonzero().squeeze(1)
+        lt = _nonzero(fref <= -2)
         if lt.numel():
             lr = fr.index_select(0, lt)
             j = -2 - fref.index_select(0, lt)
             t, _, _ = tris._tri(o.index_select(0, lr), d.index_select(0, lr), j)
-            # Strictly nearer than the best so far (or t_max); degenerate triangles never hit.
-            ok = (t < best_t.index_select(0, lr)) & ~tris.degenerate.index_select(0, j)
-            lr, j, t = lr[ok], j[ok], t[ok]
+            # Strictly nearer than the best so far (or t_max); degenerate triangles have NaN
+            # rows in ``tri_rows``, so their t is inf.
+            ok = t < best_t.index_select(0, lr)
+            t = torch.where(ok, t, INF)
             best_t.scatter_reduce_(0, lr, t, "amin")
-            won = t == best_t.index_select(0, lr)
-            best_j.index_put_((lr[won],), j[won])  # ties: any one of the equal hits
+            won = _nonzero(ok & (t == best_t.index_select(0, lr)))
+            rw = lr.index_select(0, won)
+            best_j.index_put_((rw,), j.index_select(0, won))  # ties: any one of the equal hits
             if any_hit:
-                bound.index_fill_(0, lr, 0.0)
+                bound.index_fill_(0, rw, 0.0)
         # -- inner children still nearer than their ray's bound -----------------------------
-        keep = (fref >= 0) & (tn.view(-1).index_select(0, f) < bound.index_select(0, fr))
+        keep = (fref >= 0) & (ftn < bound.index_select(0, fr))
         if not nearest:
-            i = keep.nonzero().squeeze(1)
+            i = _nonzero(keep)
             return fr.index_select(0, i), fref.index_select(0, i), None
-        chosen = f // P == k.index_select(0, p)
-        i = (keep & chosen).nonzero().squeeze(1)
-        dfr = (keep & ~chosen).nonzero().squeeze(1)
-        later = (fr.index_select(0, dfr), fref.index_select(0, dfr), tn.view(-1).index_select(0, f.index_select(0, dfr)))
+        # Probe: follow the nearest kept child of each pair, defer the others.
+        near = torch.full((P,), INF, device=dev, dtype=dt).scatter_reduce_(0, p, torch.where(keep, ftn, INF), "amin")
+        chosen = keep & (ftn == near.index_select(0, p))
+        i = _nonzero(chosen)
+        dfr = _nonzero(keep & ~chosen)
+        later = (fr.index_select(0, dfr), fref.index_select(0, dfr), ftn.index_select(0, dfr))
         return fr.index_select(0, i), fref.index_select(0, i), later
 
     pr = torch.arange(N, device=dev)
@@ -232,14 +251,14 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
             pr, pn, later = step(pr, pn, True)
             deferred.append(later)
         pr, pn, tn = (torch.cat(x) for x in zip(*deferred))
-        i = (tn < bound.index_select(0, pr)).nonzero().squeeze(1)
+        i = _nonzero(tn < bound.index_select(0, pr))
         pr, pn = pr.index_select(0, i), pn.index_select(0, i)
     while pr.numel():
         pr, pn, _ = step(pr, pn, False)
     hit = best_j >= 0
     if bool(hit.any()):
         # Barycentrics of the winning triangle (the same test, so they match its t).
-        rh = hit.nonzero().squeeze(1)
+        rh = _nonzero(hit)
         _, b1, b2 = tris._tri(o.index_select(0, rh), d.index_select(0, rh), best_j.index_select(0, rh))
         best_b[rh] = torch.stack([b1, b2], 1)
     return best_t, best_j, best_b
