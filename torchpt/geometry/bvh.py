@@ -18,17 +18,21 @@ Children of node i are ``left[i]`` and ``left[i] + 1`` (``left = -1`` for a leaf
 
 The build runs in torch on the triangles' device, so the same code builds on CUDA.
 
-Traversal (:class:`BVHIntersector`): a wavefront over rays, each with a current node and
-a stack tensor (N, depth) of (node, t_near). Every iteration each live ray handles its
-node: an inner node's two child boxes are tested (pruned by the ray's best t), the ray
-moves to the nearer child hit and pushes the farther one; a leaf's triangles are tested
-together. After a leaf or a double miss the ray pops, skipping entries no nearer than
-its best hit; rays with empty stacks drop out. There is no Python loop over rays or
-nodes, only over iterations. Degenerate triangles (collinear corners) are never hit.
+Traversal (:class:`TriangleBVH`, :data:`VARIANTS`): by default a wavefront of (ray,
+node) pairs over a W-wide collapse of this tree, one tree level per step
+(:mod:`torchpt.geometry.bvh_wide`). The per-node traversals are kept beside it: a
+wavefront over rays, each with a current node and a stack tensor (N, depth) of (node,
+t_near). Every iteration each live ray handles its node: an inner node's two child
+boxes are tested (pruned by the ray's best t), the ray moves to the nearer child hit
+and pushes the farther one; a leaf's triangles are tested together. After a leaf or a
+double miss the ray pops, skipping entries no nearer than its best hit; rays with empty
+stacks drop out. There is no Python loop over rays or nodes, only over iterations (or
+steps). Degenerate triangles (collinear corners) are never hit.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -253,23 +257,32 @@ VARIANTS = ("wavefront", "sweep", "subset", "masked")
 def default_variant(device) -> str:
     """The traversal :meth:`TriangleBVH.query` uses on ``device`` unless told otherwise.
 
-    ``wavefront`` everywhere: on the CPU it is 2-4x faster than ``subset`` (the best of
-    the per-node traversals there), on CUDA it needs ~60x fewer launches and host syncs
-    than ``masked`` (docs/PERFORMANCE_accel.md).
+    CPU: ``wavefront`` (probe, then sweep), 3-5x faster than ``subset``, the fastest of
+    the per-node traversals there (docs/PERFORMANCE_accel.md). Other devices: ``sweep``,
+    which takes the fewest steps (about the wide tree's depth), so the fewest kernel
+    launches and host syncs; ``masked`` (one node per ray per iteration) was launch-bound
+    at 3.3 Mrays/s on an H100. ``scripts/bench_accel.py --backends
+    torch_wavefront,torch_sweep`` compares them on a device.
     """
-    return "wavefront"
+    return "wavefront" if torch.device(device).type == "cpu" else "sweep"
 
 
 def default_width(device) -> int:
-    """Wide-node width of the wavefront traversals on ``device`` (docs/accel.md)."""
-    return 4
+    """Wide-node width of the wavefront traversals on ``device`` (docs/accel.md).
+
+    CPU: 4 (widths 3 to 6 measured within 5 %; 8 is ~10 % slower: more box tests per
+    ray). Other devices: 8, the shallowest tree (fewest steps, so fewest launches).
+    """
+    return 4 if torch.device(device).type == "cpu" else 8
 
 
 class TriangleBVH:
     """Closest- and any-hit queries against triangles through a :class:`BVH` (torch).
 
-    Triangles are stored in leaf order (v0 and edges), so a leaf is a contiguous slice.
-    ``watertight`` selects the Woop–Benthin–Wald test over Möller–Trumbore.
+    Triangles are stored in leaf order (``tri_rows``), so a leaf is a contiguous slice.
+    ``watertight`` selects the Woop–Benthin–Wald test over Möller–Trumbore. The
+    traversal is chosen per query (see :meth:`query`), or for all queries by setting
+    ``variant``, ``width`` and ``dense``.
     """
 
     def __init__(self, vertices: torch.Tensor, bvh: BVH | None = None, watertight: bool = False,
@@ -289,12 +302,17 @@ class TriangleBVH:
         self.masked: bool | None = None  # legacy switch: True = "masked", False = "subset"
         self.variant: str | None = None  # traversal (see VARIANTS); None: the device's default
         self.width: int | None = None  # wide-node width of "wavefront"/"sweep"; None: the device's default
+        self.dense: bool | None = None  # their masked (sync-free) leaf tests; None: off on CPU, on elsewhere
         self._wide: dict = {}  # width -> WideBVH, collapsed on first use
-        # Both children's boxes stored with the parent: one gather per inner-node visit.
+
+    @functools.cached_property
+    def _child_boxes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both children's boxes stored with the parent (Nn, 2, 3) each, for the per-node
+        traversals: one gather per inner-node visit."""
         b = self.bvh
-        kids = torch.where(b.left >= 0, b.left, 0)[:, None] + torch.arange(2, device=vertices.device)
+        kids = torch.where(b.left >= 0, b.left, 0)[:, None] + torch.arange(2, device=b.left.device)
         kids = kids.clamp_max(b.num_nodes - 1)
-        self.child_min, self.child_max = b.node_min[kids], b.node_max[kids]  # (Nn, 2, 3)
+        return b.node_min[kids], b.node_max[kids]
 
     def _tri(self, o, d, j):
         """(t, b1, b2) of rays o, d (..., 3) against leaf-order triangles j (...), e.g. (n, 1, 3) and (n, L)."""
@@ -338,7 +356,7 @@ class TriangleBVH:
             from torchpt.geometry.bvh_wide import wavefront_query
             w = width or self.width or default_width(o.device)
             best_t, best_j, best_b = wavefront_query(self, self.wide(w), o, d, t_max, any_hit,
-                                                     probe=variant == "wavefront")
+                                                     probe=variant == "wavefront", dense=self.dense)
             return self._finish(best_t, best_j, best_b, t_max)
         if variant == "masked":
             best_t, best_j, best_b = self._query_masked(o, d, t_max, any_hit)
@@ -361,7 +379,7 @@ class TriangleBVH:
         live = torch.nonzero(h & (tn < best_t)).squeeze(1)
         L = bvh.max_leaf
         ar_L = torch.arange(L, device=dev)
-        cmin, cmax = self.child_min, self.child_max
+        cmin, cmax = self._child_boxes
         left, lstart, lcount = bvh.left, bvh.leaf_start, bvh.leaf_count
         Tm1 = self.T - 1
         while live.numel():
@@ -537,7 +555,8 @@ def _masked_query(self: TriangleBVH, o, d, t_max, any_hit):
         BB = torch.where(better[:, None], torch.stack([b1.gather(1, k[:, None]).squeeze(1),
                                                        b2.gather(1, k[:, None]).squeeze(1)], 1), BB)
         # -- inner branch: near child next, far child pushed when both are hit ---------------
-        t0, _, hc = kernels.ray_aabb(O[:, None], I[:, None], self.child_min[CUR], self.child_max[CUR])
+        cmin, cmax = self._child_boxes
+        t0, _, hc = kernels.ray_aabb(O[:, None], I[:, None], cmin[CUR], cmax[CUR])
         hc = hc & (t0 < BT[:, None]) & inner[:, None]
         both = hc[:, 0] & hc[:, 1]
         go = hc[:, 0] | hc[:, 1]

@@ -30,7 +30,8 @@ ray visits. Two phases (``probe=True``):
 
 ``probe=False`` is the plain breadth-first sweep from the root (fewer steps, more
 pairs). Any-hit stops a ray at its first hit: its culling bound drops to 0.
-Host syncs: the ``nonzero`` calls, three or four per step, none per node visited.
+Host syncs: the ``nonzero`` calls, two per step on the GPU (three in the probe), none
+per node visited.
 """
 
 from __future__ import annotations
@@ -164,12 +165,15 @@ def collapse(bvh, leaf_vertices: torch.Tensor, width: int = 4) -> WideBVH:
 
 
 def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None,
-                    any_hit: bool = False, probe: bool = True):
+                    any_hit: bool = False, probe: bool = True, dense: bool | None = None):
     """Closest (or any) hit of rays o, d (N, 3) through ``wide``, triangles of ``tris``.
 
-    ``tris`` is the :class:`~torchpt.geometry.bvh.TriangleBVH` (its ``_tri`` test, the
-    degenerate mask, leaf order). Returns (best_t, best_j, best_b) with leaf-order
-    triangle ids, as the other traversals of ``TriangleBVH`` do.
+    ``tris`` is the :class:`~torchpt.geometry.bvh.TriangleBVH` (its ``_tri`` test and
+    ``tri_rows``, leaf order). Returns (best_t, best_j, best_b) with leaf-order triangle
+    ids, as the other traversals of ``TriangleBVH`` do. ``dense`` (default: off on the
+    CPU, on elsewhere) tests the triangle slots among all hit slots under a mask and
+    records winners with a scatter instead of compacting them: two host syncs per step
+    fewer, for some wasted triangle tests.
     """
     from torchpt.geometry.bvh import _no_hits
     N = o.shape[0]
@@ -178,6 +182,8 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     if N == 0:
         return best_t, best_j, best_b
     W = wide.width
+    if dense is None:
+        dense = dev.type != "cpu"
     box = wide.box if wide.box.dtype == dt else wide.box.to(dt)
     ref = wide.ref
     Nw = wide.num_nodes
@@ -191,6 +197,36 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     # Culling bound: best t for closest hit; for any-hit it drops to 0 once a ray has a hit.
     bound = best_t if not any_hit else best_t.clone()
     neg_inf = torch.tensor(-INF, device=dev, dtype=dt)
+
+    def leaf_hits(lr, is_tri, j):
+        """Test rays ``lr`` against leaf-order triangles ``j``; lower best t, record the winners.
+
+        ``is_tri`` None: every entry is a triangle (compacted on the host: the CPU way);
+        else a mask, with the non-triangle entries tested against triangle 0 and ignored
+        (no host sync: the GPU way).
+        """
+        if is_tri is not None:
+            j = torch.where(is_tri, j, 0)
+        t, _, _ = tris._tri(o.index_select(0, lr), d.index_select(0, lr), j)
+        # Strictly nearer than the best so far (or t_max); degenerate triangles have NaN
+        # rows in ``tri_rows``, so their t is inf.
+        ok = t < best_t.index_select(0, lr)
+        if is_tri is not None:
+            ok &= is_tri
+        t = torch.where(ok, t, INF)
+        best_t.scatter_reduce_(0, lr, t, "amin")
+        won = ok & (t == best_t.index_select(0, lr))  # ties: any one of the equal hits
+        if is_tri is None:
+            w = _nonzero(won)
+            rw = lr.index_select(0, w)
+            best_j.index_put_((rw,), j.index_select(0, w))
+            if any_hit:
+                bound.index_fill_(0, rw, 0.0)
+        else:
+            jw = torch.full_like(best_j, -1).scatter_reduce_(0, lr, torch.where(won, j, -1), "amax")
+            torch.where(jw >= 0, jw, best_j, out=best_j)
+            if any_hit:
+                bound.masked_fill_(jw >= 0, 0.0)
 
     def step(pr, pn, nearest):
         """Expand pairs (pr ray, pn node): test child boxes and triangles; return the new pairs."""
@@ -214,22 +250,13 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
         fn = pn.index_select(0, p)
         fref = ref.view(-1).index_select(0, slot * Nw + fn)  # only the hit slots' references
         ftn = tn.view(-1).index_select(0, f)
-        # -- triangles of the hit triangle slots -------------------------------------------
-        lt = _nonzero(fref <= -2)
-        if lt.numel():
-            lr = fr.index_select(0, lt)
-            j = -2 - fref.index_select(0, lt)
-            t, _, _ = tris._tri(o.index_select(0, lr), d.index_select(0, lr), j)
-            # Strictly nearer than the best so far (or t_max); degenerate triangles have NaN
-            # rows in ``tri_rows``, so their t is inf.
-            ok = t < best_t.index_select(0, lr)
-            t = torch.where(ok, t, INF)
-            best_t.scatter_reduce_(0, lr, t, "amin")
-            won = _nonzero(ok & (t == best_t.index_select(0, lr)))
-            rw = lr.index_select(0, won)
-            best_j.index_put_((rw,), j.index_select(0, won))  # ties: any one of the equal hits
-            if any_hit:
-                bound.index_fill_(0, rw, 0.0)
+        # -- triangles of the hit triangle slots; lower each ray's best t ------------------
+        if dense:
+            leaf_hits(fr, fref <= -2, -2 - fref)
+        else:
+            lt = _nonzero(fref <= -2)
+            if lt.numel():
+                leaf_hits(fr.index_select(0, lt), None, -2 - fref.index_select(0, lt))
         # -- inner children still nearer than their ray's bound -----------------------------
         keep = (fref >= 0) & (ftn < bound.index_select(0, fr))
         if not nearest:
@@ -255,10 +282,14 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
         pr, pn = pr.index_select(0, i), pn.index_select(0, i)
     while pr.numel():
         pr, pn, _ = step(pr, pn, False)
+    # Barycentrics of each ray's winning triangle (the same test, so they match its t).
     hit = best_j >= 0
-    if bool(hit.any()):
-        # Barycentrics of the winning triangle (the same test, so they match its t).
+    if dense:
+        _, b1, b2 = tris._tri(o, d, best_j.clamp_min(0))
+        best_b = torch.where(hit[:, None], torch.stack([b1, b2], 1), 0.0)
+    else:
         rh = _nonzero(hit)
-        _, b1, b2 = tris._tri(o.index_select(0, rh), d.index_select(0, rh), best_j.index_select(0, rh))
-        best_b[rh] = torch.stack([b1, b2], 1)
+        if rh.numel():
+            _, b1, b2 = tris._tri(o.index_select(0, rh), d.index_select(0, rh), best_j.index_select(0, rh))
+            best_b[rh] = torch.stack([b1, b2], 1)
     return best_t, best_j, best_b
