@@ -7,8 +7,8 @@ import torch
 
 from torchpt.errors import TorchptError
 
-from torchpt.geometry.accel_testing import (camera_rays, compare_hits, load_mesh_scene, mesh_scene,
-                                            random_rays, scene_bounds)
+from torchpt.geometry.accel_testing import (camera_rays, compare_hits, flat_grid, load_mesh_scene, mesh_scene,
+                                            random_rays, scene_bounds, soup)
 from torchpt.geometry.bvh import BVHIntersector, build_bvh, check_invariants
 from torchpt.geometry.intersect import BruteForce, make_intersector, resolve_accel
 from torchpt.geometry.transforms import trs
@@ -16,15 +16,6 @@ from torchpt.scene import SceneBuilder
 
 ASSETS = Path(__file__).resolve().parents[2].parent / "shared" / "assets"
 BUNNY = ASSETS / "bunny.obj"
-
-
-def soup(n=300, seed=1):
-    """Random triangles of mixed sizes in the unit cube (overlapping, intersecting)."""
-    g = torch.Generator().manual_seed(seed)
-    c = torch.rand(n, 1, 3, generator=g, dtype=torch.float64)
-    size = 0.02 + 0.2 * torch.rand(n, 1, 1, generator=g, dtype=torch.float64) ** 2
-    v = c + size * torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
-    return v.reshape(-1, 3), torch.arange(3 * n).reshape(n, 3)
 
 
 @pytest.fixture(scope="module")
@@ -37,17 +28,6 @@ def bunny():
 @pytest.fixture(scope="module")
 def soup_scene():
     return mesh_scene(*soup())
-
-
-def flat_grid(n=8):
-    """An n x n grid of squares in the plane z = 0: every node box has zero z extent."""
-    xs = torch.linspace(0, 1, n + 1, dtype=torch.float64)
-    X, Y = torch.meshgrid(xs, xs, indexing="ij")
-    v = torch.stack([X.reshape(-1), Y.reshape(-1), torch.zeros((n + 1) ** 2, dtype=torch.float64)], 1)
-    i = torch.arange(n)
-    a = (i[:, None] * (n + 1) + i[None, :]).reshape(-1)
-    f = torch.cat([torch.stack([a, a + n + 1, a + n + 2], 1), torch.stack([a, a + n + 2, a + 1], 1)])
-    return v, f
 
 
 class TestBuild:
@@ -183,6 +163,20 @@ class TestTraversal:
         assert bool((got.prim >= sc.triangles.vertices.shape[0]).any())  # some sphere hits
         tm = torch.rand(1500, generator=torch.Generator().manual_seed(9)) * 2
         assert torch.equal(BVHIntersector(sc).any_hit(o, d, tm), BruteForce(sc).any_hit(o, d, tm))
+
+    @pytest.mark.parametrize("variant", ["subset", "masked"])
+    @pytest.mark.parametrize("watertight", [False, True])
+    def test_per_node_traversals(self, bunny, soup_scene, variant, watertight):
+        """The per-node traversals (no longer the default) against brute force."""
+        for sc, (o, d) in ((bunny, random_rays(*scene_bounds(bunny), 800, seed=17)),
+                           (soup_scene, camera_rays(*scene_bounds(soup_scene), 24))):
+            ref = BruteForce(sc, watertight=watertight).closest_hit(o, d)
+            acc = BVHIntersector(sc, watertight=watertight)
+            acc.tris.variant = variant
+            r = compare_hits(ref, acc.closest_hit(o, d))
+            assert r["ok"], r
+            tm = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(18)) * 0.5
+            assert torch.equal(acc.any_hit(o, d, tm), BruteForce(sc, watertight=watertight).any_hit(o, d, tm))
 
     @pytest.mark.parametrize("any_hit", [False, True])
     def test_masked_equals_subset(self, bunny, any_hit):

@@ -31,6 +31,26 @@ def load_mesh_scene(path, device="cpu", dtype=torch.float32) -> Scene:
     return mesh_scene(np.asarray(m.vertices), np.asarray(m.faces), device, dtype, name=str(path))
 
 
+def soup(n=300, seed=1):
+    """Random triangles of mixed sizes in the unit cube (overlapping, intersecting)."""
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(n, 1, 3, generator=g, dtype=torch.float64)
+    size = 0.02 + 0.2 * torch.rand(n, 1, 1, generator=g, dtype=torch.float64) ** 2
+    v = c + size * torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
+    return v.reshape(-1, 3), torch.arange(3 * n).reshape(n, 3)
+
+
+def flat_grid(n=8):
+    """An n x n grid of squares in the plane z = 0: every node box has zero z extent."""
+    xs = torch.linspace(0, 1, n + 1, dtype=torch.float64)
+    X, Y = torch.meshgrid(xs, xs, indexing="ij")
+    v = torch.stack([X.reshape(-1), Y.reshape(-1), torch.zeros((n + 1) ** 2, dtype=torch.float64)], 1)
+    i = torch.arange(n)
+    a = (i[:, None] * (n + 1) + i[None, :]).reshape(-1)
+    f = torch.cat([torch.stack([a, a + n + 1, a + n + 2], 1), torch.stack([a, a + n + 2, a + 1], 1)])
+    return v, f
+
+
 def scene_bounds(scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
     v = scene.triangles.vertices.reshape(-1, 3)
     return v.amin(0), v.amax(0)

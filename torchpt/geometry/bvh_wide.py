@@ -110,10 +110,11 @@ def _single_triangle_leaves(bvh, v):
     return left, start, torch.cat(mins), torch.cat(maxs)
 
 
-def collapse(bvh, leaf_vertices: torch.Tensor, width: int = 4) -> WideBVH:
+def collapse(bvh, leaf_vertices: torch.Tensor, width: int = 4, check: bool = False) -> WideBVH:
     """The W-wide BVH (``width`` >= 2) over the leaf order of the binary ``bvh``.
 
     ``leaf_vertices`` (T, 3, 3): the triangles in leaf order (``vertices[bvh.prim_index]``).
+    ``check`` runs :func:`check_wide_invariants` on the result.
     """
     from torchpt.geometry.bvh import _area
     W = int(width)
@@ -161,7 +162,37 @@ def collapse(bvh, leaf_vertices: torch.Tensor, width: int = 4) -> WideBVH:
     box = torch.stack([torch.cat(lo), torch.cat(hi)])  # (2, Nw, W, 3)
     Nw = box.shape[1]
     box = box.permute(0, 3, 2, 1).reshape(2 * 3 * W, Nw).contiguous()
-    return WideBVH(box=box, ref=torch.cat(refs).t().contiguous(), width=W, depth=len(levels))
+    wide = WideBVH(box=box, ref=torch.cat(refs).t().contiguous(), width=W, depth=len(levels))
+    if check:
+        check_wide_invariants(wide, leaf_vertices)
+    return wide
+
+
+def check_wide_invariants(wide: WideBVH, leaf_vertices: torch.Tensor) -> None:
+    """Raise ``AssertionError`` unless ``wide`` is sound over ``leaf_vertices`` (T, 3, 3).
+
+    Every triangle is in exactly one slot and every node but the root in exactly one;
+    a triangle slot's box contains its triangle; an inner slot's box contains all its
+    node's slot boxes; empty slots hold the box [inf, inf].
+    """
+    W, Nw, T = wide.width, wide.num_nodes, int(leaf_vertices.shape[0])
+    dev = wide.ref.device
+    ref = wide.ref  # (W, Nw)
+    box = wide.box.view(2, 3, W, Nw)
+    lo, hi = box[0].permute(2, 1, 0), box[1].permute(2, 1, 0)  # (Nw, W, 3)
+    r = ref.t()  # (Nw, W)
+    tri = r <= -2
+    assert torch.equal(torch.sort(-2 - r[tri]).values, torch.arange(T, device=dev)), "triangle not in exactly one slot"
+    inner = r >= 0
+    assert torch.equal(torch.sort(r[inner]).values, torch.arange(1, Nw, device=dev)), "node not in exactly one slot"
+    empty = r == -1
+    assert bool((lo[empty] == INF).all() and (hi[empty] == INF).all()), "empty slot with a finite box"
+    v = leaf_vertices[-2 - r[tri]].to(lo.dtype)
+    assert bool((lo[tri] <= v.amin(1)).all() and (hi[tri] >= v.amax(1)).all()), "triangle outside its slot box"
+    child = r[inner]
+    used = ~empty[child]  # (n, W): the child node's non-empty slots
+    inside = (lo[child] >= lo[inner][:, None]) & (hi[child] <= hi[inner][:, None])  # (n, W, 3)
+    assert bool(inside.all(-1)[used].all()), "slot box outside its parent slot's box"
 
 
 def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None,
