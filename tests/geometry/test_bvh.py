@@ -1,33 +1,16 @@
 """BVH build invariants and torch traversal against the brute-force reference."""
 
-from pathlib import Path
-
 import pytest
 import torch
 
 from torchpt.errors import TorchptError
 
-from torchpt.geometry.accel_testing import (camera_rays, compare_hits, flat_grid, load_mesh_scene, mesh_scene,
-                                            random_rays, scene_bounds, soup)
+from torchpt.geometry.accel_testing import (camera_rays, check_any_hit, compare_hits, flat_grid, mesh_scene, random_rays,
+                                            scene_bounds, soup)
 from torchpt.geometry.bvh import BVHIntersector, build_bvh, check_invariants
 from torchpt.geometry.intersect import BruteForce, make_intersector, resolve_accel
 from torchpt.geometry.transforms import trs
 from torchpt.scene import SceneBuilder
-
-ASSETS = Path(__file__).resolve().parents[2].parent / "shared" / "assets"
-BUNNY = ASSETS / "bunny.obj"
-
-
-@pytest.fixture(scope="module")
-def bunny():
-    if not BUNNY.is_file():
-        pytest.skip("bunny.obj is not present")
-    return load_mesh_scene(BUNNY)
-
-
-@pytest.fixture(scope="module")
-def soup_scene():
-    return mesh_scene(*soup())
 
 
 class TestBuild:
@@ -139,15 +122,8 @@ class TestTraversal:
     def test_closest_vs_any(self, bunny):
         lo, hi = scene_bounds(bunny)
         o, d = random_rays(lo, hi, 800, seed=6)
-        acc = BVHIntersector(bunny)
-        h = acc.closest_hit(o, d)
-        inf = torch.full_like(h.t, float("inf"))
-        assert torch.equal(acc.any_hit(o, d, inf), h.hit)
-        # Nothing strictly before the closest hit; something just after it.
-        assert not bool(acc.any_hit(o, d, torch.where(h.hit, h.t * (1 - 1e-4), inf))[h.hit].any())
-        assert bool(acc.any_hit(o, d, h.t * (1 + 1e-4))[h.hit].all())
         tm = torch.rand(800, generator=torch.Generator().manual_seed(7)) * float((hi - lo).norm())
-        assert torch.equal(acc.any_hit(o, d, tm), BruteForce(bunny).any_hit(o, d, tm))
+        check_any_hit(BVHIntersector(bunny), BruteForce(bunny), o, d, tm)
 
     def test_spheres_and_triangles(self):
         b = SceneBuilder()

@@ -1,35 +1,19 @@
 """Wide-BVH collapse invariants and the wavefront traversals against the brute-force reference."""
 
-from pathlib import Path
-
 import pytest
 import torch
 
-from torchpt.geometry.accel_testing import (camera_rays, compare_hits, flat_grid, load_mesh_scene, mesh_scene,
-                                            random_rays, scene_bounds, soup)
+from torchpt.geometry.accel_testing import (camera_rays, check_any_hit, compare_hits, flat_grid, mesh_scene, random_rays,
+                                            scene_bounds, soup)
 from torchpt.geometry.bvh import BVHIntersector, TriangleBVH, build_bvh, default_variant, default_width
 from torchpt.geometry.bvh_wide import check_wide_invariants, collapse
 from torchpt.geometry.intersect import BruteForce
-
-BUNNY = Path(__file__).resolve().parents[2].parent / "shared" / "assets" / "bunny.obj"
 
 # (variant, width, dense): the CPU default, the other widths and phases, and the GPU's
 # sync-free leaf tests (run here on the CPU).
 TRAVERSALS = [("wavefront", 4, False), ("wavefront", 2, False), ("sweep", 8, False), ("sweep", 3, False),
               ("wavefront", 4, True), ("sweep", 8, True)]
 IDS = [f"{v}-w{w}{'-dense' if dn else ''}" for v, w, dn in TRAVERSALS]
-
-
-@pytest.fixture(scope="module")
-def bunny():
-    if not BUNNY.is_file():
-        pytest.skip("bunny.obj is not present")
-    return load_mesh_scene(BUNNY)
-
-
-@pytest.fixture(scope="module")
-def soup_scene():
-    return mesh_scene(*soup())
 
 
 def intersector(scene, traversal, watertight=False):
@@ -133,18 +117,13 @@ class TestWavefrontTraversal:
         lo, hi = scene_bounds(bunny)
         o, d = random_rays(lo, hi, 1000, seed=6)
         acc = intersector(bunny, traversal)
-        h = acc.closest_hit(o, d)
-        inf = torch.full_like(h.t, float("inf"))
-        assert torch.equal(acc.any_hit(o, d, inf), h.hit)
-        # Strict: nothing before the closest hit, something just after it.
-        assert not bool(acc.any_hit(o, d, torch.where(h.hit, h.t * (1 - 1e-4), inf))[h.hit].any())
-        assert bool(acc.any_hit(o, d, h.t * (1 + 1e-4))[h.hit].all())
         tm = torch.rand(1000, generator=torch.Generator().manual_seed(7)) * float((hi - lo).norm())
-        assert torch.equal(acc.any_hit(o, d, tm), BruteForce(bunny).any_hit(o, d, tm))
-        # Any-hit returns *a* hit inside (0, t_max), tested by the same triangle test.
+        check_any_hit(acc, BruteForce(bunny), o, d, tm)
+        # Any-hit returns *a* hit inside (0, t_max), no nearer than the closest one.
         t, j, _ = acc.tris.query(o, d, tm, any_hit=True)
         hit = j >= 0
-        assert bool((t[hit] < tm[hit]).all() and (t[hit] >= h.t[hit]).all() and torch.isinf(t[~hit]).all())
+        closest = acc.closest_hit(o, d).t
+        assert bool((t[hit] < tm[hit]).all() and (t[hit] >= closest[hit]).all() and torch.isinf(t[~hit]).all())
 
     def test_closest_within_t_max(self, soup_scene, traversal):
         lo, hi = scene_bounds(soup_scene)

@@ -109,5 +109,20 @@ def compare_hits(ref: HitBatch, got: HitBatch, rtol: float = 1e-5) -> dict:
             "ok": mask_diff == 0 and worst <= rtol and id_diff_not_tie == 0 and finite}
 
 
+def check_any_hit(acc, brute, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> None:
+    """Raise ``AssertionError`` unless ``acc.any_hit`` agrees with ``acc.closest_hit`` and ``brute``.
+
+    With t_max = inf it is the closest hit's mask; it is strict (nothing at t_max just
+    below the closest hit, something just above it); for ``t_max`` it equals the
+    brute-force intersector's answer.
+    """
+    h = acc.closest_hit(o, d)
+    inf = torch.full_like(h.t, float("inf"))
+    assert torch.equal(acc.any_hit(o, d, inf), h.hit)
+    assert not bool(acc.any_hit(o, d, torch.where(h.hit, h.t * (1 - 1e-4), inf))[h.hit].any())
+    assert bool(acc.any_hit(o, d, h.t * (1 + 1e-4))[h.hit].all())
+    assert torch.equal(acc.any_hit(o, d, t_max), brute.any_hit(o, d, t_max))
+
+
 def rel_full(ref: HitBatch, got: HitBatch) -> torch.Tensor:
     return (ref.t - got.t).abs() / ref.t.abs().clamp_min(1e-30)

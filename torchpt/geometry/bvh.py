@@ -34,10 +34,14 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from torchpt.geometry import kernels
+
+if TYPE_CHECKING:
+    from torchpt.geometry.bvh_wide import WideBVH
 
 # SAH constants (pbrt-v4): intersecting a triangle costs 1, a traversal step 1/2.
 TRAVERSAL_COST = 0.5
