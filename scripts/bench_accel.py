@@ -49,16 +49,20 @@ def sync(dev):
 
 
 def timed(fn, dev, reps):
-    """Best wall time of ``reps`` calls after one warm-up call."""
+    """Best wall time and best process CPU time of ``reps`` calls after one warm-up call.
+
+    On a shared CPU the wall time includes the time other jobs held the cores; the CPU
+    time (one torch thread) does not, so it is the steadier number there.
+    """
     fn()
     sync(dev)
-    best = float("inf")
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(reps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         sync(dev)
-        best = min(best, time.perf_counter() - t)
-    return best
+        best, best_cpu = min(best, time.perf_counter() - t), min(best_cpu, time.process_time() - c)
+    return best, best_cpu
 
 
 def main(argv=None):
@@ -172,17 +176,20 @@ def main(argv=None):
                 if backend == "embreex":
                     on = np.ascontiguousarray(o.cpu().numpy(), dtype=np.float32)
                     dn = np.ascontiguousarray(d.cpu().numpy(), dtype=np.float32)
-                    secs = timed(lambda: raw.closest(on, dn), dev, reps)
+                    secs, cpu_s = timed(lambda: raw.closest(on, dn), dev, reps)
                 else:
-                    secs = timed(lambda: query(o, d), dev, reps)
+                    secs, cpu_s = timed(lambda: query(o, d), dev, reps)
                 row = {"mesh": name, "triangles": T, "backend": backend, "rays": kind, "n_rays": n,
                        "build_s": round(build_s, 4), "seconds": secs, "mrays_s": n / secs / 1e6,
                        "ns_per_ray": secs / n * 1e9}
+                if cpu:
+                    row.update(cpu_seconds=cpu_s, mrays_s_cpu=n / cpu_s / 1e6)
                 if backend.startswith("torch") or backend == "triton":
                     row.update(extra)
                 rows.append(row)
                 print(f"{name:12s} {T:8d} {backend:15s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "
-                      f"{row['mrays_s']:9.3f} Mrays/s", flush=True)
+                      f"{row['mrays_s']:9.3f} Mrays/s" + (f" ({row['mrays_s_cpu']:.3f} by CPU time)" if cpu else ""),
+                      flush=True)
             del acc
         del sc
         if dev.type == "cuda":
@@ -191,11 +198,12 @@ def main(argv=None):
     # -- table ------------------------------------------------------------------------------
     devname = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads)"
     print(f"\ndevice: {devname}; torch {torch.__version__}")
-    print("| mesh | triangles | backend | rays | n rays | build s | Mrays/s | ns/ray |")
-    print("|---|---:|---|---|---:|---:|---:|---:|")
+    print("| mesh | triangles | backend | rays | n rays | build s | Mrays/s | ns/ray |" + (" Mrays/s by CPU time |" if cpu else ""))
+    print("|---|---:|---|---|---:|---:|---:|---:|" + ("---:|" if cpu else ""))
     for r in rows:
         print(f"| {r['mesh']} | {r['triangles']} | {r['backend']} | {r['rays']} | {r['n_rays']} | "
-              f"{r['build_s']:.3f} | {r['mrays_s']:.3f} | {r['ns_per_ray']:.0f} |")
+              f"{r['build_s']:.3f} | {r['mrays_s']:.3f} | {r['ns_per_ray']:.0f} |"
+              + (f" {r['mrays_s_cpu']:.3f} |" if cpu else ""))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"device": devname, "torch": torch.__version__, "argv": sys.argv[1:],
