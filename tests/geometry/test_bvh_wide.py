@@ -186,3 +186,17 @@ def test_unknown_variant(soup_scene):
     tb = TriangleBVH(soup_scene.triangles.vertices)
     with pytest.raises(ValueError, match="known"):
         tb.query(torch.zeros(1, 3), torch.ones(1, 3), variant="kdtree")
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("traversal", [("sweep", 8, None), ("wavefront", 4, None), ("sweep", 4, False)],
+                         ids=["sweep-w8", "wavefront-w4", "sweep-w4-compacted"])
+def test_cuda_matches_brute(bunny, traversal):
+    """On the GPU (the CUDA default first): equal to brute force there, closest and any-hit."""
+    sc = bunny.to("cuda")
+    lo, hi = scene_bounds(sc)
+    for o, d in (random_rays(lo, hi, 20000, seed=19), camera_rays(lo, hi, 128)):
+        check(sc, o, d, traversal)
+        tm = torch.rand(o.shape[0], device="cuda", generator=torch.Generator("cuda").manual_seed(20)) * 0.3
+        check_any_hit(intersector(sc, traversal), BruteForce(sc), o, d, tm)
