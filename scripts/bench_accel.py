@@ -65,6 +65,31 @@ def timed(fn, dev, reps):
     return best, best_cpu
 
 
+def plot(rows, path, title):
+    """Log-log plot of ns per ray against triangle count, a line per backend and ray set."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except Exception:
+        print("matplotlib is not importable: no plot")
+        return
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for b in sorted({r["backend"] for r in rows}):
+        for k, ls in (("primary", "-"), ("incoherent", "--")):
+            pts = sorted((r["triangles"], r["ns_per_ray"]) for r in rows if r["backend"] == b and r["rays"] == k)
+            if pts:
+                ax.plot(*zip(*pts), ls, marker="o", label=f"{b} {k}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("triangles")
+    ax.set_ylabel("ns per ray")
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    print(f"wrote {path}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -80,7 +105,13 @@ def main(argv=None):
     ap.add_argument("--brute-pairs", type=float, default=None, help="max (ray, triangle) pairs for brute force")
     ap.add_argument("--out", default=None, help="JSON results")
     ap.add_argument("--plot", default=None, help="PNG: time per ray vs triangle count (needs matplotlib)")
+    ap.add_argument("--replot", default=None, metavar="JSON",
+                    help="only redraw --plot from the rows of an earlier --out file (e.g. runs merged by hand)")
     a = ap.parse_args(argv)
+    if a.replot:
+        data = json.loads(Path(a.replot).read_text())
+        plot(data["rows"], a.plot or str(Path(a.replot).with_suffix(".png")), data["device"])
+        return 0
     dev = torch.device(a.device)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -210,27 +241,7 @@ def main(argv=None):
                                            "rows": rows}, indent=1))
         print(f"wrote {a.out}")
     if a.plot:
-        try:
-            import matplotlib
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-        except Exception:
-            print("matplotlib is not importable: no plot")
-            return 0
-        fig, ax = plt.subplots(figsize=(7, 5))
-        for b in sorted({r["backend"] for r in rows}):
-            for k, ls in (("primary", "-"), ("incoherent", "--")):
-                pts = sorted((r["triangles"], r["ns_per_ray"]) for r in rows if r["backend"] == b and r["rays"] == k)
-                if pts:
-                    ax.plot(*zip(*pts), ls, marker="o", label=f"{b} {k}")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("triangles")
-        ax.set_ylabel("ns per ray")
-        ax.set_title(devname)
-        ax.legend(fontsize=7)
-        fig.savefig(a.plot, dpi=120, bbox_inches="tight")
-        print(f"wrote {a.plot}")
+        plot(rows, a.plot, devname)
     return 0
 
 
