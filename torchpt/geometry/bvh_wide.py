@@ -19,12 +19,12 @@ tests all W child boxes of every pair at once (slab test, culled by the ray's be
 so far), tests the triangles of the hit triangle slots (one triangle per pair, no
 padding) and lowers each ray's best t with ``scatter_reduce('amin')``, then emits a
 pair for every hit inner child still nearer than that best t. So the number of steps is
-about the tree depth (~15 for 4-wide over 871k triangles), not the number of nodes a
+about the tree depth (16 for 4-wide over 871k triangles), not the number of nodes a
 ray visits. Two phases (``probe=True``):
 
-1. *probe*: every ray follows only its nearest hit inner child (one pair per ray) and
-   defers the others, with their entry distance; this is a greedy depth-first descent
-   that finds a first hit for many rays and so a bound for culling;
+1. *probe*: every ray follows only its nearest hit inner child (one pair per ray, but
+   for exact ties) and defers the others, with their entry distance; this is a greedy
+   depth-first descent that finds a first hit for many rays and so a bound for culling;
 2. *sweep*: the deferred pairs still nearer than their ray's best t, breadth first
    until none is left.
 
@@ -73,6 +73,15 @@ class WideBVH:
     @property
     def num_nodes(self) -> int:
         return int(self.ref.shape[1])
+
+    def box_as(self, dtype: torch.dtype) -> torch.Tensor:
+        """``box`` in ``dtype`` (rays of another dtype than the scene's; the copy is kept)."""
+        if self.box.dtype == dtype:
+            return self.box
+        cache = self.__dict__.setdefault("_box_as", {})
+        if dtype not in cache:
+            cache[dtype] = self.box.to(dtype)
+        return cache[dtype]
 
 
 def _single_triangle_leaves(bvh, v):
@@ -215,7 +224,7 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     W = wide.width
     if dense is None:
         dense = dev.type != "cpu"
-    box = wide.box if wide.box.dtype == dt else wide.box.to(dt)
+    box = wide.box_as(dt)
     ref = wide.ref
     Nw = wide.num_nodes
     inv = 1.0 / d
