@@ -261,7 +261,7 @@ VARIANTS = ("wavefront", "sweep", "subset", "masked")
 def default_variant(device) -> str:
     """The traversal :meth:`TriangleBVH.query` uses on ``device`` unless told otherwise.
 
-    CPU: ``wavefront`` (probe, then sweep), 3-5x faster than ``subset``, the fastest of
+    CPU: ``wavefront`` (probe, then sweep), 3-6x faster than ``subset``, the fastest of
     the per-node traversals there (docs/PERFORMANCE_accel.md). Other devices: ``sweep``,
     which takes the fewest steps (about the wide tree's depth), so the fewest kernel
     launches and host syncs; ``masked`` (one node per ray per iteration) was launch-bound
@@ -274,7 +274,7 @@ def default_variant(device) -> str:
 def default_width(device) -> int:
     """Wide-node width of the wavefront traversals on ``device`` (docs/accel.md).
 
-    CPU: 4 (widths 3 to 6 measured within 5 %; 8 is ~10 % slower: more box tests per
+    CPU: 4 (widths 3 to 6 measured within 6 %; 8 is ~10 % slower: more box tests per
     ray). Other devices: 8, the shallowest tree (fewest steps, so fewest launches).
     """
     return 4 if torch.device(device).type == "cpu" else 8
