@@ -2,8 +2,9 @@
 """Ray-query throughput (Mrays/s) and build time per accelerator and mesh size.
 
 Backends: brute (small meshes only, on a ray subsample), torch BVH (``torch``: the
-device's default traversal variant, masked on CUDA and subsets on CPU; ``torch_subset``
-and ``torch_masked`` force one), embree (CPU, through
+device's default traversal, ``bvh.default_variant``; ``torch_wavefront``,
+``torch_sweep``, ``torch_subset`` and ``torch_masked`` force one, ``--width`` sets the
+wide-node width of the first two), embree (CPU, through
 the torchpt intersector) and raw embreex (the same Embree scene called directly on numpy
 arrays, to show the torch-side overhead), triton (CUDA). Ray sets: primary rays (a
 pinhole camera framing the mesh, RES x RES) and incoherent rays (origins uniform in the
@@ -11,6 +12,7 @@ mesh's box, uniform directions). Closest hit throughout.
 
     python scripts/bench_accel.py --device cpu --quick --out bench_accel_cpu.json
     python scripts/bench_accel.py --device cuda --quick --out bench_accel_cuda.json
+    python scripts/bench_accel.py --device cuda --meshes dragon_871k --backends torch_wavefront,torch_sweep --width 8
 
 Prints a table; writes JSON with --out and a log-log plot (time per ray vs triangle
 count) with --plot when matplotlib imports.
@@ -47,16 +49,45 @@ def sync(dev):
 
 
 def timed(fn, dev, reps):
-    """Best wall time of ``reps`` calls after one warm-up call."""
+    """Best wall time and best process CPU time of ``reps`` calls after one warm-up call.
+
+    On a shared CPU the wall time includes the time other jobs held the cores; the CPU
+    time (one torch thread) does not, so it is the steadier number there.
+    """
     fn()
     sync(dev)
-    best = float("inf")
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(reps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
         sync(dev)
-        best = min(best, time.perf_counter() - t)
-    return best
+        best, best_cpu = min(best, time.perf_counter() - t), min(best_cpu, time.process_time() - c)
+    return best, best_cpu
+
+
+def plot(rows, path, title):
+    """Log-log plot of ns per ray against triangle count, a line per backend and ray set."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except Exception:
+        print("matplotlib is not importable: no plot")
+        return
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for b in sorted({r["backend"] for r in rows}):
+        for k, ls in (("primary", "-"), ("incoherent", "--")):
+            pts = sorted((r["triangles"], r["ns_per_ray"]) for r in rows if r["backend"] == b and r["rays"] == k)
+            if pts:
+                ax.plot(*zip(*pts), ls, marker="o", label=f"{b} {k}")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("triangles")
+    ax.set_ylabel("ns per ray")
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    print(f"wrote {path}")
 
 
 def main(argv=None):
@@ -69,10 +100,18 @@ def main(argv=None):
     ap.add_argument("--incoherent", type=int, default=None, help="incoherent ray count (default 2^20)")
     ap.add_argument("--reps", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
+    ap.add_argument("--width", type=int, default=None,
+                    help="wide-node width of torch_wavefront / torch_sweep (default: bvh.default_width)")
     ap.add_argument("--brute-pairs", type=float, default=None, help="max (ray, triangle) pairs for brute force")
     ap.add_argument("--out", default=None, help="JSON results")
     ap.add_argument("--plot", default=None, help="PNG: time per ray vs triangle count (needs matplotlib)")
+    ap.add_argument("--replot", default=None, metavar="JSON",
+                    help="only redraw --plot from the rows of an earlier --out file (e.g. runs merged by hand)")
     a = ap.parse_args(argv)
+    if a.replot:
+        data = json.loads(Path(a.replot).read_text())
+        plot(data["rows"], a.plot or str(Path(a.replot).with_suffix(".png")), data["device"])
+        return 0
     dev = torch.device(a.device)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -95,7 +134,7 @@ def main(argv=None):
         if not embree.available():
             backends = [b for b in backends if b not in ("embree", "embreex")]
 
-    from torchpt.geometry.bvh import BVHIntersector, build_bvh
+    from torchpt.geometry.bvh import BVHIntersector, build_bvh, default_variant, default_width
     from torchpt.geometry.intersect import BruteForce
 
     rows = []
@@ -113,7 +152,7 @@ def main(argv=None):
             if backend == "brute":
                 acc = BruteForce(sc)
                 query = acc.closest_hit
-            elif backend in ("torch", "torch_subset", "torch_masked", "triton"):
+            elif backend in ("torch", "torch_wavefront", "torch_sweep", "torch_subset", "torch_masked", "triton"):
                 sync(dev)
                 t0 = time.perf_counter()
                 bvh = build_bvh(sc.triangles.vertices)
@@ -124,8 +163,16 @@ def main(argv=None):
                     acc = BVHIntersector.__new__(BVHIntersector)
                     acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 20
                     acc.tris = TriangleBVH(sc.triangles.vertices, bvh=bvh)
-                    # torch: the device's default variant; torch_subset / torch_masked force one.
-                    acc.tris.masked = {"torch_subset": False, "torch_masked": True}.get(backend)
+                    # torch: the device's default variant; torch_<variant> forces one.
+                    acc.tris.variant = None if backend == "torch" else backend[len("torch_"):]
+                    acc.tris.width = a.width
+                    if (acc.tris.variant or default_variant(dev)) in ("wavefront", "sweep"):
+                        # The wide collapse is part of the build.
+                        sync(dev)
+                        t0 = time.perf_counter()
+                        acc.tris.wide(a.width or default_width(dev))
+                        sync(dev)
+                        build_s += time.perf_counter() - t0
                 else:
                     from torchpt.geometry.bvh_triton import TritonTriangles
                     acc = BVHIntersector.__new__(BVHIntersector)
@@ -133,6 +180,10 @@ def main(argv=None):
                     acc.tris = TritonTriangles(sc.triangles.vertices, bvh)
                 query = acc.closest_hit
                 extra = {"nodes": bvh.num_nodes, "depth": bvh.depth, "sah": round(bvh.sah_cost(), 2)}
+                if backend.startswith("torch"):
+                    extra["variant"] = acc.tris.variant or default_variant(dev)
+                    if extra["variant"] in ("wavefront", "sweep"):
+                        extra["width"] = a.width or default_width(dev)
             elif backend in ("embree", "embreex"):
                 import numpy as np
                 from torchpt.geometry.embree import EmbreeIntersector
@@ -156,17 +207,20 @@ def main(argv=None):
                 if backend == "embreex":
                     on = np.ascontiguousarray(o.cpu().numpy(), dtype=np.float32)
                     dn = np.ascontiguousarray(d.cpu().numpy(), dtype=np.float32)
-                    secs = timed(lambda: raw.closest(on, dn), dev, reps)
+                    secs, cpu_s = timed(lambda: raw.closest(on, dn), dev, reps)
                 else:
-                    secs = timed(lambda: query(o, d), dev, reps)
+                    secs, cpu_s = timed(lambda: query(o, d), dev, reps)
                 row = {"mesh": name, "triangles": T, "backend": backend, "rays": kind, "n_rays": n,
                        "build_s": round(build_s, 4), "seconds": secs, "mrays_s": n / secs / 1e6,
                        "ns_per_ray": secs / n * 1e9}
+                if cpu:
+                    row.update(cpu_seconds=cpu_s, mrays_s_cpu=n / cpu_s / 1e6)
                 if backend.startswith("torch") or backend == "triton":
                     row.update(extra)
                 rows.append(row)
-                print(f"{name:12s} {T:8d} {backend:8s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "
-                      f"{row['mrays_s']:9.3f} Mrays/s", flush=True)
+                print(f"{name:12s} {T:8d} {backend:15s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "
+                      f"{row['mrays_s']:9.3f} Mrays/s" + (f" ({row['mrays_s_cpu']:.3f} by CPU time)" if cpu else ""),
+                      flush=True)
             del acc
         del sc
         if dev.type == "cuda":
@@ -175,38 +229,19 @@ def main(argv=None):
     # -- table ------------------------------------------------------------------------------
     devname = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads)"
     print(f"\ndevice: {devname}; torch {torch.__version__}")
-    print("| mesh | triangles | backend | rays | n rays | build s | Mrays/s | ns/ray |")
-    print("|---|---:|---|---|---:|---:|---:|---:|")
+    print("| mesh | triangles | backend | rays | n rays | build s | Mrays/s | ns/ray |" + (" Mrays/s by CPU time |" if cpu else ""))
+    print("|---|---:|---|---|---:|---:|---:|---:|" + ("---:|" if cpu else ""))
     for r in rows:
         print(f"| {r['mesh']} | {r['triangles']} | {r['backend']} | {r['rays']} | {r['n_rays']} | "
-              f"{r['build_s']:.3f} | {r['mrays_s']:.3f} | {r['ns_per_ray']:.0f} |")
+              f"{r['build_s']:.3f} | {r['mrays_s']:.3f} | {r['ns_per_ray']:.0f} |"
+              + (f" {r['mrays_s_cpu']:.3f} |" if cpu else ""))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps({"device": devname, "torch": torch.__version__, "argv": sys.argv[1:],
                                            "rows": rows}, indent=1))
         print(f"wrote {a.out}")
     if a.plot:
-        try:
-            import matplotlib
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-        except Exception:
-            print("matplotlib is not importable: no plot")
-            return 0
-        fig, ax = plt.subplots(figsize=(7, 5))
-        for b in sorted({r["backend"] for r in rows}):
-            for k, ls in (("primary", "-"), ("incoherent", "--")):
-                pts = sorted((r["triangles"], r["ns_per_ray"]) for r in rows if r["backend"] == b and r["rays"] == k)
-                if pts:
-                    ax.plot(*zip(*pts), ls, marker="o", label=f"{b} {k}")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("triangles")
-        ax.set_ylabel("ns per ray")
-        ax.set_title(devname)
-        ax.legend(fontsize=7)
-        fig.savefig(a.plot, dpi=120, bbox_inches="tight")
-        print(f"wrote {a.plot}")
+        plot(rows, a.plot, devname)
     return 0
 
 

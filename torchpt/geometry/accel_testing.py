@@ -31,6 +31,26 @@ def load_mesh_scene(path, device="cpu", dtype=torch.float32) -> Scene:
     return mesh_scene(np.asarray(m.vertices), np.asarray(m.faces), device, dtype, name=str(path))
 
 
+def soup(n=300, seed=1):
+    """Random triangles of mixed sizes in the unit cube (overlapping, intersecting)."""
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(n, 1, 3, generator=g, dtype=torch.float64)
+    size = 0.02 + 0.2 * torch.rand(n, 1, 1, generator=g, dtype=torch.float64) ** 2
+    v = c + size * torch.randn(n, 3, 3, generator=g, dtype=torch.float64)
+    return v.reshape(-1, 3), torch.arange(3 * n).reshape(n, 3)
+
+
+def flat_grid(n=8):
+    """An n x n grid of squares in the plane z = 0: every node box has zero z extent."""
+    xs = torch.linspace(0, 1, n + 1, dtype=torch.float64)
+    X, Y = torch.meshgrid(xs, xs, indexing="ij")
+    v = torch.stack([X.reshape(-1), Y.reshape(-1), torch.zeros((n + 1) ** 2, dtype=torch.float64)], 1)
+    i = torch.arange(n)
+    a = (i[:, None] * (n + 1) + i[None, :]).reshape(-1)
+    f = torch.cat([torch.stack([a, a + n + 1, a + n + 2], 1), torch.stack([a, a + n + 2, a + 1], 1)])
+    return v, f
+
+
 def scene_bounds(scene: Scene) -> tuple[torch.Tensor, torch.Tensor]:
     v = scene.triangles.vertices.reshape(-1, 3)
     return v.amin(0), v.amax(0)
@@ -87,6 +107,21 @@ def compare_hits(ref: HitBatch, got: HitBatch, rtol: float = 1e-5) -> dict:
     return {"mask_diff": mask_diff, "t_rel": worst, "id_diff": id_diff, "id_diff_not_tie": id_diff_not_tie,
             "finite": finite, "hits": int(ref.hit.sum()), "n": int(ref.t.shape[0]),
             "ok": mask_diff == 0 and worst <= rtol and id_diff_not_tie == 0 and finite}
+
+
+def check_any_hit(acc, brute, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> None:
+    """Raise ``AssertionError`` unless ``acc.any_hit`` agrees with ``acc.closest_hit`` and ``brute``.
+
+    With t_max = inf it is the closest hit's mask; it is strict (nothing at t_max just
+    below the closest hit, something just above it); for ``t_max`` it equals the
+    brute-force intersector's answer.
+    """
+    h = acc.closest_hit(o, d)
+    inf = torch.full_like(h.t, float("inf"))
+    assert torch.equal(acc.any_hit(o, d, inf), h.hit)
+    assert not bool(acc.any_hit(o, d, torch.where(h.hit, h.t * (1 - 1e-4), inf))[h.hit].any())
+    assert bool(acc.any_hit(o, d, h.t * (1 + 1e-4))[h.hit].all())
+    assert torch.equal(acc.any_hit(o, d, t_max), brute.any_hit(o, d, t_max))
 
 
 def rel_full(ref: HitBatch, got: HitBatch) -> torch.Tensor:

@@ -18,22 +18,30 @@ Children of node i are ``left[i]`` and ``left[i] + 1`` (``left = -1`` for a leaf
 
 The build runs in torch on the triangles' device, so the same code builds on CUDA.
 
-Traversal (:class:`BVHIntersector`): a wavefront over rays, each with a current node and
-a stack tensor (N, depth) of (node, t_near). Every iteration each live ray handles its
-node: an inner node's two child boxes are tested (pruned by the ray's best t), the ray
-moves to the nearer child hit and pushes the farther one; a leaf's triangles are tested
-together. After a leaf or a double miss the ray pops, skipping entries no nearer than
-its best hit; rays with empty stacks drop out. There is no Python loop over rays or
-nodes, only over iterations. Degenerate triangles (collinear corners) are never hit.
+Traversal (:class:`TriangleBVH`, :data:`VARIANTS`): by default a wavefront of (ray,
+node) pairs over a W-wide collapse of this tree, one tree level per step
+(:mod:`torchpt.geometry.bvh_wide`). The per-node traversals are kept beside it: a
+wavefront over rays, each with a current node and a stack tensor (N, depth) of (node,
+t_near). Every iteration each live ray handles its node: an inner node's two child
+boxes are tested (pruned by the ray's best t), the ray moves to the nearer child hit
+and pushes the farther one; a leaf's triangles are tested together. After a leaf or a
+double miss the ray pops, skipping entries no nearer than its best hit; rays with empty
+stacks drop out. There is no Python loop over rays or nodes, only over iterations (or
+steps). Degenerate triangles (collinear corners) are never hit.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from torchpt.geometry import kernels
+
+if TYPE_CHECKING:
+    from torchpt.geometry.bvh_wide import WideBVH
 
 # SAH constants (pbrt-v4): intersecting a triangle costs 1, a traversal step 1/2.
 TRAVERSAL_COST = 0.5
@@ -247,11 +255,38 @@ def check_invariants(bvh: BVH, vertices: torch.Tensor) -> None:
 # ----------------------------------------------------------------------------------------------
 # Traversal
 # ----------------------------------------------------------------------------------------------
+VARIANTS = ("wavefront", "sweep", "subset", "masked")
+
+
+def default_variant(device) -> str:
+    """The traversal :meth:`TriangleBVH.query` uses on ``device`` unless told otherwise.
+
+    CPU: ``wavefront`` (probe, then sweep), 3-6x faster than ``subset``, the fastest of
+    the per-node traversals there (docs/PERFORMANCE_accel.md). Other devices: ``sweep``,
+    which takes the fewest steps (about the wide tree's depth), so the fewest kernel
+    launches and host syncs; ``masked`` (one node per ray per iteration) was launch-bound
+    at 3.3 Mrays/s on an H100. ``scripts/bench_accel.py --backends
+    torch_wavefront,torch_sweep`` compares them on a device.
+    """
+    return "wavefront" if torch.device(device).type == "cpu" else "sweep"
+
+
+def default_width(device) -> int:
+    """Wide-node width of the wavefront traversals on ``device`` (docs/accel.md).
+
+    CPU: 4 (widths 3 to 6 measured within 6 %; 8 is ~10 % slower: more box tests per
+    ray). Other devices: 8, the shallowest tree (fewest steps, so fewest launches).
+    """
+    return 4 if torch.device(device).type == "cpu" else 8
+
+
 class TriangleBVH:
     """Closest- and any-hit queries against triangles through a :class:`BVH` (torch).
 
-    Triangles are stored in leaf order (v0 and edges), so a leaf is a contiguous slice.
-    ``watertight`` selects the Woop–Benthin–Wald test over Möller–Trumbore.
+    Triangles are stored in leaf order (``tri_rows``), so a leaf is a contiguous slice.
+    ``watertight`` selects the Woop–Benthin–Wald test over Möller–Trumbore. The
+    traversal is chosen per query (see :meth:`query`), or for all queries by setting
+    ``variant``, ``width`` and ``dense``.
     """
 
     def __init__(self, vertices: torch.Tensor, bvh: BVH | None = None, watertight: bool = False,
@@ -259,37 +294,75 @@ class TriangleBVH:
         self.bvh = bvh if bvh is not None else build_bvh(vertices, **build_kw)
         v = vertices[self.bvh.prim_index]
         self.v = v  # (T, 3, 3) in leaf order; the watertight test wants the corners themselves
-        self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
         self.watertight = watertight
         self.T = int(vertices.shape[0])
         self.degenerate = kernels.degenerate_triangles(v)  # (T,) leaf order: never hit
-        self.masked: bool | None = None  # traversal variant; None: masked on GPU, subsets on CPU
-        # Both children's boxes stored with the parent: one gather per inner-node visit.
+        # What the triangle test reads, one row per triangle (leaf order) so a test gathers
+        # one row: the corners (watertight) or v0 and the edges e1, e2 (Moller-Trumbore).
+        # Degenerate triangles get NaN rows: every comparison of either test is then false,
+        # so they are never hit even where no mask is applied (as in the Triton kernel).
+        rows = v.reshape(-1, 9) if watertight else torch.cat([v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]], 1)
+        self.tri_rows = torch.where(self.degenerate[:, None], float("nan"), rows).contiguous()
+        self.masked: bool | None = None  # legacy switch: True = "masked", False = "subset"
+        self.variant: str | None = None  # traversal (see VARIANTS); None: the device's default
+        self.width: int | None = None  # wide-node width of "wavefront"/"sweep"; None: the device's default
+        self.dense: bool | None = None  # their masked (sync-free) leaf tests; None: off on CPU, on elsewhere
+        self._wide: dict = {}  # width -> WideBVH, collapsed on first use
+
+    @functools.cached_property
+    def _child_boxes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both children's boxes stored with the parent (Nn, 2, 3) each, for the per-node
+        traversals: one gather per inner-node visit."""
         b = self.bvh
-        kids = torch.where(b.left >= 0, b.left, 0)[:, None] + torch.arange(2, device=vertices.device)
+        kids = torch.where(b.left >= 0, b.left, 0)[:, None] + torch.arange(2, device=b.left.device)
         kids = kids.clamp_max(b.num_nodes - 1)
-        self.child_min, self.child_max = b.node_min[kids], b.node_max[kids]  # (Nn, 2, 3)
+        return b.node_min[kids], b.node_max[kids]
 
     def _tri(self, o, d, j):
-        """(t, b1, b2) of rays o, d (n, 1, 3) against leaf-order triangles j (n, L)."""
-        if self.watertight:
-            return kernels.ray_triangle_watertight(o, d, self.v[j, 0], self.v[j, 1], self.v[j, 2])
-        return kernels.ray_triangle(o, d, self.v0[j], self.e1[j], self.e2[j])
+        """(t, b1, b2) of rays o, d (..., 3) against leaf-order triangles j (...), e.g. (n, 1, 3) and (n, L)."""
+        r = self.tri_rows.index_select(0, j.reshape(-1)).view(*j.shape, 9)
+        test = kernels.ray_triangle_watertight if self.watertight else kernels.ray_triangle
+        return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
+
+    def wide(self, width: int) -> "WideBVH":
+        """The ``width``-wide collapse of the tree (built once per width)."""
+        from torchpt.geometry.bvh_wide import collapse
+        if width not in self._wide:
+            self._wide[width] = collapse(self.bvh, self.v, width)
+        return self._wide[width]
 
     def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False,
-              masked: bool | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+              masked: bool | None = None, variant: str | None = None, width: int | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Rays o, d (N, 3) -> (t (N,), tri (N,) int64 original id or -1, bary (N, 2)).
 
         Closest hit within (0, t_max) (t_max None: unbounded). With ``any_hit`` the ray
         stops at its first hit found (t and tri then name *a* hit, not the closest).
-        ``masked`` picks the variant: the masked one (default on CUDA) keeps every live
-        ray in fixed-shape tensors and syncs once per iteration; the subset one (default
-        on CPU) gathers only the rays each branch needs. Both visit the same nodes in
-        the same order and return identical results.
+        ``variant`` picks the traversal (:data:`VARIANTS`; default :func:`default_variant`
+        of the device): ``wavefront`` and ``sweep`` walk (ray, node) pairs of the
+        ``width``-wide collapse (:mod:`torchpt.geometry.bvh_wide`) with and without the
+        depth-first probe; ``subset`` and ``masked`` walk the binary tree one node per ray
+        per iteration (the masked one in fixed-shape tensors, one sync per iteration;
+        the subset one gathering only the rays each branch needs; these two visit the
+        same nodes in the same order and return identical results). ``masked`` (bool)
+        is the older switch between the last two.
         """
-        if masked is None:
-            masked = self.masked if self.masked is not None else o.device.type != "cpu"
-        if masked:
+        if variant is None and masked is not None:
+            variant = "masked" if masked else "subset"
+        if variant is None:
+            variant = self.variant
+        if variant is None and self.masked is not None:
+            variant = "masked" if self.masked else "subset"
+        variant = variant or default_variant(o.device)
+        if variant not in VARIANTS:
+            raise ValueError(f"unknown BVH traversal {variant!r}; known: {', '.join(VARIANTS)}")
+        if variant in ("wavefront", "sweep"):
+            from torchpt.geometry.bvh_wide import wavefront_query
+            w = width or self.width or default_width(o.device)
+            best_t, best_j, best_b = wavefront_query(self, self.wide(w), o, d, t_max, any_hit,
+                                                     probe=variant == "wavefront", dense=self.dense)
+            return self._finish(best_t, best_j, best_b, t_max)
+        if variant == "masked":
             best_t, best_j, best_b = self._query_masked(o, d, t_max, any_hit)
             return self._finish(best_t, best_j, best_b, t_max)
         bvh = self.bvh
@@ -310,7 +383,7 @@ class TriangleBVH:
         live = torch.nonzero(h & (tn < best_t)).squeeze(1)
         L = bvh.max_leaf
         ar_L = torch.arange(L, device=dev)
-        cmin, cmax = self.child_min, self.child_max
+        cmin, cmax = self._child_boxes
         left, lstart, lcount = bvh.left, bvh.leaf_start, bvh.leaf_count
         Tm1 = self.T - 1
         while live.numel():
@@ -486,7 +559,8 @@ def _masked_query(self: TriangleBVH, o, d, t_max, any_hit):
         BB = torch.where(better[:, None], torch.stack([b1.gather(1, k[:, None]).squeeze(1),
                                                        b2.gather(1, k[:, None]).squeeze(1)], 1), BB)
         # -- inner branch: near child next, far child pushed when both are hit ---------------
-        t0, _, hc = kernels.ray_aabb(O[:, None], I[:, None], self.child_min[CUR], self.child_max[CUR])
+        cmin, cmax = self._child_boxes
+        t0, _, hc = kernels.ray_aabb(O[:, None], I[:, None], cmin[CUR], cmax[CUR])
         hc = hc & (t0 < BT[:, None]) & inner[:, None]
         both = hc[:, 0] & hc[:, 1]
         go = hc[:, 0] | hc[:, 1]
