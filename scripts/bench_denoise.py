@@ -237,19 +237,19 @@ def main(argv=None) -> int:
             print(f"{name:>6} {L:>2} {row['filter_size']:>5} " + " ".join(f"{row[b + '_ms']:>10.3f}" for b in backends))
         del c, n, x
     if have_triton:
-        # a small sweep of the tile shape, so the default can be checked on the target GPU
+        # a few variants of the fused path (scripts/check_denoise_fast_cuda.py sweeps more)
         h, w = SIZES["1080p"]
         c, n, x = random_gbuffer(h, w, device)
-        res["triton_blocks_1080p_L5"] = {}
-        default = triton_atrous.BLOCK
-        print("\n## Triton tile sweep, 1080p L=5 (BLOCK_H, BLOCK_W, num_warps)")
+        res["triton_variants_1080p_L5"] = {}
+        default = triton_atrous.DEFAULT_VARIANT
+        print("\n## Triton variants, 1080p L=5 (default %s)" % default.name)
         with torch.no_grad():
-            for blk in [(8, 32, 4), (16, 32, 4), (16, 64, 4), (32, 32, 8), (16, 128, 8), (8, 64, 2)]:
-                triton_atrous.BLOCK = blk
+            for name in (default.name, "pl-8x32w4", "il-vec-8x32w4-dyn", "il-vec-8x32w8"):
+                triton_atrous.DEFAULT_VARIANT = triton_atrous.Variant.parse(name)
                 ms = timeit(lambda: atrous(c, n, x, levels=5, backend="triton"), device, warm, reps)
-                res["triton_blocks_1080p_L5"][str(blk)] = ms
-                print(f"{str(blk):>14}: {ms:.3f} ms")
-        triton_atrous.BLOCK = default
+                res["triton_variants_1080p_L5"][name] = ms
+                print(f"{name:>20}: {ms:.3f} ms")
+        triton_atrous.DEFAULT_VARIANT = default
         del c, n, x
     if args.compile:
         h, w = SIZES["1080p"]
@@ -273,10 +273,11 @@ def main(argv=None) -> int:
     c, n, x = random_gbuffer(h, w, device)
     print("\n## ms per level at 1080p (level i has step 2^i)")
     print(f"{'level':>5} {'step':>5} " + " ".join(f"{b:>10}" for b in backends))
-    pc = torch.full((8,), Fn.DEFAULT_PHI_COLOR, device=device)
-    pn = torch.full((8,), Fn.DEFAULT_PHI_NORMAL, device=device)
-    px = torch.full((8,), Fn.DEFAULT_PHI_POSITION, device=device)
-    coef = triton_atrous._coefficients(pc, pn, px, 0.5, 8) if have_triton else None
+    if have_triton:
+        coef = triton_atrous.coefficients(Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 0.5, 8, device)
+        tv = triton_atrous.DEFAULT_VARIANT
+        cw, gw, _ = triton_atrous.pack(c, n, x, None, 1e-3, tv.layout, False)
+        wk = torch.empty_like(cw)
     lvl_levels = range(8) if (cuda or not args.quick) else [0, 3, 7]
     for i in lvl_levels:
         s = 2**i
@@ -287,8 +288,7 @@ def main(argv=None) -> int:
                 cs = torch.tensor(Fn.DEFAULT_PHI_COLOR * 0.5**i, device=device).rsqrt()
                 row["torch_ms"] = timeit(lambda: Fn.atrous_level(c, geom, s, color_scale=cs), device, warm, reps)
                 if have_triton:
-                    o = torch.empty_like(c)
-                    row["triton_ms"] = timeit(lambda: triton_atrous.atrous_level_triton(c, n, x, coef, i, out=o), device, warm, reps)
+                    row["triton_ms"] = timeit(lambda: triton_atrous.run_level(tv, cw, gw, coef, i, mask=False, work=wk), device, warm, reps)
             else:
                 sc = ((Fn.DEFAULT_PHI_COLOR * 0.5**i) ** -0.5, Fn.DEFAULT_PHI_NORMAL**-0.5 / s, Fn.DEFAULT_PHI_POSITION**-0.5)
                 ws = {"max_pad": 2 * s}
@@ -328,9 +328,9 @@ def main(argv=None) -> int:
             print(f"{b}: {got[0]:.3f} ms = {100 * floor / got[0]:.1f}% of the floor")
 
     if have_triton:
-        # kernels alone (no input checks, isfinite count + sync, nan_to_num of the G-buffer)
+        # kernels alone (no input checks, no coefficient table, no non-finite count + sync)
         with torch.no_grad():
-            ms_k = timeit(lambda: triton_atrous.atrous_triton(c, n, x, pc[:5], pn[:5], px[:5], 0.5, None, False), device, warm, reps)
+            ms_k = timeit(lambda: triton_atrous.atrous_fused(c, n, x, None, coef[:5], albedo_eps=1e-3, count=False), device, warm, reps)
         res["roofline"]["triton_kernels_only_ms_1080p_L5"] = ms_k
         res["roofline"]["triton_kernels_only_fraction_of_floor"] = floor / ms_k
         print(f"triton kernels only: {ms_k:.3f} ms = {100 * floor / ms_k:.1f}% of the floor")

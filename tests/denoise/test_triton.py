@@ -1,4 +1,4 @@
-"""The fused Triton kernel equals the torch path (run on CPU through TRITON_INTERPRET=1)."""
+"""The fused Triton path equals the torch path (run on CPU through TRITON_INTERPRET=1)."""
 
 from __future__ import annotations
 
@@ -10,42 +10,105 @@ import sys
 import pytest
 import torch
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton not installed")
+from torchpt.denoise import triton_atrous as T
+
+needs_triton = pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton not installed")
+
+# Every code path of the kernels: both layouts, scalar and vector loads, unrolled and
+# runtime tap rows, stripe order with a narrower last stripe, 1 to 4 pixels per thread,
+# tiles larger than the image.
+INTERPRET_VARIANTS = [
+    "il-vec-8x32w4",
+    "il-8x32w4",
+    "pl-16x32w4",
+    "il-vec-8x8w1-dyn-s2",
+    "pl-8x8w2-s2",
+    "il-vec-16x16w8-dyn",
+]
 
 _CODE = r"""
-import warnings, torch
-from torchpt.denoise import functional as Fn, triton_atrous as T
+import sys, warnings, torch
+from torchpt.denoise import atrous, triton_atrous as T
 torch.manual_seed(0)
-B, H, W, L = 2, 13, 19, 3
-c = torch.rand(B, 3, H, W) * 2
-n = torch.nn.functional.normalize(torch.randn(B, 3, H, W), dim=1)
-x = torch.rand(B, 3, H, W)
-pc, pn, px = (torch.full((L,), v) for v in (0.6, 0.3, 0.7))
-# non-contiguous normal, fp16 position
-nt = n.transpose(2, 3).contiguous().transpose(2, 3)
-got = T.atrous_triton(c, nt, x.half(), pc, pn, px, 0.5, None, True)
-ref = Fn.atrous(c, n, x.half().float(), levels=L, phi_color=0.6, phi_normal=0.3, phi_position=0.7,
-                backend="torch", return_levels=True).levels
-for g, r in zip(got, ref):
-    torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-5)
-c[0, :, 4, 5] = float("nan"); c[1, 1, 0, 0] = float("inf")
-m = torch.isfinite(c).all(1, keepdim=True)
-got = T.atrous_triton(torch.where(m, c, 0.0), n, x, pc, pn, px, 0.5, m.float(), False)[0]
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")
-    ref = Fn.atrous(c, n, x, levels=L, phi_color=0.6, phi_normal=0.3, phi_position=0.7, backend="torch")
-torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
-print("PASS")
+
+def case(B, H, W, seed):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(B, 3, H, W, generator=g) * 2
+    n = torch.nn.functional.normalize(torch.randn(B, 3, H, W, generator=g), dim=1)
+    x = torch.rand(B, 3, H, W, generator=g)
+    return c, n, x
+
+def check(got, ref, what):
+    for i, (g, r) in enumerate(zip(got, ref)):
+        assert g.dtype == r.dtype and g.shape == r.shape, (what, g.dtype, r.dtype)
+        torch.testing.assert_close(g.float(), r.float(), rtol=1e-4, atol=1e-5, msg=lambda m: f"{what} level {i}: {m}")
+
+for name in sys.argv[1:]:
+    T.DEFAULT_VARIANT = T.Variant.parse(name)
+    # odd sizes, B = 2, steps up to 4 on a 13-row image, per-level φ's, non-contiguous
+    # normal, half position, NaN/Inf colour (one centre with no valid neighbour at level 0)
+    c, n, x = case(2, 13, 19, 1)
+    c[0, :, 4, 5] = float("nan"); c[1, 1, 0, 0] = float("inf")
+    c[1, :, 7:12, 14:19] = float("nan")
+    nt = n.transpose(2, 3).contiguous().transpose(2, 3)
+    kw = dict(levels=3, phi_color=0.6, phi_normal=torch.tensor([0.3, 0.2, 0.5]), phi_position=0.7, return_levels=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = atrous(c, n, x.half().float(), backend="torch", **kw).levels
+        got = atrous(c, nt, x.half(), backend="triton", **kw).levels
+    check(got, ref, name + " nonfinite")
+    # albedo demodulation (1 and 3 channels, NaN albedo), channels-last colour, fp16 output
+    c, n, x = case(1, 11, 21, 2)
+    for alb in (torch.rand(1, 1, 11, 21) + 0.05, torch.rand(1, 3, 11, 21)[:, [2, 0, 1]] + 0.05):
+        alb[0, 0, 3, 3] = float("nan")
+        kw = dict(levels=2, phi_color=2.0, phi_normal=0.4, phi_position=0.3, albedo=alb, color_decay=1.0)
+        cl = c.contiguous(memory_format=torch.channels_last)
+        check([atrous(cl, n, x, backend="triton", **kw)], [atrous(c, n, x, backend="torch", **kw)], name + " albedo")
+    ref = atrous(c.half(), n, x, levels=1, backend="torch")
+    check([atrous(c.half(), n, x, levels=1, backend="triton")], [ref], name + " fp16")
+    print("PASS", name, flush=True)
 """
 
 
-def test_triton_kernel_matches_torch_in_interpreter():
+def _interpret(code: str, *args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, TRITON_INTERPRET="1")
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-    r = subprocess.run([sys.executable, "-c", _CODE], capture_output=True, text=True, env=env, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert "PASS" in r.stdout
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, timeout=600)
+
+
+@needs_triton
+def test_every_variant_matches_torch_in_interpreter():
+    r = _interpret(_CODE, *INTERPRET_VARIANTS)
+    assert r.returncode == 0, r.stdout + r.stderr[-4000:]
+    assert r.stdout.count("PASS") == len(INTERPRET_VARIANTS), r.stdout
+
+
+def test_variant_names_round_trip():
+    for name in INTERPRET_VARIANTS + ["pl-32x32w8", "il-vec-8x64w2-s16"]:
+        assert T.Variant.parse(name).name == name
+    assert T.Variant.parse(T.DEFAULT_VARIANT.name) == T.DEFAULT_VARIANT
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [dict(block_h=12), dict(num_warps=3), dict(layout="nhwc"), dict(layout="planar", vec=True), dict(stripe=-1)],
+)
+def test_variant_rejects_bad_fields(bad):
+    with pytest.raises(ValueError):
+        T.Variant(**bad)
+    with pytest.raises(ValueError, match="not a variant name"):
+        T.Variant.parse("il-vec-8by32")
+
+
+def test_coefficients_host_and_device_agree():
+    L = 4
+    host = T.coefficients(2.0, 0.3, 0.7, 0.5, L, "cpu")
+    dev = T.coefficients(torch.tensor(2.0), torch.full((L,), 0.3), torch.tensor([0.7]), 0.5, L, "cpu")
+    log2e = 1.4426950408889634
+    want = torch.tensor([[log2e / (2.0 * 0.5**i), log2e / (0.3 * 4**i), log2e / 0.7] for i in range(L)])
+    torch.testing.assert_close(host, want)
+    torch.testing.assert_close(dev, want)
 
 
 def test_auto_backend_stays_torch_on_cpu():
@@ -54,6 +117,21 @@ def test_auto_backend_stays_torch_on_cpu():
     t = torch.zeros(1, 3, 4, 4)
     assert not _triton_wanted("auto", [t])
     assert not _triton_wanted("torch", [t])
+    assert not _triton_wanted("compile", [t])
+
+
+def test_triton_not_chosen_when_phis_need_grad(monkeypatch):
+    from torchpt.denoise import functional as Fn
+
+    t = torch.zeros(1, 3, 4, 4)
+    phi = torch.ones(1, requires_grad=True)
+    monkeypatch.setattr(torch.Tensor, "is_cuda", property(lambda self: True))
+    monkeypatch.setattr("torchpt.denoise.triton_atrous.available", lambda: True)
+    assert Fn._triton_wanted("auto", [t])
+    assert not Fn._triton_wanted("auto", [t, phi])
+    assert not Fn._triton_wanted("auto", [t], [0.5, phi])
+    with torch.no_grad():
+        assert Fn._triton_wanted("auto", [t, phi])
 
 
 @pytest.mark.cuda
@@ -66,19 +144,11 @@ def test_triton_cuda_matches_torch():
     c = torch.rand(1, 3, 67, 131, device="cuda", generator=g)
     n = torch.nn.functional.normalize(torch.randn(1, 3, 67, 131, device="cuda", generator=g), dim=1)
     x = torch.rand(1, 3, 67, 131, device="cuda", generator=g)
-    a = atrous(c, n, x, levels=6, backend="triton")
     b = atrous(c, n, x, levels=6, backend="torch")
-    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
-
-
-def test_triton_not_chosen_when_phis_need_grad(monkeypatch):
-    from torchpt.denoise import functional as Fn
-
-    t = torch.zeros(1, 3, 4, 4)
-    phi = torch.ones(1, requires_grad=True)
-    monkeypatch.setattr(torch.Tensor, "is_cuda", property(lambda self: True))
-    monkeypatch.setattr("torchpt.denoise.triton_atrous.available", lambda: True)
-    assert Fn._triton_wanted("auto", [t])
-    assert not Fn._triton_wanted("auto", [t, phi])
-    with torch.no_grad():
-        assert Fn._triton_wanted("auto", [t, phi])
+    default = T.DEFAULT_VARIANT
+    try:
+        for name in INTERPRET_VARIANTS:
+            T.DEFAULT_VARIANT = T.Variant.parse(name)
+            torch.testing.assert_close(atrous(c, n, x, levels=6, backend="triton"), b, rtol=1e-4, atol=1e-5)
+    finally:
+        T.DEFAULT_VARIANT = default

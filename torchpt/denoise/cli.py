@@ -17,7 +17,7 @@ __all__ = ["add_parser", "run", "main"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from torchpt.denoise.functional import DEFAULT_PHI_COLOR, DEFAULT_PHI_NORMAL, DEFAULT_PHI_POSITION
+    from torchpt.denoise.functional import BACKENDS, DEFAULT_PHI_COLOR, DEFAULT_PHI_NORMAL, DEFAULT_PHI_POSITION
 
     p = subparsers.add_parser(
         "denoise",
@@ -42,7 +42,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sigma-luminance", type=float, default=4.0)
     p.add_argument("--no-demodulate", action="store_true", help="ignore --albedo for demodulation")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
-    p.add_argument("--backend", default="auto", choices=("auto", "torch", "triton"))
+    p.add_argument("--backend", default="auto", choices=BACKENDS)
     p.add_argument("--half", action="store_true", help="write the EXR as half floats")
     p.add_argument("--tonemap", default="aces", choices=("clamp", "reinhard", "aces"))
     p.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops")

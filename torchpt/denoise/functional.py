@@ -66,6 +66,9 @@ DEFAULT_PHI_NORMAL = 0.1
 DEFAULT_PHI_POSITION = 0.1
 DEFAULT_SIGMA_LUMINANCE = 4.0
 
+#: Values of ``backend`` (see :func:`atrous`).
+BACKENDS = ("auto", "torch", "compile", "triton")
+
 _REC709 = (0.2126, 0.7152, 0.0722)
 # Rows per band in the no-grad CPU path are chosen so one band of one channel is about
 # this many pixels: per-tap temporaries (≈ 12 channels) then fit in a 2 MiB L2.
@@ -126,20 +129,34 @@ def _check_image(name: str, t: object, ref: torch.Tensor | None, channels: Seque
             raise ShapeError(f"{name}: expected device {ref.device} (as color), got {t.device}")
 
 
-def _per_level(name: str, phi: float | torch.Tensor, levels: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-    """φ as a (levels,) tensor: a scalar is broadcast, a (levels,) tensor is used per level."""
+def _check_phi(name: str, phi: float | torch.Tensor, levels: int) -> None:
+    """A φ is a positive finite number, or a tensor of shape (), (1,) or (≥ levels,)."""
     if isinstance(phi, torch.Tensor):
-        t = phi.to(device=device, dtype=dtype)
-        if t.dim() == 0 or t.numel() == 1:
-            return t.reshape(1).expand(levels)
-        if t.dim() != 1 or t.shape[0] < levels:
-            raise ShapeError(f"{name}: expected a scalar or a ({levels},) tensor, got shape {tuple(t.shape)}")
-        return t[:levels]
+        if phi.numel() != 1 and (phi.dim() != 1 or phi.shape[0] < levels):
+            raise ShapeError(f"{name}: expected a scalar or a ({levels},) tensor, got shape {tuple(phi.shape)}")
+        return
     if isinstance(phi, bool) or not isinstance(phi, (int, float)):
         raise ConfigError(f"{name} must be a positive number or tensor, got {phi!r}")
     if not phi > 0 or not math.isfinite(phi):
         raise ConfigError(f"{name} must be a positive finite number, got {phi!r}")
+
+
+def _per_level(name: str, phi: float | torch.Tensor, levels: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """φ as a (levels,) tensor: a scalar is broadcast, a (levels,) tensor is used per level."""
+    _check_phi(name, phi, levels)
+    if isinstance(phi, torch.Tensor):
+        t = phi.to(device=device, dtype=dtype)
+        return t.reshape(1).expand(levels) if t.numel() == 1 else t[:levels]
     return torch.full((levels,), float(phi), device=device, dtype=dtype)
+
+
+def _warn_nonfinite(n_bad: int) -> None:
+    warnings.warn(
+        f"atrous: {n_bad} non-finite colour pixel(s) masked (weight 0 as neighbours, "
+        "filled from valid neighbours)",
+        NonFiniteInputWarning,
+        stacklevel=3,
+    )
 
 
 def _luminance(c: torch.Tensor) -> torch.Tensor:
@@ -386,12 +403,17 @@ def _level_banded_cpu(
 # ---------------------------------------------------------------------------------------
 
 
-def _triton_wanted(backend: str, tensors: Sequence[torch.Tensor | None]) -> bool:
-    if backend == "torch":
+def _triton_wanted(
+    backend: str, tensors: Sequence[torch.Tensor | None], params: Sequence[object] = ()
+) -> bool:
+    """Whether the fused path runs: images ``tensors`` on CUDA, nothing (φ ``params``
+    included) needing a gradient, and triton importable."""
+    if backend in ("torch", "compile"):
         return False
     ts = [t for t in tensors if t is not None]
     on_cuda = all(t.is_cuda for t in ts)
-    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+    ps = [p for p in params if isinstance(p, torch.Tensor)]
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in ts + ps)
     if backend == "triton":
         # Triton's CPU interpreter (TRITON_INTERPRET=1) lets tests run the kernel on CPU.
         interp = os.environ.get("TRITON_INTERPRET", "0") == "1"
@@ -405,12 +427,72 @@ def _triton_wanted(backend: str, tensors: Sequence[torch.Tensor | None]) -> bool
             raise ConfigError("backend='triton' requested but triton is not importable")
         return True
     if backend != "auto":
-        raise ConfigError(f"backend must be 'auto', 'torch' or 'triton', got {backend!r}")
+        raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if not on_cuda or needs_grad or _is_tracing():
         return False
     from torchpt.denoise import triton_atrous
 
     return triton_atrous.available()
+
+
+def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool, banded: bool = False):
+    """The torch path's level loop on prepared inputs; returns [c_L] or [c_1 … c_L].
+
+    c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's,
+    var: B×1×H×W luminance variance or None, mask: B×1×H×W validity of c or None.
+    ``banded`` selects the no-grad CPU level :func:`_level_banded_cpu` (it reads φ's
+    on the host, so never under tracing).
+    """
+    results = []
+    inv_sx = torch.rsqrt(px)
+    workspace: dict = {"max_pad": 2**levels}
+    for i in range(levels):
+        s = 2**i
+        if banded and mask is None:
+            scales = (
+                float(pc[i] * color_decay**i) ** -0.5,
+                float(pn[i]) ** -0.5 / s,
+                float(px[i]) ** -0.5,
+            )
+            c, _ = _level_banded_cpu(c, n, x, s, scales, workspace)
+            if return_levels:
+                results.append(c.clone())
+            continue
+        geom = torch.cat([n * (torch.rsqrt(pn[i]) / s), x * inv_sx[i]], dim=1)
+        if var is None:
+            cs = torch.rsqrt(pc[i] * (color_decay**i))
+            c, _, _ = atrous_level(c, geom, s, color_scale=cs, mask=mask)
+        else:
+            lis = 1.0 / (sl[i] * torch.sqrt(_gauss3(var)) + 1e-6)
+            c, _, var = atrous_level(c, geom, s, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
+        mask = None  # after level 0 every pixel holds a finite (possibly 0) value
+        if return_levels:
+            results.append(c)
+    return results if return_levels else [c]
+
+
+# backend='compile': one torch.compile of the whole level loop (inductor fuses each
+# level's 25 taps into a few kernels). Built on first use; if compiling fails (no
+# inductor toolchain), a warning is issued once and the eager loop is used from then on.
+_COMPILED: dict = {}
+
+
+def _filter_compiled(*args):
+    if not _COMPILED.get("failed"):
+        fn = _COMPILED.get("fn")
+        if fn is None:
+            fn = _COMPILED["fn"] = torch.compile(_filter_torch, fullgraph=True, dynamic=False)
+        try:
+            return fn(*args)
+        except Exception as e:  # noqa: BLE001 - any compiler failure falls back to eager
+            _COMPILED["failed"] = True
+            warnings.warn(
+                f"atrous(backend='compile'): torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
+                "using the eager torch path",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    return _filter_torch(*args)
 
 
 def atrous(
@@ -452,8 +534,11 @@ def atrous(
         sigma_luminance: σ_l of the variance-guided weight (SVGF uses 4).
         albedo_eps: ε of the demodulation.
         return_levels: also return the list [c_1, …, c_L] (each B×C×H×W, remodulated).
-        backend: 'auto' (fused Triton kernel on CUDA when importable and no gradient is
-            needed, else torch), 'torch' (always the reference path) or 'triton'.
+        backend: 'auto' (the fused Triton kernels on CUDA when importable and no gradient
+            is needed, else torch), 'torch' (always the eager reference path), 'compile'
+            (the torch path under ``torch.compile``: the first call per shape compiles for
+            tens of seconds; falls back to eager with a warning if compiling fails) or
+            'triton'.
         warn_nonfinite: emit :class:`NonFiniteInputWarning` with the count of non-finite
             colour pixels (eager mode only; it needs a device sync).
 
@@ -478,6 +563,27 @@ def atrous(
     if not (isinstance(color_decay, (int, float)) and color_decay > 0):
         raise ConfigError(f"color_decay must be a positive number, got {color_decay!r}")
 
+    three = color.shape[1] == 3 and normal.shape[1] == 3 and position.shape[1] == 3
+    if backend == "triton" and (variance is not None or not three):
+        raise ConfigError("backend='triton' covers 3-channel colour/normal/position without variance; use 'auto' or 'torch'")
+    phis = (phi_color, phi_normal, phi_position)
+    # The φ's count for the gradient check: a learnable ATrous must not silently lose them.
+    if levels > 0 and variance is None and three and _triton_wanted(backend, (color, normal, position, albedo), phis):
+        for name, p in zip(("phi_color", "phi_normal", "phi_position"), phis):
+            _check_phi(name, p, levels)
+        from torchpt.denoise import triton_atrous
+
+        coef = triton_atrous.coefficients(*phis, color_decay, levels, color.device)
+        outs, bad = triton_atrous.atrous_fused(
+            color, normal, position, albedo, coef,
+            albedo_eps=albedo_eps, return_levels=return_levels, count=warn_nonfinite and not _is_tracing(),
+        )  # fmt: skip
+        if bad is not None:
+            n_bad = int(bad)  # the one host sync, after every launch is queued
+            if n_bad:
+                _warn_nonfinite(n_bad)
+        return _Result(outs[-1], outs) if return_levels else outs[-1]
+
     out_dtype = color.dtype
     # float64 stays float64 (gradcheck); everything else is filtered in float32.
     wdt = torch.float64 if color.dtype == torch.float64 else torch.float32
@@ -492,12 +598,7 @@ def atrous(
         n_bad = int((~finite).sum())
         any_bad = n_bad > 0
         if any_bad and warn_nonfinite:
-            warnings.warn(
-                f"atrous: {n_bad} non-finite colour pixel(s) masked (weight 0 as neighbours, "
-                "filled from valid neighbours)",
-                NonFiniteInputWarning,
-                stacklevel=2,
-            )
+            _warn_nonfinite(n_bad)
     c = torch.where(finite, c, torch.zeros((), device=dev, dtype=wdt)) if any_bad else c
     mask = finite.to(wdt) if any_bad else None
     n = torch.nan_to_num(normal.to(wdt), nan=0.0, posinf=0.0, neginf=0.0)
@@ -527,46 +628,15 @@ def atrous(
     px = _per_level("phi_position", phi_position, levels, dev, wdt)
     sl = _per_level("sigma_luminance", sigma_luminance, levels, dev, wdt)
 
-    three = c.shape[1] == 3 and n.shape[1] == 3 and x.shape[1] == 3
-    if backend == "triton" and (var is not None or not three):
-        raise ConfigError("backend='triton' covers 3-channel colour/normal/position without variance; use 'auto' or 'torch'")
-    # The φ's count for the gradient check: a learnable ATrous must not silently lose them.
-    if var is None and three and _triton_wanted(backend, (c, n, x, a, pc, pn, px)):
-        from torchpt.denoise import triton_atrous
-
-        results = triton_atrous.atrous_triton(c, n, x, pc, pn, px, color_decay, mask, return_levels)
+    grad = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (c, n, x, pc, pn, px, sl) + ((a,) if a is not None else ())
+    )
+    banded = not grad and not tracing and dev.type == "cpu" and var is None
+    args = (c, n, x, pc, pn, px, sl, var, mask, levels, float(color_decay), return_levels)
+    if backend == "compile" and not tracing:
+        results = _filter_compiled(*args)
     else:
-        results = []
-        inv_sx = torch.rsqrt(px)
-        grad = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (c, n, x, pc, pn, px, sl) + ((a,) if a is not None else ())
-        )
-        workspace: dict = {"max_pad": 2 ** levels}
-        banded = not grad and not tracing and dev.type == "cpu" and var is None
-        for i in range(levels):
-            s = 2**i
-            if banded and mask is None:
-                scales = (
-                    float(pc[i] * color_decay**i) ** -0.5,
-                    float(pn[i]) ** -0.5 / s,
-                    float(px[i]) ** -0.5,
-                )
-                c, _ = _level_banded_cpu(c, n, x, s, scales, workspace)
-                if return_levels:
-                    results.append(c.clone())
-                continue
-            geom = torch.cat([n * (torch.rsqrt(pn[i]) / s), x * inv_sx[i]], dim=1)
-            if var is None:
-                cs = torch.rsqrt(pc[i] * (color_decay**i))
-                c, _, _ = atrous_level(c, geom, s, color_scale=cs, mask=mask)
-            else:
-                lis = 1.0 / (sl[i] * torch.sqrt(_gauss3(var)) + 1e-6)
-                c, _, var = atrous_level(c, geom, s, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
-            mask = None  # after level 0 every pixel holds a finite (possibly 0) value
-            if return_levels:
-                results.append(c)
-        if not return_levels:
-            results = [c]
+        results = _filter_torch(*args, banded=banded)
 
     def finish(t: torch.Tensor) -> torch.Tensor:
         t = t * a if a is not None else t

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from torchpt.denoise.functional import (
+    BACKENDS,
     DEFAULT_PHI_COLOR,
     DEFAULT_PHI_NORMAL,
     DEFAULT_PHI_POSITION,
@@ -35,7 +36,7 @@ class DenoiseSettings:
             albedo AOV is available (it keeps texture detail; see docs/denoiser.md).
         use_variance: use the SVGF variance-guided colour weight when a variance AOV is given.
         sigma_luminance: σ_l of that weight. Default 4.
-        backend: 'auto' | 'torch' | 'triton'.
+        backend: 'auto' | 'torch' | 'compile' | 'triton' (see :func:`atrous`).
     """
 
     levels: int = 5
@@ -60,8 +61,8 @@ class DenoiseSettings:
             isinstance(self.filter_size, bool) or not isinstance(self.filter_size, int) or self.filter_size < 1
         ):
             raise ConfigError(f"denoise.filter_size must be an integer >= 1, got {self.filter_size!r}")
-        if self.backend not in ("auto", "torch", "triton"):
-            raise ConfigError(f"denoise.backend must be auto, torch or triton, got {self.backend!r}")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"denoise.backend must be one of {BACKENDS}, got {self.backend!r}")
 
     def to_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :func:`atrous` (albedo/variance are passed separately)."""

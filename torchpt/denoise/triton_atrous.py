@@ -1,23 +1,35 @@
-"""Fused Triton kernel for one À-Trous level (the CUDA fast path).
+"""Fused Triton path of the À-Trous filter (the CUDA fast path).
 
-One program filters a BLOCK_H×BLOCK_W tile: it loads the centre's 9 feature channels
-once, then for each of the 25 taps loads the clamped neighbour (replicate border by index
-clamping, no padded copy), evaluates the three edge-stopping terms as one ``exp`` and
-accumulates numerator and denominator in registers. Per level the only DRAM traffic is
-reading colour, normal and position once (neighbours hit L1/L2) and writing colour once.
+One call is 1 + L launches and no other device work:
 
-The torch path in :mod:`torchpt.denoise.functional` is the reference; this kernel must
-match it to 1e-4 relative (``scripts/check_denoise_cuda.py``, ``tests/denoise``).
-It covers the plain and the non-finite-masked colour weight with 3-channel colour,
-normal and position; other configurations (variance guidance, C ≠ 3, autograd) use the
-torch path.
+* ``_pack_kernel`` reads colour, normal, position (and albedo) once, in any dtype and
+  strides, and writes float32 working buffers: colour c / max(albedo, ε) with the
+  validity mask as a fourth channel (NaN/Inf colour → 0, mask 0), and the guide
+  [n, x] with NaN/Inf → 0. It also counts the non-finite pixels (for the warning), so the
+  filter never waits for the host.
+* ``_level_kernel`` filters one BLOCK_H×BLOCK_W tile of one level: it loads the centre's
+  features once, then for each of the 24 other taps loads the clamped neighbour (replicate
+  border by index clamping, no padded copy), evaluates the three edge-stopping terms as
+  one ``exp2`` (log2 e and log2 h folded into the exponent) and accumulates in registers.
+  The last level writes the caller's B×3×H×W output directly, remodulated by the albedo
+  and cast to the output dtype.
 
-``TRITON_INTERPRET=1`` runs the kernel on CPU tensors (used by the CPU tests).
+:class:`Variant` selects the tile, the warps and the working-buffer layout: ``planar``
+(B×4×H×W colour, B×6×H×W guide) or ``interleaved`` (B×H×W×4 colour, B×H×W×8 guide with
+n at channels 0–2 and x at 4–6), whose pixels are read with 128-bit vector loads when
+``vec`` is set. ``DEFAULT_VARIANT`` is what :func:`torchpt.denoise.atrous` uses;
+``scripts/check_denoise_fast_cuda.py`` verifies and times the candidates on a GPU.
+
+The torch path in :mod:`torchpt.denoise.functional` is the reference; every variant must
+match it to 1e-4 relative (``tests/denoise/test_triton.py`` through
+``TRITON_INTERPRET=1`` on CPU, the two check scripts on CUDA). Variance guidance,
+C ≠ 3 and autograd use the torch path.
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import torch
 
@@ -29,11 +41,88 @@ try:  # triton is optional: the torch path covers every case
 except Exception:  # pragma: no cover - depends on the environment
     _HAVE_TRITON = False
 
-__all__ = ["available", "atrous_triton", "atrous_level_triton"]
+__all__ = ["available", "Variant", "DEFAULT_VARIANT", "coefficients", "atrous_fused"]
 
 _DISABLE_ENV = "TORCHPT_DENOISE_NO_TRITON"
-#: (BLOCK_H, BLOCK_W, num_warps) of one program; scripts/bench_denoise.py sweeps a few.
-BLOCK: tuple[int, int, int] = (16, 32, 4)
+_LAYOUTS = ("planar", "interleaved")
+_LOG2E = 1.4426950408889634
+# Tile of the pack kernel (one pass over the inputs; its shape hardly matters).
+_PACK_BLOCK = (8, 64, 4)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One configuration of the fused path (all fields are compile-time choices).
+
+    Attributes:
+        block_h, block_w: tile of one program (powers of two).
+        num_warps: warps per program.
+        layout: working buffers ``"planar"`` or ``"interleaved"`` (see the module doc).
+        vec: read a pixel's channels with one 128-bit load (``interleaved`` only).
+        dyn_rows: the 5 tap rows as a runtime loop instead of fully unrolled 25 taps
+            (less code and fewer live registers; the centre tap is then not skipped).
+        stripe: launch order. 0 walks tiles row by row; k > 0 walks vertical stripes k
+            tiles wide, so a coarse level's ±2·2^i rows stay in L2 while they are reused.
+    """
+
+    block_h: int = 8
+    block_w: int = 32
+    num_warps: int = 4
+    layout: str = "interleaved"
+    vec: bool = True
+    dyn_rows: bool = False
+    stripe: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("block_h", "block_w", "num_warps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1 and v & (v - 1) == 0):
+                raise ValueError(f"Variant.{name} must be a power of two, got {v!r}")
+        if self.layout not in _LAYOUTS:
+            raise ValueError(f"Variant.layout must be one of {_LAYOUTS}, got {self.layout!r}")
+        if self.vec and self.layout != "interleaved":
+            raise ValueError("Variant.vec needs layout='interleaved'")
+        if not (isinstance(self.stripe, int) and self.stripe >= 0):
+            raise ValueError(f"Variant.stripe must be an integer >= 0, got {self.stripe!r}")
+
+    @property
+    def name(self) -> str:
+        """Short name, e.g. ``il-vec-8x32w4``; :meth:`parse` reads it back."""
+        s = ("il" if self.layout == "interleaved" else "pl") + ("-vec" if self.vec else "")
+        s += f"-{self.block_h}x{self.block_w}w{self.num_warps}"
+        if self.dyn_rows:
+            s += "-dyn"
+        if self.stripe:
+            s += f"-s{self.stripe}"
+        return s
+
+    @classmethod
+    def parse(cls, name: str) -> "Variant":
+        """Inverse of :attr:`name`."""
+        parts = name.strip().split("-")
+        try:
+            layout = {"il": "interleaved", "pl": "planar"}[parts[0]]
+            rest = parts[1:]
+            vec = bool(rest) and rest[0] == "vec"
+            rest = rest[1:] if vec else rest
+            hw, nw = rest[0].split("w")
+            bh, bw = hw.split("x")
+            kw = dict(block_h=int(bh), block_w=int(bw), num_warps=int(nw), layout=layout, vec=vec)
+            for p in rest[1:]:
+                if p == "dyn":
+                    kw["dyn_rows"] = True
+                elif p.startswith("s"):
+                    kw["stripe"] = int(p[1:])
+                else:
+                    raise ValueError(p)
+        except (KeyError, IndexError, ValueError) as e:
+            raise ValueError(f"not a variant name: {name!r} (e.g. 'il-vec-8x32w4', 'pl-16x32w4-dyn-s8')") from e
+        return cls(**kw)
+
+
+#: The variant :func:`torchpt.denoise.atrous` runs (``backend='auto'`` on CUDA or
+#: ``'triton'``). Chosen by ``scripts/check_denoise_fast_cuda.py`` on the target GPU.
+DEFAULT_VARIANT = Variant()
 
 
 def available() -> bool:
@@ -44,158 +133,376 @@ def available() -> bool:
 if _HAVE_TRITON:
 
     @triton.jit
-    def _atrous_level_kernel(
-        c_ptr, n_ptr, x_ptr, m_ptr, o_ptr, coef_ptr,
-        H, W, level, step,
-        scb, scc, sch, scw,
-        snb, snc, snh, snw,
-        sxb, sxc, sxh, sxw,
-        smb, smh, smw,
-        sob, soc, soh, sow,
-        HAS_MASK: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
+    def _tile(pid, H, W, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr, STRIPE: tl.constexpr):
+        """Program id → the tile's pixel rows (BLOCK_H×1) and columns (1×BLOCK_W)."""
+        tiles_w = tl.cdiv(W, BLOCK_W)
+        if STRIPE > 0:
+            # stripes of STRIPE tile columns, walked top to bottom; the last may be narrower
+            per = tl.cdiv(H, BLOCK_H) * STRIPE
+            s = pid // per
+            width = tl.minimum(tiles_w - s * STRIPE, STRIPE)
+            r = pid - s * per
+            ty = r // width
+            tx = s * STRIPE + r % width
+        else:
+            ty = pid // tiles_w
+            tx = pid % tiles_w
+        ys = ty * BLOCK_H + tl.arange(0, BLOCK_H)[:, None]
+        xs = tx * BLOCK_W + tl.arange(0, BLOCK_W)[None, :]
+        return ys, xs
+
+    @triton.jit
+    def _finite(v):
+        return (v == v) & (tl.abs(v) <= 3.4028234663852886e38)
+
+    @triton.jit
+    def _albedo(ptr, off, sac, eps):
+        """Demodulation factor max(nan_to_num(albedo, 1), ε) of 3 channels (sac = 0: one)."""
+        a0 = tl.load(ptr + off).to(tl.float32)
+        a1 = tl.load(ptr + off + sac).to(tl.float32)
+        a2 = tl.load(ptr + off + 2 * sac).to(tl.float32)
+        a0 = tl.maximum(tl.where(_finite(a0), a0, 1.0), eps)
+        a1 = tl.maximum(tl.where(_finite(a1), a1, 1.0), eps)
+        a2 = tl.maximum(tl.where(_finite(a2), a2, 1.0), eps)
+        return a0, a1, a2
+
+    @triton.jit
+    def _load4(ptr, yq, xq, W, sy, sx, sc, VEC: tl.constexpr, PIX: tl.constexpr, CH0: tl.constexpr, N: tl.constexpr):
+        """Channels CH0 … CH0+N−1 (N = 3 or 4) at pixels (yq, xq) as float32 tiles.
+
+        VEC: the buffer is interleaved with PIX channels per pixel; one 128-bit load
+        brings channels CH0 … CH0+3 and is split into tiles. Otherwise pixels are sy/sx
+        and channels sc elements apart. With N = 3 the fourth value returned is a copy
+        of the first (not loaded). Offsets are int32 (one 64-bit address per load).
+        """
+        if VEC:
+            off = (yq * W + xq) * PIX + CH0
+            v = tl.load(ptr + off[:, :, None] + tl.arange(0, 4)[None, None, :])
+            v = tl.reshape(v, (v.shape[0], v.shape[1], 2, 2))
+            even, odd = tl.split(v)  # channels (0, 2) and (1, 3)
+            v0, v2 = tl.split(even)
+            v1, v3 = tl.split(odd)
+        else:
+            off = yq * sy + xq * sx + CH0 * sc
+            v0 = tl.load(ptr + off)
+            v1 = tl.load(ptr + off + sc)
+            v2 = tl.load(ptr + off + 2 * sc)
+            if N > 3:
+                v3 = tl.load(ptr + off + 3 * sc)
+            else:
+                v3 = v0
+        return v0, v1, v2, v3
+
+    @triton.jit
+    def _log2_b3(d):
+        """log2 of the B3 weight k(d) for d ∈ {−2 … 2}: log2(3/8), −2, −4 at |d| = 0, 1, 2
+        (a quadratic in d², so it folds to a constant when d is one)."""
+        u = d * d
+        return -1.4150374992788437 - 0.5645364592624306 * u - 0.020426040458725576 * u * u
+
+    @triton.jit
+    def _row(
+        iy, SKIP_CENTRE: tl.constexpr, cb, gb, yc, xc, H, W, step,
+        c0, c1, c2, mc, n0, n1, n2, x0, x1, x2, kc, kn, kx,
+        a0, a1, a2, den,
+        scy, scx, scc, sgy, sgx, sgc,
+        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr,
     ):  # fmt: skip
-        pid_w = tl.program_id(0)
-        pid_h = tl.program_id(1)
-        b = tl.program_id(2).to(tl.int64)
-        ys = pid_h * BLOCK_H + tl.arange(0, BLOCK_H)[:, None]
-        xs = pid_w * BLOCK_W + tl.arange(0, BLOCK_W)[None, :]
+        """Accumulate the 5 taps of tap row iy (iy = 0 … 4 ↔ dy = −2 … 2)."""
+        yq = tl.minimum(tl.maximum(yc + (iy - 2) * step, 0), H - 1)
+        ly = _log2_b3(iy - 2)
+        for ix in tl.static_range(5):
+            if not (SKIP_CENTRE and ix == 2):
+                xq = tl.minimum(tl.maximum(xc + (ix - 2) * step, 0), W - 1)
+                d0, d1, d2, mq = _load4(cb, yq, xq, W, scy, scx, scc, VEC, 4, 0, 4 if HAS_MASK else 3)
+                p0, p1, p2, _u = _load4(gb, yq, xq, W, sgy, sgx, sgc, VEC, 8, 0, 3)
+                q0, q1, q2, _v = _load4(gb, yq, xq, W, sgy, sgx, sgc, VEC, 8, XCH, 3)
+                e0 = d0 - c0
+                e1 = d1 - c1
+                e2 = d2 - c2
+                f0 = p0 - n0
+                f1 = p1 - n1
+                f2 = p2 - n2
+                g0 = q0 - x0
+                g1 = q1 - x1
+                g2 = q2 - x2
+                ec = e0 * e0 + e1 * e1 + e2 * e2
+                en = f0 * f0 + f1 * f1 + f2 * f2
+                ex = g0 * g0 + g1 * g1 + g2 * g2
+                if HAS_MASK:
+                    # invalid centre: no colour term; invalid neighbour: weight 0
+                    w = tl.exp2((ly + _log2_b3(ix - 2)) - (kc * ec * mc + kn * en + kx * ex)) * mq
+                else:
+                    w = tl.exp2((ly + _log2_b3(ix - 2)) - (kc * ec + kn * en + kx * ex))
+                den += w
+                a0 += w * d0
+                a1 += w * d1
+                a2 += w * d2
+        return a0, a1, a2, den
+
+    @triton.jit(do_not_specialize=["level", "step"])
+    def _level_kernel(
+        c_ptr, g_ptr, w_ptr, o_ptr, a_ptr, coef_ptr,
+        H, W, level, step, albedo_eps,
+        scb, scc, scy, scx,
+        sgb, sgc, sgy, sgx,
+        sob, soc, soy, sox,
+        sab, sac, say, sax,
+        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr,
+        WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
+        DYN_ROWS: tl.constexpr, STRIPE: tl.constexpr,
+        BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
+    ):  # fmt: skip
+        """One level. Reads the working colour c (4 channels, the 4th the level-0 mask)
+        and guide g; WORK writes c_{i+1} to w (same layout as c), FINAL writes the
+        caller's output o (× albedo, in o's dtype). Strides are in elements; with VEC
+        the working buffers are contiguous interleaved and their strides are implied."""
+        ys, xs = _tile(tl.program_id(0), H, W, BLOCK_H, BLOCK_W, STRIPE)
+        b = tl.program_id(1).to(tl.int64)
+        inside = (ys < H) & (xs < W)
+        yc = tl.minimum(ys, H - 1)
+        xc = tl.minimum(xs, W - 1)
+        if VEC:
+            cb = c_ptr + b * H * W * 4
+            gb = g_ptr + b * H * W * 8
+        else:
+            cb = c_ptr + b * scb
+            gb = g_ptr + b * sgb
+        kc = tl.load(coef_ptr + level * 3 + 0)  # log2(e)/φ_c,i
+        kn = tl.load(coef_ptr + level * 3 + 1)  # log2(e)/(s²·φ_n)
+        kx = tl.load(coef_ptr + level * 3 + 2)  # log2(e)/φ_x
+        c0, c1, c2, mc = _load4(cb, yc, xc, W, scy, scx, scc, VEC, 4, 0, 4 if HAS_MASK else 3)
+        n0, n1, n2, _u = _load4(gb, yc, xc, W, sgy, sgx, sgc, VEC, 8, 0, 3)
+        x0, x1, x2, _v = _load4(gb, yc, xc, W, sgy, sgx, sgc, VEC, 8, XCH, 3)
+
+        if DYN_ROWS:
+            den = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
+            a0 = den
+            a1 = den
+            a2 = den
+            for iy in range(5):
+                a0, a1, a2, den = _row(
+                    iy, False, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+                    kc, kn, kx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK,
+                )  # fmt: skip
+        else:
+            # the centre tap: h = 9/64, exponent 0 (× its own validity)
+            den = tl.full((BLOCK_H, BLOCK_W), 0.140625, tl.float32)
+            if HAS_MASK:
+                den = den * mc
+            a0 = den * c0
+            a1 = den * c1
+            a2 = den * c2
+            for iy in tl.static_range(5):
+                a0, a1, a2, den = _row(
+                    iy, iy == 2, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+                    kc, kn, kx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK,
+                )  # fmt: skip
+
+        # den ≥ 9/64 for a valid centre; an invalid one with no valid neighbour has
+        # num = den = 0 and gives 0.
+        inv = 1.0 / tl.maximum(den, 1e-30)
+        r0 = a0 * inv
+        r1 = a1 * inv
+        r2 = a2 * inv
+        if WORK:
+            if VEC:
+                one = tl.full((BLOCK_H, BLOCK_W), 1.0, tl.float32)
+                v = tl.join(tl.join(r0, r2), tl.join(r1, one))  # channels 0, 1, 2, 3 (see _load4)
+                v = tl.reshape(v, (BLOCK_H, BLOCK_W, 4))
+                off = ((yc * W + xc) * 4)[:, :, None] + tl.arange(0, 4)[None, None, :]
+                tl.store(w_ptr + b * H * W * 4 + off, v, mask=inside[:, :, None])
+            else:
+                wb = w_ptr + b * scb
+                off = ys * scy + xs * scx
+                tl.store(wb + off, r0, mask=inside)
+                tl.store(wb + off + scc, r1, mask=inside)
+                tl.store(wb + off + 2 * scc, r2, mask=inside)
+        if FINAL:
+            if HAS_ALBEDO:
+                f0, f1, f2 = _albedo(a_ptr + b * sab, yc * say + xc * sax, sac, albedo_eps)
+                r0 = r0 * f0
+                r1 = r1 * f1
+                r2 = r2 * f2
+            ob = o_ptr + b * sob
+            off = ys * soy + xs * sox
+            dt = o_ptr.dtype.element_ty
+            tl.store(ob + off, r0.to(dt), mask=inside)
+            tl.store(ob + off + soc, r1.to(dt), mask=inside)
+            tl.store(ob + off + 2 * soc, r2.to(dt), mask=inside)
+
+    @triton.jit
+    def _pack_kernel(
+        c_ptr, n_ptr, x_ptr, a_ptr, cw_ptr, gw_ptr, cnt_ptr,
+        H, W, albedo_eps,
+        scb, scc, scy, scx,
+        snb, snc, sny, snx,
+        sxb, sxc, sxy, sxx,
+        sab, sac, say, sax,
+        wcb, wcc, wcy, wcx,
+        wgb, wgc, wgy, wgx,
+        XCH: tl.constexpr, HAS_ALBEDO: tl.constexpr, COUNT: tl.constexpr,
+        BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
+    ):  # fmt: skip
+        """Inputs (any dtype/strides) → float32 working colour [c/a, mask] and guide [n, x]."""
+        ys, xs = _tile(tl.program_id(0), H, W, BLOCK_H, BLOCK_W, 0)
+        b = tl.program_id(1).to(tl.int64)
         inside = (ys < H) & (xs < W)
         yc = tl.minimum(ys, H - 1)
         xc = tl.minimum(xs, W - 1)
 
-        kc = tl.load(coef_ptr + level * 3 + 0)  # 1/φ_c,i
-        kn = tl.load(coef_ptr + level * 3 + 1)  # 1/(s²·φ_n)
-        kx = tl.load(coef_ptr + level * 3 + 2)  # 1/φ_x
+        cb = c_ptr + b * scb + yc * scy + xc * scx
+        c0 = tl.load(cb).to(tl.float32)
+        c1 = tl.load(cb + scc).to(tl.float32)
+        c2 = tl.load(cb + 2 * scc).to(tl.float32)
+        ok = _finite(c0) & _finite(c1) & _finite(c2)
+        c0 = tl.where(ok, c0, 0.0)
+        c1 = tl.where(ok, c1, 0.0)
+        c2 = tl.where(ok, c2, 0.0)
+        if HAS_ALBEDO:
+            f0, f1, f2 = _albedo(a_ptr + b * sab, yc * say + xc * sax, sac, albedo_eps)
+            c0 = c0 / f0
+            c1 = c1 / f1
+            c2 = c2 / f2
+        if COUNT:
+            bad = (inside & (ok == 0)).to(tl.int32)
+            tl.atomic_add(cnt_ptr, tl.sum(tl.sum(bad, axis=1), axis=0))
+        wc = cw_ptr + b * wcb + ys * wcy + xs * wcx
+        tl.store(wc, c0, mask=inside)
+        tl.store(wc + wcc, c1, mask=inside)
+        tl.store(wc + 2 * wcc, c2, mask=inside)
+        tl.store(wc + 3 * wcc, ok.to(tl.float32), mask=inside)
 
-        cb = c_ptr + b * scb
-        nb = n_ptr + b * snb
-        xb = x_ptr + b * sxb
-        oc = yc * sch + xc * scw
-        on = yc * snh + xc * snw
-        ox = yc * sxh + xc * sxw
-        c0 = tl.load(cb + oc).to(tl.float32)
-        c1 = tl.load(cb + scc + oc).to(tl.float32)
-        c2 = tl.load(cb + 2 * scc + oc).to(tl.float32)
-        n0 = tl.load(nb + on).to(tl.float32)
-        n1 = tl.load(nb + snc + on).to(tl.float32)
-        n2 = tl.load(nb + 2 * snc + on).to(tl.float32)
-        x0 = tl.load(xb + ox).to(tl.float32)
-        x1 = tl.load(xb + sxc + ox).to(tl.float32)
-        x2 = tl.load(xb + 2 * sxc + ox).to(tl.float32)
-        if HAS_MASK:
-            mb = m_ptr + b * smb
-            mc = tl.load(mb + yc * smh + xc * smw).to(tl.float32)
-
-        acc0 = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
-        acc1 = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
-        acc2 = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
-        den = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
-        for iy in tl.static_range(5):
-            # B3 weights k(d), d = |i−2| ∈ {0,1,2}, written as a polynomial in d² so the
-            # value folds to a compile-time constant: 3/8, 1/4, 1/16.
-            ky = 0.375 - 0.140625 * ((iy - 2) * (iy - 2)) + 0.015625 * ((iy - 2) * (iy - 2)) * ((iy - 2) * (iy - 2))
-            yq = tl.minimum(tl.maximum(yc + (iy - 2) * step, 0), H - 1)
-            for ix in tl.static_range(5):
-                kxw = 0.375 - 0.140625 * ((ix - 2) * (ix - 2)) + 0.015625 * ((ix - 2) * (ix - 2)) * ((ix - 2) * (ix - 2))
-                xq = tl.minimum(tl.maximum(xc + (ix - 2) * step, 0), W - 1)
-                qc = yq * sch + xq * scw
-                qn = yq * snh + xq * snw
-                qx = yq * sxh + xq * sxw
-                d0 = tl.load(cb + qc).to(tl.float32)
-                d1 = tl.load(cb + scc + qc).to(tl.float32)
-                d2 = tl.load(cb + 2 * scc + qc).to(tl.float32)
-                e0 = d0 - c0
-                e1 = d1 - c1
-                e2 = d2 - c2
-                ec = e0 * e0 + e1 * e1 + e2 * e2
-                f0 = tl.load(nb + qn).to(tl.float32) - n0
-                f1 = tl.load(nb + snc + qn).to(tl.float32) - n1
-                f2 = tl.load(nb + 2 * snc + qn).to(tl.float32) - n2
-                en = f0 * f0 + f1 * f1 + f2 * f2
-                g0 = tl.load(xb + qx).to(tl.float32) - x0
-                g1 = tl.load(xb + sxc + qx).to(tl.float32) - x1
-                g2 = tl.load(xb + 2 * sxc + qx).to(tl.float32) - x2
-                ex = g0 * g0 + g1 * g1 + g2 * g2
-                if HAS_MASK:
-                    # invalid centre: no colour term; invalid neighbour: weight 0
-                    wq = tl.exp(-(kc * ec * mc + kn * en + kx * ex)) * (ky * kxw)
-                    wq = wq * tl.load(mb + yq * smh + xq * smw).to(tl.float32)
-                else:
-                    wq = tl.exp(-(kc * ec + kn * en + kx * ex)) * (ky * kxw)
-                den += wq
-                acc0 += wq * d0
-                acc1 += wq * d1
-                acc2 += wq * d2
-        inv = 1.0 / tl.maximum(den, 1e-30)
-        ob = o_ptr + b * sob
-        oo = ys * soh + xs * sow
-        tl.store(ob + oo, (acc0 * inv).to(o_ptr.dtype.element_ty), mask=inside)
-        tl.store(ob + soc + oo, (acc1 * inv).to(o_ptr.dtype.element_ty), mask=inside)
-        tl.store(ob + 2 * soc + oo, (acc2 * inv).to(o_ptr.dtype.element_ty), mask=inside)
+        wg = gw_ptr + b * wgb + ys * wgy + xs * wgx
+        for k in tl.static_range(3):
+            v = tl.load(n_ptr + b * snb + k * snc + yc * sny + xc * snx).to(tl.float32)
+            tl.store(wg + k * wgc, tl.where(_finite(v), v, 0.0), mask=inside)
+            v = tl.load(x_ptr + b * sxb + k * sxc + yc * sxy + xc * sxx).to(tl.float32)
+            tl.store(wg + (XCH + k) * wgc, tl.where(_finite(v), v, 0.0), mask=inside)
 
 
-def _coefficients(pc, pn, px, color_decay: float, levels: int) -> torch.Tensor:
-    """(L, 3) float32 table of 1/φ_c,i, 1/(s²φ_n), 1/φ_x; built on the device without a sync."""
-    i = torch.arange(levels, device=pc.device, dtype=torch.float32)
-    s2 = torch.exp2(2.0 * i)
-    decay = torch.full_like(i, float(color_decay)) ** i
-    return torch.stack([1.0 / (pc.float() * decay), 1.0 / (pn.float() * s2), 1.0 / px.float()], dim=1).contiguous()
+def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels: int, device) -> torch.Tensor:
+    """(L, 3) float32 table of log2(e)·(1/φ_c,i, 1/(s²φ_n,i), 1/φ_x,i).
+
+    Numbers are tabulated on the host (one copy to the device); tensor φ's (shape () or
+    (L,), as from :class:`~torchpt.denoise.ATrous`) are combined on the device without a sync.
+    """
+    phis = (phi_color, phi_normal, phi_position)
+    if not any(isinstance(p, torch.Tensor) for p in phis):
+        rows = [
+            [_LOG2E / (phi_color * color_decay**i), _LOG2E / (phi_normal * 4.0**i), _LOG2E / phi_position]
+            for i in range(levels)
+        ]
+        return torch.tensor(rows, dtype=torch.float32).to(device, non_blocking=True)
+    i = torch.arange(levels, device=device, dtype=torch.float32)
+    cols = []
+    for p, per_level in zip(phis, (torch.full_like(i, float(color_decay)) ** i, torch.exp2(2.0 * i), torch.ones_like(i))):
+        t = torch.as_tensor(p, device=device, dtype=torch.float32).reshape(-1)
+        t = t.expand(levels) if t.numel() == 1 else t[:levels]
+        cols.append(_LOG2E / (t * per_level))
+    return torch.stack(cols, dim=1).contiguous()
 
 
-def atrous_level_triton(
+def _workspace(b: int, h: int, w: int, layout: str, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(colour B×4×H×W, guide B×6×H×W) as views over planar or interleaved float32 storage."""
+    if layout == "interleaved":
+        c = torch.empty((b, h, w, 4), device=device, dtype=torch.float32).permute(0, 3, 1, 2)
+        g = torch.empty((b, h, w, 8), device=device, dtype=torch.float32).permute(0, 3, 1, 2)
+        return c, g
+    return (
+        torch.empty((b, 4, h, w), device=device, dtype=torch.float32),
+        torch.empty((b, 6, h, w), device=device, dtype=torch.float32),
+    )
+
+
+def _tiles(h: int, w: int, bh: int, bw: int) -> int:
+    return triton.cdiv(h, bh) * triton.cdiv(w, bw)
+
+
+def pack(color, normal, position, albedo, albedo_eps: float, layout: str, count: bool):
+    """Run ``_pack_kernel``: returns (working colour, guide, non-finite count or None)."""
+    b, _, h, w = color.shape
+    cw, gw = _workspace(b, h, w, layout, color.device)
+    cnt = torch.zeros(1, device=color.device, dtype=torch.int32) if count else cw
+    a = albedo if albedo is not None else color
+    sac = 0 if a.shape[1] == 1 else a.stride(1)
+    bh, bw, nw = _PACK_BLOCK
+    _pack_kernel[(_tiles(h, w, bh, bw), b)](
+        color, normal, position, a, cw, gw, cnt,
+        h, w, float(albedo_eps),
+        *color.stride(), *normal.stride(), *position.stride(),
+        a.stride(0), sac, a.stride(2), a.stride(3),
+        *cw.stride(), *gw.stride(),
+        XCH=4 if layout == "interleaved" else 3, HAS_ALBEDO=albedo is not None, COUNT=count,
+        BLOCK_H=bh, BLOCK_W=bw, num_warps=nw,
+    )  # fmt: skip
+    return cw, gw, (cnt if count else None)
+
+
+def run_level(v: Variant, cw, gw, coef, level: int, *, mask: bool, work=None, out=None, albedo=None, albedo_eps=1e-3):
+    """One level of variant ``v`` from working colour ``cw`` and guide ``gw`` (from
+    :func:`pack`): writes ``work`` (working layout) and/or ``out`` (B×3×H×W, × albedo)."""
+    b, _, h, w = cw.shape
+    wt = work if work is not None else cw  # dummy pointer when WORK is off
+    o = out if out is not None else cw
+    a = albedo if albedo is not None else cw
+    sac = 0 if a.shape[1] == 1 else a.stride(1)
+    _level_kernel[(_tiles(h, w, v.block_h, v.block_w), b)](
+        cw, gw, wt, o, a, coef,
+        h, w, level, 2**level, float(albedo_eps),
+        *cw.stride(), *gw.stride(), *o.stride(),
+        a.stride(0), sac, a.stride(2), a.stride(3),
+        VEC=v.vec, XCH=4 if v.layout == "interleaved" else 3, HAS_MASK=mask,
+        WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
+        DYN_ROWS=v.dyn_rows, STRIPE=v.stripe, BLOCK_H=v.block_h, BLOCK_W=v.block_w,
+        num_warps=v.num_warps,
+    )  # fmt: skip
+
+
+def atrous_fused(
     color: torch.Tensor,
     normal: torch.Tensor,
     position: torch.Tensor,
+    albedo: torch.Tensor | None,
     coef: torch.Tensor,
-    level: int,
-    mask: torch.Tensor | None = None,
-    out: torch.Tensor | None = None,
-    block: tuple[int, int, int] | None = None,
-) -> torch.Tensor:
-    """One level with the fused kernel.
+    *,
+    albedo_eps: float,
+    return_levels: bool = False,
+    count: bool = True,
+    variant: Variant | None = None,
+) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+    """The whole filter with the fused kernels.
 
     Args:
-        color, normal, position: B×3×H×W (any float dtype, any strides).
-        coef: (L, 3) float32 table from :func:`_coefficients`.
-        level: i; the step is 2^i.
-        mask: optional B×1×H×W validity mask (1 valid, 0 non-finite colour).
-        out: optional B×3×H×W float32 output.
+        color, normal, position: B×3×H×W, any float dtype and strides.
+        albedo: None, B×1×H×W or B×3×H×W (demodulation as in :func:`~torchpt.denoise.atrous`).
+        coef: (L, 3) table from :func:`coefficients`; L ≥ 1.
+        return_levels: return every level's output, not just the last.
+        count: also count the non-finite colour pixels (int32 device tensor of shape (1,)).
+        variant: defaults to :data:`DEFAULT_VARIANT`.
     Returns:
-        B×3×H×W float32.
+        ([c_L] or [c_1 … c_L], each B×3×H×W in color's dtype, remodulated), count or None.
     """
     if not _HAVE_TRITON:
         raise RuntimeError("triton is not importable")
+    v = variant if variant is not None else DEFAULT_VARIANT
+    levels = coef.shape[0]
     b, nc, h, w = color.shape
-    if nc != 3 or normal.shape[1] != 3 or position.shape[1] != 3:
-        raise ValueError("the Triton path needs 3-channel colour, normal and position")
-    if out is None:
-        out = torch.empty((b, 3, h, w), device=color.device, dtype=torch.float32)
-    m = mask if mask is not None else color  # dummy pointer when HAS_MASK is False
-    bh, bw, nw = block if block is not None else BLOCK
-    grid = (triton.cdiv(w, bw), triton.cdiv(h, bh), b)
-    _atrous_level_kernel[grid](
-        color, normal, position, m, out, coef,
-        h, w, level, 2**level,
-        *color.stride(), *normal.stride(), *position.stride(),
-        m.stride(0), m.stride(-2), m.stride(-1),
-        *out.stride(),
-        HAS_MASK=mask is not None, BLOCK_H=bh, BLOCK_W=bw,
-        num_warps=nw,
-    )  # fmt: skip
-    return out
-
-
-def atrous_triton(color, normal, position, pc, pn, px, color_decay, mask, return_levels):
-    """All levels with the fused kernel; returns [c_L] or [c_1, …, c_L] (float32)."""
-    levels = pc.shape[0]
-    coef = _coefficients(pc, pn, px, color_decay, levels)
-    results = []
-    c = color
-    bufs = [None, None]
+    if nc != 3 or normal.shape[1] != 3 or position.shape[1] != 3 or levels < 1:
+        raise ValueError("the fused path needs 3-channel colour, normal and position and L >= 1")
+    cw, gw, cnt = pack(color, normal, position, albedo, albedo_eps, v.layout, count)
+    spare = torch.empty_like(cw) if levels > 1 else None  # ping-pong partner of cw
+    outs = []
+    cur = cw
     for i in range(levels):
-        dst = None if return_levels else bufs[i % 2]
-        c = atrous_level_triton(c, normal, position, coef, i, mask if i == 0 else None, out=dst)
-        bufs[i % 2] = c
-        if return_levels:
-            results.append(c)
-    return results if return_levels else [c]
+        last = i == levels - 1
+        dst = None
+        if not last:
+            dst = torch.empty_like(cw) if return_levels else (spare if cur is cw else cw)
+        out = torch.empty((b, 3, h, w), device=color.device, dtype=color.dtype) if (last or return_levels) else None
+        run_level(v, cur, gw, coef, i, mask=i == 0, work=dst, out=out, albedo=albedo, albedo_eps=albedo_eps)
+        if out is not None:
+            outs.append(out)
+        cur = dst
+    return outs, cnt
+
