@@ -276,7 +276,7 @@ def main(argv=None) -> int:
     if have_triton:
         coef = triton_atrous.coefficients(Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 0.5, 8, device)
         tv = triton_atrous.DEFAULT_VARIANT
-        cw, gw, _ = triton_atrous.pack(c, n, x, None, 1e-3, tv.layout, False)
+        cw, gw, _ = triton_atrous.pack(c, n, x, None, coef, 1e-3, tv.layout, False)
         wk = torch.empty_like(cw)
     lvl_levels = range(8) if (cuda or not args.quick) else [0, 3, 7]
     for i in lvl_levels:
@@ -330,7 +330,8 @@ def main(argv=None) -> int:
     if have_triton:
         # kernels alone (no input checks, no coefficient table, no non-finite count + sync)
         with torch.no_grad():
-            ms_k = timeit(lambda: triton_atrous.atrous_fused(c, n, x, None, coef[:5], albedo_eps=1e-3, count=False), device, warm, reps)
+            coef5 = triton_atrous.coefficients(Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 0.5, 5, device)
+            ms_k = timeit(lambda: triton_atrous.atrous_fused(c, n, x, None, coef5, albedo_eps=1e-3, count=False), device, warm, reps)
         res["roofline"]["triton_kernels_only_ms_1080p_L5"] = ms_k
         res["roofline"]["triton_kernels_only_fraction_of_floor"] = floor / ms_k
         print(f"triton kernels only: {ms_k:.3f} ms = {100 * floor / ms_k:.1f}% of the floor")

@@ -106,9 +106,15 @@ def test_coefficients_host_and_device_agree():
     host = T.coefficients(2.0, 0.3, 0.7, 0.5, L, "cpu")
     dev = T.coefficients(torch.tensor(2.0), torch.full((L,), 0.3), torch.tensor([0.7]), 0.5, L, "cpu")
     log2e = 1.4426950408889634
-    want = torch.tensor([[log2e / (2.0 * 0.5**i), log2e / (0.3 * 4**i), log2e / 0.7] for i in range(L)])
-    torch.testing.assert_close(host, want)
-    torch.testing.assert_close(dev, want)
+    sig = [(log2e / (2.0 * 0.5**i)) ** 0.5 for i in range(L + 1)]
+    want = [[sig[i + 1] / sig[i], 1 / sig[i], 4.0**-i, 1.0] for i in range(L)]
+    want.append([sig[0], (log2e / 0.3) ** 0.5, (log2e / 0.7) ** 0.5, 0.0])
+    torch.testing.assert_close(host.table, torch.tensor(want))
+    torch.testing.assert_close(dev.table, torch.tensor(want))
+    assert host.levels == dev.levels == L and not host.x_ratio and not dev.x_ratio
+    per_level = T.coefficients(2.0, torch.tensor([0.3, 0.6]), torch.tensor([0.7, 1.4]), 1.0, 2, "cpu")
+    assert per_level.x_ratio
+    torch.testing.assert_close(per_level.table[:2, 2:], torch.tensor([[1.0, 1.0], [0.125, 0.5]]))
 
 
 def test_auto_backend_stays_torch_on_cpu():

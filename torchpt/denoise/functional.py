@@ -318,40 +318,49 @@ def _replicate_pad_into(fp: torch.Tensor, pad: int, h: int, w: int) -> None:
     fp[..., pad + h :, :] = fp[..., pad + h - 1 : pad + h, :]
 
 
-def _level_banded_cpu(
+def _level_nograd(
     color: torch.Tensor,
     normal: torch.Tensor,
     position: torch.Tensor,
     step: int,
-    scales: tuple[float, float, float],
+    scales: tuple[float | torch.Tensor, float | torch.Tensor, float | torch.Tensor],
     workspace: dict[str, torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """No-grad CPU level: the same maths as :func:`atrous_level`, tuned for eager CPU.
+    bands: bool | None = None,
+) -> torch.Tensor:
+    """No-grad eager level: the same maths as :func:`atrous_level`, fewer memory passes.
 
-    Eager CPU kernels are memory-bound, so: features are scaled straight into one padded
-    buffer (no separate cat/pad passes), per-tap temporaries are L2-sized band buffers
-    reused through ``out=`` ops, the channel sum is a tiny GEMM, and the numerator
-    accumulates the *scaled* colour already in the feature buffer (divided out at the end).
+    Eager kernels are memory-bound, so: features are scaled straight into one padded
+    buffer (no separate cat/pad passes), per-tap temporaries are preallocated and reused
+    through ``out=`` ops, the B3 weight rides on ``alpha``/``value`` of the accumulating
+    ops, and the numerator accumulates the *scaled* colour already in the feature buffer
+    (divided out at the end). On CPU the image goes in L2-sized row bands and the channel
+    sum is a 1×F GEMM. On other devices it is one band (launches, not caches, are the
+    cost there) and the squared distance is one ``vector_norm`` pass plus one fused
+    ``−‖d‖²`` (d·d then sum would read and write the 9 channels twice); φ's are 0-d
+    tensors, so nothing syncs with the host.
 
     Args:
         color, normal, position: B×C×H×W, B×Gn×H×W, B×Gx×H×W (float32/64, finite).
-        scales: (1/√φ_c,i, 1/(s·√φ_n), 1/√φ_x) as Python floats.
+        scales: (1/√φ_c,i, 1/(s·√φ_n), 1/√φ_x): Python floats on CPU, floats or 0-d
+            tensors elsewhere.
         workspace: dict reused across levels of one call. Fresh 100 MB allocations are
             mmap'd and page-faulted on first touch, which cost more than a level's maths.
+        bands: the CPU scheme (bands + GEMM) or the other one; default: CPU or not.
     Returns:
-        (c_{i+1}: B×C×H×W, Σ h·w: B×1×H×W)
+        c_{i+1}: B×C×H×W
     """
     b, nc, h, w = color.shape
     gn, gx = normal.shape[1], position.shape[1]
     nf = nc + gn + gx
     pad = 2 * step
-    dt = color.dtype
+    dt, dev = color.dtype, color.device
+    cpu = dev.type == "cpu" if bands is None else bands
     ws = {} if workspace is None else workspace
 
     def buf(key: str, shape: tuple[int, ...]) -> torch.Tensor:
         t = ws.get(key)
         if t is None or t.dim() != len(shape) or any(a < b_ for a, b_ in zip(t.shape, shape)):
-            t = torch.empty(shape, dtype=dt)
+            t = torch.empty(shape, dtype=dt, device=dev)
             ws[key] = t
         return t[tuple(slice(0, n_) for n_ in shape)]
 
@@ -367,13 +376,13 @@ def _level_banded_cpu(
     key = "out_b" if ws.get("last_out") == "out_a" else "out_a"
     ws["last_out"] = key  # type: ignore[assignment]
     out = buf(key, (b, nc, h, w))
-    den_all = buf("den", (b, 1, h, w))
-    rows = max(1, min(h, _BAND_PIXELS // w))
-    ones = torch.ones((1, nf), dtype=dt)
-    d = torch.empty((nf, rows, w), dtype=dt)
-    e = torch.empty((1, rows, w), dtype=dt)
-    num = torch.empty((nc, rows, w), dtype=dt)
-    den = torch.empty((1, rows, w), dtype=dt)
+    rows = max(1, min(h, _BAND_PIXELS // w)) if cpu else h
+    ones = torch.ones((1, nf), dtype=dt, device=dev) if cpu else None
+    zero = torch.zeros((), dtype=dt, device=dev)
+    d = buf("d", (nf, rows, w))
+    e = buf("e", (1, rows, w))
+    num = buf("num", (nc, rows, w))
+    den = buf("den", (1, rows, w))
     for bi in range(b):
         for r0 in range(0, h, rows):
             th = min(h, r0 + rows) - r0
@@ -387,15 +396,19 @@ def _level_banded_cpu(
                 x = pad + dx * step
                 f_q = fp[bi, :, y : y + th, x : x + w]
                 torch.sub(f_q, f_c, out=dv)
-                dv.mul_(dv)
-                torch.mm(ones, dv.view(nf, -1), out=ev.view(1, -1))
-                ev.neg_().exp_()
+                if ones is not None:
+                    dv.mul_(dv)
+                    torch.mm(ones, dv.view(nf, -1), out=ev.view(1, -1))
+                    ev.neg_()
+                else:
+                    torch.linalg.vector_norm(dv, dim=0, keepdim=True, out=ev)
+                    torch.addcmul(zero, ev, ev, value=-1.0, out=ev)
+                ev.exp_()
                 dnv.add_(ev, alpha=hq)
                 nv.addcmul_(ev, f_q[:nc], value=hq)
-            den_all[bi, :, r0 : r0 + th] = dnv
             dnv.mul_(scales[0])  # undo the colour scaling of the numerator
             torch.div(nv, dnv, out=out[bi, :, r0 : r0 + th])
-    return out, den_all
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -435,26 +448,29 @@ def _triton_wanted(
     return triton_atrous.available()
 
 
-def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool, banded: bool = False):
+def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool, nograd: bool = False):
     """The torch path's level loop on prepared inputs; returns [c_L] or [c_1 … c_L].
 
     c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's,
     var: B×1×H×W luminance variance or None, mask: B×1×H×W validity of c or None.
-    ``banded`` selects the no-grad CPU level :func:`_level_banded_cpu` (it reads φ's
-    on the host, so never under tracing).
+    ``nograd`` selects the eager no-grad level :func:`_level_nograd` for unmasked levels
+    (never under tracing: it writes into preallocated buffers).
     """
     results = []
     inv_sx = torch.rsqrt(px)
     workspace: dict = {"max_pad": 2**levels}
     for i in range(levels):
         s = 2**i
-        if banded and mask is None:
-            scales = (
-                float(pc[i] * color_decay**i) ** -0.5,
-                float(pn[i]) ** -0.5 / s,
-                float(px[i]) ** -0.5,
-            )
-            c, _ = _level_banded_cpu(c, n, x, s, scales, workspace)
+        if nograd and mask is None:
+            if c.device.type == "cpu":
+                scales = (
+                    float(pc[i] * color_decay**i) ** -0.5,
+                    float(pn[i]) ** -0.5 / s,
+                    float(px[i]) ** -0.5,
+                )
+            else:
+                scales = (torch.rsqrt(pc[i] * color_decay**i), torch.rsqrt(pn[i]) / s, inv_sx[i])
+            c = _level_nograd(c, n, x, s, scales, workspace)
             if return_levels:
                 results.append(c.clone())
             continue
@@ -479,10 +495,10 @@ _COMPILED: dict = {}
 
 def _filter_compiled(*args):
     if not _COMPILED.get("failed"):
-        fn = _COMPILED.get("fn")
-        if fn is None:
-            fn = _COMPILED["fn"] = torch.compile(_filter_torch, fullgraph=True, dynamic=False)
         try:
+            fn = _COMPILED.get("fn")
+            if fn is None:
+                fn = _COMPILED["fn"] = torch.compile(_filter_torch, fullgraph=True, dynamic=False)
             return fn(*args)
         except Exception as e:  # noqa: BLE001 - any compiler failure falls back to eager
             _COMPILED["failed"] = True
@@ -631,12 +647,11 @@ def atrous(
     grad = torch.is_grad_enabled() and any(
         t.requires_grad for t in (c, n, x, pc, pn, px, sl) + ((a,) if a is not None else ())
     )
-    banded = not grad and not tracing and dev.type == "cpu" and var is None
     args = (c, n, x, pc, pn, px, sl, var, mask, levels, float(color_decay), return_levels)
     if backend == "compile" and not tracing:
         results = _filter_compiled(*args)
     else:
-        results = _filter_torch(*args, banded=banded)
+        results = _filter_torch(*args, nograd=not grad and not tracing and var is None)
 
     def finish(t: torch.Tensor) -> torch.Tensor:
         t = t * a if a is not None else t

@@ -28,8 +28,10 @@ C ≠ 3 and autograd use the torch path.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -41,7 +43,7 @@ try:  # triton is optional: the torch path covers every case
 except Exception:  # pragma: no cover - depends on the environment
     _HAVE_TRITON = False
 
-__all__ = ["available", "Variant", "DEFAULT_VARIANT", "coefficients", "atrous_fused"]
+__all__ = ["available", "Variant", "DEFAULT_VARIANT", "Coefficients", "coefficients", "atrous_fused"]
 
 _DISABLE_ENV = "TORCHPT_DENOISE_NO_TRITON"
 _LAYOUTS = ("planar", "interleaved")
@@ -121,8 +123,10 @@ class Variant:
 
 
 #: The variant :func:`torchpt.denoise.atrous` runs (``backend='auto'`` on CUDA or
-#: ``'triton'``). Chosen by ``scripts/check_denoise_fast_cuda.py`` on the target GPU.
-DEFAULT_VARIANT = Variant()
+#: ``'triton'``); ``scripts/check_denoise_fast_cuda.py`` prints the best one for the GPU
+#: it runs on. Provisional until measured on an H100: 2 pixels per thread, ~72 registers
+#: (≈ 44 % occupancy) and ≈ 970 instructions per pixel and level when compiled for sm_90.
+DEFAULT_VARIANT = Variant.parse("il-vec-8x32w4-dyn")
 
 
 def available() -> bool:
@@ -176,7 +180,7 @@ if _HAVE_TRITON:
         of the first (not loaded). Offsets are int32 (one 64-bit address per load).
         """
         if VEC:
-            off = (yq * W + xq) * PIX + CH0
+            off = (yq * W + xq).to(tl.int64) * PIX + CH0
             v = tl.load(ptr + off[:, :, None] + tl.arange(0, 4)[None, None, :])
             v = tl.reshape(v, (v.shape[0], v.shape[1], 2, 2))
             even, odd = tl.split(v)  # channels (0, 2) and (1, 3)
@@ -203,12 +207,16 @@ if _HAVE_TRITON:
     @triton.jit
     def _row(
         iy, SKIP_CENTRE: tl.constexpr, cb, gb, yc, xc, H, W, step,
-        c0, c1, c2, mc, n0, n1, n2, x0, x1, x2, kc, kn, kx,
+        c0, c1, c2, mc, n0, n1, n2, x0, x1, x2, rn, rx,
         a0, a1, a2, den,
         scy, scx, scc, sgy, sgx, sgc,
-        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr,
+        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
     ):  # fmt: skip
-        """Accumulate the 5 taps of tap row iy (iy = 0 … 4 ↔ dy = −2 … 2)."""
+        """Accumulate the 5 taps of tap row iy (iy = 0 … 4 ↔ dy = −2 … 2).
+
+        Features are pre-scaled (colour by √(log2 e/φ_c,i), guide by level 0's
+        √(log2 e/φ)), so the exponent is log2 h − ‖Δx‖² − rn·‖Δn‖² − ‖Δc‖², one FFMA
+        per channel: rn = φ_n,0/(4^i φ_n,i) and, with X_RATIO, rx = φ_x,0/φ_x,i."""
         yq = tl.minimum(tl.maximum(yc + (iy - 2) * step, 0), H - 1)
         ly = _log2_b3(iy - 2)
         for ix in tl.static_range(5):
@@ -226,14 +234,17 @@ if _HAVE_TRITON:
                 g0 = q0 - x0
                 g1 = q1 - x1
                 g2 = q2 - x2
-                ec = e0 * e0 + e1 * e1 + e2 * e2
-                en = f0 * f0 + f1 * f1 + f2 * f2
-                ex = g0 * g0 + g1 * g1 + g2 * g2
+                t = ly + _log2_b3(ix - 2)
+                if X_RATIO:
+                    t = t - rx * (g0 * g0 + g1 * g1 + g2 * g2)
+                else:
+                    t = t - g0 * g0 - g1 * g1 - g2 * g2
+                t = t - rn * (f0 * f0 + f1 * f1 + f2 * f2)
                 if HAS_MASK:
                     # invalid centre: no colour term; invalid neighbour: weight 0
-                    w = tl.exp2((ly + _log2_b3(ix - 2)) - (kc * ec * mc + kn * en + kx * ex)) * mq
+                    w = tl.exp2(t - mc * (e0 * e0 + e1 * e1 + e2 * e2)) * mq
                 else:
-                    w = tl.exp2((ly + _log2_b3(ix - 2)) - (kc * ec + kn * en + kx * ex))
+                    w = tl.exp2(t - e0 * e0 - e1 * e1 - e2 * e2)
                 den += w
                 a0 += w * d0
                 a1 += w * d1
@@ -248,15 +259,16 @@ if _HAVE_TRITON:
         sgb, sgc, sgy, sgx,
         sob, soc, soy, sox,
         sab, sac, say, sax,
-        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr,
+        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
         WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         DYN_ROWS: tl.constexpr, STRIPE: tl.constexpr,
         BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
     ):  # fmt: skip
         """One level. Reads the working colour c (4 channels, the 4th the level-0 mask)
-        and guide g; WORK writes c_{i+1} to w (same layout as c), FINAL writes the
-        caller's output o (× albedo, in o's dtype). Strides are in elements; with VEC
-        the working buffers are contiguous interleaved and their strides are implied."""
+        and guide g; WORK writes c_{i+1} to w (same layout as c, scaled for level i+1),
+        FINAL writes the caller's output o (unscaled, × albedo, in o's dtype). Strides
+        are in elements; with VEC the working buffers are contiguous interleaved and their
+        strides are implied. coef: the (L+1)×4 table of :func:`coefficients`."""
         ys, xs = _tile(tl.program_id(0), H, W, BLOCK_H, BLOCK_W, STRIPE)
         b = tl.program_id(1).to(tl.int64)
         inside = (ys < H) & (xs < W)
@@ -268,9 +280,10 @@ if _HAVE_TRITON:
         else:
             cb = c_ptr + b * scb
             gb = g_ptr + b * sgb
-        kc = tl.load(coef_ptr + level * 3 + 0)  # log2(e)/φ_c,i
-        kn = tl.load(coef_ptr + level * 3 + 1)  # log2(e)/(s²·φ_n)
-        kx = tl.load(coef_ptr + level * 3 + 2)  # log2(e)/φ_x
+        to_next = tl.load(coef_ptr + level * 4 + 0)  # colour scale of level i+1 / of level i
+        unscale = tl.load(coef_ptr + level * 4 + 1)  # 1 / colour scale of level i
+        rn = tl.load(coef_ptr + level * 4 + 2)
+        rx = tl.load(coef_ptr + level * 4 + 3)
         c0, c1, c2, mc = _load4(cb, yc, xc, W, scy, scx, scc, VEC, 4, 0, 4 if HAS_MASK else 3)
         n0, n1, n2, _u = _load4(gb, yc, xc, W, sgy, sgx, sgc, VEC, 8, 0, 3)
         x0, x1, x2, _v = _load4(gb, yc, xc, W, sgy, sgx, sgc, VEC, 8, XCH, 3)
@@ -283,7 +296,7 @@ if _HAVE_TRITON:
             for iy in range(5):
                 a0, a1, a2, den = _row(
                     iy, False, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-                    kc, kn, kx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK,
+                    rn, rx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, X_RATIO,
                 )  # fmt: skip
         else:
             # the centre tap: h = 9/64, exponent 0 (× its own validity)
@@ -296,7 +309,7 @@ if _HAVE_TRITON:
             for iy in tl.static_range(5):
                 a0, a1, a2, den = _row(
                     iy, iy == 2, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-                    kc, kn, kx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK,
+                    rn, rx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, X_RATIO,
                 )  # fmt: skip
 
         # den ≥ 9/64 for a valid centre; an invalid one with no valid neighbour has
@@ -305,7 +318,10 @@ if _HAVE_TRITON:
         r0 = a0 * inv
         r1 = a1 * inv
         r2 = a2 * inv
-        if WORK:
+        if WORK:  # scaled for the next level
+            r0 = r0 * to_next
+            r1 = r1 * to_next
+            r2 = r2 * to_next
             if VEC:
                 one = tl.full((BLOCK_H, BLOCK_W), 1.0, tl.float32)
                 v = tl.join(tl.join(r0, r2), tl.join(r1, one))  # channels 0, 1, 2, 3 (see _load4)
@@ -319,6 +335,9 @@ if _HAVE_TRITON:
                 tl.store(wb + off + scc, r1, mask=inside)
                 tl.store(wb + off + 2 * scc, r2, mask=inside)
         if FINAL:
+            r0 = a0 * inv * unscale
+            r1 = a1 * inv * unscale
+            r2 = a2 * inv * unscale
             if HAS_ALBEDO:
                 f0, f1, f2 = _albedo(a_ptr + b * sab, yc * say + xc * sax, sac, albedo_eps)
                 r0 = r0 * f0
@@ -333,7 +352,7 @@ if _HAVE_TRITON:
 
     @triton.jit
     def _pack_kernel(
-        c_ptr, n_ptr, x_ptr, a_ptr, cw_ptr, gw_ptr, cnt_ptr,
+        c_ptr, n_ptr, x_ptr, a_ptr, cw_ptr, gw_ptr, cnt_ptr, scale_ptr,
         H, W, albedo_eps,
         scb, scc, scy, scx,
         snb, snc, sny, snx,
@@ -344,7 +363,8 @@ if _HAVE_TRITON:
         XCH: tl.constexpr, HAS_ALBEDO: tl.constexpr, COUNT: tl.constexpr,
         BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
     ):  # fmt: skip
-        """Inputs (any dtype/strides) → float32 working colour [c/a, mask] and guide [n, x]."""
+        """Inputs (any dtype/strides) → float32 working colour [σ_c·c/a, mask] and guide
+        [σ_n·n, σ_x·x]; scale_ptr holds σ_c, σ_n, σ_x (level 0's √(log2 e/φ))."""
         ys, xs = _tile(tl.program_id(0), H, W, BLOCK_H, BLOCK_W, 0)
         b = tl.program_id(1).to(tl.int64)
         inside = (ys < H) & (xs < W)
@@ -364,6 +384,10 @@ if _HAVE_TRITON:
             c0 = c0 / f0
             c1 = c1 / f1
             c2 = c2 / f2
+        sc = tl.load(scale_ptr)
+        c0 = c0 * sc
+        c1 = c1 * sc
+        c2 = c2 * sc
         if COUNT:
             bad = (inside & (ok == 0)).to(tl.int32)
             tl.atomic_add(cnt_ptr, tl.sum(tl.sum(bad, axis=1), axis=0))
@@ -374,33 +398,55 @@ if _HAVE_TRITON:
         tl.store(wc + 3 * wcc, ok.to(tl.float32), mask=inside)
 
         wg = gw_ptr + b * wgb + ys * wgy + xs * wgx
+        sn = tl.load(scale_ptr + 1)
+        sx = tl.load(scale_ptr + 2)
         for k in tl.static_range(3):
             v = tl.load(n_ptr + b * snb + k * snc + yc * sny + xc * snx).to(tl.float32)
-            tl.store(wg + k * wgc, tl.where(_finite(v), v, 0.0), mask=inside)
+            tl.store(wg + k * wgc, tl.where(_finite(v), v, 0.0) * sn, mask=inside)
             v = tl.load(x_ptr + b * sxb + k * sxc + yc * sxy + xc * sxx).to(tl.float32)
-            tl.store(wg + (XCH + k) * wgc, tl.where(_finite(v), v, 0.0), mask=inside)
+            tl.store(wg + (XCH + k) * wgc, tl.where(_finite(v), v, 0.0) * sx, mask=inside)
 
 
-def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels: int, device) -> torch.Tensor:
-    """(L, 3) float32 table of log2(e)·(1/φ_c,i, 1/(s²φ_n,i), 1/φ_x,i).
+class Coefficients(NamedTuple):
+    """Per-level constants of the fused path (see :func:`coefficients`)."""
+
+    table: torch.Tensor  #: (L+1)×4 float32 on the device
+    x_ratio: bool  #: φ_x may differ between levels (the kernel then multiplies by rx)
+
+    @property
+    def levels(self) -> int:
+        return self.table.shape[0] - 1
+
+
+def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels: int, device) -> Coefficients:
+    """The fused path's per-level constants.
+
+    With σ_i = √(log2 e / φ_c,i), φ_c,i = φ_c[i]·decay^i, row i < L of the table is
+    [σ_{i+1}/σ_i, 1/σ_i, φ_n[0]/(4^i φ_n[i]), φ_x[0]/φ_x[i]] and row L is the pack
+    kernel's [σ_0, √(log2 e/φ_n[0]), √(log2 e/φ_x[0]), 0]: features are scaled once so
+    that a tap's exponent (base 2) is a plain sum of squared differences.
 
     Numbers are tabulated on the host (one copy to the device); tensor φ's (shape () or
     (L,), as from :class:`~torchpt.denoise.ATrous`) are combined on the device without a sync.
     """
-    phis = (phi_color, phi_normal, phi_position)
-    if not any(isinstance(p, torch.Tensor) for p in phis):
-        rows = [
-            [_LOG2E / (phi_color * color_decay**i), _LOG2E / (phi_normal * 4.0**i), _LOG2E / phi_position]
-            for i in range(levels)
-        ]
-        return torch.tensor(rows, dtype=torch.float32).to(device, non_blocking=True)
-    i = torch.arange(levels, device=device, dtype=torch.float32)
-    cols = []
-    for p, per_level in zip(phis, (torch.full_like(i, float(color_decay)) ** i, torch.exp2(2.0 * i), torch.ones_like(i))):
+    x_ratio = isinstance(phi_position, torch.Tensor) and phi_position.numel() > 1
+    if not any(isinstance(p, torch.Tensor) for p in (phi_color, phi_normal, phi_position)):
+        sig = [math.sqrt(_LOG2E / (phi_color * color_decay**i)) for i in range(levels + 1)]
+        rows = [[sig[i + 1] / sig[i], 1.0 / sig[i], 4.0**-i, 1.0] for i in range(levels)]
+        rows.append([sig[0], math.sqrt(_LOG2E / phi_normal), math.sqrt(_LOG2E / phi_position), 0.0])
+        return Coefficients(torch.tensor(rows, dtype=torch.float32).to(device, non_blocking=True), x_ratio)
+
+    def per_level(p):
         t = torch.as_tensor(p, device=device, dtype=torch.float32).reshape(-1)
-        t = t.expand(levels) if t.numel() == 1 else t[:levels]
-        cols.append(_LOG2E / (t * per_level))
-    return torch.stack(cols, dim=1).contiguous()
+        return t.expand(levels) if t.numel() == 1 else t[:levels]
+
+    i = torch.arange(levels, device=device, dtype=torch.float32)
+    pc, pn, px = per_level(phi_color), per_level(phi_normal), per_level(phi_position)
+    sig = torch.sqrt(_LOG2E / (pc * float(color_decay) ** i))
+    nxt = torch.cat([sig[1:], sig[-1:] * float(color_decay) ** -0.5])  # σ_L: unused, finite
+    rows = torch.stack([nxt / sig, 1.0 / sig, pn[0] / (pn * torch.exp2(2.0 * i)), px[0] / px], dim=1)
+    last = torch.stack([sig[0], torch.sqrt(_LOG2E / pn[0]), torch.sqrt(_LOG2E / px[0]), torch.zeros_like(sig[0])])
+    return Coefficients(torch.cat([rows, last[None]]).contiguous(), x_ratio)
 
 
 def _workspace(b: int, h: int, w: int, layout: str, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -419,7 +465,7 @@ def _tiles(h: int, w: int, bh: int, bw: int) -> int:
     return triton.cdiv(h, bh) * triton.cdiv(w, bw)
 
 
-def pack(color, normal, position, albedo, albedo_eps: float, layout: str, count: bool):
+def pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float, layout: str, count: bool):
     """Run ``_pack_kernel``: returns (working colour, guide, non-finite count or None)."""
     b, _, h, w = color.shape
     cw, gw = _workspace(b, h, w, layout, color.device)
@@ -428,7 +474,7 @@ def pack(color, normal, position, albedo, albedo_eps: float, layout: str, count:
     sac = 0 if a.shape[1] == 1 else a.stride(1)
     bh, bw, nw = _PACK_BLOCK
     _pack_kernel[(_tiles(h, w, bh, bw), b)](
-        color, normal, position, a, cw, gw, cnt,
+        color, normal, position, a, cw, gw, cnt, coef.table[coef.levels],
         h, w, float(albedo_eps),
         *color.stride(), *normal.stride(), *position.stride(),
         a.stride(0), sac, a.stride(2), a.stride(3),
@@ -439,20 +485,21 @@ def pack(color, normal, position, albedo, albedo_eps: float, layout: str, count:
     return cw, gw, (cnt if count else None)
 
 
-def run_level(v: Variant, cw, gw, coef, level: int, *, mask: bool, work=None, out=None, albedo=None, albedo_eps=1e-3):
+def run_level(v: Variant, cw, gw, coef: Coefficients, level: int, *, mask: bool, work=None, out=None, albedo=None, albedo_eps=1e-3):
     """One level of variant ``v`` from working colour ``cw`` and guide ``gw`` (from
-    :func:`pack`): writes ``work`` (working layout) and/or ``out`` (B×3×H×W, × albedo)."""
+    :func:`pack`): writes ``work`` (working layout) and/or ``out`` (B×3×H×W, × albedo).
+    Returns triton's handle of the compiled kernel (``n_regs``, ``n_spills`` on a GPU)."""
     b, _, h, w = cw.shape
     wt = work if work is not None else cw  # dummy pointer when WORK is off
     o = out if out is not None else cw
     a = albedo if albedo is not None else cw
     sac = 0 if a.shape[1] == 1 else a.stride(1)
-    _level_kernel[(_tiles(h, w, v.block_h, v.block_w), b)](
-        cw, gw, wt, o, a, coef,
+    return _level_kernel[(_tiles(h, w, v.block_h, v.block_w), b)](
+        cw, gw, wt, o, a, coef.table,
         h, w, level, 2**level, float(albedo_eps),
         *cw.stride(), *gw.stride(), *o.stride(),
         a.stride(0), sac, a.stride(2), a.stride(3),
-        VEC=v.vec, XCH=4 if v.layout == "interleaved" else 3, HAS_MASK=mask,
+        VEC=v.vec, XCH=4 if v.layout == "interleaved" else 3, HAS_MASK=mask, X_RATIO=coef.x_ratio,
         WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
         DYN_ROWS=v.dyn_rows, STRIPE=v.stripe, BLOCK_H=v.block_h, BLOCK_W=v.block_w,
         num_warps=v.num_warps,
@@ -464,7 +511,7 @@ def atrous_fused(
     normal: torch.Tensor,
     position: torch.Tensor,
     albedo: torch.Tensor | None,
-    coef: torch.Tensor,
+    coef: Coefficients,
     *,
     albedo_eps: float,
     return_levels: bool = False,
@@ -476,7 +523,7 @@ def atrous_fused(
     Args:
         color, normal, position: B×3×H×W, any float dtype and strides.
         albedo: None, B×1×H×W or B×3×H×W (demodulation as in :func:`~torchpt.denoise.atrous`).
-        coef: (L, 3) table from :func:`coefficients`; L ≥ 1.
+        coef: from :func:`coefficients`; L ≥ 1.
         return_levels: return every level's output, not just the last.
         count: also count the non-finite colour pixels (int32 device tensor of shape (1,)).
         variant: defaults to :data:`DEFAULT_VARIANT`.
@@ -486,11 +533,11 @@ def atrous_fused(
     if not _HAVE_TRITON:
         raise RuntimeError("triton is not importable")
     v = variant if variant is not None else DEFAULT_VARIANT
-    levels = coef.shape[0]
+    levels = coef.levels
     b, nc, h, w = color.shape
     if nc != 3 or normal.shape[1] != 3 or position.shape[1] != 3 or levels < 1:
         raise ValueError("the fused path needs 3-channel colour, normal and position and L >= 1")
-    cw, gw, cnt = pack(color, normal, position, albedo, albedo_eps, v.layout, count)
+    cw, gw, cnt = pack(color, normal, position, albedo, coef, albedo_eps, v.layout, count)
     spare = torch.empty_like(cw) if levels > 1 else None  # ping-pong partner of cw
     outs = []
     cur = cw
