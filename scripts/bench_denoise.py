@@ -241,15 +241,13 @@ def main(argv=None) -> int:
         h, w = SIZES["1080p"]
         c, n, x = random_gbuffer(h, w, device)
         res["triton_variants_1080p_L5"] = {}
-        default = triton_atrous.DEFAULT_VARIANT
-        print("\n## Triton variants, 1080p L=5 (default %s)" % default.name)
-        with torch.no_grad():
-            for name in (default.name, "pl-8x32w4", "il-vec-8x32w4-dyn", "il-vec-8x32w8"):
-                triton_atrous.DEFAULT_VARIANT = triton_atrous.Variant.parse(name)
+        default = triton_atrous.DEFAULT_VARIANT.name
+        print(f"\n## Triton variants, 1080p L=5 (default {default})")
+        for name in dict.fromkeys((default, "pl-16x32w4", "pl-8x32w4", "il-vec-8x32w4-dyn", "il-vec-8x32w8")):
+            with triton_atrous.use_variant(name), torch.no_grad():
                 ms = timeit(lambda: atrous(c, n, x, levels=5, backend="triton"), device, warm, reps)
-                res["triton_variants_1080p_L5"][name] = ms
-                print(f"{name:>20}: {ms:.3f} ms")
-        triton_atrous.DEFAULT_VARIANT = default
+            res["triton_variants_1080p_L5"][name] = ms
+            print(f"{name:>20}: {ms:.3f} ms")
         del c, n, x
     if args.compile:
         h, w = SIZES["1080p"]

@@ -112,6 +112,16 @@ def fatal_cuda(e: BaseException) -> bool:
     return any(k in s for k in ("illegal memory access", "unspecified launch failure", "device-side assert", "misaligned address"))
 
 
+def failed(rec: dict, e: BaseException, res: dict) -> bool:
+    """Record a failure in ``rec``; True (and ``res['fatal']`` set) if CUDA is gone."""
+    rec["ok"] = False
+    rec["error"] = short(e)
+    traceback.print_exc(limit=3)
+    if fatal_cuda(e):
+        res["fatal"] = rec["error"]
+    return "fatal" in res
+
+
 def sync(dev) -> None:
     if dev.type == "cuda":
         torch.cuda.synchronize()
@@ -181,7 +191,6 @@ def stage_variants(names, data, dev, args, budget, res):
     (cr, nr, xr), ref_random, (cs, ns, xs, als), ref_scene = data
     L = args.levels
     coef = T.coefficients(Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 0.5, L, dev)
-    default = T.DEFAULT_VARIANT
     rows = []
     for name in names:
         row: dict = {"variant": name}
@@ -191,9 +200,7 @@ def stage_variants(names, data, dev, args, budget, res):
             continue
         t0 = time.perf_counter()
         try:
-            v = T.Variant.parse(name)
-            T.DEFAULT_VARIANT = v
-            with torch.no_grad():
+            with T.use_variant(name) as v, torch.no_grad():
                 row["err_random"] = rel_err(atrous(cr, nr, xr, levels=L, backend="triton", **WIDE), ref_random)
                 row["err_scene"] = rel_err(atrous(cs, ns, xs, albedo=als, levels=L, backend="triton"), ref_scene)
                 row["ok"] = row["err_random"] <= RTOL and row["err_scene"] <= RTOL
@@ -205,14 +212,9 @@ def stage_variants(names, data, dev, args, budget, res):
                 row["n_spills"] = getattr(k, "n_spills", None)
                 row["px_per_thread"] = v.block_h * v.block_w / (32 * v.num_warps)
         except Exception as e:  # noqa: BLE001 - report and go on
-            row["ok"] = False
-            row["error"] = short(e)
-            traceback.print_exc(limit=3)
-            if fatal_cuda(e):
-                res["fatal"] = row["error"]
+            if failed(row, e, res):
                 break
         finally:
-            T.DEFAULT_VARIANT = default
             row["seconds"] = time.perf_counter() - t0
         print(
             f"  {name:22} ok={row.get('ok')!s:5} err {row.get('err_random', float('nan')):.1e}/{row.get('err_scene', float('nan')):.1e}"
@@ -227,7 +229,6 @@ def stage_variants(names, data, dev, args, budget, res):
 def stage_edges(names, dev, args, budget, res):
     """B: the edge suite for a few variants."""
     out = {}
-    default = T.DEFAULT_VARIANT
     for name in names:
         if budget.left() < args.reserve_s:
             out[name] = {"error": "skipped: time budget"}
@@ -235,10 +236,9 @@ def stage_edges(names, dev, args, budget, res):
         rec: dict = {"cases": {}}
         out[name] = rec
         try:
-            T.DEFAULT_VARIANT = T.Variant.parse(name)
             for label, make in edge_cases(dev, args.dry_run):
                 (c, n, x), kw = make()
-                with warnings.catch_warnings(), torch.no_grad():
+                with warnings.catch_warnings(), torch.no_grad(), T.use_variant(name):
                     warnings.simplefilter("ignore")
                     a = atrous(c, n, x, backend="triton", **kw)
                     b = atrous(c, n, x, backend="torch", **kw)
@@ -248,14 +248,8 @@ def stage_edges(names, dev, args, budget, res):
                 rec["cases"][label] = {"err": e, "tol": tol, "ok": ok}
             rec["ok"] = all(r["ok"] for r in rec["cases"].values())
         except Exception as e:  # noqa: BLE001
-            rec["ok"] = False
-            rec["error"] = short(e)
-            traceback.print_exc(limit=3)
-            if fatal_cuda(e):
-                res["fatal"] = rec["error"]
+            if failed(rec, e, res):
                 break
-        finally:
-            T.DEFAULT_VARIANT = default
         bad = [k for k, r in rec["cases"].items() if not r["ok"]]
         print(f"  {name:22} edge suite ok={rec.get('ok')}  {('failed: ' + ', '.join(bad)) if bad else ''}{rec.get('error', '')}", flush=True)
     res["edge_suite"] = out
@@ -283,10 +277,8 @@ def stage_levels(best, c, n, x, dev, args, budget, res):
             out[v.name] = {"ms": ts, "growth": ts[-1] / ts[0], "sum_0_to_L": sum(ts[: args.levels])}
             print(f"  {v.name:22} " + " ".join(f"{t:7.3f}" for t in ts) + f"   last/first {ts[-1] / ts[0]:.2f}x", flush=True)
         except Exception as e:  # noqa: BLE001
-            out[v.name] = {"error": short(e)}
-            print(f"  {v.name:22} {short(e)}", flush=True)
-            if fatal_cuda(e):
-                res["fatal"] = short(e)
+            out[v.name] = {}
+            if failed(out[v.name], e, res):
                 break
     res["per_level_triton"] = out
     return out
@@ -324,7 +316,7 @@ def stage_torch(c, n, x, ref, dev, args, budget, res):
     """E: the torch path, eager and compiled."""
     L = args.levels
     out: dict = {}
-    res["torch"] = out
+    res["torch_path"] = out
     pc, pn, px, sl = (torch.full((L,), v, device=dev) for v in (Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 4.0))
     with torch.no_grad():
         try:
@@ -499,12 +491,8 @@ def main(argv=None) -> int:
             if not dry:
                 print("\n## D. CUDA graph of one call's launches", flush=True)
                 stage_graph(best, cr, nr, xr, dev, args, res)
-                T.DEFAULT_VARIANT = T.Variant.parse(best)
-                try:
-                    with torch.no_grad():
-                        res["best_call_nowarn_ms"] = med(lambda: atrous(cr, nr, xr, levels=args.levels, backend="triton", warn_nonfinite=False), dev, args)
-                finally:
-                    T.DEFAULT_VARIANT = T.Variant.parse(res["default_variant"])
+                with T.use_variant(best), torch.no_grad():
+                    res["best_call_nowarn_ms"] = med(lambda: atrous(cr, nr, xr, levels=args.levels, backend="triton", warn_nonfinite=False), dev, args)
         else:
             lv = {}
         # ---------------------------------------------------------------- E, F
@@ -528,7 +516,7 @@ def main(argv=None) -> int:
             growth = [v["growth"] for v in lv.values() if "growth" in v]
             verdict["best_growth"] = min(growth) if growth else None
             verdict["growth_ok"] = bool(growth) and min(growth) <= TARGET_GROWTH
-        t = res.get("torch", {})
+        t = res.get("torch_path", {})
         comp = t.get("compile", {})
         torch_ms = [m for m in (t.get("eager_ms"), comp.get("ms") if not comp.get("fell_back") else None) if m is not None]
         verdict["torch_best_ms"] = min(torch_ms) if torch_ms else None

@@ -380,6 +380,45 @@ class TestTracing:
         torch.testing.assert_close(ep.module()(c2, n2, x2), m(c2, n2, x2), rtol=1e-5, atol=1e-6)
 
 
+class TestTorchPaths:
+    """The no-grad eager level (both schemes) and backend='compile' equal the generic level."""
+
+    @pytest.mark.parametrize("bands", [True, False])
+    def test_nograd_level_matches_generic(self, bands):
+        from torchpt.denoise import functional as Fn
+
+        c, n, x = inputs(B=2, H=30, W=41)
+        sc = (0.7, 1.3 / 4, 0.9)
+        for scales in (sc, tuple(torch.tensor(v) for v in sc)):
+            got = Fn._level_nograd(c, n, x, 4, scales, {"max_pad": 16}, bands=bands)
+            geom = torch.cat([n * sc[1], x * sc[2]], 1)
+            want, _, _ = Fn.atrous_level(c, geom, 4, color_scale=torch.tensor(sc[0]))
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+
+    def test_compile_backend_falls_back_to_eager(self, monkeypatch):
+        from torchpt.denoise import functional as Fn
+
+        def broken(*args, **kwargs):
+            raise RuntimeError("no compiler here")
+
+        monkeypatch.setattr(Fn, "_COMPILED", {})
+        monkeypatch.setattr(torch, "compile", broken)
+        c, n, x = inputs()
+        with pytest.warns(RuntimeWarning, match="torch.compile failed"):
+            got = atrous(c, n, x, levels=2, backend="compile", **PHI)
+        torch.testing.assert_close(got, atrous(c, n, x, levels=2, backend="torch", **PHI))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # warned once; later calls go straight to eager
+            atrous(c, n, x, levels=2, backend="compile", **PHI)
+
+    @pytest.mark.slow
+    def test_compile_backend_matches_eager(self):
+        c, n, x = inputs(H=8, W=8)
+        with torch.no_grad():
+            got = atrous(c, n, x, levels=2, backend="compile", **PHI)
+        torch.testing.assert_close(got, atrous(c, n, x, levels=2, backend="torch", **PHI), rtol=1e-5, atol=1e-6)
+
+
 def test_import_pulls_in_nothing_of_the_tracer():
     code = (
         "import sys\n"

@@ -44,29 +44,29 @@ def check(got, ref, what):
         torch.testing.assert_close(g.float(), r.float(), rtol=1e-4, atol=1e-5, msg=lambda m: f"{what} level {i}: {m}")
 
 for name in sys.argv[1:]:
-    T.DEFAULT_VARIANT = T.Variant.parse(name)
-    # odd sizes, B = 2, steps up to 4 on a 13-row image, per-level φ's, non-contiguous
-    # normal, half position, NaN/Inf colour (one centre with no valid neighbour at level 0)
-    c, n, x = case(2, 13, 19, 1)
-    c[0, :, 4, 5] = float("nan"); c[1, 1, 0, 0] = float("inf")
-    c[1, :, 7:12, 14:19] = float("nan")
-    nt = n.transpose(2, 3).contiguous().transpose(2, 3)
-    kw = dict(levels=3, phi_color=0.6, phi_normal=torch.tensor([0.3, 0.2, 0.5]), phi_position=0.7, return_levels=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ref = atrous(c, n, x.half().float(), backend="torch", **kw).levels
-        got = atrous(c, nt, x.half(), backend="triton", **kw).levels
-    check(got, ref, name + " nonfinite")
-    # albedo demodulation (1 and 3 channels, NaN albedo), channels-last colour, fp16 output
-    c, n, x = case(1, 11, 21, 2)
-    for alb in (torch.rand(1, 1, 11, 21) + 0.05, torch.rand(1, 3, 11, 21)[:, [2, 0, 1]] + 0.05):
-        alb[0, 0, 3, 3] = float("nan")
-        kw = dict(levels=2, phi_color=2.0, phi_normal=0.4, phi_position=0.3, albedo=alb, color_decay=1.0)
-        cl = c.contiguous(memory_format=torch.channels_last)
-        check([atrous(cl, n, x, backend="triton", **kw)], [atrous(c, n, x, backend="torch", **kw)], name + " albedo")
-    ref = atrous(c.half(), n, x, levels=1, backend="torch")
-    check([atrous(c.half(), n, x, levels=1, backend="triton")], [ref], name + " fp16")
-    print("PASS", name, flush=True)
+    with T.use_variant(name):
+        # odd sizes, B = 2, steps up to 4 on a 13-row image, per-level φ's, non-contiguous
+        # normal, half position, NaN/Inf colour (one centre with no valid neighbour at level 0)
+        c, n, x = case(2, 13, 19, 1)
+        c[0, :, 4, 5] = float("nan"); c[1, 1, 0, 0] = float("inf")
+        c[1, :, 7:12, 14:19] = float("nan")
+        nt = n.transpose(2, 3).contiguous().transpose(2, 3)
+        kw = dict(levels=3, phi_color=0.6, phi_normal=torch.tensor([0.3, 0.2, 0.5]), phi_position=0.7, return_levels=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ref = atrous(c, n, x.half().float(), backend="torch", **kw).levels
+            got = atrous(c, nt, x.half(), backend="triton", **kw).levels
+        check(got, ref, name + " nonfinite")
+        # albedo demodulation (1 and 3 channels, NaN albedo), channels-last colour, fp16 output
+        c, n, x = case(1, 11, 21, 2)
+        for alb in (torch.rand(1, 1, 11, 21) + 0.05, torch.rand(1, 3, 11, 21)[:, [2, 0, 1]] + 0.05):
+            alb[0, 0, 3, 3] = float("nan")
+            kw = dict(levels=2, phi_color=2.0, phi_normal=0.4, phi_position=0.3, albedo=alb, color_decay=1.0)
+            cl = c.contiguous(memory_format=torch.channels_last)
+            check([atrous(cl, n, x, backend="triton", **kw)], [atrous(c, n, x, backend="torch", **kw)], name + " albedo")
+        ref = atrous(c.half(), n, x, levels=1, backend="torch")
+        check([atrous(c.half(), n, x, levels=1, backend="triton")], [ref], name + " fp16")
+        print("PASS", name, flush=True)
 """
 
 
@@ -151,10 +151,26 @@ def test_triton_cuda_matches_torch():
     n = torch.nn.functional.normalize(torch.randn(1, 3, 67, 131, device="cuda", generator=g), dim=1)
     x = torch.rand(1, 3, 67, 131, device="cuda", generator=g)
     b = atrous(c, n, x, levels=6, backend="torch")
-    default = T.DEFAULT_VARIANT
-    try:
-        for name in INTERPRET_VARIANTS:
-            T.DEFAULT_VARIANT = T.Variant.parse(name)
+    for name in INTERPRET_VARIANTS:
+        with T.use_variant(name):
             torch.testing.assert_close(atrous(c, n, x, levels=6, backend="triton"), b, rtol=1e-4, atol=1e-5)
-    finally:
-        T.DEFAULT_VARIANT = default
+
+
+@needs_triton
+def test_fast_cuda_script_dry_run(tmp_path):
+    """scripts/check_denoise_fast_cuda.py runs end to end on CPU (interpreter, tiny sizes)."""
+    import json
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = tmp_path / "dry.json"
+    cmd = [sys.executable, os.path.join(root, "scripts", "check_denoise_fast_cuda.py"), "--dry-run", "--skip-compile",
+           "--variants", "il-vec-8x32w4-dyn,pl-16x32w4", "--edge-top", "1", "--size", "12x20", "--out", str(out)]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, PYTHONPATH=root))
+    assert r.returncode in (0, 2), r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert [v["ok"] for v in res["variants"]] == [True, True], res["variants"]
+    assert all(e["ok"] for e in res["edge_suite"].values()), res["edge_suite"]
+    assert res["best_variant"] in ("il-vec-8x32w4-dyn", "pl-16x32w4")
+    assert len(res["per_level_triton"]) == 3 and all("growth" in v for v in res["per_level_triton"].values())
+    assert "eager_ms" in res["torch_path"] and res["torch_path"]["compile"]["error"].startswith("skipped")
+    assert set(res["guide_precision"]) == {"normal fp16", "position fp16", "position bf16"}

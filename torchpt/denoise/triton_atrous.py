@@ -28,6 +28,7 @@ C ≠ 3 and autograd use the torch path.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from dataclasses import dataclass
@@ -43,7 +44,7 @@ try:  # triton is optional: the torch path covers every case
 except Exception:  # pragma: no cover - depends on the environment
     _HAVE_TRITON = False
 
-__all__ = ["available", "Variant", "DEFAULT_VARIANT", "Coefficients", "coefficients", "atrous_fused"]
+__all__ = ["available", "Variant", "DEFAULT_VARIANT", "use_variant", "Coefficients", "coefficients", "atrous_fused"]
 
 _DISABLE_ENV = "TORCHPT_DENOISE_NO_TRITON"
 _LAYOUTS = ("planar", "interleaved")
@@ -127,6 +128,19 @@ class Variant:
 #: it runs on. Provisional until measured on an H100: 2 pixels per thread, ~72 registers
 #: (≈ 44 % occupancy) and ≈ 970 instructions per pixel and level when compiled for sm_90.
 DEFAULT_VARIANT = Variant.parse("il-vec-8x32w4-dyn")
+
+
+@contextlib.contextmanager
+def use_variant(variant: Variant | str):
+    """Run the block with ``DEFAULT_VARIANT`` set to ``variant`` (a :class:`Variant` or its
+    name), restoring it afterwards: ``with use_variant("pl-8x32w4"): atrous(...)``."""
+    global DEFAULT_VARIANT
+    old = DEFAULT_VARIANT
+    DEFAULT_VARIANT = Variant.parse(variant) if isinstance(variant, str) else variant
+    try:
+        yield DEFAULT_VARIANT
+    finally:
+        DEFAULT_VARIANT = old
 
 
 def available() -> bool:
