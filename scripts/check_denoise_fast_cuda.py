@@ -82,6 +82,8 @@ VARIANTS = [
     "il-vec-8x64w4-dyn",
     "il-vec-8x64w8-dyn",
     "il-vec-4x64w4-dyn",
+    "il-vec-8x32w4-dyn-p2",
+    "il-vec-8x16w4-dyn-p2",
 ]
 DRY_VARIANTS = ["il-vec-8x32w4", "pl-8x32w4-dyn"]
 
@@ -128,7 +130,47 @@ def sync(dev) -> None:
 
 
 def med(fn, dev, args) -> float:
+    if args.warm_only:  # a warm-up worker only compiles: one call, no timing
+        fn()
+        return math.nan
     return timeit(fn, dev, warmup=args.warmup, repeats=args.repeats)
+
+
+def warm_up(names, args, budget) -> dict:
+    """Compile the variants' kernels (and the torch.compile graph) in ``--jobs`` worker
+    processes at once. They run stage A's calls on the same shapes, so triton's and
+    inductor's on-disk caches turn the timed run's compiles into cache hits."""
+    import subprocess
+    import tempfile
+
+    jobs = max(1, min(args.jobs, len(names)))
+    tmp = Path(tempfile.mkdtemp(prefix="denoise_warm_"))
+    common = [sys.executable, str(Path(__file__).resolve()), "--warm-only", "--size", f"{args.h}x{args.w}", "--levels", str(args.levels)]
+    common += ["--dry-run"] if args.dry_run else []
+    procs = []
+    for j in range(jobs):
+        cmd = common + ["--variants", ",".join(names[j::jobs]), "--out", str(tmp / f"w{j}.json")]
+        if j == 0 and not args.skip_compile:
+            cmd.append("--warm-compile")
+        log = open(tmp / f"w{j}.log", "w")
+        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log))
+    out: dict = {"jobs": jobs, "logs": str(tmp)}
+    for j, (pr, log) in enumerate(procs):
+        try:
+            pr.wait(timeout=max(5.0, budget.left() - 60))
+        except subprocess.TimeoutExpired:
+            pr.kill()
+            pr.wait()
+            out.setdefault("killed", []).append(j)
+        log.close()
+        f = tmp / f"w{j}.json"
+        if f.exists():
+            w = json.loads(f.read_text())
+            if "compile_first_call_s" in w:
+                out["compile_cold_first_call_s"] = w["compile_first_call_s"]
+            out.setdefault("errors", []).extend(r["variant"] + ": " + r["error"] for r in w.get("variants", []) if "error" in r)
+    print(f"warm-up: {jobs} workers, {budget.elapsed():.0f} s, logs in {tmp}" + (f", killed {out['killed']}" if "killed" in out else ""), flush=True)
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -355,7 +397,10 @@ def stage_torch(c, n, x, ref, dev, args, budget, res):
                 rec["fell_back"] = fell_back[0] if fell_back else None
                 rec["err"] = rel_err(a, ref)
                 rec["ms"] = med(lambda: atrous(c, n, x, levels=L, backend="compile"), dev, args)
-                print(f"  compile: first call {rec['first_call_s']:.1f} s, then {rec['ms']:.3f} ms (err {rec['err']:.1e}){' FELL BACK: ' + fell_back[0] if fell_back else ''}", flush=True)
+                cold = res.get("warm_up", {}).get("compile_cold_first_call_s")
+                rec["cold_first_call_s"] = cold  # in the warm-up worker, before the caches were filled
+                print(f"  compile: first call {rec['first_call_s']:.1f} s" + (f" (cold, in the warm-up: {cold:.1f} s)" if cold else "")
+                      + f", then {rec['ms']:.3f} ms (err {rec['err']:.1e}){' FELL BACK: ' + fell_back[0] if fell_back else ''}", flush=True)  # fmt: skip
             except Exception as e:  # noqa: BLE001
                 rec["error"] = short(e)
                 print(f"  compile: {short(e)}", flush=True)
@@ -400,6 +445,11 @@ def main(argv=None) -> int:
     p.add_argument("--reserve-s", type=float, default=15.0, help="a stage item starts only with this much budget left")
     p.add_argument("--compile-s", type=float, default=100.0, help="torch.compile runs only with this much budget left")
     p.add_argument("--skip-compile", action="store_true")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="processes that compile the variants in parallel before the timed run "
+                   "(default min(8, cores/2) on CUDA, 1 = no warm-up in the dry run)")  # fmt: skip
+    p.add_argument("--warm-only", action="store_true", help=argparse.SUPPRESS)  # a warm-up worker
+    p.add_argument("--warm-compile", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
     dry = args.dry_run
@@ -411,6 +461,9 @@ def main(argv=None) -> int:
         print("FAIL: triton is not importable (or TORCHPT_DENOISE_NO_TRITON=1)")
         return 1
     h, w = (int(v) for v in (args.size or ("24x40" if dry else "1080x1920")).split("x"))
+    args.h, args.w = h, w
+    if args.jobs is None:
+        args.jobs = 1 if dry else min(8, max(1, (os.cpu_count() or 2) // 2))
     args.levels = args.levels or (2 if dry else 5)
     args.repeats = args.repeats or (1 if dry else 25)
     args.warmup = args.warmup or (1 if dry else 3)
@@ -447,6 +500,18 @@ def main(argv=None) -> int:
             ref_random = atrous(cr, nr, xr, levels=args.levels, backend="torch", **WIDE)
             ref_scene = atrous(*scene[:3], albedo=scene[3], levels=args.levels, backend="torch")
             ref_plain = atrous(cr, nr, xr, levels=args.levels, backend="torch")
+        if args.warm_only:
+            stage_variants(names, ((cr, nr, xr), ref_random, scene, ref_scene), dev, args, budget, res)
+            stage_edges(names, dev, args, budget, res)
+            if args.warm_compile:
+                t0 = time.perf_counter()
+                with torch.no_grad():
+                    atrous(cr, nr, xr, levels=args.levels, backend="compile")
+                sync(dev)
+                res["compile_first_call_s"] = time.perf_counter() - t0
+            return 0
+        if args.jobs > 1:
+            res["warm_up"] = warm_up(names, args, budget)
         if not dry:
             bw = copy_bandwidth(dev)
             npx = h * w

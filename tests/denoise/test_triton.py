@@ -15,15 +15,15 @@ from torchpt.denoise import triton_atrous as T
 needs_triton = pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton not installed")
 
 # Every code path of the kernels: both layouts, scalar and vector loads, unrolled and
-# runtime tap rows, stripe order with a narrower last stripe, 1 to 4 pixels per thread,
-# tiles larger than the image.
+# runtime tap rows (pipelined or not), stripe order with a narrower last stripe, 1 to 4
+# pixels per thread, tiles larger than the image.
 INTERPRET_VARIANTS = [
     "il-vec-8x32w4",
     "il-8x32w4",
     "pl-16x32w4",
     "il-vec-8x8w1-dyn-s2",
     "pl-8x8w2-s2",
-    "il-vec-16x16w8-dyn",
+    "il-vec-16x16w8-dyn-p2",
 ]
 
 _CODE = r"""
@@ -92,7 +92,7 @@ def test_variant_names_round_trip():
 
 @pytest.mark.parametrize(
     "bad",
-    [dict(block_h=12), dict(num_warps=3), dict(layout="nhwc"), dict(layout="planar", vec=True), dict(stripe=-1)],
+    [dict(block_h=12), dict(num_warps=3), dict(layout="nhwc"), dict(layout="planar", vec=True), dict(stripe=-1), dict(stages=2), dict(stages=0, dyn_rows=True)],
 )
 def test_variant_rejects_bad_fields(bad):
     with pytest.raises(ValueError):

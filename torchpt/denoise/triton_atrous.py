@@ -66,6 +66,9 @@ class Variant:
             (less code and fewer live registers; the centre tap is then not skipped).
         stripe: launch order. 0 walks tiles row by row; k > 0 walks vertical stripes k
             tiles wide, so a coarse level's ±2·2^i rows stay in L2 while they are reused.
+        stages: with ``dyn_rows``, k > 1 lets triton's pipeliner prefetch the next tap
+            rows into shared memory (cp.async, k−1 rows ahead; ~60 KB per stage at 8×32),
+            trading occupancy for latency hiding.
     """
 
     block_h: int = 8
@@ -75,6 +78,7 @@ class Variant:
     vec: bool = True
     dyn_rows: bool = False
     stripe: int = 0
+    stages: int = 1
 
     def __post_init__(self) -> None:
         for name in ("block_h", "block_w", "num_warps"):
@@ -87,6 +91,8 @@ class Variant:
             raise ValueError("Variant.vec needs layout='interleaved'")
         if not (isinstance(self.stripe, int) and self.stripe >= 0):
             raise ValueError(f"Variant.stripe must be an integer >= 0, got {self.stripe!r}")
+        if not (isinstance(self.stages, int) and self.stages >= 1) or (self.stages > 1 and not self.dyn_rows):
+            raise ValueError(f"Variant.stages must be 1, or > 1 with dyn_rows, got {self.stages!r}")
 
     @property
     def name(self) -> str:
@@ -97,6 +103,8 @@ class Variant:
             s += "-dyn"
         if self.stripe:
             s += f"-s{self.stripe}"
+        if self.stages > 1:
+            s += f"-p{self.stages}"
         return s
 
     @classmethod
@@ -116,10 +124,12 @@ class Variant:
                     kw["dyn_rows"] = True
                 elif p.startswith("s"):
                     kw["stripe"] = int(p[1:])
+                elif p.startswith("p"):
+                    kw["stages"] = int(p[1:])
                 else:
                     raise ValueError(p)
         except (KeyError, IndexError, ValueError) as e:
-            raise ValueError(f"not a variant name: {name!r} (e.g. 'il-vec-8x32w4', 'pl-16x32w4-dyn-s8')") from e
+            raise ValueError(f"not a variant name: {name!r} (e.g. 'il-vec-8x32w4', 'pl-16x32w4-dyn-s8-p2')") from e
         return cls(**kw)
 
 
@@ -275,7 +285,7 @@ if _HAVE_TRITON:
         sab, sac, say, sax,
         VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
         WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
-        DYN_ROWS: tl.constexpr, STRIPE: tl.constexpr,
+        DYN_ROWS: tl.constexpr, STRIPE: tl.constexpr, STAGES: tl.constexpr,
         BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
     ):  # fmt: skip
         """One level. Reads the working colour c (4 channels, the 4th the level-0 mask)
@@ -307,7 +317,7 @@ if _HAVE_TRITON:
             a0 = den
             a1 = den
             a2 = den
-            for iy in range(5):
+            for iy in tl.range(0, 5, num_stages=STAGES):
                 a0, a1, a2, den = _row(
                     iy, False, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
                     rn, rx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, X_RATIO,
@@ -515,7 +525,7 @@ def run_level(v: Variant, cw, gw, coef: Coefficients, level: int, *, mask: bool,
         a.stride(0), sac, a.stride(2), a.stride(3),
         VEC=v.vec, XCH=4 if v.layout == "interleaved" else 3, HAS_MASK=mask, X_RATIO=coef.x_ratio,
         WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
-        DYN_ROWS=v.dyn_rows, STRIPE=v.stripe, BLOCK_H=v.block_h, BLOCK_W=v.block_w,
+        DYN_ROWS=v.dyn_rows, STRIPE=v.stripe, STAGES=v.stages, BLOCK_H=v.block_h, BLOCK_W=v.block_w,
         num_warps=v.num_warps,
     )  # fmt: skip
 
