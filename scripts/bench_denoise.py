@@ -281,16 +281,14 @@ def main(argv=None) -> int:
         s = 2**i
         row = {"level": i, "step": s}
         with torch.no_grad():
+            # the no-grad eager level the torch path runs (floats on CPU, 0-d tensors on CUDA)
+            sc = ((Fn.DEFAULT_PHI_COLOR * 0.5**i) ** -0.5, Fn.DEFAULT_PHI_NORMAL**-0.5 / s, Fn.DEFAULT_PHI_POSITION**-0.5)
             if cuda:
-                geom = torch.cat([n / (s * math.sqrt(Fn.DEFAULT_PHI_NORMAL)), x / math.sqrt(Fn.DEFAULT_PHI_POSITION)], 1)
-                cs = torch.tensor(Fn.DEFAULT_PHI_COLOR * 0.5**i, device=device).rsqrt()
-                row["torch_ms"] = timeit(lambda: Fn.atrous_level(c, geom, s, color_scale=cs), device, warm, reps)
-                if have_triton:
-                    row["triton_ms"] = timeit(lambda: triton_atrous.run_level(tv, cw, gw, coef, i, mask=False, work=wk), device, warm, reps)
-            else:
-                sc = ((Fn.DEFAULT_PHI_COLOR * 0.5**i) ** -0.5, Fn.DEFAULT_PHI_NORMAL**-0.5 / s, Fn.DEFAULT_PHI_POSITION**-0.5)
-                ws = {"max_pad": 2 * s}
-                row["torch_ms"] = timeit(lambda: Fn._level_banded_cpu(c, n, x, s, sc, ws), device, warm, reps)
+                sc = tuple(torch.tensor(v, device=device) for v in sc)
+            ws = {"max_pad": 2 * s}
+            row["torch_ms"] = timeit(lambda: Fn._level_nograd(c, n, x, s, sc, ws), device, warm, reps)
+            if have_triton:
+                row["triton_ms"] = timeit(lambda: triton_atrous.run_level(tv, cw, gw, coef, i, mask=False, work=wk), device, warm, reps)
         res["per_level"].append(row)
         print(f"{i:>5} {s:>5} " + " ".join(f"{row[b + '_ms']:>10.3f}" for b in backends if b + "_ms" in row))
     for b in backends:

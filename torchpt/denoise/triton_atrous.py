@@ -6,13 +6,14 @@ One call is 1 + L launches and no other device work:
   strides, and writes float32 working buffers: colour c / max(albedo, ε) with the
   validity mask as a fourth channel (NaN/Inf colour → 0, mask 0), and the guide
   [n, x] with NaN/Inf → 0. It also counts the non-finite pixels (for the warning), so the
-  filter never waits for the host.
+  filter never waits for the host. Features are scaled here (and colour again by each
+  level for the next) so that a tap's exponent is a plain sum of squared differences.
 * ``_level_kernel`` filters one BLOCK_H×BLOCK_W tile of one level: it loads the centre's
   features once, then for each of the 24 other taps loads the clamped neighbour (replicate
   border by index clamping, no padded copy), evaluates the three edge-stopping terms as
-  one ``exp2`` (log2 e and log2 h folded into the exponent) and accumulates in registers.
-  The last level writes the caller's B×3×H×W output directly, remodulated by the albedo
-  and cast to the output dtype.
+  one ``exp2`` (log2 e and log2 h folded in, one FFMA per channel) and accumulates in
+  registers. The last level writes the caller's B×3×H×W output directly, unscaled,
+  remodulated by the albedo and cast to the output dtype.
 
 :class:`Variant` selects the tile, the warps and the working-buffer layout: ``planar``
 (B×4×H×W colour, B×6×H×W guide) or ``interleaved`` (B×H×W×4 colour, B×H×W×8 guide with
@@ -29,6 +30,7 @@ C ≠ 3 and autograd use the torch path.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -455,10 +457,8 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
     """
     x_ratio = isinstance(phi_position, torch.Tensor) and phi_position.numel() > 1
     if not any(isinstance(p, torch.Tensor) for p in (phi_color, phi_normal, phi_position)):
-        sig = [math.sqrt(_LOG2E / (phi_color * color_decay**i)) for i in range(levels + 1)]
-        rows = [[sig[i + 1] / sig[i], 1.0 / sig[i], 4.0**-i, 1.0] for i in range(levels)]
-        rows.append([sig[0], math.sqrt(_LOG2E / phi_normal), math.sqrt(_LOG2E / phi_position), 0.0])
-        return Coefficients(torch.tensor(rows, dtype=torch.float32).to(device, non_blocking=True), x_ratio)
+        key = (float(phi_color), float(phi_normal), float(phi_position), float(color_decay), levels)
+        return Coefficients(_host_table(*key, torch.device(device)), x_ratio)
 
     def per_level(p):
         t = torch.as_tensor(p, device=device, dtype=torch.float32).reshape(-1)
@@ -471,6 +471,16 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
     rows = torch.stack([nxt / sig, 1.0 / sig, pn[0] / (pn * torch.exp2(2.0 * i)), px[0] / px], dim=1)
     last = torch.stack([sig[0], torch.sqrt(_LOG2E / pn[0]), torch.sqrt(_LOG2E / px[0]), torch.zeros_like(sig[0])])
     return Coefficients(torch.cat([rows, last[None]]).contiguous(), x_ratio)
+
+
+@functools.lru_cache(maxsize=32)
+def _host_table(pc: float, pn: float, px: float, decay: float, levels: int, device: torch.device) -> torch.Tensor:
+    """The table for numeric φ's, cached per device (saves a host→device copy per call;
+    nothing writes to it)."""
+    sig = [math.sqrt(_LOG2E / (pc * decay**i)) for i in range(levels + 1)]
+    rows = [[sig[i + 1] / sig[i], 1.0 / sig[i], 4.0**-i, 1.0] for i in range(levels)]
+    rows.append([sig[0], math.sqrt(_LOG2E / pn), math.sqrt(_LOG2E / px), 0.0])
+    return torch.tensor(rows, dtype=torch.float32).to(device)
 
 
 def _workspace(b: int, h: int, w: int, layout: str, device) -> tuple[torch.Tensor, torch.Tensor]:
