@@ -136,41 +136,53 @@ def med(fn, dev, args) -> float:
     return timeit(fn, dev, warmup=args.warmup, repeats=args.repeats)
 
 
-def warm_up(names, args, budget) -> dict:
-    """Compile the variants' kernels (and the torch.compile graph) in ``--jobs`` worker
-    processes at once. They run stage A's calls on the same shapes, so triton's and
+class Workers:
+    """Warm-up worker processes: they run stage A's and B's calls (``--warm-only``), or the
+    compiled torch path once (``--warm-compile``), on the same shapes, so triton's and
     inductor's on-disk caches turn the timed run's compiles into cache hits."""
-    import subprocess
-    import tempfile
 
-    jobs = max(1, min(args.jobs, len(names)))
-    tmp = Path(tempfile.mkdtemp(prefix="denoise_warm_"))
-    common = [sys.executable, str(Path(__file__).resolve()), "--warm-only", "--size", f"{args.h}x{args.w}", "--levels", str(args.levels)]
-    common += ["--dry-run"] if args.dry_run else []
-    procs = []
-    for j in range(jobs):
-        cmd = common + ["--variants", ",".join(names[j::jobs]), "--out", str(tmp / f"w{j}.json")]
-        if j == 0 and not args.skip_compile:
-            cmd.append("--warm-compile")
-        log = open(tmp / f"w{j}.log", "w")
-        procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log))
-    out: dict = {"jobs": jobs, "logs": str(tmp)}
-    for j, (pr, log) in enumerate(procs):
-        try:
-            pr.wait(timeout=max(5.0, budget.left() - 60))
-        except subprocess.TimeoutExpired:
-            pr.kill()
-            pr.wait()
-            out.setdefault("killed", []).append(j)
-        log.close()
-        f = tmp / f"w{j}.json"
-        if f.exists():
-            w = json.loads(f.read_text())
+    def __init__(self, names, args):
+        import subprocess
+        import tempfile
+
+        self.tmp = Path(tempfile.mkdtemp(prefix="denoise_warm_"))
+        common = [sys.executable, str(Path(__file__).resolve()), "--warm-only", "--size", f"{args.h}x{args.w}", "--levels", str(args.levels)]
+        common += ["--dry-run"] if args.dry_run else []
+        jobs = max(1, min(args.jobs, len(names)))
+        cmds = {f"triton{j}": common + ["--variants", ",".join(names[j::jobs])] for j in range(jobs)}
+        if not args.skip_compile:
+            cmds["compile"] = common + ["--variants", "", "--warm-compile"]
+        self.procs = {}
+        for key, cmd in cmds.items():
+            log = open(self.tmp / f"{key}.log", "w")
+            proc = subprocess.Popen(cmd + ["--out", str(self.tmp / f"{key}.json")], stdout=log, stderr=subprocess.STDOUT)
+            self.procs[key] = (proc, log)
+        self.result: dict = {"jobs": jobs, "logs": str(self.tmp)}
+
+    def wait(self, prefix: str, timeout: float) -> dict:
+        """Wait (at most ``timeout`` s in all) for the workers whose key starts with ``prefix``."""
+        import subprocess
+
+        end = time.perf_counter() + max(5.0, timeout)
+        for key, (proc, log) in list(self.procs.items()):
+            if not key.startswith(prefix):
+                continue
+            try:
+                proc.wait(timeout=max(1.0, end - time.perf_counter()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                self.result.setdefault("killed", []).append(key)
+            log.close()
+            del self.procs[key]
+            f = self.tmp / f"{key}.json"
+            w = json.loads(f.read_text()) if f.exists() else {}
             if "compile_first_call_s" in w:
-                out["compile_cold_first_call_s"] = w["compile_first_call_s"]
-            out.setdefault("errors", []).extend(r["variant"] + ": " + r["error"] for r in w.get("variants", []) if "error" in r)
-    print(f"warm-up: {jobs} workers, {budget.elapsed():.0f} s, logs in {tmp}" + (f", killed {out['killed']}" if "killed" in out else ""), flush=True)
-    return out
+                self.result["compile_cold_first_call_s"] = w["compile_first_call_s"]
+            self.result.setdefault("errors", []).extend(
+                r["variant"] + ": " + r["error"] for r in w.get("variants", []) if "error" in r
+            )
+        return self.result
 
 
 # ---------------------------------------------------------------------------------------
@@ -468,7 +480,7 @@ def main(argv=None) -> int:
     args.repeats = args.repeats or (1 if dry else 25)
     args.warmup = args.warmup or (1 if dry else 3)
     args.max_level = 2 if dry else 7
-    names = args.variants.split(",") if args.variants else (DRY_VARIANTS if dry else VARIANTS)
+    names = [v for v in args.variants.split(",") if v] if args.variants is not None else (DRY_VARIANTS if dry else VARIANTS)
     budget = Budget(args.budget_s)
 
     import triton
@@ -510,8 +522,12 @@ def main(argv=None) -> int:
                 sync(dev)
                 res["compile_first_call_s"] = time.perf_counter() - t0
             return 0
+        workers = None
         if args.jobs > 1:
-            res["warm_up"] = warm_up(names, args, budget)
+            workers = Workers(names, args)
+            res["warm_up"] = workers.wait("triton", budget.left() - 120)
+            print(f"warm-up: {res['warm_up']['jobs']} workers done at {budget.elapsed():.0f} s (logs in {workers.tmp})"
+                  + (f", killed {res['warm_up']['killed']}" if "killed" in res["warm_up"] else ""), flush=True)  # fmt: skip
         if not dry:
             bw = copy_bandwidth(dev)
             npx = h * w
@@ -562,6 +578,8 @@ def main(argv=None) -> int:
             lv = {}
         # ---------------------------------------------------------------- E, F
         print("\n## E. torch path", flush=True)
+        if workers is not None and not args.skip_compile:
+            res["warm_up"] = workers.wait("compile", budget.left() - args.compile_s / 2)
         stage_torch(cr, nr, xr, ref_plain, dev, args, budget, res)
         print("\n## F. guide precision (torch path, scene + albedo)", flush=True)
         stage_guides(scene, dev, res)

@@ -164,7 +164,7 @@ def test_fast_cuda_script_dry_run(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     out = tmp_path / "dry.json"
     cmd = [sys.executable, os.path.join(root, "scripts", "check_denoise_fast_cuda.py"), "--dry-run", "--skip-compile",
-           "--variants", "il-vec-8x32w4-dyn,pl-16x32w4", "--edge-top", "1", "--size", "12x20", "--out", str(out)]  # fmt: skip
+           "--variants", "il-vec-8x32w4-dyn,pl-16x32w4", "--edge-top", "1", "--size", "12x20", "--jobs", "2", "--out", str(out)]  # fmt: skip
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, PYTHONPATH=root))
     assert r.returncode in (0, 2), r.stdout[-3000:] + r.stderr[-3000:]
     res = json.loads(out.read_text())
@@ -173,4 +173,5 @@ def test_fast_cuda_script_dry_run(tmp_path):
     assert res["best_variant"] in ("il-vec-8x32w4-dyn", "pl-16x32w4")
     assert len(res["per_level_triton"]) == 3 and all("growth" in v for v in res["per_level_triton"].values())
     assert "eager_ms" in res["torch_path"] and res["torch_path"]["compile"]["error"].startswith("skipped")
+    assert res["warm_up"]["jobs"] == 2 and not res["warm_up"]["errors"] and "killed" not in res["warm_up"]
     assert set(res["guide_precision"]) == {"normal fp16", "position fp16", "position bf16"}
