@@ -21,6 +21,9 @@ for s in cornell cornell_dragon; do
     echo "$s rep$rep rc=$? wall $(python -c "print(round($(date +%s.%N) - $t0, 2))") s; $(grep "render," "$OUT/e2e_$s.txt")"
   done
 done
+step bench-accel 90 python scripts/bench_accel.py --device cuda --quick --backends torch_sweep,torch_wavefront,triton \
+  --width 8 --out "$OUT/bench_accel_cuda.json" > "$OUT/bench_accel.txt" 2>&1
+grep -E "^\|" "$OUT/bench_accel.txt" | tail -30
 step bench-render 100 python scripts/bench_render.py --device cuda --resolution 512 --spp 64 --repeats 2 \
   --variants sort+compact --scenes cornell cornell-spheres --out "$OUT" > "$OUT/bench_render.txt" 2>&1
 grep "^|" "$OUT/bench_render.txt"
