@@ -3,12 +3,7 @@
 # Triton vs brute force, instanced vs flattened, accelerator throughput, and the
 # denoiser's fast-path check (verifies and times every fused variant).
 # Needs the carried .wheels and .shared folders (see scripts/gpu_env.sh).
-set -u
-OUT=${OUT:-gpu_out}
-mkdir -p "$OUT"
-export PYTHONPATH=$PWD
-bash scripts/gpu_env.sh > "$OUT/env.txt" 2>&1; tail -2 "$OUT/env.txt"
-step() { local name=$1; shift; echo "=== $name"; timeout "$@"; echo "=== $name rc=$?"; }
+source scripts/gpu_lib.sh
 step check-denoise-fast 330 python scripts/check_denoise_fast_cuda.py --budget-s 240 --out "$OUT/denoise_fast.json" \
   > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -60

@@ -1,12 +1,7 @@
 #!/usr/bin/env bash
 # What this project measures on one GPU, in one call: correctness checks first, then the
 # render, denoiser and accelerator benchmarks. Logs and JSON go to $OUT (default ./gpu_out).
-set -u
-OUT=${OUT:-gpu_out}
-mkdir -p "$OUT"
-export PYTHONPATH=$PWD
-bash scripts/gpu_env.sh > "$OUT/env.txt" 2>&1; tail -2 "$OUT/env.txt"
-step() { local name=$1; shift; echo "=== $name"; timeout "$@"; echo "=== $name rc=$?"; }
+source scripts/gpu_lib.sh
 {
 step pytest-cuda 90 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py tests/denoise -p no:cacheprovider
 step check-denoise 60 python scripts/check_denoise_cuda.py

@@ -3,12 +3,7 @@
 # budget (about 8 minutes): the denoiser's fast-path check, accelerator throughput,
 # instanced vs flattened hits, CPU == CUDA images, render throughput, and NEE vs naive
 # on cornell. The longer scripts (gpu_accel_denoise.sh, gpu_render_nee.sh) run more.
-set -u
-OUT=${OUT:-gpu_out}
-mkdir -p "$OUT"
-export PYTHONPATH=$PWD
-bash scripts/gpu_env.sh > "$OUT/env.txt" 2>&1; tail -2 "$OUT/env.txt"
-step() { local name=$1; shift; echo "=== $name"; timeout "$@"; echo "=== $name rc=$?"; }
+source scripts/gpu_lib.sh
 step check-denoise-fast 230 python scripts/check_denoise_fast_cuda.py --budget-s 170 --out "$OUT/denoise_fast.json" \
   > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -50

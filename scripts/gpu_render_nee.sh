@@ -2,12 +2,7 @@
 # One GPU call for the tracer: CUDA tests, end-to-end cornell vs cornell_dragon through
 # the CLI, and next-event estimation against the naive tracer at equal time.
 # Needs the carried .wheels and .shared folders (see scripts/gpu_env.sh).
-set -u
-OUT=${OUT:-gpu_out}
-mkdir -p "$OUT"
-export PYTHONPATH=$PWD
-bash scripts/gpu_env.sh > "$OUT/env.txt" 2>&1; tail -2 "$OUT/env.txt"
-step() { local name=$1; shift; echo "=== $name"; timeout "$@"; echo "=== $name rc=$?"; }
+source scripts/gpu_lib.sh
 if [ "${SKIP_TESTS:-0}" != 1 ]; then
   step pytest-cuda 120 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
     > "$OUT/pytest_cuda.txt" 2>&1; tail -3 "$OUT/pytest_cuda.txt"
