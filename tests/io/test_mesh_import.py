@@ -48,6 +48,13 @@ def recorded(fn, *args):
 
 
 # -- OBJ + MTL ---------------------------------------------------------------------------------
+
+def assert_params(got: dict, want: dict) -> None:
+    """Material parameters equal, key by key (pytest.approx takes no nested tuples)."""
+    assert set(got) == set(want), (got, want)
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v), (k, got[k], v)
+
 class TestObjMtl:
     def test_two_materials_per_face(self, tmp_path):
         write_png(tmp_path / "tex.png", [[[1, 1, 1]]])
@@ -177,14 +184,14 @@ class TestGltf:
         assert torch.allclose(m.tangents[:4], torch.tensor([0, 1, 0, 1.0], dtype=torch.float64), atol=1e-12)
         painted, glass = m.materials
         assert painted.type == "pbr" and painted.notes == ()
-        assert painted.params == pytest.approx({"color": (1.0, 0.5, 0.25), "metallic": 0.3, "roughness": 0.6,
-                                                "emission": (4.0, 2.0, 0.0)})
+        assert_params(painted.params, {"color": (1.0, 0.5, 0.25), "metallic": 0.3, "roughness": 0.6,
+                                       "emission": (4.0, 2.0, 0.0)})
         assert set(painted.textures) == {"base_color", "roughness_metallic", "normal"}  # no emissiveTexture
         base = painted.textures["base_color"]
         assert base.mode == "clamp" and painted.textures["roughness_metallic"].mode == "wrap"
         assert (base.path is None) == glb and (base.data is not None) == glb
         assert painted.textures["roughness_metallic"].data is not None
-        assert glass.type == "dielectric" and glass.params == pytest.approx({"ior": 1.33, "color": (0.9, 1, 0.9)})
+        assert glass.type == "dielectric" and assert_params(glass.params, {"ior": 1.33, "color": (0.9, 1, 0.9)}) is None
         assert glass.notes == ()
         assert m.default_material.params == {"color": (1.0, 1.0, 1.0), "metallic": 1.0, "roughness": 1.0}
 
