@@ -4,7 +4,7 @@
 # instanced vs flattened hits, CPU == CUDA images, render throughput, and NEE vs naive
 # on cornell. The longer scripts (gpu_accel_denoise.sh, gpu_render_nee.sh) run more.
 source scripts/gpu_lib.sh
-step check-denoise-fast 200 python scripts/check_denoise_fast_cuda.py --budget-s 140 --out "$OUT/denoise_fast.json" \
+step check-denoise-fast 200 python scripts/check_denoise_fast_cuda.py --budget-s 150 --compile-s 50 --out "$OUT/denoise_fast.json" \
   > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -50
 step pytest-cuda 45 python -m pytest -q -o addopts="--import-mode=importlib" -m cuda tests/core/test_cuda.py \
