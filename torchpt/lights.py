@@ -171,10 +171,7 @@ class LightSampler:
         dropped = 0
         if self.num_triangles:
             v = scene.triangles.vertices
-            self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-            cross = torch.linalg.cross(self.e1, self.e2)
-            self.tri_ng = cross / cross.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-            area = 0.5 * cross.norm(dim=-1)
+            area = 0.5 * torch.linalg.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]).norm(dim=-1)
             tri_em = is_emitter[scene.triangles.material]
             self.area[: self.num_triangles] = area
             power[: self.num_triangles] = torch.where(tri_em, area * luminance(power_emission[scene.triangles.material]), 0.0)
@@ -257,13 +254,18 @@ class LightSampler:
         device, dtype = power.device, power.dtype
         n_prims = power.shape[0]
         prims = self.light_prims
-        # Light triangles' geometry packed (L, 13): v0, e1, e2, unit normal, area.
+        # Light triangles' geometry packed (L, 13): v0, e1, e2, unit normal, area; only
+        # the lights', so a large non-emissive mesh costs nothing here. (Sphere lights'
+        # rows hold a clamped triangle and are never read.)
         self.light_local = torch.zeros(n_prims, dtype=torch.int64, device=device)
         self.light_local[prims] = torch.arange(prims.numel(), device=device)
         if self.tri_lights:
             lt = prims.clamp(max=self.num_triangles - 1)
-            self.tri_pack = torch.cat([self.v0[lt], self.e1[lt], self.e2[lt], self.tri_ng[lt],
-                                       self.area[lt, None]], 1)
+            v = scene.triangles.vertices[lt]
+            e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
+            cross = torch.linalg.cross(e1, e2)
+            ng = cross / cross.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+            self.tri_pack = torch.cat([v[:, 0], e1, e2, ng, self.area[lt, None]], 1)
         group_of = prims.clone()  # group key per light prim: its own id, or its group's first prim
         self.prim_slot = torch.full((n_prims,), -1, dtype=torch.int64, device=device)
         self.prim_col = torch.full((n_prims,), -1, dtype=torch.int64, device=device)
