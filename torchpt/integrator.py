@@ -238,27 +238,19 @@ class PathTracer:
                 surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
                 if plan.has_emission:
-                    lit_mask = is_hit & rows(plan.emissive, mid)
-                    if device.type == "cpu":
-                        # Only rows that hit something emissive: few, and the MIS pdf is
-                        # costly. On a GPU the nonzero would be one more host sync per
-                        # bounce, so there every row is evaluated and masked instead.
-                        lit = lit_mask.nonzero().squeeze(1)
-                    else:
-                        lit = None
-                    if lit is None or lit.numel():
-                        sel = (lambda t: t) if lit is None else (lambda t: rows(t, lit))
-                        m_lit = sel(mid)
+                    # Only the rows that hit something emissive: few, and the MIS pdf is
+                    # costly. On GPUs too: at the batch sizes used there (millions of
+                    # paths) the host sync of this nonzero costs less than every row's pdf.
+                    lit = (is_hit & rows(plan.emissive, mid)).nonzero().squeeze(1)
+                    if lit.numel():
+                        m_lit = rows(mid, lit)
                         emitted = rows(mat.emission, m_lit)
-                        if lit is None:
-                            emitted = emitted * lit_mask[:, None].to(dtype)
                         if plan.has_emission_textures:
-                            emitted = emitted * scene.textures.lookup(rows(mat.tex_emission, m_lit), sel(surf.uv))
+                            emitted = emitted * scene.textures.lookup(rows(mat.tex_emission, m_lit), rows(surf.uv, lit))
                         if self.lights is not None:
-                            r_, h_, s_ = (rays, hit, surf) if lit is None else (rays.select(lit), hit.select(lit),
-                                                                                 surf.select(lit))
-                            emitted = emitted * self._mis_weight_of_hit(r_, h_, s_)[:, None]
-                        radiance = radiance.index_add(0, sel(rays.path), sel(rays.throughput) * emitted)
+                            emitted = emitted * self._mis_weight_of_hit(rays.select(lit), hit.select(lit),
+                                                                        surf.select(lit))[:, None]
+                        radiance = radiance.index_add(0, rows(rays.path, lit), rows(rays.throughput, lit) * emitted)
                 if self.env is not None:
                     miss = (~is_hit).nonzero().squeeze(1)
                     if miss.numel():
