@@ -32,6 +32,29 @@ def test_hash32_matches_a_pure_python_lowbias32():
     assert hash32(x).tolist() == [ref(int(v)) for v in x]
 
 
+def test_bit_reversal_and_the_reversed_sobol_tables_match_pure_python():
+    from torchpt.sampling import _sobol1
+
+    x = torch.randint(0, 2**32, (2000,), generator=torch.Generator().manual_seed(3))
+    x[:3] = torch.tensor([0, 2**32 - 1, 0x80000001])
+    rev = [int(f"{int(v):032b}"[::-1], 2) for v in x]
+    assert reverse_bits32(x).tolist() == rev
+    assert reverse_bits32(x.reshape(40, 50)).reshape(-1).tolist() == rev
+    # Sobol dimension 1 from its direction numbers, bit by bit, and reversed.
+    v = [1 << 31]
+    for _ in range(31):
+        v.append(v[-1] ^ (v[-1] >> 1))
+    ref = []
+    for i in x.tolist():
+        acc = 0
+        for bit in range(32):
+            if (i >> bit) & 1:
+                acc ^= v[bit]
+        ref.append(acc)
+    assert _sobol1(x).tolist() == ref
+    assert _sobol1(x, reversed_bits=True).tolist() == [int(f"{r:032b}"[::-1], 2) for r in ref]
+
+
 def test_bit_reversal_and_scramble_are_bijections():
     x = torch.randint(0, 2**32, (4096,), generator=torch.Generator().manual_seed(2))
     assert torch.equal(reverse_bits32(reverse_bits32(x)), x)
