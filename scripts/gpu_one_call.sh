@@ -8,26 +8,24 @@
 # gpu_render_nee.sh) run more.
 source scripts/gpu_lib.sh
 DENOISE_VARIANTS=${DENOISE_VARIANTS:-il-vec-8x32w4-dyn,pl-8x32w4-dyn,il-8x32w4-dyn,il-vec-8x16w4-dyn,il-vec-16x16w4-dyn,il-vec-8x32w8-dyn,il-vec-4x32w4-dyn,il-vec-8x32w4-dyn-p2}
-step check-denoise-fast 240 python scripts/check_denoise_fast_cuda.py --variants "$DENOISE_VARIANTS" \
-  --budget-s 225 --compile-s 60 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
-sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -30
+step bench-nee 160 python -m torchpt bench --config configs/bench/gpu-nee.yaml --out "$OUT/gpu-nee" --no-plots \
+  > "$OUT/bench_nee.txt" 2>&1
+grep -v "spp " "$OUT/bench_nee.txt" | tail -12
 for integ in naive nee; do
-  step "stages-$integ" 20 python scripts/bench_render.py --device cuda --resolution 256 --spp 64 --scenes cornell \
-    --variants sort+compact --integrator $integ --repeats 3 --out "$OUT/stages-$integ" > "$OUT/stages_$integ.txt" 2>&1
+  step "stages-$integ" 15 python scripts/bench_render.py --device cuda --resolution 256 --spp 64 --scenes cornell \
+    --variants sort+compact --integrator $integ --repeats 2 --out "$OUT/stages-$integ" > "$OUT/stages_$integ.txt" 2>&1
   tail -3 "$OUT/stages_$integ.txt" | head -1
   if [ -d .baseline/torchpt ]; then
-    step "stages-$integ-baseline" 20 python .baseline/scripts/bench_render.py --device cuda \
-      --resolution 256 --spp 64 --scenes cornell --variants sort+compact --integrator $integ --repeats 3 \
+    step "stages-$integ-baseline" 15 python .baseline/scripts/bench_render.py --device cuda \
+      --resolution 256 --spp 64 --scenes cornell --variants sort+compact --integrator $integ --repeats 2 \
       --out "$OUT/stages-$integ-baseline" > "$OUT/stages_${integ}_baseline.txt" 2>&1
     tail -3 "$OUT/stages_${integ}_baseline.txt" | head -1
   fi
 done
-step bench-nee 160 python -m torchpt bench --config configs/bench/gpu-nee.yaml --out "$OUT/gpu-nee" --no-plots \
-  > "$OUT/bench_nee.txt" 2>&1
-grep -v "spp " "$OUT/bench_nee.txt" | tail -12
-step bench-accel 45 python scripts/bench_accel.py --device cuda --quick --meshes dragon_871k \
-  --backends torch_sweep,triton --width 8 --out "$OUT/bench_accel_cuda.json" > "$OUT/bench_accel.txt" 2>&1
+step check-denoise-fast 220 python scripts/check_denoise_fast_cuda.py --variants "$DENOISE_VARIANTS" \
+  --budget-s 205 --compile-s 60 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
+sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -30
 step bench-accel-w4 25 python scripts/bench_accel.py --device cuda --quick --meshes dragon_871k \
   --backends torch_sweep,torch_wavefront --width 4 --out "$OUT/bench_accel_cuda_w4.json" > "$OUT/bench_accel_w4.txt" 2>&1
-grep -hE "^\| dragon" "$OUT/bench_accel.txt" "$OUT/bench_accel_w4.txt"
+grep -hE "^\| dragon" "$OUT/bench_accel_w4.txt"
 tar -czf "$OUT/results.tar.gz" -C "$OUT" --exclude results.tar.gz . 2>/dev/null; ls -la "$OUT/results.tar.gz"
