@@ -7,7 +7,7 @@
 # only a few files come back. The longer scripts (gpu_accel_denoise.sh,
 # gpu_render_nee.sh) run more.
 source scripts/gpu_lib.sh
-DENOISE_VARIANTS=${DENOISE_VARIANTS:-il-vec-8x32w4-dyn,pl-8x32w4-dyn,il-8x32w4-dyn,il-vec-8x16w4-dyn,il-vec-16x16w4-dyn,il-vec-8x32w8-dyn,il-vec-4x32w4-dyn,il-vec-8x32w4-dyn-p2}
+DENOISE_VARIANTS=${DENOISE_VARIANTS:-il-vec-8x32w4-dyn,il-8x32w4-dyn,pl-8x32w4-dyn,il-vec-8x16w4-dyn,il-vec-16x16w4-dyn,il-vec-8x32w8-dyn}
 step bench-nee 160 python -m torchpt bench --config configs/bench/gpu-nee.yaml --out "$OUT/gpu-nee" --no-plots \
   > "$OUT/bench_nee.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee.txt" | tail -12
