@@ -40,7 +40,7 @@ class RayBatch:
     (row-major, row 0 = image top), sample (N,) int64 global sample number (with
     ``pixel`` the key of the ray's random stream). pdf (N,): solid-angle density with
     which the BSDF sampled this direction; delta (N,) bool: it came from a Dirac lobe
-    or the camera (an emitter it hits then needs no MIS weight). key (N,) int64: the
+    or the camera (an emitter it hits then needs no MIS weight). key (N,) int32: the
     ray's random-stream key (a hash of seed, sample and pixel), carried along so that
     sorting and compaction never re-hash it.
     """

@@ -13,25 +13,66 @@ import torch
 
 _MASK = 0xFFFFFFFF
 
+# The integer work is done on 32-bit patterns in int32 tensors: a product of int32s keeps
+# exactly the low 32 bits (two's-complement wrap-around on CPUs and GPUs alike), so
+# unsigned 32-bit arithmetic needs no masks, only logical right shifts (``_shr``). int32
+# halves the bytes of int64 and multiplies natively in CPU vector units (AVX2 has no
+# 64-bit multiply): the hash runs ~3x faster than in int64. Public helpers take and give
+# int64 values in [0, 2^32), the same numbers.
+
+
+def _s32(c: int) -> int:
+    """The int32 bit pattern of the 32-bit constant ``c``."""
+    c &= _MASK
+    return c - (1 << 32) if c >= (1 << 31) else c
+
+
+def _i32(x: torch.Tensor) -> torch.Tensor:
+    """Integer tensor -> int32 patterns of its low 32 bits."""
+    return x if x.dtype == torch.int32 else x.to(torch.int32)
+
+
+def _u64(x: torch.Tensor) -> torch.Tensor:
+    """int32 patterns -> int64 values in [0, 2^32)."""
+    return x.to(torch.int64) & _MASK
+
+
+def _shr(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Logical right shift of int32 patterns (``>>`` on int32 copies the sign bit)."""
+    return (x >> k) & ((1 << (32 - k)) - 1)
+
 
 def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
-    # x * c mod 2^32 for x in [0, 2^32), in int64 without overflow: a constant above
-    # 2^31 is replaced by c - 2^32 (the same residue), so |x * c| < 2^63, and the mask
-    # takes the low 32 bits of the two's-complement product. One multiply, one and.
-    return (x * (c - (1 << 32) if c >= (1 << 31) else c)) & _MASK
+    """x * c mod 2^32 on int32 patterns: one multiply."""
+    return x * _s32(c)
+
+
+def _h32(x: torch.Tensor) -> torch.Tensor:
+    # Wellons' lowbias32 on int32 patterns.
+    x = x ^ _shr(x, 16)
+    x = _mul32(x, 0x7FEB352D)
+    x = x ^ _shr(x, 15)
+    x = _mul32(x, 0x846CA68B)
+    return x ^ _shr(x, 16)
+
+
+def _mix(h: torch.Tensor, v: torch.Tensor | int) -> torch.Tensor:
+    return _h32(h ^ (_s32(v) if isinstance(v, int) else _i32(v)))
 
 
 def hash32(x: torch.Tensor) -> torch.Tensor:
     """A 32-bit integer hash (Wellons' lowbias32) of int64 values in [0, 2^32)."""
-    x = x ^ (x >> 16)
-    x = _mul32(x, 0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = _mul32(x, 0x846CA68B)
-    return x ^ (x >> 16)
+    return _u64(_h32(_i32(x)))
 
 
-def mix(h: torch.Tensor, v: torch.Tensor | int) -> torch.Tensor:
-    return hash32((h ^ (v & _MASK if isinstance(v, int) else v & _MASK)) & _MASK)
+def _dim_salts(dims: int, device: torch.device) -> torch.Tensor:
+    return _on_device(f"dims{dims}", torch.tensor([_s32(i * 0x85EBCA6B) for i in range(1, dims + 1)],
+                                                  dtype=torch.int32), device)
+
+
+def _unit_float(bits: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    # 24 high bits: exactly representable in float32, strictly below 1.
+    return _shr(bits, 8).to(dtype) * (1.0 / 16777216.0)
 
 
 class SampleStream:
@@ -41,12 +82,13 @@ class SampleStream:
     the keys, the bounce and the dimension index. ``strata`` maps a bounce to the
     dimension pairs that are stratified over each pixel's samples instead (a scrambled
     Sobol sequence, :func:`stratify`); they need the rays' ``sample`` and ``pixel``.
+    ``key`` (N,) int32: the 32-bit stream key of each ray (a hash of seed, sample, pixel).
     """
 
     def __init__(self, seed: int, sample: torch.Tensor, pixel: torch.Tensor,
                  strata: dict[int, tuple[tuple[int, int], ...]] | None = None) -> None:
-        h = hash32(torch.full_like(sample, int(seed) & _MASK))
-        self.key = mix(mix(h, sample), pixel)
+        h = _h32(torch.full(sample.shape, _s32(int(seed)), dtype=torch.int32, device=sample.device))
+        self.key = _mix(_mix(h, sample), pixel)
         self.seed, self.sample, self.pixel, self.strata = seed, sample, pixel, strata
 
     @classmethod
@@ -54,7 +96,7 @@ class SampleStream:
                  pixel: torch.Tensor | None = None,
                  strata: dict[int, tuple[tuple[int, int], ...]] | None = None) -> "SampleStream":
         s = cls.__new__(cls)
-        s.key = key
+        s.key = _i32(key)
         s.seed, s.sample, s.pixel, s.strata = seed, sample, pixel, strata
         return s
 
@@ -64,19 +106,17 @@ class SampleStream:
         return SampleStream.from_key(take(self.key), self.seed, take(self.sample), take(self.pixel), self.strata)
 
     def uniform(self, bounce: int, dims: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        base = mix(self.key, (bounce * 0x9E3779B9 + 0x632BE5AB) & _MASK)
-        d = torch.arange(1, dims + 1, device=self.key.device, dtype=torch.int64) * 0x85EBCA6B & _MASK
-        bits = hash32((base[:, None] ^ d) & _MASK)
-        # 24 high bits: exactly representable in float32, strictly below 1.
-        u = ((bits >> 8).to(dtype)) * (1.0 / 16777216.0)
+        base = _mix(self.key, (bounce * 0x9E3779B9 + 0x632BE5AB) & _MASK)
+        u = _unit_float(_h32(base[:, None] ^ _dim_salts(dims, self.key.device)), dtype)
         if self.strata and bounce in self.strata:
             u = stratify(u, self.seed, self.sample, self.pixel, bounce, self.strata[bounce])
         return u
 
 
 def pixel_key(seed: int, pixel: torch.Tensor) -> torch.Tensor:
-    """The stream key (N,) of a pixel alone, for samplers that stratify across its samples."""
-    return mix(hash32(torch.full_like(pixel, int(seed) & _MASK)), pixel ^ 0x5BD1E995)
+    """The stream key (N,) int32 of a pixel alone, for samplers that stratify across its samples."""
+    h = _h32(torch.full(pixel.shape, _s32(int(seed)), dtype=torch.int32, device=pixel.device))
+    return _mix(h, _i32(pixel) ^ 0x5BD1E995)
 
 
 def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tensor, bounce: int,
@@ -103,17 +143,6 @@ def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tens
 # values: with even multipliers, output bit j depends only on input bits <= j.
 _LK_MULTIPLIERS = (0x6C50B47C, 0xB82F1E52, 0xC7AFE638, 0x8D22F6E6)
 
-
-def _reverse_bits32_arith(x: torch.Tensor) -> torch.Tensor:
-    # Swap ever larger bit groups: the reference for the table version below.
-    x = ((x >> 1) & 0x55555555) | ((x & 0x55555555) << 1)
-    x = ((x >> 2) & 0x33333333) | ((x & 0x33333333) << 2)
-    x = ((x >> 4) & 0x0F0F0F0F) | ((x & 0x0F0F0F0F) << 4)
-    x = ((x >> 8) & 0x00FF00FF) | ((x & 0x00FF00FF) << 8)
-    return ((x >> 16) & 0xFFFF) | ((x & 0xFFFF) << 16)
-
-
-_REV16 = _reverse_bits32_arith(torch.arange(1 << 16, dtype=torch.int64)) >> 16
 _TABLES_BY_DEVICE: dict[tuple[str, torch.device], torch.Tensor] = {}
 
 
@@ -125,27 +154,45 @@ def _on_device(name: str, table: torch.Tensor, device: torch.device) -> torch.Te
     return t
 
 
-def reverse_bits32(x: torch.Tensor) -> torch.Tensor:
-    """Bit reversal of 32-bit values held in int64 (N,).
+def _reverse_bits32_arith(x: torch.Tensor) -> torch.Tensor:
+    # Swap ever larger bit groups (int64 values in [0, 2^32)): builds the table below.
+    x = ((x >> 1) & 0x55555555) | ((x & 0x55555555) << 1)
+    x = ((x >> 2) & 0x33333333) | ((x & 0x33333333) << 2)
+    x = ((x >> 4) & 0x0F0F0F0F) | ((x & 0x0F0F0F0F) << 4)
+    x = ((x >> 8) & 0x00FF00FF) | ((x & 0x00FF00FF) << 8)
+    return ((x >> 16) & 0xFFFF) | ((x & 0xFFFF) << 16)
 
-    Two lookups in a 16-bit reversal table: 6 tensor operations instead of the 20 of
-    swapping bit groups, and about 4x faster on the CPU.
-    """
+
+_REV16 = (_reverse_bits32_arith(torch.arange(1 << 16, dtype=torch.int64)) >> 16).to(torch.int32)
+
+
+def _rev32(x: torch.Tensor) -> torch.Tensor:
+    # Two lookups in a 16-bit reversal table: 6 tensor ops instead of 20 for swapping bit
+    # groups, about 4x faster on the CPU.
     tab = _on_device("rev16", _REV16, x.device)
-    return (tab.index_select(0, (x & 0xFFFF).reshape(-1)).reshape(x.shape) << 16) \
-        | tab.index_select(0, (x >> 16).reshape(-1)).reshape(x.shape)
+    lo = tab.index_select(0, (x & 0xFFFF).reshape(-1)).reshape(x.shape)
+    return (lo << 16) | tab.index_select(0, _shr(x, 16).reshape(-1)).reshape(x.shape)
+
+
+def reverse_bits32(x: torch.Tensor) -> torch.Tensor:
+    """Bit reversal of 32-bit values held in int64 (N,)."""
+    return _u64(_rev32(_i32(x)))
 
 
 def _lk_permute(x: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
-    x = (x + seed) & _MASK
+    x = x + seed
     for c in _LK_MULTIPLIERS:
         x = x ^ _mul32(x, c)
     return x
 
 
+def _owen32(v: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
+    return _rev32(_lk_permute(_rev32(v), seed))
+
+
 def owen_scramble32(v: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
-    """Nested uniform (Owen) scramble of 32-bit fixed-point values v (N,) by seeds (N,)."""
-    return reverse_bits32(_lk_permute(reverse_bits32(v), seed))
+    """Nested uniform (Owen) scramble of 32-bit fixed-point values v (N,) by seeds (N,), int64."""
+    return _u64(_owen32(_i32(v), _i32(seed)))
 
 
 def _sobol1_tables(reversed_bits: bool = False) -> torch.Tensor:
@@ -164,8 +211,8 @@ def _sobol1_tables(reversed_bits: bool = False) -> torch.Tensor:
             for bit in range(8):
                 if (j >> bit) & 1:
                     acc ^= v[8 * b + bit]
-            t[b][j] = acc
-    return torch.tensor(t, dtype=torch.int64)
+            t[b][j] = _s32(acc)
+    return torch.tensor(t, dtype=torch.int32)
 
 
 _SOBOL1 = _sobol1_tables()
@@ -173,7 +220,7 @@ _SOBOL1_REV = _sobol1_tables(reversed_bits=True)
 
 
 def _sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:
-    """Sobol dimension 1 at indices i (N,), 32-bit fixed point; bit-reversed if asked."""
+    """Sobol dimension 1 at indices i (N,) (int32 patterns); bit-reversed if asked."""
     tab = _on_device("sobol1_rev", _SOBOL1_REV, i.device) if reversed_bits else _on_device("sobol1", _SOBOL1, i.device)
     x = tab.index_select(0, i & 255)
     for b in range(1, 4):
@@ -184,14 +231,14 @@ def _sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:
 def stratified_pair(index: torch.Tensor, key: torch.Tensor, salt: int,
                     dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(N, 2) points in [0, 1)^2: sample ``index`` (N,) of the scrambled Sobol pair keyed by
-    ``key`` (N,) (a pixel's stream, without the sample) and ``salt`` (the pair's name)."""
-    h = mix(key, salt & _MASK)
-    shuffled = owen_scramble32(index & _MASK, mix(h, 0x1B873593))
+    ``key`` (N,) (a pixel's stream, :func:`pixel_key`) and ``salt`` (the pair's name)."""
+    h = _mix(_i32(key), salt & _MASK)
+    shuffled = _owen32(_i32(index), _mix(h, 0x1B873593))
     # Dimension 0 is the bit-reversed index: owen(rev(i)) = rev(lk(i)), one reversal less.
-    x0 = reverse_bits32(_lk_permute(shuffled, mix(h, 0xCC9E2D51)))
+    x0 = _rev32(_lk_permute(shuffled, _mix(h, 0xCC9E2D51)))
     # owen(v) = rev(lk(rev(v))), and rev(sobol1(i)) comes from the reversed tables.
-    x1 = reverse_bits32(_lk_permute(_sobol1(shuffled, reversed_bits=True), mix(h, 0xE6546B64)))
-    return (torch.stack([x0, x1], 1) >> 8).to(dtype) * (1.0 / 16777216.0)
+    x1 = _rev32(_lk_permute(_sobol1(shuffled, reversed_bits=True), _mix(h, 0xE6546B64)))
+    return _unit_float(torch.stack([x0, x1], 1), dtype)
 
 
 def concentric_disk(u: torch.Tensor) -> torch.Tensor:

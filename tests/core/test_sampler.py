@@ -12,12 +12,15 @@ from scenes_for_tests import cornell
 
 
 def test_mul32_is_the_exact_product_mod_2_32():
+    # On int32 bit patterns: the product must wrap to exactly the low 32 bits.
     g = torch.Generator().manual_seed(0)
     x = torch.randint(0, 2**32, (3000,), generator=g)
     x[:3] = torch.tensor([0, 2**32 - 1, 2**31])
     for c in (0x7FEB352D, 0x846CA68B, 0xFFFFFFFF, 3):
-        ref = torch.tensor([(int(a) * c) % 2**32 for a in x])
-        assert torch.equal(_mul32(x, c), ref), hex(c)
+        ref = [(int(a) * c) % 2**32 for a in x]
+        got = _mul32(x.to(torch.int32), c)
+        assert got.dtype == torch.int32
+        assert (got.to(torch.int64) & 0xFFFFFFFF).tolist() == ref, hex(c)
 
 
 def test_hash32_matches_a_pure_python_lowbias32():
@@ -51,8 +54,10 @@ def test_bit_reversal_and_the_reversed_sobol_tables_match_pure_python():
             if (i >> bit) & 1:
                 acc ^= v[bit]
         ref.append(acc)
-    assert _sobol1(x).tolist() == ref
-    assert _sobol1(x, reversed_bits=True).tolist() == [int(f"{r:032b}"[::-1], 2) for r in ref]
+    x32 = x.to(torch.int32)
+    assert (_sobol1(x32).to(torch.int64) & 0xFFFFFFFF).tolist() == ref
+    assert (_sobol1(x32, reversed_bits=True).to(torch.int64) & 0xFFFFFFFF).tolist() == [
+        int(f"{r:032b}"[::-1], 2) for r in ref]
 
 
 def test_bit_reversal_and_scramble_are_bijections():
