@@ -525,7 +525,7 @@ def main(argv=None) -> int:
         workers = None
         if args.jobs > 1:
             workers = Workers(names, args)
-            res["warm_up"] = workers.wait("triton", budget.left() - 120)
+            res["warm_up"] = workers.wait("triton", max(budget.left() - 120, 0.6 * budget.left()))
             print(f"warm-up: {res['warm_up']['jobs']} workers done at {budget.elapsed():.0f} s (logs in {workers.tmp})"
                   + (f", killed {res['warm_up']['killed']}" if "killed" in res["warm_up"] else ""), flush=True)  # fmt: skip
         if not dry:
