@@ -137,9 +137,11 @@ class Variant:
 
 #: The variant :func:`torchpt.denoise.atrous` runs (``backend='auto'`` on CUDA or
 #: ``'triton'``); ``scripts/check_denoise_fast_cuda.py`` prints the best one for the GPU
-#: it runs on. Provisional until measured on an H100: 2 pixels per thread, ~72 registers
-#: (≈ 44 % occupancy) and ≈ 970 instructions per pixel and level when compiled for sm_90.
-DEFAULT_VARIANT = Variant.parse("il-vec-8x32w4-dyn")
+#: it runs on. On an H100 (2026-12-14) this one was the fastest of the runtime-tap-loop
+#: variants (2.95 ms for 5 levels at 1080p against 3.5-3.6 ms for the vector-load ones),
+#: passed the edge suite, and compiles in seconds where the unrolled variants take ~50 s:
+#: interleaved layout, scalar loads, 48 registers, 2 pixels per thread.
+DEFAULT_VARIANT = Variant.parse("il-8x32w4-dyn")
 
 
 @contextlib.contextmanager
