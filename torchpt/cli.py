@@ -25,6 +25,9 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def _add_render_parser(sub) -> None:
+    from torchpt.config import INTEGRATORS, SAMPLERS
+    from torchpt.geometry.intersect import ACCELERATORS
+
     p = sub.add_parser(
         "render", help="render a scene (default: the built-in Cornell box)",
         description="Render a scene with the wavefront path tracer and write <out>/<name>.exr/.png plus the "
@@ -39,6 +42,12 @@ def _add_render_parser(sub) -> None:
     p.add_argument("--seed", type=int, help="random seed; the same seed gives the same image on the same device")
     p.add_argument("--resolution", type=_resolution, metavar="WxH", help="override the scene's resolution")
     p.add_argument("--depth", type=int, help="maximum ray segments per path (default: the scene's DEPTH)")
+    p.add_argument("--integrator", choices=list(INTEGRATORS),
+                   help="nee: light sampling with MIS (default); naive: light only when a path hits it")
+    p.add_argument("--sampler", choices=list(SAMPLERS),
+                   help="sobol: stratified camera and first-vertex samples (default); independent: all hashed")
+    p.add_argument("--accel", choices=list(ACCELERATORS),
+                   help="ray-query accelerator (default: auto; see docs/accel.md)")
     p.add_argument("--config", help="a render config YAML (configs/render/*.yaml); options given here override it")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set render.compact=false (repeatable)")
@@ -71,6 +80,9 @@ def _build_config(args):
         r.seed = args.seed
     if args.depth is not None:
         r.max_depth = args.depth
+    for key in ("integrator", "sampler", "accel"):
+        if getattr(args, key, None) is not None:
+            setattr(r, key, getattr(args, key))
     o = cfg.output
     if args.out is not None:
         o.out = args.out

@@ -76,8 +76,27 @@ def test_interrupt_keeps_finished_samples():
 
 def test_help_lists_every_option():
     text = subprocess.run([sys.executable, "-m", "torchpt", "render", "--help"], capture_output=True, text=True).stdout
-    for flag in ("--spp", "--out", "--device", "--seed", "--resolution", "--depth", "--config", "--denoise"):
+    for flag in ("--spp", "--out", "--device", "--seed", "--resolution", "--depth", "--config", "--denoise",
+                 "--integrator", "--sampler", "--accel"):
         assert flag in text
+
+
+def test_integrator_sampler_and_accel_flags_reach_the_render(tmp_path, capsys):
+    import argparse
+
+    from torchpt.cli import _add_render_parser, _build_config
+
+    parser = argparse.ArgumentParser()
+    _add_render_parser(parser.add_subparsers())
+    args = parser.parse_args(["render", "--integrator", "naive", "--sampler", "independent", "--accel", "brute"])
+    r = _build_config(args).render
+    assert (r.integrator, r.sampler, r.accel) == ("naive", "independent", "brute")
+    # The naive image differs from the default (nee) one at the same seed.
+    common = ["render", "cornell", "--spp", "2", "--resolution", "8x8", "--no-progress", "--no-aovs"]
+    assert main(common + ["--out", str(tmp_path / "a"), "--integrator", "naive"]) == 0
+    assert main(common + ["--out", str(tmp_path / "b")]) == 0
+    a, b = read_image(tmp_path / "a" / "cornell.exr"), read_image(tmp_path / "b" / "cornell.exr")
+    assert not np.allclose(a, b)
 
 
 def test_render_denoise_writes_denoised_images(tmp_path):
