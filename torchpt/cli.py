@@ -48,6 +48,8 @@ def _add_render_parser(sub) -> None:
                    help="sobol: stratified camera and first-vertex samples (default); independent: all hashed")
     p.add_argument("--accel", choices=list(ACCELERATORS),
                    help="ray-query accelerator (default: auto; see docs/accel.md)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the per-ray shading into fused kernels (the first batch pays the compile)")
     p.add_argument("--config", help="a render config YAML (configs/render/*.yaml); options given here override it")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set render.compact=false (repeatable)")
@@ -83,6 +85,8 @@ def _build_config(args):
     for key in ("integrator", "sampler", "accel"):
         if getattr(args, key, None) is not None:
             setattr(r, key, getattr(args, key))
+    if getattr(args, "compile", False):
+        r.compile = True
     o = cfg.output
     if args.out is not None:
         o.out = args.out

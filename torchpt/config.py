@@ -42,6 +42,10 @@ class RenderSettings:
         below 64 triangles, else triton on CUDA if triton imports, embree on CPU if
         embreex imports, else torch. See docs/accel.md.
     dtype: 'float32' or 'float64' tracing.
+    compile: torch.compile the per-ray shading arithmetic (BSDF sampling, light
+        sampling, MIS weights; one graph per material type) into fused kernels. The first
+        batch pays the compile (seconds on the CPU); if compiling fails the render goes
+        on eagerly with a warning. Off by default.
     """
 
     spp: int | None = None
@@ -58,6 +62,7 @@ class RenderSettings:
     memory_budget_mb: int | None = None
     accel: str = "auto"
     dtype: str = "float32"
+    compile: bool = False
 
     def validate(self) -> "RenderSettings":
         if self.spp is not None and int(self.spp) < 1:
@@ -77,6 +82,8 @@ class RenderSettings:
         from torchpt.geometry.intersect import ACCELERATORS
         if self.accel not in ACCELERATORS + ("bruteforce",):
             raise ConfigError(f"unknown accel {self.accel!r}; known: {', '.join(ACCELERATORS)}")
+        if not isinstance(self.compile, bool):
+            raise ConfigError(f"compile must be true or false, got {self.compile!r}")
         if self.memory_budget_mb is not None and self.memory_budget_mb < 1:
             raise ConfigError(f"memory_budget_mb must be >= 1, got {self.memory_budget_mb}")
         return self

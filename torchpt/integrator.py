@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -168,6 +169,25 @@ class BatchResult:
     material: torch.Tensor | None
 
 
+def _compiled_or_eager(fn):
+    """``fn`` through ``torch.compile`` (dynamic shapes: ray counts change every bounce),
+    or ``fn`` itself, with one warning, if compiling it fails."""
+    state = {"fn": torch.compile(fn, dynamic=True)}
+
+    def call(*args):
+        try:
+            return state["fn"](*args)
+        except Exception as e:  # noqa: BLE001 - compile errors surface on the first call
+            if state["fn"] is fn:
+                raise
+            warnings.warn(f"torchpt: compile: true failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                          "shading runs eagerly", stacklevel=2)
+            state["fn"] = fn
+            return fn(*args)
+
+    return call
+
+
 class PathTracer:
     """Traces batches of paths through a scene. Build once per scene and settings."""
 
@@ -194,6 +214,8 @@ class PathTracer:
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.
+        if settings.compile:
+            self._scatter_rows = _compiled_or_eager(self._scatter_rows)
         self.strata = None
         if settings.sampler == "sobol":
             self.strata = {0: ((0, 1), (2, 3)), **{b: ((1, 2), (5, 6), (0, 4)) for b in range(1, STRATIFIED_BOUNCES)}}
@@ -392,11 +414,28 @@ class PathTracer:
         """
         bsdf = BSDFS[kind]
         mat = self.scene.materials
-        n, ng = surf.shading_normal, surf.geo_normal
+        n = surf.shading_normal
         if self.plan.has_textures:
             mat, mid, n = self._shading_inputs(mid, surf)
+        light = self.lights is not None and bsdf.has_smooth
+        out = self._scatter_rows(bsdf, light, mat, mid, rays.direction, rays.throughput, surf.position, n,
+                                 surf.geo_normal, u, valid)
+        if light:
+            wl, contrib, usable, n_side, distance = out.pop("light")
+            idx = usable.nonzero().squeeze(1)
+            origin = offset_origin(rows(surf.position, idx), rows(n_side, idx), self.extent)
+            # Stop short of the light's own surface; the relative margin exceeds float error.
+            out["shadow"] = (origin, rows(wl, idx), rows(distance, idx) * (1.0 - 1e-4), rows(rays.path, idx),
+                             rows(contrib, idx))
+        return out
+
+    def _scatter_rows(self, bsdf, light: bool, mat, mid, direction, throughput, position, n, ng, u, valid) -> dict:
+        """The per-row arithmetic of :meth:`_scatter`: no host syncs and no data-dependent
+        shapes, so ``compile: true`` can fuse it (one graph per BSDF type). With
+        ``light``, ``out['light']`` = (direction (n, 3), contribution (n, 3), usable (n,),
+        normal on the light's side (n, 3), distance to the light point (n,))."""
         s, t = orthonormal_basis(n)
-        wi_w = -rays.direction
+        wi_w = -direction
         wi = torch.stack([(wi_w * s).sum(-1), (wi_w * t).sum(-1), (wi_w * n).sum(-1)], dim=-1)
         cos_i_geo = (wi_w * ng).sum(-1)
         bs = bsdf.sample(mat, mid, wi, u)
@@ -408,12 +447,34 @@ class PathTracer:
         ok = ((bs.wo[:, 2] * wi[:, 2] < 0) == (cos_o_geo * cos_i_geo < 0)) & (cos_o_geo != 0)
         weight = torch.where(ok[:, None], bs.weight, torch.zeros_like(bs.weight))
         side = torch.where(cos_o_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
-        out = {"direction": wo, "origin": offset_origin(surf.position, ng * side, self.extent), "weight": weight,
+        out = {"direction": wo, "origin": offset_origin(position, ng * side, self.extent), "weight": weight,
                "pdf": bs.pdf, "delta": bs.delta}
-        if self.lights is not None and bsdf.has_smooth:
-            out["shadow"] = self._light_sample(bsdf, rays, surf, mat, mid, n, wi, cos_i_geo, s, t, u[:, 4:7],
-                                               valid)
+        if light:
+            out["light"] = self._light_rows(bsdf, mat, mid, throughput, position, n, ng, wi, cos_i_geo, s, t,
+                                            u[:, 4:7], valid)
         return out
+
+    def _light_rows(self, bsdf, mat, mid, throughput, position, n, ng, wi, cos_i_geo, s, t, u, valid):
+        """Next-event estimation for every row: one light sample, weighted by the power
+        heuristic. Returns (direction, contribution, usable, the geometric normal turned to
+        the light's side, distance)."""
+        ls = self.lights.sample(position, u)
+        wl = ls.direction
+        wo = torch.stack([(wl * s).sum(-1), (wl * t).sum(-1), (wl * n).sum(-1)], dim=-1)
+        f = bsdf.eval(mat, mid, wi, wo)
+        p_bsdf = bsdf.pdf(mat, mid, wi, wo)
+        l2, b2 = ls.pdf * ls.pdf, p_bsdf * p_bsdf
+        w_mis = l2 / (l2 + b2).clamp_min(1e-30)
+        cos_l_geo = (wl * ng).sum(-1)
+        # Same leak guard as for BSDF samples: reflection must stay on the incoming side.
+        geo_ok = (cos_l_geo * cos_i_geo > 0) == (wo[:, 2] * wi[:, 2] > 0)
+        usable = (ls.pdf > 0) & geo_ok
+        if valid is not None:
+            usable = usable & valid
+        contrib = throughput * f * ls.radiance * (w_mis / ls.pdf.clamp_min(1e-30))[:, None]
+        usable = usable & (contrib.detach().abs().amax(-1) > 0)
+        side = torch.where(cos_l_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
+        return wl, contrib, usable, ng * side, ls.distance
 
     def _shading_inputs(self, mid, surf):
         """(ShadingView, arange(n), shading normal): the table rows of ``mid`` with textures applied."""
@@ -436,31 +497,6 @@ class PathTracer:
             n = torch.where((tn >= 0)[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
         view = ShadingView(kind=rows(mat.kind, mid), **cols)
         return view, torch.arange(mid.shape[0], device=mid.device), n
-
-    def _light_sample(self, bsdf, rays, surf, mat, mid, n, wi, cos_i_geo, s, t, u, valid):
-        """Next-event estimation: one light sample per ray, weighted by the power heuristic."""
-        ls = self.lights.sample(surf.position, u)
-        ng = surf.geo_normal
-        wl = ls.direction
-        wo = torch.stack([(wl * s).sum(-1), (wl * t).sum(-1), (wl * n).sum(-1)], dim=-1)
-        f = bsdf.eval(mat, mid, wi, wo)
-        p_bsdf = bsdf.pdf(mat, mid, wi, wo)
-        l2, b2 = ls.pdf * ls.pdf, p_bsdf * p_bsdf
-        w_mis = l2 / (l2 + b2).clamp_min(1e-30)
-        cos_l_geo = (wl * ng).sum(-1)
-        # Same leak guard as for BSDF samples: reflection must stay on the incoming side.
-        geo_ok = (cos_l_geo * cos_i_geo > 0) == (wo[:, 2] * wi[:, 2] > 0)
-        usable = (ls.pdf > 0) & geo_ok
-        if valid is not None:
-            usable = usable & valid
-        contrib = rays.throughput * f * ls.radiance * (w_mis / ls.pdf.clamp_min(1e-30))[:, None]
-        usable = usable & (contrib.detach().abs().amax(-1) > 0)
-        idx = usable.nonzero().squeeze(1)
-        side = torch.where(cos_l_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
-        origin = offset_origin(rows(surf.position, idx), rows(ng * side, idx), self.extent)
-        # Stop short of the light's own surface; the relative margin exceeds float error.
-        t_max = rows(ls.distance, idx) * (1.0 - 1e-4)
-        return origin, rows(wl, idx), t_max, rows(rays.path, idx), rows(contrib, idx)
 
     def _trace_shadows(self, shadows, radiance):
         origin, direction, t_max, path, contrib = (torch.cat(parts) for parts in zip(*shadows))

@@ -18,3 +18,5 @@ variants:
   nee+denoise: {integrator: nee, denoise: {}}
   naive-independent: {integrator: naive, sampler: independent}
   nee-independent: {integrator: nee, sampler: independent}
+  naive-compile: {integrator: naive, compile: true}
+  nee-compile: {integrator: nee, compile: true}

@@ -386,7 +386,12 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
                 skipped[vname] = "torchpt.denoise.atrous is not available"
                 continue
             if cfg.warmup:  # first-call costs (allocator, BVH build paths, kernel caches) off the clock
-                timed_render(scene, 1, cfg.seed + 7919, device, settings)
+                warm, _ = timed_render(scene, 1, cfg.seed + 7919, device, settings)
+                if den is not None:  # the denoiser's kernels too (their compile spoiled the 1-spp point)
+                    try:
+                        denoise_image(warm, den)
+                    except (TypeError, RuntimeError):
+                        pass  # the timed calls report it
             for spp in cfg.spp:
                 if spec.get("max_spp") is not None and spp > int(spec["max_spp"]):
                     break

@@ -1,0 +1,41 @@
+"""``compile: true``: the torch.compile'd shading gives the eager image, and falls back."""
+
+import warnings
+
+import pytest
+import torch
+
+import torchpt
+from torchpt.config import ConfigError, RenderSettings
+from scenes_for_tests import cornell
+
+
+def test_compiled_shading_matches_eager():
+    scene = cornell(16, 16)
+    eager = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee"))
+    fused = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee", compile=True))
+    assert torch.isfinite(fused.color).all()
+    # Fused arithmetic may round differently; the same paths are traced.
+    assert torch.allclose(fused.color, eager.color, rtol=1e-4, atol=1e-5)
+    assert eager.color.abs().sum() > 0
+
+
+def test_compile_failure_falls_back_to_eager_with_a_warning(monkeypatch):
+    def broken_compile(fn, **kwargs):
+        def call(*args):
+            raise RuntimeError("no compiler here")
+        return call
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    scene = cornell(8, 8)
+    eager = torchpt.render(scene, spp=2, settings=RenderSettings(integrator="nee"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = torchpt.render(scene, spp=2, settings=RenderSettings(integrator="nee", compile=True))
+    assert any("compile: true failed" in str(w.message) and "no compiler here" in str(w.message) for w in caught)
+    assert torch.equal(r.color, eager.color)
+
+
+def test_compile_setting_must_be_a_bool():
+    with pytest.raises(ConfigError, match="compile must be true or false"):
+        RenderSettings(compile="yes").validate()
