@@ -55,6 +55,7 @@ def main() -> None:
     ap.add_argument("--integrator", default="nee")
     ap.add_argument("--out", default="bench_out")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs per variant (median)")
+    ap.add_argument("--compile", action="store_true", help="render with compile: true (the warm-up pays the compile)")
     args = ap.parse_args()
 
     dev = torch.device(args.device)
@@ -64,7 +65,8 @@ def main() -> None:
         scene.camera.width = scene.camera.height = args.resolution
         scene = scene.to(dev)
         for variant in args.variants:
-            settings = RenderSettings(max_depth=args.depth, integrator=args.integrator, **VARIANTS[variant])
+            settings = RenderSettings(max_depth=args.depth, integrator=args.integrator, compile=args.compile,
+                                      **VARIANTS[variant])
             torchpt.render(scene, spp=1, settings=settings)  # warm-up
             times = []
             for _ in range(args.repeats):
@@ -83,7 +85,8 @@ def main() -> None:
     meta = {"date": datetime.date.today().isoformat(), "device": str(dev),
             "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor() or platform.machine(),
             "torch": torch.__version__, "threads": torch.get_num_threads(), "resolution": args.resolution,
-            "spp": args.spp, "depth": args.depth, "integrator": args.integrator, "command": " ".join(sys.argv)}
+            "spp": args.spp, "depth": args.depth, "integrator": args.integrator, "compile": args.compile,
+            "command": " ".join(sys.argv)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_render.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
