@@ -18,6 +18,7 @@ render:
   memory_budget_mb: null  # null: 1024 on CPU, 1/8 of GPU memory (<= 16384) on CUDA
   accel: auto
   dtype: float32
+  compile: false        # true: torch.compile the per-ray shading (the first batch compiles)
 output:
   out: out
   name: null
