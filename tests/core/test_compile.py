@@ -9,6 +9,9 @@ import torchpt
 from torchpt.config import ConfigError, RenderSettings
 from scenes_for_tests import cornell
 
+# torch's own compile machinery still calls a deprecated jit helper.
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+
 
 def test_compiled_shading_matches_eager():
     scene = cornell(16, 16)
