@@ -211,11 +211,11 @@ class PathTracer:
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
+        if settings.compile:
+            self._scatter_rows = _compiled_or_eager(self._scatter_rows)
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.
-        if settings.compile:
-            self._scatter_rows = _compiled_or_eager(self._scatter_rows)
         self.strata = None
         if settings.sampler == "sobol":
             self.strata = {0: ((0, 1), (2, 3)), **{b: ((1, 2), (5, 6), (0, 4)) for b in range(1, STRATIFIED_BOUNCES)}}
@@ -261,8 +261,7 @@ class PathTracer:
                 mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
                 if plan.has_emission:
                     # Only the rows that hit something emissive: few, and the MIS pdf is
-                    # costly. On GPUs too: at the batch sizes used there (millions of
-                    # paths) the host sync of this nonzero costs less than every row's pdf.
+                    # costly. GPUs too, for one host sync per bounce.
                     lit = (is_hit & rows(plan.emissive, mid)).nonzero().squeeze(1)
                     if lit.numel():
                         m_lit = rows(mid, lit)
