@@ -43,7 +43,8 @@ class RenderSettings:
         embreex imports, else torch. See docs/accel.md.
     dtype: 'float32' or 'float64' tracing.
     compile: torch.compile the per-ray shading arithmetic (BSDF sampling, light
-        sampling, MIS weights; one graph per material type) into fused kernels. The first
+        sampling, MIS weights; one graph per material type, one for emitter hits) into
+        fused kernels. The first
         batch pays the compile (seconds on the CPU); if compiling fails the render goes
         on eagerly with a warning. Off by default.
     """

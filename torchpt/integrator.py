@@ -213,6 +213,7 @@ class PathTracer:
         self.dims = 7 if self.lights is not None else 4
         if settings.compile:
             self._scatter_rows = _compiled_or_eager(self._scatter_rows)
+            self._mis_weight_of_hit = _compiled_or_eager(self._mis_weight_of_hit)
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.
