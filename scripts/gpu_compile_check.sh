@@ -3,10 +3,7 @@
 # 2 minutes on a fresh machine: the warm-up renders pay the compiles). Everything is
 # packed into $OUT/results.tar.gz after every step.
 source scripts/gpu_lib.sh
-RESULTS=$OUT
-OUT=$(mktemp -d)/run
-mkdir -p "$OUT"
-pack() { tar -czf "$RESULTS/results.tar.gz" -C "$OUT" . 2>/dev/null; }
+pack_results
 for run in nee:eager nee:compile naive:compile naive:eager; do
   integ=${run%%:*}; mode=${run##*:}
   {

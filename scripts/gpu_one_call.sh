@@ -9,10 +9,7 @@
 # elsewhere and packed into $OUT/results.tar.gz after every step (a timeout keeps what
 # was done). The longer scripts (gpu_accel_denoise.sh, gpu_render_nee.sh) run more.
 source scripts/gpu_lib.sh
-RESULTS=$OUT
-OUT=$(mktemp -d)/run
-mkdir -p "$OUT"
-pack() { tar -czf "$RESULTS/results.tar.gz" -C "$OUT" . 2>/dev/null; }
+pack_results
 step bench-nee-cornell 200 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
   --variants naive nee naive-compile nee-compile --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8

@@ -70,6 +70,11 @@ def _dim_salts(dims: int, device: torch.device) -> torch.Tensor:
                                                   dtype=torch.int32), device)
 
 
+def _seed_hash(seed: int, like: torch.Tensor) -> torch.Tensor:
+    """The hashed seed, one int32 pattern per row of ``like``."""
+    return _h32(torch.full(like.shape, _s32(int(seed)), dtype=torch.int32, device=like.device))
+
+
 def _unit_float(bits: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     # 24 high bits: exactly representable in float32, strictly below 1.
     return _shr(bits, 8).to(dtype) * (1.0 / 16777216.0)
@@ -87,8 +92,7 @@ class SampleStream:
 
     def __init__(self, seed: int, sample: torch.Tensor, pixel: torch.Tensor,
                  strata: dict[int, tuple[tuple[int, int], ...]] | None = None) -> None:
-        h = _h32(torch.full(sample.shape, _s32(int(seed)), dtype=torch.int32, device=sample.device))
-        self.key = _mix(_mix(h, sample), pixel)
+        self.key = _mix(_mix(_seed_hash(seed, sample), sample), pixel)
         self.seed, self.sample, self.pixel, self.strata = seed, sample, pixel, strata
 
     @classmethod
@@ -115,8 +119,7 @@ class SampleStream:
 
 def pixel_key(seed: int, pixel: torch.Tensor) -> torch.Tensor:
     """The stream key (N,) int32 of a pixel alone, for samplers that stratify across its samples."""
-    h = _h32(torch.full(pixel.shape, _s32(int(seed)), dtype=torch.int32, device=pixel.device))
-    return _mix(h, _i32(pixel) ^ 0x5BD1E995)
+    return _mix(_seed_hash(seed, pixel), _i32(pixel) ^ 0x5BD1E995)
 
 
 def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tensor, bounce: int,

@@ -14,9 +14,16 @@ pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is dep
 
 
 def test_compiled_shading_matches_eager():
+    from torch._dynamo.utils import counters
+
     scene = cornell(16, 16)
     eager = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee"))
-    fused = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee", compile=True))
+    torch._dynamo.reset()
+    counters.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # a fallback to eager would warn
+        fused = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee", compile=True))
+    assert counters["stats"]["unique_graphs"] >= 2  # the shading graphs were really compiled
     assert torch.isfinite(fused.color).all()
     # Fused arithmetic may round differently; the same paths are traced.
     assert torch.allclose(fused.color, eager.color, rtol=1e-4, atol=1e-5)
