@@ -3,7 +3,8 @@
 
 Backends: brute (small meshes only, on a ray subsample), torch BVH (``torch``: the
 device's default traversal, ``bvh.default_variant``; ``torch_wavefront``,
-``torch_sweep``, ``torch_subset`` and ``torch_masked`` force one, ``--width`` sets the
+``torch_sweep``, ``torch_subset`` and ``torch_masked`` force one, a ``_compile`` suffix
+compiles the slab tests (as ``compile: true`` does), ``--width`` sets the
 wide-node width of the first two), embree (CPU, through
 the torchpt intersector) and raw embreex (the same Embree scene called directly on numpy
 arrays, to show the torch-side overhead), triton (CUDA). Ray sets: primary rays (a
@@ -152,7 +153,8 @@ def main(argv=None):
             if backend == "brute":
                 acc = BruteForce(sc)
                 query = acc.closest_hit
-            elif backend in ("torch", "torch_wavefront", "torch_sweep", "torch_subset", "torch_masked", "triton"):
+            elif backend.removesuffix("_compile") in ("torch", "torch_wavefront", "torch_sweep", "torch_subset",
+                                                      "torch_masked", "triton"):
                 sync(dev)
                 t0 = time.perf_counter()
                 bvh = build_bvh(sc.triangles.vertices)
@@ -164,7 +166,10 @@ def main(argv=None):
                     acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 20
                     acc.tris = TriangleBVH(sc.triangles.vertices, bvh=bvh)
                     # torch: the device's default variant; torch_<variant> forces one.
-                    acc.tris.variant = None if backend == "torch" else backend[len("torch_"):]
+                    # A "_compile" suffix compiles the slab tests (what `compile: true` does).
+                    base = backend.removesuffix("_compile")
+                    acc.tris.variant = None if base == "torch" else base[len("torch_"):]
+                    acc.tris.compile = backend.endswith("_compile")
                     acc.tris.width = a.width
                     if (acc.tris.variant or default_variant(dev)) in ("wavefront", "sweep"):
                         # The wide collapse is part of the build.
@@ -182,6 +187,7 @@ def main(argv=None):
                 extra = {"nodes": bvh.num_nodes, "depth": bvh.depth, "sah": round(bvh.sah_cost(), 2)}
                 if backend.startswith("torch"):
                     extra["variant"] = acc.tris.variant or default_variant(dev)
+                    extra["compile"] = acc.tris.compile
                     if extra["variant"] in ("wavefront", "sweep"):
                         extra["width"] = a.width or default_width(dev)
             elif backend in ("embree", "embreex"):

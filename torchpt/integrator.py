@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -35,6 +34,7 @@ import torch
 from torch.profiler import record_function
 
 from torchpt.camera import camera_frame, generate_rays
+from torchpt.compiling import compiled_or_eager
 from torchpt.config import RenderSettings
 from torchpt.geometry.intersect import Intersector, make_intersector
 from torchpt.geometry.surface import SurfaceEvaluator
@@ -169,51 +169,37 @@ class BatchResult:
     material: torch.Tensor | None
 
 
-def _compiled_or_eager(fn):
-    """``fn`` through ``torch.compile`` (dynamic shapes: ray counts change every bounce),
-    or ``fn`` itself, with one warning, if compiling it fails."""
-    state = {"fn": torch.compile(fn, dynamic=True)}
-
-    def call(*args):
-        try:
-            return state["fn"](*args)
-        except Exception as e:  # noqa: BLE001 - compile errors surface on the first call
-            if state["fn"] is fn:
-                raise
-            warnings.warn(f"torchpt: compile: true failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
-                          "shading runs eagerly", stacklevel=2)
-            state["fn"] = fn
-            return fn(*args)
-
-    return call
-
-
 class PathTracer:
     """Traces batches of paths through a scene. Build once per scene and settings."""
+
+    MASKED_SHADOWS: bool | None = None  # None: masked on GPUs, compacted on CPUs (tests force either)
 
     def __init__(self, scene: Scene, settings: RenderSettings, intersector: Intersector | None = None,
                  profile_stages: bool = False) -> None:
         self.scene = scene
         self.settings = settings.validate()
         self.max_depth = int(settings.max_depth or scene.max_depth)
-        self.accel = intersector or make_intersector(scene, settings.accel)
+        self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
         self.plan = plan_scene(scene, settings)
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps)
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.extent = scene.extent()
         self.lights = None
-        if settings.integrator == "nee" and (self.plan.has_emitters or self.env is not None):
+        if settings.integrator == "nee" and (self.plan.has_emission or self.env is not None):
             lights = LightSampler(scene)
             if lights.num_lights and any(BSDFS[k].has_smooth for k in self.plan.bsdf_kinds):
                 self.lights = lights  # otherwise there is nothing light sampling could do
         self._holds_sample0 = False
+        # Shadow rays of every row under a mask instead of the usable rows compacted: on
+        # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
+        self.masked_shadows = scene.device.type != "cpu" if self.MASKED_SHADOWS is None else self.MASKED_SHADOWS
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
         if settings.compile:
-            self._scatter_rows = _compiled_or_eager(self._scatter_rows)
-            self._mis_weight_of_hit = _compiled_or_eager(self._mis_weight_of_hit)
+            self._scatter_rows = compiled_or_eager(self._scatter_rows)
+            self._mis_weight_of_hit = compiled_or_eager(self._mis_weight_of_hit)
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.
@@ -270,8 +256,10 @@ class PathTracer:
                         if plan.has_emission_textures:
                             emitted = emitted * scene.textures.lookup(rows(mat.tex_emission, m_lit), rows(surf.uv, lit))
                         if self.lights is not None:
-                            emitted = emitted * self._mis_weight_of_hit(rays.select(lit), hit.select(lit),
-                                                                        surf.select(lit))[:, None]
+                            # Only the fields the weight reads (a full select gathers 18).
+                            emitted = emitted * self._mis_weight_of_hit(
+                                *(rows(v, lit) for v in (rays.origin, rays.direction, rays.pdf, rays.delta, hit.t,
+                                                         hit.prim, surf.position, surf.geo_normal)))[:, None]
                         radiance = radiance.index_add(0, rows(rays.path, lit), rows(rays.throughput, lit) * emitted)
                 if self.env is not None:
                     miss = (~is_hit).nonzero().squeeze(1)
@@ -297,13 +285,14 @@ class PathTracer:
         return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata)
 
     # ------------------------------------------------------------------------------------------
-    def _mis_weight_of_hit(self, rays: RayBatch, hit, surf) -> torch.Tensor:
-        """Power-heuristic weight (N,) of emitter hits found by BSDF sampling."""
-        p_light = self.lights.pdf(rays.origin, rays.direction, hit.t.nan_to_num(posinf=0.0), hit.prim,
-                                  surf.position, surf.geo_normal)
-        b2, l2 = rays.pdf * rays.pdf, p_light * p_light
+    def _mis_weight_of_hit(self, origin, direction, pdf, delta, t, prim, position, geo_normal) -> torch.Tensor:
+        """Power-heuristic weight (N,) of emitter hits found by BSDF sampling: rays (origin,
+        direction (N, 3), BSDF pdf (N,), delta (N,)), hits (t, prim (N,)) and the emitter's
+        surface (position, geo_normal (N, 3))."""
+        p_light = self.lights.pdf(origin, direction, t.nan_to_num(posinf=0.0), prim, position, geo_normal)
+        b2, l2 = pdf * pdf, p_light * p_light
         w = b2 / (b2 + l2).clamp_min(1e-30)
-        return torch.where(rays.delta | (p_light <= 0), torch.ones_like(w), w)
+        return torch.where(delta | (p_light <= 0), torch.ones_like(w), w)
 
     def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, HW):
         """Sums over samples of first-hit position, normal, albedo and z-depth, by pixel."""
@@ -422,11 +411,18 @@ class PathTracer:
                                  surf.geo_normal, u, valid)
         if light:
             wl, contrib, usable, n_side, distance = out.pop("light")
-            idx = usable.nonzero().squeeze(1)
-            origin = offset_origin(rows(surf.position, idx), rows(n_side, idx), self.extent)
             # Stop short of the light's own surface; the relative margin exceeds float error.
-            out["shadow"] = (origin, rows(wl, idx), rows(distance, idx) * (1.0 - 1e-4), rows(rays.path, idx),
-                             rows(contrib, idx))
+            t_max = distance * (1.0 - 1e-4)
+            if self.masked_shadows:
+                # Every row, the unusable ones with t_max 0 (no query enters a node for them)
+                # and no contribution: no host sync and no gathers.
+                out["shadow"] = (offset_origin(surf.position, n_side, self.extent), wl,
+                                 torch.where(usable, t_max, torch.zeros_like(t_max)), rays.path,
+                                 contrib * usable[:, None].to(contrib.dtype))
+            else:
+                idx = usable.nonzero().squeeze(1)
+                origin = offset_origin(rows(surf.position, idx), rows(n_side, idx), self.extent)
+                out["shadow"] = (origin, rows(wl, idx), rows(t_max, idx), rows(rays.path, idx), rows(contrib, idx))
         return out
 
     def _scatter_rows(self, bsdf, light: bool, mat, mid, direction, throughput, position, n, ng, u, valid) -> dict:

@@ -1,6 +1,7 @@
 """Emitters for next-event estimation: light selection by power and point sampling.
 
-Every primitive with an emitter material is a light. One is chosen with probability
+Every primitive with an emitter material, or with any material of non-zero emission
+(an emissive glTF mesh), is a light. One is chosen with probability
 proportional to its emitted power (area x luminance), through a CDF searched on the
 device. Then a point on it is sampled:
 
@@ -152,7 +153,9 @@ class LightSampler:
         mat = scene.materials
         device = mat.kind.device
         dtype = mat.base_color.dtype
-        is_emitter = mat.kind == EMITTER.kind
+        # Emitters, and every other material that emits (an emissive glTF/pbr mesh reflects
+        # and glows): a hit on any of them gathers emission, so all are sampled.
+        is_emitter = (mat.kind == EMITTER.kind) | (mat.emission.detach() > 0).any(-1)
         # Emission textures: the radiance of a sampled point is looked up at its uv; the
         # selection power uses each texture's mean colour.
         self.textures = getattr(scene, "textures", None)

@@ -218,3 +218,24 @@ def test_open_or_concave_emitters_are_not_culled():
     tris = [[ring[k], ring[(k + 1) % 4], c] for k in range(4)]
     faces = torch.cat([keep, torch.tensor(tris)])
     assert _mesh_light(dent, faces).culled_groups == 0
+
+
+def test_emissive_pbr_mesh_is_a_light_and_nee_agrees_with_naive():
+    # An emissive glTF-style material (pbr with emission) both reflects and glows: it is
+    # sampled like an emitter, and NEE stays unbiased against the naive tracer.
+    b = SceneBuilder("glow")
+    floor = b.add_material("diffuse", color=0.8)
+    glow = b.add_material("pbr", color=[0.5, 0.5, 0.5], roughness=0.5, metallic=0.0, emission=[3.0, 2.0, 1.0])
+    b.add_cube(trs((0, 0, 0), (0, 0, 0), (6, 0.1, 6)), floor)
+    b.add_cube(trs((0, 2.0, 0), (20, 10, 0), (0.6, 0.6, 0.6)), glow)
+    b.camera = Camera(eye=(0, 2, 5), lookat=(0, 0, 0), width=16, height=16, fov_y=60)
+    b.max_depth = 3
+    scene = b.build()
+    lights = LightSampler(scene)
+    assert lights.num_lights == 12 and lights.culled_groups == 1
+    naive = torchpt.render(scene, spp=256, seed=1, settings=RenderSettings(integrator="naive"))
+    nee = torchpt.render(scene, spp=64, seed=2, settings=RenderSettings(integrator="nee"))
+    z = _block_z(naive, nee, block=8)
+    assert float(z.max()) < 3.5, z
+    # per sample (variance is of the mean); without light sampling the two would be equal
+    assert float(nee.variance.mean()) * 64 < 0.75 * float(naive.variance.mean()) * 256

@@ -80,6 +80,17 @@ def test_sorting_and_compaction_do_not_change_the_image():
         assert torch.allclose(ref.color, other.color, atol=1e-5), kw
 
 
+def test_masked_shadow_rays_give_the_compacted_image(monkeypatch):
+    # GPUs trace every row's shadow ray under a mask, CPUs the usable ones compacted.
+    from torchpt.integrator import PathTracer
+    scene = cornell(16, 16, glass=True)
+    monkeypatch.setattr(PathTracer, "MASKED_SHADOWS", False)
+    ref = _render(scene, 4)
+    monkeypatch.setattr(PathTracer, "MASKED_SHADOWS", True)
+    masked = _render(scene, 4)
+    assert torch.allclose(ref.color, masked.color, atol=1e-5) and ref.color.abs().sum() > 0
+
+
 def test_no_nan_or_inf_anywhere():
     r = _render(cornell(24, 24, glass=True), 8)
     assert torch.isfinite(r.color).all() and r.nonfinite_paths == 0

@@ -196,3 +196,48 @@ class TestSelection:
         from torchpt.errors import ConfigError
         with pytest.raises(ConfigError, match="known"):
             make_intersector(soup_scene, "kdtree")
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+@pytest.mark.parametrize("watertight", [False, True])
+def test_compiled_dense_brute_force_equals_the_culled_one(watertight):
+    # compile: true tests scenes of few triangles densely in one compiled graph; it must
+    # give the per-object culled reference's hits (ties aside) and the same any-hit answers.
+    from torchpt.geometry.intersect import DENSE_MAX_TRIANGLES
+    v, f = soup(n=40, seed=3)
+    b = SceneBuilder("few")
+    m = b.add_material("diffuse", color=0.5)
+    b.add_mesh(torch.as_tensor(v), torch.as_tensor(f[:20]), None, m)
+    b.add_mesh(torch.as_tensor(v), torch.as_tensor(f[20:]), None, m)
+    b.add_sphere(trs((0.2, 0.1, 0.3), (0, 0, 0), (0.3, 0.3, 0.3)), m)
+    scene = b.build()
+    assert len(scene.triangles) <= DENSE_MAX_TRIANGLES
+    ref = BruteForce(scene, watertight=watertight)
+    dense = BruteForce(scene, watertight=watertight, compiled=True)
+    assert dense.dense and not ref.dense
+    lo, hi = scene_bounds(scene)
+    o, d = random_rays(lo, hi, 4096, seed=5)
+    # fused arithmetic may round differently (measured 2.7e-6 relative on the CPU)
+    cmp = compare_hits(ref.closest_hit(o, d), dense.closest_hit(o, d), rtol=1e-5)
+    assert cmp["ok"] and cmp["hits"] > 500, cmp
+    t_max = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(1)) * (hi - lo).norm()
+    assert torch.equal(ref.any_hit(o, d, t_max), dense.any_hit(o, d, t_max))
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+@pytest.mark.parametrize("variant", ["wavefront", "sweep"])
+def test_compiled_slab_test_gives_the_same_hits(soup_scene, variant):
+    # compile: true fuses each step's slab test; only culling depends on it, so the hits
+    # (tested by the same eager triangle code) are the same.
+    from torchpt.geometry.bvh import TriangleBVH
+    v = soup_scene.triangles.vertices
+    eager, fused = TriangleBVH(v), TriangleBVH(v)
+    for acc in (eager, fused):
+        acc.variant = variant
+    fused.compile = True
+    lo, hi = scene_bounds(soup_scene)
+    o, d = random_rays(lo, hi, 4096, seed=7)
+    a, b = eager.query(o, d), fused.query(o, d)
+    assert torch.equal(a[0], b[0]) and int((a[1] >= 0).sum()) > 1000
+    t_max = a[0].nan_to_num(posinf=1e3) * 0.5
+    assert torch.equal(eager.query(o, d, t_max, any_hit=True)[1] >= 0, fused.query(o, d, t_max, any_hit=True)[1] >= 0)

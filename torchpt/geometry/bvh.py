@@ -307,6 +307,7 @@ class TriangleBVH:
         self.variant: str | None = None  # traversal (see VARIANTS); None: the device's default
         self.width: int | None = None  # wide-node width of "wavefront"/"sweep"; None: the device's default
         self.dense: bool | None = None  # their masked (sync-free) leaf tests; None: off on CPU, on elsewhere
+        self.compile = False  # their slab tests through torch.compile (``compile: true``)
         self._wide: dict = {}  # width -> WideBVH, collapsed on first use
 
     @functools.cached_property
@@ -323,6 +324,15 @@ class TriangleBVH:
         r = self.tri_rows.index_select(0, j.reshape(-1)).view(*j.shape, 9)
         test = kernels.ray_triangle_watertight if self.watertight else kernels.ray_triangle
         return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
+
+    def _compiled_slab(self):
+        """The compiled slab test of the wavefront traversals when ``compile`` is set, else None."""
+        if not self.compile:
+            return None
+        if getattr(self, "_slab", None) is None:
+            from torchpt.geometry.bvh_wide import compiled_slab_test
+            self._slab = compiled_slab_test()
+        return self._slab
 
     def wide(self, width: int) -> "WideBVH":
         """The ``width``-wide collapse of the tree (built once per width)."""
@@ -360,7 +370,8 @@ class TriangleBVH:
             from torchpt.geometry.bvh_wide import wavefront_query
             w = width or self.width or default_width(o.device)
             best_t, best_j, best_b = wavefront_query(self, self.wide(w), o, d, t_max, any_hit,
-                                                     probe=variant == "wavefront", dense=self.dense)
+                                                     probe=variant == "wavefront", dense=self.dense,
+                                                     slab=self._compiled_slab())
             return self._finish(best_t, best_j, best_b, t_max)
         if variant == "masked":
             best_t, best_j, best_b = self._query_masked(o, d, t_max, any_hit)

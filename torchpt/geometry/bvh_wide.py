@@ -36,9 +36,12 @@ per node visited.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
+
+from torchpt.compiling import compiled_or_eager
 
 INF = float("inf")
 
@@ -204,8 +207,42 @@ def check_wide_invariants(wide: WideBVH, leaf_vertices: torch.Tensor) -> None:
     assert bool(inside.all(-1)[used].all()), "slot box outside its parent slot's box"
 
 
+def _slab_test(box, pn, pr, oT, iT, bound, W: int, scale: float, on_plane_possible: bool, fused: bool = False):
+    """Slab test of all W child boxes of P (ray ``pr``, node ``pn``) pairs.
+
+    box (2*3*W, Nw), oT/iT (3, N) ray origins and reciprocal directions, bound (N,) the
+    rays' culling bounds. Returns (tn (W, P): entry distance, hit (W, P) bool: the slot's
+    box is entered before the ray's bound). Eagerly it works in place on the gathered
+    boxes (fewer fresh pages); ``fused`` is the out-of-place form that ``torch.compile``
+    turns into one kernel.
+    """
+    P = pr.shape[0]
+    b = box.index_select(1, pn).view(2, 3, W, P)
+    o_, i_ = oT.index_select(1, pr).view(1, 3, 1, P), iT.index_select(1, pr).view(1, 3, 1, P)
+    if fused:
+        b = (b - o_) * i_
+        lo, hi = torch.minimum(b[0], b[1]), torch.maximum(b[0], b[1])
+    else:
+        b.sub_(o_).mul_(i_)
+        lo = torch.minimum(b[0], b[1])
+        hi = torch.maximum(b[0], b[1], out=b[0])
+    if on_plane_possible:
+        lo = lo.nan_to_num(nan=-INF, posinf=INF, neginf=-INF)
+        hi = hi.nan_to_num(nan=INF, posinf=INF, neginf=-INF)
+    tn = lo.amax(0).clamp_min(0)  # (W, P)
+    # tn <= t_far * scale and tn < bound, as one comparison.
+    lim = torch.nextafter(bound.index_select(0, pr), torch.full_like(bound[:1], -INF))
+    tf = torch.minimum(hi.amin(0) * scale, lim)
+    return tn, tn <= tf
+
+
+def compiled_slab_test():
+    """:func:`_slab_test` through torch.compile (``compile: true``), eager if that fails."""
+    return compiled_or_eager(functools.partial(_slab_test, fused=True), "the BVH slab test")
+
+
 def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None,
-                    any_hit: bool = False, probe: bool = True, dense: bool | None = None):
+                    any_hit: bool = False, probe: bool = True, dense: bool | None = None, slab=None):
     """Closest (or any) hit of rays o, d (N, 3) through ``wide``, triangles of ``tris``.
 
     ``tris`` is the :class:`~torchpt.geometry.bvh.TriangleBVH` (its ``_tri`` test and
@@ -213,7 +250,9 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     ids, as the other traversals of ``TriangleBVH`` do. ``dense`` (default: off on the
     CPU, on elsewhere) tests the triangle slots among all hit slots under a mask and
     records winners with a scatter instead of compacting them: two host syncs per step
-    fewer, for some wasted triangle tests.
+    fewer, for some wasted triangle tests. ``slab`` replaces :func:`_slab_test`, e.g. by
+    :func:`compiled_slab_test` (one fused kernel instead of ~20 passes over (W, pairs)
+    tensors; the same hits).
     """
     from torchpt.geometry.bvh import _no_hits
     N = o.shape[0]
@@ -236,7 +275,7 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     scale = 1.0 + 2.0 * 3.0 * torch.finfo(dt).eps  # t_far rounding margin (Ize 2013), as ray_aabb
     # Culling bound: best t for closest hit; for any-hit it drops to 0 once a ray has a hit.
     bound = best_t if not any_hit else best_t.clone()
-    neg_inf = torch.tensor(-INF, device=dev, dtype=dt)
+    slab = slab or _slab_test
 
     def leaf_hits(lr, is_tri, j):
         """Test rays ``lr`` against leaf-order triangles ``j``; lower best t, record the winners.
@@ -271,19 +310,8 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     def step(pr, pn, nearest):
         """Expand pairs (pr ray, pn node): test child boxes and triangles; return the new pairs."""
         P = pr.numel()
-        # -- all W child boxes of every pair (in place where possible: fewer fresh pages) ----
-        b = box.index_select(1, pn).view(2, 3, W, P)
-        b.sub_(oT.index_select(1, pr).view(1, 3, 1, P)).mul_(iT.index_select(1, pr).view(1, 3, 1, P))
-        lo = torch.minimum(b[0], b[1])
-        hi = torch.maximum(b[0], b[1], out=b[0])
-        if on_plane_possible:
-            lo.nan_to_num_(nan=-INF, posinf=INF, neginf=-INF)
-            hi.nan_to_num_(nan=INF, posinf=INF, neginf=-INF)
-        tn = lo.amax(0).clamp_min_(0)  # (W, P)
-        tf = hi.amin(0).mul_(scale)
-        # tn <= t_far * scale and tn < bound, as one comparison.
-        torch.minimum(tf, torch.nextafter(bound.index_select(0, pr), neg_inf), out=tf)
-        f = _nonzero(tn <= tf)  # hit slots, slot-major: f = slot * P + pair
+        tn, hit_slot = slab(box, pn, pr, oT, iT, bound, W, scale, on_plane_possible)
+        f = _nonzero(hit_slot)  # hit slots, slot-major: f = slot * P + pair
         slot = f // P
         p = f - slot * P
         fr = pr.index_select(0, p)

@@ -13,6 +13,7 @@ from typing import Protocol
 
 import torch
 
+from torchpt.compiling import compiled_or_eager
 from torchpt.geometry import kernels
 from torchpt.rays import HitBatch
 from torchpt.scene import Scene
@@ -32,6 +33,16 @@ def _empty_hits(n: int, device, dtype) -> HitBatch:
                     bary=torch.zeros(n, 2, device=device, dtype=dtype))
 
 
+def _spheres_closest(A, b, o, d):
+    """Rays o, d (n, 3) against the spheres x = A^-1 (u - b), |u| = 0.5 (A (S, 3, 3), b (S, 3)):
+    (t (n,), sphere index (n,) or -1)."""
+    o_obj = torch.einsum("sij,nj->nsi", A, o) + b
+    d_obj = torch.einsum("sij,nj->nsi", A, d)
+    t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
+    tmin, arg = t.min(dim=1)
+    return tmin, torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1))
+
+
 class SphereSet:
     """The analytic spheres of a scene, tested against every ray (scenes hold few).
 
@@ -48,19 +59,20 @@ class SphereSet:
         sph = scene.spheres
         return cls(sph.to_object, pair_budget) if sph is not None and len(sph) > 0 else None
 
+    _test = staticmethod(_spheres_closest)
+
+    def compile(self) -> None:
+        """``compile: true``: run the test through torch.compile (one kernel)."""
+        self._test = compiled_or_eager(_spheres_closest, "the sphere test")
+
     def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rays (N, 3) -> (t (N,), local sphere index (N,) int64, -1 on a miss)."""
         S = self.A.shape[0]
         step = max(1, self.pair_budget // S)
-        ts, ids = [], []
-        for i in range(0, o.shape[0], step):
-            oc, dc = o[i:i + step], d[i:i + step]
-            o_obj = torch.einsum("sij,nj->nsi", self.A, oc) + self.b
-            d_obj = torch.einsum("sij,nj->nsi", self.A, dc)
-            t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
-            tmin, arg = t.min(dim=1)
-            ts.append(tmin)
-            ids.append(torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1)))
+        test = self._test
+        if o.shape[0] <= step:
+            return test(self.A, self.b, o, d)
+        ts, ids = zip(*(test(self.A, self.b, o[i:i + step], d[i:i + step]) for i in range(0, o.shape[0], step)))
         return torch.cat(ts), torch.cat(ids)
 
     def merge_closest(self, best: HitBatch, o: torch.Tensor, d: torch.Tensor, num_triangles: int) -> HitBatch:
@@ -72,13 +84,38 @@ class SphereSet:
                         bary=torch.where(closer[:, None], torch.zeros_like(best.bary), best.bary))
 
 
+# Triangle sets up to this size may be tested densely (every ray against every triangle).
+DENSE_MAX_TRIANGLES = 64
+
+
+def _dense_closest(o, d, a, b, c, degenerate, watertight: bool):
+    """Every ray (n, 3) against every triangle: (t (n,), prim (n,) or -1, bary (n, 2)).
+
+    Triangles (T, 3) each: the corners a, b, c (``watertight``) or v0 and the edges e1, e2.
+    No host syncs and no data-dependent shapes, so ``torch.compile`` makes it one or two
+    kernels. Exact ties go to the lowest triangle id.
+    """
+    test = kernels.ray_triangle_watertight if watertight else kernels.ray_triangle
+    t, b1, b2 = test(o[:, None], d[:, None], a[None], b[None], c[None])  # (n, T)
+    t = torch.where(degenerate[None], float("inf"), t)
+    best_t, j = t.min(1)
+    hit = torch.isfinite(best_t)
+    jj = j[:, None]
+    bary = torch.stack([b1.gather(1, jj)[:, 0], b2.gather(1, jj)[:, 0]], -1)
+    return best_t, torch.where(hit, j, -1), torch.where(hit[:, None], bary, 0.0)
+
+
 class BruteForce:
     """Reference intersector. ``pair_budget`` bounds the (ray, primitive) pairs in flight.
 
     ``watertight`` uses :func:`kernels.ray_triangle_watertight` instead of Möller–Trumbore.
+    ``compiled`` (``compile: true``): scenes of at most :data:`DENSE_MAX_TRIANGLES`
+    triangles test every ray against every triangle in one compiled graph instead of the
+    per-object culling (whose candidate lists need host syncs).
     """
 
-    def __init__(self, scene: Scene, pair_budget: int = 1 << 23, watertight: bool = False) -> None:
+    def __init__(self, scene: Scene, pair_budget: int = 1 << 23, watertight: bool = False,
+                 compiled: bool = False) -> None:
         self.pair_budget = int(pair_budget)
         tri = scene.triangles
         self.num_triangles = 0 if tri is None else len(tri)
@@ -94,6 +131,9 @@ class BruteForce:
         self.spheres = SphereSet.from_scene(scene, self.pair_budget)
         self.has_spheres = self.spheres is not None
         self.watertight = bool(watertight)
+        self.dense = bool(compiled) and 0 < self.num_triangles <= DENSE_MAX_TRIANGLES
+        if self.dense:
+            self._dense_closest = compiled_or_eager(_dense_closest, "the dense triangle test")
 
     # ------------------------------------------------------------------------------------------
     def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor) -> HitBatch:
@@ -101,7 +141,11 @@ class BruteForce:
         best = _empty_hits(n, origin.device, origin.dtype)
         if n == 0:
             return best
-        if self.has_triangles:
+        if self.dense:
+            # The watertight test wants the corners themselves (see _tri_test).
+            tri = self.v.unbind(1) if self.watertight else (self.v0, self.e1, self.e2)
+            best = HitBatch(*self._dense_closest(origin, direction, *tri, self.degenerate, self.watertight))
+        elif self.has_triangles:
             best = self._triangles_closest(origin, direction)
         if self.has_spheres:
             best = self.spheres.merge_closest(best, origin, direction, self.num_triangles)
@@ -109,7 +153,14 @@ class BruteForce:
 
     def any_hit(self, origin: torch.Tensor, direction: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         """True where something lies strictly between the origin and ``t_max`` (N,)."""
-        return self.closest_hit(origin, direction).t < t_max
+        if self.dense or origin.shape[0] == 0:
+            return self.closest_hit(origin, direction).t < t_max
+        hit = torch.zeros(origin.shape[0], dtype=torch.bool, device=origin.device)
+        if self.has_triangles:  # the nearest t only: no barycentrics, no ids
+            hit = self._triangles_closest(origin, direction, t_only=True) < t_max
+        if self.has_spheres:
+            hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
+        return hit
 
     # ------------------------------------------------------------------------------------------
     def _tri(self, o: torch.Tensor, d: torch.Tensor, tri: torch.Tensor):
@@ -125,7 +176,8 @@ class BruteForce:
             return kernels.ray_triangle_watertight(o, d, v[..., 0, :], v[..., 1, :], v[..., 2, :])
         return kernels.ray_triangle(o, d, self.v0[tri], self.e1[tri], self.e2[tri])
 
-    def _triangles_closest(self, o: torch.Tensor, d: torch.Tensor) -> HitBatch:
+    def _triangles_closest(self, o: torch.Tensor, d: torch.Tensor, t_only: bool = False) -> HitBatch | torch.Tensor:
+        """Closest triangle hits of rays o, d (n, 3); with ``t_only`` just their t (n,)."""
         n = o.shape[0]
         inv_d = 1.0 / d
         step = max(1, self.pair_budget // max(self.num_triangles, 1))
@@ -147,8 +199,12 @@ class BruteForce:
             ray = ray_idx[pair] + i
             t, _, _ = self._tri(o[ray], d[ray], tri)
             best_t = best_t.scatter_reduce(0, ray, t, reduce="amin")
+            if t_only:
+                continue
             winner = (t == best_t[ray]) & torch.isfinite(t)
             best_tri = best_tri.scatter_reduce(0, ray[winner], tri[winner], reduce="amax")
+        if t_only:
+            return best_t
         hit = best_tri >= 0
         tri = best_tri.clamp_min(0)
         _, b1, b2 = self._tri(o, d, tri)
@@ -195,7 +251,7 @@ def resolve_accel(accel: str, num_triangles: int, device: torch.device | str,
     return "torch"
 
 
-def make_intersector(scene: Scene, accel: str = "auto", watertight: bool = False) -> Intersector:
+def make_intersector(scene: Scene, accel: str = "auto", watertight: bool = False, compiled: bool = False) -> Intersector:
     """The accelerator named by ``accel``: ``auto`` | ``brute`` | ``torch`` | ``embree`` | ``triton``.
 
     See :func:`resolve_accel` for what ``auto`` picks. ``watertight`` selects the
@@ -203,22 +259,33 @@ def make_intersector(scene: Scene, accel: str = "auto", watertight: bool = False
     A scene with instances gets an :class:`~torchpt.geometry.instancing.InstancedIntersector`:
     this choice for its world-space part and for each of its bottom-level meshes.
     """
-    flat = flat_intersector(scene, accel, watertight)
+    flat = flat_intersector(scene, accel, watertight, compiled)
     if scene.instances is None or len(scene.instances) == 0:
         return flat
     from torchpt.geometry.instancing import InstancedIntersector
     return InstancedIntersector(scene, flat, accel, watertight)
 
 
-def flat_intersector(scene: Scene, accel: str = "auto", watertight: bool = False) -> Intersector:
+def flat_intersector(scene: Scene, accel: str = "auto", watertight: bool = False, compiled: bool = False) -> Intersector:
     """:func:`make_intersector` for the world-space triangles and spheres of ``scene`` alone."""
+    acc = _flat_intersector(scene, accel, watertight, compiled)
+    spheres = getattr(getattr(acc, "base", acc), "spheres", None)
+    if compiled and spheres is not None:
+        spheres.compile()
+    return acc
+
+
+def _flat_intersector(scene: Scene, accel: str, watertight: bool, compiled: bool) -> Intersector:
     n_tri = 0 if scene.triangles is None else len(scene.triangles)
     kind = resolve_accel(accel, n_tri, scene.device, scene.materials.base_color.dtype)
     if kind == "brute" or n_tri == 0:
-        return BruteForce(scene, watertight=watertight)
+        return BruteForce(scene, watertight=watertight, compiled=compiled)
     if kind == "torch":
         from torchpt.geometry.bvh import BVHIntersector
-        return BVHIntersector(scene, watertight=watertight)
+        acc = BVHIntersector(scene, watertight=watertight)
+        if acc.tris is not None:
+            acc.tris.compile = compiled
+        return acc
     if kind == "embree":
         from torchpt.geometry.embree import EmbreeIntersector
         return EmbreeIntersector(scene)
