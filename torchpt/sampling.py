@@ -130,10 +130,12 @@ def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tens
     if not pairs:
         return u
     key = pixel_key(seed, pixel)
+    # All pairs in one pass over (N, pairs) tensors: as many tensor ops as for one pair.
+    xy = stratified_pairs(sample, key, [(bounce * 0x68E31DA4 + a * 0xB5297A4D + b * 0x1B56C4E9) & _MASK
+                                        for a, b in pairs], u.dtype)
     cols = list(u.unbind(1))
-    for a, b in pairs:
-        xy = stratified_pair(sample, key, (bounce * 0x68E31DA4 + a * 0xB5297A4D + b * 0x1B56C4E9) & _MASK, u.dtype)
-        cols[a], cols[b] = xy[:, 0], xy[:, 1]
+    for k, (a, b) in enumerate(pairs):
+        cols[a], cols[b] = xy[:, k, 0], xy[:, k, 1]
     return torch.stack(cols, 1)
 
 
@@ -223,25 +225,33 @@ _SOBOL1_REV = _sobol1_tables(reversed_bits=True)
 
 
 def _sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:
-    """Sobol dimension 1 at indices i (N,) (int32 patterns); bit-reversed if asked."""
+    """Sobol dimension 1 at indices i (any shape, int32 patterns); bit-reversed if asked."""
     tab = _on_device("sobol1_rev", _SOBOL1_REV, i.device) if reversed_bits else _on_device("sobol1", _SOBOL1, i.device)
-    x = tab.index_select(0, i & 255)
+    flat = i.reshape(-1)
+    x = tab.index_select(0, flat & 255)
     for b in range(1, 4):
-        x = x ^ tab.index_select(0, ((i >> (8 * b)) & 255) + 256 * b)
-    return x
+        x = x ^ tab.index_select(0, ((flat >> (8 * b)) & 255) + 256 * b)
+    return x.reshape(i.shape)
 
 
-def stratified_pair(index: torch.Tensor, key: torch.Tensor, salt: int,
-                    dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """(N, 2) points in [0, 1)^2: sample ``index`` (N,) of the scrambled Sobol pair keyed by
-    ``key`` (N,) (a pixel's stream, :func:`pixel_key`) and ``salt`` (the pair's name)."""
-    h = _mix(_i32(key), salt & _MASK)
-    shuffled = _owen32(_i32(index), _mix(h, 0x1B873593))
+def stratified_pairs(index: torch.Tensor, key: torch.Tensor, salts: list[int],
+                     dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(N, P, 2) points in [0, 1)^2: sample ``index`` (N,) of P scrambled Sobol pairs keyed by
+    ``key`` (N,) (a pixel's stream, :func:`pixel_key`) and ``salts`` (the pairs' names)."""
+    salt = _on_device(f"salts{tuple(salts)}", torch.tensor([_s32(x) for x in salts], dtype=torch.int32), key.device)
+    h = _h32(_i32(key)[:, None] ^ salt)  # (N, P), as _mix per salt
+    shuffled = _owen32(_i32(index)[:, None].expand_as(h), _mix(h, 0x1B873593))
     # Dimension 0 is the bit-reversed index: owen(rev(i)) = rev(lk(i)), one reversal less.
     x0 = _rev32(_lk_permute(shuffled, _mix(h, 0xCC9E2D51)))
     # owen(v) = rev(lk(rev(v))), and rev(sobol1(i)) comes from the reversed tables.
     x1 = _rev32(_lk_permute(_sobol1(shuffled, reversed_bits=True), _mix(h, 0xE6546B64)))
-    return _unit_float(torch.stack([x0, x1], 1), dtype)
+    return _unit_float(torch.stack([x0, x1], -1), dtype)
+
+
+def stratified_pair(index: torch.Tensor, key: torch.Tensor, salt: int,
+                    dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(N, 2) points in [0, 1)^2: :func:`stratified_pairs` of one pair (``salt`` its name)."""
+    return stratified_pairs(index, key, [salt], dtype)[:, 0]
 
 
 def concentric_disk(u: torch.Tensor) -> torch.Tensor:
