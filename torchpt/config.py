@@ -44,9 +44,11 @@ class RenderSettings:
     dtype: 'float32' or 'float64' tracing.
     compile: torch.compile the per-ray shading arithmetic (BSDF sampling, light
         sampling, MIS weights; one graph per material type, one for emitter hits) into
-        fused kernels. The first
-        batch pays the compile (seconds on the CPU); if compiling fails the render goes
-        on eagerly with a warning. Off by default.
+        fused kernels, and the ray queries' elementwise parts: the sphere test, the torch
+        BVH's slab test, and for scenes of at most 64 triangles a dense brute-force test
+        (every ray against every triangle, no host syncs). The first batch pays the
+        compile (seconds on the CPU); if compiling fails the render goes on eagerly
+        with a warning. Off by default.
     """
 
     spp: int | None = None

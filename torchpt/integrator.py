@@ -256,10 +256,11 @@ class PathTracer:
                         if plan.has_emission_textures:
                             emitted = emitted * scene.textures.lookup(rows(mat.tex_emission, m_lit), rows(surf.uv, lit))
                         if self.lights is not None:
-                            # Only the fields the weight reads (a full select gathers 18).
+                            # Only the fields the weight reads (a full select gathers 18); the
+                            # gathers happen inside, where compile: true fuses them.
                             emitted = emitted * self._mis_weight_of_hit(
-                                *(rows(v, lit) for v in (rays.origin, rays.direction, rays.pdf, rays.delta, hit.t,
-                                                         hit.prim, surf.position, surf.geo_normal)))[:, None]
+                                lit, rays.origin, rays.direction, rays.pdf, rays.delta, hit.t, hit.prim,
+                                surf.position, surf.geo_normal)[:, None]
                         radiance = radiance.index_add(0, rows(rays.path, lit), rows(rays.throughput, lit) * emitted)
                 if self.env is not None:
                     miss = (~is_hit).nonzero().squeeze(1)
@@ -285,10 +286,12 @@ class PathTracer:
         return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata)
 
     # ------------------------------------------------------------------------------------------
-    def _mis_weight_of_hit(self, origin, direction, pdf, delta, t, prim, position, geo_normal) -> torch.Tensor:
-        """Power-heuristic weight (N,) of emitter hits found by BSDF sampling: rays (origin,
-        direction (N, 3), BSDF pdf (N,), delta (N,)), hits (t, prim (N,)) and the emitter's
-        surface (position, geo_normal (N, 3))."""
+    def _mis_weight_of_hit(self, lit, origin, direction, pdf, delta, t, prim, position, geo_normal) -> torch.Tensor:
+        """Power-heuristic weight (n,) of the emitter hits at rows ``lit`` (n,) found by BSDF
+        sampling: rays (origin, direction (N, 3), BSDF pdf (N,), delta (N,)), hits (t, prim
+        (N,)) and the surfaces hit (position, geo_normal (N, 3))."""
+        origin, direction, pdf, delta, t, prim, position, geo_normal = (
+            rows(v, lit) for v in (origin, direction, pdf, delta, t, prim, position, geo_normal))
         p_light = self.lights.pdf(origin, direction, t.nan_to_num(posinf=0.0), prim, position, geo_normal)
         b2, l2 = pdf * pdf, p_light * p_light
         w = b2 / (b2 + l2).clamp_min(1e-30)
@@ -495,7 +498,8 @@ class PathTracer:
         return view, torch.arange(mid.shape[0], device=mid.device), n
 
     def _trace_shadows(self, shadows, radiance):
-        origin, direction, t_max, path, contrib = (torch.cat(parts) for parts in zip(*shadows))
+        origin, direction, t_max, path, contrib = (shadows[0] if len(shadows) == 1 else
+                                                   (torch.cat(parts) for parts in zip(*shadows)))
         if origin.shape[0] == 0:
             return radiance
         blocked = self.accel.any_hit(origin, direction, t_max)
