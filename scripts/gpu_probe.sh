@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# One call (about 7.5 minutes on a fresh H100) for the three open GPU targets: NEE vs
+# One call (about 7 minutes on a fresh H100) for the three open GPU targets: NEE vs
 # naive on cornell with and without `compile: true` (issue 6); the torch BVH with its
 # slab test compiled (issue 4); the denoiser's planar runtime-loop variants against the
-# default, with the compiled torch path (issue 3); then the host/device profile of one
-# NEE batch with shadow rays masked and compacted. Packed into $OUT/results.tar.gz
+# default, with the compiled torch path (issue 3). `scripts/profile_trace.py` profiles a
+# batch (host time, kernels, syncs) when there is time for it. Packed into $OUT/results.tar.gz
 # after every step.
 source scripts/gpu_lib.sh
 pack_results
@@ -20,11 +20,4 @@ step check-denoise-fast 150 python scripts/check_denoise_fast_cuda.py \
   --budget-s 140 --compile-s 100 --edge-top 1 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -14; grep -A3 "^## E" "$OUT/denoise_fast.txt"
 pack
-for run in nee:1 nee:0; do
-  integ=${run%%:*}; m=${run##*:}; flag=""; [ -n "$m" ] && flag="--masked-shadows $m"
-  step "profile-$integ$m" 25 python scripts/profile_trace.py --device cuda --integrator $integ --paths 65536 $flag \
-    --out "$OUT/profile" > "$OUT/profile_$integ$m.txt" 2>&1
-  head -5 "$OUT/profile_$integ$m.txt"
-  pack
-done
 ls -la "$RESULTS/results.tar.gz"
