@@ -1,0 +1,77 @@
+#!/usr/bin/env python
+"""Tensor operations one trace issues, by stage (a count, not a time).
+
+    python scripts/count_ops.py --integrator nee [--compile]
+
+On a GPU that is bound by issuing operations, a trace costs about its count of issued
+operations, so the count is a device-free proxy for what changes do there. Traces one
+warm batch (cornell, 64x64, one sample per pixel, depth 8) on the CPU under
+``torch.profiler`` and counts the top-level aten operations other than views, grouped by
+the stage they run in (compiled graphs count as one call each, plus their own leftovers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import torchpt  # noqa: E402
+from torchpt.config import RenderSettings  # noqa: E402
+from torchpt.integrator import PathTracer  # noqa: E402
+
+VIEWS = {"aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "aten::squeeze", "aten::expand", "aten::t",
+         "aten::transpose", "aten::permute", "aten::reshape", "aten::alias", "aten::as_strided", "aten::unbind",
+         "aten::split", "aten::chunk", "aten::narrow", "aten::_unsafe_view", "aten::detach", "aten::lift_fresh"}
+
+
+def count(scene_name: str, integrator: str, compile_: bool, resolution: int, depth: int) -> tuple[int, dict, list]:
+    scene = torchpt.load_scene(scene_name)
+    scene.camera.width = scene.camera.height = resolution
+    tracer = PathTracer(scene, RenderSettings(max_depth=depth, integrator=integrator, compile=compile_))
+    n = resolution * resolution
+    pixel, sample = torch.arange(n), torch.zeros(n, dtype=torch.int64)
+    for _ in range(2):  # warm-up (and compile)
+        tracer.trace(pixel, sample, True)
+    with torch.profiler.profile() as prof:
+        tracer.trace(pixel, sample, True)
+
+    def stage(e):
+        p = e.cpu_parent
+        while p is not None and p.name.startswith(("aten::", "Torch")):
+            p = p.cpu_parent
+        name = p.name if p is not None else "-"
+        return "compiled graphs" if name.startswith(("## Call CompiledFxGraph", "Pregraph")) else name
+
+    by_stage, by_op = collections.Counter(), collections.Counter()
+    for e in prof.events():
+        top = e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")
+        if e.name.startswith("aten::") and top and e.name not in VIEWS:
+            by_stage[stage(e)] += 1
+            by_op[e.name] += 1
+    return sum(by_stage.values()), dict(by_stage), by_op.most_common(12)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", default="cornell")
+    ap.add_argument("--integrator", default="nee")
+    ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--resolution", type=int, default=64)
+    ap.add_argument("--depth", type=int, default=8)
+    a = ap.parse_args()
+    total, stages, ops = count(a.scene, a.integrator, a.compile, a.resolution, a.depth)
+    print(f"{a.scene} {a.integrator}{' compile' if a.compile else ''}: {total} operations")
+    for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
+        print(f"  {k:24s} {v:6d}")
+    print("  most issued: " + ", ".join(f"{k[6:]} {v}" for k, v in ops))
+
+
+if __name__ == "__main__":
+    main()
