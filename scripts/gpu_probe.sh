@@ -1,23 +1,31 @@
 #!/usr/bin/env bash
-# One call (about 7 minutes on a fresh H100) for the three open GPU targets: NEE vs
-# naive on cornell with and without `compile: true` (issue 6); the torch BVH with its
-# slab test compiled (issue 4); the denoiser's planar runtime-loop variants against the
-# default, with the compiled torch path (issue 3). `scripts/profile_trace.py` profiles a
-# batch (host time, kernels, syncs) when there is time for it. Packed into $OUT/results.tar.gz
+# One call (about 9 minutes on a fresh H100) for the three open GPU targets: the torch
+# BVH with its slab test compiled (issue 4); NEE vs naive on cornell with and without
+# `compile: true` (issue 6); the denoiser's planar runtime-loop variants against the
+# default, with the compiled torch path (issue 3); then `scripts/profile_trace.py` on one
+# naive and one NEE batch, its shadow rays masked and compacted (host time, kernels,
+# syncs). Packed into $OUT/results.tar.gz
 # after every step.
 source scripts/gpu_lib.sh
 pack_results
-step bench-nee-cornell 190 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
-  --variants naive nee naive-compile nee-compile --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
-grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -9
-pack
 step bench-accel-compile 60 python scripts/bench_accel.py --device cuda --quick --meshes dragon_871k \
   --backends torch_sweep,torch_sweep_compile --width 8 --out "$OUT/bench_accel_compile.json" > "$OUT/bench_accel_compile.txt" 2>&1
 grep "^| dragon" "$OUT/bench_accel_compile.txt"
+pack
+step bench-nee-cornell 190 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
+  --variants naive nee naive-compile nee-compile --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
+grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -9
 pack
 step check-denoise-fast 150 python scripts/check_denoise_fast_cuda.py \
   --variants il-8x32w4-dyn,pl-8x32w4-dyn,pl-4x64w4-dyn,pl-16x32w8-dyn \
   --budget-s 140 --compile-s 100 --edge-top 1 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -14; grep -A3 "^## E" "$OUT/denoise_fast.txt"
 pack
+for run in naive: nee:1 nee:0; do
+  integ=${run%%:*}; m=${run##*:}; flag=""; [ -n "$m" ] && flag="--masked-shadows $m"
+  step "profile-$integ$m" 40 python scripts/profile_trace.py --device cuda --integrator $integ --paths 65536 $flag \
+    --out "$OUT/profile" > "$OUT/profile_$integ$m.txt" 2>&1
+  head -5 "$OUT/profile_$integ$m.txt"
+  pack
+done
 ls -la "$RESULTS/results.tar.gz"
