@@ -219,20 +219,26 @@ def _slab_test(box, pn, pr, oT, iT, bound, W: int, scale: float, on_plane_possib
     P = pr.shape[0]
     b = box.index_select(1, pn).view(2, 3, W, P)
     o_, i_ = oT.index_select(1, pr).view(1, 3, 1, P), iT.index_select(1, pr).view(1, 3, 1, P)
+    # tn <= t_far * scale and tn < bound, as one comparison against min(t_far * scale, lim).
+    lim = torch.nextafter(bound.index_select(0, pr), torch.full_like(bound[:1], -INF))
     if fused:
         b = (b - o_) * i_
         lo, hi = torch.minimum(b[0], b[1]), torch.maximum(b[0], b[1])
+        if on_plane_possible:
+            lo = lo.nan_to_num(nan=-INF, posinf=INF, neginf=-INF)
+            hi = hi.nan_to_num(nan=INF, posinf=INF, neginf=-INF)
+        tn = lo.amax(0).clamp_min(0)  # (W, P)
+        tf = torch.minimum(hi.amin(0) * scale, lim)
     else:
         b.sub_(o_).mul_(i_)
         lo = torch.minimum(b[0], b[1])
         hi = torch.maximum(b[0], b[1], out=b[0])
-    if on_plane_possible:
-        lo = lo.nan_to_num(nan=-INF, posinf=INF, neginf=-INF)
-        hi = hi.nan_to_num(nan=INF, posinf=INF, neginf=-INF)
-    tn = lo.amax(0).clamp_min(0)  # (W, P)
-    # tn <= t_far * scale and tn < bound, as one comparison.
-    lim = torch.nextafter(bound.index_select(0, pr), torch.full_like(bound[:1], -INF))
-    tf = torch.minimum(hi.amin(0) * scale, lim)
+        if on_plane_possible:
+            lo.nan_to_num_(nan=-INF, posinf=INF, neginf=-INF)
+            hi.nan_to_num_(nan=INF, posinf=INF, neginf=-INF)
+        tn = lo.amax(0).clamp_min_(0)
+        tf = hi.amin(0).mul_(scale)
+        torch.minimum(tf, lim, out=tf)
     return tn, tn <= tf
 
 
