@@ -418,10 +418,11 @@ class PathTracer:
             t_max = distance * (1.0 - 1e-4)
             if self.masked_shadows:
                 # Every row, the unusable ones with t_max 0 (no query enters a node for them)
-                # and no contribution: no host sync and no gathers.
+                # and no contribution (a where, not a product: their values may be anything):
+                # no host sync and no gathers.
                 out["shadow"] = (offset_origin(surf.position, n_side, self.extent), wl,
                                  torch.where(usable, t_max, torch.zeros_like(t_max)), rays.path,
-                                 contrib * usable[:, None].to(contrib.dtype))
+                                 torch.where(usable[:, None], contrib, torch.zeros_like(contrib)))
             else:
                 idx = usable.nonzero().squeeze(1)
                 origin = offset_origin(rows(surf.position, idx), rows(n_side, idx), self.extent)

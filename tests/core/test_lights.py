@@ -136,7 +136,11 @@ def test_nee_and_naive_agree_within_noise(glass):
     assert float(nee.variance.mean()) * 16 < 0.5 * float(naive.variance.mean()) * 64
 
 
-def test_no_nan_at_grazing_angles_and_on_the_light():
+@pytest.mark.parametrize("masked_shadows", [False, True])
+def test_no_nan_at_grazing_angles_and_on_the_light(masked_shadows, monkeypatch):
+    # Both shadow-ray schemes (GPUs trace every row under a mask, CPUs compact).
+    from torchpt.integrator import PathTracer
+    monkeypatch.setattr(PathTracer, "MASKED_SHADOWS", masked_shadows)
     # A light lying on the floor plane (shading points on and next to it), grazing camera rays.
     b = SceneBuilder("grazing")
     em = b.add_material("emitter", emission=[4, 4, 4])
