@@ -25,6 +25,9 @@ import torchpt  # noqa: E402
 from torchpt.config import RenderSettings  # noqa: E402
 from torchpt.integrator import PathTracer  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "scripts"))
+from count_ops import VIEWS  # noqa: E402  (the same count as scripts/count_ops.py)
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -77,7 +80,7 @@ def main() -> None:
     sync_names = ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaMemcpyAsync", "cudaMemcpy")
     syncs = {n: sum(1 for e in events if e.name == n) for n in sync_names}
     launches = sum(1 for e in events if e.name in ("cudaLaunchKernel", "cuLaunchKernel", "cudaLaunchKernelExC"))
-    aten = [e for e in events if e.name.startswith("aten::")
+    aten = [e for e in events if e.name.startswith("aten::") and e.name not in VIEWS
             and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))]
     # host time outside any operator: the Python of the stages (record_function self time)
     stage_self = sum(e.self_cpu_time_total for e in events if not e.name.startswith(("aten::", "cuda", "cu")))
@@ -86,7 +89,7 @@ def main() -> None:
           f"device {torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}")
     print(f"wall (median of 5, unprofiled): {wall * 1e3:.1f} ms")
     print(f"device kernels: {len(kernels)}, summed kernel time {kernel_us / 1e3:.1f} ms; launches {launches}; "
-          f"top-level aten ops {len(aten)}; host time outside operators {stage_self / 1e3:.1f} ms")
+          f"top-level aten ops other than views {len(aten)}; host time outside operators {stage_self / 1e3:.1f} ms")
     print("sync-ish calls: " + ", ".join(f"{k} {v}" for k, v in syncs.items()))
     table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.top)
     print(table)

@@ -66,8 +66,8 @@ def hash32(x: torch.Tensor) -> torch.Tensor:
 
 
 def _dim_salts(dims: int, device: torch.device) -> torch.Tensor:
-    return _on_device(f"dims{dims}", torch.tensor([_s32(i * 0x85EBCA6B) for i in range(1, dims + 1)],
-                                                  dtype=torch.int32), device)
+    return _on_device(f"dims{dims}", lambda: torch.tensor([_s32(i * 0x85EBCA6B) for i in range(1, dims + 1)],
+                                                          dtype=torch.int32), device)
 
 
 def _seed_hash(seed: int, like: torch.Tensor) -> torch.Tensor:
@@ -151,11 +151,13 @@ _LK_MULTIPLIERS = (0x6C50B47C, 0xB82F1E52, 0xC7AFE638, 0x8D22F6E6)
 _TABLES_BY_DEVICE: dict[tuple[str, torch.device], torch.Tensor] = {}
 
 
-def _on_device(name: str, table: torch.Tensor, device: torch.device) -> torch.Tensor:
-    """A constant lookup table, copied to each device once."""
+def _on_device(name: str, table, device: torch.device) -> torch.Tensor:
+    """A constant lookup table, copied to each device once. ``table`` is a tensor, or a
+    function that builds it (called only on a miss, so hot paths build nothing)."""
     t = _TABLES_BY_DEVICE.get((name, device))
     if t is None:
-        t = _TABLES_BY_DEVICE.setdefault((name, device), table.reshape(-1).to(device))
+        t = table() if callable(table) else table
+        t = _TABLES_BY_DEVICE.setdefault((name, device), t.reshape(-1).to(device))
     return t
 
 
@@ -238,7 +240,8 @@ def stratified_pairs(index: torch.Tensor, key: torch.Tensor, salts: list[int],
                      dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(N, P, 2) points in [0, 1)^2: sample ``index`` (N,) of P scrambled Sobol pairs keyed by
     ``key`` (N,) (a pixel's stream, :func:`pixel_key`) and ``salts`` (the pairs' names)."""
-    salt = _on_device(f"salts{tuple(salts)}", torch.tensor([_s32(x) for x in salts], dtype=torch.int32), key.device)
+    salt = _on_device(f"salts{tuple(salts)}", lambda: torch.tensor([_s32(x) for x in salts], dtype=torch.int32),
+                      key.device)
     h = _h32(_i32(key)[:, None] ^ salt)  # (N, P), as _mix per salt
     shuffled = _owen32(_i32(index)[:, None].expand_as(h), _mix(h, 0x1B873593))
     # Dimension 0 is the bit-reversed index: owen(rev(i)) = rev(lk(i)), one reversal less.
