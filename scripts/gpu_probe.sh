@@ -2,9 +2,9 @@
 # One call (about 9 minutes on a fresh H100) for the three open GPU targets: the torch
 # BVH with its slab test compiled (issue 4); NEE vs naive on cornell with and without
 # `compile: true` (issue 6); the denoiser's planar runtime-loop variants against the
-# default, with the compiled torch path (issue 3); then `scripts/profile_trace.py` on one
-# naive and one NEE batch, its shadow rays masked and compacted (host time, kernels,
-# syncs). Packed into $OUT/results.tar.gz
+# default, with the compiled torch path (issue 3); Nsight Compute counters of two
+# denoiser variants; then `scripts/profile_trace.py` on one NEE batch, its shadow rays
+# masked and compacted (host time, kernels, syncs). Packed into $OUT/results.tar.gz
 # after every step.
 source scripts/gpu_lib.sh
 pack_results
@@ -21,7 +21,16 @@ step check-denoise-fast 150 python scripts/check_denoise_fast_cuda.py \
   --budget-s 140 --compile-s 100 --edge-top 1 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -14; grep -A3 "^## E" "$OUT/denoise_fast.txt"
 pack
-for run in naive: nee:1 nee:0; do
+# hardware counters of levels 0-4 of the third call (Nsight Compute; Firecracker machines)
+for v in il-8x32w4-dyn pl-8x32w4-dyn; do
+  step "ncu-$v" 45 ncu --clock-control none -k regex:_level_kernel --launch-skip 10 --launch-count 5 \
+    --section SpeedOfLight --section MemoryWorkloadAnalysis --section MemoryWorkloadAnalysis_Tables \
+    --section WarpStateStats --section Occupancy --section LaunchStats \
+    python scripts/ncu_denoise.py --variant $v > "$OUT/ncu_$v.txt" 2>&1
+  grep -E "Duration|L1/TEX Hit|L2 Hit|Memory Throughput|Achieved Occupancy" "$OUT/ncu_$v.txt" | head -12
+  pack
+done
+for run in nee:1 nee:0; do
   integ=${run%%:*}; m=${run##*:}; flag=""; [ -n "$m" ] && flag="--masked-shadows $m"
   step "profile-$integ$m" 40 python scripts/profile_trace.py --device cuda --integrator $integ --paths 65536 $flag \
     --out "$OUT/profile" > "$OUT/profile_$integ$m.txt" 2>&1
