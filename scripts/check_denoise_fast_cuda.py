@@ -63,7 +63,7 @@ TARGET_GROWTH = 1.5
 WIDE = dict(phi_color=64.0, phi_normal=4.0, phi_position=400.0)
 
 # The candidates of stage A: layouts × load width × tap loop × tile × warps (pixels per
-# thread = block_h·block_w / (32·num_warps)). pl-16x32w4 is the old kernel's shape.
+# thread = block_h·block_w·rows / (32·num_warps)). pl-16x32w4 is the old kernel's shape.
 VARIANTS = [
     "pl-16x32w4",
     "pl-8x32w4",
@@ -84,6 +84,11 @@ VARIANTS = [
     "il-vec-4x64w4-dyn",
     "il-vec-8x32w4-dyn-p2",
     "il-vec-8x16w4-dyn-p2",
+    "pl-4x32w4-r4",
+    "pl-2x64w4-r4",
+    "pl-1x128w4-r4",
+    "pl-8x32w4-r2",
+    "il-4x32w4-r4",
 ]
 DRY_VARIANTS = ["il-vec-8x32w4", "pl-8x32w4-dyn"]
 

@@ -17,12 +17,12 @@ step bench-nee-cornell 190 python -m torchpt bench --config configs/bench/gpu-ne
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -9
 pack
 step check-denoise-fast 150 python scripts/check_denoise_fast_cuda.py \
-  --variants il-8x32w4-dyn,pl-8x32w4-dyn,pl-4x64w4-dyn,pl-16x32w8-dyn \
+  --variants il-8x32w4-dyn,pl-4x32w4-r4,pl-2x64w4-r4,pl-8x32w4-r2,il-4x32w4-r4,pl-1x128w4-r4,pl-8x32w4-dyn,pl-4x64w4-dyn \
   --budget-s 140 --compile-s 100 --edge-top 1 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -14; grep -A3 "^## E" "$OUT/denoise_fast.txt"
 pack
 # hardware counters of levels 0-4 of the third call (Nsight Compute; Firecracker machines)
-for v in il-8x32w4-dyn pl-8x32w4-dyn; do
+for v in il-8x32w4-dyn pl-4x32w4-r4; do
   step "ncu-$v" 45 ncu --clock-control none -k regex:_level_kernel --launch-skip 10 --launch-count 5 \
     --section SpeedOfLight --section MemoryWorkloadAnalysis --section MemoryWorkloadAnalysis_Tables \
     --section WarpStateStats --section Occupancy --section LaunchStats \

@@ -71,6 +71,10 @@ class Variant:
         stages: with ``dyn_rows``, k > 1 lets triton's pipeliner prefetch the next tap
             rows into shared memory (cp.async, k−1 rows ahead; ~60 KB per stage at 8×32),
             trading occupancy for latency hiding.
+        rows: k > 1 (2 or 4) gives each thread k pixels of one column, 2^i rows apart,
+            so that at level i they share tap rows: one load of a neighbour serves up to
+            k pixels (5·(k+4)/k loads per pixel instead of 25). The tile's BLOCK_H rows
+            are then base rows, and the tap columns are a runtime loop.
     """
 
     block_h: int = 8
@@ -81,6 +85,7 @@ class Variant:
     dyn_rows: bool = False
     stripe: int = 0
     stages: int = 1
+    rows: int = 1
 
     def __post_init__(self) -> None:
         for name in ("block_h", "block_w", "num_warps"):
@@ -95,6 +100,10 @@ class Variant:
             raise ValueError(f"Variant.stripe must be an integer >= 0, got {self.stripe!r}")
         if not (isinstance(self.stages, int) and self.stages >= 1) or (self.stages > 1 and not self.dyn_rows):
             raise ValueError(f"Variant.stages must be 1, or > 1 with dyn_rows, got {self.stages!r}")
+        if self.rows not in (1, 2, 4):
+            raise ValueError(f"Variant.rows must be 1, 2 or 4, got {self.rows!r}")
+        if self.rows > 1 and (self.dyn_rows or self.stripe or self.stages > 1):
+            raise ValueError("Variant.rows > 1 has its own tap loop and order: no dyn_rows, stripe or stages")
 
     @property
     def name(self) -> str:
@@ -107,6 +116,8 @@ class Variant:
             s += f"-s{self.stripe}"
         if self.stages > 1:
             s += f"-p{self.stages}"
+        if self.rows > 1:
+            s += f"-r{self.rows}"
         return s
 
     @classmethod
@@ -128,6 +139,8 @@ class Variant:
                     kw["stripe"] = int(p[1:])
                 elif p.startswith("p"):
                     kw["stages"] = int(p[1:])
+                elif p.startswith("r"):
+                    kw["rows"] = int(p[1:])
                 else:
                     raise ValueError(p)
         except (KeyError, IndexError, ValueError) as e:
@@ -250,96 +263,62 @@ if _HAVE_TRITON:
         for ix in tl.static_range(5):
             if not (SKIP_CENTRE and ix == 2):
                 xq = tl.minimum(tl.maximum(xc + (ix - 2) * step, 0), W - 1)
-                d0, d1, d2, mq = _load4(cb, yq, xq, W, scy, scx, scc, VEC, 4, 0, 4 if HAS_MASK else 3)
-                p0, p1, p2, _u = _load4(gb, yq, xq, W, sgy, sgx, sgc, VEC, 8, 0, 3)
-                q0, q1, q2, _v = _load4(gb, yq, xq, W, sgy, sgx, sgc, VEC, 8, XCH, 3)
-                e0 = d0 - c0
-                e1 = d1 - c1
-                e2 = d2 - c2
-                f0 = p0 - n0
-                f1 = p1 - n1
-                f2 = p2 - n2
-                g0 = q0 - x0
-                g1 = q1 - x1
-                g2 = q2 - x2
-                t = ly + _log2_b3(ix - 2)
-                if X_RATIO:
-                    t = t - rx * (g0 * g0 + g1 * g1 + g2 * g2)
-                else:
-                    t = t - g0 * g0 - g1 * g1 - g2 * g2
-                t = t - rn * (f0 * f0 + f1 * f1 + f2 * f2)
-                if HAS_MASK:
-                    # invalid centre: no colour term; invalid neighbour: weight 0
-                    w = tl.exp2(t - mc * (e0 * e0 + e1 * e1 + e2 * e2)) * mq
-                else:
-                    w = tl.exp2(t - e0 * e0 - e1 * e1 - e2 * e2)
-                den += w
-                a0 += w * d0
-                a1 += w * d1
-                a2 += w * d2
+                d0, d1, d2, mq, p0, p1, p2, q0, q1, q2 = _pixel(
+                    cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK
+                )  # fmt: skip
+                a0, a1, a2, den = _tap(
+                    a0, a1, a2, den, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+                    d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, ly + _log2_b3(ix - 2), rn, rx, HAS_MASK, X_RATIO,
+                )  # fmt: skip
         return a0, a1, a2, den
 
-    @triton.jit(do_not_specialize=["level", "step"])
-    def _level_kernel(
-        c_ptr, g_ptr, w_ptr, o_ptr, a_ptr, coef_ptr,
-        H, W, level, step, albedo_eps,
-        scb, scc, scy, scx,
-        sgb, sgc, sgy, sgx,
-        sob, soc, soy, sox,
-        sab, sac, say, sax,
-        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
-        WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
-        DYN_ROWS: tl.constexpr, STRIPE: tl.constexpr, STAGES: tl.constexpr,
+    @triton.jit
+    def _pixel(cb, gb, y, x, W, scy, scx, scc, sgy, sgx, sgc, VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr):
+        """A pixel's 10 features (colour, mask, normal, position) at in-range (y, x)."""
+        c0, c1, c2, m = _load4(cb, y, x, W, scy, scx, scc, VEC, 4, 0, 4 if HAS_MASK else 3)
+        n0, n1, n2, _u = _load4(gb, y, x, W, sgy, sgx, sgc, VEC, 8, 0, 3)
+        x0, x1, x2, _v = _load4(gb, y, x, W, sgy, sgx, sgc, VEC, 8, XCH, 3)
+        return c0, c1, c2, m, n0, n1, n2, x0, x1, x2
+
+    @triton.jit
+    def _tap(
+        a0, a1, a2, den, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, rn, rx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+    ):  # fmt: skip
+        """Add one tap (neighbour d, p, q with log2 of its B3 weight) to the sums of the
+        centre (c, n, x). The exponent is log2 h − ‖Δx‖² − rn·‖Δn‖² − ‖Δc‖² (see _row)."""
+        e0 = d0 - c0
+        e1 = d1 - c1
+        e2 = d2 - c2
+        f0 = p0 - n0
+        f1 = p1 - n1
+        f2 = p2 - n2
+        g0 = q0 - x0
+        g1 = q1 - x1
+        g2 = q2 - x2
+        if X_RATIO:
+            t = log2h - rx * (g0 * g0 + g1 * g1 + g2 * g2)
+        else:
+            t = log2h - g0 * g0 - g1 * g1 - g2 * g2
+        t = t - rn * (f0 * f0 + f1 * f1 + f2 * f2)
+        if HAS_MASK:
+            # invalid centre: no colour term; invalid neighbour: weight 0
+            w = tl.exp2(t - mc * (e0 * e0 + e1 * e1 + e2 * e2)) * mq
+        else:
+            w = tl.exp2(t - e0 * e0 - e1 * e1 - e2 * e2)
+        return a0 + w * d0, a1 + w * d1, a2 + w * d2, den + w
+
+    @triton.jit
+    def _epilogue(
+        a0, a1, a2, den, ys, xs, yc, xc, inside, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale,
+        albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
+        VEC: tl.constexpr, WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
     ):  # fmt: skip
-        """One level. Reads the working colour c (4 channels, the 4th the level-0 mask)
-        and guide g; WORK writes c_{i+1} to w (same layout as c, scaled for level i+1),
-        FINAL writes the caller's output o (unscaled, × albedo, in o's dtype). Strides
-        are in elements; with VEC the working buffers are contiguous interleaved and their
-        strides are implied. coef: the (L+1)×4 table of :func:`coefficients`."""
-        ys, xs = _tile(tl.program_id(0), H, W, BLOCK_H, BLOCK_W, STRIPE)
-        b = tl.program_id(1).to(tl.int64)
-        inside = (ys < H) & (xs < W)
-        yc = tl.minimum(ys, H - 1)
-        xc = tl.minimum(xs, W - 1)
-        if VEC:
-            cb = c_ptr + b * H * W * 4
-            gb = g_ptr + b * H * W * 8
-        else:
-            cb = c_ptr + b * scb
-            gb = g_ptr + b * sgb
-        to_next = tl.load(coef_ptr + level * 4 + 0)  # colour scale of level i+1 / of level i
-        unscale = tl.load(coef_ptr + level * 4 + 1)  # 1 / colour scale of level i
-        rn = tl.load(coef_ptr + level * 4 + 2)
-        rx = tl.load(coef_ptr + level * 4 + 3)
-        c0, c1, c2, mc = _load4(cb, yc, xc, W, scy, scx, scc, VEC, 4, 0, 4 if HAS_MASK else 3)
-        n0, n1, n2, _u = _load4(gb, yc, xc, W, sgy, sgx, sgc, VEC, 8, 0, 3)
-        x0, x1, x2, _v = _load4(gb, yc, xc, W, sgy, sgx, sgc, VEC, 8, XCH, 3)
-
-        if DYN_ROWS:
-            den = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
-            a0 = den
-            a1 = den
-            a2 = den
-            for iy in tl.range(0, 5, num_stages=STAGES):
-                a0, a1, a2, den = _row(
-                    iy, False, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-                    rn, rx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, X_RATIO,
-                )  # fmt: skip
-        else:
-            # the centre tap: h = 9/64, exponent 0 (× its own validity)
-            den = tl.full((BLOCK_H, BLOCK_W), 0.140625, tl.float32)
-            if HAS_MASK:
-                den = den * mc
-            a0 = den * c0
-            a1 = den * c1
-            a2 = den * c2
-            for iy in tl.static_range(5):
-                a0, a1, a2, den = _row(
-                    iy, iy == 2, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-                    rn, rx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, X_RATIO,
-                )  # fmt: skip
-
+        """Normalise a tile's sums and store them: WORK → the next level's working colour
+        (scaled by to_next), FINAL → the caller's output (unscaled, × albedo, its dtype).
+        ys, xs: the pixels; yc, xc: the same clamped in range; inside: ys < H and xs < W."""
         # den ≥ 9/64 for a valid centre; an invalid one with no valid neighbour has
         # num = den = 0 and gives 0.
         inv = 1.0 / tl.maximum(den, 1e-30)
@@ -377,6 +356,179 @@ if _HAVE_TRITON:
             tl.store(ob + off, r0.to(dt), mask=inside)
             tl.store(ob + off + soc, r1.to(dt), mask=inside)
             tl.store(ob + off + 2 * soc, r2.to(dt), mask=inside)
+
+    @triton.jit(do_not_specialize=["level", "step"])
+    def _level_kernel(
+        c_ptr, g_ptr, w_ptr, o_ptr, a_ptr, coef_ptr,
+        H, W, level, step, albedo_eps,
+        scb, scc, scy, scx,
+        sgb, sgc, sgy, sgx,
+        sob, soc, soy, sox,
+        sab, sac, say, sax,
+        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
+        DYN_ROWS: tl.constexpr, STRIPE: tl.constexpr, STAGES: tl.constexpr,
+        BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
+    ):  # fmt: skip
+        """One level. Reads the working colour c (4 channels, the 4th the level-0 mask)
+        and guide g; WORK writes c_{i+1} to w (same layout as c, scaled for level i+1),
+        FINAL writes the caller's output o (unscaled, × albedo, in o's dtype). Strides
+        are in elements; with VEC the working buffers are contiguous interleaved and their
+        strides are implied. coef: the (L+1)×4 table of :func:`coefficients`."""
+        ys, xs = _tile(tl.program_id(0), H, W, BLOCK_H, BLOCK_W, STRIPE)
+        b = tl.program_id(1).to(tl.int64)
+        inside = (ys < H) & (xs < W)
+        yc = tl.minimum(ys, H - 1)
+        xc = tl.minimum(xs, W - 1)
+        if VEC:
+            cb = c_ptr + b * H * W * 4
+            gb = g_ptr + b * H * W * 8
+        else:
+            cb = c_ptr + b * scb
+            gb = g_ptr + b * sgb
+        to_next = tl.load(coef_ptr + level * 4 + 0)  # colour scale of level i+1 / of level i
+        unscale = tl.load(coef_ptr + level * 4 + 1)  # 1 / colour scale of level i
+        rn = tl.load(coef_ptr + level * 4 + 2)
+        rx = tl.load(coef_ptr + level * 4 + 3)
+        c0, c1, c2, mc, n0, n1, n2, x0, x1, x2 = _pixel(cb, gb, yc, xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)
+
+        if DYN_ROWS:
+            den = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
+            a0 = den
+            a1 = den
+            a2 = den
+            for iy in tl.range(0, 5, num_stages=STAGES):
+                a0, a1, a2, den = _row(
+                    iy, False, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+                    rn, rx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, X_RATIO,
+                )  # fmt: skip
+        else:
+            # the centre tap: h = 9/64, exponent 0 (× its own validity)
+            den = tl.full((BLOCK_H, BLOCK_W), 0.140625, tl.float32)
+            if HAS_MASK:
+                den = den * mc
+            a0 = den * c0
+            a1 = den * c1
+            a2 = den * c2
+            for iy in tl.static_range(5):
+                a0, a1, a2, den = _row(
+                    iy, iy == 2, cb, gb, yc, xc, H, W, step, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+                    rn, rx, a0, a1, a2, den, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, X_RATIO,
+                )  # fmt: skip
+
+        _epilogue(
+            a0, a1, a2, den, ys, xs, yc, xc, inside, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale,
+            albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
+            VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
+        )  # fmt: skip
+
+    @triton.jit
+    def _stack_tap(
+        m: tl.constexpr, k: tl.constexpr, ROWS: tl.constexpr, lx,
+        a0, a1, a2, den, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, rn, rx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+    ):  # fmt: skip
+        """Stacked pixel k's use of loaded row m (row m is k's tap row m − k, if in 0 … 4)."""
+        if k < ROWS and m - k >= 0 and m - k <= 4:
+            a0, a1, a2, den = _tap(
+                a0, a1, a2, den, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+                d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, lx + _log2_b3(m - k - 2), rn, rx, HAS_MASK, X_RATIO,
+            )  # fmt: skip
+        return a0, a1, a2, den
+
+    @triton.jit(do_not_specialize=["level", "step", "n_base"])
+    def _level_rows_kernel(
+        c_ptr, g_ptr, w_ptr, o_ptr, a_ptr, coef_ptr,
+        H, W, level, step, n_base, albedo_eps,
+        scb, scc, scy, scx,
+        sgb, sgc, sgy, sgx,
+        sob, soc, soy, sox,
+        sab, sac, say, sax,
+        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
+        ROWS: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
+    ):  # fmt: skip
+        """One level as _level_kernel computes it, each thread owning ROWS (2 or 4) pixels
+        of a column at rows y, y + s, … (s = step): their 5 tap rows overlap, so the
+        ROWS + 4 distinct rows of each tap column are loaded once and every load serves
+        all the pixels it is a tap of (held in registers, not re-read through L1).
+
+        Base rows t = 0 … n_base − 1 map to y(t) = (t // s)·ROWS·s + t % s, so the stacks
+        tile the image: super-rows of ROWS·s rows, each with s stacks. A tile is BLOCK_H
+        base rows × BLOCK_W columns."""
+        pid = tl.program_id(0)
+        tiles_w = tl.cdiv(W, BLOCK_W)
+        ts = (pid // tiles_w) * BLOCK_H + tl.arange(0, BLOCK_H)[:, None]
+        xs = (pid % tiles_w) * BLOCK_W + tl.arange(0, BLOCK_W)[None, :]
+        # base rows t ≥ n_base give y(t) ≥ H (y is increasing): their stores are masked
+        y0 = (ts // step) * (ROWS * step) + ts % step
+        b = tl.program_id(1).to(tl.int64)
+        xc = tl.minimum(xs, W - 1)
+        if VEC:
+            cb = c_ptr + b * H * W * 4
+            gb = g_ptr + b * H * W * 8
+        else:
+            cb = c_ptr + b * scb
+            gb = g_ptr + b * sgb
+        to_next = tl.load(coef_ptr + level * 4 + 0)
+        unscale = tl.load(coef_ptr + level * 4 + 1)
+        rn = tl.load(coef_ptr + level * 4 + 2)
+        rx = tl.load(coef_ptr + level * 4 + 3)
+
+        # the stacked pixels k = 0 … 3 (those ≥ ROWS are copies of pixel 0, never used)
+        y1 = y0 + step
+        y2 = y0 + 2 * step
+        y3 = y0 + 3 * step
+        A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2 = _pixel(cb, gb, tl.minimum(y0, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+        B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
+        C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
+        D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
+        if ROWS > 1:
+            B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = _pixel(cb, gb, tl.minimum(y1, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+        if ROWS > 2:
+            C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = _pixel(cb, gb, tl.minimum(y2, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+            D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = _pixel(cb, gb, tl.minimum(y3, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+
+        z = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
+        a0, a1, a2, ad = z, z, z, z
+        b0, b1, b2, bd = z, z, z, z
+        c0, c1, c2, cd = z, z, z, z
+        d0, d1, d2, dd = z, z, z, z
+        for ix in tl.range(0, 5):
+            xq = tl.minimum(tl.maximum(xc + (ix - 2) * step, 0), W - 1)
+            lx = _log2_b3(ix - 2)
+            for m in tl.static_range(ROWS + 4):
+                yq = tl.minimum(tl.maximum(y0 + (m - 2) * step, 0), H - 1)
+                e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel(cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+                a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+
+        inside = xs < W
+        _epilogue(
+            a0, a1, a2, ad, y0, xs, tl.minimum(y0, H - 1), xc, inside & (y0 < H), b, H, W, w_ptr, o_ptr, a_ptr,
+            to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
+            VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
+        )  # fmt: skip
+        if ROWS > 1:
+            _epilogue(
+                b0, b1, b2, bd, y1, xs, tl.minimum(y1, H - 1), xc, inside & (y1 < H), b, H, W, w_ptr, o_ptr, a_ptr,
+                to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
+                VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
+            )  # fmt: skip
+        if ROWS > 2:
+            _epilogue(
+                c0, c1, c2, cd, y2, xs, tl.minimum(y2, H - 1), xc, inside & (y2 < H), b, H, W, w_ptr, o_ptr, a_ptr,
+                to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
+                VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
+            )  # fmt: skip
+            _epilogue(
+                d0, d1, d2, dd, y3, xs, tl.minimum(y3, H - 1), xc, inside & (y3 < H), b, H, W, w_ptr, o_ptr, a_ptr,
+                to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
+                VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
+            )  # fmt: skip
 
     @triton.jit
     def _pack_kernel(
@@ -521,6 +673,13 @@ def pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float,
     return cw, gw, (cnt if count else None)
 
 
+def _stack_base_rows(h: int, step: int, rows: int) -> int:
+    """Base rows of ``_level_rows_kernel``: full super-rows of rows·step image rows have
+    step stacks each; the last has one per image row it reaches (≤ step)."""
+    last = (h - 1) // (rows * step)
+    return last * step + min(step, h - last * rows * step)
+
+
 def run_level(v: Variant, cw, gw, coef: Coefficients, level: int, *, mask: bool, work=None, out=None, albedo=None, albedo_eps=1e-3):
     """One level of variant ``v`` from working colour ``cw`` and guide ``gw`` (from
     :func:`pack`): writes ``work`` (working layout) and/or ``out`` (B×3×H×W, × albedo).
@@ -530,6 +689,18 @@ def run_level(v: Variant, cw, gw, coef: Coefficients, level: int, *, mask: bool,
     o = out if out is not None else cw
     a = albedo if albedo is not None else cw
     sac = 0 if a.shape[1] == 1 else a.stride(1)
+    if v.rows > 1:
+        step = 2**level
+        n_base = _stack_base_rows(h, step, v.rows)
+        return _level_rows_kernel[(triton.cdiv(n_base, v.block_h) * triton.cdiv(w, v.block_w), b)](
+            cw, gw, wt, o, a, coef.table,
+            h, w, level, step, n_base, float(albedo_eps),
+            *cw.stride(), *gw.stride(), *o.stride(),
+            a.stride(0), sac, a.stride(2), a.stride(3),
+            VEC=v.vec, XCH=4 if v.layout == "interleaved" else 3, HAS_MASK=mask, X_RATIO=coef.x_ratio,
+            WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
+            ROWS=v.rows, BLOCK_H=v.block_h, BLOCK_W=v.block_w, num_warps=v.num_warps,
+        )  # fmt: skip
     return _level_kernel[(_tiles(h, w, v.block_h, v.block_w), b)](
         cw, gw, wt, o, a, coef.table,
         h, w, level, 2**level, float(albedo_eps),
