@@ -23,7 +23,7 @@ sed -n '/^## summary/,$p' "$OUT/denoise_fast.txt" | head -14; grep -A3 "^## E" "
 pack
 # hardware counters of levels 0-4 of the third call (Nsight Compute; Firecracker machines)
 for v in il-8x32w4-dyn pl-4x32w4-r4; do
-  step "ncu-$v" 45 ncu --clock-control none -k regex:_level_kernel --launch-skip 10 --launch-count 5 \
+  step "ncu-$v" 45 ncu --clock-control none -k regex:_level --launch-skip 10 --launch-count 5 \
     --section SpeedOfLight --section MemoryWorkloadAnalysis --section MemoryWorkloadAnalysis_Tables \
     --section WarpStateStats --section Occupancy --section LaunchStats \
     python scripts/ncu_denoise.py --variant $v > "$OUT/ncu_$v.txt" 2>&1

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Driver for reading the fused denoiser's hardware counters with Nsight Compute.
 
-    ncu --clock-control none -k regex:_level_kernel --launch-skip 10 --launch-count 5 \\
+    ncu --clock-control none -k regex:_level --launch-skip 10 --launch-count 5 \\
         --section SpeedOfLight --section MemoryWorkloadAnalysis --section WarpStateStats \\
         python scripts/ncu_denoise.py --variant il-8x32w4-dyn
 
