@@ -95,13 +95,28 @@ def test_variant_names_round_trip():
 
 @pytest.mark.parametrize(
     "bad",
-    [dict(block_h=12), dict(num_warps=3), dict(layout="nhwc"), dict(layout="planar", vec=True), dict(stripe=-1), dict(stages=2), dict(stages=0, dyn_rows=True)],
+    [
+        dict(block_h=12), dict(num_warps=3), dict(layout="nhwc"), dict(layout="planar", vec=True), dict(stripe=-1),
+        dict(stages=2), dict(stages=0, dyn_rows=True), dict(rows=3), dict(rows=2, dyn_rows=True), dict(rows=4, stripe=2),
+    ],
 )
 def test_variant_rejects_bad_fields(bad):
     with pytest.raises(ValueError):
         T.Variant(**bad)
     with pytest.raises(ValueError, match="not a variant name"):
         T.Variant.parse("il-vec-8by32")
+
+
+@pytest.mark.parametrize("h", [1, 7, 13, 64, 1080])
+@pytest.mark.parametrize("rows", [2, 4])
+def test_stacked_rows_tile_every_image_row_once(h, rows):
+    # _level_rows_kernel's base rows t → y(t) = (t // s)·rows·s + t % s, stacked at +k·s
+    for step in (1, 2, 4, 16, 128, 2048):
+        n = T._stack_base_rows(h, step, rows)
+        ys = [(t // step) * rows * step + t % step + k * step for t in range(n) for k in range(rows)]
+        inside = [y for y in ys if y < h]
+        assert sorted(inside) == list(range(h)), (h, step, rows)
+        assert len(ys) - len(inside) <= (rows - 1) * min(n, step), (h, step, rows)  # waste: the last super-row only
 
 
 def test_coefficients_host_and_device_agree():
