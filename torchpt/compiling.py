@@ -4,6 +4,25 @@ from __future__ import annotations
 
 import warnings
 
+import torch
+
+
+#: The ray queries ``compile: true`` may compile (see :func:`compiles_ray_query`).
+RAY_QUERIES = ("spheres", "dense", "slab")
+
+
+def compiles_ray_query(query: str, device: torch.device | str) -> bool:
+    """Whether ``compile: true`` compiles ray query ``query`` (one of :data:`RAY_QUERIES`:
+    the sphere test, the dense triangle test of small scenes, the torch BVH's slab test)
+    on ``device``. It does on GPUs. On CPUs it compiles only the dense test. On a 2-core
+    Xeon (2026-12-16, ``scripts/bench_ray_queries.py`` and ``scripts/bench_accel.py``),
+    inductor's code was slower than eager for the sphere test (4.7×, 147k rays, 2 spheres)
+    and for the BVH slab test (1.5×). The dense test ran in 0.54× the time of the culled
+    brute force it replaces. Shading compiles everywhere."""
+    if query not in RAY_QUERIES:
+        raise ValueError(f"unknown ray query {query!r}; known: {', '.join(RAY_QUERIES)}")
+    return torch.device(device).type != "cpu" or query == "dense"
+
 
 def compiled_or_eager(fn, what: str = "shading"):
     """``fn`` through ``torch.compile`` (dynamic shapes: ray counts change every bounce),
@@ -12,8 +31,6 @@ def compiled_or_eager(fn, what: str = "shading"):
     state = {"fn": None}
 
     def call(*args):
-        import torch
-
         if state["fn"] is None:
             state["fn"] = torch.compile(fn, dynamic=True)
         try:

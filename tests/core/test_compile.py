@@ -8,6 +8,8 @@ import torch
 import torchpt
 from torchpt.config import ConfigError, RenderSettings
 from scenes_for_tests import cornell
+from torchpt.geometry.transforms import trs
+from torchpt.scene import SceneBuilder
 
 # torch's own compile machinery still calls a deprecated jit helper.
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
@@ -49,3 +51,27 @@ def test_compile_failure_falls_back_to_eager_with_a_warning(monkeypatch):
 def test_compile_setting_must_be_a_bool():
     with pytest.raises(ConfigError, match="compile must be true or false"):
         RenderSettings(compile="yes").validate()
+
+
+def test_ray_queries_compile_only_where_measured_faster():
+    from torchpt.compiling import compiles_ray_query
+    from torchpt.geometry.intersect import SphereSet, _spheres_closest, make_intersector
+
+    for query in ("spheres", "dense", "slab"):
+        assert compiles_ray_query(query, "cuda")
+    assert [compiles_ray_query(q, "cpu") for q in ("spheres", "dense", "slab")] == [False, True, False]
+    with pytest.raises(ValueError, match="unknown ray query 'bvh'"):
+        compiles_ray_query("bvh", "cpu")
+
+    scene = torchpt.load_scene("cornell-spheres")  # 84 triangles and 2 spheres, on the CPU
+    for accel in ("brute", "torch"):
+        acc = make_intersector(scene, accel, compiled=True)
+        assert acc.spheres._test is SphereSet._test is _spheres_closest  # not wrapped on a CPU
+        if accel == "torch":
+            assert acc.tris.compile is False
+    b = SceneBuilder("few")  # 24 triangles: brute force, tested densely when compiled
+    m = b.add_material("diffuse", color=0.5)
+    b.add_cube(trs((0, 0, 0), (0, 0, 0), (1, 1, 1)), m)
+    b.add_cube(trs((0, 3, 0), (0, 0, 0), (1, 1, 1)), m)
+    assert make_intersector(b.build(), "auto", compiled=True).dense
+    assert not make_intersector(b.build(), "auto", compiled=False).dense

@@ -13,7 +13,7 @@ from typing import Protocol
 
 import torch
 
-from torchpt.compiling import compiled_or_eager
+from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.geometry import kernels
 from torchpt.rays import HitBatch
 from torchpt.scene import Scene
@@ -267,10 +267,12 @@ def make_intersector(scene: Scene, accel: str = "auto", watertight: bool = False
 
 
 def flat_intersector(scene: Scene, accel: str = "auto", watertight: bool = False, compiled: bool = False) -> Intersector:
-    """:func:`make_intersector` for the world-space triangles and spheres of ``scene`` alone."""
+    """:func:`make_intersector` for the world-space triangles and spheres of ``scene`` alone.
+
+    ``compiled`` compiles each ray query where that pays (:func:`compiles_ray_query`)."""
     acc = _flat_intersector(scene, accel, watertight, compiled)
     spheres = getattr(getattr(acc, "base", acc), "spheres", None)
-    if compiled and spheres is not None:
+    if compiled and spheres is not None and compiles_ray_query("spheres", scene.device):
         spheres.compile()
     return acc
 
@@ -279,12 +281,12 @@ def _flat_intersector(scene: Scene, accel: str, watertight: bool, compiled: bool
     n_tri = 0 if scene.triangles is None else len(scene.triangles)
     kind = resolve_accel(accel, n_tri, scene.device, scene.materials.base_color.dtype)
     if kind == "brute" or n_tri == 0:
-        return BruteForce(scene, watertight=watertight, compiled=compiled)
+        return BruteForce(scene, watertight=watertight, compiled=compiled and compiles_ray_query("dense", scene.device))
     if kind == "torch":
         from torchpt.geometry.bvh import BVHIntersector
         acc = BVHIntersector(scene, watertight=watertight)
         if acc.tris is not None:
-            acc.tris.compile = compiled
+            acc.tris.compile = compiled and compiles_ray_query("slab", scene.device)
         return acc
     if kind == "embree":
         from torchpt.geometry.embree import EmbreeIntersector
