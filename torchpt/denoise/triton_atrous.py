@@ -310,15 +310,34 @@ if _HAVE_TRITON:
         return a0 + w * d0, a1 + w * d1, a2 + w * d2, den + w
 
     @triton.jit
+    def _level_setup(c_ptr, g_ptr, coef_ptr, level, b, H, W, scb, sgb, VEC: tl.constexpr):
+        """Image b's working colour and guide, and level i's row of the coefficient table:
+        (colour base, guide base, σ_{i+1}/σ_i, 1/σ_i, r_n, r_x)."""
+        if VEC:
+            cb = c_ptr + b * H * W * 4
+            gb = g_ptr + b * H * W * 8
+        else:
+            cb = c_ptr + b * scb
+            gb = g_ptr + b * sgb
+        to_next = tl.load(coef_ptr + level * 4 + 0)  # colour scale of level i+1 / of level i
+        unscale = tl.load(coef_ptr + level * 4 + 1)  # 1 / colour scale of level i
+        rn = tl.load(coef_ptr + level * 4 + 2)
+        rx = tl.load(coef_ptr + level * 4 + 3)
+        return cb, gb, to_next, unscale, rn, rx
+
+    @triton.jit
     def _epilogue(
-        a0, a1, a2, den, ys, xs, yc, xc, inside, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale,
+        a0, a1, a2, den, ys, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale,
         albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
         VEC: tl.constexpr, WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
     ):  # fmt: skip
-        """Normalise a tile's sums and store them: WORK → the next level's working colour
-        (scaled by to_next), FINAL → the caller's output (unscaled, × albedo, its dtype).
-        ys, xs: the pixels; yc, xc: the same clamped in range; inside: ys < H and xs < W."""
+        """Normalise the sums of pixels (ys, xs) and store those inside the image: WORK →
+        the next level's working colour (scaled by to_next), FINAL → the caller's output
+        (unscaled, × albedo, its dtype)."""
+        inside = (ys < H) & (xs < W)
+        yc = tl.minimum(ys, H - 1)
+        xc = tl.minimum(xs, W - 1)
         # den ≥ 9/64 for a valid centre; an invalid one with no valid neighbour has
         # num = den = 0 and gives 0.
         inv = 1.0 / tl.maximum(den, 1e-30)
@@ -377,19 +396,9 @@ if _HAVE_TRITON:
         strides are implied. coef: the (L+1)×4 table of :func:`coefficients`."""
         ys, xs = _tile(tl.program_id(0), H, W, BLOCK_H, BLOCK_W, STRIPE)
         b = tl.program_id(1).to(tl.int64)
-        inside = (ys < H) & (xs < W)
         yc = tl.minimum(ys, H - 1)
         xc = tl.minimum(xs, W - 1)
-        if VEC:
-            cb = c_ptr + b * H * W * 4
-            gb = g_ptr + b * H * W * 8
-        else:
-            cb = c_ptr + b * scb
-            gb = g_ptr + b * sgb
-        to_next = tl.load(coef_ptr + level * 4 + 0)  # colour scale of level i+1 / of level i
-        unscale = tl.load(coef_ptr + level * 4 + 1)  # 1 / colour scale of level i
-        rn = tl.load(coef_ptr + level * 4 + 2)
-        rx = tl.load(coef_ptr + level * 4 + 3)
+        cb, gb, to_next, unscale, rn, rx = _level_setup(c_ptr, g_ptr, coef_ptr, level, b, H, W, scb, sgb, VEC)
         c0, c1, c2, mc, n0, n1, n2, x0, x1, x2 = _pixel(cb, gb, yc, xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)
 
         if DYN_ROWS:
@@ -417,7 +426,7 @@ if _HAVE_TRITON:
                 )  # fmt: skip
 
         _epilogue(
-            a0, a1, a2, den, ys, xs, yc, xc, inside, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale,
+            a0, a1, a2, den, ys, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale,
             albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
             VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
         )  # fmt: skip
@@ -457,24 +466,12 @@ if _HAVE_TRITON:
         Base rows t = 0 … n_base − 1 map to y(t) = (t // s)·ROWS·s + t % s, so the stacks
         tile the image: super-rows of ROWS·s rows, each with s stacks. A tile is BLOCK_H
         base rows × BLOCK_W columns."""
-        pid = tl.program_id(0)
-        tiles_w = tl.cdiv(W, BLOCK_W)
-        ts = (pid // tiles_w) * BLOCK_H + tl.arange(0, BLOCK_H)[:, None]
-        xs = (pid % tiles_w) * BLOCK_W + tl.arange(0, BLOCK_W)[None, :]
+        ts, xs = _tile(tl.program_id(0), n_base, W, BLOCK_H, BLOCK_W, 0)
         # base rows t ≥ n_base give y(t) ≥ H (y is increasing): their stores are masked
         y0 = (ts // step) * (ROWS * step) + ts % step
         b = tl.program_id(1).to(tl.int64)
         xc = tl.minimum(xs, W - 1)
-        if VEC:
-            cb = c_ptr + b * H * W * 4
-            gb = g_ptr + b * H * W * 8
-        else:
-            cb = c_ptr + b * scb
-            gb = g_ptr + b * sgb
-        to_next = tl.load(coef_ptr + level * 4 + 0)
-        unscale = tl.load(coef_ptr + level * 4 + 1)
-        rn = tl.load(coef_ptr + level * 4 + 2)
-        rx = tl.load(coef_ptr + level * 4 + 3)
+        cb, gb, to_next, unscale, rn, rx = _level_setup(c_ptr, g_ptr, coef_ptr, level, b, H, W, scb, sgb, VEC)
 
         # the stacked pixels k = 0 … 3 (those ≥ ROWS are copies of pixel 0, never used)
         y1 = y0 + step
@@ -506,29 +503,13 @@ if _HAVE_TRITON:
                 c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
                 d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
 
-        inside = xs < W
-        _epilogue(
-            a0, a1, a2, ad, y0, xs, tl.minimum(y0, H - 1), xc, inside & (y0 < H), b, H, W, w_ptr, o_ptr, a_ptr,
-            to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
-            VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
-        )  # fmt: skip
+        # one store per stacked pixel (triton has no lists of tiles to loop over)
+        _epilogue(a0, a1, a2, ad, y0, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
         if ROWS > 1:
-            _epilogue(
-                b0, b1, b2, bd, y1, xs, tl.minimum(y1, H - 1), xc, inside & (y1 < H), b, H, W, w_ptr, o_ptr, a_ptr,
-                to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
-                VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
-            )  # fmt: skip
+            _epilogue(b0, b1, b2, bd, y1, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
         if ROWS > 2:
-            _epilogue(
-                c0, c1, c2, cd, y2, xs, tl.minimum(y2, H - 1), xc, inside & (y2 < H), b, H, W, w_ptr, o_ptr, a_ptr,
-                to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
-                VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
-            )  # fmt: skip
-            _epilogue(
-                d0, d1, d2, dd, y3, xs, tl.minimum(y3, H - 1), xc, inside & (y3 < H), b, H, W, w_ptr, o_ptr, a_ptr,
-                to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
-                VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W,
-            )  # fmt: skip
+            _epilogue(c0, c1, c2, cd, y2, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
+            _epilogue(d0, d1, d2, dd, y3, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
 
     @triton.jit
     def _pack_kernel(
