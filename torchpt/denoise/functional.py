@@ -448,13 +448,33 @@ def _triton_wanted(
     return triton_atrous.available()
 
 
-def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool, nograd: bool = False):
+def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int):
+    """One level of the generic torch path: (c_{i+1}, propagated variance or None).
+
+    pc_i: 0-d φ_c,i (decay applied), pn_i/px_i/sl_i: 0-d φ's of the level; the rest as
+    in :func:`_filter_torch`. ``backend='compile'`` compiles this function, not the level
+    loop, so one graph serves every level of a step-dynamic shape.
+    """
+    geom = torch.cat([n * (torch.rsqrt(pn_i) / step), x * torch.rsqrt(px_i)], dim=1)
+    if var is None:
+        c, _, _ = atrous_level(c, geom, step, color_scale=torch.rsqrt(pc_i), mask=mask)
+    else:
+        lis = 1.0 / (sl_i * torch.sqrt(_gauss3(var)) + 1e-6)
+        c, _, var = atrous_level(c, geom, step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
+    return c, var
+
+
+def _filter_torch(
+    c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool, nograd: bool = False,
+    level=_torch_level,
+):  # fmt: skip
     """The torch path's level loop on prepared inputs; returns [c_L] or [c_1 … c_L].
 
     c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's,
     var: B×1×H×W luminance variance or None, mask: B×1×H×W validity of c or None.
     ``nograd`` selects the eager no-grad level :func:`_level_nograd` for unmasked levels
-    (never under tracing: it writes into preallocated buffers).
+    (never under tracing: it writes into preallocated buffers). ``level`` is
+    :func:`_torch_level` or its compiled twin.
     """
     results = []
     inv_sx = torch.rsqrt(px)
@@ -474,22 +494,18 @@ def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: 
             if return_levels:
                 results.append(c.clone())
             continue
-        geom = torch.cat([n * (torch.rsqrt(pn[i]) / s), x * inv_sx[i]], dim=1)
-        if var is None:
-            cs = torch.rsqrt(pc[i] * (color_decay**i))
-            c, _, _ = atrous_level(c, geom, s, color_scale=cs, mask=mask)
-        else:
-            lis = 1.0 / (sl[i] * torch.sqrt(_gauss3(var)) + 1e-6)
-            c, _, var = atrous_level(c, geom, s, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
+        c, var = level(c, n, x, pc[i] * (color_decay**i), pn[i], px[i], sl[i], var, mask, s)
         mask = None  # after level 0 every pixel holds a finite (possibly 0) value
         if return_levels:
             results.append(c)
     return results if return_levels else [c]
 
 
-# backend='compile': one torch.compile of the whole level loop (inductor fuses each
-# level's 25 taps into a few kernels). Built on first use; if compiling fails (no
-# inductor toolchain), a warning is issued once and the eager loop is used from then on.
+# backend='compile': torch.compile of one level (inductor fuses its 25 taps into a few
+# kernels), the step a dynamic integer so that levels 1 … L−1 share one graph (level 0,
+# with the validity mask, has its own). Compiling the whole level loop instead took 275 s
+# on a 2-core CPU at 128², L = 5. Built on first use; if compiling fails (no inductor
+# toolchain), a warning is issued once and the eager loop is used from then on.
 _COMPILED: dict = {}
 
 
@@ -498,8 +514,8 @@ def _filter_compiled(*args):
         try:
             fn = _COMPILED.get("fn")
             if fn is None:
-                fn = _COMPILED["fn"] = torch.compile(_filter_torch, fullgraph=True, dynamic=False)
-            return fn(*args)
+                fn = _COMPILED["fn"] = torch.compile(_torch_level, fullgraph=True, dynamic=True)
+            return _filter_torch(*args, level=fn)
         except Exception as e:  # noqa: BLE001 - any compiler failure falls back to eager
             _COMPILED["failed"] = True
             warnings.warn(
