@@ -14,6 +14,9 @@ One call is 1 + L launches and no other device work:
   one ``exp2`` (log2 e and log2 h folded in, one FFMA per channel) and accumulates in
   registers. The last level writes the caller's B×3×H×W output directly, unscaled,
   remodulated by the albedo and cast to the output dtype.
+* ``_level_rows_kernel`` (``Variant.rows`` = 2 or 4) computes the same level with each
+  thread owning a stack of pixels 2^i rows apart, whose tap rows overlap: every
+  neighbour is loaded once for all the stacked pixels it is a tap of.
 
 :class:`Variant` selects the tile, the warps and the working-buffer layout: ``planar``
 (B×4×H×W colour, B×6×H×W guide) or ``interleaved`` (B×H×W×4 colour, B×H×W×8 guide with
