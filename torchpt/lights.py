@@ -375,8 +375,8 @@ class LightSampler:
     def _sample_area(self, p: torch.Tensor, u: torch.Tensor) -> LightSample:
         n = p.shape[0]
         G = self.group_pmf.shape[0]
-        if G == 1:  # one light (group): nothing to choose at the top level
-            g = torch.zeros(n, dtype=torch.int64, device=p.device)
+        if G == 1:  # one light (group): nothing to choose at the top level, and no gathers
+            g = self.group_prim.new_zeros(()).expand(n)
             v = u[:, 0]
         else:
             x = (u[:, 0] * self.cdf[-1]).contiguous()
@@ -385,8 +385,12 @@ class LightSampler:
                 # Reuse u0 within the chosen group's stretch of the CDF for the face choice.
                 lo = torch.where(g > 0, self.cdf[(g - 1).clamp_min(0)], torch.zeros_like(x))
                 v = ((x - lo) / rows(self.group_pmf, g).clamp_min(1e-30)).clamp(0, 1 - 2**-24)
-        prim = rows(self.group_prim, g)
-        pmf = rows(self.pmf, prim)
+        if G == 1:
+            prim = self.group_prim.expand(n)
+            pmf = self.pmf[self.group_prim].expand(n)
+        else:
+            prim = rows(self.group_prim, g)
+            pmf = rows(self.pmf, prim)
         if self.culled_groups:
             slot = rows(self.prim_slot, prim)
             culled = slot >= 0
@@ -402,27 +406,17 @@ class LightSampler:
             p_face = rows(self.face_pmf.reshape(-1), row * K + col)
             prim = torch.where(culled, face, prim)
             pmf = torch.where(culled, rows(self.group_pmf, g) * p_face, pmf)
-        direction = torch.zeros_like(p)
-        distance = torch.zeros(n, device=p.device, dtype=p.dtype)
-        pdf = torch.zeros_like(distance)
-        radiance = torch.zeros_like(p)
-        parts = []
-        if self.tri_lights:
-            parts.append(("tri", prim < self.num_triangles))
-        if self.sphere_lights:
-            parts.append(("sph", prim >= self.num_triangles))
-        for kind, sel in parts:
-            if len(parts) == 1:
-                d, dist, pdf_w, le = self._sample_tri(p, prim, u) if kind == "tri" else self._sample_sph(p, prim, u)
-                direction, distance, pdf, radiance = d, dist, pdf_w, le
-            else:
-                d, dist, pdf_w, le = (self._sample_tri(p, prim.clamp(max=self.num_triangles - 1), u) if kind == "tri"
-                                      else self._sample_sph(p, prim.clamp(min=self.num_triangles), u))
-                w = sel[:, None]
-                direction = torch.where(w, d, direction)
-                distance = torch.where(sel, dist, distance)
-                pdf = torch.where(sel, pdf_w, pdf)
-                radiance = torch.where(w, le, radiance)
+        if not self.sphere_lights:
+            direction, distance, pdf, radiance = self._sample_tri(p, prim, u)
+        elif not self.tri_lights:
+            direction, distance, pdf, radiance = self._sample_sph(p, prim, u)
+        else:  # both kinds: each sampler on every row (clamped ids), the right one kept
+            tri = prim < self.num_triangles
+            d_t, dist_t, pdf_t, le_t = self._sample_tri(p, prim.clamp(max=self.num_triangles - 1), u)
+            d_s, dist_s, pdf_s, le_s = self._sample_sph(p, prim.clamp(min=self.num_triangles), u)
+            w = tri[:, None]
+            direction, distance = torch.where(w, d_t, d_s), torch.where(tri, dist_t, dist_s)
+            pdf, radiance = torch.where(tri, pdf_t, pdf_s), torch.where(w, le_t, le_s)
         pdf = pdf * pmf
         ok = torch.isfinite(pdf) & (pdf > 0) & (distance > 0)
         return LightSample(direction=direction, distance=torch.where(ok, distance, torch.zeros_like(distance)),
