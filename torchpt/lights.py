@@ -378,6 +378,8 @@ class LightSampler:
         if G == 1:  # one light (group): nothing to choose at the top level, and no gathers
             g = self.group_prim.new_zeros(()).expand(n)
             v = u[:, 0]
+            prim = self.group_prim.expand(n)
+            pmf = self.pmf[self.group_prim].expand(n)
         else:
             x = (u[:, 0] * self.cdf[-1]).contiguous()
             g = torch.searchsorted(self.cdf, x, right=True).clamp(max=G - 1)
@@ -385,10 +387,6 @@ class LightSampler:
                 # Reuse u0 within the chosen group's stretch of the CDF for the face choice.
                 lo = torch.where(g > 0, self.cdf[(g - 1).clamp_min(0)], torch.zeros_like(x))
                 v = ((x - lo) / rows(self.group_pmf, g).clamp_min(1e-30)).clamp(0, 1 - 2**-24)
-        if G == 1:
-            prim = self.group_prim.expand(n)
-            pmf = self.pmf[self.group_prim].expand(n)
-        else:
             prim = rows(self.group_prim, g)
             pmf = rows(self.pmf, prim)
         if self.culled_groups:
