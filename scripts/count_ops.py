@@ -31,7 +31,9 @@ VIEWS = {"aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "aten::
          "aten::split", "aten::chunk", "aten::narrow", "aten::_unsafe_view", "aten::detach", "aten::lift_fresh"}
 
 
-def count(scene_name: str, integrator: str, compile_: bool, resolution: int, depth: int) -> tuple[int, dict, list]:
+def count(scene_name: str, integrator: str, compile_: bool, resolution: int, depth: int,
+          masked_shadows: bool | None = None) -> tuple[int, dict, list]:
+    PathTracer.MASKED_SHADOWS = masked_shadows
     scene = torchpt.load_scene(scene_name)
     scene.camera.width = scene.camera.height = resolution
     tracer = PathTracer(scene, RenderSettings(max_depth=depth, integrator=integrator, compile=compile_))
@@ -65,9 +67,13 @@ def main() -> None:
     ap.add_argument("--compile", action="store_true")
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--depth", type=int, default=8)
+    ap.add_argument("--masked-shadows", type=int, choices=(0, 1), default=None,
+                    help="1: shadow rays masked, as on GPUs; 0: compacted (the CPU default)")
     a = ap.parse_args()
-    total, stages, ops = count(a.scene, a.integrator, a.compile, a.resolution, a.depth)
-    print(f"{a.scene} {a.integrator}{' compile' if a.compile else ''}: {total} operations")
+    masked = None if a.masked_shadows is None else bool(a.masked_shadows)
+    total, stages, ops = count(a.scene, a.integrator, a.compile, a.resolution, a.depth, masked)
+    print(f"{a.scene} {a.integrator}{' compile' if a.compile else ''}"
+          f"{'' if masked is None else ' masked' if masked else ' compacted'}: {total} operations")
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
         print(f"  {k:24s} {v:6d}")
     print("  most issued: " + ", ".join(f"{k[6:]} {v}" for k, v in ops))

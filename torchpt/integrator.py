@@ -413,27 +413,20 @@ class PathTracer:
         out = self._scatter_rows(bsdf, light, mat, mid, rays.direction, rays.throughput, surf.position, n,
                                  surf.geo_normal, u, valid)
         if light:
-            wl, contrib, usable, n_side, distance = out.pop("light")
-            # Stop short of the light's own surface; the relative margin exceeds float error.
-            t_max = distance * (1.0 - 1e-4)
-            if self.masked_shadows:
-                # Every row, the unusable ones with t_max 0 (no query enters a node for them)
-                # and no contribution (a where, not a product: their values may be anything):
-                # no host sync and no gathers.
-                out["shadow"] = (offset_origin(surf.position, n_side, self.extent), wl,
-                                 torch.where(usable, t_max, torch.zeros_like(t_max)), rays.path,
-                                 torch.where(usable[:, None], contrib, torch.zeros_like(contrib)))
+            origin, wl, t_max, contrib, usable = out.pop("light")
+            if self.masked_shadows:  # every row; the unusable ones were zeroed in _light_rows
+                out["shadow"] = (origin, wl, t_max, rays.path, contrib)
             else:
                 idx = usable.nonzero().squeeze(1)
-                origin = offset_origin(rows(surf.position, idx), rows(n_side, idx), self.extent)
-                out["shadow"] = (origin, rows(wl, idx), rows(t_max, idx), rows(rays.path, idx), rows(contrib, idx))
+                out["shadow"] = (rows(origin, idx), rows(wl, idx), rows(t_max, idx), rows(rays.path, idx),
+                                 rows(contrib, idx))
         return out
 
     def _scatter_rows(self, bsdf, light: bool, mat, mid, direction, throughput, position, n, ng, u, valid) -> dict:
         """The per-row arithmetic of :meth:`_scatter`: no host syncs and no data-dependent
         shapes, so ``compile: true`` can fuse it (one graph per BSDF type). With
-        ``light``, ``out['light']`` = (direction (n, 3), contribution (n, 3), usable (n,),
-        normal on the light's side (n, 3), distance to the light point (n,))."""
+        ``light``, ``out['light']`` = the shadow rays' (origin (n, 3), direction (n, 3),
+        t_max (n,), unoccluded contribution (n, 3)) and usable (n,)."""
         s, t = orthonormal_basis(n)
         wi_w = -direction
         wi = torch.stack([(wi_w * s).sum(-1), (wi_w * t).sum(-1), (wi_w * n).sum(-1)], dim=-1)
@@ -456,8 +449,8 @@ class PathTracer:
 
     def _light_rows(self, bsdf, mat, mid, throughput, position, n, ng, wi, cos_i_geo, s, t, u, valid):
         """Next-event estimation for every row: one light sample, weighted by the power
-        heuristic. Returns (direction, contribution, usable, the geometric normal turned to
-        the light's side, distance)."""
+        heuristic. Returns the shadow rays' (origin, direction, t_max, contribution) and
+        usable; with masked shadows, the unusable rows have t_max 0 and no contribution."""
         ls = self.lights.sample(position, u)
         wl = ls.direction
         wo = torch.stack([(wl * s).sum(-1), (wl * t).sum(-1), (wl * n).sum(-1)], dim=-1)
@@ -474,7 +467,15 @@ class PathTracer:
         contrib = throughput * f * ls.radiance * (w_mis / ls.pdf.clamp_min(1e-30))[:, None]
         usable = usable & (contrib.detach().abs().amax(-1) > 0)
         side = torch.where(cos_l_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
-        return wl, contrib, usable, ng * side, ls.distance
+        origin = offset_origin(position, ng * side, self.extent)
+        # Stop short of the light's own surface; the relative margin exceeds float error.
+        t_max = ls.distance * (1.0 - 1e-4)
+        if self.masked_shadows:
+            # t_max 0: no query enters a node for these rows; a where, not a product, as
+            # their values may be anything. Done here so that compile fuses it.
+            t_max = torch.where(usable, t_max, torch.zeros_like(t_max))
+            contrib = torch.where(usable[:, None], contrib, torch.zeros_like(contrib))
+        return origin, wl, t_max, contrib, usable
 
     def _shading_inputs(self, mid, surf):
         """(ShadingView, arange(n), shading normal): the table rows of ``mid`` with textures applied."""
