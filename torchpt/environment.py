@@ -159,4 +159,4 @@ class Environment:
         p = self.pixel_pdf[row, col].to(uv.dtype)
         sin_t = torch.sin(uv[:, 1] * math.pi)
         out = p / (2 * math.pi * math.pi * sin_t.clamp_min(1e-12))
-        return torch.where(sin_t > 1e-7, out, torch.zeros_like(out))
+        return torch.where(sin_t > 1e-7, out, 0.0)

@@ -30,7 +30,7 @@ class Film:
         bad = ~torch.isfinite(L).all(dim=-1)
         # A non-finite path would poison its pixel forever: count it and drop it.
         self.nonfinite = self.nonfinite + bad.sum()
-        L = torch.where(bad[:, None], torch.zeros_like(L), L)
+        L = torch.where(bad[:, None], 0.0, L)
         self.sum = self.sum.index_add(0, batch.pixel, L)
         self.sum_sq = self.sum_sq.index_add(0, batch.pixel, (L * L).detach())
         for k, v in batch.aov_sums.items():

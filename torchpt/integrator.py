@@ -245,7 +245,7 @@ class PathTracer:
             with stage("route"):
                 is_hit = hit.prim >= 0
                 surf = self.surfaces(rays.origin, rays.direction, hit)
-                mid = torch.where(is_hit, surf.material, torch.zeros_like(surf.material))
+                mid = torch.where(is_hit, surf.material, 0)
                 if plan.has_emission:
                     # Only the rows that hit something emissive: few, and the MIS pdf is
                     # costly. GPUs too, for one host sync per bounce.
@@ -270,7 +270,7 @@ class PathTracer:
                         if self.lights is not None and self.lights.env is not None:
                             b2 = rays.pdf[miss] ** 2
                             l2 = self.lights.env_pdf(d) ** 2
-                            w = torch.where(rays.delta[miss], torch.ones_like(b2), b2 / (b2 + l2).clamp_min(1e-30))
+                            w = torch.where(rays.delta[miss], 1.0, b2 / (b2 + l2).clamp_min(1e-30))
                             le = le * w[:, None]
                         radiance = radiance.index_add(0, rays.path[miss], rays.throughput[miss] * le)
                 if bounce == 0:
@@ -295,7 +295,7 @@ class PathTracer:
         p_light = self.lights.pdf(origin, direction, t.nan_to_num(posinf=0.0), prim, position, geo_normal)
         b2, l2 = pdf * pdf, p_light * p_light
         w = b2 / (b2 + l2).clamp_min(1e-30)
-        return torch.where(delta | (p_light <= 0), torch.ones_like(w), w)
+        return torch.where(delta | (p_light <= 0), 1.0, w)
 
     def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, HW):
         """Sums over samples of first-hit position, normal, albedo and z-depth, by pixel."""
@@ -390,7 +390,7 @@ class PathTracer:
             if st.russian_roulette and bounce + 1 >= st.rr_depth:
                 q = rays.throughput.detach().amax(-1).clamp(max=1.0)
                 survive = u_rr < q
-                q_safe = torch.where(survive, q, torch.ones_like(q))
+                q_safe = torch.where(survive, q, 1.0)
                 rays = dataclasses.replace(rays, throughput=rays.throughput * (survive.to(q.dtype) / q_safe)[:, None])
                 alive = survive if alive is None else (alive & survive)
             if st.compact and alive is not None:
@@ -438,7 +438,7 @@ class PathTracer:
         # such samples would leak light through the surface, so they carry no weight.
         cos_o_geo = (wo * ng).sum(-1)
         ok = ((bs.wo[:, 2] * wi[:, 2] < 0) == (cos_o_geo * cos_i_geo < 0)) & (cos_o_geo != 0)
-        weight = torch.where(ok[:, None], bs.weight, torch.zeros_like(bs.weight))
+        weight = torch.where(ok[:, None], bs.weight, 0.0)
         side = torch.where(cos_o_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
         out = {"direction": wo, "origin": offset_origin(position, ng * side, self.extent), "weight": weight,
                "pdf": bs.pdf, "delta": bs.delta}
@@ -473,8 +473,8 @@ class PathTracer:
         if self.masked_shadows:
             # t_max 0: no query enters a node for these rows; a where, not a product, as
             # their values may be anything. Done here so that compile fuses it.
-            t_max = torch.where(usable, t_max, torch.zeros_like(t_max))
-            contrib = torch.where(usable[:, None], contrib, torch.zeros_like(contrib))
+            t_max = torch.where(usable, t_max, 0.0)
+            contrib = torch.where(usable[:, None], contrib, 0.0)
         return origin, wl, t_max, contrib, usable
 
     def _shading_inputs(self, mid, surf):

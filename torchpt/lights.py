@@ -165,7 +165,7 @@ class LightSampler:
             self.tex_emission = mat.tex_emission
             means = torch.stack([im.reshape(-1, 3).mean(0) for im in self.textures.images]).to(dtype)
             tex_mean = torch.where((mat.tex_emission >= 0)[:, None], means[mat.tex_emission.clamp_min(0)],
-                                   torch.ones_like(mat.emission))
+                                   1.0)
             power_emission = mat.emission * tex_mean
         self.num_triangles = 0 if scene.triangles is None else len(scene.triangles)
         n_prims = self.num_triangles + (0 if scene.spheres is None else len(scene.spheres))
@@ -385,7 +385,7 @@ class LightSampler:
             g = torch.searchsorted(self.cdf, x, right=True).clamp(max=G - 1)
             if self.culled_groups:
                 # Reuse u0 within the chosen group's stretch of the CDF for the face choice.
-                lo = torch.where(g > 0, self.cdf[(g - 1).clamp_min(0)], torch.zeros_like(x))
+                lo = torch.where(g > 0, self.cdf[(g - 1).clamp_min(0)], 0.0)
                 v = ((x - lo) / rows(self.group_pmf, g).clamp_min(1e-30)).clamp(0, 1 - 2**-24)
             prim = rows(self.group_prim, g)
             pmf = rows(self.pmf, prim)
@@ -417,9 +417,9 @@ class LightSampler:
             pdf, radiance = torch.where(tri, pdf_t, pdf_s), torch.where(w, le_t, le_s)
         pdf = pdf * pmf
         ok = torch.isfinite(pdf) & (pdf > 0) & (distance > 0)
-        return LightSample(direction=direction, distance=torch.where(ok, distance, torch.zeros_like(distance)),
-                           radiance=torch.where(ok[:, None], radiance, torch.zeros_like(radiance)),
-                           pdf=torch.where(ok, pdf, torch.zeros_like(pdf)), prim=prim)
+        return LightSample(direction=direction, distance=torch.where(ok, distance, 0.0),
+                           radiance=torch.where(ok[:, None], radiance, 0.0),
+                           pdf=torch.where(ok, pdf, 0.0), prim=prim)
 
     def pdf(self, origin: torch.Tensor, direction: torch.Tensor, t: torch.Tensor, prim: torch.Tensor,
             hit_pos: torch.Tensor, hit_normal: torch.Tensor) -> torch.Tensor:
@@ -450,7 +450,7 @@ class LightSampler:
             area_w = self._sphere_area_pdf(hit_pos, s) * t * t / cos_l.clamp_min(1e-12)
             sph_pdf = torch.where(inside_or_ellipsoid, area_w, cap)
             result = torch.where(is_s, pmf * sph_pdf, result)
-        return torch.where((cos_l > 0) & ~outside, result, torch.zeros_like(result))
+        return torch.where((cos_l > 0) & ~outside, result, 0.0)
 
     # ------------------------------------------------------------------------------------------
     def _sample_tri(self, p, tri, u):
@@ -466,7 +466,7 @@ class LightSampler:
         d = d / dist.clamp_min(1e-30)[:, None]
         cos_l = (d * ng).sum(-1).abs()
         pdf = dist * dist / (area.clamp_min(1e-30) * cos_l.clamp_min(1e-30))
-        pdf = torch.where(cos_l > 1e-7, pdf, torch.zeros_like(pdf))
+        pdf = torch.where(cos_l > 1e-7, pdf, 0.0)
         m = rows(self.tri_mat, tri)
         le = rows(self.emission, m)
         if self.tex_emission is not None:
@@ -528,7 +528,7 @@ class LightSampler:
         n_w = n_w / n_w.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         cos_l = (d_a * n_w).sum(-1).abs()
         pdf_a = self._sphere_area_pdf(q, s) * dist_a * dist_a / cos_l.clamp_min(1e-30)
-        pdf_a = torch.where(cos_l > 1e-7, pdf_a, torch.zeros_like(pdf_a))
+        pdf_a = torch.where(cos_l > 1e-7, pdf_a, 0.0)
         fb = fallback[:, None]
         d = torch.where(fb, d_a, d_cap)
         dist = torch.where(fallback, dist_a, dist_cap)

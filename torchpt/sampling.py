@@ -262,12 +262,12 @@ def concentric_disk(u: torch.Tensor) -> torch.Tensor:
     a = 2.0 * u - 1.0
     x, y = a[:, 0], a[:, 1]
     use_x = x.abs() > y.abs()
-    safe_x = torch.where(x == 0, torch.ones_like(x), x)
-    safe_y = torch.where(y == 0, torch.ones_like(y), y)
+    safe_x = torch.where(x == 0, 1.0, x)
+    safe_y = torch.where(y == 0, 1.0, y)
     r = torch.where(use_x, x, y)
     phi = torch.where(use_x, (math.pi / 4) * (y / safe_x), (math.pi / 2) - (math.pi / 4) * (x / safe_y))
     zero = (x == 0) & (y == 0)
-    r = torch.where(zero, torch.zeros_like(r), r)
+    r = torch.where(zero, 0.0, r)
     return torch.stack([r * torch.cos(phi), r * torch.sin(phi)], dim=-1)
 
 
@@ -293,7 +293,7 @@ def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     normalisation, robust at n = -z.
     """
     x, y, z = n.unbind(-1)
-    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
+    sign = torch.where(z >= 0, 1.0, -torch.ones_like(z))
     a = -1.0 / (sign + z)
     b = x * y * a
     s = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], dim=-1)

@@ -165,7 +165,7 @@ def apply_normal_map(n: torch.Tensor, ng: torch.Tensor, tangent: torch.Tensor, t
     from torchpt.sampling import orthonormal_basis
 
     m = 2.0 * texel - 1.0
-    m = torch.where(m.abs() < NORMAL_SNAP, torch.zeros_like(m), m)
+    m = torch.where(m.abs() < NORMAL_SNAP, 0.0, m)
     t = tangent[:, :3]
     t = t - n * (n * t).sum(-1, keepdim=True)
     tl = t.norm(dim=-1, keepdim=True)

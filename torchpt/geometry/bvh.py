@@ -142,7 +142,7 @@ def build_bvh(vertices: torch.Tensor, bins: int = 16, max_leaf: int = 4, all_axe
         ax = torch.arange(3, device=dev).expand(A, 3) if all_axes else ext.argmax(1, keepdim=True)  # (A, K)
         K = ax.shape[1]
         e_ax = ext.gather(1, ax)
-        scale = torch.where(e_ax > 0, B / e_ax.clamp_min(1e-38), torch.zeros_like(e_ax))
+        scale = torch.where(e_ax > 0, B / e_ax.clamp_min(1e-38), 0.0)
         b = ((c.gather(1, ax[node_of]) - cmin.gather(1, ax)[node_of]) * scale[node_of]).long().clamp_(0, B - 1)
         # Tables are bin-major (B, A, K, ...) so the sweep below walks contiguous slices.
         key = ((b * A + node_of[:, None]) * K + torch.arange(K, device=dev)).reshape(-1)  # (M*K,)

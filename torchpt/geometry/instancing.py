@@ -112,7 +112,7 @@ class InstancedIntersector:
         if origin.shape[0] == 0:
             return hit
         # Rays already blocked need no further test: their limit becomes 0.
-        limit = torch.where(hit, torch.zeros_like(t_max), t_max)
+        limit = torch.where(hit, 0.0, t_max)
         for accel, r, _, o_obj, d_obj in self._pairs(origin, direction, limit):
             h = accel.any_hit(o_obj, d_obj, t_max[r])
             hit = hit.index_put((r[h],), torch.ones_like(r[h], dtype=torch.bool))

@@ -81,7 +81,7 @@ class SphereSet:
         closer = t_s < best.t
         return HitBatch(t=torch.where(closer, t_s, best.t),
                         prim=torch.where(closer, idx_s + num_triangles, best.prim),
-                        bary=torch.where(closer[:, None], torch.zeros_like(best.bary), best.bary))
+                        bary=torch.where(closer[:, None], 0.0, best.bary))
 
 
 # Triangle sets up to this size may be tested densely (every ray against every triangle).

@@ -63,14 +63,14 @@ def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """
     a = _dot(d, d)
     b = _dot(o, d)  # half of the usual b
-    a_safe = torch.where(a > 0, a, torch.ones_like(a))
+    a_safe = torch.where(a > 0, a, 1.0)
     closest = o - (b / a_safe)[..., None] * d
     disc = a * (0.25 - _dot(closest, closest))
     hit = (disc >= 0) & (a > 0)
     sq = torch.sqrt(disc.clamp_min(0.0))
     c = _dot(o, o) - 0.25
     qq = -(b + torch.where(b >= 0, sq, -sq))
-    q_safe = torch.where(qq == 0, torch.ones_like(qq), qq)
+    q_safe = torch.where(qq == 0, 1.0, qq)
     t0 = c / q_safe
     t1 = qq / a_safe
     lo = torch.minimum(t0, t1)
@@ -141,7 +141,7 @@ def ray_triangle_watertight(o: torch.Tensor, d: torch.Tensor, p0: torch.Tensor, 
     det = w0 + w1 + w2
     t_scaled = (w0 * z0 + w1 * z1 + w2 * z2) * sz
     ok = inside & (det != 0) & (t_scaled * torch.sign(det) > 0) & torch.isfinite(sz)
-    det_safe = torch.where(det != 0, det, torch.ones_like(det))
+    det_safe = torch.where(det != 0, det, 1.0)
     inf = torch.full_like(det, float("inf"))
     t = torch.where(ok, t_scaled / det_safe, inf)
     return t, torch.where(ok, w1 / det_safe, 0.0), torch.where(ok, w2 / det_safe, 0.0)

@@ -169,7 +169,7 @@ class SurfaceEvaluator:
 
     def _spheres(self, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, s: torch.Tensor):
         A, b = rows(self.s_A, s), rows(self.s_b, s)
-        tt = torch.where(torch.isfinite(t), t, torch.zeros_like(t))
+        tt = torch.where(torch.isfinite(t), t, 0.0)
         po = torch.einsum("nij,nj->ni", A, o + tt[:, None] * d) + b
         po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))  # reproject onto the sphere
         p = torch.einsum("nij,nj->ni", rows(self.s_W, s), po) + rows(self.s_c, s)

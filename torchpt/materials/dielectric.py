@@ -35,7 +35,7 @@ def dielectric_sample(tint: torch.Tensor, ior: torch.Tensor, schlick: torch.Tens
     wt = torch.cat([wt[:, :2], (-sign * cos_t)[:, None]], dim=-1)
     wt = wt / wt.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     wo = torch.where(reflect[:, None], reflect_local(wi), wt)
-    scale = torch.where(reflect, torch.ones_like(eta), 1.0 / (eta * eta))
+    scale = torch.where(reflect, 1.0, 1.0 / (eta * eta))
     ones = torch.ones_like(cos_i)
     return BSDFSample(wo=wo, weight=tint * scale[:, None], pdf=ones, delta=ones > 0)
 

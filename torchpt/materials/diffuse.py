@@ -20,18 +20,18 @@ def diffuse_sample(albedo: torch.Tensor, wi: torch.Tensor, u: torch.Tensor) -> B
     wo = torch.cat([wo[:, :2], wo[:, 2:] * side[:, None]], dim=-1)
     pdf = wo[:, 2].abs() / math.pi
     ok = pdf > 0
-    weight = torch.where(ok[:, None], albedo, torch.zeros_like(albedo))
+    weight = torch.where(ok[:, None], albedo, 0.0)
     return BSDFSample(wo=wo, weight=weight, pdf=pdf, delta=torch.zeros_like(ok))
 
 
 def diffuse_eval(albedo: torch.Tensor, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
     ok = same_hemisphere(wi, wo)
-    return torch.where(ok[:, None], albedo * (wo[:, 2:].abs() / math.pi), torch.zeros_like(albedo))
+    return torch.where(ok[:, None], albedo * (wo[:, 2:].abs() / math.pi), 0.0)
 
 
 def diffuse_pdf(wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
     ok = same_hemisphere(wi, wo)
-    return torch.where(ok, wo[:, 2].abs() / math.pi, torch.zeros_like(wo[:, 2]))
+    return torch.where(ok, wo[:, 2].abs() / math.pi, 0.0)
 
 
 class Diffuse(BSDF):

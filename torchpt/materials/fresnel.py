@@ -19,7 +19,7 @@ def fresnel_dielectric(cos_i: torch.Tensor, eta: torch.Tensor) -> tuple[torch.Te
     r_s = (cos_i - eta * cos_t) / (cos_i + eta * cos_t).clamp_min(1e-30)
     r_p = (eta * cos_i - cos_t) / (eta * cos_i + cos_t).clamp_min(1e-30)
     f = 0.5 * (r_s * r_s + r_p * r_p)
-    return torch.where(tir, torch.ones_like(f), f.clamp(0.0, 1.0)), torch.where(tir, torch.zeros_like(cos_t), cos_t)
+    return torch.where(tir, 1.0, f.clamp(0.0, 1.0)), torch.where(tir, 0.0, cos_t)
 
 
 def fresnel_schlick(cos_i: torch.Tensor, eta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -35,4 +35,4 @@ def fresnel_schlick(cos_i: torch.Tensor, eta: torch.Tensor) -> tuple[torch.Tenso
     r0 = ((eta - 1.0) / (eta + 1.0)) ** 2
     c = torch.where(eta >= 1.0, cos_i, cos_t)
     f = r0 + (1.0 - r0) * (1.0 - c) ** 5
-    return torch.where(tir, torch.ones_like(f), f), torch.where(tir, torch.zeros_like(cos_t), cos_t)
+    return torch.where(tir, 1.0, f), torch.where(tir, 0.0, cos_t)

@@ -33,7 +33,7 @@ def ggx_d(h: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     a2 = alpha * alpha
     t = (h[:, 0] ** 2 + h[:, 1] ** 2) / a2 + h[:, 2] ** 2
     d = 1.0 / (math.pi * a2 * (t * t).clamp_min(1e-30))
-    return torch.where(h[:, 2] > 0, d, torch.zeros_like(d))
+    return torch.where(h[:, 2] > 0, d, 0.0)
 
 
 def smith_lambda(w: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
@@ -60,7 +60,7 @@ def sample_vndf(wi: torch.Tensor, alpha: torch.Tensor, u: torch.Tensor) -> torch
     inv = torch.rsqrt(lensq.clamp_min(1e-30))
     has = lensq > 1e-14
     zero = torch.zeros_like(lensq)
-    t1 = torch.stack([torch.where(has, -vh[:, 1] * inv, torch.ones_like(zero)),
+    t1 = torch.stack([torch.where(has, -vh[:, 1] * inv, 1.0),
                       torch.where(has, vh[:, 0] * inv, zero), zero], dim=-1)
     t2 = torch.linalg.cross(vh, t1)
     r = u[:, 0].sqrt()
@@ -86,7 +86,7 @@ def half_vector(wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
 def vndf_reflect_pdf(wi: torch.Tensor, h: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     """Solid-angle pdf of wo = reflect(wi, h) for h from :func:`sample_vndf`."""
     p = smith_g1(wi, alpha) * ggx_d(h, alpha) / (4.0 * wi[:, 2].clamp_min(1e-30))
-    return torch.where((wi * h).sum(-1) > 0, p, torch.zeros_like(p))
+    return torch.where((wi * h).sum(-1) > 0, p, 0.0)
 
 
 def schlick_weight(cos: torch.Tensor) -> torch.Tensor:
@@ -114,7 +114,7 @@ def _build_lut(device, dtype):
     wo = reflect(wi, h)
     ok = wo[:, 2] > 0
     # weight of a VNDF sample with F = 1: G2 / G1.
-    w = torch.where(ok, smith_g2(wi, wo, a) / smith_g1(wi, a), torch.zeros_like(m))
+    w = torch.where(ok, smith_g2(wi, wo, a) / smith_g1(wi, a), 0.0)
     sw = schlick_weight((wi * h).sum(-1))
     A = (w * (1 - sw)).reshape(n, n, -1).mean(-1)  # (mu, roughness)
     B = (w * sw).reshape(n, n, -1).mean(-1)

@@ -37,7 +37,7 @@ class Mixture(BSDF):
         weight = torch.where(is_m, m.weight, torch.where(is_g, g.weight, d.weight))
         p_diff = (1.0 - p_refl - p_refr).clamp_min(0.0)
         delta = (is_m | is_g)[:, 0]
-        pdf = torch.where(delta, torch.ones_like(d.pdf), d.pdf * p_diff)
+        pdf = torch.where(delta, 1.0, d.pdf * p_diff)
         return BSDFSample(wo=wo, weight=weight, pdf=pdf, delta=delta)
 
     def eval(self, mat, mid, wi, wo):

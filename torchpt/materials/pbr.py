@@ -80,7 +80,7 @@ def pbr_eval(p: PBRParams, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
     e_avg = specular_albedo_avg(p.roughness, DIELECTRIC_F0)
     scale = ((1 - e_i).clamp_min(0) * (1 - e_o).clamp_min(0) / (1 - e_avg).clamp_min(1e-6))
     diff = p.diffuse * (scale * mu_o / math.pi)[:, None]
-    return torch.where(ok[:, None], spec + diff, torch.zeros_like(spec))
+    return torch.where(ok[:, None], spec + diff, 0.0)
 
 
 def _p_spec(p: PBRParams, wi_up: torch.Tensor) -> torch.Tensor:
@@ -96,7 +96,7 @@ def pbr_pdf(p: PBRParams, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
     ps = _p_spec(p, wi)
     h = half_vector(wi, wo)
     pdf = ps * vndf_reflect_pdf(wi, h, p.alpha) + (1 - ps) * wo[:, 2].clamp_min(0) / math.pi
-    return torch.where(ok, pdf, torch.zeros_like(pdf))
+    return torch.where(ok, pdf, 0.0)
 
 
 def pbr_sample(p: PBRParams, wi: torch.Tensor, u: torch.Tensor) -> BSDFSample:
@@ -111,8 +111,8 @@ def pbr_sample(p: PBRParams, wi: torch.Tensor, u: torch.Tensor) -> BSDFSample:
     pdf = pbr_pdf(p, wi, wo)
     f = pbr_eval(p, wi, wo)
     ok = pdf > 1e-12
-    weight = torch.where(ok[:, None], f / pdf.clamp_min(1e-12)[:, None], torch.zeros_like(f))
-    return BSDFSample(wo=wo, weight=weight, pdf=torch.where(ok, pdf, torch.zeros_like(pdf)),
+    weight = torch.where(ok[:, None], f / pdf.clamp_min(1e-12)[:, None], 0.0)
+    return BSDFSample(wo=wo, weight=weight, pdf=torch.where(ok, pdf, 0.0),
                       delta=torch.zeros_like(ok))
 
 

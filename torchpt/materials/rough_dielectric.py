@@ -38,7 +38,7 @@ def rough_dielectric_eval_pdf(tint, ior, alpha, wi, wo):
     wi, wo, _, eta = _flip(wi, wo, ior)
     cos_i, cos_o = wi[:, 2], wo[:, 2]
     is_r = cos_o > 0
-    etap = torch.where(is_r, torch.ones_like(eta), eta)
+    etap = torch.where(is_r, 1.0, eta)
     wm = wi + wo * etap[:, None]
     wm = wm * torch.where(wm[:, 2] < 0, -1.0, 1.0).to(wm.dtype)[:, None]
     ok = (wm.norm(dim=-1) > 1e-9) & (cos_o != 0) & (cos_i > 0)
@@ -58,8 +58,8 @@ def rough_dielectric_eval_pdf(tint, ior, alpha, wi, wo):
     pdf_t = p_h * d_o.abs() / denom.clamp_min(1e-20) * (1 - F)
     f = torch.where(is_r, f_r, f_t)
     pdf = torch.where(is_r, pdf_r, pdf_t)
-    f = torch.where(ok, f, torch.zeros_like(f))
-    pdf = torch.where(ok, pdf, torch.zeros_like(pdf))
+    f = torch.where(ok, f, 0.0)
+    pdf = torch.where(ok, pdf, 0.0)
     return tint * f[:, None], pdf
 
 
@@ -78,8 +78,8 @@ def rough_dielectric_sample(tint, ior, alpha, wi, u) -> BSDFSample:
     # A reflection that ends below, or a refraction that ends above, is a failed sample
     # (as in pbrt): evaluating it would credit the other lobe's density.
     ok = (pdf > 1e-12) & torch.where(is_r, wo_u[:, 2] > 0, wo_u[:, 2] < 0)
-    weight = torch.where(ok[:, None], f / pdf.clamp_min(1e-12)[:, None], torch.zeros_like(f))
-    return BSDFSample(wo=wo, weight=weight, pdf=torch.where(ok, pdf, torch.zeros_like(pdf)),
+    weight = torch.where(ok[:, None], f / pdf.clamp_min(1e-12)[:, None], 0.0)
+    return BSDFSample(wo=wo, weight=weight, pdf=torch.where(ok, pdf, 0.0),
                       delta=torch.zeros_like(ok))
 
 
