@@ -41,7 +41,7 @@ from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
-from torchpt.sampling import SampleStream, orthonormal_basis
+from torchpt.sampling import SampleStream, orthonormal_frame
 from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.materials.registry import COLUMNS
@@ -427,12 +427,13 @@ class PathTracer:
         shapes, so ``compile: true`` can fuse it (one graph per BSDF type). With
         ``light``, ``out['light']`` = the shadow rays' (origin (n, 3), direction (n, 3),
         t_max (n,), unoccluded contribution (n, 3)) and usable (n,)."""
-        s, t = orthonormal_basis(n)
+        # Rows s, t, n: a product and a sum take a vector into the frame or out of it.
+        frame = orthonormal_frame(n)
         wi_w = -direction
-        wi = torch.stack([(wi_w * s).sum(-1), (wi_w * t).sum(-1), (wi_w * n).sum(-1)], dim=-1)
+        wi = (frame * wi_w[:, None]).sum(-1)
         cos_i_geo = (wi_w * ng).sum(-1)
         bs = bsdf.sample(mat, mid, wi, u)
-        wo = bs.wo[:, 0:1] * s + bs.wo[:, 1:2] * t + bs.wo[:, 2:3] * n
+        wo = (frame * bs.wo[:, :, None]).sum(1)
         wo = wo / wo.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         # The shading frame may disagree with the true surface about which side wo is on;
         # such samples would leak light through the surface, so they carry no weight.
@@ -443,17 +444,17 @@ class PathTracer:
         out = {"direction": wo, "origin": offset_origin(position, ng * side, self.extent), "weight": weight,
                "pdf": bs.pdf, "delta": bs.delta}
         if light:
-            out["light"] = self._light_rows(bsdf, mat, mid, throughput, position, n, ng, wi, cos_i_geo, s, t,
+            out["light"] = self._light_rows(bsdf, mat, mid, throughput, position, ng, wi, cos_i_geo, frame,
                                             u[:, 4:7], valid)
         return out
 
-    def _light_rows(self, bsdf, mat, mid, throughput, position, n, ng, wi, cos_i_geo, s, t, u, valid):
+    def _light_rows(self, bsdf, mat, mid, throughput, position, ng, wi, cos_i_geo, frame, u, valid):
         """Next-event estimation for every row: one light sample, weighted by the power
         heuristic. Returns the shadow rays' (origin, direction, t_max, contribution) and
         usable; with masked shadows, the unusable rows have t_max 0 and no contribution."""
         ls = self.lights.sample(position, u)
         wl = ls.direction
-        wo = torch.stack([(wl * s).sum(-1), (wl * t).sum(-1), (wl * n).sum(-1)], dim=-1)
+        wo = (frame * wl[:, None]).sum(-1)
         f = bsdf.eval(mat, mid, wi, wo)
         p_bsdf = bsdf.pdf(mat, mid, wi, wo)
         l2, b2 = ls.pdf * ls.pdf, p_bsdf * p_bsdf

@@ -286,8 +286,9 @@ def uniform_sphere(u: torch.Tensor) -> torch.Tensor:
     return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1)
 
 
-def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Tangent s and bitangent t (each (N, 3)) with (s, t, n) right-handed.
+def orthonormal_frame(n: torch.Tensor) -> torch.Tensor:
+    """The frame (N, 3, 3) of unit normals ``n`` (N, 3): rows tangent s, bitangent t and
+    n, right-handed. ``frame @ v`` takes world vectors into it, ``frame.T @ v`` back.
 
     Duff et al. 2017, "Building an Orthonormal Basis, Revisited": branchless, no
     normalisation, robust at n = -z.
@@ -296,6 +297,11 @@ def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     sign = torch.where(z >= 0, 1.0, -torch.ones_like(z))
     a = -1.0 / (sign + z)
     b = x * y * a
-    s = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], dim=-1)
-    t = torch.stack([b, sign + y * y * a, -y], dim=-1)
-    return s, t
+    return torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x,
+                        b, sign + y * y * a, -y, x, y, z], dim=-1).unflatten(-1, (3, 3))
+
+
+def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Tangent s and bitangent t (each (N, 3)) of :func:`orthonormal_frame`."""
+    f = orthonormal_frame(n)
+    return f[:, 0], f[:, 1]
