@@ -255,7 +255,7 @@ class PathTracer:
                         emitted = rows(mat.emission, m_lit)
                         if plan.has_emission_textures:
                             emitted = emitted * scene.textures.lookup(rows(mat.tex_emission, m_lit), rows(surf.uv, lit))
-                        if self.lights is not None:
+                        if self.lights is not None and bounce > 0:  # camera rays are delta: weight 1
                             # Only the fields the weight reads (a full select gathers 18); the
                             # gathers happen inside, where compile: true fuses them.
                             emitted = emitted * self._mis_weight_of_hit(

@@ -202,6 +202,7 @@ class LightSampler:
             power[self.num_triangles:] = torch.where(s_em, s_area * luminance(power_emission[sph.material]), 0.0)
             self.sph_mat = sph.material
         self.has_spheres = scene.spheres is not None and len(scene.spheres) > 0
+        self.inv_area = 1.0 / self.area.clamp_min(1e-30)  # for the area pdf of hit points
         emitting = power > 0
         # Lights of zero area or zero emission can never be hit or sampled: drop them.
         prim_is_emitter = torch.zeros(n_prims, dtype=torch.bool, device=device)
@@ -427,8 +428,8 @@ class LightSampler:
         the rays (origin, direction) at distance t on ``prim``. Shapes (N, ...).
         Instance triangles (ids past ``T + S``) are never emitters: density 0."""
         outside = prim >= self.pmf.shape[0]
-        prim = torch.where(outside, torch.full_like(prim, -1), prim)
-        pmf = self.pmf[prim.clamp_min(0)]
+        prim = torch.where(outside, -1, prim)
+        pmf = rows(self.pmf, prim.clamp_min(0))
         if self.culled_groups:
             pc = prim.clamp_min(0)
             slot = rows(self.prim_slot, pc)
@@ -438,11 +439,14 @@ class LightSampler:
             p_face = rows(self.face_pmf.reshape(-1), row * self.cull_prim.shape[1] + col)
             pmf = torch.where(culled, rows(self.prim_group_pmf, pc) * p_face, pmf)
         cos_l = (direction * hit_normal).sum(-1).abs()
-        area_pdf = torch.zeros_like(t)
         if self.tri_lights:
-            tri = prim.clamp(0, self.num_triangles - 1)
-            area_pdf = torch.where(prim < self.num_triangles, 1.0 / rows(self.area, tri).clamp_min(1e-30), area_pdf)
-        result = pmf * area_pdf * t * t / cos_l.clamp_min(1e-12)
+            area_pdf = rows(self.inv_area, prim.clamp(0, self.num_triangles - 1))
+            if self.sphere_lights:
+                area_pdf = torch.where(prim < self.num_triangles, area_pdf, 0.0)
+            # (Without sphere lights a sphere's row reads a triangle's area: its pmf is 0.)
+            result = pmf * area_pdf * t * t / cos_l.clamp_min(1e-12)
+        else:
+            result = torch.zeros_like(t)
         if self.sphere_lights:
             s = (prim - self.num_triangles).clamp_min(0)
             is_s = prim >= self.num_triangles
