@@ -327,7 +327,8 @@ def stage_levels(best, c, n, x, dev, args, budget, res):
     """C: ms per level 0 … 7 for the best variant, row-major and stripe launch orders."""
     out = {}
     v0 = T.Variant.parse(best)
-    for v in [v0] + [dataclasses.replace(v0, stripe=k) for k in (4, 16)]:
+    # Stripe launch orders exist only for one-pixel-per-thread kernels (Variant.rows == 1).
+    for v in [v0] + ([dataclasses.replace(v0, stripe=k) for k in (4, 16)] if v0.rows == 1 else []):
         if budget.left() < args.reserve_s:
             out[v.name] = {"error": "skipped: time budget"}
             continue
