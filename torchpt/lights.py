@@ -440,10 +440,11 @@ class LightSampler:
             pmf = torch.where(culled, rows(self.prim_group_pmf, pc) * p_face, pmf)
         cos_l = (direction * hit_normal).sum(-1).abs()
         if self.tri_lights:
+            # Without sphere lights a (non-emitting) sphere's row may read a triangle's
+            # area: its pmf is 0, so no mask is needed.
             area_pdf = rows(self.inv_area, prim.clamp(0, self.num_triangles - 1))
             if self.sphere_lights:
                 area_pdf = torch.where(prim < self.num_triangles, area_pdf, 0.0)
-            # (Without sphere lights a sphere's row reads a triangle's area: its pmf is 0.)
             result = pmf * area_pdf * t * t / cos_l.clamp_min(1e-12)
         else:
             result = torch.zeros_like(t)

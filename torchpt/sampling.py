@@ -294,7 +294,7 @@ def orthonormal_frame(n: torch.Tensor) -> torch.Tensor:
     normalisation, robust at n = -z.
     """
     x, y, z = n.unbind(-1)
-    sign = torch.where(z >= 0, 1.0, -torch.ones_like(z))
+    sign = torch.where(z >= 0, 1.0, -1.0).to(z.dtype)
     a = -1.0 / (sign + z)
     b = x * y * a
     return torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x,

@@ -30,7 +30,7 @@ def face_tangents(corners: torch.Tensor, uvs: torch.Tensor) -> tuple[torch.Tenso
     d1, d2 = uvs[:, 1] - uvs[:, 0], uvs[:, 2] - uvs[:, 0]
     det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
     ok = det.abs() > 1e-20
-    r = torch.where(ok, 1.0 / torch.where(ok, det, torch.ones_like(det)), 0.0)[:, None]
+    r = torch.where(ok, 1.0 / torch.where(ok, det, 1.0), 0.0)[:, None]
     t = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * r
     b = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * r
     ok = ok & (t.norm(dim=-1) > 0) & (b.norm(dim=-1) > 0)
