@@ -41,6 +41,9 @@ def main() -> None:
     ap.add_argument("--masked-shadows", type=int, choices=(0, 1), default=None,
                     help="force shadow rays masked (1) or compacted (0); default: the device's choice")
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--stages", action="store_true",
+                    help="also time each stage (intersect, route, shade, shadow, compact) of one more batch, "
+                         "synchronising around each: on a device-bound batch this is where the kernel time goes")
     ap.add_argument("--out", default="bench_out")
     args = ap.parse_args()
 
@@ -93,6 +96,21 @@ def main() -> None:
     print("sync-ish calls: " + ", ".join(f"{k} {v}" for k, v in syncs.items()))
     table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.top)
     print(table)
+    stages = {}
+    if dev.type == "cuda":  # a large batch is bound by its kernels: the ones that take longest
+        print(prof.key_averages().table(sort_by="self_device_time_total", row_limit=args.top))
+    if args.stages:
+        staged = PathTracer(scene, RenderSettings(max_depth=args.depth, integrator=args.integrator,
+                                                  compile=args.compile), profile_stages=True)
+        staged.trace(pixel, sample, holds_sample0=True)  # warm (compiled graphs are per tracer)
+        staged.timer.seconds.clear()
+        sync()
+        t0 = time.perf_counter()
+        staged.trace(pixel, sample, holds_sample0=True)
+        sync()
+        stages = {k: v * 1e3 for k, v in staged.timer.seconds.items()}
+        print(f"stages (one batch, synchronised, {(time.perf_counter() - t0) * 1e3:.1f} ms): "
+              + ", ".join(f"{k} {v:.1f} ms" for k, v in stages.items()))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = ("_compile" if args.compile else "") + ("" if args.masked_shadows is None else f"_masked{args.masked_shadows}")
@@ -100,7 +118,8 @@ def main() -> None:
         "scene": args.scene, "integrator": args.integrator, "compile": args.compile,
         "masked_shadows": tracer.masked_shadows, "paths": args.paths,
         "wall_ms": wall * 1e3, "kernels": len(kernels), "kernel_ms": kernel_us / 1e3, "launches": launches,
-        "top_level_aten_ops": len(aten), "host_outside_ops_ms": stage_self / 1e3, "syncs": syncs}, indent=2))
+        "top_level_aten_ops": len(aten), "host_outside_ops_ms": stage_self / 1e3, "syncs": syncs,
+        "stage_ms": stages}, indent=2))
 
 
 if __name__ == "__main__":

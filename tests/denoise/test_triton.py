@@ -16,7 +16,7 @@ needs_triton = pytest.mark.skipif(importlib.util.find_spec("triton") is None, re
 
 # Every code path of the kernels: both layouts, scalar and vector loads, unrolled and
 # runtime tap rows (pipelined or not), stripe order with a narrower last stripe, 1 to 4
-# pixels per thread, stacks of 2 and 4 rows (a 13-row image at step 4: one partial
+# pixels per thread, stacks of 2, 4 and 8 rows (a 13-row image at step 4: one partial
 # super-row), tiles larger than the image.
 INTERPRET_VARIANTS = [
     "il-vec-8x32w4",
@@ -27,6 +27,7 @@ INTERPRET_VARIANTS = [
     "il-vec-16x16w8-dyn-p2",
     "pl-4x8w1-r4",
     "il-vec-2x16w2-r2",
+    "pl-2x8w1-r8",
 ]
 
 _CODE = r"""

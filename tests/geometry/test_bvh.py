@@ -225,19 +225,22 @@ def test_compiled_dense_brute_force_equals_the_culled_one(watertight):
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
-@pytest.mark.parametrize("variant", ["wavefront", "sweep"])
-def test_compiled_slab_test_gives_the_same_hits(soup_scene, variant):
-    # compile: true fuses each step's slab test; only culling depends on it, so the hits
-    # (tested by the same eager triangle code) are the same.
+@pytest.mark.parametrize("variant,dense", [("wavefront", False), ("sweep", False), ("sweep", True)])
+def test_compiled_slab_and_triangle_tests_give_the_same_hits(soup_scene, variant, dense):
+    # compile: true fuses each step's slab test and triangle test (dense: under the GPU's
+    # mask, else on compacted pairs). Fused arithmetic may round t differently (FMA
+    # contraction), so t agrees to 1e-5 and the hit triangles but for near-ties.
     from torchpt.geometry.bvh import TriangleBVH
     v = soup_scene.triangles.vertices
     eager, fused = TriangleBVH(v), TriangleBVH(v)
     for acc in (eager, fused):
-        acc.variant = variant
+        acc.variant, acc.dense = variant, dense
     fused.compile = True
     lo, hi = scene_bounds(soup_scene)
     o, d = random_rays(lo, hi, 4096, seed=7)
     a, b = eager.query(o, d), fused.query(o, d)
-    assert torch.equal(a[0], b[0]) and int((a[1] >= 0).sum()) > 1000
+    assert torch.equal(a[1] >= 0, b[1] >= 0) and int((a[1] >= 0).sum()) > 1000
+    torch.testing.assert_close(b[0], a[0], rtol=1e-5, atol=0)
+    assert float((a[1] != b[1]).float().mean()) < 1e-3
     t_max = a[0].nan_to_num(posinf=1e3) * 0.5
     assert torch.equal(eager.query(o, d, t_max, any_hit=True)[1] >= 0, fused.query(o, d, t_max, any_hit=True)[1] >= 0)

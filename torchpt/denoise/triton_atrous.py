@@ -74,7 +74,7 @@ class Variant:
         stages: with ``dyn_rows``, k > 1 lets triton's pipeliner prefetch the next tap
             rows into shared memory (cp.async, k−1 rows ahead; ~60 KB per stage at 8×32),
             trading occupancy for latency hiding.
-        rows: k > 1 (2 or 4) gives each thread k pixels of one column, 2^i rows apart,
+        rows: k > 1 (2, 4 or 8) gives each thread k pixels of one column, 2^i rows apart,
             so that at level i they share tap rows: one load of a neighbour serves up to
             k pixels (5·(k+4)/k loads per pixel instead of 25). The tile's BLOCK_H rows
             are then base rows, and the tap columns are a runtime loop.
@@ -103,8 +103,8 @@ class Variant:
             raise ValueError(f"Variant.stripe must be an integer >= 0, got {self.stripe!r}")
         if not (isinstance(self.stages, int) and self.stages >= 1) or (self.stages > 1 and not self.dyn_rows):
             raise ValueError(f"Variant.stages must be 1, or > 1 with dyn_rows, got {self.stages!r}")
-        if self.rows not in (1, 2, 4):
-            raise ValueError(f"Variant.rows must be 1, 2 or 4, got {self.rows!r}")
+        if self.rows not in (1, 2, 4, 8):
+            raise ValueError(f"Variant.rows must be 1, 2, 4 or 8, got {self.rows!r}")
         if self.rows > 1 and (self.dyn_rows or self.stripe or self.stages > 1):
             raise ValueError("Variant.rows > 1 has its own tap loop and order: no dyn_rows, stripe or stages")
 
@@ -462,7 +462,7 @@ if _HAVE_TRITON:
         WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         ROWS: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
     ):  # fmt: skip
-        """One level as _level_kernel computes it, each thread owning ROWS (2 or 4) pixels
+        """One level as _level_kernel computes it, each thread owning ROWS (2, 4 or 8) pixels
         of a column at rows y, y + s, … (s = step): their 5 tap rows overlap, so the
         ROWS + 4 distinct rows of each tap column are loaded once and every load serves
         all the pixels it is a tap of (held in registers, not re-read through L1).
@@ -477,25 +477,42 @@ if _HAVE_TRITON:
         xc = tl.minimum(xs, W - 1)
         cb, gb, to_next, unscale, rn, rx = _level_setup(c_ptr, g_ptr, coef_ptr, level, b, H, W, scb, sgb, VEC)
 
-        # the stacked pixels k = 0 … 3 (those ≥ ROWS are copies of pixel 0, never used)
-        y1 = y0 + step
+        # the stacked pixels k = 0 … 7 (those ≥ ROWS are copies of pixel 0, never used)
+        y1 = y0 + 1 * step
         y2 = y0 + 2 * step
         y3 = y0 + 3 * step
+        y4 = y0 + 4 * step
+        y5 = y0 + 5 * step
+        y6 = y0 + 6 * step
+        y7 = y0 + 7 * step
         A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2 = _pixel(cb, gb, tl.minimum(y0, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
         B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
         C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
         D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
+        E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
+        F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
+        G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
+        H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
         if ROWS > 1:
             B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = _pixel(cb, gb, tl.minimum(y1, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
         if ROWS > 2:
             C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = _pixel(cb, gb, tl.minimum(y2, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
             D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = _pixel(cb, gb, tl.minimum(y3, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+        if ROWS > 4:
+            E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2 = _pixel(cb, gb, tl.minimum(y4, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+            F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2 = _pixel(cb, gb, tl.minimum(y5, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+            G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = _pixel(cb, gb, tl.minimum(y6, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+            H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = _pixel(cb, gb, tl.minimum(y7, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
 
         z = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
         a0, a1, a2, ad = z, z, z, z
         b0, b1, b2, bd = z, z, z, z
         c0, c1, c2, cd = z, z, z, z
         d0, d1, d2, dd = z, z, z, z
+        r0, r1, r2, rd = z, z, z, z
+        s0, s1, s2, sd = z, z, z, z
+        t0, t1, t2, td = z, z, z, z
+        u0, u1, u2, ud = z, z, z, z
         for ix in tl.range(0, 5):
             xq = tl.minimum(tl.maximum(xc + (ix - 2) * step, 0), W - 1)
             lx = _log2_b3(ix - 2)
@@ -506,6 +523,10 @@ if _HAVE_TRITON:
                 b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
                 c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
                 d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                r0, r1, r2, rd = _stack_tap(m, 4, ROWS, lx, r0, r1, r2, rd, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
 
         # one store per stacked pixel (triton has no lists of tiles to loop over)
         _epilogue(a0, a1, a2, ad, y0, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
@@ -514,6 +535,11 @@ if _HAVE_TRITON:
         if ROWS > 2:
             _epilogue(c0, c1, c2, cd, y2, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
             _epilogue(d0, d1, d2, dd, y3, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
+        if ROWS > 4:
+            _epilogue(r0, r1, r2, rd, y4, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
+            _epilogue(s0, s1, s2, sd, y5, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
+            _epilogue(t0, t1, t2, td, y6, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
+            _epilogue(u0, u1, u2, ud, y7, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
 
     @triton.jit
     def _pack_kernel(

@@ -307,7 +307,7 @@ class TriangleBVH:
         self.variant: str | None = None  # traversal (see VARIANTS); None: the device's default
         self.width: int | None = None  # wide-node width of "wavefront"/"sweep"; None: the device's default
         self.dense: bool | None = None  # their masked (sync-free) leaf tests; None: off on CPU, on elsewhere
-        self.compile = False  # their slab tests through torch.compile (``compile: true``)
+        self.compile = False  # their slab and triangle tests through torch.compile (``compile: true``)
         self._wide: dict = {}  # width -> WideBVH, collapsed on first use
 
     @functools.cached_property
@@ -333,6 +333,15 @@ class TriangleBVH:
             from torchpt.geometry.bvh_wide import compiled_slab_test
             self._slab = compiled_slab_test()
         return self._slab
+
+    def _compiled_leaf(self):
+        """The compiled triangle test of the wavefront traversals when ``compile`` is set, else None."""
+        if not self.compile:
+            return None
+        if getattr(self, "_leaf", None) is None:
+            from torchpt.geometry.bvh_wide import compiled_leaf_test
+            self._leaf = compiled_leaf_test()
+        return self._leaf
 
     def wide(self, width: int) -> "WideBVH":
         """The ``width``-wide collapse of the tree (built once per width)."""
@@ -371,7 +380,7 @@ class TriangleBVH:
             w = width or self.width or default_width(o.device)
             best_t, best_j, best_b = wavefront_query(self, self.wide(w), o, d, t_max, any_hit,
                                                      probe=variant == "wavefront", dense=self.dense,
-                                                     slab=self._compiled_slab())
+                                                     slab=self._compiled_slab(), leaf=self._compiled_leaf())
             return self._finish(best_t, best_j, best_b, t_max)
         if variant == "masked":
             best_t, best_j, best_b = self._query_masked(o, d, t_max, any_hit)

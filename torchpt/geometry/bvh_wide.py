@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import torch
 
 from torchpt.compiling import compiled_or_eager
+from torchpt.geometry import kernels
 
 INF = float("inf")
 
@@ -247,8 +248,31 @@ def compiled_slab_test():
     return compiled_or_eager(functools.partial(_slab_test, fused=True), "the BVH slab test")
 
 
+def _leaf_test(tri_rows, o, d, lr, j, is_tri, best_t, watertight: bool):
+    """Rays ``lr`` (n,) against leaf-order triangles ``j`` (n,) (rows of ``tri_rows``
+    (T, 9)): t (n,) where strictly nearer than the ray's ``best_t``, else inf, and the
+    triangle ids (entries that are not triangles, ``is_tri`` False, read triangle 0 and
+    get inf). ``is_tri`` None: every entry is a triangle."""
+    if is_tri is not None:
+        j = torch.where(is_tri, j, 0)
+    r = tri_rows.index_select(0, j)
+    test = kernels.ray_triangle_watertight if watertight else kernels.ray_triangle
+    t, _, _ = test(o.index_select(0, lr), d.index_select(0, lr), r[:, 0:3], r[:, 3:6], r[:, 6:9])
+    # Degenerate triangles have NaN rows in ``tri_rows``, so their t is inf.
+    ok = t < best_t.index_select(0, lr)
+    if is_tri is not None:
+        ok &= is_tri
+    return torch.where(ok, t, INF), j
+
+
+def compiled_leaf_test():
+    """:func:`_leaf_test` through torch.compile (``compile: true``): the gathers and the
+    ~40 elementwise passes of the triangle test become one kernel; eager if that fails."""
+    return compiled_or_eager(_leaf_test, "the BVH triangle test")
+
+
 def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None,
-                    any_hit: bool = False, probe: bool = True, dense: bool | None = None, slab=None):
+                    any_hit: bool = False, probe: bool = True, dense: bool | None = None, slab=None, leaf=None):
     """Closest (or any) hit of rays o, d (N, 3) through ``wide``, triangles of ``tris``.
 
     ``tris`` is the :class:`~torchpt.geometry.bvh.TriangleBVH` (its ``_tri`` test and
@@ -258,7 +282,8 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     records winners with a scatter instead of compacting them: two host syncs per step
     fewer, for some wasted triangle tests. ``slab`` replaces :func:`_slab_test`, e.g. by
     :func:`compiled_slab_test` (one fused kernel instead of ~20 passes over (W, pairs)
-    tensors; the same hits).
+    tensors; the same hits), and ``leaf`` replaces :func:`_leaf_test`, e.g. by
+    :func:`compiled_leaf_test`.
     """
     from torchpt.geometry.bvh import _no_hits
     N = o.shape[0]
@@ -282,6 +307,7 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     # Culling bound: best t for closest hit; for any-hit it drops to 0 once a ray has a hit.
     bound = best_t if not any_hit else best_t.clone()
     slab = slab or _slab_test
+    leaf = leaf or _leaf_test
 
     def leaf_hits(lr, is_tri, j):
         """Test rays ``lr`` against leaf-order triangles ``j``; lower best t, record the winners.
@@ -290,17 +316,9 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
         else a mask, with the non-triangle entries tested against triangle 0 and ignored
         (no host sync: the GPU way).
         """
-        if is_tri is not None:
-            j = torch.where(is_tri, j, 0)
-        t, _, _ = tris._tri(o.index_select(0, lr), d.index_select(0, lr), j)
-        # Strictly nearer than the best so far (or t_max); degenerate triangles have NaN
-        # rows in ``tri_rows``, so their t is inf.
-        ok = t < best_t.index_select(0, lr)
-        if is_tri is not None:
-            ok &= is_tri
-        t = torch.where(ok, t, INF)
+        t, j = leaf(tris.tri_rows, o, d, lr, j, is_tri, best_t, tris.watertight)
         best_t.scatter_reduce_(0, lr, t, "amin")
-        won = ok & (t == best_t.index_select(0, lr))  # ties: any one of the equal hits
+        won = (t < INF) & (t == best_t.index_select(0, lr))  # ties: any one of the equal hits
         if is_tri is None:
             w = _nonzero(won)
             rw = lr.index_select(0, w)
