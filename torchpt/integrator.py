@@ -41,7 +41,7 @@ from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
-from torchpt.sampling import SampleStream, orthonormal_frame
+from torchpt.sampling import SampleStream, orthonormal_frame, uniform_from_key
 from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.materials.registry import COLUMNS
@@ -200,6 +200,9 @@ class PathTracer:
         if settings.compile:
             self._scatter_rows = compiled_or_eager(self._scatter_rows)
             self._mis_weight_of_hit = compiled_or_eager(self._mis_weight_of_hit)
+            self._hash = compiled_or_eager(uniform_from_key, "the random-number hash")
+        else:
+            self._hash = None
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.
@@ -323,7 +326,7 @@ class PathTracer:
                 order = torch.argsort(route)
                 counts = torch.bincount(route, minlength=terminate + 1).tolist()
                 rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)
-                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
+                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype, self._hash)
                 starts = [0]
                 for c in counts:
                     starts.append(starts[-1] + c)
@@ -358,7 +361,7 @@ class PathTracer:
                 u_rr = u[keep, 3]
                 alive = None
             else:
-                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
+                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype, self._hash)
                 if len(plan.bsdf_kinds) == 1:
                     # One scattering type: shade every row, no grouping at all.
                     k = plan.bsdf_kinds[0]

@@ -322,7 +322,7 @@ class LightSampler:
                 self.prim_col[m] = torch.arange(k, device=device)
             self.cull_prim = self.cull_prim.to(device)
             self.plane_n, self.plane_off = plane_n.to(device, dtype), plane_off.to(device, dtype)
-            self.plane_bit = (2.0 ** torch.arange(P, device=device)).to(dtype)
+            self.plane_bit = 2 ** torch.arange(P, device=device)  # int64 weights of the facing bits
             self.code_base = torch.tensor(bases, dtype=torch.int64, device=device)
             self.face_pmf = torch.stack(pmf_rows).to(device, dtype)
             self.alias_prob = torch.stack(prob_rows).to(device, dtype)
@@ -337,12 +337,14 @@ class LightSampler:
     def _face_row(self, p: torch.Tensor, slot: torch.Tensor) -> torch.Tensor:
         """Table row (N,) of culled group ``slot`` (N,) for points p (N, 3): which planes face p."""
         C, P = self.plane_off.shape
-        # One small matmul gives every plane's signed distance; few groups, few planes.
-        dist = (p @ self.plane_n.reshape(C * P, 3).T - self.plane_off.reshape(C * P)).reshape(-1, C, P)
+        n, off = self.plane_n, self.plane_off  # (C, P, 3), (C, P)
         if C > 1:
-            dist = dist.gather(1, slot[:, None, None].expand(-1, 1, P))
-        # The facing bits weighted by 2^j through one small matmul (exact in float).
-        code = ((dist[:, 0] > 0).to(self.plane_bit.dtype) @ self.plane_bit).long()
+            n, off = n.index_select(0, slot), off.index_select(0, slot)  # (N, P, 3), (N, P)
+        # Signed distances to the P planes spelled out per component, and the facing bits
+        # summed: elementwise work and a short row sum, which compile: true fuses (two
+        # matmuls here ran as cuBLAS calls and a slow reduction kernel on an H100).
+        dist = p[:, 0:1] * n[..., 0] + p[:, 1:2] * n[..., 1] + p[:, 2:3] * n[..., 2] - off  # (N, P)
+        code = ((dist > 0).long() * self.plane_bit).sum(-1)
         return rows(self.code_base, slot) + code
 
     def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:

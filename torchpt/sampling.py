@@ -109,12 +109,25 @@ class SampleStream:
             else (lambda t: None if t is None else t[index])
         return SampleStream.from_key(take(self.key), self.seed, take(self.sample), take(self.pixel), self.strata)
 
-    def uniform(self, bounce: int, dims: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        base = _mix(self.key, (bounce * 0x9E3779B9 + 0x632BE5AB) & _MASK)
-        u = _unit_float(_h32(base[:, None] ^ _dim_salts(dims, self.key.device)), dtype)
+    def uniform(self, bounce: int, dims: int, dtype: torch.dtype = torch.float32, hash_fn=None) -> torch.Tensor:
+        """(N, dims) in [0, 1). ``hash_fn`` replaces :func:`uniform_from_key` (the
+        integrator passes it compiled under ``compile: true``: ~30 integer passes over
+        (N, dims) become one kernel)."""
+        dev = self.key.device
+        salt = _on_device(f"bounce{bounce}", lambda: torch.tensor([_s32(bounce * 0x9E3779B9 + 0x632BE5AB)],
+                                                                  dtype=torch.int32), dev)
+        u = (hash_fn or uniform_from_key)(self.key, salt, _dim_salts(dims, dev), dtype)
         if self.strata and bounce in self.strata:
             u = stratify(u, self.seed, self.sample, self.pixel, bounce, self.strata[bounce])
         return u
+
+
+def uniform_from_key(key: torch.Tensor, salt: torch.Tensor, dim_salts: torch.Tensor,
+                     dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(N, D) floats in [0, 1) from stream keys (N,) int32, a bounce's salt (1,) int32 and
+    the dimensions' salts (D,) int32: the hash behind :meth:`SampleStream.uniform`."""
+    base = _h32(key ^ salt)
+    return _unit_float(_h32(base[:, None] ^ dim_salts), dtype)
 
 
 def pixel_key(seed: int, pixel: torch.Tensor) -> torch.Tensor:

@@ -75,3 +75,20 @@ def test_ray_queries_compile_only_where_measured_faster():
     b.add_cube(trs((0, 3, 0), (0, 0, 0), (1, 1, 1)), m)
     assert make_intersector(b.build(), "auto", compiled=True).dense
     assert not make_intersector(b.build(), "auto", compiled=False).dense
+
+
+def test_compiled_random_hash_draws_the_same_numbers():
+    # compile: true runs the per-bounce hash compiled; int32 products must wrap exactly as
+    # eager ones do, or every path after the first bounce would change.
+    from torchpt.compiling import compiled_or_eager
+    from torchpt.sampling import SampleStream, uniform_from_key
+
+    key = torch.randint(-2**31, 2**31 - 1, (5000,), dtype=torch.int32, generator=torch.Generator().manual_seed(3))
+    stream = SampleStream.from_key(key)
+    fused = compiled_or_eager(uniform_from_key)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        for bounce, dims in ((1, 7), (5, 4), (2, 7)):
+            assert torch.equal(stream.uniform(bounce, dims, torch.float32, fused), stream.uniform(bounce, dims))
+    u = stream.uniform(3, 7)
+    assert 0.0 <= float(u.min()) and float(u.max()) < 1.0 and abs(float(u.mean()) - 0.5) < 0.01

@@ -153,12 +153,12 @@ class Variant:
 
 #: The variant :func:`torchpt.denoise.atrous` runs (``backend='auto'`` on CUDA or
 #: ``'triton'``); ``scripts/check_denoise_fast_cuda.py`` prints the best one for the GPU
-#: it runs on. On an H100 (2026-12-17) this one was the fastest of eight and passed the
-#: edge suite: 0.80 ms for 5 levels at 1080p against 2.89 ms for the previous default
-#: (``il-8x32w4-dyn``) in the same run. Planar layout, one tile row of 128 columns, four
-#: pixels per thread stacked 2^i rows apart so that they share tap rows (10 neighbour
-#: loads per pixel instead of 25), 80 registers.
-DEFAULT_VARIANT = Variant.parse("pl-1x128w4-r4")
+#: it runs on. On an H100 (2026-12-17 12:30 UTC) this one was the fastest of eight and
+#: passed the edge suite: 0.68 ms for 5 levels at 1080p against 0.80 ms for the previous
+#: default (``pl-1x128w4-r4``) in the same run. Planar layout, one tile row of 128
+#: columns, eight pixels per thread stacked 2^i rows apart so that they share tap rows
+#: (7.5 neighbour loads per pixel instead of 25), 168 registers, no spills.
+DEFAULT_VARIANT = Variant.parse("pl-1x128w4-r8")
 
 
 @contextlib.contextmanager
