@@ -6,7 +6,8 @@ build passes ``check_invariants``; closest hits agree (identical hit masks, t to
 relative, triangle ids equal except exact ties; Triton vs torch: at most 2 rays per
 100k may differ, from FMA rounding at shared edges);
 any-hit agrees; ``make_intersector(scene, 'auto')`` picks Triton. Every torch traversal
-(``--variants``, default: wavefront and sweep at widths 4 and 8, and masked) is checked
+(``--variants``, default: wavefront and sweep at widths 4 and 8, masked, and sweep at
+width 8 with ``compile: true``'s fused tests, ``sweep:8:compile``) is checked
 against brute force (closest and any-hit, on a subsample) and against the device's
 default traversal (all rays), and timed. Prints PASS/FAIL per check and exits non-zero
 on any FAIL.
@@ -52,8 +53,8 @@ def main():
     ap.add_argument("--res", type=int, default=512)
     ap.add_argument("--brute", type=int, default=16384, help="rays checked against brute force")
     ap.add_argument("--meshes", default="bunny.obj,dragon_48k.ply")
-    ap.add_argument("--variants", default="wavefront:4,wavefront:8,sweep:4,sweep:8,masked",
-                    help="torch traversals to check, VARIANT[:WIDTH] (see bvh.VARIANTS)")
+    ap.add_argument("--variants", default="wavefront:4,wavefront:8,sweep:4,sweep:8,masked,sweep:8:compile",
+                    help="torch traversals to check, VARIANT[:WIDTH[:compile]] (see bvh.VARIANTS)")
     a = ap.parse_args()
     dev = torch.device(a.device)
     if dev.type == "cuda" and not torch.cuda.is_available():
@@ -116,19 +117,27 @@ def main():
             n = o.shape[0]
             variants = []
             for v in a.variants.split(","):
-                name, _, width = v.partition(":")
+                name, _, rest = v.partition(":")
+                width, _, flag = rest.partition(":")
                 acc = copy.copy(tor)  # same tree, same spheres; only the traversal differs
                 acc.tris = copy.copy(tor.tris)
                 acc.tris.variant, acc.tris.width = name, int(width) if width else None
+                # ":compile": the slab and triangle tests through torch.compile (compile: true),
+                # whose FMAs may move a grazing ray as Triton's do: the Triton tolerance.
+                fused = flag == "compile"
+                acc.tris.compile = fused
                 variants.append((f"torch {v}", acc))
                 h = acc.closest_hit(o, d)
-                r = compare_hits(h_tor, h)
-                report(f"{mesh} {kind} torch {v} == torch default (closest)", r["ok"], str(r))
-                r = compare_hits(h_bf, h.select(sub))
-                report(f"{mesh} {kind} torch {v} == brute (closest, subsample)", r["ok"], str(r))
+                for ref_name, ref_h in (("torch default", h_tor), ("brute", h_bf)):
+                    r = compare_hits(ref_h, h if ref_h is h_tor else h.select(sub))
+                    m = r["n"]
+                    ok = (r["mask_diff"] <= 2e-5 * m + (ref_h is h_bf) and r["t_rel"] <= 1e-5
+                          and r["id_diff_not_tie"] <= 2e-5 * m + (ref_h is h_bf)) if fused else r["ok"]
+                    report(f"{mesh} {kind} torch {v} == {ref_name} (closest{'' if ref_h is h_tor else ', subsample'})",
+                           ok, str(r))
                 a_v = acc.any_hit(o, d, tm)
-                report(f"{mesh} {kind} torch {v} any-hit == brute", torch.equal(a_bf, a_v[sub]),
-                       f"{int((a_bf != a_v[sub]).sum())} differ")
+                n_diff = int((a_bf != a_v[sub]).sum())
+                report(f"{mesh} {kind} torch {v} any-hit == brute", n_diff <= (1 if fused else 0), f"{n_diff} differ")
             for name, q in [("torch", tor), ("triton", tri)] + variants:
                 sync()
                 t0 = time.perf_counter()
