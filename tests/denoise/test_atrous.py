@@ -430,12 +430,3 @@ def test_import_pulls_in_nothing_of_the_tracer():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "ok"
-
-
-def test_unrolled_channel_sum_equals_the_reduction():
-    # backend='compile' on a GPU spells the channel sums out (one fused kernel per level)
-    from torchpt.denoise.functional import _channel_sqsum
-
-    d = torch.randn(2, 9, 5, 7, dtype=torch.float64)
-    torch.testing.assert_close(_channel_sqsum(d, True), _channel_sqsum(d, False), rtol=1e-14, atol=0)
-    assert _channel_sqsum(d, True).shape == (2, 1, 5, 7)

@@ -199,18 +199,6 @@ def _is_tracing() -> bool:
 # ---------------------------------------------------------------------------------------
 
 
-def _channel_sqsum(d: torch.Tensor, unrolled: bool) -> torch.Tensor:
-    """Σ_c d_c² over dim 1 (B×C×H×W → B×1×H×W). ``unrolled`` spells the sum out per
-    channel: all-pointwise work, which inductor fuses with the rest of the level into one
-    GPU kernel (a channel reduction per tap became a reduction kernel per tap)."""
-    if not unrolled:
-        return (d * d).sum(dim=1, keepdim=True)
-    e = d[:, 0:1] * d[:, 0:1]
-    for k in range(1, d.shape[1]):
-        e = e + d[:, k : k + 1] * d[:, k : k + 1]
-    return e
-
-
 def atrous_level(
     color: torch.Tensor,
     geometry: torch.Tensor,
@@ -268,9 +256,6 @@ def atrous_level(
     else:
         rows = max(1, min(h, _BAND_PIXELS // max(1, w * b)))
 
-    # Under compile on a GPU only: the CPU's C++ backend fuses the channel sums already,
-    # and compiled 3× slower unrolled (68 s → 209 s at 64×80, L = 3).
-    unrolled = _is_tracing() and color.device.type != "cpu"
     outs, dens, vars_ = [], [], []
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
@@ -291,10 +276,10 @@ def atrous_level(
         vnum = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype) if vp is not None else None
         for dy, dx, hq in TAPS:
             d = view(fp, dy, dx) - f_c
-            e = _channel_sqsum(d, unrolled)
+            e = (d * d).sum(dim=1, keepdim=True)
             if cf_c is not None:
                 dc = view(cfp, dy, dx) - cf_c
-                ec = dc.abs() * li_c if use_var else _channel_sqsum(dc, unrolled)
+                ec = dc.abs() * li_c if use_var else (dc * dc).sum(dim=1, keepdim=True)
                 if m_c is not None:
                     # An invalid centre has no colour to compare; valid neighbours are
                     # then weighted by geometry alone.
