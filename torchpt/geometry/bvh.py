@@ -325,23 +325,16 @@ class TriangleBVH:
         test = kernels.ray_triangle_watertight if self.watertight else kernels.ray_triangle
         return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
 
-    def _compiled_slab(self):
-        """The compiled slab test of the wavefront traversals when ``compile`` is set, else None."""
+    def _compiled(self, test: str):
+        """The compiled ``"slab"`` or ``"leaf"`` (triangle) test of the wavefront traversals
+        when ``compile`` is set, else None; built once per tree."""
         if not self.compile:
             return None
-        if getattr(self, "_slab", None) is None:
-            from torchpt.geometry.bvh_wide import compiled_slab_test
-            self._slab = compiled_slab_test()
-        return self._slab
-
-    def _compiled_leaf(self):
-        """The compiled triangle test of the wavefront traversals when ``compile`` is set, else None."""
-        if not self.compile:
-            return None
-        if getattr(self, "_leaf", None) is None:
-            from torchpt.geometry.bvh_wide import compiled_leaf_test
-            self._leaf = compiled_leaf_test()
-        return self._leaf
+        built = self.__dict__.setdefault("_compiled_tests", {})
+        if test not in built:
+            from torchpt.geometry import bvh_wide
+            built[test] = {"slab": bvh_wide.compiled_slab_test, "leaf": bvh_wide.compiled_leaf_test}[test]()
+        return built[test]
 
     def wide(self, width: int) -> "WideBVH":
         """The ``width``-wide collapse of the tree (built once per width)."""
@@ -380,7 +373,7 @@ class TriangleBVH:
             w = width or self.width or default_width(o.device)
             best_t, best_j, best_b = wavefront_query(self, self.wide(w), o, d, t_max, any_hit,
                                                      probe=variant == "wavefront", dense=self.dense,
-                                                     slab=self._compiled_slab(), leaf=self._compiled_leaf())
+                                                     slab=self._compiled("slab"), leaf=self._compiled("leaf"))
             return self._finish(best_t, best_j, best_b, t_max)
         if variant == "masked":
             best_t, best_j, best_b = self._query_masked(o, d, t_max, any_hit)
