@@ -92,3 +92,26 @@ def test_compiled_random_hash_draws_the_same_numbers():
             assert torch.equal(stream.uniform(bounce, dims, torch.float32, fused), stream.uniform(bounce, dims))
     u = stream.uniform(3, 7)
     assert 0.0 <= float(u.min()) and float(u.max()) < 1.0 and abs(float(u.mean()) - 0.5) < 0.01
+
+
+def test_compiled_sphere_test_gives_the_same_hits():
+    # On GPUs compile: true runs the sphere test compiled, with the object-space transform
+    # spelled out per component (fused) instead of an einsum (a cuBLAS call per query).
+    from torchpt.geometry.accel_testing import random_rays
+    from torchpt.geometry.intersect import SphereSet, _to_objects
+
+    b = SceneBuilder("balls")
+    m = b.add_material("diffuse", color=0.5)
+    for k in range(5):
+        b.add_sphere(trs((k - 2.0, 0.3 * k, 0.0), (10.0 * k, 20.0, 0.0), (0.8, 0.5 + 0.1 * k, 0.6)), m)
+    scene = b.build()
+    eager, fused = SphereSet.from_scene(scene), SphereSet.from_scene(scene)
+    fused.compile()
+    o, d = random_rays(torch.tensor([-4.0, -2, -2]), torch.tensor([4.0, 3, 2]), 16384, seed=2)
+    A = eager.A
+    torch.testing.assert_close(_to_objects(A, o, True), _to_objects(A, o, False), rtol=1e-6, atol=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        (t0, i0), (t1, i1) = eager.closest(o, d), fused.closest(o, d)
+    assert int((i0 >= 0).sum()) > 100 and torch.equal(i0, i1)
+    torch.testing.assert_close(t1, t0, rtol=1e-5, atol=1e-6)  # fused rounding; a grazing ray moves ~1e-7

@@ -9,6 +9,8 @@ loop over objects).
 
 from __future__ import annotations
 
+import functools
+
 from typing import Protocol
 
 import torch
@@ -33,11 +35,21 @@ def _empty_hits(n: int, device, dtype) -> HitBatch:
                     bary=torch.zeros(n, 2, device=device, dtype=dtype))
 
 
-def _spheres_closest(A, b, o, d):
+def _to_objects(A, v, spelled: bool):
+    """A (S, 3, 3) applied to v (n, 3): (n, S, 3). ``spelled`` writes the products out
+    per component, elementwise work that torch.compile fuses with the sphere test (an
+    einsum there stays a cuBLAS call per query: ~100 µs each for 4M rays on an H100);
+    eagerly the einsum's one matmul is faster."""
+    if not spelled:
+        return torch.einsum("sij,nj->nsi", A, v)
+    return v[:, None, 0:1] * A[None, :, :, 0] + v[:, None, 1:2] * A[None, :, :, 1] + v[:, None, 2:3] * A[None, :, :, 2]
+
+
+def _spheres_closest(A, b, o, d, spelled: bool = False):
     """Rays o, d (n, 3) against the spheres x = A^-1 (u - b), |u| = 0.5 (A (S, 3, 3), b (S, 3)):
     (t (n,), sphere index (n,) or -1)."""
-    o_obj = torch.einsum("sij,nj->nsi", A, o) + b
-    d_obj = torch.einsum("sij,nj->nsi", A, d)
+    o_obj = _to_objects(A, o, spelled) + b
+    d_obj = _to_objects(A, d, spelled)
     t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
     tmin, arg = t.min(dim=1)
     return tmin, torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1))
@@ -63,7 +75,7 @@ class SphereSet:
 
     def compile(self) -> None:
         """``compile: true``: run the test through torch.compile (one kernel)."""
-        self._test = compiled_or_eager(_spheres_closest, "the sphere test")
+        self._test = compiled_or_eager(functools.partial(_spheres_closest, spelled=True), "the sphere test")
 
     def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rays (N, 3) -> (t (N,), local sphere index (N,) int64, -1 on a miss)."""
