@@ -1,8 +1,9 @@
 # Next-event estimation against the naive tracer on one GPU, the three scenes of the
 # target, in about four minutes on an H100 (the 16384-spp references dominate).
 # The reference's own noise adds ~1.5 % to the relMSE of nee at 256 spp (a 4096-spp
-# reference added ~6 %, and so understated the better estimator's gain). The ladder goes to 512 spp, where a render's fixed cost
-# (~45 ms of launch-bound setup and first bounces on an H100) weighs less than at 256.
+# reference added ~6 %, and so understated the better estimator's gain). The ladder
+# goes to 512 spp, where a render's fixed cost (~45 ms of launch-bound setup and first
+# bounces on an H100) weighs less than at 256.
 #   torchpt bench --config configs/bench/gpu-nee.yaml
 name: gpu-nee
 device: cuda

@@ -321,9 +321,7 @@ class TriangleBVH:
 
     def _tri(self, o, d, j):
         """(t, b1, b2) of rays o, d (..., 3) against leaf-order triangles j (...), e.g. (n, 1, 3) and (n, L)."""
-        r = self.tri_rows.index_select(0, j.reshape(-1)).view(*j.shape, 9)
-        test = kernels.ray_triangle_watertight if self.watertight else kernels.ray_triangle
-        return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
+        return kernels.ray_triangle_rows(o, d, self.tri_rows, j, self.watertight)
 
     def _compiled(self, test: str):
         """The compiled ``"slab"`` or ``"leaf"`` (triangle) test of the wavefront traversals

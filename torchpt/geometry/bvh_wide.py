@@ -255,9 +255,7 @@ def _leaf_test(tri_rows, o, d, lr, j, is_tri, best_t, watertight: bool):
     get inf). ``is_tri`` None: every entry is a triangle."""
     if is_tri is not None:
         j = torch.where(is_tri, j, 0)
-    r = tri_rows.index_select(0, j)
-    test = kernels.ray_triangle_watertight if watertight else kernels.ray_triangle
-    t, _, _ = test(o.index_select(0, lr), d.index_select(0, lr), r[:, 0:3], r[:, 3:6], r[:, 6:9])
+    t, _, _ = kernels.ray_triangle_rows(o.index_select(0, lr), d.index_select(0, lr), tri_rows, j, watertight)
     # Degenerate triangles have NaN rows in ``tri_rows``, so their t is inf.
     ok = t < best_t.index_select(0, lr)
     if is_tri is not None:

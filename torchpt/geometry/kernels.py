@@ -53,6 +53,16 @@ def ray_triangle(o: torch.Tensor, d: torch.Tensor, v0: torch.Tensor, e1: torch.T
     return torch.where(ok, t, float("inf")), torch.where(ok, b1, 0.0), torch.where(ok, b2, 0.0)
 
 
+def ray_triangle_rows(o: torch.Tensor, d: torch.Tensor, tri_rows: torch.Tensor, j: torch.Tensor, watertight: bool
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rays o, d (..., 3) against the triangles ``j`` (...) of ``tri_rows`` (T, 9): their
+    corners (``watertight``: :func:`ray_triangle_watertight`) or v0, e1, e2
+    (:func:`ray_triangle`), one row each. Returns (t, b1, b2) of shape (...)."""
+    r = tri_rows.index_select(0, j.reshape(-1)).view(*j.shape, 9)
+    test = ray_triangle_watertight if watertight else ray_triangle
+    return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
+
+
 def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """Nearest t > 0 where o + t d meets the sphere |x| = 0.5 (object space), else inf.
 
