@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # What this project still has to measure on one GPU, in one call of the device budget
-# (about 6 minutes on a fresh machine): NEE vs naive on cornell with and without
-# `compile: true` (issue 6's target scene), then one traced 4M-path batch of each
+# (about 9 minutes on a fresh machine): NEE vs naive on cornell with and without
+# `compile: true` (issue 6's target scene), the denoiser's fused default and torch paths
+# (issue 3), then one traced 4M-path batch of each
 # compiled integrator, per stage. Only a few files come back from the device, so the
 # outputs are written elsewhere and packed into $OUT/results.tar.gz after every step (a
 # timeout keeps what was done). The longer scripts (gpu_accel_denoise.sh,
@@ -11,6 +12,10 @@ pack_results
 step bench-nee-cornell 330 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
   --variants naive nee naive-compile nee-compile --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8
+pack
+step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants pl-1x128w4-r8,pl-1x128w4-r4 \
+  --budget-s 190 --compile-s 150 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
+sed -n '/^## E/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
 pack
 for integ in nee naive; do
   step "prof-$integ" 90 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \

@@ -395,6 +395,42 @@ class TestTorchPaths:
             want, _, _ = Fn.atrous_level(c, geom, 4, color_scale=torch.tensor(sc[0]))
             torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 
+    @pytest.mark.parametrize("mode", ["plain", "albedo", "nonfinite", "variance", "grad"])
+    def test_tap_grid_level_matches_per_tap_loop(self, monkeypatch, mode):
+        """What compile/export trace (one reduction over a 5x5 tap grid of strided views)
+        equals the per-tap loop, in every mode the level has, gradients included."""
+        from torchpt.denoise import functional as Fn
+
+        c, n, x = inputs(B=2, H=13, W=21, seed=4)
+        kw = dict(levels=3, **PHI)
+        if mode == "albedo":
+            kw["albedo"] = torch.rand_like(c) + 0.05
+        if mode == "nonfinite":
+            c = c.clone()
+            c[0, :, 3, 4] = float("nan")
+            c[1, 1, 7, 9] = float("inf")
+        if mode == "variance":
+            kw["variance"] = torch.rand_like(c[:, :1]) * 0.1
+        if mode == "grad":
+            c = c.clone().requires_grad_()
+
+        def run(grid: bool):
+            monkeypatch.setattr(Fn, "_is_tracing", lambda: grid)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", NonFiniteInputWarning)
+                out = atrous(c, n, x, backend="torch", **kw)
+            if mode != "grad":
+                return out, None
+            (g,) = torch.autograd.grad((out * torch.linspace(0, 1, out.numel()).view_as(out)).sum(), c)
+            return out, g
+
+        want, want_g = run(False)
+        got, got_g = run(True)
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+        if mode == "grad":
+            torch.testing.assert_close(got_g, want_g, rtol=1e-4, atol=1e-6)
+
     def test_compile_backend_falls_back_to_eager(self, monkeypatch):
         from torchpt.denoise import functional as Fn
 

@@ -251,8 +251,10 @@ def atrous_level(
     mp = F.pad(mask, (pad, pad, pad, pad), mode="replicate") if mask is not None else None
     vp = F.pad(variance, (pad, pad, pad, pad), mode="replicate") if variance is not None else None
 
-    if grad or _is_tracing() or color.device.type != "cpu":
-        rows = h  # one band: autograd/compile want a simple graph, GPUs want big kernels
+    if _is_tracing():
+        return _level_tap_grid(color, cp, fp, cfp, mp, vp, step, use_var, li_c_full=lum_inv_scale)
+    if grad or color.device.type != "cpu":
+        rows = h  # one band: autograd wants a simple graph, GPUs want big kernels
     else:
         rows = max(1, min(h, _BAND_PIXELS // max(1, w * b)))
 
@@ -308,6 +310,62 @@ def atrous_level(
     if len(outs) == 1:
         return outs[0], dens[0], (vars_[0] if vars_ else None)
     return torch.cat(outs, 2), torch.cat(dens, 2), (torch.cat(vars_, 2) if vars_ else None)
+
+
+def _tap_grid(t: torch.Tensor, step: int, h: int, w: int) -> torch.Tensor:
+    """The 25 taps of a replicate-padded B×C×(h+4s)×(w+4s) tensor as one B×C×5×5×h×w
+    strided view (no copy): [..., 2+dy, 2+dx, y, x] = t[..., 2s + y + dy·s, 2s + x + dx·s]."""
+    t = t.contiguous()  # F.pad's output already is; strides then follow from the shape
+    b, ch, hp, wp = t.shape
+    return t.as_strided((b, ch, 5, 5, h, w), (ch * hp * wp, hp * wp, step * wp, step, wp, 1))
+
+
+def _level_tap_grid(color, cp, fp, cfp, mp, vp, step: int, use_var: bool, li_c_full):
+    """:func:`atrous_level` on the padded tensors, as reductions over a 5×5 tap grid.
+
+    Under torch.compile / export: the taps are a strided view of each padded input and
+    the channel sums are spelled out over those views, so that inductor can make a level
+    one reduction kernel over the 25 taps (den, the colour numerators and the variance
+    share it) instead of ~6 full-image passes per tap. Same maths and order of terms per
+    tap as the per-tap loop; the sums over taps are reductions (their float order may
+    differ in the last bits). Shapes as in :func:`atrous_level`.
+    """
+    b, nc, h, w = color.shape
+    pad = 2 * step
+    h_grid = torch.tensor(B3_WEIGHTS, dtype=color.dtype, device=color.device)
+    h_grid = (h_grid[:, None] * h_grid[None, :])[None]  # 1×5×5 (×h×w by broadcasting)
+
+    def centre(t: torch.Tensor) -> torch.Tensor:
+        return t[:, :, pad : pad + h, pad : pad + w, None, None].movedim((-2, -1), (2, 3))
+
+    def sq_dist(t: torch.Tensor) -> torch.Tensor:  # B×5×5×h×w: Σ_channels (t_q − t_p)²
+        grid, c0 = _tap_grid(t, step, h, w), centre(t)
+        e = None
+        for k in range(t.shape[1]):
+            d = grid[:, k] - c0[:, k]
+            e = d * d if e is None else e + d * d
+        return e
+
+    e = sq_dist(fp)
+    if cfp is not None:
+        if use_var:
+            ec = (_tap_grid(cfp, step, h, w)[:, 0] - centre(cfp)[:, 0]).abs() * li_c_full[:, 0, None, None]
+        else:
+            ec = sq_dist(cfp)
+        if mp is not None:
+            ec = ec * centre(mp)[:, 0]
+        e = e + ec
+    wq = torch.exp(-e) * h_grid[..., None, None]
+    if mp is not None:
+        wq = wq * _tap_grid(mp, step, h, w)[:, 0]
+    den = wq.sum((1, 2))
+    c_grid = _tap_grid(cp, step, h, w)
+    num = torch.stack([(wq * c_grid[:, k]).sum((1, 2)) for k in range(nc)], 1)
+    safe = den.clamp_min(1e-30)[:, None]
+    var = None
+    if vp is not None:
+        var = ((wq * wq * _tap_grid(vp, step, h, w)[:, 0]).sum((1, 2)))[:, None] / (safe * safe)
+    return num / safe, den[:, None], var
 
 
 def _replicate_pad_into(fp: torch.Tensor, pad: int, h: int, w: int) -> None:
