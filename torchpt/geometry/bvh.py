@@ -513,7 +513,14 @@ class BVHIntersector:
         if origin.shape[0] == 0:
             return hit
         if self.tris is not None:
-            hit = self._run(origin, direction, t_max, True)[1] >= 0
+            occluded = getattr(self.tris, "occluded", None)  # a kernel's mask-only any-hit
+            if occluded is None:
+                hit = self._run(origin, direction, t_max, True)[1] >= 0
+            else:
+                c = self.chunk
+                parts = [occluded(origin[i:i + c], direction[i:i + c], t_max[i:i + c])
+                         for i in range(0, origin.shape[0], c)]
+                hit = parts[0] if len(parts) == 1 else torch.cat(parts)
         if self.spheres is not None:
             hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
         return hit

@@ -175,8 +175,23 @@ class TritonTriangles:
     def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False,
               block: int = 128, num_warps: int = 4) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Same contract as :meth:`torchpt.geometry.bvh.TriangleBVH.query`."""
+        out_t, out_j, out_b = self._launch(o, d, t_max, any_hit, block, num_warps)
+        j = out_j.long()
+        hit = j >= 0
+        tri = torch.where(hit, self.prim_index[j.clamp_min(0)], -1)
+        t = torch.where(hit, out_t, float("inf")).to(o.dtype)
+        return t, tri, out_b.to(o.dtype)
+
+    def occluded(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: some triangle lies within (0, t_max) of the ray. The any-hit kernel
+        alone, without the id gather and conversions that :meth:`query` finishes with
+        (shadow rays need only this mask)."""
+        return self._launch(o, d, t_max, True)[1] >= 0
+
+    def _launch(self, o, d, t_max, any_hit: bool, block: int = 128, num_warps: int = 4):
+        """The kernel: leaf-order (t (N,) float32, triangle (N,) int32 or -1, bary (N, 2))."""
         N = o.shape[0]
-        dev, dt = o.device, o.dtype
+        dev = o.device
         o32 = o.to(torch.float32).contiguous()
         d32 = d.to(torch.float32).contiguous()
         tm = (torch.full((N,), float("inf"), device=dev) if t_max is None else t_max.to(torch.float32)).contiguous()
@@ -190,11 +205,7 @@ class TritonTriangles:
             _bvh_kernel[grid](o32, d32, tm, self.nodes, self.left, self.lstart, self.lcount, self.v,
                               stk, stkt, out_t, out_j, out_b, N, D=self.D, MAX_LEAF=self.bvh.max_leaf,
                               ANY_HIT=bool(any_hit), BLOCK=block, num_warps=num_warps)
-        j = out_j.long()
-        hit = j >= 0
-        tri = torch.where(hit, self.prim_index[j.clamp_min(0)], -1)
-        t = torch.where(hit, out_t, float("inf")).to(dt)
-        return t, tri, out_b.to(dt)
+        return out_t, out_j, out_b
 
 
 class TritonBVHIntersector:
