@@ -509,4 +509,4 @@ class PathTracer:
         if origin.shape[0] == 0:
             return radiance
         blocked = self.accel.any_hit(origin, direction, t_max)
-        return radiance.index_add(0, path, contrib * (~blocked)[:, None].to(contrib.dtype))
+        return radiance.index_add(0, path, torch.where(blocked[:, None], 0.0, contrib))
