@@ -13,14 +13,14 @@ step bench-nee-cornell 290 python -m torchpt bench --config configs/bench/gpu-ne
   --variants naive nee naive-compile nee-compile --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8
 pack
+step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants pl-1x128w4-r8 \
+  --budget-s 170 --compile-s 110 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
+sed -n '/^## E/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
+pack
 for integ in nee naive; do
   step "prof-$integ" 75 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \
     --paths 4194304 --compile --stages --out "$OUT/prof" > "$OUT/profile_$integ.txt" 2>&1
   grep -E "^(wall|device|sync)" "$OUT/profile_$integ.txt"
   pack
 done
-step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants pl-1x128w4-r8 \
-  --budget-s 170 --compile-s 110 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
-sed -n '/^## E/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
-pack
 ls -la "$RESULTS/results.tar.gz"
