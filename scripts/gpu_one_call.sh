@@ -9,12 +9,13 @@
 # gpu_render_nee.sh) run more.
 source scripts/gpu_lib.sh
 pack_results
-step bench-nee-cornell 290 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
+step bench-nee-cornell 250 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
   --variants naive nee naive-compile nee-compile --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8
 pack
+LEFT=$(( ${DEADLINE:-400} - SECONDS - 15 )); [ "$LEFT" -gt 170 ] && LEFT=170
 step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants pl-1x128w4-r8 \
-  --budget-s 170 --compile-s 110 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
+  --budget-s "$LEFT" --compile-s 60 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## E/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
 pack
 for integ in nee naive; do
