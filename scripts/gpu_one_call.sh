@@ -9,8 +9,9 @@
 # gpu_render_nee.sh) run more.
 source scripts/gpu_lib.sh
 pack_results
+# NEE_VARIANTS="naive-compile nee-compile": the matched pair alone, for a short call.
 step bench-nee-cornell 250 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
-  --variants naive nee naive-compile nee-compile --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
+  --variants ${NEE_VARIANTS:-naive nee naive-compile nee-compile} --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8
 pack
 LEFT=$(( ${DEADLINE:-400} - SECONDS - 15 )); [ "$LEFT" -gt 170 ] && LEFT=170
