@@ -32,7 +32,7 @@ VIEWS = {"aten::view", "aten::slice", "aten::select", "aten::unsqueeze", "aten::
 
 
 def count(scene_name: str, integrator: str, compile_: bool, resolution: int, depth: int,
-          masked_shadows: bool | None = None) -> tuple[int, dict, list]:
+          masked_shadows: bool | None = None, timed: int = 0) -> tuple[int, dict, list]:
     PathTracer.MASKED_SHADOWS = masked_shadows
     scene = torchpt.load_scene(scene_name)
     scene.camera.width = scene.camera.height = resolution
@@ -41,6 +41,15 @@ def count(scene_name: str, integrator: str, compile_: bool, resolution: int, dep
     pixel, sample = torch.arange(n), torch.zeros(n, dtype=torch.int64)
     for _ in range(2):  # warm-up (and compile)
         tracer.trace(pixel, sample, True)
+    if timed:
+        import time
+        times = []
+        for _ in range(timed):
+            t0 = time.perf_counter()
+            tracer.trace(pixel, sample, True)
+            times.append(time.perf_counter() - t0)
+        print(f"wall per batch: {1e3 * sorted(times)[len(times) // 2]:.1f} ms (median of {timed}, "
+              f"{torch.get_num_threads()} thread(s))")
     with torch.profiler.profile() as prof:
         tracer.trace(pixel, sample, True)
 
@@ -69,9 +78,15 @@ def main() -> None:
     ap.add_argument("--depth", type=int, default=8)
     ap.add_argument("--masked-shadows", type=int, choices=(0, 1), default=None,
                     help="1: shadow rays masked, as on GPUs; 0: compacted (the CPU default)")
+    ap.add_argument("--time", type=int, default=0, metavar="N",
+                    help="also print the median wall time of N warm batches (with --threads 1 the "
+                         "work per op is negligible at the default size: host dispatch alone)")
+    ap.add_argument("--threads", type=int, default=None)
     a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
     masked = None if a.masked_shadows is None else bool(a.masked_shadows)
-    total, stages, ops = count(a.scene, a.integrator, a.compile, a.resolution, a.depth, masked)
+    total, stages, ops = count(a.scene, a.integrator, a.compile, a.resolution, a.depth, masked, a.time)
     print(f"{a.scene} {a.integrator}{' compile' if a.compile else ''}"
           f"{'' if masked is None else ' masked' if masked else ' compacted'}: {total} operations")
     for k, v in sorted(stages.items(), key=lambda kv: -kv[1]):
