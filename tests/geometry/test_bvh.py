@@ -177,6 +177,24 @@ class TestTraversal:
         a = BVHIntersector(soup_scene).closest_hit(o, d)
         b = BVHIntersector(soup_scene, chunk=128).closest_hit(o, d)
         assert torch.equal(a.t, b.t) and torch.equal(a.prim, b.prim)
+        # A triangle set with a mask-only any-hit (the Triton kernel's occluded) is
+        # chunked the same way.
+        tm = torch.rand(300, generator=torch.Generator().manual_seed(3)) * (hi - lo).norm()
+        chunked = BVHIntersector(soup_scene, chunk=128)
+        tris = chunked.tris
+        calls = []
+
+        class MaskOnly:
+            def query(self, *args):
+                return tris.query(*args)
+
+            def occluded(self, o_, d_, t_):
+                calls.append(o_.shape[0])
+                return tris.query(o_, d_, t_, True)[1] >= 0
+
+        chunked.tris = MaskOnly()
+        assert torch.equal(chunked.any_hit(o, d, tm), BVHIntersector(soup_scene).any_hit(o, d, tm))
+        assert calls == [128, 128, 44]
 
 
 class TestSelection:

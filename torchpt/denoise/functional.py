@@ -252,7 +252,7 @@ def atrous_level(
     vp = F.pad(variance, (pad, pad, pad, pad), mode="replicate") if variance is not None else None
 
     if _is_tracing():
-        return _level_tap_grid(color, cp, fp, cfp, mp, vp, step, use_var, li_c_full=lum_inv_scale)
+        return _level_tap_grid(color, cp, fp, cfp, mp, vp, step, use_var, lum_inv_scale)
     if grad or color.device.type != "cpu":
         rows = h  # one band: autograd wants a simple graph, GPUs want big kernels
     else:
@@ -320,7 +320,7 @@ def _tap_grid(t: torch.Tensor, step: int, h: int, w: int) -> torch.Tensor:
     return t.as_strided((b, ch, 5, 5, h, w), (ch * hp * wp, hp * wp, step * wp, step, wp, 1))
 
 
-def _level_tap_grid(color, cp, fp, cfp, mp, vp, step: int, use_var: bool, li_c_full):
+def _level_tap_grid(color, cp, fp, cfp, mp, vp, step: int, use_var: bool, lum_inv_scale):
     """:func:`atrous_level` on the padded tensors, as reductions over a 5×5 tap grid.
 
     Under torch.compile / export: the taps are a strided view of each padded input and
@@ -328,7 +328,9 @@ def _level_tap_grid(color, cp, fp, cfp, mp, vp, step: int, use_var: bool, li_c_f
     one reduction kernel over the 25 taps (den, the colour numerators and the variance
     share it) instead of ~6 full-image passes per tap. Same maths and order of terms per
     tap as the per-tap loop; the sums over taps are reductions (their float order may
-    differ in the last bits). Shapes as in :func:`atrous_level`.
+    differ in the last bits). cp, fp, cfp, mp, vp: the padded colour, features, colour
+    features, mask and variance of :func:`atrous_level` (the last three may be None);
+    other arguments and the result as there.
     """
     b, nc, h, w = color.shape
     pad = 2 * step
@@ -349,7 +351,7 @@ def _level_tap_grid(color, cp, fp, cfp, mp, vp, step: int, use_var: bool, li_c_f
     e = sq_dist(fp)
     if cfp is not None:
         if use_var:
-            ec = (_tap_grid(cfp, step, h, w)[:, 0] - centre(cfp)[:, 0]).abs() * li_c_full[:, 0, None, None]
+            ec = (_tap_grid(cfp, step, h, w)[:, 0] - centre(cfp)[:, 0]).abs() * lum_inv_scale[:, 0, None, None]
         else:
             ec = sq_dist(cfp)
         if mp is not None:

@@ -487,11 +487,18 @@ class BVHIntersector:
         return None if self.tris is None else self.tris.bvh
 
     def _run(self, o, d, t_max, any_hit):
-        outs = [self.tris.query(o[i:i + self.chunk], d[i:i + self.chunk],
-                                None if t_max is None else t_max[i:i + self.chunk], any_hit)
-                for i in range(0, o.shape[0], self.chunk)]
+        return self._chunked(lambda o_, d_, t_: self.tris.query(o_, d_, t_, any_hit), o, d, t_max)
+
+    def _chunked(self, fn, o, d, t_max):
+        """fn(o, d, t_max) over chunks of ``chunk`` rays, its outputs (a tensor or a tuple
+        of them) concatenated."""
+        c = self.chunk
+        outs = [fn(o[i:i + c], d[i:i + c], None if t_max is None else t_max[i:i + c])
+                for i in range(0, o.shape[0], c)]
         if len(outs) == 1:
             return outs[0]
+        if isinstance(outs[0], torch.Tensor):
+            return torch.cat(outs)
         return tuple(torch.cat(x) for x in zip(*outs))
 
     def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor):
@@ -517,10 +524,7 @@ class BVHIntersector:
             if occluded is None:
                 hit = self._run(origin, direction, t_max, True)[1] >= 0
             else:
-                c = self.chunk
-                parts = [occluded(origin[i:i + c], direction[i:i + c], t_max[i:i + c])
-                         for i in range(0, origin.shape[0], c)]
-                hit = parts[0] if len(parts) == 1 else torch.cat(parts)
+                hit = self._chunked(occluded, origin, direction, t_max)
         if self.spheres is not None:
             hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
         return hit
