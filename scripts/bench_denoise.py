@@ -275,7 +275,7 @@ def main(argv=None) -> int:
         coef = triton_atrous.coefficients(Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 0.5, 8, device)
         tv = triton_atrous.DEFAULT_VARIANT
         cw, gw, _ = triton_atrous.pack(c, n, x, None, coef, 1e-3, tv.layout, False)
-        wk = torch.empty_like(cw)
+        wk = triton_atrous.partner(cw)
     lvl_levels = range(8) if (cuda or not args.quick) else [0, 3, 7]
     for i in lvl_levels:
         s = 2**i

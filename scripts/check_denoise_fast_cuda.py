@@ -89,6 +89,10 @@ VARIANTS = [
     "pl-1x128w4-r4",
     "pl-8x32w4-r2",
     "il-4x32w4-r4",
+    "pl-1x128w4-r8",
+    "rp-1x128w4-r8",
+    "rp-1x64w2-r8",
+    "rp-1x128w4-r4",
 ]
 DRY_VARIANTS = ["il-vec-8x32w4", "pl-8x32w4-dyn"]
 
@@ -266,7 +270,7 @@ def stage_variants(names, data, dev, args, budget, res):
                 row["call_ms"] = med(lambda: atrous(cr, nr, xr, levels=L, backend="triton"), dev, args)
                 row["kernels_ms"] = med(lambda: T.atrous_fused(cr, nr, xr, None, coef, albedo_eps=1e-3, count=False, variant=v), dev, args)
                 cw, gw, _ = T.pack(cr, nr, xr, None, coef, 1e-3, v.layout, False)
-                k = T.run_level(v, cw, gw, coef, min(1, L - 1), mask=False, work=torch.empty_like(cw))
+                k = T.run_level(v, cw, gw, coef, min(1, L - 1), mask=False, work=T.partner(cw))
                 row["n_regs"] = getattr(k, "n_regs", None)
                 row["n_spills"] = getattr(k, "n_spills", None)
                 row["px_per_thread"] = v.block_h * v.block_w / (32 * v.num_warps)
@@ -319,7 +323,7 @@ def per_level_triton(v, c, n, x, dev, args):
     coef = T.coefficients(Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 0.5, 8, dev)
     with torch.no_grad():
         cw, gw, _ = T.pack(c, n, x, None, coef, 1e-3, v.layout, False)
-        wk = torch.empty_like(cw)
+        wk = T.partner(cw)
         return [med(lambda: T.run_level(v, cw, gw, coef, i, mask=False, work=wk), dev, args) for i in range(args.max_level + 1)]
 
 

@@ -52,7 +52,11 @@ except Exception:  # pragma: no cover - depends on the environment
 __all__ = ["available", "Variant", "DEFAULT_VARIANT", "use_variant", "Coefficients", "coefficients", "atrous_fused"]
 
 _DISABLE_ENV = "TORCHPT_DENOISE_NO_TRITON"
-_LAYOUTS = ("planar", "interleaved")
+_LAYOUTS = ("planar", "interleaved", "rowplanar")
+# Channels of one image row in the row-planar working buffer: colour sets A and B (4 each,
+# the two ping-pong partners), then the guide (6).
+_RP_CHANNELS = 14
+_RP_GUIDE = 8
 _LOG2E = 1.4426950408889634
 # Tile of the pack kernel (one pass over the inputs; its shape hardly matters).
 _PACK_BLOCK = (8, 64, 4)
@@ -65,7 +69,8 @@ class Variant:
     Attributes:
         block_h, block_w: tile of one program (powers of two).
         num_warps: warps per program.
-        layout: working buffers ``"planar"`` or ``"interleaved"`` (see the module doc).
+        layout: working buffers ``"planar"``, ``"interleaved"`` or ``"rowplanar"`` (see
+            the module doc; ``"rowplanar"`` only with ``rows`` > 1).
         vec: read a pixel's channels with one 128-bit load (``interleaved`` only).
         dyn_rows: the 5 tap rows as a runtime loop instead of fully unrolled 25 taps
             (less code and fewer live registers; the centre tap is then not skipped).
@@ -107,11 +112,13 @@ class Variant:
             raise ValueError(f"Variant.rows must be 1, 2, 4 or 8, got {self.rows!r}")
         if self.rows > 1 and (self.dyn_rows or self.stripe or self.stages > 1):
             raise ValueError("Variant.rows > 1 has its own tap loop and order: no dyn_rows, stripe or stages")
+        if self.layout == "rowplanar" and self.rows == 1:
+            raise ValueError("Variant.layout='rowplanar' needs rows > 1 (the stacked-rows kernel)")
 
     @property
     def name(self) -> str:
         """Short name, e.g. ``il-vec-8x32w4``; :meth:`parse` reads it back."""
-        s = ("il" if self.layout == "interleaved" else "pl") + ("-vec" if self.vec else "")
+        s = {"interleaved": "il", "planar": "pl", "rowplanar": "rp"}[self.layout] + ("-vec" if self.vec else "")
         s += f"-{self.block_h}x{self.block_w}w{self.num_warps}"
         if self.dyn_rows:
             s += "-dyn"
@@ -128,7 +135,7 @@ class Variant:
         """Inverse of :attr:`name`."""
         parts = name.strip().split("-")
         try:
-            layout = {"il": "interleaved", "pl": "planar"}[parts[0]]
+            layout = {"il": "interleaved", "pl": "planar", "rp": "rowplanar"}[parts[0]]
             rest = parts[1:]
             vec = bool(rest) and rest[0] == "vec"
             rest = rest[1:] if vec else rest
@@ -282,6 +289,36 @@ if _HAVE_TRITON:
         c0, c1, c2, m = _load4(cb, y, x, W, scy, scx, scc, VEC, 4, 0, 4 if HAS_MASK else 3)
         n0, n1, n2, _u = _load4(gb, y, x, W, sgy, sgx, sgc, VEC, 8, 0, 3)
         x0, x1, x2, _v = _load4(gb, y, x, W, sgy, sgx, sgc, VEC, 8, XCH, 3)
+        return c0, c1, c2, m, n0, n1, n2, x0, x1, x2
+
+    @triton.jit
+    def _pixel_rows(
+        cb, gb, y, x, W, scy, scx, scc, sgy, sgx, sgc,
+        VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr,
+        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
+    ):  # fmt: skip
+        """_pixel for the stacked-rows kernel. With RP_PITCH > 0 the buffers are row-planar
+        (an image row holds every channel's RP_PITCH values in turn, the guide RP_GOFF
+        channels after the colour): one 64-bit address then serves all 9–10 loads, whose
+        channel offsets are immediates, and a warp's load of one channel is still one
+        contiguous run of a row."""
+        if RP_PITCH > 0:
+            p = cb + (y * RP_ROW + x).to(tl.int64)
+            c0 = tl.load(p)
+            c1 = tl.load(p + RP_PITCH)
+            c2 = tl.load(p + 2 * RP_PITCH)
+            if HAS_MASK:
+                m = tl.load(p + 3 * RP_PITCH)
+            else:
+                m = c0
+            n0 = tl.load(p + RP_GOFF * RP_PITCH)
+            n1 = tl.load(p + (RP_GOFF + 1) * RP_PITCH)
+            n2 = tl.load(p + (RP_GOFF + 2) * RP_PITCH)
+            x0 = tl.load(p + (RP_GOFF + 3) * RP_PITCH)
+            x1 = tl.load(p + (RP_GOFF + 4) * RP_PITCH)
+            x2 = tl.load(p + (RP_GOFF + 5) * RP_PITCH)
+        else:
+            c0, c1, c2, m, n0, n1, n2, x0, x1, x2 = _pixel(cb, gb, y, x, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)
         return c0, c1, c2, m, n0, n1, n2, x0, x1, x2
 
     @triton.jit
@@ -461,6 +498,7 @@ if _HAVE_TRITON:
         VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
         WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         ROWS: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
+        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
     ):  # fmt: skip
         """One level as _level_kernel computes it, each thread owning ROWS (2, 4 or 8) pixels
         of a column at rows y, y + s, … (s = step): their 5 tap rows overlap, so the
@@ -485,7 +523,7 @@ if _HAVE_TRITON:
         y5 = y0 + 5 * step
         y6 = y0 + 6 * step
         y7 = y0 + 7 * step
-        A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2 = _pixel(cb, gb, tl.minimum(y0, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+        A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2 = _pixel_rows(cb, gb, tl.minimum(y0, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
         B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
         C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
         D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
@@ -494,15 +532,15 @@ if _HAVE_TRITON:
         G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
         H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2
         if ROWS > 1:
-            B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = _pixel(cb, gb, tl.minimum(y1, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+            B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = _pixel_rows(cb, gb, tl.minimum(y1, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
         if ROWS > 2:
-            C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = _pixel(cb, gb, tl.minimum(y2, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
-            D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = _pixel(cb, gb, tl.minimum(y3, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+            C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = _pixel_rows(cb, gb, tl.minimum(y2, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
+            D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = _pixel_rows(cb, gb, tl.minimum(y3, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
         if ROWS > 4:
-            E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2 = _pixel(cb, gb, tl.minimum(y4, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
-            F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2 = _pixel(cb, gb, tl.minimum(y5, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
-            G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = _pixel(cb, gb, tl.minimum(y6, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
-            H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = _pixel(cb, gb, tl.minimum(y7, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+            E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2 = _pixel_rows(cb, gb, tl.minimum(y4, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
+            F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2 = _pixel_rows(cb, gb, tl.minimum(y5, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
+            G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = _pixel_rows(cb, gb, tl.minimum(y6, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
+            H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = _pixel_rows(cb, gb, tl.minimum(y7, H - 1), xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
 
         z = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
         a0, a1, a2, ad = z, z, z, z
@@ -518,7 +556,7 @@ if _HAVE_TRITON:
             lx = _log2_b3(ix - 2)
             for m in tl.static_range(ROWS + 4):
                 yq = tl.minimum(tl.maximum(y0 + (m - 2) * step, 0), H - 1)
-                e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel(cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK)  # fmt: skip
+                e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel_rows(cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
                 a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
                 b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
                 c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
@@ -648,16 +686,40 @@ def _host_table(pc: float, pn: float, px: float, decay: float, levels: int, devi
     return torch.tensor(rows, dtype=torch.float32).to(device)
 
 
+def _rp_pitch(w: int) -> int:
+    """Row-planar channel pitch: the width rounded up to 128 (a new pitch compiles anew)."""
+    return -(-w // 128) * 128
+
+
 def _workspace(b: int, h: int, w: int, layout: str, device) -> tuple[torch.Tensor, torch.Tensor]:
-    """(colour B×4×H×W, guide B×6×H×W) as views over planar or interleaved float32 storage."""
+    """(colour B×4×H×W, guide B×6×H×W) as views over planar, interleaved or row-planar
+    float32 storage. Row-planar: one B×H×14×pitch buffer, colour set A at channels 0–3,
+    its ping-pong partner B (:func:`partner`) at 4–7, the guide at 8–13."""
     if layout == "interleaved":
         c = torch.empty((b, h, w, 4), device=device, dtype=torch.float32).permute(0, 3, 1, 2)
         g = torch.empty((b, h, w, 8), device=device, dtype=torch.float32).permute(0, 3, 1, 2)
         return c, g
+    if layout == "rowplanar":
+        buf = torch.empty((b, h, _RP_CHANNELS, _rp_pitch(w)), device=device, dtype=torch.float32)
+        return buf[:, :, 0:4, :w].permute(0, 2, 1, 3), buf[:, :, _RP_GUIDE : _RP_GUIDE + 6, :w].permute(0, 2, 1, 3)
     return (
         torch.empty((b, 4, h, w), device=device, dtype=torch.float32),
         torch.empty((b, 6, h, w), device=device, dtype=torch.float32),
     )
+
+
+def _is_rowplanar(t: torch.Tensor) -> bool:
+    return t.dim() == 4 and t.stride(2) == _RP_CHANNELS * t.stride(1) and t.stride(3) == 1
+
+
+def partner(cw: torch.Tensor) -> torch.Tensor:
+    """A working colour buffer for the next level: a new one, or in the row-planar layout
+    the other colour set of the same rows."""
+    if not _is_rowplanar(cw):
+        return torch.empty_like(cw)
+    pitch = cw.stride(1)
+    # sets A and B start at channels 0 and 4 of batch 0, row 0
+    return cw.as_strided(cw.shape, cw.stride(), 4 * pitch - cw.storage_offset())
 
 
 def _tiles(h: int, w: int, bh: int, bw: int) -> int:
@@ -703,6 +765,13 @@ def run_level(v: Variant, cw, gw, coef: Coefficients, level: int, *, mask: bool,
     if v.rows > 1:
         step = 2**level
         n_base = _stack_base_rows(h, step, v.rows)
+        rp_row = rp_pitch = rp_goff = 0
+        if v.layout == "rowplanar":
+            if not (_is_rowplanar(cw) and _is_rowplanar(gw) and cw.stride() == wt.stride()):
+                raise ValueError("rowplanar variant: cw, gw and work must be views of one row-planar workspace (pack, partner)")
+            rp_pitch = cw.stride(1)
+            rp_row = cw.stride(2)
+            rp_goff = (gw.storage_offset() - cw.storage_offset()) // rp_pitch
         return _level_rows_kernel[(triton.cdiv(n_base, v.block_h) * triton.cdiv(w, v.block_w), b)](
             cw, gw, wt, o, a, coef.table,
             h, w, level, step, n_base, float(albedo_eps),
@@ -710,7 +779,8 @@ def run_level(v: Variant, cw, gw, coef: Coefficients, level: int, *, mask: bool,
             a.stride(0), sac, a.stride(2), a.stride(3),
             VEC=v.vec, XCH=4 if v.layout == "interleaved" else 3, HAS_MASK=mask, X_RATIO=coef.x_ratio,
             WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
-            ROWS=v.rows, BLOCK_H=v.block_h, BLOCK_W=v.block_w, num_warps=v.num_warps,
+            ROWS=v.rows, BLOCK_H=v.block_h, BLOCK_W=v.block_w, RP_ROW=rp_row, RP_PITCH=rp_pitch, RP_GOFF=rp_goff,
+            num_warps=v.num_warps,
         )  # fmt: skip
     return _level_kernel[(_tiles(h, w, v.block_h, v.block_w), b)](
         cw, gw, wt, o, a, coef.table,
@@ -756,14 +826,14 @@ def atrous_fused(
     if nc != 3 or normal.shape[1] != 3 or position.shape[1] != 3 or levels < 1:
         raise ValueError("the fused path needs 3-channel colour, normal and position and L >= 1")
     cw, gw, cnt = pack(color, normal, position, albedo, coef, albedo_eps, v.layout, count)
-    spare = torch.empty_like(cw) if levels > 1 else None  # ping-pong partner of cw
+    spare = partner(cw) if levels > 1 else None  # ping-pong partner of cw
     outs = []
     cur = cw
     for i in range(levels):
         last = i == levels - 1
         dst = None
         if not last:
-            dst = torch.empty_like(cw) if return_levels else (spare if cur is cw else cw)
+            dst = spare if cur is cw else cw
         out = torch.empty((b, 3, h, w), device=color.device, dtype=color.dtype) if (last or return_levels) else None
         run_level(v, cur, gw, coef, i, mask=i == 0, work=dst, out=out, albedo=albedo, albedo_eps=albedo_eps)
         if out is not None:
