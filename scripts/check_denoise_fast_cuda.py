@@ -93,6 +93,8 @@ VARIANTS = [
     "rp-1x128w4-r8",
     "rp-1x64w2-r8",
     "rp-1x128w4-r4",
+    "rp-1x128w4-r8-sym",
+    "rp-1x64w2-r8-sym",
 ]
 DRY_VARIANTS = ["il-vec-8x32w4", "pl-8x32w4-dyn"]
 
@@ -584,6 +586,7 @@ def main(argv=None) -> int:
                 stage_graph(best, cr, nr, xr, dev, args, res)
                 with T.use_variant(best), torch.no_grad():
                     res["best_call_nowarn_ms"] = med(lambda: atrous(cr, nr, xr, levels=args.levels, backend="triton", warn_nonfinite=False), dev, args)
+                print(f"  {best}: atrous(..., warn_nonfinite=False) {res['best_call_nowarn_ms']:.3f} ms per call (no host sync)", flush=True)
         else:
             lv = {}
         # ---------------------------------------------------------------- E, F

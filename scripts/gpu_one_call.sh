@@ -15,9 +15,9 @@ step bench-nee-cornell 250 python -m torchpt bench --config configs/bench/gpu-ne
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8
 pack
 LEFT=$(( ${DEADLINE:-400} - SECONDS - 15 )); [ "$LEFT" -gt 170 ] && LEFT=170
-step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants ${DENOISE_VARIANTS:-pl-1x128w4-r8,rp-1x128w4-r8,rp-1x64w2-r8} \
+step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants ${DENOISE_VARIANTS:-pl-1x128w4-r8,rp-1x128w4-r8,rp-1x128w4-r8-sym,rp-1x64w2-r8-sym} \
   --budget-s "$LEFT" --compile-s 60 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
-sed -n '/^## E/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
+sed -n '/^## D/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
 pack
 for integ in nee naive; do
   step "prof-$integ" 75 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \

@@ -17,8 +17,8 @@ needs_triton = pytest.mark.skipif(importlib.util.find_spec("triton") is None, re
 # Every code path of the kernels: both layouts, scalar and vector loads, unrolled and
 # runtime tap rows (pipelined or not), stripe order with a narrower last stripe, 1 to 4
 # pixels per thread, stacks of 2, 4 and 8 rows (a 13-row image at step 4: one partial
-# super-row), the row-planar workspace (widths 19 and 21 under a 128 pitch), tiles larger
-# than the image.
+# super-row), the row-planar workspace (widths 19 and 21 under a 128 pitch), the symmetric
+# dx = 0 column, tiles larger than the image.
 INTERPRET_VARIANTS = [
     "il-vec-8x32w4",
     "il-8x32w4",
@@ -31,6 +31,9 @@ INTERPRET_VARIANTS = [
     "pl-2x8w1-r8",
     "rp-2x8w1-r8",
     "rp-4x8w1-r2",
+    "rp-2x8w1-r8-sym",
+    "pl-4x8w1-r4-sym",
+    "rp-4x8w1-r2-sym",
 ]
 
 _CODE = r"""
@@ -102,7 +105,7 @@ def test_variant_names_round_trip():
     [
         dict(block_h=12), dict(num_warps=3), dict(layout="nhwc"), dict(layout="planar", vec=True), dict(stripe=-1),
         dict(stages=2), dict(stages=0, dyn_rows=True), dict(rows=3), dict(rows=2, dyn_rows=True), dict(rows=4, stripe=2),
-        dict(layout="rowplanar"), dict(layout="rowplanar", vec=True, rows=4),
+        dict(layout="rowplanar"), dict(layout="rowplanar", vec=True, rows=4), dict(sym=True),
     ],
 )
 def test_variant_rejects_bad_fields(bad):

@@ -83,6 +83,11 @@ class Variant:
             so that at level i they share tap rows: one load of a neighbour serves up to
             k pixels (5·(k+4)/k loads per pixel instead of 25). The tile's BLOCK_H rows
             are then base rows, and the tap columns are a runtime loop.
+        sym: with rows > 1, the dx = 0 tap column of the levels without the validity mask
+            (every level but the first) is computed from the stacked pixels themselves:
+            two stacked pixels 1 or 2 rows of the stack apart are each other's taps with
+            the same weight, computed once (13 of the 200 weights at rows = 8), and the
+            centre tap (weight 9/64) needs no exp.
     """
 
     block_h: int = 8
@@ -94,6 +99,7 @@ class Variant:
     stripe: int = 0
     stages: int = 1
     rows: int = 1
+    sym: bool = False
 
     def __post_init__(self) -> None:
         for name in ("block_h", "block_w", "num_warps"):
@@ -112,6 +118,8 @@ class Variant:
             raise ValueError(f"Variant.rows must be 1, 2, 4 or 8, got {self.rows!r}")
         if self.rows > 1 and (self.dyn_rows or self.stripe or self.stages > 1):
             raise ValueError("Variant.rows > 1 has its own tap loop and order: no dyn_rows, stripe or stages")
+        if self.sym and self.rows == 1:
+            raise ValueError("Variant.sym needs rows > 1 (the stacked-rows kernel)")
         if self.layout == "rowplanar" and self.rows == 1:
             raise ValueError("Variant.layout='rowplanar' needs rows > 1 (the stacked-rows kernel)")
 
@@ -128,6 +136,8 @@ class Variant:
             s += f"-p{self.stages}"
         if self.rows > 1:
             s += f"-r{self.rows}"
+        if self.sym:
+            s += "-sym"
         return s
 
     @classmethod
@@ -145,6 +155,8 @@ class Variant:
             for p in rest[1:]:
                 if p == "dyn":
                     kw["dyn_rows"] = True
+                elif p == "sym":
+                    kw["sym"] = True
                 elif p.startswith("s"):
                     kw["stripe"] = int(p[1:])
                 elif p.startswith("p"):
@@ -328,7 +340,32 @@ if _HAVE_TRITON:
         HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
     ):  # fmt: skip
         """Add one tap (neighbour d, p, q with log2 of its B3 weight) to the sums of the
-        centre (c, n, x). The exponent is log2 h − ‖Δx‖² − rn·‖Δn‖² − ‖Δc‖² (see _row)."""
+        centre (c, n, x)."""
+        w = _weight(c0, c1, c2, mc, n0, n1, n2, x0, x1, x2, d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, rn, rx, HAS_MASK, X_RATIO)
+        return a0 + w * d0, a1 + w * d1, a2 + w * d2, den + w
+
+    @triton.jit
+    def _pair(
+        dy: tl.constexpr,
+        ka0, ka1, ka2, kd, k0, k1, k2, kn0, kn1, kn2, kx0, kx1, kx2,
+        ja0, ja1, ja2, jd, j0, j1, j2, jn0, jn1, jn2, jx0, jx1, jx2, rn, rx,
+        X_RATIO: tl.constexpr,
+    ):  # fmt: skip
+        """Stacked pixels k and j = k + dy of one column are each other's taps (dx = 0, dy
+        and −dy): without the validity mask their weight is symmetric, so it is computed
+        once and added to both sums."""
+        w = _weight(k0, k1, k2, k0, kn0, kn1, kn2, kx0, kx1, kx2, j0, j1, j2, j0, jn0, jn1, jn2, jx0, jx1, jx2,
+                    _log2_b3(0) + _log2_b3(dy), rn, rx, False, X_RATIO)  # fmt: skip
+        return ka0 + w * j0, ka1 + w * j1, ka2 + w * j2, kd + w, ja0 + w * k0, ja1 + w * k1, ja2 + w * k2, jd + w
+
+    @triton.jit
+    def _weight(
+        c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
+        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, rn, rx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+    ):  # fmt: skip
+        """Weight h·w of neighbour (d, p, q) for centre (c, n, x): 2 to the power
+        log2 h − ‖Δx‖² − rn·‖Δn‖² − ‖Δc‖² (see _row)."""
         e0 = d0 - c0
         e1 = d1 - c1
         e2 = d2 - c2
@@ -348,7 +385,7 @@ if _HAVE_TRITON:
             w = tl.exp2(t - mc * (e0 * e0 + e1 * e1 + e2 * e2)) * mq
         else:
             w = tl.exp2(t - e0 * e0 - e1 * e1 - e2 * e2)
-        return a0 + w * d0, a1 + w * d1, a2 + w * d2, den + w
+        return w
 
     @triton.jit
     def _level_setup(c_ptr, g_ptr, coef_ptr, level, b, H, W, scb, sgb, VEC: tl.constexpr):
@@ -498,7 +535,7 @@ if _HAVE_TRITON:
         VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
         WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         ROWS: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
-        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
+        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr, SYM: tl.constexpr,
     ):  # fmt: skip
         """One level as _level_kernel computes it, each thread owning ROWS (2, 4 or 8) pixels
         of a column at rows y, y + s, … (s = step): their 5 tap rows overlap, so the
@@ -551,7 +588,12 @@ if _HAVE_TRITON:
         s0, s1, s2, sd = z, z, z, z
         t0, t1, t2, td = z, z, z, z
         u0, u1, u2, ud = z, z, z, z
-        for ix in tl.range(0, 5):
+        # SYM: the dx = 0 column is done after the loop, from the stacked pixels themselves
+        for jx in tl.range(0, 4 if SYM else 5):
+            if SYM:
+                ix = jx + jx // 2  # 0, 1, 3, 4
+            else:
+                ix = jx
             xq = tl.minimum(tl.maximum(xc + (ix - 2) * step, 0), W - 1)
             lx = _log2_b3(ix - 2)
             for m in tl.static_range(ROWS + 4):
@@ -565,6 +607,51 @@ if _HAVE_TRITON:
                 s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
                 t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
                 u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+
+        if SYM:
+            # dx = 0 without the mask (levels ≥ 1): the centre tap (h = 9/64, w = 1), the
+            # pairs of stacked pixels 1 or 2 rows of the stack apart (one weight for two
+            # taps), and the 4 rows above and below the stack, which are loaded.
+            a0, a1, a2, ad = a0 + 0.140625 * A0, a1 + 0.140625 * A1, a2 + 0.140625 * A2, ad + 0.140625
+            if ROWS > 1:
+                b0, b1, b2, bd = b0 + 0.140625 * B0, b1 + 0.140625 * B1, b2 + 0.140625 * B2, bd + 0.140625
+            if ROWS > 2:
+                c0, c1, c2, cd = c0 + 0.140625 * C0, c1 + 0.140625 * C1, c2 + 0.140625 * C2, cd + 0.140625
+                d0, d1, d2, dd = d0 + 0.140625 * D0, d1 + 0.140625 * D1, d2 + 0.140625 * D2, dd + 0.140625
+            if ROWS > 4:
+                r0, r1, r2, rd = r0 + 0.140625 * E0, r1 + 0.140625 * E1, r2 + 0.140625 * E2, rd + 0.140625
+                s0, s1, s2, sd = s0 + 0.140625 * F0, s1 + 0.140625 * F1, s2 + 0.140625 * F2, sd + 0.140625
+                t0, t1, t2, td = t0 + 0.140625 * G0, t1 + 0.140625 * G1, t2 + 0.140625 * G2, td + 0.140625
+                u0, u1, u2, ud = u0 + 0.140625 * H0, u1 + 0.140625 * H1, u2 + 0.140625 * H2, ud + 0.140625
+            if ROWS > 1:
+                a0, a1, a2, ad, b0, b1, b2, bd = _pair(1, a0, a1, a2, ad, A0, A1, A2, An0, An1, An2, Ax0, Ax1, Ax2, b0, b1, b2, bd, B0, B1, B2, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, rn, rx, X_RATIO)  # fmt: skip
+            if ROWS > 2:
+                a0, a1, a2, ad, c0, c1, c2, cd = _pair(2, a0, a1, a2, ad, A0, A1, A2, An0, An1, An2, Ax0, Ax1, Ax2, c0, c1, c2, cd, C0, C1, C2, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, rn, rx, X_RATIO)  # fmt: skip
+                b0, b1, b2, bd, c0, c1, c2, cd = _pair(1, b0, b1, b2, bd, B0, B1, B2, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, c0, c1, c2, cd, C0, C1, C2, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, rn, rx, X_RATIO)  # fmt: skip
+                b0, b1, b2, bd, d0, d1, d2, dd = _pair(2, b0, b1, b2, bd, B0, B1, B2, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, d0, d1, d2, dd, D0, D1, D2, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, rn, rx, X_RATIO)  # fmt: skip
+                c0, c1, c2, cd, d0, d1, d2, dd = _pair(1, c0, c1, c2, cd, C0, C1, C2, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, d0, d1, d2, dd, D0, D1, D2, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, rn, rx, X_RATIO)  # fmt: skip
+            if ROWS > 4:
+                c0, c1, c2, cd, r0, r1, r2, rd = _pair(2, c0, c1, c2, cd, C0, C1, C2, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, r0, r1, r2, rd, E0, E1, E2, En0, En1, En2, Ex0, Ex1, Ex2, rn, rx, X_RATIO)  # fmt: skip
+                d0, d1, d2, dd, r0, r1, r2, rd = _pair(1, d0, d1, d2, dd, D0, D1, D2, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, r0, r1, r2, rd, E0, E1, E2, En0, En1, En2, Ex0, Ex1, Ex2, rn, rx, X_RATIO)  # fmt: skip
+                d0, d1, d2, dd, s0, s1, s2, sd = _pair(2, d0, d1, d2, dd, D0, D1, D2, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, s0, s1, s2, sd, F0, F1, F2, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, rn, rx, X_RATIO)  # fmt: skip
+                r0, r1, r2, rd, s0, s1, s2, sd = _pair(1, r0, r1, r2, rd, E0, E1, E2, En0, En1, En2, Ex0, Ex1, Ex2, s0, s1, s2, sd, F0, F1, F2, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, rn, rx, X_RATIO)  # fmt: skip
+                r0, r1, r2, rd, t0, t1, t2, td = _pair(2, r0, r1, r2, rd, E0, E1, E2, En0, En1, En2, Ex0, Ex1, Ex2, t0, t1, t2, td, G0, G1, G2, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, rn, rx, X_RATIO)  # fmt: skip
+                s0, s1, s2, sd, t0, t1, t2, td = _pair(1, s0, s1, s2, sd, F0, F1, F2, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, t0, t1, t2, td, G0, G1, G2, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, rn, rx, X_RATIO)  # fmt: skip
+                s0, s1, s2, sd, u0, u1, u2, ud = _pair(2, s0, s1, s2, sd, F0, F1, F2, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, u0, u1, u2, ud, H0, H1, H2, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, rn, rx, X_RATIO)  # fmt: skip
+                t0, t1, t2, td, u0, u1, u2, ud = _pair(1, t0, t1, t2, td, G0, G1, G2, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, u0, u1, u2, ud, H0, H1, H2, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, rn, rx, X_RATIO)  # fmt: skip
+            lx = _log2_b3(0)
+            for m in tl.static_range(ROWS + 4):
+                if m < 2 or m >= ROWS + 2:
+                    yq = tl.minimum(tl.maximum(y0 + (m - 2) * step, 0), H - 1)
+                    e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel_rows(cb, gb, yq, xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
+                    a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    r0, r1, r2, rd = _stack_tap(m, 4, ROWS, lx, r0, r1, r2, rd, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
 
         # one store per stacked pixel (triton has no lists of tiles to loop over)
         _epilogue(a0, a1, a2, ad, y0, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
@@ -780,7 +867,7 @@ def run_level(v: Variant, cw, gw, coef: Coefficients, level: int, *, mask: bool,
             VEC=v.vec, XCH=4 if v.layout == "interleaved" else 3, HAS_MASK=mask, X_RATIO=coef.x_ratio,
             WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
             ROWS=v.rows, BLOCK_H=v.block_h, BLOCK_W=v.block_w, RP_ROW=rp_row, RP_PITCH=rp_pitch, RP_GOFF=rp_goff,
-            num_warps=v.num_warps,
+            SYM=v.sym and not mask, num_warps=v.num_warps,
         )  # fmt: skip
     return _level_kernel[(_tiles(h, w, v.block_h, v.block_w), b)](
         cw, gw, wt, o, a, coef.table,
