@@ -303,14 +303,18 @@ def stage_edges(names, dev, args, budget, res):
         try:
             for label, make in edge_cases(dev, args.dry_run):
                 (c, n, x), kw = make()
-                with warnings.catch_warnings(), torch.no_grad(), T.use_variant(name):
-                    warnings.simplefilter("ignore")
+                with warnings.catch_warnings(record=True) as caught, torch.no_grad(), T.use_variant(name):
+                    warnings.simplefilter("always")
                     a = atrous(c, n, x, backend="triton", **kw)
+                    warned_triton = [str(w.message) for w in caught if issubclass(w.category, Fn.NonFiniteInputWarning)]
+                    caught.clear()
                     b = atrous(c, n, x, backend="torch", **kw)
+                    warned_torch = [str(w.message) for w in caught if issubclass(w.category, Fn.NonFiniteInputWarning)]
                 tol = RTOL if c.dtype == torch.float32 else 1e-3  # fp16 output: one ulp of the format
                 e = rel_err(a, b)
-                ok = e <= tol and a.dtype == b.dtype and bool(torch.isfinite(a).all())
-                rec["cases"][label] = {"err": e, "tol": tol, "ok": ok}
+                # the fused path's count (read once its pack kernel is done) is the torch path's
+                ok = e <= tol and a.dtype == b.dtype and bool(torch.isfinite(a).all()) and warned_triton == warned_torch
+                rec["cases"][label] = {"err": e, "tol": tol, "ok": ok, "warnings_match": warned_triton == warned_torch}
             rec["ok"] = all(r["ok"] for r in rec["cases"].values())
         except Exception as e:  # noqa: BLE001
             if failed(rec, e, res):

@@ -88,10 +88,13 @@ def _interpret(code: str, *args: str) -> subprocess.CompletedProcess:
 
 
 @needs_triton
-def test_every_variant_matches_torch_in_interpreter():
-    r = _interpret(_CODE, *INTERPRET_VARIANTS)
+@pytest.mark.parametrize("group", range(0, len(INTERPRET_VARIANTS), 3))
+def test_every_variant_matches_torch_in_interpreter(group):
+    # three variants per interpreter process (each takes ~1 min on 2 cores)
+    names = INTERPRET_VARIANTS[group : group + 3]
+    r = _interpret(_CODE, *names)
     assert r.returncode == 0, r.stdout + r.stderr[-4000:]
-    assert r.stdout.count("PASS") == len(INTERPRET_VARIANTS), r.stdout
+    assert r.stdout.count("PASS") == len(names), r.stdout
 
 
 def test_variant_names_round_trip():
@@ -180,6 +183,24 @@ def test_triton_cuda_matches_torch():
     for name in INTERPRET_VARIANTS:
         with T.use_variant(name):
             torch.testing.assert_close(atrous(c, n, x, levels=6, backend="triton"), b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.cuda
+def test_triton_cuda_counts_nonfinite_pixels():
+    # the count is read on a side stream once the pack kernel is done; it must still be exact
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA")
+    from torchpt.denoise import NonFiniteInputWarning, atrous
+
+    c = torch.rand(2, 3, 40, 50, device="cuda")
+    c[0, 1, 3, 4] = float("nan")
+    c[1, :, 10:12, 7] = float("inf")
+    n = torch.nn.functional.normalize(torch.randn(2, 3, 40, 50, device="cuda"), dim=1)
+    x = torch.rand(2, 3, 40, 50, device="cuda")
+    for _ in range(3):  # back to back, as a render loop calls it
+        with pytest.warns(NonFiniteInputWarning, match="3 non-finite"):
+            out = atrous(c, n, x, levels=3, backend="triton")
+        assert torch.isfinite(out).all()
 
 
 @needs_triton

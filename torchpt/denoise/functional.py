@@ -671,7 +671,7 @@ def atrous(
             albedo_eps=albedo_eps, return_levels=return_levels, count=warn_nonfinite and not _is_tracing(),
         )  # fmt: skip
         if bad is not None:
-            n_bad = int(bad)  # the one host sync, after every launch is queued
+            n_bad = int(bad)  # the one host sync: on CUDA it waits for the pack kernel only
             if n_bad:
                 _warn_nonfinite(n_bad)
         return _Result(outs[-1], outs) if return_levels else outs[-1]

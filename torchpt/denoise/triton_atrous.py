@@ -900,7 +900,8 @@ def atrous_fused(
         albedo: None, B×1×H×W or B×3×H×W (demodulation as in :func:`~torchpt.denoise.atrous`).
         coef: from :func:`coefficients`; L ≥ 1.
         return_levels: return every level's output, not just the last.
-        count: also count the non-finite colour pixels (int32 device tensor of shape (1,)).
+        count: also count the non-finite colour pixels (a :class:`NonFiniteCount`; its
+            ``tensor`` is an int32 device tensor of shape (1,), ``int()`` reads it).
         variant: defaults to :data:`DEFAULT_VARIANT`.
     Returns:
         ([c_L] or [c_1 … c_L], each B×3×H×W in color's dtype, remodulated), count or None.
@@ -913,6 +914,10 @@ def atrous_fused(
     if nc != 3 or normal.shape[1] != 3 or position.shape[1] != 3 or levels < 1:
         raise ValueError("the fused path needs 3-channel colour, normal and position and L >= 1")
     cw, gw, cnt = pack(color, normal, position, albedo, coef, albedo_eps, v.layout, count)
+    packed = None
+    if cnt is not None and cnt.is_cuda:
+        packed = torch.cuda.Event()
+        packed.record()
     spare = partner(cw) if levels > 1 else None  # ping-pong partner of cw
     outs = []
     cur = cw
@@ -926,5 +931,41 @@ def atrous_fused(
         if out is not None:
             outs.append(out)
         cur = dst
-    return outs, cnt
+    return outs, (NonFiniteCount(cnt, packed) if cnt is not None else None)
+
+
+class NonFiniteCount:
+    """The pack kernel's count of non-finite colour pixels, read by ``int()``.
+
+    On CUDA the value is copied on a side stream once the pack kernel is done (``packed``),
+    so reading it waits for that kernel only, not for the level kernels queued after it:
+    a call returns while its levels still run, and back-to-back calls keep the GPU fed."""
+
+    def __init__(self, cnt: torch.Tensor, packed: "torch.cuda.Event | None") -> None:
+        self.tensor = cnt  #: int32 device tensor of shape (1,)
+        self._packed = packed
+
+    def __int__(self) -> int:
+        if self._packed is None:
+            return int(self.tensor)
+        side = _side_stream(self.tensor.device)
+        side.wait_event(self._packed)
+        with torch.cuda.stream(side):
+            host = torch.empty(1, dtype=self.tensor.dtype, pin_memory=True)
+            host.copy_(self.tensor, non_blocking=True)
+            done = torch.cuda.Event()
+            done.record(side)
+        self.tensor.record_stream(side)  # its memory is not reused before the copy ran
+        done.synchronize()
+        return int(host[0])
+
+
+_SIDE_STREAMS: dict = {}
+
+
+def _side_stream(device: torch.device):
+    key = device.index if device.index is not None else torch.cuda.current_device()
+    if key not in _SIDE_STREAMS:
+        _SIDE_STREAMS[key] = torch.cuda.Stream(device=key)
+    return _SIDE_STREAMS[key]
 
