@@ -524,6 +524,27 @@ if _HAVE_TRITON:
             )  # fmt: skip
         return a0, a1, a2, den
 
+    @triton.jit
+    def _row_taps(
+        m: tl.constexpr, ROWS: tl.constexpr, lx, cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc,
+        a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
+        A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
+        rn, rx, VEC: tl.constexpr, XCH: tl.constexpr, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
+    ):  # fmt: skip
+        """Load tap row m of the stack (image row yq, column xq) once and add it to the sums of every
+        stacked pixel it is a tap of (A … H, sums a … u)."""
+        e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel_rows(cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
+        a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        r0, r1, r2, rd = _stack_tap(m, 4, ROWS, lx, r0, r1, r2, rd, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        return a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud
+
     @triton.jit(do_not_specialize=["level", "step", "n_base"])
     def _level_rows_kernel(
         c_ptr, g_ptr, w_ptr, o_ptr, a_ptr, coef_ptr,
@@ -598,15 +619,11 @@ if _HAVE_TRITON:
             lx = _log2_b3(ix - 2)
             for m in tl.static_range(ROWS + 4):
                 yq = tl.minimum(tl.maximum(y0 + (m - 2) * step, 0), H - 1)
-                e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel_rows(cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
-                a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                r0, r1, r2, rd = _stack_tap(m, 4, ROWS, lx, r0, r1, r2, rd, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud = _row_taps(
+                    m, ROWS, lx, cb, gb, yq, xq, W, scy, scx, scc, sgy, sgx, sgc, a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
+                    A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
+                    rn, rx, VEC, XCH, HAS_MASK, X_RATIO, RP_ROW, RP_PITCH, RP_GOFF,
+                )  # fmt: skip
 
         if SYM:
             # dx = 0 without the mask (levels ≥ 1): the centre tap (h = 9/64, w = 1), the
@@ -643,15 +660,11 @@ if _HAVE_TRITON:
             for m in tl.static_range(ROWS + 4):
                 if m < 2 or m >= ROWS + 2:
                     yq = tl.minimum(tl.maximum(y0 + (m - 2) * step, 0), H - 1)
-                    e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel_rows(cb, gb, yq, xc, W, scy, scx, scc, sgy, sgx, sgc, VEC, XCH, HAS_MASK, RP_ROW, RP_PITCH, RP_GOFF)  # fmt: skip
-                    a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                    b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                    c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                    d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                    r0, r1, r2, rd = _stack_tap(m, 4, ROWS, lx, r0, r1, r2, rd, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                    s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                    t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-                    u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+                    a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud = _row_taps(
+                        m, ROWS, lx, cb, gb, yq, xc, W, scy, scx, scc, sgy, sgx, sgc, a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
+                        A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
+                        rn, rx, VEC, XCH, HAS_MASK, X_RATIO, RP_ROW, RP_PITCH, RP_GOFF,
+                    )  # fmt: skip
 
         # one store per stacked pixel (triton has no lists of tiles to loop over)
         _epilogue(a0, a1, a2, ad, y0, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, VEC, WORK, FINAL, HAS_ALBEDO, BLOCK_H, BLOCK_W)  # fmt: skip
