@@ -13,6 +13,16 @@ pack_results
 step bench-nee-cornell 250 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
   --variants ${NEE_VARIANTS:-naive nee naive-compile nee-compile} --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8
+# the same points read off against naive-compile (both integrators compiled)
+python - "$OUT/gpu-nee-cornell/points.json" <<'PY' 2>&1 | tee "$OUT/readoff_vs_naive_compile.txt"
+import json, sys
+from torchpt.bench.error import readoffs
+pts = json.load(open(sys.argv[1]))["points"]
+for base in ("naive", "naive-compile"):
+    for r in readoffs(pts, base):
+        print(f"vs {base:14} {r['variant']:14} relMSE x lower at equal time {r['error_ratio']:6.2f}  "
+              f"(baseline {r['baseline_spp']} spp, {r['baseline_time_s'] * 1e3:.1f} ms)")
+PY
 pack
 LEFT=$(( ${DEADLINE:-400} - SECONDS - 15 )); [ "$LEFT" -gt 170 ] && LEFT=170
 step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants ${DENOISE_VARIANTS:-pl-1x128w4-r8,rp-1x128w4-r8,rp-1x128w4-r8-sym,rp-1x64w2-r8-sym} \
