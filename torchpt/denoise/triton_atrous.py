@@ -55,8 +55,9 @@ _DISABLE_ENV = "TORCHPT_DENOISE_NO_TRITON"
 _LAYOUTS = ("planar", "interleaved", "rowplanar")
 # Channels of one image row in the row-planar working buffer: colour sets A and B (4 each,
 # the two ping-pong partners), then the guide (6).
-_RP_CHANNELS = 14
-_RP_GUIDE = 8
+_RP_SET = 4
+_RP_GUIDE = 2 * _RP_SET
+_RP_CHANNELS = _RP_GUIDE + 6
 _LOG2E = 1.4426950408889634
 # Tile of the pack kernel (one pass over the inputs; its shape hardly matters).
 _PACK_BLOCK = (8, 64, 4)
@@ -801,7 +802,7 @@ def _workspace(b: int, h: int, w: int, layout: str, device) -> tuple[torch.Tenso
         return c, g
     if layout == "rowplanar":
         buf = torch.empty((b, h, _RP_CHANNELS, _rp_pitch(w)), device=device, dtype=torch.float32)
-        return buf[:, :, 0:4, :w].permute(0, 2, 1, 3), buf[:, :, _RP_GUIDE : _RP_GUIDE + 6, :w].permute(0, 2, 1, 3)
+        return buf[:, :, :_RP_SET, :w].permute(0, 2, 1, 3), buf[:, :, _RP_GUIDE:, :w].permute(0, 2, 1, 3)
     return (
         torch.empty((b, 4, h, w), device=device, dtype=torch.float32),
         torch.empty((b, 6, h, w), device=device, dtype=torch.float32),
@@ -817,9 +818,8 @@ def partner(cw: torch.Tensor) -> torch.Tensor:
     the other colour set of the same rows."""
     if not _is_rowplanar(cw):
         return torch.empty_like(cw)
-    pitch = cw.stride(1)
-    # sets A and B start at channels 0 and 4 of batch 0, row 0
-    return cw.as_strided(cw.shape, cw.stride(), 4 * pitch - cw.storage_offset())
+    # sets A and B start at channels 0 and _RP_SET of batch 0, row 0
+    return cw.as_strided(cw.shape, cw.stride(), _RP_SET * cw.stride(1) - cw.storage_offset())
 
 
 def _tiles(h: int, w: int, bh: int, bw: int) -> int:
