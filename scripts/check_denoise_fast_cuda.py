@@ -94,6 +94,7 @@ VARIANTS = [
     "rp-1x64w2-r8",
     "rp-1x128w4-r4",
     "rp-1x128w4-r8-sym",
+    "rp-1x128w4-r4-sym",
     "rp-1x64w2-r8-sym",
 ]
 DRY_VARIANTS = ["il-vec-8x32w4", "pl-8x32w4-dyn"]
