@@ -6,6 +6,6 @@
 source scripts/gpu_lib.sh
 LEFT=$(( ${DEADLINE:-300} - SECONDS - 20 ))
 step check-denoise "$LEFT" python scripts/check_denoise_fast_cuda.py \
-  --variants ${DENOISE_VARIANTS:-pl-1x128w4-r8,rp-1x128w4-r8,rp-1x128w4-r8-sym,rp-1x128w4-r4-sym,rp-1x64w2-r8-sym} \
+  --variants "$DENOISE_VARIANTS" \
   --budget-s "$LEFT" --compile-s 60 --edge-top 2 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
 grep -v "^  \[" "$OUT/denoise_fast.txt" | tail -45

@@ -25,7 +25,7 @@ for base in ("naive", "naive-compile"):
 PY
 pack
 LEFT=$(( ${DEADLINE:-400} - SECONDS - 15 )); [ "$LEFT" -gt 170 ] && LEFT=170
-step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants ${DENOISE_VARIANTS:-pl-1x128w4-r8,rp-1x128w4-r8,rp-1x128w4-r8-sym,rp-1x128w4-r4-sym,rp-1x64w2-r8-sym} \
+step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants "$DENOISE_VARIANTS" \
   --budget-s "$LEFT" --compile-s 60 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
 sed -n '/^## D/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
 pack
