@@ -46,11 +46,26 @@ class RenderResult:
 
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``device`` as a :class:`torch.device`: ``auto``/None is CUDA when available, else the CPU.
+
+    Raises:
+        ConfigError: naming the value for an unknown device or a CUDA device this machine lacks.
+    """
     if device is None or str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda requested but CUDA is not available (torch.cuda.is_available() is False)")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"device {str(device)!r} is not a device; use cpu, cuda, cuda:N or auto") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device {str(device)!r}: torchpt renders on cpu or cuda (cuda:N), not {dev.type}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {str(device)!r} requested but CUDA is not available "
+                              "(torch.cuda.is_available() is False)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"device {str(device)!r}: this machine has {torch.cuda.device_count()} CUDA "
+                              f"device(s), numbered from 0")
     return dev
 
 
@@ -73,9 +88,10 @@ def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu
 
 def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings,
                      device: torch.device | str = "cpu") -> int:
-    """Samples per pixel per batch: bounded by the memory budget; otherwise an eighth of
-    the total, so progress (and an interrupted render) has a fine grain, unless that
-    leaves batches too small to keep the device busy."""
+    """Samples per pixel per batch, at most: bounded by the memory budget; otherwise an
+    eighth of the total, so progress (and an interrupted render) has a fine grain, unless
+    that leaves batches too small to keep the device busy. 1 when one sample of every
+    pixel is already over the budget (the render is then tiled: :func:`plan_batches`)."""
     if settings.batch_spp is not None:
         return max(1, min(int(settings.batch_spp), spp))
     by_memory = memory_budget_mb(settings, device) * 2**20 // (BYTES_PER_PATH * width * height)
@@ -84,14 +100,80 @@ def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings
     return int(max(1, min(by_memory, wanted, spp)))
 
 
+# The fewest pixels in a tile: below this a batch is mostly per-launch overhead.
+MIN_TILE_PIXELS = 1 << 14
+# Paths in a render's first batch, which later ones double from: on a CPU a second or so,
+# so an early Ctrl-C already keeps something; on a GPU a batch that keeps it busy.
+FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 22}
+
+
+def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
+                 device: torch.device | str = "cpu"):
+    """The render's batches, in order, as (first sample, samples, first pixel, end pixel).
+
+    Batches start at :data:`FIRST_BATCH_PATHS` paths and double up to
+    :func:`choose_batch_spp`, so an interrupted render has finished something soon and
+    its progress shows early. When one sample of every pixel is over the memory budget,
+    each pass of one sample is split into tiles of consecutive pixels that fit it. The
+    boundaries depend on the settings, never on the number of processes.
+    """
+    hw = width * height
+    cap = choose_batch_spp(width, height, spp, settings, device)
+    paths = memory_budget_mb(settings, device) * 2**20 // BYTES_PER_PATH
+    if settings.batch_spp is None and paths < hw:
+        tile = max(MIN_TILE_PIXELS, int(paths))
+        for s in range(spp):
+            for p0 in range(0, hw, tile):
+                yield s, 1, p0, min(hw, p0 + tile)
+        return
+    first = FIRST_BATCH_PATHS.get(torch.device(device).type, FIRST_BATCH_PATHS["cpu"])
+    n = cap if settings.batch_spp is not None else max(1, min(cap, math.ceil(first / hw)))
+    done = 0
+    while done < spp:
+        n = min(n, spp - done)
+        yield done, n, 0, hw
+        done += n
+        n = min(cap, 2 * n)
+
+
+def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.dtype) -> None:
+    """Raise :class:`ConfigError` when the film of a ``width`` x ``height`` render cannot
+    fit the device's free memory (the batches are bounded by the memory budget; the
+    film, which every pixel needs at once, is not)."""
+    need = width * height * Film.bytes_per_pixel(dtype)
+    free = _free_memory(device)
+    if free is not None and need > free:
+        raise ConfigError(f"resolution {width}x{height} needs {need / 2**30:.1f} GiB for the image buffers "
+                          f"alone, and {device} has {free / 2**30:.1f} GiB free; lower the resolution")
+
+
+def _free_memory(device: torch.device) -> int | None:
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        import os
+
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 def render(scene: Scene, spp: int | None = None, seed: int | None = None, device: str | torch.device | None = None,
-           settings: RenderSettings | None = None, *, progress: Callable[[int, int], None] | None = None,
+           settings: RenderSettings | None = None, *, progress: Callable[[float, int], None] | None = None,
            profile_stages: bool = False) -> RenderResult:
     """Render ``scene``; keyword arguments override ``settings``.
 
-    ``progress(done_spp, total_spp)`` is called after every batch. A
-    KeyboardInterrupt between or during batches stops the render and returns what
-    the completed batches accumulated (``interrupted=True``, ``spp`` = samples done).
+    ``progress(done_spp, total_spp)`` is called after every batch (``done_spp`` is
+    fractional part-way through a pass of a tiled render). A KeyboardInterrupt between
+    or during batches stops the render and returns what the completed batches
+    accumulated (``interrupted=True``; ``spp`` = the samples every pixel has).
     """
     settings = dataclasses.replace(settings or RenderSettings())
     if spp is not None:
@@ -101,6 +183,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     settings.validate()
     dev = resolve_device(device) if device is not None else scene.device
     dtype = torch.float64 if settings.dtype == "float64" else torch.float32
+    check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)
     if scene.device != dev or scene.materials.base_color.dtype != dtype:
         scene = scene.to(dev, dtype)
     total = int(settings.spp or scene.spp)
@@ -110,23 +193,22 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     tracer = PathTracer(scene, settings, profile_stages=profile_stages)
     film = Film(W, H, dev, dtype)
     batch_spp = choose_batch_spp(W, H, total, settings, dev)
-    pixels = torch.arange(W * H, device=dev)
     shard = current_shard()
     t0 = time.perf_counter()
-    done, interrupted, batch_index = 0, False, 0
+    interrupted = False
     try:
-        while done < total:
-            n = min(batch_spp, total - done)
+        for batch_index, (s0, n, p0, p1) in enumerate(plan_batches(W, H, total, settings, dev)):
             if shard.owns(batch_index):  # batch boundaries do not depend on the number of ranks
-                pixel = pixels.repeat(n)
-                sample = done + torch.arange(n, device=dev).repeat_interleave(W * H)
-                batch = tracer.trace(pixel, sample, holds_sample0=(done == 0))
+                pixel = torch.arange(p0, p1, device=dev).repeat(n)
+                sample = s0 + torch.arange(n, device=dev).repeat_interleave(p1 - p0)
+                batch = tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
                 with tracer.timer("accumulate"):
                     film.add(batch, n)
                 if progress is not None:
-                    progress(min(total, done + n * shard.world_size), total)
-            done += n
-            batch_index += 1
+                    # In samples of the whole image: where this batch ends, and its size
+                    # (the other ranks are taking batches like it meanwhile).
+                    end, size = (s0 + n, n) if p0 == 0 and p1 == W * H else (s0 + p1 / (W * H), (p1 - p0) / (W * H))
+                    progress(min(total, end + size * (shard.world_size - 1)), total)
     except KeyboardInterrupt:
         if shard.world_size > 1:
             raise
@@ -148,6 +230,25 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
 
 
 AOV_NAMES = ("albedo", "normal", "position", "depth", "material")
+
+
+def render_variance(result: RenderResult) -> torch.Tensor:
+    """(H, W, 1) float32 on the CPU: the variance of each pixel's mean, averaged over R,
+    G and B (the denoiser's variance guide)."""
+    return result.variance.detach().float().mean(-1, keepdim=True).cpu()
+
+
+def check_output_name(name: str) -> str:
+    """``name`` if it can be the base name of the output files (``<name>.exr`` ...).
+
+    Raises:
+        ConfigError: for an empty name or one with a folder part (the folder is ``out``'s).
+    """
+    text = str(name)
+    if not text or text in (".", "..") or "/" in text or "\\" in text or "\0" in text:
+        raise ConfigError(f"output name {text!r} must be a plain file base name, without a folder "
+                          "(the folder is --out / output.out)")
+    return text
 
 
 def aov_preview(name: str, image: torch.Tensor) -> torch.Tensor:
@@ -179,14 +280,16 @@ def aov_preview(name: str, image: torch.Tensor) -> torch.Tensor:
 
 def save(result: RenderResult, out_dir: str | Path = "out", name: str | None = None, *, tonemap: str = "clamp",
          exposure: float = 0.0, aovs: bool = True, extra_metadata: dict[str, Any] | None = None) -> list[Path]:
-    """Write ``<name>.exr`` (linear float32 with metadata), ``<name>.png`` (sRGB) and the
-    AOVs ``<name>.<aov>.exr/.png``. Every file is written atomically. Returns the paths."""
-    from torchpt.io.images import write_image
-    from torchpt.tonemap import tonemap as tonemap_fn
+    """Write ``<name>.exr`` (linear float32 with metadata), ``<name>.png`` (sRGB), and
+    with ``aovs`` ``<name>.variance.exr`` (:func:`render_variance`) and the AOVs
+    ``<name>.<aov>.exr/.png``. Every file is written atomically. Returns the paths."""
+    from torchpt.io.images import prepare_output_folder, write_image
+    from torchpt.tonemap import check_tonemap, tonemap as tonemap_fn
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    name = name or result.scene_name
+    check_tonemap(tonemap, exposure)  # before any file is written, so none is left half-done
+    out = prepare_output_folder(out_dir, "output folder")
+    # A scene's own name (a .txt FILE line, say) may hold a folder part; only its last part names files.
+    name = check_output_name(name if name is not None else (Path(str(result.scene_name)).name or "render"))
     meta = {"torchpt:spp": int(result.spp), "torchpt:seed": int(result.seed), "torchpt:scene": str(result.scene_name),
             "torchpt:render_seconds": float(result.time_seconds), "torchpt:interrupted": int(result.interrupted),
             **(extra_metadata or {})}
@@ -199,6 +302,10 @@ def save(result: RenderResult, out_dir: str | Path = "out", name: str | None = N
     write_image(path, tonemap_fn(color, mode=tonemap, exposure=exposure).numpy())
     written.append(path)
     if aovs:
+        # What --denoise guides with, so that `torchpt denoise --variance` can be given it.
+        path = out / f"{name}.variance.exr"
+        write_image(path, render_variance(result).numpy(), metadata=meta)
+        written.append(path)
         for aov in AOV_NAMES:
             img = result.aovs[aov].detach().float().cpu()
             path = out / f"{name}.{aov}.exr"
@@ -229,14 +336,17 @@ def denoise_result(result: RenderResult, out_dir: str | Path, name: str, setting
     The per-pixel variance goes along, for the variance-guided option.
     """
     from torchpt.denoise import denoise_image
-    from torchpt.io.images import write_image
-    from torchpt.tonemap import tonemap as tonemap_fn
+    from torchpt.io.images import prepare_output_folder, write_image
+    from torchpt.tonemap import check_tonemap, tonemap as tonemap_fn
 
+    check_tonemap(tonemap, exposure)
     ds = denoise_settings(settings)
+    prepare_output_folder(out_dir, "output folder")
+    name = check_output_name(name)
     t0 = time.perf_counter()
     aov = result.aovs
     denoised = denoise_image(result.color.detach(), aov["normal"], aov["position"], albedo=aov["albedo"],
-                             variance=result.variance.detach().mean(-1, keepdim=True), settings=ds)
+                             variance=render_variance(result), settings=ds)
     seconds = time.perf_counter() - t0
     img = denoised.detach().float().cpu()
     out = Path(out_dir)

@@ -158,15 +158,19 @@ AOV_CHANNELS = {"position": 3, "normal": 3, "albedo": 3, "depth": 1}
 class BatchResult:
     """Per-path radiance and per-pixel first-hit sums for one batch.
 
-    radiance (P, 3) per path; pixel (P,) its pixel; aov_sums[name] (H*W, C) summed
-    over the batch's samples; material (H*W,) material id of sample 0's first hit
-    (-1 on a miss), present only if the batch holds sample 0.
+    radiance (P, 3) per path; pixel (P,) its pixel. The batch covers the n =
+    ``pixel_count`` pixels from ``pixel_start`` on (the whole image unless the render
+    is tiled; None: to the image's end): aov_sums[name] (n, C) are their first-hit
+    values summed over the batch's samples, and material (n,) their sample 0's
+    first-hit material id (-1 on a miss), present only if the batch holds sample 0.
     """
 
     radiance: torch.Tensor
     pixel: torch.Tensor
     aov_sums: dict[str, torch.Tensor]
     material: torch.Tensor | None
+    pixel_start: int = 0
+    pixel_count: int | None = None  # None: to the end of the image
 
 
 class PathTracer:
@@ -211,18 +215,20 @@ class PathTracer:
             self.strata = {0: ((0, 1), (2, 3)), **{b: ((1, 2), (5, 6), (0, 4)) for b in range(1, STRATIFIED_BOUNCES)}}
 
     # ------------------------------------------------------------------------------------------
-    def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False) -> BatchResult:
+    def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False,
+              pixels: tuple[int, int] | None = None) -> BatchResult:
         """Trace one path per (pixel, sample) pair: both (P,) int64 on the scene's device.
 
         ``holds_sample0``: the batch contains sample 0, whose first hit gives the
-        material-id AOV.
+        material-id AOV. ``pixels`` = (start, stop): every ``pixel`` lies in this range
+        (a tile of the image; default: the whole image), which the AOV sums cover.
         """
         self._holds_sample0 = holds_sample0
         scene, plan, st, stage = self.scene, self.plan, self.settings, self.timer
         mat = scene.materials
         cam = scene.camera
         P = pixel.shape[0]
-        HW = cam.width * cam.height
+        p0, p1 = pixels if pixels is not None else (0, cam.width * cam.height)
         dtype = mat.base_color.dtype
         device = pixel.device
 
@@ -277,13 +283,14 @@ class PathTracer:
                             le = le * w[:, None]
                         radiance = radiance.index_add(0, rays.path[miss], rays.throughput[miss] * le)
                 if bounce == 0:
-                    aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, HW)
+                    aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, p0, p1)
                 if bounce == self.max_depth - 1:
                     break
                 route = torch.where(is_hit, rows(plan.kind_of, mid), torch.full_like(mid, plan.route_terminate))
             rays, radiance = self._shade_and_compact(rays, surf, mid, route, bounce, radiance)
 
-        return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material)
+        return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material,
+                           pixel_start=p0, pixel_count=p1 - p0)
 
     def _stream(self, rays: RayBatch) -> SampleStream:
         return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata)
@@ -300,20 +307,22 @@ class PathTracer:
         w = b2 / (b2 + l2).clamp_min(1e-30)
         return torch.where(delta | (p_light <= 0), 1.0, w)
 
-    def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, HW):
-        """Sums over samples of first-hit position, normal, albedo and z-depth, by pixel."""
+    def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, p0: int, p1: int):
+        """Sums over samples of first-hit position, normal, albedo and z-depth, by pixel
+        of the range p0 … p1 - 1 (rows: pixel - p0)."""
         with torch.no_grad():
+            n_pix, local = p1 - p0, (rays.pixel - p0 if p0 else rays.pixel)
             w = is_hit[:, None].to(surf.position.dtype)
             depth = hit.t.nan_to_num(posinf=0.0)[:, None] * (rays.direction @ self.plan.view)[:, None]
             vals = {"position": surf.position * w, "normal": surf.shading_normal * w,
                     "albedo": rows(self.plan.albedo, mid) * w, "depth": depth * w}
-            sums = {k: torch.zeros(HW, v.shape[1], device=v.device, dtype=v.dtype).index_add_(0, rays.pixel, v)
+            sums = {k: torch.zeros(n_pix, v.shape[1], device=v.device, dtype=v.dtype).index_add_(0, local, v)
                     for k, v in vals.items()}
             material = None
             if self._holds_sample0:
                 first = rays.sample == 0
-                material = torch.full((HW,), -1, device=mid.device, dtype=torch.int64)
-                material[rays.pixel[first]] = torch.where(is_hit[first], mid[first], -1)
+                material = torch.full((n_pix,), -1, device=mid.device, dtype=torch.int64)
+                material[local[first]] = torch.where(is_hit[first], mid[first], -1)
             return sums, material
 
     def _shade_and_compact(self, rays: RayBatch, surf, mid, route, bounce: int, radiance: torch.Tensor):
