@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
+from pathlib import Path
 
 from torchpt.errors import TorchptError
 
@@ -103,6 +105,19 @@ def _build_config(args):
     for assignment in args.set:
         apply_override(cfg, assignment)
     r.validate()
+    # Everything that is checked when the files are written is checked now too, so that
+    # a bad option fails before the render rather than after it.
+    from torchpt.api import check_output_name, resolve_device
+    from torchpt.tonemap import check_tonemap
+
+    try:
+        check_tonemap(o.tonemap, o.exposure)
+    except TorchptError as e:
+        raise TorchptError(f"output.tonemap / output.exposure{_from_config(args)}: {e}") from None
+    if o.name is not None:
+        check_output_name(o.name)
+    if not getattr(args, "distributed", False):  # there, each rank resolves its own device
+        resolve_device(cfg.device)
     if cfg.denoise is not None:  # fail before rendering, not after
         from torchpt.api import denoise_settings
 
@@ -110,11 +125,18 @@ def _build_config(args):
     return cfg
 
 
+def _from_config(args) -> str:
+    return f" (in {args.config} or the command line)" if getattr(args, "config", None) else ""
+
+
 def cmd_render(args) -> int:
     import torchpt
     from torchpt.api import resolve_device
+    from torchpt.io.images import prepare_output_folder
 
     cfg = _build_config(args)
+    if not 0 < args.dist_timeout < float("inf"):
+        raise TorchptError(f"--dist-timeout must be a positive number of seconds, got {args.dist_timeout:g}")
     shard = None
     if getattr(args, "distributed", False):
         from torchpt.distributed import init_from_env
@@ -122,6 +144,8 @@ def cmd_render(args) -> int:
         shard, device = init_from_env(cfg.device, timeout_s=args.dist_timeout)
         if not shard.is_main:
             args.no_progress = True
+    if shard is None or shard.is_main:
+        prepare_output_folder(cfg.output.out, "output folder (--out)")
     scene = torchpt.load_scene(cfg.scene)
     if cfg.resolution is not None:
         scene.camera.width, scene.camera.height = cfg.resolution
@@ -143,9 +167,12 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
 
     import torchpt
 
+    from torchpt.api import check_film_fits
+
     quiet = shard is not None and not shard.is_main
     spp = int(cfg.render.spp or scene.spp)
     W, H = scene.camera.width, scene.camera.height
+    check_film_fits(W, H, device, torch.float64 if cfg.render.dtype == "float64" else torch.float32)
     ranks = "" if shard is None else f" x {shard.world_size} ranks"
     if not quiet:
         print(f"torchpt: rendering {scene.name} ({scene.source or 'built-in'}) at {W}x{H}, {spp} spp, "
@@ -227,11 +254,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_PYTHON_FORMATWARNING = warnings.formatwarning
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    """torchpt's own warnings as one line (their text names the file and the problem);
+    other libraries' as Python prints them."""
+    if "torchpt" in Path(str(filename)).parts:
+        return f"torchpt: warning: {message}\n"
+    return _PYTHON_FORMATWARNING(message, category, filename, lineno, line)
+
+
+def _out_of_memory(e: BaseException) -> bool:
+    import torch
+
+    text = str(e)
+    return isinstance(e, (MemoryError, torch.OutOfMemoryError)) or (
+        isinstance(e, RuntimeError) and ("can't allocate memory" in text or "not enough memory" in text))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         args = parser.parse_args(["render", *(argv or [])])
+    warnings.formatwarning = _format_warning
+    try:
+        return _run(parser, args)
+    finally:
+        warnings.formatwarning = _PYTHON_FORMATWARNING
+
+
+def _run(parser, args) -> int:
     try:
         if args.command == "render":
             return cmd_render(args)
@@ -250,6 +304,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except FileNotFoundError as e:
         print(f"torchpt: error: {e}", file=sys.stderr)
+        return 2
+    except (MemoryError, RuntimeError) as e:
+        if not _out_of_memory(e):
+            raise
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"torchpt: error: out of memory ({first}); lower the resolution, or the batch size with "
+              "--set render.memory_budget_mb=N", file=sys.stderr)
         return 2
     parser.print_help()
     return 2

@@ -11,9 +11,25 @@ import torch
 
 from torchpt.errors import ConfigError
 
-__all__ = ["tonemap", "srgb_to_linear", "linear_to_srgb", "TONEMAP_MODES"]
+__all__ = ["tonemap", "check_tonemap", "srgb_to_linear", "linear_to_srgb", "TONEMAP_MODES", "MAX_EXPOSURE"]
 
 TONEMAP_MODES = ("clamp", "reinhard", "aces")
+# Stops either way; 2^64 is far past any real scene's range, and float32 holds it.
+MAX_EXPOSURE = 64.0
+
+
+def check_tonemap(mode: str, exposure: float) -> None:
+    """Raise :class:`ConfigError` unless ``mode`` is a tone-mapping mode and ``exposure``
+    a finite number of stops within ±:data:`MAX_EXPOSURE`."""
+    if mode not in TONEMAP_MODES:
+        raise ConfigError(f"tonemap mode must be one of {', '.join(TONEMAP_MODES)}, got {mode!r}")
+    try:
+        e = float(exposure)
+    except (TypeError, ValueError):
+        raise ConfigError(f"exposure must be a number of stops, got {exposure!r}") from None
+    if not -MAX_EXPOSURE <= e <= MAX_EXPOSURE:  # also false for NaN
+        raise ConfigError(f"exposure must be a finite number of stops in [-{MAX_EXPOSURE:g}, {MAX_EXPOSURE:g}], "
+                          f"got {exposure!r}")
 
 
 def _lib(x):
@@ -46,8 +62,7 @@ def tonemap(linear, mode: str = "clamp", exposure: float = 0.0):
         mode: 'clamp' (clip to 1), 'reinhard' (x / (1 + x)) or 'aces' (Narkowicz 2015 fit).
         exposure: stops; the input is scaled by 2^exposure first.
     """
-    if mode not in TONEMAP_MODES:
-        raise ConfigError(f"tonemap mode must be one of {TONEMAP_MODES}, got {mode!r}")
+    check_tonemap(mode, exposure)
     lib = _lib(linear)
     if lib is np:
         x = np.nan_to_num(np.asarray(linear, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)

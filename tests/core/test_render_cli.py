@@ -119,3 +119,88 @@ def test_bad_denoise_key_is_an_error(tmp_path, capsys):
     assert main(["render", "cornell", "--spp", "1", "--resolution", "8x8", "--out", str(tmp_path), "--no-progress",
                  "--config", str(cfg)]) == 2
     assert "levls" in capsys.readouterr().err
+
+
+def _one_line_error(capsys, *needles):
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert "rendering" not in captured.out  # refused before the render started
+    for needle in needles:
+        assert needle in err, (needle, err)
+    return err
+
+
+def test_bad_output_options_fail_before_the_render(tmp_path, capsys):
+    small = ["render", "cornell", "--spp", "1", "--resolution", "8x8", "--no-progress"]
+    a_file = tmp_path / "cornell.exr"
+    a_file.write_text("not a folder")
+    assert main(small + ["--out", str(a_file)]) == 2
+    _one_line_error(capsys, str(a_file), "not a folder")
+    assert main(small + ["--out", str(a_file / "sub")]) == 2
+    _one_line_error(capsys, str(a_file / "sub"), "cannot create the output folder")
+    assert main(small + ["--out", str(tmp_path), "--name", "a/b"]) == 2
+    _one_line_error(capsys, "'a/b'", "base name")
+    for value in ("nan", "1e6", "-inf"):
+        assert main(small + ["--out", str(tmp_path), f"--exposure={value}"]) == 2
+        _one_line_error(capsys, "exposure", repr(float(value)))
+    assert main(small + ["--out", str(tmp_path), "--set", "output.tonemap=filmic"]) == 2
+    _one_line_error(capsys, "output.tonemap", "'filmic'")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cornell.exr"]  # nothing written
+
+
+def test_bad_device_and_accelerator_fail_before_the_render(tmp_path, capsys):
+    small = ["render", "cornell", "--spp", "1", "--resolution", "8x8", "--no-progress", "--out", str(tmp_path)]
+    assert main(small + ["--device", "tpu"]) == 2
+    _one_line_error(capsys, "'tpu'")
+    assert main(small + ["--set", "device=gpu"]) == 2
+    _one_line_error(capsys, "'gpu'")
+    if not torch.cuda.is_available():
+        assert main(small + ["--device", "cuda:1"]) == 2
+        _one_line_error(capsys, "'cuda:1'", "CUDA is not available")
+    assert main(small + ["--dist-timeout=-1"]) == 2
+    _one_line_error(capsys, "--dist-timeout")
+
+
+def test_triton_accelerator_on_the_cpu_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)
+    assert main(["render", "cornell", "--spp", "1", "--resolution", "8x8", "--no-progress", "--device", "cpu",
+                 "--accel", "triton", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "accel 'triton'" in err and "CUDA" in err and "Traceback" not in err
+
+
+def test_a_resolution_too_large_for_memory_is_a_one_line_error(tmp_path, capsys):
+    assert main(["render", "cornell", "--resolution", "100000x100000", "--no-progress", "--device", "cpu",
+                 "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "100000x100000" in err and "GiB" in err and len(err.strip().splitlines()) == 1
+
+
+def test_outputs_get_the_mode_of_an_ordinary_write(tmp_path):
+    import os
+    import stat
+
+    from torchpt.io.images import write_image
+
+    old = os.umask(0o022)
+    try:
+        p = write_image(tmp_path / "a.exr", np.zeros((2, 2, 3), np.float32))
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+        os.chmod(p, 0o600)  # a file that exists keeps its mode
+        write_image(p, np.ones((2, 2, 3), np.float32))
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600
+    finally:
+        os.umask(old)
+
+
+def test_torchpt_warnings_print_as_one_line():
+    from pathlib import Path
+
+    from torchpt import cli
+
+    ours = str(Path(torchpt.__file__).parent / "io" / "txt_scene.py")
+    assert cli._format_warning(UserWarning("s.txt:3: OBJECT 0: dropped 1 triangle"), UserWarning, ours, 410,
+                               "cache[key] = load_mesh(path)") == "torchpt: warning: s.txt:3: OBJECT 0: dropped 1 triangle\n"
+    theirs = cli._format_warning(UserWarning("x"), UserWarning, "/usr/lib/python3/site-packages/foo.py", 7, "")
+    assert "foo.py:7" in theirs and "UserWarning" in theirs

@@ -1,11 +1,7 @@
 """The ``torchpt bench`` subcommand and the entry points of ``scripts/bench_*.py``.
 
 ``add_parser(subparsers)`` registers ``bench`` on the main CLI's subparsers;
-``run(args)`` executes it. A config's optional ``stress:`` and ``mitsuba:``
-sections run the stress part and the Mitsuba comparison after the ladder:
-
-    torchpt bench --config configs/bench/cpu-smoke.yaml
-    torchpt bench --config configs/bench/gpu-full.yaml --out bench_out/gpu
+``run(args)`` executes it (:data:`USAGE` is what ``--help`` shows).
 """
 
 from __future__ import annotations
@@ -17,6 +13,17 @@ from pathlib import Path
 from typing import Any
 
 from torchpt.errors import TorchptError
+
+USAGE = """Time against error: render each scene of a bench config at a ladder of sample
+counts per variant (integrator, sampler, compile, denoise ...), measure relMSE, PSNR
+and SSIM against a converged reference, and write points.json/.csv, a summary.md
+with the equal-time and equal-error read-offs, and one plot per scene (with
+matplotlib). A config's optional stress: and mitsuba: sections run the numerical
+stress figures and the Mitsuba 3 comparison after the ladder.
+
+    torchpt bench --config configs/bench/cpu-smoke.yaml
+    torchpt bench --config configs/bench/gpu-full.yaml --out bench_out/gpu
+"""
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -43,7 +50,7 @@ def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``bench`` on an ``argparse`` subparsers object; returns its parser."""
     p = subparsers.add_parser("bench", help="run time against error (spp ladder, reference, plots, summary)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
     _fill_bench(p)
     p.set_defaults(func=run)
     return p
@@ -109,7 +116,7 @@ def _auto() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = _fill_bench(argparse.ArgumentParser(prog="bench_error", description=__doc__,
+    p = _fill_bench(argparse.ArgumentParser(prog="bench_error", description=USAGE,
                                             formatter_class=argparse.RawDescriptionHelpFormatter))
     args = p.parse_args(argv)
     try:

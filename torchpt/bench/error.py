@@ -25,6 +25,7 @@ import math
 import os
 import platform
 import statistics
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -626,6 +627,10 @@ def write_outputs(result: dict[str, Any], out_dir: Path, baseline: str, plots: b
             png = out_dir / f"{scene}.png"
             if plot_scene(result["points"], scene, baseline, png):
                 written.append(png)
+            else:
+                print("torchpt bench: plots skipped: matplotlib is not installed (pip install matplotlib, "
+                      "or pass --no-plots)", file=sys.stderr)
+                break
     p = out_dir / "summary.md"
     p.write_text(summary_markdown(result, baseline))
     written.append(p)

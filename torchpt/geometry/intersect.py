@@ -10,6 +10,7 @@ loop over objects).
 from __future__ import annotations
 
 import functools
+import os
 
 from typing import Protocol
 
@@ -246,9 +247,22 @@ def resolve_accel(accel: str, num_triangles: int, device: torch.device | str,
         raise ConfigError(f"unknown accelerator {accel!r}; known: {', '.join(ACCELERATORS)}")
     if accel in ("embree", "triton") and dtype != torch.float32:
         raise ConfigError(f"accel {accel!r} traces in float32; use accel 'torch' or 'brute' for {dtype}")
+    dev = torch.device(device)
+    if accel == "triton":
+        from torchpt.geometry import bvh_triton
+        # (TRITON_INTERPRET=1 runs the kernels on the CPU, slowly: how the tests check them.)
+        if dev.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
+            raise ConfigError(f"accel 'triton' runs on CUDA only, and this render is on {dev.type}; "
+                              "use accel 'auto', 'torch' or 'embree' there")
+        if not bvh_triton.available():
+            raise ConfigError("accel 'triton' needs the triton package, which does not import here")
+    if accel == "embree":
+        from torchpt.geometry import embree
+        if not embree.available():
+            raise ConfigError("accel 'embree' needs the embreex package (pip install embreex), "
+                              "which does not import here")
     if accel != "auto":
         return accel
-    dev = torch.device(device)
     if num_triangles < BRUTE_FORCE_BELOW:
         return "brute"
     if dtype != torch.float32:

@@ -14,7 +14,7 @@ import numpy as np
 
 from torchpt.errors import ShapeError, TorchptError
 
-__all__ = ["read_image", "read_image_info", "write_image"]
+__all__ = ["read_image", "read_image_info", "write_image", "prepare_output_folder"]
 
 _FLOAT_EXTS = {".exr", ".hdr", ".pfm", ".tif", ".tiff"}
 
@@ -117,23 +117,65 @@ def write_image(
         if not isinstance(v, (str, int, float)):
             raise TorchptError(f"{p}: metadata {k!r} must be str, int or float, got {type(v).__name__}")
         spec.attribute(str(k), v)
-    if not p.parent.exists():
+    if not p.parent.is_dir():
         raise TorchptError(f"{p}: output folder {p.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
+    if p.is_dir():
+        raise TorchptError(f"{p}: is a folder, not an image file")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
+    except OSError as e:
+        raise TorchptError(f"{p}: cannot write to the folder {p.parent}: {e.strerror}") from None
     os.close(fd)
     try:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
             raise TorchptError(f"{p}: no writer for this format: {oiio.geterror()}")
         if not out.open(tmp, spec):
-            raise TorchptError(f"{p}: cannot write: {out.geterror()}")
+            raise TorchptError(f"{p}: cannot write: {out.geterror().replace(tmp, str(p))}")
         ok = out.write_image(pix)
         out.close()
         if not ok:
-            raise TorchptError(f"{p}: cannot write pixels: {out.geterror()}")
+            raise TorchptError(f"{p}: cannot write pixels: {out.geterror().replace(tmp, str(p))}")
+        # mkstemp creates the file owner-only (0600); a finished image gets the mode an
+        # ordinary write would give it (an existing file's, else 0666 less the umask).
+        os.chmod(tmp, _final_mode(p))
         os.replace(tmp, p)
-    except BaseException:
+    except OSError as e:
+        raise TorchptError(f"{p}: cannot write: {e.strerror}") from None
+    finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
     return p
+
+
+def _final_mode(p: Path) -> int:
+    try:
+        return p.stat().st_mode & 0o7777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+def prepare_output_folder(folder: str | os.PathLike, what: str = "--out") -> Path:
+    """Create ``folder`` (and its parents) if needed and check that files can be created
+    in it, so that a render fails before it starts rather than after.
+
+    Raises:
+        TorchptError: naming ``folder`` (and ``what``, the option that set it) when it is
+        a file, cannot be created, or does not accept new files.
+    """
+    out = Path(folder).expanduser()
+    if out.exists() and not out.is_dir():
+        raise TorchptError(f"{what} {out}: exists and is not a folder (it names the output folder)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise TorchptError(f"{what} {out}: cannot create the output folder: {e.strerror}") from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".torchpt-write-test.", dir=out)
+    except OSError as e:
+        raise TorchptError(f"{what} {out}: cannot create files there: {e.strerror}") from None
+    os.close(fd)
+    os.unlink(probe)
+    return out
