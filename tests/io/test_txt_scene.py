@@ -228,6 +228,49 @@ def test_roughmap_makes_diffuse_pbr_and_bad_texture_names_line(tmp_path):
     assert e.value.line is not None
 
 
+def test_colormap_on_a_light_textures_its_emission(tmp_path):
+    """COLORMAP multiplies RGB, and a light emits RGB x EMITTANCE: so the map tints the emission."""
+    import numpy as np
+
+    import torchpt
+    from torchpt.config import RenderSettings
+    from torchpt.io.images import write_image
+    write_image(tmp_path / "red.png", np.tile(np.array([1.0, 0.0, 0.0], np.float32), (4, 4, 1)))
+    light = material_block(0, rgb="1 1 1", emit=2, extra="COLORMAP red.png")
+    s = load_txt_scene(write(tmp_path, light + CAMERA + SPHERE.replace("SCALE 1 1 1", "SCALE 6 6 6")))
+    m = s.materials
+    assert s.info["textures"] == {0: {"emission": tmp_path / "red.png"}}
+    assert int(m.tex_emission[0]) >= 0 and int(m.tex_base_color[0]) == -1
+    assert m.emission[0].tolist() == [2.0, 2.0, 2.0]  # RGB x EMITTANCE, times the map at render time
+    img = torchpt.render(s, spp=1, settings=RenderSettings(max_depth=1, seed=0)).color
+    centre = img[8, 16]
+    assert centre[0].item() > 1.0 and centre[1].item() == 0.0 and centre[2].item() == 0.0
+
+
+def test_colormap_on_a_light_is_read_and_checked(tmp_path):
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG")
+    text = material_block(0, emit=5, extra="COLORMAP broken.png") + CAMERA + SPHERE
+    with pytest.raises(SceneError, match="MATERIAL 0: cannot use texture 'broken.png'") as e:
+        load_txt_scene(write(tmp_path, text))
+    assert e.value.line == 9  # the COLORMAP line
+    _png(tmp_path / "a.png")
+    text = material_block(0, emit=5, extra="COLORMAP a.png\nEMITMAP a.png") + CAMERA + SPHERE
+    with pytest.raises(SceneError, match="COLORMAP and EMITMAP both set the light's emitted colour") as e:
+        load_txt_scene(write(tmp_path, text))
+    assert e.value.line == 10
+
+
+def test_normal_and_rough_maps_on_a_light_warn(tmp_path):
+    _png(tmp_path / "a.png")
+    text = material_block(0, emit=5, extra="NORMALMAP a.png\nROUGHMAP a.png") + CAMERA + SPHERE
+    path = write(tmp_path, text)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        s = load_txt_scene(path)
+    assert [str(x.message).split(" is ignored")[0] for x in w] == [f"{path}:9: NORMALMAP", f"{path}:10: ROUGHMAP"]
+    assert s.info["textures"] == {}
+
+
 # -- malformed files --------------------------------------------------------------------------
 # (file in tests/data/bad, line or None, snippet of the problem)
 BAD_TXT = [

@@ -24,6 +24,9 @@ Choices where the contract is silent (all documented in ``docs/scenes.md``):
   (MTL, glTF) and ``material`` covers only the faces the file gives none;
 * a block keyword directly after a block (no blank line in between) also ends it;
 * a keyword given twice in one block is an error; so is a second CAMERA or BACK;
+* on a light (EMITTANCE > 0) COLORMAP textures the emission (radiance = RGB x EMITTANCE x
+  map, as COLORMAP multiplies RGB and a light emits RGB x EMITTANCE); with EMITMAP too it is
+  an error, and NORMALMAP and ROUGHMAP are ignored with a warning (lights reflect nothing);
 * only whole lines starting with ``//`` are comments;
 * the bare-file-name fallback for missing paths applies to every path, not only to
   ones spelled ``../scenes/<file>``.
@@ -282,8 +285,20 @@ class _Parser:
                           stacklevel=2)
             textures.pop("roughness_metallic")
         if type_name == "emitter":
-            for slot in ("base_color", "normal", "roughness_metallic"):
-                textures.pop(slot, None)
+            if "base_color" in textures:
+                # A light's RGB is the colour it emits; COLORMAP multiplies RGB, so on a light
+                # it textures the emission: radiance = RGB x EMITTANCE x map.
+                if "emission" in textures:
+                    a, b = sorted((tex_lines["base_color"], tex_lines["emission"]))
+                    raise self.error(f"{where}: COLORMAP and EMITMAP both set the light's emitted colour "
+                                     f"(lines {a} and {b}); give one of them", b)
+                textures["emission"] = textures.pop("base_color")
+                tex_lines["emission"] = tex_lines.pop("base_color")
+            for k, slot in (("NORMALMAP", "normal"), ("ROUGHMAP", "roughness_metallic")):
+                if slot in textures:
+                    warnings.warn(f"{self.label}:{tex_lines[slot]}: {k} is ignored for a light (EMITTANCE > 0): "
+                                  "lights reflect nothing", stacklevel=2)
+                    textures.pop(slot)
         return {"id": mid, "line": block.header.no, "type": type_name, "params": params, "textures": textures,
                 "texture_lines": tex_lines, "emission": emission}
 
