@@ -323,6 +323,29 @@ def test_every_bad_file_is_in_the_table():
     assert {p.name for p in (DATA / "bad").glob("*.txt")} == listed
 
 
+@pytest.mark.parametrize("shape, snippet", [
+    ("cylinder", "unknown shape 'cylinder' in OBJECT 0 (known shapes: cube, sphere, mesh <path>)"),
+    ("Sphere", "unknown shape 'Sphere' in OBJECT 0 (did you mean 'sphere'?) (known shapes"),
+    ("cylinder 1 2", "unknown shape 'cylinder'"),
+])
+def test_unknown_shape_names_its_line(tmp_path, shape, snippet):
+    path = write(tmp_path, material_block(0) + CAMERA + SPHERE.replace("sphere", shape))
+    with pytest.raises(SceneError) as e:
+        load_txt_scene(path)
+    assert str(e.value) == f"{path}:21: " + e.value.problem and snippet in e.value.problem
+
+
+def test_object_without_shape_line(tmp_path):
+    path = write(tmp_path, material_block(0) + CAMERA + SPHERE.replace("sphere\n", ""))
+    with pytest.raises(SceneError, match="OBJECT 0 lacks its shape line") as e:
+        load_txt_scene(path)
+    assert e.value.line == 20
+    path = write(tmp_path, material_block(0) + CAMERA + SPHERE.replace("sphere\nmaterial", "materal"))
+    with pytest.raises(SceneError, match="unknown keyword 'materal' in OBJECT 0 \\(did you mean 'material'") as e:
+        load_txt_scene(path)
+    assert e.value.line == 21
+
+
 def test_missing_scene_file(tmp_path):
     with pytest.raises(SceneError, match="not found"):
         load_txt_scene(tmp_path / "nope.txt")

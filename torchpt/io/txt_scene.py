@@ -346,6 +346,15 @@ class _Parser:
         where = f"OBJECT {oid}"
         shape_lines = [ln for ln in block.body if ln.key in SHAPES]
         if not shape_lines:
+            known = list(OBJECT_KEYWORDS) + list(OBJECT_OPTIONAL)
+            others = [ln for ln in block.body if ln.key not in known]
+            if others and not self._suggest(others[0].key, known):
+                # The line that is no OBJECT keyword is where the shape should be.
+                ln = others[0]
+                raise self.error(f"unknown shape {ln.key!r} in {where}{self._suggest(ln.key, SHAPES)} "
+                                 "(known shapes: cube, sphere, mesh <path>)", ln.no)
+            if others:  # a misspelt keyword ('materal'): report it on its own line
+                self.keyed(block, {**OBJECT_KEYWORDS, **OBJECT_OPTIONAL}, where)
             raise self.error(f"{where} lacks its shape line (cube, sphere or mesh <path>)", block.header.no)
         if len(shape_lines) > 1:
             a, b = shape_lines[:2]
