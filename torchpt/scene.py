@@ -573,6 +573,9 @@ class SceneBuilder:
 
     def add_cube(self, to_world: torch.Tensor, material: int, name: str = "cube") -> None:
         """The unit cube from -0.5 to 0.5 on each axis, mapped by ``to_world`` (4, 4)."""
+        m = torch.as_tensor(to_world, dtype=torch.float64)
+        if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-300:
+            raise ValueError("cube transform is singular (a zero scale?)")
         v, f = unit_cube()
         self.add_mesh(v, f, to_world, material, uvs_per_corner=_CUBE_UVS, name=name)
 

@@ -346,6 +346,42 @@ def test_object_without_shape_line(tmp_path):
     assert e.value.line == 21
 
 
+CUBE = "OBJECT 0\ncube\nmaterial 0\nTRANS 0 0 0\nROTAT 0 0 0\nSCALE 1 1 1\n"
+BAD_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 0 0\nf 1 2 4\nf 1 4 3\nf 1 2 5\n"  # one zero-area face
+
+
+@pytest.mark.parametrize("shape, scale", [("cube", "0 0 0"), ("cube", "1 0 1"), ("cube", "1e-20 1e-20 1"),
+                                          ("mesh bad.obj", "0 0 0"), ("mesh bad.obj", "2 2 0"),
+                                          ("sphere", "1 0 1")])
+def test_singular_transform_is_an_error_on_the_scale_line(tmp_path, shape, scale):
+    (tmp_path / "bad.obj").write_text(BAD_OBJ)
+    text = material_block(0, emit=5) + CAMERA + CUBE.replace("cube", shape).replace("SCALE 1 1 1", f"SCALE {scale}")
+    path = write(tmp_path, text)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        with pytest.raises(SceneError, match=f"OBJECT 0: {shape.split()[0]} transform is singular") as e:
+            load_txt_scene(path)
+    assert e.value.line == 25 and str(e.value).startswith(f"{path}:25: ")
+    if shape == "cube":
+        assert not w  # the error alone, no degenerate-triangle warning beside it
+
+
+def test_degenerate_triangle_warnings_name_scene_file_and_object(tmp_path):
+    (tmp_path / "bad.obj").write_text(BAD_OBJ)
+    needle = CUBE.replace("SCALE 1 1 1", "SCALE 1e-8 1e-8 1")
+    meshes = "\n" + CUBE.replace("OBJECT 0\ncube", "OBJECT 1\nmesh bad.obj") \
+        + "\n" + CUBE.replace("OBJECT 0\ncube", "OBJECT 2\nmesh bad.obj").replace("TRANS 0 0 0", "TRANS 0 0 -1")
+    path = write(tmp_path, material_block(0, emit=5) + CAMERA + needle + meshes)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        s = load_txt_scene(path)
+    messages = [str(x.message) for x in w if "degenerate" in str(x.message)]
+    assert messages == [f"{path}:20: OBJECT 0 (cube): dropped 4 degenerate triangle(s) (zero area or non-finite)",
+                        f"{path}:28: OBJECT 1: {tmp_path / 'bad.obj'}: dropped 1 degenerate triangle(s) "
+                        "(zero area or non-finite vertices)"]
+    assert s.info["dropped_triangles"] == 4 + 2
+
+
 def test_missing_scene_file(tmp_path):
     with pytest.raises(SceneError, match="not found"):
         load_txt_scene(tmp_path / "nope.txt")

@@ -121,6 +121,8 @@ def test_every_bad_yaml_is_in_the_table():
     ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: cube, material: m, file: x.obj}\n", 3, "only for type mesh"),
     ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: mesh, material: m, file: nope.obj}\n", 3, "not found"),
     ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: sphere, material: m, scale: 0}\n", 3, "singular"),
+    ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: cube, material: m, scale: [1, 0, 1]}\n", 3,
+     "cube transform is singular"),
     ("materials: {m: {type: diffuse}}\n", 1, "lacks 'objects'"),
     ("- just\n- a list\n", 1, "must be a mapping"),
     ("materials: {m: {type: diffuse}}\nobjects: []\n", 2, "non-empty list"),

@@ -107,8 +107,12 @@ class MeshImporter:
         ``None``) covers the faces the file leaves without one; otherwise those get the
         format's default material (``mesh.default_material``). Raises
         :class:`SceneError` naming the mesh (or texture) file when the file's materials
-        cannot be used, and ``ValueError`` for geometry problems (like ``add_mesh``).
+        cannot be used, and ``ValueError`` for geometry problems (like ``add_mesh``), among
+        them a singular ``to_world`` (a zero scale), which would flatten the mesh.
         """
+        if to_world is not None and abs(float(torch.linalg.det(
+                torch.as_tensor(to_world, dtype=torch.float64)[:3, :3]))) < 1e-300:
+            raise ValueError("mesh transform is singular (a zero scale?)")
         if file_materials:
             face_material = self._face_materials(mesh, material)
         elif material is None:

@@ -34,6 +34,7 @@ Choices where the contract is silent (all documented in ``docs/scenes.md``):
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import math
 import warnings
@@ -428,6 +429,37 @@ class _Parser:
         return {"materials": materials, "objects": objects, "camera": camera, "back": back}
 
 
+_PACKAGE = Path(__file__).resolve().parents[1]
+
+
+@contextlib.contextmanager
+def _warnings_at(locate):
+    """Warn again, once the block is done, the warnings torchpt raised in it as
+    ``locate(message)`` (a message naming the scene file and line; None: unchanged).
+    Other warnings pass through unchanged. On an error the warnings are dropped: the
+    error is what the user needs."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    for w in caught:
+        msg = str(w.message)
+        try:
+            ours = Path(w.filename).resolve().is_relative_to(_PACKAGE)
+        except (OSError, ValueError):
+            ours = False
+        new = locate(msg) if ours else None
+        warnings.warn(msg if new is None else new, w.category, stacklevel=4)
+
+
+def _locate(label: str, located: dict[str, tuple[int, str]], name: str, msg: str) -> str:
+    """``msg`` (about the object the builder calls ``name``) prefixed with the scene file,
+    the object's line and the object, e.g. ``s.txt:30: OBJECT 0 (cube): dropped 4 ...``."""
+    line, what = located[name]
+    if msg.startswith(name + ": "):
+        msg = msg[len(name) + 2:]
+    return f"{label}:{line}: {what}: {msg}"
+
+
 def _mesh_cached(cache: dict[Path, MeshData], path: Path) -> MeshData:
     key = path.resolve()
     if key not in cache:
@@ -475,26 +507,36 @@ def load_txt_scene(path: str | Path) -> Scene:
     n_mat = len(rec["materials"])
     meshes: dict[Path, MeshData] = {}
     importer = MeshImporter(builder)
+    located: dict[str, tuple[int, str]] = {}  # builder name of an object -> (its line, how to name it)
     for o in rec["objects"]:
         where = f"OBJECT {o['id']}"
         if not 0 <= o["material"] < n_mat:
             raise p.error(f"{where}: material {o['material']} is not defined (the file defines materials "
                           f"0..{n_mat - 1})", o["lines"]["material"])
         m = trs(o["translate"], o["rotate"], o["scale"])
+        mesh_object = o["shape"] == "mesh"
+        name = f"object{o['id']}:{o['file'].name if mesh_object else o['shape']}"
+        located[name] = (o["line"], f"{where} (mesh {o['raw']!r})" if mesh_object else f"{where} ({o['shape']})")
         try:
             if o["shape"] == "sphere":
                 builder.add_sphere(m, o["material"])
             elif o["shape"] == "cube":
-                builder.add_cube(m, o["material"], name=f"object{o['id']}:cube")
+                dropped = builder.dropped_triangles
+                with _warnings_at(lambda msg: _locate(p.label, located, name, msg)):
+                    builder.add_cube(m, o["material"], name=name)
+                    if builder.dropped_triangles - dropped == 12:  # (then its warning is not needed)
+                        raise ValueError("cube transform is singular: all 12 triangles have no area (a scale "
+                                         "near zero, or a size far below its distance from the origin?)")
             else:
                 try:
-                    mesh = _mesh_cached(meshes, o["file"])
+                    with _warnings_at(lambda msg: f"{p.label}:{o['shape_line']}: {where}: {msg}"):
+                        mesh = _mesh_cached(meshes, o["file"])
                 except SceneError as e:
                     raise p.error(f"{where}: cannot use mesh {o['raw']!r}: {problem_in(e, o['file'])}",
                                   o["shape_line"]) from None
                 try:
-                    importer.add(mesh, m, o["material"], f"object{o['id']}:{o['file'].name}",
-                                 file_materials=o["file_materials"])
+                    with _warnings_at(lambda msg: _locate(p.label, located, name, msg)):
+                        importer.add(mesh, m, o["material"], name, file_materials=o["file_materials"])
                 except SceneError as e:
                     raise p.error(f"{where}: cannot use the materials of {o['raw']!r}: {problem_in(e, o['file'])}",
                                   o["lines"].get("FILEMATERIALS", o["shape_line"])) from None
@@ -508,7 +550,10 @@ def load_txt_scene(path: str | Path) -> Scene:
             raise p.error(f"BACK 0: cannot use image {rec['back']['image'].name!r}: {e}", rec["back"]["line"]) from None
         builder.background = Environment.from_image(image, source=str(rec["back"]["image"]))
     try:
-        scene = builder.build()
+        # Meshes become triangles here: their warnings name the object they come from.
+        with _warnings_at(lambda msg: next((_locate(p.label, located, n, msg) for n in located
+                                            if msg.startswith(n + ": ")), None)):
+            scene = builder.build()
     except ValueError as e:
         raise p.error(str(e)) from None
 
