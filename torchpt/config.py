@@ -121,6 +121,21 @@ class RenderConfig:
     denoise: dict[str, Any] | None = None  # None: off; a dict of denoiser settings: on
 
 
+def yaml_error(e: yaml.YAMLError) -> tuple[int | None, int | None, str]:
+    """(line, column, problem) of a YAML syntax error, 1-based, on one line
+    (the problem says where an unclosed construct started)."""
+    mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+    problem = getattr(e, "problem", None)
+    if not problem:
+        problem = " ".join(part.strip() for part in str(e).splitlines() if part.strip())
+    context, cmark = getattr(e, "context", None), getattr(e, "context_mark", None)
+    if context and cmark is not None and cmark is not mark:
+        problem += f" ({context} started on line {cmark.line + 1}, column {cmark.column + 1})"
+    if mark is None:
+        return None, None, problem
+    return mark.line + 1, mark.column + 1, problem
+
+
 def _coerce(value: Any, typ: Any, key: str) -> Any:
     t = str(typ)
     if value is None:
@@ -183,7 +198,9 @@ def read_yaml_file(path: str | Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: invalid YAML: {e}") from None
+        line, column, problem = yaml_error(e)
+        where = str(p) if line is None else f"{p}:{line}:{column}"
+        raise ConfigError(f"{where}: invalid YAML: {problem}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
     return data
@@ -205,7 +222,12 @@ def apply_override(cfg: Any, assignment: str) -> None:
     if "=" not in assignment:
         raise ConfigError(f"override {assignment!r} is not of the form key=value")
     key, raw = assignment.split("=", 1)
-    value = yaml.safe_load(raw) if raw else None
+    try:
+        value = yaml.safe_load(raw) if raw else None
+    except yaml.YAMLError as e:
+        _, column, problem = yaml_error(e)
+        at = "" if column is None else f" at column {column} of the value"
+        raise ConfigError(f"override {assignment!r}: invalid YAML{at}: {problem}") from None
     parts = key.strip().split(".")
     nested: Any = value
     for part in reversed(parts):

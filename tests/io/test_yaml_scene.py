@@ -138,6 +138,14 @@ def test_bad_yaml_inline(tmp_path, text, line, snippet):
     assert str(info.value).startswith(f"{p}:{line}: ") and snippet in str(info.value)
 
 
+def test_malformed_yaml_is_one_line_naming_the_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("camera:\n  eye: [0, 0, 5]\n  fov_y: 3: 4\n")
+    with pytest.raises(SceneError) as info:
+        load_yaml_scene(p)
+    assert str(info.value) == f"{p}:3: invalid YAML: mapping values are not allowed here"
+
+
 def test_empty_yaml(tmp_path):
     p = tmp_path / "e.yaml"
     p.write_text("# nothing\n")
