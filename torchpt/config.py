@@ -7,6 +7,7 @@ Unknown keys are errors naming the key (and file). Command-line overrides use th
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -121,6 +122,19 @@ class RenderConfig:
     denoise: dict[str, Any] | None = None  # None: off; a dict of denoiser settings: on
 
 
+class _Loader(yaml.SafeLoader):
+    """YAML for settings: integers are plain decimal. (YAML 1.1 would read ``0x3`` as
+    hexadecimal 3, ``1:30`` as 90 and ``010`` as 8; here they stay strings, so a value
+    like ``resolution: 0x3`` is reported as written.)"""
+
+
+_INT = "tag:yaml.org,2002:int"
+_Loader.yaml_implicit_resolvers = {
+    first: [(tag, rx) for tag, rx in resolvers if tag != _INT]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver(_INT, re.compile(r"^[-+]?(?:0|[1-9][0-9_]*)$"), list("-+0123456789"))
+
+
 def yaml_error(e: yaml.YAMLError) -> tuple[int | None, int | None, str]:
     """(line, column, problem) of a YAML syntax error, 1-based, on one line
     (the problem says where an unclosed construct started)."""
@@ -134,6 +148,30 @@ def yaml_error(e: yaml.YAMLError) -> tuple[int | None, int | None, str]:
     if mark is None:
         return None, None, problem
     return mark.line + 1, mark.column + 1, problem
+
+
+def _resolution(value: Any, key: str) -> tuple[int, int]:
+    """``WxH`` (or a list of two numbers) -> (width, height), both positive integers."""
+    expect = "expected WxH, e.g. 640x480"
+    if isinstance(value, str):
+        parts: list[Any] = value.lower().replace("x", " ").split()
+    elif isinstance(value, (list, tuple)):
+        parts = list(value)
+    else:
+        raise ConfigError(f"{key}: invalid value {value!r} ({expect})")
+    dims = []
+    for v in parts:
+        if isinstance(v, bool) or (isinstance(v, float) and not v.is_integer()):
+            raise ConfigError(f"{key}: invalid value {value!r} ({expect})")
+        try:
+            dims.append(int(v))
+        except (TypeError, ValueError):
+            raise ConfigError(f"{key}: invalid value {value!r} ({expect})") from None
+    if len(dims) != 2:
+        raise ConfigError(f"{key}: invalid value {value!r} ({expect}: a width and a height)")
+    if min(dims) <= 0:
+        raise ConfigError(f"{key}: invalid value {value!r}: width and height must be positive ({expect})")
+    return dims[0], dims[1]
 
 
 def _coerce(value: Any, typ: Any, key: str) -> Any:
@@ -157,10 +195,8 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
             return int(value)
         if "float" in t:
             return float(value)
-        if "tuple" in t:
-            if isinstance(value, str):
-                value = value.lower().replace("x", " ").split()
-            return tuple(int(v) for v in value)
+        if "tuple[int, int]" in t:
+            return _resolution(value, key)
     except (TypeError, ValueError):
         raise ConfigError(f"{key}: invalid value {value!r} (expected {t})") from None
     return value
@@ -196,7 +232,7 @@ def read_yaml_file(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        data = yaml.load(p.read_text(), Loader=_Loader) or {}
     except yaml.YAMLError as e:
         line, column, problem = yaml_error(e)
         where = str(p) if line is None else f"{p}:{line}:{column}"
@@ -223,7 +259,7 @@ def apply_override(cfg: Any, assignment: str) -> None:
         raise ConfigError(f"override {assignment!r} is not of the form key=value")
     key, raw = assignment.split("=", 1)
     try:
-        value = yaml.safe_load(raw) if raw else None
+        value = yaml.load(raw, Loader=_Loader) if raw else None
     except yaml.YAMLError as e:
         _, column, problem = yaml_error(e)
         at = "" if column is None else f" at column {column} of the value"

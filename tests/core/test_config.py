@@ -28,6 +28,47 @@ def test_unclosed_yaml_says_where_it_started(tmp_path):
     assert "\n" not in msg and "<unicode string>" not in msg
 
 
+@pytest.mark.parametrize("value, why", [
+    ("0x3", "width and height must be positive"),      # YAML 1.1 would read 0x3 as hexadecimal 3
+    ("0x32", "width and height must be positive"),
+    ("-4x4", "width and height must be positive"),
+    ("32", "expected WxH"),
+    ("32x16x2", "a width and a height"),
+    ("axb", "expected WxH"),
+    ("[1.5, 2]", "expected WxH"),
+])
+def test_bad_resolution_names_key_value_and_reason(value, why):
+    with pytest.raises(ConfigError) as e:
+        apply_override(RenderConfig(), f"resolution={value}")
+    msg = str(e.value)
+    assert msg.startswith("resolution: invalid value ") and why in msg
+    assert value in msg  # the whole value as given
+
+
+def test_bad_resolution_in_a_config_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("resolution: 0x3\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: resolution: invalid value '0x3': width and height must be "
+                                          "positive"):
+        load_render_config(p)
+
+
+@pytest.mark.parametrize("value, expected", [("32x16", (32, 16)), ("8X4", (8, 4)), ("[8, 4]", (8, 4))])
+def test_good_resolution(value, expected):
+    cfg = RenderConfig()
+    apply_override(cfg, f"resolution={value}")
+    assert cfg.resolution == expected
+
+
+def test_integers_are_decimal():
+    cfg = RenderConfig()
+    with pytest.raises(ConfigError, match=r"render\.spp: invalid value '0x10'"):
+        apply_override(cfg, "render.spp=0x10")
+    apply_override(cfg, "render.spp=16")
+    apply_override(cfg, "render.seed=-3")
+    assert cfg.render.spp == 16 and cfg.render.seed == -3
+
+
 def test_override_with_malformed_yaml_is_a_config_error():
     with pytest.raises(ConfigError, match=r"override 'render\.spp=\[1': invalid YAML"):
         apply_override(RenderConfig(), "render.spp=[1")
