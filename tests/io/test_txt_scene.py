@@ -228,6 +228,49 @@ def test_roughmap_makes_diffuse_pbr_and_bad_texture_names_line(tmp_path):
     assert e.value.line is not None
 
 
+def test_colormap_on_a_light_textures_its_emission(tmp_path):
+    """COLORMAP multiplies RGB, and a light emits RGB x EMITTANCE: so the map tints the emission."""
+    import numpy as np
+
+    import torchpt
+    from torchpt.config import RenderSettings
+    from torchpt.io.images import write_image
+    write_image(tmp_path / "red.png", np.tile(np.array([1.0, 0.0, 0.0], np.float32), (4, 4, 1)))
+    light = material_block(0, rgb="1 1 1", emit=2, extra="COLORMAP red.png")
+    s = load_txt_scene(write(tmp_path, light + CAMERA + SPHERE.replace("SCALE 1 1 1", "SCALE 6 6 6")))
+    m = s.materials
+    assert s.info["textures"] == {0: {"emission": tmp_path / "red.png"}}
+    assert int(m.tex_emission[0]) >= 0 and int(m.tex_base_color[0]) == -1
+    assert m.emission[0].tolist() == [2.0, 2.0, 2.0]  # RGB x EMITTANCE, times the map at render time
+    img = torchpt.render(s, spp=1, settings=RenderSettings(max_depth=1, seed=0)).color
+    centre = img[8, 16]
+    assert centre[0].item() > 1.0 and centre[1].item() == 0.0 and centre[2].item() == 0.0
+
+
+def test_colormap_on_a_light_is_read_and_checked(tmp_path):
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG")
+    text = material_block(0, emit=5, extra="COLORMAP broken.png") + CAMERA + SPHERE
+    with pytest.raises(SceneError, match="MATERIAL 0: cannot use texture 'broken.png'") as e:
+        load_txt_scene(write(tmp_path, text))
+    assert e.value.line == 9  # the COLORMAP line
+    _png(tmp_path / "a.png")
+    text = material_block(0, emit=5, extra="COLORMAP a.png\nEMITMAP a.png") + CAMERA + SPHERE
+    with pytest.raises(SceneError, match="COLORMAP and EMITMAP both set the light's emitted colour") as e:
+        load_txt_scene(write(tmp_path, text))
+    assert e.value.line == 10
+
+
+def test_normal_and_rough_maps_on_a_light_warn(tmp_path):
+    _png(tmp_path / "a.png")
+    text = material_block(0, emit=5, extra="NORMALMAP a.png\nROUGHMAP a.png") + CAMERA + SPHERE
+    path = write(tmp_path, text)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        s = load_txt_scene(path)
+    assert [str(x.message).split(" is ignored")[0] for x in w] == [f"{path}:9: NORMALMAP", f"{path}:10: ROUGHMAP"]
+    assert s.info["textures"] == {}
+
+
 # -- malformed files --------------------------------------------------------------------------
 # (file in tests/data/bad, line or None, snippet of the problem)
 BAD_TXT = [
@@ -278,6 +321,65 @@ def test_bad_txt(name, line, snippet):
 def test_every_bad_file_is_in_the_table():
     listed = {b[0] for b in BAD_TXT}
     assert {p.name for p in (DATA / "bad").glob("*.txt")} == listed
+
+
+@pytest.mark.parametrize("shape, snippet", [
+    ("cylinder", "unknown shape 'cylinder' in OBJECT 0 (known shapes: cube, sphere, mesh <path>)"),
+    ("Sphere", "unknown shape 'Sphere' in OBJECT 0 (did you mean 'sphere'?) (known shapes"),
+    ("cylinder 1 2", "unknown shape 'cylinder'"),
+])
+def test_unknown_shape_names_its_line(tmp_path, shape, snippet):
+    path = write(tmp_path, material_block(0) + CAMERA + SPHERE.replace("sphere", shape))
+    with pytest.raises(SceneError) as e:
+        load_txt_scene(path)
+    assert str(e.value) == f"{path}:21: " + e.value.problem and snippet in e.value.problem
+
+
+def test_object_without_shape_line(tmp_path):
+    path = write(tmp_path, material_block(0) + CAMERA + SPHERE.replace("sphere\n", ""))
+    with pytest.raises(SceneError, match="OBJECT 0 lacks its shape line") as e:
+        load_txt_scene(path)
+    assert e.value.line == 20
+    path = write(tmp_path, material_block(0) + CAMERA + SPHERE.replace("sphere\nmaterial", "materal"))
+    with pytest.raises(SceneError, match="unknown keyword 'materal' in OBJECT 0 \\(did you mean 'material'") as e:
+        load_txt_scene(path)
+    assert e.value.line == 21
+
+
+CUBE = "OBJECT 0\ncube\nmaterial 0\nTRANS 0 0 0\nROTAT 0 0 0\nSCALE 1 1 1\n"
+BAD_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 0 0\nf 1 2 4\nf 1 4 3\nf 1 2 5\n"  # one zero-area face
+
+
+@pytest.mark.parametrize("shape, scale", [("cube", "0 0 0"), ("cube", "1 0 1"), ("cube", "1e-20 1e-20 1"),
+                                          ("mesh bad.obj", "0 0 0"), ("mesh bad.obj", "2 2 0"),
+                                          ("sphere", "1 0 1")])
+def test_singular_transform_is_an_error_on_the_scale_line(tmp_path, shape, scale):
+    (tmp_path / "bad.obj").write_text(BAD_OBJ)
+    text = material_block(0, emit=5) + CAMERA + CUBE.replace("cube", shape).replace("SCALE 1 1 1", f"SCALE {scale}")
+    path = write(tmp_path, text)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        with pytest.raises(SceneError, match=f"OBJECT 0: {shape.split()[0]} transform is singular") as e:
+            load_txt_scene(path)
+    assert e.value.line == 25 and str(e.value).startswith(f"{path}:25: ")
+    if shape == "cube":
+        assert not w  # the error alone, no degenerate-triangle warning beside it
+
+
+def test_degenerate_triangle_warnings_name_scene_file_and_object(tmp_path):
+    (tmp_path / "bad.obj").write_text(BAD_OBJ)
+    needle = CUBE.replace("SCALE 1 1 1", "SCALE 1e-8 1e-8 1")
+    meshes = "\n" + CUBE.replace("OBJECT 0\ncube", "OBJECT 1\nmesh bad.obj") \
+        + "\n" + CUBE.replace("OBJECT 0\ncube", "OBJECT 2\nmesh bad.obj").replace("TRANS 0 0 0", "TRANS 0 0 -1")
+    path = write(tmp_path, material_block(0, emit=5) + CAMERA + needle + meshes)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        s = load_txt_scene(path)
+    messages = [str(x.message) for x in w if "degenerate" in str(x.message)]
+    assert messages == [f"{path}:20: OBJECT 0 (cube): dropped 4 degenerate triangle(s) (zero area or non-finite)",
+                        f"{path}:28: OBJECT 1: {tmp_path / 'bad.obj'}: dropped 1 degenerate triangle(s) "
+                        "(zero area or non-finite vertices)"]
+    assert s.info["dropped_triangles"] == 4 + 2
 
 
 def test_missing_scene_file(tmp_path):

@@ -121,6 +121,8 @@ def test_every_bad_yaml_is_in_the_table():
     ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: cube, material: m, file: x.obj}\n", 3, "only for type mesh"),
     ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: mesh, material: m, file: nope.obj}\n", 3, "not found"),
     ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: sphere, material: m, scale: 0}\n", 3, "singular"),
+    ("materials: {m: {type: diffuse}}\nobjects:\n  - {type: cube, material: m, scale: [1, 0, 1]}\n", 3,
+     "cube transform is singular"),
     ("materials: {m: {type: diffuse}}\n", 1, "lacks 'objects'"),
     ("- just\n- a list\n", 1, "must be a mapping"),
     ("materials: {m: {type: diffuse}}\nobjects: []\n", 2, "non-empty list"),
@@ -134,6 +136,14 @@ def test_bad_yaml_inline(tmp_path, text, line, snippet):
     with pytest.raises(SceneError) as info:
         load_yaml_scene(p)
     assert str(info.value).startswith(f"{p}:{line}: ") and snippet in str(info.value)
+
+
+def test_malformed_yaml_is_one_line_naming_the_file(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("camera:\n  eye: [0, 0, 5]\n  fov_y: 3: 4\n")
+    with pytest.raises(SceneError) as info:
+        load_yaml_scene(p)
+    assert str(info.value) == f"{p}:3: invalid YAML: mapping values are not allowed here"
 
 
 def test_empty_yaml(tmp_path):

@@ -1,0 +1,74 @@
+"""Render configs and --set overrides: bad input is a one-line ConfigError naming file, key and value."""
+
+import pytest
+
+from torchpt.cli import main
+from torchpt.config import RenderConfig, apply_override, load_render_config
+from torchpt.errors import ConfigError
+
+
+def test_malformed_yaml_names_file_line_and_column(tmp_path, capsys):
+    p = tmp_path / "bad.yaml"
+    p.write_text("scene: cornell\nrender:\n  spp: 4: 5\n")
+    with pytest.raises(ConfigError) as e:
+        load_render_config(p)
+    assert str(e.value) == f"{p}:3:9: invalid YAML: mapping values are not allowed here"
+    assert main(["render", "--config", str(p), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"torchpt: error: {p}:3:9: invalid YAML: mapping values are not allowed here\n"
+
+
+def test_unclosed_yaml_says_where_it_started(tmp_path):
+    p = tmp_path / "open.yaml"
+    p.write_text("render:\n  spp: [1\n")
+    with pytest.raises(ConfigError) as e:
+        load_render_config(p)
+    msg = str(e.value)
+    assert msg.startswith(f"{p}:3:1: invalid YAML: ") and "started on line 2, column 8" in msg
+    assert "\n" not in msg and "<unicode string>" not in msg
+
+
+@pytest.mark.parametrize("value, why", [
+    ("0x3", "width and height must be positive"),      # YAML 1.1 would read 0x3 as hexadecimal 3
+    ("0x32", "width and height must be positive"),
+    ("-4x4", "width and height must be positive"),
+    ("32", "expected WxH"),
+    ("32x16x2", "a width and a height"),
+    ("axb", "expected WxH"),
+    ("[1.5, 2]", "expected WxH"),
+])
+def test_bad_resolution_names_key_value_and_reason(value, why):
+    with pytest.raises(ConfigError) as e:
+        apply_override(RenderConfig(), f"resolution={value}")
+    msg = str(e.value)
+    assert msg.startswith("resolution: invalid value ") and why in msg
+    assert value in msg  # the whole value as given
+
+
+def test_bad_resolution_in_a_config_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("resolution: 0x3\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: resolution: invalid value '0x3': width and height must be "
+                                          "positive"):
+        load_render_config(p)
+
+
+@pytest.mark.parametrize("value, expected", [("32x16", (32, 16)), ("8X4", (8, 4)), ("[8, 4]", (8, 4))])
+def test_good_resolution(value, expected):
+    cfg = RenderConfig()
+    apply_override(cfg, f"resolution={value}")
+    assert cfg.resolution == expected
+
+
+def test_integers_are_decimal():
+    cfg = RenderConfig()
+    with pytest.raises(ConfigError, match=r"render\.spp: invalid value '0x10'"):
+        apply_override(cfg, "render.spp=0x10")
+    apply_override(cfg, "render.spp=16")
+    apply_override(cfg, "render.seed=-3")
+    assert cfg.render.spp == 16 and cfg.render.seed == -3
+
+
+def test_override_with_malformed_yaml_is_a_config_error():
+    with pytest.raises(ConfigError, match=r"override 'render\.spp=\[1': invalid YAML"):
+        apply_override(RenderConfig(), "render.spp=[1")
