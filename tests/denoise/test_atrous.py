@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 import warnings
@@ -310,6 +311,85 @@ class TestErrors:
         with pytest.raises(ConfigError, match="CUDA"):
             atrous(c, n, x, backend="triton")
 
+    @pytest.mark.parametrize("bad", [float("inf"), float("-inf"), float("nan"), 0.0, -1.0, True, "1"])
+    @pytest.mark.parametrize("name", ["phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance"])
+    def test_params_must_be_finite_and_positive(self, name, bad):
+        c, n, x = inputs()
+        # levels=0 too: a bad value is an error even when no level would use it
+        for levels in (2, 0):
+            with pytest.raises(ConfigError, match=rf"{name} must be a positive (finite )?number.*got {re.escape(repr(bad))}"):
+                atrous(c, n, x, levels=levels, **{name: bad})
+        with pytest.raises(ConfigError, match=rf"{name} must be a positive finite number, got {re.escape(repr(bad))}"):
+            ATrous(levels=2, **{name: bad})
+
+    @pytest.mark.parametrize(
+        "kw",
+        [
+            dict(color_decay=1e300),
+            dict(color_decay=1e-300),
+            dict(color_decay=2.0**-1074),
+            dict(phi_color=1e-300),
+            dict(phi_color=1e39),  # finite in float64, inf in float32
+            dict(phi_normal=1e-300, phi_position=1e300),
+            dict(phi_color=1e-300, color_decay=1e300),
+            dict(sigma_luminance=1e300, variance=True),
+            dict(sigma_luminance=1e-300, variance=True),
+        ],
+        ids=repr,
+    )
+    def test_extreme_finite_params_never_nan(self, kw):
+        c, n, x = inputs()
+        kw = dict(kw)
+        if kw.pop("variance", False):
+            kw["variance"] = torch.rand(1, 1, 12, 15, generator=torch.Generator().manual_seed(3))
+        assert torch.isfinite(atrous(c, n, x, levels=5, **kw)).all()  # no-grad path
+        cg = c.clone().requires_grad_(True)
+        out = atrous(cg, n, x, levels=5, backend="torch", **kw)  # autograd path
+        out.sum().backward()
+        assert torch.isfinite(out).all() and torch.isfinite(cg.grad).all()
+
+    def test_extreme_phis_act_as_the_clamp_bounds(self):
+        # beyond [PHI_MIN, PHI_MAX] a φ acts as the bound (same weights in float32)
+        from torchpt.denoise.functional import PHI_MAX, PHI_MIN
+
+        c, n, x = inputs()
+        torch.testing.assert_close(atrous(c, n, x, levels=3, phi_color=1e-300), atrous(c, n, x, levels=3, phi_color=PHI_MIN))
+        per_level = torch.tensor([1.0, PHI_MAX, PHI_MAX])  # decay 1e300: φ_c,1 and φ_c,2 hit the bound
+        torch.testing.assert_close(
+            atrous(c, n, x, levels=3, phi_color=1.0, color_decay=1e300),
+            atrous(c, n, x, levels=3, phi_color=per_level, color_decay=1.0),
+        )
+
+    def test_levels_bounded(self):
+        from torchpt.denoise.functional import MAX_FILTER_SIZE, MAX_LEVELS
+
+        c, n, x = inputs()
+        assert MAX_LEVELS == 16 and MAX_FILTER_SIZE == 4 * (2**16 - 1) + 1
+        for bad in (17, 40, -1, 2.0, True):
+            with pytest.raises(ConfigError, match=rf"levels must be an integer from 0 to 16, got {re.escape(repr(bad))}"):
+                atrous(c, n, x, levels=bad)
+            with pytest.raises(ConfigError, match=rf"levels must be an integer from 0 to 16, got {re.escape(repr(bad))}"):
+                ATrous(levels=bad)
+        for bad in (MAX_FILTER_SIZE + 1, 10**30):
+            with pytest.raises(ConfigError, match=rf"filter_size must be at most {MAX_FILTER_SIZE}.*got {bad}"):
+                atrous(c, n, x, filter_size=bad)
+            with pytest.raises(ConfigError, match=rf"filter_size must be at most {MAX_FILTER_SIZE}"):
+                ATrous(filter_size=bad)
+        assert levels_for_filter_size(MAX_FILTER_SIZE) == MAX_LEVELS
+
+    def test_levels_coarser_than_the_image(self):
+        # steps 16 … 64 exceed the 12×15 image: taps read at spacing max(H, W) are the same
+        # border pixels, so the result still matches the reference (and the buffers stay small)
+        c, n, x = inputs(seed=5)
+        ref = naive_atrous(c, n, x, 7, PHI["phi_color"], PHI["phi_normal"], PHI["phi_position"])
+        torch.testing.assert_close(atrous(c, n, x, levels=7, **PHI).double(), ref, rtol=1e-4, atol=1e-5)
+        cg = c.clone().requires_grad_(True)
+        out = atrous(cg, n, x, levels=7, backend="torch", **PHI)
+        torch.testing.assert_close(out.double(), ref, rtol=1e-4, atol=1e-5)
+        # the most levels allowed run in little memory on a small image
+        assert torch.isfinite(atrous(c, n, x, levels=16)).all()
+
+
 
 class TestModule:
     def test_module_equals_function(self):
@@ -344,6 +424,22 @@ class TestModule:
         (m(c, n, x, variance=var) ** 2).sum().backward()
         assert m.log_sigma_luminance.grad.abs().sum() > 0
         assert var.grad is not None and var.grad.abs().sum() > 0
+
+    def test_log_phis_driven_far_out_stay_finite(self):
+        # exp(±200) is 0 / inf in float32; the filter clamps φ, so output and gradients stay finite
+        c, n, x = inputs(H=8, W=8)
+        c.requires_grad_(True)
+        m = ATrous(levels=3, per_level=True)
+        with torch.no_grad():
+            m.log_phi_color[0] = -200.0
+            m.log_phi_normal.fill_(200.0)
+            m.log_phi_position[0] = -200.0
+        out = m(c, n, x)
+        (out**2).sum().backward()
+        assert torch.isfinite(out).all() and torch.isfinite(c.grad).all()
+        for name in ("log_phi_color", "log_phi_normal", "log_phi_position"):
+            assert torch.isfinite(getattr(m, name).grad).all(), name
+        assert m.log_phi_position.grad[1:].abs().sum() > 0  # in range: still learning
 
     def test_gradcheck(self):
         c, n, x = inputs(H=4, W=5, dtype=torch.float64)

@@ -146,6 +146,17 @@ def test_coefficients_host_and_device_agree():
     torch.testing.assert_close(per_level.table[:2, 2:], torch.tensor([[1.0, 1.0], [0.125, 0.5]]))
 
 
+
+@pytest.mark.parametrize("pc,decay", [(1e-300, 0.5), (4.0, 1e300), (4.0, 1e-300), (1e39, 2.0), (1e-300, 1e300)])
+def test_coefficients_finite_for_extreme_phis(pc, decay):
+    # the fused path's table, host and device built, must not overflow or divide by zero
+    L = 16
+    host = T.coefficients(pc, 1e-300, 1e300, decay, L, "cpu")
+    dev = T.coefficients(torch.tensor(pc, dtype=torch.float64), torch.tensor(0.0), torch.tensor(float("inf")), decay, L, "cpu")
+    for t in (host.table, dev.table):
+        assert torch.isfinite(t).all() and (t[:, :3] > 0).all()
+    torch.testing.assert_close(host.table, dev.table)
+
 def test_auto_backend_stays_torch_on_cpu():
     from torchpt.denoise.functional import _triton_wanted
 

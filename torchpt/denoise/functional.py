@@ -50,6 +50,10 @@ __all__ = [
     "DEFAULT_PHI_NORMAL",
     "DEFAULT_PHI_POSITION",
     "DEFAULT_SIGMA_LUMINANCE",
+    "MAX_LEVELS",
+    "MAX_FILTER_SIZE",
+    "PHI_MIN",
+    "PHI_MAX",
 ]
 
 #: 1-D B3-spline weights; the 5×5 kernel is their outer product.
@@ -65,6 +69,20 @@ DEFAULT_PHI_COLOR = 4.0
 DEFAULT_PHI_NORMAL = 0.1
 DEFAULT_PHI_POSITION = 0.1
 DEFAULT_SIGMA_LUMINANCE = 4.0
+
+#: Most levels a call may ask for. Level L−1 has step 2^(L−1) = 32768 at L = 16 and a
+#: footprint of 4(2^16 − 1) + 1 = 262141 px, wider than any image: more levels only add
+#: passes whose taps all land on the image border.
+MAX_LEVELS = 16
+#: Largest ``filter_size`` (the footprint of :data:`MAX_LEVELS` levels).
+MAX_FILTER_SIZE = 4 * (2**MAX_LEVELS - 1) + 1
+#: Range the filter uses for each φ (φ_c,i after the decay, φ_n, φ_x, σ_l). Any finite
+#: positive value is accepted; values beyond the range act as the bound. In float32 the
+#: weights are already 0 (below) or 1 (above) there for any realistic feature difference,
+#: and the bound keeps the feature scales 1/√φ finite and non-zero, so an extreme φ or
+#: color_decay can never turn into inf·0 = NaN.
+PHI_MIN = 1e-20
+PHI_MAX = 1e20
 
 #: Values of ``backend`` (see :func:`atrous`).
 BACKENDS = ("auto", "torch", "compile", "triton")
@@ -88,6 +106,10 @@ def levels_for_filter_size(filter_size: int) -> int:
     """Smallest L with 4(2^L − 1) + 1 ≥ filter_size (the original UI's "filter size")."""
     if isinstance(filter_size, bool) or not isinstance(filter_size, int) or filter_size < 1:
         raise ConfigError(f"filter_size must be an integer >= 1, got {filter_size!r}")
+    if filter_size > MAX_FILTER_SIZE:
+        raise ConfigError(
+            f"filter_size must be at most {MAX_FILTER_SIZE} (the footprint of {MAX_LEVELS} levels), got {filter_size!r}"
+        )
     levels = 0
     while filter_size_for_levels(levels) < filter_size:
         levels += 1
@@ -97,6 +119,52 @@ def levels_for_filter_size(filter_size: int) -> int:
 def filter_size_for_levels(levels: int) -> int:
     """Footprint in pixels of L levels: 4(2^L − 1) + 1."""
     return 4 * (2**levels - 1) + 1
+
+
+def check_levels(levels: object, name: str = "levels") -> int:
+    """``levels`` as an int in [0, MAX_LEVELS]; ConfigError naming ``name`` otherwise."""
+    if isinstance(levels, bool) or not isinstance(levels, int) or not 0 <= levels <= MAX_LEVELS:
+        raise ConfigError(f"{name} must be an integer from 0 to {MAX_LEVELS}, got {levels!r}")
+    return levels
+
+
+def check_positive(name: str, value: object) -> float:
+    """``value`` as a float if it is a finite number > 0 (not a bool); ConfigError naming
+    ``name`` and the value otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+    try:
+        ok = value > 0 and math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        ok = False
+    if not ok:
+        raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def decay_factors(color_decay: float, n: int) -> list[float]:
+    """color_decay^i for i = 0 … n−1 in float64, limited to [PHI_MIN/PHI_MAX, PHI_MAX/PHI_MIN]
+    (beyond that φ_c · decay^i is clamped to the φ range anyway), so that no power
+    overflows or underflows to 0 for any finite positive decay."""
+    hi = math.log(PHI_MAX / PHI_MIN)
+    ld = math.log(color_decay)
+    out = []
+    for i in range(n):
+        e = i * ld
+        # in range the plain power (exact for powers of two); beyond it the clamped exp
+        out.append(float(color_decay) ** i if abs(e) < hi else math.exp(math.copysign(hi, e)))
+    return out
+
+
+def decayed_phi_color(pc: torch.Tensor, color_decay: float) -> torch.Tensor:
+    """φ_c,i = φ_c[i] · color_decay^i for a (L,) tensor ``pc``, clamped to [PHI_MIN, PHI_MAX].
+
+    The product is formed in float64 (the factors span 1e-40 … 1e40) and cast back, so
+    gradients to ``pc`` stay finite; in range, and for decays that are powers of two, the
+    result equals ``pc * color_decay**i`` exactly.
+    """
+    f = torch.tensor(decay_factors(color_decay, pc.shape[0]), dtype=torch.float64, device=pc.device)
+    return (pc.to(torch.float64) * f).clamp(PHI_MIN, PHI_MAX).to(pc.dtype)
 
 
 def count_nonfinite(color: torch.Tensor) -> torch.Tensor:
@@ -137,17 +205,18 @@ def _check_phi(name: str, phi: float | torch.Tensor, levels: int) -> None:
         return
     if isinstance(phi, bool) or not isinstance(phi, (int, float)):
         raise ConfigError(f"{name} must be a positive number or tensor, got {phi!r}")
-    if not phi > 0 or not math.isfinite(phi):
-        raise ConfigError(f"{name} must be a positive finite number, got {phi!r}")
+    check_positive(name, phi)
 
 
 def _per_level(name: str, phi: float | torch.Tensor, levels: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-    """φ as a (levels,) tensor: a scalar is broadcast, a (levels,) tensor is used per level."""
+    """φ as a (levels,) tensor clamped to [PHI_MIN, PHI_MAX]: a scalar is broadcast, a
+    (levels,) tensor is used per level (its values are not checked: that would sync)."""
     _check_phi(name, phi, levels)
     if isinstance(phi, torch.Tensor):
         t = phi.to(device=device, dtype=dtype)
-        return t.reshape(1).expand(levels) if t.numel() == 1 else t[:levels]
-    return torch.full((levels,), float(phi), device=device, dtype=dtype)
+        t = t.reshape(1).expand(levels) if t.numel() == 1 else t[:levels]
+        return t.clamp(PHI_MIN, PHI_MAX)
+    return torch.full((levels,), min(max(float(phi), PHI_MIN), PHI_MAX), device=device, dtype=dtype)
 
 
 def _warn_nonfinite(n_bad: int) -> None:
@@ -508,20 +577,33 @@ def _triton_wanted(
     return triton_atrous.available()
 
 
-def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int):
+def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int):
     """One level of the generic torch path: (c_{i+1}, propagated variance or None).
 
-    pc_i: 0-d φ_c,i (decay applied), pn_i/px_i/sl_i: 0-d φ's of the level; the rest as
-    in :func:`_filter_torch`. ``backend='compile'`` compiles this function, not the level
-    loop, so one graph serves every level of a step-dynamic shape.
+    pc_i: 0-d φ_c,i (decay applied), pn_i/px_i/sl_i: 0-d φ's of the level; step: s = 2^i
+    (it scales the normal term); tap_step: the spacing the taps are read at (see
+    :func:`_tap_step`); the rest as in :func:`_filter_torch`. ``backend='compile'``
+    compiles this function, not the level loop, so one graph serves every level of a
+    step-dynamic shape.
     """
     geom = torch.cat([n * (torch.rsqrt(pn_i) / step), x * torch.rsqrt(px_i)], dim=1)
     if var is None:
-        c, _, _ = atrous_level(c, geom, step, color_scale=torch.rsqrt(pc_i), mask=mask)
+        c, _, _ = atrous_level(c, geom, tap_step, color_scale=torch.rsqrt(pc_i), mask=mask)
     else:
         lis = 1.0 / (sl_i * torch.sqrt(_gauss3(var)) + 1e-6)
-        c, _, var = atrous_level(c, geom, step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
+        c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
     return c, var
+
+
+def _tap_step(step: int, h: int, w: int) -> int:
+    """Tap spacing equivalent to ``step`` on an H×W image: min(step, max(H, W)).
+
+    With replicate borders a tap at ±s or ±2s with s ≥ max(H, W) lands on the border row
+    or column whatever s is, so reading it at spacing max(H, W) gives the same pixel; the
+    padded buffers (2·spacing on each side) then stay within 5× the image instead of
+    growing as 2^L for levels far coarser than the image.
+    """
+    return min(step, max(h, w))
 
 
 def _filter_torch(
@@ -530,31 +612,35 @@ def _filter_torch(
 ):  # fmt: skip
     """The torch path's level loop on prepared inputs; returns [c_L] or [c_1 … c_L].
 
-    c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's,
+    c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's in
+    [PHI_MIN, PHI_MAX] (φ_c,i = pc[i]·color_decay^i is formed by :func:`decayed_phi_color`),
     var: B×1×H×W luminance variance or None, mask: B×1×H×W validity of c or None.
     ``nograd`` selects the eager no-grad level :func:`_level_nograd` for unmasked levels
     (never under tracing: it writes into preallocated buffers). ``level`` is
     :func:`_torch_level` or its compiled twin.
     """
     results = []
+    pc = decayed_phi_color(pc, color_decay)
     inv_sx = torch.rsqrt(px)
-    workspace: dict = {"max_pad": 2**levels}
+    h, w = c.shape[-2:]
+    workspace: dict = {"max_pad": 2 * _tap_step(2 ** max(levels - 1, 0), h, w)}
     for i in range(levels):
         s = 2**i
+        ts = _tap_step(s, h, w)
         if nograd and mask is None:
             if c.device.type == "cpu":
                 scales = (
-                    float(pc[i] * color_decay**i) ** -0.5,
+                    float(pc[i]) ** -0.5,
                     float(pn[i]) ** -0.5 / s,
                     float(px[i]) ** -0.5,
                 )
             else:
-                scales = (torch.rsqrt(pc[i] * color_decay**i), torch.rsqrt(pn[i]) / s, inv_sx[i])
-            c = _level_nograd(c, n, x, s, scales, workspace)
+                scales = (torch.rsqrt(pc[i]), torch.rsqrt(pn[i]) / s, inv_sx[i])
+            c = _level_nograd(c, n, x, ts, scales, workspace)
             if return_levels:
                 results.append(c.clone())
             continue
-        c, var = level(c, n, x, pc[i] * (color_decay**i), pn[i], px[i], sl[i], var, mask, s)
+        c, var = level(c, n, x, pc[i], pn[i], px[i], sl[i], var, mask, s, ts)
         mask = None  # after level 0 every pixel holds a finite (possibly 0) value
         if return_levels:
             results.append(c)
@@ -650,10 +736,15 @@ def atrous(
         levels = levels_for_filter_size(filter_size)
     elif levels is None:
         levels = 5
-    if isinstance(levels, bool) or not isinstance(levels, int) or levels < 0:
-        raise ConfigError(f"levels must be an integer >= 0, got {levels!r}")
-    if not (isinstance(color_decay, (int, float)) and color_decay > 0):
-        raise ConfigError(f"color_decay must be a positive number, got {color_decay!r}")
+    levels = check_levels(levels)
+    color_decay = check_positive("color_decay", color_decay)
+    for name, p in (
+        ("phi_color", phi_color),
+        ("phi_normal", phi_normal),
+        ("phi_position", phi_position),
+        ("sigma_luminance", sigma_luminance),
+    ):
+        _check_phi(name, p, levels)
 
     three = color.shape[1] == 3 and normal.shape[1] == 3 and position.shape[1] == 3
     if backend == "triton" and (variance is not None or not three):
@@ -661,8 +752,6 @@ def atrous(
     phis = (phi_color, phi_normal, phi_position)
     # The φ's count for the gradient check: a learnable ATrous must not silently lose them.
     if levels > 0 and variance is None and three and _triton_wanted(backend, (color, normal, position, albedo), phis):
-        for name, p in zip(("phi_color", "phi_normal", "phi_position"), phis):
-            _check_phi(name, p, levels)
         from torchpt.denoise import triton_atrous
 
         coef = triton_atrous.coefficients(*phis, color_decay, levels, color.device)
@@ -723,7 +812,7 @@ def atrous(
     grad = torch.is_grad_enabled() and any(
         t.requires_grad for t in (c, n, x, pc, pn, px, sl) + ((a,) if a is not None else ())
     )
-    args = (c, n, x, pc, pn, px, sl, var, mask, levels, float(color_decay), return_levels)
+    args = (c, n, x, pc, pn, px, sl, var, mask, levels, color_decay, return_levels)
     if backend == "compile" and not tracing:
         results = _filter_compiled(*args)
     else:

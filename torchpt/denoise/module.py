@@ -12,12 +12,19 @@ from torchpt.denoise.functional import (
     DEFAULT_PHI_NORMAL,
     DEFAULT_PHI_POSITION,
     DEFAULT_SIGMA_LUMINANCE,
+    PHI_MAX,
+    PHI_MIN,
     atrous,
+    check_levels,
+    check_positive,
     levels_for_filter_size,
 )
 from torchpt.errors import ConfigError
 
 __all__ = ["ATrous"]
+
+_LOG_PHI_MIN = math.log(PHI_MIN)
+_LOG_PHI_MAX = math.log(PHI_MAX)
 
 
 class ATrous(nn.Module):
@@ -28,9 +35,14 @@ class ATrous(nn.Module):
     ``per_level=True``, (L,). Log space keeps every φ positive under any optimiser step.
 
     Args:
-        levels / filter_size: as in :func:`atrous` (default 5 levels).
-        phi_color, phi_normal, phi_position, sigma_luminance: initial values.
-        color_decay: φ_c,i = φ_c,i⁽⁰⁾ · color_decay^i (a fixed hyper-parameter, not learned).
+        levels / filter_size: as in :func:`atrous` (default 5 levels; at most
+            :data:`~torchpt.denoise.functional.MAX_LEVELS` = 16 levels, filter_size at most 262141).
+        phi_color, phi_normal, phi_position, sigma_luminance: initial values (finite, > 0).
+            In the filter each φ is clamped to [PHI_MIN, PHI_MAX] = [1e-20, 1e20], so an
+            optimiser driving a log-φ far out cannot produce inf/0 scales (the gradient
+            is then 0, as for any clamp).
+        color_decay: φ_c,i = φ_c,i⁽⁰⁾ · color_decay^i (a fixed hyper-parameter, not learned;
+            finite, > 0).
         per_level: one φ set per level.
         learnable: if False the φ's are buffers-like parameters with requires_grad=False.
         backend: 'auto' | 'torch' | 'triton' (see :func:`atrous`).
@@ -59,10 +71,8 @@ class ATrous(nn.Module):
             raise ConfigError("pass either levels or filter_size, not both")
         if filter_size is not None:
             levels = levels_for_filter_size(filter_size)
-        self.levels = 5 if levels is None else int(levels)
-        if self.levels < 0:
-            raise ConfigError(f"levels must be >= 0, got {levels!r}")
-        self.color_decay = float(color_decay)
+        self.levels = check_levels(5 if levels is None else levels)
+        self.color_decay = check_positive("color_decay", color_decay)
         self.albedo_eps = float(albedo_eps)
         self.backend = backend
         n = self.levels if per_level else 1
@@ -72,18 +82,25 @@ class ATrous(nn.Module):
             ("phi_position", phi_position),
             ("sigma_luminance", sigma_luminance),
         ):
-            if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
-                raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+            value = check_positive(name, value)
             p = nn.Parameter(torch.full((max(n, 1),), math.log(value)), requires_grad=learnable)
             self.register_parameter("log_" + name, p)
 
     def phis(self) -> dict[str, torch.Tensor]:
-        """Current φ's (positive), each of shape (1,) or (L,)."""
+        """Current φ's (positive, in [PHI_MIN, PHI_MAX]), each of shape (1,) or (L,).
+
+        The clamp is taken on the log: exp of a far-out log-φ would be 0 or inf in float32
+        and its gradient 0·inf = NaN; clamped, the gradient there is just 0.
+        """
+
+        def phi(log_phi: torch.Tensor) -> torch.Tensor:
+            return log_phi.clamp(_LOG_PHI_MIN, _LOG_PHI_MAX).exp()
+
         return {
-            "phi_color": self.log_phi_color.exp(),
-            "phi_normal": self.log_phi_normal.exp(),
-            "phi_position": self.log_phi_position.exp(),
-            "sigma_luminance": self.log_sigma_luminance.exp(),
+            "phi_color": phi(self.log_phi_color),
+            "phi_normal": phi(self.log_phi_normal),
+            "phi_position": phi(self.log_phi_position),
+            "sigma_luminance": phi(self.log_sigma_luminance),
         }
 
     def forward(

@@ -758,7 +758,11 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
 
     Numbers are tabulated on the host (one copy to the device); tensor φ's (shape () or
     (L,), as from :class:`~torchpt.denoise.ATrous`) are combined on the device without a sync.
+    Every φ (φ_c,i after the decay) is clamped to [PHI_MIN, PHI_MAX] as on the torch path,
+    so no finite positive φ or decay gives an infinite or zero scale.
     """
+    from torchpt.denoise.functional import PHI_MAX, PHI_MIN, decay_factors
+
     x_ratio = isinstance(phi_position, torch.Tensor) and phi_position.numel() > 1
     if not any(isinstance(p, torch.Tensor) for p in (phi_color, phi_normal, phi_position)):
         key = (float(phi_color), float(phi_normal), float(phi_position), float(color_decay), levels)
@@ -766,12 +770,16 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
 
     def per_level(p):
         t = torch.as_tensor(p, device=device, dtype=torch.float32).reshape(-1)
-        return t.expand(levels) if t.numel() == 1 else t[:levels]
+        t = t.expand(levels) if t.numel() == 1 else t[:levels]
+        return t.clamp(PHI_MIN, PHI_MAX)
 
     i = torch.arange(levels, device=device, dtype=torch.float32)
     pc, pn, px = per_level(phi_color), per_level(phi_normal), per_level(phi_position)
-    sig = torch.sqrt(_LOG2E / (pc * float(color_decay) ** i))
-    nxt = torch.cat([sig[1:], sig[-1:] * float(color_decay) ** -0.5])  # σ_L: unused, finite
+    f = torch.tensor(decay_factors(float(color_decay), levels + 1), dtype=torch.float64, device=device)
+    pci = (torch.cat([pc, pc[-1:]]).double() * f).clamp(PHI_MIN, PHI_MAX).float()  # φ_c,0 … φ_c,L
+    sig_all = torch.sqrt(_LOG2E / pci)
+    sig = sig_all[:levels]
+    nxt = sig_all[1:]  # σ_L (from φ_c[L−1]·decay^L): unused, finite
     rows = torch.stack([nxt / sig, 1.0 / sig, pn[0] / (pn * torch.exp2(2.0 * i)), px[0] / px], dim=1)
     last = torch.stack([sig[0], torch.sqrt(_LOG2E / pn[0]), torch.sqrt(_LOG2E / px[0]), torch.zeros_like(sig[0])])
     return Coefficients(torch.cat([rows, last[None]]).contiguous(), x_ratio)
@@ -781,9 +789,15 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
 def _host_table(pc: float, pn: float, px: float, decay: float, levels: int, device: torch.device) -> torch.Tensor:
     """The table for numeric φ's, cached per device (saves a host→device copy per call;
     nothing writes to it)."""
-    sig = [math.sqrt(_LOG2E / (pc * decay**i)) for i in range(levels + 1)]
+    from torchpt.denoise.functional import PHI_MAX, PHI_MIN, decay_factors
+
+    def clamp(v: float) -> float:
+        return min(max(v, PHI_MIN), PHI_MAX)
+
+    pc = clamp(pc)
+    sig = [math.sqrt(_LOG2E / clamp(pc * f)) for f in decay_factors(decay, levels + 1)]
     rows = [[sig[i + 1] / sig[i], 1.0 / sig[i], 4.0**-i, 1.0] for i in range(levels)]
-    rows.append([sig[0], math.sqrt(_LOG2E / pn), math.sqrt(_LOG2E / px), 0.0])
+    rows.append([sig[0], math.sqrt(_LOG2E / clamp(pn)), math.sqrt(_LOG2E / clamp(px)), 0.0])
     return torch.tensor(rows, dtype=torch.float32).to(device)
 
 
