@@ -39,6 +39,27 @@ def test_cli_writes_exr_and_png(tmp_path):
     np.testing.assert_allclose(img, ref, rtol=1e-5, atol=1e-6)
 
 
+
+def _header(path):
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    try:
+        return {a.name: a.value for a in inp.spec().extra_attribs if a.name.startswith("torchpt:")}
+    finally:
+        inp.close()
+
+
+def test_cli_header_records_the_levels_used(tmp_path):
+    paths, _ = _gbuf(tmp_path)
+    base = ["denoise", str(paths["color"]), "--normal", str(paths["normal"]), "--position", str(paths["position"])]
+    assert main([*base, "--out", str(tmp_path / "f.exr"), "--filter-size", "9", "--png", "none"]) == 0
+    h = _header(tmp_path / "f.exr")
+    assert h["torchpt:denoise:levels"] == 2 and h["torchpt:denoise:filter_size"] == 9
+    assert main([*base, "--out", str(tmp_path / "l.exr"), "--levels", "3", "--png", "none"]) == 0
+    h = _header(tmp_path / "l.exr")
+    assert h["torchpt:denoise:levels"] == 3 and h["torchpt:denoise:filter_size"] == "none"
+
 def test_cli_registers_on_subparsers():
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="cmd")
@@ -75,6 +96,36 @@ def test_settings_validation_and_kwargs():
     with pytest.raises(ConfigError, match="denoise.backend"):
         DenoiseSettings(backend="gpu")
 
+
+
+@pytest.mark.parametrize("name", ["phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance"])
+def test_settings_params_finite_and_positive(name):
+    for bad in (float("inf"), float("nan"), -1.0, 0, True):
+        with pytest.raises(ConfigError, match=rf"denoise\.{name} must be a positive finite number, got {bad!r}"):
+            DenoiseSettings(**{name: bad})
+    DenoiseSettings(**{name: 1e300})  # finite: accepted (the filter clamps the φ range)
+
+
+def test_settings_levels_and_filter_size_bounds():
+    for bad in (17, 40, -1, 2.5, True):
+        with pytest.raises(ConfigError, match=rf"denoise\.levels must be an integer from 0 to 16, got {bad!r}"):
+            DenoiseSettings(levels=bad)
+    with pytest.raises(ConfigError, match=r"denoise\.filter_size must be an integer from 1 to 262141 .*got 262142"):
+        DenoiseSettings(filter_size=262142)
+    assert DenoiseSettings(levels=16).levels == 16 and DenoiseSettings(filter_size=262141).levels == 16
+
+
+def test_settings_record_the_levels_a_filter_size_picks():
+    import dataclasses
+
+    s = DenoiseSettings(filter_size=9)
+    assert s.levels == 2 and s.to_dict()["levels"] == 2 and s.to_dict()["filter_size"] == 9
+    assert DenoiseSettings().levels == 5
+    # a consistent pair is fine (replace, or a to_dict() round trip); a contradiction is not
+    assert dataclasses.replace(s, phi_color=1.0).levels == 2
+    assert DenoiseSettings(**s.to_dict()) == s
+    with pytest.raises(ConfigError, match=r"denoise\.levels or denoise\.filter_size, not both .*picks 2 levels"):
+        DenoiseSettings(levels=5, filter_size=9)
 
 def test_denoise_image_shapes():
     c = np.random.rand(8, 9, 3).astype(np.float32)

@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     variance = _load("variance", args.variance, hw, (1, nc))
     try:
         settings = DenoiseSettings(
-            levels=5 if args.levels is None else args.levels,
+            levels=args.levels,
             filter_size=args.filter_size,
             phi_color=args.phi_color,
             phi_normal=args.phi_normal,

@@ -14,7 +14,12 @@ from torchpt.denoise.functional import (
     DEFAULT_PHI_NORMAL,
     DEFAULT_PHI_POSITION,
     DEFAULT_SIGMA_LUMINANCE,
+    MAX_FILTER_SIZE,
+    MAX_LEVELS,
     atrous,
+    check_levels,
+    check_positive,
+    levels_for_filter_size,
 )
 from torchpt.errors import ConfigError, ShapeError
 
@@ -26,12 +31,19 @@ class DenoiseSettings:
     """Parameters of the À-Trous denoiser; YAML keys map one-to-one onto these fields.
 
     Attributes:
-        levels: number of levels L (used when ``filter_size`` is None). Default 5.
-        filter_size: if set, the smallest L with 4(2^L − 1) + 1 ≥ filter_size.
+        levels: number of levels L, 0 … 16 (MAX_LEVELS). Default 5. Give either ``levels``
+            or ``filter_size`` (or both only if they agree); with ``filter_size`` this field
+            is set to the L it picks, so :meth:`to_dict` (and the EXR header written from
+            it) records the L used.
+        filter_size: if set, the smallest L with 4(2^L − 1) + 1 ≥ filter_size
+            (1 … 262141, the footprint of 16 levels).
         phi_color: φ_c, colour edge-stopping (squared linear-colour distance). Default 4.0.
         phi_normal: φ_n, normal edge-stopping (squared unit-normal distance / s²). Default 0.1.
         phi_position: φ_x, position edge-stopping (squared world distance). Default 0.1.
         color_decay: φ_c,i = φ_c · color_decay^i. Default 0.5.
+            The φ's, color_decay and sigma_luminance must be finite and > 0; the filter
+            clamps each φ (φ_c,i after the decay) to [1e-20, 1e20] (see
+            :data:`~torchpt.denoise.functional.PHI_MIN`), where its weights are already 0 or 1.
         demodulate_albedo: filter colour / albedo and multiply back. Default True when an
             albedo AOV is available (it keeps texture detail; see docs/denoiser.md).
         use_variance: use the SVGF variance-guided colour weight when a variance AOV is given.
@@ -39,7 +51,7 @@ class DenoiseSettings:
         backend: 'auto' | 'torch' | 'compile' | 'triton' (see :func:`atrous`).
     """
 
-    levels: int = 5
+    levels: int | None = None
     filter_size: int | None = None
     phi_color: float = DEFAULT_PHI_COLOR
     phi_normal: float = DEFAULT_PHI_NORMAL
@@ -52,15 +64,27 @@ class DenoiseSettings:
 
     def __post_init__(self) -> None:
         for name in ("phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise ConfigError(f"denoise.{name} must be a positive number, got {v!r}")
-        if isinstance(self.levels, bool) or not isinstance(self.levels, int) or self.levels < 0:
-            raise ConfigError(f"denoise.levels must be an integer >= 0, got {self.levels!r}")
-        if self.filter_size is not None and (
-            isinstance(self.filter_size, bool) or not isinstance(self.filter_size, int) or self.filter_size < 1
-        ):
-            raise ConfigError(f"denoise.filter_size must be an integer >= 1, got {self.filter_size!r}")
+            check_positive(f"denoise.{name}", getattr(self, name))
+        if self.filter_size is not None:
+            fs = self.filter_size
+            if isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= MAX_FILTER_SIZE:
+                raise ConfigError(
+                    f"denoise.filter_size must be an integer from 1 to {MAX_FILTER_SIZE} "
+                    f"(the footprint of {MAX_LEVELS} levels), got {fs!r}"
+                )
+            picked = levels_for_filter_size(fs)
+            # levels may come along only if it agrees (dataclasses.replace, a to_dict() round trip)
+            if self.levels is not None and self.levels != picked:
+                raise ConfigError(
+                    f"give denoise.levels or denoise.filter_size, not both (got levels={self.levels!r}, "
+                    f"filter_size={fs!r}, which picks {picked} levels)"
+                )
+            # frozen: record the L the filter size picks, so to_dict() tells the levels used
+            object.__setattr__(self, "levels", picked)
+        elif self.levels is None:
+            object.__setattr__(self, "levels", 5)
+        else:
+            check_levels(self.levels, "denoise.levels")
         if self.backend not in BACKENDS:
             raise ConfigError(f"denoise.backend must be one of {BACKENDS}, got {self.backend!r}")
 
