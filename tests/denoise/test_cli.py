@@ -134,3 +134,121 @@ def test_denoise_image_shapes():
         denoise_image(c, n, np.zeros((8, 8, 3), np.float32))
     out = denoise_image(c, n, n)
     assert isinstance(out, np.ndarray) and out.shape == c.shape
+
+
+def _cli(capsys, *argv):
+    from torchpt.cli import main as torchpt_main
+
+    rc = torchpt_main(["denoise", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return rc, err
+
+
+@pytest.mark.parametrize(
+    "opt,value,msg",
+    [
+        ("--color-decay", "inf", "--color-decay must be a positive finite number, got inf"),
+        ("--phi-color", "nan", "--phi-color must be a positive finite number, got nan"),
+        ("--phi-position", "-1", "--phi-position must be a positive finite number, got -1.0"),
+        ("--sigma-luminance", "inf", "--sigma-luminance must be a positive finite number, got inf"),
+        ("--levels", "40", "--levels must be an integer from 0 to 16, got 40"),
+        ("--filter-size", "300000", "--filter-size must be an integer from 1 to 262141 (the footprint of 16 levels), got 300000"),
+    ],
+)
+def test_cli_bad_numbers_give_one_line_errors(tmp_path, capsys, opt, value, msg):
+    paths, _ = _gbuf(tmp_path)
+    out = tmp_path / "o.exr"
+    rc, err = _cli(capsys, paths["color"], "--normal", paths["normal"], "--position", paths["position"], "--out", out, opt, value)
+    assert rc == 2 and err == f"torchpt: error: {msg}\n"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("opt,value", [("--color-decay", "1e300"), ("--color-decay", "1e-300"), ("--phi-color", "1e-300"), ("--phi-normal", "1e300")])
+def test_cli_extreme_finite_numbers_give_finite_images(tmp_path, capsys, opt, value):
+    paths, _ = _gbuf(tmp_path)
+    out = tmp_path / "o.exr"
+    rc, err = _cli(capsys, paths["color"], "--normal", paths["normal"], "--position", paths["position"], "--out", out, opt, value)
+    assert rc == 0, err
+    assert np.isfinite(read_image(out)).all()
+
+
+def test_cli_channel_rules(tmp_path, capsys):
+    paths, (c, n, x) = _gbuf(tmp_path)
+    two, five, four = tmp_path / "two.exr", tmp_path / "five.exr", tmp_path / "four.exr"
+    write_image(two, c[:, :, :2])
+    write_image(five, np.concatenate([n, n[:, :, :2]], axis=2))
+    write_image(four, np.concatenate([c, c[:, :, :1]], axis=2))
+    geo = ["--normal", paths["normal"], "--position", paths["position"], "--out", tmp_path / "o.exr"]
+    rc, err = _cli(capsys, two, *geo)
+    assert rc == 2 and err.startswith(f"torchpt: error: colour image {two}: has 2 channel(s); expected 3 (RGB) or 4 (RGBA")
+    rc, err = _cli(capsys, paths["color"], "--normal", five, "--position", paths["position"], "--out", tmp_path / "o.exr")
+    assert rc == 2 and err.startswith(f"torchpt: error: --normal {five}: has 5 channel(s); expected 3")
+    rc, err = _cli(capsys, paths["color"], *geo, "--albedo", two)
+    assert rc == 2 and err.startswith(f"torchpt: error: --albedo {two}: has 2 channel(s); expected 1 (grey")
+    rc, err = _cli(capsys, paths["color"], *geo, "--variance", four)
+    assert rc == 2 and err.startswith(f"torchpt: error: --variance {four}: has 4 channel(s); expected 1 (luminance variance) or 3")
+    assert err.count("\n") == 1 and not (tmp_path / "o.exr").exists()
+
+
+def test_cli_rgba_colour_keeps_its_alpha(tmp_path, capsys):
+    paths, (c, n, x) = _gbuf(tmp_path)
+    alpha = np.linspace(0, 1, c.shape[0] * c.shape[1], dtype=np.float32).reshape(c.shape[0], c.shape[1], 1)
+    rgba = tmp_path / "rgba.exr"
+    write_image(rgba, np.concatenate([c, alpha], axis=2))
+    geo = ["--normal", paths["normal"], "--position", paths["position"]]
+    assert _cli(capsys, rgba, *geo, "--out", tmp_path / "a.exr")[0] == 0
+    assert _cli(capsys, paths["color"], *geo, "--out", tmp_path / "b.exr")[0] == 0
+    a, b = read_image(tmp_path / "a.exr"), read_image(tmp_path / "b.exr")
+    assert a.shape == (12, 16, 4) and read_image(tmp_path / "a.png").shape == (12, 16, 3)
+    np.testing.assert_array_equal(a[:, :, 3:], alpha)
+    np.testing.assert_array_equal(a[:, :, :3], b)
+
+
+def test_cli_grey_albedo_is_used_for_every_channel(tmp_path, capsys):
+    paths, (c, n, x) = _gbuf(tmp_path)
+    grey = np.random.default_rng(1).random((12, 16, 1), dtype=np.float32) + 0.1
+    write_image(tmp_path / "g1.exr", grey)
+    write_image(tmp_path / "g3.exr", np.repeat(grey, 3, axis=2))
+    geo = ["--normal", paths["normal"], "--position", paths["position"]]
+    assert _cli(capsys, paths["color"], *geo, "--albedo", tmp_path / "g1.exr", "--out", tmp_path / "a.exr")[0] == 0
+    assert _cli(capsys, paths["color"], *geo, "--albedo", tmp_path / "g3.exr", "--out", tmp_path / "b.exr")[0] == 0
+    np.testing.assert_allclose(read_image(tmp_path / "a.exr"), read_image(tmp_path / "b.exr"), rtol=1e-6, atol=1e-7)
+
+
+def test_cli_integer_colour_is_decoded_from_srgb(tmp_path, capsys):
+    from torchpt.tonemap import srgb_to_linear
+
+    paths, (c, n, x) = _gbuf(tmp_path)
+    png = tmp_path / "color.png"
+    write_image(png, c)
+    rc, err = _cli(capsys, png, "--normal", paths["normal"], "--position", paths["position"], "--out", tmp_path / "o.exr")
+    assert rc == 0
+    assert f"torchpt: note: colour image {png} is an integer-format image; decoded from sRGB to linear" in err
+    want = denoise_image(srgb_to_linear(read_image(png)), n, x)
+    np.testing.assert_allclose(read_image(tmp_path / "o.exr"), want, rtol=1e-5, atol=1e-6)
+    assert _header(tmp_path / "o.exr")["torchpt:denoise:source_encoding"].startswith("srgb")
+
+
+def test_cli_integer_geometry_is_rejected(tmp_path, capsys):
+    paths, (c, n, x) = _gbuf(tmp_path)
+    png = tmp_path / "normal.png"
+    write_image(png, n * 0.5 + 0.5)  # a preview of the normals, not normals
+    rc, err = _cli(capsys, paths["color"], "--normal", png, "--position", paths["position"], "--out", tmp_path / "o.exr")
+    assert rc == 2 and err.startswith(f"torchpt: error: --normal {png}: expected a float image (EXR)")
+    assert not (tmp_path / "o.exr").exists()
+
+
+def test_cli_warns_of_negative_and_nonfinite_colour(tmp_path, capsys):
+    paths, (c, n, x) = _gbuf(tmp_path)
+    c = c.copy()
+    c[0, 0, 1] = -0.5
+    c[3, 4, 0] = -1.0
+    c[5, 5, :] = np.nan
+    bad = tmp_path / "bad.exr"
+    write_image(bad, c)
+    rc, err = _cli(capsys, bad, "--normal", paths["normal"], "--position", paths["position"], "--out", tmp_path / "o.exr")
+    assert rc == 0
+    lines = err.splitlines()
+    assert f"torchpt: warning: colour image {bad}: 2 pixel(s) have negative values; they are filtered as they are (the PNG shows them as 0)" in lines
+    assert any(ln.startswith(f"torchpt: warning: colour image {bad}: 1 non-finite colour pixel(s) masked") for ln in lines)
+    assert len(lines) == 2 and np.isfinite(read_image(tmp_path / "o.exr")).all()

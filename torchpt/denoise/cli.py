@@ -8,8 +8,12 @@ prints them as one line).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+import warnings
 from pathlib import Path
+
+import numpy as np
 
 from torchpt.errors import ConfigError, ShapeError, TorchptError
 
@@ -25,21 +29,27 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Denoise COLOR.exr with the edge-avoiding A-Trous wavelet filter. "
         "Writes OUT.exr (float32) and a tone-mapped PNG next to it.",
     )
-    p.add_argument("color", help="noisy linear colour image (EXR)")
-    p.add_argument("--normal", required=True, help="first-hit normal AOV (EXR, 3 channels)")
-    p.add_argument("--position", required=True, help="first-hit world position AOV (EXR, 3 channels)")
-    p.add_argument("--albedo", help="first-hit albedo AOV; enables albedo demodulation")
-    p.add_argument("--variance", help="per-pixel colour variance (1 or C channels); enables SVGF weighting")
+    p.add_argument("color", help="noisy linear colour image (EXR, RGB or RGBA: the alpha is copied to the output "
+                   "unfiltered); an 8-bit PNG/JPEG is decoded from sRGB to linear, with a note")
+    p.add_argument("--normal", required=True, help="first-hit normal AOV (float EXR, 3 channels)")
+    p.add_argument("--position", required=True, help="first-hit world position AOV (float EXR, 3 channels)")
+    p.add_argument("--albedo", help="first-hit albedo AOV (3 channels, or 1 used for R, G and B); "
+                   "enables albedo demodulation")
+    p.add_argument("--variance", help="per-pixel colour variance (float EXR, 1 or 3 channels); enables SVGF weighting")
     p.add_argument("--out", required=True, help="output EXR path")
     p.add_argument("--png", help="PNG path (default: OUT with .png); 'none' to skip")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--filter-size", type=int, help="footprint in pixels; picks the smallest L with 4(2^L-1)+1 >= F")
-    g.add_argument("--levels", type=int, help="number of levels L (default 5)")
-    p.add_argument("--phi-color", type=float, default=DEFAULT_PHI_COLOR)
-    p.add_argument("--phi-normal", type=float, default=DEFAULT_PHI_NORMAL)
-    p.add_argument("--phi-position", type=float, default=DEFAULT_PHI_POSITION)
-    p.add_argument("--color-decay", type=float, default=0.5)
-    p.add_argument("--sigma-luminance", type=float, default=4.0)
+    g.add_argument("--filter-size", type=int,
+                   help="footprint in pixels, 1 to 262141; picks the smallest L with 4(2^L-1)+1 >= F")
+    g.add_argument("--levels", type=int, help="number of levels L, 0 to 16 (default 5)")
+    phi = "; finite and > 0 (values beyond 1e-20 .. 1e20 act as those bounds)"
+    p.add_argument("--phi-color", type=float, default=DEFAULT_PHI_COLOR, help=f"colour edge-stopping phi_c{phi}")
+    p.add_argument("--phi-normal", type=float, default=DEFAULT_PHI_NORMAL, help=f"normal edge-stopping phi_n{phi}")
+    p.add_argument("--phi-position", type=float, default=DEFAULT_PHI_POSITION,
+                   help=f"position edge-stopping phi_x{phi}")
+    p.add_argument("--color-decay", type=float, default=0.5,
+                   help="phi_c at level i is phi_c * decay^i; finite and > 0 (default 0.5)")
+    p.add_argument("--sigma-luminance", type=float, default=4.0, help="SVGF sigma_l with --variance; finite and > 0")
     p.add_argument("--no-demodulate", action="store_true", help="ignore --albedo for demodulation")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--backend", default="auto", choices=BACKENDS)
@@ -50,42 +60,77 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _load(name: str, path: str | None, shape_hw: tuple[int, int] | None, channels: tuple[int, ...] | None):
-    from torchpt.io.images import read_image
+# What each input may hold: accepted channel counts, what they mean (for the messages and
+# --help), and whether an integer-format file (PNG, JPEG, 8/16-bit TIFF) is a colour to
+# decode from sRGB or data that only a float image (EXR) can carry.
+_INPUTS = {
+    "color": ((3, 4), "3 (RGB) or 4 (RGBA; the alpha is copied to the output unfiltered)", "srgb"),
+    "normal": ((3, 4), "3 (XYZ; a 4th, alpha, is ignored)", "reject"),
+    "position": ((3, 4), "3 (XYZ; a 4th, alpha, is ignored)", "reject"),
+    "albedo": ((1, 3, 4), "1 (grey, used for every colour channel), 3 (RGB) or 4 (RGBA; alpha ignored)", "srgb"),
+    "variance": ((1, 3), "1 (luminance variance) or 3 (per-channel variance)", "reject"),
+}
+
+
+def _note(text: str) -> None:
+    print(f"torchpt: {text}", file=sys.stderr)
+
+
+def _load(name: str, path: str | None, shape_hw: tuple[int, int] | None):
+    """Read one input; returns (H×W×C float32 linear array or None, source encoding).
+
+    The encoding is "linear" for float files and "srgb" for integer colour files, which
+    are decoded here; every other mismatch is a ShapeError / ConfigError naming the file.
+    """
+    from torchpt.io.images import read_image_info
+    from torchpt.tonemap import srgb_to_linear
 
     if path is None:
-        return None
-    img = read_image(path)
+        return None, None
+    what = "colour image" if name == "color" else f"--{name}"
+    channels, meaning, integer_rule = _INPUTS[name]
+    img, is_float = read_image_info(path)
     if shape_hw is not None and img.shape[:2] != shape_hw:
         raise ShapeError(
-            f"--{name} {path}: expected {shape_hw[0]}x{shape_hw[1]} pixels (as the colour image), "
+            f"{what} {path}: expected {shape_hw[0]}x{shape_hw[1]} pixels (as the colour image), "
             f"got {img.shape[0]}x{img.shape[1]}"
         )
-    if channels is not None and img.shape[2] not in channels:
-        if img.shape[2] > max(channels):
-            img = img[:, :, : max(channels)]  # drop alpha
-        else:
-            want = " or ".join(map(str, channels))
-            raise ShapeError(f"--{name} {path}: expected {want} channels, got {img.shape[2]}")
-    return img
+    nc = img.shape[2]
+    if nc not in channels:
+        raise ShapeError(f"{what} {path}: has {nc} channel(s); expected {meaning}")
+    encoding = "linear"
+    if not is_float:
+        if integer_rule == "reject":
+            raise ConfigError(
+                f"{what} {path}: expected a float image (EXR) of {name} data, got an integer-format file "
+                "(an 8-bit preview such as a PNG cannot hold it)"
+            )
+        # an integer file holds display-encoded colour: decode it (alpha is linear already)
+        rgb = srgb_to_linear(img[:, :, :3]) if nc >= 3 else srgb_to_linear(img)
+        img = np.concatenate([rgb, img[:, :, 3:]], axis=2) if nc == 4 else rgb
+        img = np.ascontiguousarray(img, dtype=np.float32)
+        encoding = "srgb"
+        _note(f"note: {what} {path} is an integer-format image; decoded from sRGB to linear "
+              "(denoise the renderer's float EXR for full range)")
+    return img, encoding
+
+
+# ConfigError messages of DenoiseSettings name config keys; on the command line the
+# options say it better.
+_OPTION_OF_KEY = {
+    f"denoise.{k}": "--" + k.replace("_", "-")
+    for k in ("levels", "filter_size", "phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance")
+}
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from torchpt.denoise.functional import NonFiniteInputWarning
     from torchpt.denoise.settings import DenoiseSettings, denoise_image
     from torchpt.io.images import write_image
     from torchpt.tonemap import tonemap
 
-    color = _load("color", args.color, None, None)
-    if color.shape[2] == 4:
-        color = color[:, :, :3]
-    hw = color.shape[:2]
-    nc = color.shape[2]
-    normal = _load("normal", args.normal, hw, (3,))
-    position = _load("position", args.position, hw, (3,))
-    albedo = _load("albedo", args.albedo, hw, (1, nc))
-    variance = _load("variance", args.variance, hw, (1, nc))
     try:
         settings = DenoiseSettings(
             levels=args.levels,
@@ -94,13 +139,32 @@ def run(args: argparse.Namespace) -> int:
             phi_normal=args.phi_normal,
             phi_position=args.phi_position,
             color_decay=args.color_decay,
-            demodulate_albedo=albedo is not None and not args.no_demodulate,
-            use_variance=variance is not None,
+            demodulate_albedo=args.albedo is not None and not args.no_demodulate,
+            use_variance=args.variance is not None,
             sigma_luminance=args.sigma_luminance,
             backend=args.backend,
         )
-    except ConfigError:
-        raise
+    except ConfigError as e:
+        msg = str(e)
+        for key, opt in _OPTION_OF_KEY.items():
+            msg = msg.replace(key, opt)
+        raise ConfigError(msg) from None
+    color, color_encoding = _load("color", args.color, None)
+    alpha = None
+    if color.shape[2] == 4:
+        color, alpha = np.ascontiguousarray(color[:, :, :3]), color[:, :, 3:]
+    hw = color.shape[:2]
+    normal, _ = _load("normal", args.normal, hw)
+    position, _ = _load("position", args.position, hw)
+    albedo, _ = _load("albedo", args.albedo, hw)
+    variance, _ = _load("variance", args.variance, hw)
+    normal, position = normal[:, :, :3], position[:, :, :3]
+    if albedo is not None:
+        albedo = albedo[:, :, :3]
+    n_neg = int((color < 0).any(axis=2).sum())
+    if n_neg:
+        _note(f"warning: colour image {args.color}: {n_neg} pixel(s) have negative values; they are "
+              "filtered as they are (the PNG shows them as 0)")
     try:
         device = torch.device(args.device)
     except RuntimeError as e:
@@ -109,15 +173,24 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--device {args.device}: CUDA is not available")
     t0 = time.perf_counter()
     ct = torch.from_numpy(color).to(device)
-    out = denoise_image(ct, normal, position, albedo, variance, settings=settings, device=device)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", NonFiniteInputWarning)
+        out = denoise_image(ct, normal, position, albedo, variance, settings=settings, device=device)
+    for w in caught:
+        if issubclass(w.category, NonFiniteInputWarning):
+            _note(f"warning: colour image {args.color}: {str(w.message).removeprefix('atrous: ')}")
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     out = out.cpu().numpy()
     dt = time.perf_counter() - t0
     meta = {f"torchpt:denoise:{k}": (v if v is not None else "none") for k, v in settings.to_dict().items()}
     meta["torchpt:denoise:source"] = str(args.color)
+    if color_encoding == "srgb":
+        meta["torchpt:denoise:source_encoding"] = "srgb (decoded to linear)"
     out_path = Path(args.out)
     if out_path.suffix.lower() != ".exr":
         raise ConfigError(f"--out {out_path}: expected an .exr path")
-    write_image(out_path, out, meta, half=args.half)
+    write_image(out_path, out if alpha is None else np.concatenate([out, alpha], axis=2), meta, half=args.half)
     png = args.png if args.png is not None else str(out_path.with_suffix(".png"))
     if png.lower() != "none":
         write_image(png, tonemap(out, args.tonemap, args.exposure))
