@@ -252,3 +252,27 @@ def test_cli_warns_of_negative_and_nonfinite_colour(tmp_path, capsys):
     assert f"torchpt: warning: colour image {bad}: 2 pixel(s) have negative values; they are filtered as they are (the PNG shows them as 0)" in lines
     assert any(ln.startswith(f"torchpt: warning: colour image {bad}: 1 non-finite colour pixel(s) masked") for ln in lines)
     assert len(lines) == 2 and np.isfinite(read_image(tmp_path / "o.exr")).all()
+
+
+def test_cli_checks_outputs_tonemap_and_device_before_denoising(tmp_path, capsys):
+    from torchpt.cli import main as torchpt_main
+
+    paths, _ = _gbuf(tmp_path)
+    base = ["denoise", str(paths["color"]), "--normal", str(paths["normal"]), "--position", str(paths["position"])]
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    cases = [
+        (["--out", str(a_file / "o.exr")], str(a_file)),  # the folder is a file
+        (["--out", str(tmp_path)], "expected an .exr"),
+        (["--out", str(tmp_path / "d.exr"), "--exposure=nan"], "exposure"),
+        (["--out", str(tmp_path / "d.exr"), "--exposure", "1e6"], "exposure"),
+        (["--out", str(tmp_path / "d.exr"), "--png", str(a_file / "p.png")], "--png"),
+        (["--out", str(tmp_path / "d.exr"), "--device", "tpu"], "--device"),
+    ]
+    for extra, needle in cases:
+        assert torchpt_main([*base, *extra]) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert needle in err and "Traceback" not in err and len(err.splitlines()) == 1, (extra, err)
+    assert not (tmp_path / "d.exr").exists()  # nothing half-written
+    # an exposure problem matters only for the PNG
+    assert torchpt_main([*base, "--out", str(tmp_path / "d.exr"), "--exposure", "1e6", "--png", "none"]) == 0

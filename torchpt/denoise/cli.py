@@ -149,6 +149,31 @@ def run(args: argparse.Namespace) -> int:
         for key, opt in _OPTION_OF_KEY.items():
             msg = msg.replace(key, opt)
         raise ConfigError(msg) from None
+    # What is checked when the outputs are written is checked first, so that a bad
+    # option fails before the work rather than with half of the outputs written.
+    from torchpt.api import resolve_device
+    from torchpt.io.images import prepare_output_folder
+    from torchpt.tonemap import check_tonemap
+
+    out_path = Path(args.out)
+    if out_path.suffix.lower() != ".exr":
+        raise ConfigError(f"--out {out_path}: expected an .exr path")
+    png = args.png if args.png is not None else str(out_path.with_suffix(".png"))
+    if png.lower() != "none":
+        try:
+            check_tonemap(args.tonemap, args.exposure)
+        except ConfigError as e:
+            raise ConfigError(f"--tonemap / --exposure: {e}") from None
+    for path, option in ((out_path, "--out"), (Path(png), "--png")):
+        if option == "--png" and png.lower() == "none":
+            continue
+        if path.is_dir():
+            raise ConfigError(f"{option} {path}: is a folder; give an image file name")
+        prepare_output_folder(path.parent, f"{option} {path}: output folder")
+    try:
+        device = resolve_device(args.device)
+    except ConfigError as e:
+        raise ConfigError(f"--device: {e}") from None
     color, color_encoding = _load("color", args.color, None)
     alpha = None
     if color.shape[2] == 4:
@@ -165,12 +190,6 @@ def run(args: argparse.Namespace) -> int:
     if n_neg:
         _note(f"warning: colour image {args.color}: {n_neg} pixel(s) have negative values; they are "
               "filtered as they are (the PNG shows them as 0)")
-    try:
-        device = torch.device(args.device)
-    except RuntimeError as e:
-        raise ConfigError(f"--device {args.device!r}: {e}") from e
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {args.device}: CUDA is not available")
     t0 = time.perf_counter()
     ct = torch.from_numpy(color).to(device)
     with warnings.catch_warnings(record=True) as caught:
@@ -187,11 +206,7 @@ def run(args: argparse.Namespace) -> int:
     meta["torchpt:denoise:source"] = str(args.color)
     if color_encoding == "srgb":
         meta["torchpt:denoise:source_encoding"] = "srgb (decoded to linear)"
-    out_path = Path(args.out)
-    if out_path.suffix.lower() != ".exr":
-        raise ConfigError(f"--out {out_path}: expected an .exr path")
     write_image(out_path, out if alpha is None else np.concatenate([out, alpha], axis=2), meta, half=args.half)
-    png = args.png if args.png is not None else str(out_path.with_suffix(".png"))
     if png.lower() != "none":
         write_image(png, tonemap(out, args.tonemap, args.exposure))
     print(f"denoised {args.color} ({hw[1]}x{hw[0]}) in {dt * 1e3:.1f} ms -> {out_path}" + ("" if png.lower() == "none" else f", {png}"))

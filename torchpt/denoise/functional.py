@@ -163,8 +163,17 @@ def decayed_phi_color(pc: torch.Tensor, color_decay: float) -> torch.Tensor:
     gradients to ``pc`` stay finite; in range, and for decays that are powers of two, the
     result equals ``pc * color_decay**i`` exactly.
     """
-    f = torch.tensor(decay_factors(color_decay, pc.shape[0]), dtype=torch.float64, device=pc.device)
+    f = decay_factors_on(color_decay, pc.shape[0], pc.device)
     return (pc.to(torch.float64) * f).clamp(PHI_MIN, PHI_MAX).to(pc.dtype)
+
+
+def decay_factors_on(color_decay: float, n: int, device: torch.device) -> torch.Tensor:
+    """:func:`decay_factors` as a (n,) float64 tensor made on ``device`` (no host→device
+    copy, which on CUDA would wait for the stream). The limits keep every factor finite
+    and non-zero, so a clamped φ's gradient is 0, never 0·inf."""
+    lim = PHI_MAX / PHI_MIN
+    i = torch.arange(n, device=device, dtype=torch.float64)
+    return torch.pow(float(color_decay), i).clamp(1.0 / lim, lim)
 
 
 def count_nonfinite(color: torch.Tensor) -> torch.Tensor:

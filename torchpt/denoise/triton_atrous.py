@@ -761,7 +761,7 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
     Every φ (φ_c,i after the decay) is clamped to [PHI_MIN, PHI_MAX] as on the torch path,
     so no finite positive φ or decay gives an infinite or zero scale.
     """
-    from torchpt.denoise.functional import PHI_MAX, PHI_MIN, decay_factors
+    from torchpt.denoise.functional import PHI_MAX, PHI_MIN, decay_factors_on
 
     x_ratio = isinstance(phi_position, torch.Tensor) and phi_position.numel() > 1
     if not any(isinstance(p, torch.Tensor) for p in (phi_color, phi_normal, phi_position)):
@@ -775,7 +775,7 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
 
     i = torch.arange(levels, device=device, dtype=torch.float32)
     pc, pn, px = per_level(phi_color), per_level(phi_normal), per_level(phi_position)
-    f = torch.tensor(decay_factors(float(color_decay), levels + 1), dtype=torch.float64, device=device)
+    f = decay_factors_on(float(color_decay), levels + 1, device)
     pci = (torch.cat([pc, pc[-1:]]).double() * f).clamp(PHI_MIN, PHI_MAX).float()  # φ_c,0 … φ_c,L
     sig_all = torch.sqrt(_LOG2E / pci)
     sig = sig_all[:levels]
