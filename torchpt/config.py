@@ -123,16 +123,19 @@ class RenderConfig:
 
 
 class _Loader(yaml.SafeLoader):
-    """YAML for settings: integers are plain decimal. (YAML 1.1 would read ``0x3`` as
-    hexadecimal 3, ``1:30`` as 90 and ``010`` as 8; here they stay strings, so a value
-    like ``resolution: 0x3`` is reported as written.)"""
+    """YAML for settings: integers are plain decimal and booleans are true/false. (YAML
+    1.1 would read ``0x3`` as hexadecimal 3, ``1:30`` as 90, ``010`` as 8 and ``no`` as
+    false; here they stay strings, so a value like ``resolution: 0x3`` is reported as
+    written and ``--set output.name=no`` names the files ``no.*``. Boolean settings still
+    take yes/no/on/off.)"""
 
 
-_INT = "tag:yaml.org,2002:int"
+_INT, _BOOL = "tag:yaml.org,2002:int", "tag:yaml.org,2002:bool"
 _Loader.yaml_implicit_resolvers = {
-    first: [(tag, rx) for tag, rx in resolvers if tag != _INT]
+    first: [(tag, rx) for tag, rx in resolvers if tag not in (_INT, _BOOL)]
     for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()}
 _Loader.add_implicit_resolver(_INT, re.compile(r"^[-+]?(?:0|[1-9][0-9_]*)$"), list("-+0123456789"))
+_Loader.add_implicit_resolver(_BOOL, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
 
 
 def yaml_error(e: yaml.YAMLError) -> tuple[int | None, int | None, str]:

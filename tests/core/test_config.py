@@ -72,3 +72,13 @@ def test_integers_are_decimal():
 def test_override_with_malformed_yaml_is_a_config_error():
     with pytest.raises(ConfigError, match=r"override 'render\.spp=\[1': invalid YAML"):
         apply_override(RenderConfig(), "render.spp=[1")
+
+
+def test_yes_and_no_stay_text_where_text_belongs_and_switch_booleans():
+    cfg = RenderConfig()
+    apply_override(cfg, "output.name=no")
+    assert cfg.output.name == "no"
+    apply_override(cfg, "render.compact=no")
+    assert cfg.render.compact is False
+    apply_override(cfg, "render.compact=true")
+    assert cfg.render.compact is True
