@@ -5,9 +5,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import torch
 
@@ -17,10 +18,15 @@ from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.integrator import PathTracer
 from torchpt.scene import Scene
+from torchpt.scene_values import check_scene_values
 
 # Bytes of working set per path in flight, measured on the Cornell scenes (rays,
 # surfaces, BSDF temporaries, candidate pairs); the batch size follows from it.
 BYTES_PER_PATH = 1024
+
+
+class NonFiniteRadianceWarning(UserWarning):
+    """Some paths of a render gave NaN or infinite radiance and were dropped."""
 
 
 @dataclass
@@ -175,7 +181,22 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     or during batches stops the render and returns what the completed batches
     accumulated (``interrupted=True``; ``spp`` = the samples every pixel has).
     """
+    if not isinstance(scene, Scene):
+        raise TypeError(f"render: scene must be a torchpt Scene (torchpt.load_scene(...) or SceneBuilder.build()), "
+                        f"got {type(scene).__name__}")
+    if isinstance(settings, Mapping):
+        from torchpt.config import apply_mapping
+
+        mapped = RenderSettings()
+        apply_mapping(mapped, dict(settings), "settings.")
+        settings = mapped
+    elif settings is not None and not isinstance(settings, RenderSettings):
+        raise TypeError(f"render: settings must be a RenderSettings or a mapping of its fields, "
+                        f"got {type(settings).__name__}")
     settings = dataclasses.replace(settings or RenderSettings())
+    for name, value in (("spp", spp), ("seed", seed)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise TypeError(f"render: {name} must be an int, got {value!r}")
     if spp is not None:
         settings.spp = spp
     if seed is not None:
@@ -184,6 +205,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     dev = resolve_device(device) if device is not None else scene.device
     dtype = torch.float64 if settings.dtype == "float64" else torch.float32
     check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)
+    check_scene_values(scene)
     if scene.device != dev or scene.materials.base_color.dtype != dtype:
         scene = scene.to(dev, dtype)
     total = int(settings.spp or scene.spp)
@@ -218,13 +240,18 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     elapsed = time.perf_counter() - t0
+    nonfinite = int(film.nonfinite)
+    if nonfinite:
+        warnings.warn(f"{nonfinite} path(s) gave non-finite radiance and were dropped from the image "
+                      "(their pixels are darker); the scene's numbers passed the checks, so this is a "
+                      "numerical failure worth reporting", NonFiniteRadianceWarning, stacklevel=2)
     aovs = film.aovs()
     if bool(shift.abs().max() > 0):
         hit = aovs["depth"] > 0
         aovs["position"] = torch.where(hit, aovs["position"] + shift.to(aovs["position"]), aovs["position"])
     return RenderResult(color=film.color(), variance=film.variance(), aovs=aovs, spp=film.samples,
                         seed=settings.seed, scene_name=scene.name, time_seconds=elapsed, interrupted=interrupted,
-                        nonfinite_paths=int(film.nonfinite), stage_seconds=dict(tracer.timer.seconds),
+                        nonfinite_paths=nonfinite, stage_seconds=dict(tracer.timer.seconds),
                         settings={**dataclasses.asdict(settings), "spp": total, "batch_spp": batch_spp,
                                   "max_depth": tracer.max_depth, "device": str(dev)})
 

@@ -211,9 +211,6 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
         written += denoise_result(result, cfg.output.out, name, cfg.denoise, tonemap=cfg.output.tonemap,
                                   exposure=cfg.output.exposure)
     wall = time.perf_counter() - t0
-    if result.nonfinite_paths:
-        print(f"torchpt: warning: {result.nonfinite_paths} path(s) gave non-finite radiance and were dropped",
-              file=sys.stderr)
     print("torchpt: wrote")
     for path in written:
         print(f"  {path}")

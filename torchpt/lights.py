@@ -67,25 +67,43 @@ MAX_PLANES = 8          # distinct face planes of a culled group (2^P table rows
 MAX_CULLED_GROUPS = 64
 
 
-def _alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Walker/Vose alias table of the distribution p (K,): (threshold (K,), alias (K,) int64).
+# Alias tables hold probabilities on a grid of 2^-ALIAS_BITS: the table a distribution
+# gets is then the same for any two within round-off of each other (light powers from
+# float32 areas, a light's emission scaled), so that with a fixed seed the image is a
+# continuous function of the emission. (Vose's pairing flips when a leftover lands a
+# hair above or below 1, moving whole columns of samples to other faces.)
+ALIAS_BITS = 20
+
+
+def _alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Walker/Vose alias table of the distribution p (K,), built in exact integer
+    arithmetic on p rounded to multiples of 2^-ALIAS_BITS (a positive p keeps at least
+    one): (threshold (K,), alias (K,) int64, pmf (K,)), where pmf is the rounded
+    distribution the table samples exactly (use it, not p, as the selection pdf).
     Column k keeps itself when the uniform fraction is below threshold[k]."""
     K = p.shape[0]
-    scaled = (p * K).tolist()
-    prob, alias = [1.0] * K, list(range(K))
-    small = [k for k in range(K) if scaled[k] < 1.0]
-    large = [k for k in range(K) if scaled[k] >= 1.0]
+    pv = [float(v) for v in p.double().tolist()]
+    q = [max(1, round(v * (1 << ALIAS_BITS))) if v > 0 else 0 for v in pv]
+    total = sum(q)
+    if total == 0:
+        return torch.ones(K, dtype=torch.float64), torch.arange(K, dtype=torch.int64), torch.zeros(K, dtype=torch.float64)
+    scaled = [v * K for v in q]  # column k holds scaled[k] / total of a unit column
+    prob, alias = [total] * K, list(range(K))
+    small = [k for k in range(K) if scaled[k] < total]
+    large = [k for k in range(K) if scaled[k] >= total]
     while small and large:
         s_, l_ = small.pop(), large[-1]
         prob[s_], alias[s_] = scaled[s_], l_
-        scaled[l_] -= 1.0 - scaled[s_]
-        if scaled[l_] < 1.0:
+        scaled[l_] -= total - scaled[s_]
+        if scaled[l_] < total:
             small.append(large.pop())
-    for k in small:  # float round-off leftovers: keep themselves
-        prob[k] = 1.0 if p[k] > 0 else 0.0
-        if p[k] <= 0:
-            alias[k] = int(torch.argmax(p))
-    return torch.tensor(prob, dtype=torch.float64), torch.tensor(alias, dtype=torch.int64)
+    # Exact arithmetic leaves no leftovers, except when every column is small (impossible)
+    # or a zero-probability column has no large one left to point at.
+    for k in small:
+        if q[k] == 0:
+            prob[k], alias[k] = 0, max(range(K), key=q.__getitem__)
+    pmf = torch.tensor(q, dtype=torch.float64) / total
+    return torch.tensor(prob, dtype=torch.float64) / total, torch.tensor(alias, dtype=torch.int64), pmf
 
 
 def _closed_convex_planes(v: torch.Tensor, tol: float = 1e-6):
@@ -313,8 +331,7 @@ class LightSampler:
                     w[:k] = torch.where(facing[tri_plane], pw[:k], 0.0)
                     if not w.sum() > 0:  # inside the solid: every face is seen from behind
                         w = pw.clone()
-                    w = w / w.sum()
-                    prob, col = _alias_table(w)
+                    prob, col, w = _alias_table(w / w.sum())
                     pmf_rows.append(w)
                     prob_rows.append(prob)
                     col_rows.append(col)

@@ -243,3 +243,37 @@ def test_emissive_pbr_mesh_is_a_light_and_nee_agrees_with_naive():
     assert float(z.max()) < 3.5, z
     # per sample (variance is of the mean); without light sampling the two would be equal
     assert float(nee.variance.mean()) * 64 < 0.75 * float(naive.variance.mean()) * 256
+
+
+def test_alias_table_samples_its_pmf_exactly():
+    from torchpt.lights import _alias_table
+
+    g = torch.Generator().manual_seed(3)
+    for p in (torch.rand(7, generator=g, dtype=torch.float64), torch.tensor([0.5, 0.5]),
+              torch.tensor([0.0, 0.25, 0.0, 0.75]), torch.tensor([1e-9, 1.0, 2.0])):
+        p = p / p.sum()
+        prob, alias, pmf = _alias_table(p)
+        K = p.shape[0]
+        # mass each outcome gets: its own columns' kept share plus the others' aliased share
+        mass = torch.zeros(K, dtype=torch.float64)
+        for k in range(K):
+            mass[k] += prob[k] / K
+            mass[alias[k]] += (1 - prob[k]) / K
+        torch.testing.assert_close(mass, pmf, rtol=0, atol=1e-15)
+        assert (pmf - p).abs().max() <= 2.0**-20 and ((pmf > 0) == (p > 0)).all()
+
+
+def test_image_is_continuous_in_the_light_emission_for_a_fixed_seed():
+    # The cube light's faces sit exactly on alias-table boundaries: a table rebuilt from
+    # powers a rounding off must sample the same faces.
+    scene = cornell(16, 16)
+    em = scene.materials.emission
+    li = int((em.sum(-1) > 0).nonzero()[0])
+    base = em[li].clone()
+    images = []
+    for scale in (1.0, 1.00002, 0.99998):
+        with torch.no_grad():
+            em[li] = base * scale
+        images.append(torchpt.render(scene, spp=2).color / scale)
+    for img in images[1:]:
+        torch.testing.assert_close(img, images[0], rtol=1e-5, atol=1e-5)

@@ -1,0 +1,90 @@
+"""The render-time check of a scene's numbers (material table, textures, background).
+
+The builders and loaders check what they are given, but the material table, the
+textures and the background image are differentiable leaves (:meth:`Scene.parameters`)
+that an optimiser may step to NaN or out of range after the scene was built. A NaN
+roughness would crash the BSDF's table lookup deep in the bounce loop, and a NaN or
+negative emission gives a silently black or negative image, so :func:`check_scene_values`
+runs once per render, before any ray: one reduction per tensor and one host sync.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchpt.errors import SceneError
+from torchpt.materials.registry import KIND_NAMES, MATERIAL_TYPES
+
+__all__ = ["check_scene_values"]
+
+# column -> (lowest, highest) allowed value; every value must also be finite.
+_COLUMN_RANGES = {
+    "base_color": (0.0, None), "specular_color": (0.0, None), "emission": (0.0, None),
+    "roughness": (0.0, 1.0), "metallic": (0.0, 1.0), "p_reflect": (0.0, 1.0), "p_refract": (0.0, 1.0),
+    "ior": (None, None),
+}
+# The kinds whose BSDF divides by the index of refraction.
+_IOR_KINDS = [MATERIAL_TYPES[n].kind for n in ("dielectric", "mixture", "rough_dielectric")]
+
+
+def _bad(t: torch.Tensor, lo: float | None, hi: float | None, strict_lo: bool = False) -> torch.Tensor:
+    """Elementwise: not finite, or outside [lo, hi] (lo excluded with ``strict_lo``)."""
+    t = t.detach()
+    bad = ~torch.isfinite(t)
+    if lo is not None:
+        bad = bad | ((t <= lo) if strict_lo else (t < lo))
+    if hi is not None:
+        bad = bad | (t > hi)
+    return bad
+
+
+def _rules(scene) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+    """(name, values, elementwise badness) for every checked tensor of ``scene``."""
+    m = scene.materials
+    rules = [(f"materials.{col}", getattr(m, col), _bad(getattr(m, col), lo, hi))
+             for col, (lo, hi) in _COLUMN_RANGES.items()]
+    uses_ior = torch.isin(m.kind, torch.tensor(_IOR_KINDS, device=m.kind.device))
+    rules.append(("materials.ior", m.ior, _bad(m.ior, 0.0, None, strict_lo=True) & uses_ior))
+    if scene.textures is not None:
+        rules += [(f"textures.{i}", im, _bad(im, None, None)) for i, im in enumerate(scene.textures.images)]
+    bg = scene.background
+    if bg is not None:
+        if getattr(bg, "image", None) is not None:
+            rules.append(("background.image", bg.image, _bad(bg.image, 0.0, None)))
+        rules.append(("background.color", bg.color, _bad(bg.color, 0.0, None)))
+    return rules
+
+
+def _describe(name: str, values: torch.Tensor, bad: torch.Tensor, scene) -> str:
+    where = bad.nonzero()[0].tolist()
+    value = float(values.detach()[tuple(where)])
+    if name.startswith("materials."):
+        mid = where[0]
+        mat_names = getattr(scene.materials, "names", None) or []
+        label = f" ({mat_names[mid]!r})" if mid < len(mat_names) and mat_names[mid] else ""
+        kind = KIND_NAMES.get(int(scene.materials.kind[mid]), "?")
+        col = name.split(".", 1)[1]
+        lo, hi = _COLUMN_RANGES[col]
+        if col == "ior":
+            need = "finite and > 0"
+        else:
+            need = "finite" + (f" and >= {lo:g}" if lo is not None else "") + (f" and <= {hi:g}" if hi is not None else "")
+        index = "".join(f"[{i}]" for i in where)
+        return (f"{name}{index} = {value!r} (material {mid}{label}, a {kind}): a material's {col} must be "
+                f"{need}; was it stepped out of range after the scene was built?")
+    count = int(bad.sum())
+    need = "finite" + (" and >= 0" if name.startswith("background") else "")
+    return (f"{name} has {count} value(s) that are not {need} (the first, at {tuple(where)}, is {value!r}); "
+            "was it stepped out of range after the scene was built?")
+
+
+def check_scene_values(scene) -> None:
+    """Raise :class:`SceneError` naming the first material parameter, texture or background
+    value that is NaN, infinite or out of its range (see :data:`_COLUMN_RANGES`)."""
+    rules = _rules(scene)
+    if not rules:
+        return
+    flags = torch.stack([bad.any() for _, _, bad in rules]).tolist()  # the one host sync
+    for (name, values, bad), flagged in zip(rules, flags):
+        if flagged:
+            raise SceneError(_describe(name, values, bad, scene))
