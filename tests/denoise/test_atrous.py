@@ -562,3 +562,13 @@ def test_import_pulls_in_nothing_of_the_tracer():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "ok"
+
+
+def test_tensor_phis_on_the_cpu_are_checked():
+    c, n, x = (torch.rand(1, 3, 8, 8) for _ in range(3))
+    for bad in (float("nan"), -1.0, float("inf"), 0.0):
+        with pytest.raises(ConfigError, match="phi_color must hold positive finite values"):
+            atrous(c, n, x, levels=2, phi_color=torch.tensor(bad))
+    with pytest.raises(ConfigError, match="phi_normal"):
+        atrous(c, n, x, levels=2, phi_normal=torch.tensor([0.1, float("nan")]))
+    atrous(c, n, x, levels=2, phi_normal=torch.tensor([0.1, 0.2, float("nan")]))  # only the first L count

@@ -211,6 +211,12 @@ def _check_phi(name: str, phi: float | torch.Tensor, levels: int) -> None:
     if isinstance(phi, torch.Tensor):
         if phi.numel() != 1 and (phi.dim() != 1 or phi.shape[0] < levels):
             raise ShapeError(f"{name}: expected a scalar or a ({levels},) tensor, got shape {tuple(phi.shape)}")
+        # Values are checked where that costs no device sync and no graph break: on the
+        # CPU, outside tracing. (On a GPU they are only clamped to the φ range.)
+        if phi.device.type == "cpu" and not torch.compiler.is_compiling():
+            v = phi.detach()[: max(levels, 1)] if phi.numel() != 1 else phi.detach().reshape(1)
+            if not bool((torch.isfinite(v) & (v > 0)).all()):
+                raise ConfigError(f"{name} must hold positive finite values, got {v.tolist()}")
         return
     if isinstance(phi, bool) or not isinstance(phi, (int, float)):
         raise ConfigError(f"{name} must be a positive number or tensor, got {phi!r}")
