@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,6 +21,32 @@ import torch
 from torchpt.geometry.transforms import transform_normals, transform_points
 from torchpt.materials.registry import COLUMNS, KIND_NAMES, TEXTURE_COLUMNS, material_row
 from torchpt.textures import TextureSet
+
+
+def _vec3(value: Any, name: str) -> tuple[float, float, float]:
+    """``value`` as 3 finite floats, or a ValueError naming the camera argument ``name``."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        out = tuple(float(x) for x in value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"camera {name} must be 3 finite numbers, got {value!r}") from None
+    if len(out) != 3 or not all(math.isfinite(x) for x in out):
+        raise ValueError(f"camera {name} must be 3 finite numbers, got {value!r}")
+    return out
+
+
+def _scalar(value: Any, name: str) -> float:
+    """``value`` as one finite float, or a ValueError naming the camera argument ``name``."""
+    try:
+        if isinstance(value, (str, bytes, bool)):
+            raise TypeError
+        out = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"camera {name} must be a finite number, got {value!r}") from None
+    if not math.isfinite(out):
+        raise ValueError(f"camera {name} must be a finite number, got {value!r}")
+    return out
 
 
 @dataclass
@@ -42,9 +69,9 @@ class Camera:
     focal_distance: float | None = None
 
     def __post_init__(self) -> None:
-        self.eye = tuple(float(x) for x in self.eye)
-        self.lookat = tuple(float(x) for x in self.lookat)
-        self.up = tuple(float(x) for x in self.up)
+        self.eye = _vec3(self.eye, "eye")
+        self.lookat = _vec3(self.lookat, "lookat")
+        self.up = _vec3(self.up, "up")
         view = [l - e for l, e in zip(self.lookat, self.eye)]
         if math.sqrt(sum(v * v for v in view)) == 0.0:
             raise ValueError("camera eye and lookat coincide")
@@ -53,15 +80,21 @@ class Camera:
                  view[0] * self.up[1] - view[1] * self.up[0]]
         if math.sqrt(sum(c * c for c in cross)) < 1e-12:
             raise ValueError("camera up is parallel to the view direction (or zero)")
+        self.fov_y = _scalar(self.fov_y, "fov_y")
         if not 0.0 < self.fov_y < 180.0:
             raise ValueError(f"vertical field of view must lie in (0, 180) degrees, got {self.fov_y}")
-        if int(self.width) < 1 or int(self.height) < 1:
-            raise ValueError(f"resolution must be positive, got {self.width}x{self.height}")
-        self.width, self.height = int(self.width), int(self.height)
-        if self.aperture < 0:
+        for key in ("width", "height"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not value >= 1:
+                raise ValueError(f"camera {key} must be a positive int, got {value!r}")
+            setattr(self, key, int(value))
+        self.aperture = _scalar(self.aperture, "aperture")
+        if not self.aperture >= 0:
             raise ValueError(f"aperture must be >= 0, got {self.aperture}")
-        if self.focal_distance is not None and not self.focal_distance > 0:
-            raise ValueError(f"focal distance must be > 0, got {self.focal_distance}")
+        if self.focal_distance is not None:
+            self.focal_distance = _scalar(self.focal_distance, "focal_distance")
+            if not self.focal_distance > 0:
+                raise ValueError(f"focal distance must be > 0, got {self.focal_distance}")
 
     @property
     def focus(self) -> float:
