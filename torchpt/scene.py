@@ -513,6 +513,30 @@ def unit_cube() -> tuple[torch.Tensor, torch.Tensor]:
     return _CUBE_CORNERS.clone(), _CUBE_FACES.clone()
 
 
+def _matrix(to_world: Any, where: str) -> torch.Tensor:
+    """``to_world`` as a finite (4, 4) float64 matrix, or a ValueError naming ``where``."""
+    try:
+        m = torch.as_tensor(to_world, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got {to_world!r}") from None
+    if tuple(m.shape) != (4, 4):
+        raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got shape {tuple(m.shape)}")
+    if not bool(torch.isfinite(m).all()):
+        raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got non-finite entries {m.tolist()}")
+    return m
+
+
+def _rows(x: Any, cols: int, what: str, where: str, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``x`` as (N, cols): accepts (..., cols) or a flat array of a multiple of ``cols`` values."""
+    try:
+        t = torch.as_tensor(x, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{where}: {what} must be an (N, {cols}) array, got {type(x).__name__}") from None
+    if (t.ndim >= 2 and t.shape[-1] == cols) or (t.ndim == 1 and t.numel() % cols == 0):
+        return t.reshape(-1, cols)
+    raise ValueError(f"{where}: {what} must be an (N, {cols}) array, got shape {tuple(t.shape)}")
+
+
 class SceneBuilder:
     """Collects materials, objects and the camera, then packs them into a :class:`Scene`.
 
@@ -599,14 +623,14 @@ class SceneBuilder:
     def add_sphere(self, to_world: torch.Tensor, material: int) -> None:
         """A sphere of radius 0.5 at the origin, mapped by the (4, 4) object-to-world matrix."""
         self._check_material(material)
-        m = torch.as_tensor(to_world, dtype=torch.float64)
+        m = _matrix(to_world, "add_sphere")
         if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-300:
             raise ValueError("sphere transform is singular (a zero scale?)")
         self._spheres.append((m, int(material)))
 
     def add_cube(self, to_world: torch.Tensor, material: int, name: str = "cube") -> None:
         """The unit cube from -0.5 to 0.5 on each axis, mapped by ``to_world`` (4, 4)."""
-        m = torch.as_tensor(to_world, dtype=torch.float64)
+        m = _matrix(to_world, "add_cube")
         if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-300:
             raise ValueError("cube transform is singular (a zero scale?)")
         v, f = unit_cube()
@@ -634,6 +658,7 @@ class SceneBuilder:
         (see :meth:`build`); every other use is flattened into world-space triangles as
         without a key. ``SceneBuilder(instancing=False)`` ignores keys.
         """
+        self._check_mesh(vertices, faces, to_world, material, normals, uvs, uvs_per_corner, name, tangents)
         if instance_key is None or not self.instancing:
             chunk, _ = self._mesh_chunk(vertices, faces, to_world, material, normals, uvs, uvs_per_corner, name,
                                         tangents)
@@ -652,9 +677,54 @@ class SceneBuilder:
         mat = torch.as_tensor(material, dtype=torch.int64)
         for mid in set(mat.reshape(-1).tolist()):
             self._check_material(mid)
-        m = torch.eye(4, dtype=torch.float64) if to_world is None else torch.as_tensor(to_world, dtype=torch.float64)
+        m = torch.eye(4, dtype=torch.float64) if to_world is None else _matrix(to_world, f"add_mesh {name!r}")
         self._tri_chunks.append({"use": instance_key, "to_world": m, "material": material, "name": name})
         return shared["kept"]
+
+    def _check_mesh(self, vertices, faces, to_world, material, normals, uvs, uvs_per_corner, name,
+                    tangents) -> None:
+        """Shapes, counts and ids of :meth:`add_mesh`'s arguments, each checked at the call."""
+        where = f"add_mesh {name!r}"
+        v = _rows(vertices, 3, "vertices", where)
+        try:
+            fr = torch.as_tensor(faces)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"{where}: faces must be an (F, 3) integer array, got {type(faces).__name__}") from None
+        if fr.is_floating_point() or fr.is_complex() or fr.dtype == torch.bool:
+            if fr.dtype == torch.bool or fr.is_complex() or not bool((fr == fr.round()).all()):
+                raise ValueError(f"{where}: faces must be an (F, 3) integer array, got dtype {fr.dtype}")
+        f = _rows(fr, 3, "faces", where, torch.int64)
+        if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+            raise ValueError(f"{where}: face indices out of range: they must lie in [0, {v.shape[0]}) for {v.shape[0]} vertices, "
+                             f"got [{int(f.min())}, {int(f.max())}]")
+        if to_world is not None:
+            _matrix(to_world, where)
+        F, V = int(f.shape[0]), int(v.shape[0])
+        try:
+            mat = torch.as_tensor(material)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"{where}: material must be one id or (F,) ids, got {material!r}") from None
+        if mat.is_floating_point() or mat.dtype == torch.bool or mat.is_complex():
+            raise ValueError(f"{where}: material must be integer id(s), got dtype {mat.dtype}")
+        if mat.ndim > 0 and mat.numel() != F:
+            raise ValueError(f"{where}: material must be one id or (F,) = ({F},) ids, got shape {tuple(mat.shape)}")
+        for mid in set(mat.reshape(-1).tolist()):
+            self._check_material(mid)
+        for arr, cols, what in ((normals, 3, "normals"), (uvs, 2, "uvs"), (tangents, 4, "tangents")):
+            if arr is not None:
+                rows = _rows(arr, cols, what, where)
+                if rows.shape[0] != V:
+                    raise ValueError(f"{where}: {what} must be (V, {cols}) = ({V}, {cols}) for {V} vertices, "
+                                     f"got shape {tuple(torch.as_tensor(arr).shape)}")
+        if uvs_per_corner is not None:
+            try:
+                upc = torch.as_tensor(uvs_per_corner, dtype=torch.float64)
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(f"{where}: uvs_per_corner must be an (F, 3, 2) array, "
+                                 f"got {type(uvs_per_corner).__name__}") from None
+            if upc.numel() != F * 6 or upc.shape[-1] != 2:
+                raise ValueError(f"{where}: uvs_per_corner must be (F, 3, 2) = ({F}, 3, 2) for {F} faces, "
+                                 f"got shape {tuple(upc.shape)}")
 
     def _mesh_chunk(self, vertices, faces, to_world, material, normals=None, uvs=None, uvs_per_corner=None,
                     name="mesh", tangents=None) -> tuple[dict[str, Any] | None, int]:

@@ -44,3 +44,95 @@ def test_camera_accepts_good_values():
                  aperture=0, focal_distance=2)
     assert cam.eye == (0.0, 1.0, 5.0) and cam.width == 16 and isinstance(cam.width, int)
     assert cam.aperture == 0.0 and cam.focal_distance == 2.0
+
+
+# ---- transforms ---------------------------------------------------------------------------------
+def _builder():
+    b = SceneBuilder()
+    b.camera = Camera(eye=(0, 0, 3), lookat=(0, 0, 0), width=16, height=16)
+    m = b.add_material("diffuse", color=[0.5, 0.5, 0.5])
+    return b, m
+
+
+_TRI_V = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=torch.float64)
+_TRI_F = torch.tensor([[0, 1, 2], [1, 3, 2]])
+
+_BAD_MATRICES = [
+    (torch.full((4, 4), math.nan), "non-finite"),
+    (torch.diag(torch.tensor([1.0, 1.0, math.inf, 1.0])), "non-finite"),
+    (torch.eye(3), r"shape \(3, 3\)"),
+    (torch.eye(4)[:3], r"shape \(3, 4\)"),
+    ("eye", "'eye'"),
+]
+
+
+@pytest.mark.parametrize("m, words", _BAD_MATRICES)
+@pytest.mark.parametrize("how", ["add_sphere", "add_cube", "add_mesh", "instance"])
+def test_transforms_must_be_finite_4x4(how, m, words):
+    b, mat = _builder()
+    with pytest.raises(ValueError, match=rf"{how if how != 'instance' else 'add_mesh'}.*to_world must be a finite "
+                                         rf"\(4, 4\) matrix, got .*{words}"):
+        if how == "add_sphere":
+            b.add_sphere(m, mat)
+        elif how == "add_cube":
+            b.add_cube(m, mat)
+        elif how == "add_mesh":
+            b.add_mesh(_TRI_V, _TRI_F, m, mat)
+        else:
+            b.add_mesh(_TRI_V, _TRI_F, torch.eye(4), mat, instance_key="k")
+            b.add_mesh(_TRI_V, _TRI_F, m, mat, instance_key="k")
+
+
+def test_good_transforms_still_render():
+    from torchpt.api import render
+    b, mat = _builder()
+    b.add_sphere(torch.eye(4), mat)
+    b.add_cube(torch.eye(4) * 0.5, mat)
+    b.add_mesh(_TRI_V, _TRI_F, None, mat)
+    img = render(b.build(), spp=2, device="cpu").color
+    assert bool(torch.isfinite(img).all())
+
+
+# ---- add_mesh shapes ----------------------------------------------------------------------------
+@pytest.mark.parametrize("kw, words", [
+    ({"material": torch.tensor([0, 0, 0])}, r"material must be one id or \(F,\) = \(2,\) ids, got shape \(3,\)"),
+    ({"material": torch.tensor([0])}, r"material .* got shape \(1,\)"),
+    ({"material": 0.5}, "material must be integer"),
+    ({"material": 7}, "material id 7 is not defined"),
+    ({"uvs_per_corner": torch.rand(3, 3, 2)}, r"uvs_per_corner must be \(F, 3, 2\) = \(2, 3, 2\).*\(3, 3, 2\)"),
+    ({"uvs_per_corner": torch.rand(2, 3, 3)}, r"uvs_per_corner .*\(2, 3, 3\)"),
+    ({"faces": torch.tensor([[0, 1, 2, 3]])}, r"faces must be an \(N, 3\) array, got shape \(1, 4\)"),
+    ({"faces": torch.tensor([0, 1, 2, 3])}, r"faces .* got shape \(4,\)"),
+    ({"faces": torch.tensor([[0.0, 1.5, 2.0]])}, "faces must be an .*integer"),
+    ({"faces": torch.tensor([[0, 1, 7]])}, r"face indices out of range.*\[0, 4\).*got \[0, 7\]"),
+    ({"faces": torch.tensor([[0, 1, -1]])}, r"face indices out of range"),
+    ({"vertices": torch.zeros(4, 2)}, r"vertices must be an \(N, 3\) array, got shape \(4, 2\)"),
+    ({"normals": torch.zeros(3, 3)}, r"normals must be \(V, 3\) = \(4, 3\).*got shape \(3, 3\)"),
+    ({"normals": torch.zeros(4, 2)}, r"normals must be an \(N, 3\) array"),
+    ({"uvs": torch.zeros(5, 2)}, r"uvs must be \(V, 2\) = \(4, 2\).*\(5, 2\)"),
+    ({"uvs": torch.zeros(4, 3)}, r"uvs must be an \(N, 2\)"),
+    ({"uvs": torch.zeros(4, 2), "tangents": torch.zeros(3, 4)}, r"tangents must be \(V, 4\) = \(4, 4\)"),
+])
+@pytest.mark.parametrize("keyed", [False, True])
+def test_add_mesh_shape_errors_name_the_argument(kw, words, keyed):
+    b, mat = _builder()
+    args = {"vertices": _TRI_V, "faces": _TRI_F, "to_world": None, "material": mat, **kw}
+    with pytest.raises(ValueError, match=r"add_mesh 'mesh': " + words if "not defined" not in words else words):
+        b.add_mesh(**args, instance_key="k" if keyed else None)
+
+
+def test_add_mesh_accepts_flat_arrays_and_per_face_ids():
+    b, mat = _builder()
+    mat2 = b.add_material("diffuse", color=[1, 0, 0])
+    assert b.add_mesh(_TRI_V.reshape(-1), _TRI_F.reshape(-1).float(), None, torch.tensor([mat, mat2]),
+                      uvs_per_corner=torch.rand(2, 3, 2)) == 2
+    b.build()
+
+
+def test_non_finite_vertices_are_dropped_with_a_warning():
+    # documented behaviour (add_mesh docstring): such faces are dropped and counted
+    b, mat = _builder()
+    v = _TRI_V.clone()
+    v[3, 0] = math.nan
+    with pytest.warns(UserWarning, match="dropped 1 degenerate"):
+        assert b.add_mesh(v, _TRI_F, None, mat) == 1
