@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchpt.textures import bilinear
+from torchpt.textures import bilinear, check_image
 
 #: A tiny floor on each pixel's weight, relative to the mean, so that bilinear
 #: filtering into a black pixel next to a bright one never meets a zero pdf.
@@ -56,7 +56,8 @@ def uv_to_direction(uv: torch.Tensor) -> torch.Tensor:
 class Environment:
     """Constant colour (``image`` is None) or lat-long ``image`` (H, W, 3) × ``scale``.
 
-    Build with :meth:`constant` or :meth:`from_image`; the sampling tables
+    Build with :meth:`constant` or :meth:`from_image` (which rejects an empty image,
+    a channel count other than 3 and NaN, inf or negative pixels); the sampling tables
     (``row_cdf`` (H+1,), ``col_cdf`` (H, W+1), ``pixel_pdf`` (H, W) in uv measure)
     are computed there.
     """
@@ -78,10 +79,9 @@ class Environment:
 
     @classmethod
     def from_image(cls, image: torch.Tensor, scale=1.0, source: str = "") -> "Environment":
-        img = torch.as_tensor(image, dtype=torch.float32)
-        if img.ndim != 3 or img.shape[2] != 3:
-            raise ValueError(f"environment image must be (H, W, 3), got {tuple(img.shape)}")
-        img = torch.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0)
+        # At least 1x1, 3 channels, finite and >= 0 (radiance), checked here rather than
+        # failing (or silently turning black) at render time.
+        img = torch.as_tensor(check_image(image, f"environment image {source}".rstrip()), dtype=torch.float32)
         H, W = img.shape[0], img.shape[1]
         c = cls.constant(scale).color
         theta = (torch.arange(H, dtype=torch.float64) + 0.5) / H * math.pi

@@ -574,21 +574,27 @@ class SceneBuilder:
         (H, W, 3) linear tensor; returns its id. ``label`` names the source (bytes and
         tensors have no path). The same source (path or label) in the same slot kind and
         mode is loaded once; an unlabelled tensor is always added."""
-        from torchpt.textures import DATA_SLOTS, load_texture
+        from torchpt.textures import DATA_SLOTS, MODES, SLOTS, check_image, load_texture
 
+        if slot not in SLOTS:
+            raise ValueError(f"unknown texture slot {slot!r}; known: {', '.join(SLOTS)}")
+        if mode not in MODES:
+            raise ValueError(f"texture mode must be one of {MODES}, got {mode!r}")
         if isinstance(source, (bytes, bytearray)) and label is None:
             raise ValueError("a texture given as bytes needs a label")
         srgb = slot not in DATA_SLOTS
+        what = f"{slot} texture {label if label is not None else '<tensor>'}"
         key = (label if label is not None else str(source), srgb, mode)
         if isinstance(source, torch.Tensor):
             if label is None:
-                return self.textures.add(source.float(), "<tensor>", mode, True)
+                return self.textures.add(check_image(source, what).float(), "<tensor>", mode, True)
             key = (label, "tensor", mode)
         if key not in self._texture_ids:
             if isinstance(source, torch.Tensor):
-                image, is_float = source.float(), True
+                image, is_float = check_image(source, what).float(), True
             else:
                 image, is_float = load_texture(source, srgb=srgb)
+                check_image(image, f"{slot} texture {key[0]}")
             self._texture_ids[key] = self.textures.add(image, key[0], mode, is_float)
         return self._texture_ids[key]
 

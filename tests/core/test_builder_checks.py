@@ -136,3 +136,67 @@ def test_non_finite_vertices_are_dropped_with_a_warning():
     v[3, 0] = math.nan
     with pytest.warns(UserWarning, match="dropped 1 degenerate"):
         assert b.add_mesh(v, _TRI_F, None, mat) == 1
+
+
+# ---- textures and environment images ------------------------------------------------------------
+_SLOTS = ["base_color", "normal", "roughness_metallic", "emission"]
+
+
+def _bad_images():
+    nan = torch.rand(4, 4, 3)
+    nan[1, 2, 0] = math.nan
+    inf = torch.rand(4, 4, 3)
+    inf[0, 0, 1] = math.inf
+    neg = torch.rand(4, 4, 3)
+    neg[3, 3, 2] = -0.25
+    return [(torch.rand(0, 0, 3), r"H, W >= 1, got shape \(0, 0, 3\)"),
+            (torch.rand(4, 0, 3), r"got shape \(4, 0, 3\)"),
+            (torch.rand(4, 4, 4), r"\(H, W, 3\) image.*got shape \(4, 4, 4\)"),
+            (torch.rand(4, 4), r"got shape \(4, 4\)"),
+            (nan, "non-finite"), (inf, "non-finite"), (neg, r">= 0, got minimum -0.25")]
+
+
+@pytest.mark.parametrize("image, words", _bad_images())
+@pytest.mark.parametrize("slot", _SLOTS)
+@pytest.mark.parametrize("label", [None, "lbl"])
+def test_set_texture_rejects_bad_images(slot, image, words, label):
+    b, mat = _builder()
+    with pytest.raises(ValueError, match=rf"{slot} texture .*{words}"):
+        b.set_texture(mat, slot, image, label=label)
+
+
+def test_texture_values_above_one_and_leaves_are_kept():
+    b, mat = _builder()
+    b.add_sphere(torch.eye(4), mat)
+    tex = (torch.rand(2, 2, 3) * 3).requires_grad_()
+    b.set_texture(mat, "base_color", tex)
+    scene = b.build()
+    assert scene.textures.images[0] is tex  # the leaf itself, not a copy
+
+
+def test_bad_texture_mode_and_slot():
+    b, mat = _builder()
+    with pytest.raises(ValueError, match="mode"):
+        b.set_texture(mat, "base_color", torch.rand(2, 2, 3), mode="mirror")
+    with pytest.raises(ValueError, match="slot"):
+        b.set_texture(mat, "bump", torch.rand(2, 2, 3))
+
+
+@pytest.mark.parametrize("image, words", _bad_images())
+def test_environment_rejects_bad_images(image, words):
+    from torchpt.environment import Environment
+    with pytest.raises(ValueError, match=rf"environment image.*{words}"):
+        Environment.from_image(image)
+
+
+def test_environment_image_keeps_the_leaf_and_renders():
+    from torchpt.api import render
+    from torchpt.environment import Environment
+    img = torch.rand(4, 8, 3).requires_grad_()
+    env = Environment.from_image(img)
+    assert env.image is img
+    b, mat = _builder()
+    b.add_sphere(torch.eye(4), mat)
+    b.background = env
+    out = render(b.build(), spp=2, device="cpu").color
+    assert bool(torch.isfinite(out).all()) and float(out.sum()) > 0
