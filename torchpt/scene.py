@@ -551,7 +551,7 @@ class SceneBuilder:
         self.camera = Camera()
         self.spp = 16
         self.max_depth = 8
-        self.background: Any = None  # an Environment, or None
+        self.background = None  # an Environment, or None (see the property)
         self.textures = TextureSet()
         self._texture_ids: dict[tuple, int] = {}
         self._materials: list[dict[str, Any]] = []
@@ -559,6 +559,36 @@ class SceneBuilder:
         self._tri_chunks: list[dict[str, Any]] = []
         self._spheres: list[tuple[torch.Tensor, int]] = []
         self.dropped_triangles = 0
+
+    @property
+    def background(self) -> Any:
+        """The environment (a :class:`torchpt.environment.Environment`), or None for black.
+
+        Accepts an ``Environment``, ``None``, or a constant colour (3 values or one grey
+        value, a sequence or tensor), which becomes ``Environment.constant(colour)``. An
+        image must be wrapped with ``Environment.from_image``.
+        """
+        return self._background
+
+    @background.setter
+    def background(self, value: Any) -> None:
+        from torchpt.environment import Environment
+
+        if value is None or isinstance(value, Environment):
+            self._background = value
+            return
+        accepted = ("an Environment (Environment.constant(rgb) or Environment.from_image(image)), "
+                    "None, or a constant colour of 3 numbers")
+        is_color = isinstance(value, (int, float, list, tuple, torch.Tensor)) and not isinstance(value, bool)
+        if isinstance(value, torch.Tensor) and value.ndim > 1:
+            is_color = False
+        if not is_color:
+            shape = f" of shape {tuple(value.shape)}" if isinstance(value, torch.Tensor) else ""
+            raise TypeError(f"background must be {accepted}, got {type(value).__name__}{shape}")
+        try:
+            self._background = Environment.constant(value)
+        except (TypeError, RuntimeError) as e:
+            raise TypeError(f"background must be {accepted}, got {value!r}") from e
 
     # -- materials ---------------------------------------------------------------------------
     def add_material(self, type_name: str, name: str | None = None, **params: Any) -> int:

@@ -200,3 +200,45 @@ def test_environment_image_keeps_the_leaf_and_renders():
     b.background = env
     out = render(b.build(), spp=2, device="cpu").color
     assert bool(torch.isfinite(out).all()) and float(out.sum()) > 0
+
+
+# ---- background ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("value", [[1, 1, 1], (0.5, 0.5, 0.5), torch.ones(3), 1.0])
+def test_background_accepts_a_constant_colour(value):
+    from torchpt.api import render
+    from torchpt.environment import Environment
+    b, mat = _builder()
+    b.add_mesh(_TRI_V * 0.1, _TRI_F, None, mat)  # small: most pixels see the background
+    black = render(b.build(), spp=2, device="cpu").color
+    b.background = value
+    assert isinstance(b.background, Environment) and b.background.is_constant
+    scene = b.build()
+    assert isinstance(scene.background, Environment)
+    lit = render(scene, spp=2, device="cpu").color
+    assert float(lit.mean()) > float(black.mean()) + 0.1
+
+
+def test_background_colour_stays_differentiable():
+    from torchpt.api import render
+    b, mat = _builder()
+    b.add_mesh(_TRI_V * 0.1, _TRI_F, None, mat)
+    c = torch.full((3,), 0.5, requires_grad=True)
+    b.background = c
+    render(b.build(), spp=2, device="cpu").color.sum().backward()
+    assert c.grad is not None and float(c.grad.abs().sum()) > 0
+
+
+@pytest.mark.parametrize("value, err, words", [
+    ("white", TypeError, "background must be an Environment"),
+    (torch.ones(4, 4, 3), TypeError, r"Environment.from_image.*shape \(4, 4, 3\)"),
+    (True, TypeError, "background must be"),
+    ({"color": [1, 1, 1]}, TypeError, "got dict"),
+    ([1, 1], ValueError, "environment colour must be 3"),
+    ([1, math.nan, 1], ValueError, "environment colour"),
+    ([1, -1, 1], ValueError, "environment colour"),
+])
+def test_background_rejects_other_values(value, err, words):
+    b, _ = _builder()
+    with pytest.raises(err, match=words):
+        b.background = value
+    assert b.background is None
