@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from torchpt.errors import ShapeError, TorchptError
 from torchpt.tonemap import srgb_to_linear
 
 WRAP, CLAMP = "wrap", "clamp"
@@ -89,9 +90,15 @@ def bilinear(image: torch.Tensor, uv: torch.Tensor, mode: str = WRAP) -> torch.T
     return (t00 * (1 - fx) + t01 * fx) * (1 - fy) + (t10 * (1 - fx) + t11 * fx) * fy
 
 
+class ImageValueError(TorchptError, ValueError):
+    """An image (texture or environment) holds values it may not: NaN, inf or negative."""
+
+
 def check_image(image, what: str, channels: int = 3) -> torch.Tensor:
     """``image`` as a float tensor of shape (H, W, ``channels``), H, W >= 1, with finite values
-    >= 0; otherwise a ValueError naming ``what`` and the shape or the offending values.
+    >= 0; otherwise a :class:`~torchpt.errors.ShapeError` (shape, dtype) or an
+    :class:`ImageValueError` (values), both ValueErrors, naming ``what`` and the shape or
+    the offending values.
 
     Values above 1 are allowed (float textures and HDR images may hold them). The
     check only reads the values, so a tensor that requires grad stays the same leaf.
@@ -100,18 +107,18 @@ def check_image(image, what: str, channels: int = 3) -> torch.Tensor:
         try:
             image = torch.as_tensor(image, dtype=torch.float32)
         except (TypeError, ValueError, RuntimeError):
-            raise ValueError(f"{what}: expected an (H, W, {channels}) image, got {type(image).__name__}") from None
+            raise ShapeError(f"{what}: expected an (H, W, {channels}) image, got {type(image).__name__}") from None
     if image.ndim != 3 or image.shape[2] != channels or image.shape[0] < 1 or image.shape[1] < 1:
-        raise ValueError(f"{what}: expected an (H, W, {channels}) image with H, W >= 1, got shape {tuple(image.shape)}")
+        raise ShapeError(f"{what}: expected an (H, W, {channels}) image with H, W >= 1, got shape {tuple(image.shape)}")
     if not (image.is_floating_point() or image.dtype in (torch.uint8, torch.int16, torch.int32, torch.int64)):
-        raise ValueError(f"{what}: expected real values, got dtype {image.dtype}")
+        raise ShapeError(f"{what}: expected real values, got dtype {image.dtype}")
     with torch.no_grad():
         finite = torch.isfinite(image)
         if not bool(finite.all()):
             bad = int((~finite).sum())
-            raise ValueError(f"{what}: {bad} non-finite value(s) (NaN or inf), e.g. {image[~finite][0].item()}")
+            raise ImageValueError(f"{what}: {bad} non-finite value(s) (NaN or inf), e.g. {image[~finite][0].item()}")
         if bool((image < 0).any()):
-            raise ValueError(f"{what}: values must be >= 0, got minimum {float(image.min()):g}")
+            raise ImageValueError(f"{what}: values must be >= 0, got minimum {float(image.min()):g}")
     return image
 
 

@@ -242,3 +242,12 @@ def test_background_rejects_other_values(value, err, words):
     with pytest.raises(err, match=words):
         b.background = value
     assert b.background is None
+
+
+def test_image_errors_are_torchpt_errors_so_loaders_name_the_file():
+    # the scene loaders catch TorchptError around set_texture to add the file and line
+    from torchpt.errors import TorchptError
+    b, mat = _builder()
+    for image in (torch.rand(0, 0, 3), torch.full((2, 2, 3), math.nan), -torch.ones(2, 2, 3)):
+        with pytest.raises(TorchptError):
+            b.set_texture(mat, "emission", image)
