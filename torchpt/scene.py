@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,6 +21,32 @@ import torch
 from torchpt.geometry.transforms import transform_normals, transform_points
 from torchpt.materials.registry import COLUMNS, KIND_NAMES, TEXTURE_COLUMNS, material_row
 from torchpt.textures import TextureSet
+
+
+def _vec3(value: Any, name: str) -> tuple[float, float, float]:
+    """``value`` as 3 finite floats, or a ValueError naming the camera argument ``name``."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        out = tuple(float(x) for x in value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"camera {name} must be 3 finite numbers, got {value!r}") from None
+    if len(out) != 3 or not all(math.isfinite(x) for x in out):
+        raise ValueError(f"camera {name} must be 3 finite numbers, got {value!r}")
+    return out
+
+
+def _scalar(value: Any, name: str) -> float:
+    """``value`` as one finite float, or a ValueError naming the camera argument ``name``."""
+    try:
+        if isinstance(value, (str, bytes, bool)):
+            raise TypeError
+        out = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"camera {name} must be a finite number, got {value!r}") from None
+    if not math.isfinite(out):
+        raise ValueError(f"camera {name} must be a finite number, got {value!r}")
+    return out
 
 
 @dataclass
@@ -42,9 +69,9 @@ class Camera:
     focal_distance: float | None = None
 
     def __post_init__(self) -> None:
-        self.eye = tuple(float(x) for x in self.eye)
-        self.lookat = tuple(float(x) for x in self.lookat)
-        self.up = tuple(float(x) for x in self.up)
+        self.eye = _vec3(self.eye, "eye")
+        self.lookat = _vec3(self.lookat, "lookat")
+        self.up = _vec3(self.up, "up")
         view = [l - e for l, e in zip(self.lookat, self.eye)]
         if math.sqrt(sum(v * v for v in view)) == 0.0:
             raise ValueError("camera eye and lookat coincide")
@@ -53,15 +80,21 @@ class Camera:
                  view[0] * self.up[1] - view[1] * self.up[0]]
         if math.sqrt(sum(c * c for c in cross)) < 1e-12:
             raise ValueError("camera up is parallel to the view direction (or zero)")
+        self.fov_y = _scalar(self.fov_y, "fov_y")
         if not 0.0 < self.fov_y < 180.0:
             raise ValueError(f"vertical field of view must lie in (0, 180) degrees, got {self.fov_y}")
-        if int(self.width) < 1 or int(self.height) < 1:
-            raise ValueError(f"resolution must be positive, got {self.width}x{self.height}")
-        self.width, self.height = int(self.width), int(self.height)
-        if self.aperture < 0:
+        for key in ("width", "height"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not value >= 1:
+                raise ValueError(f"camera {key} must be a positive int, got {value!r}")
+            setattr(self, key, int(value))
+        self.aperture = _scalar(self.aperture, "aperture")
+        if not self.aperture >= 0:
             raise ValueError(f"aperture must be >= 0, got {self.aperture}")
-        if self.focal_distance is not None and not self.focal_distance > 0:
-            raise ValueError(f"focal distance must be > 0, got {self.focal_distance}")
+        if self.focal_distance is not None:
+            self.focal_distance = _scalar(self.focal_distance, "focal_distance")
+            if not self.focal_distance > 0:
+                raise ValueError(f"focal distance must be > 0, got {self.focal_distance}")
 
     @property
     def focus(self) -> float:
@@ -480,6 +513,30 @@ def unit_cube() -> tuple[torch.Tensor, torch.Tensor]:
     return _CUBE_CORNERS.clone(), _CUBE_FACES.clone()
 
 
+def _matrix(to_world: Any, where: str) -> torch.Tensor:
+    """``to_world`` as a finite (4, 4) float64 matrix, or a ValueError naming ``where``."""
+    try:
+        m = torch.as_tensor(to_world, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got {to_world!r}") from None
+    if tuple(m.shape) != (4, 4):
+        raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got shape {tuple(m.shape)}")
+    if not bool(torch.isfinite(m).all()):
+        raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got non-finite entries {m.tolist()}")
+    return m
+
+
+def _rows(x: Any, cols: int, what: str, where: str, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``x`` as (N, cols): accepts (..., cols) or a flat array of a multiple of ``cols`` values."""
+    try:
+        t = torch.as_tensor(x, dtype=dtype)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{where}: {what} must be an (N, {cols}) array, got {type(x).__name__}") from None
+    if (t.ndim >= 2 and t.shape[-1] == cols) or (t.ndim == 1 and t.numel() % cols == 0):
+        return t.reshape(-1, cols)
+    raise ValueError(f"{where}: {what} must be an (N, {cols}) array, got shape {tuple(t.shape)}")
+
+
 class SceneBuilder:
     """Collects materials, objects and the camera, then packs them into a :class:`Scene`.
 
@@ -494,7 +551,7 @@ class SceneBuilder:
         self.camera = Camera()
         self.spp = 16
         self.max_depth = 8
-        self.background: Any = None  # an Environment, or None
+        self.background = None  # an Environment, or None (see the property)
         self.textures = TextureSet()
         self._texture_ids: dict[tuple, int] = {}
         self._materials: list[dict[str, Any]] = []
@@ -502,6 +559,36 @@ class SceneBuilder:
         self._tri_chunks: list[dict[str, Any]] = []
         self._spheres: list[tuple[torch.Tensor, int]] = []
         self.dropped_triangles = 0
+
+    @property
+    def background(self) -> Any:
+        """The environment (a :class:`torchpt.environment.Environment`), or None for black.
+
+        Accepts an ``Environment``, ``None``, or a constant colour (3 values or one grey
+        value, a sequence or tensor), which becomes ``Environment.constant(colour)``. An
+        image must be wrapped with ``Environment.from_image``.
+        """
+        return self._background
+
+    @background.setter
+    def background(self, value: Any) -> None:
+        from torchpt.environment import Environment
+
+        if value is None or isinstance(value, Environment):
+            self._background = value
+            return
+        accepted = ("an Environment (Environment.constant(rgb) or Environment.from_image(image)), "
+                    "None, or a constant colour of 3 numbers")
+        is_color = isinstance(value, (int, float, list, tuple, torch.Tensor)) and not isinstance(value, bool)
+        if isinstance(value, torch.Tensor) and value.ndim > 1:
+            is_color = False
+        if not is_color:
+            shape = f" of shape {tuple(value.shape)}" if isinstance(value, torch.Tensor) else ""
+            raise TypeError(f"background must be {accepted}, got {type(value).__name__}{shape}")
+        try:
+            self._background = Environment.constant(value)
+        except (TypeError, RuntimeError) as e:
+            raise TypeError(f"background must be {accepted}, got {value!r}") from e
 
     # -- materials ---------------------------------------------------------------------------
     def add_material(self, type_name: str, name: str | None = None, **params: Any) -> int:
@@ -517,21 +604,27 @@ class SceneBuilder:
         (H, W, 3) linear tensor; returns its id. ``label`` names the source (bytes and
         tensors have no path). The same source (path or label) in the same slot kind and
         mode is loaded once; an unlabelled tensor is always added."""
-        from torchpt.textures import DATA_SLOTS, load_texture
+        from torchpt.textures import DATA_SLOTS, MODES, SLOTS, check_image, load_texture
 
+        if slot not in SLOTS:
+            raise ValueError(f"unknown texture slot {slot!r}; known: {', '.join(SLOTS)}")
+        if mode not in MODES:
+            raise ValueError(f"texture mode must be one of {MODES}, got {mode!r}")
         if isinstance(source, (bytes, bytearray)) and label is None:
             raise ValueError("a texture given as bytes needs a label")
         srgb = slot not in DATA_SLOTS
+        what = f"{slot} texture {label if label is not None else '<tensor>'}"
         key = (label if label is not None else str(source), srgb, mode)
         if isinstance(source, torch.Tensor):
             if label is None:
-                return self.textures.add(source.float(), "<tensor>", mode, True)
+                return self.textures.add(check_image(source, what).float(), "<tensor>", mode, True)
             key = (label, "tensor", mode)
         if key not in self._texture_ids:
             if isinstance(source, torch.Tensor):
-                image, is_float = source.float(), True
+                image, is_float = check_image(source, what).float(), True
             else:
                 image, is_float = load_texture(source, srgb=srgb)
+                check_image(image, f"{slot} texture {key[0]}")
             self._texture_ids[key] = self.textures.add(image, key[0], mode, is_float)
         return self._texture_ids[key]
 
@@ -566,14 +659,14 @@ class SceneBuilder:
     def add_sphere(self, to_world: torch.Tensor, material: int) -> None:
         """A sphere of radius 0.5 at the origin, mapped by the (4, 4) object-to-world matrix."""
         self._check_material(material)
-        m = torch.as_tensor(to_world, dtype=torch.float64)
+        m = _matrix(to_world, "add_sphere")
         if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-300:
             raise ValueError("sphere transform is singular (a zero scale?)")
         self._spheres.append((m, int(material)))
 
     def add_cube(self, to_world: torch.Tensor, material: int, name: str = "cube") -> None:
         """The unit cube from -0.5 to 0.5 on each axis, mapped by ``to_world`` (4, 4)."""
-        m = torch.as_tensor(to_world, dtype=torch.float64)
+        m = _matrix(to_world, "add_cube")
         if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-300:
             raise ValueError("cube transform is singular (a zero scale?)")
         v, f = unit_cube()
@@ -601,6 +694,7 @@ class SceneBuilder:
         (see :meth:`build`); every other use is flattened into world-space triangles as
         without a key. ``SceneBuilder(instancing=False)`` ignores keys.
         """
+        self._check_mesh(vertices, faces, to_world, material, normals, uvs, uvs_per_corner, name, tangents)
         if instance_key is None or not self.instancing:
             chunk, _ = self._mesh_chunk(vertices, faces, to_world, material, normals, uvs, uvs_per_corner, name,
                                         tangents)
@@ -619,9 +713,54 @@ class SceneBuilder:
         mat = torch.as_tensor(material, dtype=torch.int64)
         for mid in set(mat.reshape(-1).tolist()):
             self._check_material(mid)
-        m = torch.eye(4, dtype=torch.float64) if to_world is None else torch.as_tensor(to_world, dtype=torch.float64)
+        m = torch.eye(4, dtype=torch.float64) if to_world is None else _matrix(to_world, f"add_mesh {name!r}")
         self._tri_chunks.append({"use": instance_key, "to_world": m, "material": material, "name": name})
         return shared["kept"]
+
+    def _check_mesh(self, vertices, faces, to_world, material, normals, uvs, uvs_per_corner, name,
+                    tangents) -> None:
+        """Shapes, counts and ids of :meth:`add_mesh`'s arguments, each checked at the call."""
+        where = f"add_mesh {name!r}"
+        v = _rows(vertices, 3, "vertices", where)
+        try:
+            fr = torch.as_tensor(faces)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"{where}: faces must be an (F, 3) integer array, got {type(faces).__name__}") from None
+        if fr.is_floating_point() or fr.is_complex() or fr.dtype == torch.bool:
+            if fr.dtype == torch.bool or fr.is_complex() or not bool((fr == fr.round()).all()):
+                raise ValueError(f"{where}: faces must be an (F, 3) integer array, got dtype {fr.dtype}")
+        f = _rows(fr, 3, "faces", where, torch.int64)
+        if f.numel() and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+            raise ValueError(f"{where}: face indices out of range: they must lie in [0, {v.shape[0]}) for {v.shape[0]} vertices, "
+                             f"got [{int(f.min())}, {int(f.max())}]")
+        if to_world is not None:
+            _matrix(to_world, where)
+        F, V = int(f.shape[0]), int(v.shape[0])
+        try:
+            mat = torch.as_tensor(material)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"{where}: material must be one id or (F,) ids, got {material!r}") from None
+        if mat.is_floating_point() or mat.dtype == torch.bool or mat.is_complex():
+            raise ValueError(f"{where}: material must be integer id(s), got dtype {mat.dtype}")
+        if mat.ndim > 0 and mat.numel() != F:
+            raise ValueError(f"{where}: material must be one id or (F,) = ({F},) ids, got shape {tuple(mat.shape)}")
+        for mid in set(mat.reshape(-1).tolist()):
+            self._check_material(mid)
+        for arr, cols, what in ((normals, 3, "normals"), (uvs, 2, "uvs"), (tangents, 4, "tangents")):
+            if arr is not None:
+                rows = _rows(arr, cols, what, where)
+                if rows.shape[0] != V:
+                    raise ValueError(f"{where}: {what} must be (V, {cols}) = ({V}, {cols}) for {V} vertices, "
+                                     f"got shape {tuple(torch.as_tensor(arr).shape)}")
+        if uvs_per_corner is not None:
+            try:
+                upc = torch.as_tensor(uvs_per_corner, dtype=torch.float64)
+            except (TypeError, ValueError, RuntimeError):
+                raise ValueError(f"{where}: uvs_per_corner must be an (F, 3, 2) array, "
+                                 f"got {type(uvs_per_corner).__name__}") from None
+            if upc.numel() != F * 6 or upc.shape[-1] != 2:
+                raise ValueError(f"{where}: uvs_per_corner must be (F, 3, 2) = ({F}, 3, 2) for {F} faces, "
+                                 f"got shape {tuple(upc.shape)}")
 
     def _mesh_chunk(self, vertices, faces, to_world, material, normals=None, uvs=None, uvs_per_corner=None,
                     name="mesh", tangents=None) -> tuple[dict[str, Any] | None, int]:
