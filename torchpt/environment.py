@@ -103,11 +103,11 @@ class Environment:
 
     def mean_luminance(self) -> float:
         if self.image is None:
-            return float(_luminance(self.color))
+            return float(_luminance(self.color.detach()))
         H = self.image.shape[0]
         theta = (torch.arange(H, dtype=self.image.dtype, device=self.image.device) + 0.5) / H * math.pi
         s = torch.sin(theta)[:, None]
-        lum = _luminance(self.image * self.color)
+        lum = _luminance(self.image.detach() * self.color.detach())
         return float((lum * s).sum() / (s.sum() * self.image.shape[1]))
 
     def eval(self, direction: torch.Tensor) -> torch.Tensor:

@@ -624,7 +624,7 @@ class SceneBuilder:
                 image, is_float = check_image(source, what).float(), True
             else:
                 image, is_float = load_texture(source, srgb=srgb)
-                check_image(image, f"{slot} texture {key[0]}")
+                image = check_image(image, f"{slot} texture {key[0]}")
             self._texture_ids[key] = self.textures.add(image, key[0], mode, is_float)
         return self._texture_ids[key]
 

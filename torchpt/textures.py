@@ -22,6 +22,7 @@ Colour handling at load (:func:`load_texture`):
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,12 +97,13 @@ class ImageValueError(TorchptError, ValueError):
 
 def check_image(image, what: str, channels: int = 3) -> torch.Tensor:
     """``image`` as a float tensor of shape (H, W, ``channels``), H, W >= 1, with finite values
-    >= 0; otherwise a :class:`~torchpt.errors.ShapeError` (shape, dtype) or an
+    (negative ones clamped to 0, with a warning); otherwise a :class:`~torchpt.errors.ShapeError` (shape, dtype) or an
     :class:`ImageValueError` (values), both ValueErrors, naming ``what`` and the shape or
     the offending values.
 
-    Values above 1 are allowed (float textures and HDR images may hold them). The
-    check only reads the values, so a tensor that requires grad stays the same leaf.
+    Values above 1 are allowed (float textures and HDR images may hold them). Negative
+    values are clamped to 0 with a warning. Otherwise the check only reads the values, so
+    a tensor that requires grad stays the same leaf.
     """
     if not isinstance(image, torch.Tensor):
         try:
@@ -117,9 +119,13 @@ def check_image(image, what: str, channels: int = 3) -> torch.Tensor:
         if not bool(finite.all()):
             bad = int((~finite).sum())
             raise ImageValueError(f"{what}: {bad} non-finite value(s) (NaN or inf), e.g. {image[~finite][0].item()}")
-        if bool((image < 0).any()):
-            raise ImageValueError(f"{what}: values must be >= 0, got minimum {float(image.min()):g}")
-    return image
+        negative = image < 0
+        if bool(negative.any()):
+            # Renderers' negative-lobe reconstruction filters (Mitchell, Lanczos) leave
+            # small negative pixels in real EXR files; they carry no light, so they go to 0.
+            warnings.warn(f"{what}: {int(negative.sum())} negative value(s) (minimum {float(image.min()):g}) "
+                          "clamped to 0", stacklevel=3)
+    return image.clamp_min(0) if bool(negative.any()) else image
 
 
 @dataclass

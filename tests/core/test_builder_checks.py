@@ -147,13 +147,17 @@ def _bad_images():
     nan[1, 2, 0] = math.nan
     inf = torch.rand(4, 4, 3)
     inf[0, 0, 1] = math.inf
-    neg = torch.rand(4, 4, 3)
-    neg[3, 3, 2] = -0.25
     return [(torch.rand(0, 0, 3), r"H, W >= 1, got shape \(0, 0, 3\)"),
             (torch.rand(4, 0, 3), r"got shape \(4, 0, 3\)"),
             (torch.rand(4, 4, 4), r"\(H, W, 3\) image.*got shape \(4, 4, 4\)"),
             (torch.rand(4, 4), r"got shape \(4, 4\)"),
-            (nan, "non-finite"), (inf, "non-finite"), (neg, r">= 0, got minimum -0.25")]
+            (nan, "non-finite"), (inf, "non-finite")]
+
+
+def _negative_image():
+    neg = torch.rand(4, 4, 3)
+    neg[3, 3, 2] = -0.25
+    return neg
 
 
 @pytest.mark.parametrize("image, words", _bad_images())
@@ -163,6 +167,21 @@ def test_set_texture_rejects_bad_images(slot, image, words, label):
     b, mat = _builder()
     with pytest.raises(ValueError, match=rf"{slot} texture .*{words}"):
         b.set_texture(mat, slot, image, label=label)
+
+
+@pytest.mark.parametrize("slot", _SLOTS)
+def test_negative_texels_are_clamped_to_zero_with_a_warning(slot):
+    b, mat = _builder()
+    with pytest.warns(UserWarning, match=rf"{slot} texture .*1 negative value\(s\) \(minimum -0.25\) clamped to 0"):
+        tid = b.set_texture(mat, slot, _negative_image())
+    assert float(b.textures.images[tid].min()) >= 0
+
+
+def test_negative_environment_pixels_are_clamped_to_zero_with_a_warning():
+    from torchpt.environment import Environment
+    with pytest.warns(UserWarning, match="environment image.*clamped to 0"):
+        env = Environment.from_image(_negative_image())
+    assert float(env.image.min()) >= 0
 
 
 def test_texture_values_above_one_and_leaves_are_kept():
@@ -248,6 +267,6 @@ def test_image_errors_are_torchpt_errors_so_loaders_name_the_file():
     # the scene loaders catch TorchptError around set_texture to add the file and line
     from torchpt.errors import TorchptError
     b, mat = _builder()
-    for image in (torch.rand(0, 0, 3), torch.full((2, 2, 3), math.nan), -torch.ones(2, 2, 3)):
+    for image in (torch.rand(0, 0, 3), torch.full((2, 2, 3), math.nan)):
         with pytest.raises(TorchptError):
             b.set_texture(mat, "emission", image)
