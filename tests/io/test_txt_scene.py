@@ -413,3 +413,17 @@ def test_whitespace_property(tmp_path, data):
 def test_underscore_numbers_rejected(tmp_path):
     with pytest.raises(SceneError, match="'1_0' is not an integer"):
         load_txt_scene(write(tmp_path, TINY.replace("ITERATIONS 4", "ITERATIONS 1_0")))
+
+
+def test_a_non_finite_background_image_names_the_back_line(tmp_path):
+    import numpy as np
+
+    from torchpt.io.images import write_image
+
+    sky = np.full((4, 4, 3), 0.5, dtype=np.float32)
+    sky[1, 1, 0] = np.nan
+    write_image(tmp_path / "sky.exr", sky)
+    text = material_block(0) + material_block(1) + CAMERA + SPHERE + "\nBACK 0\nIMG sky.exr\n"
+    path = write(tmp_path, text)
+    with pytest.raises(SceneError, match=r"scene\.txt:\d+: BACK 0: cannot use image 'sky.exr': .*non-finite"):
+        load_txt_scene(path)

@@ -546,9 +546,9 @@ def load_txt_scene(path: str | Path) -> Scene:
     if rec["back"] is not None:
         try:
             image, _ = load_texture(rec["back"]["image"], srgb=True)
+            builder.background = Environment.from_image(image, source=str(rec["back"]["image"]))
         except TorchptError as e:
             raise p.error(f"BACK 0: cannot use image {rec['back']['image'].name!r}: {e}", rec["back"]["line"]) from None
-        builder.background = Environment.from_image(image, source=str(rec["back"]["image"]))
     try:
         # Meshes become triangles here: their warnings name the object they come from.
         with _warnings_at(lambda msg: next((_locate(p.label, located, n, msg) for n in located

@@ -332,9 +332,9 @@ class _Reader:
                     background = {"image": bpath}
                     try:
                         image, _ = load_texture(bpath, srgb=True)
+                        builder.background = Environment.from_image(image, scale, source=str(bpath))
                     except TorchptError as e:
                         raise self.error(f"background.image: cannot use {bpath.name!r}: {e}", bkeys["image"][1]) from None
-                    builder.background = Environment.from_image(image, scale, source=str(bpath))
                 else:
                     self._no_bools(bkeys["color"][1], "background.color")
                     color = self.plain(bkeys["color"][1])
