@@ -34,7 +34,9 @@ class RenderResult:
     """A finished (or interrupted) render.
 
     color (H, W, 3) linear radiance; variance (H, W, 3) variance of each pixel's
-    mean; aovs: ``position``, ``normal``, ``albedo`` (H, W, 3), ``depth``,
+    mean, estimated as if its samples were independent (with the default stratified
+    ``sobol`` sampler the actual error of the mean is smaller: about half of this
+    variance on the Cornell box); aovs: ``position``, ``normal``, ``albedo`` (H, W, 3), ``depth``,
     ``material`` (H, W, 1). ``spp`` is the number of samples actually taken.
     """
 
