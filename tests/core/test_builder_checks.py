@@ -218,7 +218,7 @@ def test_environment_image_keeps_the_leaf_and_renders():
     b.add_sphere(torch.eye(4), mat)
     b.background = env
     out = render(b.build(), spp=2, device="cpu").color
-    assert bool(torch.isfinite(out).all()) and float(out.sum()) > 0
+    assert bool(torch.isfinite(out).all()) and float(out.detach().sum()) > 0
 
 
 # ---- background ---------------------------------------------------------------------------------
