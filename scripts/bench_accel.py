@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 
 from torchpt.geometry.accel_testing import camera_rays, load_mesh_scene, random_rays, scene_bounds  # noqa: E402
+from torchpt.io.atomic import atomic_path, write_text_atomic  # noqa: E402
 
 # Meshes: $TORCHPT_ASSETS, else ../shared/assets next to the checkout, else ./shared/assets.
 ASSETS = Path(os.environ.get("TORCHPT_ASSETS") or next(
@@ -87,7 +88,8 @@ def plot(rows, path, title):
     ax.set_ylabel("ns per ray")
     ax.set_title(title)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight")
     print(f"wrote {path}")
 
 
@@ -243,8 +245,8 @@ def main(argv=None):
               + (f" {r['mrays_s_cpu']:.3f} |" if cpu else ""))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps({"device": devname, "torch": torch.__version__, "argv": sys.argv[1:],
-                                           "rows": rows}, indent=1))
+        write_text_atomic(a.out, json.dumps({"device": devname, "torch": torch.__version__, "argv": sys.argv[1:],
+                                             "rows": rows}, indent=1))
         print(f"wrote {a.out}")
     if a.plot:
         plot(rows, a.plot, devname)

@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from torchpt.denoise import atrous, filter_size_for_levels  # noqa: E402
 from torchpt.denoise import functional as Fn  # noqa: E402
 from torchpt.denoise import triton_atrous  # noqa: E402
+from torchpt.io.atomic import atomic_path, write_text_atomic  # noqa: E402
 
 SIZES = {"256": (256, 256), "1080p": (1080, 1920), "4k": (2160, 3840)}
 # H100 SXM nominal exp rate: 132 SMs × 16 MUFU ex2/clk × 1.98 GHz.
@@ -394,7 +395,7 @@ def main(argv=None) -> int:
 
     # -------------------------------- outputs ----------------------------------------
     js = out_dir / f"bench_denoise_{device.type}.json"
-    js.write_text(json.dumps(res, indent=2))
+    write_text_atomic(js, json.dumps(res, indent=2))
     print(f"\nwrote {js}")
     try:
         import matplotlib
@@ -423,7 +424,8 @@ def main(argv=None) -> int:
         fig.suptitle(f"torchpt.denoise on {res['device']}")
         fig.tight_layout()
         png = out_dir / f"bench_denoise_{device.type}.png"
-        fig.savefig(png, dpi=120)
+        with atomic_path(png) as tmp:
+            fig.savefig(tmp, dpi=120)
         print(f"wrote {png}")
     except ImportError:
         print("matplotlib not importable: plot skipped")

@@ -29,6 +29,7 @@ from scripts.bench_accel import ASSETS, MESHES, sync, timed  # noqa: E402
 from torchpt.geometry.accel_testing import camera_rays, random_rays  # noqa: E402
 from torchpt.geometry.intersect import make_intersector  # noqa: E402
 from torchpt.geometry.transforms import trs  # noqa: E402
+from torchpt.io.atomic import write_text_atomic  # noqa: E402
 from torchpt.scene import SceneBuilder  # noqa: E402
 
 
@@ -96,8 +97,9 @@ def main(argv=None):
                 print(f"| {a.mesh} x{a.copies} | {backend} | {mode} | {name} | {o.shape[0]} | {stored} | "
                       f"{row['geometry_MB']:.1f} | {build:.2f} | {row['Mrays_s']:.3f} | {hits} |", flush=True)
     if a.out:
-        Path(a.out).write_text(json.dumps({"device": a.device, "threads": torch.get_num_threads(), "rows": rows},
-                                          indent=1))
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(a.out, json.dumps({"device": a.device, "threads": torch.get_num_threads(), "rows": rows},
+                                            indent=1))
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torchpt  # noqa: E402
 from torchpt.compiling import compiled_or_eager  # noqa: E402
 from torchpt.geometry.intersect import BruteForce, SphereSet, _dense_closest, _spheres_closest  # noqa: E402
+from torchpt.io.atomic import write_text_atomic  # noqa: E402
 
 
 def best_ms(fn, device, repeats: int) -> float:
@@ -90,9 +91,7 @@ def main() -> int:
                 "torch": torch.__version__, "threads": torch.get_num_threads()}
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(out.suffix + ".tmp")
-        tmp.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-        tmp.replace(out)
+        write_text_atomic(out, json.dumps({"meta": meta, "rows": rows}, indent=2))
     return 0
 
 

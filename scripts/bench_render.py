@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 import torchpt  # noqa: E402
 from torchpt.config import RenderSettings  # noqa: E402
 from torchpt.integrator import STAGES  # noqa: E402
+from torchpt.io.atomic import write_text_atomic  # noqa: E402
 
 VARIANTS = {
     "sort+compact": {},
@@ -89,7 +90,7 @@ def main() -> None:
             "command": " ".join(sys.argv)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_render.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    write_text_atomic(out / "bench_render.json", json.dumps({"meta": meta, "rows": rows}, indent=2))
     print(f"\n| scene | variant | s | Msamples/s | " + " | ".join(f"{k} ms" for k in STAGES) + " |")
     print("|---|---|---|---|" + "---|" * len(STAGES))
     for s in rows:

@@ -54,6 +54,7 @@ from bench_denoise import copy_bandwidth, random_gbuffer, synth_scene, timeit, t
 from torchpt.denoise import atrous  # noqa: E402
 from torchpt.denoise import functional as Fn  # noqa: E402
 from torchpt.denoise import triton_atrous as T  # noqa: E402
+from torchpt.io.atomic import write_text_atomic  # noqa: E402
 
 RTOL = 1e-4
 TARGET_FUSED_MS = 0.5
@@ -519,7 +520,7 @@ def main(argv=None) -> int:
     def write():
         res["seconds"] = budget.elapsed()
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(res, indent=2, default=str))
+        write_text_atomic(args.out, json.dumps(res, indent=2, default=str))
 
     try:
         # ---------------------------------------------------------------- inputs / refs

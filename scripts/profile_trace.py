@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 import torchpt  # noqa: E402
 from torchpt.config import RenderSettings  # noqa: E402
 from torchpt.integrator import PathTracer  # noqa: E402
+from torchpt.io.atomic import write_text_atomic  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "scripts"))
 from count_ops import VIEWS  # noqa: E402  (the same count as scripts/count_ops.py)
@@ -114,7 +115,7 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tag = ("_compile" if args.compile else "") + ("" if args.masked_shadows is None else f"_masked{args.masked_shadows}")
-    (out / f"profile_{args.integrator}{tag}.json").write_text(json.dumps({
+    write_text_atomic(out / f"profile_{args.integrator}{tag}.json", json.dumps({
         "scene": args.scene, "integrator": args.integrator, "compile": args.compile,
         "masked_shadows": tracer.masked_shadows, "paths": args.paths,
         "wall_ms": wall * 1e3, "kernels": len(kernels), "kernel_ms": kernel_us / 1e3, "launches": launches,

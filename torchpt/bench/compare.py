@@ -27,6 +27,7 @@ import torch
 
 from torchpt.bench.error import machine_info, prepare_scene, relmse, time_at_error, timed_render
 from torchpt.config import RenderSettings
+from torchpt.io.atomic import write_text_atomic
 
 
 def block_means(img: np.ndarray, block: int) -> np.ndarray:
@@ -176,7 +177,7 @@ def run_compare(scenes: list[str], resolution: tuple[int, int], spp: int, chunks
     except Exception:  # noqa: BLE001
         pass
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "compare_mitsuba.json").write_text(json.dumps({"machine": machine, "results": results}, indent=2))
+    write_text_atomic(out_dir / "compare_mitsuba.json", json.dumps({"machine": machine, "results": results}, indent=2))
     md = comparison_markdown(results, machine)
-    (out_dir / "compare_mitsuba.md").write_text(md)
+    write_text_atomic(out_dir / "compare_mitsuba.md", md)
     return {"machine": machine, "results": results, "markdown": md}

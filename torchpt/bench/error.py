@@ -20,6 +20,7 @@ import csv
 import dataclasses
 import datetime
 import hashlib
+import io
 import json
 import math
 import os
@@ -36,6 +37,7 @@ import torch
 
 from torchpt.config import RenderSettings, apply_mapping
 from torchpt.errors import ConfigError
+from torchpt.io.atomic import atomic_path, write_text_atomic
 from torchpt.scene import Scene
 
 CACHE_VERSION = 1
@@ -338,10 +340,9 @@ def reference_image(scene: Scene, ref: ReferenceSpec, device: str | torch.device
                                       (res.color.double().cpu().abs() + 1e-2)).mean()),
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, color=color.numpy(), variance=res.variance.detach().float().cpu().numpy(),
-                        meta=np.array(json.dumps(meta)))
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, color=color.numpy(), variance=res.variance.detach().float().cpu().numpy(),
+                            meta=np.array(json.dumps(meta)))
     meta["cache_hit"] = False
     return color, meta
 
@@ -601,7 +602,8 @@ def plot_scene(points: list[dict[str, Any]], scene: str, baseline: str, path: Pa
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return True
 
@@ -613,14 +615,16 @@ def write_outputs(result: dict[str, Any], out_dir: Path, baseline: str, plots: b
     result["readoffs"] = readoffs(result["points"], baseline)
     written = []
     p = out_dir / "points.json"
-    p.write_text(json.dumps(result, indent=2, default=str))
+    write_text_atomic(p, json.dumps(result, indent=2, default=str))
     written.append(p)
     p = out_dir / "points.csv"
     if result["points"]:
-        with p.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(result["points"][0]))
-            w.writeheader()
-            w.writerows(result["points"])
+        table = io.StringIO(newline="")
+        w = csv.DictWriter(table, fieldnames=list(result["points"][0]))
+        w.writeheader()
+        w.writerows(result["points"])
+        with atomic_path(p) as tmp:
+            tmp.write_bytes(table.getvalue().encode("utf-8"))
         written.append(p)
     if plots:
         for scene in dict.fromkeys(q["scene"] for q in result["points"]):
@@ -632,7 +636,7 @@ def write_outputs(result: dict[str, Any], out_dir: Path, baseline: str, plots: b
                       "or pass --no-plots)", file=sys.stderr)
                 break
     p = out_dir / "summary.md"
-    p.write_text(summary_markdown(result, baseline))
+    write_text_atomic(p, summary_markdown(result, baseline))
     written.append(p)
     return written
 

@@ -28,6 +28,7 @@ import torch
 
 from torchpt.bench.error import denoise_image, get_atrous, prepare_scene, timed_render
 from torchpt.config import RenderSettings
+from torchpt.io.atomic import write_text_atomic
 from torchpt.scene import Camera, Scene, SceneBuilder
 
 
@@ -277,6 +278,6 @@ def run_stress(scene: str = "cornell-spheres", resolution: int = 32, spp: int = 
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "stress.json").write_text(json.dumps({k: v for k, v in r.items() if k != "markdown"}, indent=2))
-        (out_dir / "stress.md").write_text(r["markdown"])
+        write_text_atomic(out_dir / "stress.json", json.dumps({k: v for k, v in r.items() if k != "markdown"}, indent=2))
+        write_text_atomic(out_dir / "stress.md", r["markdown"])
     return r

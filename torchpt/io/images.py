@@ -1,7 +1,6 @@
 """Image read/write through OpenImageIO (EXR float/half with metadata, PNG 8-bit).
 
-Writes are atomic: the image goes to a temporary file in the destination folder and is
-moved into place with ``os.replace``, so a crash never leaves a truncated EXR behind.
+Writes are atomic (:mod:`torchpt.io.atomic`): a crash never leaves a truncated EXR behind.
 """
 
 from __future__ import annotations
@@ -13,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from torchpt.errors import ShapeError, TorchptError
+from torchpt.io.atomic import atomic_path
 
 __all__ = ["read_image", "read_image_info", "write_image", "prepare_output_folder"]
 
@@ -117,44 +117,19 @@ def write_image(
         if not isinstance(v, (str, int, float)):
             raise TorchptError(f"{p}: metadata {k!r} must be str, int or float, got {type(v).__name__}")
         spec.attribute(str(k), v)
-    if not p.parent.is_dir():
-        raise TorchptError(f"{p}: output folder {p.parent} does not exist")
     if p.is_dir():
         raise TorchptError(f"{p}: is a folder, not an image file")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent)
-    except OSError as e:
-        raise TorchptError(f"{p}: cannot write to the folder {p.parent}: {e.strerror}") from None
-    os.close(fd)
-    try:
-        out = oiio.ImageOutput.create(tmp)
+    with atomic_path(p) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
         if out is None:
             raise TorchptError(f"{p}: no writer for this format: {oiio.geterror()}")
-        if not out.open(tmp, spec):
-            raise TorchptError(f"{p}: cannot write: {out.geterror().replace(tmp, str(p))}")
+        if not out.open(str(tmp), spec):
+            raise TorchptError(f"{p}: cannot write: {out.geterror().replace(str(tmp), str(p))}")
         ok = out.write_image(pix)
         out.close()
         if not ok:
-            raise TorchptError(f"{p}: cannot write pixels: {out.geterror().replace(tmp, str(p))}")
-        # mkstemp creates the file owner-only (0600); a finished image gets the mode an
-        # ordinary write would give it (an existing file's, else 0666 less the umask).
-        os.chmod(tmp, _final_mode(p))
-        os.replace(tmp, p)
-    except OSError as e:
-        raise TorchptError(f"{p}: cannot write: {e.strerror}") from None
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+            raise TorchptError(f"{p}: cannot write pixels: {out.geterror().replace(str(tmp), str(p))}")
     return p
-
-
-def _final_mode(p: Path) -> int:
-    try:
-        return p.stat().st_mode & 0o7777
-    except OSError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
 
 
 def prepare_output_folder(folder: str | os.PathLike, what: str = "--out") -> Path:
