@@ -204,7 +204,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
         settings.seed = seed
     settings.validate()
     dev = resolve_device(device) if device is not None else scene.device
-    dtype = torch.float64 if settings.dtype == "float64" else torch.float32
+    dtype = settings.tracing_dtype(scene.materials.base_color.dtype)
     check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)
     check_scene_values(scene)
     if scene.device != dev or scene.materials.base_color.dtype != dtype:
@@ -253,7 +253,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     return RenderResult(color=film.color(), variance=film.variance(), aovs=aovs, spp=film.samples,
                         seed=settings.seed, scene_name=scene.name, time_seconds=elapsed, interrupted=interrupted,
                         nonfinite_paths=nonfinite, stage_seconds=dict(tracer.timer.seconds),
-                        settings={**dataclasses.asdict(settings), "spp": total, "batch_spp": batch_spp,
+                        settings={**dataclasses.asdict(settings), "dtype": str(dtype).removeprefix("torch."), "spp": total, "batch_spp": batch_spp,
                                   "max_depth": tracer.max_depth, "device": str(dev)})
 
 

@@ -172,7 +172,7 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     quiet = shard is not None and not shard.is_main
     spp = int(cfg.render.spp or scene.spp)
     W, H = scene.camera.width, scene.camera.height
-    check_film_fits(W, H, device, torch.float64 if cfg.render.dtype == "float64" else torch.float32)
+    check_film_fits(W, H, device, cfg.render.tracing_dtype(scene.materials.base_color.dtype))
     ranks = "" if shard is None else f" x {shard.world_size} ranks"
     if not quiet:
         print(f"torchpt: rendering {scene.name} ({scene.source or 'built-in'}) at {W}x{H}, {spp} spp, "

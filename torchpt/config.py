@@ -42,7 +42,9 @@ class RenderSettings:
         'triton' is the BVH with a Triton traversal kernel (CUDA). 'auto': brute force
         below 64 triangles, else triton on CUDA if triton imports, embree on CPU if
         embreex imports, else torch. See docs/accel.md.
-    dtype: 'float32' or 'float64' tracing.
+    dtype: 'float32' or 'float64' tracing; None (the default): the scene's own, so a
+        scene made float64 (``scene.to(device, torch.float64)``) renders in float64 and
+        every other one (scene files load as float32) in float32. See :meth:`tracing_dtype`.
     compile: torch.compile the per-ray shading arithmetic (BSDF sampling, light
         sampling, MIS weights; one graph per material type, one for emitter hits) into
         fused kernels, and the ray queries' elementwise parts: the sphere test, the torch
@@ -67,7 +69,7 @@ class RenderSettings:
     batch_spp: int | None = None
     memory_budget_mb: int | None = None
     accel: str = "auto"
-    dtype: str = "float32"
+    dtype: str | None = None
     compile: bool = False
 
     def validate(self) -> "RenderSettings":
@@ -83,8 +85,8 @@ class RenderSettings:
             raise ConfigError(f"batch_spp must be >= 1, got {self.batch_spp}")
         if self.rr_depth < 1:
             raise ConfigError(f"rr_depth must be >= 1, got {self.rr_depth}")
-        if self.dtype not in ("float32", "float64"):
-            raise ConfigError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.dtype not in (None, "float32", "float64"):
+            raise ConfigError(f"dtype must be 'float32', 'float64' or null (the scene's), got {self.dtype!r}")
         from torchpt.geometry.intersect import ACCELERATORS
         if self.accel not in ACCELERATORS + ("bruteforce",):
             raise ConfigError(f"unknown accel {self.accel!r}; known: {', '.join(ACCELERATORS)}")
@@ -93,6 +95,15 @@ class RenderSettings:
         if self.memory_budget_mb is not None and self.memory_budget_mb < 1:
             raise ConfigError(f"memory_budget_mb must be >= 1, got {self.memory_budget_mb}")
         return self
+
+    def tracing_dtype(self, scene_dtype: Any = None) -> Any:
+        """The torch dtype a render traces in: ``dtype`` when set, else float64 for a
+        float64 scene (``scene_dtype``, its materials' dtype) and float32 for any other."""
+        import torch
+
+        if self.dtype is not None:
+            return torch.float64 if self.dtype == "float64" else torch.float32
+        return torch.float64 if scene_dtype == torch.float64 else torch.float32
 
 
 INTEGRATORS = ("nee", "naive")

@@ -81,7 +81,8 @@ class Environment:
     def from_image(cls, image: torch.Tensor, scale=1.0, source: str = "") -> "Environment":
         # At least 1x1, 3 channels, finite and >= 0 (radiance), checked here rather than
         # failing (or silently turning black) at render time.
-        img = torch.as_tensor(check_image(image, f"environment image {source}".rstrip()), dtype=torch.float32)
+        img = torch.as_tensor(check_image(image, f"environment image {source}".rstrip(), srgb=True),
+                              dtype=torch.float32)
         H, W = img.shape[0], img.shape[1]
         c = cls.constant(scale).color
         theta = (torch.arange(H, dtype=torch.float64) + 0.5) / H * math.pi

@@ -16,6 +16,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 from torchpt.geometry.transforms import transform_normals, transform_points
@@ -294,15 +295,16 @@ class Scene:
     def device(self) -> torch.device:
         return self.materials.kind.device
 
-    def to(self, device: str | torch.device, dtype: torch.dtype = torch.float32) -> "Scene":
-        """A copy of the scene with every tensor on ``device`` (floats as ``dtype``)."""
+    def to(self, device: str | torch.device, dtype: torch.dtype | None = None) -> "Scene":
+        """A copy of the scene with every tensor on ``device``, floats as ``dtype``
+        (None: each keeps its own, so ``scene.to("cuda")`` does not demote a float64 scene)."""
 
         def move(obj: Any) -> Any:
             if isinstance(obj, list):
                 return [move(x) for x in obj]
             if isinstance(obj, torch.Tensor):
                 if obj.is_floating_point():
-                    return obj.to(device=device, dtype=dtype)
+                    return obj.to(device=device, dtype=dtype or obj.dtype)
                 return obj.to(device=device)
             if dataclasses.is_dataclass(obj) and not isinstance(obj, type) and not isinstance(obj, Camera):
                 return dataclasses.replace(obj, **{f.name: move(getattr(obj, f.name))
@@ -310,6 +312,7 @@ class Scene:
             return obj
 
         out = move(self)
+        dtype = out.materials.base_color.dtype
         if out.spheres is not None and dtype != torch.float32:
             # The stored inverse was rounded to float32; rounding errors of 1e-7 between
             # to_world and to_object would dwarf a float64 spawn offset (self-hits).
@@ -601,7 +604,8 @@ class SceneBuilder:
                     label: str | None = None) -> int:
         """A texture from a file path or the bytes of an encoded image (decoded per
         ``slot``: colours from sRGB, data maps linear; see ``torchpt.textures``), or an
-        (H, W, 3) linear tensor; returns its id. ``label`` names the source (bytes and
+        (H, W, 3) tensor or array: floats are linear values, uint8 an 8-bit image decoded
+        like an 8-bit file; returns its id. ``label`` names the source (bytes and
         tensors have no path). The same source (path or label) in the same slot kind and
         mode is loaded once; an unlabelled tensor is always added."""
         from torchpt.textures import DATA_SLOTS, MODES, SLOTS, check_image, load_texture
@@ -615,13 +619,14 @@ class SceneBuilder:
         srgb = slot not in DATA_SLOTS
         what = f"{slot} texture {label if label is not None else '<tensor>'}"
         key = (label if label is not None else str(source), srgb, mode)
-        if isinstance(source, torch.Tensor):
+        in_code = isinstance(source, (torch.Tensor, np.ndarray))
+        if in_code:
             if label is None:
-                return self.textures.add(check_image(source, what).float(), "<tensor>", mode, True)
-            key = (label, "tensor", mode)
+                return self.textures.add(check_image(source, what, srgb=srgb).float(), "<tensor>", mode, True)
+            key = (label, "tensor", srgb, mode)
         if key not in self._texture_ids:
-            if isinstance(source, torch.Tensor):
-                image, is_float = check_image(source, what).float(), True
+            if in_code:
+                image, is_float = check_image(source, what, srgb=srgb).float(), True
             else:
                 image, is_float = load_texture(source, srgb=srgb)
                 image = check_image(image, f"{slot} texture {key[0]}")

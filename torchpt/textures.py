@@ -17,6 +17,10 @@ Colour handling at load (:func:`load_texture`):
   sRGB-decoded to linear;
 - data maps (normal, roughness/metallic) are used as stored (linear);
 - floating-point files (EXR, HDR) are read as linear floats in every case.
+
+Tensors and arrays handed over in code follow the same rule by dtype (:func:`check_image`):
+uint8 is an 8-bit encoded image (divided by 255, and sRGB-decoded in colour slots),
+any other dtype holds linear values.
 """
 
 from __future__ import annotations
@@ -95,11 +99,15 @@ class ImageValueError(TorchptError, ValueError):
     """An image (texture or environment) holds values it may not: NaN, inf or negative."""
 
 
-def check_image(image, what: str, channels: int = 3) -> torch.Tensor:
+def check_image(image, what: str, channels: int = 3, srgb: bool = False) -> torch.Tensor:
     """``image`` as a float tensor of shape (H, W, ``channels``), H, W >= 1, with finite values
     (negative ones clamped to 0, with a warning); otherwise a :class:`~torchpt.errors.ShapeError` (shape, dtype) or an
     :class:`ImageValueError` (values), both ValueErrors, naming ``what`` and the shape or
     the offending values.
+
+    A uint8 tensor or array is an 8-bit encoded image, as an 8-bit file would be: its
+    values are divided by 255 and, with ``srgb`` (colour slots), decoded from sRGB.
+    Every other dtype holds linear values and is used as it is.
 
     Values above 1 are allowed (float textures and HDR images may hold them). Negative
     values are clamped to 0 with a warning. Otherwise the check only reads the values, so
@@ -107,13 +115,18 @@ def check_image(image, what: str, channels: int = 3) -> torch.Tensor:
     """
     if not isinstance(image, torch.Tensor):
         try:
-            image = torch.as_tensor(image, dtype=torch.float32)
+            image = torch.as_tensor(np.ascontiguousarray(image) if isinstance(image, np.ndarray) else image)
+            if not (image.is_floating_point() or image.dtype == torch.uint8):
+                image = image.to(torch.float32)
         except (TypeError, ValueError, RuntimeError):
             raise ShapeError(f"{what}: expected an (H, W, {channels}) image, got {type(image).__name__}") from None
     if image.ndim != 3 or image.shape[2] != channels or image.shape[0] < 1 or image.shape[1] < 1:
         raise ShapeError(f"{what}: expected an (H, W, {channels}) image with H, W >= 1, got shape {tuple(image.shape)}")
     if not (image.is_floating_point() or image.dtype in (torch.uint8, torch.int16, torch.int32, torch.int64)):
         raise ShapeError(f"{what}: expected real values, got dtype {image.dtype}")
+    if image.dtype == torch.uint8:
+        image = image.to(torch.float32) / 255.0
+        return srgb_to_linear(image) if srgb else image
     with torch.no_grad():
         finite = torch.isfinite(image)
         if not bool(finite.all()):

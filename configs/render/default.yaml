@@ -17,7 +17,7 @@ render:
   batch_spp: null
   memory_budget_mb: null  # null: 1024 on CPU, 1/8 of GPU memory (<= 16384) on CUDA
   accel: auto
-  dtype: float32
+  dtype: null           # null: the scene's (float32 for scene files) | float32 | float64
   compile: false        # true: torch.compile the per-ray shading (the first batch compiles)
 output:
   out: out

@@ -151,3 +151,13 @@ def test_normal_mapped_furnace_does_not_gain_energy():
     b.max_depth = 16
     out = torchpt.render(b.build(), spp=8, settings=RenderSettings(integrator="naive", russian_roulette=False)).color
     assert out.max().item() <= 1.0 + 1e-5 and out.mean().item() > 0.8
+
+
+def test_uint8_environment_image_is_srgb_decoded():
+    """A uint8 environment image is an 8-bit sRGB picture, as an 8-bit file would be."""
+    from torchpt.tonemap import srgb_to_linear
+
+    px = torch.tensor([[[0, 128, 255], [30, 60, 90]]], dtype=torch.uint8)
+    env = Environment.from_image(px)
+    torch.testing.assert_close(env.image, srgb_to_linear(px.float() / 255))
+    assert float(env.image.max()) == pytest.approx(1.0)

@@ -2,10 +2,12 @@
 
 import math
 
+import pytest
 import torch
 
 import torchpt
 from torchpt.config import RenderSettings
+from torchpt.errors import ConfigError
 from scenes_for_tests import cornell, furnace
 
 
@@ -151,3 +153,22 @@ def test_float64_tracing_matches_float32():
     assert abs(float(a.color.mean()) - float(b.color.mean())) < 0.01 * float(a.color.mean())
     close = torch.isclose(a.color.double(), b.color, rtol=1e-3, atol=1e-3).all(-1)
     assert close.float().mean() > 0.9
+
+
+def test_dtype_follows_the_scene_unless_set():
+    """A float64 scene renders in float64 when the settings leave dtype unset, and
+    ``Scene.to(device)`` keeps a scene's precision; an explicit dtype still wins."""
+    scene = torchpt.load_scene("cornell")
+    scene.camera.width = scene.camera.height = 8
+    assert scene.materials.base_color.dtype == torch.float32
+    s64 = scene.to("cpu", torch.float64)
+    assert s64.to("cpu").materials.base_color.dtype == torch.float64
+    assert s64.to("cpu").camera is not None
+    r64 = _render(s64, 2, max_depth=3)
+    assert r64.color.dtype == torch.float64 and r64.settings["dtype"] == "float64"
+    r32 = _render(scene, 2, max_depth=3)
+    assert r32.color.dtype == torch.float32 and r32.settings["dtype"] == "float32"
+    forced = _render(s64, 2, max_depth=3, dtype="float32")
+    assert forced.color.dtype == torch.float32 and forced.settings["dtype"] == "float32"
+    with pytest.raises(ConfigError, match="float16"):
+        _render(scene, 2, dtype="float16")

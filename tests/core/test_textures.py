@@ -78,6 +78,26 @@ def test_load_texture_srgb_and_linear(tmp_path):
     assert exr[0, 0, 0].item() == 0.5 and srgb[1, 1, 0].item() == pytest.approx(1.0)
 
 
+def test_uint8_tensors_decode_like_8bit_files(tmp_path):
+    """An 8-bit image handed over as a uint8 tensor or array gives the same texels as the
+    same pixels read from a PNG: divided by 255, sRGB-decoded in colour slots only.
+    Float tensors stay linear values."""
+    px = np.array([[[0, 128, 255], [64, 200, 10]]], np.uint8)
+    write_image(tmp_path / "t.png", px.astype(np.float32) / 255)
+    b = SceneBuilder()
+    from_png = [b.textures.images[b.add_texture(tmp_path / "t.png", slot)] for slot in ("base_color", "normal")]
+    from_u8 = [b.textures.images[b.add_texture(torch.from_numpy(px), slot)] for slot in ("base_color", "normal")]
+    from_np = [b.textures.images[b.add_texture(px, slot, label="px")] for slot in ("base_color", "normal")]
+    for png, u8, arr in zip(from_png, from_u8, from_np):
+        torch.testing.assert_close(u8, png, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(arr, png, rtol=1e-6, atol=1e-7)
+    assert from_u8[0][0, 1, 0].item() == pytest.approx(((64 / 255 + 0.055) / 1.055) ** 2.4, rel=1e-5)
+    assert from_u8[1][0, 1, 0].item() == pytest.approx(64 / 255, rel=1e-6)
+    assert float(from_u8[0].max()) == pytest.approx(1.0)
+    lin = b.textures.images[b.add_texture(torch.tensor([[[0.5, 2.0, 0.0]]]), "base_color")]
+    assert lin.tolist() == [[[0.5, 2.0, 0.0]]]
+
+
 class TestTangents:
     def _grid(self, n=6, warp=0.3):
         x, y = torch.meshgrid(torch.linspace(0, 1, n, dtype=torch.float64), torch.linspace(0, 1, n, dtype=torch.float64),
