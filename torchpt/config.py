@@ -1,7 +1,7 @@
 """Settings dataclasses with documented defaults; YAML maps onto them one to one.
 
 Unknown keys are errors naming the key (and file). Command-line overrides use the
-``key=value`` form (``--set integrator.compact=false``) or the named flags.
+``key=value`` form (``--set render.compact=false``) or the named flags.
 """
 
 from __future__ import annotations
@@ -203,6 +203,8 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
             raise ValueError
         if "bool" in t:
             return value
+        if isinstance(value, bool) and ("int" in t or "float" in t):
+            raise ValueError  # int(True) would pass `spp: true` off as 1 sample
         if "int" in t and "tuple" not in t:
             if isinstance(value, float) and not value.is_integer():
                 raise ValueError
@@ -219,7 +221,7 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
 def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
     """Set dataclass fields of ``obj`` from ``data``, recursing into nested dataclasses."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {type(data).__name__}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(obj)}
     for key, value in data.items():
         full = f"{prefix}{key}"

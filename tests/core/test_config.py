@@ -82,3 +82,25 @@ def test_yes_and_no_stay_text_where_text_belongs_and_switch_booleans():
     assert cfg.render.compact is False
     apply_override(cfg, "render.compact=true")
     assert cfg.render.compact is True
+
+
+@pytest.mark.parametrize("assignment", ["render.spp=true", "render.batch_spp=false", "render.seed=true",
+                                        "output.exposure=true"])
+def test_a_boolean_is_not_a_number(assignment):
+    key = assignment.split("=")[0]
+    with pytest.raises(ConfigError, match=rf"^{key}: invalid value (True|False) "):
+        apply_override(RenderConfig(), assignment)
+
+
+def test_a_boolean_spp_in_a_config_file_names_the_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("render:\n  spp: true\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: render\.spp: invalid value True"):
+        load_render_config(p)
+
+
+def test_a_section_that_is_not_a_mapping_is_named_plainly():
+    with pytest.raises(ConfigError) as e:
+        apply_override(RenderConfig(), "render=3")
+    assert str(e.value) == "render: expected a mapping, got int"
+
