@@ -237,6 +237,10 @@ def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
                 value = None
             elif value is not None and not isinstance(value, dict):
                 raise ConfigError(f"{full}: expected true/false or a mapping of denoiser settings")
+            if isinstance(value, dict) and isinstance(cur, dict):
+                # `--set denoise.levels=3` changes one setting, as `--set render.spp=3` does,
+                # rather than dropping the config file's other denoiser settings.
+                value = {**cur, **value}
             setattr(obj, key, value)
         else:
             setattr(obj, key, _coerce(value, fields[key].type, full))

@@ -104,3 +104,14 @@ def test_a_section_that_is_not_a_mapping_is_named_plainly():
         apply_override(RenderConfig(), "render=3")
     assert str(e.value) == "render: expected a mapping, got int"
 
+
+def test_set_denoise_key_keeps_the_config_files_other_denoiser_settings(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("denoise:\n  levels: 3\n  phi_color: 2.0\n")
+    cfg = load_render_config(p)
+    apply_override(cfg, "denoise.phi_color=8")
+    assert cfg.denoise == {"levels": 3, "phi_color": 8}
+    apply_override(cfg, "denoise=true")  # on, as it was: the settings stay
+    assert cfg.denoise == {"levels": 3, "phi_color": 8}
+    apply_override(cfg, "denoise=false")
+    assert cfg.denoise is None
