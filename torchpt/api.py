@@ -349,11 +349,17 @@ def denoise_settings(settings: dict[str, Any] | None):
     """:class:`torchpt.denoise.DenoiseSettings` from a config mapping, with strict keys."""
     from torchpt.denoise import DenoiseSettings
 
+    from torchpt.config import coerce_bool
+
     fields = {f.name for f in dataclasses.fields(DenoiseSettings)}
     unknown = sorted(set(settings or {}) - fields)
     if unknown:
         raise ConfigError(f"unknown denoise key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
-    return DenoiseSettings(**(settings or {}))
+    settings = dict(settings or {})
+    for key in ("demodulate_albedo", "use_variance"):  # yes/no/on/off, as the render settings take them
+        if key in settings:
+            settings[key] = coerce_bool(settings[key], f"denoise.{key}")
+    return DenoiseSettings(**settings)
 
 
 def denoise_result(result: RenderResult, out_dir: str | Path, name: str, settings: dict[str, Any] | None = None, *,

@@ -218,6 +218,12 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
     return value
 
 
+def coerce_bool(value: Any, key: str) -> bool:
+    """``value`` as a boolean setting: true/false, or the text yes/no/on/off/true/false/1/0;
+    anything else is a ConfigError naming ``key``."""
+    return _coerce(value, "bool", key)
+
+
 def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
     """Set dataclass fields of ``obj`` from ``data``, recursing into nested dataclasses."""
     if not isinstance(data, dict):

@@ -115,3 +115,25 @@ def test_set_denoise_key_keeps_the_config_files_other_denoiser_settings(tmp_path
     assert cfg.denoise == {"levels": 3, "phi_color": 8}
     apply_override(cfg, "denoise=false")
     assert cfg.denoise is None
+
+
+@pytest.mark.parametrize("text, expected", [("no", False), ("off", False), ("yes", True), ("false", False)])
+def test_denoiser_switches_read_yes_and_no_as_the_render_switches_do(text, expected):
+    from torchpt.api import denoise_settings
+
+    cfg = RenderConfig()
+    apply_override(cfg, f"denoise.demodulate_albedo={text}")
+    apply_override(cfg, f"denoise.use_variance={text}")
+    ds = denoise_settings(cfg.denoise)
+    assert ds.demodulate_albedo is expected and ds.use_variance is expected
+
+
+def test_a_denoiser_switch_that_is_not_a_boolean_is_an_error(tmp_path, capsys):
+    from torchpt.denoise import DenoiseSettings
+
+    with pytest.raises(ConfigError, match=r"denoise\.use_variance must be true or false, got 'no'"):
+        DenoiseSettings(use_variance="no")
+    code = main(["render", "--set", "denoise.use_variance=maybe", "--out", str(tmp_path / "out"), "--no-progress"])
+    assert code == 2
+    assert capsys.readouterr().err == "torchpt: error: denoise.use_variance: invalid value 'maybe' (expected bool)\n"
+    assert not (tmp_path / "out" / "cornell.exr").exists()

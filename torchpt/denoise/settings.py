@@ -65,6 +65,10 @@ class DenoiseSettings:
     def __post_init__(self) -> None:
         for name in ("phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance"):
             check_positive(f"denoise.{name}", getattr(self, name))
+        for name in ("demodulate_albedo", "use_variance"):
+            # Any other value would be read by its truth: the string "no" would switch it on.
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"denoise.{name} must be true or false, got {getattr(self, name)!r}")
         if self.filter_size is not None:
             fs = self.filter_size
             if isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= MAX_FILTER_SIZE:
