@@ -87,6 +87,29 @@ def test_constant_background_and_pbr(tmp_path):
         load_yaml_scene(p)
 
 
+
+@pytest.mark.parametrize("color, scale, line, message", [
+    ("[0.5, 0.5, 0.5]", "abc", 7, "background.scale must be a number, got 'abc'"),
+    ("[0.5, 0.5, 0.5]", "-1", 7, "background.scale must be >= 0, got -1"),
+    ("[0.5, 0.5, 0.5]", "[1, 2]", 7, "background.scale must be a list of 3 numbers, got 2 values"),
+    ("abc", "1", 6, "background.color must be a number, got 'abc'"),
+    ("[1, .nan, 1]", "1", 6, "background.color must be finite, got nan"),
+])
+def test_bad_background_value_names_the_key_and_the_value(tmp_path, color, scale, line, message):
+    p = tmp_path / "s.yaml"
+    p.write_text("materials:\n  m: {type: diffuse}\nobjects:\n  - {type: sphere, material: m}\n"
+                 f"background:\n  color: {color}\n  scale: {scale}\n")
+    with pytest.raises(SceneError) as e:
+        load_yaml_scene(p)
+    assert str(e.value) == f"{p}:{line}: {message}"
+
+
+def test_background_scale_may_be_a_number_or_rgb(tmp_path):
+    p = tmp_path / "s.yaml"
+    p.write_text("materials:\n  m: {type: diffuse}\nobjects:\n  - {type: sphere, material: m}\n"
+                 "background: {color: 0.5, scale: [1, 2, 4]}\n")
+    assert load_yaml_scene(p).background.color.tolist() == [0.5, 1.0, 2.0]
+
 BAD_YAML = [
     ("unknown_top_key.yaml", 9, "unknown key 'rendr'"),
     ("unknown_camera_key.yaml", 7, "unknown key 'fovy'"),

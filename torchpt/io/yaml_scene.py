@@ -117,6 +117,13 @@ class _Reader:
             raise self.error(f"{key} must be a list of {n} numbers, got {got}", node)
         return tuple(self.number(c, key) for c in node.value)
 
+    def rgb_or_number(self, node: Node, key: str) -> float | tuple[float, ...]:
+        """One number or three (a grey or an RGB value), finite and >= 0."""
+        values = (self.number(node, key),) if isinstance(node, ScalarNode) else self.vector(node, key)
+        if min(values) < 0:
+            raise self.error(f"{key} must be >= 0, got {self.plain(node)!r}", node)
+        return values[0] if len(values) == 1 else values
+
     def string(self, node: Node, key: str) -> str:
         v = self.plain(node)
         if not isinstance(v, str) or not v:
@@ -322,10 +329,9 @@ class _Reader:
             bkeys = self.mapping(bnode, "background", BACKGROUND_KEYS)
             if ("image" in bkeys) == ("color" in bkeys):
                 raise self.error("background needs exactly one of 'image' (a lat-long map) or 'color'", bnode)
-            scale = 1.0
+            scale: Any = 1.0
             if "scale" in bkeys:
-                self._no_bools(bkeys["scale"][1], "background.scale")
-                scale = self.plain(bkeys["scale"][1])
+                scale = self.rgb_or_number(bkeys["scale"][1], "background.scale")
             try:
                 if "image" in bkeys:
                     bpath = self.file(bkeys["image"][1], "background.image")
@@ -336,8 +342,7 @@ class _Reader:
                     except TorchptError as e:
                         raise self.error(f"background.image: cannot use {bpath.name!r}: {e}", bkeys["image"][1]) from None
                 else:
-                    self._no_bools(bkeys["color"][1], "background.color")
-                    color = self.plain(bkeys["color"][1])
+                    color = self.rgb_or_number(bkeys["color"][1], "background.color")
                     background = {"color": color}
                     c = torch.as_tensor(color, dtype=torch.float32) * torch.as_tensor(scale, dtype=torch.float32)
                     builder.background = Environment.constant(c)
