@@ -167,9 +167,12 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
 
     import torchpt
 
-    from torchpt.api import check_film_fits
+    from torchpt.api import check_film_fits, check_output_name
 
     quiet = shard is not None and not shard.is_main
+    # A .txt FILE line may hold a folder part, as torchpt.save allows; the files go into
+    # --out under its last part. Checked now, so that a bad name cannot waste the render.
+    name = check_output_name(cfg.output.name or Path(str(scene.name)).name or "render")
     spp = int(cfg.render.spp or scene.spp)
     W, H = scene.camera.width, scene.camera.height
     check_film_fits(W, H, device, cfg.render.tracing_dtype(scene.materials.base_color.dtype))
@@ -202,7 +205,6 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     if result.spp == 0:
         print("torchpt: no sample finished; nothing written", file=sys.stderr)
         return 130
-    name = cfg.output.name or scene.name
     written = torchpt.save(result, cfg.output.out, name, tonemap=cfg.output.tonemap,
                            exposure=cfg.output.exposure, aovs=cfg.output.aovs)
     if cfg.denoise is not None:

@@ -204,3 +204,16 @@ def test_torchpt_warnings_print_as_one_line():
                                "cache[key] = load_mesh(path)") == "torchpt: warning: s.txt:3: OBJECT 0: dropped 1 triangle\n"
     theirs = cli._format_warning(UserWarning("x"), UserWarning, "/usr/lib/python3/site-packages/foo.py", 7, "")
     assert "foo.py:7" in theirs and "UserWarning" in theirs
+
+
+def test_a_txt_file_name_with_a_folder_part_names_the_files_by_its_last_part(tmp_path, capsys):
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "data" / "tiny.txt").read_text()
+    scene = tmp_path / "s.txt"
+    scene.write_text(text.replace("FILE tiny", "FILE renders/tiny"))
+    out = tmp_path / "out"
+    assert main(["render", str(scene), "--spp", "1", "--resolution", "8x6", "--out", str(out), "--no-progress"]) == 0
+    assert (out / "tiny.exr").is_file() and (out / "tiny.png").is_file()
+    assert not (out / "renders").exists()
+    assert "error" not in capsys.readouterr().err
