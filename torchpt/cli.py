@@ -58,7 +58,7 @@ def _add_render_parser(sub) -> None:
     p.add_argument("--tonemap", choices=["clamp", "reinhard", "aces"], help="PNG tone mapping (default: clamp)")
     p.add_argument("--exposure", type=float, help="PNG exposure in stops (default: 0)")
     p.add_argument("--denoise", action="store_true", help="also write <name>.denoised.exr/.png (A-Trous, G-buffer guided)")
-    p.add_argument("--no-aovs", action="store_true", help="do not write the G-buffer images")
+    p.add_argument("--no-aovs", action="store_true", help="do not write the G-buffer images nor the variance")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--distributed", action="store_true",
                    help="split the samples over the processes of a torchrun job "
