@@ -51,11 +51,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="phi_c at level i is phi_c * decay^i; finite and > 0 (default 0.5)")
     p.add_argument("--sigma-luminance", type=float, default=4.0, help="SVGF sigma_l with --variance; finite and > 0")
     p.add_argument("--no-demodulate", action="store_true", help="ignore --albedo for demodulation")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...; default: cpu)")
     p.add_argument("--backend", default="auto", choices=BACKENDS)
     p.add_argument("--half", action="store_true", help="write the EXR as half floats")
-    p.add_argument("--tonemap", default="aces", choices=("clamp", "reinhard", "aces"))
-    p.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops")
+    p.add_argument("--tonemap", default="aces", choices=("clamp", "reinhard", "aces"),
+                   help="PNG tone mapping (default: aces)")
+    p.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops (default: 0)")
     p.set_defaults(func=run)
     return p
 
