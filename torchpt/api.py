@@ -347,9 +347,8 @@ def save(result: RenderResult, out_dir: str | Path = "out", name: str | None = N
 
 def denoise_settings(settings: dict[str, Any] | None):
     """:class:`torchpt.denoise.DenoiseSettings` from a config mapping, with strict keys."""
-    from torchpt.denoise import DenoiseSettings
-
     from torchpt.config import coerce_bool
+    from torchpt.denoise import DenoiseSettings
 
     fields = {f.name for f in dataclasses.fields(DenoiseSettings)}
     unknown = sorted(set(settings or {}) - fields)
