@@ -1,7 +1,7 @@
 """Settings dataclasses with documented defaults; YAML maps onto them one to one.
 
 Unknown keys are errors naming the key (and file). Command-line overrides use the
-``key=value`` form (``--set integrator.compact=false``) or the named flags.
+``key=value`` form (``--set render.compact=false``) or the named flags.
 """
 
 from __future__ import annotations
@@ -203,6 +203,8 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
             raise ValueError
         if "bool" in t:
             return value
+        if isinstance(value, bool) and ("int" in t or "float" in t):
+            raise ValueError  # int(True) would pass `spp: true` off as 1 sample
         if "int" in t and "tuple" not in t:
             if isinstance(value, float) and not value.is_integer():
                 raise ValueError
@@ -216,10 +218,16 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
     return value
 
 
+def coerce_bool(value: Any, key: str) -> bool:
+    """``value`` as a boolean setting: true/false, or the text yes/no/on/off/true/false/1/0;
+    anything else is a ConfigError naming ``key``."""
+    return _coerce(value, "bool", key)
+
+
 def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
     """Set dataclass fields of ``obj`` from ``data``, recursing into nested dataclasses."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {type(data).__name__}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(obj)}
     for key, value in data.items():
         full = f"{prefix}{key}"
@@ -235,6 +243,10 @@ def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
                 value = None
             elif value is not None and not isinstance(value, dict):
                 raise ConfigError(f"{full}: expected true/false or a mapping of denoiser settings")
+            if isinstance(value, dict) and isinstance(cur, dict):
+                # `--set denoise.levels=3` changes one setting, as `--set render.spp=3` does,
+                # rather than dropping the config file's other denoiser settings.
+                value = {**cur, **value}
             setattr(obj, key, value)
         else:
             setattr(obj, key, _coerce(value, fields[key].type, full))

@@ -82,3 +82,58 @@ def test_yes_and_no_stay_text_where_text_belongs_and_switch_booleans():
     assert cfg.render.compact is False
     apply_override(cfg, "render.compact=true")
     assert cfg.render.compact is True
+
+
+@pytest.mark.parametrize("assignment", ["render.spp=true", "render.batch_spp=false", "render.seed=true",
+                                        "output.exposure=true"])
+def test_a_boolean_is_not_a_number(assignment):
+    key = assignment.split("=")[0]
+    with pytest.raises(ConfigError, match=rf"^{key}: invalid value (True|False) "):
+        apply_override(RenderConfig(), assignment)
+
+
+def test_a_boolean_spp_in_a_config_file_names_the_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("render:\n  spp: true\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: render\.spp: invalid value True"):
+        load_render_config(p)
+
+
+def test_a_section_that_is_not_a_mapping_is_named_plainly():
+    with pytest.raises(ConfigError) as e:
+        apply_override(RenderConfig(), "render=3")
+    assert str(e.value) == "render: expected a mapping, got int"
+
+
+def test_set_denoise_key_keeps_the_config_files_other_denoiser_settings(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("denoise:\n  levels: 3\n  phi_color: 2.0\n")
+    cfg = load_render_config(p)
+    apply_override(cfg, "denoise.phi_color=8")
+    assert cfg.denoise == {"levels": 3, "phi_color": 8}
+    apply_override(cfg, "denoise=true")  # on, as it was: the settings stay
+    assert cfg.denoise == {"levels": 3, "phi_color": 8}
+    apply_override(cfg, "denoise=false")
+    assert cfg.denoise is None
+
+
+@pytest.mark.parametrize("text, expected", [("no", False), ("off", False), ("yes", True), ("false", False)])
+def test_denoiser_switches_read_yes_and_no_as_the_render_switches_do(text, expected):
+    from torchpt.api import denoise_settings
+
+    cfg = RenderConfig()
+    apply_override(cfg, f"denoise.demodulate_albedo={text}")
+    apply_override(cfg, f"denoise.use_variance={text}")
+    ds = denoise_settings(cfg.denoise)
+    assert ds.demodulate_albedo is expected and ds.use_variance is expected
+
+
+def test_a_denoiser_switch_that_is_not_a_boolean_is_an_error(tmp_path, capsys):
+    from torchpt.denoise import DenoiseSettings
+
+    with pytest.raises(ConfigError, match=r"denoise\.use_variance must be true or false, got 'no'"):
+        DenoiseSettings(use_variance="no")
+    code = main(["render", "--set", "denoise.use_variance=maybe", "--out", str(tmp_path / "out"), "--no-progress"])
+    assert code == 2
+    assert capsys.readouterr().err == "torchpt: error: denoise.use_variance: invalid value 'maybe' (expected bool)\n"
+    assert not (tmp_path / "out" / "cornell.exr").exists()
