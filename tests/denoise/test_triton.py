@@ -53,7 +53,8 @@ def check(got, ref, what):
         assert g.dtype == r.dtype and g.shape == r.shape, (what, g.dtype, r.dtype)
         torch.testing.assert_close(g.float(), r.float(), rtol=1e-4, atol=1e-5, msg=lambda m: f"{what} level {i}: {m}")
 
-for name in sys.argv[1:]:
+smoke = sys.argv[1] == "--smoke"  # the first case only: a quick check of one variant
+for name in sys.argv[2 if smoke else 1:]:
     with T.use_variant(name):
         # odd sizes, B = 2, steps up to 4 on a 13-row image, per-level φ's, non-contiguous
         # normal, half position, NaN/Inf colour (one centre with no valid neighbour at level 0)
@@ -67,6 +68,9 @@ for name in sys.argv[1:]:
             ref = atrous(c, n, x.half().float(), backend="torch", **kw).levels
             got = atrous(c, nt, x.half(), backend="triton", **kw).levels
         check(got, ref, name + " nonfinite")
+        if smoke:
+            print("PASS", name, flush=True)
+            continue
         # albedo demodulation (1 and 3 channels, NaN albedo), channels-last colour, fp16 output
         c, n, x = case(1, 11, 21, 2)
         for alb in (torch.rand(1, 1, 11, 21) + 0.05, torch.rand(1, 3, 11, 21)[:, [2, 0, 1]] + 0.05):
@@ -88,9 +92,19 @@ def _interpret(code: str, *args: str) -> subprocess.CompletedProcess:
 
 
 @needs_triton
+def test_default_variant_matches_torch_in_interpreter():
+    """The default kernel on the first case (NaN/Inf colour, B = 2, odd sizes, 3 levels):
+    ~30 s on 2 cores, where the whole list below takes ~9 minutes and is marked slow."""
+    r = _interpret(_CODE, "--smoke", T.DEFAULT_VARIANT.name)
+    assert r.returncode == 0, r.stdout + r.stderr[-4000:]
+    assert r.stdout.count("PASS") == 1, r.stdout
+
+
+@needs_triton
+@pytest.mark.slow
 @pytest.mark.parametrize("group", range(0, len(INTERPRET_VARIANTS), 3))
 def test_every_variant_matches_torch_in_interpreter(group):
-    # three variants per interpreter process (each takes ~1 min on 2 cores)
+    # three variants per interpreter process (each takes 0.5 to 1.5 min on 2 cores)
     names = INTERPRET_VARIANTS[group : group + 3]
     r = _interpret(_CODE, *names)
     assert r.returncode == 0, r.stdout + r.stderr[-4000:]
