@@ -275,7 +275,11 @@ def load_render_config(path: str | Path) -> RenderConfig:
     try:
         apply_mapping(cfg, data)
     except ConfigError as e:
-        raise ConfigError(f"{p}: {e}") from None
+        hint = ""
+        if {"camera", "objects", "materials"} & set(data):
+            # A scene file handed to --config: say so, rather than only "unknown key 'name'".
+            hint = f" ({p.name} looks like a scene file: render it as `torchpt render {p}`)"
+        raise ConfigError(f"{p}: {e}{hint}") from None
     return cfg
 
 

@@ -137,3 +137,16 @@ def test_a_denoiser_switch_that_is_not_a_boolean_is_an_error(tmp_path, capsys):
     assert code == 2
     assert capsys.readouterr().err == "torchpt: error: denoise.use_variance: invalid value 'maybe' (expected bool)\n"
     assert not (tmp_path / "out" / "cornell.exr").exists()
+
+
+def test_a_scene_file_given_as_config_says_it_is_a_scene(tmp_path):
+    p = tmp_path / "room.yaml"
+    p.write_text("name: room\ncamera: {eye: [0, 0, 5]}\nobjects: []\n")
+    with pytest.raises(ConfigError, match=r"room\.yaml: unknown key 'name'.*looks like a scene file: "
+                                          r"render it as `torchpt render .*room\.yaml`"):
+        load_render_config(p)
+    q = tmp_path / "typo.yaml"
+    q.write_text("rendr: {spp: 2}\n")
+    with pytest.raises(ConfigError) as e:
+        load_render_config(q)
+    assert "scene file" not in str(e.value)
