@@ -236,7 +236,9 @@ def cmd_scenes(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="torchpt", description="torchpt: a differentiable wavefront path tracer and A-Trous denoiser in PyTorch.")
+        prog="torchpt", description="torchpt: a differentiable wavefront path tracer and A-Trous denoiser in PyTorch.",
+        epilog="Without a command, or with render options or a scene first, torchpt renders: "
+               "`torchpt --spp 64` is `torchpt render --spp 64`.")
     parser.add_argument("--version", action="version", version=f"torchpt {__import__('torchpt').__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     _add_render_parser(sub)
@@ -272,11 +274,28 @@ def _out_of_memory(e: BaseException) -> bool:
         isinstance(e, RuntimeError) and ("can't allocate memory" in text or "not enough memory" in text))
 
 
+def _implies_render(argv: list[str]) -> bool:
+    """``torchpt --spp 4`` and ``torchpt scene.yaml`` mean ``torchpt render ...``, as a bare
+    ``torchpt`` does; an unknown word that names no scene is left to argparse's
+    "invalid choice" (a mistyped command is reported as one)."""
+    if not argv:
+        return True
+    first = argv[0]
+    if first in ("render", "denoise", "bench", "scenes", "-h", "--help", "--version"):
+        return False
+    if first.startswith("-"):
+        return True
+    from torchpt.io.loaders import list_builtin_scenes
+
+    return Path(first).is_file() or first in list_builtin_scenes()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if _implies_render(argv):
+        argv = ["render", *argv]
     args = parser.parse_args(argv)
-    if args.command is None:
-        args = parser.parse_args(["render", *(argv or [])])
     warnings.formatwarning = _format_warning
     try:
         return _run(parser, args)

@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
 import torchpt
@@ -217,3 +218,18 @@ def test_a_txt_file_name_with_a_folder_part_names_the_files_by_its_last_part(tmp
     assert (out / "tiny.exr").is_file() and (out / "tiny.png").is_file()
     assert not (out / "renders").exists()
     assert "error" not in capsys.readouterr().err
+
+
+def test_render_options_or_a_scene_without_the_command_render(tmp_path, capsys):
+    """`torchpt --spp 1 ...` and `torchpt cornell ...` mean `torchpt render ...`; a word
+    that is neither a command nor a scene stays an "invalid choice" naming the commands."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["--spp", "1", "--resolution", "4x4", "--out", str(a), "--no-progress"]) == 0
+    assert main(["cornell", "--spp", "1", "--resolution", "4x4", "--out", str(b), "--no-progress"]) == 0
+    assert (a / "cornell.exr").is_file() and (b / "cornell.exr").is_file()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["rendr"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'rendr'" in err and "render" in err
