@@ -280,6 +280,10 @@ def load_render_config(path: str | Path) -> RenderConfig:
             # A scene file handed to --config: say so, rather than only "unknown key 'name'".
             hint = f" ({p.name} looks like a scene file: render it as `torchpt render {p}`)"
         raise ConfigError(f"{p}: {e}{hint}") from None
+    try:  # ranges too, so that a bad value names the file it came from
+        cfg.render.validate()
+    except ConfigError as e:
+        raise ConfigError(f"{p}: render: {e}") from None
     return cfg
 
 
