@@ -252,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_bench_parser(sub)
     sub.add_parser("scenes", help="list the built-in scenes")
+    parser.commands = tuple(sub.choices)  # for main(): a first word that is no command means render
     return parser
 
 
@@ -274,14 +275,14 @@ def _out_of_memory(e: BaseException) -> bool:
         isinstance(e, RuntimeError) and ("can't allocate memory" in text or "not enough memory" in text))
 
 
-def _implies_render(argv: list[str]) -> bool:
+def _implies_render(argv: list[str], commands: tuple[str, ...]) -> bool:
     """``torchpt --spp 4`` and ``torchpt scene.yaml`` mean ``torchpt render ...``, as a bare
     ``torchpt`` does; an unknown word that names no scene is left to argparse's
     "invalid choice" (a mistyped command is reported as one)."""
     if not argv:
         return True
     first = argv[0]
-    if first in ("render", "denoise", "bench", "scenes", "-h", "--help", "--version"):
+    if first in commands or first in ("-h", "--help", "--version"):
         return False
     if first.startswith("-"):
         return True
@@ -293,7 +294,7 @@ def _implies_render(argv: list[str]) -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
-    if _implies_render(argv):
+    if _implies_render(argv, parser.commands):
         argv = ["render", *argv]
     args = parser.parse_args(argv)
     warnings.formatwarning = _format_warning
