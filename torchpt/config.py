@@ -76,7 +76,7 @@ class RenderSettings:
         if self.spp is not None and int(self.spp) < 1:
             raise ConfigError(f"spp must be >= 1, got {self.spp}")
         if self.max_depth is not None and int(self.max_depth) < 1:
-            raise ConfigError(f"depth must be >= 1, got {self.max_depth}")
+            raise ConfigError(f"max_depth must be >= 1, got {self.max_depth}")
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator {self.integrator!r}; known: {', '.join(INTEGRATORS)}")
         if self.sampler not in SAMPLERS:

@@ -155,5 +155,5 @@ def test_a_scene_file_given_as_config_says_it_is_a_scene(tmp_path):
 def test_an_out_of_range_value_in_a_config_file_names_the_file(tmp_path):
     p = tmp_path / "deep.yaml"
     p.write_text("render:\n  max_depth: 0\n")
-    with pytest.raises(ConfigError, match=r"deep\.yaml: render: depth must be >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"deep\.yaml: render: max_depth must be >= 1, got 0"):
         load_render_config(p)

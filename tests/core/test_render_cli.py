@@ -233,3 +233,16 @@ def test_render_options_or_a_scene_without_the_command_render(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "invalid choice: 'rendr'" in err and "render" in err
+
+
+@pytest.mark.parametrize("flag,value,message", [
+    ("--spp", "0", "argument --spp: must be >= 1, got 0"),
+    ("--depth", "0", "argument --depth: must be >= 1, got 0"),
+    ("--depth", "two", "argument --depth: expected a whole number, got 'two'"),
+])
+def test_a_count_below_one_on_the_command_line_names_the_option(tmp_path, capsys, flag, value, message):
+    with pytest.raises(SystemExit) as e:
+        main(["render", flag, value, "--out", str(tmp_path), "--no-progress"])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
