@@ -7,6 +7,7 @@ exit with status 2; they never show a traceback.
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 import time
 import warnings
@@ -230,9 +231,11 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     print(f"torchpt: {result.spp} spp in {result.time_seconds:.2f} s render, {wall:.2f} s wall "
           f"({rate / 1e6:.3f} Msamples/s)")
     if not result.interrupted:
-        print("torchpt: for a cleaner image ask for more samples or pixels, e.g. "
-              f"`torchpt render {cfg.scene} --spp {spp * 8} --resolution {W * 2}x{H * 2}`"
-              + ("" if device.type == "cuda" or not torch.cuda.is_available() else " --device cuda"))
+        more = {"--spp": str(spp * 8), "--resolution": f"{W * 2}x{H * 2}"}
+        if device.type != "cuda" and torch.cuda.is_available():
+            more["--device"] = "cuda"
+        argv = getattr(args, "argv", None) or ["render", str(cfg.scene)]
+        print(f"torchpt: for a cleaner image ask for more samples or pixels, e.g. `{_rerun_with(argv, more)}`")
     return 130 if result.interrupted else 0
 
 
@@ -285,6 +288,22 @@ def _out_of_memory(e: BaseException) -> bool:
         isinstance(e, RuntimeError) and ("can't allocate memory" in text or "not enough memory" in text))
 
 
+def _rerun_with(argv: list[str], options: dict[str, str]) -> str:
+    """The command line ``torchpt ARGV`` with ``options`` set to new values: the user's
+    scene, --config and --set stay, so the suggested command renders the same thing."""
+    kept, i = [], 0
+    while i < len(argv):
+        flag, has_value = argv[i].split("=", 1)[0], "=" in argv[i]
+        if flag in options:
+            i += 1 if has_value else 2
+            continue
+        kept.append(argv[i])
+        i += 1
+    for flag, value in options.items():
+        kept += [flag, value]
+    return "torchpt " + shlex.join(kept)
+
+
 def _implies_render(argv: list[str], commands: tuple[str, ...]) -> bool:
     """``torchpt --spp 4`` and ``torchpt scene.yaml`` mean ``torchpt render ...``, as a bare
     ``torchpt`` does; an unknown word that names no scene is left to argparse's
@@ -307,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     if _implies_render(argv, parser.commands):
         argv = ["render", *argv]
     args = parser.parse_args(argv)
+    args.argv = argv
     warnings.formatwarning = _format_warning
     try:
         return _run(parser, args)

@@ -246,3 +246,23 @@ def test_a_count_below_one_on_the_command_line_names_the_option(tmp_path, capsys
     assert e.value.code == 2
     assert message in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_the_cleaner_image_hint_keeps_the_users_config_and_overrides(tmp_path, capsys):
+    """The suggested command renders the same scene with the same settings: only the
+    samples and the resolution change."""
+    cfg = tmp_path / "my config.yaml"
+    cfg.write_text("render:\n  max_depth: 3\n")
+    out = tmp_path / "o"
+    assert main(["cornell", "--config", str(cfg), "--set", "render.seed=7", "--spp=2", "--resolution", "4x4",
+                 "--out", str(out), "--no-progress", "--device", "cpu"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if "cleaner image" in x)
+    hint = line.split("`")[1]
+    import shlex
+
+    words = shlex.split(hint)
+    assert words[:3] == ["torchpt", "render", "cornell"]
+    assert words[words.index("--config") + 1] == str(cfg)
+    assert words[words.index("--set") + 1] == "render.seed=7"
+    assert words[words.index("--spp") + 1] == "16" and words[words.index("--resolution") + 1] == "8x8"
+    assert "--spp=2" not in words and "4x4" not in words
