@@ -288,13 +288,21 @@ def _out_of_memory(e: BaseException) -> bool:
         isinstance(e, RuntimeError) and ("can't allocate memory" in text or "not enough memory" in text))
 
 
+# The config key each option of the cleaner-image hint sets: a --set of the same key
+# would be applied after the option, so the hint drops it.
+_HINT_KEYS = {"--spp": "render.spp", "--resolution": "resolution", "--device": "device"}
+
+
 def _rerun_with(argv: list[str], options: dict[str, str]) -> str:
     """The command line ``torchpt ARGV`` with ``options`` set to new values: the user's
-    scene, --config and --set stay, so the suggested command renders the same thing."""
+    scene, --config and other --set overrides stay, so the suggested command renders the
+    same thing."""
+    replaced = {_HINT_KEYS.get(flag) for flag in options}
     kept, i = [], 0
     while i < len(argv):
         flag, has_value = argv[i].split("=", 1)[0], "=" in argv[i]
-        if flag in options:
+        value = argv[i].split("=", 1)[1] if has_value else (argv[i + 1] if i + 1 < len(argv) else "")
+        if flag in options or (flag == "--set" and value.split("=", 1)[0].strip() in replaced):
             i += 1 if has_value else 2
             continue
         kept.append(argv[i])

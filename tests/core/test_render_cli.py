@@ -254,8 +254,8 @@ def test_the_cleaner_image_hint_keeps_the_users_config_and_overrides(tmp_path, c
     cfg = tmp_path / "my config.yaml"
     cfg.write_text("render:\n  max_depth: 3\n")
     out = tmp_path / "o"
-    assert main(["cornell", "--config", str(cfg), "--set", "render.seed=7", "--spp=2", "--resolution", "4x4",
-                 "--out", str(out), "--no-progress", "--device", "cpu"]) == 0
+    assert main(["cornell", "--config", str(cfg), "--set", "render.seed=7", "--set=render.spp=2", "--resolution",
+                 "4x4", "--out", str(out), "--no-progress", "--device", "cpu"]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if "cleaner image" in x)
     hint = line.split("`")[1]
     import shlex
@@ -265,4 +265,5 @@ def test_the_cleaner_image_hint_keeps_the_users_config_and_overrides(tmp_path, c
     assert words[words.index("--config") + 1] == str(cfg)
     assert words[words.index("--set") + 1] == "render.seed=7"
     assert words[words.index("--spp") + 1] == "16" and words[words.index("--resolution") + 1] == "8x8"
-    assert "--spp=2" not in words and "4x4" not in words
+    # the user's spp came from a --set, which would be applied after the hint's --spp
+    assert "--set=render.spp=2" not in words and "4x4" not in words
