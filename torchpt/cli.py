@@ -300,10 +300,11 @@ def _rerun_with(argv: list[str], options: dict[str, str]) -> str:
     replaced = {_HINT_KEYS.get(flag) for flag in options}
     kept, i = [], 0
     while i < len(argv):
-        flag, has_value = argv[i].split("=", 1)[0], "=" in argv[i]
-        value = argv[i].split("=", 1)[1] if has_value else (argv[i + 1] if i + 1 < len(argv) else "")
-        if flag in options or (flag == "--set" and value.split("=", 1)[0].strip() in replaced):
-            i += 1 if has_value else 2
+        flag, joined, value = argv[i].partition("=")
+        if not joined:  # `--flag VALUE`: the value is the next word
+            value = argv[i + 1] if i + 1 < len(argv) else ""
+        if flag in options or (flag == "--set" and value.partition("=")[0].strip() in replaced):
+            i += 1 if joined else 2
             continue
         kept.append(argv[i])
         i += 1
