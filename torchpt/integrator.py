@@ -41,7 +41,7 @@ from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
-from torchpt.sampling import SampleStream, orthonormal_frame, uniform_from_key
+from torchpt.sampling import EAGER, SampleFunctions, SampleStream, orthonormal_frame
 from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.materials.registry import COLUMNS
@@ -204,9 +204,10 @@ class PathTracer:
         if settings.compile:
             self._scatter_rows = compiled_or_eager(self._scatter_rows)
             self._mis_weight_of_hit = compiled_or_eager(self._mis_weight_of_hit)
-            self._hash = compiled_or_eager(uniform_from_key, "the random-number hash")
+            self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash"),
+                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples"))
         else:
-            self._hash = None
+            self._sampling = EAGER
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.
@@ -234,7 +235,7 @@ class PathTracer:
 
         # ---- generate --------------------------------------------------------------------------
         with stage("generate"):
-            rng = SampleStream(st.seed, sample, pixel, strata=self.strata)
+            rng = SampleStream(st.seed, sample, pixel, strata=self.strata, functions=self._sampling)
             origin, direction = generate_rays(cam, pixel, rng, antialias=st.antialias, dtype=dtype)
             ones = torch.ones(P, device=device, dtype=dtype)
             rays = RayBatch(origin=origin, direction=direction, throughput=torch.ones(P, 3, device=device, dtype=dtype),
@@ -293,7 +294,7 @@ class PathTracer:
                            pixel_start=p0, pixel_count=p1 - p0)
 
     def _stream(self, rays: RayBatch) -> SampleStream:
-        return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata)
+        return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata, self._sampling)
 
     # ------------------------------------------------------------------------------------------
     def _mis_weight_of_hit(self, lit, origin, direction, pdf, delta, t, prim, position, geo_normal) -> torch.Tensor:
@@ -335,7 +336,7 @@ class PathTracer:
                 order = torch.argsort(route)
                 counts = torch.bincount(route, minlength=terminate + 1).tolist()
                 rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)
-                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype, self._hash)
+                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 starts = [0]
                 for c in counts:
                     starts.append(starts[-1] + c)
@@ -370,7 +371,7 @@ class PathTracer:
                 u_rr = u[keep, 3]
                 alive = None
             else:
-                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype, self._hash)
+                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 if len(plan.bsdf_kinds) == 1:
                     # One scattering type: shade every row, no grouping at all.
                     k = plan.bsdf_kinds[0]

@@ -8,6 +8,7 @@ are split between processes, and CPU and CUDA draw the same numbers.
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -80,6 +81,15 @@ def _unit_float(bits: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return _shr(bits, 8).to(dtype) * (1.0 / 16777216.0)
 
 
+class SampleFunctions(NamedTuple):
+    """The tensor work behind :meth:`SampleStream.uniform`, replaceable as a whole:
+    ``compile: true`` passes both through ``torch.compile``, so ~30 integer passes per
+    hash and ~100 per set of stratified pairs become one kernel each."""
+
+    hash: Callable  # (key, salt, dim_salts, dtype) -> (N, D): uniform_from_key
+    pairs: Callable  # (sample, pixel, seed_bits, salts, dtype) -> (N, P, 2): stratified_pixel_pairs
+
+
 class SampleStream:
     """Random numbers for a set of rays, keyed by (seed, sample, pixel).
 
@@ -87,38 +97,42 @@ class SampleStream:
     the keys, the bounce and the dimension index. ``strata`` maps a bounce to the
     dimension pairs that are stratified over each pixel's samples instead (a scrambled
     Sobol sequence, :func:`stratify`); they need the rays' ``sample`` and ``pixel``.
+    ``functions`` computes them (default: eager; the same numbers either way).
     ``key`` (N,) int32: the 32-bit stream key of each ray (a hash of seed, sample, pixel).
     """
 
     def __init__(self, seed: int, sample: torch.Tensor, pixel: torch.Tensor,
-                 strata: dict[int, tuple[tuple[int, int], ...]] | None = None) -> None:
+                 strata: dict[int, tuple[tuple[int, int], ...]] | None = None,
+                 functions: SampleFunctions | None = None) -> None:
         self.key = _mix(_mix(_seed_hash(seed, sample), sample), pixel)
         self.seed, self.sample, self.pixel, self.strata = seed, sample, pixel, strata
+        self.functions = functions or EAGER
 
     @classmethod
     def from_key(cls, key: torch.Tensor, seed: int = 0, sample: torch.Tensor | None = None,
                  pixel: torch.Tensor | None = None,
-                 strata: dict[int, tuple[tuple[int, int], ...]] | None = None) -> "SampleStream":
+                 strata: dict[int, tuple[tuple[int, int], ...]] | None = None,
+                 functions: SampleFunctions | None = None) -> "SampleStream":
         s = cls.__new__(cls)
         s.key = _i32(key)
         s.seed, s.sample, s.pixel, s.strata = seed, sample, pixel, strata
+        s.functions = functions or EAGER
         return s
 
     def select(self, index: torch.Tensor) -> "SampleStream":
         take = (lambda t: None if t is None else t.index_select(0, index)) if isinstance(index, torch.Tensor) \
             else (lambda t: None if t is None else t[index])
-        return SampleStream.from_key(take(self.key), self.seed, take(self.sample), take(self.pixel), self.strata)
+        return SampleStream.from_key(take(self.key), self.seed, take(self.sample), take(self.pixel), self.strata,
+                                     self.functions)
 
-    def uniform(self, bounce: int, dims: int, dtype: torch.dtype = torch.float32, hash_fn=None) -> torch.Tensor:
-        """(N, dims) in [0, 1). ``hash_fn`` replaces :func:`uniform_from_key` (the
-        integrator passes it compiled under ``compile: true``: ~30 integer passes over
-        (N, dims) become one kernel)."""
+    def uniform(self, bounce: int, dims: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """(N, dims) in [0, 1)."""
         dev = self.key.device
         salt = _on_device(f"bounce{bounce}", lambda: torch.tensor([_s32(bounce * 0x9E3779B9 + 0x632BE5AB)],
                                                                   dtype=torch.int32), dev)
-        u = (hash_fn or uniform_from_key)(self.key, salt, _dim_salts(dims, dev), dtype)
+        u = self.functions.hash(self.key, salt, _dim_salts(dims, dev), dtype)
         if self.strata and bounce in self.strata:
-            u = stratify(u, self.seed, self.sample, self.pixel, bounce, self.strata[bounce])
+            u = stratify(u, self.seed, self.sample, self.pixel, bounce, self.strata[bounce], self.functions.pairs)
         return u
 
 
@@ -136,20 +150,34 @@ def pixel_key(seed: int, pixel: torch.Tensor) -> torch.Tensor:
 
 
 def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tensor, bounce: int,
-             pairs: tuple[tuple[int, int], ...]) -> torch.Tensor:
+             pairs: tuple[tuple[int, int], ...], pairs_fn: Callable | None = None) -> torch.Tensor:
     """``u`` (N, dims) with the columns of each pair (a, b) replaced by a stratified pair:
-    over a pixel's samples they form a scrambled Sobol sequence (see :func:`stratified_pair`)."""
+    over a pixel's samples they form a scrambled Sobol sequence (see :func:`stratified_pairs`).
+    ``pairs_fn`` replaces :func:`stratified_pixel_pairs` (a compiled twin)."""
     pairs = tuple(p for p in pairs if max(p) < u.shape[1])
     if not pairs:
         return u
-    key = pixel_key(seed, pixel)
+    dev = u.device
+    salts = [(bounce * 0x68E31DA4 + a * 0xB5297A4D + b * 0x1B56C4E9) & _MASK for a, b in pairs]
+    salt_bits = _on_device(f"salts{tuple(salts)}", lambda: torch.tensor([_s32(x) for x in salts], dtype=torch.int32),
+                           dev)
+    seed_bits = _on_device(f"seed{_s32(int(seed))}", lambda: torch.tensor([_s32(int(seed))], dtype=torch.int32), dev)
     # All pairs in one pass over (N, pairs) tensors: as many tensor ops as for one pair.
-    xy = stratified_pairs(sample, key, [(bounce * 0x68E31DA4 + a * 0xB5297A4D + b * 0x1B56C4E9) & _MASK
-                                        for a, b in pairs], u.dtype)
+    xy = (pairs_fn or stratified_pixel_pairs)(sample, pixel, seed_bits, salt_bits, u.dtype)
     cols = list(u.unbind(1))
     for k, (a, b) in enumerate(pairs):
         cols[a], cols[b] = xy[:, k, 0], xy[:, k, 1]
     return torch.stack(cols, 1)
+
+
+def stratified_pixel_pairs(sample: torch.Tensor, pixel: torch.Tensor, seed_bits: torch.Tensor,
+                           salt_bits: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(N, P, 2): :func:`stratified_pairs` of samples ``sample`` (N,) in pixels ``pixel``
+    (N,), the key being :func:`pixel_key` of the seed's int32 pattern ``seed_bits`` (1,);
+    ``salt_bits`` (P,) int32 name the pairs. Tensors only, so one compiled graph serves
+    every seed, bounce and set of pairs."""
+    key = _mix(_h32(seed_bits), _i32(pixel) ^ 0x5BD1E995)
+    return _stratified_pairs(sample, key, salt_bits, dtype)
 
 
 # -- stratified (quasi-Monte Carlo) pairs ---------------------------------------------------------
@@ -255,6 +283,10 @@ def stratified_pairs(index: torch.Tensor, key: torch.Tensor, salts: list[int],
     ``key`` (N,) (a pixel's stream, :func:`pixel_key`) and ``salts`` (the pairs' names)."""
     salt = _on_device(f"salts{tuple(salts)}", lambda: torch.tensor([_s32(x) for x in salts], dtype=torch.int32),
                       key.device)
+    return _stratified_pairs(index, key, salt, dtype)
+
+
+def _stratified_pairs(index: torch.Tensor, key: torch.Tensor, salt: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     h = _h32(_i32(key)[:, None] ^ salt)  # (N, P), as _mix per salt
     shuffled = _owen32(_i32(index)[:, None].expand_as(h), _mix(h, 0x1B873593))
     # Dimension 0 is the bit-reversed index: owen(rev(i)) = rev(lk(i)), one reversal less.
@@ -318,3 +350,7 @@ def orthonormal_basis(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Tangent s and bitangent t (each (N, 3)) of :func:`orthonormal_frame`."""
     f = orthonormal_frame(n)
     return f[:, 0], f[:, 1]
+
+
+#: Eager sampling functions (module level, after the functions they name).
+EAGER = SampleFunctions(hash=uniform_from_key, pairs=stratified_pixel_pairs)
