@@ -146,7 +146,16 @@ def uniform_from_key(key: torch.Tensor, salt: torch.Tensor, dim_salts: torch.Ten
 
 def pixel_key(seed: int, pixel: torch.Tensor) -> torch.Tensor:
     """The stream key (N,) int32 of a pixel alone, for samplers that stratify across its samples."""
-    return _mix(_seed_hash(seed, pixel), _i32(pixel) ^ 0x5BD1E995)
+    return _pixel_key(_seed_bits(seed, pixel.device), pixel)
+
+
+def _seed_bits(seed: int, device: torch.device) -> torch.Tensor:
+    """The seed's int32 pattern (1,), on ``device``."""
+    return _on_device(f"seed{_s32(int(seed))}", lambda: torch.tensor([_s32(int(seed))], dtype=torch.int32), device)
+
+
+def _pixel_key(seed_bits: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
+    return _mix(_h32(seed_bits), _i32(pixel) ^ 0x5BD1E995)
 
 
 def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tensor, bounce: int,
@@ -159,11 +168,9 @@ def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tens
         return u
     dev = u.device
     salts = [(bounce * 0x68E31DA4 + a * 0xB5297A4D + b * 0x1B56C4E9) & _MASK for a, b in pairs]
-    salt_bits = _on_device(f"salts{tuple(salts)}", lambda: torch.tensor([_s32(x) for x in salts], dtype=torch.int32),
-                           dev)
-    seed_bits = _on_device(f"seed{_s32(int(seed))}", lambda: torch.tensor([_s32(int(seed))], dtype=torch.int32), dev)
+    salt_bits = _salt_bits(salts, dev)
     # All pairs in one pass over (N, pairs) tensors: as many tensor ops as for one pair.
-    xy = (pairs_fn or stratified_pixel_pairs)(sample, pixel, seed_bits, salt_bits, u.dtype)
+    xy = (pairs_fn or stratified_pixel_pairs)(sample, pixel, _seed_bits(seed, dev), salt_bits, u.dtype)
     cols = list(u.unbind(1))
     for k, (a, b) in enumerate(pairs):
         cols[a], cols[b] = xy[:, k, 0], xy[:, k, 1]
@@ -176,8 +183,7 @@ def stratified_pixel_pairs(sample: torch.Tensor, pixel: torch.Tensor, seed_bits:
     (N,), the key being :func:`pixel_key` of the seed's int32 pattern ``seed_bits`` (1,);
     ``salt_bits`` (P,) int32 name the pairs. Tensors only, so one compiled graph serves
     every seed, bounce and set of pairs."""
-    key = _mix(_h32(seed_bits), _i32(pixel) ^ 0x5BD1E995)
-    return _stratified_pairs(sample, key, salt_bits, dtype)
+    return _stratified_pairs(sample, _pixel_key(seed_bits, pixel), salt_bits, dtype)
 
 
 # -- stratified (quasi-Monte Carlo) pairs ---------------------------------------------------------
@@ -281,9 +287,12 @@ def stratified_pairs(index: torch.Tensor, key: torch.Tensor, salts: list[int],
                      dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(N, P, 2) points in [0, 1)^2: sample ``index`` (N,) of P scrambled Sobol pairs keyed by
     ``key`` (N,) (a pixel's stream, :func:`pixel_key`) and ``salts`` (the pairs' names)."""
-    salt = _on_device(f"salts{tuple(salts)}", lambda: torch.tensor([_s32(x) for x in salts], dtype=torch.int32),
-                      key.device)
-    return _stratified_pairs(index, key, salt, dtype)
+    return _stratified_pairs(index, key, _salt_bits(salts, key.device), dtype)
+
+
+def _salt_bits(salts: list[int], device: torch.device) -> torch.Tensor:
+    """The int32 patterns (P,) of the pairs' names ``salts``, on ``device``."""
+    return _on_device(f"salts{tuple(salts)}", lambda: torch.tensor([_s32(x) for x in salts], dtype=torch.int32), device)
 
 
 def _stratified_pairs(index: torch.Tensor, key: torch.Tensor, salt: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
