@@ -13,6 +13,7 @@ pack_results
 step bench-nee-cornell 250 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
   --variants ${NEE_VARIANTS:-naive nee naive-compile nee-compile} --out "$OUT/gpu-nee-cornell" --no-plots > "$OUT/bench_nee_cornell.txt" 2>&1
 grep -v "spp " "$OUT/bench_nee_cornell.txt" | tail -8
+grep -h "compile: true failed" "$OUT/bench_nee_cornell.txt" | sort | uniq -c | head -5  # a graph that fell back
 # the same points read off against naive-compile (both integrators compiled)
 python - "$OUT/gpu-nee-cornell/points.json" <<'PY' 2>&1 | tee "$OUT/readoff_vs_naive_compile.txt"
 import json, sys
