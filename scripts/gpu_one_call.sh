@@ -36,4 +36,7 @@ for integ in nee naive; do
   grep -E "^(wall|device|sync)" "$OUT/profile_$integ.txt"
   pack
 done
+step pytest-cuda-sampling 45 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
+  -k compiled_random > "$OUT/pytest_cuda_sampling.txt" 2>&1; tail -3 "$OUT/pytest_cuda_sampling.txt"
+pack
 ls -la "$RESULTS/results.tar.gz"
