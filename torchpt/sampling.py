@@ -71,11 +71,6 @@ def _dim_salts(dims: int, device: torch.device) -> torch.Tensor:
                                                           dtype=torch.int32), device)
 
 
-def _seed_hash(seed: int, like: torch.Tensor) -> torch.Tensor:
-    """The hashed seed, one int32 pattern per row of ``like``."""
-    return _h32(torch.full(like.shape, _s32(int(seed)), dtype=torch.int32, device=like.device))
-
-
 def _unit_float(bits: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     # 24 high bits: exactly representable in float32, strictly below 1.
     return _shr(bits, 8).to(dtype) * (1.0 / 16777216.0)
@@ -104,7 +99,8 @@ class SampleStream:
     def __init__(self, seed: int, sample: torch.Tensor, pixel: torch.Tensor,
                  strata: dict[int, tuple[tuple[int, int], ...]] | None = None,
                  functions: SampleFunctions | None = None) -> None:
-        self.key = _mix(_mix(_seed_hash(seed, sample), sample), pixel)
+        # The hashed seed (1,) broadcasts over the rows in the first mix.
+        self.key = _mix(_mix(_h32(_seed_bits(seed, sample.device)), sample), pixel)
         self.seed, self.sample, self.pixel, self.strata = seed, sample, pixel, strata
         self.functions = functions or EAGER
 
