@@ -8,12 +8,13 @@ import torch
 
 
 #: The ray queries ``compile: true`` may compile (see :func:`compiles_ray_query`).
-RAY_QUERIES = ("spheres", "dense", "slab")
+RAY_QUERIES = ("spheres", "dense", "slab", "surfaces")
 
 
 def compiles_ray_query(query: str, device: torch.device | str) -> bool:
     """Whether ``compile: true`` compiles ray query ``query`` (one of :data:`RAY_QUERIES`:
-    the sphere test, the dense triangle test of small scenes, the torch BVH's slab test)
+    the sphere test, the dense triangle test of small scenes, the torch BVH's slab test,
+    the surface evaluation at hits)
     on ``device``. It does on GPUs. On CPUs it compiles only the dense test. On a 2-core
     Xeon (2026-12-16, ``scripts/bench_ray_queries.py`` and ``scripts/bench_accel.py``),
     inductor's code was slower than eager for the sphere test (4.7×, 147k rays, 2 spheres)

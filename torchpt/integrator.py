@@ -34,7 +34,7 @@ import torch
 from torch.profiler import record_function
 
 from torchpt.camera import camera_frame, generate_rays
-from torchpt.compiling import compiled_or_eager
+from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.config import RenderSettings
 from torchpt.geometry.intersect import Intersector, make_intersector
 from torchpt.geometry.surface import SurfaceEvaluator
@@ -185,7 +185,8 @@ class PathTracer:
         self.max_depth = int(settings.max_depth or scene.max_depth)
         self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
         self.plan = plan_scene(scene, settings)
-        self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps)
+        self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
+                                         compiled=settings.compile and compiles_ray_query("surfaces", scene.device))
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.extent = scene.extent()

@@ -57,9 +57,9 @@ def test_ray_queries_compile_only_where_measured_faster():
     from torchpt.compiling import compiles_ray_query
     from torchpt.geometry.intersect import SphereSet, _spheres_closest, make_intersector
 
-    for query in ("spheres", "dense", "slab"):
+    for query in ("spheres", "dense", "slab", "surfaces"):
         assert compiles_ray_query(query, "cuda")
-    assert [compiles_ray_query(q, "cpu") for q in ("spheres", "dense", "slab")] == [False, True, False]
+    assert [compiles_ray_query(q, "cpu") for q in ("spheres", "dense", "slab", "surfaces")] == [False, True, False, False]
     with pytest.raises(ValueError, match="unknown ray query 'bvh'"):
         compiles_ray_query("bvh", "cpu")
 
@@ -69,6 +69,10 @@ def test_ray_queries_compile_only_where_measured_faster():
         assert acc.spheres._test is SphereSet._test is _spheres_closest  # not wrapped on a CPU
         if accel == "torch":
             assert acc.tris.compile is False
+    from torchpt.integrator import PathTracer
+    from torchpt.geometry.surface import SurfaceEvaluator
+    tracer = PathTracer(scene, RenderSettings(compile=True))
+    assert tracer.surfaces._spheres.__func__ is SurfaceEvaluator._spheres  # not wrapped on a CPU
     b = SceneBuilder("few")  # 24 triangles: brute force, tested densely when compiled
     m = b.add_material("diffuse", color=0.5)
     b.add_cube(trs((0, 0, 0), (0, 0, 0), (1, 1, 1)), m)
@@ -126,3 +130,42 @@ def test_compiled_sphere_test_gives_the_same_hits():
         (t0, i0), (t1, i1) = eager.closest(o, d), fused.closest(o, d)
     assert int((i0 >= 0).sum()) > 100 and torch.equal(i0, i1)
     torch.testing.assert_close(t1, t0, rtol=1e-5, atol=1e-6)  # fused rounding; a grazing ray moves ~1e-7
+
+
+def test_compiled_surfaces_match_eager_ones():
+    # On GPUs compile: true evaluates surfaces at hits compiled (triangle gathers and
+    # interpolation, the sphere transforms spelled out per component). CPUs don't compile
+    # it (compiles_ray_query), so the evaluator is asked to here: the same surfaces, no
+    # fallback, and the mirrored sphere's tangent sign kept.
+    from torch._dynamo.utils import counters
+    from torchpt.geometry.accel_testing import random_rays
+    from torchpt.geometry.intersect import make_intersector
+    from torchpt.geometry.surface import SurfaceEvaluator
+
+    b = SceneBuilder("mixed")
+    m = b.add_material("diffuse", color=0.5)
+    g = torch.Generator().manual_seed(4)
+    v = torch.randn(40, 3, generator=g)
+    faces = torch.stack([torch.randperm(40, generator=g)[:3] for _ in range(30)])
+    b.add_mesh(v, faces, None, m,
+               normals=torch.nn.functional.normalize(torch.randn(40, 3, generator=g), dim=1),
+               uvs=torch.rand(40, 2, generator=g))
+    b.add_sphere(trs((2.0, 0.5, 0.0), (30.0, 10.0, 0.0), (0.8, 1.2, 0.6)), m)
+    b.add_sphere(trs((-2.0, 0.0, 1.0), (0.0, 0.0, 0.0), (-1.0, 1.0, 1.0)), m)  # mirroring
+    scene = b.build()
+    o, d = random_rays(torch.tensor([-4.0, -3, -3]), torch.tensor([4.0, 3, 3]), 8192, seed=5)
+    hit = make_intersector(scene, "brute").closest_hit(o, d)
+    keep = (hit.prim >= 0).nonzero().squeeze(1)
+    o, d, hit = o[keep], d[keep], hit.select(keep)
+    assert bool((hit.prim >= len(scene.triangles)).any()) and bool((hit.prim < len(scene.triangles)).any())
+    torch._dynamo.reset()
+    counters.clear()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # a fallback to eager would warn
+        fused = SurfaceEvaluator(scene, tangents=True, compiled=True)(o, d, hit)
+    assert counters["stats"]["unique_graphs"] >= 2
+    eager = SurfaceEvaluator(scene, tangents=True)(o, d, hit)
+    for name in ("position", "geo_normal", "shading_normal", "uv", "tangent"):
+        torch.testing.assert_close(getattr(fused, name), getattr(eager, name), rtol=1e-5, atol=1e-5, msg=name)
+    assert torch.equal(fused.material, eager.material) and torch.equal(fused.front_face, eager.front_face)
+    assert bool((eager.tangent[:, 3] < 0).any())  # the mirrored sphere

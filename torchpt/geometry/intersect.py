@@ -18,6 +18,7 @@ import torch
 
 from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.geometry import kernels
+from torchpt.geometry.transforms import matvec_spelled
 from torchpt.rays import HitBatch
 from torchpt.scene import Scene
 
@@ -43,7 +44,7 @@ def _to_objects(A, v, spelled: bool):
     eagerly the einsum's one matmul is faster."""
     if not spelled:
         return torch.einsum("sij,nj->nsi", A, v)
-    return v[:, None, 0:1] * A[None, :, :, 0] + v[:, None, 1:2] * A[None, :, :, 1] + v[:, None, 2:3] * A[None, :, :, 2]
+    return matvec_spelled(A[None], v[:, None])
 
 
 def _spheres_closest(A, b, o, d, spelled: bool = False):

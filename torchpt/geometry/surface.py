@@ -11,6 +11,8 @@ import math
 
 import torch
 
+from torchpt.compiling import compiled_or_eager
+from torchpt.geometry.transforms import matvec_spelled
 from torchpt.rays import rows, HitBatch, SurfaceBatch
 from torchpt.scene import Scene
 
@@ -36,10 +38,17 @@ def _shading(ng, normals, uvs, b1, b2):
 
 
 class SurfaceEvaluator:
-    """Computes :class:`SurfaceBatch` for hit rays; knows the scene's packed primitives."""
+    """Computes :class:`SurfaceBatch` for hit rays; knows the scene's packed primitives.
 
-    def __init__(self, scene: Scene, tangents: bool = False) -> None:
+    ``compiled`` runs the triangle and sphere evaluations through ``torch.compile``
+    (gathers, interpolation and normalisation fused; the caller decides where that
+    pays, see :func:`torchpt.compiling.compiles_ray_query`)."""
+
+    def __init__(self, scene: Scene, tangents: bool = False, compiled: bool = False) -> None:
         self.want_tangents = tangents
+        if compiled:
+            self._triangles = compiled_or_eager(self._triangles, "the surface evaluation")
+            self._spheres = compiled_or_eager(self._spheres, "the surface evaluation")
         tri = scene.triangles
         self.num_triangles = 0 if tri is None else len(tri)
         self.has_triangles = self.num_triangles > 0
@@ -170,15 +179,17 @@ class SurfaceEvaluator:
     def _spheres(self, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, s: torch.Tensor):
         A, b = rows(self.s_A, s), rows(self.s_b, s)
         tt = torch.where(torch.isfinite(t), t, 0.0)
-        po = torch.einsum("nij,nj->ni", A, o + tt[:, None] * d) + b
+        # Products written out (not einsums) so that compile: true fuses them.
+        po = matvec_spelled(A, o + tt[:, None] * d) + b
         po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))  # reproject onto the sphere
-        p = torch.einsum("nij,nj->ni", rows(self.s_W, s), po) + rows(self.s_c, s)
+        W = rows(self.s_W, s)
+        p = matvec_spelled(W, po) + rows(self.s_c, s)
         # Normals map by the inverse transpose of to_world, i.e. the transpose of to_object.
-        ng = _normalize(torch.einsum("nji,nj->ni", A, po))
+        ng = _normalize(matvec_spelled(A.transpose(1, 2), po))
         u = 0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi)
         v = 0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi
         tan = None
         if self.want_tangents:  # dP/du of the lat-long map: along (z, 0, -x) in object space
             t_obj = torch.stack([po[:, 2], torch.zeros_like(po[:, 0]), -po[:, 0]], -1)
-            tan = torch.cat([torch.einsum("nij,nj->ni", self.s_W[s], t_obj), self.s_sign[s][:, None]], -1)
-        return p, ng, ng, self.s_mat[s], torch.stack([u, v], -1), tan
+            tan = torch.cat([matvec_spelled(W, t_obj), rows(self.s_sign, s)[:, None]], -1)
+        return p, ng, ng, rows(self.s_mat, s), torch.stack([u, v], -1), tan

@@ -65,3 +65,11 @@ def transform_normals(m: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     inv_t = torch.linalg.inv(m[:3, :3].to(torch.float64)).T.to(n.dtype)
     out = n @ inv_t.T
     return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+
+
+def matvec_spelled(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``M v`` for matrices M (..., 3, 3) and vectors v (..., 3), broadcast, written out
+    per component. torch.compile fuses these products with the elementwise code around
+    them; an einsum or matmul of the same shapes stays a cuBLAS call (about 60-100 µs per
+    4M rows on an H100) that splits the fused kernel in two."""
+    return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
