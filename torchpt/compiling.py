@@ -19,7 +19,10 @@ def compiles_ray_query(query: str, device: torch.device | str) -> bool:
     Xeon (2026-12-16, ``scripts/bench_ray_queries.py`` and ``scripts/bench_accel.py``),
     inductor's code was slower than eager for the sphere test (4.7×, 147k rays, 2 spheres)
     and for the BVH slab test (1.5×). The dense test ran in 0.54× the time of the culled
-    brute force it replaces. Shading compiles everywhere."""
+    brute force it replaces. The surface evaluation alone ran 1.9× faster compiled
+    (224k cornell-spheres hits, 2 threads, 2026-12-18), but renders of cornell and
+    cornell-spheres (128², 16 spp, nee) were no faster beyond their ±20 % run-to-run
+    spread, and compiling it costs 1–4 s. Shading compiles everywhere."""
     if query not in RAY_QUERIES:
         raise ValueError(f"unknown ray query {query!r}; known: {', '.join(RAY_QUERIES)}")
     return torch.device(device).type != "cpu" or query == "dense"

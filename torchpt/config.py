@@ -48,10 +48,11 @@ class RenderSettings:
     compile: torch.compile the per-ray shading arithmetic (BSDF sampling, light
         sampling, MIS weights; one graph per material type, one for emitter hits) into
         fused kernels, and the ray queries' elementwise parts: the sphere test, the torch
-        BVH's slab test, and for scenes of at most 64 triangles a dense brute-force test
-        (every ray against every triangle, no host syncs). On a CPU only the dense test
-        of the three is compiled; the other two ran slower compiled there
-        (torchpt.compiling.compiles_ray_query). The first batch pays the
+        BVH's slab test, for scenes of at most 64 triangles a dense brute-force test
+        (every ray against every triangle, no host syncs), and the surface evaluation at
+        hits (positions, normals, uvs). On a CPU only the dense test is compiled: the
+        sphere and slab tests ran slower compiled there, and compiled surfaces gained
+        nothing measurable in a render (torchpt.compiling.compiles_ray_query). The first batch pays the
         compile (seconds on the CPU); if compiling fails the render goes on eagerly
         with a warning. Off by default.
     """
