@@ -52,9 +52,9 @@ class RenderSettings:
         (every ray against every triangle, no host syncs), and the surface evaluation at
         hits (positions, normals, uvs). On a CPU only the dense test is compiled: the
         sphere and slab tests ran slower compiled there, and compiled surfaces gained
-        nothing measurable in a render (torchpt.compiling.compiles_ray_query). The first batch pays the
-        compile (seconds on the CPU); if compiling fails the render goes on eagerly
-        with a warning. Off by default.
+        nothing measurable in a render (torchpt.compiling.compiles_ray_query). The
+        first batch pays the compile (seconds on the CPU); if compiling fails the render
+        goes on eagerly with a warning. Off by default.
     """
 
     spp: int | None = None
