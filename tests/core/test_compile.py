@@ -169,3 +169,12 @@ def test_compiled_surfaces_match_eager_ones():
         torch.testing.assert_close(getattr(fused, name), getattr(eager, name), rtol=1e-5, atol=1e-5, msg=name)
     assert torch.equal(fused.material, eager.material) and torch.equal(fused.front_face, eager.front_face)
     assert bool((eager.tangent[:, 3] < 0).any())  # the mirrored sphere
+    # Against closed forms at the sphere hits: the point lies on the ray, and the normal is
+    # along the gradient of |A x + b|², Aᵀ(A x + b), for to_object = [A | b].
+    on = (hit.prim >= len(scene.triangles)).nonzero().squeeze(1)
+    to_obj = scene.spheres.to_object[hit.prim[on] - len(scene.triangles)]
+    A, bb = to_obj[:, :, :3], to_obj[:, :, 3]
+    x = fused.position[on]
+    torch.testing.assert_close(x, o[on] + hit.t[on, None] * d[on], rtol=0, atol=1e-4)
+    grad = torch.nn.functional.normalize(torch.einsum("nji,nj->ni", A, torch.einsum("nij,nj->ni", A, x) + bb), dim=1)
+    torch.testing.assert_close(fused.geo_normal[on], grad, rtol=0, atol=1e-4)
