@@ -82,33 +82,17 @@ def _build_config(args):
     from torchpt.config import RenderConfig, apply_override, load_render_config
 
     cfg = load_render_config(args.config) if args.config else RenderConfig()
-    if args.scene is not None:
-        cfg.scene = args.scene
-    if args.device is not None:
-        cfg.device = args.device
-    if args.resolution is not None:
-        cfg.resolution = args.resolution
-    r = cfg.render
-    if args.spp is not None:
-        r.spp = args.spp
-    if args.seed is not None:
-        r.seed = args.seed
-    if args.depth is not None:
-        r.max_depth = args.depth
-    for key in ("integrator", "sampler", "accel"):
-        if getattr(args, key, None) is not None:
-            setattr(r, key, getattr(args, key))
+    r, o = cfg.render, cfg.output
+    # Each option given on the command line replaces its config value: (flag, target, field).
+    for flag, target, key in (("scene", cfg, "scene"), ("device", cfg, "device"), ("resolution", cfg, "resolution"),
+                              ("spp", r, "spp"), ("seed", r, "seed"), ("depth", r, "max_depth"),
+                              ("integrator", r, "integrator"), ("sampler", r, "sampler"), ("accel", r, "accel"),
+                              ("out", o, "out"), ("name", o, "name"), ("tonemap", o, "tonemap"),
+                              ("exposure", o, "exposure")):
+        if getattr(args, flag, None) is not None:
+            setattr(target, key, getattr(args, flag))
     if getattr(args, "compile", False):
         r.compile = True
-    o = cfg.output
-    if args.out is not None:
-        o.out = args.out
-    if args.name is not None:
-        o.name = args.name
-    if args.tonemap is not None:
-        o.tonemap = args.tonemap
-    if args.exposure is not None:
-        o.exposure = args.exposure
     if args.no_aovs:
         o.aovs = False
     if args.denoise and cfg.denoise is None:
