@@ -89,9 +89,9 @@ def _build_config(args):
                               ("integrator", r, "integrator"), ("sampler", r, "sampler"), ("accel", r, "accel"),
                               ("out", o, "out"), ("name", o, "name"), ("tonemap", o, "tonemap"),
                               ("exposure", o, "exposure")):
-        if getattr(args, flag, None) is not None:
+        if getattr(args, flag) is not None:  # no default: a misspelt flag here fails loudly
             setattr(target, key, getattr(args, flag))
-    if getattr(args, "compile", False):
+    if args.compile:
         r.compile = True
     if args.no_aovs:
         o.aovs = False
