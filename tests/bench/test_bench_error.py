@@ -122,6 +122,24 @@ class TestReference:
         other = E.prepare_scene("cornell", (6, 7))
         assert E.scene_hash(other) != E.scene_hash(E.prepare_scene("cornell", (6, 6)))
 
+    def test_interrupted_reference_is_not_cached(self, tmp_path, monkeypatch):
+        import torchpt.api as api
+
+        scene = E.prepare_scene("cornell", (6, 6))
+        calls = []
+
+        def ctrl_c_in_the_second_batch(done, total):
+            calls.append(done)
+            if len(calls) == 2:
+                raise KeyboardInterrupt
+
+        real = api.render
+        monkeypatch.setattr(api, "render", lambda *a, **k: real(*a, progress=ctrl_c_in_the_second_batch, **k))
+        ref = E.ReferenceSpec(spp=8, cache=str(tmp_path), batch_spp=2)
+        with pytest.raises(KeyboardInterrupt):
+            E.reference_image(scene, ref, "cpu", 2, log=lambda s: None)
+        assert len(calls) == 2 and not list(tmp_path.iterdir())  # a partial render is no reference
+
 
 def test_run_bench_writes_outputs(tmp_path):
     cfg = tiny_config(tmp_path, variants={"naive": {"integrator": "naive"}, "nee": {"integrator": "nee"},

@@ -320,7 +320,8 @@ def reference_image(scene: Scene, ref: ReferenceSpec, device: str | torch.device
     """The converged reference (H, W, 3) float32 on the CPU and its metadata.
 
     Cached as ``<cache>/<scene>-<key16>.npz`` keyed by :func:`reference_key`; the
-    metadata says whether it was a cache hit.
+    metadata says whether it was a cache hit. An interrupted render raises
+    KeyboardInterrupt and caches nothing.
     """
     key = reference_key(scene, ref, max_depth)
     cache = Path(ref.cache)
@@ -333,6 +334,8 @@ def reference_image(scene: Scene, ref: ReferenceSpec, device: str | torch.device
     log(f"  reference {scene.name}: rendering {ref.spp} spp ({ref.integrator}) -> {path}")
     settings = RenderSettings(integrator=ref.integrator, max_depth=max_depth, batch_spp=ref.batch_spp)
     res, wall = timed_render(scene, ref.spp, ref.seed, device, settings)
+    if res.interrupted:  # a part of the samples must not be cached as the converged image
+        raise KeyboardInterrupt
     color = res.color.detach().float().cpu()
     meta = {"key": key, "scene": scene.name, "spp": ref.spp, "integrator": ref.integrator, "seed": ref.seed,
             "seconds": wall, "device": str(device), "nonfinite_paths": res.nonfinite_paths,
