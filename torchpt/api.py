@@ -266,6 +266,16 @@ def render_variance(result: RenderResult) -> torch.Tensor:
     return result.variance.detach().float().mean(-1, keepdim=True).cpu()
 
 
+def denoise_inputs(result: RenderResult) -> dict[str, torch.Tensor]:
+    """What ``render --denoise`` hands the denoiser from a render, each (H, W, C) on the
+    render's device: color, normal, position, albedo (C = 3) and variance (C = 1, see
+    :func:`render_variance`). The training job takes the same, so that the φ's it
+    learns fit these inputs."""
+    aov, color = result.aovs, result.color.detach()
+    return {"color": color, "normal": aov["normal"], "position": aov["position"], "albedo": aov["albedo"],
+            "variance": render_variance(result).to(color.device)}
+
+
 def check_output_name(name: str) -> str:
     """``name`` if it can be the base name of the output files (``<name>.exr`` ...).
 
@@ -347,18 +357,9 @@ def save(result: RenderResult, out_dir: str | Path = "out", name: str | None = N
 
 def denoise_settings(settings: dict[str, Any] | None):
     """:class:`torchpt.denoise.DenoiseSettings` from a config mapping, with strict keys."""
-    from torchpt.config import coerce_bool
     from torchpt.denoise import DenoiseSettings
 
-    fields = {f.name for f in dataclasses.fields(DenoiseSettings)}
-    unknown = sorted(set(settings or {}) - fields)
-    if unknown:
-        raise ConfigError(f"unknown denoise key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
-    settings = dict(settings or {})
-    for key in ("demodulate_albedo", "use_variance"):  # yes/no/on/off, as the render settings take them
-        if key in settings:
-            settings[key] = coerce_bool(settings[key], f"denoise.{key}")
-    return DenoiseSettings(**settings)
+    return DenoiseSettings.from_mapping(settings)
 
 
 def denoise_result(result: RenderResult, out_dir: str | Path, name: str, settings: dict[str, Any] | None = None, *,
@@ -377,16 +378,13 @@ def denoise_result(result: RenderResult, out_dir: str | Path, name: str, setting
     prepare_output_folder(out_dir, "output folder")
     name = check_output_name(name)
     t0 = time.perf_counter()
-    aov = result.aovs
-    denoised = denoise_image(result.color.detach(), aov["normal"], aov["position"], albedo=aov["albedo"],
-                             variance=render_variance(result), settings=ds)
+    denoised = denoise_image(**denoise_inputs(result), settings=ds)
     seconds = time.perf_counter() - t0
     img = denoised.detach().float().cpu()
     out = Path(out_dir)
     meta = {"torchpt:spp": int(result.spp), "torchpt:seed": int(result.seed), "torchpt:scene": str(result.scene_name),
             "torchpt:denoise_seconds": float(seconds),
-            **{f"torchpt:denoise:{k}": (v if isinstance(v, (int, float, str)) else str(v))
-               for k, v in ds.to_dict().items() if v is not None}}
+            **{k: v for k, v in ds.metadata().items() if v != "none"}}
     paths = [out / f"{name}.denoised.exr", out / f"{name}.denoised.png"]
     write_image(paths[0], img.numpy(), metadata=meta)
     write_image(paths[1], tonemap_fn(img, mode=tonemap, exposure=exposure).numpy())

@@ -276,3 +276,56 @@ def test_cli_checks_outputs_tonemap_and_device_before_denoising(tmp_path, capsys
     assert not (tmp_path / "d.exr").exists()  # nothing half-written
     # an exposure problem matters only for the PNG
     assert torchpt_main([*base, "--out", str(tmp_path / "d.exr"), "--exposure", "1e6", "--png", "none"]) == 0
+
+
+def test_per_level_settings_match_per_level_tensors():
+    import torch
+
+    from torchpt.denoise import atrous
+
+    s = DenoiseSettings(levels=3, phi_color=[0.5, 2.0, 8.0], phi_normal=(0.05, 0.1, 0.2))
+    assert s.phi_color == (0.5, 2.0, 8.0) and DenoiseSettings(**s.to_dict()) == s
+    assert s.to_dict()["phi_color"] == [0.5, 2.0, 8.0]
+    assert s.metadata()["torchpt:denoise:phi_color"] == "0.5,2,8"
+    g = torch.Generator().manual_seed(0)
+    c, n, x = (torch.rand(1, 3, 16, 16, generator=g) for _ in range(3))
+    want = atrous(c, n, x, levels=3, phi_color=torch.tensor([0.5, 2.0, 8.0]), phi_normal=torch.tensor([0.05, 0.1, 0.2]))
+    torch.testing.assert_close(atrous(c, n, x, **s.to_kwargs()), want, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ConfigError, match=r"denoise.phi_color: a list of per-level values must have one per level \(2\), got 3"):
+        DenoiseSettings(levels=2, phi_color=[1, 2, 3])
+    with pytest.raises(ConfigError, match=r"denoise.phi_normal\[1\] must be a positive finite number, got -2"):
+        DenoiseSettings(levels=3, phi_normal=[1, -2, 3])
+    with pytest.raises(ConfigError, match="unknown denoise key"):
+        DenoiseSettings.from_mapping({"phi_colour": 1.0})
+
+
+def test_cli_settings_file(tmp_path):
+    """--settings reads a denoise: block (as train-denoiser writes it); options override it."""
+    paths, (c, n, x) = _gbuf(tmp_path)
+    base = ["denoise", str(paths["color"]), "--normal", str(paths["normal"]), "--position", str(paths["position"]),
+            "--png", "none"]
+    f = tmp_path / "denoise.yaml"
+    f.write_text("denoise:\n  levels: 3\n  phi_color: [0.5, 1.0, 2.0]\n  demodulate_albedo: true\n")
+    with pytest.raises(ConfigError, match="demodulate_albedo is true.*pass --albedo"):
+        run(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(
+            [*base[1:], "--settings", str(f), "--out", str(tmp_path / "x.exr")]))
+    a = np.full_like(c, 0.5)
+    assert main([*base, "--albedo", str(paths["albedo"]), "--settings", str(f), "--out", str(tmp_path / "s.exr")]) == 0
+    want = denoise_image(c, n, x, a, settings=DenoiseSettings(levels=3, phi_color=(0.5, 1.0, 2.0)))
+    np.testing.assert_allclose(read_image(tmp_path / "s.exr"), want, rtol=1e-5, atol=1e-6)
+    assert _header(tmp_path / "s.exr")["torchpt:denoise:phi_color"] == "0.5,1,2"
+    # An option overrides the file's value.
+    assert main([*base, "--albedo", str(paths["albedo"]), "--settings", str(f), "--phi-normal", "0.3",
+                 "--out", str(tmp_path / "o.exr")]) == 0
+    want = denoise_image(c, n, x, a, settings=DenoiseSettings(levels=3, phi_color=(0.5, 1.0, 2.0), phi_normal=0.3))
+    np.testing.assert_allclose(read_image(tmp_path / "o.exr"), want, rtol=1e-5, atol=1e-6)
+    # --levels replaces the file's levels, so its per-level list no longer fits.
+    bad = add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(
+        [*base[1:], "--albedo", str(paths["albedo"]), "--settings", str(f), "--levels", "2",
+         "--out", str(tmp_path / "b.exr")])
+    with pytest.raises(ConfigError, match=rf"--settings {f} with the options: --phi-color: a list .* \(2\), got 3"):
+        run(bad)
+    f.write_text("denoise:\n  phi_colr: 1\n")
+    with pytest.raises(ConfigError, match="unknown denoise key.*phi_colr"):
+        run(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(
+            [*base[1:], "--settings", str(f), "--out", str(tmp_path / "u.exr")]))

@@ -42,17 +42,23 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--filter-size", type=int,
                    help="footprint in pixels, 1 to 262141; picks the smallest L with 4(2^L-1)+1 >= F")
     g.add_argument("--levels", type=int, help="number of levels L, 0 to 16 (default 5)")
+    p.add_argument("--settings", metavar="FILE",
+                   help="denoiser settings from a YAML file: its denoise: block (a render config, or the "
+                        "denoise.yaml of `torchpt train-denoiser`) or a bare mapping; the options below "
+                        "override it. Its demodulate_albedo / use_variance then decide whether --albedo / "
+                        "--variance are used, and require them when true")
+    # The options default to None, so that only the ones given override --settings.
     phi = "; finite and > 0 (values beyond 1e-20 .. 1e20 act as those bounds)"
-    p.add_argument("--phi-color", type=float, default=DEFAULT_PHI_COLOR, help=f"colour edge-stopping phi_c{phi}")
-    p.add_argument("--phi-normal", type=float, default=DEFAULT_PHI_NORMAL, help=f"normal edge-stopping phi_n{phi}")
-    p.add_argument("--phi-position", type=float, default=DEFAULT_PHI_POSITION,
-                   help=f"position edge-stopping phi_x{phi}")
-    p.add_argument("--color-decay", type=float, default=0.5,
+    p.add_argument("--phi-color", type=float, help=f"colour edge-stopping phi_c (default {DEFAULT_PHI_COLOR}){phi}")
+    p.add_argument("--phi-normal", type=float, help=f"normal edge-stopping phi_n (default {DEFAULT_PHI_NORMAL}){phi}")
+    p.add_argument("--phi-position", type=float,
+                   help=f"position edge-stopping phi_x (default {DEFAULT_PHI_POSITION}){phi}")
+    p.add_argument("--color-decay", type=float,
                    help="phi_c at level i is phi_c * decay^i; finite and > 0 (default 0.5)")
-    p.add_argument("--sigma-luminance", type=float, default=4.0, help="SVGF sigma_l with --variance; finite and > 0")
+    p.add_argument("--sigma-luminance", type=float, help="SVGF sigma_l with --variance; finite and > 0 (default 4)")
     p.add_argument("--no-demodulate", action="store_true", help="ignore --albedo for demodulation")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...; default: cpu)")
-    p.add_argument("--backend", default="auto", choices=BACKENDS)
+    p.add_argument("--backend", choices=BACKENDS, help="default: auto")
     p.add_argument("--half", action="store_true", help="write the EXR as half floats")
     p.add_argument("--tonemap", default="aces", choices=("clamp", "reinhard", "aces"),
                    help="PNG tone mapping (default: aces)")
@@ -124,32 +130,68 @@ _OPTION_OF_KEY = {
 }
 
 
-def run(args: argparse.Namespace) -> int:
-    import torch
+def _settings_file(path: str) -> dict:
+    """The denoiser mapping of a ``--settings`` file: its ``denoise:`` block, or the file's
+    mapping when it has none."""
+    from torchpt.config import read_yaml_file
 
-    from torchpt.denoise.functional import NonFiniteInputWarning
-    from torchpt.denoise.settings import DenoiseSettings, denoise_image
-    from torchpt.io.images import write_image
-    from torchpt.tonemap import tonemap
+    data = read_yaml_file(path)
+    if "denoise" in data:
+        data = data["denoise"]
+        if data is None or data is True:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"--settings {path}: denoise: expected a mapping of denoiser settings")
+    return data
 
+
+def _settings(args: argparse.Namespace):
+    """DenoiseSettings from --settings and the options; errors name the option or the file."""
+    from torchpt.denoise.settings import DenoiseSettings
+
+    given = {k: getattr(args, k) for k in ("levels", "filter_size", "phi_color", "phi_normal", "phi_position",
+                                           "color_decay", "sigma_luminance", "backend")
+             if getattr(args, k) is not None}
+    if args.settings:
+        file_data = _settings_file(args.settings)
+        try:  # the file as written must be valid on its own
+            from_file = DenoiseSettings.from_mapping(file_data, "denoise")
+        except ConfigError as e:
+            raise ConfigError(f"--settings {args.settings}: {e}") from None
+        # The file says which inputs its phi's were chosen for: they must be given.
+        for key, option in (("demodulate_albedo", "--albedo"), ("use_variance", "--variance")):
+            given_input = getattr(args, option[2:]) is not None
+            if getattr(from_file, key) and not given_input and not (key == "demodulate_albedo" and args.no_demodulate):
+                raise ConfigError(f"--settings {args.settings}: {key} is true, so its settings were chosen "
+                                  f"for a filter that reads {option}: pass {option}"
+                                  + (" (or --no-demodulate)" if key == "demodulate_albedo" else ""))
+            if not getattr(from_file, key) and given_input:
+                _note(f"note: {option} is not used: --settings {args.settings} has {key}: false")
+        if "levels" in given or "filter_size" in given:  # one of them chooses the levels
+            file_data = {k: v for k, v in file_data.items() if k not in ("levels", "filter_size")}
+        merged = {**file_data, **given, "demodulate_albedo": from_file.demodulate_albedo and not args.no_demodulate,
+                  "use_variance": from_file.use_variance}
+    else:
+        merged = {**given, "demodulate_albedo": args.albedo is not None and not args.no_demodulate,
+                  "use_variance": args.variance is not None}
     try:
-        settings = DenoiseSettings(
-            levels=args.levels,
-            filter_size=args.filter_size,
-            phi_color=args.phi_color,
-            phi_normal=args.phi_normal,
-            phi_position=args.phi_position,
-            color_decay=args.color_decay,
-            demodulate_albedo=args.albedo is not None and not args.no_demodulate,
-            use_variance=args.variance is not None,
-            sigma_luminance=args.sigma_luminance,
-            backend=args.backend,
-        )
+        return DenoiseSettings.from_mapping(merged, "denoise")
     except ConfigError as e:
         msg = str(e)
         for key, opt in _OPTION_OF_KEY.items():
             msg = msg.replace(key, opt)
-        raise ConfigError(msg) from None
+        raise ConfigError(f"--settings {args.settings} with the options: {msg}" if args.settings else msg) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from torchpt.denoise.functional import NonFiniteInputWarning
+    from torchpt.denoise.settings import denoise_image
+    from torchpt.io.images import write_image
+    from torchpt.tonemap import tonemap
+
+    settings = _settings(args)
     # What is checked when the outputs are written is checked first, so that a bad
     # option fails before the work rather than with half of the outputs written.
     from torchpt.api import resolve_device
@@ -203,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     out = out.cpu().numpy()
     dt = time.perf_counter() - t0
-    meta = {f"torchpt:denoise:{k}": (v if v is not None else "none") for k, v in settings.to_dict().items()}
+    meta = settings.metadata()
     meta["torchpt:denoise:source"] = str(args.color)
     if color_encoding == "srgb":
         meta["torchpt:denoise:source_encoding"] = "srgb (decoded to linear)"

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -19,6 +21,7 @@ from torchpt.denoise.functional import (
     check_positive,
     levels_for_filter_size,
 )
+from torchpt.denoise.settings import PER_LEVEL_FIELDS, DenoiseSettings
 from torchpt.errors import ConfigError
 
 __all__ = ["ATrous"]
@@ -37,7 +40,8 @@ class ATrous(nn.Module):
     Args:
         levels / filter_size: as in :func:`atrous` (default 5 levels; at most
             :data:`~torchpt.denoise.functional.MAX_LEVELS` = 16 levels, filter_size at most 262141).
-        phi_color, phi_normal, phi_position, sigma_luminance: initial values (finite, > 0).
+        phi_color, phi_normal, phi_position, sigma_luminance: initial values (finite, > 0);
+            with ``per_level``, also a sequence of one value per level.
             In the filter each φ is clamped to [PHI_MIN, PHI_MAX] = [1e-20, 1e20], so an
             optimiser driving a log-φ far out cannot produce inf/0 scales (the gradient
             is then 0, as for any clamp).
@@ -56,11 +60,11 @@ class ATrous(nn.Module):
         levels: int | None = None,
         filter_size: int | None = None,
         *,
-        phi_color: float = DEFAULT_PHI_COLOR,
-        phi_normal: float = DEFAULT_PHI_NORMAL,
-        phi_position: float = DEFAULT_PHI_POSITION,
+        phi_color: float | Sequence[float] = DEFAULT_PHI_COLOR,
+        phi_normal: float | Sequence[float] = DEFAULT_PHI_NORMAL,
+        phi_position: float | Sequence[float] = DEFAULT_PHI_POSITION,
         color_decay: float = 0.5,
-        sigma_luminance: float = DEFAULT_SIGMA_LUMINANCE,
+        sigma_luminance: float | Sequence[float] = DEFAULT_SIGMA_LUMINANCE,
         per_level: bool = False,
         learnable: bool = True,
         albedo_eps: float = 1e-3,
@@ -82,9 +86,37 @@ class ATrous(nn.Module):
             ("phi_position", phi_position),
             ("sigma_luminance", sigma_luminance),
         ):
-            value = check_positive(name, value)
-            p = nn.Parameter(torch.full((max(n, 1),), math.log(value)), requires_grad=learnable)
-            self.register_parameter("log_" + name, p)
+            if isinstance(value, (list, tuple)):
+                if not per_level or len(value) != self.levels:
+                    raise ConfigError(f"{name}: a sequence gives one value per level, so it needs per_level=True "
+                                      f"and {self.levels} values; got {len(value)} with per_level={per_level}")
+                init = torch.tensor([math.log(check_positive(f"{name}[{i}]", v)) for i, v in enumerate(value)])
+            else:
+                init = torch.full((max(n, 1),), math.log(check_positive(name, value)))
+            self.register_parameter("log_" + name, nn.Parameter(init, requires_grad=learnable))
+        self.per_level = per_level
+
+    @classmethod
+    def from_settings(cls, settings: DenoiseSettings, *, per_level: bool = False, learnable: bool = True) -> "ATrous":
+        """A Module that starts from ``settings``' levels, φ's and colour decay (a scalar φ
+        is repeated per level with ``per_level``; per-level φ's need it)."""
+        phis = {}
+        for name in PER_LEVEL_FIELDS:
+            v = getattr(settings, name)
+            phis[name] = (list(v) if isinstance(v, tuple) else [v] * settings.levels) if per_level else v
+        return cls(settings.levels, color_decay=settings.color_decay, per_level=per_level, learnable=learnable,
+                   backend=settings.backend, **phis)
+
+    def to_settings(self, base: DenoiseSettings | None = None) -> DenoiseSettings:
+        """``base`` (default: :class:`DenoiseSettings`' defaults) with this Module's levels,
+        colour decay and current φ's (per-level ones as tuples), for a config file or
+        :func:`~torchpt.denoise.denoise_image`."""
+        values: dict[str, float | tuple[float, ...]] = {}
+        for name, t in self.phis().items():
+            v = [float(x) for x in t.detach().cpu().double()]
+            values[name] = tuple(v) if self.per_level else v[0]
+        return dataclasses.replace(base or DenoiseSettings(), levels=self.levels, filter_size=None,
+                                   color_decay=self.color_decay, **values)
 
     def phis(self) -> dict[str, torch.Tensor]:
         """Current φ's (positive, in [PHI_MIN, PHI_MAX]), each of shape (1,) or (L,).

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -40,6 +41,9 @@ class DenoiseSettings:
         phi_color: φ_c, colour edge-stopping (squared linear-colour distance). Default 4.0.
         phi_normal: φ_n, normal edge-stopping (squared unit-normal distance / s²). Default 0.1.
         phi_position: φ_x, position edge-stopping (squared world distance). Default 0.1.
+            Each φ (and ``sigma_luminance``) is one number, or a list of ``levels``
+            numbers, one per level (what ``torchpt train-denoiser`` learns with
+            ``per_level``); lists are stored as tuples.
         color_decay: φ_c,i = φ_c · color_decay^i. Default 0.5.
             The φ's, color_decay and sigma_luminance must be finite and > 0; the filter
             clamps each φ (φ_c,i after the decay) to [1e-20, 1e20] (see
@@ -53,18 +57,25 @@ class DenoiseSettings:
 
     levels: int | None = None
     filter_size: int | None = None
-    phi_color: float = DEFAULT_PHI_COLOR
-    phi_normal: float = DEFAULT_PHI_NORMAL
-    phi_position: float = DEFAULT_PHI_POSITION
+    phi_color: float | tuple[float, ...] = DEFAULT_PHI_COLOR
+    phi_normal: float | tuple[float, ...] = DEFAULT_PHI_NORMAL
+    phi_position: float | tuple[float, ...] = DEFAULT_PHI_POSITION
     color_decay: float = 0.5
     demodulate_albedo: bool = True
     use_variance: bool = False
-    sigma_luminance: float = DEFAULT_SIGMA_LUMINANCE
+    sigma_luminance: float | tuple[float, ...] = DEFAULT_SIGMA_LUMINANCE
     backend: str = "auto"
 
     def __post_init__(self) -> None:
-        for name in ("phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance"):
-            check_positive(f"denoise.{name}", getattr(self, name))
+        check_positive("denoise.color_decay", self.color_decay)
+        for name in PER_LEVEL_FIELDS:
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple)):
+                # frozen: a tuple keeps the settings hashable and comparable
+                object.__setattr__(self, name, tuple(check_positive(f"denoise.{name}[{i}]", v)
+                                                     for i, v in enumerate(value)))
+            else:
+                check_positive(f"denoise.{name}", value)
         for name in ("demodulate_albedo", "use_variance"):
             # Any other value would be read by its truth: the string "no" would switch it on.
             if not isinstance(getattr(self, name), bool):
@@ -91,17 +102,34 @@ class DenoiseSettings:
             check_levels(self.levels, "denoise.levels")
         if self.backend not in BACKENDS:
             raise ConfigError(f"denoise.backend must be one of {BACKENDS}, got {self.backend!r}")
+        for name in PER_LEVEL_FIELDS:
+            value = getattr(self, name)
+            if isinstance(value, tuple) and len(value) != self.levels:
+                raise ConfigError(f"denoise.{name}: a list of per-level values must have one per level "
+                                  f"({self.levels}), got {len(value)}")
+
+    @classmethod
+    def from_mapping(cls, data: dict[str, Any] | None, where: str = "denoise") -> "DenoiseSettings":
+        """Settings from a config mapping (None: the defaults), with strict keys; booleans
+        also take yes/no/on/off. A ConfigError names ``where`` and the key."""
+        from torchpt.config import coerce_bool
+
+        if data is not None and not isinstance(data, dict):
+            raise ConfigError(f"{where}: expected a mapping of denoiser settings, got {type(data).__name__}")
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data or {}) - fields)
+        if unknown:
+            raise ConfigError(f"unknown {where} key(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+        data = dict(data or {})
+        for key in ("demodulate_albedo", "use_variance"):
+            if key in data:
+                data[key] = coerce_bool(data[key], f"{where}.{key}")
+        return cls(**data)
 
     def to_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for :func:`atrous` (albedo/variance are passed separately)."""
-        kw: dict[str, Any] = {
-            "phi_color": float(self.phi_color),
-            "phi_normal": float(self.phi_normal),
-            "phi_position": float(self.phi_position),
-            "color_decay": float(self.color_decay),
-            "sigma_luminance": float(self.sigma_luminance),
-            "backend": self.backend,
-        }
+        kw: dict[str, Any] = {name: _phi_arg(getattr(self, name)) for name in PER_LEVEL_FIELDS}
+        kw.update(color_decay=float(self.color_decay), backend=self.backend)
         if self.filter_size is not None:
             kw["filter_size"] = self.filter_size
         else:
@@ -109,7 +137,28 @@ class DenoiseSettings:
         return kw
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The fields as plain values (per-level φ's as lists), as a config file holds them."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    def metadata(self, prefix: str = "torchpt:denoise:") -> dict[str, int | float | str]:
+        """The fields as image-header attributes (numbers or text; None as "none")."""
+        def value(v: Any) -> int | float | str:
+            if v is None:
+                return "none"
+            if isinstance(v, list):
+                return ",".join(f"{x:.9g}" for x in v)
+            return v if isinstance(v, (int, float, str)) else str(v)
+
+        return {prefix + k: value(v) for k, v in self.to_dict().items()}
+
+
+# The settings that may hold one value per level.
+PER_LEVEL_FIELDS = ("phi_color", "phi_normal", "phi_position", "sigma_luminance")
+
+
+def _phi_arg(value: float | tuple[float, ...]) -> float | torch.Tensor:
+    """A φ as :func:`atrous` takes it: a float, or a (levels,) float64 tensor."""
+    return torch.tensor(value, dtype=torch.float64) if isinstance(value, tuple) else float(value)
 
 
 def _to_bchw(name: str, a, device, h: int | None, w: int | None) -> torch.Tensor:
