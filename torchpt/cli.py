@@ -1,4 +1,4 @@
-"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``scenes``.
+"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``train-denoiser``, ``scenes``.
 
 Errors a user can cause (bad scene, bad option, missing file) print one line and
 exit with status 2; they never show a traceback.
@@ -248,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     from torchpt.bench.cli import add_parser as add_bench_parser
 
     add_bench_parser(sub)
+    from torchpt.training.cli import add_parser as add_train_parser
+
+    add_train_parser(sub)
     sub.add_parser("scenes", help="list the built-in scenes")
     parser.commands = tuple(sub.choices)  # for main(): a first word that is no command means render
     return parser
@@ -341,6 +344,10 @@ def _run(parser, args) -> int:
             from torchpt.bench.cli import run as run_bench
 
             return run_bench(args)
+        if args.command == "train-denoiser":
+            from torchpt.training.cli import run as run_train
+
+            return run_train(args)
     except TorchptError as e:
         print(f"torchpt: error: {e}", file=sys.stderr)
         return 2

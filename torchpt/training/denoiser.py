@@ -1,0 +1,542 @@
+"""Learn the À-Trous denoiser's φ's from the tracer's own renders (``torchpt train-denoiser``).
+
+A job (``configs/train/denoiser.yaml``; every key in :class:`TrainDenoiserConfig`):
+
+1. renders every training and validation scene ``data.inputs_per_scene`` times at
+   ``data.input_spp`` (one seed each): colour, variance and the first-hit G-buffer,
+   exactly as ``torchpt render --denoise`` hands them to the denoiser
+   (:func:`torchpt.api.denoise_inputs`); and once at ``data.reference_spp``, cached by a
+   content hash of the scene and settings like the benchmark's references;
+2. fits the log-φ's of :class:`~torchpt.denoise.ATrous` (one set, or one per level)
+   with Adam on random crops of the training renders, minimising relMSE (or SMAPE, or
+   L1) against the reference;
+3. scores the noisy input, the starting settings and the learned ones on every scene,
+   whole images: relMSE on linear HDR, PSNR and SSIM on tone-mapped sRGB;
+4. writes to ``out``: ``denoise.yaml`` (a render config holding only the learned
+   ``denoise:`` block, so ``torchpt render --config denoise.yaml`` uses it and the block
+   pastes into any config; ``torchpt denoise --settings denoise.yaml`` reads it too),
+   ``metrics.json``, ``comparison.png`` (noisy | start | learned | reference, first
+   validation scene) and ``checkpoint.pt``.
+
+The checkpoint holds the Module, the optimiser, the crop generator's state, the step
+and the loss history. It is written atomically every ``train.checkpoint_every`` steps,
+at the end and when the job is interrupted (Ctrl-C); ``--resume`` continues it and
+reaches the φ's an uninterrupted run reaches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from torchpt.config import apply_mapping, apply_override, read_yaml_file
+from torchpt.errors import ConfigError
+
+__all__ = ["TrainData", "TrainSchedule", "TrainDenoiserConfig", "Example", "TrainResult", "LOSSES",
+           "load_train_config", "validate_train_config", "build_examples", "train_denoiser"]
+
+CHECKPOINT_FORMAT = "torchpt-train-denoiser"
+CHECKPOINT_VERSION = 1
+RELMSE_EPS = 1e-2  # as the benchmark's relMSE: mean((x - ref)^2 / (ref^2 + eps))
+
+
+@dataclass
+class TrainData:
+    """What the denoiser learns from.
+
+    scenes / validation: built-in names or scene files (validation scenes are only
+    scored, never trained on: how well the φ's carry over to a scene they never saw).
+    resolution: [W, H] or "WxH" for every scene (None: each scene's own).
+    input_spp, inputs_per_scene: the noisy renders, seeds ``seed`` … ``seed + n − 1``.
+    reference_spp: the converged target (NEE), cached under ``cache`` (None:
+    ``<out>/cache``). integrator: of the noisy renders ('nee' | 'naive').
+    max_depth: None = each scene's DEPTH.
+    """
+
+    scenes: list[str] = field(default_factory=lambda: ["cornell-spheres"])
+    validation: list[str] = field(default_factory=lambda: ["cornell"])
+    resolution: tuple[int, int] | None = (128, 128)
+    input_spp: int = 4
+    inputs_per_scene: int = 4
+    reference_spp: int = 1024
+    integrator: str = "nee"
+    max_depth: int | None = None
+    seed: int = 1
+    cache: str | None = None
+
+
+@dataclass
+class TrainSchedule:
+    """How the φ's are fitted.
+
+    steps: optimiser steps in all (a resumed job runs up to this many). lr: Adam's
+    learning rate on the log-φ's. loss: 'relmse' | 'smape' | 'l1', on linear HDR.
+    crop: the side of the square crops a step takes (None: whole images, every
+    training render each step, and ``batch`` is unused). batch: crops per step.
+    per_level: one φ set per level rather than one for all. checkpoint_every,
+    log_every: in steps. seed: of the crop choice.
+    """
+
+    steps: int = 200
+    lr: float = 0.05
+    loss: str = "relmse"
+    crop: int | None = 64
+    batch: int = 4
+    per_level: bool = True
+    checkpoint_every: int = 50
+    log_every: int = 10
+    seed: int = 0
+
+
+@dataclass
+class TrainDenoiserConfig:
+    """A training job, as in ``configs/train/denoiser.yaml``. ``denoise``: the starting
+    settings (keys of :class:`~torchpt.denoise.DenoiseSettings`; None: the defaults);
+    their ``demodulate_albedo`` and ``use_variance`` choose the inputs the filter gets."""
+
+    device: str = "auto"
+    out: str = "out/train-denoiser"
+    data: TrainData = field(default_factory=TrainData)
+    train: TrainSchedule = field(default_factory=TrainSchedule)
+    denoise: dict[str, Any] | None = None
+
+    @property
+    def cache_dir(self) -> Path:
+        return Path(self.data.cache) if self.data.cache else Path(self.out) / "cache"
+
+
+def _loss_relmse(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    return ((x - ref) ** 2 / (ref * ref + RELMSE_EPS)).mean()
+
+
+def _loss_smape(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    return ((x - ref).abs() / (x.abs() + ref.abs() + RELMSE_EPS)).mean()
+
+
+def _loss_l1(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    return (x - ref).abs().mean()
+
+
+LOSSES: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
+    "relmse": _loss_relmse, "smape": _loss_smape, "l1": _loss_l1}
+
+
+# ---------------------------------------------------------------------------- config
+def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
+    """Check every value; a ConfigError names the key. Returns ``cfg``."""
+    from torchpt.api import denoise_settings
+
+    d, t = cfg.data, cfg.train
+    for key in ("scenes", "validation"):
+        names = getattr(d, key)
+        if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+            raise ConfigError(f"data.{key}: expected a list of scene names or files, got {names!r}")
+    if not d.scenes:
+        raise ConfigError("data.scenes: needs at least one scene to train on")
+    for key in ("input_spp", "inputs_per_scene", "reference_spp"):
+        if getattr(d, key) < 1:
+            raise ConfigError(f"data.{key}: must be at least 1, got {getattr(d, key)}")
+    if d.reference_spp <= d.input_spp:
+        raise ConfigError(f"data.reference_spp ({d.reference_spp}) must exceed data.input_spp ({d.input_spp}): "
+                          "the reference is the converged image the filter learns to reach")
+    if d.integrator not in ("nee", "naive"):
+        raise ConfigError(f"data.integrator: expected nee or naive, got {d.integrator!r}")
+    if d.max_depth is not None and d.max_depth < 1:
+        raise ConfigError(f"data.max_depth: must be at least 1 (or null), got {d.max_depth}")
+    for key in ("out", "device"):
+        if not isinstance(getattr(cfg, key), str) or not getattr(cfg, key):
+            raise ConfigError(f"{key}: expected a non-empty string, got {getattr(cfg, key)!r}")
+    if d.cache is not None and (not isinstance(d.cache, str) or not d.cache):
+        raise ConfigError(f"data.cache: expected a folder name or null, got {d.cache!r}")
+    if t.steps < 0:
+        raise ConfigError(f"train.steps: must be 0 or more, got {t.steps}")
+    if not (math.isfinite(t.lr) and t.lr > 0):
+        raise ConfigError(f"train.lr: must be a positive finite number, got {t.lr}")
+    if t.loss not in LOSSES:
+        raise ConfigError(f"train.loss: expected one of {', '.join(LOSSES)}, got {t.loss!r}")
+    if t.crop is not None and t.crop < 4:
+        raise ConfigError(f"train.crop: must be at least 4 pixels (or null for whole images), got {t.crop}")
+    for key in ("batch", "checkpoint_every", "log_every"):
+        if getattr(t, key) < 1:
+            raise ConfigError(f"train.{key}: must be at least 1, got {getattr(t, key)}")
+    denoise_settings(cfg.denoise)  # strict keys and values, before any rendering
+    return cfg
+
+
+def load_train_config(path: str | Path | None = None, overrides: list[str] = ()) -> TrainDenoiserConfig:
+    """The job in ``path`` (None: the defaults) with ``key=value`` overrides applied."""
+    cfg = TrainDenoiserConfig()
+    if path is not None:
+        try:
+            apply_mapping(cfg, read_yaml_file(path))
+        except ConfigError as e:
+            msg = str(e)
+            raise ConfigError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
+    for assignment in overrides:
+        apply_override(cfg, assignment)
+    try:
+        return validate_train_config(cfg)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}" if path is not None else str(e)) from None
+
+
+def config_dict(cfg: TrainDenoiserConfig) -> dict[str, Any]:
+    d = dataclasses.asdict(cfg)
+    if d["data"]["resolution"] is not None:
+        d["data"]["resolution"] = list(d["data"]["resolution"])
+    return d
+
+
+# Settings a resumed job may change: they do not alter the φ's a step reaches.
+_RESUMABLE = {("train", "steps"), ("train", "checkpoint_every"), ("train", "log_every"), ("device",), ("out",),
+              ("data", "cache")}
+
+
+def _differences(a: dict[str, Any], b: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[str]:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        path = prefix + (key,)
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict) and path != ("denoise",):
+            out += _differences(va, vb, path)
+        elif va != vb and path not in _RESUMABLE:
+            out.append(f"{'.'.join(path)}: {va!r} in the checkpoint, {vb!r} now")
+    return out
+
+
+# ---------------------------------------------------------------------------- data
+@dataclass
+class Example:
+    """One noisy render of a scene and its reference, as the denoiser takes them.
+
+    color, normal, position, albedo, reference: (1, 3, H, W); variance (1, 1, H, W),
+    all float32 on the training device.
+    """
+
+    scene: str
+    seed: int
+    color: torch.Tensor
+    normal: torch.Tensor
+    position: torch.Tensor
+    albedo: torch.Tensor
+    variance: torch.Tensor
+    reference: torch.Tensor
+
+    def crop(self, y: int, x: int, size: int) -> "Example":
+        sl = (slice(None), slice(None), slice(y, y + size), slice(x, x + size))
+        return dataclasses.replace(self, **{k: getattr(self, k)[sl] for k in _IMAGES})
+
+
+_IMAGES = ("color", "normal", "position", "albedo", "variance", "reference")
+
+
+def _bchw(img: torch.Tensor, device: torch.device) -> torch.Tensor:
+    return img.detach().float().permute(2, 0, 1)[None].contiguous().to(device)
+
+
+def build_examples(cfg: TrainDenoiserConfig, names: list[str], device: torch.device,
+                   log: Callable[[str], None] = print) -> list[Example]:
+    """Render (or read from the cache) every scene of ``names``: ``inputs_per_scene``
+    :class:`Example` s each. Raises KeyboardInterrupt if a render was interrupted (an
+    interrupted reference is not cached)."""
+    from torchpt.api import denoise_inputs, render
+    from torchpt.bench.error import ReferenceSpec, prepare_scene, reference_image
+    from torchpt.config import RenderSettings
+
+    d = cfg.data
+    spec = ReferenceSpec(spp=d.reference_spp, integrator="nee", cache=str(cfg.cache_dir))
+    settings = RenderSettings(integrator=d.integrator, max_depth=d.max_depth)
+    examples = []
+    for name in names:
+        scene = prepare_scene(name, d.resolution)
+        ref, meta = reference_image(scene, spec, device, max_depth=d.max_depth, log=log)
+        if not meta["cache_hit"]:
+            log(f"  reference {scene.name}: {d.reference_spp} spp in {meta['seconds']:.1f} s")
+        reference = _bchw(ref, device)
+        for i in range(d.inputs_per_scene):
+            res = render(scene, spp=d.input_spp, seed=d.seed + i, device=device, settings=settings)
+            if res.interrupted:
+                raise KeyboardInterrupt
+            inp = {k: _bchw(v, device) for k, v in denoise_inputs(res).items()}
+            examples.append(Example(scene=scene.name, seed=d.seed + i, reference=reference, **inp))
+    return examples
+
+
+# ---------------------------------------------------------------------------- the fit
+@dataclass
+class TrainResult:
+    """What a job did: the learned settings, scores per scene, loss per step, files."""
+
+    settings: Any                      # DenoiseSettings
+    start: Any                         # DenoiseSettings it started from
+    scores: dict[str, dict[str, Any]]  # scene -> role, noisy / start / learned metrics
+    history: list[float]
+    step: int
+    interrupted: bool
+    files: list[Path]
+    seconds: dict[str, float]
+
+
+def _filter(model, ex: Example, settings) -> torch.Tensor:
+    return model(ex.color, ex.normal, ex.position,
+                 albedo=ex.albedo if settings.demodulate_albedo else None,
+                 variance=ex.variance if settings.use_variance else None)
+
+
+def _stack(examples: list[Example]) -> list[Example]:
+    """Examples of one size stacked along B, so that a step filters each size once."""
+    groups: dict[tuple[int, int], list[Example]] = {}
+    for ex in examples:
+        groups.setdefault(tuple(ex.color.shape[-2:]), []).append(ex)
+    return [dataclasses.replace(g[0], **{k: torch.cat([getattr(e, k) for e in g]) for k in _IMAGES})
+            for g in groups.values()]
+
+
+def _draw_batch(train_ex: list[Example], t: TrainSchedule, gen: torch.Generator) -> list[Example]:
+    if t.crop is None:
+        return _stack(train_ex)
+    picks = torch.randint(len(train_ex), (t.batch,), generator=gen).tolist()
+    crops = []
+    for i in picks:
+        ex = train_ex[i]
+        h, w = ex.color.shape[-2:]
+        y = int(torch.randint(h - t.crop + 1, (1,), generator=gen))
+        x = int(torch.randint(w - t.crop + 1, (1,), generator=gen))
+        crops.append(ex.crop(y, x, t.crop))
+    return _stack(crops)
+
+
+def _score(model, examples: list[Example], settings) -> dict[str, dict[str, float]]:
+    """Per scene: noisy / filtered relMSE, PSNR and SSIM, means over its renders."""
+    from torchpt.bench.error import metrics
+
+    per: dict[str, dict[str, list[float]]] = {}
+    with torch.no_grad():
+        for ex in examples:
+            ref = ex.reference[0].permute(1, 2, 0)
+            out = {"noisy": ex.color[0].permute(1, 2, 0)}
+            if model is not None:
+                out["filtered"] = _filter(model, ex, settings)[0].permute(1, 2, 0)
+            for kind, img in out.items():
+                for m, v in metrics(img, ref, use_flip=False).items():
+                    if v is not None:
+                        per.setdefault(ex.scene, {}).setdefault(f"{kind}_{m}", []).append(v)
+    return {s: {k: float(np.mean(v)) for k, v in d.items()} for s, d in per.items()}
+
+
+def _checkpoint_path(cfg: TrainDenoiserConfig) -> Path:
+    return Path(cfg.out) / "checkpoint.pt"
+
+
+def _save_checkpoint(cfg, model, opt, gen, step: int, history: list[float]) -> Path:
+    from torchpt.io.atomic import atomic_path
+
+    path = _checkpoint_path(cfg)
+    state = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "step": step,
+             "model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+             "history": list(history), "config": config_dict(cfg)}
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    return path
+
+
+def _load_checkpoint(cfg: TrainDenoiserConfig) -> dict[str, Any]:
+    path = _checkpoint_path(cfg)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
+        raise ConfigError(f"{path}: not a readable torchpt training checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ConfigError(f"{path}: not a torchpt train-denoiser checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(f"{path}: checkpoint version {state.get('version')!r}; this torchpt reads "
+                          f"version {CHECKPOINT_VERSION}")
+    diffs = _differences(state["config"], config_dict(cfg))
+    if diffs:
+        raise ConfigError(f"{path}: was made with other settings, so resuming would not continue it: "
+                          + "; ".join(diffs) + " (start over with --fresh, or use another out folder)")
+    return state
+
+
+def _as_written(learned, start):
+    """The learned settings as ``denoise.yaml`` holds them: φ's to 6 significant digits
+    (far below what changes an image), and σ_l as it started unless the variance guide
+    is on (without it σ_l gets no gradient, so its per-level copies say nothing)."""
+    def short(v):
+        return tuple(float(f"{x:.6g}") for x in v) if isinstance(v, tuple) else float(f"{v:.6g}")
+
+    values = {k: short(getattr(learned, k)) for k in ("phi_color", "phi_normal", "phi_position", "sigma_luminance")}
+    if not start.use_variance:
+        values["sigma_luminance"] = start.sigma_luminance
+    return dataclasses.replace(learned, **values)
+
+
+def _phi_summary(settings) -> str:
+    def mean(v):
+        return float(np.exp(np.mean(np.log(v)))) if isinstance(v, tuple) else float(v)
+
+    return "  ".join(f"{k.removeprefix('phi_').removeprefix('sigma_')} {mean(getattr(settings, k)):.3g}"
+                     for k in ("phi_color", "phi_normal", "phi_position"))
+
+
+def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: bool = False,
+                   log: Callable[[str], None] = print,
+                   on_step: Callable[[int], None] | None = None) -> TrainResult:
+    """Run the job ``cfg`` (see the module docstring); returns what it did.
+
+    An existing checkpoint in ``cfg.out`` is continued with ``resume``, replaced with
+    ``fresh``, and otherwise a ConfigError (a finished job is not overwritten by
+    accident). A KeyboardInterrupt while training saves the checkpoint and the outputs
+    and returns with ``interrupted=True``; while rendering the data it propagates (the
+    references finished so far stay cached). ``on_step(step)`` is called after each step.
+    """
+    from torchpt.api import denoise_settings, resolve_device
+    from torchpt.denoise import ATrous
+    from torchpt.io.images import prepare_output_folder
+
+    validate_train_config(cfg)
+    ckpt = _checkpoint_path(cfg)
+    if ckpt.exists() and not (resume or fresh):
+        raise ConfigError(f"{ckpt}: a training checkpoint is already there; pass --resume to continue it "
+                          "or --fresh to start over (it is replaced at the first checkpoint)")
+    state = _load_checkpoint(cfg) if (resume and ckpt.exists()) else None
+    if resume and state is None:
+        log(f"torchpt: no checkpoint at {ckpt}: starting from step 0")
+    prepare_output_folder(cfg.out, "out")
+    device = resolve_device(cfg.device)
+    start = denoise_settings(cfg.denoise)
+    t = cfg.train
+
+    t0 = time.perf_counter()
+    log(f"torchpt: rendering {len(cfg.data.scenes) + len(cfg.data.validation)} scene(s), "
+        f"{cfg.data.inputs_per_scene} x {cfg.data.input_spp} spp each, on {device}")
+    train_ex = build_examples(cfg, cfg.data.scenes, device, log)
+    val_ex = build_examples(cfg, cfg.data.validation, device, log)
+    if t.crop is not None:
+        small = [e for e in train_ex if min(e.color.shape[-2:]) < t.crop]
+        if small:
+            h, w = small[0].color.shape[-2:]
+            raise ConfigError(f"train.crop: {t.crop} pixels is larger than scene {small[0].scene} ({w}x{h}); "
+                              "lower it or raise data.resolution")
+    data_s = time.perf_counter() - t0
+
+    model = ATrous.from_settings(start, per_level=t.per_level).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=t.lr)
+    gen = torch.Generator().manual_seed(t.seed)
+    history: list[float] = []
+    step = 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        gen.set_state(state["generator"])
+        history, step = list(state["history"]), int(state["step"])
+        log(f"torchpt: resuming {ckpt} at step {step}")
+    loss_fn = LOSSES[t.loss]
+
+    t1 = time.perf_counter()
+    interrupted = False
+    try:
+        while step < t.steps:
+            batch = _draw_batch(train_ex, t, gen)
+            n = sum(b.color.shape[0] for b in batch)
+            loss = sum(loss_fn(_filter(model, b, start), b.reference) * (b.color.shape[0] / n) for b in batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            history.append(float(loss.detach()))
+            if step % t.log_every == 0 or step == t.steps:
+                log(f"step {step:5d}/{t.steps}  {t.loss} {history[-1]:.5g}  "
+                    f"{_phi_summary(model.to_settings(start))}  {time.perf_counter() - t1:.1f} s")
+            if step % t.checkpoint_every == 0:
+                _save_checkpoint(cfg, model, opt, gen, step, history)
+            if on_step is not None:
+                on_step(step)
+    except KeyboardInterrupt:
+        interrupted = True
+        log(f"torchpt: interrupted at step {step}/{t.steps}; saving the checkpoint and the outputs")
+    train_s = time.perf_counter() - t1
+    files = [_save_checkpoint(cfg, model, opt, gen, step, history)]
+
+    learned = _as_written(model.to_settings(start), start)
+    # Scored as written, so that the file's settings give the figures reported.
+    learned_model = ATrous.from_settings(learned, per_level=t.per_level).to(device)
+    start_model = ATrous.from_settings(start).to(device)
+    scores: dict[str, dict[str, Any]] = {}
+    for role, exs in (("train", train_ex), ("validation", val_ex)):
+        s_noisy = _score(None, exs, start)
+        s_start = _score(start_model, exs, start)
+        s_learned = _score(learned_model, exs, start)
+        for scene in s_noisy:
+            scores[scene] = {"role": role,
+                             "noisy": {k.removeprefix("noisy_"): v for k, v in s_noisy[scene].items()},
+                             "start": {k.removeprefix("filtered_"): v for k, v in s_start[scene].items()
+                                       if k.startswith("filtered_")},
+                             "learned": {k.removeprefix("filtered_"): v for k, v in s_learned[scene].items()
+                                         if k.startswith("filtered_")}}
+    result = TrainResult(settings=learned, start=start, scores=scores, history=history, step=step,
+                         interrupted=interrupted, files=files,
+                         seconds={"data": data_s, "train": train_s})
+    result.files += _write_outputs(cfg, result, start_model, learned_model, val_ex or train_ex, device)
+    return result
+
+
+# ---------------------------------------------------------------------------- outputs
+def _write_outputs(cfg, result: TrainResult, start_model, model, shown: list[Example], device) -> list[Path]:
+    import yaml
+
+    from torchpt.bench.error import machine_info
+    from torchpt.io.atomic import write_text_atomic
+    from torchpt.io.images import write_image
+    from torchpt.tonemap import tonemap
+
+    out = Path(cfg.out)
+    when = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    val = [s for s, v in result.scores.items() if v["role"] == "validation"] or list(result.scores)
+    first = result.scores[val[0]]
+    d = cfg.data
+    header = (f"# Learned by `torchpt train-denoiser` on {when}: {result.step} of {cfg.train.steps} steps "
+              f"on {', '.join(d.scenes)}\n# ({d.input_spp} spp {d.integrator} renders against {d.reference_spp} spp"
+              f"{'' if d.resolution is None else f', {d.resolution[0]}x{d.resolution[1]}'}). relMSE on {val[0]}: "
+              f"noisy {first['noisy']['relmse']:.4g}, start {first['start']['relmse']:.4g}, "
+              f"learned {first['learned']['relmse']:.4g}.\n"
+              "# `torchpt render --config THIS_FILE` renders with these settings; the denoise: block pastes\n"
+              "# into any render config, and `torchpt denoise --settings THIS_FILE` reads it.\n")
+    settings = {k: v for k, v in result.settings.to_dict().items() if v is not None}
+    files = [write_text_atomic(out / "denoise.yaml", header + yaml.safe_dump({"denoise": settings}, sort_keys=False,
+                                                                             default_flow_style=None))]
+    doc = {"date": when, "machine": machine_info(device), "config": config_dict(cfg), "step": result.step,
+           "interrupted": result.interrupted, "seconds": result.seconds,
+           "ms_per_step": (result.seconds["train"] * 1e3 / max(len(result.history), 1)),
+           "start": result.start.to_dict(), "learned": result.settings.to_dict(),
+           "scores": result.scores, "history": result.history}
+    files.append(write_text_atomic(out / "metrics.json", json.dumps(doc, indent=2) + "\n"))
+    ex = next(e for e in shown if e.scene == val[0])
+    with torch.no_grad():
+        panels = [ex.color, _filter(start_model, ex, result.start), _filter(model, ex, result.start), ex.reference]
+    gap = torch.ones(ex.color.shape[-2], 2, 3)
+    imgs = [tonemap(p[0].permute(1, 2, 0).float().cpu(), mode="clamp") for p in panels]
+    strip = torch.cat([x for img in imgs for x in (img, gap)][:-1], dim=1)
+    path = out / "comparison.png"
+    write_image(path, strip.numpy())
+    files.append(path)
+    return files
+
+
+def score_table(result: TrainResult) -> str:
+    """The per-scene scores as a fixed-width table (relMSE, PSNR in dB)."""
+    lines = [f"{'scene':24} {'role':10} {'relMSE noisy':>12} {'start':>10} {'learned':>10}   "
+             f"{'PSNR start':>10} {'learned':>8}"]
+    for scene, s in result.scores.items():
+        lines.append(f"{scene:24} {s['role']:10} {s['noisy']['relmse']:12.4g} {s['start']['relmse']:10.4g} "
+                     f"{s['learned']['relmse']:10.4g}   {s['start']['psnr']:10.2f} {s['learned']['psnr']:8.2f}")
+    return "\n".join(lines)
