@@ -13,7 +13,7 @@ from torchpt.api import denoise_settings
 from torchpt.cli import main
 from torchpt.config import load_render_config
 from torchpt.denoise import ATrous, DenoiseSettings, denoise_image
-from torchpt.errors import ConfigError
+from torchpt.errors import ConfigError, TorchptError
 from torchpt.training.denoiser import (
     TrainDenoiserConfig,
     build_examples,
@@ -153,3 +153,14 @@ def test_module_from_and_to_settings():
     assert ATrous.from_settings(DenoiseSettings(phi_color=3.0)).to_settings().phi_color == pytest.approx(3.0)
     with pytest.raises(ConfigError, match="per_level=True"):
         ATrous.from_settings(s)  # per-level values need a per-level Module
+
+
+def test_a_bad_scene_fails_before_any_render(tmp_path, cache, monkeypatch):
+    import torchpt.api as api
+
+    def no_render(*a, **k):
+        raise AssertionError("rendered before the scenes were checked")
+
+    monkeypatch.setattr(api, "render", no_render)
+    with pytest.raises(TorchptError, match="data.validation: unknown builtin scene 'no-such-scene'"):
+        train_denoiser(tiny(tmp_path, cache, "data.validation=[no-such-scene]"), log=quiet)

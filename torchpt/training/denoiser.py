@@ -42,7 +42,7 @@ from torchpt.config import apply_mapping, apply_override, read_yaml_file
 from torchpt.errors import ConfigError
 
 __all__ = ["TrainData", "TrainSchedule", "TrainDenoiserConfig", "Example", "TrainResult", "LOSSES",
-           "load_train_config", "validate_train_config", "build_examples", "train_denoiser"]
+           "load_train_config", "validate_train_config", "load_scenes", "build_examples", "train_denoiser"]
 
 CHECKPOINT_FORMAT = "torchpt-train-denoiser"
 CHECKPOINT_VERSION = 1
@@ -243,21 +243,38 @@ def _bchw(img: torch.Tensor, device: torch.device) -> torch.Tensor:
     return img.detach().float().permute(2, 0, 1)[None].contiguous().to(device)
 
 
-def build_examples(cfg: TrainDenoiserConfig, names: list[str], device: torch.device,
+def load_scenes(cfg: TrainDenoiserConfig, names: list[str], key: str = "data.scenes") -> list[Any]:
+    """The scenes of ``names`` (the config's ``key``) at ``data.resolution``; a bad name
+    or file fails here, before anything is rendered, with an error naming ``key``."""
+    from torchpt.bench.error import prepare_scene
+    from torchpt.errors import TorchptError
+
+    scenes = []
+    for name in names:
+        try:
+            scenes.append(prepare_scene(name, cfg.data.resolution))
+        except TorchptError as e:
+            raise type(e)(f"{key}: {e}") from None
+    return scenes
+
+
+def build_examples(cfg: TrainDenoiserConfig, scenes: list[Any], device: torch.device,
                    log: Callable[[str], None] = print) -> list[Example]:
-    """Render (or read from the cache) every scene of ``names``: ``inputs_per_scene``
-    :class:`Example` s each. Raises KeyboardInterrupt if a render was interrupted (an
-    interrupted reference is not cached)."""
+    """Render (or read from the cache) every scene of ``scenes`` (Scenes, or names for
+    :func:`load_scenes`): ``inputs_per_scene`` :class:`Example` s each. Raises
+    KeyboardInterrupt if a render was interrupted (an interrupted reference is not
+    cached)."""
     from torchpt.api import denoise_inputs, render
-    from torchpt.bench.error import ReferenceSpec, prepare_scene, reference_image
+    from torchpt.bench.error import ReferenceSpec, reference_image
     from torchpt.config import RenderSettings
 
     d = cfg.data
     spec = ReferenceSpec(spp=d.reference_spp, integrator="nee", cache=str(cfg.cache_dir))
     settings = RenderSettings(integrator=d.integrator, max_depth=d.max_depth)
     examples = []
-    for name in names:
-        scene = prepare_scene(name, d.resolution)
+    for scene in scenes:
+        if isinstance(scene, str):
+            scene = load_scenes(cfg, [scene])[0]
         ref, meta = reference_image(scene, spec, device, max_depth=d.max_depth, log=log)
         if not meta["cache_hit"]:
             log(f"  reference {scene.name}: {d.reference_spp} spp in {meta['seconds']:.1f} s")
@@ -419,8 +436,9 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
     t0 = time.perf_counter()
     log(f"torchpt: rendering {len(cfg.data.scenes) + len(cfg.data.validation)} scene(s), "
         f"{cfg.data.inputs_per_scene} x {cfg.data.input_spp} spp each, on {device}")
-    train_ex = build_examples(cfg, cfg.data.scenes, device, log)
-    val_ex = build_examples(cfg, cfg.data.validation, device, log)
+    train_scenes, val_scenes = load_scenes(cfg, cfg.data.scenes), load_scenes(cfg, cfg.data.validation, "data.validation")
+    train_ex = build_examples(cfg, train_scenes, device, log)
+    val_ex = build_examples(cfg, val_scenes, device, log)
     if t.crop is not None:
         small = [e for e in train_ex if min(e.color.shape[-2:]) < t.crop]
         if small:
