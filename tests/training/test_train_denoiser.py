@@ -108,10 +108,13 @@ def test_resume_refuses_other_settings(tmp_path, cache):
     ("denoise.phi_colour=2", "unknown denoise key(s) phi_colour"),
     ("denoise.phi_color=[1, 2]", "one per level (5), got 2"),
     ("train.bach=3", "unknown key 'train.bach'"),
+    ("denoise.phi_color=[1, 2, 3, 4, 5]", "set train.per_level: true"),
 ])
 def test_bad_values_name_the_key(tmp_path, cache, override, message):
+    if "per_level" in message:
+        override = [override, "train.per_level=false"]
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
-        tiny(tmp_path, cache, override)
+        tiny(tmp_path, cache, *([override] if isinstance(override, str) else override))
 
 
 def test_bad_config_file_names_the_file(tmp_path):
@@ -151,8 +154,9 @@ def test_module_from_and_to_settings():
     back = m.to_settings(s)
     assert back.phi_normal == pytest.approx((0.2,) * 3) and back.phi_color == pytest.approx((1.0, 2.0, 3.0))
     assert ATrous.from_settings(DenoiseSettings(phi_color=3.0)).to_settings().phi_color == pytest.approx(3.0)
+    assert ATrous.from_settings(s).per_level  # per-level values make a per-level Module
     with pytest.raises(ConfigError, match="per_level=True"):
-        ATrous.from_settings(s)  # per-level values need a per-level Module
+        ATrous.from_settings(s, per_level=False)
 
 
 def test_a_bad_scene_fails_before_any_render(tmp_path, cache, monkeypatch):

@@ -97,9 +97,13 @@ class ATrous(nn.Module):
         self.per_level = per_level
 
     @classmethod
-    def from_settings(cls, settings: DenoiseSettings, *, per_level: bool = False, learnable: bool = True) -> "ATrous":
+    def from_settings(cls, settings: DenoiseSettings, *, per_level: bool | None = None,
+                      learnable: bool = True) -> "ATrous":
         """A Module that starts from ``settings``' levels, φ's and colour decay (a scalar φ
-        is repeated per level with ``per_level``; per-level φ's need it)."""
+        is repeated per level with ``per_level``; per-level φ's need it). ``per_level``
+        None: per level if ``settings`` hold any per-level list."""
+        if per_level is None:
+            per_level = any(isinstance(getattr(settings, k), tuple) for k in PER_LEVEL_FIELDS)
         phis = {}
         for name in PER_LEVEL_FIELDS:
             v = getattr(settings, name)

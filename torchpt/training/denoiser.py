@@ -168,7 +168,12 @@ def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
     for key in ("batch", "checkpoint_every", "log_every"):
         if getattr(t, key) < 1:
             raise ConfigError(f"train.{key}: must be at least 1, got {getattr(t, key)}")
-    denoise_settings(cfg.denoise)  # strict keys and values, before any rendering
+    start = denoise_settings(cfg.denoise)  # strict keys and values, before any rendering
+    lists = [k for k in ("phi_color", "phi_normal", "phi_position", "sigma_luminance")
+             if isinstance(getattr(start, k), tuple)]
+    if lists and not t.per_level:
+        raise ConfigError(f"denoise.{lists[0]} holds one value per level, which only a per-level fit can start "
+                          "from: set train.per_level: true (or give one value)")
     return cfg
 
 
