@@ -50,9 +50,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = train_denoiser(cfg, resume=args.resume, fresh=args.fresh,
                                 log=lambda text: print(text, flush=True))
-    except KeyboardInterrupt:
-        print("torchpt: interrupted while rendering the training data; the finished references are cached "
-              f"in {cfg.cache_dir}, so a rerun continues from there", file=sys.stderr)
+    except KeyboardInterrupt:  # before the training loop (rendering the data) or after it (scoring)
+        print(f"torchpt: interrupted; the finished references stay cached in {cfg.cache_dir} and a checkpoint, "
+              "once written, in the output folder: rerun with --resume to go on from them", file=sys.stderr)
         return 130
     print(score_table(result))
     print(f"torchpt: {result.step} steps, {result.seconds['data']:.1f} s rendering, "
