@@ -425,6 +425,21 @@ class TestModule:
         assert m.log_sigma_luminance.grad.abs().sum() > 0
         assert var.grad is not None and var.grad.abs().sum() > 0
 
+    def test_zero_variance_regions_give_finite_gradients(self):
+        # A render's variance is exactly 0 wherever every sample agreed (a black border, an
+        # unlit wall at low spp): √0 must not turn into a NaN gradient for the φ's.
+        c, n, x = inputs(H=8, W=8)
+        var = torch.rand(1, 1, 8, 8) * 0.1
+        var[..., :4, :] = 0.0
+        c.requires_grad_(True)
+        m = ATrous(levels=3, per_level=True)
+        out = m(c, n, x, variance=var)
+        (out**2).sum().backward()
+        assert torch.isfinite(out).all() and torch.isfinite(c.grad).all()
+        for name in ("log_phi_normal", "log_phi_position", "log_sigma_luminance"):
+            g = getattr(m, name).grad
+            assert torch.isfinite(g).all() and g.abs().sum() > 0, name
+
     def test_log_phis_driven_far_out_stay_finite(self):
         # exp(±200) is 0 / inf in float32; the filter clamps φ, so output and gradients stay finite
         c, n, x = inputs(H=8, W=8)

@@ -605,7 +605,11 @@ def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step
     if var is None:
         c, _, _ = atrous_level(c, geom, tap_step, color_scale=torch.rsqrt(pc_i), mask=mask)
     else:
-        lis = 1.0 / (sl_i * torch.sqrt(_gauss3(var)) + 1e-6)
+        g = _gauss3(var)
+        # √0 has an infinite derivative, and a propagated variance of 0 has a zero one:
+        # their product would be a NaN gradient. The where makes it 0; values are unchanged.
+        pos = g > 0
+        lis = 1.0 / (sl_i * torch.where(pos, torch.sqrt(torch.where(pos, g, 1.0)), 0.0) + 1e-6)
         c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
     return c, var
 
