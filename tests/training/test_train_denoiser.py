@@ -168,3 +168,11 @@ def test_a_bad_scene_fails_before_any_render(tmp_path, cache, monkeypatch):
     monkeypatch.setattr(api, "render", no_render)
     with pytest.raises(TorchptError, match="data.validation: unknown builtin scene 'no-such-scene'"):
         train_denoiser(tiny(tmp_path, cache, "data.validation=[no-such-scene]"), log=quiet)
+
+
+def test_a_non_finite_gradient_stops_the_fit(tmp_path, cache, monkeypatch):
+    import torchpt.training.denoiser as D
+
+    monkeypatch.setitem(D.LOSSES, "relmse", lambda x, ref: (x - ref).mean() * float("nan"))
+    with pytest.raises(TorchptError, match="step 1: the relmse loss is nan"):
+        train_denoiser(tiny(tmp_path, cache, "train.steps=3"), log=quiet)

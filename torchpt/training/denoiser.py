@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from torchpt.config import apply_mapping, apply_override, read_yaml_file
-from torchpt.errors import ConfigError
+from torchpt.errors import ConfigError, TorchptError
 
 __all__ = ["TrainData", "TrainSchedule", "TrainDenoiserConfig", "Example", "TrainResult", "LOSSES",
            "load_train_config", "validate_train_config", "load_scenes", "build_examples", "train_denoiser"]
@@ -474,9 +474,16 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
             loss = sum(loss_fn(_filter(model, b, start), b.reference) * (b.color.shape[0] / n) for b in batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            value = float(loss.detach())
+            bad = [n for n, p in model.named_parameters() if p.grad is not None and not bool(torch.isfinite(p.grad).all())]
+            if not math.isfinite(value) or bad:
+                # Stop before the step spoils the φ's; the last checkpoint stays as it was.
+                raise TorchptError(f"step {step + 1}: the {t.loss} loss is {value} and the gradient of "
+                                   f"{', '.join(bad) or 'no parameter'} is not finite; the φ's were left at "
+                                   f"step {step} (lower train.lr, or report it: the filter should not do this)")
             opt.step()
             step += 1
-            history.append(float(loss.detach()))
+            history.append(value)
             if step % t.log_every == 0 or step == t.steps:
                 log(f"step {step:5d}/{t.steps}  {t.loss} {history[-1]:.5g}  "
                     f"{_phi_summary(model.to_settings(start))}  {time.perf_counter() - t1:.1f} s")
