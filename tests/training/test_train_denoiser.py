@@ -176,3 +176,8 @@ def test_a_non_finite_gradient_stops_the_fit(tmp_path, cache, monkeypatch):
     monkeypatch.setitem(D.LOSSES, "relmse", lambda x, ref: (x - ref).mean() * float("nan"))
     with pytest.raises(TorchptError, match="step 1: the relmse loss is nan"):
         train_denoiser(tiny(tmp_path, cache, "train.steps=3"), log=quiet)
+
+
+def test_a_scene_is_trained_on_or_held_out_not_both(tmp_path, cache):
+    with pytest.raises(ConfigError, match="'cornell' and 'cornell' are both the scene 'cornell'"):
+        train_denoiser(tiny(tmp_path, cache, "data.validation=[cornell]"), log=quiet)

@@ -442,6 +442,12 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
     log(f"torchpt: rendering {len(cfg.data.scenes) + len(cfg.data.validation)} scene(s), "
         f"{cfg.data.inputs_per_scene} x {cfg.data.input_spp} spp each, on {device}")
     train_scenes, val_scenes = load_scenes(cfg, cfg.data.scenes), load_scenes(cfg, cfg.data.validation, "data.validation")
+    seen: dict[str, str] = {}
+    for entry, scene in zip(cfg.data.scenes + cfg.data.validation, train_scenes + val_scenes):
+        if scene.name in seen:  # scores are kept by scene name, and a scene is trained on or held out
+            raise ConfigError(f"data.scenes / data.validation: {entry!r} and {seen[scene.name]!r} are both the "
+                              f"scene {scene.name!r}; list each scene once, in one of the two")
+        seen[scene.name] = entry
     train_ex = build_examples(cfg, train_scenes, device, log)
     val_ex = build_examples(cfg, val_scenes, device, log)
     if t.crop is not None:
