@@ -261,9 +261,9 @@ AOV_NAMES = ("albedo", "normal", "position", "depth", "material")
 
 
 def render_variance(result: RenderResult) -> torch.Tensor:
-    """(H, W, 1) float32 on the CPU: the variance of each pixel's mean, averaged over R,
-    G and B (the denoiser's variance guide)."""
-    return result.variance.detach().float().mean(-1, keepdim=True).cpu()
+    """(H, W, 1) float32 on the render's device: the variance of each pixel's mean,
+    averaged over R, G and B (the denoiser's variance guide)."""
+    return result.variance.detach().float().mean(-1, keepdim=True)
 
 
 def denoise_inputs(result: RenderResult) -> dict[str, torch.Tensor]:
@@ -273,7 +273,7 @@ def denoise_inputs(result: RenderResult) -> dict[str, torch.Tensor]:
     learns fit these inputs."""
     aov, color = result.aovs, result.color.detach()
     return {"color": color, "normal": aov["normal"], "position": aov["position"], "albedo": aov["albedo"],
-            "variance": render_variance(result).to(color.device)}
+            "variance": render_variance(result)}
 
 
 def check_output_name(name: str) -> str:
@@ -342,7 +342,7 @@ def save(result: RenderResult, out_dir: str | Path = "out", name: str | None = N
     if aovs:
         # What --denoise guides with, so that `torchpt denoise --variance` can be given it.
         path = out / f"{name}.variance.exr"
-        write_image(path, render_variance(result).numpy(), metadata=meta)
+        write_image(path, render_variance(result).cpu().numpy(), metadata=meta)
         written.append(path)
         for aov in AOV_NAMES:
             img = result.aovs[aov].detach().float().cpu()

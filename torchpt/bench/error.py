@@ -210,15 +210,16 @@ def denoise_image(result, params: dict[str, Any], dtype: torch.dtype | None = No
     atrous = get_atrous()
     if atrous is None:
         raise RuntimeError("torchpt.denoise.atrous is not available")
+    from torchpt.api import denoise_inputs
+
     params = dict(params)
+    inp = {k: _bchw(v) for k, v in denoise_inputs(result).items()}  # what render --denoise filters
     extra: dict[str, torch.Tensor] = {}
     if params.pop("use_albedo", False):
-        extra["albedo"] = _bchw(result.aovs["albedo"])
-    if params.pop("use_variance", False):  # luminance-ish variance of the pixel mean, B×1×H×W
-        extra["variance"] = _bchw(result.variance).mean(1, keepdim=True)
-    color = _bchw(result.color)
-    normal = _bchw(result.aovs["normal"])
-    position = _bchw(result.aovs["position"])
+        extra["albedo"] = inp["albedo"]
+    if params.pop("use_variance", False):
+        extra["variance"] = inp["variance"]
+    color, normal, position = inp["color"], inp["normal"], inp["position"]
     if dtype is not None:
         color, normal, position = color.to(dtype), normal.to(dtype), position.to(dtype)
         extra = {k: v.to(dtype) for k, v in extra.items()}
