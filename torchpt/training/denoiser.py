@@ -38,15 +38,15 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from torchpt.config import apply_mapping, apply_override, read_yaml_file
 from torchpt.errors import ConfigError, TorchptError
+from torchpt.training.jobs import LOSSES, check_loss, load_job, strip_png
 
-__all__ = ["TrainData", "TrainSchedule", "TrainDenoiserConfig", "Example", "TrainResult", "LOSSES",
+__all__ = ["TrainData", "TrainSchedule", "TrainDenoiserConfig", "Example", "TrainResult", "DENOISER_LOSSES",
            "load_train_config", "validate_train_config", "load_scenes", "build_examples", "train_denoiser"]
 
 CHECKPOINT_FORMAT = "torchpt-train-denoiser"
 CHECKPOINT_VERSION = 1
-RELMSE_EPS = 1e-2  # as the benchmark's relMSE: mean((x - ref)^2 / (ref^2 + eps))
+DENOISER_LOSSES = ("relmse", "smape", "l1")
 
 
 @dataclass
@@ -114,22 +114,6 @@ class TrainDenoiserConfig:
         return Path(self.data.cache) if self.data.cache else Path(self.out) / "cache"
 
 
-def _loss_relmse(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    return ((x - ref) ** 2 / (ref * ref + RELMSE_EPS)).mean()
-
-
-def _loss_smape(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    return ((x - ref).abs() / (x.abs() + ref.abs() + RELMSE_EPS)).mean()
-
-
-def _loss_l1(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    return (x - ref).abs().mean()
-
-
-LOSSES: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
-    "relmse": _loss_relmse, "smape": _loss_smape, "l1": _loss_l1}
-
-
 # ---------------------------------------------------------------------------- config
 def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
     """Check every value; a ConfigError names the key. Returns ``cfg``."""
@@ -161,8 +145,7 @@ def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
         raise ConfigError(f"train.steps: must be 0 or more, got {t.steps}")
     if not (math.isfinite(t.lr) and t.lr > 0):
         raise ConfigError(f"train.lr: must be a positive finite number, got {t.lr}")
-    if t.loss not in LOSSES:
-        raise ConfigError(f"train.loss: expected one of {', '.join(LOSSES)}, got {t.loss!r}")
+    check_loss(t.loss, "train.loss", DENOISER_LOSSES)
     if t.crop is not None and t.crop < 4:
         raise ConfigError(f"train.crop: must be at least 4 pixels (or null for whole images), got {t.crop}")
     for key in ("batch", "checkpoint_every", "log_every"):
@@ -179,19 +162,7 @@ def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
 
 def load_train_config(path: str | Path | None = None, overrides: list[str] = ()) -> TrainDenoiserConfig:
     """The job in ``path`` (None: the defaults) with ``key=value`` overrides applied."""
-    cfg = TrainDenoiserConfig()
-    if path is not None:
-        try:
-            apply_mapping(cfg, read_yaml_file(path))
-        except ConfigError as e:
-            msg = str(e)
-            raise ConfigError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
-    for assignment in overrides:
-        apply_override(cfg, assignment)
-    try:
-        return validate_train_config(cfg)
-    except ConfigError as e:
-        raise ConfigError(f"{path}: {e}" if path is not None else str(e)) from None
+    return load_job(TrainDenoiserConfig(), path, list(overrides), validate_train_config)
 
 
 def config_dict(cfg: TrainDenoiserConfig) -> dict[str, Any]:
@@ -532,9 +503,6 @@ def _write_outputs(cfg, result: TrainResult, start_model, model, shown: list[Exa
 
     from torchpt.bench.error import machine_info
     from torchpt.io.atomic import write_text_atomic
-    from torchpt.io.images import write_image
-    from torchpt.tonemap import tonemap
-
     out = Path(cfg.out)
     when = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     val = [s for s, v in result.scores.items() if v["role"] == "validation"] or list(result.scores)
@@ -559,12 +527,7 @@ def _write_outputs(cfg, result: TrainResult, start_model, model, shown: list[Exa
     ex = next(e for e in shown if e.scene == val[0])
     with torch.no_grad():
         panels = [ex.color, _filter(start_model, ex, result.start), _filter(model, ex, result.start), ex.reference]
-    gap = torch.ones(ex.color.shape[-2], 2, 3)
-    imgs = [tonemap(p[0].permute(1, 2, 0).float().cpu(), mode="clamp") for p in panels]
-    strip = torch.cat([x for img in imgs for x in (img, gap)][:-1], dim=1)
-    path = out / "comparison.png"
-    write_image(path, strip.numpy())
-    files.append(path)
+    files.append(strip_png(out / "comparison.png", [p[0].permute(1, 2, 0) for p in panels]))
     return files
 
 
