@@ -1,4 +1,4 @@
-"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``train-denoiser``, ``scenes``.
+"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``train-denoiser``, ``fit-materials``, ``scenes``.
 
 Errors a user can cause (bad scene, bad option, missing file) print one line and
 exit with status 2; they never show a traceback.
@@ -248,9 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     from torchpt.bench.cli import add_parser as add_bench_parser
 
     add_bench_parser(sub)
-    from torchpt.training.cli import add_parser as add_train_parser
+    from torchpt.training.cli import add_parsers as add_training_parsers
 
-    add_train_parser(sub)
+    add_training_parsers(sub)
     sub.add_parser("scenes", help="list the built-in scenes")
     parser.commands = tuple(sub.choices)  # for main(): a first word that is no command means render
     return parser
@@ -345,9 +345,13 @@ def _run(parser, args) -> int:
 
             return run_bench(args)
         if args.command == "train-denoiser":
-            from torchpt.training.cli import run as run_train
+            from torchpt.training.cli import run_train_denoiser
 
-            return run_train(args)
+            return run_train_denoiser(args)
+        if args.command == "fit-materials":
+            from torchpt.training.cli import run_fit_materials
+
+            return run_fit_materials(args)
     except TorchptError as e:
         print(f"torchpt: error: {e}", file=sys.stderr)
         return 2

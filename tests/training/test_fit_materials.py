@@ -1,0 +1,124 @@
+"""torchpt fit-materials: gradient descent through the tracer recovers a wall's colour,
+the pair loss is unbiased where the one-render loss is not, and bad jobs name the key."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from torchpt.cli import main
+from torchpt.errors import ConfigError
+from torchpt.io.images import write_image
+from torchpt.training.materials import PAIR_LOSSES, _render, _with_values, fit_materials, load_fit_config
+
+TINY = ["resolution=16x16", "device=cpu", "max_depth=3", "target.spp=256", "fit.spp=4", "fit.steps=40",
+        "fit.lr=0.08", "fit.log_every=100", "fit.preview_spp=8"]
+
+
+def tiny(tmp_path, *extra):
+    return load_fit_config(None, TINY + [f"out={tmp_path / 'fit'}", *extra])
+
+
+def quiet(_text):
+    pass
+
+
+def test_recovers_the_wall_colour(tmp_path):
+    res = fit_materials(tiny(tmp_path), log=quiet)
+    fitted = np.array(res.fitted[("red", "base_color")])
+    truth = np.array(res.truth[("red", "base_color")])
+    start = np.array(res.start[("red", "base_color")])
+    assert truth.tolist() == [0.25, 0.4, 0.8] and start.tolist() == [0.5, 0.5, 0.5]
+    assert np.abs(fitted - truth).max() < 0.06 < 0.3 <= np.abs(start - truth).max()
+    doc = json.loads((tmp_path / "fit" / "metrics.json").read_text())
+    assert doc["preview_relmse"]["fitted"] < doc["preview_relmse"]["start"]
+    assert len(doc["history"]) == 40 and doc["max_abs_error"]["red.base_color"]["fitted"] < 0.06
+    assert "materials:\n  red:\n    base_color: [" in (tmp_path / "fit" / "materials.yaml").read_text()
+
+
+def test_pair_loss_is_unbiased_where_one_render_is_not(tmp_path):
+    """At the true value the expected pair loss is 0; one render's squared error is its variance."""
+    cfg = tiny(tmp_path)
+    from torchpt.bench.error import prepare_scene
+
+    scene = prepare_scene("cornell", (8, 8))
+    ids = {"red": scene.materials.names.index("red")}
+    truth = {("red", "base_color"): torch.tensor([0.25, 0.4, 0.8])}
+    with torch.no_grad():
+        t = _render(_with_values(scene, truth, ids), 4096, 99, cfg, "cpu")
+        pairs, singles = [], []
+        for k in range(24):
+            x1 = _render(_with_values(scene, truth, ids), 2, 2 * k, cfg, "cpu")
+            x2 = _render(_with_values(scene, truth, ids), 2, 2 * k + 1, cfg, "cpu")
+            pairs.append(float(PAIR_LOSSES["relmse"](x1, x2, t)))
+            singles.append(float(((x1 - t) ** 2 / (t * t + 1e-2)).mean()))
+    pairs, singles = np.array(pairs), np.array(singles)
+    # The target's own noise (4096 spp) leaves ~1/1000 of one 2-spp render's error in the pair mean.
+    assert abs(pairs.mean()) < 3 * pairs.std(ddof=1) / np.sqrt(len(pairs)) + 2e-3 * singles.mean()
+    assert singles.mean() > 10 * abs(pairs.mean()) and singles.min() > 0
+
+
+def test_a_field_the_material_does_not_use_is_an_error(tmp_path):
+    with pytest.raises(ConfigError, match="fit.materials.red.roughness: has no effect on the image"):
+        fit_materials(tiny(tmp_path, "fit.materials={red: {base_color: 0.5, roughness: 0.5}}"), log=quiet)
+
+
+@pytest.mark.parametrize("override, message", [
+    (["target.materials={blue: {base_color: 0.5}}", "fit.materials={blue: {base_color: 0.3}}"],
+     "target.materials.blue: scene cornell has no material 'blue'; its materials: light, white, red"),
+    ("fit.materials={red: {colour: 0.5}}", "fit.materials.red.colour: unknown field"),
+    ("fit.materials={red: {base_color: [0.5, 2]}}", r"fit.materials.red.base_color: expected a number or \[r, g, b\] in \[0.0, 1.0\]"),
+    ("fit.materials={green: {base_color: 0.5}}", "target.materials.red.base_color: the target changes it but fit.materials does not fit it"),
+    ("fit.spp=1", "fit.spp: must be at least 2"),
+    ("fit.loss=huber", "fit.loss: expected one of relmse, l2, l1"),
+    ("fit.final_lr=0", r"fit.final_lr: must be in \(0, 1\]"),
+])
+def test_bad_jobs_name_the_key(tmp_path, override, message):
+    with pytest.raises(ConfigError, match=message):
+        fit_materials(tiny(tmp_path, *([override] if isinstance(override, str) else override)), log=quiet)
+
+
+def test_fits_an_image_file_and_checks_its_size(tmp_path):
+    cfg = tiny(tmp_path)
+    from torchpt.bench.error import prepare_scene
+
+    scene = prepare_scene("cornell", (16, 16))
+    ids = {"red": scene.materials.names.index("red")}
+    with torch.no_grad():
+        img = _render(_with_values(scene, {("red", "base_color"): torch.tensor([0.6, 0.3, 0.2])}, ids), 256, 5, cfg, "cpu")
+    write_image(tmp_path / "target.exr", img.numpy())
+    res = fit_materials(tiny(tmp_path, f"target.image={tmp_path / 'target.exr'}", "resolution=null"), log=quiet)
+    assert res.truth is None
+    assert np.abs(np.array(res.fitted[("red", "base_color")]) - [0.6, 0.3, 0.2]).max() < 0.08
+    with pytest.raises(ConfigError, match="is 16x16, but resolution is 8x8"):
+        fit_materials(tiny(tmp_path, f"target.image={tmp_path / 'target.exr'}", "resolution=8x8"), log=quiet)
+
+
+def test_interrupt_writes_the_values_reached(tmp_path):
+    def stop(step):
+        if step == 3:
+            raise KeyboardInterrupt
+
+    res = fit_materials(tiny(tmp_path), log=quiet, on_step=stop)
+    assert res.interrupted and res.step == 3
+    doc = json.loads((tmp_path / "fit" / "metrics.json").read_text())
+    assert doc["interrupted"] and doc["fitted"]["red.base_color"] == res.fitted[("red", "base_color")]
+
+
+def test_cli(tmp_path, capsys):
+    args = ["fit-materials", "--out", str(tmp_path / "cli")]
+    for s in TINY + ["fit.steps=2"]:
+        args += ["--set", s]
+    assert main(args) == 0
+    assert "red.base_color" in capsys.readouterr().out
+    assert main(["fit-materials", "--set", "fit.materials={red: {shine: 1}}"]) == 2
+    assert "fit.materials.red.shine: unknown field" in capsys.readouterr().err
+
+
+def test_shipped_config_is_the_defaults():
+    from torchpt.training.materials import FitMaterialsConfig
+
+    assert load_fit_config("configs/train/materials.yaml") == FitMaterialsConfig()

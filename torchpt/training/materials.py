@@ -1,0 +1,399 @@
+"""Recover material parameters from an image by gradient descent through the tracer
+(``torchpt fit-materials``): inverse rendering.
+
+A job (``configs/train/materials.yaml``; every key in :class:`FitMaterialsConfig`):
+
+1. the target: an EXR of the scene (``target.image``), or the scene rendered at
+   ``target.spp`` with ``target.materials`` applied (then the true values are known and
+   the fit's error in them is reported); a rendered target is cached like the
+   benchmark's references;
+2. each step renders the scene twice at ``fit.spp / 2`` with the current values (new
+   seeds every step, so the noise averages out over steps), takes the loss against the
+   target (relMSE or L2 as the product of the two renders' errors: unbiased, so the fit
+   is not pulled towards less noisy values) and its gradient with respect to the
+   fitted material fields, and takes one Adam step;
+   values are then projected onto their range (colours and roughness/metallic in
+   [0, 1], emission ≥ 0);
+3. writes to ``out``: ``materials.yaml`` (the fitted values), ``metrics.json`` (loss and
+   values per step, errors against the true values when known) and ``comparison.png``
+   (start | fitted | target at ``fit.preview_spp``).
+
+A field with no effect on the image (a gradient of exactly 0 at the first step, e.g.
+the roughness of a diffuse material or a material nothing in view uses) is an error
+naming it, rather than a fit that silently never moves. Ctrl-C stops the fit and writes
+the outputs for the values reached.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from torchpt.errors import ConfigError, TorchptError
+from torchpt.training.jobs import RELMSE_EPS, check_loss, load_job, strip_png
+
+__all__ = ["FitTarget", "FitSchedule", "FitMaterialsConfig", "FitResult", "FIELDS", "load_fit_config",
+           "validate_fit_config", "fit_materials"]
+
+def _pair_relmse(x1: torch.Tensor, x2: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    return ((x1 - t) * (x2 - t) / (t * t + RELMSE_EPS)).mean()
+
+
+def _pair_l2(x1: torch.Tensor, x2: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    return ((x1 - t) * (x2 - t)).mean()
+
+
+def _pair_l1(x1: torch.Tensor, x2: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    return (0.5 * (x1 + x2) - t).abs().mean()  # no unbiased pair form: the mean image's error
+
+
+# Losses of two independent renders (x1, x2) against the target t: relmse and l2 are
+# unbiased estimates of the error of the expected image (they can be negative).
+PAIR_LOSSES = {"relmse": _pair_relmse, "l2": _pair_l2, "l1": _pair_l1}
+
+# Fitted fields of the material table: (components, lower bound, upper bound or None).
+FIELDS: dict[str, tuple[int, float, float | None]] = {
+    "base_color": (3, 0.0, 1.0), "specular_color": (3, 0.0, 1.0), "emission": (3, 0.0, None),
+    "roughness": (1, 0.0, 1.0), "metallic": (1, 0.0, 1.0)}
+
+
+@dataclass
+class FitTarget:
+    """The image to match: ``image`` (an EXR of the scene at the job's resolution, or at
+    its own when ``resolution`` is null), or, when ``image`` is null, the scene
+    rendered at ``spp`` (seed ``seed``, NEE) with ``materials`` applied
+    (material name -> field -> value)."""
+
+    image: str | None = None
+    spp: int = 1024
+    seed: int = 1_000_003
+    materials: dict[str, dict[str, Any]] | None = field(
+        default_factory=lambda: {"red": {"base_color": [0.25, 0.4, 0.8]}})
+
+
+@dataclass
+class FitSchedule:
+    """What is fitted and how. ``materials``: material name -> field -> starting value
+    (null: the scene's own value); fields: base_color, specular_color, emission (a
+    number or [r, g, b]), roughness, metallic. ``spp``: per step; ``lr``: Adam's, decaying
+    exponentially to ``lr × final_lr`` at the last step; ``loss``: relmse | l2 | l1 on
+    linear HDR; ``preview_spp``: of the comparison image; ``seed``: of the
+    first step (step k renders two independent images of spp/2 each, seeds 2(seed + k)
+    and 2(seed + k) + 1: with relmse and l2 the loss is then the product of their errors,
+    an unbiased estimate whose gradient is not biased by the renders' noise)."""
+
+    materials: dict[str, dict[str, Any]] = field(default_factory=lambda: {"red": {"base_color": [0.5, 0.5, 0.5]}})
+    steps: int = 60
+    spp: int = 4
+    lr: float = 0.05
+    final_lr: float = 0.1  # the learning rate decays exponentially to lr × final_lr at the last step
+    loss: str = "relmse"
+    log_every: int = 10
+    preview_spp: int = 64
+    seed: int = 0
+
+
+@dataclass
+class FitMaterialsConfig:
+    """An inverse-rendering job, as in ``configs/train/materials.yaml``."""
+
+    device: str = "auto"
+    out: str = "out/fit-materials"
+    scene: str = "cornell"
+    resolution: tuple[int, int] | None = (64, 64)
+    max_depth: int | None = None
+    integrator: str = "nee"
+    target: FitTarget = field(default_factory=FitTarget)
+    fit: FitSchedule = field(default_factory=FitSchedule)
+
+
+def _values(mapping: Any, key: str) -> dict[tuple[str, str], list[float] | None]:
+    """{(material, field): [components] or None} of a material -> field -> value mapping."""
+    if not isinstance(mapping, dict) or not mapping:
+        raise ConfigError(f"{key}: expected a mapping material -> {{field: value}}, got {mapping!r}")
+    out: dict[tuple[str, str], list[float] | None] = {}
+    for mat, fields in mapping.items():
+        if not isinstance(fields, dict) or not fields:
+            raise ConfigError(f"{key}.{mat}: expected a mapping field -> value, got {fields!r}")
+        for name, value in fields.items():
+            where = f"{key}.{mat}.{name}"
+            if name not in FIELDS:
+                raise ConfigError(f"{where}: unknown field; fields that can be fitted: {', '.join(FIELDS)}")
+            n, lo, hi = FIELDS[name]
+            if value is None:
+                out[(str(mat), name)] = None
+                continue
+            vals = value if isinstance(value, list) else [value]
+            if len(vals) == 1 and n == 3:
+                vals = vals * 3
+            ok = len(vals) == n and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                        and math.isfinite(v) for v in vals)
+            if not ok or min(vals) < lo or (hi is not None and max(vals) > hi):
+                rng = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+                shape = "a number or [r, g, b]" if n == 3 else "a number"
+                raise ConfigError(f"{where}: expected {shape} in {rng}, got {value!r}")
+            out[(str(mat), name)] = [float(v) for v in vals]
+    return out
+
+
+def validate_fit_config(cfg: FitMaterialsConfig) -> FitMaterialsConfig:
+    """Check every value; a ConfigError names the key. Returns ``cfg``."""
+    for key in ("device", "out", "scene"):
+        if not isinstance(getattr(cfg, key), str) or not getattr(cfg, key):
+            raise ConfigError(f"{key}: expected a non-empty string, got {getattr(cfg, key)!r}")
+    if cfg.integrator not in ("nee", "naive"):
+        raise ConfigError(f"integrator: expected nee or naive, got {cfg.integrator!r}")
+    if cfg.max_depth is not None and cfg.max_depth < 1:
+        raise ConfigError(f"max_depth: must be at least 1 (or null), got {cfg.max_depth}")
+    t, f = cfg.target, cfg.fit
+    if t.image is None:
+        if t.spp < 1:
+            raise ConfigError(f"target.spp: must be at least 1, got {t.spp}")
+        _values(t.materials, "target.materials")
+    elif not isinstance(t.image, str):
+        raise ConfigError(f"target.image: expected an image file name or null, got {t.image!r}")
+    fitted = _values(f.materials, "fit.materials")
+    if t.image is None:
+        missing = [k for k in _values(t.materials, "target.materials") if k not in fitted]
+        if missing:
+            m, n = missing[0]
+            raise ConfigError(f"target.materials.{m}.{n}: the target changes it but fit.materials does not fit "
+                              "it, so the fit could never match the target")
+    for key, least in (("steps", 0), ("spp", 2), ("log_every", 1), ("preview_spp", 1)):
+        if getattr(f, key) < least:
+            why = " (a step renders two independent halves)" if key == "spp" else ""
+            raise ConfigError(f"fit.{key}: must be at least {least}{why}, got {getattr(f, key)}")
+    if not (math.isfinite(f.lr) and f.lr > 0):
+        raise ConfigError(f"fit.lr: must be a positive finite number, got {f.lr}")
+    if not (math.isfinite(f.final_lr) and 0 < f.final_lr <= 1):
+        raise ConfigError(f"fit.final_lr: must be in (0, 1] (a fraction of fit.lr), got {f.final_lr}")
+    check_loss(f.loss, "fit.loss", ("relmse", "l2", "l1"))
+    return cfg
+
+
+def load_fit_config(path: str | Path | None = None, overrides: list[str] = ()) -> FitMaterialsConfig:
+    """The job in ``path`` (None: the defaults) with ``key=value`` overrides applied."""
+    return load_job(FitMaterialsConfig(), path, list(overrides), validate_fit_config)
+
+
+# ---------------------------------------------------------------------------- the fit
+@dataclass
+class FitResult:
+    """What a job did: fitted and starting values by (material, field), the true ones
+    when the target was rendered (else None), loss per step, files."""
+
+    fitted: dict[tuple[str, str], list[float]]
+    start: dict[tuple[str, str], list[float]]
+    truth: dict[tuple[str, str], list[float]] | None
+    history: list[dict[str, Any]]
+    step: int
+    interrupted: bool
+    files: list[Path]
+    seconds: float
+
+
+def _material_ids(scene, keys, key: str) -> dict[str, int]:
+    names = list(scene.materials.names)
+    ids = {}
+    for mat, _ in keys:
+        if mat not in names:
+            raise ConfigError(f"{key}.{mat}: scene {scene.name} has no material {mat!r}; "
+                              f"its materials: {', '.join(names)}")
+        ids[mat] = names.index(mat)
+    return ids
+
+
+def _with_values(scene, values: dict[tuple[str, str], torch.Tensor], ids: dict[str, int]):
+    """A copy of ``scene`` whose material table holds ``values`` (tensors of shape (n,)),
+    written out of place so that the render is differentiable in them."""
+    mat = scene.materials
+    columns = {}
+    for name in {n for _, n in values}:
+        col = getattr(mat, name)
+        keys = [k for k in values if k[1] == name]
+        rows = torch.tensor([ids[m] for m, _ in keys], device=col.device)
+        vals = torch.stack([values[k] if col.dim() == 2 else values[k][0] for k in keys]).to(col.dtype)
+        columns[name] = col.detach().index_put((rows,), vals)
+    return dataclasses.replace(scene, materials=dataclasses.replace(mat, **columns))
+
+
+def _render(scene, spp: int, seed: int, cfg: FitMaterialsConfig, device):
+    from torchpt.api import render
+    from torchpt.config import RenderSettings
+
+    res = render(scene, spp=spp, seed=seed, device=device,
+                 settings=RenderSettings(integrator=cfg.integrator, max_depth=cfg.max_depth))
+    if res.interrupted:
+        raise KeyboardInterrupt
+    return res.color
+
+
+def _target(cfg: FitMaterialsConfig, scene, ids, device, log) -> torch.Tensor:
+    from torchpt.bench.error import ReferenceSpec, reference_image
+
+    if cfg.target.image is not None:
+        from torchpt.io.images import read_image
+
+        img = torch.from_numpy(read_image(cfg.target.image))
+        if img.shape[2] < 3:
+            raise ConfigError(f"target.image {cfg.target.image}: has {img.shape[2]} channel(s); expected RGB")
+        return img[:, :, :3].float().to(device)
+    truth = {k: torch.tensor(v, device=device) for k, v in _values(cfg.target.materials, "target.materials").items()}
+    spec = ReferenceSpec(spp=cfg.target.spp, integrator="nee", seed=cfg.target.seed, cache=str(Path(cfg.out) / "cache"))
+    with torch.no_grad():
+        img, _ = reference_image(_with_values(scene, truth, ids), spec, device, max_depth=cfg.max_depth, log=log)
+    return img.to(device)
+
+
+def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print,
+                  on_step: Callable[[int], None] | None = None) -> FitResult:
+    """Run the job ``cfg`` (see the module docstring); returns what it did. A
+    KeyboardInterrupt during the fit stops it and writes the outputs (``interrupted``);
+    ``on_step(step)`` is called after each step."""
+    from torchpt.api import resolve_device
+    from torchpt.bench.error import prepare_scene
+    from torchpt.io.images import prepare_output_folder, read_image_info
+
+    validate_fit_config(cfg)
+    prepare_output_folder(cfg.out, "out")
+    device = resolve_device(cfg.device)
+    resolution = cfg.resolution
+    if cfg.target.image is not None:
+        img, _ = read_image_info(cfg.target.image)
+        size = (img.shape[1], img.shape[0])
+        if resolution is not None and tuple(resolution) != size:
+            raise ConfigError(f"target.image {cfg.target.image}: is {size[0]}x{size[1]}, but resolution is "
+                              f"{resolution[0]}x{resolution[1]}; set resolution: null to use the image's")
+        resolution = size
+    try:
+        scene = prepare_scene(cfg.scene, resolution).to(device)
+    except TorchptError as e:
+        raise type(e)(f"scene: {e}") from None
+    fit_keys = _values(cfg.fit.materials, "fit.materials")
+    truth_keys = _values(cfg.target.materials, "target.materials") if cfg.target.image is None else {}
+    ids = {**_material_ids(scene, list(truth_keys), "target.materials"),
+           **_material_ids(scene, list(fit_keys), "fit.materials")}
+    mat = scene.materials
+
+    def current(k):
+        col = getattr(mat, k[1])[ids[k[0]]].detach().float()
+        return col.reshape(-1).tolist()
+
+    start = {k: (v if v is not None else current(k)) for k, v in fit_keys.items()}
+    truth = {k: truth_keys.get(k, current(k)) for k in fit_keys} if cfg.target.image is None else None
+
+    t0 = time.perf_counter()
+    target = _target(cfg, scene, ids, device, log)
+    params = {k: torch.tensor(v, device=device, requires_grad=True) for k, v in start.items()}
+    opt = torch.optim.Adam(list(params.values()), lr=cfg.fit.lr)
+    # A decaying step lets the last iterates settle instead of wandering with the noise.
+    decay = torch.optim.lr_scheduler.ExponentialLR(opt, cfg.fit.final_lr ** (1.0 / max(cfg.fit.steps - 1, 1)))
+    loss_fn = PAIR_LOSSES[cfg.fit.loss]
+    history: list[dict[str, Any]] = []
+    step, interrupted = 0, False
+    f = cfg.fit
+    try:
+        while step < f.steps:
+            # Two independent renders: E[(X1 - t)(X2 - t)] = (E[X] - t)², so the loss and its
+            # gradient are unbiased. With one render, (X - t)² also counts X's variance, whose
+            # gradient pulls towards darker, less noisy values (a fitted albedo comes out low).
+            fitted_scene = _with_values(scene, params, ids)
+            half = f.spp // 2
+            x1 = _render(fitted_scene, half, 2 * (f.seed + step), cfg, device)
+            x2 = _render(fitted_scene, f.spp - half, 2 * (f.seed + step) + 1, cfg, device)
+            loss = loss_fn(x1, x2, target)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            value = float(loss.detach())
+            grads = {k: p.grad for k, p in params.items()}
+            if step == 0:
+                still = [k for k, g in grads.items() if g is None or not bool((g != 0).any())]
+                if still:
+                    m, n = still[0]
+                    raise ConfigError(f"fit.materials.{m}.{n}: has no effect on the image (its gradient is 0): "
+                                      f"material {m!r} does not use {n}, or nothing in view shows it")
+            bad = [k for k, g in grads.items() if g is not None and not bool(torch.isfinite(g).all())]
+            if not math.isfinite(value) or bad:
+                raise TorchptError(f"step {step + 1}: the {f.loss} loss is {value} and the gradient of "
+                                   f"{', '.join(f'{m}.{n}' for m, n in bad) or 'no field'} is not finite")
+            opt.step()
+            decay.step()
+            with torch.no_grad():
+                for (_, name), p in params.items():
+                    _, lo, hi = FIELDS[name]
+                    p.clamp_(min=lo, max=hi)
+            step += 1
+            history.append({"step": step, "loss": value,
+                            "values": {f"{m}.{n}": p.detach().cpu().tolist() for (m, n), p in params.items()}})
+            if step % f.log_every == 0 or step == f.steps:
+                shown = "  ".join(f"{m}.{n} [{', '.join(f'{x:.3f}' for x in p.detach().cpu().tolist())}]"
+                                  for (m, n), p in params.items())
+                log(f"step {step:4d}/{f.steps}  {f.loss} {value:.5g}  {shown}  {time.perf_counter() - t0:.1f} s")
+            if on_step is not None:
+                on_step(step)
+    except KeyboardInterrupt:
+        interrupted = True
+        log(f"torchpt: interrupted at step {step}/{f.steps}; writing the values reached")
+    fitted = {k: p.detach().cpu().tolist() for k, p in params.items()}
+    result = FitResult(fitted=fitted, start=start, truth=truth, history=history, step=step,
+                       interrupted=interrupted, files=[], seconds=time.perf_counter() - t0)
+    result.files = _write_outputs(cfg, result, scene, ids, target, device)
+    return result
+
+
+def _write_outputs(cfg, result: FitResult, scene, ids, target, device) -> list[Path]:
+    import yaml
+
+    from torchpt.bench.error import machine_info, relmse
+    from torchpt.io.atomic import write_text_atomic
+
+    out = Path(cfg.out)
+    when = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    per_material: dict[str, dict[str, Any]] = {}
+    for (m, n), v in result.fitted.items():
+        per_material.setdefault(m, {})[n] = [round(x, 6) for x in v] if len(v) > 1 else round(v[0], 6)
+    header = (f"# Fitted by `torchpt fit-materials` on {when}: {result.step} of {cfg.fit.steps} steps on "
+              f"{cfg.scene} at {cfg.fit.spp} spp per step.\n"
+              "# Material table fields (base_color is a scene file's `color`).\n")
+    files = [write_text_atomic(out / "materials.yaml",
+                               header + yaml.safe_dump({"materials": per_material}, sort_keys=False,
+                                                       default_flow_style=None))]
+    with torch.no_grad():
+        previews = [_render(_with_values(scene, {k: torch.tensor(v, device=device) for k, v in vals.items()}, ids),
+                            cfg.fit.preview_spp, 1, cfg, device) for vals in (result.start, result.fitted)]
+    errors = None
+    if result.truth is not None:
+        errors = {f"{m}.{n}": {"start": max(abs(a - b) for a, b in zip(result.start[(m, n)], t)),
+                               "fitted": max(abs(a - b) for a, b in zip(result.fitted[(m, n)], t))}
+                  for (m, n), t in result.truth.items()}
+    doc = {"date": when, "machine": machine_info(device), "config": dataclasses.asdict(cfg), "step": result.step,
+           "interrupted": result.interrupted, "seconds": result.seconds,
+           "start": {f"{m}.{n}": v for (m, n), v in result.start.items()},
+           "fitted": {f"{m}.{n}": v for (m, n), v in result.fitted.items()},
+           "truth": None if result.truth is None else {f"{m}.{n}": v for (m, n), v in result.truth.items()},
+           "max_abs_error": errors,
+           "preview_relmse": {"start": relmse(previews[0], target), "fitted": relmse(previews[1], target)},
+           "history": result.history}
+    files.append(write_text_atomic(out / "metrics.json", json.dumps(doc, indent=2, default=list) + "\n"))
+    files.append(strip_png(out / "comparison.png", [previews[0], previews[1], target]))
+    return files
+
+
+def summary(result: FitResult) -> str:
+    """One line per fitted field: start -> fitted (true value when known)."""
+    def fmt(v):
+        return "[" + ", ".join(f"{x:.3f}" for x in v) + "]"
+
+    lines = []
+    for k, v in result.fitted.items():
+        truth = f"   true {fmt(result.truth[k])}" if result.truth is not None else ""
+        lines.append(f"{k[0]}.{k[1]:16} start {fmt(result.start[k])} -> fitted {fmt(v)}{truth}")
+    return "\n".join(lines)
