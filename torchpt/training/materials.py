@@ -245,7 +245,11 @@ def _target(cfg: FitMaterialsConfig, scene, ids, device, log) -> torch.Tensor:
         img = torch.from_numpy(read_image(cfg.target.image))
         if img.shape[2] < 3:
             raise ConfigError(f"target.image {cfg.target.image}: has {img.shape[2]} channel(s); expected RGB")
-        return img[:, :, :3].float().to(device)
+        img = img[:, :, :3].float()
+        bad = int((~torch.isfinite(img)).any(-1).sum())
+        if bad:
+            raise ConfigError(f"target.image {cfg.target.image}: {bad} pixel(s) are NaN or infinite")
+        return img.to(device)
     truth = {k: torch.tensor(v, device=device) for k, v in _values(cfg.target.materials, "target.materials").items()}
     spec = ReferenceSpec(spp=cfg.target.spp, integrator="nee", seed=cfg.target.seed, cache=str(Path(cfg.out) / "cache"))
     with torch.no_grad():
