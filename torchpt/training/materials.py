@@ -83,8 +83,9 @@ class FitTarget:
 class FitSchedule:
     """What is fitted and how. ``materials``: material name -> field -> starting value
     (null: the scene's own value); fields: base_color, specular_color, emission (a
-    number or [r, g, b]), roughness, metallic. ``spp``: per step; ``lr``: Adam's, decaying
-    exponentially to ``lr × final_lr`` at the last step; ``loss``: relmse | l2 | l1 on
+    number or [r, g, b]), roughness, metallic. ``spp``: per step; ``lr``: Adam's (for
+    emission times its largest starting component, if above 1), decaying exponentially
+    to ``lr × final_lr`` at the last step; ``loss``: relmse | l2 | l1 on
     linear HDR; ``preview_spp``: of the comparison image; ``seed``: of the
     first step (step k renders two independent images of spp/2 each, seeds 2(seed + k)
     and 2(seed + k) + 1: with relmse and l2 the loss is then the product of their errors,
@@ -297,7 +298,11 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
     t0 = time.perf_counter()
     target = _target(cfg, scene, ids, device, log)
     params = {k: torch.tensor(v, device=device, requires_grad=True) for k, v in start.items()}
-    opt = torch.optim.Adam(list(params.values()), lr=cfg.fit.lr)
+    # Adam's steps are about lr in absolute units; emission is not bounded by 1, so its
+    # step is scaled by its starting size (an emission of 5 moves as a colour of 0.5 does).
+    groups = [{"params": [p], "lr": cfg.fit.lr * (max(1.0, max(start[k])) if FIELDS[k[1]][2] is None else 1.0)}
+              for k, p in params.items()]
+    opt = torch.optim.Adam(groups, lr=cfg.fit.lr)
     # A decaying step lets the last iterates settle instead of wandering with the noise.
     decay = torch.optim.lr_scheduler.ExponentialLR(opt, cfg.fit.final_lr ** (1.0 / max(cfg.fit.steps - 1, 1)))
     loss_fn = PAIR_LOSSES[cfg.fit.loss]
