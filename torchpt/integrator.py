@@ -305,7 +305,7 @@ class PathTracer:
         origin, direction, pdf, delta, t, prim, position, geo_normal = (
             rows(v, lit) for v in (origin, direction, pdf, delta, t, prim, position, geo_normal))
         p_light = self.lights.pdf(origin, direction, t.nan_to_num(posinf=0.0), prim, position, geo_normal)
-        b2, l2 = pdf * pdf, p_light * p_light
+        b2, l2 = (pdf * pdf).detach(), p_light * p_light  # detached, as in _light_rows
         w = b2 / (b2 + l2).clamp_min(1e-30)
         return torch.where(delta | (p_light <= 0), 1.0, w)
 
@@ -471,7 +471,9 @@ class PathTracer:
         wo = (frame * wl[:, None]).sum(-1)
         f = bsdf.eval(mat, mid, wi, wo)
         p_bsdf = bsdf.pdf(mat, mid, wi, wo)
-        l2, b2 = ls.pdf * ls.pdf, p_bsdf * p_bsdf
+        # Detached, as the BSDF's sampling is (see pbr_sample): weights that sum to 1 over
+        # the two strategies keep the derivative unbiased without being differentiated.
+        l2, b2 = ls.pdf * ls.pdf, (p_bsdf * p_bsdf).detach()
         w_mis = l2 / (l2 + b2).clamp_min(1e-30)
         cos_l_geo = (wl * ng).sum(-1)
         # Same leak guard as for BSDF samples: reflection must stay on the incoming side.

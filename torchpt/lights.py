@@ -178,13 +178,16 @@ class LightSampler:
         # selection power uses each texture's mean colour.
         self.textures = getattr(scene, "textures", None)
         self.tex_emission = None
-        power_emission = mat.emission
+        # Selection by power is a sampling choice: detached, so that a gradient with respect
+        # to emission is that of the radiance alone (L / pdf with pdf fixed), not biased
+        # by differentiating the pdf too (see pbr_sample).
+        power_emission = mat.emission.detach()
         if self.textures is not None and mat.tex_emission is not None and bool((mat.tex_emission >= 0).any()):
             self.tex_emission = mat.tex_emission
-            means = torch.stack([im.reshape(-1, 3).mean(0) for im in self.textures.images]).to(dtype)
+            means = torch.stack([im.detach().reshape(-1, 3).mean(0) for im in self.textures.images]).to(dtype)
             tex_mean = torch.where((mat.tex_emission >= 0)[:, None], means[mat.tex_emission.clamp_min(0)],
                                    1.0)
-            power_emission = mat.emission * tex_mean
+            power_emission = power_emission * tex_mean
         self.num_triangles = 0 if scene.triangles is None else len(scene.triangles)
         n_prims = self.num_triangles + (0 if scene.spheres is None else len(scene.spheres))
         power = torch.zeros(n_prims, device=device, dtype=dtype)

@@ -65,6 +65,12 @@ class PBRParams:
     def gather(cls, mat, mid) -> "PBRParams":
         return cls(mat.base_color[mid], mat.metallic[mid], mat.roughness[mid])
 
+    def detached(self) -> "PBRParams":
+        """The same parameters cut from autograd: what sampling uses (see :func:`pbr_sample`)."""
+        if not (self.base.requires_grad or self.metallic.requires_grad or self.roughness.requires_grad):
+            return self
+        return PBRParams(self.base.detach(), self.metallic.detach(), self.roughness.detach())
+
 
 def pbr_eval(p: PBRParams, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
     """f(wi, wo) |cos_o| (N, 3)."""
@@ -100,15 +106,24 @@ def pbr_pdf(p: PBRParams, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
 
 
 def pbr_sample(p: PBRParams, wi: torch.Tensor, u: torch.Tensor) -> BSDFSample:
-    """u (N, 3): lobe choice, then two for the direction."""
+    """u (N, 3): lobe choice, then two for the direction.
+
+    Detached sampling (as Mitsuba 3 differentiates BSDF parameters): the direction and
+    its pdf come from the parameters cut from autograd, and only f carries gradients,
+    so the weight's derivative is ∂f/∂θ / pdf, whose mean is the derivative of the
+    reflected radiance. Differentiating f / pdf with the direction moving along would
+    need the derivative of everything the moved ray sees, hit points and visibility
+    included, which the tracer does not provide. Values are the same either way.
+    """
+    pd = p.detached()
     wi_up, _, flip = _upper(wi)
-    ps = _p_spec(p, wi_up)
-    h = sample_vndf(wi_up, p.alpha, u[:, 1:3])
+    ps = _p_spec(pd, wi_up)
+    h = sample_vndf(wi_up, pd.alpha, u[:, 1:3])
     wo_s = reflect(wi_up, h)
     wo_d = cosine_hemisphere(u[:, 1:3])
     wo_up = torch.where((u[:, 0] < ps)[:, None], wo_s, wo_d)
     wo = wo_up * flip
-    pdf = pbr_pdf(p, wi, wo)
+    pdf = pbr_pdf(pd, wi, wo)
     f = pbr_eval(p, wi, wo)
     ok = pdf > 1e-12
     weight = torch.where(ok[:, None], f / pdf.clamp_min(1e-12)[:, None], 0.0)

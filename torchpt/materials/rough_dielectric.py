@@ -64,8 +64,12 @@ def rough_dielectric_eval_pdf(tint, ior, alpha, wi, wo):
 
 
 def rough_dielectric_sample(tint, ior, alpha, wi, u) -> BSDFSample:
-    wi_u, _, flip, eta = _flip(wi, None, ior)
-    h = sample_vndf(wi_u, alpha, u[:, 1:3])
+    """Detached sampling, as in :func:`~torchpt.materials.pbr.pbr_sample`: the direction
+    and pdf come from the parameters cut from autograd; only f carries gradients."""
+    grad = tint.requires_grad or ior.requires_grad or alpha.requires_grad
+    ior_s, alpha_s = (ior.detach(), alpha.detach()) if grad else (ior, alpha)
+    wi_u, _, flip, eta = _flip(wi, None, ior_s)
+    h = sample_vndf(wi_u, alpha_s, u[:, 1:3])
     c = (wi_u * h).sum(-1).clamp(0, 1)
     F, cos_t = fresnel_dielectric(c, eta)
     r = reflect(wi_u, h)
@@ -75,6 +79,8 @@ def rough_dielectric_sample(tint, ior, alpha, wi, u) -> BSDFSample:
     wo_u = torch.where(is_r[:, None], r, t)
     wo = wo_u * flip
     f, pdf = rough_dielectric_eval_pdf(tint, ior, alpha, wi, wo)
+    if grad:
+        pdf = rough_dielectric_eval_pdf(tint, ior_s, alpha_s, wi, wo)[1].detach()
     # A reflection that ends below, or a refraction that ends above, is a failed sample
     # (as in pbrt): evaluating it would credit the other lobe's density.
     ok = (pdf > 1e-12) & torch.where(is_r, wo_u[:, 2] > 0, wo_u[:, 2] < 0)
