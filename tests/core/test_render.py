@@ -172,3 +172,72 @@ def test_dtype_follows_the_scene_unless_set():
     assert forced.color.dtype == torch.float32 and forced.settings["dtype"] == "float32"
     with pytest.raises(ConfigError, match="float16"):
         _render(scene, 2, dtype="float16")
+
+
+def _grad_vs_fd(scene, column, mid, value, reduce, seeds=6, spp=16, fd_spp=128, h=0.05):
+    """(mean, standard error) of autograd's d reduce(image) / d value over ``seeds``
+    renders, and of a central finite difference at ``fd_spp`` (common seeds)."""
+    import numpy as np
+
+    base = getattr(scene.materials, column).detach().clone()
+
+    def image(v, spp, seed, grad=False):
+        p = torch.tensor(v, requires_grad=grad)
+        rows = torch.tensor([mid])
+        setattr(scene.materials, column, base.index_put((rows,), p.expand(base[mid].shape)[None]))
+        return reduce(_render(scene, spp, seed=seed).color), p
+
+    grads = []
+    for s in range(seeds):
+        out, p = image(value, spp, 100 + s, grad=True)
+        out.backward()
+        grads.append(p.grad.item())
+    with torch.no_grad():
+        fds = [(image(value + h, fd_spp, 500 + s)[0] - image(value - h, fd_spp, 500 + s)[0]).item() / (2 * h)
+               for s in range(seeds)]
+    setattr(scene.materials, column, base)
+    g, f = np.array(grads), np.array(fds)
+    return (g.mean(), g.std(ddof=1) / np.sqrt(seeds)), (f.mean(), f.std(ddof=1) / np.sqrt(seeds))
+
+
+def test_roughness_gradient_matches_finite_difference():
+    """Detached sampling: the sampled direction does not move with the roughness, so the
+    derivative is ∂f/∂θ / pdf. Differentiating through the moving direction (what the
+    tracer did before) was biased and ~8x noisier here: a metal sphere reflecting a
+    checkered sky."""
+    from scenes_for_tests import trs
+    from torchpt.environment import Environment
+    from torchpt.scene import Camera, SceneBuilder
+
+    b = SceneBuilder("glossy")
+    ball = b.add_material("pbr", color=[0.9, 0.8, 0.6], metallic=1.0, roughness=0.4)
+    b.add_sphere(trs((0, 0, 0), (0, 0, 0), (2, 2, 2)), ball)
+    yy, xx = torch.meshgrid(torch.arange(16), torch.arange(32), indexing="ij")
+    b.background = Environment.from_image(((yy + xx) % 2).float()[..., None].expand(16, 32, 3) * 2.0 + 0.05)
+    b.camera = Camera(eye=(0, 0, 4), lookat=(0, 0, 0), up=(0, 1, 0), fov_y=35, width=12, height=12)
+    b.max_depth = 2
+    scene = b.build()
+    for r in (0.3, 0.6):
+        (g, g_se), (fd, fd_se) = _grad_vs_fd(scene, "roughness", ball, r, torch.mean)
+        assert fd < 0 and abs(g - fd) < 3 * math.hypot(g_se, fd_se), (r, g, g_se, fd, fd_se)
+        assert g_se < 0.2 * abs(fd), (r, g_se, fd)
+
+
+def test_emission_gradient_with_two_lights_matches_finite_difference():
+    """Lights are chosen by power, a sampling decision whose pdf is not differentiated;
+    the derivative with respect to one light's emission matches a finite difference."""
+    from scenes_for_tests import trs
+    from torchpt.scene import Camera, SceneBuilder
+
+    b = SceneBuilder("two-lights")
+    dim = b.add_material("emitter", emission=[1, 1, 1])
+    bright = b.add_material("emitter", emission=[8, 8, 8])
+    floor = b.add_material("diffuse", color=0.8)
+    b.add_cube(trs((-2, 3, 0), (0, 0, 0), (1, 0.1, 1)), dim)
+    b.add_cube(trs((2, 3, 0), (0, 0, 0), (1, 0.1, 1)), bright)
+    b.add_cube(trs((0, 0, 0), (0, 0, 0), (10, 0.1, 10)), floor)
+    b.camera = Camera(eye=(0, 1.5, 6), lookat=(0, 0, 0), up=(0, 1, 0), fov_y=40, width=12, height=12)
+    b.max_depth = 2
+    scene = b.build()
+    (g, g_se), (fd, fd_se) = _grad_vs_fd(scene, "emission", dim, 1.0, torch.mean, h=0.2)
+    assert fd > 0 and abs(g - fd) < 3 * math.hypot(g_se, fd_se) + 0.05 * fd, (g, g_se, fd, fd_se)
