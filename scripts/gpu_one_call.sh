@@ -37,7 +37,7 @@ for integ in nee naive; do
   pack
 done
 step pytest-cuda-sampling 45 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
-  -k compiled_random > "$OUT/pytest_cuda_sampling.txt" 2>&1; tail -3 "$OUT/pytest_cuda_sampling.txt"
+  -k "compiled_random or gradients" > "$OUT/pytest_cuda_sampling.txt" 2>&1; tail -3 "$OUT/pytest_cuda_sampling.txt"
 pack
 # Last, with what time is left: the denoiser fit runs on CUDA (its scores use the fused path).
 step train-denoiser-cuda 60 python -m torchpt train-denoiser --device cuda --out "$OUT/train-denoiser" \
