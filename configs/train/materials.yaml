@@ -17,6 +17,7 @@ target:
 fit:
   materials:                 # what is fitted, and where it starts (null: the scene's value)
     red: {base_color: [0.5, 0.5, 0.5]}
+  textures: null             # texture id -> starting texel value, e.g. {0: 0.5}; fitted texel by texel
   steps: 60
   spp: 4                     # per step: two independent renders of spp/2 (an unbiased loss)
   lr: 0.05                   # Adam ...

@@ -126,3 +126,33 @@ def test_shipped_config_is_the_defaults():
     from torchpt.training.materials import FitMaterialsConfig
 
     assert load_fit_config("configs/train/materials.yaml") == FitMaterialsConfig()
+
+
+def _board(tmp_path):
+    """A 4x4 two-colour checker (base colour texture 0) on a board seen from above."""
+    yy, xx = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
+    checker = np.where(((yy + xx) % 2 == 0)[..., None], [0.9, 0.2, 0.1], [0.1, 0.3, 0.8]).astype(np.float32)
+    write_image(tmp_path / "checker.exr", checker)
+    (tmp_path / "board.yaml").write_text(
+        "name: board\ncamera: {eye: [0, 6, 0.01], lookat: [0, 0, 0], up: [0, 0, -1], fov_y: 50, resolution: [16, 16]}\n"
+        "render: {spp: 16, depth: 3}\nmaterials:\n  light: {type: emitter, emission: [6, 6, 6]}\n"
+        "  board: {type: diffuse, color: 1, textures: {base_color: checker.exr}}\n"
+        "objects:\n  - {type: cube, material: board, scale: [4, 0.1, 4]}\n"
+        "  - {type: sphere, material: light, translate: [0, 4, 2], scale: 1}\n")
+    return tmp_path / "board.yaml"
+
+
+def test_recovers_a_texture(tmp_path):
+    board = _board(tmp_path)
+    res = fit_materials(tiny(tmp_path, f"scene={board}", "resolution=null", "target.materials=null",
+                             "fit.materials=null", "fit.textures={0: 0.5}", "fit.lr=0.05"), log=quiet)
+    truth, start, fitted = res.texture_truth[0], res.texture_start[0], res.textures[0]
+    assert fitted.shape == (4, 4, 3) and float(start.std()) == 0.0
+    err0, err = float((start - truth).abs().mean()), float((fitted - truth).abs().mean())
+    assert err < 0.15 * err0, (err0, err)
+    assert (tmp_path / "fit" / "texture_0.exr").is_file()
+    with pytest.raises(ConfigError, match="fit.textures.3: scene board has 1 texture"):
+        fit_materials(tiny(tmp_path, f"scene={board}", "resolution=null", "target.materials=null",
+                           "fit.materials=null", "fit.textures={3: 0.5}"), log=quiet)
+    with pytest.raises(ConfigError, match="nothing to fit"):
+        fit_materials(tiny(tmp_path, "fit.materials=null"), log=quiet)

@@ -87,11 +87,15 @@ class FitSchedule:
     emission times its largest starting component, if above 1), decaying exponentially
     to ``lr × final_lr`` at the last step; ``loss``: relmse | l2 | l1 on
     linear HDR; ``preview_spp``: of the comparison image; ``seed``: of the
-    first step (step k renders two independent images of spp/2 each, seeds 2(seed + k)
+    first step. ``textures``: texture id -> starting value of every texel (a number or
+    [r, g, b]; null: the scene's own), fitted texel by texel; a rendered target uses
+    the scene's own textures, so they are the truth (step k renders two independent images of spp/2 each, seeds 2(seed + k)
     and 2(seed + k) + 1: with relmse and l2 the loss is then the product of their errors,
     an unbiased estimate whose gradient is not biased by the renders' noise)."""
 
-    materials: dict[str, dict[str, Any]] = field(default_factory=lambda: {"red": {"base_color": [0.5, 0.5, 0.5]}})
+    materials: dict[str, dict[str, Any]] | None = field(
+        default_factory=lambda: {"red": {"base_color": [0.5, 0.5, 0.5]}})
+    textures: dict[Any, Any] | None = None  # texture id -> start (not dict[int, ...]: the loader would cast)
     steps: int = 60
     spp: int = 4
     lr: float = 0.05
@@ -145,6 +149,28 @@ def _values(mapping: Any, key: str) -> dict[tuple[str, str], list[float] | None]
     return out
 
 
+def _texture_starts(textures: Any) -> dict[int, list[float] | None]:
+    """{texture id: [r, g, b] starting texel value, or None} of ``fit.textures``."""
+    if textures is None:
+        return {}
+    if not isinstance(textures, dict):
+        raise ConfigError(f"fit.textures: expected a mapping texture id -> starting value, got {textures!r}")
+    out: dict[int, list[float] | None] = {}
+    for tid, value in textures.items():
+        if isinstance(tid, bool) or not isinstance(tid, int) or tid < 0:
+            raise ConfigError(f"fit.textures: texture ids are integers from 0, got {tid!r}")
+        if value is None:
+            out[tid] = None
+            continue
+        vals = value if isinstance(value, list) else [value]
+        vals = vals * 3 if len(vals) == 1 else vals
+        if len(vals) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                     and v >= 0 for v in vals):
+            raise ConfigError(f"fit.textures.{tid}: expected a number or [r, g, b], >= 0, or null, got {value!r}")
+        out[tid] = [float(v) for v in vals]
+    return out
+
+
 def validate_fit_config(cfg: FitMaterialsConfig) -> FitMaterialsConfig:
     """Check every value; a ConfigError names the key. Returns ``cfg``."""
     for key in ("device", "out", "scene"):
@@ -155,14 +181,18 @@ def validate_fit_config(cfg: FitMaterialsConfig) -> FitMaterialsConfig:
     if cfg.max_depth is not None and cfg.max_depth < 1:
         raise ConfigError(f"max_depth: must be at least 1 (or null), got {cfg.max_depth}")
     t, f = cfg.target, cfg.fit
+    if not f.materials and not f.textures:
+        raise ConfigError("fit.materials / fit.textures: nothing to fit; give material fields or texture ids")
+    _texture_starts(f.textures)
     if t.image is None:
         if t.spp < 1:
             raise ConfigError(f"target.spp: must be at least 1, got {t.spp}")
-        _values(t.materials, "target.materials")
+        if t.materials:
+            _values(t.materials, "target.materials")
     elif not isinstance(t.image, str):
         raise ConfigError(f"target.image: expected an image file name or null, got {t.image!r}")
-    fitted = _values(f.materials, "fit.materials")
-    if t.image is None:
+    fitted = _values(f.materials, "fit.materials") if f.materials else {}
+    if t.image is None and t.materials:
         missing = [k for k in _values(t.materials, "target.materials") if k not in fitted]
         if missing:
             m, n = missing[0]
@@ -199,6 +229,23 @@ class FitResult:
     interrupted: bool
     files: list[Path]
     seconds: float
+    textures: dict[int, torch.Tensor] = field(default_factory=dict)       # fitted (H, W, 3) by id
+    texture_start: dict[int, torch.Tensor] = field(default_factory=dict)
+    texture_truth: dict[int, torch.Tensor] | None = None                   # the scene's own, for a rendered target
+
+
+def _texture_bounds(scene, starts: dict[int, Any]) -> dict[int, float]:
+    """The upper bound of each fitted texture's texels: 1 for colour and data maps, none
+    (inf) for emission maps; a ConfigError for an id the scene does not have."""
+    n = 0 if scene.textures is None else len(scene.textures)
+    bounds = {}
+    for tid in starts:
+        if tid >= n:
+            raise ConfigError(f"fit.textures.{tid}: scene {scene.name} has {n} texture(s)"
+                              + (f" (ids 0 to {n - 1})" if n else ""))
+        em = scene.materials.tex_emission
+        bounds[tid] = math.inf if em is not None and bool((em == tid).any()) else 1.0
+    return bounds
 
 
 def _material_ids(scene, keys, key: str) -> dict[str, int]:
@@ -212,9 +259,18 @@ def _material_ids(scene, keys, key: str) -> dict[str, int]:
     return ids
 
 
-def _with_values(scene, values: dict[tuple[str, str], torch.Tensor], ids: dict[str, int]):
-    """A copy of ``scene`` whose material table holds ``values`` (tensors of shape (n,)),
-    written out of place so that the render is differentiable in them."""
+def _with_values(scene, values: dict[tuple[str, str], torch.Tensor], ids: dict[str, int],
+                 textures: dict[int, torch.Tensor] | None = None):
+    """A copy of ``scene`` whose material table holds ``values`` (tensors of shape (n,))
+    and whose textures ``textures`` (id -> (H, W, 3)) are replaced, written out of place
+    so that the render is differentiable in them."""
+    if textures:
+        from torchpt.textures import TextureSet
+
+        ts = scene.textures
+        images = [textures.get(i, im) for i, im in enumerate(ts.images)]
+        scene = dataclasses.replace(scene, textures=TextureSet(images, list(ts.paths), list(ts.modes),
+                                                               list(ts.is_float)))
     mat = scene.materials
     columns = {}
     for name in {n for _, n in values}:
@@ -251,7 +307,8 @@ def _target(cfg: FitMaterialsConfig, scene, ids, device, log) -> torch.Tensor:
         if bad:
             raise ConfigError(f"target.image {cfg.target.image}: {bad} pixel(s) are NaN or infinite")
         return img.to(device)
-    truth = {k: torch.tensor(v, device=device) for k, v in _values(cfg.target.materials, "target.materials").items()}
+    changes = _values(cfg.target.materials, "target.materials") if cfg.target.materials else {}
+    truth = {k: torch.tensor(v, device=device) for k, v in changes.items()}
     spec = ReferenceSpec(spp=cfg.target.spp, integrator="nee", seed=cfg.target.seed, cache=str(Path(cfg.out) / "cache"))
     with torch.no_grad():
         img, _ = reference_image(_with_values(scene, truth, ids), spec, device, max_depth=cfg.max_depth, log=log)
@@ -282,8 +339,11 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
         scene = prepare_scene(cfg.scene, resolution).to(device)
     except TorchptError as e:
         raise type(e)(f"scene: {e}") from None
-    fit_keys = _values(cfg.fit.materials, "fit.materials")
-    truth_keys = _values(cfg.target.materials, "target.materials") if cfg.target.image is None else {}
+    fit_keys = _values(cfg.fit.materials, "fit.materials") if cfg.fit.materials else {}
+    truth_keys = (_values(cfg.target.materials, "target.materials")
+                  if cfg.target.image is None and cfg.target.materials else {})
+    tex_starts = _texture_starts(cfg.fit.textures)
+    tex_upper = _texture_bounds(scene, tex_starts)
     ids = {**_material_ids(scene, list(truth_keys), "target.materials"),
            **_material_ids(scene, list(fit_keys), "fit.materials")}
     mat = scene.materials
@@ -298,10 +358,17 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
     t0 = time.perf_counter()
     target = _target(cfg, scene, ids, device, log)
     params = {k: torch.tensor(v, device=device, requires_grad=True) for k, v in start.items()}
+    own = scene.textures.images if tex_starts else []
+    tex_start = {i: (own[i].detach().clone() if v is None else
+                     torch.tensor(v, device=device, dtype=own[i].dtype).expand_as(own[i]).clone())
+                 for i, v in tex_starts.items()}
+    tex_truth = {i: own[i].detach() for i in tex_starts} if cfg.target.image is None else None
+    tex_params = {i: t.clone().requires_grad_(True) for i, t in tex_start.items()}
     # Adam's steps are about lr in absolute units; emission is not bounded by 1, so its
     # step is scaled by its starting size (an emission of 5 moves as a colour of 0.5 does).
     groups = [{"params": [p], "lr": cfg.fit.lr * (max(1.0, max(start[k])) if FIELDS[k[1]][2] is None else 1.0)}
               for k, p in params.items()]
+    groups += [{"params": [p], "lr": cfg.fit.lr} for p in tex_params.values()]
     opt = torch.optim.Adam(groups, lr=cfg.fit.lr)
     # A decaying step lets the last iterates settle instead of wandering with the noise.
     decay = torch.optim.lr_scheduler.ExponentialLR(opt, cfg.fit.final_lr ** (1.0 / max(cfg.fit.steps - 1, 1)))
@@ -314,7 +381,7 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
             # Two independent renders: E[(X1 - t)(X2 - t)] = (E[X] - t)², so the loss and its
             # gradient are unbiased. With one render, (X - t)² also counts X's variance, whose
             # gradient pulls towards darker, less noisy values (a fitted albedo comes out low).
-            fitted_scene = _with_values(scene, params, ids)
+            fitted_scene = _with_values(scene, params, ids, tex_params)
             half = f.spp // 2
             x1 = _render(fitted_scene, half, 2 * (f.seed + step), cfg, device)
             x2 = _render(fitted_scene, f.spp - half, 2 * (f.seed + step) + 1, cfg, device)
@@ -322,26 +389,33 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
             opt.zero_grad(set_to_none=True)
             loss.backward()
             value = float(loss.detach())
-            grads = {k: p.grad for k, p in params.items()}
+            grads = {f"{m}.{n}": p.grad for (m, n), p in params.items()}
+            grads.update({f"textures.{i}": p.grad for i, p in tex_params.items()})
             if step == 0:
                 still = [k for k, g in grads.items() if g is None or not bool((g != 0).any())]
                 if still:
-                    m, n = still[0]
-                    raise ConfigError(f"fit.materials.{m}.{n}: has no effect on the image (its gradient is 0): "
-                                      f"material {m!r} does not use {n}, or nothing in view shows it")
+                    raise ConfigError(f"fit.{'materials.' if not still[0].startswith('textures') else ''}{still[0]}: "
+                                      "has no effect on the image (its gradient is 0): the material does not use "
+                                      "it, or nothing in view shows it")
             bad = [k for k, g in grads.items() if g is not None and not bool(torch.isfinite(g).all())]
             if not math.isfinite(value) or bad:
                 raise TorchptError(f"step {step + 1}: the {f.loss} loss is {value} and the gradient of "
-                                   f"{', '.join(f'{m}.{n}' for m, n in bad) or 'no field'} is not finite")
+                                   f"{', '.join(bad) or 'no field'} is not finite")
             opt.step()
             decay.step()
             with torch.no_grad():
                 for (_, name), p in params.items():
                     _, lo, hi = FIELDS[name]
                     p.clamp_(min=lo, max=hi)
+                for i, p in tex_params.items():
+                    p.clamp_(min=0.0, max=tex_upper[i])
             step += 1
-            history.append({"step": step, "loss": value,
-                            "values": {f"{m}.{n}": p.detach().cpu().tolist() for (m, n), p in params.items()}})
+            entry = {"step": step, "loss": value,
+                     "values": {f"{m}.{n}": p.detach().cpu().tolist() for (m, n), p in params.items()}}
+            if tex_truth is not None and tex_params:  # a texture's values are too many to log
+                entry["texture_mean_abs_error"] = {str(i): float((p.detach() - tex_truth[i]).abs().mean())
+                                                   for i, p in tex_params.items()}
+            history.append(entry)
             if step % f.log_every == 0 or step == f.steps:
                 shown = "  ".join(f"{m}.{n} [{', '.join(f'{x:.3f}' for x in p.detach().cpu().tolist())}]"
                                   for (m, n), p in params.items())
@@ -353,7 +427,9 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
         log(f"torchpt: interrupted at step {step}/{f.steps}; writing the values reached")
     fitted = {k: p.detach().cpu().tolist() for k, p in params.items()}
     result = FitResult(fitted=fitted, start=start, truth=truth, history=history, step=step,
-                       interrupted=interrupted, files=[], seconds=time.perf_counter() - t0)
+                       interrupted=interrupted, files=[], seconds=time.perf_counter() - t0,
+                       textures={i: p.detach() for i, p in tex_params.items()}, texture_start=tex_start,
+                       texture_truth=tex_truth)
     result.files = _write_outputs(cfg, result, scene, ids, target, device)
     return result
 
@@ -376,8 +452,15 @@ def _write_outputs(cfg, result: FitResult, scene, ids, target, device) -> list[P
                                header + yaml.safe_dump({"materials": per_material}, sort_keys=False,
                                                        default_flow_style=None))]
     with torch.no_grad():
-        previews = [_render(_with_values(scene, {k: torch.tensor(v, device=device) for k, v in vals.items()}, ids),
-                            cfg.fit.preview_spp, 1, cfg, device) for vals in (result.start, result.fitted)]
+        previews = [_render(_with_values(scene, {k: torch.tensor(v, device=device) for k, v in vals.items()}, ids,
+                                         texs), cfg.fit.preview_spp, 1, cfg, device)
+                    for vals, texs in ((result.start, result.texture_start), (result.fitted, result.textures))]
+    from torchpt.io.images import write_image
+
+    for i, img in result.textures.items():
+        path = out / f"texture_{i}.exr"
+        write_image(path, img.float().cpu().numpy())
+        files.append(path)
     errors = None
     if result.truth is not None:
         errors = {f"{m}.{n}": {"start": max(abs(a - b) for a, b in zip(result.start[(m, n)], t)),
@@ -389,6 +472,10 @@ def _write_outputs(cfg, result: FitResult, scene, ids, target, device) -> list[P
            "fitted": {f"{m}.{n}": v for (m, n), v in result.fitted.items()},
            "truth": None if result.truth is None else {f"{m}.{n}": v for (m, n), v in result.truth.items()},
            "max_abs_error": errors,
+           "texture_mean_abs_error": None if result.texture_truth is None else {
+               str(i): {"start": float((result.texture_start[i] - t).abs().mean()),
+                        "fitted": float((result.textures[i] - t).abs().mean())}
+               for i, t in result.texture_truth.items()},
            "preview_relmse": {"start": relmse(previews[0], target), "fitted": relmse(previews[1], target)},
            "history": result.history}
     files.append(write_text_atomic(out / "metrics.json", json.dumps(doc, indent=2, default=list) + "\n"))
@@ -405,4 +492,11 @@ def summary(result: FitResult) -> str:
     for k, v in result.fitted.items():
         truth = f"   true {fmt(result.truth[k])}" if result.truth is not None else ""
         lines.append(f"{k[0]}.{k[1]:16} start {fmt(result.start[k])} -> fitted {fmt(v)}{truth}")
+    for i, img in result.textures.items():
+        line = f"textures.{i:<12} {img.shape[1]}x{img.shape[0]} texels fitted"
+        if result.texture_truth is not None:
+            t = result.texture_truth[i]
+            line += (f"; mean abs error {float((result.texture_start[i] - t).abs().mean()):.3f} -> "
+                     f"{float((img - t).abs().mean()):.3f}")
+        lines.append(line)
     return "\n".join(lines)
