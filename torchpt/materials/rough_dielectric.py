@@ -66,7 +66,7 @@ def rough_dielectric_eval_pdf(tint, ior, alpha, wi, wo):
 def rough_dielectric_sample(tint, ior, alpha, wi, u) -> BSDFSample:
     """Detached sampling, as in :func:`~torchpt.materials.pbr.pbr_sample`: the direction
     and pdf come from the parameters cut from autograd; only f carries gradients."""
-    grad = tint.requires_grad or ior.requires_grad or alpha.requires_grad
+    grad = ior.requires_grad or alpha.requires_grad  # the tint does not steer sampling
     ior_s, alpha_s = (ior.detach(), alpha.detach()) if grad else (ior, alpha)
     wi_u, _, flip, eta = _flip(wi, None, ior_s)
     h = sample_vndf(wi_u, alpha_s, u[:, 1:3])
