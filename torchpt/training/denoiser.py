@@ -309,20 +309,17 @@ def _draw_batch(train_ex: list[Example], t: TrainSchedule, gen: torch.Generator)
 
 
 def _score(model, examples: list[Example], settings) -> dict[str, dict[str, float]]:
-    """Per scene: noisy / filtered relMSE, PSNR and SSIM, means over its renders."""
+    """Per scene: relMSE, PSNR and SSIM of the filtered renders (of the noisy ones with
+    ``model`` None), means over the scene's renders."""
     from torchpt.bench.error import metrics
 
     per: dict[str, dict[str, list[float]]] = {}
     with torch.no_grad():
         for ex in examples:
-            ref = ex.reference[0].permute(1, 2, 0)
-            out = {"noisy": ex.color[0].permute(1, 2, 0)}
-            if model is not None:
-                out["filtered"] = _filter(model, ex, settings)[0].permute(1, 2, 0)
-            for kind, img in out.items():
-                for m, v in metrics(img, ref, use_flip=False).items():
-                    if v is not None:
-                        per.setdefault(ex.scene, {}).setdefault(f"{kind}_{m}", []).append(v)
+            img = ex.color if model is None else _filter(model, ex, settings)
+            for m, v in metrics(img[0].permute(1, 2, 0), ex.reference[0].permute(1, 2, 0), use_flip=False).items():
+                if v is not None:
+                    per.setdefault(ex.scene, {}).setdefault(m, []).append(v)
     return {s: {k: float(np.mean(v)) for k, v in d.items()} for s, d in per.items()}
 
 
@@ -480,16 +477,10 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
     start_model = ATrous.from_settings(start).to(device)
     scores: dict[str, dict[str, Any]] = {}
     for role, exs in (("train", train_ex), ("validation", val_ex)):
-        s_noisy = _score(None, exs, start)
-        s_start = _score(start_model, exs, start)
-        s_learned = _score(learned_model, exs, start)
-        for scene in s_noisy:
-            scores[scene] = {"role": role,
-                             "noisy": {k.removeprefix("noisy_"): v for k, v in s_noisy[scene].items()},
-                             "start": {k.removeprefix("filtered_"): v for k, v in s_start[scene].items()
-                                       if k.startswith("filtered_")},
-                             "learned": {k.removeprefix("filtered_"): v for k, v in s_learned[scene].items()
-                                         if k.startswith("filtered_")}}
+        by_kind = {kind: _score(model, exs, start)
+                   for kind, model in (("noisy", None), ("start", start_model), ("learned", learned_model))}
+        for scene in by_kind["noisy"]:
+            scores[scene] = {"role": role, **{kind: s[scene] for kind, s in by_kind.items()}}
     result = TrainResult(settings=learned, start=start, scores=scores, history=history, step=step,
                          interrupted=interrupted, files=files,
                          seconds={"data": data_s, "train": train_s})
