@@ -216,7 +216,9 @@ _IMAGES = ("color", "normal", "position", "albedo", "variance", "reference")
 
 
 def _bchw(img: torch.Tensor, device: torch.device) -> torch.Tensor:
-    return img.detach().float().permute(2, 0, 1)[None].contiguous().to(device)
+    from torchpt.bench.error import _bchw as hwc_to_bchw  # the benchmark's layout change
+
+    return hwc_to_bchw(img.detach().float()).to(device)
 
 
 def load_scenes(cfg: TrainDenoiserConfig, names: list[str], key: str = "data.scenes") -> list[Any]:
