@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from torchpt.geometry.transforms import transform_normals, transform_points
-from torchpt.materials.registry import COLUMNS, KIND_NAMES, TEXTURE_COLUMNS, material_row
+from torchpt.materials.registry import COLUMNS, FLOAT32_MAX, KIND_NAMES, TEXTURE_COLUMNS, material_row
 from torchpt.textures import TextureSet
 
 
@@ -526,6 +526,9 @@ def _matrix(to_world: Any, where: str) -> torch.Tensor:
         raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got shape {tuple(m.shape)}")
     if not bool(torch.isfinite(m).all()):
         raise ValueError(f"{where}: to_world must be a finite (4, 4) matrix, got non-finite entries {m.tolist()}")
+    if not bool((m.abs() <= FLOAT32_MAX).all()):  # the scene is built in float32
+        raise ValueError(f"{where}: to_world has entries beyond float32's range (at most {FLOAT32_MAX:.4g}): "
+                         f"{m.tolist()}")
     return m
 
 
@@ -667,6 +670,8 @@ class SceneBuilder:
         m = _matrix(to_world, "add_sphere")
         if abs(float(torch.linalg.det(m[:3, :3]))) < 1e-300:
             raise ValueError("sphere transform is singular (a zero scale?)")
+        if not bool((torch.linalg.inv(m).abs() <= FLOAT32_MAX).all()):  # its float32 inverse would be inf
+            raise ValueError("sphere transform is singular in float32 (a scale below about 3e-39?)")
         self._spheres.append((m, int(material)))
 
     def add_cube(self, to_world: torch.Tensor, material: int, name: str = "cube") -> None:

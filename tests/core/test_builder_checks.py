@@ -83,6 +83,41 @@ def test_transforms_must_be_finite_4x4(how, m, words):
             b.add_mesh(_TRI_V, _TRI_F, m, mat, instance_key="k")
 
 
+
+# The scene is built in float32: a value that fits float64 but not float32 would turn into
+# inf at build() and surface in a render as a NaN image or an unrelated error.
+@pytest.mark.parametrize("how", ["add_sphere", "add_cube", "add_mesh"])
+def test_transforms_beyond_float32_are_rejected(how):
+    b, mat = _builder()
+    m = torch.diag(torch.tensor([1e39, 1.0, 1.0, 1.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match=rf"{how}.*: to_world has entries beyond float32's range"):
+        if how == "add_sphere":
+            b.add_sphere(m, mat)
+        elif how == "add_cube":
+            b.add_cube(m, mat)
+        else:
+            b.add_mesh(_TRI_V, _TRI_F, m, mat)
+
+
+def test_a_sphere_too_small_for_float32_is_singular():
+    b, mat = _builder()
+    with pytest.raises(ValueError, match="singular in float32"):
+        b.add_sphere(torch.diag(torch.tensor([1e-40, 1e-40, 1e-40, 1.0], dtype=torch.float64)), mat)
+    b.add_sphere(torch.diag(torch.tensor([1e-30, 1e-30, 1e-30, 1.0], dtype=torch.float64)), mat)  # fits
+
+
+@pytest.mark.parametrize("type_name, params, words", [
+    ("emitter", {"emission": (1e39, 1, 1)}, "emission: colour values must fit in float32"),
+    ("pbr", {"emission": 1e39}, "emission: colour values must fit in float32"),
+    ("dielectric", {"ior": 1e39}, "ior: index of refraction"),
+    ("dielectric", {"ior": 1e-50}, "ior: index of refraction"),
+])
+def test_material_values_beyond_float32_are_rejected(type_name, params, words):
+    b = SceneBuilder()
+    with pytest.raises(ValueError, match=words):
+        b.add_material(type_name, **params)
+    b.add_material("emitter", emission=(3e38, 1, 1))  # the largest float32s still fit
+
 def test_good_transforms_still_render():
     from torchpt.api import render
     b, mat = _builder()

@@ -410,6 +410,19 @@ def test_whitespace_property(tmp_path, data):
     assert torch.equal(a.materials.base_color, b.materials.base_color)
 
 
+
+def test_emission_beyond_float32_names_the_material_line(tmp_path):
+    # RGB x EMITTANCE, each finite, overflows the float32 material table.
+    text = TINY.replace("RGB 1 1 1", "RGB 1e38 1 1").replace("EMITTANCE 5", "EMITTANCE 10", 1)
+    with pytest.raises(SceneError, match=r"scene.txt:2: MATERIAL 0: emission: colour values must fit in float32"):
+        load_txt_scene(write(tmp_path, text))
+
+
+def test_a_translation_beyond_float32_names_the_object(tmp_path):
+    with pytest.raises(SceneError, match=r"scene.txt:\d+: OBJECT 1: add_sphere: to_world has entries beyond "
+                                         r"float32's range"):
+        load_txt_scene(write(tmp_path, TINY.replace("TRANS 0 0 0", "TRANS 1e39 0 0")))
+
 def test_underscore_numbers_rejected(tmp_path):
     with pytest.raises(SceneError, match="'1_0' is not an integer"):
         load_txt_scene(write(tmp_path, TINY.replace("ITERATIONS 4", "ITERATIONS 1_0")))

@@ -42,6 +42,10 @@ class Param:
     check: Callable[[Any], Any]
 
 
+#: The material table is float32: a larger value would become inf when the scene is built.
+FLOAT32_MAX = 3.4028234663852886e38
+
+
 def _color(v: Any) -> tuple[float, float, float]:
     if isinstance(v, (int, float)):
         v = (v, v, v)
@@ -53,6 +57,8 @@ def _color(v: Any) -> tuple[float, float, float]:
         raise ValueError(f"expected 3 values (r g b), got {len(vals)}")
     if any(x != x or x < 0 or x == float("inf") for x in vals):
         raise ValueError(f"colour values must be finite and >= 0, got {vals}")
+    if any(x > FLOAT32_MAX for x in vals):
+        raise ValueError(f"colour values must fit in float32 (at most {FLOAT32_MAX:.4g}), got {vals}")
     return vals
 
 
@@ -78,8 +84,9 @@ def _ior(v: Any) -> float:
         x = float(v)
     except (TypeError, ValueError):
         raise ValueError(f"expected a number, got {v!r}") from None
-    if not (x > 0.0 and x < float("inf")):
-        raise ValueError(f"index of refraction must be finite and > 0, got {x}")
+    # > 0 after rounding to the table's float32 (1e-50 would become 0)
+    if not (x <= FLOAT32_MAX and x * 2.0**149 >= 0.5):
+        raise ValueError(f"index of refraction must be finite and > 0 (and fit in float32), got {x}")
     return x
 
 
