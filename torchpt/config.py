@@ -74,6 +74,9 @@ class RenderSettings:
     compile: bool = False
 
     def validate(self) -> "RenderSettings":
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
+            # The random streams hash 32 bits of it: a larger seed would repeat a smaller one's image.
+            raise ConfigError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
         if self.spp is not None and int(self.spp) < 1:
             raise ConfigError(f"spp must be >= 1, got {self.spp}")
         if self.max_depth is not None and int(self.max_depth) < 1:
@@ -204,6 +207,12 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
             raise ValueError
         if "bool" in t:
             return value
+        if t in ("str", "str | None"):
+            # YAML reads `name: 2024` as a number where text belongs: keep its text. A list,
+            # mapping or boolean is a mistake (it would fail later, deep in a path or lookup).
+            if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+                raise ValueError
+            return value if isinstance(value, str) else str(value)
         if isinstance(value, bool) and ("int" in t or "float" in t):
             raise ValueError  # int(True) would pass `spp: true` off as 1 sample
         if "int" in t and "tuple" not in t:

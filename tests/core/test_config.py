@@ -69,6 +69,32 @@ def test_integers_are_decimal():
     assert cfg.render.spp == 16 and cfg.render.seed == -3
 
 
+
+@pytest.mark.parametrize("override, words", [
+    ("scene=[8, 8]", r"scene: invalid value \[8, 8\] \(expected str\)"),
+    ("scene=true", r"scene: invalid value True"),
+    ("output.out={}", r"output\.out: invalid value \{\}"),
+    ("render.integrator=[nee]", r"render\.integrator: invalid value \['nee'\]"),
+])
+def test_text_settings_reject_lists_mappings_and_booleans(override, words):
+    with pytest.raises(ConfigError, match=words):
+        apply_override(RenderConfig(), override)
+
+
+def test_a_number_where_text_belongs_keeps_its_text():
+    cfg = RenderConfig()
+    apply_override(cfg, "output.name=2024")
+    assert cfg.output.name == "2024"
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32, 10**40, 1.5, True])
+def test_seed_outside_32_bits_is_an_error(seed):
+    from torchpt.config import RenderSettings
+
+    with pytest.raises(ConfigError, match=r"seed must be an integer in \[0, 2\*\*32\)"):
+        RenderSettings(seed=seed).validate()
+    RenderSettings(seed=2**32 - 1).validate()
+
 def test_override_with_malformed_yaml_is_a_config_error():
     with pytest.raises(ConfigError, match=r"override 'render\.spp=\[1': invalid YAML"):
         apply_override(RenderConfig(), "render.spp=[1")
