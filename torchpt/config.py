@@ -198,6 +198,15 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
         if "None" in t or typ is Any:
             return None
         raise ConfigError(f"{key}: null is not allowed")
+    base = t.removesuffix(" | None")
+    if base.startswith("list[") and base.endswith("]"):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: invalid value {value!r} (expected a list)")
+        return [_coerce(v, base[5:-1], f"{key}[{i}]") for i, v in enumerate(value)]
+    if base.startswith("dict["):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: invalid value {value!r} (expected a mapping)")
+        return value
     try:
         if "bool" in t and not isinstance(value, bool):
             if isinstance(value, str) and value.lower() in ("true", "yes", "on", "1"):

@@ -95,6 +95,38 @@ class TestConfig:
         with pytest.raises(ConfigError, match="baseline"):
             E.parse_bench_config({"variants": {"nee": {}}, "baseline": "naive"})
 
+    @pytest.mark.parametrize("data, words", [
+        ({"spp": "cuda"}, r"spp: invalid value 'cuda' \(expected a list\)"),
+        ({"spp": [1, "x"]}, r"spp\[1\]: invalid value 'x'"),
+        ({"spp": []}, r"spp: the ladder must be non-empty"),
+        ({"scenes": "cornell"}, r"scenes: invalid value 'cornell' \(expected a list\)"),
+        ({"resolution": "8x0"}, r"resolution: invalid value '8x0'"),
+        ({"repeats": 0}, r"repeats: must be >= 1"),
+        ({"warmup": [1, 2]}, r"warmup: invalid value \[1, 2\]"),
+        ({"reference": 3.0}, r"reference: expected a mapping"),
+        ({"reference": {"spp": "abc"}}, r"reference\.spp: invalid value 'abc'"),
+        ({"reference": {"integrator": "magic"}}, r"reference\.integrator: expected one of"),
+        ({"seed": 10**40}, r"seed: seed must be an integer in \[0, 2\*\*32\)"),
+        ({"tonemap": "filmic"}, r"tonemap mode must be one of"),
+        ({"baseline": ["naive"]}, r"baseline: invalid value \['naive'\]"),
+        ({"variants": {"naive": 1.5}}, r"variants\.naive: expected a mapping of render settings"),
+        ({"variants": {"naive": {"max_spp": 0}}}, r"variants\.naive: max_spp must be an integer >= 1"),
+        ({"variants": {"naive": {"denoise": 5}}}, r"variants\.naive: denoise must be true, false or a mapping"),
+        ({"variants": {"naive": {"denoise": {"levls": 3}}}}, r"variants\.naive: denoise: unknown key\(s\) \['levls'\]"),
+        ({"stress": {"spp": "abc"}}, r"stress\.spp: invalid value 'abc'"),
+        ({"stress": {"bogus": 1}}, r"stress: unknown key\(s\) \['bogus'\]"),
+        ({"mitsuba": {"resolution": "abc"}}, r"mitsuba\.resolution: invalid value 'abc'"),
+    ])
+    def test_bad_values_name_the_source_and_key(self, data, words):
+        with pytest.raises(ConfigError, match=r"^tiny: " + words):
+            E.parse_bench_config(data, "tiny")
+
+    def test_section_values_are_coerced(self):
+        cfg = E.parse_bench_config({"resolution": 16, "stress": {"resolution": 8, "spp": 4},
+                                    "mitsuba": {"resolution": 32, "scenes": ["cornell"]}}, "tiny")
+        assert cfg.resolution == (16, 16) and cfg.stress == {"resolution": 8, "spp": 4}
+        assert cfg.mitsuba == {"resolution": (32, 32), "scenes": ["cornell"]}
+
     @pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "configs" / "bench").glob("*.yaml")))
     def test_shipped_configs_parse(self, name):
         cfg = E.load_bench_config(ROOT / "configs" / "bench" / name)

@@ -102,7 +102,7 @@ def test_resume_refuses_other_settings(tmp_path, cache):
     ("train.loss=mse", "train.loss: expected one of relmse, smape, l1, got 'mse'"),
     ("data.reference_spp=2", "data.reference_spp (2) must exceed data.input_spp (2)"),
     ("data.scenes=[]", "data.scenes: needs at least one scene"),
-    ("data.scenes=cornell", "data.scenes: expected a list"),
+    ("data.scenes=cornell", "data.scenes: invalid value 'cornell' (expected a list)"),
     ("train.lr=0", "train.lr: must be a positive"),
     ("train.steps=-1", "train.steps: must be 0 or more"),
     ("denoise.phi_colour=2", "unknown denoise key(s) phi_colour"),

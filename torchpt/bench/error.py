@@ -35,7 +35,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from torchpt.config import RenderSettings, apply_mapping
+from torchpt.config import INTEGRATORS, RenderSettings, _resolution, apply_mapping
 from torchpt.errors import ConfigError
 from torchpt.io.atomic import atomic_path, write_text_atomic
 from torchpt.scene import Scene
@@ -99,38 +99,86 @@ _TOP_KEYS = {f.name for f in dataclasses.fields(BenchConfig)}
 
 
 def parse_bench_config(data: dict[str, Any], source: str = "config") -> BenchConfig:
-    """A :class:`BenchConfig` from a mapping; unknown keys are errors naming the key."""
+    """A :class:`BenchConfig` from a mapping; an unknown key or a bad value is a
+    ConfigError naming ``source`` and the key."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping")
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(_TOP_KEYS))}")
     cfg = BenchConfig()
-    for key, value in data.items():
-        if key == "reference":
-            ref = ReferenceSpec()
-            ref_keys = {f.name for f in dataclasses.fields(ReferenceSpec)}
-            bad = set(value or {}) - ref_keys
-            if bad:
-                raise ConfigError(f"{source}: unknown reference key(s) {sorted(bad)}; known: {sorted(ref_keys)}")
-            cfg.reference = dataclasses.replace(ref, **(value or {}))
-        elif key == "resolution" and value is not None:
-            cfg.resolution = (int(value), int(value)) if isinstance(value, int) else tuple(int(v) for v in value)
-        elif key == "spp":
-            cfg.spp = sorted(int(v) for v in value)
-        elif key == "variants":
-            if not isinstance(value, dict) or not value:
-                raise ConfigError(f"{source}: variants must be a non-empty mapping name -> settings")
-            cfg.variants = {str(k): dict(v or {}) for k, v in value.items()}
-            for k, v in cfg.variants.items():
-                variant_settings(v, f"{source}: variants.{k}")  # validate now
-        else:
-            setattr(cfg, key, value)
+    data = dict(data)
+    resolution = data.pop("resolution", None)
+    variants = data.pop("variants", None)
+    try:
+        if isinstance(data.get("reference"), dict) or data.get("reference") is None:
+            data["reference"] = data.get("reference") or {}  # apply_mapping fills the ReferenceSpec
+        apply_mapping(cfg, data)
+        if resolution is not None:
+            cfg.resolution = _resolution([resolution, resolution] if isinstance(resolution, int)
+                                         and not isinstance(resolution, bool) else resolution, "resolution")
+        cfg.spp = sorted(cfg.spp)
+        if not cfg.spp or min(cfg.spp) < 1:
+            raise ConfigError(f"spp: the ladder must be non-empty and >= 1, got {cfg.spp}")
+        if not cfg.scenes or not all(cfg.scenes):
+            raise ConfigError(f"scenes: expected a non-empty list of scene names or files, got {cfg.scenes}")
+        for key, value, low in (("repeats", cfg.repeats, 1), ("max_depth", cfg.max_depth, 1),
+                                ("reference.spp", cfg.reference.spp, 1), ("reference.batch_spp", cfg.reference.batch_spp, 1)):
+            if value is not None and value < low:
+                raise ConfigError(f"{key}: must be >= {low}, got {value}")
+        if cfg.reference.integrator not in INTEGRATORS:
+            raise ConfigError(f"reference.integrator: expected one of {', '.join(INTEGRATORS)}, "
+                              f"got {cfg.reference.integrator!r}")
+        for key, seed in (("seed", cfg.seed), ("reference.seed", cfg.reference.seed)):
+            try:
+                RenderSettings(seed=seed).validate()
+            except ConfigError as e:
+                raise ConfigError(f"{key}: {e}") from None
+        from torchpt.tonemap import check_tonemap
+
+        check_tonemap(cfg.tonemap, 0.0)
+        if variants is not None:
+            if not isinstance(variants, dict) or not variants:
+                raise ConfigError("variants: must be a non-empty mapping name -> settings")
+            cfg.variants = {}
+            for k, v in variants.items():
+                if v is not None and not isinstance(v, dict):
+                    raise ConfigError(f"variants.{k}: expected a mapping of render settings, got {v!r}")
+                cfg.variants[str(k)] = dict(v or {})
+        for k, v in cfg.variants.items():
+            variant_settings(v, f"variants.{k}")  # validate now
+        for key, fn in (("stress", "torchpt.bench.stress:run_stress"), ("mitsuba", "torchpt.bench.compare:run_compare")):
+            section = getattr(cfg, key)
+            if section is not None:
+                setattr(cfg, key, _section(section, key, fn))
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
     if cfg.baseline not in cfg.variants:
         raise ConfigError(f"{source}: baseline {cfg.baseline!r} is not one of the variants {list(cfg.variants)}")
-    if not cfg.spp or min(cfg.spp) < 1:
-        raise ConfigError(f"{source}: spp ladder must be non-empty and >= 1")
     return cfg
+
+
+def _section(section: dict[str, Any], key: str, target: str) -> dict[str, Any]:
+    """An optional ``stress:``/``mitsuba:`` section checked against the keyword arguments
+    of ``target`` (``module:function``), less the ones the bench passes itself: unknown
+    keys are errors, and values are coerced to the parameters' annotated types."""
+    import importlib
+    import inspect
+
+    from torchpt.config import _coerce
+
+    module, name = target.split(":")
+    params = {k: p for k, p in inspect.signature(getattr(importlib.import_module(module), name)).parameters.items()
+              if k not in ("out_dir", "log")}
+    bad = set(section) - set(params)
+    if bad:
+        raise ConfigError(f"{key}: unknown key(s) {sorted(bad)}; known: {', '.join(sorted(params))}")
+    out = {}
+    for k, v in section.items():
+        if k == "resolution" and isinstance(v, int) and "tuple" in str(params[k].annotation):
+            v = [v, v]  # `resolution: 64` is 64x64
+        out[k] = _coerce(v, params[k].annotation, f"{key}.{k}")
+    return out
 
 
 def load_bench_config(path: str | Path) -> BenchConfig:
@@ -143,12 +191,25 @@ def variant_settings(spec: dict[str, Any], where: str = "variant",
                      max_depth: int | None = None) -> tuple[RenderSettings, dict[str, Any] | None]:
     """RenderSettings and denoiser kwargs (None: off) of a variant mapping."""
     spec = dict(spec)
-    spec.pop("max_spp", None)  # caps this variant's ladder (read by run_ladder)
+    cap = spec.pop("max_spp", None)  # caps this variant's ladder (read by run_ladder)
+    if cap is not None and (isinstance(cap, bool) or not isinstance(cap, int) or cap < 1):
+        raise ConfigError(f"{where}: max_spp must be an integer >= 1, got {cap!r}")
     den = spec.pop("denoise", None)
     if den is True:
         den = {}
     elif den is False:
         den = None
+    elif den is not None and not isinstance(den, dict):
+        raise ConfigError(f"{where}: denoise must be true, false or a mapping of atrous arguments, got {den!r}")
+    atrous = get_atrous() if den else None
+    if atrous is not None:
+        import inspect
+
+        known = (set(inspect.signature(atrous).parameters) - {"color", "normal", "position", "albedo", "variance"}
+                 | {"use_albedo", "use_variance"})
+        if set(den) - known:
+            raise ConfigError(f"{where}: denoise: unknown key(s) {sorted(set(den) - known)}; known: "
+                              f"{', '.join(sorted(known))}")
     settings = RenderSettings(max_depth=max_depth)
     try:
         apply_mapping(settings, spec)
