@@ -150,6 +150,14 @@ def test_bad_output_options_fail_before_the_render(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cornell.exr"]  # nothing written
 
 
+
+def test_a_nul_in_the_output_folder_is_a_torchpt_error(tmp_path):
+    from torchpt.errors import TorchptError
+    from torchpt.io.images import prepare_output_folder
+
+    with pytest.raises(TorchptError, match=r"--out '.*a\\x00b': a folder name cannot contain a NUL"):
+        prepare_output_folder(tmp_path / "a\0b")
+
 def test_bad_device_and_accelerator_fail_before_the_render(tmp_path, capsys):
     small = ["render", "cornell", "--spp", "1", "--resolution", "8x8", "--no-progress", "--out", str(tmp_path)]
     assert main(small + ["--device", "tpu"]) == 2

@@ -141,6 +141,8 @@ def prepare_output_folder(folder: str | os.PathLike, what: str = "--out") -> Pat
         a file, cannot be created, or does not accept new files.
     """
     out = Path(folder).expanduser()
+    if "\0" in str(out):  # (os calls raise a bare ValueError for it)
+        raise TorchptError(f"{what} {str(out)!r}: a folder name cannot contain a NUL character")
     if out.exists() and not out.is_dir():
         raise TorchptError(f"{what} {out}: exists and is not a folder (it names the output folder)")
     try:
