@@ -1,0 +1,341 @@
+"""Properties of bad input, by mutation: a corrupted scene, mesh, config or image either
+works (and then renders a finite image) or fails with one :class:`TorchptError` (the CLI:
+exit status 2 and a one-line message) that names the file. Never another exception (a
+deep traceback), and never a NaN or Inf pixel.
+
+The corruptions are what hand-edited files get wrong: a number replaced by an extreme
+or non-finite one, a token replaced by a keyword or stray punctuation, a value of the
+wrong type, a line deleted, duplicated or moved, the file cut short; for glTF, a JSON
+value replaced or a key deleted; for the denoiser, an input swapped for a wrong image.
+
+Every test is derandomized (the same examples on every run, so CI cannot pass or fail
+by luck). ``TORCHPT_FUZZ_EXAMPLES=N`` runs N examples per test instead of the defaults,
+for a longer campaign (docs/ACCURACY.md §5).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+import json
+import os
+import re
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, example, given, settings, strategies as st
+
+import torchpt
+from torchpt.cli import main
+from torchpt.errors import TorchptError
+from torchpt.io.loaders import load_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data"
+BUILTIN = ROOT / "torchpt" / "io" / "builtin"
+
+
+def fuzz(examples: int):
+    """Derandomized hypothesis settings with ``examples`` examples (or the environment's)."""
+    n = int(os.environ.get("TORCHPT_FUZZ_EXAMPLES", examples))
+    return settings(max_examples=n, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+
+# -- mutations of text files ------------------------------------------------------------------
+NUMBERS = ["nan", "inf", "-inf", "-1", "0", "-0", "1e40", "1e-40", "1e308", "-1e308", "2", "1e5", "0.999999",
+           "1.0000001", "-0.5", "1e-8", "3.5", "7", ".5e1", "1_0", "0x10", ".nan", ".inf", "-.inf", "1.0e+40",
+           "3e38", "1e-45"]
+TOKENS = NUMBERS + ["abc", "", "[", "]", "{", "}", ":", "- ", "null", "true", "[1, 2]", "[nan, 0, 0]",
+                    "MATERIAL", "OBJECT", "CAMERA", "cube", "sphere", "mesh", "'x'"]
+VALUES = NUMBERS + ["abc", "", "null", "true", "false", "{}", "[]", "[1, 2]", "[8, 8, 8]", "'8x8'", "8x0",
+                    "99999999999", "cuda", "cpu", "cuda:7", "float16", "[cornell, 1]", "{a: 1}"]
+_NUMBER = re.compile(r"(?<![\w.])-?\d*\.?\d+(e-?\d+)?(?![\w.])")
+_KEY_VALUE = re.compile(r"^(\s*[\w-]+:)\s*(\S.*?)(\s+#.*)?$")
+
+
+@st.composite
+def mutated_lines(draw, text: str, ops: tuple[str, ...] = ("number", "number", "number", "token", "delete",
+                                                             "duplicate", "move", "cut")) -> str:
+    """``text`` with one to three line-level corruptions drawn from ``ops``; "value"
+    replaces the value of a ``key: value`` line (YAML)."""
+    lines = text.splitlines()
+    for _ in range(draw(st.integers(1, 3))):
+        if not lines:
+            break
+        op = draw(st.sampled_from(ops))
+        i = draw(st.integers(0, len(lines) - 1))
+        numbers = [(a, m.span()) for a, line in enumerate(lines) for m in _NUMBER.finditer(line)]
+        keyed = [a for a, line in enumerate(lines) if _KEY_VALUE.match(line) and not line.lstrip().startswith("#")]
+        if op == "number" and numbers:
+            a, (b, c) = draw(st.sampled_from(numbers))
+            lines[a] = lines[a][:b] + draw(st.sampled_from(NUMBERS)) + lines[a][c:]
+        elif op == "value" and keyed:
+            a = draw(st.sampled_from(keyed))
+            lines[a] = _KEY_VALUE.match(lines[a]).group(1) + " " + draw(st.sampled_from(VALUES))
+        elif op == "token":
+            toks = lines[i].split(" ")
+            toks[draw(st.integers(0, len(toks) - 1))] = draw(st.sampled_from(TOKENS))
+            lines[i] = " ".join(toks)
+        elif op == "delete":
+            del lines[i]
+        elif op == "duplicate":
+            lines.insert(i, lines[draw(st.integers(0, len(lines) - 1))])
+        elif op == "move":
+            j = draw(st.integers(0, len(lines) - 1))
+            lines[i], lines[j] = lines[j], lines[i]
+        elif op == "cut":
+            lines = lines[:i]
+    return "\n".join(lines) + "\n"
+
+
+def load_and_render(path: Path) -> str | None:
+    """Load the scene at ``path`` and render 1 spp at depth 3; None if it loaded, else the
+    error (which must name ``path``). Asserts the image is finite and >= 0."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a warning (a degenerate triangle, say) is a fine outcome
+        try:
+            scene = load_scene(path)
+        except TorchptError as e:
+            assert str(path) in str(e), f"the error does not name the file: {e}"
+            return str(e)
+        result = torchpt.render(scene, spp=1, settings={"max_depth": 3})
+    assert torch.isfinite(result.color).all(), "non-finite pixels"
+    assert (result.color >= 0).all()
+    return None
+
+
+def run_cli(argv: list[str]) -> tuple[int, str]:
+    """``torchpt argv`` in-process: (exit status, stderr). Any exception fails the test."""
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            rc = main(argv)
+        except SystemExit as e:  # argparse: a bad option value
+            rc = e.code
+    assert rc in (0, 2), (rc, err.getvalue())
+    if rc == 2:
+        assert "error" in err.getvalue() and "Traceback" not in err.getvalue(), err.getvalue()
+    return rc, err.getvalue()
+
+
+# -- scenes -----------------------------------------------------------------------------------
+# Small images, so that every scene that loads is also rendered.
+SCENES = {
+    "tiny.txt": (DATA / "tiny.txt").read_text().replace("RES 64 48", "RES 8 6"),
+    "tiny.yaml": (DATA / "tiny.yaml").read_text().replace("[64, 48]", "[8, 6]"),
+    "cornell-spheres.yaml": (BUILTIN / "cornell-spheres.yaml").read_text().replace("[384, 384]", "[8, 8]"),
+}
+
+
+@st.composite
+def corrupted_scene(draw):
+    name = draw(st.sampled_from(sorted(SCENES)))
+    return name, draw(mutated_lines(SCENES[name]))
+
+
+# The @example's are corruptions that once got through (a value that fits float64 but not
+# the float32 scene: inf emission, an inf sphere radius).
+@fuzz(200)
+@given(case=corrupted_scene())
+@example(case=("tiny.txt", SCENES["tiny.txt"].replace("RGB 1 1 1", "RGB 1.0e+40 1 1")))
+@example(case=("tiny.txt", SCENES["tiny.txt"].replace("SCALE 1 1 1", "SCALE 1 1 -1e308")))
+@example(case=("tiny.yaml", SCENES["tiny.yaml"].replace("emission: [5, 5, 5]", "emission: [5, 1.0e+40, 5]")))
+def test_corrupted_scene_renders_finite_or_names_the_file(tmp_path, case):
+    name, text = case
+    path = tmp_path / name
+    path.write_text(text)
+    load_and_render(path)
+
+
+# -- meshes: OBJ + MTL, glTF ------------------------------------------------------------------
+MTL = ("newmtl red\nKd 1 0 0\nKe 0 0 0\nmap_Kd tex.png\n\n"
+       "newmtl shiny\nKd 0.2 0.3 0.4\nKs 0.5 0.5 0.5\nNs 98\nd 1\nNi 1.5\nnorm normal.png\n")
+MESH_SCENE = """name: m
+camera: {eye: [1, 1, 4], lookat: [1, 1, 0], up: [0, 1, 0], fov_y: 60, resolution: [8, 8]}
+render: {spp: 1, depth: 3}
+materials:
+  light: {type: emitter, emission: [5, 5, 5]}
+objects:
+  - {type: sphere, material: light, translate: [0, 3, 3], scale: 0.5}
+  - {type: mesh, file: FILE, material: from_file}
+"""
+JSON_VALUES = [float("nan"), float("inf"), -1, 0, 1e40, 1e-40, 2, 100, -0.5, 3.5, "abc", None, [], {}, [1, 2],
+               True, 10**20, 65535]
+
+
+@pytest.fixture(scope="module")
+def mesh_files(tmp_path_factory):
+    from mesh_fixtures import quad_obj, textured_gltf, write_png
+
+    folder = tmp_path_factory.mktemp("meshes")
+    write_png(folder / "tex.png", [[[1, 0, 0], [0, 1, 0]]])
+    write_png(folder / "normal.png", [[[0.5, 0.5, 1]]])
+    obj = quad_obj(folder, MTL).read_text()
+    gltf = json.loads(textured_gltf(folder).read_text())
+    return folder, obj, gltf
+
+
+def _json_paths(o, path=()):
+    if isinstance(o, dict):
+        for k, v in o.items():
+            yield from _json_paths(v, path + (k,))
+    elif isinstance(o, list):
+        for k, v in enumerate(o):
+            yield from _json_paths(v, path + (k,))
+    if path and path[0] != "buffers":
+        yield path
+
+
+@st.composite
+def corrupted_gltf(draw, doc: dict) -> dict:
+    d = copy.deepcopy(doc)
+    for _ in range(draw(st.integers(1, 2))):
+        p = draw(st.sampled_from(list(_json_paths(d))))
+        parent = d
+        for k in p[:-1]:
+            parent = parent[k]
+        if isinstance(parent, dict) and draw(st.booleans()) and draw(st.booleans()):
+            del parent[p[-1]]
+        else:
+            parent[p[-1]] = draw(st.sampled_from(JSON_VALUES))
+    return d
+
+
+@fuzz(100)
+@given(data=st.data())
+def test_corrupted_mesh_renders_finite_or_names_the_scene(mesh_files, data):
+    folder, obj, gltf = mesh_files
+    work = folder / "case"
+    shutil.rmtree(work, ignore_errors=True)
+    shutil.copytree(folder, work, ignore=shutil.ignore_patterns("case"))
+    kind = data.draw(st.sampled_from(["obj", "mtl", "gltf"]))
+    if kind == "obj":
+        (work / "quads.obj").write_text(data.draw(mutated_lines(obj)))
+    elif kind == "mtl":
+        (work / "quads.mtl").write_text(data.draw(mutated_lines(MTL)))
+    else:
+        (work / "model.gltf").write_text(json.dumps(data.draw(corrupted_gltf(gltf))))
+    scene = work / "scene.yaml"
+    scene.write_text(MESH_SCENE.replace("FILE", "model.gltf" if kind == "gltf" else "quads.obj"))
+    load_and_render(scene)
+
+
+# -- configs ----------------------------------------------------------------------------------
+RENDER_CONFIG = ((ROOT / "configs" / "render" / "default.yaml").read_text()
+                 .replace("resolution: null", "resolution: [8, 8]").replace("spp: null ", "spp: 1 ")
+                 .replace("max_depth: null", "max_depth: 2"))
+CONFIG_OPS = ("value", "value", "value", "value", "delete", "duplicate")
+
+
+@fuzz(40)
+@given(text=mutated_lines(RENDER_CONFIG, CONFIG_OPS))
+@example(text=RENDER_CONFIG.replace("scene: cornell", "scene: [8, 8]"))
+@example(text=RENDER_CONFIG.replace("seed: 0", "seed: 1.0e+40"))
+def test_corrupted_render_config_renders_or_is_a_one_line_error(tmp_path, text):
+    if re.search(r"spp: (99999999999|1e5|100000|3e38|1e308)", text):
+        return  # a valid request for a long render, not bad input
+    path = tmp_path / "render.yaml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    shutil.rmtree(out, ignore_errors=True)
+    rc, err = run_cli(["render", "--config", str(path), "--set", f"output.out={out}", "--no-progress"])
+    if rc == 2 and "output.out" not in err:
+        assert len(err.strip().splitlines()) == 1, err
+
+
+def _job_loaders():
+    from torchpt.bench.error import load_bench_config
+    from torchpt.training.denoiser import load_train_config
+    from torchpt.training.materials import load_fit_config
+
+    jobs = {ROOT / "configs" / "train" / "denoiser.yaml": load_train_config,
+            ROOT / "configs" / "train" / "materials.yaml": load_fit_config}
+    jobs.update({p: load_bench_config for p in sorted((ROOT / "configs" / "bench").glob("*.yaml"))})
+    return jobs
+
+
+JOBS = _job_loaders()
+
+
+@st.composite
+def corrupted_job(draw):
+    source = draw(st.sampled_from(sorted(JOBS)))
+    return source, draw(mutated_lines(source.read_text(), CONFIG_OPS))
+
+
+@fuzz(300)
+@given(case=corrupted_job())
+@example(case=(ROOT / "configs" / "bench" / "cpu-smoke.yaml",
+               (ROOT / "configs" / "bench" / "cpu-smoke.yaml").read_text().replace("spp: [", "spp: cuda\nx: [")))
+def test_corrupted_job_config_loads_or_names_the_file(tmp_path, case):
+    source, text = case
+    path = tmp_path / source.name
+    path.write_text(text)
+    try:
+        JOBS[source](path)
+    except TorchptError as e:
+        assert str(path) in str(e), f"the error does not name the file: {e}"
+
+
+# -- the denoiser's inputs --------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def denoise_inputs(tmp_path_factory):
+    from torchpt.io.images import read_image, write_image
+
+    folder = tmp_path_factory.mktemp("denoise")
+    rc, err = run_cli(["render", str(DATA / "tiny.txt"), "--resolution", "8x6", "--spp", "2", "--no-progress",
+                       "--out", str(folder)])
+    assert rc == 0, err
+    c = read_image(folder / "tiny.exr")
+    rng = np.random.default_rng(0)
+    bad = {"nan": np.where(rng.random(c.shape) < 0.3, np.nan, c), "inf": np.full_like(c, np.inf),
+           "other-size": np.ones((12, 10, 3)), "one-channel": c[..., :1], "two-channels": c[..., :2],
+           "five-channels": np.concatenate([c, c[..., :2]], -1), "negative": -c, "fp16-max": np.full_like(c, 6e4),
+           "zero": np.zeros_like(c), "one-pixel": np.ones((1, 1, 3))}
+    images = [str(folder / f"tiny.{k}.exr") for k in ("albedo", "normal", "position", "variance", "depth", "material")]
+    for k, v in bad.items():
+        write_image(folder / f"{k}.exr", np.ascontiguousarray(v, dtype=np.float32))
+        images.append(str(folder / f"{k}.exr"))
+    (folder / "garbage.exr").write_bytes(b"\x76\x2f\x31\x01garbage")
+    (folder / "empty.exr").write_bytes(b"")
+    images += [str(folder / "garbage.exr"), str(folder / "empty.exr"), str(folder / "tiny.png"),
+               str(folder / "missing.exr"), str(folder)]
+    return folder, images
+
+
+DENOISE_FLAGS = ["--filter-size", "--levels", "--phi-color", "--phi-normal", "--phi-position", "--color-decay",
+                 "--sigma-luminance", "--device", "--exposure"]
+DENOISE_VALUES = ["nan", "inf", "-1", "0", "1e40", "abc", "", "1.5", "3", "100", "262142", "17", "-0", "1e-45",
+                  "cuda:3", "2"]
+
+
+@fuzz(80)
+@given(data=st.data())
+def test_denoise_with_wrong_inputs_is_finite_or_a_one_line_error(denoise_inputs, data):
+    from torchpt.io.images import read_image
+
+    folder, images = denoise_inputs
+    inputs = {"color": str(folder / "tiny.exr"), "--normal": str(folder / "tiny.normal.exr"),
+              "--position": str(folder / "tiny.position.exr")}
+    for key in ("--albedo", "--variance"):
+        if data.draw(st.booleans()):
+            inputs[key] = str(folder / f"tiny.{key[2:]}.exr")
+    for key in data.draw(st.lists(st.sampled_from(sorted(inputs)), max_size=2)):
+        inputs[key] = data.draw(st.sampled_from(images))
+    out = folder / "out" / "d.exr"
+    shutil.rmtree(out.parent, ignore_errors=True)
+    argv = ["denoise", inputs.pop("color"), *[x for kv in inputs.items() for x in kv], "--out", str(out)]
+    for flag in data.draw(st.lists(st.sampled_from(DENOISE_FLAGS), max_size=2)):
+        argv += [flag, data.draw(st.sampled_from(DENOISE_VALUES))]
+    if data.draw(st.booleans()):
+        argv.append("--half")
+    rc, _ = run_cli(argv)
+    if rc == 0:
+        assert np.isfinite(read_image(out)).all()
