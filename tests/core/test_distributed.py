@@ -3,11 +3,20 @@
 import os
 import socket
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
 import torchpt
 from torchpt.config import RenderSettings
+
+
+@pytest.fixture(autouse=True)
+def _workers_importable(monkeypatch):
+    """A spawned rank unpickles its function by this module's name, ``tests.core...``
+    (pytest's importlib mode), so the repository root must be on the path it inherits:
+    plain ``pytest`` does not put it there, ``python -m pytest`` does."""
+    monkeypatch.syspath_prepend(os.path.join(os.path.dirname(__file__), "..", ".."))
 
 
 def _free_port() -> int:
