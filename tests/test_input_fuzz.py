@@ -9,8 +9,8 @@ wrong type, a line deleted, duplicated or moved, the file cut short; for glTF, a
 value replaced or a key deleted; for the denoiser, an input swapped for a wrong image.
 
 Every test is derandomized (the same examples on every run, so CI cannot pass or fail
-by luck). ``TORCHPT_FUZZ_EXAMPLES=N`` runs N examples per test instead of the defaults,
-for a longer campaign (docs/ACCURACY.md §5).
+by luck). ``TORCHPT_FUZZ_EXAMPLES=N`` runs N random examples per test instead, for a
+campaign (docs/ACCURACY.md §5); what a campaign finds is kept below as an example.
 """
 
 from __future__ import annotations
@@ -41,9 +41,11 @@ BUILTIN = ROOT / "torchpt" / "io" / "builtin"
 
 
 def fuzz(examples: int):
-    """Derandomized hypothesis settings with ``examples`` examples (or the environment's)."""
-    n = int(os.environ.get("TORCHPT_FUZZ_EXAMPLES", examples))
-    return settings(max_examples=n, deadline=None, derandomize=True, database=None,
+    """Hypothesis settings with ``examples`` derandomized examples; with
+    ``TORCHPT_FUZZ_EXAMPLES=N`` in the environment, N random ones instead (a campaign:
+    ``--hypothesis-seed=S`` repeats one)."""
+    campaign = os.environ.get("TORCHPT_FUZZ_EXAMPLES")
+    return settings(max_examples=int(campaign or examples), deadline=None, derandomize=not campaign, database=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 
@@ -214,7 +216,7 @@ def test_corrupted_mesh_renders_finite_or_names_the_scene(mesh_files, data):
     folder, obj, gltf = mesh_files
     work = folder / "case"
     shutil.rmtree(work, ignore_errors=True)
-    shutil.copytree(folder, work, ignore=shutil.ignore_patterns("case"))
+    shutil.copytree(folder, work, ignore=shutil.ignore_patterns("case", "regression"))
     kind = data.draw(st.sampled_from(["obj", "mtl", "gltf"]))
     if kind == "obj":
         (work / "quads.obj").write_text(data.draw(mutated_lines(obj)))
@@ -225,6 +227,23 @@ def test_corrupted_mesh_renders_finite_or_names_the_scene(mesh_files, data):
     scene = work / "scene.yaml"
     scene.write_text(MESH_SCENE.replace("FILE", "model.gltf" if kind == "gltf" else "quads.obj"))
     load_and_render(scene)
+
+
+# Corruptions that once got through, each a (JSON path, value) into the glTF.
+@pytest.mark.parametrize("where, value", [(("accessors", 1, "componentType"), float("inf"))])
+def test_gltf_values_that_once_got_through_name_the_scene(mesh_files, where, value):
+    folder, _, gltf = mesh_files
+    work = folder / "regression"
+    shutil.rmtree(work, ignore_errors=True)
+    shutil.copytree(folder, work, ignore=shutil.ignore_patterns("case", "regression"))
+    doc = copy.deepcopy(gltf)
+    parent = doc
+    for k in where[:-1]:
+        parent = parent[k]
+    parent[where[-1]] = value
+    (work / "model.gltf").write_text(json.dumps(doc))
+    (work / "scene.yaml").write_text(MESH_SCENE.replace("FILE", "model.gltf"))
+    assert load_and_render(work / "scene.yaml") is not None, "the corrupted glTF loaded"
 
 
 # -- configs ----------------------------------------------------------------------------------

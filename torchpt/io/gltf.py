@@ -444,7 +444,7 @@ def read_gltf(path: Path) -> tuple[list[Part], list[ImportedMaterial], list[str]
         materials = [r.material(i) for i in range(len(r.gltf.get("materials", [])))]
     except SceneError:
         raise
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, OverflowError) as e:
         detail = f"missing key {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
         raise SceneError(f"malformed glTF: {detail}", path) from None
     return parts, materials, r.notes
