@@ -257,8 +257,9 @@ CONFIG_OPS = ("value", "value", "value", "value", "delete", "duplicate")
 @given(text=mutated_lines(RENDER_CONFIG, CONFIG_OPS))
 @example(text=RENDER_CONFIG.replace("scene: cornell", "scene: [8, 8]"))
 @example(text=RENDER_CONFIG.replace("seed: 0", "seed: 1.0e+40"))
+@example(text=RENDER_CONFIG.replace("spp: 1 ", "spp: 1.0e+40 "))
 def test_corrupted_render_config_renders_or_is_a_one_line_error(tmp_path, text):
-    if re.search(r"spp: (99999999999|1e5|100000|3e38|1e308)", text):
+    if re.search(r"spp: 100000\b", text):
         return  # a valid request for a long render, not bad input
     path = tmp_path / "render.yaml"
     path.write_text(text)

@@ -77,8 +77,9 @@ class RenderSettings:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
             # The random streams hash 32 bits of it: a larger seed would repeat a smaller one's image.
             raise ConfigError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
-        if self.spp is not None and int(self.spp) < 1:
-            raise ConfigError(f"spp must be >= 1, got {self.spp}")
+        if self.spp is not None and not 1 <= int(self.spp) <= MAX_SPP:
+            raise ConfigError(f"spp must lie in [1, 2**32] (the random streams hash 32 bits of the sample "
+                              f"index), got {self.spp}")
         if self.max_depth is not None and int(self.max_depth) < 1:
             raise ConfigError(f"max_depth must be >= 1, got {self.max_depth}")
         if self.integrator not in INTEGRATORS:
@@ -111,6 +112,8 @@ class RenderSettings:
 
 
 INTEGRATORS = ("nee", "naive")
+# The random streams hash 32 bits of a sample's index: sample 2**32 would repeat sample 0.
+MAX_SPP = 2**32
 SAMPLERS = ("independent", "sobol")
 
 

@@ -125,6 +125,15 @@ def test_a_boolean_spp_in_a_config_file_names_the_file(tmp_path):
         load_render_config(p)
 
 
+@pytest.mark.parametrize("spp", ["1.0e+40", "4294967297"])
+def test_spp_past_the_sample_streams_range_names_the_file(tmp_path, spp):
+    # Sample 2**32 would repeat sample 0's random numbers, and 1e40 would never end.
+    p = tmp_path / "c.yaml"
+    p.write_text(f"render:\n  spp: {spp}\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml: render: spp must lie in \[1, 2\*\*32\]"):
+        load_render_config(p)
+
+
 def test_a_section_that_is_not_a_mapping_is_named_plainly():
     with pytest.raises(ConfigError) as e:
         apply_override(RenderConfig(), "render=3")

@@ -149,7 +149,10 @@ def test_every_bad_yaml_is_in_the_table():
     ("materials: {m: {type: diffuse}}\n", 1, "lacks 'objects'"),
     ("- just\n- a list\n", 1, "must be a mapping"),
     ("materials: {m: {type: diffuse}}\nobjects: []\n", 2, "non-empty list"),
-    ("render: {spp: 0}\nmaterials: {m: {type: diffuse}}\nobjects: [{type: cube, material: m}]\n", 1, "spp must be >= 1"),
+    ("render: {spp: 0}\nmaterials: {m: {type: diffuse}}\nobjects: [{type: cube, material: m}]\n", 1,
+     "render.spp must lie in [1, 2**32], got 0"),
+    ("render: {spp: 4294967297}\nmaterials: {m: {type: diffuse}}\nobjects: [{type: cube, material: m}]\n", 1,
+     "render.spp must lie in [1, 2**32], got 4294967297"),
     ("materials:\n  m:\n    type: mixture\n    p_reflect: 0.7\n    p_refract: 0.7\n"
      "objects: [{type: cube, material: m}]\n", 3, "must not exceed 1"),
 ])

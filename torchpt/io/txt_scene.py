@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchpt.config import MAX_SPP
 from torchpt.environment import Environment
 from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
@@ -316,8 +317,8 @@ class _Parser:
             raise self.error(f"FOVY must lie in (0, 90) degrees (the full vertical field of view is "
                              f"2*FOVY), got {fovy:g}", lines["FOVY"].no)
         (spp,) = self.ints(lines["ITERATIONS"], 1)
-        if spp < 1:
-            raise self.error(f"ITERATIONS must be >= 1, got {spp}", lines["ITERATIONS"].no)
+        if not 1 <= spp <= MAX_SPP:
+            raise self.error(f"ITERATIONS must lie in [1, 2**32], got {spp}", lines["ITERATIONS"].no)
         (depth,) = self.ints(lines["DEPTH"], 1)
         if depth < 1:
             raise self.error(f"DEPTH must be >= 1, got {depth}", lines["DEPTH"].no)

@@ -37,6 +37,7 @@ import torch
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
+from torchpt.config import MAX_SPP
 from torchpt.environment import Environment
 from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
@@ -177,8 +178,8 @@ class _Reader:
         keys = self.mapping(node, "render", RENDER_KEYS)
         if "spp" in keys:
             builder.spp = self.integer(keys["spp"][1], "render.spp")
-            if builder.spp < 1:
-                raise self.error(f"render.spp must be >= 1, got {builder.spp}", keys["spp"][1])
+            if not 1 <= builder.spp <= MAX_SPP:
+                raise self.error(f"render.spp must lie in [1, 2**32], got {builder.spp}", keys["spp"][1])
         if "depth" in keys:
             builder.max_depth = self.integer(keys["depth"][1], "render.depth")
             if builder.max_depth < 1:
