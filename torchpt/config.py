@@ -145,7 +145,21 @@ class _Loader(yaml.SafeLoader):
     1.1 would read ``0x3`` as hexadecimal 3, ``1:30`` as 90, ``010`` as 8 and ``no`` as
     false; here they stay strings, so a value like ``resolution: 0x3`` is reported as
     written and ``--set output.name=no`` names the files ``no.*``. Boolean settings still
-    take yes/no/on/off.)"""
+    take yes/no/on/off.) A key given twice in one mapping is an error: YAML would keep
+    the last silently, and a second ``render:`` would drop the whole first block."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            first: dict[str, yaml.Node] = {}
+            for key, _ in node.value:
+                if not isinstance(key, yaml.ScalarNode) or key.tag == "tag:yaml.org,2002:merge":
+                    continue
+                if key.value in first:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {key.value!r} (first on line {first[key.value].start_mark.line + 1})",
+                        key.start_mark)
+                first[key.value] = key
+        return super().construct_mapping(node, deep)
 
 
 _INT, _BOOL = "tag:yaml.org,2002:int", "tag:yaml.org,2002:bool"

@@ -134,6 +134,20 @@ def test_spp_past_the_sample_streams_range_names_the_file(tmp_path, spp):
         load_render_config(p)
 
 
+def test_a_key_given_twice_names_both_lines(tmp_path):
+    # YAML keeps the last silently: the first block's spp and depth would be dropped.
+    p = tmp_path / "c.yaml"
+    p.write_text("render:\n  spp: 1\n  max_depth: 2\nrender:\n  seed: 3\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml:4:1: invalid YAML: duplicate key 'render' \(first on line 1\)"):
+        load_render_config(p)
+    p.write_text("render: {spp: 1, spp: 2}\n")
+    with pytest.raises(ConfigError, match=r"c\.yaml:1:\d+: invalid YAML: duplicate key 'spp'"):
+        load_render_config(p)
+    p.write_text("base: &b {spp: 4}\nrender:\n  <<: *b\n  spp: 2\n")  # a merge may be overridden
+    with pytest.raises(ConfigError, match="unknown key 'base'"):
+        load_render_config(p)
+
+
 def test_a_section_that_is_not_a_mapping_is_named_plainly():
     with pytest.raises(ConfigError) as e:
         apply_override(RenderConfig(), "render=3")
