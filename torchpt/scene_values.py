@@ -13,13 +13,13 @@ from __future__ import annotations
 import torch
 
 from torchpt.errors import SceneError
-from torchpt.materials.registry import KIND_NAMES, MATERIAL_TYPES
+from torchpt.materials.registry import KIND_NAMES, MATERIAL_TYPES, MAX_RADIANCE
 
 __all__ = ["check_scene_values"]
 
 # column -> (lowest, highest) allowed value; every value must also be finite.
 _COLUMN_RANGES = {
-    "base_color": (0.0, None), "specular_color": (0.0, None), "emission": (0.0, None),
+    "base_color": (0.0, None), "specular_color": (0.0, None), "emission": (0.0, MAX_RADIANCE),
     "roughness": (0.0, 1.0), "metallic": (0.0, 1.0), "p_reflect": (0.0, 1.0), "p_refract": (0.0, 1.0),
     "ior": (None, None),
 }
@@ -46,12 +46,21 @@ def _rules(scene) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
     uses_ior = torch.isin(m.kind, torch.tensor(_IOR_KINDS, device=m.kind.device))
     rules.append(("materials.ior", m.ior, _bad(m.ior, 0.0, None, strict_lo=True) & uses_ior))
     if scene.textures is not None:
-        rules += [(f"textures.{i}", im, _bad(im, None, None)) for i, im in enumerate(scene.textures.images)]
+        images = scene.textures.images
+        rules += [(f"textures.{i}", im, _bad(im, None, None)) for i, im in enumerate(images)]
+        if m.tex_emission is not None and images:
+            # The emitted radiance is emission x texel: the brightest texel bounds it.
+            peak = torch.stack([im.detach().amax() for im in images]).to(m.emission.dtype)
+            uses = m.tex_emission >= 0
+            emitted = m.emission.detach().amax(-1) * peak[m.tex_emission.clamp_min(0)]
+            rules.append(("emission x emissive texture", emitted, _bad(emitted, None, MAX_RADIANCE) & uses))
     bg = scene.background
     if bg is not None:
         if getattr(bg, "image", None) is not None:
             rules.append(("background.image", bg.image, _bad(bg.image, 0.0, None)))
-        rules.append(("background.color", bg.color, _bad(bg.color, 0.0, None)))
+            emitted = bg.image.detach().amax((0, 1)) * bg.color.detach()
+            rules.append(("background.image x scale", emitted, _bad(emitted, None, MAX_RADIANCE)))
+        rules.append(("background.color", bg.color, _bad(bg.color, 0.0, MAX_RADIANCE)))
     return rules
 
 
@@ -72,8 +81,13 @@ def _describe(name: str, values: torch.Tensor, bad: torch.Tensor, scene) -> str:
         index = "".join(f"[{i}]" for i in where)
         return (f"{name}{index} = {value!r} (material {mid}{label}, a {kind}): a material's {col} must be "
                 f"{need}; was it stepped out of range after the scene was built?")
+    if " x " in name:
+        at = f"material {where[0]}" if name.startswith("emission") else f"channel {'RGB'[where[0]]}"
+        return (f"{name} reaches {value:g} ({at}): emitted radiance must be at most "
+                f"{MAX_RADIANCE:g} (the film squares each sample in float32)")
     count = int(bad.sum())
     need = "finite" + (" and >= 0" if name.startswith("background") else "")
+    need += f" and <= {MAX_RADIANCE:g}" if name == "background.color" else ""
     return (f"{name} has {count} value(s) that are not {need} (the first, at {tuple(where)}, is {value!r}); "
             "was it stepped out of range after the scene was built?")
 

@@ -116,7 +116,14 @@ def test_material_values_beyond_float32_are_rejected(type_name, params, words):
     b = SceneBuilder()
     with pytest.raises(ValueError, match=words):
         b.add_material(type_name, **params)
-    b.add_material("emitter", emission=(3e38, 1, 1))  # the largest float32s still fit
+    b.add_material("emitter", emission=(1e15, 1, 1))  # the largest radiance still fits
+
+
+@pytest.mark.parametrize("type_name", ["emitter", "pbr"])
+def test_emission_past_the_films_range_is_rejected(type_name):
+    # 3e38 fits float32, but two such samples summed to an inf pixel.
+    with pytest.raises(ValueError, match=r"emission: emitted radiance must be at most 1e\+15"):
+        SceneBuilder().add_material(type_name, emission=(3e38, 1, 1))
 
 def test_good_transforms_still_render():
     from torchpt.api import render

@@ -20,6 +20,7 @@ from scenes_for_tests import cornell
     ("emission", float("nan"), "materials.emission"),
     ("emission", float("inf"), "materials.emission"),
     ("emission", -1.0, "materials.emission"),
+    ("emission", 3e38, "materials.emission"),  # finite, but the film's sums would overflow
 ])
 def test_a_material_value_stepped_out_of_range_is_named_before_the_render(column, value, needle):
     scene = cornell(8, 8)
@@ -46,6 +47,35 @@ def test_a_non_finite_texture_is_named_before_the_render():
         scene.textures.images[0][1, 2, 0] = float("nan")
     with pytest.raises(SceneError, match=r"textures\.0 has 1 value"):
         torchpt.render(scene, spp=1)
+
+
+def test_radiance_past_the_films_range_is_named_before_the_render():
+    """Emission x an emissive texture's brightest texel, and a background image x its
+    scale, must stay within MAX_RADIANCE: at 3e38 two samples summed to an inf pixel."""
+    from torchpt.environment import Environment
+    from torchpt.scene import SceneBuilder
+
+    b = SceneBuilder()
+    light = b.add_material("emitter", emission=2.0)
+    b.set_texture(light, "emission", torch.full((2, 2, 3), 1.0))
+    b.add_sphere(torch.eye(4), light)
+    b.background = Environment.from_image(torch.full((2, 4, 3), 0.5), scale=2.0)
+    scene = b.build()
+    scene.camera.width = scene.camera.height = 8
+    assert torch.isfinite(torchpt.render(scene, spp=2).color).all()  # fine as built
+    with torch.no_grad():
+        scene.textures.images[0][0, 1, 2] = 1e38
+    with pytest.raises(SceneError, match=r"emission x emissive texture reaches 2e\+38 \(material 0\).*at most 1e\+15"):
+        torchpt.render(scene, spp=2)
+    with torch.no_grad():
+        scene.textures.images[0][0, 1, 2] = 1.0
+        scene.background.image[1, 3, 1] = 1e38
+    with pytest.raises(SceneError, match=r"background\.image x scale reaches 2e\+38 \(channel G\)"):
+        torchpt.render(scene, spp=2)
+    with pytest.raises(ValueError, match=r"environment image sky\.exr: its brightest texel times the scale is 6e\+38"):
+        Environment.from_image(torch.full((2, 4, 3), 3e38), scale=2.0, source="sky.exr")
+    with pytest.raises(ValueError, match="environment colour must be at most 1e\\+15"):
+        Environment.constant(1e16)
 
 
 def test_ior_is_checked_only_where_a_material_uses_it():

@@ -62,6 +62,22 @@ def _color(v: Any) -> tuple[float, float, float]:
     return vals
 
 
+#: Emitted radiance above this is an error. The film sums every sample and its square (for
+#: the per-pixel variance) in float32: at 1e15 a pixel's sum stays finite over 2**32
+#: samples with path weights up to ~1e5, and its sum of squares over ~3e8 samples. No
+#: physical scene comes near it: the sun's disc is about 2e7 W/(sr m^2). (At 3e38, inside
+#: float32, two samples already summed to an inf pixel.)
+MAX_RADIANCE = 1e15
+
+
+def _radiance(v: Any) -> tuple[float, float, float]:
+    vals = _color(v)
+    if any(x > MAX_RADIANCE for x in vals):
+        raise ValueError(f"emitted radiance must be at most {MAX_RADIANCE:g} (the film squares each sample "
+                         f"in float32), got {vals}")
+    return vals
+
+
 def _unit_color(v: Any) -> tuple[float, float, float]:
     vals = _color(v)
     if any(x > 1.0 for x in vals):
@@ -115,7 +131,7 @@ def register(mt: MaterialType) -> MaterialType:
 
 EMITTER = register(MaterialType(
     "emitter", 0, "A light: emits `emission` (linear RGB radiance) on both sides and reflects nothing.",
-    {"emission": Param("emission", "emitted radiance, linear RGB", _color)}))
+    {"emission": Param("emission", "emitted radiance, linear RGB", _radiance)}))
 DIFFUSE = register(MaterialType(
     "diffuse", 1, "Lambertian reflector, two-sided.",
     {"color": Param("base_color", "albedo, linear RGB in [0, 1]", _unit_color)}))
@@ -148,7 +164,7 @@ PBR = register(MaterialType(
      "metallic": Param("metallic", "metalness in [0, 1] (default 0)", _probability),
      "roughness": Param("roughness", "perceptual roughness in [0, 1] (default 0.5); alpha = roughness^2",
                         _probability),
-     "emission": Param("emission", "emitted radiance, linear RGB (default 0)", _color)}))
+     "emission": Param("emission", "emitted radiance, linear RGB (default 0)", _radiance)}))
 
 ROUGH_DIELECTRIC = register(MaterialType(
     "rough_dielectric", 6,
