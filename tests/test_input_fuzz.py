@@ -156,6 +156,47 @@ def test_corrupted_scene_renders_finite_or_names_the_file(tmp_path, case):
     load_and_render(path)
 
 
+# -- images a scene reads: textures and the background -----------------------------------------
+IMAGE_SCENE = SCENES["tiny.yaml"].replace(
+    "    emission: [5, 5, 5]", "    emission: [5, 5, 5]\n    textures: {emission: glow.exr}").replace(
+    "    color: [0.5, 0.5, 0.5]", "    color: [0.5, 0.5, 0.5]\n    textures: {base_color: wood.png, normal: bumps.exr}"
+) + "background: {image: sky.exr, scale: 2}\n"
+TEXELS = [float("nan"), float("inf"), -float("inf"), -1.0, 0.0, 1e-45, 0.5, 1.0, 6e4, 1e15, 1e16, 3e38]
+
+
+@st.composite
+def corrupted_image(draw) -> bytes | np.ndarray:
+    """An image's contents: a few texels of extreme values in an odd shape, or bytes that are not an image."""
+    if draw(st.integers(0, 9)) == 0:
+        return draw(st.sampled_from([b"", b"\x76\x2f\x31\x01garbage", b"\x89PNG\r\n\x1a\n"]))
+    h, w, c = draw(st.integers(1, 4)), draw(st.integers(1, 4)), draw(st.sampled_from([1, 2, 3, 4]))
+    base = draw(st.sampled_from([0.0, 0.5, 1.0]))
+    img = np.full((h, w, c), base, np.float32)
+    for _ in range(draw(st.integers(0, 3))):
+        img[draw(st.integers(0, h - 1)), draw(st.integers(0, w - 1)), draw(st.integers(0, c - 1))] = \
+            draw(st.sampled_from(TEXELS))
+    return img
+
+
+@fuzz(100)
+@given(data=st.data())
+def test_corrupted_texture_or_background_renders_finite_or_names_the_scene(tmp_path_factory, data):
+    from torchpt.io.images import write_image
+
+    work = tmp_path_factory.mktemp("images")
+    images = {"glow.exr": np.ones((2, 2, 3), np.float32), "wood.png": np.full((2, 2, 3), 0.5, np.float32),
+              "bumps.exr": np.tile(np.float32([0.5, 0.5, 1.0]), (2, 2, 1)), "sky.exr": np.full((2, 4, 3), 0.2, np.float32)}
+    for name in data.draw(st.lists(st.sampled_from(sorted(images)), min_size=1, max_size=2, unique=True)):
+        images[name] = data.draw(corrupted_image())
+    for name, content in images.items():
+        if isinstance(content, bytes):
+            (work / name).write_bytes(content)
+        else:
+            write_image(work / name, content)
+    (work / "scene.yaml").write_text(IMAGE_SCENE)
+    load_and_render(work / "scene.yaml")
+
+
 # -- meshes: OBJ + MTL, glTF ------------------------------------------------------------------
 MTL = ("newmtl red\nKd 1 0 0\nKe 0 0 0\nmap_Kd tex.png\n\n"
        "newmtl shiny\nKd 0.2 0.3 0.4\nKs 0.5 0.5 0.5\nNs 98\nd 1\nNi 1.5\nnorm normal.png\n")

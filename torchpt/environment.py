@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from torchpt.materials.registry import MAX_RADIANCE
-from torchpt.textures import bilinear, check_image
+from torchpt.textures import ImageValueError, bilinear, check_image
 
 #: A tiny floor on each pixel's weight, relative to the mean, so that bilinear
 #: filtering into a black pixel next to a bright one never meets a zero pdf.
@@ -91,7 +91,7 @@ class Environment:
         c = cls.constant(scale).color
         peak = float((img.detach().amax((0, 1)).double() * c.double()).max())
         if not peak <= MAX_RADIANCE:
-            raise ValueError(f"{f'environment image {source}'.rstrip()}: its brightest texel times the scale "
+            raise ImageValueError(f"{f'environment image {source}'.rstrip()}: its brightest texel times the scale "
                              f"is {peak:g}; emitted radiance must be at most {MAX_RADIANCE:g} (the film squares "
                              "each sample in float32)")
         theta = (torch.arange(H, dtype=torch.float64) + 0.5) / H * math.pi

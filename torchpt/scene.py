@@ -645,14 +645,32 @@ class SceneBuilder:
         if slot not in TEXTURE_COLUMNS:
             raise ValueError(f"unknown texture slot {slot!r}; known: {', '.join(TEXTURE_COLUMNS)}")
         tid = self.add_texture(source, slot, mode, label)
+        if slot == "emission":
+            self._check_emitted(self._materials[material]["emission"], tid)
         self._materials[material][TEXTURE_COLUMNS[slot]] = tid
         return tid
 
     def set_emission(self, material: int, rgb) -> None:
         """Make material ``material`` emissive (any type; emitters use their own ``emission``)."""
         self._check_material(material)
-        from torchpt.materials.registry import _color
-        self._materials[material]["emission"] = _color(rgb)
+        from torchpt.materials.registry import _radiance
+        emission = _radiance(rgb)
+        self._check_emitted(emission, self._materials[material][TEXTURE_COLUMNS["emission"]])
+        self._materials[material]["emission"] = emission
+
+    def _check_emitted(self, emission, tid: int) -> None:
+        """Emission x the brightest texel of emissive texture ``tid`` (-1: none) must stay
+        within MAX_RADIANCE, as emission alone must."""
+        from torchpt.materials.registry import MAX_RADIANCE
+        from torchpt.textures import ImageValueError
+
+        if tid < 0:
+            return
+        peak = float(self.textures.images[tid].detach().amax()) * max(float(x) for x in emission)
+        if not peak <= MAX_RADIANCE:
+            raise ImageValueError(f"emission texture {self.textures.paths[tid]}: its brightest texel times the emission "
+                             f"is {peak:g}; emitted radiance must be at most {MAX_RADIANCE:g} (the film squares "
+                             "each sample in float32)")
 
     @property
     def num_materials(self) -> int:

@@ -82,7 +82,11 @@ def _describe(name: str, values: torch.Tensor, bad: torch.Tensor, scene) -> str:
         return (f"{name}{index} = {value!r} (material {mid}{label}, a {kind}): a material's {col} must be "
                 f"{need}; was it stepped out of range after the scene was built?")
     if " x " in name:
-        at = f"material {where[0]}" if name.startswith("emission") else f"channel {'RGB'[where[0]]}"
+        if name.startswith("emission"):
+            tid = int(scene.materials.tex_emission[where[0]])
+            at = f"material {where[0]}, texture {tid}: {scene.textures.paths[tid]}"
+        else:
+            at = f"channel {'RGB'[where[0]]}" + (f", {scene.background.source}" if scene.background.source else "")
         return (f"{name} reaches {value:g} ({at}): emitted radiance must be at most "
                 f"{MAX_RADIANCE:g} (the film squares each sample in float32)")
     count = int(bad.sum())

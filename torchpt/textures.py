@@ -96,7 +96,8 @@ def bilinear(image: torch.Tensor, uv: torch.Tensor, mode: str = WRAP) -> torch.T
 
 
 class ImageValueError(TorchptError, ValueError):
-    """An image (texture or environment) holds values it may not: NaN, inf or negative."""
+    """An image (texture or environment) holds values it may not: NaN, inf or negative, or
+    (lighting the scene) radiance past MAX_RADIANCE."""
 
 
 def check_image(image, what: str, channels: int = 3, srgb: bool = False) -> torch.Tensor:

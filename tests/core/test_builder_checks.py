@@ -312,3 +312,17 @@ def test_image_errors_are_torchpt_errors_so_loaders_name_the_file():
     for image in (torch.rand(0, 0, 3), torch.full((2, 2, 3), math.nan)):
         with pytest.raises(TorchptError):
             b.set_texture(mat, "emission", image)
+
+
+def test_an_emissive_texture_times_the_emission_is_checked_in_either_order():
+    from torchpt.textures import ImageValueError
+
+    b = SceneBuilder()
+    light = b.add_material("emitter", emission=10.0)
+    with pytest.raises(ImageValueError, match=r"emission texture <tensor>: .* is 1e\+16; emitted radiance"):
+        b.set_texture(light, "emission", torch.full((1, 2, 3), 1e15))
+    wall = b.add_material("diffuse", color=0.5)
+    b.set_texture(wall, "emission", torch.full((1, 2, 3), 1e13))  # float32: 9.999999e12
+    b.set_emission(wall, 100.0)  # just under 1e15 fits
+    with pytest.raises(ImageValueError, match=r"is 1\.1e\+15"):
+        b.set_emission(wall, 110.0)

@@ -65,7 +65,7 @@ def test_radiance_past_the_films_range_is_named_before_the_render():
     assert torch.isfinite(torchpt.render(scene, spp=2).color).all()  # fine as built
     with torch.no_grad():
         scene.textures.images[0][0, 1, 2] = 1e38
-    with pytest.raises(SceneError, match=r"emission x emissive texture reaches 2e\+38 \(material 0\).*at most 1e\+15"):
+    with pytest.raises(SceneError, match=r"emission x emissive texture reaches 2e\+38 \(material 0, texture 0: <tensor>\)"):
         torchpt.render(scene, spp=2)
     with torch.no_grad():
         scene.textures.images[0][0, 1, 2] = 1.0

@@ -495,10 +495,10 @@ def load_txt_scene(path: str | Path) -> Scene:
     for m in rec["materials"]:
         try:
             mid = builder.add_material(m["type"], name=f"material{m['id']}", **m["params"])
+            if m["emission"] is not None:
+                builder.set_emission(mid, m["emission"])
         except ValueError as e:  # the parser's checks should have caught it; keep the line anyway
             raise p.error(f"MATERIAL {m['id']}: {e}", m["line"]) from None
-        if m["emission"] is not None:
-            builder.set_emission(mid, m["emission"])
         for slot, tpath in m["textures"].items():
             try:
                 builder.set_texture(mid, slot, tpath)
