@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchpt.materials.registry import MAX_RADIANCE
+from torchpt.materials.registry import MAX_RADIANCE, too_bright
 from torchpt.textures import ImageValueError, bilinear, check_image
 
 #: A tiny floor on each pixel's weight, relative to the mean, so that bilinear
@@ -77,8 +77,7 @@ class Environment:
         if c.numel() != 3 or not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
             raise ValueError(f"environment colour must be 3 finite values >= 0, got {c.tolist()}")
         if bool((c > MAX_RADIANCE).any()):
-            raise ValueError(f"environment colour must be at most {MAX_RADIANCE:g} (emitted radiance; the film "
-                             f"squares each sample in float32), got {c.tolist()}")
+            raise ValueError(too_bright(f"environment colour ({', '.join(f'{x:g}' for x in c.tolist())})"))
         return cls(color=c)
 
     @classmethod
@@ -91,9 +90,8 @@ class Environment:
         c = cls.constant(scale).color
         peak = float((img.detach().amax((0, 1)).double() * c.double()).max())
         if not peak <= MAX_RADIANCE:
-            raise ImageValueError(f"{f'environment image {source}'.rstrip()}: its brightest texel times the scale "
-                             f"is {peak:g}; emitted radiance must be at most {MAX_RADIANCE:g} (the film squares "
-                             "each sample in float32)")
+            raise ImageValueError(too_bright(f"{f'environment image {source}'.rstrip()}: its brightest texel "
+                                             f"times the scale is {peak:g}"))
         theta = (torch.arange(H, dtype=torch.float64) + 0.5) / H * math.pi
         w = _luminance(img.double() * c.double()) * torch.sin(theta)[:, None]
         w = w + PDF_FLOOR * w.mean().clamp_min(1e-30) + 1e-30  # (H, W), > 0 everywhere

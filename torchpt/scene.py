@@ -661,16 +661,15 @@ class SceneBuilder:
     def _check_emitted(self, emission, tid: int) -> None:
         """Emission x the brightest texel of emissive texture ``tid`` (-1: none) must stay
         within MAX_RADIANCE, as emission alone must."""
-        from torchpt.materials.registry import MAX_RADIANCE
+        from torchpt.materials.registry import MAX_RADIANCE, too_bright
         from torchpt.textures import ImageValueError
 
         if tid < 0:
             return
         peak = float(self.textures.images[tid].detach().amax()) * max(float(x) for x in emission)
         if not peak <= MAX_RADIANCE:
-            raise ImageValueError(f"emission texture {self.textures.paths[tid]}: its brightest texel times the emission "
-                             f"is {peak:g}; emitted radiance must be at most {MAX_RADIANCE:g} (the film squares "
-                             "each sample in float32)")
+            raise ImageValueError(too_bright(f"emission texture {self.textures.paths[tid]}: its brightest texel "
+                                             f"times the emission is {peak:g}"))
 
     @property
     def num_materials(self) -> int:

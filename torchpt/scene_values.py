@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from torchpt.errors import SceneError
-from torchpt.materials.registry import KIND_NAMES, MATERIAL_TYPES, MAX_RADIANCE
+from torchpt.materials.registry import KIND_NAMES, MATERIAL_TYPES, MAX_RADIANCE, too_bright
 
 __all__ = ["check_scene_values"]
 
@@ -87,8 +87,7 @@ def _describe(name: str, values: torch.Tensor, bad: torch.Tensor, scene) -> str:
             at = f"material {where[0]}, texture {tid}: {scene.textures.paths[tid]}"
         else:
             at = f"channel {'RGB'[where[0]]}" + (f", {scene.background.source}" if scene.background.source else "")
-        return (f"{name} reaches {value:g} ({at}): emitted radiance must be at most "
-                f"{MAX_RADIANCE:g} (the film squares each sample in float32)")
+        return too_bright(f"{name} reaches {value:g} ({at})")
     count = int(bad.sum())
     need = "finite" + (" and >= 0" if name.startswith("background") else "")
     need += f" and <= {MAX_RADIANCE:g}" if name == "background.color" else ""

@@ -122,7 +122,7 @@ def test_material_values_beyond_float32_are_rejected(type_name, params, words):
 @pytest.mark.parametrize("type_name", ["emitter", "pbr"])
 def test_emission_past_the_films_range_is_rejected(type_name):
     # 3e38 fits float32, but two such samples summed to an inf pixel.
-    with pytest.raises(ValueError, match=r"emission: emitted radiance must be at most 1e\+15"):
+    with pytest.raises(ValueError, match=r"emission: got \(3e\+38, 1\.0, 1\.0\); emitted radiance must be at most 1e\+15"):
         SceneBuilder().add_material(type_name, emission=(3e38, 1, 1))
 
 def test_good_transforms_still_render():

@@ -74,7 +74,7 @@ def test_radiance_past_the_films_range_is_named_before_the_render():
         torchpt.render(scene, spp=2)
     with pytest.raises(ValueError, match=r"environment image sky\.exr: its brightest texel times the scale is 6e\+38"):
         Environment.from_image(torch.full((2, 4, 3), 3e38), scale=2.0, source="sky.exr")
-    with pytest.raises(ValueError, match="environment colour must be at most 1e\\+15"):
+    with pytest.raises(ValueError, match=r"environment colour \(1e\+16, 1e\+16, 1e\+16\); emitted radiance must be at most 1e\+15"):
         Environment.constant(1e16)
 
 

@@ -63,18 +63,22 @@ def _color(v: Any) -> tuple[float, float, float]:
 
 
 #: Emitted radiance above this is an error. The film sums every sample and its square (for
-#: the per-pixel variance) in float32: at 1e15 a pixel's sum stays finite over 2**32
-#: samples with path weights up to ~1e5, and its sum of squares over ~3e8 samples. No
-#: physical scene comes near it: the sun's disc is about 2e7 W/(sr m^2). (At 3e38, inside
-#: float32, two samples already summed to an inf pixel.)
+#: the per-pixel variance) in float32: at 1e15 a pixel's sum of squares stays finite over
+#: ~3e8 samples of path weight 1, and its sum over all 2**32. No physical scene comes near
+#: it: the sun's disc is about 2e7 W/(sr m^2). (At 3e38, inside float32, two samples
+#: already summed to an inf pixel.)
 MAX_RADIANCE = 1e15
+
+
+def too_bright(what: str) -> str:
+    """The message for ``what`` (a value and where it came from) past MAX_RADIANCE."""
+    return f"{what}; emitted radiance must be at most {MAX_RADIANCE:g} (the film squares each sample in float32)"
 
 
 def _radiance(v: Any) -> tuple[float, float, float]:
     vals = _color(v)
     if any(x > MAX_RADIANCE for x in vals):
-        raise ValueError(f"emitted radiance must be at most {MAX_RADIANCE:g} (the film squares each sample "
-                         f"in float32), got {vals}")
+        raise ValueError(too_bright(f"got {vals}"))
     return vals
 
 
