@@ -97,18 +97,21 @@ def mutated_lines(draw, text: str, ops: tuple[str, ...] = ("number", "number", "
 
 
 def load_and_render(path: Path) -> str | None:
-    """Load the scene at ``path`` and render 1 spp at depth 3; None if it loaded, else the
-    error (which must name ``path``). Asserts the image is finite and >= 0."""
+    """Load the scene at ``path`` and render 1 spp at depth 3; None if it rendered, else the
+    error (which must name ``path``). Asserts the image is finite and >= 0, and so is every
+    G-buffer image (written next to it, and the denoiser's guides)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a warning (a degenerate triangle, say) is a fine outcome
         try:
             scene = load_scene(path)
+            result = torchpt.render(scene, spp=1, settings={"max_depth": 3})  # (a scene too wide for float32)
         except TorchptError as e:
             assert str(path) in str(e), f"the error does not name the file: {e}"
             return str(e)
-        result = torchpt.render(scene, spp=1, settings={"max_depth": 3})
     assert torch.isfinite(result.color).all(), "non-finite pixels"
     assert (result.color >= 0).all()
+    for name, image in result.aovs.items():
+        assert torch.isfinite(image).all(), f"non-finite {name} pixels"
     return None
 
 

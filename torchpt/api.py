@@ -19,7 +19,7 @@ from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.integrator import PathTracer
 from torchpt.scene import Scene
-from torchpt.scene_values import check_scene_values
+from torchpt.scene_values import check_scene_extent, check_scene_values
 
 # Bytes of working set per path in flight, measured on the Cornell scenes (rays,
 # surfaces, BSDF temporaries, candidate pairs); the batch size follows from it.
@@ -207,6 +207,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     dtype = settings.tracing_dtype(scene.materials.base_color.dtype)
     check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)
     check_scene_values(scene)
+    check_scene_extent(scene, dtype)
     if scene.device != dev or scene.materials.base_color.dtype != dtype:
         scene = scene.to(dev, dtype)
     total = int(settings.spp or scene.spp)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchpt.geometry.transforms import transform_normals, transform_points
+from torchpt.geometry.transforms import face_normals, transform_normals, transform_points
 from torchpt.materials.registry import COLUMNS, FLOAT32_MAX, KIND_NAMES, TEXTURE_COLUMNS, material_row
 from torchpt.textures import TextureSet
 
@@ -482,8 +482,7 @@ def valid_triangles(corners: torch.Tensor) -> torch.Tensor:
 
 def _face_normals(corners: torch.Tensor) -> torch.Tensor:
     """Per-corner (T, 3, 3) copies of the unit face normals of triangles ``corners`` (T, 3, 3)."""
-    gn = torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    return (gn / gn.norm(dim=-1, keepdim=True))[:, None, :].expand(-1, 3, -1)
+    return face_normals(corners)[:, None, :].expand(-1, 3, -1)
 
 
 def _pack(chunks: list[dict[str, Any]], any_normals: bool, any_uvs: bool) -> dict[str, torch.Tensor | None]:
@@ -517,7 +516,8 @@ def unit_cube() -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _matrix(to_world: Any, where: str) -> torch.Tensor:
-    """``to_world`` as a finite (4, 4) float64 matrix, or a ValueError naming ``where``."""
+    """``to_world`` as a finite (4, 4) float64 affine matrix (its last row ignored and set
+    to [0, 0, 0, 1]), or a ValueError naming ``where``."""
     try:
         m = torch.as_tensor(to_world, dtype=torch.float64)
     except (TypeError, ValueError, RuntimeError):
@@ -529,6 +529,10 @@ def _matrix(to_world: Any, where: str) -> torch.Tensor:
     if not bool((m.abs() <= FLOAT32_MAX).all()):  # the scene is built in float32
         raise ValueError(f"{where}: to_world has entries beyond float32's range (at most {FLOAT32_MAX:.4g}): "
                          f"{m.tolist()}")
+    # The maps are affine: the last row is not read (``eye(4) * 0.5`` scales by 0.5), and
+    # setting it keeps a row of zeros from making the sphere's inverse singular.
+    m = m.clone()
+    m[3] = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)
     return m
 
 

@@ -15,7 +15,7 @@ import torch
 from torchpt.errors import SceneError
 from torchpt.materials.registry import KIND_NAMES, MATERIAL_TYPES, MAX_RADIANCE, too_bright
 
-__all__ = ["check_scene_values"]
+__all__ = ["check_scene_extent", "check_scene_values", "MAX_FLOAT32_EXTENT"]
 
 # column -> (lowest, highest) allowed value; every value must also be finite.
 _COLUMN_RANGES = {
@@ -105,3 +105,28 @@ def check_scene_values(scene) -> None:
     for (name, values, bad), flagged in zip(rules, flags):
         if flagged:
             raise SceneError(_describe(name, values, bad, scene))
+
+
+#: The widest scene (largest side of its bounding box) traced in float32. The ray-triangle
+#: test multiplies three lengths (t = e2 . (s x e1) / det), which overflows float32 past
+#: about 7e12: the geometry would vanish from the image without an error.
+MAX_FLOAT32_EXTENT = 1e12
+
+
+def check_scene_extent(scene, dtype: torch.dtype) -> None:
+    """Raise :class:`SceneError` (naming the scene's file) if ``scene`` is too wide to be
+    traced in ``dtype`` (see :data:`MAX_FLOAT32_EXTENT`; float64 has no such limit here)."""
+    if dtype != torch.float32:
+        return
+    extent, what = scene.extent(), "the scene"
+    inst = scene.instances
+    if inst is not None and len(inst):  # instanced meshes are tested in their object space
+        v = inst.vertices.detach().double()
+        inner = float((v.amax(dim=(0, 1)) - v.amin(dim=(0, 1))).max())
+        if inner > extent:
+            extent, what = inner, "an instanced mesh, in its object space,"
+    if not extent <= MAX_FLOAT32_EXTENT:
+        raise SceneError(f"{what} is {extent:g} wide (its bounding box's largest side), more than the "
+                         f"{MAX_FLOAT32_EXTENT:g} that float32 tracing handles (the ray-triangle test would "
+                         "overflow and geometry vanish): scale it down, or render with dtype float64",
+                         scene.source)

@@ -326,3 +326,66 @@ def test_an_emissive_texture_times_the_emission_is_checked_in_either_order():
     b.set_emission(wall, 100.0)  # just under 1e15 fits
     with pytest.raises(ImageValueError, match=r"is 1\.1e\+15"):
         b.set_emission(wall, 110.0)
+
+
+def test_a_last_row_of_zeros_is_read_as_affine():
+    # The last row is not read (the maps are affine); zeros there made the sphere's
+    # 4x4 inverse raise torch's LinAlgError.
+    from torchpt.api import render
+
+    m = torch.eye(4, dtype=torch.float64)
+    m[3, 3] = 0.0
+    a, mat = _builder()
+    a.add_sphere(m, mat)
+    b, mat = _builder()
+    b.add_sphere(torch.eye(4), mat)
+    assert torch.equal(render(a.build(), spp=1).color, render(b.build(), spp=1).color)
+
+
+@pytest.mark.parametrize("size", [1e19, 3e38])
+def test_a_huge_triangle_has_a_finite_float32_normal(size):
+    # In float32 its edges' cross product overflowed: a NaN normal (instanced meshes are
+    # stored, and their normals taken, in float32 object space).
+    from torchpt.geometry.transforms import face_normals
+
+    corners = torch.tensor([[[-size, -size, 0], [size, -size, 0], [0, size, 0]]], dtype=torch.float32)
+    assert torch.equal(face_normals(corners), torch.tensor([[0.0, 0.0, 1.0]]))
+
+
+def test_a_scene_too_wide_for_float32_names_its_file():
+    # Past ~7e12 the float32 ray-triangle test overflows and the geometry vanished silently.
+    from torchpt.api import render
+    from torchpt.errors import SceneError
+
+    for size, ok in ((1e11, True), (1e13, False)):
+        b = SceneBuilder(source="wide.yaml")
+        b.camera = Camera(eye=(0, 0, 5 * size), lookat=(0, 0, 0), width=8, height=8)
+        m = b.add_material("diffuse", color=0.5)
+        b.add_mesh(torch.tensor([[-size, -size, -size], [size, -size, -size], [0, size, -size]], dtype=torch.float64),
+                   torch.tensor([[0, 1, 2]]), None, m)
+        scene = b.build()
+        if ok:
+            assert (render(scene, spp=1).aovs["material"] == 0).any()
+        else:
+            with pytest.raises(SceneError, match=r"^wide\.yaml: the scene is 2e\+13 wide .* float64"):
+                render(scene, spp=1)
+            assert (render(scene, spp=1, settings={"dtype": "float64"}).aovs["material"] == 0).any()
+
+
+def test_an_instanced_mesh_too_wide_in_object_space_is_named():
+    # Instances are traced in object space: a small world size does not save them.
+    from torchpt.api import render
+    from torchpt.errors import SceneError
+
+    b = SceneBuilder(source="inst.yaml")
+    b.camera = Camera(eye=(0, 0, 5), lookat=(0, 0, 0), width=8, height=8)
+    m = b.add_material("diffuse", color=0.5)
+    v = torch.tensor([[-1, -1, 0], [1, -1, 0], [0, 1, 0]], dtype=torch.float64) * 1e13
+    for x in (-1.0, 1.0):
+        to_world = torch.diag(torch.tensor([1e-13, 1e-13, 1e-13, 1.0], dtype=torch.float64))
+        to_world[0, 3] = x
+        b.add_mesh(v, torch.tensor([[0, 1, 2]]), to_world, m, instance_key="big")
+    scene = b.build()
+    assert scene.instances is not None and scene.extent() < 10
+    with pytest.raises(SceneError, match=r"^inst\.yaml: an instanced mesh, in its object space, is 2e\+13 wide"):
+        render(scene, spp=1)

@@ -12,7 +12,7 @@ import math
 import torch
 
 from torchpt.compiling import compiled_or_eager
-from torchpt.geometry.transforms import matvec_spelled
+from torchpt.geometry.transforms import face_normals, matvec_spelled
 from torchpt.rays import rows, HitBatch, SurfaceBatch
 from torchpt.scene import Scene
 
@@ -55,7 +55,7 @@ class SurfaceEvaluator:
         if self.has_triangles:
             v = tri.vertices
             self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-            self.tri_ng = _normalize(torch.linalg.cross(self.e1, self.e2))
+            self.tri_ng = face_normals(v)
             self.tri_n = tri.normals
             self.tri_uv = tri.uvs
             self.tri_mat = tri.material
@@ -73,7 +73,7 @@ class SurfaceEvaluator:
         if self.has_instances:
             v = inst.vertices
             self.i_v0, self.i_e1, self.i_e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-            self.i_ng = _normalize(torch.linalg.cross(self.i_e1, self.i_e2))
+            self.i_ng = face_normals(v)
             self.i_n, self.i_uv, self.i_tan, self.i_mat = inst.normals, inst.uvs, inst.tangents, inst.face_material
             self.i_offset, self.i_first = inst.offset, inst.start[inst.mesh]
             self.i_override = inst.material

@@ -73,3 +73,12 @@ def matvec_spelled(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     them; an einsum or matmul of the same shapes stays a cuBLAS call (about 60-100 µs per
     4M rows on an H100) that splits the fused kernel in two."""
     return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
+
+
+def face_normals(corners: torch.Tensor) -> torch.Tensor:
+    """Unit normals (T, 3) of triangles with corners (T, 3, 3), in their dtype. The edges and
+    their cross product are taken in float64: in float32 a triangle 2e19 wide squares past
+    float32's range and its normal would be NaN."""
+    w = corners.double()
+    n = torch.linalg.cross(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0])
+    return (n / n.norm(dim=-1, keepdim=True).clamp_min(1e-300)).to(corners.dtype)
