@@ -290,6 +290,93 @@ def test_gltf_values_that_once_got_through_name_the_scene(mesh_files, where, val
     assert load_and_render(work / "scene.yaml") is not None, "the corrupted glTF loaded"
 
 
+# -- the scene-building API ------------------------------------------------------------------
+EXTREMES = [float("nan"), float("inf"), -float("inf"), 0.0, 1.0, -1.0, 0.5, 2.0, 1e-45, 1e20, -1e20, 1e38, 3e38]
+QUAD_V = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64)
+QUAD_F = np.array([[0, 1, 2], [0, 2, 3]])
+
+
+@st.composite
+def odd_array(draw, rows: int, cols: int, ints: bool = False) -> np.ndarray:
+    """An array of about (rows, cols) values: sometimes a row or column too many or few."""
+    r, c = draw(st.sampled_from([0, 1, rows, rows + 1])), draw(st.sampled_from([cols, cols, cols - 1, cols + 1]))
+    pool = [0, 1, 2, 3, -1, 4, 99] if ints else EXTREMES
+    values = draw(st.lists(st.sampled_from(pool), min_size=r * c, max_size=r * c))
+    dtype = draw(st.sampled_from([np.int64, np.int32, np.float32])) if ints else np.float64
+    return np.array(values, dtype=dtype).reshape(r, c)
+
+
+@st.composite
+def builder_case(draw) -> tuple[str, dict]:
+    """(what, add_mesh keyword arguments or {"matrix": sphere to_world}) with one corruption."""
+    what = draw(st.sampled_from(["vertex", "vertices", "faces", "normals", "uvs", "tangents", "to_world",
+                                 "material", "sphere"]))
+    kw = dict(vertices=QUAD_V.copy(), faces=QUAD_F.copy(), to_world=None)
+    matrix = np.eye(4)
+    matrix[draw(st.integers(0, 3)), draw(st.integers(0, 3))] = draw(st.sampled_from(EXTREMES))
+    if what == "vertex":
+        kw["vertices"][draw(st.integers(0, 3)), draw(st.integers(0, 2))] = draw(st.sampled_from(EXTREMES))
+    elif what in ("vertices", "normals"):
+        kw[what] = draw(odd_array(4, 3))
+    elif what == "faces":
+        kw["faces"] = draw(odd_array(2, 3, ints=True))
+    elif what == "uvs":
+        kw["uvs"] = draw(odd_array(4, 2))
+    elif what == "tangents":
+        kw["uvs"] = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
+        kw["tangents"] = draw(odd_array(4, 4))
+    elif what in ("to_world", "sphere"):
+        kw = {"to_world": matrix} if what == "to_world" else {"matrix": matrix}
+        kw.update(vertices=QUAD_V.copy(), faces=QUAD_F.copy()) if what == "to_world" else None
+    elif what == "material":
+        kw["material"] = draw(st.sampled_from([-1, 2, 99, 1.5, "x", None, [0, 1], [1, 1, 1]]))
+    return what, kw
+
+
+_ZERO_LAST_ROW = np.diag([1.0, 1.0, 1.0, 0.0])
+_HUGE_QUAD = QUAD_V * 1e20
+
+
+@fuzz(100)
+@given(case=builder_case())
+@example(case=("sphere", {"matrix": _ZERO_LAST_ROW}))  # torch's LinAlgError from the 4x4 inverse
+@example(case=("vertices", {"vertices": _HUGE_QUAD, "faces": QUAD_F, "to_world": None}))  # a NaN normal
+@example(case=("to_world", {"vertices": QUAD_V, "faces": QUAD_F, "to_world": np.diag([1e13, 1e13, 1, 1])}))
+def test_builder_arguments_render_finite_or_raise_a_value_error(case):
+    """What a script passes to :class:`SceneBuilder` (a quad with one corrupted argument,
+    or a sphere with one corrupted matrix entry) is refused at the call or at render with
+    a ValueError, TypeError or TorchptError, or renders finite (image and G-buffer). The
+    examples are what once got through: a NaN G-buffer normal of a huge triangle, a
+    triangle that vanished from a float32 scene 2e13 wide, a LinAlgError from a matrix's
+    last row."""
+    from torchpt.scene import Camera, SceneBuilder
+
+    what, kw = case
+    b = SceneBuilder()
+    b.camera = Camera(eye=(0, 0, 5), lookat=(0, 0, 0), up=(0, 1, 0), fov_y=60, width=6, height=6)
+    light = b.add_material("emitter", emission=5.0)
+    grey = b.add_material("diffuse", color=0.5)
+    b.add_sphere(torch.tensor([[0.3, 0, 0, 0], [0, 0.3, 0, 2.0], [0, 0, 0.3, 0], [0, 0, 0, 1.0]]), light)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            if what == "sphere":
+                b.add_sphere(torch.tensor(kw["matrix"]), grey)
+            else:
+                b.add_mesh(**{"material": grey, **kw})
+            result = torchpt.render(b.build(), spp=1, settings={"max_depth": 3})
+        except (ValueError, TypeError, TorchptError) as e:
+            assert str(e), "an error without a message"
+            return
+    assert torch.isfinite(result.color).all(), "non-finite pixels"
+    for name, image in result.aovs.items():
+        assert torch.isfinite(image).all(), f"non-finite {name} pixels"
+    m = kw.get("to_world")
+    if m is not None and np.count_nonzero(m - np.diag(np.diag(m))) == 0 and m[0, 0] == m[1, 1] >= 1:
+        # a quad only made larger in its plane must stay in view (a needle is dropped, warned)
+        assert (result.aovs["material"] == 1).any(), "the quad vanished from the image"
+
+
 # -- configs ----------------------------------------------------------------------------------
 RENDER_CONFIG = ((ROOT / "configs" / "render" / "default.yaml").read_text()
                  .replace("resolution: null", "resolution: [8, 8]").replace("spp: null ", "spp: 1 ")
