@@ -108,11 +108,16 @@ def load_and_render(path: Path) -> str | None:
         except TorchptError as e:
             assert str(path) in str(e), f"the error does not name the file: {e}"
             return str(e)
+    assert_finite(result)
+    return None
+
+
+def assert_finite(result) -> None:
+    """The image is finite and >= 0, and so is every G-buffer image."""
     assert torch.isfinite(result.color).all(), "non-finite pixels"
     assert (result.color >= 0).all()
     for name, image in result.aovs.items():
         assert torch.isfinite(image).all(), f"non-finite {name} pixels"
-    return None
 
 
 def run_cli(argv: list[str]) -> tuple[int, str]:
@@ -368,9 +373,7 @@ def test_builder_arguments_render_finite_or_raise_a_value_error(case):
         except (ValueError, TypeError, TorchptError) as e:
             assert str(e), "an error without a message"
             return
-    assert torch.isfinite(result.color).all(), "non-finite pixels"
-    for name, image in result.aovs.items():
-        assert torch.isfinite(image).all(), f"non-finite {name} pixels"
+    assert_finite(result)
     m = kw.get("to_world")
     if m is not None and np.count_nonzero(m - np.diag(np.diag(m))) == 0 and m[0, 0] == m[1, 1] >= 1:
         # a quad only made larger in its plane must stay in view (a needle is dropped, warned)
