@@ -330,9 +330,10 @@ def builder_case(draw) -> tuple[str, dict]:
     elif what == "tangents":
         kw["uvs"] = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
         kw["tangents"] = draw(odd_array(4, 4))
-    elif what in ("to_world", "sphere"):
-        kw = {"to_world": matrix} if what == "to_world" else {"matrix": matrix}
-        kw.update(vertices=QUAD_V.copy(), faces=QUAD_F.copy()) if what == "to_world" else None
+    elif what == "to_world":
+        kw["to_world"] = matrix
+    elif what == "sphere":
+        kw = {"matrix": matrix}
     elif what == "material":
         kw["material"] = draw(st.sampled_from([-1, 2, 99, 1.5, "x", None, [0, 1], [1, 1, 1]]))
     return what, kw

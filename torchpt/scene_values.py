@@ -121,8 +121,8 @@ def check_scene_extent(scene, dtype: torch.dtype) -> None:
     extent, what = scene.extent(), "the scene"
     inst = scene.instances
     if inst is not None and len(inst):  # instanced meshes are tested in their object space
-        v = inst.vertices.detach().double()
-        inner = float((v.amax(dim=(0, 1)) - v.amin(dim=(0, 1))).max())
+        v = inst.vertices.detach()  # reduced in its dtype; only the (3,) extremes go to float64
+        inner = float((v.amax(dim=(0, 1)).double() - v.amin(dim=(0, 1)).double()).max())
         if inner > extent:
             extent, what = inner, "an instanced mesh, in its object space,"
     if not extent <= MAX_FLOAT32_EXTENT:
