@@ -250,6 +250,58 @@ class TestNonFinite:
         x[0, :, 5, 5] = float("inf")
         assert torch.isfinite(atrous(c, n, x, levels=3)).all()
 
+    @pytest.mark.parametrize("mode", ["nograd", "grad", "variance-grad", "tap-grid", "float64"])
+    def test_extreme_finite_values_are_clamped_never_nan(self, monkeypatch, mode):
+        """Colours, guides and variance up to float32's max, beside a NaN pixel (its
+        colour term is switched off: a where, since 0·inf is NaN) and under tiny φ's
+        (1/√φ scales them past float32): the output and the gradient stay finite, the
+        colour saturates at ±MAX_VALUE, and a value under the bound passes unchanged."""
+        from torchpt.denoise import functional as Fn
+
+        c, n, x = inputs(H=11, W=12, seed=5)
+        c[0, :, 2, 2], c[0, :, 2, 3], c[0, :, 8, 8] = 3e38, -3e38, 1e27
+        c[0, :, 3, 2] = float("nan")  # beside the extremes: its neighbours' Σ‖Δc‖² is inf
+        x[0, :, 6, 1], x[0, :, 6, 2] = 3e38, -3e38
+        n[0, :, 9, 4] = 1e37
+        kw = dict(levels=3, phi_color=1e-4, phi_normal=1e-20, phi_position=1e-20, backend="torch")
+        if mode == "variance-grad":
+            var = torch.rand(1, 1, 11, 12, generator=torch.Generator().manual_seed(6))
+            var[0, 0, 5, 5] = 3e38
+            kw.update(variance=var, albedo=torch.full_like(c, 1e-6))  # var/ε² overflows
+        if mode == "tap-grid":
+            monkeypatch.setattr(Fn, "_is_tracing", lambda: True)
+        if mode == "float64":
+            c, n, x = c.double(), n.double(), x.double()
+        if mode.endswith("grad") and mode != "nograd":
+            c = c.clone().requires_grad_()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NonFiniteInputWarning)
+            out = atrous(c, n, x, **kw)
+        assert torch.isfinite(out).all()
+        if c.requires_grad:
+            (g,) = torch.autograd.grad(out.sum(), c)
+            assert torch.isfinite(g).all()
+            assert (g[0, :, 2, 2] == 0).all()  # clamped: no gradient
+        if mode != "variance-grad":  # (demodulated by 1e-6 the colour saturates sooner)
+            assert (out[0, :, 2, 2] == Fn.MAX_VALUE).all() and (out[0, :, 2, 3] == -Fn.MAX_VALUE).all()
+            torch.testing.assert_close(out[0, :, 8, 8].double(), torch.full((3,), 1e27, dtype=torch.float64), rtol=1e-6, atol=0)
+            far = out[0, :, :, 6:].clone()
+            far[:, 8, 2] = 0  # the 1e27 pixel (column 8)
+            assert far.abs().max() <= 2.0  # the extremes never leak into other pixels
+
+    def test_variance_of_an_isolated_invalid_pixel_has_finite_gradients(self):
+        # an invalid centre whose neighbours all weigh ~0 (tiny φ_x): Σw ≈ 0 there and
+        # Σw²·Var/(Σw)² was 0/0, a NaN hidden from the output but not from the gradient
+        c, n, x = inputs(H=10, W=10, seed=7)
+        c[0, :, 5, 5] = float("nan")
+        c = c.requires_grad_()
+        var = torch.rand(1, 1, 10, 10, generator=torch.Generator().manual_seed(8))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NonFiniteInputWarning)
+            out = atrous(c, n, x, variance=var, levels=3, phi_position=1e-4, backend="torch")
+        (g,) = torch.autograd.grad(out.sum(), c)
+        assert torch.isfinite(out).all() and torch.isfinite(g).all()
+
 
 class TestDtypeDevice:
     @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float64])

@@ -68,6 +68,20 @@ for name in sys.argv[2 if smoke else 1:]:
             ref = atrous(c, n, x.half().float(), backend="torch", **kw).levels
             got = atrous(c, nt, x.half(), backend="triton", **kw).levels
         check(got, ref, name + " nonfinite")
+        # extreme finite inputs: colour and guides up to float32's max (clamped to
+        # MAX_VALUE), a NaN centre beside them (0·inf), demodulation by 1e-6, and per-level
+        # φ ratios of 1e40 (beyond float32)
+        c, n, x = case(1, 9, 10, 3)
+        c[0, :, 4, 4] = 3e38; c[0, :, 4, 5] = -3e38; c[0, :, 5, 5] = float("nan")
+        x[0, :, 2, 2] = 3e38; x[0, :, 2, 3] = -3e38; n[0, :, 6, 6] = -1e37
+        kw = dict(levels=2, phi_color=1e-4, phi_normal=torch.tensor([1e-20, 1e20]), phi_position=torch.tensor([1e20, 1e-20]),
+                  albedo=torch.full((1, 1, 9, 10), 1e-6), return_levels=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ref = atrous(c, n, x, backend="torch", **kw).levels
+            got = atrous(c, n, x, backend="triton", **kw).levels
+        assert all(torch.isfinite(t).all() for t in got + ref), name + " extremes: non-finite output"
+        check(got, ref, name + " extremes")
         if smoke:
             print("PASS", name, flush=True)
             continue

@@ -83,6 +83,14 @@ MAX_FILTER_SIZE = 4 * (2**MAX_LEVELS - 1) + 1
 #: color_decay can never turn into inf·0 = NaN.
 PHI_MIN = 1e-20
 PHI_MAX = 1e20
+#: Largest magnitude the filter works with: finite colour (after the albedo
+#: demodulation), normal, position and variance values beyond ±MAX_VALUE are clamped to
+#: it. A feature is scaled by at most 1/√PHI_MIN = 1e10 (√(log2 e/PHI_MIN) ≈ 1.2e10 on the
+#: fused path), so a scaled feature stays below 1.2e38 and finite in float32: the
+#: difference of two may overflow to ±inf, but that only makes the weight exp(−inf) = 0,
+#: never inf − inf = NaN. (Radiance that large is not a render: the tracer caps emitted
+#: radiance at 1e15.)
+MAX_VALUE = 1e28
 
 #: Values of ``backend`` (see :func:`atrous`).
 BACKENDS = ("auto", "torch", "compile", "triton")
@@ -243,6 +251,11 @@ def _warn_nonfinite(n_bad: int) -> None:
     )
 
 
+def _guide(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """A guide image in the working dtype: NaN/Inf → 0, finite values clamped to ±MAX_VALUE."""
+    return torch.nan_to_num(t.to(dtype), nan=0.0, posinf=0.0, neginf=0.0).clamp(-MAX_VALUE, MAX_VALUE)
+
+
 def _luminance(c: torch.Tensor) -> torch.Tensor:
     if c.shape[1] == 3:
         r, g, b = c.unbind(1)
@@ -368,8 +381,8 @@ def atrous_level(
                 ec = dc.abs() * li_c if use_var else (dc * dc).sum(dim=1, keepdim=True)
                 if m_c is not None:
                     # An invalid centre has no colour to compare; valid neighbours are
-                    # then weighted by geometry alone.
-                    ec = ec * m_c
+                    # then weighted by geometry alone. (A where, not ec·m: ec may be inf.)
+                    ec = torch.where(m_c > 0, ec, 0.0)
                 e = e + ec
             wq = torch.exp(-e) * hq
             if mp is not None:
@@ -390,10 +403,23 @@ def atrous_level(
         outs.append(num / safe)
         dens.append(den)
         if vnum is not None:
-            vars_.append(vnum / (safe * safe))
+            vars_.append(_normalised_variance(vnum, den))
     if len(outs) == 1:
         return outs[0], dens[0], (vars_[0] if vars_ else None)
     return torch.cat(outs, 2), torch.cat(dens, 2), (torch.cat(vars_, 2) if vars_ else None)
+
+
+def _normalised_variance(vnum: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
+    """Σ w²·Var / (Σ w)² from its numerator and Σ w (both B×1×H×W).
+
+    Σ w ≥ 9/64 at a valid centre; only an invalid one (NaN/Inf colour at level 0) can have
+    Σ w ≈ 0, where (Σ w)² underflows to 0 and 0/0 would be a NaN variance (hidden from the
+    colour by the next level's √ guard, but not from its gradient). Its variance is 0.
+    The inner where keeps the unused branch finite, so its gradient is 0, not NaN.
+    """
+    ok = den > 1e-15
+    d = torch.where(ok, den, 1.0)
+    return torch.where(ok, vnum / (d * d), 0.0)
 
 
 def _tap_grid(t: torch.Tensor, step: int, h: int, w: int) -> torch.Tensor:
@@ -439,7 +465,7 @@ def _level_tap_grid(color, cp, fp, cfp, mp, vp, step: int, use_var: bool, lum_in
         else:
             ec = sq_dist(cfp)
         if mp is not None:
-            ec = ec * centre(mp)[:, 0]
+            ec = torch.where(centre(mp)[:, 0] > 0, ec, 0.0)
         e = e + ec
     wq = torch.exp(-e) * h_grid[..., None, None]
     if mp is not None:
@@ -450,7 +476,7 @@ def _level_tap_grid(color, cp, fp, cfp, mp, vp, step: int, use_var: bool, lum_in
     safe = den.clamp_min(1e-30)[:, None]
     var = None
     if vp is not None:
-        var = ((wq * wq * _tap_grid(vp, step, h, w)[:, 0]).sum((1, 2)))[:, None] / (safe * safe)
+        var = _normalised_variance((wq * wq * _tap_grid(vp, step, h, w)[:, 0]).sum((1, 2))[:, None], den[:, None])
     return num / safe, den[:, None], var
 
 
@@ -714,7 +740,9 @@ def atrous(
     """Edge-avoiding À-Trous wavelet filter.
 
     Args:
-        color: B×C×H×W linear colour (C ≥ 1, usually 3). NaN/Inf pixels are masked out.
+        color: B×C×H×W linear colour (C ≥ 1, usually 3). NaN/Inf pixels are masked out;
+            finite values (after the demodulation) are clamped to ±:data:`MAX_VALUE` (1e28),
+            as are the guides and the variance, so that no scaled feature overflows.
         normal: B×3×H×W first-hit normals (unit vectors; any channel count G_n works).
         position: B×3×H×W first-hit world positions (any channel count G_x works).
         albedo: optional B×C×H×W or B×1×H×W first-hit albedo. When given, the filter runs on
@@ -801,20 +829,21 @@ def atrous(
             _warn_nonfinite(n_bad)
     c = torch.where(finite, c, torch.zeros((), device=dev, dtype=wdt)) if any_bad else c
     mask = finite.to(wdt) if any_bad else None
-    n = torch.nan_to_num(normal.to(wdt), nan=0.0, posinf=0.0, neginf=0.0)
-    x = torch.nan_to_num(position.to(wdt), nan=0.0, posinf=0.0, neginf=0.0)
+    n = _guide(normal, wdt)
+    x = _guide(position, wdt)
 
     a = None
     if albedo is not None:
         a = torch.nan_to_num(albedo.to(wdt), nan=1.0, posinf=1.0, neginf=1.0).clamp_min(albedo_eps)
-        c = c / a
+        c = c / a  # c/ε may overflow to ±inf: the clamp below brings it back
+    c = c.clamp(-MAX_VALUE, MAX_VALUE)
 
     var = None
     if variance is not None:
         var = torch.nan_to_num(variance.to(wdt), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0.0)
         if a is not None:
             var = var / (a * a) if var.shape[1] == a.shape[1] else var / _luminance(a) ** 2
-        var = _luminance_variance(var, c.shape[1])
+        var = _luminance_variance(var, c.shape[1]).clamp_max(MAX_VALUE)
         if mask is not None:
             var = var * mask
 

@@ -225,6 +225,11 @@ if _HAVE_TRITON:
         return (v == v) & (tl.abs(v) <= 3.4028234663852886e38)
 
     @triton.jit
+    def _bounded(v, lim):
+        """v clamped to ±lim (functional.MAX_VALUE): scaled, it stays finite (see there)."""
+        return tl.minimum(tl.maximum(v, -lim), lim)
+
+    @triton.jit
     def _albedo(ptr, off, sac, eps):
         """Demodulation factor max(nan_to_num(albedo, 1), ε) of 3 channels (sac = 0: one)."""
         a0 = tl.load(ptr + off).to(tl.float32)
@@ -382,8 +387,9 @@ if _HAVE_TRITON:
             t = log2h - g0 * g0 - g1 * g1 - g2 * g2
         t = t - rn * (f0 * f0 + f1 * f1 + f2 * f2)
         if HAS_MASK:
-            # invalid centre: no colour term; invalid neighbour: weight 0
-            w = tl.exp2(t - mc * (e0 * e0 + e1 * e1 + e2 * e2)) * mq
+            # invalid centre: no colour term (a where: the sum may be inf, and 0·inf is NaN);
+            # invalid neighbour: weight 0
+            w = tl.exp2(t - tl.where(mc > 0, e0 * e0 + e1 * e1 + e2 * e2, 0.0)) * mq
         else:
             w = tl.exp2(t - e0 * e0 - e1 * e1 - e2 * e2)
         return w
@@ -683,7 +689,7 @@ if _HAVE_TRITON:
     @triton.jit
     def _pack_kernel(
         c_ptr, n_ptr, x_ptr, a_ptr, cw_ptr, gw_ptr, cnt_ptr, scale_ptr,
-        H, W, albedo_eps,
+        H, W, albedo_eps, max_value,
         scb, scc, scy, scx,
         snb, snc, sny, snx,
         sxb, sxc, sxy, sxx,
@@ -715,9 +721,9 @@ if _HAVE_TRITON:
             c1 = c1 / f1
             c2 = c2 / f2
         sc = tl.load(scale_ptr)
-        c0 = c0 * sc
-        c1 = c1 * sc
-        c2 = c2 * sc
+        c0 = _bounded(c0, max_value) * sc
+        c1 = _bounded(c1, max_value) * sc
+        c2 = _bounded(c2, max_value) * sc
         if COUNT:
             bad = (inside & (ok == 0)).to(tl.int32)
             tl.atomic_add(cnt_ptr, tl.sum(tl.sum(bad, axis=1), axis=0))
@@ -732,9 +738,9 @@ if _HAVE_TRITON:
         sx = tl.load(scale_ptr + 2)
         for k in tl.static_range(3):
             v = tl.load(n_ptr + b * snb + k * snc + yc * sny + xc * snx).to(tl.float32)
-            tl.store(wg + k * wgc, tl.where(_finite(v), v, 0.0) * sn, mask=inside)
+            tl.store(wg + k * wgc, _bounded(tl.where(_finite(v), v, 0.0), max_value) * sn, mask=inside)
             v = tl.load(x_ptr + b * sxb + k * sxc + yc * sxy + xc * sxx).to(tl.float32)
-            tl.store(wg + (XCH + k) * wgc, tl.where(_finite(v), v, 0.0) * sx, mask=inside)
+            tl.store(wg + (XCH + k) * wgc, _bounded(tl.where(_finite(v), v, 0.0), max_value) * sx, mask=inside)
 
 
 class Coefficients(NamedTuple):
@@ -780,7 +786,11 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
     sig_all = torch.sqrt(_LOG2E / pci)
     sig = sig_all[:levels]
     nxt = sig_all[1:]  # σ_L (from φ_c[L−1]·decay^L): unused, finite
-    rows = torch.stack([nxt / sig, 1.0 / sig, pn[0] / (pn * torch.exp2(2.0 * i)), px[0] / px], dim=1)
+    # The ratios of per-level φ_n, φ_x can reach 1e±40 (beyond float32): kept within
+    # 1e±30 so that they are never 0 or inf and ratio·‖Δ‖² is never 0·inf. The weight
+    # differs from the torch path's only for features ≥1e15 or ≤1e-14 scaled units apart.
+    rn = (pn[0] / (pn * torch.exp2(2.0 * i))).clamp(1e-30, 1e30)
+    rows = torch.stack([nxt / sig, 1.0 / sig, rn, (px[0] / px).clamp(1e-30, 1e30)], dim=1)
     last = torch.stack([sig[0], torch.sqrt(_LOG2E / pn[0]), torch.sqrt(_LOG2E / px[0]), torch.zeros_like(sig[0])])
     return Coefficients(torch.cat([rows, last[None]]).contiguous(), x_ratio)
 
@@ -842,6 +852,8 @@ def _tiles(h: int, w: int, bh: int, bw: int) -> int:
 
 def pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float, layout: str, count: bool):
     """Run ``_pack_kernel``: returns (working colour, guide, non-finite count or None)."""
+    from torchpt.denoise.functional import MAX_VALUE
+
     b, _, h, w = color.shape
     cw, gw = _workspace(b, h, w, layout, color.device)
     cnt = torch.zeros(1, device=color.device, dtype=torch.int32) if count else cw
@@ -850,7 +862,7 @@ def pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float,
     bh, bw, nw = _PACK_BLOCK
     _pack_kernel[(_tiles(h, w, bh, bw), b)](
         color, normal, position, a, cw, gw, cnt, coef.table[coef.levels],
-        h, w, float(albedo_eps),
+        h, w, float(albedo_eps), MAX_VALUE,
         *color.stride(), *normal.stride(), *position.stride(),
         a.stride(0), sac, a.stride(2), a.stride(3),
         *cw.stride(), *gw.stride(),
