@@ -357,28 +357,24 @@ def stage_levels(best, c, n, x, dev, args, budget, res):
 
 
 def stage_graph(best, c, n, x, dev, args, res):
-    """D: the kernels of one call captured as a CUDA graph and replayed."""
+    """D: one call's launches replayed as a CUDA graph, through the public
+    :func:`torchpt.denoise.atrous_graph` (the non-finite count included)."""
+    from torchpt.denoise import atrous_graph
+
     v = T.Variant.parse(best)
     coef = T.coefficients(Fn.DEFAULT_PHI_COLOR, Fn.DEFAULT_PHI_NORMAL, Fn.DEFAULT_PHI_POSITION, 0.5, args.levels, dev)
     try:
-        with torch.no_grad():
+        with torch.no_grad(), T.use_variant(v):
             ref = T.atrous_fused(c, n, x, None, coef, albedo_eps=1e-3, count=False, variant=v)[0][-1]
             stream_ms = med(lambda: T.atrous_fused(c, n, x, None, coef, albedo_eps=1e-3, count=False, variant=v), dev, args)
-            s = torch.cuda.Stream()
-            s.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(s):
-                for _ in range(2):
-                    T.atrous_fused(c, n, x, None, coef, albedo_eps=1e-3, count=False, variant=v)
-            torch.cuda.current_stream().wait_stream(s)
-            g = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(g):
-                outs, _ = T.atrous_fused(c, n, x, None, coef, albedo_eps=1e-3, count=False, variant=v)
-            g.replay()
+            g = atrous_graph(c, n, x, levels=args.levels)
+            g()
             sync(dev)
-            e = rel_err(outs[-1], ref)
-            graph_ms = med(g.replay, dev, args)
-        res["cuda_graph"] = {"variant": best, "stream_ms": stream_ms, "graph_ms": graph_ms, "err_vs_stream": e}
-        print(f"  {best}: stream {stream_ms:.3f} ms, graph replay {graph_ms:.3f} ms (err {e:.1e})", flush=True)
+            e = rel_err(g.output, ref)
+            graph_ms = med(g, dev, args)
+        res["cuda_graph"] = {"variant": best, "stream_ms": stream_ms, "graph_ms": graph_ms, "err_vs_stream": e,
+                             "api": "atrous_graph"}
+        print(f"  {best}: stream {stream_ms:.3f} ms, atrous_graph replay {graph_ms:.3f} ms (err {e:.1e})", flush=True)
     except Exception as e:  # noqa: BLE001
         res["cuda_graph"] = {"error": short(e)}
         print(f"  cuda graph: {short(e)}", flush=True)
@@ -615,6 +611,10 @@ def main(argv=None) -> int:
             verdict["fused_call_ms"] = best_row["call_ms"]
             verdict["fused_kernels_ms"] = best_row["kernels_ms"]
             verdict["fused_ok"] = best_row["call_ms"] <= TARGET_FUSED_MS
+            graph_ms = res.get("cuda_graph", {}).get("graph_ms")
+            if graph_ms is not None:  # the same kernels replayed through atrous_graph
+                verdict["fused_graph_ms"] = graph_ms
+                verdict["fused_graph_ok"] = graph_ms <= TARGET_FUSED_MS
             growth = [v["growth"] for v in lv.values() if "growth" in v]
             verdict["best_growth"] = min(growth) if growth else None
             verdict["growth_ok"] = bool(growth) and min(growth) <= TARGET_GROWTH

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from torchpt.denoise import triton_atrous as T
+from torchpt.errors import ConfigError
 
 needs_triton = pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton not installed")
 
@@ -240,6 +241,61 @@ def test_triton_cuda_counts_nonfinite_pixels():
         with pytest.warns(NonFiniteInputWarning, match="3 non-finite"):
             out = atrous(c, n, x, levels=3, backend="triton")
         assert torch.isfinite(out).all()
+
+
+@pytest.mark.cuda
+def test_cuda_graph_replays_the_fused_call_on_refilled_inputs():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA")
+    from torchpt.denoise import ATrous, atrous, atrous_graph
+
+    def frame(seed):
+        g = torch.Generator(device="cuda").manual_seed(seed)
+        c = torch.rand(2, 3, 45, 70, device="cuda", generator=g)
+        c[1, :, 5, 6] = float("nan")
+        n = torch.nn.functional.normalize(torch.randn(2, 3, 45, 70, device="cuda", generator=g), dim=1)
+        return c, n, torch.rand(2, 3, 45, 70, device="cuda", generator=g), torch.rand(2, 3, 45, 70, device="cuda", generator=g) + 0.1
+
+    c, n, x, a = frame(0)
+    kw = dict(levels=4, phi_color=0.7, phi_normal=torch.tensor([0.3, 0.2, 0.5, 0.4], device="cuda"), phi_position=0.6)
+    g = atrous_graph(c, n, x, albedo=a, return_levels=True, **kw)
+    for seed in (0, 1, 2):
+        for src, dst in zip(frame(seed), (c, n, x, a)):
+            dst.copy_(src)
+        out = g()
+        assert out.data_ptr() == g.output.data_ptr()
+        with pytest.warns(Warning):
+            want = atrous(c, n, x, albedo=a, backend="triton", return_levels=True, **kw)
+        for got, ref in zip(g.levels, want.levels):
+            torch.testing.assert_close(got, ref, rtol=0, atol=0)  # the same kernels
+        assert int(g.nonfinite) == 1
+    kw["phi_normal"].mul_(4.0)  # a tensor φ is read at replay
+    with pytest.warns(Warning):
+        torch.testing.assert_close(g(), atrous(c, n, x, albedo=a, backend="triton", **kw), rtol=0, atol=0)
+    # the Module's graph follows its parameters
+    m = ATrous(levels=3, per_level=True).cuda()
+    gm = m.graph(c, n, x)
+    with torch.no_grad():
+        m.log_phi_color.add_(1.5)
+        with pytest.warns(Warning):
+            torch.testing.assert_close(gm(), m(c, n, x), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ConfigError, match="same device"):
+        atrous_graph(c, n, x, phi_color=torch.tensor(0.5))
+
+
+def test_cuda_graph_errors_on_cpu():
+    from torchpt.denoise import ATrous, atrous_graph
+    from torchpt.errors import ShapeError
+
+    c = torch.rand(1, 3, 8, 8)
+    with pytest.raises(ConfigError, match="atrous_graph needs CUDA tensors"):
+        atrous_graph(c, c, c)
+    with pytest.raises(ConfigError, match="atrous_graph needs CUDA tensors"):
+        ATrous(levels=2).graph(c, c, c)
+    with pytest.raises(ShapeError, match="normal"):
+        atrous_graph(c, c[..., :7], c)
+    with pytest.raises(ConfigError, match="phi_color must be a positive"):
+        atrous_graph(c, c, c, phi_color=-1.0)
 
 
 @needs_triton

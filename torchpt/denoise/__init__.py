@@ -18,14 +18,17 @@ from torchpt.denoise.functional import (
     filter_size_for_levels,
     levels_for_filter_size,
 )
+from torchpt.denoise.graph import AtrousGraph, atrous_graph
 from torchpt.denoise.module import ATrous
 from torchpt.denoise.settings import DenoiseSettings, denoise_image
 
 __all__ = [
     "ATrous",
+    "AtrousGraph",
     "DenoiseSettings",
     "NonFiniteInputWarning",
     "atrous",
+    "atrous_graph",
     "atrous_level",
     "count_nonfinite",
     "denoise_image",

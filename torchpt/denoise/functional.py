@@ -348,7 +348,7 @@ def atrous_level(
     mp = F.pad(mask, (pad, pad, pad, pad), mode="replicate") if mask is not None else None
     vp = F.pad(variance, (pad, pad, pad, pad), mode="replicate") if variance is not None else None
 
-    if _is_tracing():
+    if _is_tracing() and COMPILE_OPTIONS["form"] == "tap-grid":
         return _level_tap_grid(color, cp, fp, cfp, mp, vp, step, use_var, lum_inv_scale)
     if grad or color.device.type != "cpu":
         rows = h  # one band: autograd wants a simple graph, GPUs want big kernels
@@ -698,6 +698,13 @@ def _filter_torch(
 # on a 2-core CPU at 128², L = 5. Built on first use; if compiling fails (no inductor
 # toolchain), a warning is issued once and the eager loop is used from then on.
 _COMPILED: dict = {}
+#: How ``backend='compile'`` builds a level, read when it first compiles:
+#: ``form`` "tap-grid" (:func:`_level_tap_grid`, one reduction over the 25 taps) or
+#: "per-tap" (the eager per-tap loop, a chain of pointwise ops for inductor to fuse);
+#: ``dynamic`` as in torch.compile (True: one graph for all steps and sizes; None: sizes
+#: specialised, the step made dynamic when it changes). ``scripts/bench_denoise_compile.py``
+#: times the four on a GPU.
+COMPILE_OPTIONS: dict = {"form": "tap-grid", "dynamic": True}
 
 
 def _filter_compiled(*args):
@@ -705,7 +712,7 @@ def _filter_compiled(*args):
         try:
             fn = _COMPILED.get("fn")
             if fn is None:
-                fn = _COMPILED["fn"] = torch.compile(_torch_level, fullgraph=True, dynamic=True)
+                fn = _COMPILED["fn"] = torch.compile(_torch_level, fullgraph=True, dynamic=COMPILE_OPTIONS["dynamic"])
             return _filter_torch(*args, level=fn)
         except Exception as e:  # noqa: BLE001 - any compiler failure falls back to eager
             _COMPILED["failed"] = True
@@ -716,6 +723,29 @@ def _filter_compiled(*args):
                 stacklevel=3,
             )
     return _filter_torch(*args)
+
+
+def check_call(color, normal, position, albedo, variance, levels, filter_size, color_decay, **phis) -> tuple[int, float]:
+    """Check :func:`atrous`' arguments (shapes, dtypes, φ's; clear errors naming them) and
+    return (L, color_decay) with ``levels``/``filter_size`` resolved (default L = 5)."""
+    _check_image("color", color, None, None)
+    _check_image("normal", normal, color, None)
+    _check_image("position", position, color, None)
+    if albedo is not None:
+        _check_image("albedo", albedo, color, (1, color.shape[1]))
+    if variance is not None:
+        _check_image("variance", variance, color, (1, color.shape[1]))
+    if levels is not None and filter_size is not None:
+        raise ConfigError("pass either levels or filter_size, not both")
+    if filter_size is not None:
+        levels = levels_for_filter_size(filter_size)
+    elif levels is None:
+        levels = 5
+    levels = check_levels(levels)
+    color_decay = check_positive("color_decay", color_decay)
+    for name, p in phis.items():
+        _check_phi(name, p, levels)
+    return levels, color_decay
 
 
 def atrous(
@@ -770,28 +800,10 @@ def atrous(
     Returns:
         B×C×H×W tensor in ``color``'s dtype, or ``(output, levels_list)`` if ``return_levels``.
     """
-    _check_image("color", color, None, None)
-    _check_image("normal", normal, color, None)
-    _check_image("position", position, color, None)
-    if albedo is not None:
-        _check_image("albedo", albedo, color, (1, color.shape[1]))
-    if variance is not None:
-        _check_image("variance", variance, color, (1, color.shape[1]))
-    if levels is not None and filter_size is not None:
-        raise ConfigError("pass either levels or filter_size, not both")
-    if filter_size is not None:
-        levels = levels_for_filter_size(filter_size)
-    elif levels is None:
-        levels = 5
-    levels = check_levels(levels)
-    color_decay = check_positive("color_decay", color_decay)
-    for name, p in (
-        ("phi_color", phi_color),
-        ("phi_normal", phi_normal),
-        ("phi_position", phi_position),
-        ("sigma_luminance", sigma_luminance),
-    ):
-        _check_phi(name, p, levels)
+    levels, color_decay = check_call(
+        color, normal, position, albedo, variance, levels, filter_size, color_decay,
+        phi_color=phi_color, phi_normal=phi_normal, phi_position=phi_position, sigma_luminance=sigma_luminance,
+    )  # fmt: skip
 
     three = color.shape[1] == 3 and normal.shape[1] == 3 and position.shape[1] == 3
     if backend == "triton" and (variance is not None or not three):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -17,12 +18,16 @@ from torchpt.denoise.functional import (
     PHI_MAX,
     PHI_MIN,
     atrous,
+    check_call,
     check_levels,
     check_positive,
     levels_for_filter_size,
 )
 from torchpt.denoise.settings import PER_LEVEL_FIELDS, DenoiseSettings
 from torchpt.errors import ConfigError
+
+if TYPE_CHECKING:
+    from torchpt.denoise.graph import AtrousGraph
 
 __all__ = ["ATrous"]
 
@@ -159,6 +164,32 @@ class ATrous(nn.Module):
             backend=self.backend,
             **self.phis(),
         )
+
+    def graph(
+        self,
+        color: torch.Tensor,
+        normal: torch.Tensor,
+        position: torch.Tensor,
+        albedo: torch.Tensor | None = None,
+        *,
+        return_levels: bool = False,
+    ) -> "AtrousGraph":
+        """This Module's filter on these CUDA tensors, captured as a CUDA graph (see
+        :func:`~torchpt.denoise.atrous_graph`). The φ's are read from the parameters at
+        every replay, so the graph follows an optimiser; there is no gradient through it."""
+        from torchpt.denoise.graph import capture, check_fused
+
+        levels, _ = check_call(color, normal, position, albedo, None, self.levels, None, self.color_decay)
+        phis = self.phis()
+        check_fused(color, normal, position, albedo, levels,
+                    {k: phis[k] for k in ("phi_color", "phi_normal", "phi_position")})
+
+        def current():
+            p = self.phis()
+            return p["phi_color"], p["phi_normal"], p["phi_position"]
+
+        return capture(color, normal, position, albedo, current, levels, self.color_decay, self.albedo_eps,
+                       return_levels)
 
     def extra_repr(self) -> str:
         return f"levels={self.levels}, color_decay={self.color_decay}, backend={self.backend!r}"

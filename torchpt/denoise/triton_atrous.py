@@ -173,12 +173,14 @@ class Variant:
 
 #: The variant :func:`torchpt.denoise.atrous` runs (``backend='auto'`` on CUDA or
 #: ``'triton'``); ``scripts/check_denoise_fast_cuda.py`` prints the best one for the GPU
-#: it runs on. On an H100 (2026-12-17 12:30 UTC) this one was the fastest of eight and
-#: passed the edge suite: 0.68 ms for 5 levels at 1080p against 0.80 ms for the previous
-#: default (``pl-1x128w4-r4``) in the same run. Planar layout, one tile row of 128
-#: columns, eight pixels per thread stacked 2^i rows apart so that they share tap rows
-#: (7.5 neighbour loads per pixel instead of 25), 168 registers, no spills.
-DEFAULT_VARIANT = Variant.parse("pl-1x128w4-r8")
+#: it runs on. On an H100 (2026-12-22, two runs) this one had the fastest kernels of the
+#: five candidates and passed the edge suite: 0.571 and 0.582 ms per call for 5 levels at
+#: 1080p (0.509 and 0.512 ms in kernels) against 0.704 ms for the previous default
+#: (``pl-1x128w4-r8``) in the first run. Row-planar workspace (one buffer, colour and
+#: guide channels of a row side by side), one tile row of 128 columns, eight pixels per
+#: thread stacked 2^i rows apart so that they share tap rows, the symmetric dx = 0
+#: column computed once; 167 registers, no spills.
+DEFAULT_VARIANT = Variant.parse("rp-1x128w4-r8-sym")
 
 
 @contextlib.contextmanager
@@ -954,7 +956,7 @@ def atrous_fused(
         raise ValueError("the fused path needs 3-channel colour, normal and position and L >= 1")
     cw, gw, cnt = pack(color, normal, position, albedo, coef, albedo_eps, v.layout, count)
     packed = None
-    if cnt is not None and cnt.is_cuda:
+    if cnt is not None and cnt.is_cuda and not torch.cuda.is_current_stream_capturing():
         packed = torch.cuda.Event()
         packed.record()
     spare = partner(cw) if levels > 1 else None  # ping-pong partner of cw
