@@ -777,7 +777,12 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
         return Coefficients(_host_table(*key, torch.device(device)), x_ratio)
 
     def per_level(p):
-        t = torch.as_tensor(p, device=device, dtype=torch.float32).reshape(-1)
+        # a number becomes a fill kernel, not a host→device copy (none is allowed while
+        # atrous_graph captures)
+        if isinstance(p, torch.Tensor):
+            t = p.to(device=device, dtype=torch.float32).reshape(-1)
+        else:
+            t = torch.full((1,), float(p), device=device, dtype=torch.float32)
         t = t.expand(levels) if t.numel() == 1 else t[:levels]
         return t.clamp(PHI_MIN, PHI_MAX)
 
