@@ -69,6 +69,18 @@ class TestReadoffs:
         times = [c[0] for c in E._curve(pts, "s", "v")]
         assert times == sorted(times)
 
+    def test_a_time_spike_is_left_out_of_the_fit(self):
+        # the shape of an H100 run: launch-bound at low spp, linear above, and one recompile
+        # (2.3 s at 2 spp) that flattened the least-squares line to a constant
+        spp = [1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
+        ms = [52.9, 2316.2, 54.1, 52.8, 52.2, 56.1, 59.5, 107.5, 199.7, 373.2]
+        assert E.time_spikes([t / 1e3 for t in ms]) == [1]
+        assert E.time_spikes([1.0, 1.4, 1.0, 2.0]) == []  # noise within 1.5x stays
+        pts = [{"scene": "s", "variant": "v", "spp": n, "time_s": t / 1e3, "relmse": 1.0 / n} for n, t in zip(spp, ms)]
+        clean = [p for p in pts if p["spp"] != 2]
+        assert [c[0] for c in E._curve(pts, "s", "v")][-1] == pytest.approx([c[0] for c in E._curve(clean, "s", "v")][-1])
+        assert E._curve(pts, "s", "v")[-1][0] == pytest.approx(0.3657, rel=1e-3)  # not the flat 0.332
+
     def test_flags(self):
         curve = [(1.0, 1.0, 1), (2.0, 0.5, 2)]
         assert E.time_at_error(curve, 2.0) == (1.0, "<=")

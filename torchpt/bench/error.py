@@ -453,6 +453,10 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
                 skipped[vname] = "torchpt.denoise.atrous is not available"
                 continue
             if cfg.warmup:  # first-call costs (allocator, BVH build paths, kernel caches) off the clock
+                # and at two sample counts: with compile: true, a value first seen as a
+                # constant is recompiled as dynamic when it changes (2.3 s in the 2-spp
+                # point of an H100 run, see time_spikes)
+                timed_render(scene, 2, cfg.seed + 7919, device, settings)
                 warm, _ = timed_render(scene, 1, cfg.seed + 7919, device, settings)
                 if den is not None:  # the denoiser's kernels too (their compile spoiled the 1-spp point)
                     try:
@@ -508,13 +512,37 @@ def fit_time(spp: list[int], times: list[float]) -> tuple[float, float]:
     return float(a), float(b)
 
 
+#: A ladder point is a spike (left out of the time fit) when a point with more samples
+#: took less than 1/SPIKE_FACTOR of its time.
+SPIKE_FACTOR = 1.5
+
+
+def time_spikes(times: list[float]) -> list[int]:
+    """Indices of one variant's ladder points (sorted by spp) whose time is a spike.
+
+    More samples never cost less, so a point that took over SPIKE_FACTOR × the time of
+    a point with more samples measured something else: a recompile, another process.
+    (An H100 run on 2026-12-22 had naive-compile take 2.3 s at 2 spp and 54 ms at 4: in
+    the least-squares fit that one point flattened the line to a constant 332 ms.)
+    """
+    out, later_min = [], math.inf
+    for i in range(len(times) - 1, -1, -1):
+        if times[i] > SPIKE_FACTOR * later_min:
+            out.append(i)
+        later_min = min(later_min, times[i])
+    return sorted(out)
+
+
 def _curve(points: list[dict[str, Any]], scene: str, variant: str, metric: str = "relmse", smooth: bool = True):
-    """[(time, error, spp)] sorted by spp. ``smooth``: times from :func:`fit_time`, so
-    that timing noise (a busy machine) cannot make the curve run backwards in time."""
+    """[(time, error, spp)] sorted by spp. ``smooth``: times from :func:`fit_time` over the
+    points that are not :func:`time_spikes`, so that timing noise (a busy machine, a
+    recompile) cannot make the curve run backwards in time or bend it."""
     pts = sorted((p for p in points if p["scene"] == scene and p["variant"] == variant), key=lambda p: p["spp"])
     times = [float(p["time_s"]) for p in pts]
     if smooth and len(pts) >= 2:
-        a, b = fit_time([p["spp"] for p in pts], times)
+        drop = set(time_spikes(times))
+        keep = [i for i in range(len(pts)) if i not in drop]
+        a, b = fit_time([pts[i]["spp"] for i in keep], [times[i] for i in keep])
         times = [a + b * p["spp"] for p in pts]
     return [(t, float(p[metric]), int(p["spp"])) for t, p in zip(times, pts)]
 

@@ -702,9 +702,13 @@ _COMPILED: dict = {}
 #: ``form`` "tap-grid" (:func:`_level_tap_grid`, one reduction over the 25 taps) or
 #: "per-tap" (the eager per-tap loop, a chain of pointwise ops for inductor to fuse);
 #: ``dynamic`` as in torch.compile (True: one graph for all steps and sizes; None: sizes
-#: specialised, the step made dynamic when it changes). ``scripts/bench_denoise_compile.py``
-#: times the four on a GPU.
-COMPILE_OPTIONS: dict = {"form": "tap-grid", "dynamic": True}
+#: specialised, the step made dynamic when it changes, so levels 1 … L−1 share a graph).
+#: ``scripts/bench_denoise_compile.py`` times the four side by side. On an H100
+#: (2026-12-22, 5 levels at 1080p) tap-grid/None took 3.69 ms per call, tap-grid/True
+#: 7.53, per-tap/None 8.24, per-tap/True 10.96 (eager: 21.0); tap-grid/None also
+#: compiled fastest (17 s cold against 70 s). A new image size compiles again; after
+#: the second, sizes are dynamic too.
+COMPILE_OPTIONS: dict = {"form": "tap-grid", "dynamic": None}
 
 
 def _filter_compiled(*args):
