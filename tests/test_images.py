@@ -27,6 +27,15 @@ def test_exr_half_and_single_channel(tmp_path):
     np.testing.assert_allclose(read_image(p)[..., 0], a, rtol=1e-3)
 
 
+def test_exr_half_clips_values_beyond_half_range_with_a_warning(tmp_path):
+    a = np.array([[[1.5, 7e4, -1e30], [np.inf, np.nan, 65504.0]]], np.float32)
+    with pytest.warns(RuntimeWarning, match=r"v\.exr: 2 values beyond ±65504"):
+        p = write_image(tmp_path / "v.exr", a, half=True)
+    b = read_image(p)
+    np.testing.assert_array_equal(b[0, 0], [1.5, 65504.0, -65504.0])  # not ±inf
+    assert np.isposinf(b[0, 1, 0]) and np.isnan(b[0, 1, 1]) and b[0, 1, 2] == 65504.0  # non-finite kept as given
+
+
 def test_png_8bit(tmp_path):
     a = np.array([[[0.0, 0.5, 1.0], [2.0, -1.0, np.nan]]], np.float32)
     p = write_image(tmp_path / "a.png", a)

@@ -453,6 +453,7 @@ def denoise_inputs(tmp_path_factory):
     bad = {"nan": np.where(rng.random(c.shape) < 0.3, np.nan, c), "inf": np.full_like(c, np.inf),
            "other-size": np.ones((12, 10, 3)), "one-channel": c[..., :1], "two-channels": c[..., :2],
            "five-channels": np.concatenate([c, c[..., :2]], -1), "negative": -c, "fp16-max": np.full_like(c, 6e4),
+           "fp32-max": np.where(rng.random(c.shape) < 0.5, 3.4e38, -3.4e38),
            "zero": np.zeros_like(c), "one-pixel": np.ones((1, 1, 3))}
     images = [str(folder / f"tiny.{k}.exr") for k in ("albedo", "normal", "position", "variance", "depth", "material")]
     for k, v in bad.items():

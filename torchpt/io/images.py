@@ -7,12 +7,16 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from torchpt.errors import ShapeError, TorchptError
 from torchpt.io.atomic import atomic_path
+
+#: The largest finite half float; ``write_image(half=True)`` clips larger values to it.
+HALF_MAX = 65504.0
 
 __all__ = ["read_image", "read_image_info", "write_image", "prepare_output_folder"]
 
@@ -105,6 +109,13 @@ def write_image(
     if ext in _FLOAT_EXTS:
         fmt = "half" if half else "float"
         pix = np.ascontiguousarray(a, dtype=np.float32)
+        if half:
+            # half floats end at 65504: a larger finite value would be stored as inf
+            big = np.isfinite(pix) & (np.abs(pix) > HALF_MAX)
+            if big.any():
+                warnings.warn(f"{p}: {int(big.sum())} values beyond ±{HALF_MAX:g} (the largest half float) "
+                              "written as ±65504; write float32 to keep them", RuntimeWarning, stacklevel=2)
+                pix = np.where(big, np.sign(pix) * HALF_MAX, pix).astype(np.float32)
     else:
         fmt = "uint8"
         pix = np.ascontiguousarray(np.round(np.clip(np.nan_to_num(a.astype(np.float32)), 0.0, 1.0) * 255.0).astype(np.uint8))
