@@ -36,6 +36,7 @@ import math
 import warnings
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from torchpt.rays import rows
@@ -75,18 +76,13 @@ MAX_CULLED_GROUPS = 64
 ALIAS_BITS = 20
 
 
-def _alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Walker/Vose alias table of the distribution p (K,), built in exact integer
-    arithmetic on p rounded to multiples of 2^-ALIAS_BITS (a positive p keeps at least
-    one): (threshold (K,), alias (K,) int64, pmf (K,)), where pmf is the rounded
-    distribution the table samples exactly (use it, not p, as the selection pdf).
-    Column k keeps itself when the uniform fraction is below threshold[k]."""
-    K = p.shape[0]
-    pv = [float(v) for v in p.double().tolist()]
-    q = [max(1, round(v * (1 << ALIAS_BITS))) if v > 0 else 0 for v in pv]
+def _alias_columns(q: list[int]) -> tuple[list[int], list[int], int]:
+    """Vose's pairing of integer weights q (K,) in exact arithmetic: (kept share of each
+    column in units of 1/total, alias of each column, total)."""
+    K = len(q)
     total = sum(q)
     if total == 0:
-        return torch.ones(K, dtype=torch.float64), torch.arange(K, dtype=torch.int64), torch.zeros(K, dtype=torch.float64)
+        return [1] * K, list(range(K)), 0
     scaled = [v * K for v in q]  # column k holds scaled[k] / total of a unit column
     prob, alias = [total] * K, list(range(K))
     small = [k for k in range(K) if scaled[k] < total]
@@ -102,8 +98,32 @@ def _alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     for k in small:
         if q[k] == 0:
             prob[k], alias[k] = 0, max(range(K), key=q.__getitem__)
-    pmf = torch.tensor(q, dtype=torch.float64) / total
-    return torch.tensor(prob, dtype=torch.float64) / total, torch.tensor(alias, dtype=torch.int64), pmf
+    return prob, alias, total
+
+
+def _alias_rows(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Walker/Vose alias tables of the distributions p (R, K) (rows summing to 1), built
+    in exact integer arithmetic on p rounded to multiples of 2^-ALIAS_BITS (a positive p
+    keeps at least one): (threshold (R, K) float64, alias (R, K) int64, pmf (R, K)
+    float64), where pmf is the rounded distribution the table samples exactly (use it,
+    not p, as the selection pdf). Column k keeps itself when the uniform fraction is
+    below threshold[k]."""
+    p = np.asarray(p, dtype=np.float64)
+    q = np.where(p > 0, np.maximum(1, np.rint(p * (1 << ALIAS_BITS))), 0).astype(np.int64)
+    prob = np.ones(p.shape, dtype=np.float64)
+    alias = np.broadcast_to(np.arange(p.shape[1]), p.shape).copy()
+    pmf = np.zeros(p.shape, dtype=np.float64)
+    for r, row in enumerate(q.tolist()):
+        kept, al, total = _alias_columns(row)
+        if total:
+            prob[r], alias[r], pmf[r] = np.asarray(kept, np.float64) / total, al, np.asarray(row, np.float64) / total
+    return prob, alias, pmf
+
+
+def _alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_alias_rows` of one distribution p (K,): (threshold, alias, pmf), each (K,)."""
+    prob, alias, pmf = _alias_rows(p.detach().double().cpu().numpy()[None])
+    return torch.from_numpy(prob[0]), torch.from_numpy(alias[0]), torch.from_numpy(pmf[0])
 
 
 def _closed_convex_planes(v: torch.Tensor, tol: float = 1e-6):
@@ -134,18 +154,14 @@ def _closed_convex_planes(v: torch.Tensor, tol: float = 1e-6):
     off = (n * vd[:, 0]).sum(-1)
     if bool((pts @ n.T - off > 1e2 * tol * diag).any()):
         return None
-    # Coplanar triangles (a cube's two per face) share one plane.
-    plane_of, reps = [], []
-    for i in range(n.shape[0]):
-        for j, r in enumerate(reps):
-            if float((n[i] - n[r]).abs().max()) < 1e-6 and abs(float(off[i] - off[r])) < 1e2 * tol * diag:
-                plane_of.append(j)
-                break
-        else:
-            plane_of.append(len(reps))
-            reps.append(i)
-    reps_t = torch.tensor(reps)
-    return n[reps_t], off[reps_t], torch.tensor(plane_of, dtype=torch.int64)
+    # Coplanar triangles (a cube's two per face) share one plane: the first triangle
+    # of each plane, in order, represents it.
+    same = (((n[:, None] - n[None]).abs().amax(-1) < 1e-6)
+            & ((off[:, None] - off[None]).abs() < 1e2 * tol * diag))  # (T, T)
+    first = same.long().argmax(1)  # the earliest triangle in each one's plane
+    first = first[first]           # (tolerances are not transitive: settle on one root)
+    reps, plane_of = torch.unique(first, return_inverse=True)
+    return n[reps], off[reps], plane_of
 
 
 def _scene_bounds(scene: Scene):
@@ -320,33 +336,35 @@ class LightSampler:
             plane_n = torch.zeros(C, P, 3, dtype=torch.float64)
             plane_off = torch.ones(C, P, dtype=torch.float64)  # padding: never faces anything
             bases, pmf_rows, prob_rows, col_rows = [], [], [], []
-            pw_all = power.detach().double().cpu()
+            pw_all = power.detach().double().cpu().numpy()
             for c, (m, n, off, tri_plane) in enumerate(groups):
                 k, p_c = m.numel(), n.shape[0]
-                self.cull_prim[c, :k] = m.cpu()
+                m_cpu = m.cpu()
+                self.cull_prim[c, :k] = m_cpu
                 plane_n[c, :p_c], plane_off[c, :p_c] = n, off
-                pw = torch.zeros(K, dtype=torch.float64)
-                pw[:k] = pw_all[m.cpu()]
-                bases.append(len(pmf_rows))
-                for code in range(1 << p_c):
-                    facing = torch.tensor([(code >> j) & 1 for j in range(p_c)], dtype=torch.bool)
-                    w = torch.zeros(K, dtype=torch.float64)
-                    w[:k] = torch.where(facing[tri_plane], pw[:k], 0.0)
-                    if not w.sum() > 0:  # inside the solid: every face is seen from behind
-                        w = pw.clone()
-                    prob, col, w = _alias_table(w / w.sum())
-                    pmf_rows.append(w)
-                    prob_rows.append(prob)
-                    col_rows.append(col)
+                pw = np.zeros(K, dtype=np.float64)
+                pw[:k] = pw_all[m_cpu.numpy()]
+                bases.append(sum(r.shape[0] for r in pmf_rows))
+                # Row `code`: the faces whose plane faces the point (bit j: plane j does).
+                codes = np.arange(1 << p_c)[:, None]
+                facing = np.zeros((codes.shape[0], K), dtype=bool)
+                facing[:, :k] = (codes >> tri_plane.numpy()[None, :]) & 1 == 1
+                w = np.where(facing, pw, 0.0)
+                total = w.sum(1, keepdims=True)
+                w = np.where(total > 0, w, pw)  # inside the solid: every face is seen from behind
+                prob, col, w = _alias_rows(w / w.sum(1, keepdims=True))
+                pmf_rows.append(w)
+                prob_rows.append(prob)
+                col_rows.append(col)
                 self.prim_slot[m] = c
                 self.prim_col[m] = torch.arange(k, device=device)
             self.cull_prim = self.cull_prim.to(device)
             self.plane_n, self.plane_off = plane_n.to(device, dtype), plane_off.to(device, dtype)
             self.plane_bit = 2 ** torch.arange(P, device=device)  # int64 weights of the facing bits
             self.code_base = torch.tensor(bases, dtype=torch.int64, device=device)
-            self.face_pmf = torch.stack(pmf_rows).to(device, dtype)
-            self.alias_prob = torch.stack(prob_rows).to(device, dtype)
-            self.alias_col = torch.stack(col_rows).to(device)
+            self.face_pmf = torch.from_numpy(np.concatenate(pmf_rows)).to(device, dtype)
+            self.alias_prob = torch.from_numpy(np.concatenate(prob_rows)).to(device, dtype)
+            self.alias_col = torch.from_numpy(np.concatenate(col_rows)).to(device)
         keys, inverse = torch.unique(group_of, return_inverse=True)
         gp = torch.zeros(keys.numel(), device=device, dtype=dtype).index_add_(0, inverse, self.pmf[prims])
         self.group_prim = keys  # (G,) the group's first prim
