@@ -39,6 +39,9 @@ def main() -> None:
     ap.add_argument("--paths", type=int, default=65536, help="paths in the batch (pixels x samples)")
     ap.add_argument("--depth", type=int, default=8)
     ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--dynamic", choices=("true", "auto"), default="true",
+                    help="with --compile: torch.compile's dynamic=True (every dimension symbolic) or "
+                         "None ('auto': only the dimensions that change, after a second compile)")
     ap.add_argument("--masked-shadows", type=int, choices=(0, 1), default=None,
                     help="force shadow rays masked (1) or compacted (0); default: the device's choice")
     ap.add_argument("--top", type=int, default=25)
@@ -49,6 +52,8 @@ def main() -> None:
     args = ap.parse_args()
 
     dev = torch.device(args.device)
+    from torchpt import compiling
+    compiling.DYNAMIC = True if args.dynamic == "true" else None
     scene = torchpt.load_scene(args.scene)
     scene.camera.width = scene.camera.height = args.resolution
     scene = scene.to(dev)
@@ -88,7 +93,7 @@ def main() -> None:
             and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))]
     # host time outside any operator: the Python of the stages (record_function self time)
     stage_self = sum(e.self_cpu_time_total for e in events if not e.name.startswith(("aten::", "cuda", "cu")))
-    print(f"{args.scene} {args.integrator}{' compile' if args.compile else ''}"
+    print(f"{args.scene} {args.integrator}{' compile (dynamic ' + args.dynamic + ')' if args.compile else ''}"
           f"{' masked shadows' if tracer.masked_shadows else ''}: {args.paths} paths, depth {args.depth}, "
           f"device {torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}")
     print(f"wall (median of 5, unprofiled): {wall * 1e3:.1f} ms")
@@ -114,9 +119,9 @@ def main() -> None:
               + ", ".join(f"{k} {v:.1f} ms" for k, v in stages.items()))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = ("_compile" if args.compile else "") + ("" if args.masked_shadows is None else f"_masked{args.masked_shadows}")
+    tag = ("_compile" if args.compile else "") + ("_auto" if args.compile and args.dynamic == "auto" else "") + ("" if args.masked_shadows is None else f"_masked{args.masked_shadows}")
     write_text_atomic(out / f"profile_{args.integrator}{tag}.json", json.dumps({
-        "scene": args.scene, "integrator": args.integrator, "compile": args.compile,
+        "scene": args.scene, "integrator": args.integrator, "compile": args.compile, "dynamic": args.dynamic,
         "masked_shadows": tracer.masked_shadows, "paths": args.paths,
         "wall_ms": wall * 1e3, "kernels": len(kernels), "kernel_ms": kernel_us / 1e3, "launches": launches,
         "top_level_aten_ops": len(aten), "host_outside_ops_ms": stage_self / 1e3, "syncs": syncs,

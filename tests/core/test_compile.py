@@ -110,26 +110,48 @@ def test_compiled_random_numbers_are_the_same_numbers():
 
 
 def test_compiled_sphere_test_gives_the_same_hits():
-    # On GPUs compile: true runs the sphere test compiled, with the object-space transform
-    # spelled out per component (fused) instead of an einsum (a cuBLAS call per query).
+    # On GPUs compile: true runs the sphere tests compiled: elementwise, one sphere after
+    # another up to UNROLL_SPHERES (a nearest-of-S reduction over a symbolic S was a slow
+    # kernel), else with the object-space transform spelled out per component (fused)
+    # instead of an einsum (a cuBLAS call per query). Hits, t and shadow answers agree.
+    from torchpt.geometry import intersect
     from torchpt.geometry.accel_testing import random_rays
-    from torchpt.geometry.intersect import SphereSet, _to_objects
+    from torchpt.geometry.intersect import SphereSet, _spheres_closest, _spheres_occluded, _to_objects
 
     b = SceneBuilder("balls")
     m = b.add_material("diffuse", color=0.5)
     for k in range(5):
         b.add_sphere(trs((k - 2.0, 0.3 * k, 0.0), (10.0 * k, 20.0, 0.0), (0.8, 0.5 + 0.1 * k, 0.6)), m)
+    b.add_sphere(trs((0.0, 0.2, 0.0), (0.0, 0.0, 0.0), (0.9, 0.9, 0.9)), m)  # overlaps its neighbours
     scene = b.build()
     eager, fused = SphereSet.from_scene(scene), SphereSet.from_scene(scene)
     fused.compile()
     o, d = random_rays(torch.tensor([-4.0, -2, -2]), torch.tensor([4.0, 3, 2]), 16384, seed=2)
-    A = eager.A
+    t_max = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(1)) * 6
+    A, bb = eager.A, eager.b
     torch.testing.assert_close(_to_objects(A, o, True), _to_objects(A, o, False), rtol=1e-6, atol=1e-6)
+    t0, i0 = eager.closest(o, d)
+    assert int((i0 >= 0).sum()) > 100
+    blocked = eager.occluded(o, d, t_max)
+    assert torch.equal(blocked, t0 < t_max) and 100 < int(blocked.sum()) < int((i0 >= 0).sum())
+    for unroll in (intersect.UNROLL_SPHERES, 2):  # unrolled, and the spelled-out reduction
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(intersect, "UNROLL_SPHERES", unroll)
+            t2, i2 = _spheres_closest(A, bb, o, d, spelled=True)  # the function compile traces
+            assert torch.equal(i2, i0)
+            torch.testing.assert_close(t2, t0, rtol=1e-5, atol=1e-6)
+            near = ((t0 - t_max).abs() > 1e-4 * t_max)  # a hit within rounding of t_max may go either way
+            assert torch.equal(_spheres_occluded(A, bb, o, d, t_max, spelled=True)[near], blocked[near])
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        (t0, i0), (t1, i1) = eager.closest(o, d), fused.closest(o, d)
-    assert int((i0 >= 0).sum()) > 100 and torch.equal(i0, i1)
+        t1, i1 = fused.closest(o, d)
+        blocked1 = fused.occluded(o, d, t_max)
+    assert torch.equal(i0, i1)
     torch.testing.assert_close(t1, t0, rtol=1e-5, atol=1e-6)  # fused rounding; a grazing ray moves ~1e-7
+    near = ((t0 - t_max).abs() > 1e-4 * t_max)
+    assert torch.equal(blocked1[near], blocked[near])
+    small = SphereSet(scene.spheres.to_object, pair_budget=6 * 1000)  # chunks of 1000 rays
+    assert torch.equal(small.occluded(o, d, t_max), blocked) and torch.equal(small.closest(o, d)[1], i0)
 
 
 def test_compiled_surfaces_match_eager_ones():

@@ -55,3 +55,37 @@ def test_compiled_random_numbers_on_cuda_are_the_cpus():
         warnings.simplefilter("error", UserWarning)  # a fallback to eager warns
         for bounce, dims in ((0, 4), (1, 7), (1, 4), (3, 7)):
             assert torch.equal(gpu.uniform(bounce, dims).cpu(), cpu.uniform(bounce, dims)), (bounce, dims)
+
+
+@pytest.mark.parametrize("dynamic", [True, None])
+def test_compiled_sphere_tests_on_cuda_are_the_cpus(dynamic):
+    # compile: true runs the sphere tests (nearest hit, shadow rays) through inductor's
+    # GPU code, unrolled over the spheres; under either dynamic-shape mode they answer
+    # as the eager CPU test does, and fall back to nothing.
+    import warnings
+
+    from torchpt import compiling
+    from torchpt.geometry.accel_testing import random_rays
+    from torchpt.geometry.intersect import SphereSet
+
+    scene = torchpt.load_scene("cornell-spheres")
+    cpu = SphereSet.from_scene(scene)
+    gpu = SphereSet.from_scene(scene.to("cuda"))
+    old, compiling.DYNAMIC = compiling.DYNAMIC, dynamic
+    try:
+        gpu.compile()
+        lo, hi = scene.triangles.vertices.reshape(-1, 3).amin(0), scene.triangles.vertices.reshape(-1, 3).amax(0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", UserWarning)
+            for n, seed in ((50000, 1), (31000, 2)):  # a second size: the dynamic graph
+                o, d = random_rays(lo, hi, n, seed=seed)
+                t_max = torch.rand(n, generator=torch.Generator().manual_seed(seed)) * float((hi - lo).norm())
+                t0, i0 = cpu.closest(o, d)
+                t1, i1 = gpu.closest(o.cuda(), d.cuda())
+                assert int((i0 >= 0).sum()) > 1000 and torch.equal(i1.cpu(), i0)
+                torch.testing.assert_close(t1.cpu(), t0, rtol=1e-5, atol=1e-5)
+                near = (t0 - t_max).abs() > 1e-4 * t_max
+                b1 = gpu.occluded(o.cuda(), d.cuda(), t_max.cuda()).cpu()
+                assert torch.equal(b1[near], (t0 < t_max)[near])
+    finally:
+        compiling.DYNAMIC = old

@@ -526,7 +526,7 @@ class BVHIntersector:
             else:
                 hit = self._chunked(occluded, origin, direction, t_max)
         if self.spheres is not None:
-            hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
+            hit = hit | self.spheres.occluded(origin, direction, t_max)
         return hit
 
 

@@ -85,5 +85,5 @@ class EmbreeIntersector:
             tm = np.where(np.isfinite(tm), tm, np.float32(3e38)).astype(np.float32)
             hit = torch.from_numpy(self.tris.occluded(_np32(origin), _np32(direction), tm)).to(origin.device)
         if self.spheres is not None:
-            hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
+            hit = hit | self.spheres.occluded(origin, direction, t_max)
         return hit

@@ -47,14 +47,42 @@ def _to_objects(A, v, spelled: bool):
     return matvec_spelled(A[None], v[:, None])
 
 
+#: Up to this many spheres the compiled test is unrolled, one sphere after another.
+#: Over a symbolic sphere count (compile's dynamic shapes) the nearest-of-S step is a
+#: reduction kernel: for 4M rays and one sphere it took ~600 µs on an H100
+#: (2026-12-22 traces: 18 % of a cornell batch's kernel time), where the elementwise
+#: work is ~50 µs.
+UNROLL_SPHERES = 16
+
+
 def _spheres_closest(A, b, o, d, spelled: bool = False):
     """Rays o, d (n, 3) against the spheres x = A^-1 (u - b), |u| = 0.5 (A (S, 3, 3), b (S, 3)):
-    (t (n,), sphere index (n,) or -1)."""
+    (t (n,), sphere index (n,) or -1). ``spelled`` (compiled): elementwise only, and
+    with at most UNROLL_SPHERES spheres one sphere at a time (ties go to the lower index)."""
+    if spelled and A.shape[0] <= UNROLL_SPHERES:
+        best = torch.full_like(o[:, 0], float("inf"))
+        arg = torch.full_like(o[:, 0], -1, dtype=torch.int64)
+        for s in range(A.shape[0]):
+            t = kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d))
+            arg = torch.where(t < best, s, arg)
+            best = torch.minimum(best, t)
+        return best, arg
     o_obj = _to_objects(A, o, spelled) + b
     d_obj = _to_objects(A, d, spelled)
     t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
     tmin, arg = t.min(dim=1)
     return tmin, torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1))
+
+
+def _spheres_occluded(A, b, o, d, t_max, spelled: bool = False):
+    """(n,) bool: some sphere (as in :func:`_spheres_closest`) lies within (0, t_max (n,))
+    of the rays. Shadow rays need no index: one comparison per sphere, no nearest."""
+    if spelled and A.shape[0] <= UNROLL_SPHERES:
+        hit = torch.zeros_like(o[:, 0], dtype=torch.bool)
+        for s in range(A.shape[0]):
+            hit = hit | (kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d)) < t_max)
+        return hit
+    return _spheres_closest(A, b, o, d, spelled)[0] < t_max
 
 
 class SphereSet:
@@ -74,20 +102,32 @@ class SphereSet:
         return cls(sph.to_object, pair_budget) if sph is not None and len(sph) > 0 else None
 
     _test = staticmethod(_spheres_closest)
+    _occluded = staticmethod(_spheres_occluded)
 
     def compile(self) -> None:
-        """``compile: true``: run the test through torch.compile (one kernel)."""
+        """``compile: true``: run the tests through torch.compile (one kernel each)."""
         self._test = compiled_or_eager(functools.partial(_spheres_closest, spelled=True), "the sphere test")
+        self._occluded = compiled_or_eager(functools.partial(_spheres_occluded, spelled=True),
+                                           "the sphere shadow test")
+
+    def _chunks(self, n: int):
+        step = max(1, self.pair_budget // self.A.shape[0])
+        return [slice(i, i + step) for i in range(0, n, step)] if n > step else None
 
     def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rays (N, 3) -> (t (N,), local sphere index (N,) int64, -1 on a miss)."""
-        S = self.A.shape[0]
-        step = max(1, self.pair_budget // S)
-        test = self._test
-        if o.shape[0] <= step:
-            return test(self.A, self.b, o, d)
-        ts, ids = zip(*(test(self.A, self.b, o[i:i + step], d[i:i + step]) for i in range(0, o.shape[0], step)))
+        chunks = self._chunks(o.shape[0])
+        if chunks is None:
+            return self._test(self.A, self.b, o, d)
+        ts, ids = zip(*(self._test(self.A, self.b, o[c], d[c]) for c in chunks))
         return torch.cat(ts), torch.cat(ids)
+
+    def occluded(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        """Rays (N, 3), t_max (N,) -> (N,) bool: a sphere lies strictly before t_max."""
+        chunks = self._chunks(o.shape[0])
+        if chunks is None:
+            return self._occluded(self.A, self.b, o, d, t_max)
+        return torch.cat([self._occluded(self.A, self.b, o[c], d[c], t_max[c]) for c in chunks])
 
     def merge_closest(self, best: HitBatch, o: torch.Tensor, d: torch.Tensor, num_triangles: int) -> HitBatch:
         """``best`` with each ray's hit replaced by a strictly nearer sphere hit (ids offset by T)."""
@@ -173,7 +213,7 @@ class BruteForce:
         if self.has_triangles:  # the nearest t only: no barycentrics, no ids
             hit = self._triangles_closest(origin, direction, t_only=True) < t_max
         if self.has_spheres:
-            hit = hit | (self.spheres.closest(origin, direction)[0] < t_max)
+            hit = hit | self.spheres.occluded(origin, direction, t_max)
         return hit
 
     # ------------------------------------------------------------------------------------------

@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Issue 6's matched pair on one GPU: NEE against the naive tracer on cornell, both with
+# `compile: true` (PART=bench, ~5 minutes on a fresh machine with its 16384-spp
+# reference), and where a 4M-path batch of each spends its kernel time, under both
+# dynamic-shape modes of the tracer's torch.compile (PART=profile, ~5 minutes).
+#   PART=bench|profile  COMPILE_DYNAMIC=true|auto (the bench's mode)  DEADLINE=seconds
+source scripts/gpu_lib.sh
+pack_results
+PART=${PART:-bench}
+if [ "$PART" = bench ]; then
+  DYN=${COMPILE_DYNAMIC:-true}
+  step "bench-nee-cornell-$DYN" 320 python -c "
+import sys
+from torchpt import compiling
+compiling.DYNAMIC = True if '$DYN' == 'true' else None
+from torchpt.cli import main
+sys.exit(main(sys.argv[1:]))" bench --config configs/bench/gpu-nee.yaml --scenes cornell \
+    --variants naive-compile nee-compile --out "$OUT/gpu-nee-cornell-$DYN" --no-plots > "$OUT/bench_nee_cornell_$DYN.txt" 2>&1
+  grep -v "spp " "$OUT/bench_nee_cornell_$DYN.txt" | tail -6
+  grep "spp " "$OUT/bench_nee_cornell_$DYN.txt"
+  grep -h "compile: true failed" "$OUT/bench_nee_cornell_$DYN.txt" | sort | uniq -c | head -5  # a graph that fell back
+  python - "$OUT/gpu-nee-cornell-$DYN/points.json" <<'PY' 2>&1 | tee "$OUT/readoff_$DYN.txt"
+import json, sys
+from torchpt.bench.error import readoffs, _curve
+pts = json.load(open(sys.argv[1]))["points"]
+for r in readoffs(pts, "naive-compile"):
+    print(f"vs naive-compile {r['variant']:14} relMSE x lower at equal time {r['error_ratio']:6.3f}  "
+          f"(baseline {r['baseline_spp']} spp, {r['baseline_time_s'] * 1e3:.1f} ms)")
+for v in ("naive-compile", "nee-compile"):
+    c = _curve(pts, "cornell", v)
+    print(v, "fitted ms at 1 / 512 spp:", f"{c[0][0] * 1e3:.1f} / {c[-1][0] * 1e3:.1f}")
+PY
+  pack
+else
+  for dyn in true auto; do
+    for integ in nee naive; do
+      step "prof-$integ-$dyn" 80 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \
+        --paths 4194304 --compile --dynamic $dyn --stages --out "$OUT/prof" > "$OUT/profile_${integ}_${dyn}.txt" 2>&1
+      grep -E "^(cornell|wall|device|stages)" "$OUT/profile_${integ}_${dyn}.txt"
+      awk '/Self CUDA time total/{n++} n==1' "$OUT/profile_${integ}_${dyn}.txt" | grep -E "triton|_bvh" | head -6 | cut -c1-60,150-
+      pack
+    done
+  done
+  step pytest-cuda 60 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
+    -k "sphere or compiled_random" > "$OUT/pytest_cuda.txt" 2>&1; tail -3 "$OUT/pytest_cuda.txt"
+  pack
+fi
+ls -la "$RESULTS/results.tar.gz"
