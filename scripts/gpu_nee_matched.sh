@@ -3,10 +3,34 @@
 # `compile: true` (PART=bench, ~5 minutes on a fresh machine with its 16384-spp
 # reference), and where a 4M-path batch of each spends its kernel time, under both
 # dynamic-shape modes of the tracer's torch.compile (PART=profile, ~5 minutes).
-#   PART=bench|profile  COMPILE_DYNAMIC=true|auto (the bench's mode)  DEADLINE=seconds
+#   PART=bench|profile|all  COMPILE_DYNAMIC=true|auto (the bench's mode)  DEADLINE=seconds
+# PART=all (~9 minutes): the four traces without per-stage timing, then the bench in the
+# mode whose nee batch was faster.
 source scripts/gpu_lib.sh
 pack_results
 PART=${PART:-bench}
+if [ "$PART" = all ]; then
+  for dyn in true auto; do
+    for integ in nee naive; do
+      step "prof-$integ-$dyn" 70 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \
+        --paths 4194304 --compile --dynamic $dyn --out "$OUT/prof" > "$OUT/profile_${integ}_${dyn}.txt" 2>&1
+      grep -E "^(cornell|wall|device)" "$OUT/profile_${integ}_${dyn}.txt"
+      pack
+    done
+  done
+  COMPILE_DYNAMIC=$(python - "$OUT/prof" <<'PY'
+import json, sys
+from pathlib import Path
+w = {}
+for dyn, tag in (("true", ""), ("auto", "_auto")):
+    f = Path(sys.argv[1]) / f"profile_nee_compile{tag}.json"
+    w[dyn] = json.loads(f.read_text())["wall_ms"] if f.exists() else float("inf")
+print(min(w, key=w.get))
+PY
+)
+  echo "bench mode: dynamic $COMPILE_DYNAMIC"
+  PART=bench
+fi
 if [ "$PART" = bench ]; then
   DYN=${COMPILE_DYNAMIC:-true}
   step "bench-nee-cornell-$DYN" 320 python -c "

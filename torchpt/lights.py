@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from torchpt.geometry.kernels import dot_spelled
 from torchpt.rays import rows
 
 from torchpt.materials.registry import EMITTER
@@ -360,7 +361,6 @@ class LightSampler:
                 self.prim_col[m] = torch.arange(k, device=device)
             self.cull_prim = self.cull_prim.to(device)
             self.plane_n, self.plane_off = plane_n.to(device, dtype), plane_off.to(device, dtype)
-            self.plane_bit = 2 ** torch.arange(P, device=device)  # int64 weights of the facing bits
             self.code_base = torch.tensor(bases, dtype=torch.int64, device=device)
             self.face_pmf = torch.from_numpy(np.concatenate(pmf_rows)).to(device, dtype)
             self.alias_prob = torch.from_numpy(np.concatenate(prob_rows)).to(device, dtype)
@@ -378,11 +378,13 @@ class LightSampler:
         n, off = self.plane_n, self.plane_off  # (C, P, 3), (C, P)
         if C > 1:
             n, off = n.index_select(0, slot), off.index_select(0, slot)  # (N, P, 3), (N, P)
-        # Signed distances to the P planes spelled out per component, and the facing bits
-        # summed: elementwise work and a short row sum, which compile: true fuses (two
-        # matmuls here ran as cuBLAS calls and a slow reduction kernel on an H100).
-        dist = p[:, 0:1] * n[..., 0] + p[:, 1:2] * n[..., 1] + p[:, 2:3] * n[..., 2] - off  # (N, P)
-        code = ((dist > 0).long() * self.plane_bit).sum(-1)
+        # The signed distance to each plane and its facing bit, plane by plane: elementwise
+        # work that compile: true fuses (two matmuls here ran as cuBLAS calls and a slow
+        # reduction kernel on an H100; a sum over the P planes would be a reduction too).
+        code = torch.zeros_like(slot)
+        for j in range(P):
+            dist = p[:, 0] * n[:, j, 0] + p[:, 1] * n[:, j, 1] + p[:, 2] * n[:, j, 2] - off[:, j]  # (N,)
+            code = code + (dist > 0).long() * (1 << j)
         return rows(self.code_base, slot) + code
 
     def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:
@@ -478,7 +480,7 @@ class LightSampler:
             col = rows(self.prim_col, pc).clamp_min(0)
             p_face = rows(self.face_pmf.reshape(-1), row * self.cull_prim.shape[1] + col)
             pmf = torch.where(culled, rows(self.prim_group_pmf, pc) * p_face, pmf)
-        cos_l = (direction * hit_normal).sum(-1).abs()
+        cos_l = dot_spelled(direction, hit_normal).abs()
         if self.tri_lights:
             # Without sphere lights a (non-emitting) sphere's row may read a triangle's
             # area: its pmf is 0, so no mask is needed.

@@ -63,13 +63,13 @@ def _spheres_closest(A, b, o, d, spelled: bool = False):
         best = torch.full_like(o[:, 0], float("inf"))
         arg = torch.full_like(o[:, 0], -1, dtype=torch.int64)
         for s in range(A.shape[0]):
-            t = kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d))
+            t = kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d), kernels.dot_spelled)
             arg = torch.where(t < best, s, arg)
             best = torch.minimum(best, t)
         return best, arg
     o_obj = _to_objects(A, o, spelled) + b
     d_obj = _to_objects(A, d, spelled)
-    t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
+    t = kernels.ray_unit_sphere(o_obj, d_obj, kernels.dot_spelled if spelled else kernels._dot)  # (n, S)
     tmin, arg = t.min(dim=1)
     return tmin, torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1))
 
@@ -80,7 +80,8 @@ def _spheres_occluded(A, b, o, d, t_max, spelled: bool = False):
     if spelled and A.shape[0] <= UNROLL_SPHERES:
         hit = torch.zeros_like(o[:, 0], dtype=torch.bool)
         for s in range(A.shape[0]):
-            hit = hit | (kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d)) < t_max)
+            t = kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d), kernels.dot_spelled)
+            hit = hit | (t < t_max)
         return hit
     return _spheres_closest(A, b, o, d, spelled)[0] < t_max
 

@@ -13,6 +13,13 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a * b).sum(-1)
 
 
+def dot_spelled(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Dot product of 3-vectors (..., 3), written out per component. Compiled with
+    dynamic shapes, a ``sum(-1)`` over the 3 is a reduction over a symbolic length:
+    inductor's GPU code for it was ~10x slower than the elementwise arithmetic around it."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _cross(ax, ay, az, bx, by, bz):
     """a x b from components. ``addcmul`` fuses the multiply-add (one rounding), which is
     how ``torch.linalg.cross`` rounds on the CPU: the same bits, a little more accurate
@@ -63,22 +70,23 @@ def ray_triangle_rows(o: torch.Tensor, d: torch.Tensor, tri_rows: torch.Tensor, 
     return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
 
 
-def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor, dot=_dot) -> torch.Tensor:
     """Nearest t > 0 where o + t d meets the sphere |x| = 0.5 (object space), else inf.
 
     ``d`` need not be unit length (it is the world direction mapped to object space,
     so t is the world distance). Uses the stable form of Ray Tracing Gems ch. 7:
     the discriminant from the ray's closest approach, and the root that avoids
-    cancellation. Rays starting inside return the exit distance.
+    cancellation. Rays starting inside return the exit distance. ``dot``:
+    :func:`dot_spelled` where it is compiled.
     """
-    a = _dot(d, d)
-    b = _dot(o, d)  # half of the usual b
+    a = dot(d, d)
+    b = dot(o, d)  # half of the usual b
     a_safe = torch.where(a > 0, a, 1.0)
     closest = o - (b / a_safe)[..., None] * d
-    disc = a * (0.25 - _dot(closest, closest))
+    disc = a * (0.25 - dot(closest, closest))
     hit = (disc >= 0) & (a > 0)
     sq = torch.sqrt(disc.clamp_min(0.0))
-    c = _dot(o, o) - 0.25
+    c = dot(o, o) - 0.25
     qq = -(b + torch.where(b >= 0, sq, -sq))
     q_safe = torch.where(qq == 0, 1.0, qq)
     t0 = c / q_safe
