@@ -167,10 +167,11 @@ def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tens
     salt_bits = _salt_bits(salts, dev)
     # All pairs in one pass over (N, pairs) tensors: as many tensor ops as for one pair.
     xy = (pairs_fn or stratified_pixel_pairs)(sample, pixel, _seed_bits(seed, dev), salt_bits, u.dtype)
-    cols = list(u.unbind(1))
-    for k, (a, b) in enumerate(pairs):
-        cols[a], cols[b] = xy[:, k, 0], xy[:, k, 1]
-    return torch.stack(cols, 1)
+    # One index_copy of the contiguous (N, 2P) pairs into their columns: a stack of u's
+    # strided columns read them column by column (the 7-column stack of an NEE bounce
+    # took ~0.5 ms per 4M rows on an H100).
+    where = _on_device(f"pair-cols{pairs}", lambda: torch.tensor([c for p in pairs for c in p]), dev)
+    return u.index_copy(1, where, xy.reshape(xy.shape[0], -1))
 
 
 def stratified_pixel_pairs(sample: torch.Tensor, pixel: torch.Tensor, seed_bits: torch.Tensor,
