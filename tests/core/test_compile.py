@@ -120,9 +120,9 @@ def test_compiled_sphere_test_gives_the_same_hits():
 
     b = SceneBuilder("balls")
     m = b.add_material("diffuse", color=0.5)
-    for k in range(5):
-        b.add_sphere(trs((k - 2.0, 0.3 * k, 0.0), (10.0 * k, 20.0, 0.0), (0.8, 0.5 + 0.1 * k, 0.6)), m)
-    b.add_sphere(trs((0.0, 0.2, 0.0), (0.0, 0.0, 0.0), (0.9, 0.9, 0.9)), m)  # overlaps its neighbours
+    for k in range(2):  # few: compiling the unrolled tests on a CPU takes seconds a sphere
+        b.add_sphere(trs((k - 0.5, 0.3 * k, 0.0), (10.0 * k, 20.0, 0.0), (0.8, 0.5 + 0.1 * k, 0.6)), m)
+    b.add_sphere(trs((0.0, 0.2, 0.0), (0.0, 0.0, 0.0), (0.9, 0.9, 0.9)), m)  # overlaps both
     scene = b.build()
     eager, fused = SphereSet.from_scene(scene), SphereSet.from_scene(scene)
     fused.compile()
@@ -150,7 +150,7 @@ def test_compiled_sphere_test_gives_the_same_hits():
     torch.testing.assert_close(t1, t0, rtol=1e-5, atol=1e-6)  # fused rounding; a grazing ray moves ~1e-7
     near = ((t0 - t_max).abs() > 1e-4 * t_max)
     assert torch.equal(blocked1[near], blocked[near])
-    small = SphereSet(scene.spheres.to_object, pair_budget=6 * 1000)  # chunks of 1000 rays
+    small = SphereSet(scene.spheres.to_object, pair_budget=3 * 1000)  # chunks of 1000 rays
     assert torch.equal(small.occluded(o, d, t_max), blocked) and torch.equal(small.closest(o, d)[1], i0)
 
 

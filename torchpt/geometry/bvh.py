@@ -516,16 +516,15 @@ class BVHIntersector:
 
     def any_hit(self, origin: torch.Tensor, direction: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         """True where something lies strictly between the origin and ``t_max`` (N,)."""
-        hit = torch.zeros(origin.shape[0], dtype=torch.bool, device=origin.device)
-        if origin.shape[0] == 0:
-            return hit
-        if self.tris is not None:
-            occluded = getattr(self.tris, "occluded", None)  # a kernel's mask-only any-hit
-            if occluded is None:
-                hit = self._run(origin, direction, t_max, True)[1] >= 0
-            else:
-                hit = self._chunked(occluded, origin, direction, t_max)
-        if self.spheres is not None:
+        n = origin.shape[0]
+        occluded = getattr(self.tris, "occluded", None)  # a kernel's mask-only any-hit
+        if n == 0 or self.tris is None:  # (allocated only here: one launch less per shadow batch)
+            hit = torch.zeros(n, dtype=torch.bool, device=origin.device)
+        elif occluded is None:
+            hit = self._run(origin, direction, t_max, True)[1] >= 0
+        else:
+            hit = self._chunked(occluded, origin, direction, t_max)
+        if self.spheres is not None and n:
             hit = hit | self.spheres.occluded(origin, direction, t_max)
         return hit
 
