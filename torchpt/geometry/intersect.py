@@ -55,6 +55,11 @@ def _to_objects(A, v, spelled: bool):
 UNROLL_SPHERES = 16
 
 
+def _sphere_t(A, b, o, d, s: int):
+    """t (n,) of rays o, d (n, 3) against sphere s alone, elementwise (see below)."""
+    return kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d), kernels.dot_spelled)
+
+
 def _spheres_closest(A, b, o, d, spelled: bool = False):
     """Rays o, d (n, 3) against the spheres x = A^-1 (u - b), |u| = 0.5 (A (S, 3, 3), b (S, 3)):
     (t (n,), sphere index (n,) or -1). ``spelled`` (compiled): elementwise only, and
@@ -63,7 +68,7 @@ def _spheres_closest(A, b, o, d, spelled: bool = False):
         best = torch.full_like(o[:, 0], float("inf"))
         arg = torch.full_like(o[:, 0], -1, dtype=torch.int64)
         for s in range(A.shape[0]):
-            t = kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d), kernels.dot_spelled)
+            t = _sphere_t(A, b, o, d, s)
             arg = torch.where(t < best, s, arg)
             best = torch.minimum(best, t)
         return best, arg
@@ -80,8 +85,7 @@ def _spheres_occluded(A, b, o, d, t_max, spelled: bool = False):
     if spelled and A.shape[0] <= UNROLL_SPHERES:
         hit = torch.zeros_like(o[:, 0], dtype=torch.bool)
         for s in range(A.shape[0]):
-            t = kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d), kernels.dot_spelled)
-            hit = hit | (t < t_max)
+            hit = hit | (_sphere_t(A, b, o, d, s) < t_max)
         return hit
     return _spheres_closest(A, b, o, d, spelled)[0] < t_max
 
