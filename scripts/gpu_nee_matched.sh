@@ -9,15 +9,22 @@
 source scripts/gpu_lib.sh
 pack_results
 PART=${PART:-bench}
-if [ "$PART" = all ]; then
+# profiles LIMIT [--stages]: one traced 4M-path batch per integrator and dynamic mode.
+profiles() {
+  local limit=$1; shift
   for dyn in true auto; do
     for integ in nee naive; do
-      step "prof-$integ-$dyn" 70 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \
-        --paths 4194304 --compile --dynamic $dyn --out "$OUT/prof" > "$OUT/profile_${integ}_${dyn}.txt" 2>&1
-      grep -E "^(cornell|wall|device)" "$OUT/profile_${integ}_${dyn}.txt"
+      local log="$OUT/profile_${integ}_${dyn}.txt"
+      step "prof-$integ-$dyn" "$limit" python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \
+        --paths 4194304 --compile --dynamic $dyn "$@" --out "$OUT/prof" > "$log" 2>&1
+      grep -E "^(cornell|wall|device|stages)" "$log"
+      awk '/Self CUDA time total/{n++} n==1' "$log" | grep -E "triton|_bvh" | head -6 | cut -c1-60,150-
       pack
     done
   done
+}
+if [ "$PART" = all ]; then
+  profiles 70
   COMPILE_DYNAMIC=$(python - "$OUT/prof" <<'PY'
 import json, sys
 from pathlib import Path
@@ -56,15 +63,7 @@ for v in ("naive-compile", "nee-compile"):
 PY
   pack
 else
-  for dyn in true auto; do
-    for integ in nee naive; do
-      step "prof-$integ-$dyn" 80 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \
-        --paths 4194304 --compile --dynamic $dyn --stages --out "$OUT/prof" > "$OUT/profile_${integ}_${dyn}.txt" 2>&1
-      grep -E "^(cornell|wall|device|stages)" "$OUT/profile_${integ}_${dyn}.txt"
-      awk '/Self CUDA time total/{n++} n==1' "$OUT/profile_${integ}_${dyn}.txt" | grep -E "triton|_bvh" | head -6 | cut -c1-60,150-
-      pack
-    done
-  done
+  profiles 80 --stages
   step pytest-cuda 60 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
     -k "sphere or compiled_random" > "$OUT/pytest_cuda.txt" 2>&1; tail -3 "$OUT/pytest_cuda.txt"
   pack
