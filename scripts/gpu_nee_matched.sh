@@ -3,7 +3,10 @@
 # `compile: true` (PART=bench, ~5 minutes on a fresh machine with its 16384-spp
 # reference), and where a 4M-path batch of each spends its kernel time, under both
 # dynamic-shape modes of the tracer's torch.compile (PART=profile, ~5 minutes).
-#   PART=bench|profile|all  COMPILE_DYNAMIC=true|auto (the bench's mode)  DEADLINE=seconds
+# PART=kernels (~2 minutes): the CUDA tests of the Triton kernels and the compiled sphere
+# tests, then scripts/bench_triton_launch.py (launch shapes on one batch's real rays).
+#   PART=bench|profile|kernels|all  COMPILE_DYNAMIC=true|auto (the bench's mode)
+#   PROFILE_MODES="true auto" (the dynamic modes PART=profile traces)  DEADLINE=seconds
 # PART=all (~9 minutes): the four traces without per-stage timing, then the bench in the
 # mode whose nee batch was faster.
 source scripts/gpu_lib.sh
@@ -12,7 +15,7 @@ PART=${PART:-bench}
 # profiles LIMIT [--stages]: one traced 4M-path batch per integrator and dynamic mode.
 profiles() {
   local limit=$1; shift
-  for dyn in true auto; do
+  for dyn in ${PROFILE_MODES:-true auto}; do
     for integ in nee naive; do
       local log="$OUT/profile_${integ}_${dyn}.txt"
       step "prof-$integ-$dyn" "$limit" python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \
@@ -38,7 +41,13 @@ PY
   echo "bench mode: dynamic $COMPILE_DYNAMIC"
   PART=bench
 fi
-if [ "$PART" = bench ]; then
+if [ "$PART" = kernels ]; then
+  step pytest-cuda 120 python -m pytest -q -o addopts="" -m cuda tests/core/test_cuda.py -p no:cacheprovider \
+    -k "sphere or fused_shadow" > "$OUT/pytest_cuda.txt" 2>&1; tail -3 "$OUT/pytest_cuda.txt"
+  step launch-shapes 150 python scripts/bench_triton_launch.py --scene cornell --out "$OUT" > "$OUT/launch.txt" 2>&1
+  cat "$OUT/launch.txt" | grep -v Warning | tail -12
+  pack
+elif [ "$PART" = bench ]; then
   DYN=${COMPILE_DYNAMIC:-true}
   step "bench-nee-cornell-$DYN" 320 python -c "
 import sys

@@ -36,7 +36,7 @@ from torch.profiler import record_function
 from torchpt.camera import camera_frame, generate_rays
 from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.config import RenderSettings
-from torchpt.geometry.intersect import Intersector, make_intersector
+from torchpt.geometry.intersect import Intersector, add_unoccluded, make_intersector
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
@@ -440,7 +440,7 @@ class PathTracer:
         """The per-row arithmetic of :meth:`_scatter`: no host syncs and no data-dependent
         shapes, so ``compile: true`` can fuse it (one graph per BSDF type). With
         ``light``, ``out['light']`` = the shadow rays' (origin (n, 3), direction (n, 3),
-        t_max (n,), unoccluded contribution (n, 3)) and usable (n,)."""
+        t_max (n,), unoccluded contribution (n, 3)) and usable (n,) (None with masked shadows)."""
         # Rows s, t, n: a product and a sum take a vector into the frame or out of it.
         frame = orthonormal_frame(n)
         wi_w = -direction
@@ -465,7 +465,8 @@ class PathTracer:
     def _light_rows(self, bsdf, mat, mid, throughput, position, ng, wi, cos_i_geo, frame, u, valid):
         """Next-event estimation for every row: one light sample, weighted by the power
         heuristic. Returns the shadow rays' (origin, direction, t_max, contribution) and
-        usable; with masked shadows, the unusable rows have t_max 0 and no contribution."""
+        usable; with masked shadows, the unusable rows have t_max 0 and no contribution,
+        and usable is None."""
         ls = self.lights.sample(position, u)
         wl = ls.direction
         wo = (frame * wl[:, None]).sum(-1)
@@ -492,6 +493,7 @@ class PathTracer:
             # their values may be anything. Done here so that compile fuses it.
             t_max = torch.where(usable, t_max, 0.0)
             contrib = torch.where(usable[:, None], contrib, 0.0)
+            usable = None  # read by nobody: an output less for the compiled graph
         return origin, wl, t_max, contrib, usable
 
     def _shading_inputs(self, mid, surf):
@@ -521,5 +523,4 @@ class PathTracer:
                                                    (torch.cat(parts) for parts in zip(*shadows)))
         if origin.shape[0] == 0:
             return radiance
-        blocked = self.accel.any_hit(origin, direction, t_max)
-        return radiance.index_add(0, path, torch.where(blocked[:, None], 0.0, contrib))
+        return add_unoccluded(self.accel, origin, direction, t_max, path, contrib, radiance)

@@ -89,3 +89,34 @@ def test_compiled_sphere_tests_on_cuda_are_the_cpus(dynamic):
                 assert torch.equal(b1[near], (t0 < t_max)[near])
     finally:
         compiling.DYNAMIC = old
+
+
+def test_fused_shadow_kernel_on_cuda_is_the_reference():
+    # The Triton shadow kernel (triangles, spheres and the atomic adds in one launch)
+    # against any-hit of the torch BVH on the CPU and an index_add, on cornell-spheres'
+    # walls, boxes and two spheres; rows with t_max 0 trace nothing.
+    from torchpt.geometry.accel_testing import random_rays
+    from torchpt.geometry.bvh import BVHIntersector
+    from torchpt.geometry.bvh_triton import TritonBVHIntersector
+    from torchpt.geometry.intersect import add_unoccluded, add_unoccluded_by_mask
+
+    scene = torchpt.load_scene("cornell-spheres")
+    lo, hi = scene.triangles.vertices.reshape(-1, 3).amin(0), scene.triangles.vertices.reshape(-1, 3).amax(0)
+    n = 300000
+    o, d = random_rays(lo, hi, n, seed=4)
+    g = torch.Generator().manual_seed(5)
+    t_max = torch.rand(n, generator=g) * float((hi - lo).norm())
+    t_max = torch.where(torch.rand(n, generator=g) < 0.2, 0.0, t_max)
+    path, contrib = torch.randint(0, 1000, (n,), generator=g), torch.rand(n, 3, generator=g)
+    start = torch.rand(1000, 3, generator=g)
+    cpu = BVHIntersector(scene)
+    # Rays that end within float error of a surface may go either way: they carry nothing.
+    t_hit = cpu.closest_hit(o, d).t
+    contrib = torch.where(((t_hit - t_max).abs() < 1e-4 * t_max)[:, None], 0.0, contrib)
+    want = add_unoccluded_by_mask(cpu, o, d, t_max, path, contrib, start)
+    gpu = TritonBVHIntersector(scene.to("cuda"))
+    assert gpu.base.spheres is not None and gpu.kernel is not None
+    got = add_unoccluded(gpu, o.cuda(), d.cuda(), t_max.cuda(), path.cuda(), contrib.cuda(), start.cuda().clone())
+    blocked = cpu.any_hit(o, d, t_max)
+    assert 0.1 < float(blocked.float().mean()) < 0.9
+    torch.testing.assert_close(got.cpu(), want, rtol=1e-5, atol=1e-4)  # the order of the sums

@@ -22,6 +22,7 @@ import torch, trimesh, numpy as np
 from torchpt.geometry.accel_testing import mesh_scene, random_rays, camera_rays, scene_bounds, compare_hits
 from torchpt.geometry.bvh import BVHIntersector
 from torchpt.geometry.bvh_triton import TritonBVHIntersector
+from torchpt.geometry.intersect import add_unoccluded, add_unoccluded_by_mask
 from torchpt.geometry.transforms import trs
 from torchpt.scene import SceneBuilder
 torch.set_num_threads(1)
@@ -40,6 +41,35 @@ for o, d in [random_rays(lo - 0.5, hi + 0.5, NR, seed=1), camera_rays(lo, hi, RE
     assert torch.allclose(ref.bary, got.bary, atol=1e-5)
     tm = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(2)) * 3
     assert torch.equal(BVHIntersector(sc).any_hit(o, d, tm), TritonBVHIntersector(sc).any_hit(o, d, tm))
+    # The fused shadow kernel (triangles, then the sphere, then atomic adds) against the
+    # reference: any-hit of the torch BVH, then index_add. Rows with t_max 0 trace nothing.
+    n = o.shape[0]
+    g = torch.Generator().manual_seed(3)
+    tm = torch.where(torch.rand(n, generator=g) < 0.2, 0.0, tm)
+    path = torch.randint(0, 7, (n,), generator=g)
+    contrib = torch.rand(n, 3, generator=g)
+    start = torch.rand(7, 3, generator=g)
+    ref = add_unoccluded_by_mask(BVHIntersector(sc), o, d, tm, path, contrib, start)
+    tri = TritonBVHIntersector(sc)
+    assert tri.base.spheres is not None
+    got = add_unoccluded(tri, o, d, tm, path, contrib, start.clone())
+    assert torch.allclose(got, ref, rtol=1e-5, atol=1e-5), (got - ref).abs().max()
+    assert not torch.allclose(ref, start)  # some rays got through: the comparison says something
+    blocked = BVHIntersector(sc).any_hit(o, d, tm) | (tm <= 0)
+    assert 0 < int(blocked.sum()) < n  # ... and some were blocked
+    # Rays at the sphere (radius 0.25 at z = 1.5) from 1 above it, clear of the meshes:
+    # blocked when t_max reaches past its near surface at 0.75, not before.
+    u = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=1)
+    u[:, 2] = u[:, 2].abs() + 0.5
+    u = torch.nn.functional.normalize(u, dim=1)
+    os_, ts = torch.tensor([0.0, 0.0, 1.5]) + u, torch.where(torch.arange(n) % 2 == 0, 0.8, 0.7)
+    got = add_unoccluded(tri, os_, -u, ts, path, contrib, start.clone())
+    want = start.index_add(0, path, torch.where((ts > 0.75)[:, None], 0.0, contrib))
+    assert torch.allclose(got, want, rtol=1e-5, atol=1e-5), (got - want).abs().max()
+    # With gradients wanted, the same numbers through the differentiable route.
+    c = contrib.clone().requires_grad_()
+    diff = add_unoccluded(tri, o, d, tm, path, c, start.clone())
+    assert diff.requires_grad and torch.allclose(diff, ref, rtol=1e-5, atol=1e-5)
 print("TRITON-INTERPRET-OK")
 """
 

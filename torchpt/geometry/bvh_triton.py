@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import torch
 
+from torchpt.geometry.intersect import add_unoccluded_by_mask
+
 try:  # Triton is optional: CUDA fast path, or the CPU interpreter under TRITON_INTERPRET=1.
     import triton
     import triton.language as tl
@@ -53,23 +55,15 @@ if triton is not None:
         return lo, m & (lo <= hi)
 
     @triton.jit
-    def _bvh_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
-                    stk_ptr, stkt_ptr, out_t_ptr, out_j_ptr, out_b_ptr, N,
-                    D: tl.constexpr, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
-        ray = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
-        live = ray < N
-        ox = tl.load(o_ptr + ray * 3 + 0, mask=live, other=0.0)
-        oy = tl.load(o_ptr + ray * 3 + 1, mask=live, other=0.0)
-        oz = tl.load(o_ptr + ray * 3 + 2, mask=live, other=0.0)
-        dx = tl.load(d_ptr + ray * 3 + 0, mask=live, other=1.0)
-        dy = tl.load(d_ptr + ray * 3 + 1, mask=live, other=1.0)
-        dz = tl.load(d_ptr + ray * 3 + 2, mask=live, other=1.0)
+    def _traverse(ox, oy, oz, dx, dy, dz, best_t, live, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
+                  stk_ptr, stkt_ptr, row, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
+        """The lanes' rays through the tree from the root: (best_t, triangle j (leaf order,
+        -1: none), b1, b2) of the nearest hit before ``best_t``, or with ``ANY_HIT`` of the
+        first one found. ``row``: each lane's offset into the stack buffers."""
         ix, iy, iz = 1.0 / dx, 1.0 / dy, 1.0 / dz
-        best_t = tl.load(tmax_ptr + ray, mask=live, other=0.0)
         best_j = tl.full((BLOCK,), -1, tl.int32)
         best_u = tl.zeros((BLOCK,), tl.float32)
         best_v = tl.zeros((BLOCK,), tl.float32)
-        row = ray.to(tl.int64) * D
         tn, h = _slab(ox, oy, oz, ix, iy, iz, n_ptr, tl.zeros((BLOCK,), tl.int32), live)
         h = h & (tn < best_t)
         # Each lane has a current node; it descends into the nearer child hit and pushes the
@@ -145,10 +139,87 @@ if triton is not None:
                 ok = can & (te < best_t)
                 cur = tl.where(ok, e, cur)
                 need = can & ~ok
+        return best_t, best_j, best_u, best_v
+
+    @triton.jit
+    def _load_rays(o_ptr, d_ptr, ray, live):
+        ox = tl.load(o_ptr + ray * 3 + 0, mask=live, other=0.0)
+        oy = tl.load(o_ptr + ray * 3 + 1, mask=live, other=0.0)
+        oz = tl.load(o_ptr + ray * 3 + 2, mask=live, other=0.0)
+        dx = tl.load(d_ptr + ray * 3 + 0, mask=live, other=1.0)
+        dy = tl.load(d_ptr + ray * 3 + 1, mask=live, other=1.0)
+        dz = tl.load(d_ptr + ray * 3 + 2, mask=live, other=1.0)
+        return ox, oy, oz, dx, dy, dz
+
+    @triton.jit
+    def _bvh_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
+                    stk_ptr, stkt_ptr, out_t_ptr, out_j_ptr, out_b_ptr, N,
+                    D: tl.constexpr, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
+        ray = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
+        live = ray < N
+        ox, oy, oz, dx, dy, dz = _load_rays(o_ptr, d_ptr, ray, live)
+        best_t = tl.load(tmax_ptr + ray, mask=live, other=0.0)
+        best_t, best_j, best_u, best_v = _traverse(
+            ox, oy, oz, dx, dy, dz, best_t, live, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
+            stk_ptr, stkt_ptr, ray.to(tl.int64) * D, MAX_LEAF, ANY_HIT, BLOCK)
         tl.store(out_t_ptr + ray, best_t, mask=live)
         tl.store(out_j_ptr + ray, best_j, mask=live)
         tl.store(out_b_ptr + ray * 2 + 0, best_u, mask=live)
         tl.store(out_b_ptr + ray * 2 + 1, best_v, mask=live)
+
+    @triton.jit
+    def _unit_sphere_t(ox, oy, oz, dx, dy, dz, s_ptr):
+        """:func:`torchpt.geometry.kernels.ray_unit_sphere` of the world rays against the
+        sphere whose object map (A row-major, then b: 12 floats) is at ``s_ptr``, in the
+        torch version's order of operations."""
+        a00, a01, a02 = tl.load(s_ptr + 0), tl.load(s_ptr + 1), tl.load(s_ptr + 2)
+        a10, a11, a12 = tl.load(s_ptr + 3), tl.load(s_ptr + 4), tl.load(s_ptr + 5)
+        a20, a21, a22 = tl.load(s_ptr + 6), tl.load(s_ptr + 7), tl.load(s_ptr + 8)
+        px = a00 * ox + a01 * oy + a02 * oz + tl.load(s_ptr + 9)
+        py = a10 * ox + a11 * oy + a12 * oz + tl.load(s_ptr + 10)
+        pz = a20 * ox + a21 * oy + a22 * oz + tl.load(s_ptr + 11)
+        qx = a00 * dx + a01 * dy + a02 * dz
+        qy = a10 * dx + a11 * dy + a12 * dz
+        qz = a20 * dx + a21 * dy + a22 * dz
+        a = qx * qx + qy * qy + qz * qz
+        b = px * qx + py * qy + pz * qz
+        a_safe = tl.where(a > 0, a, 1.0)
+        k = b / a_safe
+        cx, cy, cz = px - k * qx, py - k * qy, pz - k * qz
+        disc = a * (0.25 - (cx * cx + cy * cy + cz * cz))
+        hit = (disc >= 0) & (a > 0)
+        sq = tl.sqrt(tl.maximum(disc, 0.0))
+        c = (px * px + py * py + pz * pz) - 0.25
+        qq = -(b + tl.where(b >= 0, sq, -sq))
+        t0 = c / tl.where(qq == 0, 1.0, qq)
+        t1 = qq / a_safe
+        lo = tl.minimum(t0, t1)
+        hi = tl.maximum(t0, t1)
+        t = tl.where(lo > 0, lo, tl.where(hi > 0, hi, 3.0e38))
+        return tl.where(hit, t, 3.0e38)
+
+    @triton.jit
+    def _shadow_kernel(o_ptr, d_ptr, tmax_ptr, path_ptr, c_ptr, rad_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr,
+                       v_ptr, s_ptr, stk_ptr, stkt_ptr, N, S, D: tl.constexpr, MAX_LEAF: tl.constexpr,
+                       BLOCK: tl.constexpr):
+        """Shadow rays end to end: rows that no sphere (S of them) and no triangle blocks
+        within (0, t_max) add their contribution (N, 3) to radiance[path]. Rows with
+        t_max <= 0 trace nothing; zero contributions make no atomic add."""
+        ray = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
+        inside = ray < N
+        ox, oy, oz, dx, dy, dz = _load_rays(o_ptr, d_ptr, ray, inside)
+        t_max = tl.load(tmax_ptr + ray, mask=inside, other=0.0)
+        live = inside & (t_max > 0)
+        blocked = live & (t_max != t_max)  # all false, of the lanes' shape
+        for s in range(S):  # spheres first: a few flops each, and they spare the traversal
+            blocked = blocked | (live & (_unit_sphere_t(ox, oy, oz, dx, dy, dz, s_ptr + s * 12) < t_max))
+        _, j, _, _ = _traverse(ox, oy, oz, dx, dy, dz, t_max, live & ~blocked, n_ptr, left_ptr, lstart_ptr,
+                               lcount_ptr, v_ptr, stk_ptr, stkt_ptr, ray.to(tl.int64) * D, MAX_LEAF, True, BLOCK)
+        lit = inside & ~blocked & (j < 0)
+        p = tl.load(path_ptr + ray, mask=lit, other=0)
+        for k in tl.static_range(3):
+            c = tl.load(c_ptr + ray * 3 + k, mask=lit, other=0.0)
+            tl.atomic_add(rad_ptr + p * 3 + k, c, mask=lit & (c != 0))
 
 
 class TritonTriangles:
@@ -172,10 +243,10 @@ class TritonTriangles:
         self.prim_index = bvh.prim_index
         self.D = bvh.depth + 2
 
-    def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False,
-              block: int = 128, num_warps: int = 4) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Same contract as :meth:`torchpt.geometry.bvh.TriangleBVH.query`."""
-        out_t, out_j, out_b = self._launch(o, d, t_max, any_hit, block, num_warps)
+        out_t, out_j, out_b = self._launch(o, d, t_max, any_hit)
         j = out_j.long()
         hit = j >= 0
         tri = torch.where(hit, self.prim_index[j.clamp_min(0)], -1)
@@ -188,8 +259,9 @@ class TritonTriangles:
         (shadow rays need only this mask)."""
         return self._launch(o, d, t_max, True)[1] >= 0
 
-    def _launch(self, o, d, t_max, any_hit: bool, block: int = 128, num_warps: int = 4):
+    def _launch(self, o, d, t_max, any_hit: bool):
         """The kernel: leaf-order (t (N,) float32, triangle (N,) int32 or -1, bary (N, 2))."""
+        block, num_warps = LAUNCH["query"]
         N = o.shape[0]
         dev = o.device
         o32 = o.to(torch.float32).contiguous()
@@ -199,13 +271,35 @@ class TritonTriangles:
         out_j = torch.empty(N, device=dev, dtype=torch.int32)
         out_b = torch.empty(N, 2, device=dev, dtype=torch.float32)
         if N:
-            stk = torch.empty(N * self.D, device=dev, dtype=torch.int32)
-            stkt = torch.empty(N * self.D, device=dev, dtype=torch.float32)
+            stk, stkt = self._stack(N, dev)
             grid = (triton.cdiv(N, block),)
             _bvh_kernel[grid](o32, d32, tm, self.nodes, self.left, self.lstart, self.lcount, self.v,
                               stk, stkt, out_t, out_j, out_b, N, D=self.D, MAX_LEAF=self.bvh.max_leaf,
                               ANY_HIT=bool(any_hit), BLOCK=block, num_warps=num_warps)
         return out_t, out_j, out_b
+
+    def _stack(self, N: int, dev):
+        return (torch.empty(N * self.D, device=dev, dtype=torch.int32),
+                torch.empty(N * self.D, device=dev, dtype=torch.float32))
+
+    def add_unoccluded(self, o, d, t_max, path, contrib, radiance, spheres) -> torch.Tensor:
+        """Shadow rays (o, d (N, 3), t_max (N,)) in one kernel: ``radiance`` (P, 3)
+        float32, with ``contrib[i]`` (N, 3) added in place at row ``path[i]`` (N,) where
+        nothing (triangles, or the (S, 12) object maps ``spheres``) lies within
+        (0, t_max[i]). Atomic adds: not differentiable, and the summation order varies."""
+        block, num_warps = LAUNCH["shadow"]
+        N = o.shape[0]
+        if N:
+            stk, stkt = self._stack(N, o.device)
+            _shadow_kernel[(triton.cdiv(N, block),)](
+                o.contiguous(), d.contiguous(), t_max.contiguous(), path.contiguous(), contrib.contiguous(), radiance,
+                self.nodes, self.left, self.lstart, self.lcount, self.v, spheres, stk, stkt, N, spheres.shape[0],
+                D=self.D, MAX_LEAF=self.bvh.max_leaf, BLOCK=block, num_warps=num_warps)
+        return radiance
+
+
+#: (rays per program, warps) of each kernel: "query" (closest and any hit), "shadow".
+LAUNCH = {"query": (128, 4), "shadow": (128, 4)}
 
 
 class TritonBVHIntersector:
@@ -225,9 +319,23 @@ class TritonBVHIntersector:
             self.kernel = TritonTriangles(scene.triangles.vertices, self.base.bvh)
             self.base.tris_torch = self.base.tris
             self.base.tris = self.kernel  # same query() contract
+        self._sphere_maps = None  # (S, 12) float32 for the shadow kernel, made on first use
 
     def closest_hit(self, origin, direction):
         return self.base.closest_hit(origin, direction)
 
     def any_hit(self, origin, direction, t_max):
         return self.base.any_hit(origin, direction, t_max)
+
+    def add_unoccluded(self, origin, direction, t_max, path, contrib, radiance) -> torch.Tensor:
+        """See :func:`torchpt.geometry.intersect.add_unoccluded`: in one kernel where the
+        rows are float32 and need no gradient, else through :meth:`any_hit`."""
+        if (self.kernel is None or radiance.dtype != torch.float32 or origin.dtype != torch.float32
+                or (torch.is_grad_enabled() and (contrib.requires_grad or radiance.requires_grad))):
+            return add_unoccluded_by_mask(self, origin, direction, t_max, path, contrib, radiance)
+        if self._sphere_maps is None:
+            sph = self.base.spheres
+            self._sphere_maps = (torch.zeros(0, 12, device=origin.device) if sph is None else
+                                 torch.cat([sph.A.reshape(-1, 9), sph.b], 1).to(torch.float32).contiguous())
+        return self.kernel.add_unoccluded(origin, direction, t_max.to(torch.float32), path, contrib,
+                                          radiance, self._sphere_maps)
