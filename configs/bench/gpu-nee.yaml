@@ -11,7 +11,9 @@ scenes: [cornell, cornell-spheres, ../shared/scenes/cornell_bunny.txt]
 resolution: [256, 256]
 max_depth: 8
 spp: [1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
-repeats: 2
+# Five timed runs a point, the variants taking turns (median reported): one H100 host
+# swung a 512-spp time by ~10 % between runs a minute apart.
+repeats: 5
 warmup: true
 baseline: naive
 reference: {spp: 16384, integrator: nee, cache: bench_out/reference_cache}

@@ -202,3 +202,23 @@ def test_run_bench_writes_outputs(tmp_path):
     assert "## cornell" in md and "× faster" in md
     if n_variants == 2:
         assert "nee+dn" in res["skipped"]
+
+
+def test_ladder_variants_take_turns(tmp_path, monkeypatch):
+    # Each repeat of a point times every variant once before the next repeat starts, so a
+    # slow spell of the machine lands on all of them; max_spp still caps a variant.
+    order = []
+    real = E.timed_render
+
+    def spy(scene, spp, seed, device, settings):
+        order.append((spp, settings.integrator))
+        return real(scene, spp, seed, device, settings)
+
+    monkeypatch.setattr(E, "timed_render", spy)
+    cfg = tiny_config(tmp_path, variants={"naive": {"integrator": "naive"},
+                                          "nee": {"integrator": "nee", "max_spp": 1}})
+    cfg.repeats, cfg.warmup = 2, False
+    res = E.run_ladder(cfg, log=lambda s: None)
+    assert order[0] == (8, "nee")  # the reference
+    assert order[1:] == [(1, "naive"), (1, "nee"), (1, "naive"), (1, "nee"), (2, "naive"), (2, "naive")]
+    assert [(p["spp"], p["variant"]) for p in res["points"]] == [(1, "naive"), (1, "nee"), (2, "naive")]

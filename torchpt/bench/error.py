@@ -63,7 +63,7 @@ class BenchConfig:
     scenes: builtin names or scene files. resolution: [W, H] (None: the scene's).
     device: 'auto' | 'cpu' | 'cuda'. max_depth: None = the scene's DEPTH. spp: the
     ladder. repeats: timed runs per point (the median is reported; errors come from
-    the first). variants: name -> RenderSettings fields plus optional ``denoise``
+    the first), the variants taking turns. variants: name -> RenderSettings fields plus optional ``denoise``
     (a mapping of ``torchpt.denoise.atrous`` keyword arguments, or true) and
     ``max_spp`` (cap the ladder of a slow variant).
     baseline: the variant the read-offs compare against. stress / mitsuba: optional
@@ -447,6 +447,7 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
         refs[scene.name] = ref_meta
         log(f"scene {scene.name}: {scene.camera.width}x{scene.camera.height}, depth {depth}, reference "
             f"{'cached' if ref_meta['cache_hit'] else 'rendered'} ({ref_meta['spp']} spp)")
+        variants = []
         for vname, spec in cfg.variants.items():
             settings, den = variant_settings(spec, f"variants.{vname}", depth)
             if den is not None and not has_denoiser:
@@ -463,11 +464,16 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
                         denoise_image(warm, den)
                     except (TypeError, RuntimeError):
                         pass  # the timed calls report it
-            for spp in cfg.spp:
-                if spec.get("max_spp") is not None and spp > int(spec["max_spp"]):
-                    break
-                times, dtimes, first = [], [], None
-                for rep in range(max(1, int(cfg.repeats))):
+            variants.append((vname, spec, settings, den))
+        for spp in cfg.spp:
+            runs = {v[0]: ([], [], None) for v in variants
+                    if v[1].get("max_spp") is None or spp <= int(v[1]["max_spp"])}
+            # The variants take turns at each repeat, so a slow spell of the machine (seen
+            # as ~10 % swings of a 512-spp time on one H100 host) weighs on all of them.
+            for _ in range(max(1, int(cfg.repeats))):
+                for vname, _, settings, den in variants:
+                    if vname not in runs or vname in skipped:
+                        continue
                     res, wall = timed_render(scene, spp, cfg.seed, device, settings)
                     img, dt = res.color, 0.0
                     if den is not None:
@@ -475,13 +481,15 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
                             img, dt = denoise_image(res, den)
                         except (TypeError, RuntimeError) as e:
                             skipped[vname] = f"denoiser failed: {e}"
-                            break
+                            continue
+                    times, dtimes, first = runs[vname]
                     times.append(res.time_seconds)
                     dtimes.append(dt)
                     if first is None:
-                        first = (res, img, wall)
-                if first is None:
-                    break
+                        runs[vname] = (times, dtimes, (res, img, wall))
+            for vname, (times, dtimes, first) in runs.items():
+                if first is None or vname in skipped:
+                    continue
                 res, img, wall = first
                 render_s, denoise_s = statistics.median(times), statistics.median(dtimes)
                 m = metrics(img.detach().cpu(), ref, cfg.tonemap, cfg.flip)
