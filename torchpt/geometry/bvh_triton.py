@@ -336,6 +336,7 @@ class TritonBVHIntersector:
         """See :func:`torchpt.geometry.intersect.add_unoccluded`: in one kernel where the
         rows are float32 and need no gradient, else through :meth:`any_hit`."""
         if (self.kernel is None or radiance.dtype != torch.float32 or origin.dtype != torch.float32
+                or contrib.dtype != torch.float32 or not radiance.is_contiguous()
                 or (torch.is_grad_enabled() and (contrib.requires_grad or radiance.requires_grad))):
             return add_unoccluded_by_mask(self, origin, direction, t_max, path, contrib, radiance)
         if self._sphere_maps is None:
