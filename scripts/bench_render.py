@@ -16,7 +16,6 @@ import datetime
 import json
 import platform
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -91,7 +90,7 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "bench_render.json", json.dumps({"meta": meta, "rows": rows}, indent=2))
-    print(f"\n| scene | variant | s | Msamples/s | " + " | ".join(f"{k} ms" for k in STAGES) + " |")
+    print("\n| scene | variant | s | Msamples/s | " + " | ".join(f"{k} ms" for k in STAGES) + " |")
     print("|---|---|---|---|" + "---|" * len(STAGES))
     for s in rows:
         print(f"| {s['scene']} | {s['variant']} | {s['seconds']:.3f} | {s['samples_per_s'] / 1e6:.3f} | "

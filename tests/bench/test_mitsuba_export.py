@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from torchpt.bench import mitsuba_export as X
 from torchpt.bench.error import prepare_scene
