@@ -54,6 +54,8 @@ for o, d in [random_rays(lo - 0.5, hi + 0.5, NR, seed=1), camera_rays(lo, hi, RE
     assert tri.base.spheres is not None
     got = add_unoccluded(tri, o, d, tm, path, contrib, start.clone())
     assert torch.allclose(got, ref, rtol=1e-5, atol=1e-5), (got - ref).abs().max()
+    chunked = add_unoccluded(TritonBVHIntersector(sc, chunk=16), o, d, tm, path, contrib, start.clone())
+    assert torch.allclose(chunked, ref, rtol=1e-5, atol=1e-5)  # launches of 16 rows, adding up
     assert not torch.allclose(ref, start)  # some rays got through: the comparison says something
     blocked = BVHIntersector(sc).any_hit(o, d, tm) | (tm <= 0)
     assert 0 < int(blocked.sum()) < n  # ... and some were blocked

@@ -470,8 +470,8 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
                     if v[1].get("max_spp") is None or spp <= int(v[1]["max_spp"])}
             # The variants take turns at each repeat, so a slow spell of the machine (seen
             # as ~10 % swings of a 512-spp time on one H100 host) weighs on all of them.
-            for _ in range(max(1, int(cfg.repeats))):
-                for vname, _, settings, den in variants:
+            for _rep in range(max(1, int(cfg.repeats))):
+                for vname, _spec, settings, den in variants:
                     if vname not in runs or vname in skipped:
                         continue
                     res, wall = timed_render(scene, spp, cfg.seed, device, settings)

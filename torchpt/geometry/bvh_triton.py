@@ -343,5 +343,8 @@ class TritonBVHIntersector:
             sph = self.base.spheres
             self._sphere_maps = (torch.zeros(0, 12, device=origin.device) if sph is None else
                                  torch.cat([sph.A.reshape(-1, 9), sph.b], 1).to(torch.float32).contiguous())
-        return self.kernel.add_unoccluded(origin, direction, t_max.to(torch.float32), path, contrib,
-                                          radiance, self._sphere_maps)
+        t_max, c = t_max.to(torch.float32), self.base.chunk  # chunks bound the stack buffer, as for queries
+        for i in range(0, origin.shape[0], c):
+            self.kernel.add_unoccluded(origin[i:i + c], direction[i:i + c], t_max[i:i + c], path[i:i + c],
+                                       contrib[i:i + c], radiance, self._sphere_maps)
+        return radiance
