@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -14,9 +15,10 @@ from typing import Any, Callable, Mapping
 import torch
 
 from torchpt.config import RenderSettings
-from torchpt.distributed import current_shard
+from torchpt.distributed import all_reduce_sum, current_shard
 from torchpt.errors import ConfigError
 from torchpt.film import Film
+from torchpt.gradients import GRAPH_BYTES_PER_PATH, RenderJob, batch_rays, differentiable_tensors, replayed_color
 from torchpt.integrator import PathTracer
 from torchpt.scene import Scene
 from torchpt.scene_values import check_scene_extent, check_scene_values
@@ -96,14 +98,16 @@ def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu
 
 
 def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings,
-                     device: torch.device | str = "cpu") -> int:
+                     device: torch.device | str = "cpu", bytes_per_path: int = BYTES_PER_PATH) -> int:
     """Samples per pixel per batch, at most: bounded by the memory budget; otherwise an
     eighth of the total, so progress (and an interrupted render) has a fine grain, unless
     that leaves batches too small to keep the device busy. 1 when one sample of every
-    pixel is already over the budget (the render is then tiled: :func:`plan_batches`)."""
+    pixel is already over the budget (the render is then tiled: :func:`plan_batches`).
+    ``bytes_per_path``: a path's share of the budget (more for a replayed render, whose
+    batches hold a graph: :mod:`torchpt.gradients`)."""
     if settings.batch_spp is not None:
         return max(1, min(int(settings.batch_spp), spp))
-    by_memory = memory_budget_mb(settings, device) * 2**20 // (BYTES_PER_PATH * width * height)
+    by_memory = memory_budget_mb(settings, device) * 2**20 // (bytes_per_path * width * height)
     min_paths = MIN_BATCH_PATHS.get(torch.device(device).type, MIN_BATCH_PATHS["cpu"])
     wanted = max(math.ceil(spp / 8), math.ceil(min_paths / (width * height)))
     return int(max(1, min(by_memory, wanted, spp)))
@@ -117,7 +121,7 @@ FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 22}
 
 
 def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", bytes_per_path: int = BYTES_PER_PATH):
     """The render's batches, in order, as (first sample, samples, first pixel, end pixel).
 
     Batches start at :data:`FIRST_BATCH_PATHS` paths and double up to
@@ -127,8 +131,8 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
     boundaries depend on the settings, never on the number of processes.
     """
     hw = width * height
-    cap = choose_batch_spp(width, height, spp, settings, device)
-    paths = memory_budget_mb(settings, device) * 2**20 // BYTES_PER_PATH
+    cap = choose_batch_spp(width, height, spp, settings, device, bytes_per_path)
+    paths = memory_budget_mb(settings, device) * 2**20 // bytes_per_path
     if settings.batch_spp is None and paths < hw:
         tile = max(MIN_TILE_PIXELS, int(paths))
         for s in range(spp):
@@ -214,31 +218,49 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     scene, shift = scene.recentered()  # far-away scenes are traced near the origin
     cam = scene.camera
     W, H = cam.width, cam.height
-    tracer = PathTracer(scene, settings, profile_stages=profile_stages)
+    params = list(differentiable_tensors(scene).values()) if torch.is_grad_enabled() else []
+    replay = bool(params) and settings.gradients == "replay"
+    bytes_per_path = BYTES_PER_PATH + (GRAPH_BYTES_PER_PATH if replay else 0)
+    with torch.no_grad() if replay else contextlib.nullcontext():
+        tracer = PathTracer(scene, settings, profile_stages=profile_stages)
     film = Film(W, H, dev, dtype)
-    batch_spp = choose_batch_spp(W, H, total, settings, dev)
+    batch_spp = choose_batch_spp(W, H, total, settings, dev, bytes_per_path)
     shard = current_shard()
     t0 = time.perf_counter()
-    interrupted = False
-    try:
-        for batch_index, (s0, n, p0, p1) in enumerate(plan_batches(W, H, total, settings, dev)):
+    job = RenderJob(scene=scene, tracer=tracer, film=film, run=lambda: None,
+                    make_tracer=lambda s, accel: PathTracer(s, settings, intersector=accel),
+                    reduce=all_reduce_sum if shard.world_size > 1 else None)
+
+    def run() -> None:
+        for batch_index, (s0, n, p0, p1) in enumerate(plan_batches(W, H, total, settings, dev, bytes_per_path)):
             if shard.owns(batch_index):  # batch boundaries do not depend on the number of ranks
-                pixel = torch.arange(p0, p1, device=dev).repeat(n)
-                sample = s0 + torch.arange(n, device=dev).repeat_interleave(p1 - p0)
+                pixel, sample = batch_rays(s0, n, p0, p1, dev)
                 batch = tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
                 with tracer.timer("accumulate"):
                     film.add(batch, n)
+                job.done.append((s0, n, p0, p1))
                 if progress is not None:
                     # In samples of the whole image: where this batch ends, and its size
                     # (the other ranks are taking batches like it meanwhile).
                     end, size = (s0 + n, n) if p0 == 0 and p1 == W * H else (s0 + p1 / (W * H), (p1 - p0) / (W * H))
                     progress(min(total, end + size * (shard.world_size - 1)), total)
+        if shard.world_size > 1:
+            film.reduce_across_ranks()
+
+    interrupted = False
+    try:
+        if replay:
+            job.run = run
+            color = replayed_color(job, params)
+        else:
+            run()
     except KeyboardInterrupt:
         if shard.world_size > 1:
             raise
         interrupted = True
-    if shard.world_size > 1:
-        film.reduce_across_ranks()
+        if replay:  # the batches done so far, still replayable
+            job.run = lambda: None
+            color = replayed_color(job, params)
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     elapsed = time.perf_counter() - t0
@@ -251,11 +273,14 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if bool(shift.abs().max() > 0):
         hit = aovs["depth"] > 0
         aovs["position"] = torch.where(hit, aovs["position"] + shift.to(aovs["position"]), aovs["position"])
-    return RenderResult(color=film.color(), variance=film.variance(), aovs=aovs, spp=film.samples,
+    if not replay:
+        color = film.color()
+    return RenderResult(color=color, variance=film.variance(), aovs=aovs, spp=film.samples,
                         seed=settings.seed, scene_name=scene.name, time_seconds=elapsed, interrupted=interrupted,
                         nonfinite_paths=nonfinite, stage_seconds=dict(tracer.timer.seconds),
                         settings={**dataclasses.asdict(settings), "dtype": str(dtype).removeprefix("torch."), "spp": total, "batch_spp": batch_spp,
-                                  "max_depth": tracer.max_depth, "device": str(dev)})
+                                  "max_depth": tracer.max_depth, "device": str(dev),
+                                  "gradients": settings.gradients if params else "none"})
 
 
 AOV_NAMES = ("albedo", "normal", "position", "depth", "material")

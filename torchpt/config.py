@@ -55,6 +55,12 @@ class RenderSettings:
         nothing measurable in a render (torchpt.compiling.compiles_ray_query). The
         first batch pays the compile (seconds on the CPU); if compiling fails the render
         goes on eagerly with a warning. Off by default.
+    gradients: how a render whose scene has tensors requiring grad is differentiated.
+        'replay' (the default): the forward renders with no graph and the backward
+        traces each batch again, so memory is bounded by one batch whatever the spp
+        (torchpt.gradients); 'autograd': plain autograd records every bounce of every
+        sample (the reference the replay is tested against). Both give the same
+        gradients to float rounding.
     """
 
     spp: int | None = None
@@ -72,6 +78,7 @@ class RenderSettings:
     accel: str = "auto"
     dtype: str | None = None
     compile: bool = False
+    gradients: str = "replay"
 
     def validate(self) -> "RenderSettings":
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
@@ -97,6 +104,8 @@ class RenderSettings:
             raise ConfigError(f"unknown accel {self.accel!r}; known: {', '.join(ACCELERATORS)}")
         if not isinstance(self.compile, bool):
             raise ConfigError(f"compile must be true or false, got {self.compile!r}")
+        if self.gradients not in GRADIENT_MODES:
+            raise ConfigError(f"unknown gradients {self.gradients!r}; known: {', '.join(GRADIENT_MODES)}")
         if self.memory_budget_mb is not None and self.memory_budget_mb < 1:
             raise ConfigError(f"memory_budget_mb must be >= 1, got {self.memory_budget_mb}")
         return self
@@ -115,6 +124,7 @@ INTEGRATORS = ("nee", "naive")
 # The random streams hash 32 bits of a sample's index: sample 2**32 would repeat sample 0.
 MAX_SPP = 2**32
 SAMPLERS = ("independent", "sobol")
+GRADIENT_MODES = ("replay", "autograd")  # see RenderSettings.gradients and torchpt.gradients
 
 
 @dataclass

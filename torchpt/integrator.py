@@ -183,7 +183,10 @@ class PathTracer:
         self.scene = scene
         self.settings = settings.validate()
         self.max_depth = int(settings.max_depth or scene.max_depth)
-        self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
+        # Without a graph: hit distances and barycentrics are not differentiated (no
+        # visibility term), the same whether autograd records the render or it is replayed.
+        with torch.no_grad():
+            self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
         self.plan = plan_scene(scene, settings)
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
                                          compiled=settings.compile and compiles_ray_query("surfaces", scene.device))
