@@ -149,6 +149,28 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
         n = min(cap, 2 * n)
 
 
+# Paths per replayed batch, at least (one pass of the image when it is larger): the
+# backward holds one batch's graph, so its peak does not grow with the spp.
+MIN_REPLAY_PATHS = {"cpu": 1 << 16, "cuda": 1 << 20}
+
+
+def replay_batches(width: int, height: int, spp: int, settings: RenderSettings,
+                   device: torch.device | str = "cpu") -> RenderSettings:
+    """``settings`` with the ``batch_spp`` of a replayed render (unless set): whole passes of
+    the image up to :data:`MIN_REPLAY_PATHS` paths, within the memory budget at
+    ``BYTES_PER_PATH + GRAPH_BYTES_PER_PATH`` a path. Unlike a render without gradients,
+    batches do not grow with the spp, and neither does the memory of the backward pass.
+    When one pass is over the budget the plan tiles it, as it would without gradients."""
+    if settings.batch_spp is not None:
+        return settings
+    hw = width * height
+    by_memory = memory_budget_mb(settings, device) * 2**20 // ((BYTES_PER_PATH + GRAPH_BYTES_PER_PATH) * hw)
+    if by_memory < 1:
+        return settings
+    least = MIN_REPLAY_PATHS.get(torch.device(device).type, MIN_REPLAY_PATHS["cpu"])
+    return dataclasses.replace(settings, batch_spp=int(max(1, min(by_memory, math.ceil(least / hw), spp))))
+
+
 def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.dtype) -> None:
     """Raise :class:`ConfigError` when the film of a ``width`` x ``height`` render cannot
     fit the device's free memory (the batches are bounded by the memory budget; the
@@ -221,6 +243,8 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     params = list(differentiable_tensors(scene).values()) if torch.is_grad_enabled() else []
     replay = bool(params) and settings.gradients == "replay"
     bytes_per_path = BYTES_PER_PATH + (GRAPH_BYTES_PER_PATH if replay else 0)
+    if replay:
+        settings = replay_batches(W, H, total, settings, dev)
     with torch.no_grad() if replay else contextlib.nullcontext():
         tracer = PathTracer(scene, settings, profile_stages=profile_stages)
     film = Film(W, H, dev, dtype)

@@ -8,6 +8,7 @@ scene: cornell               # a built-in name or a scene file
 resolution: 64x64            # null: the scene's (or the target image's)
 max_depth: null              # null: the scene's DEPTH
 integrator: nee
+gradients: replay            # replay: memory of one batch at any spp | autograd: records every bounce
 target:
   image: null                # an EXR of the scene to match; null: render it as below
   spp: 1024                  # the rendered target (cached in <out>/cache)

@@ -7,6 +7,7 @@ points by ``to_world``, normals by its inverse transpose, tangents by its linear
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
@@ -44,7 +45,7 @@ class SurfaceEvaluator:
     (gathers, interpolation and normalisation fused; the caller decides where that
     pays, see :func:`torchpt.compiling.compiles_ray_query`)."""
 
-    def __init__(self, scene: Scene, tangents: bool = False, compiled: bool = False) -> None:
+    def __init__(self, scene: Scene, tangents: bool = False, compiled: bool = False, track_rays: bool = False) -> None:
         self.want_tangents = tangents
         if compiled:
             self._triangles = compiled_or_eager(self._triangles, "the surface evaluation")
@@ -67,6 +68,10 @@ class SurfaceEvaluator:
             self.s_W, self.s_c = sph.to_world[:, :, :3], sph.to_world[:, :, 3]
             self.s_mat = sph.material
             self.s_sign = torch.where(torch.linalg.det(self.s_W) < 0, -1.0, 1.0).to(self.s_W.dtype)
+        # Vertices that require grad (or rays that do, from a camera pose): the hit's
+        # barycentrics get the derivative of the ray-triangle intersection, so the hit
+        # point moves as the intersection of the same ray with the moved triangle does.
+        self.tracks_hits = self.has_triangles and (tri.vertices.requires_grad or bool(track_rays))
         inst = scene.instances
         self.base = scene.num_flat_prims
         self.has_instances = inst is not None and len(inst) > 0
@@ -85,6 +90,8 @@ class SurfaceEvaluator:
 
     def __call__(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch) -> SurfaceBatch:
         """Surfaces of rays that hit (every ``hit.prim`` must be >= 0). Shapes (N, ...)."""
+        if self.tracks_hits:
+            hit = dataclasses.replace(hit, bary=self._tracked_bary(origin, direction, hit))
         if self.has_instances:
             p, ng, ns, mat, uv, tan = self._with_instances(origin, direction, hit)
         else:
@@ -92,6 +99,24 @@ class SurfaceEvaluator:
         front = (direction * ng).sum(-1) < 0
         return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv,
                             tangent=tan)
+
+    def _tracked_bary(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch) -> torch.Tensor:
+        """``hit.bary`` (N, 2), its values unchanged (so the paths are those of the ray
+        query), with the derivative of Möller–Trumbore's barycentrics in the world-space
+        triangle's vertices, the ray's origin and its direction. Only interior terms:
+        which triangle is hit (visibility, silhouettes) is not differentiated."""
+        on = (hit.prim >= 0) & (hit.prim < self.num_triangles)
+        tri = hit.prim.clamp(0, self.num_triangles - 1)
+        v0, e1, e2 = rows(self.v0, tri), rows(self.e1, tri), rows(self.e2, tri)
+        pvec = torch.linalg.cross(direction, e2, dim=-1)
+        det = (e1 * pvec).sum(-1)
+        ok = on & (det.detach().abs() > 1e-30)
+        inv = 1.0 / torch.where(ok, det, 1.0)  # guarded: 0 * inf in the backward would be NaN
+        tvec = origin - v0
+        qvec = torch.linalg.cross(tvec, e1, dim=-1)
+        f = torch.stack([(tvec * pvec).sum(-1) * inv, (direction * qvec).sum(-1) * inv], -1)
+        ok = ok[:, None] & torch.isfinite(f.detach())
+        return hit.bary + torch.where(ok, f - f.detach(), 0.0)
 
     def _flat(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch):
         """(position, geo normal, shading normal, material, uv, tangent) on world triangles and spheres."""

@@ -37,6 +37,7 @@ from typing import Any, Callable
 
 import torch
 
+from torchpt.config import GRADIENT_MODES
 from torchpt.errors import ConfigError, TorchptError
 from torchpt.training.jobs import RELMSE_EPS, check_loss, load_job, strip_png
 
@@ -116,6 +117,7 @@ class FitMaterialsConfig:
     resolution: tuple[int, int] | None = (64, 64)
     max_depth: int | None = None
     integrator: str = "nee"
+    gradients: str = "replay"  # replay (memory of one batch, any spp) | autograd: RenderSettings.gradients
     target: FitTarget = field(default_factory=FitTarget)
     fit: FitSchedule = field(default_factory=FitSchedule)
 
@@ -178,6 +180,8 @@ def validate_fit_config(cfg: FitMaterialsConfig) -> FitMaterialsConfig:
             raise ConfigError(f"{key}: expected a non-empty string, got {getattr(cfg, key)!r}")
     if cfg.integrator not in ("nee", "naive"):
         raise ConfigError(f"integrator: expected nee or naive, got {cfg.integrator!r}")
+    if cfg.gradients not in GRADIENT_MODES:
+        raise ConfigError(f"gradients: expected {' or '.join(GRADIENT_MODES)}, got {cfg.gradients!r}")
     if cfg.max_depth is not None and cfg.max_depth < 1:
         raise ConfigError(f"max_depth: must be at least 1 (or null), got {cfg.max_depth}")
     t, f = cfg.target, cfg.fit
@@ -287,7 +291,7 @@ def _render(scene, spp: int, seed: int, cfg: FitMaterialsConfig, device):
     from torchpt.config import RenderSettings
 
     res = render(scene, spp=spp, seed=seed, device=device,
-                 settings=RenderSettings(integrator=cfg.integrator, max_depth=cfg.max_depth))
+                 settings=RenderSettings(integrator=cfg.integrator, max_depth=cfg.max_depth, gradients=cfg.gradients))
     if res.interrupted:
         raise KeyboardInterrupt
     return res.color
