@@ -15,14 +15,12 @@ def compiles_ray_query(query: str, device: torch.device | str) -> bool:
     """Whether ``compile: true`` compiles ray query ``query`` (one of :data:`RAY_QUERIES`:
     the sphere test, the dense triangle test of small scenes, the torch BVH's slab test,
     the surface evaluation at hits)
-    on ``device``. It does on GPUs. On CPUs it compiles only the dense test. On a 2-core
-    Xeon (2026-12-16, ``scripts/bench_ray_queries.py`` and ``scripts/bench_accel.py``),
-    inductor's code was slower than eager for the sphere test (4.7×, 147k rays, 2 spheres)
-    and for the BVH slab test (1.5×). The dense test ran in 0.54× the time of the culled
-    brute force it replaces. The surface evaluation alone ran 1.9× faster compiled
-    (224k cornell-spheres hits, 2 threads, 2026-12-18), but renders of cornell and
-    cornell-spheres (128², 16 spp, nee) were no faster beyond their ±20 % run-to-run
-    spread, and compiling it costs 1–4 s. Shading compiles everywhere."""
+    on ``device``. It does on GPUs. On CPUs it compiles only the dense test: there
+    inductor's code is slower than eager for the sphere test (4.7×) and the BVH slab test
+    (1.5×), while the dense test takes about half the time of the culled brute force it
+    replaces. A compiled surface evaluation is faster on its own (1.9×) but makes no
+    render measurably faster and costs 1–4 s to compile. Shading compiles everywhere.
+    (Measured alternatives table in docs/PERFORMANCE.md.)"""
     if query not in RAY_QUERIES:
         raise ValueError(f"unknown ray query {query!r}; known: {', '.join(RAY_QUERIES)}")
     return torch.device(device).type != "cpu" or query == "dense"

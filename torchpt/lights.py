@@ -379,8 +379,8 @@ class LightSampler:
         if C > 1:
             n, off = n.index_select(0, slot), off.index_select(0, slot)  # (N, P, 3), (N, P)
         # The signed distance to each plane and its facing bit, plane by plane: elementwise
-        # work that compile: true fuses (two matmuls here ran as cuBLAS calls and a slow
-        # reduction kernel on an H100; a sum over the P planes would be a reduction too).
+        # work that compile: true fuses (two matmuls here would be cuBLAS calls plus a slow
+        # reduction kernel on a GPU; a sum over the P planes would be a reduction too).
         code = torch.zeros_like(slot)
         for j in range(P):
             dist = p[:, 0] * n[:, j, 0] + p[:, 1] * n[:, j, 1] + p[:, 2] * n[:, j, 2] - off[:, j]  # (N,)

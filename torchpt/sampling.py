@@ -168,8 +168,7 @@ def stratify(u: torch.Tensor, seed: int, sample: torch.Tensor, pixel: torch.Tens
     # All pairs in one pass over (N, pairs) tensors: as many tensor ops as for one pair.
     xy = (pairs_fn or stratified_pixel_pairs)(sample, pixel, _seed_bits(seed, dev), salt_bits, u.dtype)
     # One index_copy of the contiguous (N, 2P) pairs into their columns: a stack of u's
-    # strided columns read them column by column (the 7-column stack of an NEE bounce
-    # took ~0.5 ms per 4M rows on an H100).
+    # strided columns would read them column by column, a pass per column.
     where = _on_device(f"pair-cols{pairs}", lambda: torch.tensor([c for p in pairs for c in p]), dev)
     return u.index_copy(1, where, xy.reshape(xy.shape[0], -1))
 

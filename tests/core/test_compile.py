@@ -111,7 +111,7 @@ def test_compiled_random_numbers_are_the_same_numbers():
 
 def test_compiled_sphere_test_gives_the_same_hits():
     # On GPUs compile: true runs the sphere tests compiled: elementwise, one sphere after
-    # another up to UNROLL_SPHERES (a nearest-of-S reduction over a symbolic S was a slow
+    # another up to UNROLL_SPHERES (a nearest-of-S reduction over a symbolic S is a slow
     # kernel), else with the object-space transform spelled out per component (fused)
     # instead of an einsum (a cuBLAS call per query). Hits, t and shadow answers agree.
     from torchpt.geometry import intersect

@@ -143,7 +143,7 @@ class TestTraversal:
     @pytest.mark.parametrize("variant", ["subset", "masked"])
     @pytest.mark.parametrize("watertight", [False, True])
     def test_per_node_traversals(self, bunny, soup_scene, variant, watertight):
-        """The per-node traversals (no longer the default) against brute force."""
+        """The per-node traversals (kept for comparison, not the default) against brute force."""
         for sc, (o, d) in ((bunny, random_rays(*scene_bounds(bunny), 800, seed=17)),
                            (soup_scene, camera_rays(*scene_bounds(soup_scene), 24))):
             ref = BruteForce(sc, watertight=watertight).closest_hit(o, d)

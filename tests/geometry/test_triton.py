@@ -1,8 +1,8 @@
 """Triton traversal against the torch BVH, on CPU through ``TRITON_INTERPRET=1``.
 
 The interpreter must be switched on before triton compiles anything, so the check runs
-in a fresh subprocess. Skipped when triton is absent; the CUDA check is
-``scripts/check_accel_cuda.py``.
+in a fresh subprocess. Skipped when triton is absent; on a GPU the accelerator check
+runs the same comparisons compiled.
 """
 
 import os

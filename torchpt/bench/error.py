@@ -247,7 +247,8 @@ def timed_render(scene: Scene, spp: int, seed: int, device: str | torch.device, 
 
 
 def get_atrous() -> Callable[..., torch.Tensor] | None:
-    """``torchpt.denoise.atrous`` if the denoiser is merged, else None."""
+    """``torchpt.denoise.atrous``, or None where ``torchpt.denoise`` does not import (the
+    error benchmark then skips the denoised variants and says why)."""
     try:
         import torchpt.denoise as den  # noqa: PLC0415
     except Exception:  # noqa: BLE001 - any import problem means "no denoiser"
@@ -455,8 +456,8 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
                 continue
             if cfg.warmup:  # first-call costs (allocator, BVH build paths, kernel caches) off the clock
                 # and at two sample counts: with compile: true, a value first seen as a
-                # constant is recompiled as dynamic when it changes (2.3 s in the 2-spp
-                # point of an H100 run, see time_spikes)
+                # constant is recompiled as dynamic when it changes, seconds that would
+                # land on the first timed point (see time_spikes)
                 timed_render(scene, 2, cfg.seed + 7919, device, settings)
                 warm, _ = timed_render(scene, 1, cfg.seed + 7919, device, settings)
                 if den is not None:  # the denoiser's kernels too (their compile spoiled the 1-spp point)
@@ -468,8 +469,8 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
         for spp in cfg.spp:
             runs = {v[0]: ([], [], None) for v in variants
                     if v[1].get("max_spp") is None or spp <= int(v[1]["max_spp"])}
-            # The variants take turns at each repeat, so a slow spell of the machine (seen
-            # as ~10 % swings of a 512-spp time on one H100 host) weighs on all of them.
+            # The variants take turns at each repeat, so a slow spell of the machine (a
+            # shared GPU host swings a long render's time by ~10 %) weighs on all of them.
             for _rep in range(max(1, int(cfg.repeats))):
                 for vname, _spec, settings, den in variants:
                     if vname not in runs or vname in skipped:
@@ -530,8 +531,8 @@ def time_spikes(times: list[float]) -> list[int]:
 
     More samples never cost less, so a point that took over SPIKE_FACTOR × the time of
     a point with more samples measured something else: a recompile, another process.
-    (An H100 run on 2026-12-22 had naive-compile take 2.3 s at 2 spp and 54 ms at 4: in
-    the least-squares fit that one point flattened the line to a constant 332 ms.)
+    (One recompile can make a 2-spp point take 40× the 4-spp one; left in the
+    least-squares fit, that point flattens the line to a constant.)
     """
     out, later_min = [], math.inf
     for i in range(len(times) - 1, -1, -1):

@@ -1,7 +1,7 @@
 """Meshes, ray sets and hit comparisons shared by the accelerator tests, checks and benchmarks.
 
-Kept in the package (not under ``tests/``) so ``scripts/check_accel_cuda.py`` and
-``scripts/bench_accel.py`` use exactly the rays and tolerances the tests use.
+Kept in the package (not under ``tests/``) so the CUDA check and the accelerator
+benchmark use exactly the rays and tolerances the tests use.
 """
 
 from __future__ import annotations

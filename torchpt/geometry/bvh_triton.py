@@ -300,10 +300,8 @@ class TritonTriangles:
 
 #: (rays per program, warps) of each kernel: "query" (closest and any hit), "shadow".
 #: One warp of 32 rays: a program loops until its last ray is done, so the fewer rays it
-#: holds, the less time its finished lanes idle. On an H100 (2026-12-22, cornell, the
-#: rays of one 4M-path nee batch, scripts/bench_triton_launch.py) 32 x 1 took 5.19 /
-#: 3.60 / 3.59 ms (closest / any hit / shadow kernel, summed over the bounces) against
-#: 5.83 / 3.84 / 3.87 ms at 128 x 4 and more at every larger shape.
+#: holds, the less time its finished lanes idle; 32 x 1 is the fastest shape for all
+#: three kernels on an H100 (launch-shape table in docs/accel.md).
 LAUNCH = {"query": (32, 1), "shadow": (32, 1)}
 
 

@@ -58,8 +58,8 @@ def _empty_hits(n: int, device, dtype) -> HitBatch:
 def _to_objects(A, v, spelled: bool):
     """A (S, 3, 3) applied to v (n, 3): (n, S, 3). ``spelled`` writes the products out
     per component, elementwise work that torch.compile fuses with the sphere test (an
-    einsum there stays a cuBLAS call per query: ~100 µs each for 4M rays on an H100);
-    eagerly the einsum's one matmul is faster."""
+    einsum there stays a separate cuBLAS call per query); eagerly the einsum's one matmul
+    is faster."""
     if not spelled:
         return torch.einsum("sij,nj->nsi", A, v)
     return matvec_spelled(A[None], v[:, None])
@@ -67,9 +67,8 @@ def _to_objects(A, v, spelled: bool):
 
 #: Up to this many spheres the compiled test is unrolled, one sphere after another.
 #: Over a symbolic sphere count (compile's dynamic shapes) the nearest-of-S step is a
-#: reduction kernel: for 4M rays and one sphere it took ~600 µs on an H100
-#: (2026-12-22 traces: 18 % of a cornell batch's kernel time), where the elementwise
-#: work is ~50 µs.
+#: reduction kernel that costs about ten times the elementwise work around it (for one
+#: sphere on a GPU, a sixth of a Cornell batch's kernel time).
 UNROLL_SPHERES = 16
 
 

@@ -15,9 +15,9 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def dot_spelled(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Dot product of 3-vectors (..., 3), written out per component. Compiled with
-    dynamic shapes, a ``sum(-1)`` over the 3 is a reduction over a symbolic length: in
-    the sphere test, inductor's GPU code for it took 586-646 µs for 4M rays on an H100,
-    against ~34 µs written out (2026-12-22)."""
+    dynamic shapes, a ``sum(-1)`` over the 3 is a reduction over a symbolic length, and
+    inductor's GPU code for that reduction in the sphere test is about 17x slower than
+    the products written out."""
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 

@@ -70,8 +70,8 @@ def transform_normals(m: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
 def matvec_spelled(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``M v`` for matrices M (..., 3, 3) and vectors v (..., 3), broadcast, written out
     per component. torch.compile fuses these products with the elementwise code around
-    them; an einsum or matmul of the same shapes stays a cuBLAS call (about 60-100 µs per
-    4M rows on an H100) that splits the fused kernel in two."""
+    them; an einsum or matmul of the same shapes stays a cuBLAS call that splits the
+    fused kernel in two and costs more than the whole elementwise pass."""
     return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
 
 
