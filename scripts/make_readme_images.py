@@ -3,6 +3,9 @@
 denoised low-spp render next to the noisy one.
 
     python scripts/make_readme_images.py [--device cuda]
+
+Run from a checkout with torchpt installed (``pip install -e .``); the images are
+written to the checkout's docs/images.
 """
 
 from __future__ import annotations
@@ -15,10 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from torchpt.io.images import read_image, write_image
 
-from torchpt.io.images import read_image, write_image  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def torchpt(*args: str) -> None:

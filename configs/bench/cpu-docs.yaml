@@ -1,5 +1,5 @@
 # The CPU ladder behind the plots in docs/ACCURACY.md (a few minutes on 2 cores).
-#   python scripts/bench_error.py --config configs/bench/cpu-docs.yaml
+#   torchpt bench --config configs/bench/cpu-docs.yaml
 name: cpu-docs
 device: cpu
 scenes: [cornell, cornell-spheres]

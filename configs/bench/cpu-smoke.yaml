@@ -1,7 +1,6 @@
 # CPU smoke run: well under a minute on 2 CPU cores (first run renders and caches the
 # references; later runs reuse them).
 #   torchpt bench --config configs/bench/cpu-smoke.yaml
-#   python scripts/bench_error.py --config configs/bench/cpu-smoke.yaml
 name: cpu-smoke
 device: cpu
 scenes: [cornell, cornell-spheres]

@@ -3,7 +3,7 @@
 # then the stress part at 256x256 / 256 spp. The `mitsuba:` section needs
 # `pip install torchpt[compare]`; it is skipped with a message where mitsuba is missing.
 #   torchpt bench --config configs/bench/gpu-full.yaml
-#   python scripts/bench_error.py --config configs/bench/gpu-full.yaml --scenes cornell --skip-stress
+#   torchpt bench --config configs/bench/gpu-full.yaml --scenes cornell --skip-stress
 name: gpu-full
 device: cuda
 scenes: [cornell, cornell-spheres]

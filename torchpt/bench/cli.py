@@ -1,4 +1,5 @@
-"""The ``torchpt bench`` subcommand and the entry points of ``scripts/bench_*.py``.
+"""The ``torchpt bench`` command: the time-against-error ladder of a config, and the
+``render``, ``trace``, ``stress`` and ``mitsuba`` subcommands.
 
 ``add_parser(subparsers)`` registers ``bench`` on the main CLI's subparsers;
 ``run(args)`` executes it (:data:`USAGE` is what ``--help`` shows).
@@ -8,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
-from torchpt.errors import TorchptError
+from torchpt.errors import ConfigError, TorchptError
 
 USAGE = """Time against error: render each scene of a bench config at a ladder of sample
 counts per variant (integrator, sampler, compile, denoise ...), measure relMSE, PSNR
@@ -22,7 +22,15 @@ matplotlib). A config's optional stress: and mitsuba: sections run the numerical
 stress figures and the Mitsuba 3 comparison after the ladder.
 
     torchpt bench --config configs/bench/cpu-smoke.yaml
-    torchpt bench --config configs/bench/gpu-full.yaml --out bench_out/gpu
+    torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \\
+        --variants naive-compile nee-compile --baseline naive-compile
+
+Subcommands (their options go after the subcommand's name):
+
+    torchpt bench render --device cuda --resolution 512 --spp 16   throughput and stages
+    torchpt bench trace --device cuda --paths 4194304 --compile    one batch, profiled
+    torchpt bench stress --resolution 32 --spp 16                  numerical stress
+    torchpt bench mitsuba --resolution 64 --spp 256                against Mitsuba 3
 """
 
 
@@ -33,11 +41,12 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    p.add_argument("--config", required=True, help="a configs/bench/*.yaml file")
+    p.add_argument("--config", help="a configs/bench/*.yaml file (the ladder; required without a subcommand)")
     p.add_argument("--out", help="output folder (default: the config's out, or bench_out/<name>)")
     p.add_argument("--device", help="override the config's device (cpu, cuda, auto)")
     p.add_argument("--scenes", nargs="+", help="run only these scenes (override the config's list)")
     p.add_argument("--variants", nargs="+", help="run only these variants (the baseline is always kept)")
+    p.add_argument("--baseline", help="the variant the read-offs compare against (override the config's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--skip-ladder", action="store_true", help="only run the stress / mitsuba sections")
     p.add_argument("--skip-stress", action="store_true")
@@ -48,24 +57,111 @@ def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``bench`` on an ``argparse`` subparsers object; returns its parser."""
-    p = subparsers.add_parser("bench", help="run time against error (spp ladder, reference, plots, summary)",
+    """Register ``bench`` (and its subcommands) on an ``argparse`` subparsers object;
+    returns its parser."""
+    p = subparsers.add_parser("bench", help="benchmarks: time against error (a config), render, trace, stress, mitsuba",
                               description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
     _fill_bench(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, bench_command=None)
+    sub = p.add_subparsers(dest="bench_command", metavar="SUBCOMMAND")
+    _add_render(sub)
+    _add_trace(sub)
+    _add_stress(sub)
+    _add_mitsuba(sub)
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run a benchmark config; returns the exit status."""
-    from torchpt.bench.error import load_bench_config, run_bench
+def _add_render(sub: Any) -> None:
+    from torchpt.bench.render import VARIANTS
 
-    log = (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))
-    cfg = load_bench_config(args.config)
+    p = sub.add_parser("render", help="render throughput and time per stage, sorting and compaction on/off",
+                       description="Render throughput and time per stage for each scene and variant (material "
+                                   "sorting and compaction on/off). Prints a table; writes OUT/bench_render.json.")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--resolution", type=int, default=128, help="square image side")
+    p.add_argument("--spp", type=int, default=4)
+    p.add_argument("--depth", type=int, default=8)
+    p.add_argument("--scenes", nargs="+", default=None, help="builtin names or scene files "
+                   "(default: cornell, cornell-spheres and ../shared's cornell_bunny.txt where present)")
+    p.add_argument("--variants", nargs="+", default=None, choices=list(VARIANTS))
+    p.add_argument("--integrator", default="nee")
+    p.add_argument("--repeats", type=int, default=2, help="timed renders per variant (median)")
+    p.add_argument("--compile", action="store_true", help="render with compile: true (the warm-up pays the compile)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--out", default="bench_out/render")
+
+
+def _add_trace(sub: Any) -> None:
+    p = sub.add_parser("trace", help="one batch under torch.profiler: host time, kernels, syncs",
+                       description="Where one batch's time goes: wall time, summed kernel time, launches, "
+                                   "synchronisations and the busiest operators of one traced batch. "
+                                   "Writes OUT/trace_<integrator>[_compile].json.")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--scene", default="cornell")
+    p.add_argument("--integrator", default="nee")
+    p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--paths", type=int, default=65536, help="paths in the batch (pixels x samples)")
+    p.add_argument("--depth", type=int, default=8)
+    p.add_argument("--compile", action="store_true")
+    p.add_argument("--stages", action="store_true", help="also time each stage of one more batch, synchronised")
+    p.add_argument("--top", type=int, default=25, help="operators listed")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--out", default="bench_out/trace")
+
+
+def _add_stress(sub: Any) -> None:
+    p = sub.add_parser("stress", help="numerical stress: scale invariance, float32 vs float64, NaN/Inf counts",
+                       description="Scale/translation invariance, float32 vs float64, NaN/Inf counts on grazing "
+                                   "and degenerate scenes, denoiser fp16/bf16 vs fp32.")
+    p.add_argument("--scene", default="cornell-spheres")
+    p.add_argument("--resolution", type=int, default=32)
+    p.add_argument("--spp", type=int, default=16)
+    p.add_argument("--depth", type=int, default=None)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--out", default="bench_out/stress")
+
+
+def _add_mitsuba(sub: Any) -> None:
+    p = sub.add_parser("mitsuba", help="converged images and speed against Mitsuba 3 (pip install torchpt[compare])",
+                       description="torchpt against Mitsuba 3 (scalar_rgb): converged-image agreement and speed, "
+                                   "same machine, same run. Writes OUT/compare_mitsuba.{json,md}, EXRs and PNGs.")
+    p.add_argument("--scenes", nargs="+", default=["cornell", "cornell-spheres"])
+    p.add_argument("--resolution", type=_resolution, default=(64, 64), metavar="WxH")
+    p.add_argument("--spp", type=int, default=256, help="total spp per renderer (split into chunks)")
+    p.add_argument("--chunks", type=int, default=8, help="independent renders per renderer (noise estimate)")
+    p.add_argument("--ref-spp", type=int, default=4096, help="spp of the Mitsuba reference for relMSE")
+    p.add_argument("--depth", type=int, default=None, help="max depth (default: the scene's)")
+    p.add_argument("--integrator", default="nee")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--mitsuba-threads", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None,
+                   help="CPU threads for both renderers (torch.set_num_threads and Mitsuba's pool)")
+    p.add_argument("--out", default="bench_out/mitsuba")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a benchmark config, or the subcommand ``args.bench_command``; returns the exit status.
+
+    Raises:
+        ConfigError: without a config or subcommand, or for a config's option given with a subcommand.
+    """
+    command = getattr(args, "bench_command", None)
     if getattr(args, "threads", None):
         import torch
 
         torch.set_num_threads(args.threads)
+    if command is not None:
+        if args.config:
+            raise ConfigError(f"bench {command}: --config belongs to the ladder, not to {command}")
+        return {"render": _run_render, "trace": _run_trace, "stress": _run_stress, "mitsuba": _run_mitsuba}[command](args)
+    if not args.config:
+        raise ConfigError("bench: give --config FILE (configs/bench/*.yaml) or a subcommand "
+                          "(render, trace, stress, mitsuba); see torchpt bench --help")
+    from torchpt.bench.error import load_bench_config, run_bench
+
+    log = (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))
+    cfg = load_bench_config(args.config)
     if args.out:
         cfg.out = args.out
     if args.device:
@@ -74,6 +170,11 @@ def run(args: argparse.Namespace) -> int:
         cfg.plots = False
     if getattr(args, "scenes", None):
         cfg.scenes = list(args.scenes)
+    if getattr(args, "baseline", None):
+        if args.baseline not in cfg.variants:
+            raise ConfigError(f"--baseline {args.baseline!r}: not a variant of {args.config}; "
+                              f"it has {', '.join(cfg.variants)}")
+        cfg.baseline = args.baseline
     if getattr(args, "variants", None):
         unknown = set(args.variants) - set(cfg.variants)
         if unknown:
@@ -115,69 +216,46 @@ def _auto() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = _fill_bench(argparse.ArgumentParser(prog="bench_error", description=USAGE,
-                                            formatter_class=argparse.RawDescriptionHelpFormatter))
-    args = p.parse_args(argv)
-    try:
-        return run(args)
-    except TorchptError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+def _run_render(args: argparse.Namespace) -> int:
+    from torchpt.bench.render import run_render_bench
 
-
-def main_compare(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="compare_mitsuba", description="torchpt vs Mitsuba 3 (scalar_rgb)")
-    p.add_argument("--scenes", nargs="+", default=["cornell", "cornell-spheres"])
-    p.add_argument("--resolution", type=_resolution, default=(64, 64), metavar="WxH")
-    p.add_argument("--spp", type=int, default=256, help="total spp per renderer (split into chunks)")
-    p.add_argument("--chunks", type=int, default=8, help="independent renders per renderer (noise estimate)")
-    p.add_argument("--ref-spp", type=int, default=4096, help="spp of the Mitsuba reference for relMSE")
-    p.add_argument("--depth", type=int, default=None, help="max depth (default: the scene's)")
-    p.add_argument("--integrator", default="nee")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--mitsuba-threads", type=int, default=None)
-    p.add_argument("--threads", type=int, default=None,
-                   help="CPU threads for both renderers (torch.set_num_threads and Mitsuba's pool)")
-    p.add_argument("--out", default="bench_out/mitsuba")
-    args = p.parse_args(argv)
-    try:
-        import mitsuba  # noqa: F401
-    except ImportError:
-        print("error: mitsuba is not installed: pip install 'torchpt[compare]'", file=sys.stderr)
-        return 2
-    from torchpt.bench.compare import run_compare
-
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
-        args.mitsuba_threads = args.mitsuba_threads or args.threads
-    res = run_compare(args.scenes, args.resolution, args.spp, args.chunks, args.ref_spp, Path(args.out),
-                      device=args.device, max_depth=args.depth, integrator=args.integrator,
-                      mitsuba_threads=args.mitsuba_threads)
-    print(res["markdown"])
+    res = run_render_bench(args.scenes, args.device, args.resolution, args.spp, args.depth, args.variants,
+                           args.integrator, args.repeats, args.compile, Path(args.out),
+                           log=lambda s: print(s, flush=True))
+    print("\n" + res["markdown"])
+    m = res["meta"]
+    print(f"\nwrote {Path(args.out) / 'bench_render.json'}  ({m.get('gpu', m['cpu'])}, {m['date']})")
     return 0
 
 
-def main_stress(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="bench_stress", description="numerical stress figures")
-    p.add_argument("--scene", default="cornell-spheres")
-    p.add_argument("--resolution", type=int, default=32)
-    p.add_argument("--spp", type=int, default=16)
-    p.add_argument("--depth", type=int, default=None)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--out", default="bench_out/stress")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    args = p.parse_args(argv)
-    if args.threads:
-        import torch
+def _run_trace(args: argparse.Namespace) -> int:
+    from torchpt.bench.trace import run_trace
 
-        torch.set_num_threads(args.threads)
+    run_trace(args.scene, args.device, args.integrator, args.resolution, args.paths, args.depth, args.compile,
+              args.stages, args.top, Path(args.out), log=lambda s: print(s, flush=True))
+    return 0
+
+
+def _run_stress(args: argparse.Namespace) -> int:
     from torchpt.bench.stress import run_stress
 
     res = run_stress(scene=args.scene, resolution=args.resolution, spp=args.spp, max_depth=args.depth,
                      device=args.device, out_dir=Path(args.out))
     print(res["markdown"])
     print(json.dumps({k: v for k, v in res.items() if k != "markdown"}, indent=1, default=str)[:4000])
+    return 0
+
+
+def _run_mitsuba(args: argparse.Namespace) -> int:
+    try:
+        import mitsuba  # noqa: F401
+    except ImportError:
+        raise ConfigError("torchpt bench mitsuba: mitsuba is not installed: pip install 'torchpt[compare]'") from None
+    from torchpt.bench.compare import run_compare
+
+    threads = args.mitsuba_threads or args.threads
+    res = run_compare(args.scenes, args.resolution, args.spp, args.chunks, args.ref_spp, Path(args.out),
+                      device=args.device, max_depth=args.depth, integrator=args.integrator,
+                      mitsuba_threads=threads)
+    print(res["markdown"])
     return 0
