@@ -19,9 +19,10 @@
 #   all      tests, checks, bench
 #
 # Logs go to $OUT (default gpu_out), one file per step; a table of the steps' exit status
-# and seconds is printed at the end. DEADLINE=S (seconds from the start) skips steps that
-# would not finish in time and shortens the last one. The steps run in the checkout that
-# holds this script, with it first on PYTHONPATH (../shared is beside the checkout).
+# and seconds is printed at the end, and the script exits 1 if a step failed. DEADLINE=S
+# (seconds from the start) skips steps that would not finish in time and shortens the
+# last one. The steps run in the checkout that holds this script, with it first on
+# PYTHONPATH (../shared is beside the checkout).
 set -u
 if [ $# = 0 ]; then sed -n '2,/^set -u/p' "$0" | grep '^#' | sed 's/^# \{0,1\}//'; exit 2; fi
 for s in "$@"; do
@@ -52,11 +53,11 @@ step() {
   [ $rc = 124 ] && rc="124 (timeout ${limit} s)"
   SUMMARY+=("$name|$rc|$((SECONDS - t0))")
 }
-show() { tail -n "${2:-6}" "$OUT/$1.txt"; }
+show() { tail -n "${2:-6}" "$OUT/$1.txt" 2>/dev/null; }
 PYTEST=(python -m pytest -q -m cuda -p no:cacheprovider)  # -m cuda overrides the default "not cuda"
 
 suite_tests() { step pytest-cuda 420 "${PYTEST[@]}" tests; show pytest-cuda 4; }
-check_accel() { step check-accel 240 python scripts/check_accel_cuda.py; grep -E "PASS|FAIL|Mrays" "$OUT/check-accel.txt" | tail -20; }
+check_accel() { step check-accel 240 python scripts/check_accel_cuda.py; grep -E "PASS|FAIL|Mrays" "$OUT/check-accel.txt" 2>/dev/null | tail -20; }
 check_denoise() { step check-denoise 300 python scripts/check_denoise_cuda.py; show check-denoise 20; }
 suite_accel() { step pytest-cuda-geometry 240 "${PYTEST[@]}" tests/geometry; show pytest-cuda-geometry 3; check_accel; }
 suite_denoise() { step pytest-cuda-denoise 240 "${PYTEST[@]}" tests/denoise; show pytest-cuda-denoise 3; check_denoise; }
@@ -64,26 +65,26 @@ suite_checks() { check_accel; check_denoise; }
 suite_render() {
   step bench-render 200 python -m torchpt bench render --device cuda --resolution 512 --spp 16 --repeats 2 \
     --scenes cornell cornell-spheres --out "$OUT/render"
-  grep "^|" "$OUT/bench-render.txt"
+  grep "^|" "$OUT/bench-render.txt" 2>/dev/null
   for s in cornell cornell_dragon; do
     [ -f "../shared/scenes/$s.txt" ] || continue
     for rep in 1 2; do
       step "e2e-$s-$rep" 120 python -m torchpt render "../shared/scenes/$s.txt" --spp 64 --resolution 512x512 \
         --device cuda --out "$OUT/e2e" --no-progress --no-aovs
-      echo "$s run $rep: $(tail -1 "$OUT/e2e-$s-$rep.txt")"
+      echo "$s run $rep: $(tail -1 "$OUT/e2e-$s-$rep.txt" 2>/dev/null)"
     done
   done
 }
 suite_nee() {
   step bench-nee 420 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
     --variants naive-compile nee-compile --baseline naive-compile --no-plots --out "$OUT/nee"
-  grep -v "spp " "$OUT/bench-nee.txt" | tail -8
+  grep -v "spp " "$OUT/bench-nee.txt" 2>/dev/null | tail -8
 }
 suite_trace() {
   for integ in nee naive; do
     step "trace-$integ" 150 python -m torchpt bench trace --device cuda --scene cornell --integrator $integ \
       --paths 4194304 --compile --stages --out "$OUT/trace"
-    grep -E "^(cornell|wall|device|stages)" "$OUT/trace-$integ.txt"
+    grep -E "^(cornell|wall|device|stages)" "$OUT/trace-$integ.txt" 2>/dev/null
   done
 }
 suite_bench() { suite_render; suite_nee; suite_trace; }
@@ -94,4 +95,9 @@ for s in "$@"; do "suite_$s"; done
 echo
 echo "| step | exit status | seconds |"
 echo "|---|---|---:|"
-for row in "${SUMMARY[@]}"; do IFS='|' read -r n rc t <<< "$row"; echo "| $n | $rc | $t |"; done
+failed=0
+for row in "${SUMMARY[@]}"; do
+  IFS='|' read -r n rc t <<< "$row"; echo "| $n | $rc | $t |"
+  case $rc in 0|skipped) ;; *) failed=1 ;; esac
+done
+exit $failed
