@@ -1,1 +1,2 @@
-"""Benchmarks: run time against error, Mitsuba comparison, numerical stress."""
+"""Benchmarks: run time against error, render throughput per stage, one profiled batch, the
+Mitsuba comparison, numerical stress."""
