@@ -18,7 +18,7 @@ target:
 fit:
   materials:
     m2: {roughness: 0.15}
-    d3: {roughness: 0.3}
+    d3: {roughness: 0.4}
   textures: null
   steps: 40
   spp: 8
