@@ -208,3 +208,15 @@ def test_loss_of_denoised_render_reaches_scene_and_phis(scene):
         out[mode] = {"scene": leaves["materials.base_color"].grad, "phi_color": model.log_phi_color.grad,
                      "phi_normal": model.log_phi_normal.grad, "phi_position": model.log_phi_position.grad}
     _assert_same(out["autograd"], out["replay"])
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_replay_matches_autograd_on_cuda():
+    """float32 on the GPU: the same paths; the gradients differ by the order of the
+    atomic additions that gather them (float rounding)."""
+    scene = every_material_scene(width=32, height=24).to("cuda", torch.float32)
+    ra, ga = _gradients(scene, "autograd", spp=8)
+    rr, gr = _gradients(scene, "replay", spp=8)
+    assert torch.allclose(ra.color.detach(), rr.color.detach(), rtol=1e-5, atol=1e-6)
+    _assert_same(ga, gr, rtol=1e-4)
