@@ -100,7 +100,8 @@ def _mitsuba_step(ms, params, keys, spp: int, seed: int) -> float:
         dr.enable_grad(params[k])
     params.update()
     img = mi.render(ms, params, spp=spp, seed=seed)
-    loss = dr.mean(dr.square(img), axis=None)
+    flat = img.array  # the tensor's flat storage, in every drjit version
+    loss = dr.sum(flat * flat) / dr.width(flat)
     dr.backward(loss)
     grads = [dr.grad(params[k]) for k in keys]
     dr.eval(*grads)
@@ -119,7 +120,7 @@ def run_point(mode: str, spp: int, resolution: int, device: str) -> dict:
     cuda = device.startswith("cuda")
     if mode == "mitsuba":
         ms, params, keys = _mitsuba_scene(scene, spp, device)
-        _mitsuba_step(ms, params, keys, 1, 12345)
+        _mitsuba_step(ms, params, keys, spp, 12345)  # the same spp: its kernels are compiled for it
         seconds = _mitsuba_step(ms, params, keys, spp, 7)
         return {"seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                 "params": len(keys)}
