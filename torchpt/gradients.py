@@ -29,9 +29,10 @@ from typing import Any, Callable
 import torch
 
 # Bytes of autograd graph per path in flight in a replayed batch, on top of the
-# BYTES_PER_PATH working set of a batch without gradients: the replay's batches are that
-# much smaller, so that one batch's graph stays within the memory budget. Measured with
-# scripts/bench_gradients.py (every material and texture parameter requiring grad).
+# BYTES_PER_PATH working set of a batch without gradients, so that one batch's graph
+# stays within the memory budget. Conservative: scripts/bench_gradients.py measured
+# about 800 bytes a path with the Cornell box's base colours requiring grad (CPU);
+# parameters that reach more of a path (vertices, textures, roughness) record more.
 GRAPH_BYTES_PER_PATH = 3072
 
 
