@@ -1,4 +1,4 @@
-"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``train-denoiser``, ``fit-materials``, ``scenes``.
+"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``train-denoiser``, ``fit-materials``, ``view``, ``scenes``.
 
 Errors a user can cause (bad scene, bad option, missing file) print one line and
 exit with status 2; they never show a traceback.
@@ -251,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     from torchpt.training.cli import add_parsers as add_training_parsers
 
     add_training_parsers(sub)
+    from torchpt.view.cli import add_parser as add_view_parser
+
+    add_view_parser(sub)
     sub.add_parser("scenes", help="list the built-in scenes")
     parser.commands = tuple(sub.choices)  # for main(): a first word that is no command means render
     return parser
@@ -348,6 +351,10 @@ def _run(parser, args) -> int:
             from torchpt.training.cli import run_train_denoiser
 
             return run_train_denoiser(args)
+        if args.command == "view":
+            from torchpt.view.cli import run as run_view
+
+            return run_view(args)
         if args.command == "fit-materials":
             from torchpt.training.cli import run_fit_materials
 
