@@ -390,8 +390,10 @@ class ViewerPage:
         target = stats["spp_target"] or "∞"
         state = ("stopped" if stats["error"] else "paused" if stats["paused"] else "done" if stats["done"]
                  else "rendering")
-        self.status.content = (f"**spp {stats['spp']}** / {target} · {stats['samples_per_second'] / 1e6:.3f} "
-                               f"Msamples/s · {stats['seconds']:.1f} s · {stats['fps']:.0f} fps · "
+        rate = stats["samples_per_second"]
+        rate = f"{rate / 1e6:.2f} M" if rate >= 1e6 else f"{rate / 1e3:.1f} k"
+        self.status.content = (f"**spp {stats['spp']}** / {target} · {rate}samples/s · {stats['seconds']:.1f} s · "
+                               f"{stats['fps']:.0f} fps · "
                                f"{stats['width']}×{stats['height']} · {stats['integrator']} · {state}")
         self.frame_info.content = (f"<small>view {frame.view} · mean {frame.mean:.6f} · non-finite "
                                    f"{frame.nonfinite} · frame {stats['frames']} · dropped {stats['dropped']}"
