@@ -201,3 +201,18 @@ def test_display_settings_check_their_values():
         DisplaySettings(tonemap="filmic")
     with pytest.raises(ConfigError, match="exposure"):
         DisplaySettings(exposure=float("nan"))
+
+
+@pytest.mark.cuda
+def test_accumulation_on_cuda_is_torchpt_render_and_frames_are_finite():
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    acc = Accumulator(scene(64, 48), device="cuda")
+    acc.batch_spp = 3
+    accumulate(acc, 5)
+    got = acc.snapshot()
+    ref = torchpt.render(scene(64, 48), spp=5, device="cuda")
+    torch.testing.assert_close(got.color, ref.color, rtol=1e-4, atol=1e-5)
+    for view in VIEWS:
+        frame = Compositor().draw(got, acc.generation, DisplaySettings(view=view), DenoiseSettings())
+        assert frame.image.shape == (48, 64, 3) and frame.nonfinite == 0

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 import time
 from typing import Callable
 
@@ -78,10 +77,11 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
 
 
 def machine(device) -> str:
-    dev = torch.device(device) if device is not None else torch.device("cpu")
-    if dev.type == "cuda":
-        return torch.cuda.get_device_name(dev)
-    return f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} threads"
+    """The device in words: the GPU's name, or the CPU's model and torch's thread count."""
+    from torchpt.bench.error import machine_info
+
+    info = machine_info(device if device is not None else "cpu")
+    return info.get("gpu") or f"{info['cpu']} ({info['torch_threads']} torch threads, {info['cpu_count']} cores)"
 
 
 def format_table(rows: list[dict], device) -> str:
@@ -97,5 +97,7 @@ def format_table(rows: list[dict], device) -> str:
 def write_json(path, rows: list[dict], device) -> None:
     from torchpt.io.atomic import write_text_atomic
 
-    doc = {"date": time.strftime("%Y-%m-%d", time.gmtime()), "machine": machine(device), "rows": rows}
+    from torchpt.bench.error import machine_info
+
+    doc = {"machine": machine_info(device if device is not None else "cpu"), "rows": rows}
     write_text_atomic(path, json.dumps(doc, indent=2) + "\n")

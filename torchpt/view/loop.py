@@ -203,7 +203,8 @@ class ViewerLoop:
         last_drawn: tuple[RenderResult, int] | None = None
         last_time = 0.0
         while not self._stop.is_set():
-            self._wake_present.wait(0.25)
+            if not self._wake_present.wait(0.25):
+                continue  # nothing new to draw
             if self._stop.is_set():
                 break
             self._wake_present.clear()
