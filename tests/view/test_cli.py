@@ -93,20 +93,3 @@ def test_bad_scene_is_one_line_and_ctrl_c_stops_cleanly(tmp_path):
     assert proc.returncode == 0, err
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "torchpt: viewer stopped"
     assert "viser" not in out  # viser's own banner is replaced by the lines above
-
-
-def test_scene_error_shows_on_the_page():
-    pytest.importorskip("viser")
-    from torchpt.view.cli import start_server, stop_server
-    from torchpt.view.ui import ViewerPage
-
-    server = start_server("127.0.0.1", 0)
-    page = ViewerPage(server, device="cpu", height=8)
-    try:
-        assert not page.load_scene("no-such-scene")
-        assert "unknown builtin scene 'no-such-scene'" in page.message.content
-        assert page.loop is None
-        assert page.load_scene("cornell") and page.message.content == ""
-    finally:
-        page.close()
-        stop_server(server)

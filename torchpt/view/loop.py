@@ -172,6 +172,8 @@ class ViewerLoop:
                 change(self.acc)
             except TorchptError as e:  # a bad value from the page: say so, keep rendering
                 self.on_error(one_line(e))
+            else:
+                self.error = None  # e.g. a smaller image after running out of memory: try again
 
     def _render_loop(self) -> None:
         acc = self.acc

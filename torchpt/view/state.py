@@ -92,7 +92,7 @@ class Accumulator:
         self.pose = CameraPose(cam.eye, cam.lookat, cam.up, float(cam.fov_y))
         self.batch_spp = 1
         self.generation = 0  # counts resets: a snapshot of an older generation is stale
-        self.scene_height = cam.height  # the scene's own, which the viewer starts from
+        self.scene_size = (cam.width, cam.height)  # the scene's own, which the viewer starts from
         w, h = resolution or (cam.width, cam.height)
         self._tracer: PathTracer | None = None
         self._set_size(int(w), int(h))

@@ -72,6 +72,7 @@ class ViewerPage:
         self.aspect: float | None = None
         self._syncing = False
         self._lock = threading.Lock()
+        self._watched: set[int] = set()  # clients whose camera steers the render
         self._build(spp_target, out_dir)
 
     # ---- the panel ----------------------------------------------------------------------------
@@ -138,9 +139,9 @@ class ViewerPage:
         for name, handle in (("color_decay", self.decay), ("demodulate_albedo", self.demodulate),
                              ("use_variance", self.variance)):
             handle.on_update(lambda _, n=name: self._denoise_changed(n))
-        self.load_learned.on_click(lambda _: self._load_learned())
-        self.save_settings.on_click(lambda _: self._save_settings())
-        self.save_image.on_click(lambda _: self._save_image())
+        self.load_learned.on_click(lambda _: self.load_learned_settings())
+        self.save_settings.on_click(lambda _: self.save_settings_file())
+        self.save_image.on_click(lambda _: self.save_image_files())
         self.load_button.on_click(lambda _: self.load_scene(self.scene_path.value))
         self.material.on_update(lambda _: self._show_material())
         self.base_color.on_update(lambda _: self._material_changed(base_color=True))
@@ -215,7 +216,9 @@ class ViewerPage:
             client.camera.position = pose.eye
             client.camera.look_at = pose.lookat
             client.camera.fov = math.radians(pose.fov_y)
-        client.camera.on_update(self._camera_moved)
+        if client.client_id not in self._watched:
+            self._watched.add(client.client_id)
+            client.camera.on_update(self._camera_moved)
 
     def _camera_moved(self, camera) -> None:
         if self.loop is None:
@@ -228,12 +231,14 @@ class ViewerPage:
 
     def _resize(self, start: bool = True) -> None:
         """Render height: the control's (0: the ``--height`` option, else the scene's);
-        the width follows the window's aspect once a browser has reported it."""
+        the width follows the window's aspect once a browser has reported it (the
+        scene's until then)."""
         acc = self.acc
-        if acc is None or not self.aspect:
+        if acc is None:
             return
-        h = int(self.height_input.value) or self.height or acc.scene_height
-        w = max(1, round(h * self.aspect))
+        sw, sh = acc.scene_size
+        h = int(self.height_input.value) or self.height or sh
+        w = max(1, round(h * (self.aspect or sw / sh)))
         if start and self.loop is not None:
             self.loop.set_resolution(w, h)
             return
@@ -342,7 +347,8 @@ class ViewerPage:
         finally:
             self._syncing = False
 
-    def _load_learned(self) -> None:
+    def load_learned_settings(self) -> None:
+        """Load learned φ's: the denoise.yaml named in its text field."""
         from torchpt.view.denoise_yaml import load_denoise_yaml
 
         try:
@@ -354,7 +360,8 @@ class ViewerPage:
         self._sync_denoise_controls()
         self.note(f"loaded the denoiser settings of {self.learned_path.value.strip()}")
 
-    def _save_settings(self) -> None:
+    def save_settings_file(self) -> None:
+        """Save these settings: a denoise.yaml at the path in its text field."""
         from torchpt.view.denoise_yaml import save_denoise_yaml
 
         try:
@@ -364,13 +371,14 @@ class ViewerPage:
             return
         self.note(f"wrote {path} (torchpt render --config {path} renders with these settings)")
 
-    def _save_image(self) -> None:
+    def save_image_files(self) -> list[Path]:
+        """Save EXR/PNG: the current samples as ``torchpt render`` writes them; returns the paths."""
         from torchpt.api import denoise_result, save
 
         latest = self.loop.latest if self.loop is not None else None
         if latest is None:
             self.error("nothing to save yet: no batch has finished")
-            return
+            return []
         result, display = latest[0], self.loop.display
         try:
             out, name = self.out_dir.value.strip() or "out", self.out_name.value.strip() or "render"
@@ -380,8 +388,9 @@ class ViewerPage:
                                           exposure=display.exposure)
         except TorchptError as e:
             self.error(one_line(e))
-            return
+            return []
         self.note(f"wrote {len(written)} files at {result.spp} spp: {', '.join(str(p) for p in written[:2])}, …")
+        return written
 
     # ---- frames -------------------------------------------------------------------------------
     def _show(self, frame: Frame, stats: dict) -> None:
