@@ -65,7 +65,7 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
         view = "denoised" if case == "denoised" else "beauty"
         loop = ViewerLoop(acc, sink, display=DisplaySettings(view=view), max_fps=max_fps)
         loop.start()
-        loop.wait_for(lambda s: len(times) >= frames + WARMUP_FRAMES, timeout)
+        loop.wait_for(lambda s: len(times) >= frames + WARMUP_FRAMES + 1, timeout)
         loop.stop()
         n = len(times) - WARMUP_FRAMES - 1
         seconds = times[-1] - times[WARMUP_FRAMES] if n > 0 else float("nan")

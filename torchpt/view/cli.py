@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import os
 import socket
 import sys
 import time
@@ -181,12 +182,20 @@ def _benchmark(args, device) -> int:
     from torchpt.view.bench import benchmark, format_table, write_json
 
     scene = load_scene(args.scene or "cornell")
-    send, server = None, None
+    send, server, folder, how = None, None, None, "viser image message (JPEG)"
     try:
         server = start_server("127.0.0.1", 0)
     except TorchptError:
-        print("torchpt: note: viser is not installed; frames are drawn but not JPEG-encoded nor sent",
-              file=sys.stderr)
+        import tempfile
+
+        from torchpt.io.images import write_image
+
+        # Without viser the encode is measured through OpenImageIO: a JPEG file in memory-backed /dev/shm.
+        folder = tempfile.mkdtemp(prefix="torchpt-view-bench.", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+        how = "viser not installed: JPEG written by OpenImageIO instead"
+
+        def send(frame):
+            write_image(os.path.join(folder, "frame.jpg"), frame.image.astype("float32") / 255.0)
     if server is not None:
         def send(frame):
             server.scene.set_background_image(frame.image, format="jpeg", jpeg_quality=92)
@@ -196,7 +205,12 @@ def _benchmark(args, device) -> int:
     finally:
         if server is not None:
             stop_server(server)
+        if folder is not None:
+            import shutil
+
+            shutil.rmtree(folder, ignore_errors=True)
     print(format_table(rows, device))
+    print(f"each frame to: {how}")
     if args.benchmark_json:
         write_json(args.benchmark_json, rows, device)
     return 0
