@@ -46,6 +46,7 @@ def test_accumulation_is_torchpt_render():
         torch.testing.assert_close(got.aovs[name], ref.aovs[name], rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # 16k-pixel batches: seconds on a CPU
 def test_tiled_pass_when_one_sample_is_over_the_budget():
     settings = RenderSettings(memory_budget_mb=1)  # 1024 paths: tiles of MIN_TILE_PIXELS
     acc = Accumulator(scene(130, 128), settings, device="cpu")
