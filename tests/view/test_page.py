@@ -81,3 +81,18 @@ def test_a_bad_learned_file_is_shown(page, tmp_path):
     page.learned_path.value = str(bad)
     page.load_learned_settings()
     assert str(bad) in page.message.content and "per-level" in page.message.content
+
+
+def test_material_pickers_edit_the_scene_and_restart(page):
+    assert page.load_scene("cornell")
+    loop = page.loop
+    assert loop.wait_for(lambda s: s["spp"] >= 1, 60)
+    gen = loop.acc.generation
+    page.material.value = "0: light"
+    assert page.emission_strength.value == 5.0 and page.emission_color.value == (255, 255, 255)
+    page.emission_strength.value = 10.0
+    assert loop.wait_for(lambda s: loop.acc.generation > gen, 60)
+    assert loop.acc.materials.emission[0].tolist() == [10.0, 10.0, 10.0]
+    page.material.value = "2: red"
+    page.base_color.value = (0, 0, 255)
+    assert loop.wait_for(lambda s: loop.acc.materials.base_color[2].tolist() == [0.0, 0.0, 1.0], 60)

@@ -127,7 +127,7 @@ class ViewerPage:
     def _wire(self) -> None:
         self.pause.on_click(lambda _: self._toggle_pause())
         self.restart.on_click(lambda _: self.loop and self.loop.restart())
-        self.spp_target.on_update(lambda _: self.loop and self.loop.set_spp_target(int(self.spp_target.value)))
+        self.spp_target.on_update(lambda _: self.loop and self.loop.set_spp_target(int(self.spp_target.value or 0)))
         self.integrator.on_update(lambda _: self.loop and self.loop.set_integrator(self.integrator.value))
         self.height_input.on_update(lambda _: self._resize())
         for handle, key in ((self.exposure, "exposure"), (self.tonemap, "tonemap"), (self.view, "view"),
@@ -166,6 +166,7 @@ class ViewerPage:
         from torchpt.io.loaders import load_scene
 
         text = str(scene_arg or "cornell").strip() or "cornell"
+        self.message.content = f"loading {text} …"
         try:
             scene = load_scene(text)
             acc = Accumulator(scene, self.settings, self.device)
@@ -183,12 +184,14 @@ class ViewerPage:
             self._set_initial_camera(acc.pose)
             self._resize(start=False)
             self.loop = ViewerLoop(acc, self._show, display=self._display_settings(), denoise=self.ds,
-                                   spp_target=int(self.spp_target.value) or None, max_fps=self.max_fps,
+                                   spp_target=int(self.spp_target.value or 0) or None, max_fps=self.max_fps,
                                    on_error=self.error).start()
         self.message.content = ""
         self._syncing = True
         try:
-            names = tuple(f"{i}: {n}" for i, n in enumerate(acc.materials.names)) or ("-",)
+            mat = acc.materials
+            names = tuple(f"{i}: {mat.names[i] if i < len(mat.names) else f'material {i}'}"
+                          for i in range(len(mat))) or ("-",)
             self.material.options = names
             self.material.value = names[0]
         finally:
@@ -237,7 +240,7 @@ class ViewerPage:
         if acc is None:
             return
         sw, sh = acc.scene_size
-        h = int(self.height_input.value) or self.height or sh
+        h = int(self.height_input.value or 0) or self.height or sh
         w = max(1, round(h * (self.aspect or sw / sh)))
         if start and self.loop is not None:
             self.loop.set_resolution(w, h)
