@@ -217,3 +217,10 @@ def test_accumulation_on_cuda_is_torchpt_render_and_frames_are_finite():
     for view in VIEWS:
         frame = Compositor().draw(got, acc.generation, DisplaySettings(view=view), DenoiseSettings())
         assert frame.image.shape == (48, 64, 3) and frame.nonfinite == 0
+    light = acc.materials.names.index("light")
+    acc.set_material(light, emission=tuple(2 * float(v) for v in acc.materials.emission[light]))
+    accumulate(acc, 5)
+    torch.testing.assert_close(acc.snapshot().color, 2 * got.color, rtol=1e-4, atol=1e-5)
+    assert acc.set_camera(CameraPose((2.0, 6.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), 60.0)) and acc.spp == 0
+    accumulate(acc, 1)
+    assert torch.isfinite(acc.snapshot().color).all()

@@ -172,7 +172,8 @@ class Accumulator:
         for key, value in (("base_color", base_color), ("emission", emission)):
             if value is not None:
                 col = getattr(mat, key).detach().clone()
-                col[int(index)] = torch.tensor(_finite3(value, f"material {index} {key}"), dtype=col.dtype)
+                col[int(index)] = torch.tensor(_finite3(value, f"material {index} {key}"), dtype=col.dtype,
+                                               device=col.device)
                 changes[key] = col
         if not changes:
             return
