@@ -30,7 +30,7 @@ from torchpt.geometry.accel_testing import camera_rays, random_rays  # noqa: E40
 from torchpt.geometry.intersect import make_intersector  # noqa: E402
 from torchpt.geometry.transforms import trs  # noqa: E402
 from torchpt.io.atomic import write_text_atomic  # noqa: E402
-from torchpt.scene import SceneBuilder  # noqa: E402
+from torchpt.scene_builder import SceneBuilder  # noqa: E402
 
 
 def grid_scene(vertices, faces, copies: int, instancing: bool, device, dtype=torch.float32):

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from torchpt.geometry.transforms import trs
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 
 def cornell(width=32, height=32, depth=8, sphere="mirror", glass=False):

@@ -355,7 +355,8 @@ def test_builder_arguments_render_finite_or_raise_a_value_error(case):
     examples are what once got through: a NaN G-buffer normal of a huge triangle, a
     triangle that vanished from a float32 scene 2e13 wide, a LinAlgError from a matrix's
     last row."""
-    from torchpt.scene import Camera, SceneBuilder
+    from torchpt.camera import Camera
+    from torchpt.scene_builder import SceneBuilder
 
     what, kw = case
     b = SceneBuilder()

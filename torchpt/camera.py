@@ -1,4 +1,4 @@
-"""Camera ray generation: pinhole and thin lens, with stochastic anti-aliasing.
+"""The camera (pinhole or thin lens) and its ray generation, with stochastic anti-aliasing.
 
 Row 0 of the image is the top (towards ``up``), column 0 the left as seen from the
 camera; camera right = normalise(cross(view, up)).
@@ -7,11 +7,94 @@ camera; camera right = normalise(cross(view, up)).
 from __future__ import annotations
 
 import math
+import numbers
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 
 from torchpt.sampling import SampleStream, concentric_disk
-from torchpt.scene import Camera
+
+
+def _vec3(value: Any, name: str) -> tuple[float, float, float]:
+    """``value`` as 3 finite floats, or a ValueError naming the camera argument ``name``."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        out = tuple(float(x) for x in value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"camera {name} must be 3 finite numbers, got {value!r}") from None
+    if len(out) != 3 or not all(math.isfinite(x) for x in out):
+        raise ValueError(f"camera {name} must be 3 finite numbers, got {value!r}")
+    return out
+
+
+def _scalar(value: Any, name: str) -> float:
+    """``value`` as one finite float, or a ValueError naming the camera argument ``name``."""
+    try:
+        if isinstance(value, (str, bytes, bool)):
+            raise TypeError
+        out = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"camera {name} must be a finite number, got {value!r}") from None
+    if not math.isfinite(out):
+        raise ValueError(f"camera {name} must be a finite number, got {value!r}")
+    return out
+
+
+@dataclass
+class Camera:
+    """Pinhole or thin-lens camera.
+
+    ``fov_y`` is the full vertical field of view in degrees (the ``.txt`` loader
+    converts its FOVY quirk: ``fov_y = 2 * FOVY``). ``aperture`` is the lens radius
+    (0 = pinhole). ``focal_distance`` is measured along the view direction; ``None``
+    means the distance from ``eye`` to ``lookat``.
+    """
+
+    eye: tuple[float, float, float] = (0.0, 5.0, 10.5)
+    lookat: tuple[float, float, float] = (0.0, 5.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    fov_y: float = 90.0
+    width: int = 256
+    height: int = 256
+    aperture: float = 0.0
+    focal_distance: float | None = None
+
+    def __post_init__(self) -> None:
+        self.eye = _vec3(self.eye, "eye")
+        self.lookat = _vec3(self.lookat, "lookat")
+        self.up = _vec3(self.up, "up")
+        view = [l - e for l, e in zip(self.lookat, self.eye)]
+        if math.sqrt(sum(v * v for v in view)) == 0.0:
+            raise ValueError("camera eye and lookat coincide")
+        cross = [view[1] * self.up[2] - view[2] * self.up[1],
+                 view[2] * self.up[0] - view[0] * self.up[2],
+                 view[0] * self.up[1] - view[1] * self.up[0]]
+        if math.sqrt(sum(c * c for c in cross)) < 1e-12:
+            raise ValueError("camera up is parallel to the view direction (or zero)")
+        self.fov_y = _scalar(self.fov_y, "fov_y")
+        if not 0.0 < self.fov_y < 180.0:
+            raise ValueError(f"vertical field of view must lie in (0, 180) degrees, got {self.fov_y}")
+        for key in ("width", "height"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not value >= 1:
+                raise ValueError(f"camera {key} must be a positive int, got {value!r}")
+            setattr(self, key, int(value))
+        self.aperture = _scalar(self.aperture, "aperture")
+        if not self.aperture >= 0:
+            raise ValueError(f"aperture must be >= 0, got {self.aperture}")
+        if self.focal_distance is not None:
+            self.focal_distance = _scalar(self.focal_distance, "focal_distance")
+            if not self.focal_distance > 0:
+                raise ValueError(f"focal distance must be > 0, got {self.focal_distance}")
+
+    @property
+    def focus(self) -> float:
+        if self.focal_distance is not None:
+            return float(self.focal_distance)
+        return math.dist(self.eye, self.lookat)
+
 
 
 def camera_frame(cam: Camera, device, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -136,7 +136,7 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
 class ShadingView:
     """Per-ray material parameters (n, ...) with textures applied; index it with arange(n).
 
-    Has the columns of :class:`~torchpt.scene.MaterialTable` that BSDFs read.
+    Has the columns of :class:`~torchpt.materials.table.MaterialTable` that BSDFs read.
     """
 
     kind: torch.Tensor

@@ -6,7 +6,8 @@ import math
 import pytest
 import torch
 
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 
 # ---- camera -------------------------------------------------------------------------------------

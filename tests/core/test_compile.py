@@ -9,7 +9,7 @@ import torchpt
 from torchpt.config import ConfigError, RenderSettings
 from scenes_for_tests import cornell
 from torchpt.geometry.transforms import trs
-from torchpt.scene import SceneBuilder
+from torchpt.scene_builder import SceneBuilder
 
 # torch's own compile machinery still calls a deprecated jit helper.
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")

@@ -13,7 +13,8 @@ from torchpt.config import RenderSettings
 from torchpt.environment import Environment, direction_to_uv, uv_to_direction
 from torchpt.geometry.transforms import trs
 from torchpt.lights import LightSampler
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 from chi2 import chi2_pvalue, chi2_test
 

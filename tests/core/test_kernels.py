@@ -7,7 +7,8 @@ import torch
 from torchpt.geometry import kernels
 from torchpt.geometry.intersect import BruteForce
 from torchpt.geometry.transforms import trs
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 
 def _tri():

@@ -13,7 +13,8 @@ from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import trs
 from torchpt.lights import LightSampler
 from torchpt.sampling import uniform_sphere
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 from scenes_for_tests import cornell
 
 
@@ -207,7 +208,7 @@ def _mesh_light(v, f):
 
 def test_open_or_concave_emitters_are_not_culled():
     # An open box (a cube without its top): from above, inner faces are visible.
-    from torchpt.scene import unit_cube
+    from torchpt.geometry.primitives import unit_cube
 
     v, f = unit_cube()
     top = (v[f][:, :, 2] > 0.49).all(-1)

@@ -13,7 +13,8 @@ from torchpt.environment import Environment
 from torchpt.geometry.transforms import trs
 from torchpt.materials import ggx
 from torchpt.materials.pbr import PBRParams, pbr_eval, pbr_pdf, pbr_sample
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 from chi2 import chi2_test
 

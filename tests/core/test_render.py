@@ -207,7 +207,8 @@ def test_roughness_gradient_matches_finite_difference():
     checkered sky."""
     from scenes_for_tests import trs
     from torchpt.environment import Environment
-    from torchpt.scene import Camera, SceneBuilder
+    from torchpt.camera import Camera
+    from torchpt.scene_builder import SceneBuilder
 
     b = SceneBuilder("glossy")
     ball = b.add_material("pbr", color=[0.9, 0.8, 0.6], metallic=1.0, roughness=0.4)
@@ -227,7 +228,8 @@ def test_emission_gradient_with_two_lights_matches_finite_difference():
     """Lights are chosen by power, a sampling decision whose pdf is not differentiated;
     the derivative with respect to one light's emission matches a finite difference."""
     from scenes_for_tests import trs
-    from torchpt.scene import Camera, SceneBuilder
+    from torchpt.camera import Camera
+    from torchpt.scene_builder import SceneBuilder
 
     b = SceneBuilder("two-lights")
     dim = b.add_material("emitter", emission=[1, 1, 1])

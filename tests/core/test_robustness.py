@@ -12,7 +12,8 @@ from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import trs
 from torchpt.rays import offset_origin
 from torchpt.sampling import SampleStream, cosine_hemisphere, orthonormal_basis
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 from scenes_for_tests import cornell
 
 

@@ -12,7 +12,8 @@ from torchpt.config import RenderSettings
 from torchpt.environment import Environment
 from torchpt.geometry.transforms import trs
 from torchpt.materials.rough_dielectric import rough_dielectric_eval_pdf, rough_dielectric_sample
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 from chi2 import chi2_test
 

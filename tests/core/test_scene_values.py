@@ -32,7 +32,7 @@ def test_a_material_value_stepped_out_of_range_is_named_before_the_render(column
 
 
 def test_a_non_finite_texture_is_named_before_the_render():
-    from torchpt.scene import SceneBuilder
+    from torchpt.scene_builder import SceneBuilder
 
     b = SceneBuilder()
     m = b.add_material("diffuse", color=0.5)
@@ -53,7 +53,7 @@ def test_radiance_past_the_films_range_is_named_before_the_render():
     """Emission x an emissive texture's brightest texel, and a background image x its
     scale, must stay within MAX_RADIANCE: at 3e38 two samples summed to an inf pixel."""
     from torchpt.environment import Environment
-    from torchpt.scene import SceneBuilder
+    from torchpt.scene_builder import SceneBuilder
 
     b = SceneBuilder()
     light = b.add_material("emitter", emission=2.0)

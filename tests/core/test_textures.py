@@ -12,7 +12,8 @@ from torchpt.config import RenderSettings
 from torchpt.geometry.tangents import vertex_tangents
 from torchpt.geometry.transforms import trs
 from torchpt.io.images import write_image
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 from torchpt.textures import TextureSet, apply_normal_map, bilinear, load_texture
 
 # A 2x3 image (H=2, W=3); row 0 is the top row of the file.

@@ -10,7 +10,7 @@ from torchpt.geometry.accel_testing import (camera_rays, check_any_hit, compare_
 from torchpt.geometry.bvh import BVHIntersector, build_bvh, check_invariants
 from torchpt.geometry.intersect import BruteForce, make_intersector, resolve_accel
 from torchpt.geometry.transforms import trs
-from torchpt.scene import SceneBuilder
+from torchpt.scene_builder import SceneBuilder
 
 
 class TestBuild:

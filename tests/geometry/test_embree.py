@@ -8,7 +8,7 @@ import torch
 from torchpt.geometry.accel_testing import camera_rays, compare_hits, load_mesh_scene, mesh_scene, random_rays, scene_bounds
 from torchpt.geometry.bvh import BVHIntersector
 from torchpt.geometry.transforms import trs
-from torchpt.scene import SceneBuilder
+from torchpt.scene_builder import SceneBuilder
 
 pytest.importorskip("embreex")
 from torchpt.geometry.embree import EmbreeIntersector  # noqa: E402

@@ -16,7 +16,8 @@ from torchpt.geometry.intersect import BruteForce, make_intersector
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import scaling, trs
 from torchpt.rays import HitBatch
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 ACCELS = ["brute", "torch"] + (["embree"] if embree.available() else [])
 # Non-uniform scale, rotation, a mirror (negative determinant) and a material override.

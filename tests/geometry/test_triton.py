@@ -24,7 +24,7 @@ from torchpt.geometry.bvh import BVHIntersector
 from torchpt.geometry.bvh_triton import TritonBVHIntersector
 from torchpt.geometry.intersect import add_unoccluded, add_unoccluded_by_mask
 from torchpt.geometry.transforms import trs
-from torchpt.scene import SceneBuilder
+from torchpt.scene_builder import SceneBuilder
 torch.set_num_threads(1)
 m = trimesh.creation.icosphere(SUB)
 b = SceneBuilder(); mat = b.add_material("diffuse", color=0.5)

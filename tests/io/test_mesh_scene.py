@@ -15,7 +15,7 @@ from torchpt.errors import SceneError
 from torchpt.geometry.transforms import scaling
 from torchpt.io.loaders import load_scene
 from torchpt.materials.registry import MATERIAL_TYPES
-from torchpt.scene import SceneBuilder
+from torchpt.scene_builder import SceneBuilder
 
 KIND = {name: mt.kind for name, mt in MATERIAL_TYPES.items()}
 MTL = """newmtl red

@@ -28,8 +28,11 @@ import torch
 
 from torchpt.bench.error import denoise_image, get_atrous, prepare_scene, timed_render
 from torchpt.config import RenderSettings
+from torchpt.geometry.transforms import affine_inverse
 from torchpt.io.atomic import write_text_atomic
-from torchpt.scene import Camera, Scene, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene import Scene
+from torchpt.scene_builder import SceneBuilder
 
 
 # ---------------------------------------------------------------------------- transforms
@@ -52,8 +55,7 @@ def transform_scene(scene: Scene, scale: float = 1.0, translate: float | tuple[f
         tw = sph.to_world.double().clone()
         tw[:, :, :3] *= s
         tw[:, :, 3] = tw[:, :, 3] * s + t
-        full = torch.cat([tw, torch.tensor([0, 0, 0, 1.0], dtype=torch.float64).expand(tw.shape[0], 1, 4)], 1)
-        to_obj = torch.linalg.inv(full)[:, :3, :]
+        to_obj = affine_inverse(tw)
         sph = dataclasses.replace(sph, to_world=tw.to(sph.to_world.dtype), to_object=to_obj.to(sph.to_world.dtype))
     inst = scene.instances
     if inst is not None:  # the instances' maps, as the spheres'
@@ -185,9 +187,8 @@ def degenerate_scene(resolution: int = 32) -> Scene:
     sph = scene.spheres
     pancake = torch.tensor([[2.0, 0.0, 0.0, 2.0], [0.0, 1e-6, 0.0, 1.0], [0.0, 0.0, 2.0, 1.0]],
                            dtype=sph.to_world.dtype)
-    full = torch.cat([pancake.double(), torch.tensor([[0, 0, 0, 1.0]], dtype=torch.float64)])
     sph = dataclasses.replace(sph, to_world=torch.cat([sph.to_world, pancake[None]]),
-                              to_object=torch.cat([sph.to_object, torch.linalg.inv(full)[None, :3].to(sph.to_world.dtype)]),
+                              to_object=torch.cat([sph.to_object, affine_inverse(pancake.double())[None].to(sph.to_world.dtype)]),
                               material=torch.cat([sph.material, torch.tensor([white_id])]))
     return dataclasses.replace(scene, name="degenerate", triangles=tris, objects=objs, spheres=sph)
 

@@ -11,7 +11,8 @@ import math
 import torch
 
 from torchpt.rays import HitBatch
-from torchpt.scene import Scene, SceneBuilder
+from torchpt.scene import Scene
+from torchpt.scene_builder import SceneBuilder
 
 
 def mesh_scene(vertices, faces, device="cpu", dtype=torch.float32, name="mesh") -> Scene:

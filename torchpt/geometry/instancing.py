@@ -1,6 +1,6 @@
 """Two-level ray queries: the world-space part of a scene plus instances of object-space meshes.
 
-Each bottom-level mesh of :class:`~torchpt.scene.Instances` gets its own accelerator,
+Each bottom-level mesh of :class:`~torchpt.geometry.primitives.Instances` gets its own accelerator,
 built once by the same rules as the flat part (:func:`~torchpt.geometry.intersect.make_intersector`:
 brute force, torch BVH, Embree or Triton), however many instances place it. A query
 first answers the flat part (world triangles and spheres), then
@@ -26,7 +26,8 @@ from torchpt.rays import HitBatch
 
 def _mesh_scene(scene, vertices: torch.Tensor):
     """A scene holding only ``vertices`` (T, 3, 3), one object: what the flat accelerators take."""
-    from torchpt.scene import Scene, TriangleObjects, Triangles
+    from torchpt.geometry.primitives import TriangleObjects, Triangles
+    from torchpt.scene import Scene
     n = vertices.shape[0]
     zeros = torch.zeros(n, dtype=torch.int64, device=vertices.device)
     flat = vertices.reshape(-1, 3)

@@ -82,3 +82,10 @@ def face_normals(corners: torch.Tensor) -> torch.Tensor:
     w = corners.double()
     n = torch.linalg.cross(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0])
     return (n / n.norm(dim=-1, keepdim=True).clamp_min(1e-300)).to(corners.dtype)
+
+
+def affine_inverse(m: torch.Tensor) -> torch.Tensor:
+    """The inverse (..., 3, 4) of affine maps ``[A | b]`` (..., 3, 4), in their dtype: the
+    row [0, 0, 0, 1] appended and the 4x4 inverted, so the translation is inverted with A."""
+    row = torch.tensor([0, 0, 0, 1], dtype=m.dtype, device=m.device).expand(*m.shape[:-2], 1, 4)
+    return torch.linalg.inv(torch.cat([m, row], -2))[..., :3, :]

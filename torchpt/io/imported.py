@@ -5,7 +5,7 @@ The mesh readers describe each material of a file (an OBJ's MTL library, a glTF'
 textures by slot, and notes on whatever had to be approximated or was ignored. The
 mapping tables are in ``docs/scenes.md``.
 
-:class:`MeshImporter` adds loaded meshes to one :class:`~torchpt.scene.SceneBuilder`,
+:class:`MeshImporter` adds loaded meshes to one :class:`~torchpt.scene_builder.SceneBuilder`,
 either under the scene file's material or with the file's own materials. A file
 material becomes a material-table row the first time a face uses it (once per scene,
 however many objects share the file), and that is also when its single warning is
@@ -26,7 +26,7 @@ from torchpt.errors import SceneError, TorchptError
 
 if TYPE_CHECKING:  # pragma: no cover
     from torchpt.io.mesh import MeshData
-    from torchpt.scene import SceneBuilder
+    from torchpt.scene_builder import SceneBuilder
 
 
 @dataclass(frozen=True)

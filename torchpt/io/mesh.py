@@ -303,7 +303,7 @@ def load_mesh(path: str | Path) -> MeshData:
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise SceneError("cannot read mesh: face indices out of range", path)
 
-    from torchpt.scene import valid_triangles
+    from torchpt.geometry.primitives import valid_triangles
 
     keep = valid_triangles(torch.from_numpy(vertices[faces])).numpy()
     dropped = int((~keep).sum())

@@ -6,7 +6,7 @@ Loading runs in two phases:
 1. *parse*: split the file into blocks (``MATERIAL <id>``, ``CAMERA``,
    ``OBJECT <id>``, ``BACK <id>``), check every keyword, value count, number and range,
    and keep the line number of everything;
-2. *build*: feed the records to a :class:`~torchpt.scene.SceneBuilder`. Its
+2. *build*: feed the records to a :class:`~torchpt.scene_builder.SceneBuilder`. Its
    ``ValueError`` becomes a :class:`SceneError` with the file and the line of the
    keyword responsible.
 
@@ -49,7 +49,9 @@ from torchpt.geometry.transforms import trs
 from torchpt.io.imported import MeshImporter, problem_in
 from torchpt.io.mesh import MeshData, load_mesh
 from torchpt.io.paths import resolve_asset
-from torchpt.scene import Camera, Scene, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene import Scene
+from torchpt.scene_builder import SceneBuilder
 from torchpt.textures import load_texture
 
 BLOCK_KEYWORDS = ("MATERIAL", "CAMERA", "OBJECT", "BACK")

@@ -7,7 +7,7 @@ bad values are :class:`SceneError` s naming the key, the file and the line.
 Shape (defaults in brackets)::
 
     name: cornell                       # [file stem] base name of output images
-    camera:                             # keys map onto torchpt.scene.Camera
+    camera:                             # keys map onto torchpt.camera.Camera
       eye: [0, 5, 10.5]                 # [0, 5, 10.5]
       lookat: [0, 5, 0]                 # [0, 5, 0]
       up: [0, 1, 0]                     # [0, 1, 0]
@@ -44,7 +44,9 @@ from torchpt.geometry.transforms import trs
 from torchpt.io.imported import MeshImporter, problem_in
 from torchpt.io.mesh import MeshData, load_mesh
 from torchpt.io.paths import resolve_asset
-from torchpt.scene import Camera, Scene, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene import Scene
+from torchpt.scene_builder import SceneBuilder
 from torchpt.textures import load_texture
 
 TOP_KEYS = ("name", "camera", "render", "materials", "objects", "background")

@@ -21,7 +21,7 @@ import torch
 from torchpt.rays import rows
 
 if TYPE_CHECKING:
-    from torchpt.scene import MaterialTable
+    from torchpt.materials.table import MaterialTable
 
 
 @dataclass(frozen=True)

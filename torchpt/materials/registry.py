@@ -1,6 +1,6 @@
 """Material types by name, with their documented parameters.
 
-Every material in a scene is one row of a :class:`~torchpt.scene.MaterialTable`.
+Every material in a scene is one row of a :class:`~torchpt.materials.table.MaterialTable`.
 A type declares which user-facing parameters it takes and which table column each
 fills; everything else keeps the column default. Loaders call
 :func:`material_row` and turn its ``ValueError`` into a ``SceneError`` naming the
