@@ -50,6 +50,11 @@ class Camera:
     converts its FOVY quirk: ``fov_y = 2 * FOVY``). ``aperture`` is the lens radius
     (0 = pinhole). ``focal_distance`` is measured along the view direction; ``None``
     means the distance from ``eye`` to ``lookat``.
+
+    ``pose`` (3, 4) ``[R | t]`` or None (the identity): a differentiable offset of the
+    camera, ``Scene.parameters()["camera.pose"]``. Rays are turned by R about the eye
+    and the eye is moved by t: origin' = eye + t + R (origin - eye), direction' =
+    normalise(R direction).
     """
 
     eye: tuple[float, float, float] = (0.0, 5.0, 10.5)
@@ -60,8 +65,15 @@ class Camera:
     height: int = 256
     aperture: float = 0.0
     focal_distance: float | None = None
+    pose: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
+        if self.pose is not None:
+            if not isinstance(self.pose, torch.Tensor) or tuple(self.pose.shape) != (3, 4):
+                shape = tuple(self.pose.shape) if isinstance(self.pose, torch.Tensor) else type(self.pose).__name__
+                raise ValueError(f"camera pose must be a (3, 4) tensor [R | t], got {shape}")
+            if not bool(torch.isfinite(self.pose.detach()).all()):
+                raise ValueError("camera pose must be finite")
         self.eye = _vec3(self.eye, "eye")
         self.lookat = _vec3(self.lookat, "lookat")
         self.up = _vec3(self.up, "up")
@@ -134,10 +146,16 @@ def generate_rays(cam: Camera, pixel: torch.Tensor, rng: SampleStream, *, antial
     d = view + sx[:, None] * right + sy[:, None] * up
     eye = torch.tensor(cam.eye, device=device, dtype=dtype).expand_as(d)
     if not use_lens:
-        return eye.contiguous(), d / d.norm(dim=-1, keepdim=True)
-    # Points on the focal plane stay sharp: aim from a lens point through them.
-    focus_point = eye + d * cam.focus  # d has unit component along view
-    lens = concentric_disk(u[:, 2:4]) * cam.aperture
-    origin = eye + lens[:, :1] * right + lens[:, 1:2] * up
-    d = focus_point - origin
+        origin = eye.contiguous()
+    else:
+        # Points on the focal plane stay sharp: aim from a lens point through them.
+        focus_point = eye + d * cam.focus  # d has unit component along view
+        lens = concentric_disk(u[:, 2:4]) * cam.aperture
+        origin = eye + lens[:, :1] * right + lens[:, 1:2] * up
+        d = focus_point - origin
+    if cam.pose is not None:
+        pose = cam.pose.to(device=device, dtype=dtype)
+        R, t = pose[:, :3], pose[:, 3]
+        origin = eye + t + (origin - eye) @ R.T
+        d = d @ R.T
     return origin, d / d.norm(dim=-1, keepdim=True)

@@ -188,7 +188,9 @@ class PathTracer:
         with torch.no_grad():
             self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
         self.plan = plan_scene(scene, settings)
+        pose = scene.camera.pose
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
+                                         track_rays=pose is not None and pose.requires_grad,
                                          compiled=settings.compile and compiles_ray_query("surfaces", scene.device))
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
@@ -254,7 +256,9 @@ class PathTracer:
                 break
             # ---- intersect ---------------------------------------------------------------------
             with stage("intersect"):
-                hit = self.accel.closest_hit(rays.origin, rays.direction)
+                # Detached: where a ray is hit is not differentiated (the surfaces track
+                # the hit on a triangle, SurfaceEvaluator.tracks_hits).
+                hit = self.accel.closest_hit(rays.origin.detach(), rays.direction.detach())
             # ---- route: misses and emitters end here, surfaces go on to their BSDF -------------
             with stage("route"):
                 is_hit = hit.prim >= 0

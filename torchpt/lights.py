@@ -270,7 +270,7 @@ class LightSampler:
                 self.p_env = 1.0
             else:
                 lo, hi = _scene_bounds(scene)
-                radius = 0.5 * float((hi - lo).norm()) if lo is not None else 1.0
+                radius = 0.5 * float((hi - lo).detach().norm()) if lo is not None else 1.0
                 env_power = self.env.mean_luminance() * 4 * math.pi * math.pi * radius * radius
                 area_power = math.pi * float(total)
                 self.p_env = min(0.9, max(0.1, env_power / max(env_power + area_power, 1e-30)))

@@ -184,7 +184,10 @@ class Scene:
         return dataclasses.replace(self, triangles=triangles, objects=objects, instances=None)
 
     def parameters(self) -> dict[str, torch.Tensor]:
-        """Differentiable leaves by name: ``materials.base_color`` etc. (Mitsuba's ``traverse``)."""
+        """Differentiable leaves by name: ``materials.base_color`` etc. (Mitsuba's ``traverse``),
+        ``textures.<id>``, ``background.image``, ``triangles.vertices`` (T, 3, 3) and
+        ``camera.pose`` (3, 4) ``[R | t]``, the identity until changed (made here when
+        the camera has none)."""
         m = self.materials
         out = {"materials.base_color": m.base_color, "materials.specular_color": m.specular_color,
                "materials.emission": m.emission, "materials.roughness": m.roughness,
@@ -193,6 +196,11 @@ class Scene:
             out.update({f"textures.{i}": im for i, im in enumerate(self.textures.images)})
         if self.background is not None and getattr(self.background, "image", None) is not None:
             out["background.image"] = self.background.image
+        if self.triangles is not None and len(self.triangles):
+            out["triangles.vertices"] = self.triangles.vertices  # interior terms only: docs/inverse_rendering.md
+        if self.camera.pose is None:  # the identity, made a tensor here so that it can be fitted
+            self.camera.pose = torch.eye(3, 4, dtype=self.materials.base_color.dtype, device=self.device)
+        out["camera.pose"] = self.camera.pose
         return out
 
     def features(self) -> dict[str, bool]:

@@ -17,7 +17,8 @@ from torchpt.config import RenderSettings
 from torchpt.environment import Environment
 from torchpt.errors import ConfigError
 from torchpt.gradients import differentiable_tensors, substitute
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 
 def _checker(n: int, a, b) -> torch.Tensor:

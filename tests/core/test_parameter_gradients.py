@@ -20,7 +20,8 @@ from scenes_for_tests import trs
 from torchpt.config import RenderSettings
 from torchpt.environment import Environment
 from torchpt.gradients import substitute
-from torchpt.scene import Camera, SceneBuilder
+from torchpt.camera import Camera
+from torchpt.scene_builder import SceneBuilder
 
 
 def _smooth(n: int, m: int, phase: float = 0.0) -> torch.Tensor:
@@ -184,3 +185,25 @@ def test_fitting_a_mesh_position_from_shading_only():
     move a uniform shape whose only signal is its silhouette."""
     assert abs(_fit_offset(textured=True) - 0.3) < 0.03
     assert _fit_offset(textured=False, steps=5) == 0.0
+
+
+@pytest.mark.parametrize("move", ["translate", "rotate"])
+def test_camera_pose(move):
+    """The camera slides or turns over the textured quad that fills its view."""
+    scene = _quad_scene(textured=True)
+    pose = scene.parameters()["camera.pose"]
+    assert torch.equal(pose, torch.eye(3, 4, dtype=pose.dtype))
+    d = torch.zeros_like(pose)
+    if move == "translate":
+        d[:, 3] = torch.tensor([1.0, -0.5, 0.3])
+    else:  # about y and x: a skew-symmetric step of R
+        d[0, 2], d[2, 0], d[1, 2], d[2, 1] = 1.0, -1.0, 0.5, -0.5
+    grad, fd = _directional(scene, "camera.pose", pose, d, spp=4, h=1e-4, settings=RenderSettings(seed=4))
+    _close(grad, fd, rtol=1e-3)
+
+
+def test_parameters_name_vertices_and_pose():
+    scene = _quad_scene(textured=True)
+    params = scene.parameters()
+    assert params["triangles.vertices"] is scene.triangles.vertices
+    assert params["camera.pose"] is scene.camera.pose and params["camera.pose"].shape == (3, 4)

@@ -116,7 +116,7 @@ class SurfaceEvaluator:
         qvec = torch.linalg.cross(tvec, e1, dim=-1)
         f = torch.stack([(tvec * pvec).sum(-1) * inv, (direction * qvec).sum(-1) * inv], -1)
         ok = ok[:, None] & torch.isfinite(f.detach())
-        return hit.bary + torch.where(ok, f - f.detach(), 0.0)
+        return hit.bary.detach() + torch.where(ok, f - f.detach(), 0.0)
 
     def _flat(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch):
         """(position, geo normal, shading normal, material, uv, tangent) on world triangles and spheres."""
