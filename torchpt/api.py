@@ -79,19 +79,22 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
 
 
 # Paths per batch below which a device is mostly waiting on per-launch overheads: a
-# bounce costs about the same on an H100 from 65k to 1M paths.
-MIN_BATCH_PATHS = {"cpu": 1 << 18, "cuda": 1 << 22}
+# bounce costs about the same on an H100 from 65k to 1M paths, and cornell at 512²
+# rendered 30 Msamples/s in batches of 16 spp (4M paths), 49 at 32 and 61 at 64 (H100,
+# 2026-12-23), so CUDA batches aim at 64 spp of 512².
+MIN_BATCH_PATHS = {"cpu": 1 << 18, "cuda": 1 << 24}
 
 
 def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu") -> int:
-    """The batch working-set budget: the setting, or by default 1 GiB on the CPU and an
-    eighth of the GPU's memory (at most 16 GiB) on CUDA."""
+    """The batch working-set budget: the setting, or by default 1 GiB on the CPU and a
+    quarter of the GPU's memory (at most 32 GiB) on CUDA (a batch's measured peak is
+    ~620 bytes per path, under the 1 KiB :data:`BYTES_PER_PATH` budgets)."""
     if settings.memory_budget_mb is not None:
         return int(settings.memory_budget_mb)
     dev = torch.device(device)
     if dev.type == "cuda" and torch.cuda.is_available():
         total = torch.cuda.get_device_properties(dev).total_memory
-        return int(min(16384, max(1024, total // 8 // 2**20)))
+        return int(min(32768, max(1024, total // 4 // 2**20)))
     return 1024
 
 
@@ -111,9 +114,12 @@ def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings
 
 # The fewest pixels in a tile: below this a batch is mostly per-launch overhead.
 MIN_TILE_PIXELS = 1 << 14
-# Paths in a render's first batch, which later ones double from: on a CPU a second or so,
-# so an early Ctrl-C already keeps something; on a GPU a batch that keeps it busy.
-FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 22}
+# Paths in a render's first batch. On a CPU a second or so, so an early Ctrl-C already
+# keeps something, and later batches double from it. On a GPU the first batch pays the
+# kernel compiles and first allocations: a small one, tens of milliseconds of tracing,
+# separates that warm-up from the steady state (``stage_seconds``), and the next batch
+# goes straight to the cap, as small batches run at half the rate there.
+FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 20}
 
 
 def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
@@ -121,8 +127,8 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
     """The render's batches, in order, as (first sample, samples, first pixel, end pixel).
 
     Batches start at :data:`FIRST_BATCH_PATHS` paths and double up to
-    :func:`choose_batch_spp`, so an interrupted render has finished something soon and
-    its progress shows early. When one sample of every pixel is over the memory budget,
+    :func:`choose_batch_spp` (on CUDA: go to it at once), so an interrupted render has
+    finished something soon and its progress shows early. When one sample of every pixel is over the memory budget,
     each pass of one sample is split into tiles of consecutive pixels that fit it. The
     boundaries depend on the settings, never on the number of processes.
     """
@@ -135,14 +141,15 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
             for p0 in range(0, hw, tile):
                 yield s, 1, p0, min(hw, p0 + tile)
         return
-    first = FIRST_BATCH_PATHS.get(torch.device(device).type, FIRST_BATCH_PATHS["cpu"])
+    kind = torch.device(device).type
+    first = FIRST_BATCH_PATHS.get(kind, FIRST_BATCH_PATHS["cpu"])
     n = cap if settings.batch_spp is not None else max(1, min(cap, math.ceil(first / hw)))
     done = 0
     while done < spp:
         n = min(n, spp - done)
         yield done, n, 0, hw
         done += n
-        n = min(cap, 2 * n)
+        n = cap if kind == "cuda" else min(cap, 2 * n)
 
 
 def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.dtype) -> None:
@@ -172,10 +179,51 @@ def _free_memory(device: torch.device) -> int | None:
         return None
 
 
+class WarmupClock:
+    """Splits a render's batch time into first-batch overhead and steady state.
+
+    The first batch pays what later ones do not: kernel compiles (Triton, inductor),
+    the allocator's first requests, lazy module loads. Its end is timed (one device
+    sync); the overhead is its time less its paths at the later batches' rate.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.t0 = time.perf_counter()
+        self.first_seconds: float | None = None
+        self.first_paths = 0
+        self.paths = 0
+
+    def batch_done(self, paths: int) -> None:
+        self.paths += paths
+        if self.first_seconds is None:
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            self.first_seconds = time.perf_counter() - self.t0
+            self.first_paths = paths
+
+    def split(self, elapsed: float) -> dict[str, float]:
+        """``first_batch`` (its seconds), ``warmup`` (its overhead: 0 when it was the only
+        batch, which leaves nothing to compare with) and ``steady`` (elapsed - warmup)."""
+        if self.first_seconds is None:
+            return {}
+        rest_paths = self.paths - self.first_paths
+        warmup = 0.0
+        if rest_paths > 0:
+            per_path = max(elapsed - self.first_seconds, 0.0) / rest_paths
+            warmup = max(0.0, self.first_seconds - per_path * self.first_paths)
+        return {"first_batch": self.first_seconds, "warmup": warmup, "steady": elapsed - warmup}
+
+
 def render(scene: Scene, spp: int | None = None, seed: int | None = None, device: str | torch.device | None = None,
            settings: RenderSettings | None = None, *, progress: Callable[[float, int], None] | None = None,
            profile_stages: bool = False) -> RenderResult:
     """Render ``scene``; keyword arguments override ``settings``.
+
+    ``stage_seconds`` of the result holds ``setup`` (building the tracer: BVH, light
+    tables), ``first_batch``, ``warmup`` (the first batch's overhead over the steady
+    rate: kernel compiles, first allocations) and ``steady`` (``time_seconds`` less the
+    warm-up), plus the per-stage times with ``profile_stages``.
 
     ``progress(done_spp, total_spp)`` is called after every batch (``done_spp`` is
     fractional part-way through a pass of a tiled render). A KeyboardInterrupt between
@@ -214,11 +262,14 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     scene, shift = scene.recentered()  # far-away scenes are traced near the origin
     cam = scene.camera
     W, H = cam.width, cam.height
+    t_setup = time.perf_counter()
     tracer = PathTracer(scene, settings, profile_stages=profile_stages)
     film = Film(W, H, dev, dtype)
     batch_spp = choose_batch_spp(W, H, total, settings, dev)
     shard = current_shard()
     t0 = time.perf_counter()
+    setup_seconds = t0 - t_setup
+    warm = WarmupClock(dev)
     interrupted = False
     try:
         for batch_index, (s0, n, p0, p1) in enumerate(plan_batches(W, H, total, settings, dev)):
@@ -228,6 +279,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                 batch = tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
                 with tracer.timer("accumulate"):
                     film.add(batch, n)
+                warm.batch_done(n * (p1 - p0))
                 if progress is not None:
                     # In samples of the whole image: where this batch ends, and its size
                     # (the other ranks are taking batches like it meanwhile).
@@ -242,6 +294,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     elapsed = time.perf_counter() - t0
+    stage_seconds = {**tracer.timer.seconds, "setup": setup_seconds, **warm.split(elapsed)}
     nonfinite = int(film.nonfinite)
     if nonfinite:
         warnings.warn(f"{nonfinite} path(s) gave non-finite radiance and were dropped from the image "
@@ -253,7 +306,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
         aovs["position"] = torch.where(hit, aovs["position"] + shift.to(aovs["position"]), aovs["position"])
     return RenderResult(color=film.color(), variance=film.variance(), aovs=aovs, spp=film.samples,
                         seed=settings.seed, scene_name=scene.name, time_seconds=elapsed, interrupted=interrupted,
-                        nonfinite_paths=nonfinite, stage_seconds=dict(tracer.timer.seconds),
+                        nonfinite_paths=nonfinite, stage_seconds=stage_seconds,
                         settings={**dataclasses.asdict(settings), "dtype": str(dtype).removeprefix("torch."), "spp": total, "batch_spp": batch_spp,
                                   "max_depth": tracer.max_depth, "device": str(dev)})
 

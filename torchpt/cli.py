@@ -214,6 +214,11 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     rate = result.spp * W * H / max(result.time_seconds, 1e-9)
     print(f"torchpt: {result.spp} spp in {result.time_seconds:.2f} s render, {wall:.2f} s wall "
           f"({rate / 1e6:.3f} Msamples/s)")
+    warmup = result.stage_seconds.get("warmup", 0.0)
+    if warmup > 1.0:
+        steady = result.spp * W * H / max(result.stage_seconds["steady"], 1e-9)
+        print(f"torchpt: of which {warmup:.2f} s first-batch warm-up (kernel compiles, first allocations; "
+              f"cached for later renders); steady state {steady / 1e6:.3f} Msamples/s")
     if not result.interrupted:
         more = {"--spp": str(spp * 8), "--resolution": f"{W * 2}x{H * 2}"}
         if device.type != "cuda" and torch.cuda.is_available():

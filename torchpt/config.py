@@ -30,6 +30,10 @@ class RenderSettings:
     compact: drop dead paths after each bounce (False: keep tracing them, for measurement).
     russian_roulette / rr_depth: unbiased path termination from segment ``rr_depth`` on.
     antialias: jitter primary rays inside the pixel (False: pixel centres).
+    first_hit_cache: with ``antialias`` off and a pinhole camera, every sample of a
+        pixel starts with the same ray: trace its first hit once per pixel and reuse it
+        for every sample (the same image, faster; ignored with anti-aliasing, a thin
+        lens, or geometry that needs gradients).
     sampler: 'independent' (every dimension hashed) or 'sobol' (the camera's and the
         first vertex's 2D choices stratified over each pixel's samples by a scrambled
         Sobol sequence; the rest hashed). Both are unbiased.
@@ -66,6 +70,7 @@ class RenderSettings:
     russian_roulette: bool = False
     rr_depth: int = 3
     antialias: bool = True
+    first_hit_cache: bool = True
     sampler: str = "sobol"
     batch_spp: int | None = None
     memory_budget_mb: int | None = None

@@ -132,6 +132,16 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
                      emissive=emissive)
 
 
+def _geometry_requires_grad(scene: Scene) -> bool:
+    """Whether a tensor the first hits depend on (corners, normals, uvs, sphere and
+    instance transforms) wants a gradient."""
+    if not torch.is_grad_enabled():
+        return False
+    parts = (scene.triangles, scene.spheres, scene.instances)
+    return any(isinstance(v, torch.Tensor) and v.requires_grad
+               for part in parts if part is not None for v in vars(part).values())
+
+
 @dataclass
 class ShadingView:
     """Per-ray material parameters (n, ...) with textures applied; index it with arange(n).
@@ -196,6 +206,13 @@ class PathTracer:
             if lights.num_lights and any(BSDFS[k].has_smooth for k in self.plan.bsdf_kinds):
                 self.lights = lights  # otherwise there is nothing light sampling could do
         self._holds_sample0 = False
+        # First-hit caching: with pixel-centre camera rays (no anti-aliasing) through a
+        # pinhole, every sample of a pixel starts with the same ray, so its first hit and
+        # surface are found once per pixel and gathered for each sample. Not with a
+        # differentiable geometry, whose one shared graph a replayed backward would free.
+        self.cache_first_hit = (settings.first_hit_cache and not settings.antialias
+                                and not scene.camera.aperture > 0 and not _geometry_requires_grad(scene))
+        self._first_hits = None  # (p0, p1, HitBatch, SurfaceBatch) of the pixels p0 ... p1 - 1
         # Shadow rays of every row under a mask instead of the usable rows compacted: on
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
         self.masked_shadows = scene.device.type != "cpu" if self.MASKED_SHADOWS is None else self.MASKED_SHADOWS
@@ -251,11 +268,16 @@ class PathTracer:
                 break
             # ---- intersect ---------------------------------------------------------------------
             with stage("intersect"):
-                hit = self.accel.closest_hit(rays.origin, rays.direction)
+                cached = bounce == 0 and self.cache_first_hit
+                if cached:
+                    hit, surf = self._first_hit_of(rays.pixel, p0, p1)
+                else:
+                    hit = self.accel.closest_hit(rays.origin, rays.direction)
             # ---- route: misses and emitters end here, surfaces go on to their BSDF -------------
             with stage("route"):
                 is_hit = hit.prim >= 0
-                surf = self.surfaces(rays.origin, rays.direction, hit)
+                if not cached:
+                    surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, 0)
                 if plan.has_emission:
                     # Only the rows that hit something emissive: few, and the MIS pdf is
@@ -293,6 +315,21 @@ class PathTracer:
 
         return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material,
                            pixel_start=p0, pixel_count=p1 - p0)
+
+    def _first_hit_of(self, pixel: torch.Tensor, p0: int, p1: int):
+        """(HitBatch, SurfaceBatch) of the pixel-centre camera rays of ``pixel`` (P,), all in
+        p0 ... p1 - 1: traced once for the whole range, then gathered per sample."""
+        if self._first_hits is None or self._first_hits[:2] != (p0, p1):
+            self._first_hits = None  # the previous range's tensors go before the new ones come
+            pix = torch.arange(p0, p1, device=pixel.device)
+            rng = SampleStream(self.settings.seed, torch.zeros_like(pix), pix, functions=self._sampling)
+            o, d = generate_rays(self.scene.camera, pix, rng, antialias=False,
+                                 dtype=self.scene.materials.base_color.dtype)
+            hit = self.accel.closest_hit(o, d)
+            self._first_hits = (p0, p1, hit, self.surfaces(o, d, hit))
+        _, _, hit, surf = self._first_hits
+        local = pixel - p0 if p0 else pixel
+        return hit.select(local), surf.select(local)
 
     def _stream(self, rays: RayBatch) -> SampleStream:
         return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata, self._sampling)

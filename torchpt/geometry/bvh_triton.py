@@ -151,7 +151,10 @@ if triton is not None:
         dz = tl.load(d_ptr + ray * 3 + 2, mask=live, other=1.0)
         return ox, oy, oz, dx, dy, dz
 
-    @triton.jit
+    # Counts are not specialised on: Triton would otherwise compile a kernel for each of
+    # N == 1, N % 16 == 0 and the rest, and the ray count changes every bounce, so a
+    # render's first batches compiled each kernel two or three times.
+    @triton.jit(do_not_specialize=["N"])
     def _bvh_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
                     stk_ptr, stkt_ptr, out_t_ptr, out_j_ptr, out_b_ptr, N,
                     D: tl.constexpr, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
@@ -198,7 +201,7 @@ if triton is not None:
         t = tl.where(lo > 0, lo, tl.where(hi > 0, hi, 3.0e38))
         return tl.where(hit, t, 3.0e38)
 
-    @triton.jit
+    @triton.jit(do_not_specialize=["N", "S"])
     def _shadow_kernel(o_ptr, d_ptr, tmax_ptr, path_ptr, c_ptr, rad_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr,
                        v_ptr, s_ptr, stk_ptr, stkt_ptr, N, S, D: tl.constexpr, MAX_LEAF: tl.constexpr,
                        BLOCK: tl.constexpr):

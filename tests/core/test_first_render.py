@@ -1,0 +1,118 @@
+"""What a render pays once: the batch plan, the warm-up split of its time, and
+first-hit caching (pixel-centre camera rays traced once per pixel)."""
+
+import dataclasses
+
+import pytest
+import torch
+
+import torchpt
+from torchpt.api import WarmupClock, plan_batches
+from torchpt.config import RenderSettings
+from torchpt.integrator import PathTracer
+from scenes_for_tests import cornell
+
+
+def _render(scene, spp, **kw):
+    return torchpt.render(scene, spp=spp, seed=kw.pop("seed", 3), settings=RenderSettings(**kw))
+
+
+class CountingIntersector:
+    """The scene's intersector, counting the rays of its closest-hit queries."""
+
+    def __init__(self, inner):
+        self.inner, self.num_triangles, self.rays = inner, inner.num_triangles, 0
+
+    def closest_hit(self, o, d):
+        self.rays += o.shape[0]
+        return self.inner.closest_hit(o, d)
+
+    def any_hit(self, o, d, t_max):
+        return self.inner.any_hit(o, d, t_max)
+
+
+class TestBatchPlan:
+    def test_cuda_batches_start_small_then_take_the_cap(self):
+        # 512² at 64 spp: a first batch of 2^20 paths (4 spp), then the rest in one
+        # batch (the cap is 64 spp of 512², 2^24 paths, within a 20 GB budget).
+        plan = list(plan_batches(512, 512, 64, RenderSettings(memory_budget_mb=20000), "cuda"))
+        assert [n for _, n, _, _ in plan] == [4, 60]
+        plan = list(plan_batches(512, 512, 256, RenderSettings(memory_budget_mb=20000), "cuda"))
+        assert [n for _, n, _, _ in plan] == [4, 64, 64, 64, 60]
+        # The CPU still doubles: an interrupted render keeps something early.
+        assert [n for _, n, _, _ in plan_batches(64, 64, 64, RenderSettings(), "cpu")] == [16, 32, 16]
+
+
+class TestWarmup:
+    def test_first_batch_overhead_is_its_excess_over_the_steady_rate(self, monkeypatch):
+        clock = iter([0.0, 3.0, 4.0])  # construction, end of batch 1, unused
+        monkeypatch.setattr(torchpt.api.time, "perf_counter", lambda: next(clock))
+        w = WarmupClock(torch.device("cpu"))
+        w.batch_done(100)  # 3 s for 100 paths
+        w.batch_done(300)
+        split = w.split(elapsed=6.0)  # the later 300 paths took 3 s: 0.01 s a path
+        assert split["first_batch"] == 3.0
+        assert split["warmup"] == pytest.approx(2.0) and split["steady"] == pytest.approx(4.0)
+
+    def test_one_batch_has_no_warmup_to_separate(self, monkeypatch):
+        clock = iter([0.0, 3.0])
+        monkeypatch.setattr(torchpt.api.time, "perf_counter", lambda: next(clock))
+        w = WarmupClock(torch.device("cpu"))
+        w.batch_done(100)
+        assert w.split(3.0) == {"first_batch": 3.0, "warmup": 0.0, "steady": 3.0}
+
+    def test_render_reports_setup_warmup_and_steady(self):
+        r = _render(cornell(8, 8, depth=3), 3, batch_spp=1)
+        st = r.stage_seconds
+        assert {"setup", "first_batch", "warmup", "steady"} <= set(st)
+        assert st["warmup"] >= 0 and st["steady"] == pytest.approx(r.time_seconds - st["warmup"])
+        assert st["first_batch"] <= r.time_seconds
+
+
+class TestFirstHitCache:
+    @pytest.mark.parametrize("glass", [False, True])
+    def test_same_image_as_tracing_every_first_hit(self, glass):
+        # Without jitter every sample of a pixel starts with the same ray: the cached first
+        # hit is that ray's hit, so the image (not only its expectation) is the same.
+        scene = cornell(12, 10, depth=4, glass=glass)
+        on = _render(scene, 4, antialias=False, batch_spp=2)
+        off = _render(scene, 4, antialias=False, batch_spp=2, first_hit_cache=False)
+        torch.testing.assert_close(on.color, off.color, atol=1e-6, rtol=1e-5)
+        for k in off.aovs:
+            torch.testing.assert_close(on.aovs[k], off.aovs[k], atol=1e-6, rtol=1e-5, msg=k)
+
+    def test_first_hits_traced_once_per_pixel(self):
+        scene = cornell(16, 16)
+        ref = CountingIntersector(PathTracer(scene, RenderSettings()).accel)
+        for cache, first_rays in ((True, 16 * 16), (False, 3 * 16 * 16)):
+            acc = CountingIntersector(ref.inner)
+            settings = RenderSettings(antialias=False, first_hit_cache=cache, max_depth=1)
+            tracer = PathTracer(scene, settings, intersector=acc)
+            assert tracer.cache_first_hit == cache
+            pixel = torch.arange(256).repeat(3)
+            tracer.trace(pixel, torch.arange(3).repeat_interleave(256))
+            assert acc.rays == first_rays  # depth 1: the first hits are all there is
+            tracer.trace(pixel, 3 + torch.arange(3).repeat_interleave(256))
+            assert acc.rays == first_rays * (1 if cache else 2)  # the next batch reuses them
+
+    @pytest.mark.parametrize("what", ["antialias", "lens", "grad"])
+    def test_not_used_where_first_rays_differ(self, what):
+        scene = cornell(8, 8, depth=3)
+        settings = RenderSettings(antialias=what == "antialias")
+        if what == "lens":
+            scene = dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, aperture=0.2))
+        if what == "grad":
+            scene.triangles.vertices.requires_grad_(True)
+        assert not PathTracer(scene, settings).cache_first_hit
+        if what != "grad":  # and the setting changes nothing there
+            a = torchpt.render(scene, spp=2, seed=1, settings=settings)
+            b = torchpt.render(scene, spp=2, seed=1, settings=dataclasses.replace(settings, first_hit_cache=False))
+            assert torch.equal(a.color, b.color)
+
+    def test_tiled_render_caches_per_tile(self, monkeypatch):
+        scene = cornell(16, 12, depth=4)
+        whole = _render(scene, 3, antialias=False, batch_spp=3)
+        monkeypatch.setattr(torchpt.api, "MIN_TILE_PIXELS", 1)
+        monkeypatch.setattr(torchpt.api, "BYTES_PER_PATH", 2**20 // 100)  # 100-path tiles
+        tiled = _render(scene, 3, antialias=False, memory_budget_mb=1)
+        torch.testing.assert_close(tiled.color, whole.color, atol=1e-5, rtol=1e-5)
