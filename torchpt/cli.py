@@ -165,6 +165,10 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     from torchpt.api import check_film_fits, check_output_name
 
     quiet = shard is not None and not shard.is_main
+    if device.type == "cpu":
+        from torchpt.cpu_threads import use_available_cores
+
+        use_available_cores()
     # A .txt FILE line may hold a folder part, as torchpt.save allows; the files go into
     # --out under its last part. Checked now, so that a bad name cannot waste the render.
     name = check_output_name(cfg.output.name or Path(str(scene.name)).name or "render")
@@ -322,6 +326,9 @@ def _implies_render(argv: list[str], commands: tuple[str, ...]) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from torchpt.cpu_threads import prefer_passive_waiting
+
+    prefer_passive_waiting()  # before anything imports torch: OpenMP reads it once, on load
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     if _implies_render(argv, parser.commands):
