@@ -41,7 +41,8 @@ def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--skip-ladder", action="store_true", help="only run the stress / mitsuba sections")
     p.add_argument("--skip-stress", action="store_true")
-    p.add_argument("--skip-mitsuba", action="store_true")
+    p.add_argument("--skip-mitsuba", action="store_true", help="skip the mitsuba and versus sections")
+    p.add_argument("--scene-dir", help="the folder of the versus section's scene files (default: the config's)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (torch.set_num_threads)")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -81,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         keep = set(args.variants) | {cfg.baseline}
         cfg.variants = {k: v for k, v in cfg.variants.items() if k in keep}
     out = cfg.out_dir
-    if not args.skip_ladder:
+    if not args.skip_ladder and cfg.ladder:
         result = run_bench(cfg, log)
         log(f"wrote {', '.join(result['written'])}")
     if cfg.stress and not args.skip_stress:
@@ -105,6 +106,21 @@ def run(args: argparse.Namespace) -> int:
             mc["resolution"] = _resolution(str(mc.get("resolution", 64))) if not isinstance(
                 mc.get("resolution"), (list, tuple)) else tuple(mc["resolution"])
             res = run_compare(out_dir=out / "mitsuba", log=log, **mc)
+            log(res["markdown"])
+    if cfg.versus and not args.skip_mitsuba:
+        try:
+            import mitsuba  # noqa: F401
+        except ImportError:
+            log("versus section skipped: `pip install torchpt[compare]` (mitsuba) is not installed")
+        else:
+            from torchpt.bench.versus import run_versus
+
+            vc = dict(cfg.versus)
+            vc.setdefault("device", cfg.device if cfg.device != "auto" else _auto())
+            vc.setdefault("scenes", cfg.scenes)
+            if getattr(args, "scene_dir", None):
+                vc["scene_dir"] = args.scene_dir
+            res = run_versus(out_dir=out / "versus", log=log, **vc)
             log(res["markdown"])
     return 0
 

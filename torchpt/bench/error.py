@@ -66,8 +66,9 @@ class BenchConfig:
     the first), the variants taking turns. variants: name -> RenderSettings fields plus optional ``denoise``
     (a mapping of ``torchpt.denoise.atrous`` keyword arguments, or true) and
     ``max_spp`` (cap the ladder of a slow variant).
-    baseline: the variant the read-offs compare against. stress / mitsuba: optional
-    sections run by ``torchpt bench`` as well (see ``stress.py``, ``compare.py``).
+    baseline: the variant the read-offs compare against. stress / mitsuba / versus:
+    optional sections run by ``torchpt bench`` as well (see ``stress.py``,
+    ``compare.py``, ``versus.py``). ladder: False runs the sections alone.
     """
 
     name: str = "bench"
@@ -89,6 +90,8 @@ class BenchConfig:
                                                                           "nee": {"integrator": "nee"}})
     stress: dict[str, Any] | None = None
     mitsuba: dict[str, Any] | None = None
+    versus: dict[str, Any] | None = None
+    ladder: bool = True
 
     @property
     def out_dir(self) -> Path:
@@ -147,7 +150,8 @@ def parse_bench_config(data: dict[str, Any], source: str = "config") -> BenchCon
                 cfg.variants[str(k)] = dict(v or {})
         for k, v in cfg.variants.items():
             variant_settings(v, f"variants.{k}")  # validate now
-        for key, fn in (("stress", "torchpt.bench.stress:run_stress"), ("mitsuba", "torchpt.bench.compare:run_compare")):
+        for key, fn in (("stress", "torchpt.bench.stress:run_stress"), ("mitsuba", "torchpt.bench.compare:run_compare"),
+                        ("versus", "torchpt.bench.versus:run_versus")):
             section = getattr(cfg, key)
             if section is not None:
                 setattr(cfg, key, _section(section, key, fn))
