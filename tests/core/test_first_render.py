@@ -116,3 +116,35 @@ class TestFirstHitCache:
         monkeypatch.setattr(torchpt.api, "BYTES_PER_PATH", 2**20 // 100)  # 100-path tiles
         tiled = _render(scene, 3, antialias=False, memory_budget_mb=1)
         torch.testing.assert_close(tiled.color, whole.color, atol=1e-5, rtol=1e-5)
+
+
+def _compiled_variants(kernel) -> int:
+    """Compiled specialisations of a Triton kernel in this process, on every device."""
+    return sum(len(entry[0]) for entry in getattr(kernel, "device_caches", {}).values())
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_triton_kernels_compile_once_whatever_the_ray_counts():
+    # Ray counts change every bounce and batch (compaction); were they specialised on
+    # (N == 1, N % 16 == 0), a render would compile each kernel two or three times.
+    pytest.importorskip("triton")
+    from torchpt.geometry import bvh_triton
+
+    scene = torchpt.load_scene("cornell")  # 72 triangles and a sphere: the Triton BVH on CUDA
+    scene.camera.width, scene.camera.height = 64, 48
+    for spp in (1, 3, 7):
+        torchpt.render(scene, spp=spp, seed=spp, device="cuda", settings=RenderSettings(accel="triton"))
+    assert _compiled_variants(bvh_triton._bvh_kernel) == 1  # closest hits (shadows: the fused kernel)
+    assert _compiled_variants(bvh_triton._shadow_kernel) == 1
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_first_hit_cache_on_cuda_gives_the_same_image():
+    scene = torchpt.load_scene("cornell")  # the Triton BVH's hits, cached
+    scene.camera.width, scene.camera.height = 64, 48
+    on, off = (torchpt.render(scene, spp=8, seed=4, device="cuda",
+                              settings=RenderSettings(antialias=False, batch_spp=2, first_hit_cache=c))
+               for c in (True, False))
+    torch.testing.assert_close(on.color, off.color, atol=1e-5, rtol=1e-4)

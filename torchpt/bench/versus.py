@@ -114,7 +114,8 @@ def run_versus(scenes: list[str], resolution: tuple[int, int] = (512, 512), spp:
         s = RenderSettings()
         apply_mapping(s, dict(spec or {}), f"versus.variants.{name}.")
         settings[name] = s.validate()
-    rows = []
+    rows: list[dict[str, Any]] = []
+    result = _write(rows, device, spp, ref_spp, None)
     for name in scenes:
         scene = prepare_scene(_scene_path(name, scene_dir), resolution)
         depth = int(scene.max_depth)
@@ -139,6 +140,13 @@ def run_versus(scenes: list[str], resolution: tuple[int, int] = (512, 512), spp:
             log(f"  torchpt {vname} {scene.name}: {t['msamples_per_s']:.3g} Msamples/s, first {t['first_s']:.2f} s "
                 f"(warm-up {t['first_warmup_s']:.2f}), second {t['second_s']:.2f} s, relMSE {t['relmse']:.3e}, "
                 f"efficiency ratio {row['efficiency_ratio']:.2f}")
+            result = _write(rows, device, spp, ref_spp, out_dir)  # after every row: a cut-off run keeps them
+    return result
+
+
+def _write(rows, device, spp, ref_spp, out_dir) -> dict[str, Any]:
+    import mitsuba as mi
+
     machine = machine_info(device)
     machine.update(mitsuba_version=mi.__version__, mitsuba_variant=mi.variant())
     result = {"machine": machine, "spp": spp, "ref_spp": ref_spp, "rows": rows}
