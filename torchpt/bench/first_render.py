@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cuda")
     p.add_argument("--accel", default="auto")
     p.add_argument("--compile", action="store_true")
+    p.add_argument("--profile", action="store_true", help="per-stage times too (a device sync around each stage)")
     p.add_argument("--label", default="")
     a = p.parse_args(argv)
     t_start = time.perf_counter()
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t0 = time.perf_counter()
-        res = torchpt.render(scene, spp=a.spp, seed=1, settings=settings)
+        res = torchpt.render(scene, spp=a.spp, seed=1, settings=settings, profile_stages=a.profile)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         out[f"{run}_s"] = time.perf_counter() - t0
