@@ -248,6 +248,10 @@ class PathTracer:
         cam = scene.camera
         P = pixel.shape[0]
         p0, p1 = pixels if pixels is not None else (0, cam.width * cam.height)
+        # Cached first hits pay where they are reused: several samples of a pixel in this
+        # batch, or later batches of the same (whole-image) range. A tile of one sample is
+        # not seen again before the other tiles.
+        reuse_first_hits = self.cache_first_hit and (P > p1 - p0 or (p0, p1) == (0, cam.width * cam.height))
         dtype = mat.base_color.dtype
         device = pixel.device
 
@@ -268,7 +272,7 @@ class PathTracer:
                 break
             # ---- intersect ---------------------------------------------------------------------
             with stage("intersect"):
-                cached = bounce == 0 and self.cache_first_hit
+                cached = bounce == 0 and reuse_first_hits
                 if cached:
                     hit, surf = self._first_hit_of(rays.pixel, p0, p1)
                 else:

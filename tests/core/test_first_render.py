@@ -109,7 +109,8 @@ class TestFirstHitCache:
             b = torchpt.render(scene, spp=2, seed=1, settings=dataclasses.replace(settings, first_hit_cache=False))
             assert torch.equal(a.color, b.color)
 
-    def test_tiled_render_caches_per_tile(self, monkeypatch):
+    def test_tiled_render_equals_the_whole_image(self, monkeypatch):
+        # Tiles of one sample each: nothing to reuse, so they trace their first hits.
         scene = cornell(16, 12, depth=4)
         whole = _render(scene, 3, antialias=False, batch_spp=3)
         monkeypatch.setattr(torchpt.api, "MIN_TILE_PIXELS", 1)
