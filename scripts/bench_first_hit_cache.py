@@ -10,10 +10,14 @@ import argparse
 import os
 import time
 
-import torch
+from torchpt.cpu_threads import prefer_passive_waiting
 
-import torchpt
-from torchpt.config import RenderSettings
+prefer_passive_waiting()  # before torch loads OpenMP (see torchpt/cpu_threads.py)
+
+import torch  # noqa: E402
+
+import torchpt  # noqa: E402
+from torchpt.config import RenderSettings  # noqa: E402
 
 p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 p.add_argument("--scene", default="cornell")
