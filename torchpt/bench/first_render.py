@@ -28,6 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--label", default="")
     a = p.parse_args(argv)
     t_start = time.perf_counter()
+    from torchpt.cpu_threads import prefer_passive_waiting
+
+    prefer_passive_waiting()  # as the torchpt command: before torch loads OpenMP
     import torch
 
     import torchpt
