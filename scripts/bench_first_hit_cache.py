@@ -40,10 +40,10 @@ for i in range(a.repeats + 1):
             stages[cache] = r.stage_seconds
         else:
             times[cache].append(time.perf_counter() - t0)
-med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+med = {k: sorted(v)[(len(v) - 1) // 2] for k, v in times.items()}  # the lower median
 print(f"{a.scene} {a.resolution}² {a.spp} spp on {a.device} ({torch.get_num_threads()} threads), load "
       f"{load:.1f} -> {os.getloadavg()[0]:.1f}")
-print("| first_hit_cache | median s | all s | intersect s | route s |\n|---|---|---|---|---|")
+print("| first_hit_cache | median s (lower) | all s | intersect s | route s |\n|---|---|---|---|---|")
 for k in (False, True):
     print(f"| {k} | {med[k]:.2f} | {', '.join(f'{x:.2f}' for x in times[k])} | "
           f"{stages[k].get('intersect', 0):.2f} | {stages[k].get('route', 0):.2f} |")
