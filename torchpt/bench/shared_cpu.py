@@ -66,7 +66,7 @@ def run(spp: int = 16, resolution: int = 64, repeats: int = 2, policies=(None, "
                 loads.append(os.getloadavg()[0])
                 times.append(beside_busy(busy, render_seconds, spp, resolution, policy, out=out))
             rows.append({"policy": policy or "torchpt default (PASSIVE)", "busy": busy,
-                         "seconds": sorted(times)[len(times) // 2], "all_seconds": times, "load1_before": loads})
+                         "seconds": sorted(times)[(len(times) - 1) // 2], "all_seconds": times, "load1_before": loads})
     for r in rows:
         idle = next(x for x in rows if x["policy"] == r["policy"] and x["busy"] == 0)["seconds"]
         r["ratio_to_idle"] = r["seconds"] / idle
@@ -81,7 +81,7 @@ def run(spp: int = 16, resolution: int = 64, repeats: int = 2, policies=(None, "
 
 def markdown(result: dict[str, Any]) -> str:
     lines = [f"{result['cores']} cores, cornell {result['resolution']}² {result['spp']} spp, {result['date']}", "",
-             "| OMP_WAIT_POLICY | busy neighbours | render s (median) | × alone | load (1 min) before |",
+             "| OMP_WAIT_POLICY | busy neighbours | render s (lower median) | × alone | load (1 min) before |",
              "|---|---|---|---|---|"]
     for r in result["rows"]:
         lines.append(f"| {r['policy']} | {r['busy']} | {r['seconds']:.2f} | {r['ratio_to_idle']:.2f} | "
