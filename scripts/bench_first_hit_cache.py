@@ -29,22 +29,27 @@ a = p.parse_args()
 scene = torchpt.load_scene(a.scene)
 scene.camera.width = scene.camera.height = a.resolution
 times = {True: [], False: []}
+cpu = {True: [], False: []}  # process CPU seconds: less swayed than wall time by a shared machine's load
 stages = {}
 load = os.getloadavg()[0]
 for i in range(a.repeats + 1):
     for cache in (True, False):
         s = RenderSettings(antialias=False, first_hit_cache=cache)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = torchpt.render(scene, spp=a.spp, seed=i, device=a.device, settings=s, profile_stages=(i == 0))
         if i == 0:  # the profiled (synchronised) warm-up run
             stages[cache] = r.stage_seconds
         else:
             times[cache].append(time.perf_counter() - t0)
+            cpu[cache].append(time.process_time() - c0)
 med = {k: sorted(v)[(len(v) - 1) // 2] for k, v in times.items()}  # the lower median
+cmed = {k: sorted(v)[(len(v) - 1) // 2] for k, v in cpu.items()}
 print(f"{a.scene} {a.resolution}² {a.spp} spp on {a.device} ({torch.get_num_threads()} threads), load "
       f"{load:.1f} -> {os.getloadavg()[0]:.1f}")
-print("| first_hit_cache | median s (lower) | all s | intersect s | route s |\n|---|---|---|---|---|")
+print("| first_hit_cache | wall s (lower median) | all wall s | CPU s (lower median) | all CPU s | intersect s "
+      "| route s |\n|---|---|---|---|---|---|---|")
 for k in (False, True):
-    print(f"| {k} | {med[k]:.2f} | {', '.join(f'{x:.2f}' for x in times[k])} | "
-          f"{stages[k].get('intersect', 0):.2f} | {stages[k].get('route', 0):.2f} |")
-print(f"speed-up {med[False] / med[True]:.2f}x")
+    print(f"| {k} | {med[k]:.2f} | {', '.join(f'{x:.2f}' for x in times[k])} | {cmed[k]:.2f} | "
+          f"{', '.join(f'{x:.2f}' for x in cpu[k])} | {stages[k].get('intersect', 0):.2f} | "
+          f"{stages[k].get('route', 0):.2f} |")
+print(f"speed-up: wall {med[False] / med[True]:.2f}x, CPU {cmed[False] / cmed[True]:.2f}x")
