@@ -6,8 +6,8 @@ machine that saves a wake-up; beside another busy process it burns the core that
 process needs, and the region's slowest thread sets the pace: on 2 cores with one
 other busy process the built-in cornell rendered at 0.047 Msamples/s where half the
 idle rate (0.11) would be fair. With ``OMP_WAIT_POLICY=PASSIVE`` waiting threads sleep
-at once, and a render degrades in proportion to the cores it gets
-(``scripts/bench_shared_cpu.py`` prints the figures).
+at once and leave the core to whoever needs it (``scripts/bench_shared_cpu.py`` prints
+the figures; docs/PERFORMANCE.md has them).
 
 OpenMP reads the policy once, when torch loads it, so it has to be in the environment
 before ``import torch``. The ``torchpt`` command sets it first thing
