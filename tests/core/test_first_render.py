@@ -134,10 +134,12 @@ def test_triton_kernels_compile_once_whatever_the_ray_counts():
 
     scene = torchpt.load_scene("cornell")  # 72 triangles and a sphere: the Triton BVH on CUDA
     scene.camera.width, scene.camera.height = 64, 48
+    kernels = (bvh_triton._bvh_kernel, bvh_triton._shadow_kernel)  # closest hits; shadow rays
+    before = [_compiled_variants(k) for k in kernels]  # (other tests' scenes have other tree depths)
     for spp in (1, 3, 7):
         torchpt.render(scene, spp=spp, seed=spp, device="cuda", settings=RenderSettings(accel="triton"))
-    assert _compiled_variants(bvh_triton._bvh_kernel) == 1  # closest hits (shadows: the fused kernel)
-    assert _compiled_variants(bvh_triton._shadow_kernel) == 1
+    after = [_compiled_variants(k) for k in kernels]
+    assert all(a >= 1 for a in after) and all(a - b <= 1 for a, b in zip(after, before)), (before, after)
 
 
 @pytest.mark.cuda
