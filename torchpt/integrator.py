@@ -146,7 +146,7 @@ def _geometry_requires_grad(scene: Scene) -> bool:
 class ShadingView:
     """Per-ray material parameters (n, ...) with textures applied; index it with arange(n).
 
-    Has the columns of :class:`~torchpt.scene.MaterialTable` that BSDFs read.
+    Has the columns of :class:`~torchpt.materials.table.MaterialTable` that BSDFs read.
     """
 
     kind: torch.Tensor
