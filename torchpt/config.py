@@ -39,7 +39,7 @@ class RenderSettings:
         Sobol sequence; the rest hashed). Both are unbiased.
     batch_spp: samples per pixel per batch (None: from ``memory_budget_mb``).
     memory_budget_mb: bounds a batch's working set (about 1 KiB per path in flight);
-        None: 1024 on the CPU, an eighth of the GPU's memory (at most 16384) on CUDA.
+        None: 1024 on the CPU, a quarter of the GPU's memory (at most 32768) on CUDA.
     accel: ray-query accelerator: 'auto' | 'brute' | 'torch' | 'embree' | 'triton'.
         'brute' tests every triangle (reference); 'torch' is the binned-SAH BVH with torch
         traversal (any device); 'embree' uses Embree through embreex (CPU only);
