@@ -132,6 +132,18 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
                      emissive=emissive)
 
 
+def eager_below_two_rows(compiled, eager, rows: int):
+    """``compiled``, but ``eager`` for calls whose positional argument ``rows`` (a tensor)
+    has fewer than 2 rows. Dynamic shapes assume a length of at least 2, so one row (the
+    last emitter hit of a batch, the one ray of a material type at a deep bounce) would
+    compile the function again, seconds in the middle of a render."""
+
+    def call(*args):
+        return (eager if args[rows].shape[0] < 2 else compiled)(*args)
+
+    return call
+
+
 def _geometry_requires_grad(scene: Scene) -> bool:
     """Whether a tensor the first hits depend on (corners, normals, uvs, sphere and
     instance transforms) wants a gradient."""
@@ -220,8 +232,9 @@ class PathTracer:
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
         if settings.compile:
-            self._scatter_rows = compiled_or_eager(self._scatter_rows)
-            self._mis_weight_of_hit = compiled_or_eager(self._mis_weight_of_hit)
+            self._scatter_rows = eager_below_two_rows(compiled_or_eager(self._scatter_rows), self._scatter_rows, 3)
+            self._mis_weight_of_hit = eager_below_two_rows(compiled_or_eager(self._mis_weight_of_hit),
+                                                           self._mis_weight_of_hit, 0)
             self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash"),
                                              pairs=compiled_or_eager(EAGER.pairs, "the stratified samples"))
         else:

@@ -151,3 +151,17 @@ def test_first_hit_cache_on_cuda_gives_the_same_image():
                               settings=RenderSettings(antialias=False, batch_spp=2, first_hit_cache=c))
                for c in (True, False))
     torch.testing.assert_close(on.color, off.color, atol=1e-5, rtol=1e-4)
+
+
+def test_compiled_shading_runs_one_row_calls_eagerly(monkeypatch):
+    # A one-row call of a function compiled with dynamic shapes would compile it again.
+    compiled = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: (lambda *a: compiled.append(a[0].shape[0]) or fn(*a)))
+    tracer = PathTracer(cornell(8, 8, depth=2), RenderSettings(compile=True))
+    z = torch.zeros(5, 3)
+    for n in (1, 0, 2, 5):
+        lit = torch.arange(n)
+        w = tracer._mis_weight_of_hit(lit, z, z + torch.tensor([0.0, 0.0, 1.0]), torch.ones(5), torch.ones(5) > 0,
+                                      torch.ones(5), torch.zeros(5, dtype=torch.int64), z, z)
+        assert w.shape == (n,)
+    assert compiled == [2, 5]  # the compiled function saw only the calls of two rows or more
