@@ -224,7 +224,7 @@ class PathTracer:
         # differentiable geometry, whose one shared graph a replayed backward would free.
         self.cache_first_hit = (settings.first_hit_cache and not settings.antialias
                                 and not scene.camera.aperture > 0 and not _geometry_requires_grad(scene))
-        self._first_hits = None  # (p0, p1, HitBatch, SurfaceBatch) of the pixels p0 ... p1 - 1
+        self._first_hits = None  # (key, HitBatch, SurfaceBatch): pixels p0 ... p1 - 1 and the camera
         # Shadow rays of every row under a mask instead of the usable rows compacted: on
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
         self.masked_shadows = scene.device.type != "cpu" if self.MASKED_SHADOWS is None else self.MASKED_SHADOWS
@@ -336,15 +336,17 @@ class PathTracer:
     def _first_hit_of(self, pixel: torch.Tensor, p0: int, p1: int):
         """(HitBatch, SurfaceBatch) of the pixel-centre camera rays of ``pixel`` (P,), all in
         p0 ... p1 - 1: traced once for the whole range, then gathered per sample."""
-        if self._first_hits is None or self._first_hits[:2] != (p0, p1):
+        cam = self.scene.camera
+        # The camera's values too: a camera edited in place must not see the old hits.
+        key = (p0, p1, cam.eye, cam.lookat, cam.up, cam.fov_y, cam.width, cam.height)
+        if self._first_hits is None or self._first_hits[0] != key:
             self._first_hits = None  # the previous range's tensors go before the new ones come
             pix = torch.arange(p0, p1, device=pixel.device)
             rng = SampleStream(self.settings.seed, torch.zeros_like(pix), pix, functions=self._sampling)
-            o, d = generate_rays(self.scene.camera, pix, rng, antialias=False,
-                                 dtype=self.scene.materials.base_color.dtype)
+            o, d = generate_rays(cam, pix, rng, antialias=False, dtype=self.scene.materials.base_color.dtype)
             hit = self.accel.closest_hit(o, d)
-            self._first_hits = (p0, p1, hit, self.surfaces(o, d, hit))
-        _, _, hit, surf = self._first_hits
+            self._first_hits = (key, hit, self.surfaces(o, d, hit))
+        _, hit, surf = self._first_hits
         local = pixel - p0 if p0 else pixel
         return hit.select(local), surf.select(local)
 

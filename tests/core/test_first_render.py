@@ -94,6 +94,10 @@ class TestFirstHitCache:
             assert acc.rays == first_rays  # depth 1: the first hits are all there is
             tracer.trace(pixel, 3 + torch.arange(3).repeat_interleave(256))
             assert acc.rays == first_rays * (1 if cache else 2)  # the next batch reuses them
+            if cache:  # a camera moved in place is seen
+                tracer.scene.camera.eye = (0.0, 5.0, 9.0)
+                tracer.trace(pixel, torch.arange(3).repeat_interleave(256))
+                assert acc.rays == 2 * first_rays
 
     @pytest.mark.parametrize("what", ["antialias", "lens", "grad"])
     def test_not_used_where_first_rays_differ(self, what):
