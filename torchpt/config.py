@@ -30,12 +30,16 @@ class RenderSettings:
     compact: drop dead paths after each bounce (False: keep tracing them, for measurement).
     russian_roulette / rr_depth: unbiased path termination from segment ``rr_depth`` on.
     antialias: jitter primary rays inside the pixel (False: pixel centres).
+    first_hit_cache: with ``antialias`` off and a pinhole camera, every sample of a
+        pixel starts with the same ray: trace its first hit once per pixel and reuse it
+        for every sample (the same image, faster; ignored with anti-aliasing, a thin
+        lens, or geometry that needs gradients).
     sampler: 'independent' (every dimension hashed) or 'sobol' (the camera's and the
         first vertex's 2D choices stratified over each pixel's samples by a scrambled
         Sobol sequence; the rest hashed). Both are unbiased.
     batch_spp: samples per pixel per batch (None: from ``memory_budget_mb``).
     memory_budget_mb: bounds a batch's working set (about 1 KiB per path in flight);
-        None: 1024 on the CPU, an eighth of the GPU's memory (at most 16384) on CUDA.
+        None: 1024 on the CPU, a quarter of the GPU's memory (at most 32768) on CUDA.
     accel: ray-query accelerator: 'auto' | 'brute' | 'torch' | 'embree' | 'triton'.
         'brute' tests every triangle (reference); 'torch' is the binned-SAH BVH with torch
         traversal (any device); 'embree' uses Embree through embreex (CPU only);
@@ -72,6 +76,7 @@ class RenderSettings:
     russian_roulette: bool = False
     rr_depth: int = 3
     antialias: bool = True
+    first_hit_cache: bool = True
     sampler: str = "sobol"
     batch_spp: int | None = None
     memory_budget_mb: int | None = None

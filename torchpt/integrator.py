@@ -132,6 +132,30 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
                      emissive=emissive)
 
 
+def eager_below_two_rows(compiled, eager, rows: int):
+    """``compiled``, but ``eager`` for calls whose positional argument ``rows`` (a tensor)
+    has fewer than 2 rows. Dynamic shapes assume a length of at least 2, so one row (the
+    last emitter hit of a batch, the one ray of a material type at a deep bounce) would
+    compile the function again, seconds in the middle of a render."""
+
+    def call(*args):
+        return (eager if args[rows].shape[0] < 2 else compiled)(*args)
+
+    return call
+
+
+def _geometry_requires_grad(scene: Scene) -> bool:
+    """Whether a tensor the first hits depend on (corners, normals, uvs, sphere and
+    instance transforms) wants a gradient."""
+    if not torch.is_grad_enabled():
+        return False
+    parts = (scene.triangles, scene.spheres, scene.instances)
+    pose = scene.camera.pose  # moves the primary rays, whose hits the cache holds
+    return (pose is not None and pose.requires_grad) or any(
+        isinstance(v, torch.Tensor) and v.requires_grad
+        for part in parts if part is not None for v in vars(part).values())
+
+
 @dataclass
 class ShadingView:
     """Per-ray material parameters (n, ...) with textures applied; index it with arange(n).
@@ -201,6 +225,13 @@ class PathTracer:
             if lights.num_lights and any(BSDFS[k].has_smooth for k in self.plan.bsdf_kinds):
                 self.lights = lights  # otherwise there is nothing light sampling could do
         self._holds_sample0 = False
+        # First-hit caching: with pixel-centre camera rays (no anti-aliasing) through a
+        # pinhole, every sample of a pixel starts with the same ray, so its first hit and
+        # surface are found once per pixel and gathered for each sample. Not with a
+        # differentiable geometry, whose one shared graph a replayed backward would free.
+        self.cache_first_hit = (settings.first_hit_cache and not settings.antialias
+                                and not scene.camera.aperture > 0 and not _geometry_requires_grad(scene))
+        self._first_hits = None  # (key, HitBatch, SurfaceBatch): pixels p0 ... p1 - 1 and the camera
         # Shadow rays of every row under a mask instead of the usable rows compacted: on
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
         self.masked_shadows = scene.device.type != "cpu" if self.MASKED_SHADOWS is None else self.MASKED_SHADOWS
@@ -208,8 +239,9 @@ class PathTracer:
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
         if settings.compile:
-            self._scatter_rows = compiled_or_eager(self._scatter_rows)
-            self._mis_weight_of_hit = compiled_or_eager(self._mis_weight_of_hit)
+            self._scatter_rows = eager_below_two_rows(compiled_or_eager(self._scatter_rows), self._scatter_rows, 3)
+            self._mis_weight_of_hit = eager_below_two_rows(compiled_or_eager(self._mis_weight_of_hit),
+                                                           self._mis_weight_of_hit, 0)
             self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash"),
                                              pairs=compiled_or_eager(EAGER.pairs, "the stratified samples"))
         else:
@@ -236,6 +268,10 @@ class PathTracer:
         cam = scene.camera
         P = pixel.shape[0]
         p0, p1 = pixels if pixels is not None else (0, cam.width * cam.height)
+        # Cached first hits pay where they are reused: several samples of a pixel in this
+        # batch, or later batches of the same (whole-image) range. A tile of one sample is
+        # not seen again before the other tiles.
+        reuse_first_hits = self.cache_first_hit and (P > p1 - p0 or (p0, p1) == (0, cam.width * cam.height))
         dtype = mat.base_color.dtype
         device = pixel.device
 
@@ -256,13 +292,18 @@ class PathTracer:
                 break
             # ---- intersect ---------------------------------------------------------------------
             with stage("intersect"):
-                # Detached: where a ray is hit is not differentiated (the surfaces track
-                # the hit on a triangle, SurfaceEvaluator.tracks_hits).
-                hit = self.accel.closest_hit(rays.origin.detach(), rays.direction.detach())
+                cached = bounce == 0 and reuse_first_hits
+                if cached:
+                    hit, surf = self._first_hit_of(rays.pixel, p0, p1)
+                else:
+                    # Detached: where a ray is hit is not differentiated (the surfaces
+                    # track the hit on a triangle, SurfaceEvaluator.tracks_hits).
+                    hit = self.accel.closest_hit(rays.origin.detach(), rays.direction.detach())
             # ---- route: misses and emitters end here, surfaces go on to their BSDF -------------
             with stage("route"):
                 is_hit = hit.prim >= 0
-                surf = self.surfaces(rays.origin, rays.direction, hit)
+                if not cached:
+                    surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, 0)
                 if plan.has_emission:
                     # Only the rows that hit something emissive: few, and the MIS pdf is
@@ -300,6 +341,23 @@ class PathTracer:
 
         return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material,
                            pixel_start=p0, pixel_count=p1 - p0)
+
+    def _first_hit_of(self, pixel: torch.Tensor, p0: int, p1: int):
+        """(HitBatch, SurfaceBatch) of the pixel-centre camera rays of ``pixel`` (P,), all in
+        p0 ... p1 - 1: traced once for the whole range, then gathered per sample."""
+        cam = self.scene.camera
+        # The camera's values too: a camera edited in place must not see the old hits.
+        key = (p0, p1, cam.eye, cam.lookat, cam.up, cam.fov_y, cam.width, cam.height)
+        if self._first_hits is None or self._first_hits[0] != key:
+            self._first_hits = None  # the previous range's tensors go before the new ones come
+            pix = torch.arange(p0, p1, device=pixel.device)
+            rng = SampleStream(self.settings.seed, torch.zeros_like(pix), pix, functions=self._sampling)
+            o, d = generate_rays(cam, pix, rng, antialias=False, dtype=self.scene.materials.base_color.dtype)
+            hit = self.accel.closest_hit(o, d)
+            self._first_hits = (key, hit, self.surfaces(o, d, hit))
+        _, hit, surf = self._first_hits
+        local = pixel - p0 if p0 else pixel
+        return hit.select(local), surf.select(local)
 
     def _stream(self, rays: RayBatch) -> SampleStream:
         return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata, self._sampling)

@@ -114,7 +114,8 @@ class TestReplayMatchesAutograd:
         dict(russian_roulette=True, rr_depth=1),
         dict(integrator="naive", sampler="independent"),
         dict(sort_materials=False),
-    ], ids=["roulette", "naive", "masks"])
+        dict(antialias=False),
+    ], ids=["roulette", "naive", "masks", "first-hit-cache"])
     def test_path_decisions_replay_identically(self, scene, variant):
         names = {"materials.base_color", "materials.roughness", "textures.0"}
         _, ga = _gradients(scene, "autograd", names, spp=4, max_depth=3, **variant)
