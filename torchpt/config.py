@@ -7,6 +7,7 @@ Unknown keys are errors naming the key (and file). Command-line overrides use th
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +16,8 @@ from typing import Any
 import yaml
 
 from torchpt.errors import ConfigError
+from torchpt.input_guard import BoundedSafeLoader, guarded, load_yaml, read_text
+from torchpt.limits import Limits, over_limit
 
 
 @dataclass
@@ -55,6 +58,9 @@ class RenderSettings:
         nothing measurable in a render (torchpt.compiling.compiles_ray_query). The
         first batch pays the compile (seconds on the CPU); if compiling fails the render
         goes on eagerly with a warning. Off by default.
+    limits: resource bounds on what the scene may ask for (path depth, resolution,
+        texture size, triangles, YAML nesting and size), a :class:`~torchpt.limits.Limits`;
+        ``limits: {max_depth: 4096}`` raises one. Listed in docs/ACCURACY.md §5.
     """
 
     spp: int | None = None
@@ -72,6 +78,7 @@ class RenderSettings:
     accel: str = "auto"
     dtype: str | None = None
     compile: bool = False
+    limits: Limits = field(default_factory=Limits)
 
     def validate(self) -> "RenderSettings":
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
@@ -80,8 +87,13 @@ class RenderSettings:
         if self.spp is not None and not 1 <= int(self.spp) <= MAX_SPP:
             raise ConfigError(f"spp must lie in [1, 2**32] (the random streams hash 32 bits of the sample "
                               f"index), got {self.spp}")
+        if not isinstance(self.limits, Limits):
+            raise ConfigError(f"limits must be a torchpt.limits.Limits, got {type(self.limits).__name__}")
+        self.limits.validate()
         if self.max_depth is not None and int(self.max_depth) < 1:
             raise ConfigError(f"max_depth must be >= 1, got {self.max_depth}")
+        if self.max_depth is not None and int(self.max_depth) > self.limits.max_depth:
+            raise ConfigError(over_limit("max_depth", int(self.max_depth), self.limits.max_depth, "max_depth"))
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator {self.integrator!r}; known: {', '.join(INTEGRATORS)}")
         if self.sampler not in SAMPLERS:
@@ -140,7 +152,7 @@ class RenderConfig:
     denoise: dict[str, Any] | None = None  # None: off; a dict of denoiser settings: on
 
 
-class _Loader(yaml.SafeLoader):
+class _Loader(BoundedSafeLoader):
     """YAML for settings: integers are plain decimal and booleans are true/false. (YAML
     1.1 would read ``0x3`` as hexadecimal 3, ``1:30`` as 90, ``010`` as 8 and ``no`` as
     false; here they stay strings, so a value like ``resolution: 0x3`` is reported as
@@ -246,7 +258,10 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
                 raise ValueError
             return int(value)
         if "float" in t:
-            return float(value)
+            number = float(value)
+            if not math.isfinite(number):
+                raise ValueError  # a setting is never inf or NaN (and "1e400" is text beyond every float)
+            return number
         if "tuple[int, int]" in t:
             return _resolution(value, key)
     except (TypeError, ValueError):
@@ -290,23 +305,58 @@ def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
 
 def read_yaml_file(path: str | Path) -> dict[str, Any]:
     """The mapping in a YAML config file; ConfigError naming the file if it is missing or invalid."""
-    p = Path(path)
+    return _read_yaml_lines(Path(path))[0]
+
+
+def _read_yaml_lines(p: Path) -> tuple[dict[str, Any], dict[str, int]]:
+    """(the mapping in the config file ``p``, {dotted key: its line}). The file is read
+    within the default :class:`~torchpt.limits.Limits` (its own ``limits:`` cannot
+    loosen the bounds it is read under)."""
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
-    try:
-        data = yaml.load(p.read_text(), Loader=_Loader) or {}
-    except yaml.YAMLError as e:
-        line, column, problem = yaml_error(e)
-        where = str(p) if line is None else f"{p}:{line}:{column}"
-        raise ConfigError(f"{where}: invalid YAML: {problem}") from None
+    text = read_text(p, ConfigError, allow_empty=True)
+    lines: dict[str, int] = {}
+    with guarded(p, ConfigError):
+        try:
+            loader = _Loader(text)
+            try:
+                node = loader.get_single_node()
+                data = {} if node is None else loader.construct_document(node)
+            finally:
+                loader.dispose()
+        except yaml.YAMLError as e:
+            line, column, problem = yaml_error(e)
+            where = str(p) if line is None else f"{p}:{line}:{column}"
+            raise ConfigError(f"{where}: invalid YAML: {problem}") from None
+    data = data or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
-    return data
+    _key_lines(node, "", lines)
+    return data, lines
+
+
+def _key_lines(node: Any, prefix: str, out: dict[str, int]) -> None:
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            if isinstance(k, yaml.ScalarNode):
+                out.setdefault(prefix + k.value, k.start_mark.line + 1)
+                _key_lines(v, prefix + k.value + ".", out)
+
+
+def _line_of_key(message: str, lines: dict[str, int], section: str = "") -> int | None:
+    """The line of the longest dotted key of ``lines`` that ``message`` names (under ``section``)."""
+    best = None
+    for key in sorted(lines, key=len, reverse=True):
+        short_key = key[len(section):] if section and key.startswith(section) else None
+        for k in (key, short_key):
+            if k and re.search(rf"(?<![\w.]){re.escape(k)}(?![\w])", message):
+                return lines[key]
+    return best
 
 
 def load_render_config(path: str | Path) -> RenderConfig:
     p = Path(path)
-    data = read_yaml_file(p)
+    data, lines = _read_yaml_lines(p)
     cfg = RenderConfig()
     try:
         apply_mapping(cfg, data)
@@ -315,25 +365,30 @@ def load_render_config(path: str | Path) -> RenderConfig:
         if {"camera", "objects", "materials"} & set(data):
             # A scene file handed to --config: say so, rather than only "unknown key 'name'".
             hint = f" ({p.name} looks like a scene file: render it as `torchpt render {p}`)"
-        raise ConfigError(f"{p}: {e}{hint}") from None
-    try:  # ranges too, so that a bad value names the file it came from
+        line = _line_of_key(str(e), lines)
+        raise ConfigError(f"{p}{'' if line is None else f':{line}'}: {e}{hint}") from None
+    try:  # ranges too, so that a bad value names the file (and line) it came from
         cfg.render.validate()
     except ConfigError as e:
-        raise ConfigError(f"{p}: render: {e}") from None
+        line = _line_of_key(str(e), {k: v for k, v in lines.items() if k.startswith("render.")}, "render.")
+        raise ConfigError(f"{p}{'' if line is None else f':{line}'}: render: {e}") from None
     return cfg
 
 
 def apply_override(cfg: Any, assignment: str) -> None:
     """Apply one ``dotted.key=value`` override (value parsed as YAML)."""
     if "=" not in assignment:
-        raise ConfigError(f"override {assignment!r} is not of the form key=value")
+        raise ConfigError(f"override {assignment[:80]!r} is not of the form key=value")
     key, raw = assignment.split("=", 1)
     try:
-        value = yaml.load(raw, Loader=_Loader) if raw else None
+        value = load_yaml(raw, loader=_Loader) if raw else None
+    except (RecursionError, MemoryError, ValueError, OverflowError) as e:
+        raise ConfigError(f"override {key.strip()!r}: cannot read the value ({type(e).__name__})") from None
     except yaml.YAMLError as e:
         _, column, problem = yaml_error(e)
         at = "" if column is None else f" at column {column} of the value"
-        raise ConfigError(f"override {assignment!r}: invalid YAML{at}: {problem}") from None
+        shown = assignment if len(assignment) <= 80 else assignment[:80] + "..."
+        raise ConfigError(f"override {shown!r}: invalid YAML{at}: {problem}") from None
     parts = key.strip().split(".")
     nested: Any = value
     for part in reversed(parts):

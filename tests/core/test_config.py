@@ -12,10 +12,10 @@ def test_malformed_yaml_names_file_line_and_column(tmp_path, capsys):
     p.write_text("scene: cornell\nrender:\n  spp: 4: 5\n")
     with pytest.raises(ConfigError) as e:
         load_render_config(p)
-    assert str(e.value) == f"{p}:3:9: invalid YAML: mapping values are not allowed here"
+    assert str(e.value) == f"{p}:3:9: invalid YAML: mapping values are not allowed in this context"
     assert main(["render", "--config", str(p), "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert err == f"torchpt: error: {p}:3:9: invalid YAML: mapping values are not allowed here\n"
+    assert err == f"torchpt: error: {p}:3:9: invalid YAML: mapping values are not allowed in this context\n"
 
 
 def test_unclosed_yaml_says_where_it_started(tmp_path):
@@ -48,7 +48,7 @@ def test_bad_resolution_names_key_value_and_reason(value, why):
 def test_bad_resolution_in_a_config_file(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("resolution: 0x3\n")
-    with pytest.raises(ConfigError, match=r"c\.yaml: resolution: invalid value '0x3': width and height must be "
+    with pytest.raises(ConfigError, match=r"c\.yaml:1: resolution: invalid value '0x3': width and height must be "
                                           "positive"):
         load_render_config(p)
 
@@ -121,7 +121,7 @@ def test_a_boolean_is_not_a_number(assignment):
 def test_a_boolean_spp_in_a_config_file_names_the_file(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("render:\n  spp: true\n")
-    with pytest.raises(ConfigError, match=r"c\.yaml: render\.spp: invalid value True"):
+    with pytest.raises(ConfigError, match=r"c\.yaml:2: render\.spp: invalid value True"):
         load_render_config(p)
 
 
@@ -130,7 +130,7 @@ def test_spp_past_the_sample_streams_range_names_the_file(tmp_path, spp):
     # Sample 2**32 would repeat sample 0's random numbers, and 1e40 would never end.
     p = tmp_path / "c.yaml"
     p.write_text(f"render:\n  spp: {spp}\n")
-    with pytest.raises(ConfigError, match=r"c\.yaml: render: spp must lie in \[1, 2\*\*32\]"):
+    with pytest.raises(ConfigError, match=r"c\.yaml:2: render: spp must lie in \[1, 2\*\*32\]"):
         load_render_config(p)
 
 
@@ -191,7 +191,7 @@ def test_a_denoiser_switch_that_is_not_a_boolean_is_an_error(tmp_path, capsys):
 def test_a_scene_file_given_as_config_says_it_is_a_scene(tmp_path):
     p = tmp_path / "room.yaml"
     p.write_text("name: room\ncamera: {eye: [0, 0, 5]}\nobjects: []\n")
-    with pytest.raises(ConfigError, match=r"room\.yaml: unknown key 'name'.*looks like a scene file: "
+    with pytest.raises(ConfigError, match=r"room\.yaml:1: unknown key 'name'.*looks like a scene file: "
                                           r"render it as `torchpt render .*room\.yaml`"):
         load_render_config(p)
     q = tmp_path / "typo.yaml"
@@ -204,5 +204,5 @@ def test_a_scene_file_given_as_config_says_it_is_a_scene(tmp_path):
 def test_an_out_of_range_value_in_a_config_file_names_the_file(tmp_path):
     p = tmp_path / "deep.yaml"
     p.write_text("render:\n  max_depth: 0\n")
-    with pytest.raises(ConfigError, match=r"deep\.yaml: render: max_depth must be >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"deep\.yaml:2: render: max_depth must be >= 1, got 0"):
         load_render_config(p)

@@ -169,7 +169,7 @@ def test_malformed_yaml_is_one_line_naming_the_file(tmp_path):
     p.write_text("camera:\n  eye: [0, 0, 5]\n  fov_y: 3: 4\n")
     with pytest.raises(SceneError) as info:
         load_yaml_scene(p)
-    assert str(info.value) == f"{p}:3: invalid YAML: mapping values are not allowed here"
+    assert str(info.value) == f"{p}:3: invalid YAML: mapping values are not allowed in this context"
 
 
 def test_empty_yaml(tmp_path):

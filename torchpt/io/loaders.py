@@ -11,19 +11,21 @@ from pathlib import Path
 from typing import Callable
 
 from torchpt.errors import SceneError
+from torchpt.limits import DEFAULT_LIMITS, Limits
 from torchpt.scene import Scene
 
-Loader = Callable[[Path], Scene]
+#: A loader takes the file's path and the resource limits it must keep within.
+Loader = Callable[[Path, Limits], Scene]
 
 
-def _txt(path: Path) -> Scene:
+def _txt(path: Path, limits: Limits) -> Scene:
     from torchpt.io.txt_scene import load_txt_scene
-    return load_txt_scene(path)
+    return load_txt_scene(path, limits)
 
 
-def _yaml(path: Path) -> Scene:
+def _yaml(path: Path, limits: Limits) -> Scene:
     from torchpt.io.yaml_scene import load_yaml_scene
-    return load_yaml_scene(path)
+    return load_yaml_scene(path, limits)
 
 
 #: File suffix (lower case, with the dot) -> loader taking a path.
@@ -34,7 +36,8 @@ BUILTIN_DIR = Path(__file__).resolve().parent / "builtin"
 
 
 def register_loader(suffix: str, loader: Loader) -> None:
-    """Make :func:`load_scene` read files ending in ``suffix`` (e.g. ``".gltf"``) with ``loader``."""
+    """Make :func:`load_scene` read files ending in ``suffix`` (e.g. ``".gltf"``) with
+    ``loader(path, limits)`` (``limits``: a :class:`~torchpt.limits.Limits`)."""
     LOADERS[suffix.lower() if suffix.startswith(".") else "." + suffix.lower()] = loader
 
 
@@ -49,15 +52,18 @@ def list_builtin_scenes() -> list[str]:
     return sorted(_builtins())
 
 
-def load_scene(path_or_name: str | Path) -> Scene:
+def load_scene(path_or_name: str | Path, limits: Limits | None = None) -> Scene:
     """Load a scene from a builtin name or a file (``.txt``, ``.yaml``, ``.yml``).
 
-    A ``str`` that names a builtin scene loads it; anything else is a path. Raises
-    :class:`SceneError` for a missing file, an unknown suffix or an unknown builtin name.
+    A ``str`` that names a builtin scene loads it; anything else is a path. ``limits``
+    bounds what the file may ask for (default :data:`~torchpt.limits.DEFAULT_LIMITS`;
+    a render config's ``render.limits``). Raises :class:`SceneError` for a missing file,
+    an unknown suffix or an unknown builtin name, and for any problem inside the file.
     """
+    limits = (limits or DEFAULT_LIMITS).validate()
     builtins = _builtins()
     if isinstance(path_or_name, str) and path_or_name in builtins:
-        return LOADERS[builtins[path_or_name].suffix.lower()](builtins[path_or_name])
+        return LOADERS[builtins[path_or_name].suffix.lower()](builtins[path_or_name], limits)
     path = Path(path_or_name)
     known_names = ", ".join(sorted(builtins)) or "none"
     if not path.exists():
@@ -71,4 +77,4 @@ def load_scene(path_or_name: str | Path) -> Scene:
     if loader is None:
         raise SceneError(f"unknown scene file type {path.suffix or '(no suffix)'!r}; "
                          f"known: {', '.join(LOADERS)}", path)
-    return loader(path)
+    return loader(path, limits)

@@ -41,9 +41,11 @@ from torchpt.config import MAX_SPP
 from torchpt.environment import Environment
 from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
+from torchpt.input_guard import compose_yaml, guarded, read_text, short
 from torchpt.io.imported import MeshImporter, problem_in
 from torchpt.io.mesh import MeshData, load_mesh
 from torchpt.io.paths import resolve_asset
+from torchpt.limits import DEFAULT_LIMITS, Limits, over_limit
 from torchpt.scene import Camera, Scene, SceneBuilder
 from torchpt.textures import load_texture
 
@@ -57,14 +59,23 @@ BACKGROUND_KEYS = ("image", "color", "scale")
 #: ``material: from_file`` (or no ``material``) on a mesh: the file's own materials.
 FROM_FILE = "from_file"
 
-_constructor = yaml.constructor.SafeConstructor()
+
+def _beyond_float(text: str) -> bool:
+    """Whether ``text`` (YAML 1.1 reads ``1e400`` as text: no dot) spells a number past every float."""
+    try:
+        return math.isinf(float(text)) and "inf" not in text.lower()
+    except ValueError:
+        return False
 
 
 class _Reader:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, limits: Limits) -> None:
         self.path = path
         self.label = str(path)
         self.dir = path.parent
+        self.limits = limits
+        # One per load: a constructor caches every node it has built.
+        self.constructor = yaml.constructor.SafeConstructor()
 
     # -- helpers --------------------------------------------------------------------------
     def error(self, message: str, node: Node | None = None) -> SceneError:
@@ -92,14 +103,15 @@ class _Reader:
             return "a mapping"
         if isinstance(node, SequenceNode):
             return "a list"
-        return f"{node.value!r}"
+        return short(node.value, 40)
 
-    @staticmethod
-    def plain(node: Node) -> Any:
-        return _constructor.construct_object(node, deep=True)
+    def plain(self, node: Node) -> Any:
+        return self.constructor.construct_object(node, deep=True)
 
     def number(self, node: Node, key: str) -> float:
         v = self.plain(node)
+        if isinstance(v, str) and _beyond_float(v):
+            raise self.error(f"{key}: the number {short(v)} is beyond the float range", node)
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise self.error(f"{key} must be a number, got {self._kind(node)}", node)
         if not math.isfinite(v):
@@ -160,6 +172,10 @@ class _Reader:
             if not isinstance(rn, SequenceNode) or len(rn.value) != 2:
                 raise self.error("camera.resolution must be [width, height]", rn)
             kw["width"], kw["height"] = (self.integer(c, "camera.resolution") for c in rn.value)
+            for side, c in zip((kw["width"], kw["height"]), rn.value):
+                if side > self.limits.max_resolution:
+                    raise self.error(over_limit("camera.resolution: a side", side, self.limits.max_resolution,
+                                                "max_resolution"), c)
         if "aperture" in keys:
             kw["aperture"] = self.number(keys["aperture"][1], "camera.aperture")
         if "focal_distance" in keys:
@@ -184,6 +200,9 @@ class _Reader:
             builder.max_depth = self.integer(keys["depth"][1], "render.depth")
             if builder.max_depth < 1:
                 raise self.error(f"render.depth must be >= 1, got {builder.max_depth}", keys["depth"][1])
+            if builder.max_depth > self.limits.max_depth:
+                raise self.error(over_limit("render.depth", builder.max_depth, self.limits.max_depth, "max_depth"),
+                                 keys["depth"][1])
 
     def materials(self, node: Node, builder: SceneBuilder) -> tuple[dict[str, int], dict[int, dict[str, Path]]]:
         entries = self.mapping(node, "materials", None)
@@ -297,11 +316,9 @@ class _Reader:
 
     # -- the whole file -------------------------------------------------------------------
     def load(self) -> Scene:
+        text = read_text(self.path, SceneError)
         try:
-            text = self.path.read_text(encoding="utf-8")
-            root = yaml.compose(text, Loader=yaml.SafeLoader)
-        except UnicodeDecodeError as e:
-            raise self.error(f"not a text file ({e.reason} at byte {e.start})") from None
+            root = compose_yaml(text, self.limits)
         except yaml.YAMLError as e:
             mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
             problem = getattr(e, "problem", None) or str(e)
@@ -311,7 +328,7 @@ class _Reader:
             raise SceneError(f"invalid YAML: {problem}", self.label,
                              None if mark is None else mark.line + 1) from None
         if root is None:
-            raise self.error("the scene file is empty")
+            raise SceneError("the scene file holds no YAML document (only comments?)", self.label, 1)
         top = self.mapping(root, "the scene", TOP_KEYS)
         if "objects" not in top:
             raise self.error("the scene lacks 'objects'", root)
@@ -360,9 +377,11 @@ class _Reader:
         return scene
 
 
-def load_yaml_scene(path: str | Path) -> Scene:
-    """Load a YAML scene. Raises :class:`SceneError` naming key, file and line on any problem."""
+def load_yaml_scene(path: str | Path, limits: Limits | None = None) -> Scene:
+    """Load a YAML scene within ``limits`` (default :data:`~torchpt.limits.DEFAULT_LIMITS`).
+    Raises :class:`SceneError` naming key, file and line on any problem."""
     path = Path(path)
     if not path.is_file():
         raise SceneError("scene file not found", path)
-    return _Reader(path).load()
+    with guarded(path, SceneError):
+        return _Reader(path, limits or DEFAULT_LIMITS).load()
