@@ -302,7 +302,7 @@ BAD_TXT = [
     ("unreadable_mesh.txt", 38, "cannot use mesh 'broken.ply'"),
     ("cube_with_values.txt", 31, "cube expects no values"),
     ("missing_scale.txt", 37, "lacks SCALE"),
-    ("empty.txt", None, "empty"),
+    ("empty.txt", 1, "empty"),
 ]
 
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import difflib
 import math
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,7 +49,9 @@ from torchpt.errors import SceneError, TorchptError
 from torchpt.geometry.transforms import trs
 from torchpt.io.imported import MeshImporter, problem_in
 from torchpt.io.mesh import MeshData, load_mesh
+from torchpt.input_guard import guarded, read_text, short, split_lines
 from torchpt.io.paths import resolve_asset
+from torchpt.limits import DEFAULT_LIMITS, Limits, over_limit
 from torchpt.scene import Camera, Scene, SceneBuilder
 from torchpt.textures import load_texture
 
@@ -70,6 +73,10 @@ BACK_KEYWORDS = ("IMG",)
 
 _ALL_KEYWORDS = (set(BLOCK_KEYWORDS) | set(MATERIAL_KEYWORDS) | set(TEXTURE_KEYWORDS) | set(CAMERA_KEYWORDS)
                  | set(SHAPES) | set(OBJECT_KEYWORDS) | set(OBJECT_OPTIONAL) | set(BACK_KEYWORDS))
+
+
+_BLANKS = " \t\f\v"
+_TOKEN_GAP = re.compile(r"[ \t\f\v]+")
 
 
 @dataclass
@@ -100,9 +107,10 @@ def _plural(n: int, word: str = "value") -> str:
 class _Parser:
     """Parses one file; every error goes through :meth:`error` so it names file and line."""
 
-    def __init__(self, path: Path, text: str) -> None:
+    def __init__(self, path: Path, text: str, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = path
         self.text = text
+        self.limits = limits
         self.dir = path.parent
         self.label = str(path)
 
@@ -113,15 +121,17 @@ class _Parser:
     def blocks(self) -> list[_Block]:
         blocks: list[_Block] = []
         current: _Block | None = None
-        for no, raw in enumerate(self.text.splitlines(), start=1):
-            s = raw.strip()
+        # Lines end at \n, \r\n or \r only, and tokens are separated by ASCII blanks only,
+        # as an editor shows them (a form feed or U+2028 starts no line).
+        for no, raw in enumerate(split_lines(self.text), start=1):
+            s = raw.strip(_BLANKS)
             if not s:
                 current = None  # a blank line ends the block
                 continue
             if s.startswith("//"):
                 continue
-            tokens = s.split()
-            line = _Line(no, tokens, s[len(tokens[0]):].strip())
+            tokens = _TOKEN_GAP.split(s)
+            line = _Line(no, tokens, s[len(tokens[0]):].strip(_BLANKS))
             if tokens[0] in BLOCK_KEYWORDS:
                 current = _Block(line)
                 blocks.append(current)
@@ -131,7 +141,7 @@ class _Parser:
                 raise self.error(f"{tokens[0]} outside a block (a block starts with MATERIAL <id>, CAMERA, "
                                  "OBJECT <id> or BACK <id>; a blank line ends a block)", no)
             else:
-                raise self.error(f"unknown keyword {tokens[0]!r}{self._suggest(tokens[0], BLOCK_KEYWORDS)} "
+                raise self.error(f"unknown keyword {short(tokens[0])}{self._suggest(tokens[0], BLOCK_KEYWORDS)} "
                                  "(expected MATERIAL <id>, CAMERA, OBJECT <id> or BACK <id>)", no)
         return blocks
 
@@ -158,9 +168,9 @@ class _Parser:
                     raise ValueError(tok)
                 x = float(tok)
             except ValueError:
-                raise self.error(f"{line.key}: {tok!r} is not a number", line.no) from None
+                raise self.error(f"{line.key}: {short(tok)} is not a number", line.no) from None
             if not math.isfinite(x):
-                raise self.error(f"{line.key}: {tok!r} is not a finite number", line.no)
+                raise self.error(f"{line.key}: {short(tok)} is not a finite number", line.no)
             out.append(x)
         return out
 
@@ -171,9 +181,11 @@ class _Parser:
             try:
                 if "_" in tok:
                     raise ValueError(tok)
+                if len(tok) > 20:  # past every count this format holds (and Python's 4300-digit limit)
+                    raise self.error(f"{line.key}: an integer of {len(tok)} characters is too large", line.no)
                 out.append(int(tok))
             except ValueError:
-                raise self.error(f"{line.key}: {tok!r} is not an integer", line.no) from None
+                raise self.error(f"{line.key}: {short(tok)} is not an integer", line.no) from None
         return out
 
     def path_value(self, line: _Line) -> str:
@@ -197,7 +209,7 @@ class _Parser:
                 continue
             if line.key not in known:
                 hint = self._suggest(line.key, list(known) + list(extra))
-                raise self.error(f"unknown keyword {line.key!r} in {where}{hint}", line.no)
+                raise self.error(f"unknown keyword {short(line.key)} in {where}{hint}", line.no)
             if line.key in out:
                 raise self.error(f"duplicate {line.key} in {where} (first on line {out[line.key].no})", line.no)
             out[line.key] = line
@@ -312,6 +324,9 @@ class _Parser:
         w, h = self.ints(lines["RES"], 2)
         if w <= 0 or h <= 0:
             raise self.error(f"RES values must be > 0, got {w} {h}", lines["RES"].no)
+        if max(w, h) > self.limits.max_resolution:
+            raise self.error(over_limit("RES: a side", max(w, h), self.limits.max_resolution, "max_resolution"),
+                             lines["RES"].no)
         (fovy,) = self.floats(lines["FOVY"], 1)
         if not 0.0 < fovy < 90.0:
             raise self.error(f"FOVY must lie in (0, 90) degrees (the full vertical field of view is "
@@ -322,6 +337,8 @@ class _Parser:
         (depth,) = self.ints(lines["DEPTH"], 1)
         if depth < 1:
             raise self.error(f"DEPTH must be >= 1, got {depth}", lines["DEPTH"].no)
+        if depth > self.limits.max_depth:
+            raise self.error(over_limit("DEPTH", depth, self.limits.max_depth, "max_depth"), lines["DEPTH"].no)
         self.count(lines["FILE"], 1)
         name = lines["FILE"].values[0]
         eye, lookat, up = (self.floats(lines[k], 3) for k in ("EYE", "LOOKAT", "UP"))
@@ -353,7 +370,7 @@ class _Parser:
             if others and not self._suggest(others[0].key, known):
                 # The line that is no OBJECT keyword is where the shape should be.
                 ln = others[0]
-                raise self.error(f"unknown shape {ln.key!r} in {where}{self._suggest(ln.key, SHAPES)} "
+                raise self.error(f"unknown shape {short(ln.key)} in {where}{self._suggest(ln.key, SHAPES)} "
                                  "(known shapes: cube, sphere, mesh <path>)", ln.no)
             if others:  # a misspelt keyword ('materal'): report it on its own line
                 self.keyed(block, {**OBJECT_KEYWORDS, **OBJECT_OPTIONAL}, where)
@@ -398,7 +415,7 @@ class _Parser:
     def parse(self) -> dict[str, Any]:
         blocks = self.blocks()
         if not blocks:
-            raise self.error("the scene file is empty (no MATERIAL, CAMERA or OBJECT blocks)")
+            raise self.error("the scene file is empty (no MATERIAL, CAMERA or OBJECT blocks)", 1)
         materials, objects = [], []
         camera = back = None
         camera_line = back_line = None
@@ -468,7 +485,7 @@ def _mesh_cached(cache: dict[Path, MeshData], path: Path) -> MeshData:
     return cache[key]
 
 
-def load_txt_scene(path: str | Path) -> Scene:
+def load_txt_scene(path: str | Path, limits: Limits | None = None) -> Scene:
     """Load a ``.txt`` scene. Raises :class:`SceneError` naming file and line on any problem.
 
     Textures (COLORMAP, NORMALMAP, ROUGHMAP, EMITMAP) are loaded into ``scene.textures``
@@ -482,11 +499,13 @@ def load_txt_scene(path: str | Path) -> Scene:
     path = Path(path)
     if not path.is_file():
         raise SceneError("scene file not found", path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as e:
-        raise SceneError(f"not a text file ({e.reason} at byte {e.start})", path) from None
-    p = _Parser(path, text)
+    with guarded(path, SceneError):
+        return _load(path, limits or DEFAULT_LIMITS)
+
+
+def _load(path: Path, limits: Limits) -> Scene:
+    text = read_text(path, SceneError)
+    p = _Parser(path, text, limits)
     rec = p.parse()
     camera, spp, depth, name = rec["camera"]
 
