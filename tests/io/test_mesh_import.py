@@ -95,7 +95,7 @@ class TestObjMtl:
         ("Kd 0.5\nmap_Ks spec.png", "diffuse", {"color": (0.5, 0.5, 0.5)}, "map_ks ignored"),
         ("Kd 0.5\nmap_Kd -s 2 2 1 tex.png", "diffuse", {}, "-s 2 2 1 ignored"),
         ("Kd 0.5\nPc 0.3", "diffuse", {}, "pc 0.3 ignored"),
-        ("Kd 0.5\nfoo 1 2", "diffuse", {}, "ignored: foo"),
+        ("Kd 0.5\nfoo 1 2", "diffuse", {}, "1 statement(s) torchpt does not know ignored (m.mtl line(s) 3)"),
     ])
     def test_mapping_table(self, tmp_path, body, kind, params, note):
         p = tmp_path / "m.mtl"
@@ -133,10 +133,11 @@ class TestObjMtl:
         assert m.textures["normal"].height_scale is None and any("bump ignored" in n for n in m.notes)
 
     def test_bad_number_names_library_and_line(self, tmp_path):
+        # Recorded, not raised: it matters only to a scene that uses the file's materials,
+        # and the message names the statement and the line, never the value.
         obj = quad_obj(tmp_path, "newmtl red\nKd 1 x 0\n")
-        with pytest.raises(SceneError, match="Kd: 'x' is not a number") as info:
-            load_mesh(obj)
-        assert info.value.path == str(tmp_path / "quads.mtl") and info.value.line == 2
+        m = quiet_load(obj)
+        assert m.material_errors == (f"{tmp_path / 'quads.mtl'}:2: Kd: expected a number",)
 
     def test_missing_library_and_undefined_name_are_recorded_not_raised(self, tmp_path):
         m = quiet_load(quad_obj(tmp_path, None))
@@ -357,7 +358,7 @@ def test_short_vertex_names_line(tmp_path):
 
 
 @pytest.mark.parametrize("edit, snippet", [
-    (lambda d: "{ not json", "invalid glTF JSON: .* \\(line 1, column 3\\)"),
+    (lambda d: "{ not json", ":1: invalid glTF JSON: .* \\(column 3\\)"),
     (lambda d: json.dumps({**d, "asset": {"version": "1.0"}}), "glTF version 1.0 is not supported"),
     (lambda d: json.dumps({**d, "extensionsRequired": ["KHR_draco_mesh_compression"]}), "KHR_draco_mesh_compression"),
     (lambda d: json.dumps({**d, "buffers": [{"uri": "gone.bin", "byteLength": 8}]}),

@@ -34,8 +34,10 @@ from urllib.parse import unquote
 import numpy as np
 
 from torchpt.errors import SceneError
+from torchpt.input_guard import guarded, line_of, short
 from torchpt.io.imported import ImportedMaterial, TextureRef, clamp_unit
 from torchpt.io.mesh import Part
+from torchpt.limits import DEFAULT_LIMITS, Limits, over_limit
 
 _JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942
 _DTYPES = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
@@ -80,8 +82,10 @@ def node_matrix(node: dict[str, Any]) -> np.ndarray:
 
 
 class _Reader:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = path
+        self.limits = limits
+        self.triangles = 0  # declared so far, checked against limits.max_triangles
         self.dir = path.parent
         self.bin: bytes | None = None
         self._buffers: dict[int, bytes] = {}
@@ -100,10 +104,10 @@ class _Reader:
             data = self._glb(data)
         try:
             gltf = json.loads(data.decode("utf-8-sig"))
-        except UnicodeDecodeError:
-            raise self.error("invalid glTF: the JSON is not UTF-8 text") from None
+        except UnicodeDecodeError as e:
+            raise SceneError("invalid glTF: the JSON is not UTF-8 text", self.path, line_of(data, e.start)) from None
         except json.JSONDecodeError as e:
-            raise self.error(f"invalid glTF JSON: {e.msg} (line {e.lineno}, column {e.colno})") from None
+            raise SceneError(f"invalid glTF JSON: {e.msg} (column {e.colno})", self.path, e.lineno) from None
         if not isinstance(gltf, dict):
             raise self.error("invalid glTF: the JSON is not an object")
         version = str(gltf.get("asset", {}).get("version", ""))
@@ -262,6 +266,15 @@ class _Reader:
         if text not in self.notes:
             self.notes.append(text)
 
+    def _count_of(self, accessor: Any) -> int | None:
+        """The ``count`` an accessor declares (None: no accessor), read before its data."""
+        if accessor is None:
+            return None
+        count = self.gltf["accessors"][int(accessor)].get("count", 0)
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise self.error(f"accessor {int(accessor)}: count must be a non-negative integer")
+        return count
+
     def primitive(self, prim: dict[str, Any], world: np.ndarray, what: str) -> Part | None:
         mode = int(prim.get("mode", _TRIANGLES))
         if mode not in (_TRIANGLES, _STRIP, _FAN):
@@ -283,6 +296,12 @@ class _Reader:
         normals, uvs, tangents = attribute("NORMAL", 3), attribute("TEXCOORD_0", 2), attribute("TANGENT", 4)
         if "COLOR_0" in attrs:
             self._note("COLOR_0 vertex colours ignored")
+        count = self._count_of(prim.get("indices"))
+        declared = n if count is None else count
+        self.triangles += max(declared - 2, 0) if mode != _TRIANGLES else declared // 3
+        if self.triangles > self.limits.max_triangles:
+            raise self.error(over_limit("the number of triangles", self.triangles, self.limits.max_triangles,
+                                        "max_triangles"))
         idx = (self.accessor(prim["indices"], "indices")[:, 0].astype(np.int64) if "indices" in prim
                else np.arange(n, dtype=np.int64))
         if mode == _TRIANGLES:
@@ -434,17 +453,19 @@ class _Reader:
                                 textures={k: v for k, v in textures.items() if v is not None}, notes=tuple(notes))
 
 
-def read_gltf(path: Path) -> tuple[list[Part], list[ImportedMaterial], list[str]]:
+def read_gltf(path: Path, limits: Limits | None = None) -> tuple[list[Part], list[ImportedMaterial], list[str]]:
     """Parts (one per triangle primitive per node, in world coordinates), the file's materials
     (by glTF index; parts use -1 for none), and notes on ignored features. Raises
     :class:`SceneError` naming ``path`` when the file is malformed."""
     try:
-        r = _Reader(path)
-        parts = r.parts()
-        materials = [r.material(i) for i in range(len(r.gltf.get("materials", [])))]
-    except SceneError:
-        raise
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError, OverflowError) as e:
-        detail = f"missing key {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
-        raise SceneError(f"malformed glTF: {detail}", path) from None
+        with guarded(path, SceneError, "malformed glTF"):
+            try:
+                r = _Reader(path, limits or DEFAULT_LIMITS)
+                parts = r.parts()
+                materials = [r.material(i) for i in range(len(r.gltf.get("materials", [])))]
+            except KeyError as e:
+                raise SceneError(f"malformed glTF: missing key {short(str(e.args[0] if e.args else ''))}",
+                                 path) from None
+    except RecursionError:
+        raise SceneError("malformed glTF: the JSON nests too deeply", path) from None
     return parts, materials, r.notes

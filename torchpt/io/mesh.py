@@ -35,6 +35,7 @@ goes through trimesh. Notes on trimesh (checked against trimesh 4.x / 5.x):
 from __future__ import annotations
 
 import re
+import struct
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +45,9 @@ import numpy as np
 import torch
 
 from torchpt.errors import SceneError
+from torchpt.input_guard import guarded, line_of
 from torchpt.io.imported import ImportedMaterial
+from torchpt.limits import DEFAULT_LIMITS, Limits, check_allocation, over_limit
 
 GLTF_SUFFIXES = (".gltf", ".glb")
 
@@ -130,14 +133,39 @@ def _trimesh_part(mesh, transform: np.ndarray | None, material: int) -> Part:
 _SHORT_OBJ_LINE = re.compile(rb"^[ \t]*(v|f)(?:[ \t]+[^ \t\r\n]+){0,2}[ \t]*\r?$", re.MULTILINE)
 
 
-def _scan_obj(path: Path) -> tuple[list[Path], set[str]]:
+#: Bytes a triangle costs while it is read and packed (trimesh's arrays, torchpt's copies,
+#: the BVH): what the memory check multiplies a declared face count by.
+BYTES_PER_TRIANGLE = 400
+_FACE_LINE = re.compile(rb"^[ \t]*f[ \t]", re.MULTILINE)
+
+
+def _check_triangles(path: Path, count: int, limits: Limits, how: str) -> None:
+    """Refuse ``count`` triangles (``how``: where the number comes from) past the limit or
+    the memory this process may still use, before any is read."""
+    if count > limits.max_triangles:
+        raise SceneError(f"cannot read mesh: {over_limit(f'the number of triangles ({how})', count, limits.max_triangles, 'max_triangles')}", path)
+    check_allocation(count * BYTES_PER_TRIANGLE, f"cannot read mesh: its {count} triangles ({how})", str(path))
+
+
+def _scan_obj(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[list[Path], set[str]]:
     """The MTL files an OBJ names (``mtllib``) and the material names its faces use
-    (``usemtl``). Raises :class:`SceneError` (file and line) on a truncated statement."""
+    (``usemtl``). Raises :class:`SceneError` (file and line) on a truncated statement, on
+    bytes that are not UTF-8 text (a binary file) and on more faces than the limits allow."""
     data = path.read_bytes()
+    nul = data.find(b"\0")
+    if nul >= 0:
+        raise SceneError("cannot read mesh: not a text OBJ file (it holds a NUL byte: a binary file?)", path,
+                         line_of(data, nul))
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SceneError(f"cannot read mesh: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start}; "
+                         "a binary file, or text in another encoding?)", path, line_of(data, e.start)) from None
+    _check_triangles(path, len(_FACE_LINE.findall(data)), limits, "face statements")
     bad = _SHORT_OBJ_LINE.search(data)
     if bad is not None:
         what = "a vertex needs 3 coordinates" if bad.group(1) == b"v" else "a face needs at least 3 corners"
-        raise SceneError(f"cannot read mesh: {what} (truncated file?)", path, data.count(b"\n", 0, bad.start()) + 1)
+        raise SceneError(f"cannot read mesh: {what} (truncated file?)", path, line_of(data, bad.start()))
     libs: list[Path] = []
     for m in re.finditer(rb"^[ \t]*mtllib[ \t]+([^\r\n]+)", data, re.MULTILINE):
         rest = m.group(1).decode("utf-8", "replace").strip()
@@ -180,10 +208,55 @@ def _material_name(geom, names: set[str]) -> str | None:
     return None
 
 
-def _read_trimesh(path: Path) -> tuple[list[Part], list[ImportedMaterial], ImportedMaterial | None,
-                                       list[str], list[str]]:
+def _check_stl(path: Path, limits: Limits) -> None:
+    """A binary STL's header declares its triangle count: check it against the file's size
+    and the limits before trimesh allocates for it. (An ASCII STL starts with ``solid``
+    and has no count.)"""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(84)
+    if len(head) < 84:
+        if head.lstrip().startswith(b"solid"):
+            return
+        raise SceneError(f"cannot read mesh: {size} bytes is too short for a binary STL (80-byte header "
+                         "and a triangle count) and the file is not ASCII STL", path)
+    count = struct.unpack_from("<I", head, 80)[0]
+    if size == 84 + 50 * count:
+        _check_triangles(path, count, limits, "declared in the binary STL header")
+        return
+    if head.lstrip().startswith(b"solid"):
+        return  # ASCII
+    raise SceneError(f"cannot read mesh: the binary STL header declares {count} triangles "
+                     f"({84 + 50 * count} bytes), the file has {size} bytes (truncated, or not an STL file)", path)
+
+
+def _ply_header(path: Path) -> tuple[list[str], dict[str, int]]:
+    """The header lines of a PLY file and its element counts (``{'vertex': n, 'face': m}``)."""
+    with open(path, "rb") as f:
+        header = []
+        for raw in f:
+            line = raw.decode("ascii", "replace").strip()
+            header.append(line)
+            if line == "end_header" or len(header) > 10_000:
+                break
+    counts = {}
+    for h in header:
+        tok = h.split()
+        if len(tok) == 3 and tok[0] == "element" and tok[2].isdigit() and len(tok[2]) <= 18:
+            counts[tok[1]] = int(tok[2])
+    return header, counts
+
+
+def _read_trimesh(path: Path, limits: Limits = DEFAULT_LIMITS) -> tuple[list[Part], list[ImportedMaterial],
+                                                                        ImportedMaterial | None, list[str], list[str]]:
     """Parts, materials, default material, material errors and warnings of a non-glTF file."""
     import trimesh  # heavy import, only when a scene has meshes
+
+    suffix = path.suffix.lower()
+    if suffix == ".stl":
+        _check_stl(path, limits)
+    elif suffix == ".ply":
+        _check_triangles(path, _ply_header(path)[1].get("face", 0), limits, "declared in the PLY header")
 
     materials: list[ImportedMaterial] = []
     index: dict[str, int] = {}
@@ -194,7 +267,7 @@ def _read_trimesh(path: Path) -> tuple[list[Part], list[ImportedMaterial], Impor
     if path.suffix.lower() == ".obj":
         from torchpt.io import mtl
 
-        libs, used = _scan_obj(path)
+        libs, used = _scan_obj(path, limits)
         found, errors = mtl.read_libraries(libs)
         materials = list(found.values())
         index = {name: k for k, name in enumerate(found)}
@@ -221,7 +294,10 @@ def _read_trimesh(path: Path) -> tuple[list[Part], list[ImportedMaterial], Impor
                 if isinstance(geom, trimesh.Trimesh):
                     parts.append(_trimesh_part(geom, np.asarray(transform, dtype=np.float64), material_of(geom)))
     except Exception as e:
-        raise SceneError(f"cannot read mesh: {type(e).__name__}: {e}", path) from None
+        # trimesh's messages may quote the file (a mesh the scene merely names): give the
+        # exception's type and what was expected, never its text.
+        raise SceneError(f"cannot read mesh: the file is not a valid {suffix.lstrip('.').upper() or 'mesh'} file "
+                         f"({type(e).__name__} in the reader)", path) from None
     if not isinstance(loaded, (trimesh.Trimesh, trimesh.Scene)):
         raise SceneError(f"cannot read mesh: the file holds a {type(loaded).__name__}, "
                          "not a triangle mesh", path)
@@ -236,19 +312,12 @@ def _check_ply(path: Path, triangles: int) -> None:
     trimesh checks the length of binary PLY files but reads a cut-off ASCII one
     without complaint, returning the faces it found.
     """
-    with open(path, "rb") as f:
-        header = []
-        for raw in f:
-            line = raw.decode("ascii", "replace").strip()
-            header.append(line)
-            if line == "end_header" or len(header) > 10_000:
-                break
-        body = f.read() if any(h.startswith("format ascii") for h in header) else None
-    counts = {}
-    for h in header:
-        tok = h.split()
-        if len(tok) == 3 and tok[0] == "element" and tok[2].isdigit():
-            counts[tok[1]] = int(tok[2])
+    header, counts = _ply_header(path)
+    body = None
+    if any(h.startswith("format ascii") for h in header):
+        data = path.read_bytes()
+        end = data.find(b"end_header")
+        body = data[data.find(b"\n", end) + 1:] if end >= 0 else b""
     declared = counts.get("face", 0)
     if body is not None:
         lines = sum(1 for ln in body.splitlines() if ln.strip())
@@ -273,7 +342,7 @@ def _concatenate(parts: list[Part], width: dict[str, int], fill: dict[str, float
     return out
 
 
-def load_mesh(path: str | Path) -> MeshData:
+def load_mesh(path: str | Path, limits: Limits | None = None) -> MeshData:
     """Read a triangle mesh and its materials. Raises :class:`SceneError` naming ``path``
     when the file is missing, unreadable or malformed, or has no usable triangles.
 
@@ -283,13 +352,18 @@ def load_mesh(path: str | Path) -> MeshData:
     path = Path(path)
     if not path.is_file():
         raise SceneError("mesh file not found", path)
+    with guarded(path, SceneError, "cannot read mesh"):
+        return _load(path, limits or DEFAULT_LIMITS)
+
+
+def _load(path: Path, limits: Limits) -> MeshData:
     if path.suffix.lower() in GLTF_SUFFIXES:
         from torchpt.io.gltf import DEFAULT_MATERIAL, read_gltf
 
-        parts, materials, notes = read_gltf(path)
+        parts, materials, notes = read_gltf(path, limits)
         default, errors = DEFAULT_MATERIAL, []
     else:
-        parts, materials, default, errors, notes = _read_trimesh(path)
+        parts, materials, default, errors, notes = _read_trimesh(path, limits)
     parts = [p for p in parts if p.faces.shape[0] > 0]
     if not parts:
         raise SceneError("cannot read mesh: the file contains no triangles", path)

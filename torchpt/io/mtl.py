@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from torchpt.errors import SceneError
+from torchpt.input_guard import guarded, split_lines
 from torchpt.io.imported import ImportedMaterial, TextureRef, clamp_unit
 
 _COLOR_KEYS = ("kd", "ks", "ka", "ke", "tf")
@@ -48,6 +49,9 @@ _IGNORED_MAPS = ("map_ks", "map_ns", "map_d", "map_pr", "map_pm", "map_ps", "dis
 _OPTIONS = {"-blendu": 1, "-blendv": 1, "-boost": 1, "-mm": 2, "-o": 3, "-s": 3, "-t": 3, "-texres": 1,
             "-clamp": 1, "-bm": 1, "-imfchan": 1, "-type": 1, "-cc": 1}
 _CHANNELS = {"r": 0, "g": 1, "b": 2, "m": None, "l": None}
+#: How messages spell the statements (the file's own spelling is not repeated).
+_KEY_NAMES = {k: k.capitalize() for k in _COLOR_KEYS + _SCALAR_KEYS} | {
+    k: k[:4] + k[4:].capitalize() if k.startswith("map_") else k for k in _USED_MAPS + _IGNORED_MAPS + ("map_ka",)}
 _GLASS_ILLUM = (4, 6, 7, 9)
 _MIRROR_ILLUM = (3, 5, 8)
 #: The top of the usual Ns range; mirrors and glass at or above it stay perfectly smooth.
@@ -59,13 +63,18 @@ def roughness_from_ns(ns: float) -> float:
     return min(1.0, (2.0 / (max(ns, 0.0) + 2.0)) ** 0.25)
 
 
+# An MTL file is one the scene merely names (``mtllib /etc/passwd`` is possible): no message
+# quotes its content. Errors and notes give the statement's keyword (one torchpt knows)
+# and the line, never the values or the unknown words.
+
+
 def _number(tok: str, key: str, path: Path, line: int) -> float:
     try:
         x = float(tok)
     except ValueError:
-        raise SceneError(f"{key}: {tok!r} is not a number", path, line) from None
+        raise SceneError(f"{key}: expected a number", path, line) from None
     if not math.isfinite(x):
-        raise SceneError(f"{key}: {tok!r} is not a finite number", path, line)
+        raise SceneError(f"{key}: expected a finite number", path, line)
     return x
 
 
@@ -102,9 +111,14 @@ def parse_mtl(path: Path) -> dict[str, dict[str, Any]]:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as e:
         raise SceneError(f"cannot read material library: {e.strerror}", path) from None
+    with guarded(path, SceneError, "cannot read material library"):
+        return _parse(path, text)
+
+
+def _parse(path: Path, text: str) -> dict[str, dict[str, Any]]:
     materials: dict[str, dict[str, Any]] = {}
     current: dict[str, Any] | None = None
-    for no, raw in enumerate(text.splitlines(), start=1):
+    for no, raw in enumerate(split_lines(text), start=1):
         tokens = raw.strip().split()
         if not tokens or tokens[0].startswith("#"):
             continue
@@ -117,27 +131,28 @@ def parse_mtl(path: Path) -> dict[str, dict[str, Any]]:
             materials[" ".join(values)] = current
             continue
         if current is None:
-            raise SceneError(f"{tokens[0]} before the first newmtl", path, no)
+            raise SceneError("expected 'newmtl <name>' before any other statement (is this a material "
+                             "library?)", path, no)
         if key in _COLOR_KEYS:
             if values and values[0].lower() in ("spectral", "xyz"):
-                current.setdefault("_unsupported", []).append(f"{tokens[0]} {values[0]}")
+                current.setdefault("_unsupported", []).append(f"{_KEY_NAMES.get(key, key)} {values[0].lower()}")
                 continue
             if len(values) not in (1, 3):
-                raise SceneError(f"{tokens[0]} expects 1 or 3 values, got {len(values)}", path, no)
-            rgb = tuple(_number(t, tokens[0], path, no) for t in values)
+                raise SceneError(f"{_KEY_NAMES.get(key, key)} expects 1 or 3 values, got {len(values)}", path, no)
+            rgb = tuple(_number(t, _KEY_NAMES.get(key, key), path, no) for t in values)
             current[key] = rgb * 3 if len(rgb) == 1 else rgb
         elif key in _SCALAR_KEYS:
             if key == "d" and values and values[0].lower() == "-halo":
                 current.setdefault("_unsupported", []).append("d -halo")
                 values = values[1:]
             if len(values) != 1:
-                raise SceneError(f"{tokens[0]} expects 1 value, got {len(values)}", path, no)
-            current[key] = _number(values[0], tokens[0], path, no)
+                raise SceneError(f"{_KEY_NAMES.get(key, key)} expects 1 value, got {len(values)}", path, no)
+            current[key] = _number(values[0], _KEY_NAMES.get(key, key), path, no)
         elif key in _USED_MAPS or key in _IGNORED_MAPS or key == "map_ka":
-            name, options = _texture_statement(values, tokens[0], path, no)
+            name, options = _texture_statement(values, _KEY_NAMES.get(key, key), path, no)
             current[key] = (name, options, no)
         else:
-            current.setdefault("_unknown", []).append(tokens[0])
+            current.setdefault("_unknown", []).append(no)
     return materials
 
 
@@ -152,7 +167,8 @@ def _texture(path: Path, name: str, options: dict[str, list[str]], notes: list[s
     mode = "clamp" if options.get("-clamp", ["off"])[:1] == ["on"] else "wrap"
     for opt, default in (("-o", 0.0), ("-s", 1.0), ("-t", 0.0)):
         if opt in options and any(float(v) != default for v in options[opt] if _is_number(v)):
-            notes.append(f"{what} {opt} {' '.join(options[opt])} ignored (no UV transform)")
+            notes.append(f"{what} {opt} {' '.join(f'{float(v):g}' for v in options[opt] if _is_number(v))} "
+                         "ignored (no UV transform)")
     if "-mm" in options or options.get("-cc", ["off"])[:1] == ["on"]:
         notes.append(f"{what} -mm/-cc ignored")
     scale = channel = None
@@ -160,7 +176,7 @@ def _texture(path: Path, name: str, options: dict[str, list[str]], notes: list[s
         scale = float(options["-bm"][0]) if options.get("-bm") and _is_number(options["-bm"][0]) else 1.0
         chan = (options.get("-imfchan") or ["l"])[0].lower()
         if chan not in _CHANNELS:
-            notes.append(f"{what} -imfchan {chan} unsupported: the mean of R, G, B is the height")
+            notes.append(f"{what} -imfchan: unsupported channel, the mean of R, G, B is the height")
         channel = _CHANNELS.get(chan)
     return TextureRef(label=str(p), path=p, mode=mode, height_scale=scale, channel=channel)
 
@@ -258,9 +274,12 @@ def map_material(name: str, raw: dict[str, Any], path: Path) -> ImportedMaterial
     for k in ("ps", "pc", "pcr", "aniso", "anisor"):
         if raw.get(k, 0.0) != 0.0:
             notes.append(f"{k} {raw[k]:g} ignored (no sheen, clearcoat or anisotropy)")
-    unknown = sorted(set(raw.get("_unknown", [])))
-    if unknown or raw.get("_unsupported"):
-        notes.append("ignored: " + ", ".join(raw.get("_unsupported", []) + unknown))
+    if raw.get("_unsupported"):
+        notes.append("ignored: " + ", ".join(raw["_unsupported"]))
+    unknown = raw.get("_unknown", [])
+    if unknown:
+        shown = ", ".join(map(str, unknown[:8])) + (", ..." if len(unknown) > 8 else "")
+        notes.append(f"{len(unknown)} statement(s) torchpt does not know ignored ({path.name} line(s) {shown})")
     return ImportedMaterial(name=name, type=type_name, params=params, textures=textures, notes=tuple(notes))
 
 
@@ -273,8 +292,11 @@ def read_libraries(paths: list[Path]) -> tuple[dict[str, ImportedMaterial], list
         if not p.is_file():
             errors.append(f"material library not found: {p}")
             continue
-        for name, raw in parse_mtl(p).items():
-            materials[name] = map_material(name, raw, p)
+        try:  # a bad library matters only to a scene that uses the file's materials
+            for name, raw in parse_mtl(p).items():
+                materials[name] = map_material(name, raw, p)
+        except SceneError as e:
+            errors.append(str(e))
     return materials, errors
 
 

@@ -478,10 +478,10 @@ def _locate(label: str, located: dict[str, tuple[int, str]], name: str, msg: str
     return f"{label}:{line}: {what}: {msg}"
 
 
-def _mesh_cached(cache: dict[Path, MeshData], path: Path) -> MeshData:
+def _mesh_cached(cache: dict[Path, MeshData], path: Path, limits: Limits) -> MeshData:
     key = path.resolve()
     if key not in cache:
-        cache[key] = load_mesh(path)
+        cache[key] = load_mesh(path, limits)
     return cache[key]
 
 
@@ -550,7 +550,7 @@ def _load(path: Path, limits: Limits) -> Scene:
             else:
                 try:
                     with _warnings_at(lambda msg: f"{p.label}:{o['shape_line']}: {where}: {msg}"):
-                        mesh = _mesh_cached(meshes, o["file"])
+                        mesh = _mesh_cached(meshes, o["file"], limits)
                 except SceneError as e:
                     raise p.error(f"{where}: cannot use mesh {o['raw']!r}: {problem_in(e, o['file'])}",
                                   o["shape_line"]) from None

@@ -299,7 +299,7 @@ class _Reader:
                     key = fpath.resolve()
                     if key not in meshes:
                         try:
-                            meshes[key] = load_mesh(fpath)
+                            meshes[key] = load_mesh(fpath, self.limits)
                         except SceneError as e:
                             raise self.error(f"{where}: cannot use mesh {fpath.name!r}: {problem_in(e, fpath)}",
                                              fnode) from None
