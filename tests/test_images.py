@@ -29,11 +29,22 @@ def test_exr_half_and_single_channel(tmp_path):
 
 def test_exr_half_clips_values_beyond_half_range_with_a_warning(tmp_path):
     a = np.array([[[1.5, 7e4, -1e30], [np.inf, np.nan, 65504.0]]], np.float32)
-    with pytest.warns(RuntimeWarning, match=r"v\.exr: 2 values beyond ±65504"):
+    with pytest.warns(RuntimeWarning) as record:
         p = write_image(tmp_path / "v.exr", a, half=True)
+    messages = [str(w.message) for w in record]
+    assert any("v.exr: 2 non-finite value(s) written as finite ones" in m for m in messages)
+    assert any("v.exr: 3 values beyond ±65504" in m for m in messages)  # 7e4, -1e30 and the inf
     b = read_image(p)
     np.testing.assert_array_equal(b[0, 0], [1.5, 65504.0, -65504.0])  # not ±inf
-    assert np.isposinf(b[0, 1, 0]) and np.isnan(b[0, 1, 1]) and b[0, 1, 2] == 65504.0  # non-finite kept as given
+    np.testing.assert_array_equal(b[0, 1], [65504.0, 0.0, 65504.0])  # no output file holds inf or NaN
+
+
+def test_float_exr_never_holds_a_non_finite_value(tmp_path):
+    a = np.array([[[np.inf, -np.inf, np.nan]]], np.float32)
+    with pytest.warns(RuntimeWarning, match=r"3 non-finite value\(s\)"):
+        p = write_image(tmp_path / "v.exr", a)
+    b = read_image(p)
+    assert np.isfinite(b).all() and b[0, 0, 0] > 1e38 and b[0, 0, 1] < -1e38 and b[0, 0, 2] == 0
 
 
 def test_png_8bit(tmp_path):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -159,17 +158,24 @@ def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.
 def _free_memory(device: torch.device) -> int | None:
     if device.type == "cuda":
         return torch.cuda.mem_get_info(device)[0]
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
+    from torchpt.limits import host_memory_available
+
+    return host_memory_available()  # free RAM, RLIMIT_AS and the cgroup's memory.max
+
+
+def _check_limits(scene: Scene, settings: RenderSettings) -> None:
+    """ConfigError when the render asks past ``settings.limits`` (a scene built in code
+    is checked here; scene files are checked as they are read)."""
+    from torchpt.limits import over_limit
+
+    lim, where = settings.limits, f" ({scene.source})" if scene.source else ""
+    depth = int(settings.max_depth or scene.max_depth)
+    if depth > lim.max_depth:
+        raise ConfigError(over_limit(f"the path depth{where}", depth, lim.max_depth, "max_depth"))
+    side = max(scene.camera.width, scene.camera.height)
+    if side > lim.max_resolution:
+        raise ConfigError(over_limit(f"the resolution's larger side{where}", side, lim.max_resolution,
+                                     "max_resolution"))
 
 
 def render(scene: Scene, spp: int | None = None, seed: int | None = None, device: str | torch.device | None = None,
@@ -203,6 +209,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if seed is not None:
         settings.seed = seed
     settings.validate()
+    _check_limits(scene, settings)
     dev = resolve_device(device) if device is not None else scene.device
     dtype = settings.tracing_dtype(scene.materials.base_color.dtype)
     check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)

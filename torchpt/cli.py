@@ -141,7 +141,7 @@ def cmd_render(args) -> int:
             args.no_progress = True
     if shard is None or shard.is_main:
         prepare_output_folder(cfg.output.out, "output folder (--out)")
-    scene = torchpt.load_scene(cfg.scene)
+    scene = torchpt.load_scene(cfg.scene, limits=cfg.render.limits)
     if cfg.resolution is not None:
         scene.camera.width, scene.camera.height = cfg.resolution
     if shard is None:
@@ -200,13 +200,18 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     if result.spp == 0:
         print("torchpt: no sample finished; nothing written", file=sys.stderr)
         return 130
-    written = torchpt.save(result, cfg.output.out, name, tonemap=cfg.output.tonemap,
-                           exposure=cfg.output.exposure, aovs=cfg.output.aovs)
-    if cfg.denoise is not None:
-        from torchpt.api import denoise_result
+    try:
+        written = torchpt.save(result, cfg.output.out, name, tonemap=cfg.output.tonemap,
+                               exposure=cfg.output.exposure, aovs=cfg.output.aovs)
+        if cfg.denoise is not None:
+            from torchpt.api import denoise_result
 
-        written += denoise_result(result, cfg.output.out, name, cfg.denoise, tonemap=cfg.output.tonemap,
-                                  exposure=cfg.output.exposure)
+            written += denoise_result(result, cfg.output.out, name, cfg.denoise, tonemap=cfg.output.tonemap,
+                                      exposure=cfg.output.exposure)
+    except KeyboardInterrupt:
+        print(f"torchpt: interrupted while writing the images to {cfg.output.out}; each file there is "
+              "complete (writes are atomic), but some may be missing", file=sys.stderr)
+        return 130
     wall = time.perf_counter() - t0
     print("torchpt: wrote")
     for path in written:
@@ -358,6 +363,11 @@ def _run(parser, args) -> int:
     except FileNotFoundError as e:
         print(f"torchpt: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Before the render started (reading the scene, building the BVH) or while the files
+        # were written: a render interrupted in its batches returns what it has, saved above.
+        print("torchpt: interrupted before the render began; nothing written", file=sys.stderr)
+        return 130
     except (MemoryError, RuntimeError) as e:
         if not _out_of_memory(e):
             raise

@@ -113,6 +113,39 @@ def check_scene_values(scene) -> None:
 MAX_FLOAT32_EXTENT = 1e12
 
 
+def _widest_objects(scene) -> str:
+    """`` (from 'floor' to 'far cube' along x)``: the objects at the two ends of the scene's
+    widest axis, so that a refusal of its extent names what to fix."""
+    boxes: list[tuple[str, torch.Tensor, torch.Tensor]] = []
+    objs = scene.objects
+    if objs is not None and len(objs):
+        lo, hi = objs.bbox_min.double().cpu(), objs.bbox_max.double().cpu()
+        boxes += [(_name(objs, i, "object"), lo[i], hi[i]) for i in range(lo.shape[0])]
+    sph = scene.spheres
+    if sph is not None and len(sph):
+        A, c = sph.to_world[:, :, :3].double().cpu(), sph.to_world[:, :, 3].double().cpu()
+        half = 0.5 * A.norm(dim=2)
+        boxes += [(_name(sph, i, "sphere"), c[i] - half[i], c[i] + half[i]) for i in range(c.shape[0])]
+    inst = scene.instances
+    if inst is not None and len(inst):
+        lo, hi = inst.bbox_min.double().cpu(), inst.bbox_max.double().cpu()
+        boxes += [(_name(inst, i, "instance"), lo[i], hi[i]) for i in range(lo.shape[0])]
+    if not boxes:
+        return ""
+    lo = torch.stack([b[1] for b in boxes])
+    hi = torch.stack([b[2] for b in boxes])
+    axis = int((hi.amax(0) - lo.amin(0)).nan_to_num(float("inf")).argmax())
+    first, last = boxes[int(lo[:, axis].nan_to_num(-float("inf")).argmin())][0], \
+        boxes[int(hi[:, axis].nan_to_num(float("inf")).argmax())][0]
+    span = f"{first!r}" if first == last else f"from {first!r} to {last!r}"
+    return f" ({span} along {'xyz'[axis]})"
+
+
+def _name(group, i: int, kind: str) -> str:
+    names = getattr(group, "names", None) or []
+    return names[i] if i < len(names) and names[i] else f"{kind} {i}"
+
+
 def check_scene_extent(scene, dtype: torch.dtype) -> None:
     """Raise :class:`SceneError` (naming the scene's file) if ``scene`` is too wide to be
     traced in ``dtype`` (see :data:`MAX_FLOAT32_EXTENT`; float64 has no such limit here)."""
@@ -126,6 +159,8 @@ def check_scene_extent(scene, dtype: torch.dtype) -> None:
         if inner > extent:
             extent, what = inner, "an instanced mesh, in its object space,"
     if not extent <= MAX_FLOAT32_EXTENT:
+        if what == "the scene":
+            what = f"the scene{_widest_objects(scene)}"
         raise SceneError(f"{what} is {extent:g} wide (its bounding box's largest side), more than the "
                          f"{MAX_FLOAT32_EXTENT:g} that float32 tracing handles (the ray-triangle test would "
                          "overflow and geometry vanish): scale it down, or render with dtype float64",

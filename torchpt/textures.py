@@ -53,15 +53,16 @@ def to_rgb(arr: np.ndarray) -> np.ndarray:
     return arr[:, :, :3]
 
 
-def load_texture(path: str | os.PathLike | bytes, srgb: bool = True) -> tuple[torch.Tensor, bool]:
+def load_texture(path: str | os.PathLike | bytes, srgb: bool = True, limits=None) -> tuple[torch.Tensor, bool]:
     """Read an image file (or the bytes of an encoded image) as an (H, W, 3) float32 linear tensor.
 
     ``srgb``: decode 8-bit images from sRGB (colour maps); ignored for float files.
-    Returns (tensor, is_float_file).
+    ``limits``: a :class:`~torchpt.limits.Limits` (its ``max_texture_pixels``, checked from
+    the file's header). Returns (tensor, is_float_file).
     """
     from torchpt.io.images import read_image_info
 
-    arr, is_float = read_image_info(path)
+    arr, is_float = read_image_info(path, limits)
     t = torch.from_numpy(np.ascontiguousarray(to_rgb(arr))).float()
     if srgb and not is_float:
         t = srgb_to_linear(t)
@@ -140,6 +141,30 @@ def check_image(image, what: str, channels: int = 3, srgb: bool = False) -> torc
             warnings.warn(f"{what}: {int(negative.sum())} negative value(s) (minimum {float(image.min()):g}) "
                           "clamped to 0", stacklevel=3)
     return image.clamp_min(0) if bool(negative.any()) else image
+
+
+#: The largest texel value each slot takes, as the scalar it stands for: base colour,
+#: roughness and metallic are reflectances or fractions in [0, 1], a normal map encodes
+#: directions in [0, 1]. (Emission is bounded by MAX_RADIANCE with the material's own
+#: emission, where the texture is set.)
+SLOT_MAX = {"base_color": 1.0, "normal": 1.0, "roughness_metallic": 1.0}
+
+
+def clamp_to_slot(image: torch.Tensor, slot: str, what: str) -> torch.Tensor:
+    """``image`` with texels above ``SLOT_MAX[slot]`` clamped to it, with one warning naming
+    ``what`` (a float file may hold any value: a base colour of 1e38 would overflow the
+    film). Slots without a bound, and images within it, come back unchanged."""
+    top = SLOT_MAX.get(slot)
+    if top is None:
+        return image
+    with torch.no_grad():
+        over = image > top
+        if not bool(over.any()):
+            return image
+        peak = float(image.max())
+    warnings.warn(f"{what}: {int(over.sum())} texel value(s) above {top:g} (at most {peak:g}) clamped to {top:g}: "
+                  f"a {slot} texture holds values in [0, {top:g}], as the material's own value does", stacklevel=3)
+    return image.clamp_max(top)
 
 
 @dataclass

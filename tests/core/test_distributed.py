@@ -46,7 +46,7 @@ def _worker(rank, world, port, out_path):
 def test_two_ranks_equal_one_process(tmp_path):
     out = tmp_path / "rank0.pt"
     mp.start_processes(_worker, args=(2, _free_port(), str(out)), nprocs=2, join=True, start_method="spawn")
-    dist_result = torch.load(out)
+    dist_result = torch.load(out, weights_only=True)
     from scenes_for_tests import cornell
 
     single = torchpt.render(cornell(12, 12, glass=True, depth=4), spp=6, seed=3, settings=RenderSettings(batch_spp=1))

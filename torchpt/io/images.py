@@ -14,9 +14,11 @@ import numpy as np
 
 from torchpt.errors import ShapeError, TorchptError
 from torchpt.io.atomic import atomic_path
+from torchpt.limits import DEFAULT_LIMITS, Limits, host_memory_available, over_limit
 
 #: The largest finite half float; ``write_image(half=True)`` clips larger values to it.
 HALF_MAX = 65504.0
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 __all__ = ["read_image", "read_image_info", "write_image", "prepare_output_folder"]
 
@@ -40,14 +42,17 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     return read_image_info(path)[0]
 
 
-def read_image_info(path: str | os.PathLike | bytes) -> tuple[np.ndarray, bool]:
+def read_image_info(path: str | os.PathLike | bytes, limits: Limits | None = None) -> tuple[np.ndarray, bool]:
     """Like :func:`read_image`, plus whether the file stores floating-point pixels
     (EXR, HDR, float TIFF: linear data) rather than integers (PNG, JPEG: encoded).
 
     ``path`` may also be the bytes of an encoded image (one embedded in a GLB, say).
+    The size in the file's header is checked against ``limits.max_texture_pixels`` and
+    the memory this process may still use before any pixel is decoded.
     """
+    limits = limits or DEFAULT_LIMITS
     if isinstance(path, (bytes, bytearray, memoryview)):
-        return _read_image_bytes(bytes(path))
+        return _read_image_bytes(bytes(path), limits)
     oiio = _oiio()
     p = Path(path)
     if not p.is_file():
@@ -57,6 +62,18 @@ def read_image_info(path: str | os.PathLike | bytes) -> tuple[np.ndarray, bool]:
         raise TorchptError(f"{p}: cannot open image: {oiio.geterror() or 'unknown format'}")
     try:
         spec = inp.spec()
+        texels = int(spec.width) * int(spec.height)
+        if texels > limits.max_texture_pixels:
+            raise TorchptError(f"{p}: " + over_limit(f"the image's texel count ({spec.width}x{spec.height}, "
+                                                     "from its header)", texels, limits.max_texture_pixels,
+                                                     "max_texture_pixels"))
+        # Decoded as float32 (H, W, C), then copied as (H, W, 3) float32 into the scene.
+        need = texels * 4 * (max(int(spec.nchannels), 1) + 3)
+        free = host_memory_available()
+        if free is not None and need > free:
+            raise TorchptError(f"{p}: the image is {spec.width}x{spec.height} with {spec.nchannels} channel(s) "
+                               f"(from its header): {need / 2**30:.1f} GiB once decoded, and this process may use "
+                               f"{free / 2**30:.1f} GiB more (free memory, address-space and cgroup limits)")
         is_float = str(spec.format).lower() in ("float", "half", "double")
         data = inp.read_image(0, 0, 0, spec.nchannels, "float")
         if data is None:
@@ -69,7 +86,7 @@ def read_image_info(path: str | os.PathLike | bytes) -> tuple[np.ndarray, bool]:
     return np.ascontiguousarray(arr.reshape(spec.height, spec.width, spec.nchannels)), is_float
 
 
-def _read_image_bytes(data: bytes) -> tuple[np.ndarray, bool]:
+def _read_image_bytes(data: bytes, limits: Limits) -> tuple[np.ndarray, bool]:
     # OpenImageIO's Python binding reads files only, so the bytes go through a temporary
     # file; its readers identify the format from the content, whatever the suffix.
     fd, tmp = tempfile.mkstemp(prefix=".torchpt-image.", suffix=".img")
@@ -77,7 +94,7 @@ def _read_image_bytes(data: bytes) -> tuple[np.ndarray, bool]:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         try:
-            return read_image_info(tmp)
+            return read_image_info(tmp, limits)
         except TorchptError as e:
             raise TorchptError(str(e).replace(tmp, f"<{len(data)} embedded bytes>")) from None
     finally:
@@ -109,6 +126,13 @@ def write_image(
     if ext in _FLOAT_EXTS:
         fmt = "half" if half else "float"
         pix = np.ascontiguousarray(a, dtype=np.float32)
+        bad = ~np.isfinite(pix)
+        if bad.any():
+            # No output file holds inf or NaN (a viewer, a compositor or the denoiser would
+            # spread it): NaN becomes 0, ±inf the largest float32.
+            warnings.warn(f"{p}: {int(bad.sum())} non-finite value(s) written as finite ones (NaN as 0, "
+                          "inf as the largest float32)", RuntimeWarning, stacklevel=2)
+            pix = np.nan_to_num(pix, nan=0.0, posinf=FLOAT32_MAX, neginf=-FLOAT32_MAX).astype(np.float32)
         if half:
             # half floats end at 65504: a larger finite value would be stored as inf
             big = np.isfinite(pix) & (np.abs(pix) > HALF_MAX)

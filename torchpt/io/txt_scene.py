@@ -565,7 +565,7 @@ def _load(path: Path, limits: Limits) -> Scene:
             raise p.error(f"{where}: {e}", at) from None
     if rec["back"] is not None:
         try:
-            image, _ = load_texture(rec["back"]["image"], srgb=True)
+            image, _ = load_texture(rec["back"]["image"], srgb=True, limits=limits)
             builder.background = Environment.from_image(image, source=str(rec["back"]["image"]))
         except TorchptError as e:
             raise p.error(f"BACK 0: cannot use image {rec['back']['image'].name!r}: {e}", rec["back"]["line"]) from None

@@ -355,7 +355,7 @@ class _Reader:
                     bpath = self.file(bkeys["image"][1], "background.image")
                     background = {"image": bpath}
                     try:
-                        image, _ = load_texture(bpath, srgb=True)
+                        image, _ = load_texture(bpath, srgb=True, limits=self.limits)
                         builder.background = Environment.from_image(image, scale, source=str(bpath))
                     except TorchptError as e:
                         raise self.error(f"background.image: cannot use {bpath.name!r}: {e}", bkeys["image"][1]) from None

@@ -35,6 +35,12 @@ TEXTURE_COLUMNS: dict[str, str] = {
 }
 
 
+def _shown(v: Any) -> str:
+    """``repr(v)`` cut short: a value from a file may be any length."""
+    text = repr(v)
+    return text if len(text) <= 60 else text[:60] + "..."
+
+
 @dataclass(frozen=True)
 class Param:
     column: str
@@ -51,8 +57,11 @@ def _color(v: Any) -> tuple[float, float, float]:
         v = (v, v, v)
     try:
         vals = tuple(float(x) for x in v)
+    except OverflowError:  # an integer past every float (YAML reads 1 and 400 zeros as one)
+        raise ValueError(f"colour values must fit in float32 (at most {FLOAT32_MAX:.4g}), got an integer "
+                         "beyond the float range") from None
     except (TypeError, ValueError):
-        raise ValueError(f"expected an RGB triple of numbers, got {v!r}") from None
+        raise ValueError(f"expected an RGB triple of numbers, got {_shown(v)}") from None
     if len(vals) != 3:
         raise ValueError(f"expected 3 values (r g b), got {len(vals)}")
     if any(x != x or x < 0 or x == float("inf") for x in vals):
@@ -92,8 +101,10 @@ def _unit_color(v: Any) -> tuple[float, float, float]:
 def _probability(v: Any) -> float:
     try:
         x = float(v)
+    except OverflowError:
+        raise ValueError("expected a number within the float range, got an integer beyond it") from None
     except (TypeError, ValueError):
-        raise ValueError(f"expected a number, got {v!r}") from None
+        raise ValueError(f"expected a number, got {_shown(v)}") from None
     if not 0.0 <= x <= 1.0:
         raise ValueError(f"expected a probability in [0, 1], got {x}")
     return x
@@ -102,8 +113,10 @@ def _probability(v: Any) -> float:
 def _ior(v: Any) -> float:
     try:
         x = float(v)
+    except OverflowError:
+        raise ValueError("expected a number within the float range, got an integer beyond it") from None
     except (TypeError, ValueError):
-        raise ValueError(f"expected a number, got {v!r}") from None
+        raise ValueError(f"expected a number, got {_shown(v)}") from None
     # > 0 after rounding to the table's float32 (1e-50 would become 0)
     if not (x <= FLOAT32_MAX and x * 2.0**149 >= 0.5):
         raise ValueError(f"index of refraction must be finite and > 0 (and fit in float32), got {x}")
