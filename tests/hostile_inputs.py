@@ -158,7 +158,11 @@ def giant_obj(folder: Path, faces: int) -> Path:
 def giant_gltf(folder: Path) -> Path:
     import json
 
-    doc = {"asset": {"version": "2.0", "generator": SECRET}, "buffers": [{"byteLength": 36}],
+    import base64
+
+    data = "data:application/octet-stream;base64," + base64.b64encode(
+        np.float32([0, 0, 0, 1, 0, 0, 0, 1, 0]).tobytes()).decode()
+    doc = {"asset": {"version": "2.0", "generator": SECRET}, "buffers": [{"byteLength": 36, "uri": data}],
            "bufferViews": [{"buffer": 0, "byteLength": 36}],
            "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"},
                          {"bufferView": 0, "componentType": 5125, "count": 150_000_000, "type": "SCALAR"}],
@@ -177,7 +181,8 @@ def giant_png(folder: Path, width: int = 30000, height: int = 30000) -> Path:
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     text = chunk(b"tEXt", b"Comment\0" + SECRET.encode())
     p = folder / "giant.png"
-    p.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + text + chunk(b"IEND", b""))
+    idat = chunk(b"IDAT", zlib.compress(b"\0" * 64))  # a start of the pixels; the reader opens it
+    p.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + text + idat + chunk(b"IEND", b""))
     return p
 
 

@@ -439,6 +439,168 @@ def test_corrupted_job_config_loads_or_names_the_file(tmp_path, case):
         assert str(path) in str(e), f"the error does not name the file: {e}"
 
 
+# -- hostile input: the families of tests/hostile_inputs.py -----------------------------------
+# Each case asserts the four properties of docs/ACCURACY.md §5: only TorchptErrors (no raw
+# traceback), done within 20 s, finite outputs, and no message or warning quoting a file
+# the scene merely names (every named file carries hostile_inputs.SECRET).
+CASE_SECONDS = 20
+
+
+@contextlib.contextmanager
+def hostile_case():
+    """Run a case: collects every message (the error, the warnings) in the yielded list and
+    fails on a hang past CASE_SECONDS (SIGALRM) or a planted secret in any message."""
+    import signal
+
+    from hostile_inputs import SECRET_PARTS
+
+    def hang(*_):
+        raise AssertionError(f"the case ran past {CASE_SECONDS} s")
+
+    messages: list[str] = []
+    old = signal.signal(signal.SIGALRM, hang)
+    signal.alarm(CASE_SECONDS)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                yield messages
+            except TorchptError as e:
+                messages.append(str(e))
+        messages.extend(str(w.message) for w in caught)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    for m in messages:
+        assert not any(part in m for part in SECRET_PARTS), f"a named file's content leaked: {m}"
+
+
+def render_hostile(path: Path, limits=None) -> None:
+    """Load and render ``path`` at 1 spp; a refusal must name it; every output file finite."""
+    from torchpt.io.images import read_image
+
+    try:
+        scene = load_scene(path, limits=limits)
+        scene.camera.width, scene.camera.height = 8, 6
+        result = torchpt.render(scene, spp=1, settings={"max_depth": 2})
+    except TorchptError as e:
+        assert str(path) in str(e), f"the error does not name the file: {e}"
+        raise
+    assert_finite(result)
+    for f in torchpt.save(result, path.parent / "out", "r"):
+        if f.suffix == ".exr":
+            assert np.isfinite(read_image(f)).all(), f
+
+
+HOSTILE_SOURCES = {"tiny.yaml": SCENES["tiny.yaml"], "tiny.txt": SCENES["tiny.txt"], "render.yaml": RENDER_CONFIG}
+
+
+@st.composite
+def hostile_text(draw):
+    from hostile_inputs import HOSTILE_TEXT
+
+    name = draw(st.sampled_from(sorted(HOSTILE_SOURCES)))
+    family = draw(st.sampled_from(sorted(HOSTILE_TEXT)))
+    pick = lambda options: draw(st.sampled_from(list(options)))  # noqa: E731
+    return name, family, HOSTILE_TEXT[family](pick, HOSTILE_SOURCES[name])
+
+
+@fuzz(24)
+@given(case=hostile_text())
+def test_hostile_scene_and_config_text(tmp_path, case):
+    name, _, data = case
+    path = tmp_path / name
+    path.write_bytes(data)
+    with hostile_case():
+        if name == "render.yaml":
+            out = tmp_path / "out"
+            rc, err = run_cli(["render", "--config", str(path), "--set", f"output.out={out}", "--no-progress"])
+            if rc == 2:
+                assert str(path) in err or "output.out" in err or "override" in err, err
+            for f in out.glob("*.exr") if out.is_dir() else ():
+                from torchpt.io.images import read_image
+
+                assert np.isfinite(read_image(f)).all(), f
+        else:
+            render_hostile(path)
+
+
+@pytest.mark.parametrize("value", ["1" * 5000, "1.0e+400", "&r [1, *r]", "!!python/name:os.system",
+                                   "[" * 1000 + "]" * 1000, "\u2028", "\x00"])
+@pytest.mark.parametrize("key", ["render.spp", "render.limits.max_depth", "output.exposure", "scene"])
+def test_hostile_set_values(tmp_path, key, value):
+    with hostile_case():
+        rc, err = run_cli(["render", "--set", f"{key}={value}", "--set", f"output.out={tmp_path}",
+                           "--resolution", "4x4", "--spp", "1", "--no-progress"])
+        # U+2028 is a YAML line break: the value is empty (null), a valid "use the default"
+        assert (rc == 2 or value == "\u2028") and len(err) < 1000, err
+
+
+@pytest.mark.parametrize("family", ["stl", "stl-consistent", "ply", "obj", "gltf", "png-texture", "png-background"])
+def test_header_declared_giant_sizes(tmp_path, family):
+    import hostile_inputs as h
+    from torchpt.limits import Limits
+
+    limits = None
+    if family.startswith("png"):
+        h.giant_png(tmp_path)
+        extra = ("    textures: {base_color: giant.png}" if family == "png-texture" else None)
+        text = SCENES["tiny.yaml"]
+        text = (text.replace("    color: [0.5, 0.5, 0.5]", "    color: [0.5, 0.5, 0.5]\n" + extra) if extra
+                else text + "background: {image: giant.png}\n")
+    else:
+        mesh = {"stl": lambda: h.giant_stl(tmp_path, False), "ply": lambda: h.giant_ply(tmp_path),
+                "stl-consistent": lambda: h.giant_stl(tmp_path, True), "obj": lambda: h.giant_obj(tmp_path, 2000),
+                "gltf": lambda: h.giant_gltf(tmp_path)}[family]()
+        if family in ("stl-consistent", "obj"):
+            limits = Limits(max_triangles=500)
+        text = SCENES["tiny.yaml"].replace("  - type: sphere\n    material: grey",
+                                           f"  - type: mesh\n    file: {mesh.name}\n    material: grey")
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    with hostile_case() as messages:
+        render_hostile(path, limits)
+    # ("header claims": OpenImageIO compares a PNG header with the file size itself)
+    assert messages and any(w in messages[0] for w in ("above the limit", "declares", "GiB", "header claims")), messages
+
+
+@fuzz(12)
+@given(slot=st.sampled_from(["base_color", "normal", "roughness_metallic", "emission", "background"]),
+       value=st.sampled_from(__import__("hostile_inputs").EXTREME_TEXELS))
+def test_extreme_texel_values_render_finite_or_are_refused(tmp_path_factory, slot, value):
+    import hostile_inputs as h
+
+    work = tmp_path_factory.mktemp("texels")
+    h.extreme_texture(work / "t.exr", value)
+    text = SCENES["tiny.yaml"]
+    if slot == "background":
+        text += "background: {image: t.exr}\n"
+    else:
+        mat = "light" if slot == "emission" else "grey"
+        anchor = "    emission: [5, 5, 5]" if mat == "light" else "    color: [0.5, 0.5, 0.5]"
+        text = text.replace(anchor, anchor + f"\n    textures: {{{slot}: t.exr}}")
+    (work / "s.yaml").write_text(text)
+    with hostile_case():
+        render_hostile(work / "s.yaml")
+
+
+@pytest.mark.parametrize("own", [True, False])
+def test_named_files_full_of_secrets_are_never_quoted(tmp_path, own):
+    import hostile_inputs as h
+    from mesh_fixtures import quad_obj, write_png
+
+    write_png(tmp_path / "tex.png", [[[1, 0, 0]]])
+    obj = quad_obj(tmp_path, None, extra=f"{h.SECRET}\n")
+    h.secret_mtl(tmp_path)
+    text = SCENES["tiny.yaml"].replace("  - type: sphere\n    material: grey",
+                                       f"  - type: mesh\n    file: {obj.name}\n    material: "
+                                       f"{'grey' if own else 'from_file'}")
+    (tmp_path / "s.yaml").write_text(text)
+    with hostile_case() as messages:
+        render_hostile(tmp_path / "s.yaml")
+    assert not own or not messages  # the scene's own material: the broken library does not matter
+
+
 # -- the denoiser's inputs --------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def denoise_inputs(tmp_path_factory):
