@@ -200,7 +200,7 @@ def test_corrupted_texture_or_background_renders_finite_or_names_the_scene(tmp_p
         if isinstance(content, bytes):
             (work / name).write_bytes(content)
         else:
-            write_image(work / name, content)
+            write_image(work / name, content, finite=False)
     (work / "scene.yaml").write_text(IMAGE_SCENE)
     load_and_render(work / "scene.yaml")
 
@@ -619,7 +619,7 @@ def denoise_inputs(tmp_path_factory):
            "zero": np.zeros_like(c), "one-pixel": np.ones((1, 1, 3))}
     images = [str(folder / f"tiny.{k}.exr") for k in ("albedo", "normal", "position", "variance", "depth", "material")]
     for k, v in bad.items():
-        write_image(folder / f"{k}.exr", np.ascontiguousarray(v, dtype=np.float32))
+        write_image(folder / f"{k}.exr", np.ascontiguousarray(v, dtype=np.float32), finite=False)
         images.append(str(folder / f"{k}.exr"))
     (folder / "garbage.exr").write_bytes(b"\x76\x2f\x31\x01garbage")
     (folder / "empty.exr").write_bytes(b"")

@@ -141,7 +141,12 @@ def cmd_render(args) -> int:
             args.no_progress = True
     if shard is None or shard.is_main:
         prepare_output_folder(cfg.output.out, "output folder (--out)")
-    scene = torchpt.load_scene(cfg.scene, limits=cfg.render.limits)
+    try:
+        scene = torchpt.load_scene(cfg.scene, limits=cfg.render.limits)
+    except TorchptError as e:
+        if getattr(e, "path", None) is None and args.config:  # a bad name: say where it came from
+            raise TorchptError(f"scene{_from_config(args)}: {e}") from None
+        raise
     if cfg.resolution is not None:
         scene.camera.width, scene.camera.height = cfg.resolution
     if shard is None:

@@ -88,6 +88,16 @@ def short(text: str, n: int = 24) -> str:
     return repr(s)
 
 
+_KEYWORD = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,39}")
+
+
+def keyword(value: Any) -> str:
+    """``value`` when it is a short keyword (letters, digits, ``_``: a glTF extension's or
+    an alpha mode's name), else ``(not shown)``: the one thing a message may repeat of a
+    file the scene merely names."""
+    return value if isinstance(value, str) and _KEYWORD.fullmatch(value) else "(not shown)"
+
+
 @contextlib.contextmanager
 def guarded(path: Path | str, error: type[TorchptError], what: str = "cannot read the file") -> Iterator[None]:
     """Turn every exception a parsing library raises on bad input into ``error`` naming

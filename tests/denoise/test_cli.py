@@ -245,7 +245,7 @@ def test_cli_warns_of_negative_and_nonfinite_colour(tmp_path, capsys):
     c[3, 4, 0] = -1.0
     c[5, 5, :] = np.nan
     bad = tmp_path / "bad.exr"
-    write_image(bad, c)
+    write_image(bad, c, finite=False)
     rc, err = _cli(capsys, bad, "--normal", paths["normal"], "--position", paths["position"], "--out", tmp_path / "o.exr")
     assert rc == 0
     lines = err.splitlines()

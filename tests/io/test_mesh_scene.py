@@ -119,7 +119,7 @@ class TestYaml:
         at = data.find(b"\x89PNG")
         data[at:at + 16] = b"\0" * 16
         p.write_bytes(bytes(data))
-        with pytest.raises(SceneError, match=r"cannot use texture .*model.glb: images\[0\] \(base\)"):
+        with pytest.raises(SceneError, match=r"cannot use texture .*model.glb: images\[0\]"):
             load_scene(yaml_scene(tmp_path, "  - {type: mesh, file: model.glb}\n"))
 
     @pytest.mark.parametrize("objects, materials, snippet", [

@@ -436,7 +436,7 @@ def test_a_non_finite_background_image_names_the_back_line(tmp_path):
 
     sky = np.full((4, 4, 3), 0.5, dtype=np.float32)
     sky[1, 1, 0] = np.nan
-    write_image(tmp_path / "sky.exr", sky)
+    write_image(tmp_path / "sky.exr", sky, finite=False)
     text = material_block(0) + material_block(1) + CAMERA + SPHERE + "\nBACK 0\nIMG sky.exr\n"
     path = write(tmp_path, text)
     with pytest.raises(SceneError, match=r"scene\.txt:\d+: BACK 0: cannot use image 'sky.exr': .*non-finite"):

@@ -94,7 +94,7 @@ def test_fits_an_image_file_and_checks_its_size(tmp_path):
     assert res.truth is None
     assert np.abs(np.array(res.fitted[("red", "base_color")]) - [0.6, 0.3, 0.2]).max() < 0.08
     img[3, 4, 1] = float("nan")
-    write_image(tmp_path / "nan.exr", img.numpy())
+    write_image(tmp_path / "nan.exr", img.numpy(), finite=False)
     with pytest.raises(ConfigError, match=r"nan.exr: 1 pixel\(s\) are NaN or infinite"):
         fit_materials(tiny(tmp_path, f"target.image={tmp_path / 'nan.exr'}", "resolution=null"), log=quiet)
     with pytest.raises(ConfigError, match="is 16x16, but resolution is 8x8"):

@@ -26,6 +26,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 import struct
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ from urllib.parse import unquote
 import numpy as np
 
 from torchpt.errors import SceneError
-from torchpt.input_guard import guarded, line_of, short
+from torchpt.input_guard import guarded, keyword, line_of, short
 from torchpt.io.imported import ImportedMaterial, TextureRef, clamp_unit
 from torchpt.io.mesh import Part
 from torchpt.limits import DEFAULT_LIMITS, Limits, over_limit
@@ -112,11 +113,13 @@ class _Reader:
             raise self.error("invalid glTF: the JSON is not an object")
         version = str(gltf.get("asset", {}).get("version", ""))
         if not version.startswith("2"):
-            raise self.error(f"glTF version {version or '(none)'} is not supported (only 2.x)")
+            shown = version if re.fullmatch(r"\d{1,3}(\.\d{1,3}){0,2}", version) else "(not shown)"
+            raise self.error(f"glTF version {shown if version else '(none)'} is not supported (only 2.x)")
         unknown = [e for e in gltf.get("extensionsRequired", [])
                    if e not in _READABLE_REQUIRED and not e.startswith("KHR_materials_")]
         if unknown:
-            raise self.error(f"the file requires glTF extension(s) torchpt cannot read: {', '.join(unknown)}")
+            raise self.error("the file requires glTF extension(s) torchpt cannot read: "
+                             f"{', '.join(keyword(e) for e in unknown)}")
         return gltf
 
     def _glb(self, data: bytes) -> bytes:
@@ -151,7 +154,7 @@ class _Reader:
             except ValueError as e:
                 raise self.error(f"{what}: bad base64 data: {e}") from None
         if "://" in uri:
-            raise self.error(f"{what}: {uri!r} is not a local file")
+            raise self.error(f"{what}: the uri is not a local file (only relative paths and data URIs)")
         p = Path(unquote(uri))
         return None, p if p.is_absolute() else self.dir / p
 
@@ -338,7 +341,7 @@ class _Reader:
     def image(self, index: int) -> TextureRef:
         if index not in self._images:
             img = self.gltf["images"][index]
-            label = f"{self.path}: images[{index}]" + (f" ({img['name']})" if img.get("name") else "")
+            label = f"{self.path}: images[{index}]"
             if "uri" in img:
                 data, p = self._uri(img["uri"], f"image {index}")
                 ref = TextureRef(label=label, data=data) if data is not None else TextureRef(label=str(p), path=p)
@@ -393,7 +396,7 @@ class _Reader:
         if normal is not None and float(m["normalTexture"].get("scale", 1.0)) != 1.0:
             notes.append(f"normalTexture scale {m['normalTexture']['scale']:g} ignored (used as 1)")
         if m.get("alphaMode", "OPAQUE") != "OPAQUE":
-            notes.append(f"alphaMode {m['alphaMode']} is not supported: rendered opaque")
+            notes.append(f"alphaMode {keyword(m['alphaMode'])} is not supported: rendered opaque")
         handled = {"KHR_materials_emissive_strength"}
         textures: dict[str, TextureRef | None] = {"normal": normal}
         transmission = float(ext.get("KHR_materials_transmission", {}).get("transmissionFactor", 0.0))
@@ -448,7 +451,7 @@ class _Reader:
             textures["emission"] = self.texture(m.get("emissiveTexture"), "emissiveTexture", notes)
         elif emissive and type_name == "emitter":
             notes.append("emissiveFactor ignored: an unlit material emits its base colour")
-        notes.extend(f"{e} ignored" for e in ext if e not in handled)
+        notes.extend(f"{keyword(e)} ignored" for e in ext if e not in handled)
         return ImportedMaterial(name=name, type=type_name, params=params,
                                 textures={k: v for k, v in textures.items() if v is not None}, notes=tuple(notes))
 

@@ -107,9 +107,12 @@ def write_image(
     metadata: dict | None = None,
     *,
     half: bool = False,
+    finite: bool = True,
 ) -> Path:
     """Write an H×W×C (or H×W) image atomically.
 
+    No file written holds a non-finite value: NaN is written as 0 and ±inf as the largest
+    float32, with a warning (``finite=False`` writes them as given: for making test inputs).
     EXR (and other float formats) are written as float32, or half with ``half=True``;
     PNG/JPEG as 8-bit from values in [0, 1] (clipped, rounded; encode/tonemap first).
     ``metadata`` maps names to str/int/float attributes stored in the header.
@@ -127,7 +130,7 @@ def write_image(
         fmt = "half" if half else "float"
         pix = np.ascontiguousarray(a, dtype=np.float32)
         bad = ~np.isfinite(pix)
-        if bad.any():
+        if finite and bad.any():
             # No output file holds inf or NaN (a viewer, a compositor or the denoiser would
             # spread it): NaN becomes 0, ±inf the largest float32.
             warnings.warn(f"{p}: {int(bad.sum())} non-finite value(s) written as finite ones (NaN as 0, "
