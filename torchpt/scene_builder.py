@@ -21,6 +21,7 @@ from torchpt.geometry.transforms import affine_inverse, transform_normals, trans
 from torchpt.materials.registry import COLUMNS, FLOAT32_MAX, KIND_NAMES, TEXTURE_COLUMNS, material_row
 from torchpt.materials.table import MaterialTable
 from torchpt.scene import Scene
+from torchpt.limits import DEFAULT_LIMITS, Limits
 from torchpt.textures import TextureSet
 
 
@@ -85,11 +86,15 @@ def _rows(x: Any, cols: int, what: str, where: str, dtype: torch.dtype = torch.f
 class SceneBuilder:
     """Collects materials, objects and the camera, then packs them into a :class:`Scene`.
 
-    Methods raise ``ValueError`` on bad values; loaders attach file and line.
+    Methods raise ``ValueError`` on bad values; loaders attach file and line. ``limits``
+    (a :class:`~torchpt.limits.Limits`, default the defaults) bounds the texture files
+    it reads (their size from the header, before decoding).
     """
 
-    def __init__(self, name: str = "scene", source: str | None = None, instancing: bool = True) -> None:
+    def __init__(self, name: str = "scene", source: str | None = None, instancing: bool = True,
+                 limits: Limits | None = None) -> None:
         self.name = name
+        self.limits = limits or DEFAULT_LIMITS
         self.instancing = bool(instancing)  # False: every mesh is flattened, whatever its instance_key
         self._shared: dict[Any, dict[str, Any]] = {}  # instance_key -> the mesh's arrays (first use)
         self.source = source
@@ -150,7 +155,7 @@ class SceneBuilder:
         like an 8-bit file; returns its id. ``label`` names the source (bytes and
         tensors have no path). The same source (path or label) in the same slot kind and
         mode is loaded once; an unlabelled tensor is always added."""
-        from torchpt.textures import DATA_SLOTS, MODES, SLOTS, check_image, load_texture
+        from torchpt.textures import DATA_SLOTS, MODES, SLOT_MAX, SLOTS, check_image, clamp_to_slot, load_texture
 
         if slot not in SLOTS:
             raise ValueError(f"unknown texture slot {slot!r}; known: {', '.join(SLOTS)}")
@@ -160,7 +165,8 @@ class SceneBuilder:
             raise ValueError("a texture given as bytes needs a label")
         srgb = slot not in DATA_SLOTS
         what = f"{slot} texture {label if label is not None else '<tensor>'}"
-        key = (label if label is not None else str(source), srgb, mode)
+        # (the slot's bound too: a file used as emission is not clamped as a base colour is)
+        key = (label if label is not None else str(source), srgb, mode, SLOT_MAX.get(slot))
         in_code = isinstance(source, (torch.Tensor, np.ndarray))
         if in_code:
             if label is None:
@@ -170,8 +176,8 @@ class SceneBuilder:
             if in_code:
                 image, is_float = check_image(source, what, srgb=srgb).float(), True
             else:
-                image, is_float = load_texture(source, srgb=srgb)
-                image = check_image(image, f"{slot} texture {key[0]}")
+                image, is_float = load_texture(source, srgb=srgb, limits=self.limits)
+                image = clamp_to_slot(check_image(image, f"{slot} texture {key[0]}"), slot, f"{slot} texture {key[0]}")
             self._texture_ids[key] = self.textures.add(image, key[0], mode, is_float)
         return self._texture_ids[key]
 

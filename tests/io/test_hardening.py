@@ -267,7 +267,7 @@ def test_a_huge_texture_names_the_file_and_the_size(tmp_path):
     p = scene_with(tmp_path, "color: [0.5, 0.5, 0.5]", "color: [0.5, 0.5, 0.5]\n    textures: {base_color: t.exr}")
     with pytest.raises(SceneError, match=r"t\.exr.*80x64.*above the limit of 1000 .*max_texture_pixels") as info:
         load_scene(p, limits=Limits(max_texture_pixels=1000))
-    assert info.value.line == 18
+    assert info.value.line == 19
 
 
 def test_free_memory_reads_the_address_space_limit():

@@ -165,7 +165,7 @@ class MeshImporter:
             notes.append("the mesh has no texture coordinates, so its textures are looked up at the "
                          "triangles' barycentrics")
         for slot, ref in m.textures.items():
-            source = self._texture_source(mesh, m, ref)
+            source = self._texture_source(mesh, m, ref, b.limits)
             tex_label = ref.label
             if ref.height_scale is not None:  # the converted map depends on the scale and channel
                 tex_label += f" (height map as normals, scale {ref.height_scale:g}, channel {ref.channel})"
@@ -180,7 +180,7 @@ class MeshImporter:
         return mid
 
     @staticmethod
-    def _texture_source(mesh: "MeshData", m: ImportedMaterial, ref: TextureRef):
+    def _texture_source(mesh: "MeshData", m: ImportedMaterial, ref: TextureRef, limits=None):
         """A path, encoded bytes, or (for a height map) the decoded normal map as a tensor."""
         where = f"material {m.name!r}: texture {ref.label}"
         if ref.path is not None and not ref.path.is_file():
@@ -190,7 +190,7 @@ class MeshImporter:
             return source
         from torchpt.textures import height_to_normal, load_texture
         try:
-            image, _ = load_texture(source, srgb=False)
+            image, _ = load_texture(source, srgb=False, limits=limits)
         except TorchptError as e:
             raise SceneError(f"{where}: {e}", mesh.path) from None
         height = image.mean(-1) if ref.channel is None else image[..., ref.channel]

@@ -511,7 +511,7 @@ def _load(path: Path, limits: Limits) -> Scene:
     rec = p.parse()
     camera, spp, depth, name = rec["camera"]
 
-    builder = SceneBuilder(name=name, source=str(path))
+    builder = SceneBuilder(name=name, source=str(path), limits=limits)
     builder.camera, builder.spp, builder.max_depth = camera, spp, depth
     for m in rec["materials"]:
         try:

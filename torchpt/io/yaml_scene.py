@@ -334,7 +334,7 @@ class _Reader:
         top = self.mapping(root, "the scene", TOP_KEYS)
         if "objects" not in top:
             raise self.error("the scene lacks 'objects'", root)
-        builder = SceneBuilder(name=self.path.stem, source=str(self.path))
+        builder = SceneBuilder(name=self.path.stem, source=str(self.path), limits=self.limits)
         if "name" in top:
             builder.name = self.string(top["name"][1], "name")
         if "camera" in top:
