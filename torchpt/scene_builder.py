@@ -165,8 +165,7 @@ class SceneBuilder:
             raise ValueError("a texture given as bytes needs a label")
         srgb = slot not in DATA_SLOTS
         what = f"{slot} texture {label if label is not None else '<tensor>'}"
-        # (the slot's bound too: a file used as emission is not clamped as a base colour is)
-        key = (label if label is not None else str(source), srgb, mode, SLOT_MAX.get(slot))
+        key = (label if label is not None else str(source), srgb, mode)
         in_code = isinstance(source, (torch.Tensor, np.ndarray))
         if in_code:
             if label is None:
@@ -177,9 +176,21 @@ class SceneBuilder:
                 image, is_float = check_image(source, what, srgb=srgb).float(), True
             else:
                 image, is_float = load_texture(source, srgb=srgb, limits=self.limits)
-                image = clamp_to_slot(check_image(image, f"{slot} texture {key[0]}"), slot, f"{slot} texture {key[0]}")
+                image = check_image(image, f"{slot} texture {key[0]}")
             self._texture_ids[key] = self.textures.add(image, key[0], mode, is_float)
-        return self._texture_ids[key]
+        tid = self._texture_ids[key]
+        top = SLOT_MAX.get(slot)
+        if top is not None and not in_code:
+            # A file's texels held to the slot's range (a float file may hold 1e38); the
+            # same file in an unbounded slot (emission) keeps its values.
+            bounded = key + (top,)
+            if bounded not in self._texture_ids:
+                image = self.textures.images[tid]
+                clamped = clamp_to_slot(image, slot, f"{slot} texture {key[0]}")
+                self._texture_ids[bounded] = tid if clamped is image else self.textures.add(
+                    clamped, key[0], mode, self.textures.is_float[tid])
+            tid = self._texture_ids[bounded]
+        return tid
 
     def set_texture(self, material: int, slot: str, source: Any, mode: str = "wrap",
                     label: str | None = None) -> int:

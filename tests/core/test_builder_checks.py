@@ -368,7 +368,7 @@ def test_a_scene_too_wide_for_float32_names_its_file():
         if ok:
             assert (render(scene, spp=1).aovs["material"] == 0).any()
         else:
-            with pytest.raises(SceneError, match=r"^wide\.yaml: the scene is 2e\+13 wide .* float64"):
+            with pytest.raises(SceneError, match=r"^wide\.yaml: the scene \(.mesh. along x\) is 2e\+13 wide .* float64"):
                 render(scene, spp=1)
             assert (render(scene, spp=1, settings={"dtype": "float64"}).aovs["material"] == 0).any()
 
