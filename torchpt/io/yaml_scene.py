@@ -1,7 +1,8 @@
 """torchpt's native YAML scene format -> :class:`~torchpt.scene.Scene`.
 
-Every key is documented in ``docs/scenes.md``. The file is read with
-``yaml.compose`` so that every node keeps its line: unknown keys, wrong types and
+Every key is documented in ``docs/scenes.md``. The file is composed by
+:func:`torchpt.input_guard.compose_yaml` (bounded nesting, values and aliases; no tags
+beyond plain YAML's) so that every node keeps its line: unknown keys, wrong types and
 bad values are :class:`SceneError` s naming the key, the file and the line.
 
 Shape (defaults in brackets)::
