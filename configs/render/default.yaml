@@ -19,6 +19,13 @@ render:
   accel: auto
   dtype: null           # null: the scene's (float32 for scene files) | float32 | float64
   compile: false        # true: torch.compile the per-ray shading (the first batch compiles)
+  limits:               # what a scene may ask for (docs/ACCURACY.md §5); raise one to allow more
+    max_depth: 1024             # ray segments per path (DEPTH, render.depth, max_depth)
+    max_resolution: 16384       # pixels along either side
+    max_texture_pixels: 268435456  # texels of one texture (16384 x 16384), from its header
+    max_triangles: 33554432     # triangles of one mesh file (2**25), from its header
+    max_nesting: 64             # depth of YAML lists and mappings
+    max_yaml_nodes: 100000      # YAML values in one file, aliases counted as what they repeat
 output:
   out: out
   name: null
