@@ -103,7 +103,7 @@ def test_billion_laughs_inside_a_material_stops_at_the_bound(tmp_path):
 def test_a_million_element_list_is_refused_quickly_and_small(tmp_path):
     p = scene_with(tmp_path, "color: [0.5, 0.5, 0.5]", "color: [" + ", ".join(["1"] * 1_000_000) + "]")
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    e = refused(p, limit_s=10.0)  # about 0.4 s on an idle core; the bound holds it far below the old 50 s
+    e = refused(p, limit_s=10.0)  # 2.2 s on a loaded 2-core box; far below the old 50 s
     grown_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
     assert "more than 100000 values" in str(e) and e.line == 18
     assert grown_mib < 300  # the old reader took 1 GB
