@@ -26,6 +26,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 import struct
 from pathlib import Path
 from typing import Any
@@ -34,8 +35,10 @@ from urllib.parse import unquote
 import numpy as np
 
 from torchpt.errors import SceneError
+from torchpt.input_guard import guarded, keyword, line_of, short
 from torchpt.io.imported import ImportedMaterial, TextureRef, clamp_unit
 from torchpt.io.mesh import Part
+from torchpt.limits import DEFAULT_LIMITS, Limits, over_limit
 
 _JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942
 _DTYPES = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
@@ -80,8 +83,10 @@ def node_matrix(node: dict[str, Any]) -> np.ndarray:
 
 
 class _Reader:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, limits: Limits = DEFAULT_LIMITS) -> None:
         self.path = path
+        self.limits = limits
+        self.triangles = 0  # declared so far, checked against limits.max_triangles
         self.dir = path.parent
         self.bin: bytes | None = None
         self._buffers: dict[int, bytes] = {}
@@ -100,19 +105,21 @@ class _Reader:
             data = self._glb(data)
         try:
             gltf = json.loads(data.decode("utf-8-sig"))
-        except UnicodeDecodeError:
-            raise self.error("invalid glTF: the JSON is not UTF-8 text") from None
+        except UnicodeDecodeError as e:
+            raise SceneError("invalid glTF: the JSON is not UTF-8 text", self.path, line_of(data, e.start)) from None
         except json.JSONDecodeError as e:
-            raise self.error(f"invalid glTF JSON: {e.msg} (line {e.lineno}, column {e.colno})") from None
+            raise SceneError(f"invalid glTF JSON: {e.msg} (column {e.colno})", self.path, e.lineno) from None
         if not isinstance(gltf, dict):
             raise self.error("invalid glTF: the JSON is not an object")
         version = str(gltf.get("asset", {}).get("version", ""))
         if not version.startswith("2"):
-            raise self.error(f"glTF version {version or '(none)'} is not supported (only 2.x)")
+            shown = version if re.fullmatch(r"\d{1,3}(\.\d{1,3}){0,2}", version) else "(not shown)"
+            raise self.error(f"glTF version {shown if version else '(none)'} is not supported (only 2.x)")
         unknown = [e for e in gltf.get("extensionsRequired", [])
                    if e not in _READABLE_REQUIRED and not e.startswith("KHR_materials_")]
         if unknown:
-            raise self.error(f"the file requires glTF extension(s) torchpt cannot read: {', '.join(unknown)}")
+            raise self.error("the file requires glTF extension(s) torchpt cannot read: "
+                             f"{', '.join(keyword(e) for e in unknown)}")
         return gltf
 
     def _glb(self, data: bytes) -> bytes:
@@ -147,7 +154,7 @@ class _Reader:
             except ValueError as e:
                 raise self.error(f"{what}: bad base64 data: {e}") from None
         if "://" in uri:
-            raise self.error(f"{what}: {uri!r} is not a local file")
+            raise self.error(f"{what}: the uri is not a local file (only relative paths and data URIs)")
         p = Path(unquote(uri))
         return None, p if p.is_absolute() else self.dir / p
 
@@ -262,6 +269,15 @@ class _Reader:
         if text not in self.notes:
             self.notes.append(text)
 
+    def _count_of(self, accessor: Any) -> int | None:
+        """The ``count`` an accessor declares (None: no accessor), read before its data."""
+        if accessor is None:
+            return None
+        count = self.gltf["accessors"][int(accessor)].get("count", 0)
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise self.error(f"accessor {int(accessor)}: count must be a non-negative integer")
+        return count
+
     def primitive(self, prim: dict[str, Any], world: np.ndarray, what: str) -> Part | None:
         mode = int(prim.get("mode", _TRIANGLES))
         if mode not in (_TRIANGLES, _STRIP, _FAN):
@@ -283,6 +299,12 @@ class _Reader:
         normals, uvs, tangents = attribute("NORMAL", 3), attribute("TEXCOORD_0", 2), attribute("TANGENT", 4)
         if "COLOR_0" in attrs:
             self._note("COLOR_0 vertex colours ignored")
+        count = self._count_of(prim.get("indices"))
+        declared = n if count is None else count
+        self.triangles += max(declared - 2, 0) if mode != _TRIANGLES else declared // 3
+        if self.triangles > self.limits.max_triangles:
+            raise self.error(over_limit("the number of triangles", self.triangles, self.limits.max_triangles,
+                                        "max_triangles"))
         idx = (self.accessor(prim["indices"], "indices")[:, 0].astype(np.int64) if "indices" in prim
                else np.arange(n, dtype=np.int64))
         if mode == _TRIANGLES:
@@ -319,7 +341,7 @@ class _Reader:
     def image(self, index: int) -> TextureRef:
         if index not in self._images:
             img = self.gltf["images"][index]
-            label = f"{self.path}: images[{index}]" + (f" ({img['name']})" if img.get("name") else "")
+            label = f"{self.path}: images[{index}]"
             if "uri" in img:
                 data, p = self._uri(img["uri"], f"image {index}")
                 ref = TextureRef(label=label, data=data) if data is not None else TextureRef(label=str(p), path=p)
@@ -374,7 +396,7 @@ class _Reader:
         if normal is not None and float(m["normalTexture"].get("scale", 1.0)) != 1.0:
             notes.append(f"normalTexture scale {m['normalTexture']['scale']:g} ignored (used as 1)")
         if m.get("alphaMode", "OPAQUE") != "OPAQUE":
-            notes.append(f"alphaMode {m['alphaMode']} is not supported: rendered opaque")
+            notes.append(f"alphaMode {keyword(m['alphaMode'])} is not supported: rendered opaque")
         handled = {"KHR_materials_emissive_strength"}
         textures: dict[str, TextureRef | None] = {"normal": normal}
         transmission = float(ext.get("KHR_materials_transmission", {}).get("transmissionFactor", 0.0))
@@ -429,22 +451,24 @@ class _Reader:
             textures["emission"] = self.texture(m.get("emissiveTexture"), "emissiveTexture", notes)
         elif emissive and type_name == "emitter":
             notes.append("emissiveFactor ignored: an unlit material emits its base colour")
-        notes.extend(f"{e} ignored" for e in ext if e not in handled)
+        notes.extend(f"{keyword(e)} ignored" for e in ext if e not in handled)
         return ImportedMaterial(name=name, type=type_name, params=params,
                                 textures={k: v for k, v in textures.items() if v is not None}, notes=tuple(notes))
 
 
-def read_gltf(path: Path) -> tuple[list[Part], list[ImportedMaterial], list[str]]:
+def read_gltf(path: Path, limits: Limits | None = None) -> tuple[list[Part], list[ImportedMaterial], list[str]]:
     """Parts (one per triangle primitive per node, in world coordinates), the file's materials
     (by glTF index; parts use -1 for none), and notes on ignored features. Raises
     :class:`SceneError` naming ``path`` when the file is malformed."""
     try:
-        r = _Reader(path)
-        parts = r.parts()
-        materials = [r.material(i) for i in range(len(r.gltf.get("materials", [])))]
-    except SceneError:
-        raise
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError, OverflowError) as e:
-        detail = f"missing key {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
-        raise SceneError(f"malformed glTF: {detail}", path) from None
+        with guarded(path, SceneError, "malformed glTF"):
+            try:
+                r = _Reader(path, limits or DEFAULT_LIMITS)
+                parts = r.parts()
+                materials = [r.material(i) for i in range(len(r.gltf.get("materials", [])))]
+            except KeyError as e:
+                raise SceneError(f"malformed glTF: missing key {short(str(e.args[0] if e.args else ''))}",
+                                 path) from None
+    except RecursionError:
+        raise SceneError("malformed glTF: the JSON nests too deeply", path) from None
     return parts, materials, r.notes
