@@ -1,11 +1,14 @@
 #!/usr/bin/env python
-"""Check on a CUDA machine that the fused Triton path equals the torch path to 1e-4 relative.
+"""Check on a CUDA machine that the fused Triton path equals the torch reference to 1e-4
+relative, through the public API only, and time it.
 
 Random inputs over several shapes (odd sizes, batch > 1, 4K), non-contiguous and
-channels-last layouts, fp32/fp16/bf16, per-level φ's, non-finite pixels, and the
-Module + albedo demodulation. Prints one PASS/FAIL line per case and exits 1 on failure.
+channels-last layouts, fp32/fp16/bf16, per-level φ's, non-finite pixels, both feature
+forms (raw and normalized), the Module + albedo demodulation and a CUDA-graph replay.
+Prints one PASS/FAIL line per case, then a table of ms per call at 1080p, and exits 1
+on failure.
 
-    python scripts/check_denoise_cuda.py
+    PYTHONPATH=. python scripts/check_denoise_cuda.py
 """
 
 from __future__ import annotations
@@ -13,16 +16,15 @@ from __future__ import annotations
 import os
 import sys
 import warnings
-from pathlib import Path
 
 if "--interpret" in sys.argv:  # must precede the first triton import
     os.environ["TRITON_INTERPRET"] = "1"
 
+import importlib.util
+
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from torchpt.denoise import ATrous, atrous, triton_atrous  # noqa: E402
+from torchpt.denoise import ATrous, atrous, atrous_graph  # noqa: E402
 
 RTOL = 1e-4
 DEV = "cuda"
@@ -58,7 +60,7 @@ def main() -> int:
     if not interpret and not torch.cuda.is_available():
         print("FAIL: CUDA is not available")
         return 1
-    if not triton_atrous.available():
+    if importlib.util.find_spec("triton") is None:
         print("FAIL: triton is not importable")
         return 1
     print(f"device: {torch.cuda.get_device_name() if not interpret else 'cpu (triton interpreter)'}  torch {torch.__version__}")
@@ -71,24 +73,27 @@ def main() -> int:
         cases.append(((2, 37, 53), torch.float32, layout, 8) if interpret else ((2, 97, 203), torch.float32, layout, 8))
         cases.append(((1, 97, 203), torch.float16, layout, 3))
     cases.append(((1, 33, 45), torch.float32, "contiguous", 8))  # steps larger than the image
+    cases = [case + (f,) for case in cases for f in ("raw", "normalized")]
 
     failed = 0
     with torch.no_grad():
-        for i, (shape, dtype, layout, levels) in enumerate(cases):
+        for i, (shape, dtype, layout, levels, features) in enumerate(cases):
             c, n, x = make(shape, dtype, i, layout)
-            a = atrous(c, n, x, levels=levels, backend="triton")
-            b = atrous(c, n, x, levels=levels, backend="torch")
+            a = atrous(c, n, x, levels=levels, backend="triton", features=features)
+            b = atrous(c, n, x, levels=levels, backend="torch", features=features)
             e = rel_err(a, b) if dtype == torch.float32 else rel_err(a.float(), b.float())
             # fp16/bf16 outputs are rounded from the same fp32 result: allow one ulp of the format
             tol = RTOL if dtype == torch.float32 else {torch.float16: 1e-3, torch.bfloat16: 8e-3}[dtype]
             ok = e <= tol and a.dtype == dtype and bool(torch.isfinite(a).all())
             failed += not ok
-            print(f"{'PASS' if ok else 'FAIL'}: shape={shape} dtype={str(dtype)[6:]} layout={layout} L={levels} max rel err {e:.2e} (tol {tol:.0e})")
+            print(f"{'PASS' if ok else 'FAIL'}: shape={shape} dtype={str(dtype)[6:]} layout={layout} L={levels} "
+                  f"features={features} max rel err {e:.2e} (tol {tol:.0e})")
 
         # per-level φ's, no decay
         c, n, x = make((1, 120, 160), torch.float32, 100)
         kw = dict(levels=4, phi_color=torch.tensor([0.3, 1.0, 2.0, 4.0], device=DEV),
-                  phi_normal=torch.tensor([0.1, 0.2, 0.05, 0.3], device=DEV), phi_position=0.5, color_decay=1.0)  # fmt: skip
+                  phi_normal=torch.tensor([0.1, 0.2, 0.05, 0.3], device=DEV), phi_position=0.5, color_decay=1.0,
+                  features="raw")  # fmt: skip
         e = rel_err(atrous(c, n, x, backend="triton", **kw), atrous(c, n, x, backend="torch", **kw))
         failed += e > RTOL
         print(f"{'PASS' if e <= RTOL else 'FAIL'}: per-level phis max rel err {e:.2e}")
@@ -125,8 +130,44 @@ def main() -> int:
     failed += not ok
     print(f"{'PASS' if ok else 'FAIL'}: variance mode + autograd on CUDA (torch fallback)")
 
+    if not interpret:
+        failed += timing_table()
     print("PASS" if failed == 0 else f"FAIL ({failed} case(s))")
     return 0 if failed == 0 else 1
+
+
+def _ms(fn, repeat: int = 25) -> float:
+    fn()
+    torch.cuda.synchronize()
+    times = []
+    for _ in range(repeat):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end))
+    times.sort()
+    return times[len(times) // 2]
+
+
+def timing_table() -> int:
+    """ms per call (median of 25, CUDA events), 5 levels at 1080p, fp32, with albedo."""
+    c, n, x = make((1, 1080, 1920), torch.float32, 200)
+    a = torch.rand_like(c) * 0.9 + 0.05
+    rows = []
+    with torch.no_grad():
+        for features in ("raw", "normalized"):
+            for backend in ("triton", "torch"):
+                rows.append((f"atrous {features}", backend,
+                             _ms(lambda: atrous(c, n, x, albedo=a, levels=5, features=features, backend=backend))))
+        g = atrous_graph(c, n, x, albedo=a, levels=5)
+        rows.append(("atrous_graph raw", "triton (graph)", _ms(g)))
+        torch.testing.assert_close(g(), atrous(c, n, x, albedo=a, levels=5, features="raw"), rtol=0, atol=0)
+    print(f"\n{'call':24} {'path':16} {'ms (1080p, L=5)':>16}   {torch.cuda.get_device_name()}")
+    for name, path, ms in rows:
+        print(f"{name:24} {path:16} {ms:16.3f}")
+    return 0
 
 
 if __name__ == "__main__":

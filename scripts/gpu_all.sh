@@ -11,7 +11,7 @@ grep -E "^===|FAIL|passed|failed|Error" "$OUT/checks.txt" | tail -25
 step bench-render 70 python scripts/bench_render.py --device cuda --resolution 512 --spp 16 --repeats 2 \
   --scenes cornell cornell-spheres --out "$OUT" > "$OUT/bench_render.txt" 2>&1
 grep "^|" "$OUT/bench_render.txt"
-step bench-denoise 90 python scripts/bench_denoise.py --device cuda --quick --out "$OUT" > "$OUT/bench_denoise.txt" 2>&1
+step bench-denoise 90 python -m torchpt.cli bench denoise --device cuda --out "$OUT" > "$OUT/bench_denoise.txt" 2>&1
 tail -30 "$OUT/bench_denoise.txt"
 step bench-accel 100 python scripts/bench_accel.py --device cuda --quick --backends torch,triton \
   --out "$OUT/bench_accel_cuda.json" > "$OUT/bench_accel.txt" 2>&1

@@ -6,9 +6,6 @@ OUT=${OUT:-gpu_out}
 mkdir -p "$OUT"
 export PYTHONPATH=$PWD
 bash scripts/gpu_env.sh > "$OUT/env.txt" 2>&1; tail -2 "$OUT/env.txt"
-# The denoiser variants the GPU check times: the default first (the same-run baseline),
-# then the candidates for the next default. DENOISE_VARIANTS=... overrides.
-DENOISE_VARIANTS=${DENOISE_VARIANTS:-rp-1x128w4-r8-sym,pl-1x128w4-r8,rp-1x64w2-r8-sym,rp-1x128w4-r4-sym}
 # DEADLINE (seconds after the start; unset: none) skips steps that would not finish in
 # time and shortens the last one, so a call cut short by its limit keeps what it packed.
 step() {

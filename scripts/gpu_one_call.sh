@@ -5,8 +5,7 @@
 # (issue 3), then one traced 4M-path batch of each
 # compiled integrator, per stage. Only a few files come back from the device, so the
 # outputs are written elsewhere and packed into $OUT/results.tar.gz after every step (a
-# timeout keeps what was done). The longer scripts (gpu_accel_denoise.sh,
-# gpu_render_nee.sh) run more.
+# timeout keeps what was done). The longer script gpu_render_nee.sh runs more.
 source scripts/gpu_lib.sh
 pack_results
 # NEE_VARIANTS="naive-compile nee-compile": the matched pair alone, for a short call.
@@ -26,9 +25,8 @@ for base in ("naive", "naive-compile"):
 PY
 pack
 LEFT=$(( ${DEADLINE:-400} - SECONDS - 15 )); [ "$LEFT" -gt 170 ] && LEFT=170
-step check-denoise 200 python scripts/check_denoise_fast_cuda.py --variants "$DENOISE_VARIANTS" \
-  --budget-s "$LEFT" --compile-s 60 --out "$OUT/denoise_fast.json" > "$OUT/denoise_fast.txt" 2>&1
-sed -n '/^## D/,/^## F/p;/^## summary/,$p' "$OUT/denoise_fast.txt" | head -40
+step check-denoise 200 python scripts/check_denoise_cuda.py > "$OUT/denoise_check.txt" 2>&1
+tail -12 "$OUT/denoise_check.txt"
 pack
 for integ in nee naive; do
   step "prof-$integ" 75 python scripts/profile_trace.py --device cuda --scene cornell --integrator $integ \

@@ -19,7 +19,7 @@ variants:
   naive+denoise: {integrator: naive, denoise: {}}
   nee: {integrator: nee}
   nee+denoise: {integrator: nee, denoise: {}}
-  nee+denoise-var: {integrator: nee, denoise: {use_variance: true, use_albedo: true}}
+  nee+denoise-var: {integrator: nee, denoise: {use_variance: true}}
   nee-nosort: {integrator: nee, sort_materials: false}
   nee-nocompact: {integrator: nee, compact: false}
   nee-rr: {integrator: nee, russian_roulette: true}

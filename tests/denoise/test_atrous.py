@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from torchpt.denoise import ATrous, NonFiniteInputWarning, atrous, levels_for_filter_size
+from torchpt.denoise.params import MAX_VALUE
 from torchpt.errors import ConfigError, ShapeError
 
 K = [1 / 16, 1 / 4, 3 / 8, 1 / 4, 1 / 16]
@@ -76,7 +77,7 @@ def inputs(B=1, C=3, H=12, W=15, seed=0, dtype=torch.float32):
     return c.to(dtype), n.to(dtype), x.to(dtype)
 
 
-PHI = dict(phi_color=0.8, phi_normal=0.5, phi_position=0.9)
+PHI = dict(phi_color=0.8, phi_normal=0.5, phi_position=0.9, features="raw")  # the original formula
 
 
 class TestReference:
@@ -100,7 +101,7 @@ class TestReference:
         pcs, pns, pxs = [0.5, 1.0, 2.0], [0.3, 0.6, 0.2], [1.0, 0.4, 0.8]
         out = atrous(
             c, n, x, levels=3, phi_color=torch.tensor(pcs), phi_normal=torch.tensor(pns),
-            phi_position=torch.tensor(pxs), color_decay=1.0, backend="torch",
+            phi_position=torch.tensor(pxs), color_decay=1.0, backend="torch", features="raw",
         )  # fmt: skip
         ref = naive_atrous(c, n, x, 3, pcs, pns, pxs, decay=1.0)
         torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
@@ -141,7 +142,7 @@ class TestBehaviour:
             x[:, 2, :, W // 2 :] = 1.0  # one world unit depth step
             levels = 5
         # the colour difference must not be what stops the filter
-        out = atrous(c, n, x, levels=levels, phi_color=1e6, color_decay=1.0)
+        out = atrous(c, n, x, levels=levels, phi_color=1e6, color_decay=1.0, features="raw")
         assert out[..., : W // 2].max() < 1e-3
         assert (1 - out[..., W // 2 :]).max() < 1e-3
 
@@ -250,7 +251,7 @@ class TestNonFinite:
         x[0, :, 5, 5] = float("inf")
         assert torch.isfinite(atrous(c, n, x, levels=3)).all()
 
-    @pytest.mark.parametrize("mode", ["nograd", "grad", "variance-grad", "tap-grid", "float64"])
+    @pytest.mark.parametrize("mode", ["nograd", "grad", "variance-grad", "traced", "float64"])
     def test_extreme_finite_values_are_clamped_never_nan(self, monkeypatch, mode):
         """Colours, guides and variance up to float32's max, beside a NaN pixel (its
         colour term is switched off: a where, since 0·inf is NaN) and under tiny φ's
@@ -263,12 +264,12 @@ class TestNonFinite:
         c[0, :, 3, 2] = float("nan")  # beside the extremes: its neighbours' Σ‖Δc‖² is inf
         x[0, :, 6, 1], x[0, :, 6, 2] = 3e38, -3e38
         n[0, :, 9, 4] = 1e37
-        kw = dict(levels=3, phi_color=1e-4, phi_normal=1e-20, phi_position=1e-20, backend="torch")
+        kw = dict(levels=3, phi_color=1e-4, phi_normal=1e-20, phi_position=1e-20, backend="torch", features="raw")
         if mode == "variance-grad":
             var = torch.rand(1, 1, 11, 12, generator=torch.Generator().manual_seed(6))
             var[0, 0, 5, 5] = 3e38
             kw.update(variance=var, albedo=torch.full_like(c, 1e-6))  # var/ε² overflows
-        if mode == "tap-grid":
+        if mode == "traced":  # the level-0 mask always on, as under compile/export
             monkeypatch.setattr(Fn, "_is_tracing", lambda: True)
         if mode == "float64":
             c, n, x = c.double(), n.double(), x.double()
@@ -283,7 +284,7 @@ class TestNonFinite:
             assert torch.isfinite(g).all()
             assert (g[0, :, 2, 2] == 0).all()  # clamped: no gradient
         if mode != "variance-grad":  # (demodulated by 1e-6 the colour saturates sooner)
-            assert (out[0, :, 2, 2] == Fn.MAX_VALUE).all() and (out[0, :, 2, 3] == -Fn.MAX_VALUE).all()
+            assert (out[0, :, 2, 2] == MAX_VALUE).all() and (out[0, :, 2, 3] == -MAX_VALUE).all()
             torch.testing.assert_close(out[0, :, 8, 8].double(), torch.full((3,), 1e27, dtype=torch.float64), rtol=1e-6, atol=0)
             far = out[0, :, :, 6:].clone()
             far[:, 8, 2] = 0  # the 1e27 pixel (column 8)
@@ -298,7 +299,7 @@ class TestNonFinite:
         var = torch.rand(1, 1, 10, 10, generator=torch.Generator().manual_seed(8))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NonFiniteInputWarning)
-            out = atrous(c, n, x, variance=var, levels=3, phi_position=1e-4, backend="torch")
+            out = atrous(c, n, x, variance=var, levels=3, phi_position=1e-4, backend="torch", features="raw")
         (g,) = torch.autograd.grad(out.sum(), c)
         assert torch.isfinite(out).all() and torch.isfinite(g).all()
 
@@ -402,7 +403,7 @@ class TestErrors:
 
     def test_extreme_phis_act_as_the_clamp_bounds(self):
         # beyond [PHI_MIN, PHI_MAX] a φ acts as the bound (same weights in float32)
-        from torchpt.denoise.functional import PHI_MAX, PHI_MIN
+        from torchpt.denoise.params import PHI_MAX, PHI_MIN
 
         c, n, x = inputs()
         torch.testing.assert_close(atrous(c, n, x, levels=3, phi_color=1e-300), atrous(c, n, x, levels=3, phi_color=PHI_MIN))
@@ -413,7 +414,7 @@ class TestErrors:
         )
 
     def test_levels_bounded(self):
-        from torchpt.denoise.functional import MAX_FILTER_SIZE, MAX_LEVELS
+        from torchpt.denoise.params import MAX_FILTER_SIZE, MAX_LEVELS
 
         c, n, x = inputs()
         assert MAX_LEVELS == 16 and MAX_FILTER_SIZE == 4 * (2**16 - 1) + 1
@@ -544,24 +545,11 @@ class TestTracing:
 
 
 class TestTorchPaths:
-    """The no-grad eager level (both schemes) and backend='compile' equal the generic level."""
-
-    @pytest.mark.parametrize("bands", [True, False])
-    def test_nograd_level_matches_generic(self, bands):
-        from torchpt.denoise import functional as Fn
-
-        c, n, x = inputs(B=2, H=30, W=41)
-        sc = (0.7, 1.3 / 4, 0.9)
-        for scales in (sc, tuple(torch.tensor(v) for v in sc)):
-            got = Fn._level_nograd(c, n, x, 4, scales, {"max_pad": 16}, bands=bands)
-            geom = torch.cat([n * sc[1], x * sc[2]], 1)
-            want, _, _ = Fn.atrous_level(c, geom, 4, color_scale=torch.tensor(sc[0]))
-            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    """What compile/export trace (the level-0 mask always applied, no data-dependent
+    branch) equals the eager reference."""
 
     @pytest.mark.parametrize("mode", ["plain", "albedo", "nonfinite", "variance", "grad"])
-    def test_tap_grid_level_matches_per_tap_loop(self, monkeypatch, mode):
-        """What compile/export trace (one reduction over a 5x5 tap grid of strided views)
-        equals the per-tap loop, in every mode the level has, gradients included."""
+    def test_traced_form_matches_eager(self, monkeypatch, mode):
         from torchpt.denoise import functional as Fn
 
         c, n, x = inputs(B=2, H=13, W=21, seed=4)
@@ -594,29 +582,6 @@ class TestTorchPaths:
         if mode == "grad":
             torch.testing.assert_close(got_g, want_g, rtol=1e-4, atol=1e-6)
 
-    def test_compile_backend_falls_back_to_eager(self, monkeypatch):
-        from torchpt.denoise import functional as Fn
-
-        def broken(*args, **kwargs):
-            raise RuntimeError("no compiler here")
-
-        monkeypatch.setattr(Fn, "_COMPILED", {})
-        monkeypatch.setattr(torch, "compile", broken)
-        c, n, x = inputs()
-        with pytest.warns(RuntimeWarning, match="torch.compile failed"):
-            got = atrous(c, n, x, levels=2, backend="compile", **PHI)
-        torch.testing.assert_close(got, atrous(c, n, x, levels=2, backend="torch", **PHI))
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # warned once; later calls go straight to eager
-            atrous(c, n, x, levels=2, backend="compile", **PHI)
-
-    @pytest.mark.slow
-    def test_compile_backend_matches_eager(self):
-        c, n, x = inputs(H=8, W=8)
-        with torch.no_grad():
-            got = atrous(c, n, x, levels=2, backend="compile", **PHI)
-        torch.testing.assert_close(got, atrous(c, n, x, levels=2, backend="torch", **PHI), rtol=1e-5, atol=1e-6)
-
 
 def test_import_pulls_in_nothing_of_the_tracer():
     code = (
@@ -639,3 +604,83 @@ def test_tensor_phis_on_the_cpu_are_checked():
     with pytest.raises(ConfigError, match="phi_normal"):
         atrous(c, n, x, levels=2, phi_normal=torch.tensor([0.1, float("nan")]))
     atrous(c, n, x, levels=2, phi_normal=torch.tensor([0.1, 0.2, float("nan")]))  # only the first L count
+
+
+def _plane_scene(H=24, W=32, seed=11):
+    """A floor plane seen at an angle with a box edge (a depth step) and a background
+    strip (normal 0): positions in world units, noisy colour."""
+    g = torch.Generator().manual_seed(seed)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    x = torch.stack([xs * 0.05, ys * 0.03, 2.0 + ys * 0.02], 0)[None]
+    x[..., :, W // 2 :] += torch.tensor([0.0, 0.0, 1.5]).view(1, 3, 1, 1)  # a depth step
+    n = torch.zeros(1, 3, H, W)
+    n[:, 1] = 1.0
+    n[..., :3, :] = 0.0  # background rows: no hit
+    x[..., :3, :] = 0.0
+    c = 0.3 + 0.2 * (xs >= W // 2).float() + 0.1 * torch.rand(1, 3, H, W, generator=g)
+    return c, n, x
+
+
+class TestNormalizedFeatures:
+    """features="normalized" (the default) is scale-free; features="raw" is not."""
+
+    def test_positions_in_any_units_give_the_same_image(self):
+        c, n, x = _plane_scene()
+        a = torch.rand_like(c) * 0.5 + 0.3
+        base = atrous(c, n, x, albedo=a)
+        for k in (0.04, 25.0, 1e3):
+            torch.testing.assert_close(atrous(c, n, x * k, albedo=a), base, rtol=1e-4, atol=1e-5)
+        # the raw formula depends on the units: the test can fail
+        raw = atrous(c, n, x, albedo=a, features="raw")
+        assert (atrous(c, n, x * 25, albedo=a, features="raw") - raw).abs().max() > 1e-2
+
+    def test_exposure_scales_the_output(self):
+        c, n, x = _plane_scene()
+        base = atrous(c, n, x)
+        for k in (1e-3, 40.0):
+            torch.testing.assert_close(atrous(c * k, n, x), base * k, rtol=1e-4, atol=1e-6 * k)
+        assert (atrous(c * 40, n, x, features="raw") - atrous(c, n, x, features="raw") * 40).abs().max() > 1e-2
+
+    def test_background_and_depth_steps_do_not_mix(self):
+        c, n, x = _plane_scene()
+        c = torch.where(torch.arange(24).view(1, 1, 24, 1) < 3, torch.full_like(c, 5.0), c)  # bright sky
+        out = atrous(c, n, x, phi_color=1e6, color_decay=1.0)  # colour does not stop it
+        assert (out[..., :3, :] - 5.0).abs().max() < 1e-4  # the sky stays the sky
+        assert out[..., 3:, :].max() < 0.8  # and none of it leaks onto the floor
+        left, right = out[..., 6:, :14], out[..., 6:, 18:]
+        assert left.mean() < 0.42 and right.mean() > 0.52  # the depth step is kept
+
+    def test_specular_pixels_are_filtered_not_divided_by_epsilon(self):
+        # a mirror (first-hit albedo 0) facing another way: raw demodulation divides it by
+        # ε, so its colour is 1000× its neighbours' and nothing is averaged into it
+        c, n, x = _plane_scene()
+        g = torch.Generator().manual_seed(3)
+        c = c.clone()
+        n[..., 8:18, 4:12] = torch.tensor([1.0, 0.0, 0.0]).view(1, 3, 1, 1)
+        truth = 0.35
+        c[..., 8:18, 4:12] = truth + 0.2 * (torch.rand(1, 3, 10, 8, generator=g) - 0.5)
+        a = torch.full_like(c, 0.5)
+        a[..., 8:18, 4:12] = 0.0
+        err_new = (atrous(c, n, x, albedo=a) - truth)[..., 9:17, 5:11].abs().mean()
+        err_raw = (atrous(c, n, x, albedo=a, features="raw") - truth)[..., 9:17, 5:11].abs().mean()
+        assert err_new < 0.7 * err_raw  # raw leaves the noise (err ≈ 0.05) as it is
+
+    def test_an_isolated_firefly_is_clamped(self):
+        c, n, x = _plane_scene()
+        c = c.clone()
+        c[0, :, 15, 8] = 200.0
+        out = atrous(c, n, x)
+        raw = atrous(c, n, x, features="raw")
+        assert raw[0, :, 15, 8].min() > 50.0  # the raw filter leaves it (its colour term isolates it)
+        assert out[0, :, 15, 8].max() < 5.0  # clamped against the local mean
+        assert out.mean() < c.mean()  # its energy is not spread into a blotch
+
+    def test_gradients_flow(self):
+        c, n, x = _plane_scene(H=12, W=14)
+        c = c.double().requires_grad_()
+        m = ATrous(levels=2, per_level=True).double()
+        out = m(c, n.double(), x.double())
+        out.sum().backward()
+        assert torch.isfinite(c.grad).all()
+        assert all(torch.isfinite(p.grad).all() for p in m.parameters() if p.grad is not None)
+        assert m.log_phi_position.grad.abs().sum() > 0

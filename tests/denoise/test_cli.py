@@ -86,11 +86,17 @@ def test_cli_missing_and_mismatched_inputs(tmp_path):
     assert main(["denoise", *base, "--normal", str(small), "--position", str(paths["position"])]) == 2
 
 
-def test_settings_validation_and_kwargs():
+def test_settings_validation_and_defaults():
     s = DenoiseSettings(filter_size=40, phi_color=2.0)
-    kw = s.to_kwargs()
-    assert kw["filter_size"] == 40 and "levels" not in kw and kw["phi_color"] == 2.0
-    assert DenoiseSettings().to_kwargs()["levels"] == 5
+    assert s.levels == 4 and s.filter_size == 40 and s.phi("phi_color") == 2.0
+    assert DenoiseSettings().levels == 5 and DenoiseSettings().features == "normalized"
+    # a φ left unset is the default of the feature form, and the header records the one used
+    assert DenoiseSettings(features="raw").phi("phi_position") == 0.1
+    assert DenoiseSettings().metadata()["torchpt:denoise:phi_position"] == DenoiseSettings().phi("phi_position")
+    a, v = DenoiseSettings(demodulate_albedo=False, use_variance=True).inputs("albedo", "variance")
+    assert a is None and v == "variance"
+    with pytest.raises(ConfigError, match="denoise.features"):
+        DenoiseSettings(features="scaled")
     with pytest.raises(ConfigError, match="denoise.phi_normal"):
         DenoiseSettings(phi_normal=0)
     with pytest.raises(ConfigError, match="denoise.backend"):
@@ -290,7 +296,7 @@ def test_per_level_settings_match_per_level_tensors():
     g = torch.Generator().manual_seed(0)
     c, n, x = (torch.rand(1, 3, 16, 16, generator=g) for _ in range(3))
     want = atrous(c, n, x, levels=3, phi_color=torch.tensor([0.5, 2.0, 8.0]), phi_normal=torch.tensor([0.05, 0.1, 0.2]))
-    torch.testing.assert_close(atrous(c, n, x, **s.to_kwargs()), want, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(atrous(c, n, x, settings=s), want, rtol=1e-6, atol=1e-7)
     with pytest.raises(ConfigError, match=r"denoise.phi_color: a list of per-level values must have one per level \(2\), got 3"):
         DenoiseSettings(levels=2, phi_color=[1, 2, 3])
     with pytest.raises(ConfigError, match=r"denoise.phi_normal\[1\] must be a positive finite number, got -2"):

@@ -15,28 +15,6 @@ from torchpt.errors import ConfigError
 
 needs_triton = pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton not installed")
 
-# Every code path of the kernels: both layouts, scalar and vector loads, unrolled and
-# runtime tap rows (pipelined or not), stripe order with a narrower last stripe, 1 to 4
-# pixels per thread, stacks of 2, 4 and 8 rows (a 13-row image at step 4: one partial
-# super-row), the row-planar workspace (widths 19 and 21 under a 128 pitch), the symmetric
-# dx = 0 column, tiles larger than the image.
-INTERPRET_VARIANTS = [
-    "il-vec-8x32w4",
-    "il-8x32w4",
-    "pl-16x32w4",
-    "il-vec-8x8w1-dyn-s2",
-    "pl-8x8w2-s2",
-    "il-vec-16x16w8-dyn-p2",
-    "pl-4x8w1-r4",
-    "il-vec-2x16w2-r2",
-    "pl-2x8w1-r8",
-    "rp-2x8w1-r8",
-    "rp-4x8w1-r2",
-    "rp-2x8w1-r8-sym",
-    "pl-4x8w1-r4-sym",
-    "rp-4x8w1-r2-sym",
-]
-
 _CODE = r"""
 import sys, warnings, torch
 from torchpt.denoise import atrous, triton_atrous as T
@@ -54,16 +32,18 @@ def check(got, ref, what):
         assert g.dtype == r.dtype and g.shape == r.shape, (what, g.dtype, r.dtype)
         torch.testing.assert_close(g.float(), r.float(), rtol=1e-4, atol=1e-5, msg=lambda m: f"{what} level {i}: {m}")
 
-smoke = sys.argv[1] == "--smoke"  # the first case only: a quick check of one variant
-for name in sys.argv[2 if smoke else 1:]:
-    with T.use_variant(name):
+smoke = sys.argv[1] == "--smoke"  # the first two cases only: a quick check
+name = "fused"
+if True:
+    if True:
         # odd sizes, B = 2, steps up to 4 on a 13-row image, per-level φ's, non-contiguous
         # normal, half position, NaN/Inf colour (one centre with no valid neighbour at level 0)
         c, n, x = case(2, 13, 19, 1)
         c[0, :, 4, 5] = float("nan"); c[1, 1, 0, 0] = float("inf")
         c[1, :, 7:12, 14:19] = float("nan")
         nt = n.transpose(2, 3).contiguous().transpose(2, 3)
-        kw = dict(levels=3, phi_color=0.6, phi_normal=torch.tensor([0.3, 0.2, 0.5]), phi_position=0.7, return_levels=True)
+        kw = dict(levels=3, phi_color=0.6, phi_normal=torch.tensor([0.3, 0.2, 0.5]), phi_position=0.7, return_levels=True,
+                  features="raw")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             ref = atrous(c, n, x.half().float(), backend="torch", **kw).levels
@@ -76,7 +56,7 @@ for name in sys.argv[2 if smoke else 1:]:
         c[0, :, 4, 4] = 3e38; c[0, :, 4, 5] = -3e38; c[0, :, 5, 5] = float("nan")
         x[0, :, 2, 2] = 3e38; x[0, :, 2, 3] = -3e38; n[0, :, 6, 6] = -1e37
         kw = dict(levels=2, phi_color=1e-4, phi_normal=torch.tensor([1e-20, 1e20]), phi_position=torch.tensor([1e20, 1e-20]),
-                  albedo=torch.full((1, 1, 9, 10), 1e-6), return_levels=True)
+                  albedo=torch.full((1, 1, 9, 10), 1e-6), return_levels=True, features="raw")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             ref = atrous(c, n, x, backend="torch", **kw).levels
@@ -85,16 +65,26 @@ for name in sys.argv[2 if smoke else 1:]:
         check(got, ref, name + " extremes")
         if smoke:
             print("PASS", name, flush=True)
-            continue
+            sys.exit(0)
         # albedo demodulation (1 and 3 channels, NaN albedo), channels-last colour, fp16 output
         c, n, x = case(1, 11, 21, 2)
         for alb in (torch.rand(1, 1, 11, 21) + 0.05, torch.rand(1, 3, 11, 21)[:, [2, 0, 1]] + 0.05):
             alb[0, 0, 3, 3] = float("nan")
-            kw = dict(levels=2, phi_color=2.0, phi_normal=0.4, phi_position=0.3, albedo=alb, color_decay=1.0)
+            kw = dict(levels=2, phi_color=2.0, phi_normal=0.4, phi_position=0.3, albedo=alb, color_decay=1.0,
+                      features="raw")
             cl = c.contiguous(memory_format=torch.channels_last)
             check([atrous(cl, n, x, backend="triton", **kw)], [atrous(c, n, x, backend="torch", **kw)], name + " albedo")
-        ref = atrous(c.half(), n, x, levels=1, backend="torch")
-        check([atrous(c.half(), n, x, levels=1, backend="triton")], [ref], name + " fp16")
+        ref = atrous(c.half(), n, x, levels=1, backend="torch", features="raw")
+        check([atrous(c.half(), n, x, levels=1, backend="triton", features="raw")], [ref], name + " fp16")
+        # the scale-free features (the default): the firefly pre-pass and the per-level φ_x
+        # run through the same kernel; a background region (normal 0) and a specular albedo
+        c, n, x = case(1, 12, 17, 4)
+        n[..., :3, :] = 0.0
+        alb = torch.rand(1, 3, 12, 17) + 0.05
+        alb[..., 5:7, 2:9] = 0.0
+        c[0, :, 8, 8] = 40.0
+        check([atrous(c, n, x, albedo=alb, levels=4, backend="triton")], [atrous(c, n, x, albedo=alb, levels=4, backend="torch")],
+              name + " normalized")
         print("PASS", name, flush=True)
 """
 
@@ -107,52 +97,29 @@ def _interpret(code: str, *args: str) -> subprocess.CompletedProcess:
 
 
 @needs_triton
-def test_default_variant_matches_torch_in_interpreter():
-    """The default kernel on the first case (NaN/Inf colour, B = 2, odd sizes, 3 levels):
-    ~30 s on 2 cores, where the whole list below takes ~9 minutes and is marked slow."""
-    r = _interpret(_CODE, "--smoke", T.DEFAULT_VARIANT.name)
+def test_fused_matches_torch_in_interpreter_smoke():
+    """The kernel on the first two cases (NaN/Inf colour, B = 2, odd sizes, 3 levels, a
+    partial super-row; extreme values): ~30 s on 2 cores."""
+    r = _interpret(_CODE, "--smoke")
     assert r.returncode == 0, r.stdout + r.stderr[-4000:]
     assert r.stdout.count("PASS") == 1, r.stdout
 
 
 @needs_triton
 @pytest.mark.slow
-@pytest.mark.parametrize("group", range(0, len(INTERPRET_VARIANTS), 3))
-def test_every_variant_matches_torch_in_interpreter(group):
-    # three variants per interpreter process (each takes 0.5 to 1.5 min on 2 cores)
-    names = INTERPRET_VARIANTS[group : group + 3]
-    r = _interpret(_CODE, *names)
+def test_fused_matches_torch_in_interpreter():
+    # every case: albedo (1 and 3 channels), channels-last colour, fp16, normalized features
+    r = _interpret(_CODE, "--all")
     assert r.returncode == 0, r.stdout + r.stderr[-4000:]
-    assert r.stdout.count("PASS") == len(names), r.stdout
-
-
-def test_variant_names_round_trip():
-    for name in INTERPRET_VARIANTS + ["pl-32x32w8", "il-vec-8x64w2-s16"]:
-        assert T.Variant.parse(name).name == name
-    assert T.Variant.parse(T.DEFAULT_VARIANT.name) == T.DEFAULT_VARIANT
-
-
-@pytest.mark.parametrize(
-    "bad",
-    [
-        dict(block_h=12), dict(num_warps=3), dict(layout="nhwc"), dict(layout="planar", vec=True), dict(stripe=-1),
-        dict(stages=2), dict(stages=0, dyn_rows=True), dict(rows=3), dict(rows=2, dyn_rows=True), dict(rows=4, stripe=2),
-        dict(layout="rowplanar"), dict(layout="rowplanar", vec=True, rows=4), dict(sym=True),
-    ],
-)
-def test_variant_rejects_bad_fields(bad):
-    with pytest.raises(ValueError):
-        T.Variant(**bad)
-    with pytest.raises(ValueError, match="not a variant name"):
-        T.Variant.parse("il-vec-8by32")
+    assert r.stdout.count("PASS") == 1, r.stdout
 
 
 @pytest.mark.parametrize("h", [1, 7, 13, 64, 1080])
-@pytest.mark.parametrize("rows", [2, 4])
+@pytest.mark.parametrize("rows", [2, 4, 8])
 def test_stacked_rows_tile_every_image_row_once(h, rows):
-    # _level_rows_kernel's base rows t → y(t) = (t // s)·rows·s + t % s, stacked at +k·s
+    # level_kernel's base rows t → y(t) = (t // s)·rows·s + t % s, stacked at +k·s
     for step in (1, 2, 4, 16, 128, 2048):
-        n = T._stack_base_rows(h, step, rows)
+        n = T.stack_base_rows(h, step, rows)
         ys = [(t // step) * rows * step + t % step + k * step for t in range(n) for k in range(rows)]
         inside = [y for y in ys if y < h]
         assert sorted(inside) == list(range(h)), (h, step, rows)
@@ -192,7 +159,6 @@ def test_auto_backend_stays_torch_on_cpu():
     t = torch.zeros(1, 3, 4, 4)
     assert not _triton_wanted("auto", [t])
     assert not _triton_wanted("torch", [t])
-    assert not _triton_wanted("compile", [t])
 
 
 def test_triton_not_chosen_when_phis_need_grad(monkeypatch):
@@ -219,10 +185,9 @@ def test_triton_cuda_matches_torch():
     c = torch.rand(1, 3, 67, 131, device="cuda", generator=g)
     n = torch.nn.functional.normalize(torch.randn(1, 3, 67, 131, device="cuda", generator=g), dim=1)
     x = torch.rand(1, 3, 67, 131, device="cuda", generator=g)
-    b = atrous(c, n, x, levels=6, backend="torch")
-    for name in INTERPRET_VARIANTS:
-        with T.use_variant(name):
-            torch.testing.assert_close(atrous(c, n, x, levels=6, backend="triton"), b, rtol=1e-4, atol=1e-5)
+    for features in ("raw", "normalized"):
+        b = atrous(c, n, x, levels=6, backend="torch", features=features)
+        torch.testing.assert_close(atrous(c, n, x, levels=6, backend="triton", features=features), b, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.cuda
@@ -273,7 +238,7 @@ def test_cuda_graph_replays_the_fused_call_on_refilled_inputs():
     with pytest.warns(Warning):
         torch.testing.assert_close(g(), atrous(c, n, x, albedo=a, backend="triton", **kw), rtol=0, atol=0)
     # the Module's graph follows its parameters
-    m = ATrous(levels=3, per_level=True).cuda()
+    m = ATrous(levels=3, per_level=True, features="raw").cuda()
     gm = m.graph(c, n, x)
     with torch.no_grad():
         m.log_phi_color.add_(1.5)
@@ -291,29 +256,8 @@ def test_cuda_graph_errors_on_cpu():
     with pytest.raises(ConfigError, match="atrous_graph needs CUDA tensors"):
         atrous_graph(c, c, c)
     with pytest.raises(ConfigError, match="atrous_graph needs CUDA tensors"):
-        ATrous(levels=2).graph(c, c, c)
+        ATrous(levels=2, features="raw").graph(c, c, c)
     with pytest.raises(ShapeError, match="normal"):
         atrous_graph(c, c[..., :7], c)
     with pytest.raises(ConfigError, match="phi_color must be a positive"):
         atrous_graph(c, c, c, phi_color=-1.0)
-
-
-@needs_triton
-def test_fast_cuda_script_dry_run(tmp_path):
-    """scripts/check_denoise_fast_cuda.py runs end to end on CPU (interpreter, tiny sizes)."""
-    import json
-
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    out = tmp_path / "dry.json"
-    cmd = [sys.executable, os.path.join(root, "scripts", "check_denoise_fast_cuda.py"), "--dry-run", "--skip-compile",
-           "--variants", "il-vec-8x32w4-dyn,pl-16x32w4", "--edge-top", "1", "--size", "12x20", "--jobs", "2", "--out", str(out)]  # fmt: skip
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=dict(os.environ, PYTHONPATH=root))
-    assert r.returncode in (0, 2), r.stdout[-3000:] + r.stderr[-3000:]
-    res = json.loads(out.read_text())
-    assert [v["ok"] for v in res["variants"]] == [True, True], res["variants"]
-    assert all(e["ok"] for e in res["edge_suite"].values()), res["edge_suite"]
-    assert res["best_variant"] in ("il-vec-8x32w4-dyn", "pl-16x32w4")
-    assert len(res["per_level_triton"]) == 3 and all("growth" in v for v in res["per_level_triton"].values())
-    assert "eager_ms" in res["torch_path"] and res["torch_path"]["compile"]["error"].startswith("skipped")
-    assert res["warm_up"]["jobs"] == 2 and not res["warm_up"]["errors"] and "killed" not in res["warm_up"]
-    assert set(res["guide_precision"]) == {"normal fp16", "position fp16", "position bf16"}

@@ -23,6 +23,11 @@ stress figures and the Mitsuba 3 comparison after the ladder.
 
     torchpt bench --config configs/bench/cpu-smoke.yaml
     torchpt bench --config configs/bench/gpu-full.yaml --out bench_out/gpu
+
+The denoiser alone (no config):
+
+    torchpt bench denoise [--device cuda] [--sizes 256x256 1920x1080] [--levels 5]
+    torchpt bench denoise-quality [--spp 1 4 16] [--cache DIR]
 """
 
 
@@ -33,7 +38,10 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    p.add_argument("--config", required=True, help="a configs/bench/*.yaml file")
+    p.add_argument("what", nargs="?", choices=("denoise", "denoise-quality"),
+                   help="denoise: ms per call of the denoiser; denoise-quality: its PSNR on another "
+                        "renderer's images (see torchpt.bench.denoise_quality); neither: a --config run")
+    p.add_argument("--config", help="a configs/bench/*.yaml file (required without WHAT)")
     p.add_argument("--out", help="output folder (default: the config's out, or bench_out/<name>)")
     p.add_argument("--device", help="override the config's device (cpu, cuda, auto)")
     p.add_argument("--scenes", nargs="+", help="run only these scenes (override the config's list)")
@@ -44,6 +52,15 @@ def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--skip-mitsuba", action="store_true")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (torch.set_num_threads)")
     p.add_argument("--quiet", action="store_true")
+    g = p.add_argument_group("denoise / denoise-quality")
+    g.add_argument("--sizes", nargs="+", type=_resolution, default=None, metavar="WxH",
+                   help="denoise: image sizes (default 256x256 1920x1080)")
+    g.add_argument("--levels", type=int, default=5, help="denoise: levels (default 5)")
+    g.add_argument("--repeat", type=int, default=5, help="denoise: timed calls per point (default 5)")
+    g.add_argument("--spp", nargs="+", type=int, default=None, help="denoise-quality: noisy spp (default 1 4 16)")
+    g.add_argument("--ref-spp", type=int, default=1024, help="denoise-quality: reference spp (default 1024)")
+    g.add_argument("--resolution", type=int, default=128, help="denoise-quality: square size (default 128)")
+    g.add_argument("--cache", help="denoise-quality: data cache (default ~/.cache/torchpt/denoise-quality)")
     return p
 
 
@@ -61,6 +78,11 @@ def run(args: argparse.Namespace) -> int:
     from torchpt.bench.error import load_bench_config, run_bench
 
     log = (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))
+    what = getattr(args, "what", None)
+    if what is not None:
+        return _run_denoise(args, what, log)
+    if not args.config:
+        raise TorchptError("torchpt bench: give --config FILE (or a WHAT: denoise, denoise-quality)")
     cfg = load_bench_config(args.config)
     if getattr(args, "threads", None):
         import torch
@@ -106,6 +128,28 @@ def run(args: argparse.Namespace) -> int:
                 mc.get("resolution"), (list, tuple)) else tuple(mc["resolution"])
             res = run_compare(out_dir=out / "mitsuba", log=log, **mc)
             log(res["markdown"])
+    return 0
+
+
+def _run_denoise(args: argparse.Namespace, what: str, log) -> int:
+    import torch
+
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+    device = args.device or "cpu"
+    if device == "auto":
+        device = _auto()
+    out = Path(args.out) if args.out else Path("bench_out") / what
+    if what == "denoise":
+        from torchpt.bench.denoise_speed import run_denoise_speed
+
+        res = run_denoise_speed(args.sizes or [(256, 256), (1920, 1080)], args.levels, device, args.repeat, out, log)
+    else:
+        from torchpt.bench.denoise_quality import DEFAULT_SCENES, default_cache, run_denoise_quality
+
+        res = run_denoise_quality(list(args.scenes or DEFAULT_SCENES), args.resolution, tuple(args.spp or (1, 4, 16)),
+                                  args.ref_spp, Path(args.cache) if args.cache else default_cache(), device, out, log)
+    log(res["markdown"])
     return 0
 
 

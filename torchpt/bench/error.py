@@ -200,16 +200,11 @@ def variant_settings(spec: dict[str, Any], where: str = "variant",
     elif den is False:
         den = None
     elif den is not None and not isinstance(den, dict):
-        raise ConfigError(f"{where}: denoise must be true, false or a mapping of atrous arguments, got {den!r}")
-    atrous = get_atrous() if den else None
-    if atrous is not None:
-        import inspect
+        raise ConfigError(f"{where}: denoise must be true, false or a mapping of denoiser settings, got {den!r}")
+    if den is not None and get_atrous() is not None:
+        from torchpt.denoise import DenoiseSettings
 
-        known = (set(inspect.signature(atrous).parameters) - {"color", "normal", "position", "albedo", "variance"}
-                 | {"use_albedo", "use_variance"})
-        if set(den) - known:
-            raise ConfigError(f"{where}: denoise: unknown key(s) {sorted(set(den) - known)}; known: "
-                              f"{', '.join(sorted(known))}")
+        DenoiseSettings.from_mapping(den, f"{where}: denoise")  # strict keys, as render --denoise
     settings = RenderSettings(max_depth=max_depth)
     try:
         apply_mapping(settings, spec)
@@ -255,41 +250,29 @@ def get_atrous() -> Callable[..., torch.Tensor] | None:
     return getattr(den, "atrous", None)
 
 
-def _bchw(x: torch.Tensor) -> torch.Tensor:
-    return x.permute(2, 0, 1)[None].contiguous()
-
-
 def denoise_image(result, params: dict[str, Any], dtype: torch.dtype | None = None):
-    """Denoise a RenderResult's colour with its normal/position AOVs.
-
-    ``params`` are keyword arguments of ``atrous`` (levels, phi_color, ...), plus
-    ``use_albedo`` / ``use_variance`` (pass the albedo AOV / the pixel variance).
+    """Denoise a RenderResult as ``torchpt render --denoise`` does: its own colour and
+    G-buffer (:func:`torchpt.api.denoise_inputs`) through
+    :func:`torchpt.denoise.denoise_image`, with ``params`` the keys of
+    :class:`~torchpt.denoise.DenoiseSettings` (so ``denoise: true`` is the filter a
+    user gets). ``dtype``: the inputs' dtype (None: float32).
 
     Returns (H, W, 3) float32 and the synchronised wall seconds, or raises
-    RuntimeError when ``torchpt.denoise.atrous`` is unavailable.
+    RuntimeError when ``torchpt.denoise`` is unavailable.
     """
-    atrous = get_atrous()
-    if atrous is None:
+    if get_atrous() is None:
         raise RuntimeError("torchpt.denoise.atrous is not available")
     from torchpt.api import denoise_inputs
+    from torchpt.denoise import DenoiseSettings
+    from torchpt.denoise import denoise_image as filter_image
 
-    params = dict(params)
-    inp = {k: _bchw(v) for k, v in denoise_inputs(result).items()}  # what render --denoise filters
-    extra: dict[str, torch.Tensor] = {}
-    if params.pop("use_albedo", False):
-        extra["albedo"] = inp["albedo"]
-    if params.pop("use_variance", False):
-        extra["variance"] = inp["variance"]
-    color, normal, position = inp["color"], inp["normal"], inp["position"]
-    if dtype is not None:
-        color, normal, position = color.to(dtype), normal.to(dtype), position.to(dtype)
-        extra = {k: v.to(dtype) for k, v in extra.items()}
-    synchronize(color.device)
+    settings = DenoiseSettings.from_mapping(params)
+    inp = denoise_inputs(result)  # what render --denoise filters
+    synchronize(inp["color"].device)
     t0 = time.perf_counter()
-    with torch.no_grad():
-        out = atrous(color, normal, position, **extra, **params)
-    synchronize(color.device)
-    return out[0].permute(1, 2, 0).float(), time.perf_counter() - t0
+    out = filter_image(**inp, settings=settings, dtype=dtype)
+    synchronize(inp["color"].device)
+    return out.float(), time.perf_counter() - t0
 
 
 # ---------------------------------------------------------------------------- metrics

@@ -21,7 +21,9 @@ __all__ = ["add_parser", "run", "main"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from torchpt.denoise.functional import BACKENDS, DEFAULT_PHI_COLOR, DEFAULT_PHI_NORMAL, DEFAULT_PHI_POSITION
+    from torchpt.denoise.features import NORMALIZED_DEFAULTS as ND
+    from torchpt.denoise.params import BACKENDS, FEATURES
+    from torchpt.denoise.settings import RAW_DEFAULTS as RD
 
     p = subparsers.add_parser(
         "denoise",
@@ -49,10 +51,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "--variance are used, and require them when true")
     # The options default to None, so that only the ones given override --settings.
     phi = "; finite and > 0 (values beyond 1e-20 .. 1e20 act as those bounds)"
-    p.add_argument("--phi-color", type=float, help=f"colour edge-stopping phi_c (default {DEFAULT_PHI_COLOR}){phi}")
-    p.add_argument("--phi-normal", type=float, help=f"normal edge-stopping phi_n (default {DEFAULT_PHI_NORMAL}){phi}")
-    p.add_argument("--phi-position", type=float,
-                   help=f"position edge-stopping phi_x (default {DEFAULT_PHI_POSITION}){phi}")
+    p.add_argument("--features", choices=FEATURES,
+                   help="normalized (default): scale-free distances, one set of phi's for any scene scale; "
+                        "raw: the original formula, phi's in the units of the inputs")
+
+    def phi_help(what: str, key: str) -> str:
+        return f"{what} (default {ND[key]} normalized, {RD[key]} raw){phi}"
+
+    p.add_argument("--phi-color", type=float, help=phi_help("colour edge-stopping phi_c", "phi_color"))
+    p.add_argument("--phi-normal", type=float, help=phi_help("normal edge-stopping phi_n", "phi_normal"))
+    p.add_argument("--phi-position", type=float, help=phi_help("position edge-stopping phi_x", "phi_position"))
     p.add_argument("--color-decay", type=float,
                    help="phi_c at level i is phi_c * decay^i; finite and > 0 (default 0.5)")
     p.add_argument("--sigma-luminance", type=float, help="SVGF sigma_l with --variance; finite and > 0 (default 4)")
@@ -149,8 +157,8 @@ def _settings(args: argparse.Namespace):
     """DenoiseSettings from --settings and the options; errors name the option or the file."""
     from torchpt.denoise.settings import DenoiseSettings
 
-    given = {k: getattr(args, k) for k in ("levels", "filter_size", "phi_color", "phi_normal", "phi_position",
-                                           "color_decay", "sigma_luminance", "backend")
+    given = {k: getattr(args, k) for k in ("levels", "filter_size", "features", "phi_color", "phi_normal",
+                                           "phi_position", "color_decay", "sigma_luminance", "backend")
              if getattr(args, k) is not None}
     if args.settings:
         file_data = _settings_file(args.settings)
@@ -187,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from torchpt.denoise.functional import NonFiniteInputWarning
-    from torchpt.denoise.settings import denoise_image
+    from torchpt.denoise.image import denoise_image
     from torchpt.io.images import write_image
     from torchpt.tonemap import tonemap
 

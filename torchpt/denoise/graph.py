@@ -2,7 +2,8 @@
 
 A fused call is 1 + L kernel launches. Each launch costs tens of microseconds of host
 time, and a 1080p level runs in about 0.1 ms, so the GPU idles between them; a replayed
-graph has no such gaps (docs/PERFORMANCE.md has the H100 figures). The price is the
+graph has no such gaps (docs/denoiser.md has the H100 figures). It captures the raw
+formula (``features="raw"``). The price is the
 usual CUDA-graph contract: the graph reads and writes fixed memory. It reads the
 tensors it was captured with — write each new frame into them in place — and every
 replay returns the same output tensor, overwritten.
@@ -13,6 +14,8 @@ from __future__ import annotations
 import torch
 
 from torchpt.denoise import functional as Fn
+from torchpt.denoise import triton_atrous as T
+from torchpt.denoise.settings import RAW_DEFAULTS
 from torchpt.errors import ConfigError
 
 __all__ = ["AtrousGraph", "atrous_graph"]
@@ -69,17 +72,19 @@ def atrous_graph(
     albedo: torch.Tensor | None = None,
     levels: int | None = None,
     filter_size: int | None = None,
-    phi_color: float | torch.Tensor = Fn.DEFAULT_PHI_COLOR,
-    phi_normal: float | torch.Tensor = Fn.DEFAULT_PHI_NORMAL,
-    phi_position: float | torch.Tensor = Fn.DEFAULT_PHI_POSITION,
+    phi_color: float | torch.Tensor = RAW_DEFAULTS["phi_color"],
+    phi_normal: float | torch.Tensor = RAW_DEFAULTS["phi_normal"],
+    phi_position: float | torch.Tensor = RAW_DEFAULTS["phi_position"],
     color_decay: float = 0.5,
     albedo_eps: float = 1e-3,
     return_levels: bool = False,
 ) -> AtrousGraph:
-    """Capture :func:`~torchpt.denoise.atrous` on these tensors as a CUDA graph.
+    """Capture :func:`~torchpt.denoise.atrous` with ``features="raw"`` on these tensors as a
+    CUDA graph.
 
     Arguments as in :func:`~torchpt.denoise.atrous` (its fused path: CUDA tensors,
-    3-channel colour, normal and position, no variance, no gradient). The filter runs
+    3-channel colour, normal and position, no variance, no gradient), for the raw
+    formula: the φ's are in the inputs' units (defaults: the raw ones). The filter runs
     twice while capturing (to compile the kernels and settle the allocator), so the
     tensors should already hold a frame; :attr:`AtrousGraph.output` then holds its result.
 
@@ -115,8 +120,6 @@ def check_fused(color, normal, position, albedo, levels: int, phis: dict) -> Non
         )
     if levels == 0:
         raise ConfigError("atrous_graph needs levels >= 1")
-    from torchpt.denoise import triton_atrous as T
-
     if not T.available():
         raise ConfigError("atrous_graph needs triton, which is not importable")
 
@@ -126,7 +129,6 @@ def capture(color, normal, position, albedo, phis, levels: int, color_decay: flo
     """Capture the fused filter on checked arguments; ``phis()`` gives (φ_c, φ_n, φ_x) and
     runs inside the graph, so the device ops that form tensor φ's (an ATrous' exp of its
     log-φ's) are replayed too."""
-    from torchpt.denoise import triton_atrous as T
 
     def run():
         coef = T.coefficients(*phis(), color_decay, levels, color.device)

@@ -10,19 +10,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from torchpt.denoise.functional import (
-    DEFAULT_PHI_COLOR,
-    DEFAULT_PHI_NORMAL,
-    DEFAULT_PHI_POSITION,
-    DEFAULT_SIGMA_LUMINANCE,
-    PHI_MAX,
-    PHI_MIN,
-    atrous,
-    check_call,
-    check_levels,
-    check_positive,
-    levels_for_filter_size,
-)
+from torchpt.denoise.functional import atrous, check_call
+from torchpt.denoise.params import FEATURES, PHI_MAX, PHI_MIN, check_positive, resolve_levels
 from torchpt.denoise.settings import PER_LEVEL_FIELDS, DenoiseSettings
 from torchpt.errors import ConfigError
 
@@ -43,8 +32,11 @@ class ATrous(nn.Module):
     ``per_level=True``, (L,). Log space keeps every φ positive under any optimiser step.
 
     Args:
-        levels / filter_size: as in :func:`atrous` (default 5 levels; at most
-            :data:`~torchpt.denoise.functional.MAX_LEVELS` = 16 levels, filter_size at most 262141).
+        levels / filter_size: as in :func:`atrous` (at most
+            :data:`~torchpt.denoise.params.MAX_LEVELS` = 16 levels, filter_size at most 262141).
+        settings: where every option left None comes from (default:
+            :class:`DenoiseSettings`' defaults), as for :func:`atrous`.
+        features: "normalized" | "raw" (see :func:`atrous`).
         phi_color, phi_normal, phi_position, sigma_luminance: initial values (finite, > 0);
             with ``per_level``, also a sequence of one value per level.
             In the filter each φ is clamped to [PHI_MIN, PHI_MAX] = [1e-20, 1e20], so an
@@ -54,7 +46,7 @@ class ATrous(nn.Module):
             finite, > 0).
         per_level: one φ set per level.
         learnable: if False the φ's are buffers-like parameters with requires_grad=False.
-        backend: 'auto' | 'torch' | 'triton' (see :func:`atrous`).
+        albedo_eps, backend: as in :func:`atrous`.
 
     Shapes in ``forward``: color B×C×H×W, normal B×Gn×H×W, position B×Gx×H×W,
     albedo B×{1,C}×H×W, variance B×{1,C}×H×W → B×C×H×W in ``color``'s dtype.
@@ -65,32 +57,36 @@ class ATrous(nn.Module):
         levels: int | None = None,
         filter_size: int | None = None,
         *,
-        phi_color: float | Sequence[float] = DEFAULT_PHI_COLOR,
-        phi_normal: float | Sequence[float] = DEFAULT_PHI_NORMAL,
-        phi_position: float | Sequence[float] = DEFAULT_PHI_POSITION,
-        color_decay: float = 0.5,
-        sigma_luminance: float | Sequence[float] = DEFAULT_SIGMA_LUMINANCE,
+        settings: DenoiseSettings | None = None,
+        features: str | None = None,
+        phi_color: float | Sequence[float] | None = None,
+        phi_normal: float | Sequence[float] | None = None,
+        phi_position: float | Sequence[float] | None = None,
+        color_decay: float | None = None,
+        sigma_luminance: float | Sequence[float] | None = None,
         per_level: bool = False,
         learnable: bool = True,
-        albedo_eps: float = 1e-3,
-        backend: str = "auto",
+        albedo_eps: float | None = None,
+        backend: str | None = None,
     ) -> None:
         super().__init__()
+        base = settings if settings is not None else DenoiseSettings()
+        if features is not None and features != base.features:
+            if features not in FEATURES:
+                raise ConfigError(f"features must be one of {FEATURES}, got {features!r}")
+            base = dataclasses.replace(base, features=features)
         if levels is not None and filter_size is not None:
             raise ConfigError("pass either levels or filter_size, not both")
-        if filter_size is not None:
-            levels = levels_for_filter_size(filter_size)
-        self.levels = check_levels(5 if levels is None else levels)
-        self.color_decay = check_positive("color_decay", color_decay)
-        self.albedo_eps = float(albedo_eps)
-        self.backend = backend
+        self.levels = base.levels if levels is None and filter_size is None else resolve_levels(levels, filter_size)
+        self.features = base.features
+        self.color_decay = check_positive("color_decay", base.color_decay if color_decay is None else color_decay)
+        self.albedo_eps = check_positive("albedo_eps", base.albedo_eps if albedo_eps is None else albedo_eps)
+        self.backend = base.backend if backend is None else backend
         n = self.levels if per_level else 1
-        for name, value in (
-            ("phi_color", phi_color),
-            ("phi_normal", phi_normal),
-            ("phi_position", phi_position),
-            ("sigma_luminance", sigma_luminance),
-        ):
+        given = {"phi_color": phi_color, "phi_normal": phi_normal, "phi_position": phi_position,
+                 "sigma_luminance": sigma_luminance}
+        for name in PER_LEVEL_FIELDS:
+            value = base.phi(name) if given[name] is None else given[name]
             if isinstance(value, (list, tuple)):
                 if not per_level or len(value) != self.levels:
                     raise ConfigError(f"{name}: a sequence gives one value per level, so it needs per_level=True "
@@ -104,17 +100,16 @@ class ATrous(nn.Module):
     @classmethod
     def from_settings(cls, settings: DenoiseSettings, *, per_level: bool | None = None,
                       learnable: bool = True) -> "ATrous":
-        """A Module that starts from ``settings``' levels, φ's and colour decay (a scalar φ
-        is repeated per level with ``per_level``; per-level φ's need it). ``per_level``
-        None: per level if ``settings`` hold any per-level list."""
+        """A Module that starts from ``settings`` (a scalar φ is repeated per level with
+        ``per_level``; per-level φ's need it). ``per_level`` None: per level if
+        ``settings`` hold any per-level list."""
         if per_level is None:
             per_level = any(isinstance(getattr(settings, k), tuple) for k in PER_LEVEL_FIELDS)
         phis = {}
         for name in PER_LEVEL_FIELDS:
-            v = getattr(settings, name)
+            v = settings.phi(name)
             phis[name] = (list(v) if isinstance(v, tuple) else [v] * settings.levels) if per_level else v
-        return cls(settings.levels, color_decay=settings.color_decay, per_level=per_level, learnable=learnable,
-                   backend=settings.backend, **phis)
+        return cls(settings=settings, per_level=per_level, learnable=learnable, **phis)
 
     def to_settings(self, base: DenoiseSettings | None = None) -> DenoiseSettings:
         """``base`` (default: :class:`DenoiseSettings`' defaults) with this Module's levels,
@@ -125,7 +120,8 @@ class ATrous(nn.Module):
             v = [float(x) for x in t.detach().cpu().double()]
             values[name] = tuple(v) if self.per_level else v[0]
         return dataclasses.replace(base or DenoiseSettings(), levels=self.levels, filter_size=None,
-                                   color_decay=self.color_decay, **values)
+                                   features=self.features, color_decay=self.color_decay,
+                                   albedo_eps=self.albedo_eps, **values)
 
     def phis(self) -> dict[str, torch.Tensor]:
         """Current φ's (positive, in [PHI_MIN, PHI_MAX]), each of shape (1,) or (L,).
@@ -159,6 +155,7 @@ class ATrous(nn.Module):
             albedo=albedo,
             variance=variance,
             levels=self.levels,
+            features=self.features,
             color_decay=self.color_decay,
             albedo_eps=self.albedo_eps,
             backend=self.backend,
@@ -179,6 +176,8 @@ class ATrous(nn.Module):
         every replay, so the graph follows an optimiser; there is no gradient through it."""
         from torchpt.denoise.graph import capture, check_fused
 
+        if self.features != "raw":
+            raise ConfigError("ATrous.graph captures the raw formula only: build the Module with features='raw'")
         levels, _ = check_call(color, normal, position, albedo, None, self.levels, None, self.color_decay)
         phis = self.phis()
         check_fused(color, normal, position, albedo, levels,
@@ -192,4 +191,4 @@ class ATrous(nn.Module):
                        return_levels)
 
     def extra_repr(self) -> str:
-        return f"levels={self.levels}, color_decay={self.color_decay}, backend={self.backend!r}"
+        return f"levels={self.levels}, features={self.features!r}, color_decay={self.color_decay}, backend={self.backend!r}"

@@ -1,4 +1,11 @@
-"""Denoiser settings as a dataclass (for the render config) and an H×W×C convenience call."""
+"""The denoiser's one settings schema, :class:`DenoiseSettings`.
+
+Every route to the filter reads it: :func:`~torchpt.denoise.atrous` and
+:class:`~torchpt.denoise.ATrous` take their defaults from it, and ``torchpt render
+--denoise``, ``torchpt denoise``, ``torchpt bench`` (``denoise:``) and ``torchpt
+train-denoiser`` all build one from their config and call
+:func:`~torchpt.denoise.denoise_image` (or, to learn, the Module built from it).
+"""
 
 from __future__ import annotations
 
@@ -6,25 +13,27 @@ import dataclasses
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
-import torch
-
-from torchpt.denoise.functional import (
+from torchpt.denoise.features import NORMALIZED_DEFAULTS
+from torchpt.denoise.params import (
     BACKENDS,
     DEFAULT_PHI_COLOR,
     DEFAULT_PHI_NORMAL,
     DEFAULT_PHI_POSITION,
     DEFAULT_SIGMA_LUMINANCE,
-    MAX_FILTER_SIZE,
-    MAX_LEVELS,
-    atrous,
+    FEATURES,
     check_levels,
     check_positive,
-    levels_for_filter_size,
+    resolve_levels,
 )
-from torchpt.errors import ConfigError, ShapeError
+from torchpt.errors import ConfigError
 
-__all__ = ["DenoiseSettings", "denoise_image"]
+__all__ = ["DenoiseSettings", "PER_LEVEL_FIELDS", "RAW_DEFAULTS"]
+
+# The settings that may hold one value per level.
+PER_LEVEL_FIELDS = ("phi_color", "phi_normal", "phi_position", "sigma_luminance")
+#: φ defaults of ``features="raw"`` (the original formula, φ's in the inputs' units).
+RAW_DEFAULTS = {"phi_color": DEFAULT_PHI_COLOR, "phi_normal": DEFAULT_PHI_NORMAL,
+                "phi_position": DEFAULT_PHI_POSITION, "sigma_luminance": DEFAULT_SIGMA_LUMINANCE}
 
 
 @dataclass(frozen=True)
@@ -38,68 +47,67 @@ class DenoiseSettings:
             it) records the L used.
         filter_size: if set, the smallest L with 4(2^L − 1) + 1 ≥ filter_size
             (1 … 262141, the footprint of 16 levels).
-        phi_color: φ_c, colour edge-stopping (squared linear-colour distance). Default 4.0.
-        phi_normal: φ_n, normal edge-stopping (squared unit-normal distance / s²). Default 0.1.
-        phi_position: φ_x, position edge-stopping (squared world distance). Default 0.1.
+        features: "normalized" (default): scale-free distances (positions in units of the
+            image's pixel footprint, colour relative to the image's mean luminance,
+            background pixels kept apart, specular pixels left undemodulated, fireflies
+            clamped; see :mod:`torchpt.denoise.features`), so one set of φ's fits any
+            scene scale and exposure. "raw": the original formula, φ's in the units of
+            the inputs.
+        phi_color: φ_c, colour edge-stopping (squared colour distance). None: the default
+            of ``features`` (raw: 4.0, squared linear colour).
+        phi_normal: φ_n, normal edge-stopping (squared unit-normal distance / s²). None:
+            the default of ``features`` (raw: 0.1).
+        phi_position: φ_x, position edge-stopping. None: the default of ``features``
+            (raw: 0.1 squared world units, which suits a ~10-unit scene only).
             Each φ (and ``sigma_luminance``) is one number, or a list of ``levels``
             numbers, one per level (what ``torchpt train-denoiser`` learns with
             ``per_level``); lists are stored as tuples.
         color_decay: φ_c,i = φ_c · color_decay^i. Default 0.5.
             The φ's, color_decay and sigma_luminance must be finite and > 0; the filter
             clamps each φ (φ_c,i after the decay) to [1e-20, 1e20] (see
-            :data:`~torchpt.denoise.functional.PHI_MIN`), where its weights are already 0 or 1.
-        demodulate_albedo: filter colour / albedo and multiply back. Default True when an
-            albedo AOV is available (it keeps texture detail; see docs/denoiser.md).
-        use_variance: use the SVGF variance-guided colour weight when a variance AOV is given.
-        sigma_luminance: σ_l of that weight. Default 4.
-        backend: 'auto' | 'torch' | 'compile' | 'triton' (see :func:`atrous`).
+            :data:`~torchpt.denoise.params.PHI_MIN`), where its weights are already 0 or 1.
+        demodulate_albedo: filter colour / albedo and multiply back when an albedo is
+            given. Default True (it keeps texture detail; see docs/denoiser.md).
+        use_variance: use the SVGF variance-guided colour weight when a variance is given.
+        sigma_luminance: σ_l of that weight. None: the default (4).
+        albedo_eps: ε of the demodulation c / max(albedo, ε). Default 1e-3.
+        backend: 'auto' | 'torch' | 'triton' (see :func:`~torchpt.denoise.atrous`).
     """
 
     levels: int | None = None
     filter_size: int | None = None
-    phi_color: float | tuple[float, ...] = DEFAULT_PHI_COLOR
-    phi_normal: float | tuple[float, ...] = DEFAULT_PHI_NORMAL
-    phi_position: float | tuple[float, ...] = DEFAULT_PHI_POSITION
+    features: str = "normalized"
+    phi_color: float | tuple[float, ...] | None = None
+    phi_normal: float | tuple[float, ...] | None = None
+    phi_position: float | tuple[float, ...] | None = None
     color_decay: float = 0.5
     demodulate_albedo: bool = True
     use_variance: bool = False
-    sigma_luminance: float | tuple[float, ...] = DEFAULT_SIGMA_LUMINANCE
+    sigma_luminance: float | tuple[float, ...] | None = None
+    albedo_eps: float = 1e-3
     backend: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.features not in FEATURES:
+            raise ConfigError(f"denoise.features must be one of {FEATURES}, got {self.features!r}")
         check_positive("denoise.color_decay", self.color_decay)
+        check_positive("denoise.albedo_eps", self.albedo_eps)
         for name in PER_LEVEL_FIELDS:
             value = getattr(self, name)
             if isinstance(value, (list, tuple)):
                 # frozen: a tuple keeps the settings hashable and comparable
                 object.__setattr__(self, name, tuple(check_positive(f"denoise.{name}[{i}]", v)
                                                      for i, v in enumerate(value)))
-            else:
+            elif value is not None:
                 check_positive(f"denoise.{name}", value)
         for name in ("demodulate_albedo", "use_variance"):
             # Any other value would be read by its truth: the string "no" would switch it on.
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"denoise.{name} must be true or false, got {getattr(self, name)!r}")
-        if self.filter_size is not None:
-            fs = self.filter_size
-            if isinstance(fs, bool) or not isinstance(fs, int) or not 1 <= fs <= MAX_FILTER_SIZE:
-                raise ConfigError(
-                    f"denoise.filter_size must be an integer from 1 to {MAX_FILTER_SIZE} "
-                    f"(the footprint of {MAX_LEVELS} levels), got {fs!r}"
-                )
-            picked = levels_for_filter_size(fs)
-            # levels may come along only if it agrees (dataclasses.replace, a to_dict() round trip)
-            if self.levels is not None and self.levels != picked:
-                raise ConfigError(
-                    f"give denoise.levels or denoise.filter_size, not both (got levels={self.levels!r}, "
-                    f"filter_size={fs!r}, which picks {picked} levels)"
-                )
-            # frozen: record the L the filter size picks, so to_dict() tells the levels used
-            object.__setattr__(self, "levels", picked)
-        elif self.levels is None:
-            object.__setattr__(self, "levels", 5)
-        else:
+        if self.filter_size is None and self.levels is not None:
             check_levels(self.levels, "denoise.levels")
+        # frozen: record the L used, so that to_dict() tells it
+        object.__setattr__(self, "levels", resolve_levels(self.levels, self.filter_size, "denoise."))
         if self.backend not in BACKENDS:
             raise ConfigError(f"denoise.backend must be one of {BACKENDS}, got {self.backend!r}")
         for name in PER_LEVEL_FIELDS:
@@ -107,6 +115,24 @@ class DenoiseSettings:
             if isinstance(value, tuple) and len(value) != self.levels:
                 raise ConfigError(f"denoise.{name}: a list of per-level values must have one per level "
                                   f"({self.levels}), got {len(value)}")
+
+    def phi(self, name: str) -> float | tuple[float, ...]:
+        """The value of φ field ``name`` the filter uses: the field, or if it is None the
+        default of :attr:`features`."""
+        value = getattr(self, name)
+        if value is not None:
+            return value
+        return (NORMALIZED_DEFAULTS if self.features == "normalized" else RAW_DEFAULTS)[name]
+
+    def resolved(self) -> "DenoiseSettings":
+        """These settings with every φ filled in (:meth:`phi`)."""
+        return dataclasses.replace(self, **{k: self.phi(k) for k in PER_LEVEL_FIELDS})
+
+    def inputs(self, albedo: Any = None, variance: Any = None) -> tuple[Any, Any]:
+        """The (albedo, variance) the filter reads: each as given, or None when its switch
+        (``demodulate_albedo``, ``use_variance``) is off. Every route to the filter applies
+        this one rule."""
+        return (albedo if self.demodulate_albedo else None), (variance if self.use_variance else None)
 
     @classmethod
     def from_mapping(cls, data: dict[str, Any] | None, where: str = "denoise") -> "DenoiseSettings":
@@ -126,22 +152,13 @@ class DenoiseSettings:
                 data[key] = coerce_bool(data[key], f"{where}.{key}")
         return cls(**data)
 
-    def to_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments for :func:`atrous` (albedo/variance are passed separately)."""
-        kw: dict[str, Any] = {name: _phi_arg(getattr(self, name)) for name in PER_LEVEL_FIELDS}
-        kw.update(color_decay=float(self.color_decay), backend=self.backend)
-        if self.filter_size is not None:
-            kw["filter_size"] = self.filter_size
-        else:
-            kw["levels"] = self.levels
-        return kw
-
     def to_dict(self) -> dict[str, Any]:
         """The fields as plain values (per-level φ's as lists), as a config file holds them."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     def metadata(self, prefix: str = "torchpt:denoise:") -> dict[str, int | float | str]:
-        """The fields as image-header attributes (numbers or text; None as "none")."""
+        """The fields as image-header attributes (numbers or text; None as "none"), with
+        the φ's the filter used."""
         def value(v: Any) -> int | float | str:
             if v is None:
                 return "none"
@@ -149,56 +166,4 @@ class DenoiseSettings:
                 return ",".join(f"{x:.9g}" for x in v)
             return v if isinstance(v, (int, float, str)) else str(v)
 
-        return {prefix + k: value(v) for k, v in self.to_dict().items()}
-
-
-# The settings that may hold one value per level.
-PER_LEVEL_FIELDS = ("phi_color", "phi_normal", "phi_position", "sigma_luminance")
-
-
-def _phi_arg(value: float | tuple[float, ...]) -> float | torch.Tensor:
-    """A φ as :func:`atrous` takes it: a float, or a (levels,) float64 tensor."""
-    return torch.tensor(value, dtype=torch.float64) if isinstance(value, tuple) else float(value)
-
-
-def _to_bchw(name: str, a, device, h: int | None, w: int | None) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(a) if not isinstance(a, torch.Tensor) else a)
-    if t.dim() == 2:
-        t = t.unsqueeze(-1)
-    if t.dim() != 3:
-        raise ShapeError(f"{name}: expected H×W×C, got shape {tuple(t.shape)}")
-    if h is not None and (t.shape[0] != h or t.shape[1] != w):
-        raise ShapeError(f"{name}: expected H×W×C with H={h}, W={w} (as color), got shape {tuple(t.shape)}")
-    if not t.is_floating_point():
-        t = t.float()
-    return t.to(device).permute(2, 0, 1).unsqueeze(0)
-
-
-def denoise_image(
-    color,
-    normal,
-    position,
-    albedo=None,
-    variance=None,
-    settings: DenoiseSettings | None = None,
-    device: str | torch.device | None = None,
-):
-    """Denoise one H×W×C image (numpy array or tensor); returns the same kind, H×W×C.
-
-    ``albedo`` is used only if ``settings.demodulate_albedo``; ``variance`` only if
-    ``settings.use_variance``.
-    """
-    settings = settings or DenoiseSettings()
-    is_np = not isinstance(color, torch.Tensor)
-    if device is None:
-        device = color.device if isinstance(color, torch.Tensor) else "cpu"
-    c = _to_bchw("color", color, device, None, None)
-    h, w = c.shape[-2:]
-    n = _to_bchw("normal", normal, device, h, w)
-    x = _to_bchw("position", position, device, h, w)
-    a = _to_bchw("albedo", albedo, device, h, w) if (albedo is not None and settings.demodulate_albedo) else None
-    v = _to_bchw("variance", variance, device, h, w) if (variance is not None and settings.use_variance) else None
-    with torch.no_grad():
-        out = atrous(c, n, x, albedo=a, variance=v, **settings.to_kwargs())
-    out = out[0].permute(1, 2, 0)
-    return out.cpu().numpy() if is_np else out
+        return {prefix + k: value(v) for k, v in self.resolved().to_dict().items()}

@@ -216,7 +216,7 @@ _IMAGES = ("color", "normal", "position", "albedo", "variance", "reference")
 
 
 def _bchw(img: torch.Tensor, device: torch.device) -> torch.Tensor:
-    from torchpt.bench.error import _bchw as hwc_to_bchw  # the benchmark's layout change
+    from torchpt.denoise.layout import hwc_to_bchw
 
     return hwc_to_bchw(img.detach().float()).to(device)
 
@@ -282,9 +282,8 @@ class TrainResult:
 
 
 def _filter(model, ex: Example, settings) -> torch.Tensor:
-    return model(ex.color, ex.normal, ex.position,
-                 albedo=ex.albedo if settings.demodulate_albedo else None,
-                 variance=ex.variance if settings.use_variance else None)
+    albedo, variance = settings.inputs(ex.albedo, ex.variance)  # the rule of denoise_image
+    return model(ex.color, ex.normal, ex.position, albedo=albedo, variance=variance)
 
 
 def _stack(examples: list[Example]) -> list[Example]:
