@@ -1,8 +1,8 @@
 """Triton traversal against the torch BVH, on CPU through ``TRITON_INTERPRET=1``.
 
 The interpreter must be switched on before triton compiles anything, so the check runs
-in a fresh subprocess. Skipped when triton is absent; the CUDA check is
-``scripts/check_accel_cuda.py``.
+in a fresh subprocess. Skipped when triton is absent; on a GPU the accelerator check
+runs the same comparisons compiled.
 """
 
 import os
@@ -24,7 +24,7 @@ from torchpt.geometry.bvh import BVHIntersector
 from torchpt.geometry.bvh_triton import TritonBVHIntersector
 from torchpt.geometry.intersect import add_unoccluded, add_unoccluded_by_mask
 from torchpt.geometry.transforms import trs
-from torchpt.scene import SceneBuilder
+from torchpt.scene_builder import SceneBuilder
 torch.set_num_threads(1)
 m = trimesh.creation.icosphere(SUB)
 b = SceneBuilder(); mat = b.add_material("diffuse", color=0.5)

@@ -151,7 +151,10 @@ if triton is not None:
         dz = tl.load(d_ptr + ray * 3 + 2, mask=live, other=1.0)
         return ox, oy, oz, dx, dy, dz
 
-    @triton.jit
+    # Counts are not specialised on: Triton would otherwise compile a kernel for each of
+    # N == 1, N % 16 == 0 and the rest, and the ray count changes every bounce, so a
+    # render's first batches compiled each kernel two or three times.
+    @triton.jit(do_not_specialize=["N"])
     def _bvh_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
                     stk_ptr, stkt_ptr, out_t_ptr, out_j_ptr, out_b_ptr, N,
                     D: tl.constexpr, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
@@ -198,7 +201,7 @@ if triton is not None:
         t = tl.where(lo > 0, lo, tl.where(hi > 0, hi, 3.0e38))
         return tl.where(hit, t, 3.0e38)
 
-    @triton.jit
+    @triton.jit(do_not_specialize=["N", "S"])
     def _shadow_kernel(o_ptr, d_ptr, tmax_ptr, path_ptr, c_ptr, rad_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr,
                        v_ptr, s_ptr, stk_ptr, stkt_ptr, N, S, D: tl.constexpr, MAX_LEAF: tl.constexpr,
                        BLOCK: tl.constexpr):
@@ -300,10 +303,8 @@ class TritonTriangles:
 
 #: (rays per program, warps) of each kernel: "query" (closest and any hit), "shadow".
 #: One warp of 32 rays: a program loops until its last ray is done, so the fewer rays it
-#: holds, the less time its finished lanes idle. On an H100 (2026-12-22, cornell, the
-#: rays of one 4M-path nee batch, scripts/bench_triton_launch.py) 32 x 1 took 5.19 /
-#: 3.60 / 3.59 ms (closest / any hit / shadow kernel, summed over the bounces) against
-#: 5.83 / 3.84 / 3.87 ms at 128 x 4 and more at every larger shape.
+#: holds, the less time its finished lanes idle; 32 x 1 is the fastest shape for all
+#: three kernels on an H100 (launch-shape table in docs/accel.md).
 LAUNCH = {"query": (32, 1), "shadow": (32, 1)}
 
 
