@@ -206,9 +206,18 @@ def variant_settings(spec: dict[str, Any], where: str = "variant",
     elif den is not None and not isinstance(den, dict):
         raise ConfigError(f"{where}: denoise must be true, false or a mapping of denoiser settings, got {den!r}")
     if den is not None and get_atrous() is not None:
+        import dataclasses
+
         from torchpt.denoise import DenoiseSettings
 
-        DenoiseSettings.from_mapping(den, f"{where}: denoise")  # strict keys, as render --denoise
+        known = {f.name for f in dataclasses.fields(DenoiseSettings)}
+        if set(den) - known:
+            raise ConfigError(f"{where}: denoise: unknown key(s) {sorted(set(den) - known)}; known: "
+                              f"{', '.join(sorted(known))}")
+        try:  # the values, as render --denoise checks them
+            DenoiseSettings.from_mapping(den)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {e}") from None
     settings = RenderSettings(max_depth=max_depth)
     try:
         apply_mapping(settings, spec)
