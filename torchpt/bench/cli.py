@@ -31,6 +31,8 @@ Subcommands (their options go after the subcommand's name):
     torchpt bench trace --device cuda --paths 4194304 --compile    one batch, profiled
     torchpt bench stress --resolution 32 --spp 16                  numerical stress
     torchpt bench mitsuba --resolution 64 --spp 256                against Mitsuba 3
+    torchpt bench denoise --device cuda --sizes 1920x1080          the denoiser's ms per call
+    torchpt bench denoise-quality --spp 1 4 16                     its PSNR on Mitsuba renders, vs OIDN
 """
 
 
@@ -69,6 +71,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     _add_trace(sub)
     _add_stress(sub)
     _add_mitsuba(sub)
+    _add_denoise(sub)
     return p
 
 
@@ -141,6 +144,52 @@ def _add_mitsuba(sub: Any) -> None:
     p.add_argument("--out", default="bench_out/mitsuba")
 
 
+def _add_denoise(sub: Any) -> None:
+    p = sub.add_parser("denoise", help="the denoiser's ms per call (both feature forms, fused and reference)",
+                       description="ms per call of torchpt.denoise.atrous on random inputs: both feature forms, "
+                                   "the fused kernel and the torch reference (CUDA), the raw form as a CUDA graph. "
+                                   "Writes OUT/denoise_speed.json.")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--sizes", nargs="+", type=_resolution, default=[(256, 256), (1920, 1080)], metavar="WxH")
+    p.add_argument("--levels", type=int, default=5)
+    p.add_argument("--repeat", type=int, default=5, help="timed calls per point (median)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--out", default="bench_out/denoise")
+    from torchpt.bench.denoise_quality import DEFAULT_SCENES
+
+    q = sub.add_parser("denoise-quality", help="the denoiser's PSNR on Mitsuba 3 renders at three scales, vs OIDN",
+                       description="Raw / raw-phi defaults / defaults / OIDN HIGH on Mitsuba 3 renders of Cornell "
+                                   "boxes (generated and cached outside the repository) and their scaled copies; "
+                                   "sRGB PSNR after clamping to [0, 1]. Writes OUT/denoise_quality.json.")
+    q.add_argument("--scenes", nargs="+", default=list(DEFAULT_SCENES), help="torchpt .txt scene files")
+    q.add_argument("--spp", nargs="+", type=int, default=[1, 4, 16])
+    q.add_argument("--ref-spp", type=int, default=1024)
+    q.add_argument("--resolution", type=int, default=128, help="square image side")
+    q.add_argument("--device", default="cpu", help="device of the torchpt filter")
+    q.add_argument("--cache", default=None, help="data cache (default ~/.cache/torchpt/denoise-quality)")
+    q.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    q.add_argument("--out", default="bench_out/denoise-quality")
+
+
+def _run_denoise(args: argparse.Namespace) -> int:
+    from torchpt.bench.denoise_speed import run_denoise_speed
+
+    device = _auto() if args.device == "auto" else args.device
+    res = run_denoise_speed(list(args.sizes), args.levels, device, args.repeat, Path(args.out))
+    print(res["markdown"])
+    return 0
+
+
+def _run_denoise_quality(args: argparse.Namespace) -> int:
+    from torchpt.bench.denoise_quality import default_cache, run_denoise_quality
+
+    device = _auto() if args.device == "auto" else args.device
+    res = run_denoise_quality(list(args.scenes), args.resolution, tuple(args.spp), args.ref_spp,
+                              Path(args.cache) if args.cache else default_cache(), device, Path(args.out))
+    print(res["markdown"])
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run a benchmark config, or the subcommand ``args.bench_command``; returns the exit status.
 
@@ -155,10 +204,11 @@ def run(args: argparse.Namespace) -> int:
     if command is not None:
         if args.config:
             raise ConfigError(f"bench {command}: --config belongs to the ladder, not to {command}")
-        return {"render": _run_render, "trace": _run_trace, "stress": _run_stress, "mitsuba": _run_mitsuba}[command](args)
+        return {"render": _run_render, "trace": _run_trace, "stress": _run_stress, "mitsuba": _run_mitsuba,
+                "denoise": _run_denoise, "denoise-quality": _run_denoise_quality}[command](args)
     if not args.config:
         raise ConfigError("bench: give --config FILE (configs/bench/*.yaml) or a subcommand "
-                          "(render, trace, stress, mitsuba); see torchpt bench --help")
+                          "(render, trace, stress, mitsuba, denoise, denoise-quality); see torchpt bench --help")
     from torchpt.bench.error import load_bench_config, run_bench
 
     log = (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))
