@@ -177,6 +177,10 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
            profile_stages: bool = False) -> RenderResult:
     """Render ``scene``; keyword arguments override ``settings``.
 
+    ``device`` None renders where the scene's tensors are when that is a GPU, and
+    otherwise on CUDA when it is available, else on the CPU (the CLI's ``auto``), so
+    that the same call runs on a machine with or without a GPU.
+
     ``progress(done_spp, total_spp)`` is called after every batch (``done_spp`` is
     fractional part-way through a pass of a tiled render). A KeyboardInterrupt between
     or during batches stops the render and returns what the completed batches
@@ -203,7 +207,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if seed is not None:
         settings.seed = seed
     settings.validate()
-    dev = resolve_device(device) if device is not None else scene.device
+    dev = scene.device if device is None and scene.device.type == "cuda" else resolve_device(device)
     dtype = settings.tracing_dtype(scene.materials.base_color.dtype)
     check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)
     check_scene_values(scene)

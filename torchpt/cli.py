@@ -140,7 +140,7 @@ def cmd_render(args) -> int:
         if not shard.is_main:
             args.no_progress = True
     if shard is None or shard.is_main:
-        prepare_output_folder(cfg.output.out, "output folder (--out)")
+        prepare_output_folder(cfg.output.out, "output folder (--out)", keep=False)  # save() makes it
     scene = torchpt.load_scene(cfg.scene)
     if cfg.resolution is not None:
         scene.camera.width, scene.camera.height = cfg.resolution
@@ -178,10 +178,20 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     bar = None if args.no_progress else tqdm(total=spp, unit="spp", desc="render", dynamic_ncols=True,
                                               file=sys.stderr)
 
+    argv = getattr(args, "argv", None) or ["render", str(cfg.scene)]
+    first_batch = [True]
+
     def progress(done: int, total: int) -> None:
+        seconds = time.perf_counter() - t0
         if bar is not None:
             bar.update(done - bar.n)
-            bar.set_postfix_str(f"{done * W * H / max(bar.format_dict['elapsed'], 1e-9) / 1e6:.2f} Msamples/s")
+            bar.set_postfix_str(f"{done * W * H / max(seconds, 1e-9) / 1e6:.2f} Msamples/s")
+        if first_batch[0] and done > 0 and not quiet:
+            # The first batch gives the rate; a long render is said so once, and goes on.
+            first_batch[0] = False
+            line = _long_render_line(seconds * total / done, spp, W, H, device, argv)
+            if line:
+                (bar.write if bar is not None else print)(line, file=sys.stderr)
 
     t0 = time.perf_counter()
     try:
@@ -216,11 +226,36 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
           f"({rate / 1e6:.3f} Msamples/s)")
     if not result.interrupted:
         more = {"--spp": str(spp * 8), "--resolution": f"{W * 2}x{H * 2}"}
+        cost = f"32x the samples: about {_duration(result.time_seconds * 32)} on {device}"
         if device.type != "cuda" and torch.cuda.is_available():
             more["--device"] = "cuda"
-        argv = getattr(args, "argv", None) or ["render", str(cfg.scene)]
-        print(f"torchpt: for a cleaner image ask for more samples or pixels, e.g. `{_rerun_with(argv, more)}`")
+            cost = f"32x the samples: about {_duration(result.time_seconds * 32)} on {device}, less on the GPU"
+        print(f"torchpt: for a cleaner image ask for more samples or pixels, e.g. `{_rerun_with(argv, more)}` "
+              f"({cost})")
     return 130 if result.interrupted else 0
+
+
+# Over this many seconds a render is announced as long when its first batch is done.
+LONG_RENDER_S = 600.0
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _long_render_line(estimate_s: float, spp: int, width: int, height: int, device, argv: list[str]) -> str | None:
+    """One line for a render whose first batch says it will take over
+    :data:`LONG_RENDER_S`: how long, and a command that takes about a minute."""
+    if estimate_s <= LONG_RENDER_S:
+        return None
+    quick_spp = max(1, int(spp * 60.0 / estimate_s))
+    return (f"torchpt: this render will take about {_duration(estimate_s)} ({spp} spp at {width}x{height} on "
+            f"{device}); it goes on, and Ctrl-C keeps what it has. For a shorter one lower --spp or --resolution, "
+            f"e.g. `{_rerun_with(argv, {'--spp': str(quick_spp)})}` (about {_duration(estimate_s * quick_spp / spp)})")
 
 
 def cmd_scenes(args) -> int:

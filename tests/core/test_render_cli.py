@@ -151,6 +151,41 @@ def test_bad_output_options_fail_before_the_render(tmp_path, capsys):
 
 
 
+def test_a_failed_render_leaves_no_output_folder(tmp_path, capsys):
+    """The folder is checked before the render and made with the first file: a run that
+    writes nothing leaves no folder behind, and a good run makes the whole path."""
+    out = tmp_path / "new" / "deeper"
+    assert main(["render", str(tmp_path / "missing.yaml"), "--out", str(out), "--no-progress"]) == 2
+    assert "missing.yaml" in capsys.readouterr().err and not (tmp_path / "new").exists()
+    assert main(["render", "cornell", "--spp", "1", "--resolution", "4x4", "--no-aovs", "--no-progress",
+                 "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["cornell.exr", "cornell.png"]
+
+
+def test_a_long_render_is_announced_once_and_goes_on(tmp_path, capsys, monkeypatch):
+    from torchpt import cli
+
+    line = cli._long_render_line(1200.0, 5000, 800, 800, "cpu", ["render", "s.txt"])
+    assert line.startswith("torchpt: this render will take about 20 min (5000 spp at 800x800 on cpu)")
+    assert "`torchpt render s.txt --spp 250` (about 60 s)" in line
+    assert cli._long_render_line(599.0, 5000, 800, 800, "cpu", ["render"]) is None
+    monkeypatch.setattr(cli, "LONG_RENDER_S", 0.0)
+    assert main(["render", "cornell", "--spp", "4", "--resolution", "8x8", "--set", "render.batch_spp=1",
+                 "--no-aovs", "--out", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.count("this render will take about") == 1 and "--spp " in captured.err
+    hint = [x for x in captured.out.splitlines() if "for a cleaner image" in x]
+    assert len(hint) == 1 and "32x the samples: about" in hint[0]
+
+
+def test_the_python_api_picks_the_device_as_auto_does():
+    from torchpt.api import resolve_device
+
+    scene = torchpt.load_scene("cornell")
+    scene.camera.width = scene.camera.height = 4
+    assert torchpt.render(scene, spp=1).color.device == resolve_device("auto")
+
+
 def test_a_nul_in_the_output_folder_is_a_torchpt_error(tmp_path):
     from torchpt.errors import TorchptError
     from torchpt.io.images import prepare_output_folder

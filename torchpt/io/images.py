@@ -143,9 +143,12 @@ def write_image(
     return p
 
 
-def prepare_output_folder(folder: str | os.PathLike, what: str = "--out") -> Path:
+def prepare_output_folder(folder: str | os.PathLike, what: str = "--out", *, keep: bool = True) -> Path:
     """Create ``folder`` (and its parents) if needed and check that files can be created
-    in it, so that a render fails before it starts rather than after.
+    in it, so that a render fails before it starts rather than after. With ``keep``
+    False the folders this call created are removed again once the check has passed:
+    the early check of a run that may yet fail, which must leave nothing behind (the
+    writer creates the folder with its first file).
 
     Raises:
         TorchptError: naming ``folder`` (and ``what``, the option that set it) when it is
@@ -156,14 +159,25 @@ def prepare_output_folder(folder: str | os.PathLike, what: str = "--out") -> Pat
         raise TorchptError(f"{what} {str(out)!r}: a folder name cannot contain a NUL character")
     if out.exists() and not out.is_dir():
         raise TorchptError(f"{what} {out}: exists and is not a folder (it names the output folder)")
+    made = [p for p in (out, *out.parents) if not p.exists()]
+    checked = False
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise TorchptError(f"{what} {out}: cannot create the output folder: {e.strerror}") from None
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".torchpt-write-test.", dir=out)
-    except OSError as e:
-        raise TorchptError(f"{what} {out}: cannot create files there: {e.strerror}") from None
-    os.close(fd)
-    os.unlink(probe)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise TorchptError(f"{what} {out}: cannot create the output folder: {e.strerror}") from None
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".torchpt-write-test.", dir=out)
+        except OSError as e:
+            raise TorchptError(f"{what} {out}: cannot create files there: {e.strerror}") from None
+        os.close(fd)
+        os.unlink(probe)
+        checked = True
+    finally:
+        if not (keep and checked):  # a failed check leaves no folder behind either
+            for p in made:  # deepest first; one that another process filled meanwhile stays
+                try:
+                    p.rmdir()
+                except OSError:
+                    break
     return out
