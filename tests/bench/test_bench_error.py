@@ -93,7 +93,24 @@ class TestReadoffs:
         res = {"config": "c", "points": [dict(p, psnr=1.0, ssim=0.5, samples_per_s=1.0) for p in self.points()],
                "references": {}, "skipped": {}, "machine": E.machine_info("cpu")}
         md = E.summary_markdown(res, "base")
-        assert "**fast** reaches the error of base at 8 spp" in md and "4.00× speed-up" in md
+        assert ("**fast** is 4.00× faster than base at base's relMSE of 1.250e-01: base needs 8000.0 ms (8 spp), "
+                "fast 2000.0 ms.") in md
+        assert "its relMSE is 4.00× lower than base's: 3.125e-02 (extrapolated) against 1.250e-01." in md
+        assert "| base | 8 |" in md and "| baseline |" in md and "**base**" not in md  # no read-off of itself
+
+    def test_sentences_say_slower_and_bounds_plainly(self):
+        pts = self.points()
+        for spp in (1, 2, 4, 8):
+            pts.append({"scene": "s", "variant": "slow", "spp": spp, "time_s": 4.0 * spp, "relmse": 1.0 / spp})
+            pts.append({"scene": "s", "variant": "early", "spp": spp, "time_s": 30 + 2.0 * spp, "relmse": 0.01 / spp})
+        rows = {r["variant"]: r for r in E.readoffs(pts, "base")}
+        assert rows["base"]["speedup"] == 1.0 and rows["base"]["error_ratio"] == 1.0
+        slow = E.readoff_sentence(rows["slow"])
+        assert "**slow** is 4.00× slower than base" in slow and "4.00× higher than base's" in slow
+        early = E.readoff_sentence(rows["early"])
+        assert "at most 4.00× slower than base" in early and "cannot tell" in early
+        for text in (slow, early):
+            assert "<=" not in text and "≥" not in text and "speed-up" not in text
 
 
 class TestConfig:

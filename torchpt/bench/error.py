@@ -605,13 +605,17 @@ def readoffs(points: list[dict[str, Any]], baseline: str, metric: str = "relmse"
         t_b, e_b, spp_b = base[-1]
         for variant in dict.fromkeys(p["variant"] for p in points if p["scene"] == scene):
             cur = _curve(points, scene, variant, metric, smooth)
-            t_v, ft = time_at_error(cur, e_b)
-            e_v, fe = error_at_time(cur, t_b)
+            if variant == baseline:  # its own read-off is its last point (a noisy curve could say otherwise)
+                (t_v, ft), (e_v, fe) = (t_b, ""), (e_b, "")
+            else:
+                t_v, ft = time_at_error(cur, e_b)
+                e_v, fe = error_at_time(cur, t_b)
             rows.append({"scene": scene, "variant": variant, "baseline": baseline, "baseline_spp": spp_b,
                          "baseline_time_s": t_b, "baseline_error": e_b, "error_at_equal_time": e_v,
                          "error_flag": fe, "error_ratio": e_b / e_v if e_v > 0 else math.inf,
                          "time_at_equal_error_s": t_v, "time_flag": ft,
                          "speedup": t_b / t_v if t_v > 0 else math.inf,
+                         "first_spp": cur[0][2], "first_time_s": cur[0][0],
                          "last_spp": cur[-1][2], "last_time_s": cur[-1][0], "last_error": cur[-1][1]})
     return rows
 
@@ -624,6 +628,47 @@ def _ms(s: float) -> str:
 def _bound(time_flag: str) -> str:
     """Speed-up qualifier: a time that is an upper bound makes the speed-up a lower bound."""
     return {"<=": "≥", "~": "~"}.get(time_flag, "")
+
+
+def _compared(ratio: float, better: str, worse: str, other: str) -> str:
+    """``ratio`` (> 1 is better) as "2.10× <better> than <other>", "1.50× <worse> than
+    <other>" or "as <good> as <other>"."""
+    if ratio == math.inf:
+        return f"immeasurably {better} than {other}"
+    if not math.isfinite(ratio) or ratio <= 0:
+        return f"not comparable with {other}"
+    if abs(ratio - 1.0) < 0.005:
+        return f"as {better.removesuffix('er')} as {other}"
+    return f"{ratio:.2f}× {better} than {other}" if ratio > 1 else f"{1 / ratio:.2f}× {worse} than {other}"
+
+
+def readoff_sentence(r: dict[str, Any]) -> str:
+    """One read-off row of :func:`readoffs` as plain sentences: which variant is faster
+    or slower than the baseline, by how much, at which error; and its error at the
+    baseline's time."""
+    v, b = f"**{r['variant']}**", r["baseline"]
+    err, spp_b, t_b = f"{r['baseline_error']:.3e}", r["baseline_spp"], _ms(r["baseline_time_s"])
+    t_v, speed = _ms(r["time_at_equal_error_s"]), r["speedup"]
+    if r["time_flag"] == "<=":
+        first = f"its first ladder point ({r['first_spp']} spp, {_ms(r['first_time_s'])})"
+        if speed > 1:
+            time_part = (f"{v} is at least {speed:.2f}× faster than {b} at {b}'s relMSE of {err} ({spp_b} spp, "
+                         f"{t_b}): {first} is already below that error.")
+        else:
+            time_part = (f"{v} reaches {b}'s relMSE of {err} ({spp_b} spp, {t_b}) already at {first}, so it is "
+                         f"at most {1 / speed:.2f}× slower than {b} at that error; whether it is faster this ladder "
+                         f"cannot tell (start its ladder at fewer spp).")
+    else:
+        how = "" if r["time_flag"] == "" else (
+            f" (extrapolated with relMSE ∝ 1/time: its last point, {r['last_spp']} spp, is above that error)")
+        time_part = (f"{v} is {_compared(speed, 'faster', 'slower', b)} at {b}'s relMSE of {err}: "
+                     f"{b} needs {t_b} ({spp_b} spp), "
+                     f"{r['variant']} {t_v}{how}.")
+    lower = _compared(r["error_ratio"], "lower", "higher", f"{b}'s")
+    extra = " (extrapolated)" if r["error_flag"] == "~" else ""
+    error_part = (f"At {b}'s time, {t_b}, its relMSE is {lower}: "
+                  f"{r['error_at_equal_time']:.3e}{extra} against {err}.")
+    return f"- {time_part} {error_part}"
 
 
 def summary_markdown(result: dict[str, Any], baseline: str) -> str:
@@ -652,15 +697,13 @@ def summary_markdown(result: dict[str, Any], baseline: str) -> str:
         sentences = []
         for r in (r for r in rows if r["scene"] == scene):
             p = last[r["variant"]]
+            ratios = (("baseline", "baseline") if r["variant"] == baseline else
+                      (f"{r['error_ratio']:.2f}×", f"{_bound(r['time_flag'])}{r['speedup']:.2f}×"))
             out.append(f"| {r['variant']} | {p['spp']} | {_ms(p['time_s'])} | {p['relmse']:.3e} | {p['psnr']:.2f} "
                        f"| {p['ssim']:.4f} | {p['samples_per_s']:.3g} | {r['error_flag']}{r['error_at_equal_time']:.3e} "
-                       f"| {r['error_ratio']:.2f}× | {r['time_flag']}{_ms(r['time_at_equal_error_s'])} "
-                       f"| {_bound(r['time_flag'])}{r['speedup']:.2f}× |")
+                       f"| {ratios[0]} | {r['time_flag']}{_ms(r['time_at_equal_error_s'])} | {ratios[1]} |")
             if r["variant"] != baseline:
-                sentences.append(f"- **{r['variant']}** reaches the error of {baseline} at {r['baseline_spp']} spp "
-                                 f"({r['baseline_error']:.3e}, {_ms(r['baseline_time_s'])}) in "
-                                 f"{r['time_flag']}{_ms(r['time_at_equal_error_s'])}, a {_bound(r['time_flag'])}{r['speedup']:.2f}× "
-                                 f"speed-up; at equal time its relMSE is {r['error_ratio']:.2f}× lower.")
+                sentences.append(readoff_sentence(r))
         out += [""] + sentences + [""]
         if (Path(result.get("out_dir", ".")) / f"{scene}.png").is_file():
             out += [f"![{scene}]({scene}.png)", ""]
