@@ -1,4 +1,6 @@
-# Recover material parameters from an image by gradient descent through the tracer:
+# Recover material parameters from an image by gradient descent through the tracer, at
+# a size for a CPU (well under a minute on an idle 2-core machine, target included;
+# materials-gpu.yaml is the same job at 128x128 against a 1024-spp target):
 #   torchpt fit-materials --config configs/train/materials.yaml
 # Every key maps onto torchpt.training.materials.FitMaterialsConfig; unknown keys are
 # errors. Writes <out>/materials.yaml (the fitted values), metrics.json, comparison.png.
@@ -10,7 +12,7 @@ max_depth: null              # null: the scene's DEPTH
 integrator: nee
 target:
   image: null                # an EXR of the scene to match; null: render it as below
-  spp: 1024                  # the rendered target (cached in <out>/cache)
+  spp: 256                   # the rendered target (cached in <out>/cache)
   seed: 1000003
   materials:                 # what the rendered target changes (the values to recover)
     red: {base_color: [0.25, 0.4, 0.8]}

@@ -116,16 +116,33 @@ def test_cli(tmp_path, capsys):
     args = ["fit-materials", "--out", str(tmp_path / "cli")]
     for s in TINY + ["fit.steps=2"]:
         args += ["--set", s]
-    assert main(args) == 0
-    assert "red.base_color" in capsys.readouterr().out
+    assert main(args + ["--set", "fit.log_every=1"]) == 0
+    out = capsys.readouterr().out
+    assert "red.base_color" in out
+    # The pair loss is printed under its own name, beside a figure that is never negative.
+    steps = [line for line in out.splitlines() if line.startswith("step ")]
+    assert len(steps) == 2 and all("pair-relmse" in line and "max |value - true|" in line for line in steps)
+    assert all(float(line.split("max |value - true|")[1].split()[0]) >= 0 for line in steps)
+    assert " relmse " not in out and "pair-relmse = the loss, an unbiased estimate" in out
     assert main(["fit-materials", "--set", "fit.materials={red: {shine: 1}}"]) == 2
     assert "fit.materials.red.shine: unknown field" in capsys.readouterr().err
 
 
 def test_shipped_config_is_the_defaults():
+    import dataclasses
+
     from torchpt.training.materials import FitMaterialsConfig
 
     assert load_fit_config("configs/train/materials.yaml") == FitMaterialsConfig()
+    gpu = load_fit_config("configs/train/materials-gpu.yaml")  # the same job at the full size
+    assert gpu == dataclasses.replace(FitMaterialsConfig(), out="out/fit-materials-gpu", resolution=(128, 128),
+                                      target=dataclasses.replace(FitMaterialsConfig().target, spp=1024))
+
+
+def test_a_fit_that_fails_leaves_no_output_folder(tmp_path, capsys):
+    out = tmp_path / "new" / "fit"
+    assert main(["fit-materials", "--out", str(out), "--set", "scene=no-such-scene", "--set", "device=cpu"]) == 2
+    assert "no-such-scene" in capsys.readouterr().err and not (tmp_path / "new").exists()
 
 
 def _board(tmp_path):

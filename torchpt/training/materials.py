@@ -73,7 +73,7 @@ class FitTarget:
     (material name -> field -> value)."""
 
     image: str | None = None
-    spp: int = 1024
+    spp: int = 256
     seed: int = 1_000_003
     materials: dict[str, dict[str, Any]] | None = field(
         default_factory=lambda: {"red": {"base_color": [0.25, 0.4, 0.8]}})
@@ -325,7 +325,7 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
     from torchpt.io.images import prepare_output_folder, read_image_info
 
     validate_fit_config(cfg)
-    prepare_output_folder(cfg.out, "out")
+    prepare_output_folder(cfg.out, "out", keep=False)  # made with the first file written
     device = resolve_device(cfg.device)
     resolution = cfg.resolution
     if cfg.target.image is not None:
@@ -357,6 +357,7 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
 
     t0 = time.perf_counter()
     target = _target(cfg, scene, ids, device, log)
+    log(_columns_line(cfg.fit, cfg.target.image is None))
     params = {k: torch.tensor(v, device=device, requires_grad=True) for k, v in start.items()}
     own = scene.textures.images if tex_starts else []
     tex_start = {i: (own[i].detach().clone() if v is None else
@@ -417,9 +418,8 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
                                                    for i, p in tex_params.items()}
             history.append(entry)
             if step % f.log_every == 0 or step == f.steps:
-                shown = "  ".join(f"{m}.{n} [{', '.join(f'{x:.3f}' for x in p.detach().cpu().tolist())}]"
-                                  for (m, n), p in params.items())
-                log(f"step {step:4d}/{f.steps}  {f.loss} {value:.5g}  {shown}  {time.perf_counter() - t0:.1f} s")
+                log(_step_line(step, f, value, x1, x2, target, params, truth, tex_params, tex_truth,
+                               time.perf_counter() - t0))
             if on_step is not None:
                 on_step(step)
     except KeyboardInterrupt:
@@ -434,13 +434,50 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
     return result
 
 
+# How each step's line names the loss: the pair forms estimate the expected image's
+# error without its noise, so a value near the optimum is as often below 0 as above.
+_PAIR_NAMES = {"relmse": "pair-relmse", "l2": "pair-l2", "l1": "l1"}
+
+
+def _columns_line(f: FitSchedule, truth_known: bool) -> str:
+    """What the figures of each step's line are (printed once, before the first)."""
+    name = _PAIR_NAMES[f.loss]
+    what = ("an unbiased estimate of the expected image's error from two independent renders; "
+            "noisy, and below 0 about as often as above near the optimum" if f.loss != "l1" else
+            "L1 of the two renders' mean against the target")
+    figure = ("|value - true|: the error of the fitted values (the target was rendered from the true ones)"
+              if truth_known else "relMSE: the step's mean render against the target, noise included")
+    return f"torchpt: each {f.log_every} steps: {name} = the loss, {what}; {figure}"
+
+
+def _step_line(step: int, f: FitSchedule, value: float, x1, x2, target, params, truth, tex_params, tex_truth,
+               seconds: float) -> str:
+    """A progress line: the loss as what it is, and a figure that is never negative."""
+    with torch.no_grad():
+        figures = []
+        if truth and params:
+            err = max(abs(a - b) for k, p in params.items() for a, b in zip(p.detach().cpu().tolist(), truth[k]))
+            figures.append(f"max |value - true| {err:.4f}")
+        if tex_truth and tex_params:
+            tex = max(float((p.detach() - tex_truth[i]).abs().mean()) for i, p in tex_params.items())
+            figures.append(f"mean |texel - true| {tex:.4f}")
+        if not figures:
+            mean = 0.5 * (x1.detach() + x2.detach())
+            figures.append(f"relMSE {float(((mean - target) ** 2 / (target ** 2 + RELMSE_EPS)).mean()):.4g}")
+        figure = "  ".join(figures)
+    shown = "  ".join(f"{m}.{n} [{', '.join(f'{x:.3f}' for x in p.detach().cpu().tolist())}]"
+                      for (m, n), p in params.items())
+    return f"step {step:4d}/{f.steps}  {_PAIR_NAMES[f.loss]} {value:+.3e}  {figure}  {shown}  {seconds:.1f} s"
+
+
 def _write_outputs(cfg, result: FitResult, scene, ids, target, device) -> list[Path]:
     import yaml
 
     from torchpt.bench.error import machine_info, relmse
     from torchpt.io.atomic import write_text_atomic
+    from torchpt.io.images import prepare_output_folder
 
-    out = Path(cfg.out)
+    out = prepare_output_folder(cfg.out, "out")
     when = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     per_material: dict[str, dict[str, Any]] = {}
     for (m, n), v in result.fitted.items():
