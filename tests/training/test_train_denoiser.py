@@ -130,8 +130,39 @@ def test_crop_larger_than_the_image(tmp_path, cache):
 
 
 def test_shipped_config_is_the_defaults():
-    assert load_train_config("configs/train/denoiser.yaml") == dataclasses.replace(
-        TrainDenoiserConfig(), denoise={"levels": 5, "demodulate_albedo": True, "use_variance": False})
+    shipped = dataclasses.replace(TrainDenoiserConfig(), denoise={"levels": 5, "demodulate_albedo": True,
+                                                                  "use_variance": False})
+    assert load_train_config("configs/train/denoiser.yaml") == shipped
+    gpu = load_train_config("configs/train/denoiser-gpu.yaml")  # the same job at the full size
+    assert gpu == dataclasses.replace(shipped, out="out/train-denoiser-gpu",
+                                      data=dataclasses.replace(shipped.data, resolution=(128, 128)),
+                                      train=dataclasses.replace(shipped.train, crop=64, batch=4))
+
+
+def test_an_interrupt_says_what_finished(tmp_path, cache, capsys, monkeypatch):
+    import torchpt.training.denoiser as D
+
+    out = tmp_path / "job"
+    args = ["train-denoiser", "--out", str(out), "--set", f"data.cache={out / 'cache'}"]
+    for s in TINY:
+        args += ["--set", s]
+
+    def interrupted(cfg, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(D, "train_denoiser", interrupted)
+    assert main(args) == 130
+    assert "nothing was written" in capsys.readouterr().err and not out.exists()
+
+    def one_reference_done(cfg, **kwargs):
+        cfg.cache_dir.mkdir(parents=True)
+        (cfg.cache_dir / "cornell-0123.npz").write_bytes(b"")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(D, "train_denoiser", one_reference_done)
+    assert main(args) == 130
+    err = capsys.readouterr().err
+    assert f"finished and kept: {out / 'cache' / 'cornell-0123.npz'}" in err and "checkpoint.pt" not in err
 
 
 def test_cli_runs_and_reports(tmp_path, cache, capsys):

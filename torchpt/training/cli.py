@@ -55,6 +55,13 @@ def _print_files(files) -> None:
         print(f"  {path}")
 
 
+def _train_files(cfg) -> dict:
+    """The reference caches and the checkpoint a train-denoiser job keeps, with their
+    modification times: what an interrupted run finished is what changed."""
+    files = [*sorted(cfg.cache_dir.glob("*.npz")), cfg.checkpoint_path]
+    return {p: p.stat().st_mtime_ns for p in files if p.is_file()}
+
+
 def add_parsers(subparsers: Any) -> None:
     p = subparsers.add_parser("train-denoiser", help="learn the denoiser's phi's from the tracer's own renders",
                               description=TRAIN_USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -71,12 +78,18 @@ def run_train_denoiser(args: argparse.Namespace) -> int:
     from torchpt.training.denoiser import load_train_config, score_table, train_denoiser
 
     cfg = load_train_config(args.config, _overrides(args))
+    before = _train_files(cfg)
     try:
         result = train_denoiser(cfg, resume=args.resume, fresh=args.fresh,
                                 log=lambda text: print(text, flush=True))
     except KeyboardInterrupt:  # before the training loop (rendering the data) or after it (scoring)
-        print(f"torchpt: interrupted; the finished references stay cached in {cfg.cache_dir} and a checkpoint, "
-              "once written, in the output folder: rerun with --resume to go on from them", file=sys.stderr)
+        after = _train_files(cfg)
+        done = [str(p) for p, stamp in after.items() if before.get(p) != stamp]
+        if not done:
+            print("torchpt: interrupted before anything finished; nothing was written", file=sys.stderr)
+        else:
+            print(f"torchpt: interrupted; finished and kept: {', '.join(done)}; the same command goes on from "
+                  "them (--resume continues a checkpoint)", file=sys.stderr)
         return 130
     print(score_table(result))
     print(f"torchpt: {result.step} steps, {result.seconds['data']:.1f} s rendering, "

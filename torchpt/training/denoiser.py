@@ -64,7 +64,7 @@ class TrainData:
 
     scenes: list[str] = field(default_factory=lambda: ["cornell-spheres"])
     validation: list[str] = field(default_factory=lambda: ["cornell"])
-    resolution: tuple[int, int] | None = (128, 128)
+    resolution: tuple[int, int] | None = (64, 64)
     input_spp: int = 4
     inputs_per_scene: int = 4
     reference_spp: int = 1024
@@ -89,8 +89,8 @@ class TrainSchedule:
     steps: int = 200
     lr: float = 0.05
     loss: str = "relmse"
-    crop: int | None = 64
-    batch: int = 4
+    crop: int | None = 32
+    batch: int = 8
     per_level: bool = True
     checkpoint_every: int = 50
     log_every: int = 10
@@ -112,6 +112,10 @@ class TrainDenoiserConfig:
     @property
     def cache_dir(self) -> Path:
         return Path(self.data.cache) if self.data.cache else Path(self.out) / "cache"
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return Path(self.out) / "checkpoint.pt"
 
 
 # ---------------------------------------------------------------------------- config
@@ -326,12 +330,14 @@ def _score(model, examples: list[Example], settings) -> dict[str, dict[str, floa
 
 
 def _checkpoint_path(cfg: TrainDenoiserConfig) -> Path:
-    return Path(cfg.out) / "checkpoint.pt"
+    return cfg.checkpoint_path
 
 
 def _save_checkpoint(cfg, model, opt, gen, step: int, history: list[float]) -> Path:
     from torchpt.io.atomic import atomic_path
+    from torchpt.io.images import prepare_output_folder
 
+    prepare_output_folder(cfg.out, "out")
     path = _checkpoint_path(cfg)
     state = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "step": step,
              "model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
@@ -403,7 +409,7 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
     state = _load_checkpoint(cfg) if (resume and ckpt.exists()) else None
     if resume and state is None:
         log(f"torchpt: no checkpoint at {ckpt}: starting from step 0")
-    prepare_output_folder(cfg.out, "out")
+    prepare_output_folder(cfg.out, "out", keep=False)  # made with the first file written
     device = resolve_device(cfg.device)
     start = denoise_settings(cfg.denoise)
     t = cfg.train
