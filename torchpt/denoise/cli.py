@@ -60,8 +60,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...; default: cpu)")
     p.add_argument("--backend", choices=BACKENDS, help="default: auto")
     p.add_argument("--half", action="store_true", help="write the EXR as half floats")
-    p.add_argument("--tonemap", default="aces", choices=("clamp", "reinhard", "aces"),
-                   help="PNG tone mapping (default: aces)")
+    p.add_argument("--tonemap", default="clamp", choices=("clamp", "reinhard", "aces"),
+                   help="PNG tone mapping (default: clamp, as torchpt render)")
     p.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops (default: 0)")
     p.set_defaults(func=run)
     return p
