@@ -70,8 +70,8 @@ def transform_normals(m: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
 def matvec_spelled(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``M v`` for matrices M (..., 3, 3) and vectors v (..., 3), broadcast, written out
     per component. torch.compile fuses these products with the elementwise code around
-    them; an einsum or matmul of the same shapes stays a cuBLAS call (about 60-100 µs per
-    4M rows on an H100) that splits the fused kernel in two."""
+    them; an einsum or matmul of the same shapes stays a cuBLAS call that splits the
+    fused kernel in two and costs more than the whole elementwise pass."""
     return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
 
 
@@ -82,3 +82,10 @@ def face_normals(corners: torch.Tensor) -> torch.Tensor:
     w = corners.double()
     n = torch.linalg.cross(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0])
     return (n / n.norm(dim=-1, keepdim=True).clamp_min(1e-300)).to(corners.dtype)
+
+
+def affine_inverse(m: torch.Tensor) -> torch.Tensor:
+    """The inverse (..., 3, 4) of affine maps ``[A | b]`` (..., 3, 4), in their dtype: the
+    row [0, 0, 0, 1] appended and the 4x4 inverted, so the translation is inverted with A."""
+    row = torch.tensor([0, 0, 0, 1], dtype=m.dtype, device=m.device).expand(*m.shape[:-2], 1, 4)
+    return torch.linalg.inv(torch.cat([m, row], -2))[..., :3, :]
