@@ -46,11 +46,11 @@ FENCE = re.compile(r"^(?P<indent>\s*)(?P<fence>```+|~~~+)\s*(?P<info>.*?)\s*$")
 # runs as written, as a subprocess with a time limit.
 REDUCED: dict[str, list[str]] = {
     "render": ["--spp", "1", "--resolution", "16x16", "--no-progress"],
-    "train-denoiser": ["--set", "data.resolution=16x16", "--set", "data.reference_spp=8", "--set", "data.input_spp=2",
-                       "--set", "data.inputs_per_scene=1", "--set", "train.steps=2", "--set", "train.crop=8",
-                       "--set", "train.batch=2"],
-    "fit-materials": ["--set", "resolution=16x16", "--set", "target.spp=8", "--set", "fit.steps=2",
-                      "--set", "fit.preview_spp=2"],
+    "train-denoiser": ["--set", "data.resolution=12x12", "--set", "data.reference_spp=2", "--set", "data.input_spp=1",
+                       "--set", "data.inputs_per_scene=1", "--set", "data.max_depth=2", "--set", "train.steps=2",
+                       "--set", "train.crop=8", "--set", "train.batch=1"],
+    "fit-materials": ["--set", "resolution=12x12", "--set", "max_depth=2", "--set", "target.spp=2",
+                      "--set", "fit.steps=2", "--set", "fit.spp=2", "--set", "fit.preview_spp=1"],
     "bench": ["--no-plots"],
     "scenes": [],
     "denoise": [],
@@ -234,7 +234,7 @@ def _run_shell(block: Block, capsys) -> None:
             sub = _subcommand(args)
             full = args + REDUCED.get(sub, [])
             if sub in IN_PROCESS:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 try:
                     code = main(full)
                 except SystemExit as e:  # argparse: a flag the command does not take
@@ -245,7 +245,7 @@ def _run_shell(block: Block, capsys) -> None:
                     captured = capsys.readouterr()
                     pytest.fail(f"{where}: `{shlex.join(argv)}` (run as `torchpt {shlex.join(full)}`) exited "
                                 f"{code}:\n{(captured.out + captured.err)[-2000:]}", pytrace=False)
-                print(f"{where}: {time.perf_counter() - t0:.1f} s")
+                print(f"{where}: {time.perf_counter() - t0:.1f} s, {time.process_time() - c0:.1f} s of CPU time")
             else:
                 _subprocess([sys.executable, "-m", "torchpt", *full], where, argv)
         elif argv[0] in ("python", "python3"):

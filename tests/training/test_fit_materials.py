@@ -123,7 +123,7 @@ def test_cli(tmp_path, capsys):
     steps = [line for line in out.splitlines() if line.startswith("step ")]
     assert len(steps) == 2 and all("pair-relmse" in line and "max |value - true|" in line for line in steps)
     assert all(float(line.split("max |value - true|")[1].split()[0]) >= 0 for line in steps)
-    assert " relmse " not in out and "pair-relmse = the loss, an unbiased estimate" in out
+    assert " relmse " not in out and "pair-relmse: the loss, a two-render estimate" in out
     assert main(["fit-materials", "--set", "fit.materials={red: {shine: 1}}"]) == 2
     assert "fit.materials.red.shine: unknown field" in capsys.readouterr().err
 

@@ -442,12 +442,12 @@ _PAIR_NAMES = {"relmse": "pair-relmse", "l2": "pair-l2", "l1": "l1"}
 def _columns_line(f: FitSchedule, truth_known: bool) -> str:
     """What the figures of each step's line are (printed once, before the first)."""
     name = _PAIR_NAMES[f.loss]
-    what = ("an unbiased estimate of the expected image's error from two independent renders; "
-            "noisy, and below 0 about as often as above near the optimum" if f.loss != "l1" else
-            "L1 of the two renders' mean against the target")
-    figure = ("|value - true|: the error of the fitted values (the target was rendered from the true ones)"
-              if truth_known else "relMSE: the step's mean render against the target, noise included")
-    return f"torchpt: each {f.log_every} steps: {name} = the loss, {what}; {figure}"
+    what = ("the loss, a two-render estimate of the expected image's error without the renders' noise: "
+            "unbiased, so near the optimum it is below 0 as often as above" if f.loss != "l1" else
+            "the loss, L1 of the two renders' mean against the target")
+    figure = ("max |value - true|: the largest error of the fitted values (the target was rendered from the "
+              "true ones)" if truth_known else "relMSE: the step's mean render against the target, noise included")
+    return f"torchpt: every {f.log_every} steps: {name}: {what}; {figure}"
 
 
 def _step_line(step: int, f: FitSchedule, value: float, x1, x2, target, params, truth, tex_params, tex_truth,
