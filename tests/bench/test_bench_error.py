@@ -205,8 +205,10 @@ class TestReference:
 def test_run_bench_writes_outputs(tmp_path):
     cfg = tiny_config(tmp_path, variants={"naive": {"integrator": "naive"}, "nee": {"integrator": "nee"},
                                           "nee+dn": {"integrator": "nee", "denoise": {}}})
-    res = E.run_bench(cfg, log=lambda s: None)
+    said = []
+    res = E.run_bench(cfg, log=said.append)
     out = Path(cfg.out)
+    assert any(line.startswith("cornell: nee ") and "naive's relMSE of " in line for line in said)
     pts = json.loads((out / "points.json").read_text())["points"]
     n_variants = 3 if E.get_atrous() is not None else 2
     assert len(pts) == 2 * n_variants

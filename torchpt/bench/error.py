@@ -790,4 +790,7 @@ def run_bench(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str,
     """The ladder plus outputs; returns the result dict (with ``written`` paths)."""
     result = run_ladder(cfg, log)
     result["written"] = [str(p) for p in write_outputs(result, cfg.out_dir, cfg.baseline, cfg.plots)]
+    for r in result["readoffs"]:  # the summary's read-offs, as it gives them
+        if r["variant"] != cfg.baseline:
+            log(f"{r['scene']}: {readoff_sentence(r)[2:].replace('**', '')}")
     return result
