@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -14,9 +13,10 @@ from typing import Any, Callable, Mapping
 import torch
 
 from torchpt.config import RenderSettings
-from torchpt.distributed import current_shard
+from torchpt.distributed import all_reduce_sum, current_shard
 from torchpt.errors import ConfigError
 from torchpt.film import Film
+from torchpt.gradients import GRAPH_BYTES_PER_PATH, RenderJob, batch_rays, differentiable_tensors, replayed_color
 from torchpt.integrator import PathTracer
 from torchpt.scene import Scene
 from torchpt.scene_values import check_scene_extent, check_scene_values
@@ -99,14 +99,16 @@ def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu
 
 
 def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings,
-                     device: torch.device | str = "cpu") -> int:
+                     device: torch.device | str = "cpu", bytes_per_path: int = BYTES_PER_PATH) -> int:
     """Samples per pixel per batch, at most: bounded by the memory budget; otherwise an
     eighth of the total, so progress (and an interrupted render) has a fine grain, unless
     that leaves batches too small to keep the device busy. 1 when one sample of every
-    pixel is already over the budget (the render is then tiled: :func:`plan_batches`)."""
+    pixel is already over the budget (the render is then tiled: :func:`plan_batches`).
+    ``bytes_per_path``: a path's share of the budget (more for a replayed render, whose
+    batches hold a graph: :mod:`torchpt.gradients`)."""
     if settings.batch_spp is not None:
         return max(1, min(int(settings.batch_spp), spp))
-    by_memory = memory_budget_mb(settings, device) * 2**20 // (BYTES_PER_PATH * width * height)
+    by_memory = memory_budget_mb(settings, device) * 2**20 // (bytes_per_path * width * height)
     min_paths = MIN_BATCH_PATHS.get(torch.device(device).type, MIN_BATCH_PATHS["cpu"])
     wanted = max(math.ceil(spp / 8), math.ceil(min_paths / (width * height)))
     return int(max(1, min(by_memory, wanted, spp)))
@@ -123,7 +125,7 @@ FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 20}
 
 
 def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", bytes_per_path: int = BYTES_PER_PATH):
     """The render's batches, in order, as (first sample, samples, first pixel, end pixel).
 
     Batches start at :data:`FIRST_BATCH_PATHS` paths and double up to
@@ -133,8 +135,8 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
     boundaries depend on the settings, never on the number of processes.
     """
     hw = width * height
-    cap = choose_batch_spp(width, height, spp, settings, device)
-    paths = memory_budget_mb(settings, device) * 2**20 // BYTES_PER_PATH
+    cap = choose_batch_spp(width, height, spp, settings, device, bytes_per_path)
+    paths = memory_budget_mb(settings, device) * 2**20 // bytes_per_path
     if settings.batch_spp is None and paths < hw:
         tile = max(MIN_TILE_PIXELS, int(paths))
         for s in range(spp):
@@ -152,6 +154,28 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
         n = cap if kind == "cuda" else min(cap, 2 * n)
 
 
+# Paths per replayed batch, at least (one pass of the image when it is larger): the
+# backward holds one batch's graph, so its peak does not grow with the spp.
+MIN_REPLAY_PATHS = {"cpu": 1 << 16, "cuda": 1 << 20}
+
+
+def replay_batches(width: int, height: int, spp: int, settings: RenderSettings,
+                   device: torch.device | str = "cpu") -> RenderSettings:
+    """``settings`` with the ``batch_spp`` of a replayed render (unless set): whole passes of
+    the image up to :data:`MIN_REPLAY_PATHS` paths, within the memory budget at
+    ``BYTES_PER_PATH + GRAPH_BYTES_PER_PATH`` a path. Unlike a render without gradients,
+    batches do not grow with the spp, and neither does the memory of the backward pass.
+    When one pass is over the budget the plan tiles it, as it would without gradients."""
+    if settings.batch_spp is not None:
+        return settings
+    hw = width * height
+    by_memory = memory_budget_mb(settings, device) * 2**20 // ((BYTES_PER_PATH + GRAPH_BYTES_PER_PATH) * hw)
+    if by_memory < 1:
+        return settings
+    least = MIN_REPLAY_PATHS.get(torch.device(device).type, MIN_REPLAY_PATHS["cpu"])
+    return dataclasses.replace(settings, batch_spp=int(max(1, min(by_memory, math.ceil(least / hw), spp))))
+
+
 def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.dtype) -> None:
     """Raise :class:`ConfigError` when the film of a ``width`` x ``height`` render cannot
     fit the device's free memory (the batches are bounded by the memory budget; the
@@ -166,17 +190,24 @@ def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.
 def _free_memory(device: torch.device) -> int | None:
     if device.type == "cuda":
         return torch.cuda.mem_get_info(device)[0]
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
+    from torchpt.limits import host_memory_available
+
+    return host_memory_available()  # free RAM, RLIMIT_AS and the cgroup's memory.max
+
+
+def _check_limits(scene: Scene, settings: RenderSettings) -> None:
+    """ConfigError when the render asks past ``settings.limits`` (a scene built in code
+    is checked here; scene files are checked as they are read)."""
+    from torchpt.limits import over_limit
+
+    lim, where = settings.limits, f" ({scene.source})" if scene.source else ""
+    depth = int(settings.max_depth or scene.max_depth)
+    if depth > lim.max_depth:
+        raise ConfigError(over_limit(f"the path depth{where}", depth, lim.max_depth, "max_depth"))
+    side = max(scene.camera.width, scene.camera.height)
+    if side > lim.max_resolution:
+        raise ConfigError(over_limit(f"the resolution's larger side{where}", side, lim.max_resolution,
+                                     "max_resolution"))
 
 
 class WarmupClock:
@@ -255,6 +286,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if seed is not None:
         settings.seed = seed
     settings.validate()
+    _check_limits(scene, settings)
     dev = scene.device if device is None and scene.device.type == "cuda" else resolve_device(device)
     dtype = settings.tracing_dtype(scene.materials.base_color.dtype)
     check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)
@@ -266,35 +298,56 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     scene, shift = scene.recentered()  # far-away scenes are traced near the origin
     cam = scene.camera
     W, H = cam.width, cam.height
+    params = list(differentiable_tensors(scene).values()) if torch.is_grad_enabled() else []
+    replay = bool(params) and settings.gradients == "replay"
+    bytes_per_path = BYTES_PER_PATH + (GRAPH_BYTES_PER_PATH if replay else 0)
+    if replay:
+        settings = replay_batches(W, H, total, settings, dev)
     t_setup = time.perf_counter()
+    # Built with grad mode as the replay's own tracer will be, so that both decide alike
+    # (the first-hit cache, say); the batches of the forward then record no graph.
     tracer = PathTracer(scene, settings, profile_stages=profile_stages)
     film = Film(W, H, dev, dtype)
-    batch_spp = choose_batch_spp(W, H, total, settings, dev)
+    batch_spp = choose_batch_spp(W, H, total, settings, dev, bytes_per_path)
     shard = current_shard()
     t0 = time.perf_counter()
     setup_seconds = t0 - t_setup
     warm = WarmupClock(dev)
-    interrupted = False
-    try:
-        for batch_index, (s0, n, p0, p1) in enumerate(plan_batches(W, H, total, settings, dev)):
+    job = RenderJob(scene=scene, tracer=tracer, film=film, run=lambda: None,
+                    make_tracer=lambda s, accel: PathTracer(s, settings, intersector=accel),
+                    reduce=all_reduce_sum if shard.world_size > 1 else None)
+
+    def run() -> None:
+        for batch_index, (s0, n, p0, p1) in enumerate(plan_batches(W, H, total, settings, dev, bytes_per_path)):
             if shard.owns(batch_index):  # batch boundaries do not depend on the number of ranks
-                pixel = torch.arange(p0, p1, device=dev).repeat(n)
-                sample = s0 + torch.arange(n, device=dev).repeat_interleave(p1 - p0)
+                pixel, sample = batch_rays(s0, n, p0, p1, dev)
                 batch = tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
                 with tracer.timer("accumulate"):
                     film.add(batch, n)
+                job.done.append((s0, n, p0, p1))
                 warm.batch_done(n * (p1 - p0))
                 if progress is not None:
                     # In samples of the whole image: where this batch ends, and its size
                     # (the other ranks are taking batches like it meanwhile).
                     end, size = (s0 + n, n) if p0 == 0 and p1 == W * H else (s0 + p1 / (W * H), (p1 - p0) / (W * H))
                     progress(min(total, end + size * (shard.world_size - 1)), total)
+        if shard.world_size > 1:
+            film.reduce_across_ranks()
+
+    interrupted = False
+    try:
+        if replay:
+            job.run = run
+            color = replayed_color(job, params)
+        else:
+            run()
     except KeyboardInterrupt:
         if shard.world_size > 1:
             raise
         interrupted = True
-    if shard.world_size > 1:
-        film.reduce_across_ranks()
+        if replay:  # the batches done so far, still replayable
+            job.run = lambda: None
+            color = replayed_color(job, params)
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     elapsed = time.perf_counter() - t0
@@ -308,11 +361,14 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if bool(shift.abs().max() > 0):
         hit = aovs["depth"] > 0
         aovs["position"] = torch.where(hit, aovs["position"] + shift.to(aovs["position"]), aovs["position"])
-    return RenderResult(color=film.color(), variance=film.variance(), aovs=aovs, spp=film.samples,
+    if not replay:
+        color = film.color()
+    return RenderResult(color=color, variance=film.variance(), aovs=aovs, spp=film.samples,
                         seed=settings.seed, scene_name=scene.name, time_seconds=elapsed, interrupted=interrupted,
                         nonfinite_paths=nonfinite, stage_seconds=stage_seconds,
                         settings={**dataclasses.asdict(settings), "dtype": str(dtype).removeprefix("torch."), "spp": total, "batch_spp": batch_spp,
-                                  "max_depth": tracer.max_depth, "device": str(dev)})
+                                  "max_depth": tracer.max_depth, "device": str(dev),
+                                  "gradients": settings.gradients if params else "none"})
 
 
 AOV_NAMES = ("albedo", "normal", "position", "depth", "material")

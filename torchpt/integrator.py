@@ -150,8 +150,10 @@ def _geometry_requires_grad(scene: Scene) -> bool:
     if not torch.is_grad_enabled():
         return False
     parts = (scene.triangles, scene.spheres, scene.instances)
-    return any(isinstance(v, torch.Tensor) and v.requires_grad
-               for part in parts if part is not None for v in vars(part).values())
+    pose = scene.camera.pose  # moves the primary rays, whose hits the cache holds
+    return (pose is not None and pose.requires_grad) or any(
+        isinstance(v, torch.Tensor) and v.requires_grad
+        for part in parts if part is not None for v in vars(part).values())
 
 
 @dataclass
@@ -205,9 +207,14 @@ class PathTracer:
         self.scene = scene
         self.settings = settings.validate()
         self.max_depth = int(settings.max_depth or scene.max_depth)
-        self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
+        # Without a graph: hit distances and barycentrics are not differentiated (no
+        # visibility term), the same whether autograd records the render or it is replayed.
+        with torch.no_grad():
+            self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
         self.plan = plan_scene(scene, settings)
+        pose = scene.camera.pose
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
+                                         track_rays=pose is not None and pose.requires_grad,
                                          compiled=settings.compile and compiles_ray_query("surfaces", scene.device))
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
@@ -289,7 +296,9 @@ class PathTracer:
                 if cached:
                     hit, surf = self._first_hit_of(rays.pixel, p0, p1)
                 else:
-                    hit = self.accel.closest_hit(rays.origin, rays.direction)
+                    # Detached: where a ray is hit is not differentiated (the surfaces
+                    # track the hit on a triangle, SurfaceEvaluator.tracks_hits).
+                    hit = self.accel.closest_hit(rays.origin.detach(), rays.direction.detach())
             # ---- route: misses and emitters end here, surfaces go on to their BSDF -------------
             with stage("route"):
                 is_hit = hit.prim >= 0
