@@ -251,6 +251,10 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
            profile_stages: bool = False) -> RenderResult:
     """Render ``scene``; keyword arguments override ``settings``.
 
+    ``device`` None renders where the scene's tensors are when that is a GPU, and
+    otherwise on CUDA when it is available, else on the CPU (the CLI's ``auto``), so
+    that the same call runs on a machine with or without a GPU.
+
     ``stage_seconds`` of the result holds ``setup`` (building the tracer: BVH, light
     tables), ``first_batch``, ``warmup`` (the first batch's overhead over the steady
     rate: kernel compiles, first allocations) and ``steady`` (``time_seconds`` less the
@@ -283,7 +287,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
         settings.seed = seed
     settings.validate()
     _check_limits(scene, settings)
-    dev = resolve_device(device) if device is not None else scene.device
+    dev = scene.device if device is None and scene.device.type == "cuda" else resolve_device(device)
     dtype = settings.tracing_dtype(scene.materials.base_color.dtype)
     check_film_fits(scene.camera.width, scene.camera.height, dev, dtype)
     check_scene_values(scene)
