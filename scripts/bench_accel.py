@@ -1,19 +1,19 @@
 #!/usr/bin/env python
 """Ray-query throughput (Mrays/s) and build time per accelerator and mesh size.
 
-Backends: brute (small meshes only, on a ray subsample), torch BVH (``torch``: the
-device's default traversal, ``bvh.default_variant``; ``torch_wavefront``,
-``torch_sweep``, ``torch_subset`` and ``torch_masked`` force one, a ``_compile`` suffix
-compiles the slab tests (as ``compile: true`` does), ``--width`` sets the
-wide-node width of the first two), embree (CPU, through
+Backends: brute (small meshes only, on a ray subsample), the torch BVH (``torch``;
+``torch_compile`` with the traversal's slab and triangle tests compiled, as
+``compile: true`` does; ``--width`` sets the wide tree's width), embree (CPU, through
 the torchpt intersector) and raw embreex (the same Embree scene called directly on numpy
-arrays, to show the torch-side overhead), triton (CUDA). Ray sets: primary rays (a
-pinhole camera framing the mesh, RES x RES) and incoherent rays (origins uniform in the
-mesh's box, uniform directions). Closest hit throughout.
+arrays, to show the torch-side overhead), triton (CUDA; ``--launch BLOCKxWARPS`` sets
+the kernel's launch shape). Ray sets: primary rays (a pinhole camera framing the mesh,
+RES x RES) and incoherent rays (origins uniform in the mesh's box, uniform directions).
+Closest hit throughout. Every option is a ``TracerOptions`` field, passed as a render
+would pass it.
 
     python scripts/bench_accel.py --device cpu --quick --out bench_accel_cpu.json
     python scripts/bench_accel.py --device cuda --quick --out bench_accel_cuda.json
-    python scripts/bench_accel.py --device cuda --meshes dragon_871k --backends torch_wavefront,torch_sweep --width 8
+    python scripts/bench_accel.py --device cuda --meshes dragon_871k --backends torch,torch_compile,triton --width 8
 
 Prints a table; writes JSON with --out and a log-log plot (time per ray vs triangle
 count) with --plot when matplotlib imports.
@@ -104,7 +104,9 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     ap.add_argument("--width", type=int, default=None,
-                    help="wide-node width of torch_wavefront / torch_sweep (default: bvh.default_width)")
+                    help="wide-node width of the torch traversal (default: TracerOptions.bvh_width's)")
+    ap.add_argument("--launch", default=None, metavar="BLOCKxWARPS",
+                    help="rays per program and warps of the Triton kernel (default: TracerOptions')")
     ap.add_argument("--brute-pairs", type=float, default=None, help="max (ray, triangle) pairs for brute force")
     ap.add_argument("--out", default=None, help="JSON results")
     ap.add_argument("--plot", default=None, help="PNG: time per ray vs triangle count (needs matplotlib)")
@@ -137,8 +139,13 @@ def main(argv=None):
         if not embree.available():
             backends = [b for b in backends if b not in ("embree", "embreex")]
 
-    from torchpt.geometry.bvh import BVHIntersector, build_bvh, default_variant, default_width
-    from torchpt.geometry.intersect import BruteForce
+    from torchpt.geometry.brute import BruteForce
+    from torchpt.geometry.bvh import BVHIntersector, TriangleBVH
+    from torchpt.geometry.bvh_build import build_bvh
+    from torchpt.options import TracerOptions
+
+    launch = dict(zip(("triton_block", "triton_warps"), map(int, a.launch.lower().split("x")))) if a.launch else {}
+    options = TracerOptions(bvh_width=a.width, **launch)
 
     rows = []
     for name in a.meshes.split(","):
@@ -155,48 +162,34 @@ def main(argv=None):
             if backend == "brute":
                 acc = BruteForce(sc)
                 query = acc.closest_hit
-            elif backend.removesuffix("_compile") in ("torch", "torch_wavefront", "torch_sweep", "torch_subset",
-                                                      "torch_masked", "triton"):
+            elif backend in ("torch", "torch_compile", "triton"):
                 sync(dev)
                 t0 = time.perf_counter()
                 bvh = build_bvh(sc.triangles.vertices)
                 sync(dev)
                 build_s = time.perf_counter() - t0
-                if backend.startswith("torch"):
-                    from torchpt.geometry.bvh import TriangleBVH
-                    acc = BVHIntersector.__new__(BVHIntersector)
-                    acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 20
-                    acc.tris = TriangleBVH(sc.triangles.vertices, bvh=bvh)
-                    # torch: the device's default variant; torch_<variant> forces one.
-                    # A "_compile" suffix compiles the slab tests (what `compile: true` does).
-                    base = backend.removesuffix("_compile")
-                    acc.tris.variant = None if base == "torch" else base[len("torch_"):]
-                    acc.tris.compile = backend.endswith("_compile")
-                    acc.tris.width = a.width
-                    if (acc.tris.variant or default_variant(dev)) in ("wavefront", "sweep"):
-                        # The wide collapse is part of the build.
-                        sync(dev)
-                        t0 = time.perf_counter()
-                        acc.tris.wide(a.width or default_width(dev))
-                        sync(dev)
-                        build_s += time.perf_counter() - t0
-                else:
-                    from torchpt.geometry.bvh_triton import TritonTriangles
-                    acc = BVHIntersector.__new__(BVHIntersector)
-                    acc.num_triangles, acc.spheres, acc.chunk = T, None, 1 << 22
-                    acc.tris = TritonTriangles(sc.triangles.vertices, bvh)
-                query = acc.closest_hit
                 extra = {"nodes": bvh.num_nodes, "depth": bvh.depth, "sah": round(bvh.sah_cost(), 2)}
-                if backend.startswith("torch"):
-                    extra["variant"] = acc.tris.variant or default_variant(dev)
-                    extra["compile"] = acc.tris.compile
-                    if extra["variant"] in ("wavefront", "sweep"):
-                        extra["width"] = a.width or default_width(dev)
+                if backend == "triton":
+                    from torchpt.geometry.bvh_triton import TritonBVHIntersector, TritonTriangles
+                    kernel = TritonTriangles(sc.triangles.vertices, bvh, options.triton_block, options.triton_warps)
+                    acc = TritonBVHIntersector(kernel, None)
+                    extra["launch"] = f"{kernel.block}x{kernel.warps}"
+                else:
+                    tris = TriangleBVH(sc.triangles.vertices, bvh=bvh, options=options,
+                                       compiled=backend == "torch_compile")
+                    sync(dev)
+                    t0 = time.perf_counter()
+                    _ = tris.wide  # the wide collapse is part of the build
+                    sync(dev)
+                    build_s += time.perf_counter() - t0
+                    acc = BVHIntersector(tris, None)
+                    extra.update(width=tris.width, compile=tris.compiled)
+                query = acc.closest_hit
             elif backend in ("embree", "embreex"):
                 import numpy as np
                 from torchpt.geometry.embree import EmbreeIntersector
                 t0 = time.perf_counter()
-                acc = EmbreeIntersector(sc)
+                acc = EmbreeIntersector.from_scene(sc)
                 acc.closest_hit(lo[None].cpu(), torch.tensor([[0.0, 0.0, 1.0]]))  # Embree commits lazily
                 build_s = time.perf_counter() - t0
                 if backend == "embree":
@@ -223,7 +216,7 @@ def main(argv=None):
                        "ns_per_ray": secs / n * 1e9}
                 if cpu:
                     row.update(cpu_seconds=cpu_s, mrays_s_cpu=n / cpu_s / 1e6)
-                if backend.startswith("torch") or backend == "triton":
+                if backend in ("torch", "torch_compile", "triton"):
                     row.update(extra)
                 rows.append(row)
                 print(f"{name:12s} {T:8d} {backend:15s} {kind:10s} {n:8d} rays  build {build_s:7.3f} s  "

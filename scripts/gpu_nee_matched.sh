@@ -49,25 +49,20 @@ if [ "$PART" = kernels ]; then
   pack
 elif [ "$PART" = bench ]; then
   DYN=${COMPILE_DYNAMIC:-true}
-  step "bench-nee-cornell-$DYN" 320 python -c "
-import sys
-from torchpt import compiling
-compiling.DYNAMIC = True if '$DYN' == 'true' else None
-from torchpt.cli import main
-sys.exit(main(sys.argv[1:]))" bench --config configs/bench/gpu-nee.yaml --scenes cornell \
+  step "bench-nee-cornell-$DYN" 320 python -m torchpt bench --config configs/bench/gpu-nee.yaml --scenes cornell \
     --variants naive-compile nee-compile --out "$OUT/gpu-nee-cornell-$DYN" --no-plots > "$OUT/bench_nee_cornell_$DYN.txt" 2>&1
   grep -v "spp " "$OUT/bench_nee_cornell_$DYN.txt" | tail -6
   grep "spp " "$OUT/bench_nee_cornell_$DYN.txt"
   grep -h "compile: true failed" "$OUT/bench_nee_cornell_$DYN.txt" | sort | uniq -c | head -5  # a graph that fell back
   python - "$OUT/gpu-nee-cornell-$DYN/points.json" <<'PY' 2>&1 | tee "$OUT/readoff_$DYN.txt"
 import json, sys
-from torchpt.bench.error import readoffs, _curve
+from torchpt.bench.readoffs import readoffs, curve_points
 pts = json.load(open(sys.argv[1]))["points"]
 for r in readoffs(pts, "naive-compile"):
     print(f"vs naive-compile {r['variant']:14} relMSE x lower at equal time {r['error_ratio']:6.3f}  "
           f"(baseline {r['baseline_spp']} spp, {r['baseline_time_s'] * 1e3:.1f} ms)")
 for v in ("naive-compile", "nee-compile"):
-    c = _curve(pts, "cornell", v)
+    c = curve_points(pts, "cornell", v)
     print(v, "fitted ms at 1 / 512 spp:", f"{c[0][0] * 1e3:.1f} / {c[-1][0] * 1e3:.1f}")
 PY
   pack

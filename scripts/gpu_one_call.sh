@@ -17,7 +17,7 @@ grep -h "compile: true failed" "$OUT/bench_nee_cornell.txt" | sort | uniq -c | h
 # the same points read off against naive-compile (both integrators compiled)
 python - "$OUT/gpu-nee-cornell/points.json" <<'PY' 2>&1 | tee "$OUT/readoff_vs_naive_compile.txt"
 import json, sys
-from torchpt.bench.error import readoffs
+from torchpt.bench.readoffs import readoffs
 pts = json.load(open(sys.argv[1]))["points"]
 for base in ("naive", "naive-compile"):
     for r in readoffs(pts, base):

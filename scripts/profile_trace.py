@@ -25,6 +25,7 @@ import torchpt  # noqa: E402
 from torchpt.config import RenderSettings  # noqa: E402
 from torchpt.integrator import PathTracer  # noqa: E402
 from torchpt.io.atomic import write_text_atomic  # noqa: E402
+from torchpt.options import TracerOptions  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "scripts"))
 from count_ops import VIEWS  # noqa: E402  (the same count as scripts/count_ops.py)
@@ -52,14 +53,13 @@ def main() -> None:
     args = ap.parse_args()
 
     dev = torch.device(args.device)
-    from torchpt import compiling
-    compiling.DYNAMIC = True if args.dynamic == "true" else None
     scene = torchpt.load_scene(args.scene)
     scene.camera.width = scene.camera.height = args.resolution
     scene = scene.to(dev)
-    if args.masked_shadows is not None:
-        PathTracer.MASKED_SHADOWS = bool(args.masked_shadows)
-    tracer = PathTracer(scene, RenderSettings(max_depth=args.depth, integrator=args.integrator, compile=args.compile))
+    tracer_options = TracerOptions(compile_dynamic=True if args.dynamic == "true" else None,
+                                   masked_shadows=None if args.masked_shadows is None else bool(args.masked_shadows))
+    tracer = PathTracer(scene, RenderSettings(max_depth=args.depth, integrator=args.integrator, compile=args.compile,
+                                              tracer=tracer_options))
     hw = args.resolution**2
     idx = torch.arange(args.paths, device=dev)
     pixel, sample = idx % hw, idx // hw
@@ -107,7 +107,7 @@ def main() -> None:
         print(prof.key_averages().table(sort_by="self_device_time_total", row_limit=args.top))
     if args.stages:
         staged = PathTracer(scene, RenderSettings(max_depth=args.depth, integrator=args.integrator,
-                                                  compile=args.compile), profile_stages=True)
+                                                  compile=args.compile, tracer=tracer_options), profile_stages=True)
         staged.trace(pixel, sample, holds_sample0=True)  # warm (compiled graphs are per tracer)
         staged.timer.seconds.clear()
         sync()

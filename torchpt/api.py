@@ -21,10 +21,6 @@ from torchpt.integrator import PathTracer
 from torchpt.scene import Scene
 from torchpt.scene_values import check_scene_extent, check_scene_values
 
-# Bytes of working set per path in flight, measured on the Cornell scenes (rays,
-# surfaces, BSDF temporaries, candidate pairs); the batch size follows from it.
-BYTES_PER_PATH = 1024
-
 
 class NonFiniteRadianceWarning(UserWarning):
     """Some paths of a render gave NaN or infinite radiance and were dropped."""
@@ -103,14 +99,12 @@ def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings
     pixel is already over the budget (the render is then tiled: :func:`plan_batches`)."""
     if settings.batch_spp is not None:
         return max(1, min(int(settings.batch_spp), spp))
-    by_memory = memory_budget_mb(settings, device) * 2**20 // (BYTES_PER_PATH * width * height)
+    by_memory = memory_budget_mb(settings, device) * 2**20 // (settings.tracer.bytes_per_path * width * height)
     min_paths = MIN_BATCH_PATHS.get(torch.device(device).type, MIN_BATCH_PATHS["cpu"])
     wanted = max(math.ceil(spp / 8), math.ceil(min_paths / (width * height)))
     return int(max(1, min(by_memory, wanted, spp)))
 
 
-# The fewest pixels in a tile: below this a batch is mostly per-launch overhead.
-MIN_TILE_PIXELS = 1 << 14
 # Paths in a render's first batch, which later ones double from: on a CPU a second or so,
 # so an early Ctrl-C already keeps something; on a GPU a batch that keeps it busy.
 FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 22}
@@ -128,9 +122,9 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
     """
     hw = width * height
     cap = choose_batch_spp(width, height, spp, settings, device)
-    paths = memory_budget_mb(settings, device) * 2**20 // BYTES_PER_PATH
+    paths = memory_budget_mb(settings, device) * 2**20 // settings.tracer.bytes_per_path
     if settings.batch_spp is None and paths < hw:
-        tile = max(MIN_TILE_PIXELS, int(paths))
+        tile = max(settings.tracer.min_tile_pixels, int(paths))
         for s in range(spp):
             for p0 in range(0, hw, tile):
                 yield s, 1, p0, min(hw, p0 + tile)

@@ -37,9 +37,9 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _add_render_parser(sub) -> None:
+def add_render_parser(sub) -> None:
     from torchpt.config import INTEGRATORS, SAMPLERS
-    from torchpt.geometry.intersect import ACCELERATORS
+    from torchpt.options import ACCELERATORS
 
     p = sub.add_parser(
         "render", help="render a scene (default: the built-in Cornell box)",
@@ -78,7 +78,7 @@ def _add_render_parser(sub) -> None:
                    help="seconds a collective may wait for the other ranks before the job fails (default 300)")
 
 
-def _build_config(args):
+def build_config(args):
     from torchpt.config import RenderConfig, apply_override, load_render_config
 
     cfg = load_render_config(args.config) if args.config else RenderConfig()
@@ -129,7 +129,7 @@ def cmd_render(args) -> int:
     from torchpt.api import resolve_device
     from torchpt.io.images import prepare_output_folder
 
-    cfg = _build_config(args)
+    cfg = build_config(args)
     if not 0 < args.dist_timeout < float("inf"):
         raise TorchptError(f"--dist-timeout must be a positive number of seconds, got {args.dist_timeout:g}")
     shard = None
@@ -238,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
                "`torchpt --spp 64` is `torchpt render --spp 64`.")
     parser.add_argument("--version", action="version", version=f"torchpt {__import__('torchpt').__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    _add_render_parser(sub)
+    add_render_parser(sub)
     try:
         from torchpt.denoise.cli import add_parser as add_denoise_parser
 
@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
 _PYTHON_FORMATWARNING = warnings.formatwarning
 
 
-def _format_warning(message, category, filename, lineno, line=None) -> str:
+def format_warning(message, category, filename, lineno, line=None) -> str:
     """torchpt's own warnings as one line (their text names the file and the problem);
     other libraries' as Python prints them."""
     if "torchpt" in Path(str(filename)).parts:
@@ -323,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         argv = ["render", *argv]
     args = parser.parse_args(argv)
     args.argv = argv
-    warnings.formatwarning = _format_warning
+    warnings.formatwarning = format_warning
     try:
         return _run(parser, args)
     finally:

@@ -28,23 +28,15 @@ def compiles_ray_query(query: str, device: torch.device | str) -> bool:
     return torch.device(device).type != "cpu" or query == "dense"
 
 
-#: ``dynamic`` of the tracer's ``torch.compile`` calls, read when a function is first
-#: called. True: every dimension symbolic from the first call (one compile; a reduction
-#: over a small dimension, a 3-vector's or the light's planes, becomes a loop over a
-#: symbolic length). None: the first call's shapes static, then only the dimensions
-#: that changed (the ray count) symbolic, at the cost of a second compile.
-DYNAMIC: bool | None = True
-
-
-def compiled_or_eager(fn, what: str = "shading"):
-    """``fn`` through ``torch.compile`` (dynamic shapes, as :data:`DYNAMIC` says: ray
-    counts change every bounce), built on the first call, or ``fn`` itself, with one
-    warning naming ``what``, if compiling it fails."""
+def compiled_or_eager(fn, what: str = "shading", dynamic: bool | None = True):
+    """``fn`` through ``torch.compile``, built on the first call, or ``fn`` itself, with one
+    warning naming ``what``, if compiling it fails. ``dynamic`` is torch.compile's (ray
+    counts change every bounce; see ``TracerOptions.compile_dynamic``)."""
     state = {"fn": None}
 
     def call(*args):
         if state["fn"] is None:
-            state["fn"] = torch.compile(fn, dynamic=DYNAMIC)
+            state["fn"] = torch.compile(fn, dynamic=dynamic)
         try:
             return state["fn"](*args)
         except Exception as e:  # noqa: BLE001 - compile errors surface on the first call

@@ -15,6 +15,7 @@ from typing import Any
 import yaml
 
 from torchpt.errors import ConfigError
+from torchpt.options import ACCELERATORS, TracerOptions
 
 
 @dataclass
@@ -55,6 +56,9 @@ class RenderSettings:
         nothing measurable in a render (torchpt.compiling.compiles_ray_query). The
         first batch pays the compile (seconds on the CPU); if compiling fails the render
         goes on eagerly with a warning. Off by default.
+    tracer: how the work is scheduled where that leaves the result alone (shadow-ray
+        masks, torch.compile's dynamic shapes, the BVH width, the Triton launch shape):
+        :class:`~torchpt.options.TracerOptions`, e.g. ``--set render.tracer.bvh_width=4``.
     """
 
     spp: int | None = None
@@ -72,6 +76,7 @@ class RenderSettings:
     accel: str = "auto"
     dtype: str | None = None
     compile: bool = False
+    tracer: TracerOptions = field(default_factory=TracerOptions)
 
     def validate(self) -> "RenderSettings":
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
@@ -92,13 +97,14 @@ class RenderSettings:
             raise ConfigError(f"rr_depth must be >= 1, got {self.rr_depth}")
         if self.dtype not in (None, "float32", "float64"):
             raise ConfigError(f"dtype must be 'float32', 'float64' or null (the scene's), got {self.dtype!r}")
-        from torchpt.geometry.intersect import ACCELERATORS
         if self.accel not in ACCELERATORS + ("bruteforce",):
             raise ConfigError(f"unknown accel {self.accel!r}; known: {', '.join(ACCELERATORS)}")
         if not isinstance(self.compile, bool):
             raise ConfigError(f"compile must be true or false, got {self.compile!r}")
         if self.memory_budget_mb is not None and self.memory_budget_mb < 1:
             raise ConfigError(f"memory_budget_mb must be >= 1, got {self.memory_budget_mb}")
+        if not isinstance(self.tracer, TracerOptions):
+            raise ConfigError(f"tracer must be a TracerOptions, got {type(self.tracer).__name__}")
         return self
 
     def tracing_dtype(self, scene_dtype: Any = None) -> Any:
@@ -185,7 +191,7 @@ def yaml_error(e: yaml.YAMLError) -> tuple[int | None, int | None, str]:
     return mark.line + 1, mark.column + 1, problem
 
 
-def _resolution(value: Any, key: str) -> tuple[int, int]:
+def parse_resolution(value: Any, key: str) -> tuple[int, int]:
     """``WxH`` (or a list of two numbers) -> (width, height), both positive integers."""
     expect = "expected WxH, e.g. 640x480"
     if isinstance(value, str):
@@ -209,7 +215,9 @@ def _resolution(value: Any, key: str) -> tuple[int, int]:
     return dims[0], dims[1]
 
 
-def _coerce(value: Any, typ: Any, key: str) -> Any:
+def coerce_value(value: Any, typ: Any, key: str) -> Any:
+    """``value`` (from YAML or ``--set``) as a setting of type ``typ`` (a dataclass field's
+    annotation, e.g. ``"int | None"``), or a ConfigError naming ``key``."""
     t = str(typ)
     if value is None:
         if "None" in t or typ is Any:
@@ -219,7 +227,7 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
     if base.startswith("list[") and base.endswith("]"):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{key}: invalid value {value!r} (expected a list)")
-        return [_coerce(v, base[5:-1], f"{key}[{i}]") for i, v in enumerate(value)]
+        return [coerce_value(v, base[5:-1], f"{key}[{i}]") for i, v in enumerate(value)]
     if base.startswith("dict["):
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: invalid value {value!r} (expected a mapping)")
@@ -248,7 +256,7 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
         if "float" in t:
             return float(value)
         if "tuple[int, int]" in t:
-            return _resolution(value, key)
+            return parse_resolution(value, key)
     except (TypeError, ValueError):
         raise ConfigError(f"{key}: invalid value {value!r} (expected {t})") from None
     return value
@@ -257,7 +265,7 @@ def _coerce(value: Any, typ: Any, key: str) -> Any:
 def coerce_bool(value: Any, key: str) -> bool:
     """``value`` as a boolean setting: true/false, or the text yes/no/on/off/true/false/1/0;
     anything else is a ConfigError naming ``key``."""
-    return _coerce(value, "bool", key)
+    return coerce_value(value, "bool", key)
 
 
 def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
@@ -270,7 +278,9 @@ def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
         if key not in fields:
             raise ConfigError(f"unknown key {full!r}; known: {', '.join(sorted(fields))}")
         cur = getattr(obj, key)
-        if dataclasses.is_dataclass(cur):
+        if dataclasses.is_dataclass(cur) and cur.__dataclass_params__.frozen:
+            setattr(obj, key, _replaced(cur, value, full + "."))
+        elif dataclasses.is_dataclass(cur):
             apply_mapping(cur, value, full + ".")
         elif key == "denoise":
             if value is True:
@@ -285,7 +295,24 @@ def apply_mapping(obj: Any, data: dict[str, Any], prefix: str = "") -> None:
                 value = {**cur, **value}
             setattr(obj, key, value)
         else:
-            setattr(obj, key, _coerce(value, fields[key].type, full))
+            setattr(obj, key, coerce_value(value, fields[key].type, full))
+
+
+def _replaced(obj: Any, data: dict[str, Any], prefix: str) -> Any:
+    """A frozen dataclass ``obj`` with the fields in ``data`` replaced (keys checked and
+    values coerced as :func:`apply_mapping` does; its own checks become ConfigErrors)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.')}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise ConfigError(f"unknown key {prefix + key!r}; known: {', '.join(sorted(fields))}")
+        changes[key] = coerce_value(value, fields[key].type, prefix + key)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{prefix.rstrip('.')}: {e}") from None
 
 
 def read_yaml_file(path: str | Path) -> dict[str, Any]:

@@ -36,7 +36,8 @@ from torch.profiler import record_function
 from torchpt.camera import camera_frame, generate_rays
 from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.config import RenderSettings
-from torchpt.geometry.intersect import Intersector, add_unoccluded, make_intersector
+from torchpt.geometry.intersect import make_intersector
+from torchpt.geometry.queries import Intersector, add_unoccluded
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
@@ -176,17 +177,17 @@ class BatchResult:
 class PathTracer:
     """Traces batches of paths through a scene. Build once per scene and settings."""
 
-    MASKED_SHADOWS: bool | None = None  # None: masked on GPUs, compacted on CPUs (tests force either)
-
     def __init__(self, scene: Scene, settings: RenderSettings, intersector: Intersector | None = None,
                  profile_stages: bool = False) -> None:
         self.scene = scene
         self.settings = settings.validate()
         self.max_depth = int(settings.max_depth or scene.max_depth)
-        self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
+        tracer = settings.tracer
+        self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile, options=tracer)
         self.plan = plan_scene(scene, settings)
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
-                                         compiled=settings.compile and compiles_ray_query("surfaces", scene.device))
+                                         compiled=settings.compile and compiles_ray_query("surfaces", scene.device),
+                                         dynamic=tracer.compile_dynamic)
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.extent = scene.extent()
@@ -198,15 +199,16 @@ class PathTracer:
         self._holds_sample0 = False
         # Shadow rays of every row under a mask instead of the usable rows compacted: on
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
-        self.masked_shadows = scene.device.type != "cpu" if self.MASKED_SHADOWS is None else self.MASKED_SHADOWS
+        self.masked_shadows = tracer.masked_shadows_on(scene.device)
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
         if settings.compile:
-            self._scatter_rows = compiled_or_eager(self._scatter_rows)
-            self._mis_weight_of_hit = compiled_or_eager(self._mis_weight_of_hit)
-            self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash"),
-                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples"))
+            dyn = tracer.compile_dynamic
+            self._scatter_rows = compiled_or_eager(self._scatter_rows, dynamic=dyn)
+            self._mis_weight_of_hit = compiled_or_eager(self._mis_weight_of_hit, dynamic=dyn)
+            self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash", dyn),
+                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
         else:
             self._sampling = EAGER
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from torchpt.environment import Environment
 from torchpt.geometry.kernels import dot_spelled
 from torchpt.rays import rows
 
@@ -121,7 +122,7 @@ def _alias_rows(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return prob, alias, pmf
 
 
-def _alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def alias_table(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`_alias_rows` of one distribution p (K,): (threshold, alias, pmf), each (K,)."""
     prob, alias, pmf = _alias_rows(p.detach().double().cpu().numpy()[None])
     return torch.from_numpy(prob[0]), torch.from_numpy(alias[0]), torch.from_numpy(pmf[0])
@@ -260,8 +261,6 @@ class LightSampler:
         self.sphere_lights = bool((self.light_prims >= self.num_triangles).any())
         total = power.sum()
         # -- the environment ---------------------------------------------------------------------
-        from torchpt.environment import Environment
-
         env = getattr(scene, "background", None)
         self.env = env if isinstance(env, Environment) and env.mean_luminance() > 0 else None
         self.p_env = 0.0

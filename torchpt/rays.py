@@ -83,6 +83,13 @@ class HitBatch:
     def select(self, index: torch.Tensor) -> "HitBatch":
         return _take(self, index)
 
+    @classmethod
+    def empty(cls, n: int, device=None, dtype: torch.dtype = torch.float32) -> "HitBatch":
+        """``n`` misses: t = inf, prim = -1, barycentrics 0 (what a query starts from)."""
+        return cls(t=torch.full((n,), float("inf"), device=device, dtype=dtype),
+                   prim=torch.full((n,), -1, device=device, dtype=torch.int64),
+                   bary=torch.zeros(n, 2, device=device, dtype=dtype))
+
 
 @dataclass(frozen=True)
 class SurfaceBatch:

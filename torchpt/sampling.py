@@ -43,7 +43,7 @@ def _shr(x: torch.Tensor, k: int) -> torch.Tensor:
     return (x >> k) & ((1 << (32 - k)) - 1)
 
 
-def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
+def mul32(x: torch.Tensor, c: int) -> torch.Tensor:
     """x * c mod 2^32 on int32 patterns: one multiply."""
     return x * _s32(c)
 
@@ -51,9 +51,9 @@ def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
 def _h32(x: torch.Tensor) -> torch.Tensor:
     # Wellons' lowbias32 on int32 patterns.
     x = x ^ _shr(x, 16)
-    x = _mul32(x, 0x7FEB352D)
+    x = mul32(x, 0x7FEB352D)
     x = x ^ _shr(x, 15)
-    x = _mul32(x, 0x846CA68B)
+    x = mul32(x, 0x846CA68B)
     return x ^ _shr(x, 16)
 
 
@@ -233,7 +233,7 @@ def reverse_bits32(x: torch.Tensor) -> torch.Tensor:
 def _lk_permute(x: torch.Tensor, seed: torch.Tensor) -> torch.Tensor:
     x = x + seed
     for c in _LK_MULTIPLIERS:
-        x = x ^ _mul32(x, c)
+        x = x ^ mul32(x, c)
     return x
 
 
@@ -270,7 +270,7 @@ _SOBOL1 = _sobol1_tables()
 _SOBOL1_REV = _sobol1_tables(reversed_bits=True)
 
 
-def _sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:
+def sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:
     """Sobol dimension 1 at indices i (any shape, int32 patterns); bit-reversed if asked."""
     tab = _on_device("sobol1_rev", _SOBOL1_REV, i.device) if reversed_bits else _on_device("sobol1", _SOBOL1, i.device)
     flat = i.reshape(-1)
@@ -298,7 +298,7 @@ def _stratified_pairs(index: torch.Tensor, key: torch.Tensor, salt: torch.Tensor
     # Dimension 0 is the bit-reversed index: owen(rev(i)) = rev(lk(i)), one reversal less.
     x0 = _rev32(_lk_permute(shuffled, _mix(h, 0xCC9E2D51)))
     # owen(v) = rev(lk(rev(v))), and rev(sobol1(i)) comes from the reversed tables.
-    x1 = _rev32(_lk_permute(_sobol1(shuffled, reversed_bits=True), _mix(h, 0xE6546B64)))
+    x1 = _rev32(_lk_permute(sobol1(shuffled, reversed_bits=True), _mix(h, 0xE6546B64)))
     return _unit_float(torch.stack([x0, x1], -1), dtype)
 
 

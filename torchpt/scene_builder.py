@@ -15,13 +15,16 @@ import numpy as np
 import torch
 
 from torchpt.camera import Camera
+from torchpt.environment import Environment
 from torchpt.geometry.primitives import (UNIT_CUBE_UVS, Instances, Spheres, TriangleObjects, Triangles,
                                          corner_normals, instance_bounds, unit_cube, valid_triangles)
+from torchpt.geometry.tangents import corner_tangents, vertex_tangents
 from torchpt.geometry.transforms import affine_inverse, transform_normals, transform_points
-from torchpt.materials.registry import COLUMNS, FLOAT32_MAX, KIND_NAMES, TEXTURE_COLUMNS, material_row
+from torchpt.materials.registry import (COLUMNS, FLOAT32_MAX, KIND_NAMES, MAX_RADIANCE, TEXTURE_COLUMNS, material_row,
+                                        parse_radiance, too_bright)
 from torchpt.materials.table import MaterialTable
 from torchpt.scene import Scene
-from torchpt.textures import TextureSet
+from torchpt.textures import DATA_SLOTS, MODES, SLOTS, ImageValueError, TextureSet, check_image, load_texture
 
 
 def _pack(chunks: list[dict[str, Any]], any_normals: bool, any_uvs: bool) -> dict[str, torch.Tensor | None]:
@@ -117,8 +120,6 @@ class SceneBuilder:
 
     @background.setter
     def background(self, value: Any) -> None:
-        from torchpt.environment import Environment
-
         if value is None or isinstance(value, Environment):
             self._background = value
             return
@@ -150,8 +151,6 @@ class SceneBuilder:
         like an 8-bit file; returns its id. ``label`` names the source (bytes and
         tensors have no path). The same source (path or label) in the same slot kind and
         mode is loaded once; an unlabelled tensor is always added."""
-        from torchpt.textures import DATA_SLOTS, MODES, SLOTS, check_image, load_texture
-
         if slot not in SLOTS:
             raise ValueError(f"unknown texture slot {slot!r}; known: {', '.join(SLOTS)}")
         if mode not in MODES:
@@ -192,17 +191,13 @@ class SceneBuilder:
     def set_emission(self, material: int, rgb) -> None:
         """Make material ``material`` emissive (any type; emitters use their own ``emission``)."""
         self._check_material(material)
-        from torchpt.materials.registry import _radiance
-        emission = _radiance(rgb)
+        emission = parse_radiance(rgb)
         self._check_emitted(emission, self._materials[material][TEXTURE_COLUMNS["emission"]])
         self._materials[material]["emission"] = emission
 
     def _check_emitted(self, emission, tid: int) -> None:
         """Emission x the brightest texel of emissive texture ``tid`` (-1: none) must stay
         within MAX_RADIANCE, as emission alone must."""
-        from torchpt.materials.registry import MAX_RADIANCE, too_bright
-        from torchpt.textures import ImageValueError
-
         if tid < 0:
             return
         peak = float(self.textures.images[tid].detach().amax()) * max(float(x) for x in emission)
@@ -365,7 +360,6 @@ class SceneBuilder:
             uv_corner = uv[f]
         tan_corner = None
         if uv_corner is not None:
-            from torchpt.geometry.tangents import corner_tangents, vertex_tangents
             if n_corner is not None and uvs_per_corner is None:
                 n_v = transform_normals(m, torch.as_tensor(normals, dtype=torch.float64).reshape(-1, 3))
                 # A vertex without a normal (NaN: a part of the file had none) gets a zero one,

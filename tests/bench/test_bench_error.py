@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from torchpt.bench import error as E
+from torchpt.bench import readoffs as R
 from torchpt.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,7 +54,7 @@ class TestReadoffs:
         return pts
 
     def test_speedup_and_error_ratio(self):
-        rows = {r["variant"]: r for r in E.readoffs(self.points(), "base")}
+        rows = {r["variant"]: r for r in R.readoffs(self.points(), "base")}
         assert rows["base"]["speedup"] == pytest.approx(1.0)
         fast = rows["fast"]
         assert fast["speedup"] == pytest.approx(4.0)
@@ -62,11 +63,11 @@ class TestReadoffs:
         assert fast["error_flag"] == "~"
 
     def test_fit_time_smooths_noise(self):
-        a, b = E.fit_time([1, 2, 4, 8], [1.1, 1.9, 4.2, 7.9])
+        a, b = R.fit_time([1, 2, 4, 8], [1.1, 1.9, 4.2, 7.9])
         assert a >= 0 and b == pytest.approx(1.0, rel=0.1)
         pts = [{"scene": "s", "variant": "v", "spp": n, "time_s": t, "relmse": 1.0 / n}
                for n, t in ((1, 0.5), (2, 0.2), (4, 0.9), (8, 1.6))]
-        times = [c[0] for c in E._curve(pts, "s", "v")]
+        times = [c[0] for c in R.curve_points(pts, "s", "v")]
         assert times == sorted(times)
 
     def test_a_time_spike_is_left_out_of_the_fit(self):
@@ -74,25 +75,25 @@ class TestReadoffs:
         # (2.3 s at 2 spp) that flattened the least-squares line to a constant
         spp = [1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
         ms = [52.9, 2316.2, 54.1, 52.8, 52.2, 56.1, 59.5, 107.5, 199.7, 373.2]
-        assert E.time_spikes([t / 1e3 for t in ms]) == [1]
-        assert E.time_spikes([1.0, 1.4, 1.0, 2.0]) == []  # noise within 1.5x stays
+        assert R.time_spikes([t / 1e3 for t in ms]) == [1]
+        assert R.time_spikes([1.0, 1.4, 1.0, 2.0]) == []  # noise within 1.5x stays
         pts = [{"scene": "s", "variant": "v", "spp": n, "time_s": t / 1e3, "relmse": 1.0 / n} for n, t in zip(spp, ms)]
         clean = [p for p in pts if p["spp"] != 2]
-        assert [c[0] for c in E._curve(pts, "s", "v")][-1] == pytest.approx([c[0] for c in E._curve(clean, "s", "v")][-1])
-        assert E._curve(pts, "s", "v")[-1][0] == pytest.approx(0.3657, rel=1e-3)  # not the flat 0.332
+        assert [c[0] for c in R.curve_points(pts, "s", "v")][-1] == pytest.approx([c[0] for c in R.curve_points(clean, "s", "v")][-1])
+        assert R.curve_points(pts, "s", "v")[-1][0] == pytest.approx(0.3657, rel=1e-3)  # not the flat 0.332
 
     def test_flags(self):
         curve = [(1.0, 1.0, 1), (2.0, 0.5, 2)]
-        assert E.time_at_error(curve, 2.0) == (1.0, "<=")
-        t, f = E.time_at_error(curve, 0.25)
+        assert R.time_at_error(curve, 2.0) == (1.0, "<=")
+        t, f = R.time_at_error(curve, 0.25)
         assert f == "~" and t == pytest.approx(4.0)
-        t, f = E.time_at_error(curve, 0.7071067811865476)
+        t, f = R.time_at_error(curve, 0.7071067811865476)
         assert f == "" and t == pytest.approx(math.sqrt(2))
 
     def test_summary_sentence(self):
         res = {"config": "c", "points": [dict(p, psnr=1.0, ssim=0.5, samples_per_s=1.0) for p in self.points()],
                "references": {}, "skipped": {}, "machine": E.machine_info("cpu")}
-        md = E.summary_markdown(res, "base")
+        md = R.summary_markdown(res, "base")
         assert "**fast** reaches the error of base at 8 spp" in md and "4.00× speed-up" in md
 
 

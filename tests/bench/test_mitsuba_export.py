@@ -48,7 +48,7 @@ class TestDescribe:
     def test_mixture_maps_to_nested_blend(self):
         m = {"type": "mixture", "color": [0.5] * 3, "specular_color": [1.0] * 3, "ior": 1.5,
              "p_reflect": 0.2, "p_refract": 0.3}
-        b = X._bsdf(m)
+        b = X.bsdf_dict(m)
         assert b["type"] == "blendbsdf" and b["weight"] == pytest.approx(0.5)
         assert b["bsdf_1"]["type"] == "blendbsdf" and b["bsdf_1"]["weight"] == pytest.approx(0.6)
         assert b["bsdf_0"]["type"] == "twosided"

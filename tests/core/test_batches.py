@@ -9,6 +9,7 @@ from torchpt.api import check_film_fits, plan_batches
 from torchpt.config import RenderSettings
 from torchpt.errors import ConfigError
 from torchpt.film import Film
+from torchpt.options import TracerOptions
 from scenes_for_tests import cornell
 
 
@@ -29,10 +30,10 @@ def test_batches_start_small_and_double_to_the_cap():
     assert fixed == [4, 4, 2]
 
 
-def test_large_images_are_tiled_within_the_memory_budget(monkeypatch):
-    monkeypatch.setattr(torchpt.api, "MIN_TILE_PIXELS", 1)
-    plan = list(plan_batches(2000, 1000, 2, RenderSettings(memory_budget_mb=512), "cpu"))
-    tile = 512 * 2**20 // torchpt.api.BYTES_PER_PATH
+def test_large_images_are_tiled_within_the_memory_budget():
+    tracer = TracerOptions(min_tile_pixels=1)
+    plan = list(plan_batches(2000, 1000, 2, RenderSettings(memory_budget_mb=512, tracer=tracer), "cpu"))
+    tile = 512 * 2**20 // tracer.bytes_per_path
     assert all(n == 1 and p1 - p0 <= tile for _, n, p0, p1 in plan)
     # every pixel once per pass, passes in order
     for s in range(2):
@@ -41,12 +42,11 @@ def test_large_images_are_tiled_within_the_memory_budget(monkeypatch):
         assert all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
 
 
-def test_tiled_render_equals_the_untiled_one(monkeypatch):
+def test_tiled_render_equals_the_untiled_one():
     scene = cornell(24, 20, glass=True)
     whole = _render(scene, 3, batch_spp=3)
-    monkeypatch.setattr(torchpt.api, "MIN_TILE_PIXELS", 1)
-    monkeypatch.setattr(torchpt.api, "BYTES_PER_PATH", 2**20 // 100)  # 1 MiB: 100 paths, 5 tiles a pass
-    tiled = _render(scene, 3, memory_budget_mb=1)
+    # 1 MiB of 100 paths: 5 tiles a pass
+    tiled = _render(scene, 3, memory_budget_mb=1, tracer=TracerOptions(min_tile_pixels=1, bytes_per_path=2**20 // 100))
     assert tiled.spp == 3
     torch.testing.assert_close(tiled.color, whole.color, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(tiled.variance, whole.variance, atol=1e-5, rtol=1e-4)
@@ -54,11 +54,10 @@ def test_tiled_render_equals_the_untiled_one(monkeypatch):
         torch.testing.assert_close(tiled.aovs[k], whole.aovs[k], atol=1e-5, rtol=1e-5, msg=k)
 
 
-def test_interrupted_tiled_render_keeps_every_finished_tile(monkeypatch):
+def test_interrupted_tiled_render_keeps_every_finished_tile():
     scene = cornell(24, 20)
     one, two = _render(scene, 1, batch_spp=1), _render(scene, 2, batch_spp=2)
-    monkeypatch.setattr(torchpt.api, "MIN_TILE_PIXELS", 1)
-    monkeypatch.setattr(torchpt.api, "BYTES_PER_PATH", 2**20 // 200)  # 200 pixels a tile: 3 a pass
+    tracer = TracerOptions(min_tile_pixels=1, bytes_per_path=2**20 // 200)  # 200 pixels a tile: 3 a pass
     seen = []
 
     def progress(done, total):
@@ -66,7 +65,7 @@ def test_interrupted_tiled_render_keeps_every_finished_tile(monkeypatch):
         if len(seen) == 4:  # a whole pass and the first tile of the second
             raise KeyboardInterrupt
 
-    r = torchpt.render(scene, spp=8, settings=RenderSettings(memory_budget_mb=1), progress=progress)
+    r = torchpt.render(scene, spp=8, settings=RenderSettings(memory_budget_mb=1, tracer=tracer), progress=progress)
     assert r.interrupted and r.spp == 1
     assert seen[2] == 1 and 1 < seen[3] < 2  # progress counts tiles as fractions of a pass
     got, a, b = (x.color.reshape(-1, 3) for x in (r, one, two))

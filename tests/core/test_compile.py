@@ -55,7 +55,7 @@ def test_compile_setting_must_be_a_bool():
 
 def test_ray_queries_compile_only_where_measured_faster():
     from torchpt.compiling import compiles_ray_query
-    from torchpt.geometry.intersect import SphereSet, _spheres_closest, make_intersector
+    from torchpt.geometry.intersect import make_intersector
 
     for query in ("spheres", "dense", "slab", "surfaces"):
         assert compiles_ray_query(query, "cuda")
@@ -66,13 +66,12 @@ def test_ray_queries_compile_only_where_measured_faster():
     scene = torchpt.load_scene("cornell-spheres")  # 84 triangles and 2 spheres, on the CPU
     for accel in ("brute", "torch"):
         acc = make_intersector(scene, accel, compiled=True)
-        assert acc.spheres._test is SphereSet._test is _spheres_closest  # not wrapped on a CPU
+        assert not acc.spheres.compiled  # not compiled on a CPU
         if accel == "torch":
-            assert acc.tris.compile is False
+            assert acc.tris.compiled is False
     from torchpt.integrator import PathTracer
-    from torchpt.geometry.surface import SurfaceEvaluator
     tracer = PathTracer(scene, RenderSettings(compile=True))
-    assert tracer.surfaces._spheres.__func__ is SurfaceEvaluator._spheres  # not wrapped on a CPU
+    assert not tracer.surfaces.compiled  # not compiled on a CPU
     b = SceneBuilder("few")  # 24 triangles: brute force, tested densely when compiled
     m = b.add_material("diffuse", color=0.5)
     b.add_cube(trs((0, 0, 0), (0, 0, 0), (1, 1, 1)), m)
@@ -114,9 +113,8 @@ def test_compiled_sphere_test_gives_the_same_hits():
     # another up to UNROLL_SPHERES (a nearest-of-S reduction over a symbolic S was a slow
     # kernel), else with the object-space transform spelled out per component (fused)
     # instead of an einsum (a cuBLAS call per query). Hits, t and shadow answers agree.
-    from torchpt.geometry import intersect
     from torchpt.geometry.accel_testing import random_rays
-    from torchpt.geometry.intersect import SphereSet, _spheres_closest, _spheres_occluded, _to_objects
+    from torchpt.geometry.spheres import UNROLL_SPHERES, SphereSet, spheres_closest, spheres_occluded, to_objects
 
     b = SceneBuilder("balls")
     m = b.add_material("diffuse", color=0.5)
@@ -129,19 +127,17 @@ def test_compiled_sphere_test_gives_the_same_hits():
     o, d = random_rays(torch.tensor([-4.0, -2, -2]), torch.tensor([4.0, 3, 2]), 16384, seed=2)
     t_max = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(1)) * 6
     A, bb = eager.A, eager.b
-    torch.testing.assert_close(_to_objects(A, o, True), _to_objects(A, o, False), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(to_objects(A, o, True), to_objects(A, o, False), rtol=1e-6, atol=1e-6)
     t0, i0 = eager.closest(o, d)
     assert int((i0 >= 0).sum()) > 100
     blocked = eager.occluded(o, d, t_max)
     assert torch.equal(blocked, t0 < t_max) and 100 < int(blocked.sum()) < int((i0 >= 0).sum())
-    for unroll in (intersect.UNROLL_SPHERES, 2):  # unrolled, and the spelled-out reduction
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(intersect, "UNROLL_SPHERES", unroll)
-            t2, i2 = _spheres_closest(A, bb, o, d, spelled=True)  # the function compile traces
-            assert torch.equal(i2, i0)
-            torch.testing.assert_close(t2, t0, rtol=1e-5, atol=1e-6)
-            near = ((t0 - t_max).abs() > 1e-4 * t_max)  # a hit within rounding of t_max may go either way
-            assert torch.equal(_spheres_occluded(A, bb, o, d, t_max, spelled=True)[near], blocked[near])
+    for unroll in (UNROLL_SPHERES, 2):  # unrolled, and the spelled-out reduction
+        t2, i2 = spheres_closest(A, bb, o, d, spelled=True, unroll=unroll)  # the function compile traces
+        assert torch.equal(i2, i0)
+        torch.testing.assert_close(t2, t0, rtol=1e-5, atol=1e-6)
+        near = ((t0 - t_max).abs() > 1e-4 * t_max)  # a hit within rounding of t_max may go either way
+        assert torch.equal(spheres_occluded(A, bb, o, d, t_max, spelled=True, unroll=unroll)[near], blocked[near])
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         t1, i1 = fused.closest(o, d)

@@ -206,3 +206,24 @@ def test_an_out_of_range_value_in_a_config_file_names_the_file(tmp_path):
     p.write_text("render:\n  max_depth: 0\n")
     with pytest.raises(ConfigError, match=r"deep\.yaml: render: max_depth must be >= 1, got 0"):
         load_render_config(p)
+
+
+def test_tracer_options_come_from_yaml_and_set_with_strict_keys(tmp_path):
+    from torchpt.options import TracerOptions
+
+    p = tmp_path / "tuned.yaml"
+    p.write_text("render:\n  tracer:\n    bvh_width: 4\n    masked_shadows: true\n")
+    cfg = load_render_config(p)
+    assert cfg.render.tracer == TracerOptions(bvh_width=4, masked_shadows=True)
+    apply_override(cfg, "render.tracer.triton_block=64")
+    apply_override(cfg, "render.tracer.compile_dynamic=null")
+    assert cfg.render.tracer == TracerOptions(bvh_width=4, masked_shadows=True, triton_block=64, compile_dynamic=None)
+    with pytest.raises(ConfigError, match="unknown key 'render.tracer.width'; known: bvh_width, compile_dynamic"):
+        apply_override(cfg, "render.tracer.width=4")
+    with pytest.raises(ConfigError, match=r"render.tracer.bvh_width: invalid value 'wide'"):
+        apply_override(cfg, "render.tracer.bvh_width=wide")
+    with pytest.raises(ConfigError, match="tracer.triton_block must be a power of two .* got 48"):
+        apply_override(cfg, "render.tracer.triton_block=48")
+    with pytest.raises(ConfigError, match="tracer.bvh_width must be an integer >= 2, got 1"):
+        TracerOptions(bvh_width=1)
+    assert cfg.render.tracer.triton_block == 64  # a refused value leaves the options as they were

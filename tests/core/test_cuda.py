@@ -64,31 +64,26 @@ def test_compiled_sphere_tests_on_cuda_are_the_cpus(dynamic):
     # as the eager CPU test does, and fall back to nothing.
     import warnings
 
-    from torchpt import compiling
     from torchpt.geometry.accel_testing import random_rays
-    from torchpt.geometry.intersect import SphereSet
+    from torchpt.geometry.spheres import SphereSet
 
     scene = torchpt.load_scene("cornell-spheres")
     cpu = SphereSet.from_scene(scene)
     gpu = SphereSet.from_scene(scene.to("cuda"))
-    old, compiling.DYNAMIC = compiling.DYNAMIC, dynamic
-    try:
-        gpu.compile()
-        lo, hi = scene.triangles.vertices.reshape(-1, 3).amin(0), scene.triangles.vertices.reshape(-1, 3).amax(0)
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", UserWarning)
-            for n, seed in ((50000, 1), (31000, 2)):  # a second size: the dynamic graph
-                o, d = random_rays(lo, hi, n, seed=seed)
-                t_max = torch.rand(n, generator=torch.Generator().manual_seed(seed)) * float((hi - lo).norm())
-                t0, i0 = cpu.closest(o, d)
-                t1, i1 = gpu.closest(o.cuda(), d.cuda())
-                assert int((i0 >= 0).sum()) > 1000 and torch.equal(i1.cpu(), i0)
-                torch.testing.assert_close(t1.cpu(), t0, rtol=1e-5, atol=1e-5)
-                near = (t0 - t_max).abs() > 1e-4 * t_max
-                b1 = gpu.occluded(o.cuda(), d.cuda(), t_max.cuda()).cpu()
-                assert torch.equal(b1[near], (t0 < t_max)[near])
-    finally:
-        compiling.DYNAMIC = old
+    gpu.compile(dynamic)
+    lo, hi = scene.triangles.vertices.reshape(-1, 3).amin(0), scene.triangles.vertices.reshape(-1, 3).amax(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        for n, seed in ((50000, 1), (31000, 2)):  # a second size: the dynamic graph
+            o, d = random_rays(lo, hi, n, seed=seed)
+            t_max = torch.rand(n, generator=torch.Generator().manual_seed(seed)) * float((hi - lo).norm())
+            t0, i0 = cpu.closest(o, d)
+            t1, i1 = gpu.closest(o.cuda(), d.cuda())
+            assert int((i0 >= 0).sum()) > 1000 and torch.equal(i1.cpu(), i0)
+            torch.testing.assert_close(t1.cpu(), t0, rtol=1e-5, atol=1e-5)
+            near = (t0 - t_max).abs() > 1e-4 * t_max
+            b1 = gpu.occluded(o.cuda(), d.cuda(), t_max.cuda()).cpu()
+            assert torch.equal(b1[near], (t0 < t_max)[near])
 
 
 def test_fused_shadow_kernel_on_cuda_is_the_reference():
@@ -98,7 +93,7 @@ def test_fused_shadow_kernel_on_cuda_is_the_reference():
     from torchpt.geometry.accel_testing import random_rays
     from torchpt.geometry.bvh import BVHIntersector
     from torchpt.geometry.bvh_triton import TritonBVHIntersector
-    from torchpt.geometry.intersect import add_unoccluded, add_unoccluded_by_mask
+    from torchpt.geometry.queries import add_unoccluded, add_unoccluded_by_mask
 
     scene = torchpt.load_scene("cornell-spheres")
     lo, hi = scene.triangles.vertices.reshape(-1, 3).amin(0), scene.triangles.vertices.reshape(-1, 3).amax(0)
@@ -109,13 +104,13 @@ def test_fused_shadow_kernel_on_cuda_is_the_reference():
     t_max = torch.where(torch.rand(n, generator=g) < 0.2, 0.0, t_max)
     path, contrib = torch.randint(0, 1000, (n,), generator=g), torch.rand(n, 3, generator=g)
     start = torch.rand(1000, 3, generator=g)
-    cpu = BVHIntersector(scene)
+    cpu = BVHIntersector.from_scene(scene)
     # Rays that end within float error of a surface may go either way: they carry nothing.
     t_hit = cpu.closest_hit(o, d).t
     contrib = torch.where(((t_hit - t_max).abs() < 1e-4 * t_max)[:, None], 0.0, contrib)
     want = add_unoccluded_by_mask(cpu, o, d, t_max, path, contrib, start)
-    gpu = TritonBVHIntersector(scene.to("cuda"))
-    assert gpu.base.spheres is not None and gpu.kernel is not None
+    gpu = TritonBVHIntersector.from_scene(scene.to("cuda"))
+    assert gpu.spheres is not None and gpu.kernel is not None
     got = add_unoccluded(gpu, o.cuda(), d.cuda(), t_max.cuda(), path.cuda(), contrib.cuda(), start.cuda().clone())
     blocked = cpu.any_hit(o, d, t_max)
     assert 0.1 < float(blocked.float().mean()) < 0.9

@@ -5,7 +5,7 @@ import math
 import torch
 
 from torchpt.geometry import kernels
-from torchpt.geometry.intersect import BruteForce
+from torchpt.geometry.brute import BruteForce
 from torchpt.geometry.transforms import trs
 from torchpt.camera import Camera
 from torchpt.scene_builder import SceneBuilder

@@ -8,7 +8,7 @@ import torch
 
 import torchpt
 from torchpt.config import RenderSettings
-from torchpt.geometry.intersect import BruteForce
+from torchpt.geometry.brute import BruteForce
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import trs
 from torchpt.lights import LightSampler
@@ -138,10 +138,10 @@ def test_nee_and_naive_agree_within_noise(glass):
 
 
 @pytest.mark.parametrize("masked_shadows", [False, True])
-def test_no_nan_at_grazing_angles_and_on_the_light(masked_shadows, monkeypatch):
+def test_no_nan_at_grazing_angles_and_on_the_light(masked_shadows):
     # Both shadow-ray schemes (GPUs trace every row under a mask, CPUs compact).
-    from torchpt.integrator import PathTracer
-    monkeypatch.setattr(PathTracer, "MASKED_SHADOWS", masked_shadows)
+    from torchpt.config import RenderSettings
+    from torchpt.options import TracerOptions
     # A light lying on the floor plane (shading points on and next to it), grazing camera rays.
     b = SceneBuilder("grazing")
     em = b.add_material("emitter", emission=[4, 4, 4])
@@ -151,7 +151,7 @@ def test_no_nan_at_grazing_angles_and_on_the_light(masked_shadows, monkeypatch):
     b.add_sphere(trs((0, 1e-3, 3), (0, 0, 0), (1, 1, 1)), em)
     b.camera = Camera(eye=(0, 0.02, 8), lookat=(0, 0.02, 0), fov_y=40, width=16, height=16)
     b.max_depth = 4
-    r = torchpt.render(b.build(), spp=8)
+    r = torchpt.render(b.build(), spp=8, settings=RenderSettings(tracer=TracerOptions(masked_shadows=masked_shadows)))
     assert torch.isfinite(r.color).all() and r.nonfinite_paths == 0
 
 
@@ -247,13 +247,13 @@ def test_emissive_pbr_mesh_is_a_light_and_nee_agrees_with_naive():
 
 
 def test_alias_table_samples_its_pmf_exactly():
-    from torchpt.lights import _alias_table
+    from torchpt.lights import alias_table
 
     g = torch.Generator().manual_seed(3)
     for p in (torch.rand(7, generator=g, dtype=torch.float64), torch.tensor([0.5, 0.5]),
               torch.tensor([0.0, 0.25, 0.0, 0.75]), torch.tensor([1e-9, 1.0, 2.0])):
         p = p / p.sum()
-        prob, alias, pmf = _alias_table(p)
+        prob, alias, pmf = alias_table(p)
         K = p.shape[0]
         # mass each outcome gets: its own columns' kept share plus the others' aliased share
         mass = torch.zeros(K, dtype=torch.float64)

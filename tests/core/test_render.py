@@ -82,14 +82,12 @@ def test_sorting_and_compaction_do_not_change_the_image():
         assert torch.allclose(ref.color, other.color, atol=1e-5), kw
 
 
-def test_masked_shadow_rays_give_the_compacted_image(monkeypatch):
+def test_masked_shadow_rays_give_the_compacted_image():
     # GPUs trace every row's shadow ray under a mask, CPUs the usable ones compacted.
-    from torchpt.integrator import PathTracer
+    from torchpt.options import TracerOptions
     scene = cornell(16, 16, glass=True)
-    monkeypatch.setattr(PathTracer, "MASKED_SHADOWS", False)
-    ref = _render(scene, 4)
-    monkeypatch.setattr(PathTracer, "MASKED_SHADOWS", True)
-    masked = _render(scene, 4)
+    ref = _render(scene, 4, tracer=TracerOptions(masked_shadows=False))
+    masked = _render(scene, 4, tracer=TracerOptions(masked_shadows=True))
     assert torch.allclose(ref.color, masked.color, atol=1e-5) and ref.color.abs().sum() > 0
 
 

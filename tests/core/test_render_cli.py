@@ -85,12 +85,12 @@ def test_help_lists_every_option():
 def test_integrator_sampler_and_accel_flags_reach_the_render(tmp_path, capsys):
     import argparse
 
-    from torchpt.cli import _add_render_parser, _build_config
+    from torchpt.cli import add_render_parser, build_config
 
     parser = argparse.ArgumentParser()
-    _add_render_parser(parser.add_subparsers())
+    add_render_parser(parser.add_subparsers())
     args = parser.parse_args(["render", "--integrator", "naive", "--sampler", "independent", "--accel", "brute"])
-    r = _build_config(args).render
+    r = build_config(args).render
     assert (r.integrator, r.sampler, r.accel) == ("naive", "independent", "brute")
     # The naive image differs from the default (nee) one at the same seed.
     common = ["render", "cornell", "--spp", "2", "--resolution", "8x8", "--no-progress", "--no-aovs"]
@@ -209,9 +209,9 @@ def test_torchpt_warnings_print_as_one_line():
     from torchpt import cli
 
     ours = str(Path(torchpt.__file__).parent / "io" / "txt_scene.py")
-    assert cli._format_warning(UserWarning("s.txt:3: OBJECT 0: dropped 1 triangle"), UserWarning, ours, 410,
+    assert cli.format_warning(UserWarning("s.txt:3: OBJECT 0: dropped 1 triangle"), UserWarning, ours, 410,
                                "cache[key] = load_mesh(path)") == "torchpt: warning: s.txt:3: OBJECT 0: dropped 1 triangle\n"
-    theirs = cli._format_warning(UserWarning("x"), UserWarning, "/usr/lib/python3/site-packages/foo.py", 7, "")
+    theirs = cli.format_warning(UserWarning("x"), UserWarning, "/usr/lib/python3/site-packages/foo.py", 7, "")
     assert "foo.py:7" in theirs and "UserWarning" in theirs
 
 

@@ -7,7 +7,7 @@ import torch
 import torchpt
 from torchpt.camera import generate_rays
 from torchpt.config import RenderSettings
-from torchpt.geometry.intersect import BruteForce
+from torchpt.geometry.brute import BruteForce
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import trs
 from torchpt.rays import offset_origin

@@ -7,7 +7,7 @@ import torch
 
 import torchpt
 from torchpt.config import ConfigError, RenderSettings
-from torchpt.sampling import _mul32, hash32, owen_scramble32, pixel_key, reverse_bits32, stratified_pair
+from torchpt.sampling import mul32, hash32, owen_scramble32, pixel_key, reverse_bits32, stratified_pair
 from scenes_for_tests import cornell
 
 
@@ -18,7 +18,7 @@ def test_mul32_is_the_exact_product_mod_2_32():
     x[:3] = torch.tensor([0, 2**32 - 1, 2**31])
     for c in (0x7FEB352D, 0x846CA68B, 0xFFFFFFFF, 3):
         ref = [(int(a) * c) % 2**32 for a in x]
-        got = _mul32(x.to(torch.int32), c)
+        got = mul32(x.to(torch.int32), c)
         assert got.dtype == torch.int32
         assert (got.to(torch.int64) & 0xFFFFFFFF).tolist() == ref, hex(c)
 
@@ -36,7 +36,7 @@ def test_hash32_matches_a_pure_python_lowbias32():
 
 
 def test_bit_reversal_and_the_reversed_sobol_tables_match_pure_python():
-    from torchpt.sampling import _sobol1
+    from torchpt.sampling import sobol1
 
     x = torch.randint(0, 2**32, (2000,), generator=torch.Generator().manual_seed(3))
     x[:3] = torch.tensor([0, 2**32 - 1, 0x80000001])
@@ -55,8 +55,8 @@ def test_bit_reversal_and_the_reversed_sobol_tables_match_pure_python():
                 acc ^= v[bit]
         ref.append(acc)
     x32 = x.to(torch.int32)
-    assert (_sobol1(x32).to(torch.int64) & 0xFFFFFFFF).tolist() == ref
-    assert (_sobol1(x32, reversed_bits=True).to(torch.int64) & 0xFFFFFFFF).tolist() == [
+    assert (sobol1(x32).to(torch.int64) & 0xFFFFFFFF).tolist() == ref
+    assert (sobol1(x32, reversed_bits=True).to(torch.int64) & 0xFFFFFFFF).tolist() == [
         int(f"{r:032b}"[::-1], 2) for r in ref]
 
 

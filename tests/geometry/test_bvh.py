@@ -7,8 +7,10 @@ from torchpt.errors import TorchptError
 
 from torchpt.geometry.accel_testing import (camera_rays, check_any_hit, compare_hits, flat_grid, mesh_scene, random_rays,
                                             scene_bounds, soup)
-from torchpt.geometry.bvh import BVHIntersector, build_bvh, check_invariants
-from torchpt.geometry.intersect import BruteForce, make_intersector, resolve_accel
+from torchpt.geometry.bvh import BVHIntersector
+from torchpt.geometry.bvh_build import build_bvh, check_invariants
+from torchpt.geometry.brute import BruteForce
+from torchpt.geometry.intersect import make_intersector, resolve_accel
 from torchpt.geometry.transforms import trs
 from torchpt.scene_builder import SceneBuilder
 
@@ -54,7 +56,7 @@ class TestBuild:
 
 def _check(scene, o, d, watertight=False):
     ref = BruteForce(scene, watertight=watertight).closest_hit(o, d)
-    got = BVHIntersector(scene, watertight=watertight).closest_hit(o, d)
+    got = BVHIntersector.from_scene(scene, watertight=watertight).closest_hit(o, d)
     r = compare_hits(ref, got)
     assert r["ok"], r
     assert torch.equal(ref.bary[ref.prim == got.prim], got.bary[ref.prim == got.prim]) or \
@@ -123,7 +125,7 @@ class TestTraversal:
         lo, hi = scene_bounds(bunny)
         o, d = random_rays(lo, hi, 800, seed=6)
         tm = torch.rand(800, generator=torch.Generator().manual_seed(7)) * float((hi - lo).norm())
-        check_any_hit(BVHIntersector(bunny), BruteForce(bunny), o, d, tm)
+        check_any_hit(BVHIntersector.from_scene(bunny), BruteForce(bunny), o, d, tm)
 
     def test_spheres_and_triangles(self):
         b = SceneBuilder()
@@ -138,53 +140,29 @@ class TestTraversal:
         ref, got = _check(sc, o, d)
         assert bool((got.prim >= sc.triangles.vertices.shape[0]).any())  # some sphere hits
         tm = torch.rand(1500, generator=torch.Generator().manual_seed(9)) * 2
-        assert torch.equal(BVHIntersector(sc).any_hit(o, d, tm), BruteForce(sc).any_hit(o, d, tm))
-
-    @pytest.mark.parametrize("variant", ["subset", "masked"])
-    @pytest.mark.parametrize("watertight", [False, True])
-    def test_per_node_traversals(self, bunny, soup_scene, variant, watertight):
-        """The per-node traversals (no longer the default) against brute force."""
-        for sc, (o, d) in ((bunny, random_rays(*scene_bounds(bunny), 800, seed=17)),
-                           (soup_scene, camera_rays(*scene_bounds(soup_scene), 24))):
-            ref = BruteForce(sc, watertight=watertight).closest_hit(o, d)
-            acc = BVHIntersector(sc, watertight=watertight)
-            acc.tris.variant = variant
-            r = compare_hits(ref, acc.closest_hit(o, d))
-            assert r["ok"], r
-            tm = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(18)) * 0.5
-            assert torch.equal(acc.any_hit(o, d, tm), BruteForce(sc, watertight=watertight).any_hit(o, d, tm))
-
-    @pytest.mark.parametrize("any_hit", [False, True])
-    def test_masked_equals_subset(self, bunny, any_hit):
-        """The GPU-default masked traversal returns exactly what the subset one does."""
-        from torchpt.geometry.bvh import TriangleBVH
-        tb = TriangleBVH(bunny.triangles.vertices)
-        lo, hi = scene_bounds(bunny)
-        for o, d in (random_rays(lo, hi, 1500, seed=13), camera_rays(lo, hi, 24)):
-            tm = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(14)) * 5 if any_hit else None
-            a = tb.query(o, d, tm, any_hit, masked=False)
-            b = tb.query(o, d, tm, any_hit, masked=True)
-            assert all(torch.equal(x, y) for x, y in zip(a, b))
+        assert torch.equal(BVHIntersector.from_scene(sc).any_hit(o, d, tm), BruteForce(sc).any_hit(o, d, tm))
 
     def test_empty_batch(self, soup_scene):
-        acc = BVHIntersector(soup_scene)
+        acc = BVHIntersector.from_scene(soup_scene)
         h = acc.closest_hit(torch.zeros(0, 3), torch.zeros(0, 3))
         assert h.t.shape == (0,) and acc.any_hit(torch.zeros(0, 3), torch.zeros(0, 3), torch.zeros(0)).shape == (0,)
 
     def test_chunked(self, soup_scene):
         lo, hi = scene_bounds(soup_scene)
         o, d = random_rays(lo, hi, 300, seed=10)
-        a = BVHIntersector(soup_scene).closest_hit(o, d)
-        b = BVHIntersector(soup_scene, chunk=128).closest_hit(o, d)
+        a = BVHIntersector.from_scene(soup_scene).closest_hit(o, d)
+        b = BVHIntersector.from_scene(soup_scene, chunk=128).closest_hit(o, d)
         assert torch.equal(a.t, b.t) and torch.equal(a.prim, b.prim)
         # A triangle set with a mask-only any-hit (the Triton kernel's occluded) is
         # chunked the same way.
         tm = torch.rand(300, generator=torch.Generator().manual_seed(3)) * (hi - lo).norm()
-        chunked = BVHIntersector(soup_scene, chunk=128)
+        chunked = BVHIntersector.from_scene(soup_scene, chunk=128)
         tris = chunked.tris
         calls = []
 
         class MaskOnly:
+            num_triangles = tris.num_triangles
+
             def query(self, *args):
                 return tris.query(*args)
 
@@ -192,8 +170,8 @@ class TestTraversal:
                 calls.append(o_.shape[0])
                 return tris.query(o_, d_, t_, True)[1] >= 0
 
-        chunked.tris = MaskOnly()
-        assert torch.equal(chunked.any_hit(o, d, tm), BVHIntersector(soup_scene).any_hit(o, d, tm))
+        chunked = BVHIntersector(MaskOnly(), chunked.spheres, chunk=128)
+        assert torch.equal(chunked.any_hit(o, d, tm), BVHIntersector.from_scene(soup_scene).any_hit(o, d, tm))
         assert calls == [128, 128, 44]
 
 
@@ -221,7 +199,7 @@ class TestSelection:
 def test_compiled_dense_brute_force_equals_the_culled_one(watertight):
     # compile: true tests scenes of few triangles densely in one compiled graph; it must
     # give the per-object culled reference's hits (ties aside) and the same any-hit answers.
-    from torchpt.geometry.intersect import DENSE_MAX_TRIANGLES
+    from torchpt.geometry.brute import DENSE_MAX_TRIANGLES
     v, f = soup(n=40, seed=3)
     b = SceneBuilder("few")
     m = b.add_material("diffuse", color=0.5)
@@ -243,17 +221,14 @@ def test_compiled_dense_brute_force_equals_the_culled_one(watertight):
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
-@pytest.mark.parametrize("variant,dense", [("wavefront", False), ("sweep", False), ("sweep", True)])
-def test_compiled_slab_and_triangle_tests_give_the_same_hits(soup_scene, variant, dense):
+@pytest.mark.parametrize("probe,dense", [(True, False), (False, False), (False, True)])
+def test_compiled_slab_and_triangle_tests_give_the_same_hits(soup_scene, probe, dense):
     # compile: true fuses each step's slab test and triangle test (dense: under the GPU's
     # mask, else on compacted pairs). Fused arithmetic may round t differently (FMA
     # contraction), so t agrees to 1e-5 and the hit triangles but for near-ties.
     from torchpt.geometry.bvh import TriangleBVH
     v = soup_scene.triangles.vertices
-    eager, fused = TriangleBVH(v), TriangleBVH(v)
-    for acc in (eager, fused):
-        acc.variant, acc.dense = variant, dense
-    fused.compile = True
+    eager, fused = TriangleBVH(v, probe=probe, dense=dense), TriangleBVH(v, compiled=True, probe=probe, dense=dense)
     lo, hi = scene_bounds(soup_scene)
     o, d = random_rays(lo, hi, 4096, seed=7)
     a, b = eager.query(o, d), fused.query(o, d)

@@ -5,22 +5,28 @@ import torch
 
 from torchpt.geometry.accel_testing import (camera_rays, check_any_hit, compare_hits, flat_grid, mesh_scene, random_rays,
                                             scene_bounds, soup)
-from torchpt.geometry.bvh import BVHIntersector, TriangleBVH, build_bvh, default_variant, default_width
+from torchpt.geometry.brute import BruteForce
+from torchpt.geometry.bvh import BVHIntersector, TriangleBVH
+from torchpt.geometry.bvh_build import build_bvh
 from torchpt.geometry.bvh_wide import check_wide_invariants, collapse
-from torchpt.geometry.intersect import BruteForce
+from torchpt.geometry.spheres import SphereSet
+from torchpt.options import TracerOptions
 
-# (variant, width, dense): the CPU default, the other widths and phases, and the GPU's
+# (probe, width, dense): the CPU default, the other widths and schedules, and the GPU's
 # sync-free leaf tests (run here on the CPU).
-TRAVERSALS = [("wavefront", 4, False), ("wavefront", 2, False), ("sweep", 8, False), ("sweep", 3, False),
-              ("wavefront", 4, True), ("sweep", 8, True)]
-IDS = [f"{v}-w{w}{'-dense' if dn else ''}" for v, w, dn in TRAVERSALS]
+TRAVERSALS = [(True, 4, False), (True, 2, False), (False, 8, False), (False, 3, False), (True, 4, True),
+              (False, 8, True)]
+IDS = [f"{'probe' if p else 'sweep'}-w{w}{'-dense' if dn else ''}" for p, w, dn in TRAVERSALS]
+
+
+def triangle_bvh(vertices, traversal, watertight=False):
+    probe, width, dense = traversal
+    return TriangleBVH(vertices, watertight=watertight, options=TracerOptions(bvh_width=width), probe=probe,
+                       dense=dense)
 
 
 def intersector(scene, traversal, watertight=False):
-    variant, width, dense = traversal
-    acc = BVHIntersector(scene, watertight=watertight)
-    acc.tris.variant, acc.tris.width, acc.tris.dense = variant, width, dense
-    return acc
+    return BVHIntersector(triangle_bvh(scene.triangles.vertices, traversal, watertight), SphereSet.from_scene(scene))
 
 
 def check(scene, o, d, traversal, watertight=False):
@@ -64,7 +70,7 @@ class TestCollapse:
         wide = collapse(tb.bvh, tb.v, 4, check=True)
         assert wide.num_nodes == 1 and wide.ref[:, 0].tolist() == [-2, -1, -1, -1]
         o, d = torch.tensor([[0.2, 0.2, 1.0], [2.0, 2.0, 1.0]]), torch.tensor([[0.0, 0, -1], [0, 0, -1]])
-        t, j, b = tb.query(o, d, variant="wavefront")
+        t, j, b = tb.query(o, d)
         assert j.tolist() == [0, -1] and float(t[0]) == 1.0 and torch.allclose(b[0], torch.tensor([0.2, 0.2]))
 
     def test_bad_width(self):
@@ -142,8 +148,7 @@ class TestWavefrontTraversal:
         p = torch.rand(30, 1, 3, generator=torch.Generator().manual_seed(15))
         line = torch.cat([p, 2 * p, 4 * p], 1)
         point = p.expand(-1, 3, -1)
-        tb = TriangleBVH(torch.cat([good, line, point]))
-        tb.variant, tb.width, tb.dense = traversal
+        tb = triangle_bvh(torch.cat([good, line, point]), traversal)
         o = torch.rand(600, 3, generator=torch.Generator().manual_seed(16)) * 4 - 2
         target = torch.cat([line.reshape(-1, 3), point.reshape(-1, 3)])[torch.arange(600) % 120]
         t, j, b = tb.query(o, torch.nn.functional.normalize(target - o, dim=1))
@@ -157,41 +162,35 @@ class TestWavefrontTraversal:
         lo, hi = scene_bounds(soup_scene)
         o, d = random_rays(lo, hi, 300, seed=10)
         a = acc.closest_hit(o, d)
-        acc.chunk = 128
-        b = acc.closest_hit(o, d)
+        b = BVHIntersector(acc.tris, acc.spheres, chunk=128).closest_hit(o, d)
         assert torch.equal(a.t, b.t) and torch.equal(a.prim, b.prim)
 
 
 def test_defaults():
-    assert default_variant("cpu") == "wavefront" and default_width("cpu") == 4
-    assert default_variant("cuda") == "sweep" and default_width("cuda") == 8
+    v = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]])
+    tb = TriangleBVH(v)
+    assert tb.width == 4 and tb.probe is None and tb.dense is None  # the device decides
+    assert TracerOptions().bvh_width_on("cpu") == 4 and TracerOptions().bvh_width_on("cuda:0") == 8
+    assert TracerOptions(bvh_width=3).bvh_width_on("cuda") == 3
 
 
 def test_dense_equals_compacted(bunny):
     """The GPU's masked leaf tests return exactly what the CPU's compacted ones do."""
-    tb = TriangleBVH(bunny.triangles.vertices)
+    v = bunny.triangles.vertices
     lo, hi = scene_bounds(bunny)
     o, d = random_rays(lo, hi, 1500, seed=13)
     tm = torch.rand(1500, generator=torch.Generator().manual_seed(14)) * 0.2
-    for variant in ("wavefront", "sweep"):
+    for probe in (True, False):
         for t_max, any_hit in ((None, False), (tm, True)):
-            tb.dense = False
-            a = tb.query(o, d, t_max, any_hit, variant=variant)
-            tb.dense = True
-            b = tb.query(o, d, t_max, any_hit, variant=variant)
+            a = triangle_bvh(v, (probe, 4, False)).query(o, d, t_max, any_hit)
+            b = triangle_bvh(v, (probe, 4, True)).query(o, d, t_max, any_hit)
             assert all(torch.equal(x, y) for x, y in zip(a, b))
-
-
-def test_unknown_variant(soup_scene):
-    tb = TriangleBVH(soup_scene.triangles.vertices)
-    with pytest.raises(ValueError, match="known"):
-        tb.query(torch.zeros(1, 3), torch.ones(1, 3), variant="kdtree")
 
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("traversal", [("sweep", 8, None), ("wavefront", 4, None), ("sweep", 4, False)],
-                         ids=["sweep-w8", "wavefront-w4", "sweep-w4-compacted"])
+@pytest.mark.parametrize("traversal", [(None, 8, None), (True, 4, None), (False, 4, False)],
+                         ids=["default-w8", "probe-w4", "sweep-w4-compacted"])
 def test_cuda_matches_brute(bunny, traversal):
     """On the GPU (the CUDA default first): equal to brute force there, closest and any-hit."""
     sc = bunny.to("cuda")

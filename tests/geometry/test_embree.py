@@ -22,7 +22,7 @@ def test_barycentric_convention():
     sc = mesh_scene(v, torch.tensor([[0, 1, 2]]))
     o = torch.tensor([[0.2, 0.3, 1.0], [0.2, 0.3, -1.0], [0.7, 0.7, 1.0]])
     d = torch.tensor([[0.0, 0, -1], [0, 0, 1], [0, 0, -1]])
-    h = EmbreeIntersector(sc).closest_hit(o, d)
+    h = EmbreeIntersector.from_scene(sc).closest_hit(o, d)
     assert h.prim.tolist() == [0, 0, -1]  # two-sided, and a miss
     assert torch.allclose(h.bary[:2], torch.tensor([[0.2, 0.3], [0.2, 0.3]]))
     assert torch.allclose(h.t[:2], torch.ones(2)) and torch.isinf(h.t[2])
@@ -34,15 +34,15 @@ def test_bunny_matches_torch_bvh(kind):
     sc = load_mesh_scene(BUNNY)
     lo, hi = scene_bounds(sc)
     o, d = random_rays(lo, hi, 20000, seed=11) if kind == "random" else camera_rays(lo, hi, 96)
-    ref = BVHIntersector(sc).closest_hit(o, d)
-    got = EmbreeIntersector(sc).closest_hit(o, d)
+    ref = BVHIntersector.from_scene(sc).closest_hit(o, d)
+    got = EmbreeIntersector.from_scene(sc).closest_hit(o, d)
     # Embree has its own float32 triangle test: a few grazing rays may differ, t to ~1e-4.
     r = compare_hits(ref, got, rtol=2e-4)
     assert r["mask_diff"] <= 1e-4 * r["n"] and r["t_rel"] <= 2e-4 and r["id_diff_not_tie"] <= 1e-4 * r["n"], r
     same = ref.prim == got.prim
     assert torch.allclose(ref.bary[same], got.bary[same], atol=2e-4)
     tm = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(12)) * float((hi - lo).norm())
-    a, b = BVHIntersector(sc).any_hit(o, d, tm), EmbreeIntersector(sc).any_hit(o, d, tm)
+    a, b = BVHIntersector.from_scene(sc).any_hit(o, d, tm), EmbreeIntersector.from_scene(sc).any_hit(o, d, tm)
     assert int((a != b).sum()) <= 1e-3 * o.shape[0]
 
 
@@ -54,8 +54,8 @@ def test_spheres_merged():
     sc = b.build().to("cpu")
     o = torch.tensor([[0.0, 0, 5], [0.1, 0.1, 1.0], [3, 3, 3]])
     d = torch.tensor([[0.0, 0, -1], [0, 0, -1], [1, 0, 0]])
-    h = EmbreeIntersector(sc).closest_hit(o, d)
+    h = EmbreeIntersector.from_scene(sc).closest_hit(o, d)
     assert h.prim.tolist()[0] == 12 and 0 <= h.prim.tolist()[1] < 12 and h.prim.tolist()[2] == -1
     assert torch.allclose(h.t[:2], torch.tensor([2.5, 0.5]))
-    hit = EmbreeIntersector(sc).any_hit(o, d, torch.tensor([2.4, 0.6, 10.0]))
+    hit = EmbreeIntersector.from_scene(sc).any_hit(o, d, torch.tensor([2.4, 0.6, 10.0]))
     assert hit.tolist() == [False, True, False]

@@ -12,7 +12,8 @@ from torchpt.bench.stress import transform_scene
 from torchpt.config import RenderSettings
 from torchpt.geometry import embree
 from torchpt.geometry.accel_testing import camera_rays, compare_hits, random_rays
-from torchpt.geometry.intersect import BruteForce, make_intersector
+from torchpt.geometry.brute import BruteForce
+from torchpt.geometry.intersect import make_intersector
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import scaling, trs
 from torchpt.rays import HitBatch

@@ -21,8 +21,9 @@ SUB, NR, RES = [int(x) for x in sys.argv[1:4]]
 import torch, trimesh, numpy as np
 from torchpt.geometry.accel_testing import mesh_scene, random_rays, camera_rays, scene_bounds, compare_hits
 from torchpt.geometry.bvh import BVHIntersector
-from torchpt.geometry.bvh_triton import TritonBVHIntersector
-from torchpt.geometry.intersect import add_unoccluded, add_unoccluded_by_mask
+from torchpt.geometry.bvh_triton import TritonBVHIntersector, interpreted
+from torchpt.geometry.intersect import make_intersector
+from torchpt.geometry.queries import add_unoccluded, add_unoccluded_by_mask
 from torchpt.geometry.transforms import trs
 from torchpt.scene_builder import SceneBuilder
 torch.set_num_threads(1)
@@ -33,14 +34,15 @@ b.add_mesh(torch.tensor(m.vertices) * 0.3 + 0.6, torch.tensor(m.faces), None, ma
 b.add_sphere(trs((0, 0, 1.5), (0, 0, 0), (0.5, 0.5, 0.5)), mat)
 sc = b.build().to("cpu")
 lo, hi = scene_bounds(sc)
+assert interpreted() and isinstance(make_intersector(sc, "triton"), TritonBVHIntersector)  # Triton's own knob
 for o, d in [random_rays(lo - 0.5, hi + 0.5, NR, seed=1), camera_rays(lo, hi, RES)]:
-    ref = BVHIntersector(sc).closest_hit(o, d)
-    got = TritonBVHIntersector(sc).closest_hit(o, d)
+    ref = BVHIntersector.from_scene(sc).closest_hit(o, d)
+    got = TritonBVHIntersector.from_scene(sc).closest_hit(o, d)
     r = compare_hits(ref, got)
     assert r["ok"] and r["id_diff"] == 0, r
     assert torch.allclose(ref.bary, got.bary, atol=1e-5)
     tm = torch.rand(o.shape[0], generator=torch.Generator().manual_seed(2)) * 3
-    assert torch.equal(BVHIntersector(sc).any_hit(o, d, tm), TritonBVHIntersector(sc).any_hit(o, d, tm))
+    assert torch.equal(BVHIntersector.from_scene(sc).any_hit(o, d, tm), TritonBVHIntersector.from_scene(sc).any_hit(o, d, tm))
     # The fused shadow kernel (triangles, then the sphere, then atomic adds) against the
     # reference: any-hit of the torch BVH, then index_add. Rows with t_max 0 trace nothing.
     n = o.shape[0]
@@ -49,15 +51,15 @@ for o, d in [random_rays(lo - 0.5, hi + 0.5, NR, seed=1), camera_rays(lo, hi, RE
     path = torch.randint(0, 7, (n,), generator=g)
     contrib = torch.rand(n, 3, generator=g)
     start = torch.rand(7, 3, generator=g)
-    ref = add_unoccluded_by_mask(BVHIntersector(sc), o, d, tm, path, contrib, start)
-    tri = TritonBVHIntersector(sc)
-    assert tri.base.spheres is not None
+    ref = add_unoccluded_by_mask(BVHIntersector.from_scene(sc), o, d, tm, path, contrib, start)
+    tri = TritonBVHIntersector.from_scene(sc)
+    assert tri.spheres is not None
     got = add_unoccluded(tri, o, d, tm, path, contrib, start.clone())
     assert torch.allclose(got, ref, rtol=1e-5, atol=1e-5), (got - ref).abs().max()
-    chunked = add_unoccluded(TritonBVHIntersector(sc, chunk=16), o, d, tm, path, contrib, start.clone())
+    chunked = add_unoccluded(TritonBVHIntersector.from_scene(sc, chunk=16), o, d, tm, path, contrib, start.clone())
     assert torch.allclose(chunked, ref, rtol=1e-5, atol=1e-5)  # launches of 16 rows, adding up
     assert not torch.allclose(ref, start)  # some rays got through: the comparison says something
-    blocked = BVHIntersector(sc).any_hit(o, d, tm) | (tm <= 0)
+    blocked = BVHIntersector.from_scene(sc).any_hit(o, d, tm) | (tm <= 0)
     assert 0 < int(blocked.sum()) < n  # ... and some were blocked
     # Rays at the sphere (radius 0.25 at z = 1.5) from 1 above it, clear of the meshes:
     # blocked when t_max reaches past its near surface at 0.75, not before.

@@ -12,7 +12,7 @@ import torch
 from torchpt.geometry import kernels
 from torchpt.geometry.accel_testing import compare_hits, mesh_scene
 from torchpt.geometry.bvh import BVHIntersector
-from torchpt.geometry.intersect import BruteForce
+from torchpt.geometry.brute import BruteForce
 
 
 def edge_rays(mesh, n, seed=0, dtype=torch.float32):
@@ -53,8 +53,8 @@ def sphere():
 def _run(sphere, n, capsys):
     mesh, sc = sphere
     o, d, dist = edge_rays(mesh, n)
-    wt = leaks(BVHIntersector(sc, watertight=True), o, d, dist)
-    mt = leaks(BVHIntersector(sc, watertight=False), o, d, dist)
+    wt = leaks(BVHIntersector.from_scene(sc, watertight=True), o, d, dist)
+    mt = leaks(BVHIntersector.from_scene(sc, watertight=False), o, d, dist)
     with capsys.disabled():
         print(f"\n[watertight] {n} edge/vertex rays on a {len(mesh.faces)}-triangle icosphere: "
               f"watertight leaks {wt}, Moller-Trumbore leaks {mt}")
@@ -74,7 +74,7 @@ def test_brute_force_watertight_agrees(sphere):
     mesh, sc = sphere
     o, d, dist = edge_rays(mesh, 1000, seed=1)
     a = BruteForce(sc, watertight=True).closest_hit(o, d)
-    b = BVHIntersector(sc, watertight=True).closest_hit(o, d)
+    b = BVHIntersector.from_scene(sc, watertight=True).closest_hit(o, d)
     assert bool(a.hit.all())
     r = compare_hits(a, b)
     assert r["ok"], r

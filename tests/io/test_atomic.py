@@ -8,6 +8,7 @@ import stat
 import pytest
 
 from torchpt.bench import error as E
+from torchpt.bench import readoffs as R
 from torchpt.errors import TorchptError
 from torchpt.io.atomic import atomic_path, write_text_atomic
 
@@ -50,10 +51,10 @@ def test_bench_table_failing_mid_write_keeps_the_old_table(tmp_path, monkeypatch
     out = tmp_path / "out"
     monkeypatch.setattr(E, "summary_markdown", lambda result, baseline: "summary\n")
     pts = [{"scene": "s", "variant": "naive", "spp": 1, "time_s": 1.0, "relmse": 0.5}]
-    E.write_outputs({"points": pts}, out, "naive", plots=False)
+    R.write_outputs({"points": pts}, out, "naive", plots=False)
     old_csv = (out / "points.csv").read_text()
     bad = [dict(pts[0], spp=4), {"scene": "s", "variant": "naive", "spp": 2, "time_s": 2.0, "relmse": 0.25, "extra": 1}]
     with pytest.raises(ValueError, match="extra"):
-        E.write_outputs({"points": bad}, out, "naive", plots=False)
+        R.write_outputs({"points": bad}, out, "naive", plots=False)
     assert (out / "points.csv").read_text() == old_csv
     assert sorted(os.listdir(out)) == ["points.csv", "points.json", "summary.md"]

@@ -12,7 +12,7 @@ import torch
 from torchpt.cli import main
 from torchpt.errors import ConfigError
 from torchpt.io.images import write_image
-from torchpt.training.materials import PAIR_LOSSES, _render, _with_values, fit_materials, load_fit_config
+from torchpt.training.materials import PAIR_LOSSES, render_fit, with_values, fit_materials, load_fit_config
 
 TINY = ["resolution=16x16", "device=cpu", "max_depth=3", "target.spp=256", "fit.spp=4", "fit.steps=40",
         "fit.lr=0.08", "fit.log_every=100", "fit.preview_spp=8"]
@@ -48,11 +48,11 @@ def test_pair_loss_is_unbiased_where_one_render_is_not(tmp_path):
     ids = {"red": scene.materials.names.index("red")}
     truth = {("red", "base_color"): torch.tensor([0.25, 0.4, 0.8])}
     with torch.no_grad():
-        t = _render(_with_values(scene, truth, ids), 4096, 99, cfg, "cpu")
+        t = render_fit(with_values(scene, truth, ids), 4096, 99, cfg, "cpu")
         pairs, singles = [], []
         for k in range(24):
-            x1 = _render(_with_values(scene, truth, ids), 2, 2 * k, cfg, "cpu")
-            x2 = _render(_with_values(scene, truth, ids), 2, 2 * k + 1, cfg, "cpu")
+            x1 = render_fit(with_values(scene, truth, ids), 2, 2 * k, cfg, "cpu")
+            x2 = render_fit(with_values(scene, truth, ids), 2, 2 * k + 1, cfg, "cpu")
             pairs.append(float(PAIR_LOSSES["relmse"](x1, x2, t)))
             singles.append(float(((x1 - t) ** 2 / (t * t + 1e-2)).mean()))
     pairs, singles = np.array(pairs), np.array(singles)
@@ -88,7 +88,7 @@ def test_fits_an_image_file_and_checks_its_size(tmp_path):
     scene = prepare_scene("cornell", (16, 16))
     ids = {"red": scene.materials.names.index("red")}
     with torch.no_grad():
-        img = _render(_with_values(scene, {("red", "base_color"): torch.tensor([0.6, 0.3, 0.2])}, ids), 256, 5, cfg, "cpu")
+        img = render_fit(with_values(scene, {("red", "base_color"): torch.tensor([0.6, 0.3, 0.2])}, ids), 256, 5, cfg, "cpu")
     write_image(tmp_path / "target.exr", img.numpy())
     res = fit_materials(tiny(tmp_path, f"target.image={tmp_path / 'target.exr'}", "resolution=null"), log=quiet)
     assert res.truth is None

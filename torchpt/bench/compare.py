@@ -25,7 +25,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from torchpt.bench.error import machine_info, prepare_scene, relmse, time_at_error, timed_render
+from torchpt.bench.error import machine_info, prepare_scene, relmse, timed_render
+from torchpt.bench.readoffs import time_at_error
 from torchpt.config import RenderSettings
 from torchpt.io.atomic import write_text_atomic
 

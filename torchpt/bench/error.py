@@ -9,24 +9,20 @@ synchronised) and the errors against the reference: relMSE on linear HDR, PSNR a
 SSIM (``kornia.metrics``) on tone-mapped sRGB, and FLIP when the optional
 ``flip-evaluator`` package is importable.
 
-Outputs (:func:`write_outputs`): ``points.json``, ``points.csv``, one log-log plot
+Outputs (:func:`torchpt.bench.readoffs.write_outputs`): ``points.json``, ``points.csv``, one log-log plot
 ``<scene>.png`` of relMSE against time per scene (matplotlib optional), and
 ``summary.md`` with the equal-time and equal-error read-offs against the baseline.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import datetime
 import hashlib
-import io
 import json
-import math
 import os
 import platform
 import statistics
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,9 +31,10 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from torchpt.config import INTEGRATORS, RenderSettings, _resolution, apply_mapping
+from torchpt.config import INTEGRATORS, RenderSettings, apply_mapping, coerce_value, parse_resolution
+from torchpt.bench.readoffs import write_outputs
 from torchpt.errors import ConfigError
-from torchpt.io.atomic import atomic_path, write_text_atomic
+from torchpt.io.atomic import atomic_path
 from torchpt.scene import Scene
 
 CACHE_VERSION = 1
@@ -115,7 +112,7 @@ def parse_bench_config(data: dict[str, Any], source: str = "config") -> BenchCon
             data["reference"] = data.get("reference") or {}  # apply_mapping fills the ReferenceSpec
         apply_mapping(cfg, data)
         if resolution is not None:
-            cfg.resolution = _resolution([resolution, resolution] if isinstance(resolution, int)
+            cfg.resolution = parse_resolution([resolution, resolution] if isinstance(resolution, int)
                                          and not isinstance(resolution, bool) else resolution, "resolution")
         cfg.spp = sorted(cfg.spp)
         if not cfg.spp or min(cfg.spp) < 1:
@@ -165,8 +162,6 @@ def _section(section: dict[str, Any], key: str, target: str) -> dict[str, Any]:
     import importlib
     import inspect
 
-    from torchpt.config import _coerce
-
     module, name = target.split(":")
     params = {k: p for k, p in inspect.signature(getattr(importlib.import_module(module), name)).parameters.items()
               if k not in ("out_dir", "log")}
@@ -177,7 +172,7 @@ def _section(section: dict[str, Any], key: str, target: str) -> dict[str, Any]:
     for k, v in section.items():
         if k == "resolution" and isinstance(v, int) and "tuple" in str(params[k].annotation):
             v = [v, v]  # `resolution: 64` is 64x64
-        out[k] = _coerce(v, params[k].annotation, f"{key}.{k}")
+        out[k] = coerce_value(v, params[k].annotation, f"{key}.{k}")
     return out
 
 
@@ -504,242 +499,6 @@ def run_ladder(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str
                     f"PSNR {m['psnr']:.2f}  SSIM {m['ssim']:.4f}")
     return {"config": cfg.name, "points": points, "references": refs, "skipped": skipped,
             "machine": machine_info(device)}
-
-
-# ---------------------------------------------------------------------------- read-offs
-def fit_time(spp: list[int], times: list[float]) -> tuple[float, float]:
-    """Least-squares ``time = a + b * spp`` with a, b >= 0 (fixed cost + per-sample cost)."""
-    x, y = np.asarray(spp, np.float64), np.asarray(times, np.float64)
-    if len(x) < 2 or np.ptp(x) == 0:
-        return 0.0, float(y.mean() / max(x.mean(), 1.0))
-    b, a = np.polyfit(x, y, 1)
-    if a < 0:  # through the origin
-        a, b = 0.0, float((x * y).sum() / (x * x).sum())
-    if b < 0:
-        a, b = float(y.mean()), 0.0
-    return float(a), float(b)
-
-
-#: A ladder point is a spike (left out of the time fit) when a point with more samples
-#: took less than 1/SPIKE_FACTOR of its time.
-SPIKE_FACTOR = 1.5
-
-
-def time_spikes(times: list[float]) -> list[int]:
-    """Indices of one variant's ladder points (sorted by spp) whose time is a spike.
-
-    More samples never cost less, so a point that took over SPIKE_FACTOR × the time of
-    a point with more samples measured something else: a recompile, another process.
-    (An H100 run on 2026-12-22 had naive-compile take 2.3 s at 2 spp and 54 ms at 4: in
-    the least-squares fit that one point flattened the line to a constant 332 ms.)
-    """
-    out, later_min = [], math.inf
-    for i in range(len(times) - 1, -1, -1):
-        if times[i] > SPIKE_FACTOR * later_min:
-            out.append(i)
-        later_min = min(later_min, times[i])
-    return sorted(out)
-
-
-def _curve(points: list[dict[str, Any]], scene: str, variant: str, metric: str = "relmse", smooth: bool = True):
-    """[(time, error, spp)] sorted by spp. ``smooth``: times from :func:`fit_time` over the
-    points that are not :func:`time_spikes`, so that timing noise (a busy machine, a
-    recompile) cannot make the curve run backwards in time or bend it."""
-    pts = sorted((p for p in points if p["scene"] == scene and p["variant"] == variant), key=lambda p: p["spp"])
-    times = [float(p["time_s"]) for p in pts]
-    if smooth and len(pts) >= 2:
-        drop = set(time_spikes(times))
-        keep = [i for i in range(len(pts)) if i not in drop]
-        a, b = fit_time([pts[i]["spp"] for i in keep], [times[i] for i in keep])
-        times = [a + b * p["spp"] for p in pts]
-    return [(t, float(p[metric]), int(p["spp"])) for t, p in zip(times, pts)]
-
-
-def time_at_error(curve: list[tuple[float, float, int]], err: float) -> tuple[float, str]:
-    """Time at which ``curve`` (sorted by spp) reaches ``err``, log-log interpolated.
-
-    The flag is '' (interpolated), '<=' (already reached at the first point: an upper
-    bound) or '~' (extrapolated past the last point with error ∝ 1/time, the Monte
-    Carlo rate).
-    """
-    if not curve:
-        return math.nan, "n/a"
-    t0, e0, _ = curve[0]
-    if e0 <= err:
-        return t0, "<="
-    for (ta, ea, _), (tb, eb, _) in zip(curve, curve[1:]):
-        if eb <= err < ea and ea > 0 and eb > 0:
-            f = (math.log(err) - math.log(ea)) / (math.log(eb) - math.log(ea))
-            return math.exp(math.log(ta) + f * (math.log(tb) - math.log(ta))), ""
-    tl, el, _ = curve[-1]
-    return tl * el / err, "~"
-
-
-def error_at_time(curve: list[tuple[float, float, int]], t: float) -> tuple[float, str]:
-    """Error of ``curve`` at time ``t``, log-log interpolated; '~' = extrapolated with error ∝ 1/time."""
-    if not curve:
-        return math.nan, "n/a"
-    by_t = sorted(curve)
-    if t < by_t[0][0]:
-        return by_t[0][1] * by_t[0][0] / t, "~"
-    for (ta, ea, _), (tb, eb, _) in zip(by_t, by_t[1:]):
-        if ta <= t <= tb and ta > 0 and ea > 0 and eb > 0:
-            f = 0.0 if tb == ta else (math.log(t) - math.log(ta)) / (math.log(tb) - math.log(ta))
-            return math.exp(math.log(ea) + f * (math.log(eb) - math.log(ea))), ""
-    tl, el, _ = by_t[-1]
-    return el * tl / t, "~" if t > tl else ""
-
-
-def readoffs(points: list[dict[str, Any]], baseline: str, metric: str = "relmse",
-             smooth: bool = True) -> list[dict[str, Any]]:
-    """Per scene and variant: equal-time error ratio and equal-error speed-up against ``baseline``.
-
-    The baseline's last ladder point (highest spp) sets the target time T and error E.
-    With ``smooth`` the times are the fitted ``a + b * spp`` of each variant.
-    """
-    rows = []
-    for scene in dict.fromkeys(p["scene"] for p in points):
-        base = _curve(points, scene, baseline, metric, smooth)
-        if not base:
-            continue
-        t_b, e_b, spp_b = base[-1]
-        for variant in dict.fromkeys(p["variant"] for p in points if p["scene"] == scene):
-            cur = _curve(points, scene, variant, metric, smooth)
-            t_v, ft = time_at_error(cur, e_b)
-            e_v, fe = error_at_time(cur, t_b)
-            rows.append({"scene": scene, "variant": variant, "baseline": baseline, "baseline_spp": spp_b,
-                         "baseline_time_s": t_b, "baseline_error": e_b, "error_at_equal_time": e_v,
-                         "error_flag": fe, "error_ratio": e_b / e_v if e_v > 0 else math.inf,
-                         "time_at_equal_error_s": t_v, "time_flag": ft,
-                         "speedup": t_b / t_v if t_v > 0 else math.inf,
-                         "last_spp": cur[-1][2], "last_time_s": cur[-1][0], "last_error": cur[-1][1]})
-    return rows
-
-
-# ---------------------------------------------------------------------------- outputs
-def _ms(s: float) -> str:
-    return f"{s * 1e3:.1f} ms" if s < 10 else f"{s:.1f} s"
-
-
-def _bound(time_flag: str) -> str:
-    """Speed-up qualifier: a time that is an upper bound makes the speed-up a lower bound."""
-    return {"<=": "≥", "~": "~"}.get(time_flag, "")
-
-
-def summary_markdown(result: dict[str, Any], baseline: str) -> str:
-    pts = result["points"]
-    rows = readoffs(pts, baseline)
-    m = result["machine"]
-    out = [f"# Benchmark `{result['config']}`: time against error", "",
-           f"Machine: {m.get('gpu') or m['cpu']} ({m['device']}, {m['cpu_count']} CPU cores, torch "
-           f"{m['torch']}, {m['torch_threads']} threads), {m['date']}.", "",
-           "relMSE on linear HDR against the cached torchpt reference; PSNR/SSIM on clamp-tone-mapped sRGB. "
-           f"Read-offs against `{baseline}` at its highest spp: *equal time* = the variant's relMSE at the "
-           "baseline's time (× lower); *equal error* = the variant's time to the baseline's relMSE "
-           "(× faster). Read-off times come from a least-squares fit time = a + b·spp per variant (fixed cost "
-           "+ per-sample cost), so timing noise cannot reverse a curve; the table's time column is measured. "
-           "`~` = extrapolated with relMSE ∝ 1/time, `<=` = reached already at the first ladder point.", ""]
-    for scene in dict.fromkeys(p["scene"] for p in pts):
-        ref = result["references"].get(scene, {})
-        out += [f"## {scene}", "", f"Reference: {ref.get('spp')} spp {ref.get('integrator')} "
-                f"(key `{str(ref.get('key', ''))[:16]}`).", "",
-                "| variant | spp | time | relMSE | PSNR | SSIM | samples/s | relMSE at equal time | × lower "
-                "| time to equal error | × faster |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-        last = {}
-        for p in pts:
-            if p["scene"] == scene:
-                last[p["variant"]] = p
-        sentences = []
-        for r in (r for r in rows if r["scene"] == scene):
-            p = last[r["variant"]]
-            out.append(f"| {r['variant']} | {p['spp']} | {_ms(p['time_s'])} | {p['relmse']:.3e} | {p['psnr']:.2f} "
-                       f"| {p['ssim']:.4f} | {p['samples_per_s']:.3g} | {r['error_flag']}{r['error_at_equal_time']:.3e} "
-                       f"| {r['error_ratio']:.2f}× | {r['time_flag']}{_ms(r['time_at_equal_error_s'])} "
-                       f"| {_bound(r['time_flag'])}{r['speedup']:.2f}× |")
-            if r["variant"] != baseline:
-                sentences.append(f"- **{r['variant']}** reaches the error of {baseline} at {r['baseline_spp']} spp "
-                                 f"({r['baseline_error']:.3e}, {_ms(r['baseline_time_s'])}) in "
-                                 f"{r['time_flag']}{_ms(r['time_at_equal_error_s'])}, a {_bound(r['time_flag'])}{r['speedup']:.2f}× "
-                                 f"speed-up; at equal time its relMSE is {r['error_ratio']:.2f}× lower.")
-        out += [""] + sentences + [""]
-        if (Path(result.get("out_dir", ".")) / f"{scene}.png").is_file():
-            out += [f"![{scene}]({scene}.png)", ""]
-    if result.get("skipped"):
-        out += ["Skipped variants:", ""] + [f"- {k}: {v}" for k, v in result["skipped"].items()] + [""]
-    return "\n".join(out)
-
-
-def plot_scene(points: list[dict[str, Any]], scene: str, baseline: str, path: Path) -> bool:
-    """Log-log relMSE vs time, one curve per variant, with the read-off lines; False without matplotlib."""
-    try:
-        import matplotlib  # noqa: PLC0415
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt  # noqa: PLC0415
-    except Exception:  # noqa: BLE001
-        return False
-    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
-    variants = list(dict.fromkeys(p["variant"] for p in points if p["scene"] == scene))
-    for v in variants:
-        c = _curve(points, scene, v, smooth=False)
-        fit = _curve(points, scene, v)
-        line = ax.loglog([x[0] for x in c], [x[1] for x in c], "o", label=v, ms=5 if v == baseline else 4)[0]
-        ax.loglog([x[0] for x in fit], [x[1] for x in fit], "-", color=line.get_color(), lw=2 if v == baseline else 1.2,
-                  alpha=0.7)
-        for t, e, s in c:
-            ax.annotate(str(s), (t, e), fontsize=6, xytext=(2, 2), textcoords="offset points")
-    rows = [r for r in readoffs(points, baseline) if r["scene"] == scene]
-    if rows:
-        t_b, e_b = rows[0]["baseline_time_s"], rows[0]["baseline_error"]
-        ax.axhline(e_b, color="gray", ls="--", lw=0.8, label=f"equal error ({baseline} @ {rows[0]['baseline_spp']} spp)")
-        ax.axvline(t_b, color="gray", ls=":", lw=0.8, label="equal time")
-        for r in rows:
-            if r["variant"] != baseline:
-                ax.plot([r["time_at_equal_error_s"]], [e_b], "kx", ms=6)
-                ax.plot([t_b], [r["error_at_equal_time"]], "k+", ms=8)
-    ax.set_xlabel("time per image (s, render + denoise; dots measured, lines fitted a + b·spp)")
-    ax.set_ylabel("relMSE vs reference")
-    ax.set_title(f"{scene}: error vs time")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
-    return True
-
-
-def write_outputs(result: dict[str, Any], out_dir: Path, baseline: str, plots: bool = True) -> list[Path]:
-    """points.json, points.csv, <scene>.png (optional), summary.md."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    result["out_dir"] = str(out_dir)
-    result["readoffs"] = readoffs(result["points"], baseline)
-    written = []
-    p = out_dir / "points.json"
-    write_text_atomic(p, json.dumps(result, indent=2, default=str))
-    written.append(p)
-    p = out_dir / "points.csv"
-    if result["points"]:
-        table = io.StringIO(newline="")
-        w = csv.DictWriter(table, fieldnames=list(result["points"][0]))
-        w.writeheader()
-        w.writerows(result["points"])
-        with atomic_path(p) as tmp:
-            tmp.write_bytes(table.getvalue().encode("utf-8"))
-        written.append(p)
-    if plots:
-        for scene in dict.fromkeys(q["scene"] for q in result["points"]):
-            png = out_dir / f"{scene}.png"
-            if plot_scene(result["points"], scene, baseline, png):
-                written.append(png)
-            else:
-                print("torchpt bench: plots skipped: matplotlib is not installed (pip install matplotlib, "
-                      "or pass --no-plots)", file=sys.stderr)
-                break
-    p = out_dir / "summary.md"
-    write_text_atomic(p, summary_markdown(result, baseline))
-    written.append(p)
-    return written
 
 
 def run_bench(cfg: BenchConfig, log: Callable[[str], None] = print) -> dict[str, Any]:

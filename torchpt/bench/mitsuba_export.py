@@ -183,7 +183,7 @@ def _rgb(v: list[float]) -> dict[str, Any]:
     return {"type": "rgb", "value": [float(x) for x in v]}
 
 
-def _bsdf(m: dict[str, Any]) -> dict[str, Any]:
+def bsdf_dict(m: dict[str, Any]) -> dict[str, Any]:
     t = m["type"]
     if t == "diffuse":
         return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": _rgb(m["color"])}}
@@ -237,7 +237,7 @@ def to_mitsuba_dict(scene: Scene | dict[str, Any], spp: int = 64, max_depth: int
                            "sensor": sensor}
     for i, sh in enumerate(desc["shapes"]):
         m = desc["materials"][sh["material"]]
-        bsdf = _bsdf(m)
+        bsdf = bsdf_dict(m)
         emitter = ({"type": "area", "radiance": _rgb(m["emission"])} if m["type"] == "emitter" else None)
         key = f"shape{i:04d}"
         if sh["kind"] == "sphere":

@@ -1,10 +1,11 @@
 """Triton BVH traversal: one kernel, one program lane per ray, a per-ray stack.
 
-The tree is the one :func:`torchpt.geometry.bvh.build_bvh` makes; traversal mirrors
-:meth:`torchpt.geometry.bvh.TriangleBVH.query` step for step (test both children of the
-current node, descend into the nearer one hit and push the farther one, or test a leaf's
-triangles with Möller–Trumbore; pop, skipping entries pruned by the best t), so the two
-visit nodes in the same order and agree on hits, up to float rounding on t.
+The tree is the one :func:`torchpt.geometry.bvh_build.build_bvh` makes. Per lane the
+kernel tests both children of the current node, descends into the nearer one hit and
+pushes the farther one, or tests a leaf's triangles with Möller–Trumbore; then pops,
+skipping entries pruned by the best t. It finds the hits the torch traversal
+(:class:`~torchpt.geometry.bvh.TriangleBVH`) finds, up to float32 rounding (FMA
+contraction) on t and at exact ties.
 The stack lives in a global scratch buffer (N, depth) of int32 node ids plus float32
 t_near: each lane indexes its own row, which the GPU keeps in L1 like local memory.
 
@@ -14,9 +15,16 @@ falls back to the torch traversal (see ``TritonBVHIntersector``).
 
 from __future__ import annotations
 
+import os
+
 import torch
 
-from torchpt.geometry.intersect import add_unoccluded_by_mask
+from torchpt.geometry.bvh import BVHIntersector, TriangleBVH
+from torchpt.geometry.bvh_build import BVH, build_bvh
+from torchpt.geometry.kernels import degenerate_triangles
+from torchpt.geometry.queries import add_unoccluded_by_mask
+from torchpt.geometry.spheres import SphereSet
+from torchpt.options import TracerOptions
 
 try:  # Triton is optional: CUDA fast path, or the CPU interpreter under TRITON_INTERPRET=1.
     import triton
@@ -28,6 +36,15 @@ except Exception:  # pragma: no cover - absence is a supported configuration
 
 def available() -> bool:
     return triton is not None
+
+
+def interpreted() -> bool:
+    """Whether Triton runs kernels in its CPU interpreter (its own ``TRITON_INTERPRET``
+    knob, as Triton reads it): how the tests check the kernels without a GPU."""
+    knobs = getattr(triton, "knobs", None)
+    if knobs is None:  # Triton before 3.4 reads the variable itself, at each launch
+        return triton is not None and os.environ.get("TRITON_INTERPRET") == "1"
+    return bool(knobs.runtime.interpret)
 
 
 if triton is not None:
@@ -223,25 +240,33 @@ if triton is not None:
 
 
 class TritonTriangles:
-    """Packed float32 copies of a :class:`~torchpt.geometry.bvh.BVH` for the kernel."""
+    """Packed float32 copies of a :class:`~torchpt.geometry.bvh_build.BVH` for the kernel.
 
-    def __init__(self, vertices: torch.Tensor, bvh) -> None:
+    ``block`` rays per program and ``warps`` per program for every launch
+    (:class:`~torchpt.options.TracerOptions`: ``triton_block``, ``triton_warps``).
+    """
+
+    def __init__(self, vertices: torch.Tensor, bvh: BVH, block: int = 32, warps: int = 1) -> None:
         if triton is None:
             raise RuntimeError("triton is not importable")
         self.bvh = bvh
+        self.block, self.warps = int(block), int(warps)
         f32 = torch.float32
         self.nodes = torch.cat([bvh.node_min, bvh.node_max], 1).to(f32).contiguous()  # (Nn, 6)
         self.left = bvh.left.to(torch.int32).contiguous()
         self.lstart = bvh.leaf_start.to(torch.int32).contiguous()
         self.lcount = bvh.leaf_count.to(torch.int32).contiguous()
-        from torchpt.geometry.kernels import degenerate_triangles
         v = vertices[bvh.prim_index]
         # Degenerate triangles get NaN corners: every comparison in the hit test is then
-        # false, so they are never hit (the torch traversal masks them out instead).
+        # false, so they are never hit (as the NaN rows of the torch traversal).
         v = torch.where(degenerate_triangles(v)[:, None, None], float("nan"), v)
         self.v = v.to(f32).reshape(-1, 9).contiguous()  # leaf order
         self.prim_index = bvh.prim_index
         self.D = bvh.depth + 2
+
+    @property
+    def num_triangles(self) -> int:
+        return int(self.prim_index.shape[0])
 
     def query(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None, any_hit: bool = False
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -261,7 +286,7 @@ class TritonTriangles:
 
     def _launch(self, o, d, t_max, any_hit: bool):
         """The kernel: leaf-order (t (N,) float32, triangle (N,) int32 or -1, bary (N, 2))."""
-        block, num_warps = LAUNCH["query"]
+        block, num_warps = self.block, self.warps
         N = o.shape[0]
         dev = o.device
         o32 = o.to(torch.float32).contiguous()
@@ -287,7 +312,7 @@ class TritonTriangles:
         float32, with ``contrib[i]`` (N, 3) added in place at row ``path[i]`` (N,) where
         nothing (triangles, or the (S, 12) object maps ``spheres``) lies within
         (0, t_max[i]). Atomic adds: not differentiable, and the summation order varies."""
-        block, num_warps = LAUNCH["shadow"]
+        block, num_warps = self.block, self.warps
         N = o.shape[0]
         if N:
             stk, stkt = self._stack(N, o.device)
@@ -298,52 +323,45 @@ class TritonTriangles:
         return radiance
 
 
-#: (rays per program, warps) of each kernel: "query" (closest and any hit), "shadow".
-#: One warp of 32 rays: a program loops until its last ray is done, so the fewer rays it
-#: holds, the less time its finished lanes idle. On an H100 (2026-12-22, cornell, the
-#: rays of one 4M-path nee batch, scripts/bench_triton_launch.py) 32 x 1 took 5.19 /
-#: 3.60 / 3.59 ms (closest / any hit / shadow kernel, summed over the bounces) against
-#: 5.83 / 3.84 / 3.87 ms at 128 x 4 and more at every larger shape.
-LAUNCH = {"query": (32, 1), "shadow": (32, 1)}
+class TritonBVHIntersector(BVHIntersector):
+    """The :class:`~torchpt.geometry.bvh.BVHIntersector` with its triangles in the Triton kernel.
 
-
-class TritonBVHIntersector:
-    """The torch :class:`~torchpt.geometry.bvh.BVHIntersector` with its traversal in Triton.
-
-    Built on the torch intersector (same tree, same sphere handling); ``watertight``
-    keeps the torch traversal, which has the watertight test.
+    ``tris``: a :class:`TritonTriangles` (or, for the watertight test, which the kernel
+    lacks, the torch :class:`~torchpt.geometry.bvh.TriangleBVH`), or None; ``spheres``
+    as for the torch intersector. ``chunk`` only bounds the stack buffer.
     """
 
-    def __init__(self, scene, watertight: bool = False, **kw) -> None:
-        from torchpt.geometry.bvh import BVHIntersector
-        kw.setdefault("chunk", 1 << 22)  # the kernel needs no chunking; this only bounds the stack buffer
-        self.base = BVHIntersector(scene, watertight=watertight, **kw)
-        self.num_triangles = self.base.num_triangles
-        self.kernel = None
-        if self.base.tris is not None and not watertight:
-            self.kernel = TritonTriangles(scene.triangles.vertices, self.base.bvh)
-            self.base.tris_torch = self.base.tris
-            self.base.tris = self.kernel  # same query() contract
+    def __init__(self, tris, spheres: SphereSet | None, chunk: int = 1 << 22) -> None:
+        super().__init__(tris, spheres, chunk)
+        self.kernel = tris if isinstance(tris, TritonTriangles) else None
         self._sphere_maps = None  # (S, 12) float32 for the shadow kernel, made on first use
 
-    def closest_hit(self, origin, direction):
-        return self.base.closest_hit(origin, direction)
-
-    def any_hit(self, origin, direction, t_max):
-        return self.base.any_hit(origin, direction, t_max)
+    @classmethod
+    def from_scene(cls, scene, watertight: bool = False, options: TracerOptions = TracerOptions(),
+                   chunk: int = 1 << 22) -> "TritonBVHIntersector":
+        """The kernel over ``scene``'s world-space triangles (one binned-SAH tree), and its spheres."""
+        tri = scene.triangles
+        tris = None
+        if tri is not None and len(tri):
+            if watertight:
+                tris = TriangleBVH(tri.vertices, watertight=True, options=options)
+            else:
+                tris = TritonTriangles(tri.vertices, build_bvh(tri.vertices), options.triton_block,
+                                       options.triton_warps)
+        return cls(tris, SphereSet.from_scene(scene), chunk)
 
     def add_unoccluded(self, origin, direction, t_max, path, contrib, radiance) -> torch.Tensor:
-        """See :func:`torchpt.geometry.intersect.add_unoccluded`: in one kernel where the
+        """See :func:`torchpt.geometry.queries.add_unoccluded`: in one kernel where the
         rows are float32 and need no gradient, else through :meth:`any_hit`."""
         if (self.kernel is None or radiance.dtype != torch.float32 or origin.dtype != torch.float32
                 or contrib.dtype != torch.float32 or not radiance.is_contiguous()
                 or (torch.is_grad_enabled() and (contrib.requires_grad or radiance.requires_grad))):
             return add_unoccluded_by_mask(self, origin, direction, t_max, path, contrib, radiance)
         if self._sphere_maps is None:
-            sph = self.base.spheres
+            sph = self.spheres
             self._sphere_maps = (torch.zeros(0, 12, device=origin.device) if sph is None else
                                  torch.cat([sph.A.reshape(-1, 9), sph.b], 1).to(torch.float32).contiguous())
-        t_max, c = t_max.to(torch.float32), self.base.chunk  # chunks bound the stack buffer, as for queries
+        t_max, c = t_max.to(torch.float32), self.chunk  # chunks bound the stack buffer, as for queries
         for i in range(0, origin.shape[0], c):
             self.kernel.add_unoccluded(origin[i:i + c], direction[i:i + c], t_max[i:i + c], path[i:i + c],
                                        contrib[i:i + c], radiance, self._sphere_maps)

@@ -29,7 +29,11 @@ ray visits. Two phases (``probe=True``):
    until none is left.
 
 ``probe=False`` is the plain breadth-first sweep from the root (fewer steps, more
-pairs). Any-hit stops a ray at its first hit: its culling bound drops to 0.
+pairs). The probe runs on CPUs, where a step costs its arithmetic: 1.0-1.4x faster
+than the sweep alone on the dragons and the bunny (docs/PERFORMANCE_accel.md). Other
+devices sweep, where a step costs its launches and host syncs: on an H100 (width 4,
+dragon_871k) the sweep traced 32.6 Mrays/s against the probe's 21.4. Any-hit stops a
+ray at its first hit: its culling bound drops to 0.
 Host syncs: the ``nonzero`` calls, two per step on the GPU (three in the probe), none
 per node visited.
 """
@@ -39,10 +43,12 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from torchpt.compiling import compiled_or_eager
 from torchpt.geometry import kernels
+from torchpt.geometry.bvh_build import BVH, box_area
 
 INF = float("inf")
 
@@ -55,7 +61,6 @@ def _nonzero(mask: torch.Tensor) -> torch.Tensor:
     a few masks per step. On other devices ``torch.nonzero`` (one host sync).
     """
     if mask.device.type == "cpu":
-        import numpy as np
         return torch.from_numpy(np.flatnonzero(mask.numpy()))
     return mask.reshape(-1).nonzero().squeeze(1)
 
@@ -123,20 +128,19 @@ def _single_triangle_leaves(bvh, v):
     return left, start, torch.cat(mins), torch.cat(maxs)
 
 
-def collapse(bvh, leaf_vertices: torch.Tensor, width: int = 4, check: bool = False) -> WideBVH:
+def collapse(bvh: BVH, leaf_vertices: torch.Tensor, width: int = 4, check: bool = False) -> WideBVH:
     """The W-wide BVH (``width`` >= 2) over the leaf order of the binary ``bvh``.
 
     ``leaf_vertices`` (T, 3, 3): the triangles in leaf order (``vertices[bvh.prim_index]``).
     ``check`` runs :func:`check_wide_invariants` on the result.
     """
-    from torchpt.geometry.bvh import _area
     W = int(width)
     if W < 2:
         raise ValueError(f"collapse: width must be at least 2, got {W}")
     left, start, nmin, nmax = _single_triangle_leaves(bvh, leaf_vertices)
     dev = left.device
     inner = left >= 0
-    area = _area(nmin, nmax)
+    area = box_area(nmin, nmax)
     levels = []
     if not bool(inner[0]):  # a one-triangle tree: the root holds that triangle
         levels.append(torch.tensor([[0] + [-1] * (W - 1)], device=dev))
@@ -243,9 +247,10 @@ def _slab_test(box, pn, pr, oT, iT, bound, W: int, scale: float, on_plane_possib
     return tn, tn <= tf
 
 
-def compiled_slab_test():
-    """:func:`_slab_test` through torch.compile (``compile: true``), eager if that fails."""
-    return compiled_or_eager(functools.partial(_slab_test, fused=True), "the BVH slab test")
+def compiled_slab_test(dynamic: bool | None = True):
+    """:func:`_slab_test` through torch.compile (``compile: true``; ``dynamic`` as
+    ``TracerOptions.compile_dynamic``), eager if that fails."""
+    return compiled_or_eager(functools.partial(_slab_test, fused=True), "the BVH slab test", dynamic)
 
 
 def _leaf_test(tri_rows, o, d, lr, j, is_tri, best_t, watertight: bool):
@@ -263,19 +268,27 @@ def _leaf_test(tri_rows, o, d, lr, j, is_tri, best_t, watertight: bool):
     return torch.where(ok, t, INF), j
 
 
-def compiled_leaf_test():
+def compiled_leaf_test(dynamic: bool | None = True):
     """:func:`_leaf_test` through torch.compile (``compile: true``): the gathers and the
     ~40 elementwise passes of the triangle test become one kernel; eager if that fails."""
-    return compiled_or_eager(_leaf_test, "the BVH triangle test")
+    return compiled_or_eager(_leaf_test, "the BVH triangle test", dynamic)
+
+
+def _no_hits(N, t_max, dev, dt):
+    """Initial traversal state: best t (t_max or inf), triangle -1, barycentrics 0."""
+    best_t = torch.full((N,), float("inf"), device=dev, dtype=dt) if t_max is None else t_max.to(dt).clone()
+    return best_t, torch.full((N,), -1, device=dev, dtype=torch.int64), torch.zeros(N, 2, device=dev, dtype=dt)
 
 
 def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None,
-                    any_hit: bool = False, probe: bool = True, dense: bool | None = None, slab=None, leaf=None):
+                    any_hit: bool = False, probe: bool | None = None, dense: bool | None = None, slab=None,
+                    leaf=None):
     """Closest (or any) hit of rays o, d (N, 3) through ``wide``, triangles of ``tris``.
 
-    ``tris`` is the :class:`~torchpt.geometry.bvh.TriangleBVH` (its ``_tri`` test and
+    ``tris`` is the :class:`~torchpt.geometry.bvh.TriangleBVH` (its ``triangle_test`` and
     ``tri_rows``, leaf order). Returns (best_t, best_j, best_b) with leaf-order triangle
-    ids, as the other traversals of ``TriangleBVH`` do. ``dense`` (default: off on the
+    ids. ``probe`` (default: on on the CPU, off elsewhere; see the module docstring)
+    starts with the depth-first probe. ``dense`` (default: off on the
     CPU, on elsewhere) tests the triangle slots among all hit slots under a mask and
     records winners with a scatter instead of compacting them: two host syncs per step
     fewer, for some wasted triangle tests. ``slab`` replaces :func:`_slab_test`, e.g. by
@@ -283,7 +296,6 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     tensors; the same hits), and ``leaf`` replaces :func:`_leaf_test`, e.g. by
     :func:`compiled_leaf_test`.
     """
-    from torchpt.geometry.bvh import _no_hits
     N = o.shape[0]
     dev, dt = o.device, o.dtype
     best_t, best_j, best_b = _no_hits(N, t_max, dev, dt)
@@ -292,6 +304,8 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     W = wide.width
     if dense is None:
         dense = dev.type != "cpu"
+    if probe is None:
+        probe = dev.type == "cpu"
     box = wide.box_as(dt)
     ref = wide.ref
     Nw = wide.num_nodes
@@ -375,11 +389,11 @@ def wavefront_query(tris, wide: WideBVH, o: torch.Tensor, d: torch.Tensor, t_max
     # Barycentrics of each ray's winning triangle (the same test, so they match its t).
     hit = best_j >= 0
     if dense:
-        _, b1, b2 = tris._tri(o, d, best_j.clamp_min(0))
+        _, b1, b2 = tris.triangle_test(o, d, best_j.clamp_min(0))
         best_b = torch.where(hit[:, None], torch.stack([b1, b2], 1), 0.0)
     else:
         rh = _nonzero(hit)
         if rh.numel():
-            _, b1, b2 = tris._tri(o.index_select(0, rh), d.index_select(0, rh), best_j.index_select(0, rh))
+            _, b1, b2 = tris.triangle_test(o.index_select(0, rh), d.index_select(0, rh), best_j.index_select(0, rh))
             best_b[rh] = torch.stack([b1, b2], 1)
     return best_t, best_j, best_b

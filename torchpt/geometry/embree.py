@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from torchpt.geometry.spheres import SphereSet
 from torchpt.rays import HitBatch
 
 
@@ -47,19 +48,23 @@ def _np32(x: torch.Tensor) -> np.ndarray:
 
 
 class EmbreeIntersector:
-    """:class:`~torchpt.geometry.intersect.Intersector` backed by Embree (CPU tensors)."""
+    """:class:`~torchpt.geometry.queries.Intersector` backed by Embree (CPU tensors): the
+    triangles of ``tris`` (or None) and the shared brute-force ``spheres`` (or None)."""
 
-    def __init__(self, scene) -> None:
-        from torchpt.geometry.intersect import SphereSet
+    def __init__(self, tris: EmbreeTriangles | None, spheres: SphereSet | None, num_triangles: int) -> None:
+        self.tris = tris
+        self.num_triangles = int(num_triangles)
+        self.spheres = spheres
+
+    @classmethod
+    def from_scene(cls, scene) -> "EmbreeIntersector":
         tri = scene.triangles
-        self.num_triangles = 0 if tri is None else len(tri)
-        self.tris = EmbreeTriangles(tri.vertices) if self.num_triangles else None
-        self.spheres = SphereSet.from_scene(scene)
+        n = 0 if tri is None else len(tri)
+        return cls(EmbreeTriangles(tri.vertices) if n else None, SphereSet.from_scene(scene), n)
 
     def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor) -> HitBatch:
-        from torchpt.geometry.intersect import _empty_hits
         n, dev, dt = origin.shape[0], origin.device, origin.dtype
-        best = _empty_hits(n, dev, dt)
+        best = HitBatch.empty(n, dev, dt)
         if n == 0:
             return best
         if self.tris is not None:

@@ -21,13 +21,15 @@ from __future__ import annotations
 import torch
 
 from torchpt.geometry import kernels
+from torchpt.geometry.primitives import Instances, TriangleObjects, Triangles
+from torchpt.geometry.queries import Intersector
 from torchpt.rays import HitBatch
+from torchpt.scene import Scene
 
 
-def _mesh_scene(scene, vertices: torch.Tensor):
-    """A scene holding only ``vertices`` (T, 3, 3), one object: what the flat accelerators take."""
-    from torchpt.geometry.primitives import TriangleObjects, Triangles
-    from torchpt.scene import Scene
+def bottom_level_scene(scene: Scene, vertices: torch.Tensor) -> Scene:
+    """A scene holding only ``vertices`` (T, 3, 3), one object: what the flat accelerators
+    take for one bottom-level mesh (object space) of ``scene``."""
     n = vertices.shape[0]
     zeros = torch.zeros(n, dtype=torch.int64, device=vertices.device)
     flat = vertices.reshape(-1, 3)
@@ -40,22 +42,23 @@ def _mesh_scene(scene, vertices: torch.Tensor):
 
 
 class InstancedIntersector:
-    """:class:`~torchpt.geometry.intersect.Intersector` over ``flat`` (the world-space triangles
-    and spheres, ids ``[0, T + S)``) and the scene's instances (ids from ``T + S``).
+    """:class:`~torchpt.geometry.queries.Intersector` over ``flat`` (the world-space triangles
+    and spheres, ids ``[0, base)``) and the ``instances`` (ids from ``base``, the scene's
+    ``num_flat_prims``).
 
-    ``accel`` and ``watertight`` choose each bottom-level accelerator as
-    :func:`~torchpt.geometry.intersect.make_intersector` does for a scene of that mesh alone.
-    ``pair_budget`` bounds the (ray, instance) box tests in flight.
+    ``meshes`` holds one intersector per bottom-level mesh, over that mesh alone in object
+    space (:func:`bottom_level_scene`; :func:`~torchpt.geometry.intersect.make_intersector`
+    builds them by the flat part's rules). ``pair_budget`` bounds the (ray, instance) box
+    tests in flight.
     """
 
-    def __init__(self, scene, flat, accel: str = "auto", watertight: bool = False, pair_budget: int = 1 << 22) -> None:
-        from torchpt.geometry.intersect import flat_intersector
+    def __init__(self, flat: Intersector, meshes: list[Intersector], instances: Instances, base: int,
+                 pair_budget: int = 1 << 22) -> None:
         self.flat = flat
         self.num_triangles = flat.num_triangles
-        self.base = scene.num_flat_prims
-        inst = scene.instances
-        self.meshes = [flat_intersector(_mesh_scene(scene, inst.vertices[s:s + c]), accel, watertight)
-                       for s, c in zip(inst.start.tolist(), inst.count.tolist())]
+        self.base = int(base)
+        inst = instances
+        self.meshes = list(meshes)
         self.mesh, self.offset = inst.mesh, inst.offset
         self.A, self.b = inst.to_object[:, :, :3], inst.to_object[:, :, 3]
         self.box_min, self.box_max = inst.bbox_min, inst.bbox_max

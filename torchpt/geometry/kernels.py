@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 
-def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a * b).sum(-1)
 
 
@@ -71,7 +71,7 @@ def ray_triangle_rows(o: torch.Tensor, d: torch.Tensor, tri_rows: torch.Tensor, 
     return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
 
 
-def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor, dot=_dot) -> torch.Tensor:
+def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor, dot=dot) -> torch.Tensor:
     """Nearest t > 0 where o + t d meets the sphere |x| = 0.5 (object space), else inf.
 
     ``d`` need not be unit length (it is the world direction mapped to object space,

@@ -44,11 +44,13 @@ class SurfaceEvaluator:
     (gathers, interpolation and normalisation fused; the caller decides where that
     pays, see :func:`torchpt.compiling.compiles_ray_query`)."""
 
-    def __init__(self, scene: Scene, tangents: bool = False, compiled: bool = False) -> None:
+    def __init__(self, scene: Scene, tangents: bool = False, compiled: bool = False,
+                 dynamic: bool | None = True) -> None:
         self.want_tangents = tangents
+        self.compiled = bool(compiled)
         if compiled:
-            self._triangles = compiled_or_eager(self._triangles, "the surface evaluation")
-            self._spheres = compiled_or_eager(self._spheres, "the surface evaluation")
+            self._triangles = compiled_or_eager(self._triangles, "the surface evaluation", dynamic)
+            self._spheres = compiled_or_eager(self._spheres, "the surface evaluation", dynamic)
         tri = scene.triangles
         self.num_triangles = 0 if tri is None else len(tri)
         self.has_triangles = self.num_triangles > 0

@@ -34,8 +34,7 @@ from urllib.parse import unquote
 import numpy as np
 
 from torchpt.errors import SceneError
-from torchpt.io.imported import ImportedMaterial, TextureRef, clamp_unit
-from torchpt.io.mesh import Part
+from torchpt.io.imported import ImportedMaterial, Part, TextureRef, clamp_unit
 
 _JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942
 _DTYPES = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}

@@ -18,8 +18,9 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
+import numpy as np
 import torch
 
 from torchpt.errors import SceneError, TorchptError
@@ -27,6 +28,19 @@ from torchpt.errors import SceneError, TorchptError
 if TYPE_CHECKING:  # pragma: no cover
     from torchpt.io.mesh import MeshData
     from torchpt.scene_builder import SceneBuilder
+
+
+class Part(NamedTuple):
+    """One piece of a file in the file's coordinates, as numpy: vertices (n, 3),
+    faces (f, 3), normals (n, 3) | None, uvs (n, 2) | None, tangents (n, 4) | None,
+    material (f,) int64 (-1 = none)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None
+    uvs: np.ndarray | None
+    tangents: np.ndarray | None
+    material: np.ndarray
 
 
 @dataclass(frozen=True)

@@ -38,13 +38,14 @@ import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from torchpt.errors import SceneError
-from torchpt.io.imported import ImportedMaterial
+from torchpt.geometry.primitives import valid_triangles
+from torchpt.io import gltf, mtl
+from torchpt.io.imported import ImportedMaterial, Part
 
 GLTF_SUFFIXES = (".gltf", ".glb")
 
@@ -84,19 +85,6 @@ class MeshData:
     @property
     def num_triangles(self) -> int:
         return int(self.faces.shape[0])
-
-
-class Part(NamedTuple):
-    """One piece of a file in the file's coordinates, as numpy: vertices (n, 3),
-    faces (f, 3), normals (n, 3) | None, uvs (n, 2) | None, tangents (n, 4) | None,
-    material (f,) int64 (-1 = none)."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    normals: np.ndarray | None
-    uvs: np.ndarray | None
-    tangents: np.ndarray | None
-    material: np.ndarray
 
 
 def _trimesh_part(mesh, transform: np.ndarray | None, material: int) -> Part:
@@ -192,8 +180,6 @@ def _read_trimesh(path: Path) -> tuple[list[Part], list[ImportedMaterial], Impor
     default = None
     kwargs = {}
     if path.suffix.lower() == ".obj":
-        from torchpt.io import mtl
-
         libs, used = _scan_obj(path)
         found, errors = mtl.read_libraries(libs)
         materials = list(found.values())
@@ -284,10 +270,8 @@ def load_mesh(path: str | Path) -> MeshData:
     if not path.is_file():
         raise SceneError("mesh file not found", path)
     if path.suffix.lower() in GLTF_SUFFIXES:
-        from torchpt.io.gltf import DEFAULT_MATERIAL, read_gltf
-
-        parts, materials, notes = read_gltf(path)
-        default, errors = DEFAULT_MATERIAL, []
+        parts, materials, notes = gltf.read_gltf(path)
+        default, errors = gltf.DEFAULT_MATERIAL, []
     else:
         parts, materials, default, errors, notes = _read_trimesh(path)
     parts = [p for p in parts if p.faces.shape[0] > 0]
@@ -302,8 +286,6 @@ def load_mesh(path: str | Path) -> MeshData:
                          {"normals": np.nan, "uvs": 0.0, "tangents": np.nan})
     if faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise SceneError("cannot read mesh: face indices out of range", path)
-
-    from torchpt.geometry.primitives import valid_triangles
 
     keep = valid_triangles(torch.from_numpy(vertices[faces])).numpy()
     dropped = int((~keep).sum())

@@ -75,7 +75,7 @@ def too_bright(what: str) -> str:
     return f"{what}; emitted radiance must be at most {MAX_RADIANCE:g} (the film squares each sample in float32)"
 
 
-def _radiance(v: Any) -> tuple[float, float, float]:
+def parse_radiance(v: Any) -> tuple[float, float, float]:
     vals = _color(v)
     if any(x > MAX_RADIANCE for x in vals):
         raise ValueError(too_bright(f"got {vals}"))
@@ -135,7 +135,7 @@ def register(mt: MaterialType) -> MaterialType:
 
 EMITTER = register(MaterialType(
     "emitter", 0, "A light: emits `emission` (linear RGB radiance) on both sides and reflects nothing.",
-    {"emission": Param("emission", "emitted radiance, linear RGB", _radiance)}))
+    {"emission": Param("emission", "emitted radiance, linear RGB", parse_radiance)}))
 DIFFUSE = register(MaterialType(
     "diffuse", 1, "Lambertian reflector, two-sided.",
     {"color": Param("base_color", "albedo, linear RGB in [0, 1]", _unit_color)}))
@@ -168,7 +168,7 @@ PBR = register(MaterialType(
      "metallic": Param("metallic", "metalness in [0, 1] (default 0)", _probability),
      "roughness": Param("roughness", "perceptual roughness in [0, 1] (default 0.5); alpha = roughness^2",
                         _probability),
-     "emission": Param("emission", "emitted radiance, linear RGB (default 0)", _radiance)}))
+     "emission": Param("emission", "emitted radiance, linear RGB (default 0)", parse_radiance)}))
 
 ROUGH_DIELECTRIC = register(MaterialType(
     "rough_dielectric", 6,

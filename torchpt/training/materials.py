@@ -259,7 +259,7 @@ def _material_ids(scene, keys, key: str) -> dict[str, int]:
     return ids
 
 
-def _with_values(scene, values: dict[tuple[str, str], torch.Tensor], ids: dict[str, int],
+def with_values(scene, values: dict[tuple[str, str], torch.Tensor], ids: dict[str, int],
                  textures: dict[int, torch.Tensor] | None = None):
     """A copy of ``scene`` whose material table holds ``values`` (tensors of shape (n,))
     and whose textures ``textures`` (id -> (H, W, 3)) are replaced, written out of place
@@ -282,7 +282,7 @@ def _with_values(scene, values: dict[tuple[str, str], torch.Tensor], ids: dict[s
     return dataclasses.replace(scene, materials=dataclasses.replace(mat, **columns))
 
 
-def _render(scene, spp: int, seed: int, cfg: FitMaterialsConfig, device):
+def render_fit(scene, spp: int, seed: int, cfg: FitMaterialsConfig, device):
     from torchpt.api import render
     from torchpt.config import RenderSettings
 
@@ -311,7 +311,7 @@ def _target(cfg: FitMaterialsConfig, scene, ids, device, log) -> torch.Tensor:
     truth = {k: torch.tensor(v, device=device) for k, v in changes.items()}
     spec = ReferenceSpec(spp=cfg.target.spp, integrator="nee", seed=cfg.target.seed, cache=str(Path(cfg.out) / "cache"))
     with torch.no_grad():
-        img, _ = reference_image(_with_values(scene, truth, ids), spec, device, max_depth=cfg.max_depth, log=log)
+        img, _ = reference_image(with_values(scene, truth, ids), spec, device, max_depth=cfg.max_depth, log=log)
     return img.to(device)
 
 
@@ -381,10 +381,10 @@ def fit_materials(cfg: FitMaterialsConfig, *, log: Callable[[str], None] = print
             # Two independent renders: E[(X1 - t)(X2 - t)] = (E[X] - t)², so the loss and its
             # gradient are unbiased. With one render, (X - t)² also counts X's variance, whose
             # gradient pulls towards darker, less noisy values (a fitted albedo comes out low).
-            fitted_scene = _with_values(scene, params, ids, tex_params)
+            fitted_scene = with_values(scene, params, ids, tex_params)
             half = f.spp // 2
-            x1 = _render(fitted_scene, half, 2 * (f.seed + step), cfg, device)
-            x2 = _render(fitted_scene, f.spp - half, 2 * (f.seed + step) + 1, cfg, device)
+            x1 = render_fit(fitted_scene, half, 2 * (f.seed + step), cfg, device)
+            x2 = render_fit(fitted_scene, f.spp - half, 2 * (f.seed + step) + 1, cfg, device)
             loss = loss_fn(x1, x2, target)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -452,7 +452,7 @@ def _write_outputs(cfg, result: FitResult, scene, ids, target, device) -> list[P
                                header + yaml.safe_dump({"materials": per_material}, sort_keys=False,
                                                        default_flow_style=None))]
     with torch.no_grad():
-        previews = [_render(_with_values(scene, {k: torch.tensor(v, device=device) for k, v in vals.items()}, ids,
+        previews = [render_fit(with_values(scene, {k: torch.tensor(v, device=device) for k, v in vals.items()}, ids,
                                          texs), cfg.fit.preview_spp, 1, cfg, device)
                     for vals, texs in ((result.start, result.texture_start), (result.fitted, result.textures))]
     from torchpt.io.images import write_image

@@ -1,0 +1,128 @@
+"""Analytic spheres against rays: the brute-force test every intersector shares.
+
+A sphere is the unit-diameter sphere at the origin under an affine map; a ray is mapped
+into each sphere's object space and tested there (scenes hold few spheres).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING
+
+import torch
+
+from torchpt.compiling import compiled_or_eager
+from torchpt.geometry import kernels
+from torchpt.geometry.transforms import matvec_spelled
+from torchpt.rays import HitBatch
+
+if TYPE_CHECKING:
+    from torchpt.scene import Scene
+
+
+def to_objects(A, v, spelled: bool):
+    """A (S, 3, 3) applied to v (n, 3): (n, S, 3). ``spelled`` writes the products out
+    per component, elementwise work that torch.compile fuses with the sphere test (an
+    einsum there stays a cuBLAS call per query: ~100 µs each for 4M rays on an H100);
+    eagerly the einsum's one matmul is faster."""
+    if not spelled:
+        return torch.einsum("sij,nj->nsi", A, v)
+    return matvec_spelled(A[None], v[:, None])
+
+
+#: Up to this many spheres the compiled test is unrolled, one sphere after another.
+#: Over a symbolic sphere count (compile's dynamic shapes) the nearest-of-S step is a
+#: reduction kernel: for 4M rays and one sphere it took ~600 µs on an H100 (18 % of a
+#: cornell batch's kernel time in a trace), where the elementwise work is ~50 µs.
+UNROLL_SPHERES = 16
+
+
+def _sphere_t(A, b, o, d, s: int):
+    """t (n,) of rays o, d (n, 3) against sphere s alone, elementwise (see below)."""
+    return kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d), kernels.dot_spelled)
+
+
+def spheres_closest(A, b, o, d, spelled: bool = False, unroll: int = UNROLL_SPHERES):
+    """Rays o, d (n, 3) against the spheres x = A^-1 (u - b), |u| = 0.5 (A (S, 3, 3), b (S, 3)):
+    (t (n,), sphere index (n,) or -1). ``spelled`` (compiled): elementwise only, and
+    with at most ``unroll`` spheres one sphere at a time (ties go to the lower index)."""
+    if spelled and A.shape[0] <= unroll:
+        best = torch.full_like(o[:, 0], float("inf"))
+        arg = torch.full_like(o[:, 0], -1, dtype=torch.int64)
+        for s in range(A.shape[0]):
+            t = _sphere_t(A, b, o, d, s)
+            arg = torch.where(t < best, s, arg)
+            best = torch.minimum(best, t)
+        return best, arg
+    o_obj = to_objects(A, o, spelled) + b
+    d_obj = to_objects(A, d, spelled)
+    t = kernels.ray_unit_sphere(o_obj, d_obj, kernels.dot_spelled if spelled else kernels.dot)  # (n, S)
+    tmin, arg = t.min(dim=1)
+    return tmin, torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1))
+
+
+def spheres_occluded(A, b, o, d, t_max, spelled: bool = False, unroll: int = UNROLL_SPHERES):
+    """(n,) bool: some sphere (as in :func:`spheres_closest`) lies within (0, t_max (n,))
+    of the rays. Shadow rays need no index: one comparison per sphere, no nearest."""
+    if spelled and A.shape[0] <= unroll:
+        hit = torch.zeros_like(o[:, 0], dtype=torch.bool)
+        for s in range(A.shape[0]):
+            hit = hit | (_sphere_t(A, b, o, d, s) < t_max)
+        return hit
+    return spheres_closest(A, b, o, d, spelled, unroll)[0] < t_max
+
+
+class SphereSet:
+    """The analytic spheres of a scene, tested against every ray (scenes hold few).
+
+    Shared by all intersectors: the accelerators cover triangles only and merge this
+    result in, so sphere hits are identical whichever accelerator runs.
+    """
+
+    def __init__(self, to_object: torch.Tensor, pair_budget: int = 1 << 23) -> None:
+        self.A, self.b = to_object[:, :, :3], to_object[:, :, 3]  # (S, 3, 3), (S, 3)
+        self.pair_budget = int(pair_budget)
+        self.compiled = False  # the tests through torch.compile (:meth:`compile`)
+
+    @classmethod
+    def from_scene(cls, scene: Scene, pair_budget: int = 1 << 23) -> "SphereSet | None":
+        sph = scene.spheres
+        return cls(sph.to_object, pair_budget) if sph is not None and len(sph) > 0 else None
+
+    _test = staticmethod(spheres_closest)
+    _occluded = staticmethod(spheres_occluded)
+
+    def compile(self, dynamic: bool | None = True) -> None:
+        """``compile: true``: run the tests through torch.compile (one kernel each;
+        ``dynamic`` as ``TracerOptions.compile_dynamic``)."""
+        self._test = compiled_or_eager(functools.partial(spheres_closest, spelled=True), "the sphere test", dynamic)
+        self._occluded = compiled_or_eager(functools.partial(spheres_occluded, spelled=True),
+                                           "the sphere shadow test", dynamic)
+        self.compiled = True
+
+    def _chunks(self, n: int):
+        step = max(1, self.pair_budget // self.A.shape[0])
+        return [slice(i, i + step) for i in range(0, n, step)] if n > step else None
+
+    def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rays (N, 3) -> (t (N,), local sphere index (N,) int64, -1 on a miss)."""
+        chunks = self._chunks(o.shape[0])
+        if chunks is None:
+            return self._test(self.A, self.b, o, d)
+        ts, ids = zip(*(self._test(self.A, self.b, o[c], d[c]) for c in chunks))
+        return torch.cat(ts), torch.cat(ids)
+
+    def occluded(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        """Rays (N, 3), t_max (N,) -> (N,) bool: a sphere lies strictly before t_max."""
+        chunks = self._chunks(o.shape[0])
+        if chunks is None:
+            return self._occluded(self.A, self.b, o, d, t_max)
+        return torch.cat([self._occluded(self.A, self.b, o[c], d[c], t_max[c]) for c in chunks])
+
+    def merge_closest(self, best: HitBatch, o: torch.Tensor, d: torch.Tensor, num_triangles: int) -> HitBatch:
+        """``best`` with each ray's hit replaced by a strictly nearer sphere hit (ids offset by T)."""
+        t_s, idx_s = self.closest(o, d)
+        closer = t_s < best.t
+        return HitBatch(t=torch.where(closer, t_s, best.t),
+                        prim=torch.where(closer, idx_s + num_triangles, best.prim),
+                        bary=torch.where(closer[:, None], 0.0, best.bary))

@@ -1,0 +1,79 @@
+"""How a render runs, where that does not change what it computes: one frozen object,
+carried by :class:`~torchpt.config.RenderSettings` (``render.tracer`` in YAML, e.g.
+``--set render.tracer.bvh_width=4``) and handed to the code it tunes.
+
+A leaf module (it imports only the error types), so that every package can take it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torchpt.errors import ConfigError
+
+#: The ray-query accelerators ``RenderSettings.accel`` names (see
+#: :func:`torchpt.geometry.intersect.resolve_accel`).
+ACCELERATORS = ("auto", "brute", "torch", "embree", "triton")
+
+
+@dataclass(frozen=True)
+class TracerOptions:
+    """Tuning of the tracer; each default is the measured best (docs/accel.md, docs/PERFORMANCE.md).
+
+    masked_shadows: shadow rays of every path row under a mask (True) or of the usable
+        rows compacted (False). None: masked on GPUs, where a compaction is a host sync
+        and several launches; compacted on CPUs.
+    compile_dynamic: ``dynamic`` of the tracer's ``torch.compile`` calls (with
+        ``compile: true``). True: every dimension symbolic from the first call (one
+        compile). None: the first call's shapes static, then the dimensions that changed
+        (the ray count) symbolic, at the cost of a second compile.
+    bvh_width: node width of the wide BVH the torch traversal walks. None: 4 on CPUs
+        (widths 3 to 6 within 6 %, 8 about 10 % slower), 8 elsewhere (the shallowest
+        tree: the fewest steps, so the fewest launches).
+    triton_block / triton_warps: rays per program and warps of the Triton traversal
+        kernels (closest hit, any hit, shadow rays). A program loops until its last ray
+        is done, so a small one idles fewer finished lanes: one warp of 32 rays was the
+        fastest shape on an H100 (docs/accel.md).
+    bytes_per_path: working set of one path in flight (rays, surfaces, BSDF temporaries,
+        candidate pairs; measured on the Cornell scenes), which ``memory_budget_mb``
+        divides into batch and tile sizes.
+    min_tile_pixels: the fewest pixels in a tile of a render too large for one sample of
+        every pixel at once: below this a batch is mostly per-launch overhead.
+    """
+
+    masked_shadows: bool | None = None
+    compile_dynamic: bool | None = True
+    bvh_width: int | None = None
+    triton_block: int = 32
+    triton_warps: int = 1
+    bytes_per_path: int = 1024
+    min_tile_pixels: int = 1 << 14
+
+    def __post_init__(self) -> None:
+        for key in ("masked_shadows", "compile_dynamic"):
+            value = getattr(self, key)
+            if value is not None and not isinstance(value, bool):
+                raise ConfigError(f"tracer.{key} must be true, false or null, got {value!r}")
+        for key, low in (("bvh_width", 2), ("triton_block", 1), ("triton_warps", 1), ("bytes_per_path", 1),
+                         ("min_tile_pixels", 1)):
+            value = getattr(self, key)
+            if value is None and key == "bvh_width":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ConfigError(f"tracer.{key} must be an integer >= {low}, got {value!r}")
+        for key in ("triton_block", "triton_warps"):
+            value = getattr(self, key)
+            if value & (value - 1):
+                raise ConfigError(f"tracer.{key} must be a power of two (Triton's block shapes), got {value}")
+
+    def bvh_width_on(self, device) -> int:
+        """:attr:`bvh_width`, or the default for ``device`` (a torch.device or its name)."""
+        if self.bvh_width is not None:
+            return self.bvh_width
+        return 4 if str(device).split(":")[0] == "cpu" else 8
+
+    def masked_shadows_on(self, device) -> bool:
+        """:attr:`masked_shadows`, or the default for ``device``."""
+        if self.masked_shadows is not None:
+            return self.masked_shadows
+        return str(device).split(":")[0] != "cpu"
