@@ -218,7 +218,7 @@ def test_tracer_options_come_from_yaml_and_set_with_strict_keys(tmp_path):
     apply_override(cfg, "render.tracer.triton_block=64")
     apply_override(cfg, "render.tracer.compile_dynamic=null")
     assert cfg.render.tracer == TracerOptions(bvh_width=4, masked_shadows=True, triton_block=64, compile_dynamic=None)
-    with pytest.raises(ConfigError, match="unknown key 'render.tracer.width'; known: bvh_width, compile_dynamic"):
+    with pytest.raises(ConfigError, match="unknown key 'render.tracer.width'; known: bvh_width, bytes_per_path, compile_dynamic"):
         apply_override(cfg, "render.tracer.width=4")
     with pytest.raises(ConfigError, match=r"render.tracer.bvh_width: invalid value 'wide'"):
         apply_override(cfg, "render.tracer.bvh_width=wide")

@@ -7,7 +7,6 @@ import stat
 
 import pytest
 
-from torchpt.bench import error as E
 from torchpt.bench import readoffs as R
 from torchpt.errors import TorchptError
 from torchpt.io.atomic import atomic_path, write_text_atomic
@@ -49,7 +48,7 @@ def test_bench_table_failing_mid_write_keeps_the_old_table(tmp_path, monkeypatch
     """A row that fails halfway through points.csv (here: a key the header lacks) leaves
     the previous table whole; nothing half-written and no temporary stays behind."""
     out = tmp_path / "out"
-    monkeypatch.setattr(E, "summary_markdown", lambda result, baseline: "summary\n")
+    monkeypatch.setattr(R, "summary_markdown", lambda result, baseline: "summary\n")
     pts = [{"scene": "s", "variant": "naive", "spp": 1, "time_s": 1.0, "relmse": 0.5}]
     R.write_outputs({"points": pts}, out, "naive", plots=False)
     old_csv = (out / "points.csv").read_text()
