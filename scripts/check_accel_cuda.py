@@ -118,13 +118,15 @@ def check_instancing(path: Path, dev: torch.device, args, sync) -> None:
     """Instanced and flattened copies of one mesh: the same hits through each accelerator,
     up to the rounding of rays mapped into object space (float32)."""
     import trimesh
+
+    from torchpt.geometry import bvh_triton
     m = trimesh.load(str(path), force="mesh", process=False)
     inst = mesh_grid_scene(m.vertices, m.faces, args.copies, True, dev)
     flat = mesh_grid_scene(m.vertices, m.faces, args.copies, False, dev)
     lo, hi = (x.to(dev, torch.float32) for x in flat.bounds())
     extent = float((hi - lo).max())
     for accel in ("triton", "torch", "brute"):
-        if accel == "triton" and dev.type != "cuda" and not os.environ.get("TRITON_INTERPRET"):
+        if accel == "triton" and dev.type != "cuda" and not bvh_triton.interpreted():
             continue
         a, b = make_intersector(inst, accel), make_intersector(flat, accel)
         for kind, (o, d) in {"camera": camera_rays(lo, hi, args.res // 2),

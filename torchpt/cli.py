@@ -1,4 +1,4 @@
-"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``train-denoiser``, ``fit-materials``, ``scenes``.
+"""The ``torchpt`` command: ``render``, ``denoise``, ``bench``, ``train-denoiser``, ``fit-materials``, ``view``, ``scenes``.
 
 Errors a user can cause (bad scene, bad option, missing file) print one line and
 exit with status 2; they never show a traceback.
@@ -165,6 +165,10 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     from torchpt.api import check_film_fits, check_output_name
 
     quiet = shard is not None and not shard.is_main
+    if device.type == "cpu":
+        from torchpt.cpu_threads import use_available_cores
+
+        use_available_cores()
     # A .txt FILE line may hold a folder part, as torchpt.save allows; the files go into
     # --out under its last part. Checked now, so that a bad name cannot waste the render.
     name = check_output_name(cfg.output.name or Path(str(scene.name)).name or "render")
@@ -214,6 +218,11 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
     rate = result.spp * W * H / max(result.time_seconds, 1e-9)
     print(f"torchpt: {result.spp} spp in {result.time_seconds:.2f} s render, {wall:.2f} s wall "
           f"({rate / 1e6:.3f} Msamples/s)")
+    warmup = result.stage_seconds.get("warmup", 0.0)
+    if warmup > 1.0:
+        steady = result.spp * W * H / max(result.stage_seconds["steady"], 1e-9)
+        print(f"torchpt: of which {warmup:.2f} s first-batch warm-up (kernel compiles, first allocations; "
+              f"cached for later renders); steady state {steady / 1e6:.3f} Msamples/s")
     if not result.interrupted:
         more = {"--spp": str(spp * 8), "--resolution": f"{W * 2}x{H * 2}"}
         if device.type != "cuda" and torch.cuda.is_available():
@@ -251,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     from torchpt.training.cli import add_parsers as add_training_parsers
 
     add_training_parsers(sub)
+    from torchpt.view.cli import add_parser as add_view_parser
+
+    add_view_parser(sub)
     sub.add_parser("scenes", help="list the built-in scenes")
     parser.commands = tuple(sub.choices)  # for main(): a first word that is no command means render
     return parser
@@ -317,6 +329,9 @@ def _implies_render(argv: list[str], commands: tuple[str, ...]) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from torchpt.cpu_threads import prefer_passive_waiting
+
+    prefer_passive_waiting()  # before anything imports torch: OpenMP reads it once, on load
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     if _implies_render(argv, parser.commands):
@@ -348,6 +363,10 @@ def _run(parser, args) -> int:
             from torchpt.training.cli import run_train_denoiser
 
             return run_train_denoiser(args)
+        if args.command == "view":
+            from torchpt.view.cli import run as run_view
+
+            return run_view(args)
         if args.command == "fit-materials":
             from torchpt.training.cli import run_fit_materials
 

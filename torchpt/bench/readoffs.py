@@ -42,8 +42,8 @@ def time_spikes(times: list[float]) -> list[int]:
 
     More samples never cost less, so a point that took over SPIKE_FACTOR × the time of
     a point with more samples measured something else: a recompile, another process.
-    (An H100 run on 2026-12-22 had naive-compile take 2.3 s at 2 spp and 54 ms at 4: in
-    the least-squares fit that one point flattened the line to a constant 332 ms.)
+    (One recompile can make a 2-spp point take 40× the 4-spp one; left in the
+    least-squares fit, that point flattens the line to a constant.)
     """
     out, later_min = [], math.inf
     for i in range(len(times) - 1, -1, -1):

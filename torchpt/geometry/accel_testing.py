@@ -1,9 +1,9 @@
 """Meshes, ray sets and hit comparisons shared by the accelerator tests, checks and benchmarks.
 
-Kept in the package (not under ``tests/``) so ``scripts/check_accel_cuda.py`` and
-``scripts/bench_accel.py`` use exactly the rays and tolerances the tests use. The
-tolerances of the float32 checks come from the error bound of the triangle test
-(:func:`float32_hit_bounds`), not from a fixed relative error.
+Kept in the package (not under ``tests/``) so the CUDA check and the accelerator
+benchmark use exactly the rays and tolerances the tests use. The tolerances of the
+float32 checks come from the error bound of the triangle test (:func:`float32_hit_bounds`),
+not from a fixed relative error.
 """
 
 from __future__ import annotations

@@ -168,8 +168,11 @@ if triton is not None:
         dz = tl.load(d_ptr + ray * 3 + 2, mask=live, other=1.0)
         return ox, oy, oz, dx, dy, dz
 
-    @triton.jit
-    def _bvh_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
+    # Counts are not specialised on: Triton would otherwise compile a kernel for each of
+    # N == 1, N % 16 == 0 and the rest, and the ray count changes every bounce, so a
+    # render's first batches compiled each kernel two or three times.
+    @triton.jit(do_not_specialize=["N"])
+    def bvh_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
                     stk_ptr, stkt_ptr, out_t_ptr, out_j_ptr, out_b_ptr, N,
                     D: tl.constexpr, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
         ray = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
@@ -215,8 +218,8 @@ if triton is not None:
         t = tl.where(lo > 0, lo, tl.where(hi > 0, hi, 3.0e38))
         return tl.where(hit, t, 3.0e38)
 
-    @triton.jit
-    def _shadow_kernel(o_ptr, d_ptr, tmax_ptr, path_ptr, c_ptr, rad_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr,
+    @triton.jit(do_not_specialize=["N", "S"])
+    def shadow_kernel(o_ptr, d_ptr, tmax_ptr, path_ptr, c_ptr, rad_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr,
                        v_ptr, s_ptr, stk_ptr, stkt_ptr, N, S, D: tl.constexpr, MAX_LEAF: tl.constexpr,
                        BLOCK: tl.constexpr):
         """Shadow rays end to end: rows that no sphere (S of them) and no triangle blocks
@@ -298,7 +301,7 @@ class TritonTriangles:
         if N:
             stk, stkt = self._stack(N, dev)
             grid = (triton.cdiv(N, block),)
-            _bvh_kernel[grid](o32, d32, tm, self.nodes, self.left, self.lstart, self.lcount, self.v,
+            bvh_kernel[grid](o32, d32, tm, self.nodes, self.left, self.lstart, self.lcount, self.v,
                               stk, stkt, out_t, out_j, out_b, N, D=self.D, MAX_LEAF=self.bvh.max_leaf,
                               ANY_HIT=bool(any_hit), BLOCK=block, num_warps=num_warps)
         return out_t, out_j, out_b
@@ -316,7 +319,7 @@ class TritonTriangles:
         N = o.shape[0]
         if N:
             stk, stkt = self._stack(N, o.device)
-            _shadow_kernel[(triton.cdiv(N, block),)](
+            shadow_kernel[(triton.cdiv(N, block),)](
                 o.contiguous(), d.contiguous(), t_max.contiguous(), path.contiguous(), contrib.contiguous(), radiance,
                 self.nodes, self.left, self.lstart, self.lcount, self.v, spheres, stk, stkt, N, spheres.shape[0],
                 D=self.D, MAX_LEAF=self.bvh.max_leaf, BLOCK=block, num_warps=num_warps)
