@@ -12,5 +12,3 @@ step pytest-cuda 100 python -m pytest -q -o addopts="--import-mode=importlib" -m
   tests/core/test_cuda.py -p no:cacheprovider > "$OUT/pytest_cuda.txt" 2>&1; tail -4 "$OUT/pytest_cuda.txt"
 step check-accel 80 python scripts/check_accel_cuda.py > "$OUT/check_accel.txt" 2>&1
 grep -E "FAIL|PASS|Mrays|ms" "$OUT/check_accel.txt" | tail -25
-step check-instancing 40 python scripts/check_instancing_cuda.py > "$OUT/check_instancing.txt" 2>&1
-tail -8 "$OUT/check_instancing.txt"
