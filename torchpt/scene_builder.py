@@ -24,7 +24,9 @@ from torchpt.materials.registry import (COLUMNS, FLOAT32_MAX, KIND_NAMES, MAX_RA
                                         parse_radiance, too_bright)
 from torchpt.materials.table import MaterialTable
 from torchpt.scene import Scene
-from torchpt.textures import DATA_SLOTS, MODES, SLOTS, ImageValueError, TextureSet, check_image, load_texture
+from torchpt.limits import DEFAULT_LIMITS, Limits
+from torchpt.textures import (DATA_SLOTS, MODES, SLOT_MAX, SLOTS, ImageValueError, TextureSet, check_image, clamp_to_slot,
+                              load_texture)
 
 
 def _pack(chunks: list[dict[str, Any]], any_normals: bool, any_uvs: bool) -> dict[str, torch.Tensor | None]:
@@ -88,11 +90,15 @@ def _rows(x: Any, cols: int, what: str, where: str, dtype: torch.dtype = torch.f
 class SceneBuilder:
     """Collects materials, objects and the camera, then packs them into a :class:`Scene`.
 
-    Methods raise ``ValueError`` on bad values; loaders attach file and line.
+    Methods raise ``ValueError`` on bad values; loaders attach file and line. ``limits``
+    (a :class:`~torchpt.limits.Limits`, default the defaults) bounds the texture files
+    it reads (their size from the header, before decoding).
     """
 
-    def __init__(self, name: str = "scene", source: str | None = None, instancing: bool = True) -> None:
+    def __init__(self, name: str = "scene", source: str | None = None, instancing: bool = True,
+                 limits: Limits | None = None) -> None:
         self.name = name
+        self.limits = limits or DEFAULT_LIMITS
         self.instancing = bool(instancing)  # False: every mesh is flattened, whatever its instance_key
         self._shared: dict[Any, dict[str, Any]] = {}  # instance_key -> the mesh's arrays (first use)
         self.source = source
@@ -169,10 +175,22 @@ class SceneBuilder:
             if in_code:
                 image, is_float = check_image(source, what, srgb=srgb).float(), True
             else:
-                image, is_float = load_texture(source, srgb=srgb)
+                image, is_float = load_texture(source, srgb=srgb, limits=self.limits)
                 image = check_image(image, f"{slot} texture {key[0]}")
             self._texture_ids[key] = self.textures.add(image, key[0], mode, is_float)
-        return self._texture_ids[key]
+        tid = self._texture_ids[key]
+        top = SLOT_MAX.get(slot)
+        if top is not None and not in_code:
+            # A file's texels held to the slot's range (a float file may hold 1e38); the
+            # same file in an unbounded slot (emission) keeps its values.
+            bounded = key + (top,)
+            if bounded not in self._texture_ids:
+                image = self.textures.images[tid]
+                clamped = clamp_to_slot(image, slot, f"{slot} texture {key[0]}")
+                self._texture_ids[bounded] = tid if clamped is image else self.textures.add(
+                    clamped, key[0], mode, self.textures.is_float[tid])
+            tid = self._texture_ids[bounded]
+        return tid
 
     def set_texture(self, material: int, slot: str, source: Any, mode: str = "wrap",
                     label: str | None = None) -> int:
