@@ -21,10 +21,6 @@ from torchpt.integrator import PathTracer
 from torchpt.scene import Scene
 from torchpt.scene_values import check_scene_extent, check_scene_values
 
-# Bytes of working set per path in flight, measured on the Cornell scenes (rays,
-# surfaces, BSDF temporaries, candidate pairs); the batch size follows from it.
-BYTES_PER_PATH = 1024
-
 
 class NonFiniteRadianceWarning(UserWarning):
     """Some paths of a render gave NaN or infinite radiance and were dropped."""
@@ -88,7 +84,7 @@ MIN_BATCH_PATHS = {"cpu": 1 << 18, "cuda": 1 << 24}
 def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu") -> int:
     """The batch working-set budget: the setting, or by default 1 GiB on the CPU and a
     quarter of the GPU's memory (at most 32 GiB) on CUDA (a batch's measured peak is
-    ~620 bytes per path, under the 1 KiB :data:`BYTES_PER_PATH` budgets)."""
+    ~620 bytes per path, under the 1 KiB ``TracerOptions.bytes_per_path`` budgets)."""
     if settings.memory_budget_mb is not None:
         return int(settings.memory_budget_mb)
     dev = torch.device(device)
@@ -99,7 +95,7 @@ def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu
 
 
 def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings,
-                     device: torch.device | str = "cpu", bytes_per_path: int = BYTES_PER_PATH) -> int:
+                     device: torch.device | str = "cpu", bytes_per_path: int | None = None) -> int:
     """Samples per pixel per batch, at most: bounded by the memory budget; otherwise an
     eighth of the total, so progress (and an interrupted render) has a fine grain, unless
     that leaves batches too small to keep the device busy. 1 when one sample of every
@@ -108,14 +104,13 @@ def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings
     batches hold a graph: :mod:`torchpt.gradients`)."""
     if settings.batch_spp is not None:
         return max(1, min(int(settings.batch_spp), spp))
-    by_memory = memory_budget_mb(settings, device) * 2**20 // (bytes_per_path * width * height)
+    per_path = bytes_per_path or settings.tracer.bytes_per_path
+    by_memory = memory_budget_mb(settings, device) * 2**20 // (per_path * width * height)
     min_paths = MIN_BATCH_PATHS.get(torch.device(device).type, MIN_BATCH_PATHS["cpu"])
     wanted = max(math.ceil(spp / 8), math.ceil(min_paths / (width * height)))
     return int(max(1, min(by_memory, wanted, spp)))
 
 
-# The fewest pixels in a tile: below this a batch is mostly per-launch overhead.
-MIN_TILE_PIXELS = 1 << 14
 # Paths in a render's first batch. On a CPU a second or so, so an early Ctrl-C already
 # keeps something, and later batches double from it. On a GPU the first batch pays the
 # kernel compiles and first allocations: a small one, tens of milliseconds of tracing,
@@ -125,7 +120,7 @@ FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 20}
 
 
 def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
-                 device: torch.device | str = "cpu", bytes_per_path: int = BYTES_PER_PATH):
+                 device: torch.device | str = "cpu", bytes_per_path: int | None = None):
     """The render's batches, in order, as (first sample, samples, first pixel, end pixel).
 
     Batches start at :data:`FIRST_BATCH_PATHS` paths and double up to
@@ -136,9 +131,9 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
     """
     hw = width * height
     cap = choose_batch_spp(width, height, spp, settings, device, bytes_per_path)
-    paths = memory_budget_mb(settings, device) * 2**20 // bytes_per_path
+    paths = memory_budget_mb(settings, device) * 2**20 // (bytes_per_path or settings.tracer.bytes_per_path)
     if settings.batch_spp is None and paths < hw:
-        tile = max(MIN_TILE_PIXELS, int(paths))
+        tile = max(settings.tracer.min_tile_pixels, int(paths))
         for s in range(spp):
             for p0 in range(0, hw, tile):
                 yield s, 1, p0, min(hw, p0 + tile)
@@ -163,13 +158,14 @@ def replay_batches(width: int, height: int, spp: int, settings: RenderSettings,
                    device: torch.device | str = "cpu") -> RenderSettings:
     """``settings`` with the ``batch_spp`` of a replayed render (unless set): whole passes of
     the image up to :data:`MIN_REPLAY_PATHS` paths, within the memory budget at
-    ``BYTES_PER_PATH + GRAPH_BYTES_PER_PATH`` a path. Unlike a render without gradients,
+    ``settings.tracer.bytes_per_path + GRAPH_BYTES_PER_PATH`` a path. Unlike a render without gradients,
     batches do not grow with the spp, and neither does the memory of the backward pass.
     When one pass is over the budget the plan tiles it, as it would without gradients."""
     if settings.batch_spp is not None:
         return settings
     hw = width * height
-    by_memory = memory_budget_mb(settings, device) * 2**20 // ((BYTES_PER_PATH + GRAPH_BYTES_PER_PATH) * hw)
+    per_path = settings.tracer.bytes_per_path + GRAPH_BYTES_PER_PATH
+    by_memory = memory_budget_mb(settings, device) * 2**20 // (per_path * hw)
     if by_memory < 1:
         return settings
     least = MIN_REPLAY_PATHS.get(torch.device(device).type, MIN_REPLAY_PATHS["cpu"])
@@ -300,7 +296,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     W, H = cam.width, cam.height
     params = list(differentiable_tensors(scene).values()) if torch.is_grad_enabled() else []
     replay = bool(params) and settings.gradients == "replay"
-    bytes_per_path = BYTES_PER_PATH + (GRAPH_BYTES_PER_PATH if replay else 0)
+    bytes_per_path = settings.tracer.bytes_per_path + (GRAPH_BYTES_PER_PATH if replay else 0)
     if replay:
         settings = replay_batches(W, H, total, settings, dev)
     t_setup = time.perf_counter()

@@ -36,7 +36,8 @@ from torch.profiler import record_function
 from torchpt.camera import camera_frame, generate_rays
 from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.config import RenderSettings
-from torchpt.geometry.intersect import Intersector, add_unoccluded, make_intersector
+from torchpt.geometry.intersect import make_intersector
+from torchpt.geometry.queries import Intersector, add_unoccluded
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
@@ -200,22 +201,23 @@ class BatchResult:
 class PathTracer:
     """Traces batches of paths through a scene. Build once per scene and settings."""
 
-    MASKED_SHADOWS: bool | None = None  # None: masked on GPUs, compacted on CPUs (tests force either)
-
     def __init__(self, scene: Scene, settings: RenderSettings, intersector: Intersector | None = None,
                  profile_stages: bool = False) -> None:
         self.scene = scene
         self.settings = settings.validate()
         self.max_depth = int(settings.max_depth or scene.max_depth)
+        tracer = settings.tracer
         # Without a graph: hit distances and barycentrics are not differentiated (no
         # visibility term), the same whether autograd records the render or it is replayed.
         with torch.no_grad():
-            self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile)
+            self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile,
+                                                         options=tracer)
         self.plan = plan_scene(scene, settings)
         pose = scene.camera.pose
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
                                          track_rays=pose is not None and pose.requires_grad,
-                                         compiled=settings.compile and compiles_ray_query("surfaces", scene.device))
+                                         compiled=settings.compile and compiles_ray_query("surfaces", scene.device),
+                                         dynamic=tracer.compile_dynamic)
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.extent = scene.extent()
@@ -234,16 +236,18 @@ class PathTracer:
         self._first_hits = None  # (key, HitBatch, SurfaceBatch): pixels p0 ... p1 - 1 and the camera
         # Shadow rays of every row under a mask instead of the usable rows compacted: on
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
-        self.masked_shadows = scene.device.type != "cpu" if self.MASKED_SHADOWS is None else self.MASKED_SHADOWS
+        self.masked_shadows = tracer.masked_shadows_on(scene.device)
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
         if settings.compile:
-            self._scatter_rows = eager_below_two_rows(compiled_or_eager(self._scatter_rows), self._scatter_rows, 3)
-            self._mis_weight_of_hit = eager_below_two_rows(compiled_or_eager(self._mis_weight_of_hit),
+            dyn = tracer.compile_dynamic
+            self._scatter_rows = eager_below_two_rows(compiled_or_eager(self._scatter_rows, dynamic=dyn),
+                                                      self._scatter_rows, 3)
+            self._mis_weight_of_hit = eager_below_two_rows(compiled_or_eager(self._mis_weight_of_hit, dynamic=dyn),
                                                            self._mis_weight_of_hit, 0)
-            self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash"),
-                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples"))
+            self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash", dyn),
+                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
         else:
             self._sampling = EAGER
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from torchpt.bench.cli import _fill_bench, run
+from torchpt.bench.cli import fill_bench_parser, run
 from torchpt.bench.error import load_bench_config
 
 CONFIG = "configs/bench/cpu-vs-mitsuba-smoke.yaml"
@@ -21,7 +21,7 @@ def test_gpu_config_parses_with_its_four_scenes():
 def test_cpu_smoke_table(tmp_path, monkeypatch):
     pytest.importorskip("mitsuba")
     monkeypatch.chdir(__import__("pathlib").Path(__file__).resolve().parents[2])
-    args = _fill_bench(argparse.ArgumentParser()).parse_args(["--config", CONFIG, "--out", str(tmp_path), "--quiet"])
+    args = fill_bench_parser(argparse.ArgumentParser()).parse_args(["--config", CONFIG, "--out", str(tmp_path), "--quiet"])
     assert run(args) == 0
     result = json.loads((tmp_path / "versus" / "versus_mitsuba.json").read_text())
     assert [r["scene"] for r in result["rows"]] == ["cornell", "cornell-spheres"]

@@ -113,13 +113,13 @@ class TestFirstHitCache:
             b = torchpt.render(scene, spp=2, seed=1, settings=dataclasses.replace(settings, first_hit_cache=False))
             assert torch.equal(a.color, b.color)
 
-    def test_tiled_render_equals_the_whole_image(self, monkeypatch):
+    def test_tiled_render_equals_the_whole_image(self):
         # Tiles of one sample each: nothing to reuse, so they trace their first hits.
+        from torchpt.options import TracerOptions
         scene = cornell(16, 12, depth=4)
         whole = _render(scene, 3, antialias=False, batch_spp=3)
-        monkeypatch.setattr(torchpt.api, "MIN_TILE_PIXELS", 1)
-        monkeypatch.setattr(torchpt.api, "BYTES_PER_PATH", 2**20 // 100)  # 100-path tiles
-        tiled = _render(scene, 3, antialias=False, memory_budget_mb=1)
+        tiled = _render(scene, 3, antialias=False, memory_budget_mb=1,
+                        tracer=TracerOptions(min_tile_pixels=1, bytes_per_path=2**20 // 100))  # 100-path tiles
         torch.testing.assert_close(tiled.color, whole.color, atol=1e-5, rtol=1e-5)
 
 
@@ -138,7 +138,7 @@ def test_triton_kernels_compile_once_whatever_the_ray_counts():
 
     scene = torchpt.load_scene("cornell")  # 72 triangles and a sphere: the Triton BVH on CUDA
     scene.camera.width, scene.camera.height = 64, 48
-    kernels = (bvh_triton._bvh_kernel, bvh_triton._shadow_kernel)  # closest hits; shadow rays
+    kernels = (bvh_triton.bvh_kernel, bvh_triton.shadow_kernel)  # closest hits; shadow rays
     before = [_compiled_variants(k) for k in kernels]  # (other tests' scenes have other tree depths)
     for spp in (1, 3, 7):
         torchpt.render(scene, spp=spp, seed=spp, device="cuda", settings=RenderSettings(accel="triton"))

@@ -6,13 +6,13 @@ import json
 import math
 
 import torchpt
-from torchpt.view.bench import _orbit, benchmark, format_table, write_json
+from torchpt.view.bench import orbit_camera, benchmark, format_table, write_json
 from torchpt.view.state import CameraPose
 
 
 def test_orbit_turns_about_the_up_axis():
     pose = CameraPose((0.0, 5.0, 10.0), (0.0, 5.0, 0.0), (0.0, 1.0, 0.0), 45.0)
-    turned = _orbit(pose, 90.0)
+    turned = orbit_camera(pose, 90.0)
     assert math.dist(turned.eye, (10.0, 5.0, 0.0)) < 1e-9 or math.dist(turned.eye, (-10.0, 5.0, 0.0)) < 1e-9
     assert turned.lookat == pose.lookat
 

@@ -48,7 +48,7 @@ def test_accumulation_is_torchpt_render():
 
 @pytest.mark.slow  # 16k-pixel batches: seconds on a CPU
 def test_tiled_pass_when_one_sample_is_over_the_budget():
-    settings = RenderSettings(memory_budget_mb=1)  # 1024 paths: tiles of MIN_TILE_PIXELS
+    settings = RenderSettings(memory_budget_mb=1)  # 1024 paths: tiles of tracer.min_tile_pixels
     acc = Accumulator(scene(130, 128), settings, device="cpu")
     acc.step()
     assert acc.spp == 0  # one tile done, not the whole pass

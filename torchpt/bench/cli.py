@@ -42,7 +42,7 @@ def _resolution(text: str) -> tuple[int, int]:
     return (vals[0], vals[0]) if len(vals) == 1 else (vals[0], vals[1])
 
 
-def _fill_bench(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+def fill_bench_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--config", help="a configs/bench/*.yaml file (the ladder; required without a subcommand)")
     p.add_argument("--out", help="output folder (default: the config's out, or bench_out/<name>)")
     p.add_argument("--device", help="override the config's device (cpu, cuda, auto)")
@@ -64,7 +64,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     returns its parser."""
     p = subparsers.add_parser("bench", help="benchmarks: time against error (a config), render, trace, stress, mitsuba",
                               description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
-    _fill_bench(p)
+    fill_bench_parser(p)
     p.set_defaults(func=run, bench_command=None)
     sub = p.add_subparsers(dest="bench_command", metavar="SUBCOMMAND")
     _add_render(sub)

@@ -36,8 +36,7 @@ import numpy as np
 
 from torchpt.errors import SceneError
 from torchpt.input_guard import guarded, keyword, line_of, short
-from torchpt.io.imported import ImportedMaterial, TextureRef, clamp_unit
-from torchpt.io.mesh import Part
+from torchpt.io.imported import ImportedMaterial, Part, TextureRef, clamp_unit
 from torchpt.limits import DEFAULT_LIMITS, Limits, over_limit
 
 _JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942

@@ -26,7 +26,7 @@ __all__ = ["benchmark", "format_table"]
 WARMUP_FRAMES = 5  # the first batches compile kernels and size the batches
 
 
-def _orbit(pose: CameraPose, degrees: float) -> CameraPose:
+def orbit_camera(pose: CameraPose, degrees: float) -> CameraPose:
     """``pose`` turned about the up axis through its lookat point."""
     a = math.radians(degrees)
     e = [x - c for x, c in zip(pose.eye, pose.lookat)]
@@ -60,7 +60,7 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
             times.append(time.perf_counter())
             spp_at.append(stats["spp"])
             if case == "orbit":
-                loop.set_camera(_orbit(start_pose, len(times)))
+                loop.set_camera(orbit_camera(start_pose, len(times)))
 
         view = "denoised" if case == "denoised" else "beauty"
         loop = ViewerLoop(acc, sink, display=DisplaySettings(view=view), max_fps=max_fps)

@@ -15,8 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchpt.api import (BYTES_PER_PATH, MIN_TILE_PIXELS, RenderResult, check_film_fits, memory_budget_mb,
-                         resolve_device)
+from torchpt.api import RenderResult, check_film_fits, memory_budget_mb, resolve_device
 from torchpt.config import RenderSettings
 from torchpt.errors import ConfigError
 from torchpt.film import Film
@@ -208,10 +207,10 @@ class Accumulator:
         returns its wall time in seconds (the device is synchronised, so the time is
         the batch's own)."""
         hw = self.width * self.height
-        paths = memory_budget_mb(self.settings, self.device) * 2**20 // BYTES_PER_PATH
+        paths = memory_budget_mb(self.settings, self.device) * 2**20 // self.settings.tracer.bytes_per_path
         if paths < hw:  # a tile of one sample: the pixels from _next_pixel on
             n, p0 = 1, self._next_pixel
-            p1 = min(hw, p0 + max(MIN_TILE_PIXELS, int(paths)))
+            p1 = min(hw, p0 + max(self.settings.tracer.min_tile_pixels, int(paths)))
         else:
             n, p0, p1 = max(1, min(self.batch_spp, int(paths // hw), max_spp or self.batch_spp)), 0, hw
         s0, dev = self._next_sample, self.device
