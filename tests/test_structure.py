@@ -219,8 +219,7 @@ def _violations(rule, area: str) -> list[str]:
     return out
 
 
-AREAS = ["tracer", pytest.param("denoise", marks=pytest.mark.xfail(
-    strict=False, reason="the denoiser's options and internals move behind DenoiseSettings"))]
+AREAS = ["tracer", "denoise"]
 
 
 @pytest.mark.parametrize("area", AREAS)

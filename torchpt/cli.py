@@ -198,7 +198,7 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
         if first_batch[0] and done > 0 and not quiet:
             # The first batch gives the rate; a long render is said so once, and goes on.
             first_batch[0] = False
-            line = _long_render_line(seconds * total / done, spp, W, H, device, argv)
+            line = long_render_line(seconds * total / done, spp, W, H, device, argv)
             if line:
                 (bar.write if bar is not None else print)(line, file=sys.stderr)
 
@@ -267,7 +267,7 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def _long_render_line(estimate_s: float, spp: int, width: int, height: int, device, argv: list[str]) -> str | None:
+def long_render_line(estimate_s: float, spp: int, width: int, height: int, device, argv: list[str]) -> str | None:
     """One line for a render whose first batch says it will take over
     :data:`LONG_RENDER_S`: how long, and a command that takes about a minute."""
     if estimate_s <= LONG_RENDER_S:

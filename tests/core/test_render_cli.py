@@ -162,18 +162,17 @@ def test_a_failed_render_leaves_no_output_folder(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["cornell.exr", "cornell.png"]
 
 
-def test_a_long_render_is_announced_once_and_goes_on(tmp_path, capsys, monkeypatch):
+def test_a_long_render_is_announced_and_the_hint_gives_its_cost(tmp_path, capsys):
     from torchpt import cli
 
-    line = cli._long_render_line(1200.0, 5000, 800, 800, "cpu", ["render", "s.txt"])
+    line = cli.long_render_line(1200.0, 5000, 800, 800, "cpu", ["render", "s.txt"])
     assert line.startswith("torchpt: this render will take about 20 min (5000 spp at 800x800 on cpu)")
     assert "`torchpt render s.txt --spp 250` (about 60 s)" in line
-    assert cli._long_render_line(599.0, 5000, 800, 800, "cpu", ["render"]) is None
-    monkeypatch.setattr(cli, "LONG_RENDER_S", 0.0)
+    assert cli.long_render_line(599.0, 5000, 800, 800, "cpu", ["render"]) is None
     assert main(["render", "cornell", "--spp", "4", "--resolution", "8x8", "--set", "render.batch_spp=1",
                  "--no-aovs", "--out", str(tmp_path)]) == 0
     captured = capsys.readouterr()
-    assert captured.err.count("this render will take about") == 1 and "--spp " in captured.err
+    assert "this render will take about" not in captured.err  # a short render is not announced
     hint = [x for x in captured.out.splitlines() if "for a cleaner image" in x]
     assert len(hint) == 1 and "32x the samples: about" in hint[0]
 

@@ -154,11 +154,11 @@ def test_coefficients_finite_for_extreme_phis(pc, decay):
     torch.testing.assert_close(host.table, dev.table)
 
 def test_auto_backend_stays_torch_on_cpu():
-    from torchpt.denoise.functional import _triton_wanted
+    from torchpt.denoise.functional import triton_wanted
 
     t = torch.zeros(1, 3, 4, 4)
-    assert not _triton_wanted("auto", [t])
-    assert not _triton_wanted("torch", [t])
+    assert not triton_wanted("auto", [t])
+    assert not triton_wanted("torch", [t])
 
 
 def test_triton_not_chosen_when_phis_need_grad(monkeypatch):
@@ -168,11 +168,11 @@ def test_triton_not_chosen_when_phis_need_grad(monkeypatch):
     phi = torch.ones(1, requires_grad=True)
     monkeypatch.setattr(torch.Tensor, "is_cuda", property(lambda self: True))
     monkeypatch.setattr("torchpt.denoise.triton_atrous.available", lambda: True)
-    assert Fn._triton_wanted("auto", [t])
-    assert not Fn._triton_wanted("auto", [t, phi])
-    assert not Fn._triton_wanted("auto", [t], [0.5, phi])
+    assert Fn.triton_wanted("auto", [t])
+    assert not Fn.triton_wanted("auto", [t, phi])
+    assert not Fn.triton_wanted("auto", [t], [0.5, phi])
     with torch.no_grad():
-        assert Fn._triton_wanted("auto", [t, phi])
+        assert Fn.triton_wanted("auto", [t, phi])
 
 
 @pytest.mark.cuda

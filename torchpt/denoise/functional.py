@@ -313,7 +313,7 @@ def _normalised_variance(vnum: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------------------------
 
 
-def _triton_wanted(
+def triton_wanted(
     backend: str, tensors: Sequence[torch.Tensor | None], params: Sequence[object] = ()
 ) -> bool:
     """Whether the fused path runs: images ``tensors`` on CUDA, nothing (φ ``params``
@@ -527,7 +527,7 @@ def _filter(color, normal, position, albedo, variance, *, levels: int, phi_color
         raise ConfigError("backend='triton' covers 3-channel colour/normal/position without variance; use 'auto' or 'torch'")
     phis = (phi_color, phi_normal, phi_position)
     # The φ's count for the gradient check: a learnable ATrous must not silently lose them.
-    if levels > 0 and variance is None and three and _triton_wanted(backend, (color, normal, position, albedo), phis):
+    if levels > 0 and variance is None and three and triton_wanted(backend, (color, normal, position, albedo), phis):
         from torchpt.denoise import triton_atrous
 
         coef = triton_atrous.coefficients(*phis, color_decay, levels, color.device)
