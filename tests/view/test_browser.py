@@ -13,6 +13,7 @@ a larger image for longer and also writes ``docs/images/viewer.png`` (the README
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -24,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from torchpt.denoise import DenoiseSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = Path("/usr/bin/chromium")
@@ -163,7 +166,8 @@ def test_page_renders_denoises_and_shows_the_normal_view(viewer, tmp_path):
             # The colour weight φ_c to its low end (log10 φ_c = -5): every colour difference stops
             # the filter, so the denoised image turns as noisy as the input.
             slider = page.locator("[role=slider]").nth(2)
-            assert slider.get_attribute("aria-valuenow") == "0.6"  # φ_c = 4, the default
+            default = DenoiseSettings().phi("phi_color")  # the slider starts at the default φ_c
+            assert slider.get_attribute("aria-valuenow") == f"{round(math.log10(default), 2):g}"
             slider.focus()
             slider.press("Home")
             page.wait_for_function(

@@ -20,6 +20,7 @@ import numpy as np
 
 from torchpt.config import INTEGRATORS, RenderSettings
 from torchpt.denoise import DenoiseSettings
+from torchpt.denoise.params import FEATURES
 from torchpt.errors import TorchptError
 from torchpt.tonemap import TONEMAP_MODES, linear_to_srgb, srgb_to_linear
 from torchpt.view.display import VIEWS, DisplaySettings, Frame
@@ -66,7 +67,7 @@ class ViewerPage:
         self.settings = settings or RenderSettings()
         self.height = height
         self.max_fps = max_fps
-        self.ds = denoise or DenoiseSettings()
+        self.ds = (denoise or DenoiseSettings()).resolved()
         self.loop: ViewerLoop | None = None
         self.acc: Accumulator | None = None
         self.aspect: float | None = None
@@ -99,6 +100,8 @@ class ViewerPage:
             self.view = gui.add_dropdown("view", VIEWS, initial_value="beauty")
         with gui.add_folder("Denoiser"):
             self.denoise_on = gui.add_checkbox("denoiser on", initial_value=True)
+            self.features = gui.add_dropdown("features", FEATURES, initial_value=self.ds.features,
+                                             hint="normalized: scale-free distances; raw: the original formula")
             self.levels = gui.add_slider("levels", min=0, max=MAX_LEVELS_SLIDER, step=1,
                                          initial_value=min(self.ds.levels, MAX_LEVELS_SLIDER))
             self.phi_sliders = {name: gui.add_slider(f"{label} (log10)", min=-5.0, max=5.0, step=0.01,
@@ -134,6 +137,7 @@ class ViewerPage:
                             (self.denoise_on, "denoise")):
             handle.on_update(lambda _, h=handle, k=key: self.loop and self._display(**{k: h.value}))
         self.levels.on_update(lambda _: self._denoise_changed("levels"))
+        self.features.on_update(lambda _: self._denoise_changed("features"))
         for name, handle in self.phi_sliders.items():
             handle.on_update(lambda _, n=name: self._denoise_changed(n))
         for name, handle in (("color_decay", self.decay), ("demodulate_albedo", self.demodulate),
@@ -309,6 +313,10 @@ class ViewerPage:
                 # Per-level lists of another length cannot follow: each becomes its mean.
                 per_level = {k: _one_phi(getattr(ds, k)) for k, _ in PHIS if isinstance(getattr(ds, k), tuple)}
                 ds = dataclasses.replace(ds, levels=L, filter_size=None, **per_level)
+            elif name == "features":
+                # Each form has its own φ scale: switching takes that form's defaults.
+                ds = dataclasses.replace(ds, features=str(self.features.value),
+                                         **{k: None for k, _ in PHIS}).resolved()
             elif name in self.phi_sliders:
                 ds = dataclasses.replace(ds, **{name: float(10.0 ** self.phi_sliders[name].value)})
             elif name == "color_decay":
@@ -322,6 +330,7 @@ class ViewerPage:
         self._use_denoise(ds)
 
     def _use_denoise(self, ds: DenoiseSettings) -> None:
+        ds = ds.resolved()
         self.ds = ds
         if self.loop is not None:
             self.loop.set_denoise(ds)
@@ -342,6 +351,7 @@ class ViewerPage:
         self._syncing = True
         try:
             self.levels.value = min(ds.levels, MAX_LEVELS_SLIDER)
+            self.features.value = ds.features
             for name, handle in self.phi_sliders.items():
                 handle.value = float(np.clip(round(math.log10(_one_phi(getattr(ds, name))), 2), -5.0, 5.0))
             self.decay.value = float(np.clip(ds.color_decay, 0.05, 2.0))
