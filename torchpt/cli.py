@@ -27,7 +27,7 @@ def _resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
@@ -48,13 +48,13 @@ def add_render_parser(sub) -> None:
     p.add_argument("scene", nargs="?", default=None,
                    help="built-in scene name (cornell, cornell-spheres) or a .txt/.yaml scene file "
                         "(default: cornell, or the config's scene)")
-    p.add_argument("--spp", type=_positive_int, help="samples per pixel (default: the scene's ITERATIONS / render.spp)")
+    p.add_argument("--spp", type=positive_int, help="samples per pixel (default: the scene's ITERATIONS / render.spp)")
     p.add_argument("--out", help="output folder (default: ./out)")
     p.add_argument("--name", help="output base name (default: the scene's FILE or name)")
     p.add_argument("--device", help="cpu, cuda, cuda:N or auto (default: auto = cuda if available)")
     p.add_argument("--seed", type=int, help="random seed; the same seed gives the same image on the same device")
     p.add_argument("--resolution", type=_resolution, metavar="WxH", help="override the scene's resolution")
-    p.add_argument("--depth", type=_positive_int, help="maximum ray segments per path (default: the scene's DEPTH)")
+    p.add_argument("--depth", type=positive_int, help="maximum ray segments per path (default: the scene's DEPTH)")
     p.add_argument("--integrator", choices=list(INTEGRATORS),
                    help="nee: light sampling with MIS (default); naive: light only when a path hits it")
     p.add_argument("--sampler", choices=list(SAMPLERS),

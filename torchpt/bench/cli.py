@@ -243,36 +243,30 @@ def run(args: argparse.Namespace) -> int:
         st.setdefault("device", cfg.device)
         res = run_stress(out_dir=out / "stress", log=log, **st)
         log(res["markdown"])
-    if cfg.mitsuba and not args.skip_mitsuba:
+    for section in ("mitsuba", "versus"):
+        mapping = getattr(cfg, section)
+        if not mapping or args.skip_mitsuba:
+            continue
         try:
             import mitsuba  # noqa: F401
         except ImportError:
-            log("mitsuba section skipped: `pip install torchpt[compare]` (mitsuba) is not installed")
-        else:
-            from torchpt.bench.compare import run_compare
+            log(f"{section} section skipped: `pip install torchpt[compare]` (mitsuba) is not installed")
+            continue
+        mc = dict(mapping)
+        mc.setdefault("device", cfg.device if cfg.device != "auto" else _auto())
+        mc.setdefault("scenes", cfg.scenes)
+        if section == "mitsuba":
+            from torchpt.bench.compare import run_compare as run_section
 
-            mc = dict(cfg.mitsuba)
-            mc.setdefault("device", cfg.device if cfg.device != "auto" else _auto())
-            mc.setdefault("scenes", cfg.scenes)
             mc["resolution"] = _resolution(str(mc.get("resolution", 64))) if not isinstance(
                 mc.get("resolution"), (list, tuple)) else tuple(mc["resolution"])
-            res = run_compare(out_dir=out / "mitsuba", log=log, **mc)
-            log(res["markdown"])
-    if cfg.versus and not args.skip_mitsuba:
-        try:
-            import mitsuba  # noqa: F401
-        except ImportError:
-            log("versus section skipped: `pip install torchpt[compare]` (mitsuba) is not installed")
         else:
-            from torchpt.bench.versus import run_versus
+            from torchpt.bench.versus import run_versus as run_section
 
-            vc = dict(cfg.versus)
-            vc.setdefault("device", cfg.device if cfg.device != "auto" else _auto())
-            vc.setdefault("scenes", cfg.scenes)
             if getattr(args, "scene_dir", None):
-                vc["scene_dir"] = args.scene_dir
-            res = run_versus(out_dir=out / "versus", log=log, **vc)
-            log(res["markdown"])
+                mc["scene_dir"] = args.scene_dir
+        res = run_section(out_dir=out / section, log=log, **mc)
+        log(res["markdown"])
     return 0
 
 

@@ -15,19 +15,10 @@ import socket
 import sys
 import time
 
+from torchpt.cli import positive_int
 from torchpt.errors import TorchptError
 
 __all__ = ["add_parser", "run", "check_port"]
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _port(text: str) -> int:
@@ -62,15 +53,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--port", type=_port, default=8080, help="port of the page (default 8080)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1: this machine only; reach it over ssh -L)")
-    p.add_argument("--height", type=_positive_int,
+    p.add_argument("--height", type=positive_int,
                    help="render height in pixels (default: the scene's); the width follows the window")
-    p.add_argument("--spp", type=_positive_int, help="stop adding samples at this spp (default: never)")
+    p.add_argument("--spp", type=positive_int, help="stop adding samples at this spp (default: never)")
     p.add_argument("--integrator", choices=("nee", "naive"), help="nee (default) or naive")
     p.add_argument("--denoise-settings", metavar="FILE",
                    help="start from the denoiser settings of a denoise.yaml (torchpt train-denoiser's)")
     p.add_argument("--out", default="out", help="folder the Save buttons write to (default: ./out)")
     p.add_argument("--max-fps", type=float, default=30.0, help="frames sent per second, at most (default 30)")
-    p.add_argument("--benchmark-frames", type=_positive_int, metavar="N",
+    p.add_argument("--benchmark-frames", type=positive_int, metavar="N",
                    help="no page: measure the frames per second of N frames per case (beauty, denoised, "
                         "orbit) headless, print a table and exit")
     p.add_argument("--resolution", type=_resolution, default=(512, 512), metavar="WxH",
