@@ -48,11 +48,11 @@ def resolve_accel(accel: str, num_triangles: int, device: torch.device | str,
         raise ConfigError(f"accel {accel!r} traces in float32; use accel 'torch' or 'brute' for {dtype}")
     dev = torch.device(device)
     if accel == "triton":
-        if not bvh_triton.available():
-            raise ConfigError("accel 'triton' needs the triton package, which does not import here")
         if dev.type != "cuda" and not bvh_triton.interpreted():
             raise ConfigError(f"accel 'triton' runs on CUDA only, and this render is on {dev.type}; "
                               "use accel 'auto', 'torch' or 'embree' there")
+        if not bvh_triton.available():
+            raise ConfigError("accel 'triton' needs the triton package, which does not import here")
     if accel == "embree" and not embree.available():
         raise ConfigError("accel 'embree' needs the embreex package (pip install embreex), "
                           "which does not import here")
