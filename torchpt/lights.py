@@ -139,7 +139,7 @@ def _closed_convex_planes(v: torch.Tensor, tol: float = 1e-6):
     """
     pts = v.reshape(-1, 3).double()
     lo, hi = pts.amin(0), pts.amax(0)
-    diag = float((hi - lo).norm())
+    diag = float((hi - lo).detach().norm())
     if not diag > 0:
         return None
     q = torch.round((pts - lo) / (diag * tol)).long()

@@ -107,8 +107,11 @@ def test_a_million_element_list_is_refused_quickly_and_small(tmp_path):
     assert "more than 100000 values" in str(e) and e.line == 18
     assert grown_mib < 300  # the old reader took 1 GB
     # The bound is a limit like the others: raised, the file reads (and fails later, on its meaning).
+    p = scene_with(tmp_path, "color: [0.5, 0.5, 0.5]", "color: [" + ", ".join(["1"] * 150_000) + "]")
+    with pytest.raises(SceneError, match="more than 100000 values"):
+        load_scene(p)
     with pytest.raises(SceneError, match="expected 3 values"):
-        load_scene(p, limits=Limits(max_yaml_nodes=2_000_000))
+        load_scene(p, limits=Limits(max_yaml_nodes=200_000))
 
 
 def test_config_files_and_overrides_take_the_same_bounds(tmp_path):
