@@ -1,5 +1,5 @@
 # Learn the A-Trous denoiser's phi's from torchpt's own renders, at a size for a CPU
-# (about a minute on an idle 2-core machine, references included; denoiser-gpu.yaml
+# (85 s on an idle 2-core machine from a cold cache, references included; denoiser-gpu.yaml
 # is the same job at 128x128):
 #   torchpt train-denoiser --config configs/train/denoiser.yaml
 # Every key maps onto torchpt.training.denoiser.TrainDenoiserConfig; unknown keys are

@@ -1,5 +1,5 @@
 # Recover material parameters from an image by gradient descent through the tracer, at
-# a size for a CPU (well under a minute on an idle 2-core machine, target included;
+# a size for a CPU (42 s on an idle 2-core machine from a cold cache, target included;
 # materials-gpu.yaml is the same job at 128x128 against a 1024-spp target):
 #   torchpt fit-materials --config configs/train/materials.yaml
 # Every key maps onto torchpt.training.materials.FitMaterialsConfig; unknown keys are
