@@ -271,7 +271,7 @@ class LightSampler:
                 lo, hi = _scene_bounds(scene)
                 radius = 0.5 * float((hi - lo).detach().norm()) if lo is not None else 1.0
                 env_power = self.env.mean_luminance() * 4 * math.pi * math.pi * radius * radius
-                area_power = math.pi * float(total)
+                area_power = math.pi * float(total.detach())
                 self.p_env = min(0.9, max(0.1, env_power / max(env_power + area_power, 1e-30)))
         self.num_lights = self.num_area_lights + (1 if self.env is not None else 0)
         pmf = power / total if self.num_area_lights else power
