@@ -18,6 +18,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from torchpt.io.atomic import write_text_atomic
+
 BUSY = "while True: pass"
 _SECONDS = re.compile(r"spp in ([0-9.]+) s render")
 
@@ -75,7 +77,7 @@ def run(spp: int = 16, resolution: int = 64, repeats: int = 2, policies=(None, "
     result = {"cores": available_cores(), "spp": spp, "resolution": resolution, "rows": rows,
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     Path(out).mkdir(parents=True, exist_ok=True)
-    (Path(out) / "shared_cpu.json").write_text(json.dumps(result, indent=2))
+    write_text_atomic(Path(out) / "shared_cpu.json", json.dumps(result, indent=2))
     return result
 
 
