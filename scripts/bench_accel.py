@@ -160,7 +160,7 @@ def main(argv=None):
         for backend in backends:
             build_s = 0.0
             if backend == "brute":
-                acc = BruteForce(sc)
+                acc = BruteForce.from_scene(sc)
                 query = acc.closest_hit
             elif backend in ("torch", "torch_compile", "triton"):
                 sync(dev)

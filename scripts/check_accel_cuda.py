@@ -85,7 +85,7 @@ def check_mesh(path: Path, dev: torch.device, args, sync) -> None:
     if dev.type == "cuda":
         auto = make_intersector(sc, "auto")
         report(f"{mesh} auto picks triton", isinstance(auto, TritonBVHIntersector), type(auto).__name__)
-    brute = BruteForce(sc)
+    brute = BruteForce.from_scene(sc)
     for kind, (o, d) in {"random": random_rays(lo, hi, args.rays, seed=1),
                          "camera": camera_rays(lo, hi, args.res)}.items():
         n = o.shape[0]

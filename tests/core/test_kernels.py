@@ -120,7 +120,7 @@ class TestBruteForce:
         g = torch.Generator().manual_seed(1)
         o = torch.randn(3000, 3, generator=g) * 3
         d = torch.nn.functional.normalize(torch.randn(3000, 3, generator=g), dim=-1)
-        hit = BruteForce(scene, pair_budget=5000).closest_hit(o, d)
+        hit = BruteForce.from_scene(scene, pair_budget=5000).closest_hit(o, d)
         # Dense reference: every ray against every triangle and sphere.
         v = scene.triangles.vertices
         t_tri, _, _ = kernels.ray_triangle(o[:, None], d[:, None], v[None, :, 0], v[None, :, 1] - v[None, :, 0],
@@ -144,5 +144,5 @@ class TestBruteForce:
         s = b.build()
         o = torch.tensor([[0.0, 10.0, 0.0], [5.0, 0.0, 0.0]])
         d = torch.tensor([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0]])
-        hit = BruteForce(s).closest_hit(o, d)
+        hit = BruteForce.from_scene(s).closest_hit(o, d)
         assert torch.allclose(hit.t, torch.tensor([8.0, 4.0]), atol=1e-5)

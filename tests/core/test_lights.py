@@ -36,7 +36,7 @@ def _light_scene(kind, scale=(2, 2, 2), at=(0, 0, 5), radiance=3.0):
 def test_pdf_integrates_to_one_over_directions(kind, scale):
     """For lights whose every sampled point is visible (a cap; a quad) the pdf integrates to 1."""
     scene = _light_scene(kind, scale)
-    lights, acc, surf = LightSampler(scene), BruteForce(scene), SurfaceEvaluator(scene)
+    lights, acc, surf = LightSampler(scene), BruteForce.from_scene(scene), SurfaceEvaluator(scene)
     g = torch.Generator().manual_seed(0)
     n = 400_000
     d = uniform_sphere(torch.rand(n, 2, generator=g))
@@ -53,7 +53,7 @@ def test_pdf_integrates_to_one_over_directions(kind, scale):
 @pytest.mark.parametrize("kind,scale", [("sphere", (2, 2, 2)), ("sphere", (1, 3, 2)), ("cube", (2, 1, 3))])
 def test_sample_pdf_matches_evaluated_pdf(kind, scale):
     scene = _light_scene(kind, scale)
-    lights, acc, surf = LightSampler(scene), BruteForce(scene), SurfaceEvaluator(scene)
+    lights, acc, surf = LightSampler(scene), BruteForce.from_scene(scene), SurfaceEvaluator(scene)
     g = torch.Generator().manual_seed(1)
     n = 2000
     o = torch.randn(n, 3, generator=g) * 0.3
@@ -77,7 +77,7 @@ def test_light_sampling_irradiance_matches_bsdf_sampling(kind, scale):
     from torchpt.sampling import cosine_hemisphere
 
     scene = _light_scene(kind, scale, at=(0.3, -0.2, 4))
-    lights, acc = LightSampler(scene), BruteForce(scene)
+    lights, acc = LightSampler(scene), BruteForce.from_scene(scene)
     g = torch.Generator().manual_seed(5)
     n = 400_000
     o = torch.zeros(n, 3)
@@ -170,7 +170,7 @@ def test_cube_light_is_one_culled_group_with_six_planes():
 
 def test_culled_faces_face_the_point_and_sampling_stays_unbiased():
     scene, lights = _cube_light_sampler()
-    acc = BruteForce(scene)
+    acc = BruteForce.from_scene(scene)
     g = torch.Generator().manual_seed(3)
     n = 200_000
     o = torch.zeros(n, 3)

@@ -26,7 +26,7 @@ def test_spawned_rays_never_self_intersect(scale, shift):
     b.add_cube(trs((shift, shift, shift), (10, 20, 30), (scale, scale, scale)), m)
     b.add_sphere(trs((shift + 2 * scale, shift, shift), (0, 0, 0), (scale, 2 * scale, scale)), m)
     scene = b.build()
-    acc, surf_eval = BruteForce(scene), SurfaceEvaluator(scene)
+    acc, surf_eval = BruteForce.from_scene(scene), SurfaceEvaluator(scene)
     g = torch.Generator().manual_seed(0)
     n = 4000
     target = torch.tensor([shift, shift, shift]) + torch.tensor([1.0, 0, 0]) * scale * torch.randint(0, 2, (n, 1),

@@ -24,7 +24,7 @@ def hits(bunny):
     o, d = random_rays(lo, hi, 3000, seed=1)
     o2, d2 = camera_rays(lo, hi, 40)
     o, d = torch.cat([o, o2]), torch.cat([d, d2])
-    return o, d, BruteForce(bunny).closest_hit(o, d), BVHIntersector.from_scene(bunny).closest_hit(o, d)
+    return o, d, BruteForce.from_scene(bunny).closest_hit(o, d), BVHIntersector.from_scene(bunny).closest_hit(o, d)
 
 
 def test_the_bound_holds_against_float64(hits, bunny):

@@ -55,7 +55,7 @@ class TestBuild:
 
 
 def _check(scene, o, d, watertight=False):
-    ref = BruteForce(scene, watertight=watertight).closest_hit(o, d)
+    ref = BruteForce.from_scene(scene, watertight=watertight).closest_hit(o, d)
     got = BVHIntersector.from_scene(scene, watertight=watertight).closest_hit(o, d)
     r = compare_hits(ref, got)
     assert r["ok"], r
@@ -125,7 +125,7 @@ class TestTraversal:
         lo, hi = scene_bounds(bunny)
         o, d = random_rays(lo, hi, 800, seed=6)
         tm = torch.rand(800, generator=torch.Generator().manual_seed(7)) * float((hi - lo).norm())
-        check_any_hit(BVHIntersector.from_scene(bunny), BruteForce(bunny), o, d, tm)
+        check_any_hit(BVHIntersector.from_scene(bunny), BruteForce.from_scene(bunny), o, d, tm)
 
     def test_spheres_and_triangles(self):
         b = SceneBuilder()
@@ -140,7 +140,7 @@ class TestTraversal:
         ref, got = _check(sc, o, d)
         assert bool((got.prim >= sc.triangles.vertices.shape[0]).any())  # some sphere hits
         tm = torch.rand(1500, generator=torch.Generator().manual_seed(9)) * 2
-        assert torch.equal(BVHIntersector.from_scene(sc).any_hit(o, d, tm), BruteForce(sc).any_hit(o, d, tm))
+        assert torch.equal(BVHIntersector.from_scene(sc).any_hit(o, d, tm), BruteForce.from_scene(sc).any_hit(o, d, tm))
 
     def test_empty_batch(self, soup_scene):
         acc = BVHIntersector.from_scene(soup_scene)
@@ -208,8 +208,8 @@ def test_compiled_dense_brute_force_equals_the_culled_one(watertight):
     b.add_sphere(trs((0.2, 0.1, 0.3), (0, 0, 0), (0.3, 0.3, 0.3)), m)
     scene = b.build()
     assert len(scene.triangles) <= DENSE_MAX_TRIANGLES
-    ref = BruteForce(scene, watertight=watertight)
-    dense = BruteForce(scene, watertight=watertight, compiled=True)
+    ref = BruteForce.from_scene(scene, watertight=watertight)
+    dense = BruteForce.from_scene(scene, watertight=watertight, compiled=True)
     assert dense.dense and not ref.dense
     lo, hi = scene_bounds(scene)
     o, d = random_rays(lo, hi, 4096, seed=5)

@@ -30,7 +30,7 @@ def intersector(scene, traversal, watertight=False):
 
 
 def check(scene, o, d, traversal, watertight=False):
-    ref = BruteForce(scene, watertight=watertight).closest_hit(o, d)
+    ref = BruteForce.from_scene(scene, watertight=watertight).closest_hit(o, d)
     got = intersector(scene, traversal, watertight).closest_hit(o, d)
     r = compare_hits(ref, got)
     assert r["ok"], r
@@ -124,7 +124,7 @@ class TestWavefrontTraversal:
         o, d = random_rays(lo, hi, 1000, seed=6)
         acc = intersector(bunny, traversal)
         tm = torch.rand(1000, generator=torch.Generator().manual_seed(7)) * float((hi - lo).norm())
-        check_any_hit(acc, BruteForce(bunny), o, d, tm)
+        check_any_hit(acc, BruteForce.from_scene(bunny), o, d, tm)
         # Any-hit returns *a* hit inside (0, t_max), no nearer than the closest one.
         t, j, _ = acc.tris.query(o, d, tm, any_hit=True)
         hit = j >= 0
@@ -198,4 +198,4 @@ def test_cuda_matches_brute(bunny, traversal):
     for o, d in (random_rays(lo, hi, 20000, seed=19), camera_rays(lo, hi, 128)):
         check(sc, o, d, traversal)
         tm = torch.rand(o.shape[0], device="cuda", generator=torch.Generator("cuda").manual_seed(20)) * 0.3
-        check_any_hit(intersector(sc, traversal), BruteForce(sc), o, d, tm)
+        check_any_hit(intersector(sc, traversal), BruteForce.from_scene(sc), o, d, tm)

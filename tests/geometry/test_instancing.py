@@ -73,7 +73,7 @@ def test_two_meshes_in_ray_chunks():
     inst, flat = scenes
     assert inst.instances.num_meshes == 2 and inst.instances.mesh.tolist() == [0, 1, 0, 1, 0, 1]
     o, d = rays(flat, 3000)
-    ref = BruteForce(flat).closest_hit(o, d)
+    ref = BruteForce.from_scene(flat).closest_hit(o, d)
     for accel in ("brute", "torch"):
         ix = make_intersector(inst, accel)
         ix.pair_budget = 1000  # many ray chunks
@@ -83,7 +83,7 @@ def test_two_meshes_in_ray_chunks():
         r = compare_hits(ref, HitBatch(t=got.t, prim=flat_ids(inst, flat, got.prim), bary=got.bary), rtol=1e-4)
         assert r["ok"] and r["hits"] > 500, (accel, str(r))
         t_max = torch.where(ref.hit, ref.t * 0.5, 3.0)
-        assert torch.equal(ix.any_hit(o, d, t_max), BruteForce(flat).any_hit(o, d, t_max))
+        assert torch.equal(ix.any_hit(o, d, t_max), BruteForce.from_scene(flat).any_hit(o, d, t_max))
         assert torch.equal(ix.any_hit(o, d, torch.where(ref.hit, ref.t * 1.01, 3.0)), ref.hit)
 
 
@@ -146,7 +146,7 @@ class TestInstances:
     def test_closest_and_any_hit_match_flattened(self, scenes, accel):
         inst, flat = scenes
         o, d = rays(flat)
-        ref = BruteForce(flat).closest_hit(o, d)
+        ref = BruteForce.from_scene(flat).closest_hit(o, d)
         got = make_intersector(inst, accel).closest_hit(o, d)
         mapped = HitBatch(t=got.t, prim=flat_ids(inst, flat, got.prim), bary=got.bary)
         r = compare_hits(ref, mapped)
@@ -155,7 +155,7 @@ class TestInstances:
         t_max = torch.where(torch.isfinite(ref.t), ref.t * torch.rand(len(ref.t), generator=torch.Generator().manual_seed(1)) * 2,
                             torch.full_like(ref.t, 5.0))
         near = ((t_max - ref.t).abs() <= 1e-4 * ref.t.abs())
-        any_ref = BruteForce(flat).any_hit(o, d, t_max)
+        any_ref = BruteForce.from_scene(flat).any_hit(o, d, t_max)
         any_got = make_intersector(inst, accel).any_hit(o, d, t_max)
         assert bool((any_ref == any_got)[~near].all())
         assert bool(any_got[~near].any()) and not bool(any_got[~near].all())
@@ -164,7 +164,7 @@ class TestInstances:
         inst, flat = scenes
         o, d = rays(flat)
         hi = make_intersector(inst, "brute").closest_hit(o, d)
-        hf = BruteForce(flat).closest_hit(o, d)
+        hf = BruteForce.from_scene(flat).closest_hit(o, d)
         same = (flat_ids(inst, flat, hi.prim) == hf.prim) & (hf.prim >= 0)
         assert int(same.sum()) > 1000 and bool((hi.prim[same] >= inst.num_flat_prims).any())
         si = SurfaceEvaluator(inst, tangents=True)(o, d, hi).select(same)
@@ -198,7 +198,7 @@ class TestInstances:
         inst, flat = scenes
         o, d = rays(flat, 1000)
         i64, f64 = inst.to("cpu", torch.float64), flat.to("cpu", torch.float64)
-        r = compare_hits(BruteForce(f64).closest_hit(o.double(), d.double()),
+        r = compare_hits(BruteForce.from_scene(f64).closest_hit(o.double(), d.double()),
                          _mapped(inst, flat, make_intersector(i64, "torch").closest_hit(o.double(), d.double())),
                          rtol=1e-5)  # both were rounded to float32 at build, in different spaces
         assert r["ok"], r
@@ -249,7 +249,7 @@ def test_flattened_renders_as_built_flat(scenes):
     assert ex.instances is None and len(ex.triangles) == len(flat.triangles)
     assert sorted(ex.objects.names) == sorted(flat.objects.names)
     o, d = rays(flat, 2000)
-    a, b = BruteForce(ex).closest_hit(o, d), make_intersector(inst, "brute").closest_hit(o, d)
+    a, b = BruteForce.from_scene(ex).closest_hit(o, d), make_intersector(inst, "brute").closest_hit(o, d)
     assert torch.equal(a.hit, b.hit) and torch.allclose(a.t, b.t, rtol=1e-5, atol=1e-6)
     sa, sb = (SurfaceEvaluator(s, tangents=True)(o, d, h).select(a.hit) for s, h in ((ex, a), (inst, b)))
     assert torch.allclose(sa.shading_normal, sb.shading_normal, atol=1e-4)

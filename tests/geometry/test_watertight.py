@@ -73,7 +73,7 @@ def test_watertight_1e6(sphere, capsys):
 def test_brute_force_watertight_agrees(sphere):
     mesh, sc = sphere
     o, d, dist = edge_rays(mesh, 1000, seed=1)
-    a = BruteForce(sc, watertight=True).closest_hit(o, d)
+    a = BruteForce.from_scene(sc, watertight=True).closest_hit(o, d)
     b = BVHIntersector.from_scene(sc, watertight=True).closest_hit(o, d)
     assert bool(a.hit.all())
     r = compare_hits(a, b)

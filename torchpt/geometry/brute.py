@@ -43,26 +43,35 @@ class BruteForce:
     per-object culling (whose candidate lists need host syncs).
     """
 
-    def __init__(self, scene: Scene, pair_budget: int = 1 << 23, watertight: bool = False,
-                 compiled: bool = False, dynamic: bool | None = True) -> None:
+    def __init__(self, vertices: torch.Tensor | None, objects=None, spheres: SphereSet | None = None,
+                 pair_budget: int = 1 << 23, watertight: bool = False, compiled: bool = False,
+                 dynamic: bool | None = True) -> None:
+        """``vertices`` (T, 3, 3) world-space triangles (None or T = 0: none), ``objects``
+        their per-object ranges and boxes (``TriangleObjects``: ``start``, ``count``,
+        ``bbox_min``, ``bbox_max``), ``spheres`` a :class:`SphereSet` or None."""
         self.pair_budget = int(pair_budget)
-        tri = scene.triangles
-        self.num_triangles = 0 if tri is None else len(tri)
+        self.num_triangles = 0 if vertices is None else len(vertices)
         self.has_triangles = self.num_triangles > 0
         if self.has_triangles:
-            v = tri.vertices
+            v = vertices
             self.v = v
             self.degenerate = kernels.degenerate_triangles(v)
             self.v0, self.e1, self.e2 = v[:, 0], v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
-            obj = scene.objects
-            self.obj_start, self.obj_count = obj.start.to(v.device), obj.count.to(v.device)
-            self.obj_min, self.obj_max = obj.bbox_min, obj.bbox_max
-        self.spheres = SphereSet.from_scene(scene, self.pair_budget)
+            self.obj_start, self.obj_count = objects.start.to(v.device), objects.count.to(v.device)
+            self.obj_min, self.obj_max = objects.bbox_min, objects.bbox_max
+        self.spheres = spheres
         self.has_spheres = self.spheres is not None
         self.watertight = bool(watertight)
         self.dense = bool(compiled) and 0 < self.num_triangles <= DENSE_MAX_TRIANGLES
         if self.dense:
             self._dense_closest = compiled_or_eager(_dense_closest, "the dense triangle test", dynamic)
+
+    @classmethod
+    def from_scene(cls, scene: Scene, pair_budget: int = 1 << 23, **kw) -> "BruteForce":
+        """The reference over ``scene``'s world-space triangles, their objects and its spheres."""
+        tri = scene.triangles
+        return cls(None if tri is None else tri.vertices, scene.objects,
+                   SphereSet.from_scene(scene, int(pair_budget)), pair_budget, **kw)
 
     # ------------------------------------------------------------------------------------------
     def closest_hit(self, origin: torch.Tensor, direction: torch.Tensor) -> HitBatch:

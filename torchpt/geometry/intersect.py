@@ -97,7 +97,7 @@ def flat_intersector(scene: Scene, accel: str = "auto", watertight: bool = False
     kind = resolve_accel(accel, n_tri, scene.device, scene.materials.base_color.dtype)
     dev, dynamic = scene.device, options.compile_dynamic
     if kind == "brute" or n_tri == 0:
-        acc = BruteForce(scene, watertight=watertight, compiled=compiled and compiles_ray_query("dense", dev),
+        acc = BruteForce.from_scene(scene, watertight=watertight, compiled=compiled and compiles_ray_query("dense", dev),
                          dynamic=dynamic)
     elif kind == "torch":
         acc = BVHIntersector.from_scene(scene, watertight, options, compiled and compiles_ray_query("slab", dev))
