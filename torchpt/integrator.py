@@ -351,7 +351,9 @@ class PathTracer:
         p0 ... p1 - 1: traced once for the whole range, then gathered per sample."""
         cam = self.scene.camera
         # The camera's values too: a camera edited in place must not see the old hits.
-        key = (p0, p1, cam.eye, cam.lookat, cam.up, cam.fov_y, cam.width, cam.height)
+        # A pose tensor is keyed by its storage and version counter, so an in-place edit is seen.
+        pose = None if cam.pose is None else (cam.pose.data_ptr(), cam.pose._version)
+        key = (p0, p1, cam.eye, cam.lookat, cam.up, cam.fov_y, cam.width, cam.height, pose)
         if self._first_hits is None or self._first_hits[0] != key:
             self._first_hits = None  # the previous range's tensors go before the new ones come
             pix = torch.arange(p0, p1, device=pixel.device)

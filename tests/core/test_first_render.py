@@ -98,6 +98,13 @@ class TestFirstHitCache:
                 tracer.scene.camera.eye = (0.0, 5.0, 9.0)
                 tracer.trace(pixel, torch.arange(3).repeat_interleave(256))
                 assert acc.rays == 2 * first_rays
+                tracer.scene.camera.pose = torch.eye(3, 4)  # a pose set, then edited in place
+                tracer.trace(pixel, torch.arange(3).repeat_interleave(256))
+                assert acc.rays == 3 * first_rays
+                with torch.no_grad():
+                    tracer.scene.camera.pose[0, 3] += 0.1
+                tracer.trace(pixel, torch.arange(3).repeat_interleave(256))
+                assert acc.rays == 4 * first_rays
 
     @pytest.mark.parametrize("what", ["antialias", "lens", "grad"])
     def test_not_used_where_first_rays_differ(self, what):
