@@ -18,6 +18,7 @@ from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.gradients import GRAPH_BYTES_PER_PATH, RenderJob, batch_rays, differentiable_tensors, replayed_color
 from torchpt.integrator import PathTracer
+from torchpt.limits import host_memory_available, over_limit
 from torchpt.scene import Scene
 from torchpt.scene_values import check_scene_extent, check_scene_values
 
@@ -186,16 +187,12 @@ def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.
 def _free_memory(device: torch.device) -> int | None:
     if device.type == "cuda":
         return torch.cuda.mem_get_info(device)[0]
-    from torchpt.limits import host_memory_available
-
     return host_memory_available()  # free RAM, RLIMIT_AS and the cgroup's memory.max
 
 
 def _check_limits(scene: Scene, settings: RenderSettings) -> None:
     """ConfigError when the render asks past ``settings.limits`` (a scene built in code
     is checked here; scene files are checked as they are read)."""
-    from torchpt.limits import over_limit
-
     lim, where = settings.limits, f" ({scene.source})" if scene.source else ""
     depth = int(settings.max_depth or scene.max_depth)
     if depth > lim.max_depth:
