@@ -318,22 +318,21 @@ class BoundedSafeLoader(_loader_base()):  # type: ignore[misc]
         return BoundedComposer(self, self.limits).document()
 
 
-def compose_yaml(text: str, limits: Limits | None = None, loader: type = BoundedSafeLoader) -> Node | None:
-    """The root node of the YAML document ``text`` (None when it holds none), composed
-    within ``limits``. Raises yaml.YAMLError subclasses carrying the line."""
+def _with_loader(text: str, limits: Limits | None, loader: type, read: str) -> Any:
     lo = loader(text)
     lo.limits = limits or DEFAULT_LIMITS
     try:
-        return lo.get_single_node()
+        return getattr(lo, read)()
     finally:
         lo.dispose()
+
+
+def compose_yaml(text: str, limits: Limits | None = None, loader: type = BoundedSafeLoader) -> Node | None:
+    """The root node of the YAML document ``text`` (None when it holds none), composed
+    within ``limits``. Raises yaml.YAMLError subclasses carrying the line."""
+    return _with_loader(text, limits, loader, "get_single_node")
 
 
 def load_yaml(text: str, limits: Limits | None = None, loader: type = BoundedSafeLoader) -> Any:
     """``yaml.load(text)`` with ``loader`` (a :class:`BoundedSafeLoader` subclass), within ``limits``."""
-    lo = loader(text)
-    lo.limits = limits or DEFAULT_LIMITS
-    try:
-        return lo.get_single_data()
-    finally:
-        lo.dispose()
+    return _with_loader(text, limits, loader, "get_single_data")
