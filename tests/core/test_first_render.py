@@ -130,6 +130,68 @@ class TestFirstHitCache:
         torch.testing.assert_close(tiled.color, whole.color, atol=1e-5, rtol=1e-5)
 
 
+class RecordingKernel:
+    """Stands in for ``bvh_triton.trace_kernel``: records each launch's arguments as the
+    compile sees them (dtypes of tensors, ints, constexprs and options)."""
+
+    def __init__(self):
+        self.launches, self.modes = [], []
+
+    def __getitem__(self, grid):
+        def launch(*args, **kwargs):
+            self.launches.append((tuple(a.dtype if isinstance(a, torch.Tensor) else type(a) for a in args), kwargs))
+            self.modes.append(args[-1])
+            args[11].fill_(-1)  # out_j: no hits
+        return launch
+
+
+def test_every_query_launches_the_kernel_the_background_compile_builds(monkeypatch):
+    # One compiled kernel serves closest hits, any hits and shadow rays, and the
+    # arguments the tracer's construction compiles it with (trace_kernel_arguments) are
+    # the launches' own: were a pointer's dtype or a constexpr to differ, a render
+    # would compile a second kernel.
+    pytest.importorskip("triton")
+    from torchpt.geometry import bvh_triton
+    from torchpt.geometry.bvh_build import build_bvh
+
+    if not bvh_triton.available():
+        pytest.skip("triton does not import")
+    rec = RecordingKernel()
+    monkeypatch.setattr(bvh_triton, "trace_kernel", rec)
+    scene = cornell(4, 4)
+    v = scene.triangles.vertices
+    k = bvh_triton.TritonTriangles(v, build_bvh(v, max_leaf=bvh_triton.LEAF_SIZE), block=32, warps=1)
+    o, d = torch.zeros(5, 3, dtype=torch.float64), torch.nn.functional.normalize(torch.ones(5, 3), dim=1)
+    k.query(o.float(), d)
+    k.query(o.float(), d, torch.ones(5), any_hit=True)
+    k.occluded(o.float(), d, torch.ones(5))
+    path = torch.arange(5, dtype=torch.int32)  # (cast to the int64 the compile assumes)
+    k.add_unoccluded(o.float(), d, torch.ones(5), path, torch.ones(5, 3), torch.zeros(5, 3), torch.zeros(2, 12))
+    args, kwargs = bvh_triton.trace_kernel_arguments(bvh_triton.LEAF_SIZE, 32, 1)
+    want = tuple(type(a) if isinstance(a, int) else a for a in args)
+    assert len(rec.launches) == 4
+    for got, got_kw in rec.launches:
+        assert got == want and got_kw == kwargs
+    assert rec.modes == [bvh_triton.CLOSEST, bvh_triton.ANY, bvh_triton.ANY, bvh_triton.SHADOW]
+
+
+@pytest.mark.slow
+def test_trace_kernel_compiles_for_sm90_on_the_cpu():
+    # Triton compiles for a CUDA target without a GPU (what `torchpt bench
+    # triton-compile` times): the kernel keeps its registers (no local-memory spills).
+    pytest.importorskip("triton")
+    from torchpt.bench.triton_compile import compile_once, render_kernels
+
+    (name, fn, args, kwargs), = render_kernels()
+    try:
+        out = compile_once(fn, args, kwargs, arch=90)
+    except Exception as e:  # e.g. a Triton without the NVIDIA backend
+        pytest.skip(f"no sm_90 compile here: {e}")
+    assert out["seconds"] > 0 and out["ttgir_s"] > 0
+    if "registers" in out:
+        assert 0 < out["registers"] <= 255 and out["local_bytes"] == 0
+
+
 def _compiled_variants(kernel) -> int:
     """Compiled specialisations of a Triton kernel in this process, on every device."""
     return sum(len(entry[0]) for entry in getattr(kernel, "device_caches", {}).values())
@@ -137,20 +199,21 @@ def _compiled_variants(kernel) -> int:
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_triton_kernels_compile_once_whatever_the_ray_counts():
+def test_triton_kernel_compiles_once_whatever_the_ray_counts_and_trees():
     # Ray counts change every bounce and batch (compaction); were they specialised on
-    # (N == 1, N % 16 == 0), a render would compile each kernel two or three times.
+    # (N == 1, N % 16 == 0), a render would compile the kernel two or three times. Closest
+    # hits and shadow rays are one kernel, the tree depth a runtime argument, and the
+    # background compile of the tracer's construction is the kernel the launches run.
     pytest.importorskip("triton")
     from torchpt.geometry import bvh_triton
 
-    scene = torchpt.load_scene("cornell")  # 72 triangles and a sphere: the Triton BVH on CUDA
-    scene.camera.width, scene.camera.height = 64, 48
-    kernels = (bvh_triton.bvh_kernel, bvh_triton.shadow_kernel)  # closest hits; shadow rays
-    before = [_compiled_variants(k) for k in kernels]  # (other tests' scenes have other tree depths)
-    for spp in (1, 3, 7):
+    before = _compiled_variants(bvh_triton.trace_kernel)  # (other tests' launch shapes may differ)
+    for name, spp in (("cornell", 1), ("cornell", 3), ("cornell-spheres", 7)):  # two tree depths
+        scene = torchpt.load_scene(name)
+        scene.camera.width, scene.camera.height = 64, 48
         torchpt.render(scene, spp=spp, seed=spp, device="cuda", settings=RenderSettings(accel="triton"))
-    after = [_compiled_variants(k) for k in kernels]
-    assert all(a >= 1 for a in after) and all(a - b <= 1 for a, b in zip(after, before)), (before, after)
+    after = _compiled_variants(bvh_triton.trace_kernel)
+    assert after >= 1 and after - before <= 1, (before, after)
 
 
 @pytest.mark.cuda

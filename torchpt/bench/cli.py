@@ -33,6 +33,7 @@ Subcommands (their options go after the subcommand's name):
     torchpt bench mitsuba --resolution 64 --spp 256                against Mitsuba 3
     torchpt bench denoise --device cuda --sizes 1920x1080          the denoiser's ms per call
     torchpt bench denoise-quality --spp 1 4 16                     its PSNR on Mitsuba renders, vs OIDN
+    torchpt bench triton-compile --arch 90                         Triton compile seconds, no GPU needed
 """
 
 
@@ -72,7 +73,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     _add_stress(sub)
     _add_mitsuba(sub)
     _add_denoise(sub)
+    _add_triton_compile(sub)
     return p
+
+
+def _add_triton_compile(sub: Any) -> None:
+    p = sub.add_parser("triton-compile", help="seconds to compile the render's Triton kernels, on the CPU",
+                       description="Compile each Triton kernel a render needs for sm_ARCH on the CPU alone "
+                                   "(no GPU: Triton's frontend, MLIR, LLVM and ptxas), into an empty cache; "
+                                   "seconds per stage, registers, SASS size. Writes OUT/triton_compile.json.")
+    p.add_argument("--arch", type=int, default=90, help="CUDA compute capability, e.g. 90 (H100, H200)")
+    p.add_argument("--repeat", type=int, default=3, help="compiles per kernel (median)")
+    p.add_argument("--out", default="bench_out/triton_compile")
 
 
 def _add_render(sub: Any) -> None:
@@ -171,6 +183,14 @@ def _add_denoise(sub: Any) -> None:
     q.add_argument("--out", default="bench_out/denoise-quality")
 
 
+def _run_triton_compile(args: argparse.Namespace) -> int:
+    from torchpt.bench.triton_compile import run_triton_compile
+
+    res = run_triton_compile(args.arch, args.repeat, Path(args.out))
+    print(res["markdown"])
+    return 0
+
+
 def _run_denoise(args: argparse.Namespace) -> int:
     from torchpt.bench.denoise_speed import run_denoise_speed
 
@@ -205,10 +225,12 @@ def run(args: argparse.Namespace) -> int:
         if args.config:
             raise ConfigError(f"bench {command}: --config belongs to the ladder, not to {command}")
         return {"render": _run_render, "trace": _run_trace, "stress": _run_stress, "mitsuba": _run_mitsuba,
-                "denoise": _run_denoise, "denoise-quality": _run_denoise_quality}[command](args)
+                "denoise": _run_denoise, "denoise-quality": _run_denoise_quality,
+                "triton-compile": _run_triton_compile}[command](args)
     if not args.config:
         raise ConfigError("bench: give --config FILE (configs/bench/*.yaml) or a subcommand "
-                          "(render, trace, stress, mitsuba, denoise, denoise-quality); see torchpt bench --help")
+                          "(render, trace, stress, mitsuba, denoise, denoise-quality, triton-compile); "
+                          "see torchpt bench --help")
     from torchpt.bench.error import load_bench_config, run_bench
 
     log = (lambda s: None) if getattr(args, "quiet", False) else (lambda s: print(s, flush=True))

@@ -1,5 +1,10 @@
 """Triton BVH traversal: one kernel, one program lane per ray, a per-ray stack.
 
+One compiled kernel (:func:`trace_kernel`) serves closest hits, any hits and the fused
+shadow rays, its mode a runtime argument, and it is compiled in a background thread as
+the tracer is built (:func:`precompile`): a compile costs seconds of CPU, which the first
+render of a process would otherwise wait for (docs/accel.md, "Compile time").
+
 The tree is the one :func:`torchpt.geometry.bvh_build.build_bvh` makes. Per lane the
 kernel tests both children of the current node, descends into the nearer one hit and
 pushes the farther one, or tests a leaf's triangles with Möller–Trumbore; then pops,
@@ -16,6 +21,8 @@ falls back to the torch traversal (see ``TritonBVHIntersector``).
 from __future__ import annotations
 
 import os
+import threading
+from concurrent.futures import Future
 
 import torch
 
@@ -32,6 +39,13 @@ try:  # Triton is optional: CUDA fast path, or the CPU interpreter under TRITON_
 except Exception:  # pragma: no cover - absence is a supported configuration
     triton = None
     tl = None
+
+
+# What :func:`trace_kernel` does with its rays (its runtime ``mode``).
+CLOSEST, ANY, SHADOW = 0, 1, 2
+# Triangles per leaf of the trees built here (build_bvh's default): the kernel's one
+# compile-time constant besides the block shape.
+LEAF_SIZE = 4
 
 
 def available() -> bool:
@@ -73,10 +87,11 @@ if triton is not None:
 
     @triton.jit
     def _traverse(ox, oy, oz, dx, dy, dz, best_t, live, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
-                  stk_ptr, stkt_ptr, row, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
+                  stk_ptr, stkt_ptr, row, any_hit, MAX_LEAF: tl.constexpr, BLOCK: tl.constexpr):
         """The lanes' rays through the tree from the root: (best_t, triangle j (leaf order,
-        -1: none), b1, b2) of the nearest hit before ``best_t``, or with ``ANY_HIT`` of the
-        first one found. ``row``: each lane's offset into the stack buffers."""
+        -1: none), b1, b2) of the nearest hit before ``best_t``, or where ``any_hit`` (a
+        runtime int: one compiled kernel serves both) is not 0 of the first one found. ``row``:
+        each lane's offset into the stack buffers."""
         ix, iy, iz = 1.0 / dx, 1.0 / dy, 1.0 / dz
         best_j = tl.full((BLOCK,), -1, tl.int32)
         best_u = tl.zeros((BLOCK,), tl.float32)
@@ -88,6 +103,7 @@ if triton is not None:
         cur = tl.zeros((BLOCK,), tl.int32)
         alive = h
         sp = tl.zeros((BLOCK,), tl.int32)
+        first_hit = tl.full((BLOCK,), any_hit, tl.int32) != 0
         while tl.max(alive.to(tl.int32), axis=0) > 0:
             node = cur
             lft = tl.load(left_ptr + node, mask=alive, other=-1)
@@ -143,10 +159,9 @@ if triton is not None:
             tl.store(stkt_ptr + row + sp, tl.where(first == 1, t0, t1), mask=both)
             sp = sp + both.to(tl.int32)
             # -- pop after a leaf or a miss of both children, skipping pruned entries --------
-            need = leaf | (inner & ~go)
-            if ANY_HIT:
-                alive = alive & (best_j < 0)
-                need = need & alive
+            need = leaf | (inner & ~go)  # (within alive)
+            alive = alive & ~(first_hit & (best_j >= 0))
+            need = need & alive
             while tl.max(need.to(tl.int32), axis=0) > 0:
                 can = need & (sp > 0)
                 alive = alive & ~(need & (sp == 0))  # empty stack: done
@@ -167,25 +182,6 @@ if triton is not None:
         dy = tl.load(d_ptr + ray * 3 + 1, mask=live, other=1.0)
         dz = tl.load(d_ptr + ray * 3 + 2, mask=live, other=1.0)
         return ox, oy, oz, dx, dy, dz
-
-    # Counts are not specialised on: Triton would otherwise compile a kernel for each of
-    # N == 1, N % 16 == 0 and the rest, and the ray count changes every bounce, so a
-    # render's first batches compiled each kernel two or three times.
-    @triton.jit(do_not_specialize=["N"])
-    def bvh_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
-                    stk_ptr, stkt_ptr, out_t_ptr, out_j_ptr, out_b_ptr, N,
-                    D: tl.constexpr, MAX_LEAF: tl.constexpr, ANY_HIT: tl.constexpr, BLOCK: tl.constexpr):
-        ray = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
-        live = ray < N
-        ox, oy, oz, dx, dy, dz = _load_rays(o_ptr, d_ptr, ray, live)
-        best_t = tl.load(tmax_ptr + ray, mask=live, other=0.0)
-        best_t, best_j, best_u, best_v = _traverse(
-            ox, oy, oz, dx, dy, dz, best_t, live, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
-            stk_ptr, stkt_ptr, ray.to(tl.int64) * D, MAX_LEAF, ANY_HIT, BLOCK)
-        tl.store(out_t_ptr + ray, best_t, mask=live)
-        tl.store(out_j_ptr + ray, best_j, mask=live)
-        tl.store(out_b_ptr + ray * 2 + 0, best_u, mask=live)
-        tl.store(out_b_ptr + ray * 2 + 1, best_v, mask=live)
 
     @triton.jit
     def _unit_sphere_t(ox, oy, oz, dx, dy, dz, s_ptr):
@@ -218,28 +214,91 @@ if triton is not None:
         t = tl.where(lo > 0, lo, tl.where(hi > 0, hi, 3.0e38))
         return tl.where(hit, t, 3.0e38)
 
-    @triton.jit(do_not_specialize=["N", "S"])
-    def shadow_kernel(o_ptr, d_ptr, tmax_ptr, path_ptr, c_ptr, rad_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr,
-                       v_ptr, s_ptr, stk_ptr, stkt_ptr, N, S, D: tl.constexpr, MAX_LEAF: tl.constexpr,
-                       BLOCK: tl.constexpr):
-        """Shadow rays end to end: rows that no sphere (S of them) and no triangle blocks
-        within (0, t_max) add their contribution (N, 3) to radiance[path]. Rows with
-        t_max <= 0 trace nothing; zero contributions make no atomic add."""
+    # One kernel for every query, the mode a runtime argument: a render then compiles it
+    # once (each compile is seconds of CPU; the mode's branches are outside the traversal
+    # loop but for one flag in it). Counts, the stack depth and the mode are not
+    # specialised on: Triton would otherwise compile a kernel for each of N == 1,
+    # N % 16 == 0 and the rest, and the ray count changes every bounce.
+    @triton.jit(do_not_specialize=["N", "S", "D", "mode"])
+    def trace_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr, stk_ptr, stkt_ptr,
+                     out_t_ptr, out_j_ptr, out_b_ptr, path_ptr, c_ptr, rad_ptr, s_ptr, N, S, D, mode,
+                     MAX_LEAF: tl.constexpr, BLOCK: tl.constexpr):
+        """Rays (o, d (N, 3), t_max (N,)) through the tree; ``mode`` :data:`CLOSEST` (0) or
+        :data:`ANY` (1) writes (t, leaf-order triangle or -1, b1 b2) of the nearest or of a hit
+        within (0, t_max) to ``out_t``, ``out_j``, ``out_b``; :data:`SHADOW` adds the row's
+        contribution ``c`` (N, 3) to ``rad[path]`` where no sphere (S object maps of 12
+        floats at ``s``) and no triangle blocks (0, t_max). Rows with t_max <= 0 trace
+        nothing (they find no hit); zero contributions make no atomic add."""
         ray = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
         inside = ray < N
         ox, oy, oz, dx, dy, dz = _load_rays(o_ptr, d_ptr, ray, inside)
         t_max = tl.load(tmax_ptr + ray, mask=inside, other=0.0)
         live = inside & (t_max > 0)
         blocked = live & (t_max != t_max)  # all false, of the lanes' shape
-        for s in range(S):  # spheres first: a few flops each, and they spare the traversal
+        for s in range(S):  # spheres first (S = 0 but for shadows): a few flops each, and they spare the traversal
             blocked = blocked | (live & (_unit_sphere_t(ox, oy, oz, dx, dy, dz, s_ptr + s * 12) < t_max))
-        _, j, _, _ = _traverse(ox, oy, oz, dx, dy, dz, t_max, live & ~blocked, n_ptr, left_ptr, lstart_ptr,
-                               lcount_ptr, v_ptr, stk_ptr, stkt_ptr, ray.to(tl.int64) * D, MAX_LEAF, True, BLOCK)
-        lit = inside & ~blocked & (j < 0)
-        p = tl.load(path_ptr + ray, mask=lit, other=0)
-        for k in tl.static_range(3):
-            c = tl.load(c_ptr + ray * 3 + k, mask=lit, other=0.0)
-            tl.atomic_add(rad_ptr + p * 3 + k, c, mask=lit & (c != 0))
+        best_t, j, u, v = _traverse(ox, oy, oz, dx, dy, dz, t_max, live & ~blocked, n_ptr, left_ptr, lstart_ptr,
+                                    lcount_ptr, v_ptr, stk_ptr, stkt_ptr, ray.to(tl.int64) * D, mode,
+                                    MAX_LEAF, BLOCK)
+        if mode == 2:  # SHADOW
+            lit = inside & ~blocked & (j < 0)
+            p = tl.load(path_ptr + ray, mask=lit, other=0)
+            for k in tl.static_range(3):
+                c = tl.load(c_ptr + ray * 3 + k, mask=lit, other=0.0)
+                tl.atomic_add(rad_ptr + p * 3 + k, c, mask=lit & (c != 0))
+        else:
+            tl.store(out_t_ptr + ray, best_t, mask=inside)
+            tl.store(out_j_ptr + ray, j, mask=inside)
+            tl.store(out_b_ptr + ray * 2 + 0, u, mask=inside)
+            tl.store(out_b_ptr + ray * 2 + 1, v, mask=inside)
+
+
+def trace_kernel_arguments(max_leaf: int = 4, block: int = 32, warps: int = 1) -> tuple[tuple, dict]:
+    """(args, kwargs) of a :func:`trace_kernel` launch as Triton's ``warmup`` takes them
+    (a torch dtype for each tensor): every launch of a tree with leaves of at most
+    ``max_leaf`` triangles runs the kernel these compile."""
+    f, i32, i64 = torch.float32, torch.int32, torch.int64
+    args = (f, f, f, f, i32, i32, i32, f, i32, f, f, i32, f, i64, f, f, f, 1, 1, 1, CLOSEST)
+    return args, {"MAX_LEAF": int(max_leaf), "BLOCK": int(block), "num_warps": int(warps)}
+
+
+_precompiled: dict[tuple, Future] = {}
+_precompile_lock = threading.Lock()
+
+
+def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Future | None:
+    """Compile :func:`trace_kernel` for ``device`` (CUDA) in a background thread, once per
+    process and shape; the future of its completion (its result is not needed), or None
+    where nothing is compiled (the interpreter, other devices).
+
+    A compile is seconds of CPU, mostly in MLIR and LLVM, which release the GIL, so the
+    tracer's setup (BVH build, light tables) and the first batch's camera rays go on
+    meanwhile; the first launch waits for it (:meth:`TritonTriangles.wait_compiled`)
+    rather than compiling the same kernel a second time. Triton builds its CUDA helper
+    module (a C compile) on first use too, in the same thread.
+    """
+    dev = torch.device(device)
+    if triton is None or dev.type != "cuda" or interpreted():
+        return None
+    index = dev.index if dev.index is not None else torch.cuda.current_device()
+    key = (index, int(max_leaf), int(block), int(warps))
+    with _precompile_lock:
+        fut = _precompiled.get(key)
+        if fut is None:
+            fut = _precompiled[key] = Future()
+            threading.Thread(target=_compile_into, args=(fut, index, key[1:]), daemon=True,
+                             name="torchpt-triton-compile").start()
+    return fut
+
+
+def _compile_into(fut: Future, index: int, shape: tuple) -> None:
+    try:
+        with torch.cuda.device(index):
+            args, kwargs = trace_kernel_arguments(*shape)
+            trace_kernel.warmup(*args, grid=(1,), **kwargs)
+        fut.set_result(None)
+    except BaseException as e:  # the launch compiles again and raises it where it belongs
+        fut.set_exception(e)
 
 
 class TritonTriangles:
@@ -254,6 +313,7 @@ class TritonTriangles:
             raise RuntimeError("triton is not importable")
         self.bvh = bvh
         self.block, self.warps = int(block), int(warps)
+        self._compiling = precompile(vertices.device, bvh.max_leaf, self.block, self.warps)
         f32 = torch.float32
         self.nodes = torch.cat([bvh.node_min, bvh.node_max], 1).to(f32).contiguous()  # (Nn, 6)
         self.left = bvh.left.to(torch.int32).contiguous()
@@ -266,6 +326,7 @@ class TritonTriangles:
         self.v = v.to(f32).reshape(-1, 9).contiguous()  # leaf order
         self.prim_index = bvh.prim_index
         self.D = bvh.depth + 2
+        self._spare = None  # see _unused
 
     @property
     def num_triangles(self) -> int:
@@ -289,40 +350,52 @@ class TritonTriangles:
 
     def _launch(self, o, d, t_max, any_hit: bool):
         """The kernel: leaf-order (t (N,) float32, triangle (N,) int32 or -1, bary (N, 2))."""
-        block, num_warps = self.block, self.warps
         N = o.shape[0]
         dev = o.device
-        o32 = o.to(torch.float32).contiguous()
-        d32 = d.to(torch.float32).contiguous()
-        tm = (torch.full((N,), float("inf"), device=dev) if t_max is None else t_max.to(torch.float32)).contiguous()
+        tm = (torch.full((N,), float("inf"), device=dev) if t_max is None else t_max.to(torch.float32))
         out_t = torch.empty(N, device=dev, dtype=torch.float32)
         out_j = torch.empty(N, device=dev, dtype=torch.int32)
         out_b = torch.empty(N, 2, device=dev, dtype=torch.float32)
         if N:
-            stk, stkt = self._stack(N, dev)
-            grid = (triton.cdiv(N, block),)
-            bvh_kernel[grid](o32, d32, tm, self.nodes, self.left, self.lstart, self.lcount, self.v,
-                              stk, stkt, out_t, out_j, out_b, N, D=self.D, MAX_LEAF=self.bvh.max_leaf,
-                              ANY_HIT=bool(any_hit), BLOCK=block, num_warps=num_warps)
+            f, _, i64 = self._unused(dev)
+            self._run(ANY if any_hit else CLOSEST, o.to(torch.float32), d.to(torch.float32), tm, out_t, out_j, out_b,
+                      i64, f, f, f, 0)
         return out_t, out_j, out_b
 
-    def _stack(self, N: int, dev):
-        return (torch.empty(N * self.D, device=dev, dtype=torch.int32),
-                torch.empty(N * self.D, device=dev, dtype=torch.float32))
+    def _unused(self, dev) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """float32, int32 and int64 tensors for the pointers a mode does not read: of the
+        dtypes the other modes pass there, so that every mode runs the same compiled kernel."""
+        if self._spare is None or self._spare[0].device != dev:
+            self._spare = tuple(torch.zeros(1, device=dev, dtype=t) for t in (torch.float32, torch.int32, torch.int64))
+        return self._spare
+
+    def wait_compiled(self) -> None:
+        """Block until the background compile of :func:`precompile` has finished (a
+        failed one is left to the launch, which compiles again and raises)."""
+        if self._compiling is not None:
+            self._compiling.exception()
+            self._compiling = None
+
+    def _run(self, mode, o, d, t_max, out_t, out_j, out_b, path, contrib, radiance, spheres, S) -> None:
+        self.wait_compiled()
+        N = o.shape[0]
+        stk = torch.empty(N * self.D, device=o.device, dtype=torch.int32)
+        stkt = torch.empty(N * self.D, device=o.device, dtype=torch.float32)
+        trace_kernel[(triton.cdiv(N, self.block),)](
+            o.contiguous(), d.contiguous(), t_max.contiguous(), self.nodes, self.left, self.lstart, self.lcount,
+            self.v, stk, stkt, out_t, out_j, out_b, path.contiguous(), contrib.contiguous(), radiance, spheres,
+            N, S, self.D, mode, MAX_LEAF=self.bvh.max_leaf, BLOCK=self.block, num_warps=self.warps)
 
     def add_unoccluded(self, o, d, t_max, path, contrib, radiance, spheres) -> torch.Tensor:
         """Shadow rays (o, d (N, 3), t_max (N,)) in one kernel: ``radiance`` (P, 3)
         float32, with ``contrib[i]`` (N, 3) added in place at row ``path[i]`` (N,) where
         nothing (triangles, or the (S, 12) object maps ``spheres``) lies within
         (0, t_max[i]). Atomic adds: not differentiable, and the summation order varies."""
-        block, num_warps = self.block, self.warps
         N = o.shape[0]
         if N:
-            stk, stkt = self._stack(N, o.device)
-            shadow_kernel[(triton.cdiv(N, block),)](
-                o.contiguous(), d.contiguous(), t_max.contiguous(), path.contiguous(), contrib.contiguous(), radiance,
-                self.nodes, self.left, self.lstart, self.lcount, self.v, spheres, stk, stkt, N, spheres.shape[0],
-                D=self.D, MAX_LEAF=self.bvh.max_leaf, BLOCK=block, num_warps=num_warps)
+            f, i32, _ = self._unused(o.device)
+            self._run(SHADOW, o, d, t_max, f, i32, f, path.to(torch.int64), contrib, radiance, spheres,
+                      spheres.shape[0])
         return radiance
 
 
@@ -349,8 +422,11 @@ class TritonBVHIntersector(BVHIntersector):
             if watertight:
                 tris = TriangleBVH(tri.vertices, watertight=True, options=options)
             else:
-                tris = TritonTriangles(tri.vertices, build_bvh(tri.vertices), options.triton_block,
-                                       options.triton_warps)
+                # The kernel does not depend on the tree (but for its leaf size): its compile
+                # starts before the build, which it then overlaps.
+                precompile(tri.vertices.device, LEAF_SIZE, options.triton_block, options.triton_warps)
+                tris = TritonTriangles(tri.vertices, build_bvh(tri.vertices, max_leaf=LEAF_SIZE),
+                                       options.triton_block, options.triton_warps)
         return cls(tris, SphereSet.from_scene(scene), chunk)
 
     def add_unoccluded(self, origin, direction, t_max, path, contrib, radiance) -> torch.Tensor:

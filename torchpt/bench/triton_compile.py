@@ -1,0 +1,150 @@
+"""Seconds to compile torchpt's Triton kernels for a CUDA target, on the CPU alone.
+
+    torchpt bench triton-compile [--arch 90] [--repeat 3] [--out bench_out/triton_compile]
+
+``triton.compile`` runs its whole pipeline (the Python frontend, MLIR, LLVM and the
+wheel's ``ptxas``) for a ``GPUTarget`` without a GPU, so a kernel's compile time, its
+registers and its SASS size can be measured and compared on any machine. The kernels
+are compiled as a render's launches compile them (the same signature, constants,
+16-byte-aligned pointers and options, from
+:func:`~torchpt.geometry.bvh_triton.trace_kernel_arguments`), into an empty cache each
+time, with the seconds per stage from Triton's compilation listener. What a fresh
+process pays on a GPU besides: Triton's CUDA helper module (a C compile, cached with
+the kernels) and loading the binary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import resource
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+_POINTEE = {torch.float32: "fp32", torch.int32: "i32", torch.int64: "i64"}
+
+
+def render_kernels() -> list[tuple[str, object, tuple, dict]]:
+    """(name, JIT function, warmup args, warmup kwargs) of each Triton kernel a render
+    with the Triton BVH compiles (the default tracer options)."""
+    from torchpt.geometry import bvh_triton
+    from torchpt.options import TracerOptions
+
+    opt = TracerOptions()
+    args, kwargs = bvh_triton.trace_kernel_arguments(bvh_triton.LEAF_SIZE, opt.triton_block, opt.triton_warps)
+    return [("trace_kernel", bvh_triton.trace_kernel, args, kwargs)]
+
+
+def ast_source(fn, args: tuple, kwargs: dict):
+    """(``ASTSource``, options) of a launch of JIT function ``fn`` with ``args`` (torch
+    dtypes for tensors, ints) and ``kwargs`` (its constexprs and compile options), with
+    the specialisation Triton's launcher gives it: pointers 16-byte aligned, the ints
+    not specialised (all must be in ``do_not_specialize``)."""
+    from triton.compiler import ASTSource
+
+    signature, constexprs, attrs = {}, {}, {}
+    positional = iter(args)
+    for i, p in enumerate(fn.params):
+        if p.is_constexpr:
+            signature[p.name] = "constexpr"
+            constexprs[p.name] = kwargs[p.name]
+            continue
+        a = next(positional)
+        if isinstance(a, torch.dtype):
+            signature[p.name] = "*" + _POINTEE[a]
+            attrs[(i,)] = [["tt.divisibility", 16]]
+        elif isinstance(a, int) and p.do_not_specialize:
+            signature[p.name] = "i32" if -2**31 <= a < 2**31 else "i64"
+        else:
+            raise ValueError(f"{fn.__name__}: argument {p.name}={a!r} is neither a dtype nor an unspecialised int")
+    options = {k: v for k, v in kwargs.items() if k not in constexprs}
+    return ASTSource(fn, signature, constexprs, attrs), options
+
+
+def compile_once(fn, args: tuple, kwargs: dict, arch: int = 90) -> dict:
+    """Compile one launch of ``fn`` for ``sm_<arch>`` into an empty cache: total seconds,
+    seconds per stage, and from the cubin its registers, local memory and SASS lines."""
+    import triton
+    from triton import knobs
+    from triton.backends.compiler import GPUTarget
+
+    src, options = ast_source(fn, args, kwargs)
+    stages = []
+    with tempfile.TemporaryDirectory() as cache, knobs.cache.scope(), knobs.compilation.scope():
+        knobs.cache.dir = cache
+        knobs.compilation.listener = lambda **kw: stages.append(kw["times"])
+        t0, c0 = time.perf_counter(), _cpu_seconds()
+        kernel = triton.compile(src, target=GPUTarget("cuda", arch, 32), options=options)
+        seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
+    t = stages[-1]
+    out = {"seconds": seconds, "cpu_s": cpu, "frontend_s": t.ir_initialization / 1e6,
+           **{f"{name}_s": us / 1e6 for name, us in t.lowering_stages}}
+    out.update(_cubin_facts(kernel.asm["cubin"]))
+    return out
+
+
+def _cpu_seconds() -> float:
+    """CPU seconds of this process and its finished children (ptxas): on a shared
+    machine a steadier measure of a compile than its wall time."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def _cubin_facts(cubin: bytes) -> dict:
+    """Registers, local memory bytes, SASS lines and global loads of a cubin (cuobjdump
+    from the Triton wheel; empty where it is missing)."""
+    import triton
+
+    tool = Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "cuobjdump"
+    if not tool.exists():
+        return {}
+    with tempfile.NamedTemporaryFile(suffix=".cubin") as f:
+        f.write(cubin)
+        f.flush()
+        res = subprocess.run([str(tool), "-res-usage", f.name], capture_output=True, text=True).stdout
+        sass = subprocess.run([str(tool), "-sass", f.name], capture_output=True, text=True).stdout
+    m = re.search(r"REG:(\d+) STACK:(\d+) SHARED:(\d+) LOCAL:(\d+)", res)
+    facts = {"sass_lines": sass.count("\n"), "global_loads": len(re.findall(r"\bLDG\b", sass))}
+    if m:
+        facts.update(registers=int(m.group(1)), local_bytes=int(m.group(4)))
+    return facts
+
+
+def run_triton_compile(arch: int = 90, repeat: int = 3, out_dir: Path | None = None) -> dict:
+    """Each render kernel compiled ``repeat`` times (median seconds); a markdown table,
+    and ``triton_compile.json`` in ``out_dir`` if given."""
+    import platform
+
+    import triton
+
+    rows = []
+    for name, fn, args, kwargs in render_kernels():
+        runs = [compile_once(fn, args, kwargs, arch) for _ in range(repeat)]
+        row = {"kernel": name, "constexprs": {k: v for k, v in kwargs.items()}, "runs": runs,
+               "median_s": statistics.median(r["seconds"] for r in runs),
+               "median_cpu_s": statistics.median(r["cpu_s"] for r in runs)}
+        rows.append(row)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    meta = {"cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "load_1min": load,
+            "triton": triton.__version__, "arch": f"sm_{arch}", "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    lines = [f"Triton {meta['triton']} for {meta['arch']} on the CPU ({meta['cpus']} cores, load {load:.1f}); "
+             f"median of {repeat}, {meta['date']}.", "",
+             "| kernel | compile s | CPU s | frontend s | ttir | ttgir | llir | ptx | cubin | registers | SASS lines |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        best = min(r["runs"], key=lambda x: abs(x["seconds"] - r["median_s"]))
+        cells = [f"{best.get(k + '_s', 0):.2f}" for k in ("frontend", "ttir", "ttgir", "llir", "ptx", "cubin")]
+        lines.append(f"| {r['kernel']} | {r['median_s']:.2f} | {r['median_cpu_s']:.2f} | " + " | ".join(cells)
+                     + f" | {best.get('registers', '–')} | {best.get('sass_lines', '–')} |")
+    res = {"meta": meta, "kernels": rows, "markdown": "\n".join(lines)}
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "triton_compile.json").write_text(json.dumps({k: v for k, v in res.items() if k != "markdown"},
+                                                                indent=1, default=str))
+    return res
