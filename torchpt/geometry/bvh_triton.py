@@ -112,7 +112,10 @@ if triton is not None:
             # -- leaf: Möller–Trumbore against each of its triangles ---------------------------
             start = tl.load(lstart_ptr + node, mask=leaf, other=0)
             cnt = tl.load(lcount_ptr + node, mask=leaf, other=0)
-            for k in tl.static_range(MAX_LEAF):
+            # A loop, not unrolled: Triton's coalescing pass costs about (memory ops) x (ops
+            # of the kernel), so four copies of the test's nine loads made the compile
+            # ~2.3x longer (docs/accel.md, "Compile time").
+            for k in range(MAX_LEAF):
                 mk = leaf & (k < cnt)
                 j = start + k
                 vb = v_ptr + j.to(tl.int64) * 9
