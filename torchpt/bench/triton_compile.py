@@ -116,9 +116,42 @@ def _cubin_facts(cubin: bytes) -> dict:
     return facts
 
 
+def fresh_process_costs() -> dict:
+    """Seconds a fresh process pays on its first Triton launch besides the kernel's
+    compile, each measured in a subprocess: Triton's hash of its installation (keys every
+    cache lookup, warm cache or not) and the C compile of its CUDA helper module (done when
+    the cache lacks it; here without linking libcuda, which needs a GPU machine)."""
+    import sys
+    import sysconfig
+
+    import triton
+
+    code = ("import time; from triton.runtime.cache import triton_key; t = time.perf_counter(); triton_key(); "
+            "print(time.perf_counter() - t)")
+    out = {}
+    try:
+        out["installation_hash_s"] = float(subprocess.run([sys.executable, "-c", code], capture_output=True,
+                                                          text=True, check=True).stdout.split()[-1])
+    except (subprocess.CalledProcessError, ValueError, IndexError):
+        pass
+    nvidia = Path(triton.__file__).parent / "backends" / "nvidia"
+    cc = os.environ.get("CC") or "cc"
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [cc, str(nvidia / "driver.c"), "-O3", "-shared", "-fPIC", "-Wno-psabi", "-o", f"{tmp}/cuda_utils.so",
+               f"-I{nvidia / 'include'}", f"-I{sysconfig.get_paths()['include']}"]
+        t0 = time.perf_counter()
+        try:
+            subprocess.run(cmd, capture_output=True, check=True)
+            out["helper_module_c_compile_s"] = time.perf_counter() - t0
+        except (OSError, subprocess.CalledProcessError):
+            pass
+    return out
+
+
 def run_triton_compile(arch: int = 90, repeat: int = 3, out_dir: Path | None = None) -> dict:
-    """Each render kernel compiled ``repeat`` times (median seconds); a markdown table,
-    and ``triton_compile.json`` in ``out_dir`` if given."""
+    """Each render kernel compiled ``repeat`` times (median seconds), and
+    :func:`fresh_process_costs`; a markdown table, and ``triton_compile.json`` in
+    ``out_dir`` if given."""
     import platform
 
     import triton
@@ -142,7 +175,9 @@ def run_triton_compile(arch: int = 90, repeat: int = 3, out_dir: Path | None = N
         cells = [f"{best.get(k + '_s', 0):.2f}" for k in ("frontend", "ttir", "ttgir", "llir", "ptx", "cubin")]
         lines.append(f"| {r['kernel']} | {r['median_s']:.2f} | {r['median_cpu_s']:.2f} | " + " | ".join(cells)
                      + f" | {best.get('registers', '–')} | {best.get('sass_lines', '–')} |")
-    res = {"meta": meta, "kernels": rows, "markdown": "\n".join(lines)}
+    fresh = fresh_process_costs()
+    lines += ["", "Besides, once per fresh process: " + ", ".join(f"{k} {v:.2f}" for k, v in fresh.items()) + "."]
+    res = {"meta": meta, "kernels": rows, "fresh_process": fresh, "markdown": "\n".join(lines)}
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "triton_compile.json").write_text(json.dumps({k: v for k, v in res.items() if k != "markdown"},

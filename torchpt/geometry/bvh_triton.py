@@ -274,11 +274,14 @@ def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Fu
     process and shape; the future of its completion (its result is not needed), or None
     where nothing is compiled (the interpreter, other devices).
 
-    A compile is seconds of CPU, mostly in MLIR and LLVM, which release the GIL, so the
-    tracer's setup (BVH build, light tables) and the first batch's camera rays go on
-    meanwhile; the first launch waits for it (:meth:`TritonTriangles.wait_compiled`)
-    rather than compiling the same kernel a second time. Triton builds its CUDA helper
-    module (a C compile) on first use too, in the same thread.
+    What a fresh process pays before its first launch, none of which depends on the
+    tree: Triton's hash of its own installation (it keys every cache lookup: ~0.5 GB of
+    libtriton read and hashed, ~0.9 s of CPU, also with a warm cache), its CUDA helper
+    module (a C compile where the cache lacks it, in a second thread meanwhile) and the
+    compile itself (about a second of CPU, mostly MLIR and LLVM). Hashing, MLIR and LLVM
+    release the GIL, so the tracer's setup (BVH build, light tables) and the first
+    batch's camera rays go on meanwhile; the first launch waits for the compile
+    (:meth:`TritonTriangles.wait_compiled`) rather than compiling the kernel again.
     """
     dev = torch.device(device)
     if triton is None or dev.type != "cuda" or interpreted():
@@ -296,6 +299,16 @@ def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Fu
 
 def _compile_into(fut: Future, index: int, shape: tuple) -> None:
     try:
+        helper = threading.Thread(target=lambda: triton.runtime.driver.active.utils, daemon=True,
+                                  name="torchpt-triton-driver")
+        helper.start()
+        try:
+            from triton.runtime.cache import triton_key
+        except ImportError:  # another Triton: warmup hashes it itself
+            pass
+        else:
+            triton_key()  # memoised by Triton
+        helper.join()
         with torch.cuda.device(index):
             args, kwargs = trace_kernel_arguments(*shape)
             trace_kernel.warmup(*args, grid=(1,), **kwargs)
