@@ -41,6 +41,7 @@ import torch
 
 from torchpt.environment import Environment
 from torchpt.geometry.kernels import dot_spelled
+from torchpt.geometry.transforms import det3
 from torchpt.rays import rows
 
 from torchpt.materials.registry import EMITTER
@@ -224,7 +225,7 @@ class LightSampler:
             A = sph.to_world[:, :, :3]
             self.s_W, self.s_c = A, sph.to_world[:, :, 3]
             self.s_Ainv = sph.to_object[:, :, :3]
-            self.s_det = torch.linalg.det(A.double()).abs().to(dtype)
+            self.s_det = det3(A.double()).abs().to(dtype)
             # Uniform scale <=> A^T A = s^2 I: then the visible-cap sampler applies.
             ata = A.transpose(1, 2) @ A
             s2 = ata.diagonal(dim1=1, dim2=2).mean(-1)
@@ -232,7 +233,8 @@ class LightSampler:
             eye = torch.eye(3, device=device, dtype=dtype)
             self.s_uniform = ((ata - s2[:, None, None] * eye).abs().amax(dim=(1, 2)) <= 1e-5 * s2)
             # Surface area of the ellipsoid (Knud Thomsen's formula); only used for selection.
-            sv = torch.linalg.svdvals(A.double()).to(dtype) * 0.5
+            # A few 3x3 maps: on the CPU, as a GPU's SVD would load a solver library first.
+            sv = torch.linalg.svdvals(A.double().cpu()).to(device, dtype) * 0.5
             p = 1.6075
             a, b, c = sv[:, 0] ** p, sv[:, 1] ** p, sv[:, 2] ** p
             s_area = 4 * math.pi * ((a * b + a * c + b * c) / 3) ** (1 / p)

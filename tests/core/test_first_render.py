@@ -130,6 +130,39 @@ class TestFirstHitCache:
         torch.testing.assert_close(tiled.color, whole.color, atol=1e-5, rtol=1e-5)
 
 
+class TestSetup:
+    def test_det3_is_the_determinant(self):
+        from torchpt.geometry.transforms import det3
+
+        g = torch.Generator().manual_seed(0)
+        m = torch.randn(200, 3, 3, generator=g, dtype=torch.float64)
+        m[0] = torch.tensor([[1.0, 2, 3], [2, 4, 6], [0, 1, 5]])  # singular
+        m[1] = torch.diag(torch.tensor([2.0, -3.0, 0.5]))  # a mirror: negative
+        want = torch.linalg.det(m)
+        torch.testing.assert_close(det3(m), want, rtol=1e-12, atol=1e-12)
+        assert det3(m[0]).abs() < 1e-12 and det3(m[1]) == -3.0
+
+    def test_tracer_setup_runs_no_lu_determinant(self):
+        # On CUDA an LU-based det (or the SVD) loads a solver library on first use: tenths
+        # of a second of the first render for a sphere's 3x3 map. The setup takes the
+        # determinants in closed form, and the sphere's singular values on the CPU.
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        class Ops(TorchDispatchMode):
+            seen = set()
+
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                self.seen.add(str(func).split(".")[1])
+                return func(*args, **(kwargs or {}))
+
+        scene = torchpt.load_scene("cornell")  # has a sphere
+        assert scene.spheres is not None and len(scene.spheres) > 0
+        with Ops() as ops:
+            PathTracer(scene, RenderSettings(accel="torch"))
+        assert "linalg_cross" in ops.seen  # (the mode sees the setup's ops)
+        assert not {"_linalg_det", "linalg_lu_factor_ex", "linalg_inv_ex"} & ops.seen, ops.seen
+
+
 class RecordingKernel:
     """Stands in for ``bvh_triton.trace_kernel``: records each launch's arguments as the
     compile sees them (dtypes of tensors, ints, constexprs and options)."""

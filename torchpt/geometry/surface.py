@@ -13,7 +13,7 @@ import math
 import torch
 
 from torchpt.compiling import compiled_or_eager
-from torchpt.geometry.transforms import face_normals, matvec_spelled
+from torchpt.geometry.transforms import det3, face_normals, matvec_spelled
 from torchpt.rays import rows, HitBatch, SurfaceBatch
 from torchpt.scene import Scene
 
@@ -69,7 +69,7 @@ class SurfaceEvaluator:
             self.s_A, self.s_b = sph.to_object[:, :, :3], sph.to_object[:, :, 3]
             self.s_W, self.s_c = sph.to_world[:, :, :3], sph.to_world[:, :, 3]
             self.s_mat = sph.material
-            self.s_sign = torch.where(torch.linalg.det(self.s_W) < 0, -1.0, 1.0).to(self.s_W.dtype)
+            self.s_sign = torch.where(det3(self.s_W) < 0, -1.0, 1.0).to(self.s_W.dtype)
         # Vertices that require grad (or rays that do, from a camera pose): the hit's
         # barycentrics get the derivative of the ray-triangle intersection, so the hit
         # point moves as the intersection of the same ray with the moved triangle does.
@@ -88,7 +88,7 @@ class SurfaceEvaluator:
             self.i_A = inst.to_object[:, :, :3]
             # A mirroring map turns the edges' winding: the world geometric normal is the
             # cross product of the world edges, as for flattened triangles.
-            self.i_sign = torch.where(torch.linalg.det(self.i_W) < 0, -1.0, 1.0).to(self.i_W.dtype)
+            self.i_sign = torch.where(det3(self.i_W) < 0, -1.0, 1.0).to(self.i_W.dtype)
 
     def __call__(self, origin: torch.Tensor, direction: torch.Tensor, hit: HitBatch) -> SurfaceBatch:
         """Surfaces of rays that hit (every ``hit.prim`` must be >= 0). Shapes (N, ...)."""

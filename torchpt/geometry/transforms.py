@@ -75,6 +75,18 @@ def matvec_spelled(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
 
 
+def det3(m: torch.Tensor) -> torch.Tensor:
+    """Determinants (...) of 3x3 matrices (..., 3, 3), expanded along the first row:
+    elementwise, differentiable, on any device. ``torch.linalg.det`` on CUDA goes through
+    an LU factorisation in a solver library, whose first use in a process costs a
+    library load and handle set-up (tenths of a second, more from a cold disk) for a
+    few 3x3 maps in the tracer's setup."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
 def face_normals(corners: torch.Tensor) -> torch.Tensor:
     """Unit normals (T, 3) of triangles with corners (T, 3, 3), in their dtype. The edges and
     their cross product are taken in float64: in float32 a triangle 2e19 wide squares past
