@@ -40,6 +40,9 @@ for r in rows:
           f"{r['penalty_s']:.2f} | {r['first_stages'].get('warmup', 0):.2f} | {r['second_msamples_per_s']:.1f} | "
           f"{r['load_s']:.1f} |")
 for r in rows:
+    if r.get("triton_precompile"):
+        print(r["label"], r["scene"], "triton precompile s", r["triton_precompile"])
+for r in rows:
     if "first_stages" in r and "intersect" in r["first_stages"]:
         print(r["label"], r["scene"], "first", r["first_stages"], "second", r["second_stages"])
 PY

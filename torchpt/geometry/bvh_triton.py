@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from concurrent.futures import Future
 
 import torch
@@ -259,10 +260,11 @@ if triton is not None:
 def trace_kernel_arguments(max_leaf: int = 4, block: int = 32, warps: int = 1) -> tuple[tuple, dict]:
     """(args, kwargs) of a :func:`trace_kernel` launch as Triton's ``warmup`` takes them
     (a torch dtype for each tensor): every launch of a tree with leaves of at most
-    ``max_leaf`` triangles runs the kernel these compile."""
+    ``max_leaf`` triangles runs the kernel these compile. FMA contraction is asked for
+    explicitly: the rounding docs/accel.md describes, whatever Triton's default."""
     f, i32, i64 = torch.float32, torch.int32, torch.int64
     args = (f, f, f, f, i32, i32, i32, f, i32, f, f, i32, f, i64, f, f, f, 1, 1, 1, CLOSEST)
-    return args, {"MAX_LEAF": int(max_leaf), "BLOCK": int(block), "num_warps": int(warps)}
+    return args, {"MAX_LEAF": int(max_leaf), "BLOCK": int(block), "num_warps": int(warps), "enable_fp_fusion": True}
 
 
 _precompiled: dict[tuple, Future] = {}
@@ -271,8 +273,9 @@ _precompile_lock = threading.Lock()
 
 def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Future | None:
     """Compile :func:`trace_kernel` for ``device`` (CUDA) in a background thread, once per
-    process and shape; the future of its completion (its result is not needed), or None
-    where nothing is compiled (the interpreter, other devices).
+    process and shape; the future of its completion (its result: the seconds of its
+    steps, see :func:`precompile_times`), or None where nothing is compiled (the
+    interpreter, other devices).
 
     What a fresh process pays before its first launch, none of which depends on the
     tree: Triton's hash of its own installation (it keys every cache lookup: ~0.5 GB of
@@ -297,10 +300,26 @@ def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Fu
     return fut
 
 
+def precompile_times() -> list[dict]:
+    """For each finished :func:`precompile` of this process: seconds from its start to
+    Triton's installation hash (``hash_s``) and to its CUDA helper module (``helper_s``,
+    in parallel), of the compile after both (``compile_s``), and how long launches then
+    waited for it (``waited_s``; 0 where the tracer's setup covered it all)."""
+    with _precompile_lock:
+        futs = list(_precompiled.values())
+    return [f.result() for f in futs if f.done() and f.exception() is None]
+
+
 def _compile_into(fut: Future, index: int, shape: tuple) -> None:
     try:
-        helper = threading.Thread(target=lambda: triton.runtime.driver.active.utils, daemon=True,
-                                  name="torchpt-triton-driver")
+        t0 = time.perf_counter()
+        times = {}
+
+        def helper_module():
+            triton.runtime.driver.active.utils
+            times["helper_s"] = time.perf_counter() - t0
+
+        helper = threading.Thread(target=helper_module, daemon=True, name="torchpt-triton-driver")
         helper.start()
         try:
             from triton.runtime.cache import triton_key
@@ -308,11 +327,15 @@ def _compile_into(fut: Future, index: int, shape: tuple) -> None:
             pass
         else:
             triton_key()  # memoised by Triton
+        times["hash_s"] = time.perf_counter() - t0
         helper.join()
+        t1 = time.perf_counter()
         with torch.cuda.device(index):
             args, kwargs = trace_kernel_arguments(*shape)
             trace_kernel.warmup(*args, grid=(1,), **kwargs)
-        fut.set_result(None)
+        times["compile_s"] = time.perf_counter() - t1
+        times["waited_s"] = 0.0
+        fut.set_result(times)
     except BaseException as e:  # the launch compiles again and raises it where it belongs
         fut.set_exception(e)
 
@@ -330,6 +353,7 @@ class TritonTriangles:
         self.bvh = bvh
         self.block, self.warps = int(block), int(warps)
         self._compiling = precompile(vertices.device, bvh.max_leaf, self.block, self.warps)
+        self._options = trace_kernel_arguments(bvh.max_leaf, self.block, self.warps)[1]
         f32 = torch.float32
         self.nodes = torch.cat([bvh.node_min, bvh.node_max], 1).to(f32).contiguous()  # (Nn, 6)
         self.left = bvh.left.to(torch.int32).contiguous()
@@ -389,7 +413,9 @@ class TritonTriangles:
         """Block until the background compile of :func:`precompile` has finished (a
         failed one is left to the launch, which compiles again and raises)."""
         if self._compiling is not None:
-            self._compiling.exception()
+            t0 = time.perf_counter()
+            if self._compiling.exception() is None:
+                self._compiling.result()["waited_s"] += time.perf_counter() - t0
             self._compiling = None
 
     def _run(self, mode, o, d, t_max, out_t, out_j, out_b, path, contrib, radiance, spheres, S) -> None:
@@ -400,7 +426,7 @@ class TritonTriangles:
         trace_kernel[(triton.cdiv(N, self.block),)](
             o.contiguous(), d.contiguous(), t_max.contiguous(), self.nodes, self.left, self.lstart, self.lcount,
             self.v, stk, stkt, out_t, out_j, out_b, path.contiguous(), contrib.contiguous(), radiance, spheres,
-            N, S, self.D, mode, MAX_LEAF=self.bvh.max_leaf, BLOCK=self.block, num_warps=self.warps)
+            N, S, self.D, mode, **self._options)
 
     def add_unoccluded(self, o, d, t_max, path, contrib, radiance, spheres) -> torch.Tensor:
         """Shadow rays (o, d (N, 3), t_max (N,)) in one kernel: ``radiance`` (P, 3)
