@@ -284,7 +284,9 @@ def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Fu
     compile itself (about a second of CPU, mostly MLIR and LLVM). Hashing, MLIR and LLVM
     release the GIL, so the tracer's setup (BVH build, light tables) and the first
     batch's camera rays go on meanwhile; the first launch waits for the compile
-    (:meth:`TritonTriangles.wait_compiled`) rather than compiling the kernel again.
+    (:meth:`TritonTriangles.wait_compiled`) rather than compiling the kernel again. The
+    threads are not daemons: a process that ends meanwhile waits for the compile rather
+    than tearing the compiler's libraries down under it.
     """
     dev = torch.device(device)
     if triton is None or dev.type != "cuda" or interpreted():
@@ -295,7 +297,7 @@ def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Fu
         fut = _precompiled.get(key)
         if fut is None:
             fut = _precompiled[key] = Future()
-            threading.Thread(target=_compile_into, args=(fut, index, key[1:]), daemon=True,
+            threading.Thread(target=_compile_into, args=(fut, index, key[1:]),
                              name="torchpt-triton-compile").start()
     return fut
 
@@ -319,7 +321,7 @@ def _compile_into(fut: Future, index: int, shape: tuple) -> None:
             triton.runtime.driver.active.utils
             times["helper_s"] = time.perf_counter() - t0
 
-        helper = threading.Thread(target=helper_module, daemon=True, name="torchpt-triton-driver")
+        helper = threading.Thread(target=helper_module, name="torchpt-triton-driver")
         helper.start()
         try:
             from triton.runtime.cache import triton_key
