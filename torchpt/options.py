@@ -31,7 +31,7 @@ class TracerOptions:
         (widths 3 to 6 within 6 %, 8 about 10 % slower), 8 elsewhere (the shallowest
         tree: the fewest steps, so the fewest launches).
     triton_block / triton_warps: rays per program and warps of the Triton traversal
-        kernels (closest hit, any hit, shadow rays). A program loops until its last ray
+        kernel (closest hits, any hits, shadow rays). A program loops until its last ray
         is done, so a small one idles fewer finished lanes: one warp of 32 rays was the
         fastest shape on an H100 (docs/accel.md).
     bytes_per_path: working set of one path in flight (rays, surfaces, BSDF temporaries,
