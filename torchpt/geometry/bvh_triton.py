@@ -318,7 +318,10 @@ def _compile_into(fut: Future, index: int, shape: tuple) -> None:
         times = {}
 
         def helper_module():
-            triton.runtime.driver.active.utils
+            try:
+                triton.runtime.driver.active.utils
+            except Exception:  # (no C compiler, say): the warmup below meets it again and reports it
+                return
             times["helper_s"] = time.perf_counter() - t0
 
         helper = threading.Thread(target=helper_module, name="torchpt-triton-driver")
