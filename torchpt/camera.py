@@ -120,16 +120,26 @@ def camera_frame(cam: Camera, device, dtype=torch.float32) -> tuple[torch.Tensor
     return tuple(v.to(device=device, dtype=dtype) for v in (view, right, up))
 
 
+def camera_constants(cam: Camera, device, dtype=torch.float32) -> tuple[torch.Tensor, ...]:
+    """(view, right, up, eye), each (3,) on ``device``: what :func:`generate_rays` reads of
+    the camera's placement. Made once and handed back to it, a batch copies nothing from
+    the host (which a CUDA graph could not replay)."""
+    view, right, up = camera_frame(cam, device, dtype)
+    return view, right, up, torch.tensor(cam.eye, device=device, dtype=dtype)
+
+
 def generate_rays(cam: Camera, pixel: torch.Tensor, rng: SampleStream, *, antialias: bool = True,
-                  dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+                  dtype: torch.dtype = torch.float32, constants: tuple[torch.Tensor, ...] | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Primary rays for flat pixel indices ``pixel`` (N,).
 
     Returns origin (N, 3) and unit direction (N, 3). Uses random dimensions 0-1
     (pixel jitter) and 2-3 (lens) of bounce 0. The thin lens focuses on the plane at
-    ``cam.focus`` along the view direction.
+    ``cam.focus`` along the view direction. ``constants``: :func:`camera_constants` of
+    ``cam`` (made here when None).
     """
     device = pixel.device
-    view, right, up = camera_frame(cam, device, dtype)
+    view, right, up, eye = constants if constants is not None else camera_constants(cam, device, dtype)
     W, H = cam.width, cam.height
     row = torch.div(pixel, W, rounding_mode="floor").to(dtype)
     col = (pixel % W).to(dtype)
@@ -144,7 +154,7 @@ def generate_rays(cam: Camera, pixel: torch.Tensor, rng: SampleStream, *, antial
     sx = (2.0 * x / W - 1.0) * tan_x
     sy = (1.0 - 2.0 * y / H) * tan_y
     d = view + sx[:, None] * right + sy[:, None] * up
-    eye = torch.tensor(cam.eye, device=device, dtype=dtype).expand_as(d)
+    eye = eye.expand_as(d)
     if not use_lens:
         origin = eye.contiguous()
     else:

@@ -26,20 +26,18 @@ no sort with one material type, no lens sampling for a pinhole camera.
 from __future__ import annotations
 
 import dataclasses
-import time
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch.profiler import record_function
 
-from torchpt.camera import camera_frame, generate_rays
+from torchpt.camera import camera_constants, generate_rays
 from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.config import RenderSettings
 from torchpt.geometry.intersect import make_intersector
 from torchpt.geometry.queries import Intersector, add_unoccluded
 from torchpt.geometry.surface import SurfaceEvaluator
-from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
+from torchpt.materials import BSDFS, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
 from torchpt.sampling import EAGER, SampleFunctions, SampleStream, orthonormal_frame
@@ -47,133 +45,11 @@ from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.materials.registry import COLUMNS
 from torchpt.textures import apply_normal_map
+from torchpt.trace_plan import (ScenePlan, ShadingView, StageTimer, eager_below_two_rows,  # noqa: F401 (re-exported)
+                                geometry_requires_grad, plan_scene)
 
 STRATIFIED_BOUNCES = 2  # the camera and the first vertex: deeper ones measured no better
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
-
-
-class StageTimer:
-    """Wall time per stage; synchronises the device around each stage only when enabled."""
-
-    def __init__(self, enabled: bool, device: torch.device) -> None:
-        self.enabled = enabled
-        self.device = device
-        self.seconds: dict[str, float] = {}
-
-    def _sync(self) -> None:
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-
-    @contextmanager
-    def __call__(self, name: str):
-        with record_function(name):
-            if not self.enabled:
-                yield
-                return
-            self._sync()
-            t0 = time.perf_counter()
-            yield
-            self._sync()
-            key = name.split(":")[0]
-            self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
-
-
-@dataclass
-class ScenePlan:
-    """What the scene needs, decided once before any batch."""
-
-    bsdf_kinds: list[int]      # scattering material kinds present, ascending
-    has_emitters: bool
-    has_background: bool
-    route_terminate: int       # route code of paths that end (after every kind)
-    use_sort: bool
-    kind_of: torch.Tensor      # (M,) material id -> route code (emitters -> terminate)
-    albedo: torch.Tensor       # (M, 3) G-buffer albedo per material
-    view: torch.Tensor         # (3,) camera view direction, for z-depth
-    has_emission: bool = False  # emitters, emissive pbr materials or emission textures
-    has_textures: bool = False
-    has_normal_maps: bool = False
-    has_emission_textures: bool = False
-    has_color_textures: bool = False       # some material has a base-colour texture
-    has_rm_textures: bool = False          # some material has a roughness/metallic texture
-    emissive: torch.Tensor | None = None   # (M,) bool: hits on this material can gather emission
-    info: dict = field(default_factory=dict)
-
-
-def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
-    mat = scene.materials
-    kinds = mat.kinds_present()
-    bsdf_kinds = [k for k in kinds if k != EMITTER_KIND]
-    terminate = max(KIND_NAMES) + 1
-    kind_of = torch.where(mat.kind == EMITTER_KIND, torch.full_like(mat.kind, terminate), mat.kind)
-    with torch.no_grad():
-        mid = torch.arange(len(mat), device=mat.kind.device)
-        albedo = torch.zeros(len(mat), 3, device=mat.kind.device, dtype=mat.base_color.dtype)
-        for k in kinds:
-            sel = mat.kind == k
-            a = mat.emission.clamp(0, 1) if k == EMITTER_KIND else BSDFS[k].albedo(mat, mid)
-            albedo = torch.where(sel[:, None], a, albedo)
-    view, _, _ = camera_frame(scene.camera, mat.kind.device, mat.base_color.dtype)
-    feats = scene.features()
-    has_tex = feats["textures"] and scene.textures is not None
-    em_tex = has_tex and bool((mat.tex_emission >= 0).any())
-    has_emission = (EMITTER_KIND in kinds) or bool((mat.emission.detach() > 0).any()) or em_tex
-    # A differentiable emission keeps every material's rows, so zero emission still gets a gradient.
-    emissive = ((mat.kind == EMITTER_KIND) | (mat.emission.detach() > 0).any(-1)
-                | torch.full_like(mat.kind, bool(mat.emission.requires_grad), dtype=torch.bool))
-    if mat.tex_emission is not None:
-        emissive = emissive | (mat.tex_emission >= 0)
-    return ScenePlan(bsdf_kinds=bsdf_kinds, has_emitters=EMITTER_KIND in kinds,
-                     has_background=scene.background is not None, route_terminate=terminate,
-                     use_sort=settings.sort_materials and len(bsdf_kinds) > 1, kind_of=kind_of,
-                     albedo=albedo, view=view, has_emission=has_emission, has_textures=has_tex,
-                     has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex,
-                     has_color_textures=has_tex and bool((mat.tex_base_color >= 0).any()),
-                     has_rm_textures=has_tex and bool((mat.tex_roughness_metallic >= 0).any()),
-                     emissive=emissive)
-
-
-def eager_below_two_rows(compiled, eager, rows: int):
-    """``compiled``, but ``eager`` for calls whose positional argument ``rows`` (a tensor)
-    has fewer than 2 rows. Dynamic shapes assume a length of at least 2, so one row (the
-    last emitter hit of a batch, the one ray of a material type at a deep bounce) would
-    compile the function again, seconds in the middle of a render."""
-
-    def call(*args):
-        return (eager if args[rows].shape[0] < 2 else compiled)(*args)
-
-    return call
-
-
-def _geometry_requires_grad(scene: Scene) -> bool:
-    """Whether a tensor the first hits depend on (corners, normals, uvs, sphere and
-    instance transforms) wants a gradient."""
-    if not torch.is_grad_enabled():
-        return False
-    parts = (scene.triangles, scene.spheres, scene.instances)
-    pose = scene.camera.pose  # moves the primary rays, whose hits the cache holds
-    return (pose is not None and pose.requires_grad) or any(
-        isinstance(v, torch.Tensor) and v.requires_grad
-        for part in parts if part is not None for v in vars(part).values())
-
-
-@dataclass
-class ShadingView:
-    """Per-ray material parameters (n, ...) with textures applied; index it with arange(n).
-
-    Has the columns of :class:`~torchpt.materials.table.MaterialTable` that BSDFs read.
-    """
-
-    kind: torch.Tensor
-    base_color: torch.Tensor
-    specular_color: torch.Tensor
-    emission: torch.Tensor
-    ior: torch.Tensor
-    p_reflect: torch.Tensor
-    p_refract: torch.Tensor
-    schlick: torch.Tensor
-    roughness: torch.Tensor
-    metallic: torch.Tensor
 
 
 AOV_CHANNELS = {"position": 3, "normal": 3, "albedo": 3, "depth": 1}
@@ -213,17 +89,20 @@ class PathTracer:
             self.accel = intersector or make_intersector(scene, settings.accel, compiled=settings.compile,
                                                          options=tracer)
         self.plan = plan_scene(scene, settings)
+        # Every row kept and every kind shading every row under a mask (GPUs): no host
+        # sync from generate to accumulate, so a batch can be a CUDA graph (docs/accel.md).
+        self.fixed_shapes = tracer.fixed_shapes_on(scene.device)
         pose = scene.camera.pose
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
                                          track_rays=pose is not None and pose.requires_grad,
                                          compiled=settings.compile and compiles_ray_query("surfaces", scene.device),
-                                         dynamic=tracer.compile_dynamic)
+                                         dynamic=tracer.compile_dynamic, fixed_shapes=self.fixed_shapes)
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.extent = scene.extent()
         self.lights = None
         if settings.integrator == "nee" and (self.plan.has_emission or self.env is not None):
-            lights = LightSampler(scene)
+            lights = LightSampler(scene, masked_lookups=self.fixed_shapes)
             if lights.num_lights and any(BSDFS[k].has_smooth for k in self.plan.bsdf_kinds):
                 self.lights = lights  # otherwise there is nothing light sampling could do
         self._holds_sample0 = False
@@ -232,11 +111,13 @@ class PathTracer:
         # surface are found once per pixel and gathered for each sample. Not with a
         # differentiable geometry, whose one shared graph a replayed backward would free.
         self.cache_first_hit = (settings.first_hit_cache and not settings.antialias
-                                and not scene.camera.aperture > 0 and not _geometry_requires_grad(scene))
+                                and not scene.camera.aperture > 0 and not geometry_requires_grad(scene))
         self._first_hits = None  # (key, HitBatch, SurfaceBatch): pixels p0 ... p1 - 1 and the camera
         # Shadow rays of every row under a mask instead of the usable rows compacted: on
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
-        self.masked_shadows = tracer.masked_shadows_on(scene.device)
+        self.masked_shadows = self.fixed_shapes or tracer.masked_shadows_on(scene.device)
+        self._camera = None  # (key, camera_constants): made once, so a batch copies nothing from the host
+        self._flat_texel = None  # the normal map's neutral texel, on the device
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
@@ -244,8 +125,10 @@ class PathTracer:
             dyn = tracer.compile_dynamic
             self._scatter_rows = eager_below_two_rows(compiled_or_eager(self._scatter_rows, dynamic=dyn),
                                                       self._scatter_rows, 3)
-            self._mis_weight_of_hit = eager_below_two_rows(compiled_or_eager(self._mis_weight_of_hit, dynamic=dyn),
-                                                           self._mis_weight_of_hit, 0)
+            mis = compiled_or_eager(self._mis_weight_of_hit, dynamic=dyn)
+            # With fixed shapes every call has the batch's rows (and lit is None).
+            self._mis_weight_of_hit = (mis if self.fixed_shapes else
+                                       eager_below_two_rows(mis, self._mis_weight_of_hit, 0))
             self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash", dyn),
                                              pairs=compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
         else:
@@ -259,12 +142,19 @@ class PathTracer:
 
     # ------------------------------------------------------------------------------------------
     def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False,
-              pixels: tuple[int, int] | None = None) -> BatchResult:
+              pixels: tuple[int, int] | None = None, live: torch.Tensor | None = None) -> BatchResult:
         """Trace one path per (pixel, sample) pair: both (P,) int64 on the scene's device.
 
         ``holds_sample0``: the batch contains sample 0, whose first hit gives the
         material-id AOV. ``pixels`` = (start, stop): every ``pixel`` lies in this range
         (a tile of the image; default: the whole image), which the AOV sums cover.
+        ``live`` (P,) bool: False marks padding rows (a batch brought to a captured
+        graph's size), which start with zero throughput and add no AOVs; None: all live.
+
+        With :attr:`fixed_shapes` no tensor changes its row count and nothing waits on
+        the device: rows are paths (``rays.path`` is ``arange(P)`` throughout), dead ones
+        keep their last ray with zero throughput, and each material kind present shades
+        every row under a mask.
         """
         self._holds_sample0 = holds_sample0
         scene, plan, st, stage = self.scene, self.plan, self.settings, self.timer
@@ -282,9 +172,12 @@ class PathTracer:
         # ---- generate --------------------------------------------------------------------------
         with stage("generate"):
             rng = SampleStream(st.seed, sample, pixel, strata=self.strata, functions=self._sampling)
-            origin, direction = generate_rays(cam, pixel, rng, antialias=st.antialias, dtype=dtype)
+            origin, direction = generate_rays(cam, pixel, rng, antialias=st.antialias, dtype=dtype,
+                                              constants=self._camera_constants(device, dtype))
             ones = torch.ones(P, device=device, dtype=dtype)
-            rays = RayBatch(origin=origin, direction=direction, throughput=torch.ones(P, 3, device=device, dtype=dtype),
+            throughput = (torch.ones(P, 3, device=device, dtype=dtype) if live is None else
+                          live[:, None].to(dtype).expand(P, 3).contiguous())
+            rays = RayBatch(origin=origin, direction=direction, throughput=throughput,
                             path=torch.arange(P, device=device), pixel=pixel, sample=sample, pdf=ones,
                             delta=ones > 0, key=rng.key)
             radiance = torch.zeros(P, 3, device=device, dtype=dtype)
@@ -310,38 +203,16 @@ class PathTracer:
                     surf = self.surfaces(rays.origin, rays.direction, hit)
                 mid = torch.where(is_hit, surf.material, 0)
                 if plan.has_emission:
-                    # Only the rows that hit something emissive: few, and the MIS pdf is
-                    # costly. GPUs too, for one host sync per bounce.
-                    lit = (is_hit & rows(plan.emissive, mid)).nonzero().squeeze(1)
-                    if lit.numel():
-                        m_lit = rows(mid, lit)
-                        emitted = rows(mat.emission, m_lit)
-                        if plan.has_emission_textures:
-                            emitted = emitted * scene.textures.lookup(rows(mat.tex_emission, m_lit), rows(surf.uv, lit))
-                        if self.lights is not None and bounce > 0:  # camera rays are delta: weight 1
-                            # Only the fields the weight reads (a full select gathers 18); the
-                            # gathers happen inside, where compile: true fuses them.
-                            emitted = emitted * self._mis_weight_of_hit(
-                                lit, rays.origin, rays.direction, rays.pdf, rays.delta, hit.t, hit.prim,
-                                surf.position, surf.geo_normal)[:, None]
-                        radiance = radiance.index_add(0, rows(rays.path, lit), rows(rays.throughput, lit) * emitted)
+                    radiance = self._add_emitted(rays, hit, surf, mid, is_hit, bounce, radiance)
                 if self.env is not None:
-                    miss = (~is_hit).nonzero().squeeze(1)
-                    if miss.numel():
-                        d = rays.direction[miss]
-                        le = self.env.eval(d)
-                        if self.lights is not None and self.lights.env is not None:
-                            b2 = rays.pdf[miss] ** 2
-                            l2 = self.lights.env_pdf(d) ** 2
-                            w = torch.where(rays.delta[miss], 1.0, b2 / (b2 + l2).clamp_min(1e-30))
-                            le = le * w[:, None]
-                        radiance = radiance.index_add(0, rays.path[miss], rays.throughput[miss] * le)
+                    radiance = self._add_environment(rays, is_hit, radiance)
                 if bounce == 0:
-                    aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, p0, p1)
+                    aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, p0, p1, live)
                 if bounce == self.max_depth - 1:
                     break
                 route = torch.where(is_hit, rows(plan.kind_of, mid), torch.full_like(mid, plan.route_terminate))
-            rays, radiance = self._shade_and_compact(rays, surf, mid, route, bounce, radiance)
+            shade = self._shade_fixed if self.fixed_shapes else self._shade_and_compact
+            rays, radiance = shade(rays, surf, mid, route, bounce, radiance)
 
         return BatchResult(radiance=radiance, pixel=pixel, aov_sums=aov_sums, material=first_material,
                            pixel_start=p0, pixel_count=p1 - p0)
@@ -351,40 +222,103 @@ class PathTracer:
         p0 ... p1 - 1: traced once for the whole range, then gathered per sample."""
         cam = self.scene.camera
         # The camera's values too: a camera edited in place must not see the old hits.
-        # A pose tensor is keyed by its storage and version counter, so an in-place edit is seen.
-        pose = None if cam.pose is None else (cam.pose.data_ptr(), cam.pose._version)
-        key = (p0, p1, cam.eye, cam.lookat, cam.up, cam.fov_y, cam.width, cam.height, pose)
+        key = (p0, p1, self.camera_key())
         if self._first_hits is None or self._first_hits[0] != key:
             self._first_hits = None  # the previous range's tensors go before the new ones come
             pix = torch.arange(p0, p1, device=pixel.device)
             rng = SampleStream(self.settings.seed, torch.zeros_like(pix), pix, functions=self._sampling)
-            o, d = generate_rays(cam, pix, rng, antialias=False, dtype=self.scene.materials.base_color.dtype)
+            dtype = self.scene.materials.base_color.dtype
+            o, d = generate_rays(cam, pix, rng, antialias=False, dtype=dtype,
+                                 constants=self._camera_constants(pixel.device, dtype))
             hit = self.accel.closest_hit(o, d)
             self._first_hits = (key, hit, self.surfaces(o, d, hit))
         _, hit, surf = self._first_hits
         local = pixel - p0 if p0 else pixel
         return hit.select(local), surf.select(local)
 
+    def camera_key(self) -> tuple:
+        """The camera's values, which the tracer's cached tensors (camera constants, first
+        hits) and a captured graph depend on. A pose tensor is keyed by its storage and
+        version counter, so an in-place edit is seen."""
+        cam = self.scene.camera
+        pose = None if cam.pose is None else (cam.pose.data_ptr(), cam.pose._version)
+        return (cam.eye, cam.lookat, cam.up, cam.fov_y, cam.width, cam.height, cam.aperture, cam.focal_distance, pose)
+
+    def _camera_constants(self, device, dtype) -> tuple[torch.Tensor, ...]:
+        key = (self.camera_key(), device, dtype)
+        if self._camera is None or self._camera[0] != key:
+            self._camera = (key, camera_constants(self.scene.camera, device, dtype))
+        return self._camera[1]
+
     def _stream(self, rays: RayBatch) -> SampleStream:
         return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata, self._sampling)
 
     # ------------------------------------------------------------------------------------------
+    def _add_emitted(self, rays, hit, surf, mid, is_hit, bounce: int, radiance):
+        """``radiance`` plus the light of the emissive surfaces the rays hit, MIS-weighted
+        against light sampling after the camera ray (which is delta: weight 1)."""
+        plan, mat = self.plan, self.scene.materials
+        lit = is_hit & rows(plan.emissive, mid)
+        if self.fixed_shapes:  # every row, under the mask
+            m_lit, uv, idx = mid, surf.uv, None
+        else:
+            # Only the rows that hit something emissive: few, and the MIS pdf is costly.
+            idx = lit.nonzero().squeeze(1)
+            if not idx.numel():
+                return radiance
+            m_lit, uv = rows(mid, idx), rows(surf.uv, idx)
+        emitted = rows(mat.emission, m_lit)
+        if plan.has_emission_textures:
+            emitted = emitted * self.scene.textures.lookup(rows(mat.tex_emission, m_lit), uv, masked=idx is None)
+        if self.lights is not None and bounce > 0:
+            # Only the fields the weight reads (a full select gathers 18); the gathers
+            # happen inside, where compile: true fuses them.
+            emitted = emitted * self._mis_weight_of_hit(idx, rays.origin, rays.direction, rays.pdf, rays.delta, hit.t,
+                                                        hit.prim, surf.position, surf.geo_normal)[:, None]
+        if idx is None:
+            return radiance + torch.where(lit[:, None], rays.throughput * emitted, 0.0)
+        return radiance.index_add(0, rows(rays.path, idx), rows(rays.throughput, idx) * emitted)
+
+    def _add_environment(self, rays, is_hit, radiance):
+        """``radiance`` plus the environment's light along the rays that miss, MIS-weighted
+        against environment sampling."""
+        miss = ~is_hit
+        if self.fixed_shapes:
+            d, pdf, delta, throughput = rays.direction, rays.pdf, rays.delta, rays.throughput
+        else:
+            miss = miss.nonzero().squeeze(1)
+            if not miss.numel():
+                return radiance
+            d, pdf, delta, throughput = rays.direction[miss], rays.pdf[miss], rays.delta[miss], rays.throughput[miss]
+        le = self.env.eval(d)
+        if self.lights is not None and self.lights.env is not None:
+            b2 = pdf ** 2
+            l2 = self.lights.env_pdf(d) ** 2
+            w = torch.where(delta, 1.0, b2 / (b2 + l2).clamp_min(1e-30))
+            le = le * w[:, None]
+        if self.fixed_shapes:
+            return radiance + torch.where(miss[:, None], throughput * le, 0.0)
+        return radiance.index_add(0, rays.path[miss], throughput * le)
+
     def _mis_weight_of_hit(self, lit, origin, direction, pdf, delta, t, prim, position, geo_normal) -> torch.Tensor:
-        """Power-heuristic weight (n,) of the emitter hits at rows ``lit`` (n,) found by BSDF
-        sampling: rays (origin, direction (N, 3), BSDF pdf (N,), delta (N,)), hits (t, prim
-        (N,)) and the surfaces hit (position, geo_normal (N, 3))."""
-        origin, direction, pdf, delta, t, prim, position, geo_normal = (
-            rows(v, lit) for v in (origin, direction, pdf, delta, t, prim, position, geo_normal))
+        """Power-heuristic weight (n,) of the emitter hits at rows ``lit`` (n,; None: every
+        row) found by BSDF sampling: rays (origin, direction (N, 3), BSDF pdf (N,), delta
+        (N,)), hits (t, prim (N,)) and the surfaces hit (position, geo_normal (N, 3))."""
+        if lit is not None:
+            origin, direction, pdf, delta, t, prim, position, geo_normal = (
+                rows(v, lit) for v in (origin, direction, pdf, delta, t, prim, position, geo_normal))
         p_light = self.lights.pdf(origin, direction, t.nan_to_num(posinf=0.0), prim, position, geo_normal)
         b2, l2 = (pdf * pdf).detach(), p_light * p_light  # detached, as in _light_rows
         w = b2 / (b2 + l2).clamp_min(1e-30)
         return torch.where(delta | (p_light <= 0), 1.0, w)
 
-    def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, p0: int, p1: int):
+    def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, p0: int, p1: int, live=None):
         """Sums over samples of first-hit position, normal, albedo and z-depth, by pixel
-        of the range p0 … p1 - 1 (rows: pixel - p0)."""
+        of the range p0 … p1 - 1 (rows: pixel - p0), of the ``live`` rows (None: all)."""
         with torch.no_grad():
             n_pix, local = p1 - p0, (rays.pixel - p0 if p0 else rays.pixel)
+            if live is not None:
+                is_hit = is_hit & live
             w = is_hit[:, None].to(surf.position.dtype)
             depth = hit.t.nan_to_num(posinf=0.0)[:, None] * (rays.direction @ self.plan.view)[:, None]
             vals = {"position": surf.position * w, "normal": surf.shading_normal * w,
@@ -393,9 +327,11 @@ class PathTracer:
                     for k, v in vals.items()}
             material = None
             if self._holds_sample0:
-                first = rays.sample == 0
-                material = torch.full((n_pix,), -1, device=mid.device, dtype=torch.int64)
-                material[local[first]] = torch.where(is_hit[first], mid[first], -1)
+                # Sample 0 is one row per pixel; ids are >= 0, so the largest is that row's
+                # id, or -1 (a miss, a padding row, or no sample-0 row): no host sync.
+                ids = torch.where((rays.sample == 0) & is_hit, mid, -1)
+                material = torch.full((n_pix,), -1, device=mid.device, dtype=torch.int64).scatter_reduce(
+                    0, local, ids, "amax")
             return sums, material
 
     def _shade_and_compact(self, rays: RayBatch, surf, mid, route, bounce: int, radiance: torch.Tensor):
@@ -480,6 +416,46 @@ class PathTracer:
                 alive = survive if alive is None else (alive & survive)
             if st.compact and alive is not None:
                 rays = rays.select(alive.nonzero().squeeze(1))
+        return rays, radiance
+
+    def _shade_fixed(self, rays: RayBatch, surf, mid, route, bounce: int, radiance: torch.Tensor):
+        """:meth:`_shade_and_compact` without a sort, a compaction or a sync: each kind
+        present samples every row under its mask and torch.where merges the results by
+        route; the shadow rays of all kinds merge the same way (one per row, t_max 0
+        where none is usable). Rows that end (a miss, an emitter, Russian roulette) keep
+        their ray, finite, with zero throughput: what they meet later adds exactly 0."""
+        plan, st, stage = self.plan, self.settings, self.timer
+        alive = route != plan.route_terminate
+        shadow = None
+        with stage("shade"):
+            u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
+            new = {"direction": rays.direction, "origin": rays.origin, "weight": torch.zeros_like(rays.throughput),
+                   "pdf": rays.pdf, "delta": rays.delta}
+            for k in plan.bsdf_kinds:
+                mine = alive if len(plan.bsdf_kinds) == 1 else route == k
+                with record_function(f"shade:{KIND_NAMES[k]}"):
+                    out = self._scatter(k, rays, surf, mid, u, valid=mine)
+                for key in new:
+                    new[key] = torch.where(mine[:, None] if new[key].dim() > 1 else mine, out[key], new[key])
+                if "shadow" in out:
+                    shadow = out["shadow"] if shadow is None else tuple(
+                        torch.where(mine[:, None] if a.dim() > 1 else mine, a, b)
+                        for a, b in zip(out["shadow"], shadow))
+            throughput = rays.throughput * new["weight"]
+        if shadow is not None:
+            with stage("shadow"):
+                radiance = self._trace_shadows([shadow], radiance)
+        with stage("compact"):
+            if st.russian_roulette and bounce + 1 >= st.rr_depth:
+                q = throughput.detach().amax(-1).clamp(max=1.0)
+                survive = u[:, 3] < q
+                q_safe = torch.where(survive, q, 1.0)
+                throughput = throughput * (survive.to(q.dtype) / q_safe)[:, None]
+                alive = alive & survive
+            keep = {key: torch.where(alive[:, None] if new[key].dim() > 1 else alive, new[key], old)
+                    for key, old in (("origin", rays.origin), ("direction", rays.direction), ("pdf", rays.pdf),
+                                     ("delta", rays.delta))}
+            rays = dataclasses.replace(rays, throughput=throughput, **keep)
         return rays, radiance
 
     def _scatter(self, kind: int, rays: RayBatch, surf, mid, u, valid: torch.Tensor | None = None) -> dict:
@@ -576,15 +552,19 @@ class PathTracer:
         # host sync) is needed here.
         cols = {k: rows(getattr(mat, k), mid) for k in COLUMNS}
         if self.plan.has_color_textures:
-            cols["base_color"] = cols["base_color"] * tex.lookup(rows(mat.tex_base_color, mid), uv)
+            cols["base_color"] = cols["base_color"] * tex.lookup(rows(mat.tex_base_color, mid), uv,
+                                                                 masked=self.fixed_shapes)
         if self.plan.has_rm_textures:
-            rm = tex.lookup(rows(mat.tex_roughness_metallic, mid), uv)  # glTF: G = roughness, B = metallic
+            # glTF: G = roughness, B = metallic
+            rm = tex.lookup(rows(mat.tex_roughness_metallic, mid), uv, masked=self.fixed_shapes)
             cols["roughness"] = cols["roughness"] * rm[:, 1]
             cols["metallic"] = cols["metallic"] * rm[:, 2]
         n = surf.shading_normal
         if self.plan.has_normal_maps and surf.tangent is not None:
             tn = rows(mat.tex_normal, mid)
-            texel = tex.lookup(tn, uv, default=torch.tensor([0.5, 0.5, 1.0], dtype=n.dtype, device=n.device))
+            if self._flat_texel is None:
+                self._flat_texel = torch.tensor([0.5, 0.5, 1.0], dtype=n.dtype, device=n.device)
+            texel = tex.lookup(tn, uv, default=self._flat_texel, masked=self.fixed_shapes)
             n = torch.where((tn >= 0)[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
         view = ShadingView(kind=rows(mat.kind, mid), **cols)
         return view, torch.arange(mid.shape[0], device=mid.device), n

@@ -183,9 +183,13 @@ def _scene_bounds(scene: Scene):
 
 
 class LightSampler:
-    """Samples the scene's emitters. ``num_lights == 0`` means nothing to sample."""
+    """Samples the scene's emitters. ``num_lights == 0`` means nothing to sample.
 
-    def __init__(self, scene: Scene) -> None:
+    ``masked_lookups``: emission textures look up every row under a mask (no host sync:
+    the tracer's fixed-shape path) instead of gathering each texture's rows."""
+
+    def __init__(self, scene: Scene, masked_lookups: bool = False) -> None:
+        self.masked_lookups = bool(masked_lookups)
         mat = scene.materials
         device = mat.kind.device
         dtype = mat.base_color.dtype
@@ -522,7 +526,7 @@ class LightSampler:
                 uv = torch.cat([b1, b2], -1)
             else:
                 uv = (1 - b1 - b2) * uvs[:, 0] + b1 * uvs[:, 1] + b2 * uvs[:, 2]
-            le = le * self.textures.lookup(tid, uv)
+            le = le * self.textures.lookup(tid, uv, masked=self.masked_lookups)
         return d, dist, pdf, le
 
     def _cap_pdf(self, p, s):
@@ -586,5 +590,5 @@ class LightSampler:
             po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))
             uv = torch.stack([0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi),
                               0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi], -1)
-            le = le * self.textures.lookup(self.tex_emission[self.sph_mat[s]], uv)
+            le = le * self.textures.lookup(self.tex_emission[self.sph_mat[s]], uv, masked=self.masked_lookups)
         return d, dist, pdf, le

@@ -39,6 +39,18 @@ class TracerOptions:
         divides into batch and tile sizes.
     min_tile_pixels: the fewest pixels in a tile of a render too large for one sample of
         every pixel at once: below this a batch is mostly per-launch overhead.
+    fixed_shapes: the bounce loop keeps every path row (dead ones with zero throughput),
+        shades each material kind present over all rows under a mask and merges by
+        route, so no tensor's size depends on the data and nothing waits on the device
+        from ray generation to the film (True); or it sorts by material and compacts
+        the dead away (False, the reference). The two give the same image. None: fixed on
+        GPUs, where each compaction or sort is a host sync and the syncs leave the GPU
+        idle; compacting on CPUs, where tracing dead rows would double the time.
+    cuda_graphs: renders on CUDA with fixed shapes capture one batch's trace as a CUDA
+        graph and replay it for every batch of that size (:mod:`torchpt.graphs`), so the
+        host issues one launch per batch instead of ~1000. None: wherever capture is
+        possible (see :func:`torchpt.graphs.capture_blockers`); True: the same, warning
+        where it is not; False: never.
     """
 
     masked_shadows: bool | None = None
@@ -48,9 +60,11 @@ class TracerOptions:
     triton_warps: int = 1
     bytes_per_path: int = 1024
     min_tile_pixels: int = 1 << 14
+    fixed_shapes: bool | None = None
+    cuda_graphs: bool | None = None
 
     def __post_init__(self) -> None:
-        for key in ("masked_shadows", "compile_dynamic"):
+        for key in ("masked_shadows", "compile_dynamic", "fixed_shapes", "cuda_graphs"):
             value = getattr(self, key)
             if value is not None and not isinstance(value, bool):
                 raise ConfigError(f"tracer.{key} must be true, false or null, got {value!r}")
@@ -76,4 +90,10 @@ class TracerOptions:
         """:attr:`masked_shadows`, or the default for ``device``."""
         if self.masked_shadows is not None:
             return self.masked_shadows
+        return str(device).split(":")[0] != "cpu"
+
+    def fixed_shapes_on(self, device) -> bool:
+        """:attr:`fixed_shapes`, or the default for ``device``."""
+        if self.fixed_shapes is not None:
+            return self.fixed_shapes
         return str(device).split(":")[0] != "cpu"

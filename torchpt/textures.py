@@ -201,16 +201,27 @@ class TextureSet:
                           list(self.modes), list(self.is_float))
 
     def lookup(self, tex_id: torch.Tensor, uv: torch.Tensor, default: torch.Tensor | float = 1.0,
-               mode: str | None = None) -> torch.Tensor:
-        """Texels (N, 3) for ``tex_id`` (N,) int64 and ``uv`` (N, 2); rows with id -1 get ``default``.
+               mode: str | None = None, masked: bool = False) -> torch.Tensor:
+        """Texels (N, 3) for ``tex_id`` (N,) int64 and ``uv`` (N, 2); rows with id -1 get ``default``
+        (a number, or a (3,) tensor on ``uv``'s device).
 
         One vectorised bilinear lookup per texture present (a loop over the few
         textures, never over rays). ``mode`` overrides each texture's own mode.
+        ``masked``: each texture looks up every row and a mask picks its rows (the same
+        values; no host sync, so a CUDA graph can hold it) instead of gathering them.
         """
         n = tex_id.shape[0]
         dtype = self.images[0].dtype if self.images else uv.dtype
-        out = torch.as_tensor(default, dtype=dtype, device=uv.device).expand(n, 3).clone()
+        if isinstance(default, torch.Tensor):
+            out = default.to(dtype).expand(n, 3).clone()
+        else:  # made on the device: no copy from the host
+            out = torch.full((n, 3), float(default), dtype=dtype, device=uv.device)
         for i, image in enumerate(self.images):
+            if masked:
+                mine = tex_id == i
+                vals = bilinear(image, torch.where(mine[:, None], uv, 0.0), mode or self.modes[i])
+                out = torch.where(mine[:, None], vals.to(out.dtype), out)
+                continue
             idx = (tex_id == i).nonzero().squeeze(1)
             if idx.numel() == 0:
                 continue

@@ -45,10 +45,12 @@ class BruteForce:
 
     def __init__(self, vertices: torch.Tensor | None, objects=None, spheres: SphereSet | None = None,
                  pair_budget: int = 1 << 23, watertight: bool = False, compiled: bool = False,
-                 dynamic: bool | None = True) -> None:
+                 dynamic: bool | None = True, dense: bool | None = None) -> None:
         """``vertices`` (T, 3, 3) world-space triangles (None or T = 0: none), ``objects``
         their per-object ranges and boxes (``TriangleObjects``: ``start``, ``count``,
-        ``bbox_min``, ``bbox_max``), ``spheres`` a :class:`SphereSet` or None."""
+        ``bbox_min``, ``bbox_max``), ``spheres`` a :class:`SphereSet` or None. ``dense``:
+        test every ray against every triangle (None: when ``compiled`` and the scene is
+        small; eager dense tests hold an (n, T) matrix, for tests of the sync-free query)."""
         self.pair_budget = int(pair_budget)
         self.num_triangles = 0 if vertices is None else len(vertices)
         self.has_triangles = self.num_triangles > 0
@@ -62,9 +64,14 @@ class BruteForce:
         self.spheres = spheres
         self.has_spheres = self.spheres is not None
         self.watertight = bool(watertight)
-        self.dense = bool(compiled) and 0 < self.num_triangles <= DENSE_MAX_TRIANGLES
+        self.dense = (bool(compiled) and 0 < self.num_triangles <= DENSE_MAX_TRIANGLES if dense is None
+                      else bool(dense) and self.num_triangles > 0)
         if self.dense:
-            self._dense_closest = compiled_or_eager(_dense_closest, "the dense triangle test", dynamic)
+            self._dense_closest = (compiled_or_eager(_dense_closest, "the dense triangle test", dynamic) if compiled
+                                   else _dense_closest)
+        # Dense tests (or none) wait on nothing: a CUDA graph can hold the query; the
+        # culling's candidate lists have data-dependent sizes.
+        self.capturable = self.dense or not self.has_triangles
 
     @classmethod
     def from_scene(cls, scene: Scene, pair_budget: int = 1 << 23, **kw) -> "BruteForce":

@@ -104,6 +104,8 @@ class BVHIntersector:
         self.num_triangles = 0 if tris is None else int(tris.num_triangles)
         self.spheres = spheres
         self.chunk = int(chunk)
+        # The torch traversal loops until its last ray is done, a host sync per step.
+        self.capturable = tris is None
 
     @classmethod
     def from_scene(cls, scene, watertight: bool = False, options: TracerOptions = TracerOptions(),

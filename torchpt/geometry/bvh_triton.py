@@ -337,6 +337,8 @@ class TritonBVHIntersector(BVHIntersector):
     def __init__(self, tris, spheres: SphereSet | None, chunk: int = 1 << 22) -> None:
         super().__init__(tris, spheres, chunk)
         self.kernel = tris if isinstance(tris, TritonTriangles) else None
+        # One kernel launch of a fixed grid per query: a CUDA graph can hold it.
+        self.capturable = self.kernel is not None or tris is None
         self._sphere_maps = None  # (S, 12) float32 for the shadow kernel, made on first use
 
     @classmethod

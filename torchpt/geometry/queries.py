@@ -1,7 +1,10 @@
 """The ray-query contract every intersector keeps, and shadow rays through it.
 
 :class:`Intersector` is the contract: ``closest_hit(origin, direction)`` and
-``any_hit(origin, direction, t_max)``. A leaf module: the intersectors
+``any_hit(origin, direction, t_max)``. An intersector whose queries never wait on the device
+and copy nothing from the host (fixed launch grids, no data-dependent sizes) says so
+with ``capturable = True``, which lets a CUDA graph hold them (:mod:`torchpt.graphs`);
+one without the attribute is taken not to. A leaf module: the intersectors
 (:mod:`~torchpt.geometry.brute`, :mod:`~torchpt.geometry.bvh`, ...) and the tracer import it.
 """
 

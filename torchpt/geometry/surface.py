@@ -43,11 +43,14 @@ class SurfaceEvaluator:
 
     ``compiled`` runs the triangle and sphere evaluations through ``torch.compile``
     (gathers, interpolation and normalisation fused; the caller decides where that
-    pays, see :func:`torchpt.compiling.compiles_ray_query`)."""
+    pays, see :func:`torchpt.compiling.compiles_ray_query`). ``fixed_shapes``: a scene of
+    triangles and spheres evaluates both for every row and merges them by a mask, with no
+    host sync (the tracer's CUDA path); instanced scenes still gather their rows."""
 
     def __init__(self, scene: Scene, tangents: bool = False, compiled: bool = False,
-                 track_rays: bool = False, dynamic: bool | None = True) -> None:
+                 track_rays: bool = False, dynamic: bool | None = True, fixed_shapes: bool = False) -> None:
         self.want_tangents = tangents
+        self.fixed_shapes = bool(fixed_shapes)
         self.compiled = bool(compiled)
         if compiled:
             self._triangles = compiled_or_eager(self._triangles, "the surface evaluation", dynamic)
@@ -127,6 +130,14 @@ class SurfaceEvaluator:
             # Triangles for every row (cheap gathers), the sphere branch (object-space
             # transforms, trigonometry) only for the rows that hit a sphere.
             p, ng, ns, mat, uv, tan = self._triangles(prim.clamp(0, self.num_triangles - 1), hit.bary)
+            if self.fixed_shapes:  # the sphere branch for every row too, merged by a mask: no host sync
+                on = prim >= self.num_triangles
+                sp = self._spheres(origin, direction, hit.t, (prim - self.num_triangles).clamp_min(0))
+                p, ng, ns, mat, uv = (torch.where(on[:, None] if a.dim() > 1 else on, b, a)
+                                      for a, b in zip((p, ng, ns, mat, uv), sp[:5]))
+                if tan is not None:
+                    tan = torch.where(on[:, None], sp[5], tan)
+                return p, ng, ns, mat, uv, tan
             idx = (prim >= self.num_triangles).nonzero().squeeze(1)
             if idx.numel():
                 sp = self._spheres(rows(origin, idx), rows(direction, idx), rows(hit.t, idx),

@@ -1,0 +1,141 @@
+"""What the tracer decides once per scene and keeps across batches: the scene plan
+(which features exist, so that absent ones launch nothing), the per-stage timer, and the
+small helpers :class:`~torchpt.integrator.PathTracer` builds on.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import torch
+from torch.profiler import record_function
+
+from torchpt.camera import camera_frame
+from torchpt.config import RenderSettings
+from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
+from torchpt.scene import Scene
+
+class StageTimer:
+    """Wall time per stage; synchronises the device around each stage only when enabled."""
+
+    def __init__(self, enabled: bool, device: torch.device) -> None:
+        self.enabled = enabled
+        self.device = device
+        self.seconds: dict[str, float] = {}
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    @contextmanager
+    def __call__(self, name: str):
+        with record_function(name):
+            if not self.enabled:
+                yield
+                return
+            self._sync()
+            t0 = time.perf_counter()
+            yield
+            self._sync()
+            key = name.split(":")[0]
+            self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
+
+
+@dataclass
+class ScenePlan:
+    """What the scene needs, decided once before any batch."""
+
+    bsdf_kinds: list[int]      # scattering material kinds present, ascending
+    has_emitters: bool
+    has_background: bool
+    route_terminate: int       # route code of paths that end (after every kind)
+    use_sort: bool
+    kind_of: torch.Tensor      # (M,) material id -> route code (emitters -> terminate)
+    albedo: torch.Tensor       # (M, 3) G-buffer albedo per material
+    view: torch.Tensor         # (3,) camera view direction, for z-depth
+    has_emission: bool = False  # emitters, emissive pbr materials or emission textures
+    has_textures: bool = False
+    has_normal_maps: bool = False
+    has_emission_textures: bool = False
+    has_color_textures: bool = False       # some material has a base-colour texture
+    has_rm_textures: bool = False          # some material has a roughness/metallic texture
+    emissive: torch.Tensor | None = None   # (M,) bool: hits on this material can gather emission
+    info: dict = field(default_factory=dict)
+
+
+def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
+    mat = scene.materials
+    kinds = mat.kinds_present()
+    bsdf_kinds = [k for k in kinds if k != EMITTER_KIND]
+    terminate = max(KIND_NAMES) + 1
+    kind_of = torch.where(mat.kind == EMITTER_KIND, torch.full_like(mat.kind, terminate), mat.kind)
+    with torch.no_grad():
+        mid = torch.arange(len(mat), device=mat.kind.device)
+        albedo = torch.zeros(len(mat), 3, device=mat.kind.device, dtype=mat.base_color.dtype)
+        for k in kinds:
+            sel = mat.kind == k
+            a = mat.emission.clamp(0, 1) if k == EMITTER_KIND else BSDFS[k].albedo(mat, mid)
+            albedo = torch.where(sel[:, None], a, albedo)
+    view, _, _ = camera_frame(scene.camera, mat.kind.device, mat.base_color.dtype)
+    feats = scene.features()
+    has_tex = feats["textures"] and scene.textures is not None
+    em_tex = has_tex and bool((mat.tex_emission >= 0).any())
+    has_emission = (EMITTER_KIND in kinds) or bool((mat.emission.detach() > 0).any()) or em_tex
+    # A differentiable emission keeps every material's rows, so zero emission still gets a gradient.
+    emissive = ((mat.kind == EMITTER_KIND) | (mat.emission.detach() > 0).any(-1)
+                | torch.full_like(mat.kind, bool(mat.emission.requires_grad), dtype=torch.bool))
+    if mat.tex_emission is not None:
+        emissive = emissive | (mat.tex_emission >= 0)
+    return ScenePlan(bsdf_kinds=bsdf_kinds, has_emitters=EMITTER_KIND in kinds,
+                     has_background=scene.background is not None, route_terminate=terminate,
+                     use_sort=settings.sort_materials and len(bsdf_kinds) > 1, kind_of=kind_of,
+                     albedo=albedo, view=view, has_emission=has_emission, has_textures=has_tex,
+                     has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex,
+                     has_color_textures=has_tex and bool((mat.tex_base_color >= 0).any()),
+                     has_rm_textures=has_tex and bool((mat.tex_roughness_metallic >= 0).any()),
+                     emissive=emissive)
+
+
+def eager_below_two_rows(compiled, eager, rows: int):
+    """``compiled``, but ``eager`` for calls whose positional argument ``rows`` (a tensor)
+    has fewer than 2 rows. Dynamic shapes assume a length of at least 2, so one row (the
+    last emitter hit of a batch, the one ray of a material type at a deep bounce) would
+    compile the function again, seconds in the middle of a render."""
+
+    def call(*args):
+        return (eager if args[rows].shape[0] < 2 else compiled)(*args)
+
+    return call
+
+
+def geometry_requires_grad(scene: Scene) -> bool:
+    """Whether a tensor the first hits depend on (corners, normals, uvs, sphere and
+    instance transforms) wants a gradient."""
+    if not torch.is_grad_enabled():
+        return False
+    parts = (scene.triangles, scene.spheres, scene.instances)
+    pose = scene.camera.pose  # moves the primary rays, whose hits the cache holds
+    return (pose is not None and pose.requires_grad) or any(
+        isinstance(v, torch.Tensor) and v.requires_grad
+        for part in parts if part is not None for v in vars(part).values())
+
+
+@dataclass
+class ShadingView:
+    """Per-ray material parameters (n, ...) with textures applied; index it with arange(n).
+
+    Has the columns of :class:`~torchpt.materials.table.MaterialTable` that BSDFs read.
+    """
+
+    kind: torch.Tensor
+    base_color: torch.Tensor
+    specular_color: torch.Tensor
+    emission: torch.Tensor
+    ior: torch.Tensor
+    p_reflect: torch.Tensor
+    p_refract: torch.Tensor
+    schlick: torch.Tensor
+    roughness: torch.Tensor
+    metallic: torch.Tensor
