@@ -17,6 +17,7 @@ from torchpt.distributed import all_reduce_sum, current_shard
 from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.gradients import GRAPH_BYTES_PER_PATH, RenderJob, batch_rays, differentiable_tensors, replayed_color
+from torchpt.graphs import graphed_trace
 from torchpt.integrator import PathTracer
 from torchpt.limits import host_memory_available, over_limit
 from torchpt.scene import Scene
@@ -310,11 +311,23 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                     make_tracer=lambda s, accel: PathTracer(s, settings, intersector=accel),
                     reduce=all_reduce_sum if shard.world_size > 1 else None)
 
+    batches = list(plan_batches(W, H, total, settings, dev, bytes_per_path))
+    graphs = graphed_trace(tracer, tiled=any(p0 != 0 or p1 != W * H for _, _, p0, p1 in batches), replayed=replay)
+    trace = tracer.trace if graphs is None else graphs.trace
+    # With graphs the last batch is padded to the size of the ones before it (rows that
+    # carry no weight), so that the render's batches come in two sizes, two graphs at most.
+    pad_spp = max((n for _, n, _, _ in batches[1:]), default=0) if graphs is not None else 0
+
     def run() -> None:
-        for batch_index, (s0, n, p0, p1) in enumerate(plan_batches(W, H, total, settings, dev, bytes_per_path)):
+        for batch_index, (s0, n, p0, p1) in enumerate(batches):
             if shard.owns(batch_index):  # batch boundaries do not depend on the number of ranks
-                pixel, sample = batch_rays(s0, n, p0, p1, dev)
-                batch = tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
+                rows = n * (p1 - p0)
+                m = pad_spp if batch_index > 0 and n < pad_spp else n
+                pixel, sample = batch_rays(s0, m, p0, p1, dev)
+                live = None if m == n else torch.arange(pixel.shape[0], device=dev) < rows
+                batch = trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1), live=live)
+                if m != n:
+                    batch = dataclasses.replace(batch, radiance=batch.radiance[:rows], pixel=batch.pixel[:rows])
                 with tracer.timer("accumulate"):
                     film.add(batch, n)
                 job.done.append((s0, n, p0, p1))
@@ -361,7 +374,10 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                         nonfinite_paths=nonfinite, stage_seconds=stage_seconds,
                         settings={**dataclasses.asdict(settings), "dtype": str(dtype).removeprefix("torch."), "spp": total, "batch_spp": batch_spp,
                                   "max_depth": tracer.max_depth, "device": str(dev),
-                                  "gradients": settings.gradients if params else "none"})
+                                  "gradients": settings.gradients if params else "none",
+                                  "cuda_graphs": ({"captures": 0, "replays": 0} if graphs is None else
+                                                  {"captures": graphs.captures, "replays": graphs.replays}),
+                                  "fixed_shapes": tracer.fixed_shapes})
 
 
 AOV_NAMES = ("albedo", "normal", "position", "depth", "material")

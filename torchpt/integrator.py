@@ -117,6 +117,9 @@ class PathTracer:
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
         self.masked_shadows = self.fixed_shapes or tracer.masked_shadows_on(scene.device)
         self._camera = None  # (key, camera_constants): made once, so a batch copies nothing from the host
+        # Counts rebuilds of the cached tensors (camera constants, first hits), which a
+        # captured CUDA graph reads in place (torchpt.graphs).
+        self.cache_version = 0
         self._flat_texel = None  # the normal map's neutral texel, on the device
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
@@ -232,6 +235,7 @@ class PathTracer:
                                  constants=self._camera_constants(pixel.device, dtype))
             hit = self.accel.closest_hit(o, d)
             self._first_hits = (key, hit, self.surfaces(o, d, hit))
+            self.cache_version += 1
         _, hit, surf = self._first_hits
         local = pixel - p0 if p0 else pixel
         return hit.select(local), surf.select(local)
@@ -248,6 +252,7 @@ class PathTracer:
         key = (self.camera_key(), device, dtype)
         if self._camera is None or self._camera[0] != key:
             self._camera = (key, camera_constants(self.scene.camera, device, dtype))
+            self.cache_version += 1
         return self._camera[1]
 
     def _stream(self, rays: RayBatch) -> SampleStream:
@@ -433,8 +438,12 @@ class PathTracer:
                    "pdf": rays.pdf, "delta": rays.delta}
             for k in plan.bsdf_kinds:
                 mine = alive if len(plan.bsdf_kinds) == 1 else route == k
+                # The other rows read a material of this kind: parameters the BSDF was
+                # made for, so that nothing it computes for them (and drops) is NaN,
+                # whose gradient would pass the mask.
+                mid_k = torch.where(mine, mid, plan.example[k])
                 with record_function(f"shade:{KIND_NAMES[k]}"):
-                    out = self._scatter(k, rays, surf, mid, u, valid=mine)
+                    out = self._scatter(k, rays, surf, mid_k, u, valid=mine)
                 for key in new:
                     new[key] = torch.where(mine[:, None] if new[key].dim() > 1 else mine, out[key], new[key])
                 if "shadow" in out:

@@ -62,6 +62,7 @@ class ScenePlan:
     has_color_textures: bool = False       # some material has a base-colour texture
     has_rm_textures: bool = False          # some material has a roughness/metallic texture
     emissive: torch.Tensor | None = None   # (M,) bool: hits on this material can gather emission
+    example: dict[int, int] = field(default_factory=dict)  # kind -> a material id of that kind
     info: dict = field(default_factory=dict)
 
 
@@ -95,7 +96,8 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
                      has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex,
                      has_color_textures=has_tex and bool((mat.tex_base_color >= 0).any()),
                      has_rm_textures=has_tex and bool((mat.tex_roughness_metallic >= 0).any()),
-                     emissive=emissive)
+                     emissive=emissive,
+                     example={k: int((mat.kind == k).nonzero()[0, 0]) for k in bsdf_kinds})
 
 
 def eager_below_two_rows(compiled, eager, rows: int):

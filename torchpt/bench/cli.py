@@ -108,6 +108,9 @@ def _add_trace(sub: Any) -> None:
     p.add_argument("--depth", type=int, default=8)
     p.add_argument("--compile", action="store_true")
     p.add_argument("--stages", action="store_true", help="also time each stage of one more batch, synchronised")
+    p.add_argument("--variants", nargs="+", default=["compact", "fixed", "graph"],
+                   help="bounce loops measured: compact (sort and compaction), fixed (fixed shapes, no host "
+                        "sync), graph (fixed, replayed as a CUDA graph; CUDA only)")
     p.add_argument("--top", type=int, default=25, help="operators listed")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--out", default="bench_out/trace")
@@ -292,7 +295,8 @@ def _run_trace(args: argparse.Namespace) -> int:
     from torchpt.bench.trace import run_trace
 
     run_trace(args.scene, args.device, args.integrator, args.resolution, args.paths, args.depth, args.compile,
-              args.stages, args.top, Path(args.out), log=lambda s: print(s, flush=True))
+              args.stages, args.top, Path(args.out), log=lambda s: print(s, flush=True),
+              variants=tuple(args.variants))
     return 0
 
 

@@ -1,5 +1,6 @@
 """``torchpt bench render``: render throughput and time per stage, with material sorting
-and compaction on and off.
+and compaction on and off, and the fixed-shape loop (the CUDA default) with and without
+CUDA graphs.
 
 Each (scene, variant) is rendered once to warm up, then ``repeats`` times (the median
 is reported), then once more with a device synchronisation around every stage
@@ -15,13 +16,19 @@ from typing import Any, Callable
 
 from torchpt.config import RenderSettings
 from torchpt.errors import ConfigError
+from torchpt.options import TracerOptions
 
-#: The compared variants: RenderSettings fields over the defaults.
-VARIANTS: dict[str, dict[str, bool]] = {
-    "sort+compact": {},
-    "nosort+compact": {"sort_materials": False},
-    "sort+nocompact": {"compact": False},
-    "nosort+nocompact": {"sort_materials": False, "compact": False},
+_COMPACTING = TracerOptions(fixed_shapes=False)
+
+#: The compared variants: RenderSettings fields over the defaults. A render only
+#: captures a graph for a batch size it meets twice: give it several batches (spp).
+VARIANTS: dict[str, dict[str, Any]] = {
+    "sort+compact": {"tracer": _COMPACTING},
+    "nosort+compact": {"sort_materials": False, "tracer": _COMPACTING},
+    "sort+nocompact": {"compact": False, "tracer": _COMPACTING},
+    "nosort+nocompact": {"sort_materials": False, "compact": False, "tracer": _COMPACTING},
+    "fixed": {"tracer": TracerOptions(fixed_shapes=True, cuda_graphs=False)},
+    "fixed+graphs": {"tracer": TracerOptions(fixed_shapes=True, cuda_graphs=None)},
 }
 
 #: The scenes rendered when none are named; the bunny box where ../shared has it.
@@ -61,20 +68,24 @@ def run_render_bench(scenes: list[str] | None = None, device: str = "cpu", resol
         for variant in variants:
             settings = RenderSettings(max_depth=depth, integrator=integrator, compile=compile, **VARIANTS[variant])
             render(scene, spp=1, device=dev, settings=settings)  # warm-up (and compile)
-            times = sorted(render(scene, spp=spp, device=dev, settings=settings).time_seconds for _ in range(repeats))
-            t = times[len(times) // 2]
+            results = sorted((render(scene, spp=spp, device=dev, settings=settings) for _ in range(repeats)),
+                             key=lambda r: r.time_seconds)
+            t = results[len(results) // 2].time_seconds
+            graphs = results[len(results) // 2].settings["cuda_graphs"]
             staged = render(scene, spp=spp, device=dev, settings=settings, profile_stages=True)
             row = {"scene": Path(scene_name).stem, "variant": variant, "seconds": t,
-                   "samples_per_s": spp * resolution**2 / t,
+                   "samples_per_s": spp * resolution**2 / t, "cuda_graphs": graphs,
                    "stage_seconds": {k: staged.stage_seconds.get(k, 0.0) for k in STAGES}}
             rows.append(row)
-            log(f"{row['scene']:16s} {variant:17s} {t:8.3f}s {row['samples_per_s'] / 1e6:8.3f} Msamples/s  [ms] "
+            log(f"{row['scene']:16s} {variant:17s} {t:8.3f}s {row['samples_per_s'] / 1e6:8.3f} Msamples/s  "
+                f"graphs {graphs['captures']}/{graphs['replays']}  [ms] "
                 + " ".join(f"{k}={row['stage_seconds'][k] * 1e3:.1f}" for k in STAGES))
     meta = dict(machine_info(dev), resolution=resolution, spp=spp, depth=depth, integrator=integrator,
                 compile=compile, repeats=repeats)
-    lines = ["| scene | variant | s | Msamples/s | " + " | ".join(f"{k} ms" for k in STAGES) + " |",
-             "|---|---|---|---|" + "---|" * len(STAGES)]
+    lines = ["| scene | variant | s | Msamples/s | graphs captured/replayed | "
+             + " | ".join(f"{k} ms" for k in STAGES) + " |", "|---|---|---|---|---|" + "---|" * len(STAGES)]
     lines += [f"| {r['scene']} | {r['variant']} | {r['seconds']:.3f} | {r['samples_per_s'] / 1e6:.3f} | "
+              f"{r['cuda_graphs']['captures']}/{r['cuda_graphs']['replays']} | "
               + " | ".join(f"{r['stage_seconds'][k] * 1e3:.1f}" for k in STAGES) + " |" for r in rows]
     result = {"meta": meta, "rows": rows, "markdown": "\n".join(lines)}
     if out_dir is not None:
