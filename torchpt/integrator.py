@@ -120,6 +120,12 @@ class PathTracer:
         # Counts rebuilds of the cached tensors (camera constants, first hits), which a
         # captured CUDA graph reads in place (torchpt.graphs).
         self.cache_version = 0
+        if self.fixed_shapes:
+            # Where the fixed-shape loop parks a dead row: outside the scene's bounding
+            # sphere, pointing away, so that its queries end at the root (it adds 0 anyway).
+            lo, hi = scene.bounds()
+            self._park = ((0.5 * (lo + hi)).to(device=scene.device, dtype=scene.materials.base_color.dtype),
+                          2.0 * float((hi - lo).norm()) + 1.0)
         self._flat_texel = None  # the normal map's neutral texel, on the device
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
@@ -214,6 +220,8 @@ class PathTracer:
                 if bounce == self.max_depth - 1:
                     break
                 route = torch.where(is_hit, rows(plan.kind_of, mid), torch.full_like(mid, plan.route_terminate))
+                if bounce == 0 and live is not None:  # padding rows end at once
+                    route = torch.where(live, route, plan.route_terminate)
             shade = self._shade_fixed if self.fixed_shapes else self._shade_and_compact
             rays, radiance = shade(rays, surf, mid, route, bounce, radiance)
 
@@ -428,7 +436,8 @@ class PathTracer:
         present samples every row under its mask and torch.where merges the results by
         route; the shadow rays of all kinds merge the same way (one per row, t_max 0
         where none is usable). Rows that end (a miss, an emitter, Russian roulette) keep
-        their ray, finite, with zero throughput: what they meet later adds exactly 0."""
+        their direction, finite, with zero throughput, from a point past the scene's
+        bounds (so that their queries stop at once): what they meet adds exactly 0."""
         plan, st, stage = self.plan, self.settings, self.timer
         alive = route != plan.route_terminate
         shadow = None
@@ -461,8 +470,10 @@ class PathTracer:
                 q_safe = torch.where(survive, q, 1.0)
                 throughput = throughput * (survive.to(q.dtype) / q_safe)[:, None]
                 alive = alive & survive
+            center, reach = self._park
+            parked = center + reach * rays.direction
             keep = {key: torch.where(alive[:, None] if new[key].dim() > 1 else alive, new[key], old)
-                    for key, old in (("origin", rays.origin), ("direction", rays.direction), ("pdf", rays.pdf),
+                    for key, old in (("origin", parked), ("direction", rays.direction), ("pdf", rays.pdf),
                                      ("delta", rays.delta))}
             rays = dataclasses.replace(rays, throughput=throughput, **keep)
         return rays, radiance

@@ -62,8 +62,11 @@ def fill_bench_parser(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``bench`` (and its subcommands) on an ``argparse`` subparsers object;
     returns its parser."""
+    # No abbreviations: argparse would read a subcommand's --scene as an abbreviation of
+    # this parser's --scenes or --scene-dir (ambiguous) before the subcommand sees it.
     p = subparsers.add_parser("bench", help="benchmarks: time against error (a config), render, trace, stress, mitsuba",
-                              description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter,
+                              allow_abbrev=False)
     fill_bench_parser(p)
     p.set_defaults(func=run, bench_command=None)
     sub = p.add_subparsers(dest="bench_command", metavar="SUBCOMMAND")

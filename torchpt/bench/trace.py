@@ -115,11 +115,11 @@ def run_trace(scene: str = "cornell", device: str = "cuda", integrator: str = "n
             stage_ms = {k: v * 1e3 for k, v in staged.timer.seconds.items()}
             log(f"stages (one batch, synchronised, {(time.perf_counter() - t0) * 1e3:.1f} ms): "
                 + ", ".join(f"{k} {v:.1f} ms" for k, v in stage_ms.items()))
-    log("\n| variant | wall ms | kernel ms | kernels | launches | cudaStreamSynchronize | cudaMemcpyAsync |")
-    log("|---|---:|---:|---:|---:|---:|---:|")
+    log("\n| variant | wall ms | kernel ms | kernels | launches | aten ops | cudaStreamSynchronize | cudaMemcpyAsync |")
+    log("|---|---:|---:|---:|---:|---:|---:|---:|")
     for v, f in figures.items():
         log(f"| {v} | {f['wall_ms']:.1f} | {f['kernel_ms']:.1f} | {f['kernels']} | {f['launches']} | "
-            f"{f['syncs']['cudaStreamSynchronize']} | {f['syncs']['cudaMemcpyAsync']} |")
+            f"{f['top_level_aten_ops']} | {f['syncs']['cudaStreamSynchronize']} | {f['syncs']['cudaMemcpyAsync']} |")
     main = figures.get(default) or next(iter(figures.values()))
     result = {"scene": scene, "integrator": integrator, "compile": compile, "paths": paths, "depth": depth,
               **main, "default_variant": default, "variants": figures, "stage_ms": stage_ms, "machine": info}
