@@ -13,7 +13,8 @@
 #   nee      the matched pair: NEE against naive on cornell, both compile: true, read off
 #            against naive-compile (about 5 minutes on a fresh machine, most of it the
 #            16384-spp reference, which is cached in bench_out/reference_cache)
-#   trace    torchpt bench trace of one 4M-path cornell batch per integrator, compiled
+#   trace    torchpt bench trace of one 4M-path cornell batch per integrator, compiled:
+#            the compacting loop, the fixed-shape loop and its CUDA graph
 #   checks   accel and denoise without their pytest part (for after `tests`)
 #   bench    render, nee and trace
 #   all      tests, checks, bench
@@ -82,9 +83,9 @@ suite_nee() {
 }
 suite_trace() {
   for integ in nee naive; do
-    step "trace-$integ" 150 python -m torchpt bench trace --device cuda --scene cornell --integrator $integ \
+    step "trace-$integ" 400 python -m torchpt bench trace --device cuda --scene cornell --integrator $integ \
       --paths 4194304 --compile --stages --out "$OUT/trace"
-    grep -E "^(cornell|wall|device|stages)" "$OUT/trace-$integ.txt" 2>/dev/null
+    grep -E "^(cornell|\[|device|stages|\|)" "$OUT/trace-$integ.txt" 2>/dev/null
   done
 }
 suite_bench() { suite_render; suite_nee; suite_trace; }

@@ -18,9 +18,14 @@ unchanged. Scenes without textures never build one. Rays that miss take radiance
 from ``scene.background`` (an :class:`~torchpt.environment.Environment`), weighted
 by MIS against environment sampling in NEE.
 
-The integrator inspects the scene once (:class:`ScenePlan`) and afterwards launches
-nothing for absent features: no sphere or triangle test without such primitives,
-no sort with one material type, no lens sampling for a pinhole camera.
+The integrator inspects the scene once (:class:`~torchpt.trace_plan.ScenePlan`) and
+afterwards launches nothing for absent features: no sphere or triangle test without
+such primitives, no sort with one material type, no lens sampling for a pinhole camera.
+
+Two versions of the bounce loop give the same image (``TracerOptions.fixed_shapes``):
+the CPU's sorts rays by material and compacts the dead away; the GPU's keeps every row
+at a fixed shape and masks instead, with no host sync, so that :mod:`torchpt.graphs`
+can capture a batch as a CUDA graph (docs/cuda_graphs.md).
 """
 
 from __future__ import annotations
@@ -45,8 +50,7 @@ from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.materials.registry import COLUMNS
 from torchpt.textures import apply_normal_map
-from torchpt.trace_plan import (ScenePlan, ShadingView, StageTimer, eager_below_two_rows,  # noqa: F401 (re-exported)
-                                geometry_requires_grad, plan_scene)
+from torchpt.trace_plan import ShadingView, StageTimer, eager_below_two_rows, geometry_requires_grad, plan_scene
 
 STRATIFIED_BOUNCES = 2  # the camera and the first vertex: deeper ones measured no better
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
@@ -90,7 +94,7 @@ class PathTracer:
                                                          options=tracer)
         self.plan = plan_scene(scene, settings)
         # Every row kept and every kind shading every row under a mask (GPUs): no host
-        # sync from generate to accumulate, so a batch can be a CUDA graph (docs/accel.md).
+        # sync from generate to accumulate, so a batch can be a CUDA graph (docs/cuda_graphs.md).
         self.fixed_shapes = tracer.fixed_shapes_on(scene.device)
         pose = scene.camera.pose
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
@@ -162,8 +166,8 @@ class PathTracer:
 
         With :attr:`fixed_shapes` no tensor changes its row count and nothing waits on
         the device: rows are paths (``rays.path`` is ``arange(P)`` throughout), dead ones
-        keep their last ray with zero throughput, and each material kind present shades
-        every row under a mask.
+        carry zero throughput on a ray parked outside the scene, and each material kind
+        present shades every row under a mask.
         """
         self._holds_sample0 = holds_sample0
         scene, plan, st, stage = self.scene, self.plan, self.settings, self.timer

@@ -7,6 +7,8 @@ only adds exact zeros. What may differ is float rounding."""
 
 import pytest
 import torch
+
+import torchpt
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from tests.scenes_for_tests import cornell
@@ -94,6 +96,23 @@ def test_fixed_shapes_match_with_first_hit_cache_and_without_sort(cache, sort):
     assert fixed.cache_first_hit == cache
     pixel, sample = _batch(scene, 4, s0=3)
     _assert_same(fixed.trace(pixel, sample), ref.trace(pixel, sample))
+
+
+def test_fixed_shapes_give_the_same_gradients():
+    """Every kind shades every row: the rows it drops must not leak NaN or any other
+    gradient past the mask."""
+    grads = []
+    for fixed in (True, False):
+        scene = _every_kind()
+        p = scene.materials.base_color.detach().clone().requires_grad_(True)
+        r = scene.materials.roughness.detach().clone().requires_grad_(True)
+        scene.materials.base_color, scene.materials.roughness = p, r
+        s = RenderSettings(seed=1, max_depth=4, gradients="autograd", tracer=TracerOptions(fixed_shapes=fixed))
+        torchpt.render(scene, spp=1, settings=s).color.sum().backward()
+        grads.append((p.grad, r.grad))
+    for a, b in zip(*grads):
+        assert torch.isfinite(a).all() and a.abs().sum() > 0
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_padding_rows_add_nothing():
