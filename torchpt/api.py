@@ -376,7 +376,8 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                                   "max_depth": tracer.max_depth, "device": str(dev),
                                   "gradients": settings.gradients if params else "none",
                                   "cuda_graphs": ({"captures": 0, "replays": 0} if graphs is None else
-                                                  {"captures": graphs.captures, "replays": graphs.replays}),
+                                                  {"captures": graphs.captures, "replays": graphs.replays,
+                                                   **({"failed": graphs.failed} if graphs.failed else {})}),
                                   "fixed_shapes": tracer.fixed_shapes})
 
 

@@ -76,7 +76,8 @@ class _Captured:
 
 class GraphedTrace:
     """``tracer.trace`` through CUDA graphs (see the module doc); the same arguments and
-    results, bit for bit. ``captures`` and ``replays`` count what it did."""
+    results, bit for bit. ``captures`` and ``replays`` count what it did. Should a
+    capture fail all the same, it warns once and traces every later batch eagerly."""
 
     def __init__(self, tracer: PathTracer) -> None:
         self.tracer = tracer
@@ -85,6 +86,7 @@ class GraphedTrace:
         self.captures = 0
         self.replays = 0
         self._pool = None  # one memory pool for all graphs: they never run at once
+        self.failed: str | None = None  # why a capture failed; then every batch is traced eagerly
         self._state = None
 
     def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False,
@@ -100,11 +102,19 @@ class GraphedTrace:
         key = (pixel.shape[0], bool(holds_sample0), pixels)
         if key in self.graphs:
             return self._replay(self.graphs[key], pixel, sample, live, pixels)
+        if self.failed is not None:
+            return self.tracer.trace(pixel, sample, holds_sample0, pixels, live)
         if key not in self.seen:
             self.seen.add(key)
             result = self._warm_up(pixel, sample, holds_sample0, pixels, live)
         else:
-            self.graphs[key] = self._capture(pixel, sample, holds_sample0, pixels, live)
+            try:
+                self.graphs[key] = self._capture(pixel, sample, holds_sample0, pixels, live)
+            except RuntimeError as e:  # an operator capture_blockers did not foresee
+                self.failed = str(e).splitlines()[0] if str(e) else type(e).__name__
+                warnings.warn(f"CUDA graph capture failed ({self.failed}); tracing without graphs", stacklevel=2)
+                self.graphs.clear()
+                return self.tracer.trace(pixel, sample, holds_sample0, pixels, live)
             result = self._replay(self.graphs[key], pixel, sample, live, pixels)
         self._state = (self.tracer.camera_key(), self.tracer.cache_version)
         return result
