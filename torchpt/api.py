@@ -312,11 +312,13 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                     reduce=all_reduce_sum if shard.world_size > 1 else None)
 
     batches = list(plan_batches(W, H, total, settings, dev, bytes_per_path))
-    graphs = graphed_trace(tracer, tiled=any(p0 != 0 or p1 != W * H for _, _, p0, p1 in batches), replayed=replay)
-    trace = tracer.trace if graphs is None else graphs.trace
     # With graphs the last batch is padded to the size of the ones before it (rows that
     # carry no weight), so that the render's batches come in two sizes, two graphs at most.
-    pad_spp = max((n for _, n, _, _ in batches[1:]), default=0) if graphs is not None else 0
+    pad_spp = max((n for _, n, _, _ in batches[1:]), default=0)
+    graphs = graphed_trace(tracer, tiled=any(p0 != 0 or p1 != W * H for _, _, p0, p1 in batches), replayed=replay,
+                           repeats=len(batches) - 1)
+    trace = tracer.trace if graphs is None else graphs.trace
+    pad_spp = pad_spp if graphs is not None else 0
 
     def run() -> None:
         for batch_index, (s0, n, p0, p1) in enumerate(batches):

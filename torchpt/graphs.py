@@ -12,7 +12,8 @@ API asks for: kernels compile, caches fill: first hits, camera constants, sample
 tables) and is that batch's result; the second of that size is captured and replayed,
 and so is every later one. A render's batches come in at most two sizes (the first,
 and the rest, the last padded with rows that carry no weight), so a render captures at
-most once or twice, and a size that occurs once is never captured.
+most once or twice, and a size that occurs once is never captured; a render with fewer
+than :data:`MIN_REPEATS` batches of one size captures nothing.
 
 What the graph reads besides its static inputs (the scene's tensors, the tracer's
 caches) is read from the same memory at every replay: an in-place edit of a material
@@ -31,7 +32,13 @@ from torchpt.gradients import differentiable_tensors
 from torchpt.integrator import BatchResult, PathTracer
 
 
-def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool = False) -> list[str]:
+#: Batches of one size a render needs before capturing pays: the first warms up, the
+#: second is captured (a host pass like an eager batch's) and replayed, the rest replay.
+MIN_REPEATS = 3
+
+
+def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool = False,
+                     repeats: int | None = None) -> list[str]:
     """Why ``tracer``'s batches cannot be CUDA graphs (empty: they can). The one place
     this is decided:
 
@@ -45,7 +52,11 @@ def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool 
     - a replayed render (``gradients: replay``): its backward traces each batch again,
       unpadded and eagerly, and must meet the forward's paths bit for bit;
     - tiled batches (an image larger than one batch): every tile would be a graph of
-      its own, each holding a batch's working set.
+      its own, each holding a batch's working set;
+    - fewer than :data:`MIN_REPEATS` batches of the render's most common size
+      (``repeats``; None: not known): the capture would not pay for itself.
+
+    Small batches are no reason: they are where issuing kernels costs the most.
     """
     out = []
     if tracer.scene.device.type != "cuda":
@@ -62,6 +73,8 @@ def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool 
         out.append("a replayed render traces its batches again eagerly")
     if tiled:
         out.append("the render is tiled (one graph per tile)")
+    if repeats is not None and repeats < MIN_REPEATS:
+        out.append(f"{repeats} batch(es) of one size, fewer than the {MIN_REPEATS} a capture pays for")
     return out
 
 
@@ -160,14 +173,15 @@ class GraphedTrace:
                            pixel_start=pixels[0], pixel_count=pixels[1] - pixels[0])
 
 
-def graphed_trace(tracer: PathTracer, *, tiled: bool = False, replayed: bool = False) -> GraphedTrace | None:
+def graphed_trace(tracer: PathTracer, *, tiled: bool = False, replayed: bool = False,
+                  repeats: int | None = None) -> GraphedTrace | None:
     """A :class:`GraphedTrace` of ``tracer`` as ``tracer.settings.tracer.cuda_graphs``
     asks (None: where :func:`capture_blockers` finds nothing; True: the same, with a
     warning naming the blockers; False: never), or None for plain calls."""
     wanted = tracer.settings.tracer.cuda_graphs
     if wanted is False:
         return None
-    blockers = capture_blockers(tracer, tiled=tiled, replayed=replayed)
+    blockers = capture_blockers(tracer, tiled=tiled, replayed=replayed, repeats=repeats)
     if blockers:
         if wanted:
             warnings.warn("tracer.cuda_graphs is on, but this render cannot be captured: " + "; ".join(blockers),

@@ -17,3 +17,7 @@ versus:
   variants:
     eager: {}
     compile: {compile: true}
+    # Batches of 8 spp (2M paths): seven after the first, so the batch is a CUDA graph
+    # from the third on; the same without graphs for the ratio.
+    compile-b8: {compile: true, batch_spp: 8}
+    compile-b8-nographs: {compile: true, batch_spp: 8, tracer: {cuda_graphs: false}}

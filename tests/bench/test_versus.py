@@ -15,7 +15,7 @@ CONFIG = "configs/bench/cpu-vs-mitsuba-smoke.yaml"
 def test_gpu_config_parses_with_its_four_scenes():
     cfg = load_bench_config("configs/bench/gpu-vs-mitsuba.yaml")
     assert not cfg.ladder and len(cfg.versus["scenes"]) == 4 and cfg.versus["resolution"] == (512, 512)
-    assert set(cfg.versus["variants"]) == {"eager", "compile"}
+    assert set(cfg.versus["variants"]) == {"eager", "compile", "compile-b8", "compile-b8-nographs"}
 
 
 def test_cpu_smoke_table(tmp_path, monkeypatch):

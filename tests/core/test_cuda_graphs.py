@@ -25,9 +25,11 @@ def _rows(hw: int, s0: int, n: int, device):
 def test_blockers_name_why_a_render_is_not_captured():
     scene = cornell(8, 8)
     cpu = PathTracer(scene, RenderSettings())
-    reasons = capture_blockers(cpu, tiled=True, replayed=True)
+    reasons = capture_blockers(cpu, tiled=True, replayed=True, repeats=2)
     assert any("not CUDA" in r for r in reasons) and any("fixed_shapes" in r for r in reasons)
     assert any("tiled" in r for r in reasons) and any("replayed" in r for r in reasons)
+    assert any("fewer than the 3" in r for r in reasons)
+    assert not any("fewer" in r for r in capture_blockers(cpu, repeats=3))
     assert graphed_trace(cpu) is None
     with pytest.warns(UserWarning, match="cannot be captured"):
         assert graphed_trace(PathTracer(scene, RenderSettings(tracer=TracerOptions(cuda_graphs=True)))) is None
