@@ -152,7 +152,9 @@ class GraphedTrace:
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph, pool=self._pool):
+        # thread_local: another thread's CUDA calls during the capture (the viewer's
+        # presenter copying a frame to the host) neither fail nor spoil it.
+        with torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"):
             out = self.tracer.trace(static_pixel, static_sample, holds_sample0, pixels, static_live)
         self.captures += 1
         return _Captured(graph, static_pixel, static_sample, static_live, out)

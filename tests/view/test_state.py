@@ -224,3 +224,15 @@ def test_accumulation_on_cuda_is_torchpt_render_and_frames_are_finite():
     assert acc.set_camera(CameraPose((2.0, 6.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), 60.0)) and acc.spp == 0
     accumulate(acc, 1)
     assert torch.isfinite(acc.snapshot().color).all()
+
+
+def test_graphed_batches_on_cuda_accumulate_what_torchpt_render_gives():
+    """Batches of one size replay as CUDA graphs, and the film is still the render's."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    acc = Accumulator(scene(64, 48), device="cuda")
+    acc.batch_spp = 1
+    accumulate(acc, 6)  # six batches of one size: a warm-up, a capture, replays
+    assert acc.graph_counts["captures"] == 1 and acc.graph_counts["replays"] >= 4
+    ref = torchpt.render(scene(64, 48), spp=6, device="cuda")
+    torch.testing.assert_close(acc.snapshot().color, ref.color, rtol=1e-4, atol=1e-5)

@@ -72,7 +72,7 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
         rows.append({"case": case, "width": acc.width, "height": acc.height, "frames": max(n, 0),
                      "seconds": seconds, "fps": n / seconds if n > 0 else 0.0, "spp": acc.spp,
                      "msamples_per_s": acc.samples_per_second / 1e6, "batch_spp": acc.batch_spp,
-                     "dropped": loop.stats()["dropped"]})
+                     "dropped": loop.stats()["dropped"], "graph_replays": acc.graph_counts["replays"]})
     return rows
 
 
@@ -87,10 +87,10 @@ def machine(device) -> str:
 def format_table(rows: list[dict], device) -> str:
     lines = [f"torchpt view frame rate on {machine(device)} (torch {torch.__version__})",
              f"{'case':10} {'size':>9} {'frames':>6} {'fps':>7} {'Msamples/s':>10} {'spp':>6} {'batch spp':>9} "
-             f"{'dropped':>7}"]
+             f"{'dropped':>7} {'graphs':>6}"]
     for r in rows:
         lines.append(f"{r['case']:10} {r['width']:>4}x{r['height']:<4} {r['frames']:>6} {r['fps']:>7.1f} "
-                     f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7}")
+                     f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7} {r['graph_replays']:>6}")
     return "\n".join(lines)
 
 

@@ -20,6 +20,7 @@ from torchpt.config import RenderSettings
 from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.geometry.intersect import make_intersector
+from torchpt.graphs import GraphedTrace, graphed_trace
 from torchpt.integrator import PathTracer
 from torchpt.scene_values import check_scene_extent, check_scene_values
 
@@ -94,6 +95,7 @@ class Accumulator:
         self.scene_size = (cam.width, cam.height)  # the scene's own, which the viewer starts from
         w, h = resolution or (cam.width, cam.height)
         self._tracer: PathTracer | None = None
+        self._graphs: GraphedTrace | None = None
         self._set_size(int(w), int(h))
         self._rebuild()
 
@@ -120,6 +122,12 @@ class Accumulator:
     def render_seconds(self) -> float:
         """Time spent tracing batches since the last reset."""
         return self._seconds
+
+    @property
+    def graph_counts(self) -> dict[str, int]:
+        """CUDA graphs captured and replayed by the current tracer (zeros without graphs)."""
+        g = self._graphs
+        return {"captures": g.captures if g else 0, "replays": g.replays if g else 0}
 
     @property
     def samples_per_second(self) -> float:
@@ -199,6 +207,12 @@ class Accumulator:
     def _rebuild(self) -> None:
         # The intersector depends on the geometry alone, which no edit changes.
         self._tracer = PathTracer(self._scene, self.settings, intersector=self.accel)
+        # Whole-image batches of one size repeat while nothing is edited: on CUDA they
+        # replay as graphs (torchpt.graphs), one launch a batch instead of ~1000, which
+        # is what keeps small batches from being bound by the host. An edit builds a new
+        # tracer, and with it new graphs; a camera being dragged never captures, as each
+        # of its batches is a first of its size.
+        self._graphs = graphed_trace(self._tracer)
         self.reset()
 
     # ---- rendering ----------------------------------------------------------------------------
@@ -218,7 +232,8 @@ class Accumulator:
         with torch.no_grad():
             pixel = torch.arange(p0, p1, device=dev).repeat(n)
             sample = s0 + torch.arange(n, device=dev).repeat_interleave(p1 - p0)
-            batch = self._tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
+            trace = self._graphs.trace if self._graphs is not None and (p0, p1) == (0, hw) else self._tracer.trace
+            batch = trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
             self.film.add(batch, n)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
