@@ -226,6 +226,7 @@ def test_accumulation_on_cuda_is_torchpt_render_and_frames_are_finite():
     assert torch.isfinite(acc.snapshot().color).all()
 
 
+@pytest.mark.cuda
 def test_graphed_batches_on_cuda_accumulate_what_torchpt_render_gives():
     """Batches of one size replay as CUDA graphs, and the film is still the render's."""
     if not torch.cuda.is_available():
