@@ -66,6 +66,31 @@ class TestGGX:
         assert p > 1e-3 and integral <= 1.0 + 1e-2
 
 
+class TestAlbedoTable:
+    def test_shipped_table_is_the_code_s_integral(self):
+        """The shipped table against a fresh, coarser integration (256 lattice points an
+        entry: within 3.2e-3 of the 16 384-point table; a table of other quantities, or a
+        stale one, would be far off)."""
+        A, B = ggx.shipped_albedo_table()
+        A1, B1 = ggx.albedo_table(samples=256)
+        assert float((A - A1).abs().max()) < 5e-3 and float((B - B1).abs().max()) < 5e-3
+        assert float((A + B).max()) <= 1.0 + 1e-6 and float(A.min()) >= 0 and float(B.min()) >= 0
+
+    def test_roughness_slope_is_continuous_at_the_knots(self):
+        """Read linearly, the slope jumped at each knot (the gradient took one segment's,
+        a finite difference across the knot the mean of two); Catmull-Rom's is C1."""
+        n = ggx.LUT_SIZE
+        knots = torch.arange(3, n - 3, dtype=torch.float64) / (n - 1)
+        mu = torch.full_like(knots, 0.5)
+        slopes = []
+        for side in (-1e-7, 1e-7):
+            r = (knots + side).requires_grad_(True)
+            ggx.specular_albedo(mu, r, 0.04).sum().backward()
+            slopes.append(r.grad)
+        scale = float(slopes[0].abs().max())
+        assert scale > 0.01 and float((slopes[0] - slopes[1]).abs().max()) < 1e-3 * scale
+
+
 class TestPBR:
     @pytest.mark.parametrize("base,metallic,roughness", CASES)
     @pytest.mark.parametrize("cos_t", [0.25, 0.85])

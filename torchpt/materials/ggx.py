@@ -8,9 +8,11 @@
 - ``vndf_reflect_pdf``: the solid-angle pdf of the reflected direction,
   G1(wi) D(h) / (4 wi.z);
 - ``specular_albedo``: a small table of the directional albedo of the GGX lobe with
-  Schlick's Fresnel, E(mu, alpha; F0) = F0 * A(mu, alpha) + B(mu, alpha), computed
-  once by stratified quadrature over visible normals. The pbr BSDF uses it to scale its
-  diffuse lobe so that the total albedo never exceeds 1 (after Kulla & Conty 2017).
+  Schlick's Fresnel, E(mu, alpha; F0) = F0 * A(mu, alpha) + B(mu, alpha), integrated
+  over visible normals (``albedo_table``, shipped as ``ggx_albedo.npz``) and read
+  linearly in mu and by Catmull-Rom in the roughness, so its roughness slope is smooth.
+  The pbr BSDF uses it to scale its diffuse lobe so that the total albedo never exceeds
+  1 (after Kulla & Conty 2017).
 
 All functions expect wi.z > 0 (callers mirror two-sided shading onto the upper side).
 ``alpha`` is clamped to ``ALPHA_MIN`` so D stays finite in float32.
@@ -19,7 +21,9 @@ All functions expect wi.z > 0 (callers mirror two-sided shading onto the upper s
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import numpy as np
 import torch
 
 ALPHA_MIN = 1e-3
@@ -95,63 +99,92 @@ def schlick_weight(cos: torch.Tensor) -> torch.Tensor:
 
 
 # ---- directional albedo table -----------------------------------------------------------------
-LUT_SIZE = 32     # mu and roughness each sampled at LUT_SIZE points in [0, 1]
-LUT_STRATA = 16   # LUT_STRATA^2 stratified visible-normal samples per entry
+LUT_SIZE = 32  # mu and roughness each sampled at LUT_SIZE points in [0, 1]
+#: Visible-normal samples per table entry in the shipped table (ggx_albedo.npz).
+LUT_SAMPLES = 16384
+LUT_FILE = Path(__file__).with_name("ggx_albedo.npz")
 _LUT: dict[tuple, tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 
 
-def _build_lut(device, dtype):
-    n, k = LUT_SIZE, LUT_STRATA
+def albedo_table(samples: int = LUT_SAMPLES, n: int = LUT_SIZE) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A, B), each (n, n) float64 over (mu, roughness): E = F0 A + B, integrated over
+    ``samples`` visible normals per entry (a Fibonacci lattice, the same points for every
+    entry). A square grid of strata puts its samples on rings that cross the horizon
+    together as the roughness grows, which leaves steps in E along the roughness; the
+    lattice's samples cross one at a time, so E and its slope are smooth, and the
+    roughness gradient of the pbr lobe follows the slope. Rebuilding the shipped table:
+    ``python -m torchpt.materials.ggx`` (about a minute)."""
     mu = torch.linspace(0, 1, n, dtype=torch.float64).clamp_min(1e-3)
-    rough = torch.linspace(0, 1, n, dtype=torch.float64)
-    alpha = (rough * rough).clamp_min(ALPHA_MIN)
-    s = (torch.arange(k, dtype=torch.float64) + 0.5) / k
-    u = torch.stack(torch.meshgrid(s, s, indexing="ij"), -1).reshape(-1, 2)
-    M, R, U = torch.meshgrid(torch.arange(n), torch.arange(n), torch.arange(k * k), indexing="ij")
-    m, a, uu = mu[M.reshape(-1)], alpha[R.reshape(-1)], u[U.reshape(-1)]
-    wi = torch.stack([(1 - m * m).clamp_min(0).sqrt(), torch.zeros_like(m), m], -1)
-    h = sample_vndf(wi, a, uu)
-    wo = reflect(wi, h)
-    ok = wo[:, 2] > 0
-    # weight of a VNDF sample with F = 1: G2 / G1.
-    w = torch.where(ok, smith_g2(wi, wo, a) / smith_g1(wi, a), 0.0)
-    sw = schlick_weight((wi * h).sum(-1))
-    A = (w * (1 - sw)).reshape(n, n, -1).mean(-1)  # (mu, roughness)
-    B = (w * sw).reshape(n, n, -1).mean(-1)
-    # Cosine-weighted averages over mu: E_avg = 2 int E(mu) mu dmu (trapezoid on the grid).
-    mu_g = torch.linspace(0, 1, n, dtype=torch.float64)
-    wts = torch.full((n,), 1.0 / (n - 1), dtype=torch.float64)
+    alpha = (torch.linspace(0, 1, n, dtype=torch.float64) ** 2).clamp_min(ALPHA_MIN)
+    i = torch.arange(samples, dtype=torch.float64)
+    u = torch.stack([(i + 0.5) / samples, torch.frac(i * (math.sqrt(5.0) - 1.0) / 2.0)], -1)
+    A = torch.empty(n, n, dtype=torch.float64)
+    B = torch.empty(n, n, dtype=torch.float64)
+    for r in range(n):  # one roughness at a time bounds the temporaries to n * samples rows
+        m = mu.repeat_interleave(samples)
+        a = alpha[r].expand(m.shape[0])
+        wi = torch.stack([(1 - m * m).clamp_min(0).sqrt(), torch.zeros_like(m), m], -1)
+        h = sample_vndf(wi, a, u.repeat(n, 1))
+        wo = reflect(wi, h)
+        # weight of a VNDF sample with F = 1: G2 / G1.
+        w = torch.where(wo[:, 2] > 0, smith_g2(wi, wo, a) / smith_g1(wi, a), 0.0)
+        sw = schlick_weight((wi * h).sum(-1))
+        A[:, r] = (w * (1 - sw)).reshape(n, samples).mean(-1)
+        B[:, r] = (w * sw).reshape(n, samples).mean(-1)
+    return A, B
+
+
+def _averages(A: torch.Tensor, B: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cosine-weighted averages over mu, E_avg = 2 int E(mu) mu dmu (trapezoid on the grid)."""
+    n = A.shape[0]
+    mu_g = torch.linspace(0, 1, n, dtype=A.dtype)
+    wts = torch.full((n,), 1.0 / (n - 1), dtype=A.dtype)
     wts[0] = wts[-1] = 0.5 / (n - 1)
-    A_avg = 2 * (A * (mu_g * wts)[:, None]).sum(0)
-    B_avg = 2 * (B * (mu_g * wts)[:, None]).sum(0)
-    return tuple(x.to(device=device, dtype=dtype) for x in (A, B, A_avg, B_avg))
+    return 2 * (A * (mu_g * wts)[:, None]).sum(0), 2 * (B * (mu_g * wts)[:, None]).sum(0)
+
+
+def shipped_albedo_table() -> tuple[torch.Tensor, torch.Tensor]:
+    """(A, B) of ``ggx_albedo.npz``, float64 (n, n) over (mu, roughness)."""
+    with np.load(LUT_FILE) as f:
+        return torch.from_numpy(f["A"]), torch.from_numpy(f["B"])
 
 
 def _lut(device, dtype):
     key = (str(device), dtype)
     if key not in _LUT:
-        _LUT[key] = _build_lut(device, dtype)
+        A, B = shipped_albedo_table()
+        _LUT[key] = tuple(x.to(device=device, dtype=dtype) for x in (A, B, *_averages(A, B)))
     return _LUT[key]
 
 
+def _catmull_rom(t: torch.Tensor) -> torch.Tensor:
+    """(N, 4) weights of the taps at -1, 0, 1, 2 for t in [0, 1]: C1, so the roughness
+    derivative has no steps at the table's knots."""
+    t2, t3 = t * t, t * t * t
+    return 0.5 * torch.stack([-t + 2 * t2 - t3, 2 - 5 * t2 + 3 * t3, t + 4 * t2 - 3 * t3, t3 - t2], -1)
+
+
+def _rough_taps(rough: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    y = rough.clamp(0, 1) * (n - 1)
+    y0 = y.floor().long().clamp(max=n - 2)
+    taps = (y0[:, None] + torch.arange(-1, 3, device=y.device)).clamp(0, n - 1)
+    return taps, _catmull_rom(y - y0)
+
+
 def _lerp2(table: torch.Tensor, mu: torch.Tensor, rough: torch.Tensor) -> torch.Tensor:
+    """Linear in mu, Catmull-Rom in roughness."""
     n = table.shape[0]
     x = mu.clamp(0, 1) * (n - 1)
-    y = rough.clamp(0, 1) * (n - 1)
     x0 = x.floor().long().clamp(max=n - 2)
-    y0 = y.floor().long().clamp(max=n - 2)
-    fx, fy = x - x0, y - y0
-    t = table
-    return ((t[x0, y0] * (1 - fx) + t[x0 + 1, y0] * fx) * (1 - fy)
-            + (t[x0, y0 + 1] * (1 - fx) + t[x0 + 1, y0 + 1] * fx) * fy)
+    fx = (x - x0)[:, None]
+    taps, w = _rough_taps(rough, n)
+    rows = table[x0[:, None], taps] * (1 - fx) + table[x0[:, None] + 1, taps] * fx
+    return (rows * w).sum(-1)
 
 
 def _lerp1(table: torch.Tensor, rough: torch.Tensor) -> torch.Tensor:
-    n = table.shape[0]
-    y = rough.clamp(0, 1) * (n - 1)
-    y0 = y.floor().long().clamp(max=n - 2)
-    fy = y - y0
-    return table[y0] * (1 - fy) + table[y0 + 1] * fy
+    taps, w = _rough_taps(rough, table.shape[0])
+    return (table[taps] * w).sum(-1)
 
 
 def specular_albedo(mu: torch.Tensor, rough: torch.Tensor, f0: torch.Tensor | float) -> torch.Tensor:
@@ -167,3 +200,9 @@ def specular_albedo_avg(rough: torch.Tensor, f0: float) -> torch.Tensor:
     """Cosine-weighted hemispherical average of :func:`specular_albedo` (N,)."""
     _, _, A_avg, B_avg = _lut(rough.device, rough.dtype)
     return f0 * _lerp1(A_avg, rough) + _lerp1(B_avg, rough)
+
+
+if __name__ == "__main__":
+    A, B = albedo_table()
+    np.savez_compressed(LUT_FILE, A=A.numpy(), B=B.numpy())
+    print(f"wrote {LUT_FILE} ({LUT_SIZE}x{LUT_SIZE}, {LUT_SAMPLES} samples an entry)")
