@@ -517,9 +517,22 @@ class PathTracer:
         wi_w = -direction
         wi = (frame * wi_w[:, None]).sum(-1)
         cos_i_geo = (wi_w * ng).sum(-1)
-        bs = bsdf.sample(mat, mid, wi, u)
-        wo = (frame * bs.wo[:, :, None]).sum(1)
+        # Where the shading frame or the incoming direction carry gradients (normal maps,
+        # vertices, the camera), the sampled direction is fixed in the world, as the lobe's
+        # parameters are for its sampling (see pbr_sample): a smooth lobe's weight is then
+        # f / pdf with only f differentiated, at that fixed direction, in the moving frame.
+        # Sampling in the moving frame instead would carry the derivative on into what the
+        # moved ray sees and across the lobe choice's moving threshold, neither of which is
+        # differentiated. Values are the same either way, to the bit.
+        moving = torch.is_grad_enabled() and (frame.requires_grad or wi.requires_grad)
+        bs = bsdf.sample(mat, mid, wi.detach() if moving else wi, u)
+        wo = ((frame.detach() if moving else frame) * bs.wo[:, :, None]).sum(1)
         wo = wo / wo.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        if moving and bsdf.has_smooth:
+            f = bsdf.eval(mat, mid, wi, (frame * wo[:, None]).sum(-1))
+            smooth = ~bs.delta[:, None]  # a Dirac lobe's sample keeps its weight as sampled
+            bs = dataclasses.replace(bs, weight=torch.where(
+                smooth, bs.weight.detach() + (f - f.detach()) / bs.pdf.clamp_min(1e-30)[:, None], bs.weight))
         # The shading frame may disagree with the true surface about which side wo is on;
         # such samples would leak light through the surface, so they carry no weight.
         cos_o_geo = (wo * ng).sum(-1)

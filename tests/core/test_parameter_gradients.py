@@ -94,15 +94,12 @@ def test_parameters_that_move_no_path(lit, name):
 
 
 # ---------------------------------------------------------------------------- sampling moves
-def _ball_scene(rm_texture=False, normal_map=False):
+def _ball_scene(rm_texture=False):
     """One pbr sphere filling a small view under a smooth sky: one bounce, no occluders."""
     b = SceneBuilder("ball", instancing=False)
-    ball = b.add_material("pbr", "ball", color=[0.8, 0.5, 0.3], roughness=0.45, metallic=0.5)
+    ball = b.add_material("pbr", "ball", color=[0.8, 0.5, 0.3], roughness=0.7, metallic=0.5)
     if rm_texture:
-        b.set_texture(ball, "roughness_metallic", 0.75 + 0.3 * _smooth(4, 8))  # roughness 0.4-0.55
-    if normal_map:
-        nm = torch.tensor([0.5, 0.5, 1.0]).expand(4, 8, 3).clone() + 0.1 * (_smooth(4, 8) - 0.55)
-        b.set_texture(ball, "normal", nm)
+        b.set_texture(ball, "roughness_metallic", 0.75 + 0.3 * _smooth(4, 8))  # roughness 0.6 in view
     b.add_sphere(trs((0, 0, 0), (0, 0, 0), (2, 2, 2)), ball)
     b.background = Environment.from_image(_smooth(16, 32, 0.2))
     b.camera = Camera(eye=(0, 0, 2.2), lookat=(0, 0, 0), fov_y=30, width=2, height=2)
@@ -111,17 +108,50 @@ def _ball_scene(rm_texture=False, normal_map=False):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,rm,nm", [("materials.roughness", False, False), ("materials.metallic", False, False),
-                                        pytest.param("textures.0", True, False, marks=pytest.mark.xfail(
-                                            strict=True, reason="9.5 % below the finite difference at 8192 spp, "
-                                            "where the roughness and metallic columns agree within 2 %: not yet "
-                                            "known whether noise or a bias of the texture path"))],
-                         ids=["roughness", "metallic", "rm-texture"])
-def test_parameters_that_move_the_sampling(name, rm, nm):
-    scene = _ball_scene(rm, nm)
+@pytest.mark.parametrize("name,rm,h", [("materials.roughness", False, 0.02), ("materials.metallic", False, 0.2),
+                                       ("textures.0", True, 0.05)], ids=["roughness", "metallic", "rm-texture"])
+def test_parameters_that_move_the_sampling(name, rm, h):
+    """At 65536 samples of 4 pixels the gradient and the difference each carry ~0.5 %
+    of noise. The image is linear in metallic (only the lobe choice, a sampling
+    decision, is not), so its step can be large, which quiets the difference: each
+    lobe choice it flips adds a jump divided by 2h. An albedo table read linearly in
+    the roughness made the gradient take one segment's slope where the difference took
+    the mean of two, 5-10 % apart at a roughness next to a knot (ggx.albedo_table)."""
+    scene = _ball_scene(rm)
     t = scene.parameters()[name]
     d = torch.ones_like(t)
-    grad, fd = _directional(scene, name, t, d, spp=8192, h=0.02, settings=RenderSettings(seed=11))
+    grad, fd = _directional(scene, name, t, d, spp=65536, h=h, settings=RenderSettings(seed=11))
+    _close(grad, fd, rtol=0.02)
+
+
+def _normal_mapped_ball(material: str):
+    """A sphere with a tilted, smoothly varying normal map, lit by a small lamp: the
+    lamp's samples do not move with the normals, so the difference is not noisy."""
+    b = SceneBuilder("normal-map", instancing=False)
+    ball = (b.add_material("diffuse", "ball", color=[0.8, 0.5, 0.3]) if material == "diffuse" else
+            b.add_material("pbr", "ball", color=[0.8, 0.5, 0.3], roughness=0.8, metallic=0.0))
+    s = (_smooth(4, 8) - 0.55) / 0.35
+    # Tangent-space x in [0.1, 0.3], y in [-0.3, -0.1]: away from the flat texel's snap to 0.
+    b.set_texture(ball, "normal", torch.stack([0.6 + 0.05 * s[..., 0], 0.4 + 0.05 * s[..., 1],
+                                               torch.full((4, 8), 0.9)], -1))
+    b.add_sphere(trs((0, 0, 0), (0, 0, 0), (2, 2, 2)), ball)
+    lamp = b.add_material("emitter", "lamp", emission=5.0)
+    b.add_cube(trs((1.5, 1.5, 1.5), (45, 0, 45), (0.8, 0.05, 0.8)), lamp)
+    b.camera = Camera(eye=(0, 0, 2.2), lookat=(0, 0, 0), fov_y=30, width=2, height=2)
+    b.max_depth = 2
+    return b.build().to("cpu", torch.float64)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("material", ["diffuse", "pbr"])
+def test_normal_map_texels(material):
+    """The tilt of the shading normals (texels x and y): through the frame the BSDF is
+    evaluated in, at a sampled direction held fixed in the world."""
+    scene = _normal_mapped_ball(material)
+    t = scene.parameters()["textures.0"]
+    d = torch.zeros_like(t)
+    d[..., :2] = 1.0
+    grad, fd = _directional(scene, "textures.0", t, d, spp=8192, h=0.01, settings=RenderSettings(seed=1))
     _close(grad, fd, rtol=0.02)
 
 
