@@ -125,8 +125,12 @@ class RenderJob:
         totals: list[torch.Tensor | None] = [None] * len(leaves)
         with torch.enable_grad():
             scene = substitute(self.scene, {id(p): q for p, q in zip(params, leaves)})
-            tracer = self.make_tracer(scene, self.tracer.accel)
             for s0, n, p0, p1 in self.done:
+                # A tracer per batch: the tables it derives from the parameters (light
+                # powers, the sky's) are then part of this batch's graph, which goes
+                # whole with the batch's backward. Retaining a shared part instead is
+                # refused by compiled backwards (compile: true), whose buffers are donated.
+                tracer = self.make_tracer(scene, self.tracer.accel)
                 pixel, sample = batch_rays(s0, n, p0, p1, weight.device)
                 with torch.profiler.record_function("replay"):
                     batch = tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
@@ -135,11 +139,8 @@ class RenderJob:
                     inner = (L * weight.index_select(0, pixel)).sum()
                     if not inner.requires_grad:
                         continue  # nothing of this batch depends on the parameters
-                    # retain_graph: the tracer's own graph (light powers, the tables it
-                    # derived from the parameters) serves every batch; a batch's own part
-                    # goes when its radiance does.
-                    grads = torch.autograd.grad(inner, leaves, allow_unused=True, retain_graph=True)
-                del batch, L, inner
+                    grads = torch.autograd.grad(inner, leaves, allow_unused=True)
+                del tracer, batch, L, inner
                 totals = [t if g is None else (g if t is None else t + g) for t, g in zip(totals, grads)]
         if self.reduce is not None:
             present = [i for i, t in enumerate(totals) if t is not None]
