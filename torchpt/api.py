@@ -150,15 +150,10 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
         n = cap if kind == "cuda" else min(cap, 2 * n)
 
 
-# Paths per replayed batch, at least (one pass of the image when it is larger): the
-# backward holds one batch's graph, so its peak does not grow with the spp.
-MIN_REPLAY_PATHS = {"cpu": 1 << 16, "cuda": 1 << 20}
-
-
 def replay_batches(width: int, height: int, spp: int, settings: RenderSettings,
                    device: torch.device | str = "cpu") -> RenderSettings:
     """``settings`` with the ``batch_spp`` of a replayed render (unless set): whole passes of
-    the image up to :data:`MIN_REPLAY_PATHS` paths, within the memory budget at
+    the image up to ``settings.tracer.replay_paths`` paths, within the memory budget at
     ``settings.tracer.bytes_per_path + GRAPH_BYTES_PER_PATH`` a path. Unlike a render without gradients,
     batches do not grow with the spp, and neither does the memory of the backward pass.
     When one pass is over the budget the plan tiles it, as it would without gradients."""
@@ -169,8 +164,8 @@ def replay_batches(width: int, height: int, spp: int, settings: RenderSettings,
     by_memory = memory_budget_mb(settings, device) * 2**20 // (per_path * hw)
     if by_memory < 1:
         return settings
-    least = MIN_REPLAY_PATHS.get(torch.device(device).type, MIN_REPLAY_PATHS["cpu"])
-    return dataclasses.replace(settings, batch_spp=int(max(1, min(by_memory, math.ceil(least / hw), spp))))
+    most = settings.tracer.replay_paths // hw  # whole passes: a pass over the bound is one batch
+    return dataclasses.replace(settings, batch_spp=int(max(1, min(by_memory, most, spp))))
 
 
 def check_film_fits(width: int, height: int, device: torch.device, dtype: torch.dtype) -> None:

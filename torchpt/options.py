@@ -39,6 +39,13 @@ class TracerOptions:
         divides into batch and tile sizes.
     min_tile_pixels: the fewest pixels in a tile of a render too large for one sample of
         every pixel at once: below this a batch is mostly per-launch overhead.
+    replay_paths: the most paths in a batch of a render whose gradients are replayed
+        (:mod:`torchpt.gradients`; one pass of the image when a pass is larger). The
+        backward holds one batch's graph and the forward one batch's working set, so the
+        peak memory of a gradient step is that of its largest batch whatever the spp. The
+        default, one pass of 256², keeps a 256-spp step at the peak of a 1-spp one at
+        that size; on a GPU a larger value buys speed (fewer batches, each paying the
+        per-batch launches) with memory (docs/inverse_rendering.md).
     """
 
     masked_shadows: bool | None = None
@@ -48,6 +55,7 @@ class TracerOptions:
     triton_warps: int = 1
     bytes_per_path: int = 1024
     min_tile_pixels: int = 1 << 14
+    replay_paths: int = 1 << 16
 
     def __post_init__(self) -> None:
         for key in ("masked_shadows", "compile_dynamic"):
@@ -55,7 +63,7 @@ class TracerOptions:
             if value is not None and not isinstance(value, bool):
                 raise ConfigError(f"tracer.{key} must be true, false or null, got {value!r}")
         for key, low in (("bvh_width", 2), ("triton_block", 1), ("triton_warps", 1), ("bytes_per_path", 1),
-                         ("min_tile_pixels", 1)):
+                         ("min_tile_pixels", 1), ("replay_paths", 1)):
             value = getattr(self, key)
             if value is None and key == "bvh_width":
                 continue

@@ -168,6 +168,61 @@ class TestReplayMatchesAutograd:
         _assert_same(out["autograd"], out["replay"], rtol=1e-5)  # float32 scene
 
 
+class TestReplayBatchBound:
+    """A replayed render's batches (forward and backward alike) hold at most
+    ``tracer.replay_paths`` paths whatever the spp, so a gradient step's peak memory is
+    that of one bounded batch; a render without gradients keeps its own, larger batches."""
+
+    def _rows(self, monkeypatch, scene, spp, grad, **settings):
+        from torchpt.integrator import PathTracer
+
+        rows = []
+        trace = PathTracer.trace
+
+        def counted(self, pixel, *args, **kwargs):
+            rows.append((torch.is_grad_enabled(), int(pixel.shape[0])))
+            return trace(self, pixel, *args, **kwargs)
+
+        monkeypatch.setattr(PathTracer, "trace", counted)
+        s = RenderSettings(seed=1, max_depth=2, **settings)
+        if grad:
+            s_, leaves = _with_grads(scene, {"materials.base_color"})
+            torchpt.render(s_, spp=spp, settings=s).color.square().sum().backward()
+            assert leaves["materials.base_color"].grad.abs().sum() > 0
+        else:
+            with torch.no_grad():
+                torchpt.render(scene, spp=spp, settings=s)
+        monkeypatch.undo()
+        return rows
+
+    def test_rows_per_batch_do_not_grow_with_the_spp(self, monkeypatch):
+        from torchpt.options import TracerOptions
+
+        scene = every_material_scene(width=4, height=3, depth=2)
+        hw = scene.camera.width * scene.camera.height  # 12
+        tracer = TracerOptions(replay_paths=30)  # two passes a batch
+        for spp in (1, 2, 16):
+            rows = self._rows(monkeypatch, scene, spp, True, tracer=tracer)
+            forward = [n for g, n in rows if not g]
+            replayed = [n for g, n in rows if g]
+            assert sum(forward) == spp * hw and forward == replayed  # the same batches, traced again
+            assert max(forward) == min(spp, 2) * hw
+        # The default bound is one pass of 256²: this scene's whole render is one batch below it.
+        assert max(n for _, n in self._rows(monkeypatch, scene, 16, True)) == 16 * hw
+        plain = self._rows(monkeypatch, scene, 16, False, tracer=tracer)
+        assert max(n for _, n in plain) > 30  # the bound is the replay's only
+
+    def test_replay_paths_is_checked(self):
+        from torchpt.config import RenderConfig, apply_override
+        from torchpt.options import TracerOptions
+
+        with pytest.raises(ConfigError, match="replay_paths"):
+            TracerOptions(replay_paths=0)
+        cfg = RenderConfig()
+        apply_override(cfg, "render.tracer.replay_paths=4096")
+        assert cfg.render.tracer.replay_paths == 4096
+
+
 class TestSceneTensors:
     def test_differentiable_tensors_and_substitute(self, scene):
         s, leaves = _with_grads(scene, {"materials.base_color", "background.image", "textures.2"})
