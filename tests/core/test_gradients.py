@@ -267,6 +267,24 @@ def test_loss_of_denoised_render_reaches_scene_and_phis(scene):
     _assert_same(out["autograd"], out["replay"])
 
 
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+def test_compiled_replay_matches_autograd():
+    """compile: true (its compiles take minutes on a CPU, hence slow). The
+    forward renders with no graph and the replay under autograd, through separately
+    compiled kernels, which may round differently from each other and from eager; the
+    gradients still match plain autograd's (compiled too) to float rounding. Measured:
+    equal to the bit on the CPU, ~1e-16 relative from eager's."""
+    scene = every_material_scene(width=6, height=4, depth=3)
+    names = {"materials.base_color", "materials.roughness", "textures.0", "background.image"}
+    ra, ga = _gradients(scene, "autograd", names, spp=2, compile=True)
+    rr, gr = _gradients(scene, "replay", names, spp=2, compile=True)
+    _, ge = _gradients(scene, "autograd", names, spp=2)
+    assert torch.allclose(ra.color.detach(), rr.color.detach(), rtol=1e-12, atol=1e-14)
+    _assert_same(ga, gr)
+    _assert_same(ge, gr)
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_replay_matches_autograd_on_cuda():
