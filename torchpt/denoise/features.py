@@ -65,7 +65,7 @@ class Normalized(NamedTuple):
     normal: torch.Tensor
     position: torch.Tensor
     albedo: torch.Tensor  #: B×{1,C}×H×W demodulation factor (already ≥ ε; pass a tiny eps)
-    phi_position: torch.Tensor  #: (L,) φ_x,i = φ_x[i]·POSITION_GROWTH^i
+    phi_position: torch.Tensor  #: (L,) or B×L×H×W: φ_x,i = φ_x[i]·POSITION_GROWTH^i
 
 
 def _luminance(c: torch.Tensor) -> torch.Tensor:
@@ -95,14 +95,17 @@ def footprint(position: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 def normalize(color, normal, position, albedo, phi_position: torch.Tensor, *, albedo_eps: float) -> Normalized:
     """The inputs of the scale-free form (see the module doc). ``color`` may hold NaN/Inf
-    (the filter masks them later); ``albedo`` may be None; ``phi_position`` is (L,)."""
+    (the filter masks them later); ``albedo`` may be None; ``phi_position`` is (L,) or a
+    B×L×H×W per-pixel map."""
     n = torch.nan_to_num(normal, nan=0.0, posinf=0.0, neginf=0.0)
     x = torch.nan_to_num(position, nan=0.0, posinf=0.0, neginf=0.0)
     valid = (n.square().sum(1, keepdim=True) > 0.25).to(x.dtype)
     scale = footprint(x, valid)
     x = torch.where(valid > 0, x / scale, torch.full_like(x, _FAR))
-    levels = phi_position.shape[0]
-    px = phi_position * torch.pow(POSITION_GROWTH, torch.arange(levels, device=phi_position.device, dtype=phi_position.dtype))
+    per_pixel = phi_position.dim() == 4  # a B×L×H×W map: the growth per level plane
+    levels = phi_position.shape[1] if per_pixel else phi_position.shape[0]
+    growth = torch.pow(POSITION_GROWTH, torch.arange(levels, device=phi_position.device, dtype=phi_position.dtype))
+    px = phi_position * (growth.view(1, -1, 1, 1) if per_pixel else growth)
 
     if albedo is None:
         a = torch.ones_like(color[:, :1])

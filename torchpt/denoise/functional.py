@@ -42,20 +42,17 @@ from torchpt.denoise.params import (
     MAX_VALUE,
     PHI_MAX,
     PHI_MIN,
-    TAPS,
     check_positive,
     decayed_phi_color,
     resolve_levels,
 )
+from torchpt.denoise.level import atrous_level, gauss3 as _gauss3, luminance as _luminance
+from torchpt.denoise.level import luminance_variance as _luminance_variance
 from torchpt.denoise.settings import DenoiseSettings
 from torchpt.errors import ConfigError, ShapeError
 
 __all__ = ["atrous", "atrous_level", "check_call", "count_nonfinite", "NonFiniteInputWarning"]
 
-_REC709 = (0.2126, 0.7152, 0.0722)
-# Rows per band in the no-grad CPU path are chosen so one band of one channel is about
-# this many pixels: per-tap temporaries (≈ 12 channels) then fit in a 2 MiB L2.
-_BAND_PIXELS = 24 * 1024
 
 
 class NonFiniteInputWarning(RuntimeWarning):
@@ -98,10 +95,17 @@ def _check_image(name: str, t: object, ref: torch.Tensor | None, channels: Seque
 
 
 def _check_phi(name: str, phi: float | torch.Tensor, levels: int) -> None:
-    """A φ is a positive finite number, or a tensor of shape (), (1,) or (≥ levels,)."""
+    """A φ is a positive finite number, or a tensor of shape (), (1,), (≥ levels,) or a
+    per-pixel map B×(≥ levels)×H×W (its B, H, W are checked against the colour by
+    :func:`check_call`)."""
     if isinstance(phi, torch.Tensor):
-        if phi.numel() != 1 and (phi.dim() != 1 or phi.shape[0] < levels):
-            raise ShapeError(f"{name}: expected a scalar or a ({levels},) tensor, got shape {tuple(phi.shape)}")
+        if phi.dim() == 4:
+            if phi.shape[1] < levels:
+                raise ShapeError(f"{name}: a per-pixel map needs B×{levels}×H×W (one plane per level), "
+                                 f"got shape {tuple(phi.shape)}")
+        elif phi.numel() != 1 and (phi.dim() != 1 or phi.shape[0] < levels):
+            raise ShapeError(f"{name}: expected a scalar, a ({levels},) tensor or a B×{levels}×H×W map, "
+                             f"got shape {tuple(phi.shape)}")
         # Values are checked where that costs no device sync and no graph break: on the
         # CPU, outside tracing. (On a GPU they are only clamped to the φ range.)
         if phi.device.type == "cpu" and not torch.compiler.is_compiling():
@@ -115,11 +119,14 @@ def _check_phi(name: str, phi: float | torch.Tensor, levels: int) -> None:
 
 
 def _per_level(name: str, phi: float | torch.Tensor, levels: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-    """φ as a (levels,) tensor clamped to [PHI_MIN, PHI_MAX]: a scalar is broadcast, a
-    (levels,) tensor is used per level (its values are not checked: that would sync)."""
+    """φ as a (levels,) tensor (or a B×levels×H×W map) clamped to [PHI_MIN, PHI_MAX]: a
+    scalar is broadcast, a (levels,) tensor or a map is used per level (its values are
+    not checked here: that would sync)."""
     _check_phi(name, phi, levels)
     if isinstance(phi, torch.Tensor):
         t = phi.to(device=device, dtype=dtype)
+        if t.dim() == 4:
+            return t[:, :levels].clamp(PHI_MIN, PHI_MAX)
         t = t.reshape(1).expand(levels) if t.numel() == 1 else t[:levels]
         return t.clamp(PHI_MIN, PHI_MAX)
     return torch.full((levels,), min(max(float(phi), PHI_MIN), PHI_MAX), device=device, dtype=dtype)
@@ -139,31 +146,6 @@ def _guide(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return torch.nan_to_num(t.to(dtype), nan=0.0, posinf=0.0, neginf=0.0).clamp(-MAX_VALUE, MAX_VALUE)
 
 
-def _luminance(c: torch.Tensor) -> torch.Tensor:
-    if c.shape[1] == 3:
-        r, g, b = c.unbind(1)
-        return (_REC709[0] * r + _REC709[1] * g + _REC709[2] * b).unsqueeze(1)
-    return c.mean(dim=1, keepdim=True)
-
-
-def _luminance_variance(v: torch.Tensor, channels: int) -> torch.Tensor:
-    """Per-channel variances → variance of the luminance (channels assumed independent)."""
-    if v.shape[1] == 1:
-        return v
-    if channels == 3:
-        r, g, b = v.unbind(1)
-        return (_REC709[0] ** 2 * r + _REC709[1] ** 2 * g + _REC709[2] ** 2 * b).unsqueeze(1)
-    return v.mean(dim=1, keepdim=True) / channels
-
-
-def _gauss3(v: torch.Tensor) -> torch.Tensor:
-    """3×3 binomial blur (SVGF prefilters the variance this way before taking its root)."""
-    k = torch.tensor([0.25, 0.5, 0.25], device=v.device, dtype=v.dtype)
-    vp = F.pad(v, (1, 1, 1, 1), mode="replicate")
-    h, w = v.shape[-2:]
-    rows = k[0] * vp[..., :, 0:w] + k[1] * vp[..., :, 1 : w + 1] + k[2] * vp[..., :, 2 : w + 2]
-    return k[0] * rows[..., 0:h, :] + k[1] * rows[..., 1 : h + 1, :] + k[2] * rows[..., 2 : h + 2, :]
-
 
 def _is_tracing() -> bool:
     compiler = getattr(torch, "compiler", None)
@@ -173,138 +155,6 @@ def _is_tracing() -> bool:
         return True
     return bool(getattr(compiler, "is_exporting", lambda: False)())
 
-
-
-
-# ---------------------------------------------------------------------------------------
-# one level (the reference)
-# ---------------------------------------------------------------------------------------
-
-
-def atrous_level(
-    color: torch.Tensor,
-    geometry: torch.Tensor,
-    step: int,
-    *,
-    color_scale: torch.Tensor | None,
-    lum_inv_scale: torch.Tensor | None = None,
-    variance: torch.Tensor | None = None,
-    mask: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """One edge-avoiding À-Trous level on pre-scaled features: the reference (plain torch,
-    differentiable, any device; taps are accumulated from shifted views of one
-    replicate-padded tensor, and without autograd on the CPU in L2-sized bands of rows).
-
-    Args:
-        color: B×C×H×W colour c_i (finite; non-finite pixels already zeroed and masked).
-        geometry: B×G×H×W geometry features, already scaled so that their squared distance is
-            the normal+position exponent at this level, i.e. [n/(s√φ_n), x/√φ_x].
-        step: tap spacing s = 2^i.
-        color_scale: 0-d tensor 1/√φ_c,i (plain colour weight), or None in variance mode.
-        lum_inv_scale: B×1×H×W, 1/(σ_l·√(g₃(Var)) + ε) for the SVGF luminance weight, or None.
-        variance: B×1×H×W luminance variance of c_i to propagate, or None.
-        mask: B×1×H×W, 1 where c_i is valid, 0 where it was non-finite; None means all valid.
-
-    Returns:
-        (c_{i+1}: B×C×H×W, Σ h·w: B×1×H×W, propagated variance B×1×H×W or None)
-    """
-    b, nc, h, w = color.shape
-    pad = 2 * step
-    use_var = lum_inv_scale is not None
-    grad = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for t in (color, geometry, color_scale, lum_inv_scale, variance)
-    )
-
-    # What the colour term of the exponent compares: scaled colour (plain) or luminance (SVGF).
-    if use_var:
-        cfeat = _luminance(color)
-    else:
-        assert color_scale is not None
-        cfeat = color * color_scale
-    if mask is None:
-        # Plain path: colour and geometry features stacked so one squared distance covers both.
-        feats = torch.cat([cfeat, geometry], dim=1) if not use_var else geometry
-    else:
-        feats = geometry
-    fp = F.pad(feats, (pad, pad, pad, pad), mode="replicate")
-    cp = F.pad(color, (pad, pad, pad, pad), mode="replicate")
-    # Separate colour features are needed when the colour term is not a plain squared
-    # distance (SVGF L1 term) or must be switched off for an invalid centre (mask).
-    sep = use_var or mask is not None
-    cfp = F.pad(cfeat, (pad, pad, pad, pad), mode="replicate") if sep else None
-    mp = F.pad(mask, (pad, pad, pad, pad), mode="replicate") if mask is not None else None
-    vp = F.pad(variance, (pad, pad, pad, pad), mode="replicate") if variance is not None else None
-
-    if grad or color.device.type != "cpu":
-        rows = h  # one band: autograd wants a simple graph, GPUs want big kernels
-    else:
-        rows = max(1, min(h, _BAND_PIXELS // max(1, w * b)))
-
-    outs, dens, vars_ = [], [], []
-    for r0 in range(0, h, rows):
-        r1 = min(h, r0 + rows)
-        th = r1 - r0
-
-        def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
-            y = r0 + pad + dy * step
-            x = pad + dx * step
-            return t[:, :, y : y + th, x : x + w]
-
-        f_c = view(fp, 0, 0)
-        cf_c = view(cfp, 0, 0) if cfp is not None else None
-        m_c = view(mp, 0, 0) if mp is not None else None
-        li_c = lum_inv_scale[:, :, r0:r1, :] if use_var else None
-
-        num = torch.zeros((b, nc, th, w), device=color.device, dtype=color.dtype)
-        den = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype)
-        vnum = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype) if vp is not None else None
-        for dy, dx, hq in TAPS:
-            d = view(fp, dy, dx) - f_c
-            e = (d * d).sum(dim=1, keepdim=True)
-            if cf_c is not None:
-                dc = view(cfp, dy, dx) - cf_c
-                ec = dc.abs() * li_c if use_var else (dc * dc).sum(dim=1, keepdim=True)
-                if m_c is not None:
-                    # An invalid centre has no colour to compare; valid neighbours are
-                    # then weighted by geometry alone. (A where, not ec·m: ec may be inf.)
-                    ec = torch.where(m_c > 0, ec, 0.0)
-                e = e + ec
-            wq = torch.exp(-e) * hq
-            if mp is not None:
-                wq = wq * view(mp, dy, dx)  # invalid neighbours get weight 0
-            if grad:
-                den = den + wq
-                num = num + wq * view(cp, dy, dx)
-            else:
-                den += wq
-                num.addcmul_(wq, view(cp, dy, dx))
-            if vnum is not None:
-                assert vp is not None
-                vq = wq * wq * view(vp, dy, dx)
-                vnum = vnum + vq if grad else vnum.add_(vq)
-        # den ≥ 9/64 whenever the centre is valid; only an invalid centre with no valid
-        # neighbour reaches 0, and its numerator is 0 too, so the output is 0 there.
-        safe = den.clamp_min(1e-30)
-        outs.append(num / safe)
-        dens.append(den)
-        if vnum is not None:
-            vars_.append(_normalised_variance(vnum, den))
-    if len(outs) == 1:
-        return outs[0], dens[0], (vars_[0] if vars_ else None)
-    return torch.cat(outs, 2), torch.cat(dens, 2), (torch.cat(vars_, 2) if vars_ else None)
-
-
-def _normalised_variance(vnum: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
-    """Σ w²·Var / (Σ w)² from its numerator and Σ w (both B×1×H×W).
-
-    Σ w ≥ 9/64 at a valid centre; only an invalid one (NaN/Inf colour at level 0) can have
-    Σ w ≈ 0, where (Σ w)² underflows to 0 and 0/0 would be a NaN variance (hidden from the
-    colour by the next level's √ guard, but not from its gradient). Its variance is 0.
-    The inner where keeps the unused branch finite, so its gradient is 0, not NaN.
-    """
-    ok = den > 1e-15
-    d = torch.where(ok, den, 1.0)
-    return torch.where(ok, vnum / (d * d), 0.0)
 
 
 
@@ -344,10 +194,14 @@ def triton_wanted(
 def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int):
     """One level of the torch path: (c_{i+1}, propagated variance or None).
 
-    pc_i: 0-d φ_c,i (decay applied), pn_i/px_i/sl_i: 0-d φ's of the level; step: s = 2^i
-    (it scales the normal term); tap_step: the spacing the taps are read at (see
+    pc_i: φ_c,i (decay applied), pn_i/px_i/sl_i: φ's of the level, each 0-d or a
+    B×1×H×W per-pixel map (any map puts the level on the per-pixel form of
+    :func:`atrous_level`, where p's own φ's weigh its taps); step: s = 2^i (it scales
+    the normal term); tap_step: the spacing the taps are read at (see
     :func:`_tap_step`); the rest as in :func:`_filter_torch`.
     """
+    if any(t.dim() == 4 for t in (pc_i, pn_i, px_i, sl_i)):
+        return _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step, tap_step)
     geom = torch.cat([n * (torch.rsqrt(pn_i) / step), x * torch.rsqrt(px_i)], dim=1)
     if var is None:
         c, _, _ = atrous_level(c, geom, tap_step, color_scale=torch.rsqrt(pc_i), mask=mask)
@@ -358,6 +212,25 @@ def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step
         pos = g > 0
         lis = 1.0 / (sl_i * torch.where(pos, torch.sqrt(torch.where(pos, g, 1.0)), 0.0) + 1e-6)
         c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
+    return c, var
+
+
+def _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int):
+    """:func:`_torch_level` with per-pixel φ maps (0-d φ's broadcast)."""
+    b, _, h, w = c.shape
+
+    def full(t):
+        return t.expand(b, 1, h, w) if t.dim() == 4 else t.reshape(1, 1, 1, 1).expand(b, 1, h, w)
+
+    inv = torch.cat([1.0 / full(pc_i), 1.0 / full(pn_i), 1.0 / full(px_i)], dim=1)
+    geom = torch.cat([n / step, x], dim=1)
+    lis = None
+    if var is not None:
+        g = _gauss3(var)
+        pos = g > 0
+        lis = 1.0 / (full(sl_i) * torch.where(pos, torch.sqrt(torch.where(pos, g, 1.0)), 0.0) + 1e-6)
+    c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask,
+                             pixel_inv_phi=inv, geometry_groups=(n.shape[1], x.shape[1]))
     return c, var
 
 
@@ -375,16 +248,20 @@ def _tap_step(step: int, h: int, w: int) -> int:
 def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool):
     """The torch path's level loop on prepared inputs; returns [c_L] or [c_1 … c_L].
 
-    c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's in
-    [PHI_MIN, PHI_MAX] (φ_c,i = pc[i]·color_decay^i is formed by :func:`decayed_phi_color`),
+    c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's or
+    B×L×H×W per-pixel maps in [PHI_MIN, PHI_MAX] (φ_c,i = pc[i]·color_decay^i is formed by :func:`decayed_phi_color`),
     var: B×1×H×W luminance variance or None, mask: B×1×H×W validity of c or None.
     """
     results = []
     pc = decayed_phi_color(pc, color_decay)
     h, w = c.shape[-2:]
+
+    def at(p: torch.Tensor, i: int) -> torch.Tensor:
+        return p[:, i : i + 1] if p.dim() == 4 else p[i]
+
     for i in range(levels):
         s = 2**i
-        c, var = _torch_level(c, n, x, pc[i], pn[i], px[i], sl[i], var, mask, s, _tap_step(s, h, w))
+        c, var = _torch_level(c, n, x, at(pc, i), at(pn, i), at(px, i), at(sl, i), var, mask, s, _tap_step(s, h, w))
         mask = None  # after level 0 every pixel holds a finite (possibly 0) value
         if return_levels:
             results.append(c)
@@ -407,6 +284,8 @@ def check_call(color, normal, position, albedo, variance, levels, filter_size, c
     color_decay = check_positive("color_decay", color_decay)
     for name, p in phis.items():
         _check_phi(name, p, levels)
+        if isinstance(p, torch.Tensor) and p.dim() == 4:
+            _check_image(name, p, color, None)
     return levels, color_decay
 
 
@@ -507,7 +386,7 @@ def atrous(
     guides = dict(albedo=nz.albedo, albedo_eps=PHI_MIN, phi_normal=phis["phi_normal"])
     # The firefly pre-pass: a colour-blind (φ_c at its bound), geometry-guided local mean.
     pre = min(levels, feat.FIREFLY_LEVELS)
-    mean = _filter(feat.neighbour_clamp(c), nz.normal, nz.position, variance=None, phi_color=PHI_MAX, phi_position=nz.phi_position[:pre],
+    mean = _filter(feat.neighbour_clamp(c), nz.normal, nz.position, variance=None, phi_color=PHI_MAX, phi_position=nz.phi_position[:, :pre] if nz.phi_position.dim() == 4 else nz.phi_position[:pre],
                    sigma_luminance=phis["sigma_luminance"], return_levels=False,
                    **{**run, "levels": pre, "color_decay": 1.0, "warn_nonfinite": False}, **guides)
     c = feat.clamp_fireflies(c, mean)
@@ -526,8 +405,12 @@ def _filter(color, normal, position, albedo, variance, *, levels: int, phi_color
     if backend == "triton" and (variance is not None or not three):
         raise ConfigError("backend='triton' covers 3-channel colour/normal/position without variance; use 'auto' or 'torch'")
     phis = (phi_color, phi_normal, phi_position)
+    maps = any(isinstance(p, torch.Tensor) and p.dim() == 4 for p in (*phis, sigma_luminance))
+    if backend == "triton" and maps:
+        raise ConfigError("backend='triton' takes per-level φ's only; per-pixel φ maps run on backend='torch' "
+                          "(or 'auto')")
     # The φ's count for the gradient check: a learnable ATrous must not silently lose them.
-    if levels > 0 and variance is None and three and triton_wanted(backend, (color, normal, position, albedo), phis):
+    if levels > 0 and variance is None and three and not maps and triton_wanted(backend, (color, normal, position, albedo), phis):
         from torchpt.denoise import triton_atrous
 
         coef = triton_atrous.coefficients(*phis, color_decay, levels, color.device)

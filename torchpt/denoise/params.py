@@ -148,11 +148,14 @@ def decay_factors_on(color_decay: float, n: int, device: torch.device) -> torch.
 
 
 def decayed_phi_color(pc: torch.Tensor, color_decay: float) -> torch.Tensor:
-    """φ_c,i = φ_c[i] · color_decay^i for a (L,) tensor ``pc``, clamped to [PHI_MIN, PHI_MAX].
+    """φ_c,i = φ_c[i] · color_decay^i for a (L,) tensor ``pc`` (or a B×L×H×W map), clamped to [PHI_MIN, PHI_MAX].
 
     The product is formed in float64 (the factors span 1e-40 … 1e40) and cast back, so
     gradients to ``pc`` stay finite; in range, and for decays that are powers of two, the
     result equals ``pc * color_decay**i`` exactly.
     """
+    if pc.dim() == 4:  # a per-pixel map B×L×H×W: the factor per level plane
+        f = decay_factors_on(color_decay, pc.shape[1], pc.device).view(1, -1, 1, 1)
+        return (pc.to(torch.float64) * f).clamp(PHI_MIN, PHI_MAX).to(pc.dtype)
     f = decay_factors_on(color_decay, pc.shape[0], pc.device)
     return (pc.to(torch.float64) * f).clamp(PHI_MIN, PHI_MAX).to(pc.dtype)
