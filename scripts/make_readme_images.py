@@ -1,6 +1,7 @@
 #!/usr/bin/env python
-"""Re-render the README's pictures: the built-in Cornell box, its G-buffer views, and the
-denoised low-spp render next to the noisy one.
+"""Re-render the README's pictures: the built-in Cornell box, its G-buffer views, the
+denoised low-spp render next to the noisy one, and the learned À-Trous beside the default
+filter (noisy | À-Trous | learned | reference).
 
     python scripts/make_readme_images.py [--device cuda]
 
@@ -43,7 +44,21 @@ def main() -> None:
                 "--no-aovs")
         pair = [read_image(Path(tmp) / f"cornell-spheres{s}.png")[..., :3] for s in ("", ".denoised")]
         write_image(images / "cornell_spheres_denoise.png", np.concatenate([pair[0], gap, pair[1]], axis=1))
-    print(f"wrote {images}/cornell.png, cornell_gbuffer.png, cornell_spheres_denoise.png")
+        learned_strip(tmp, images / "learned_denoiser.png", args.device)
+    print(f"wrote {images}/cornell.png, cornell_gbuffer.png, cornell_spheres_denoise.png, learned_denoiser.png")
+
+
+def learned_strip(tmp: str, path: Path, device: str) -> None:
+    """cornell-spheres at 4 spp, 128²: noisy | À-Trous defaults | learned À-Trous | 512 spp."""
+    common = ["--resolution", "128x128", "--device", device]
+    torchpt("render", "cornell-spheres", "--spp", "4", "--out", tmp, "--name", "noisy", "--denoise", *common)
+    exr = {k: str(Path(tmp) / f"noisy.{k}.exr") for k in ("normal", "position", "albedo")}
+    torchpt("denoise", str(Path(tmp) / "noisy.exr"), "--normal", exr["normal"], "--position", exr["position"],
+            "--albedo", exr["albedo"], "--model", "learned", "--out", str(Path(tmp) / "learned.exr"))
+    torchpt("render", "cornell-spheres", "--spp", "512", "--out", tmp, "--name", "reference", "--no-aovs", *common)
+    panels = [read_image(Path(tmp) / f"{n}.png")[..., :3] for n in ("noisy", "noisy.denoised", "learned", "reference")]
+    gap = np.ones((panels[0].shape[0], 4, 3), np.float32)
+    write_image(path, np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=1))
 
 
 if __name__ == "__main__":

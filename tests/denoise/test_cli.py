@@ -335,3 +335,15 @@ def test_cli_settings_file(tmp_path):
     with pytest.raises(ConfigError, match="unknown denoise key.*phi_colr"):
         run(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(
             [*base[1:], "--settings", str(f), "--out", str(tmp_path / "u.exr")]))
+
+
+def test_cli_model_learned(tmp_path):
+    paths, (c, n, x) = _gbuf(tmp_path)
+    out = tmp_path / "out.exr"
+    args = ["denoise", str(paths["color"]), "--normal", str(paths["normal"]), "--position", str(paths["position"]),
+            "--albedo", str(paths["albedo"]), "--out", str(out)]
+    assert main(args + ["--model", "learned"]) == 0
+    ref = denoise_image(c, n, x, np.full_like(c, 0.5), settings=DenoiseSettings(model="learned"))
+    np.testing.assert_allclose(read_image(out), ref, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError, match="--weights"):  # weights only with the learned model
+        run(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(args[1:] + ["--weights", "w.pt"]))

@@ -168,6 +168,9 @@ def _add_denoise(sub: Any) -> None:
     q.add_argument("--device", default="cpu", help="device of the torchpt filter")
     q.add_argument("--cache", default=None, help="data cache (default ~/.cache/torchpt/denoise-quality)")
     q.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    q.add_argument("--timing-size", default="1920x1080",
+                   help="WxH of the timing run (the first scene's data tiled), or 'none' to skip it")
+    q.add_argument("--timing-repeat", type=int, default=3, help="calls per method in the timing run (median)")
     q.add_argument("--out", default="bench_out/denoise-quality")
 
 
@@ -184,8 +187,16 @@ def _run_denoise_quality(args: argparse.Namespace) -> int:
     from torchpt.bench.denoise_quality import default_cache, run_denoise_quality
 
     device = _auto() if args.device == "auto" else args.device
+    from torchpt.config import parse_resolution
+
+    size = None if str(args.timing_size).lower() == "none" else parse_resolution(args.timing_size, "--timing-size")
+    if args.timing_repeat < 1:
+        from torchpt.errors import ConfigError
+
+        raise ConfigError(f"--timing-repeat: must be at least 1, got {args.timing_repeat}")
     res = run_denoise_quality(list(args.scenes), args.resolution, tuple(args.spp), args.ref_spp,
-                              Path(args.cache) if args.cache else default_cache(), device, Path(args.out))
+                              Path(args.cache) if args.cache else default_cache(), device, Path(args.out),
+                              timing_size=size, timing_repeat=args.timing_repeat)
     print(res["markdown"])
     return 0
 

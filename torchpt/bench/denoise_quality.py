@@ -15,9 +15,15 @@ Data (generated at run time, cached outside the repository, default
 
 Methods: the noisy input, the filter with the raw-φ defaults (``features: raw``), the
 defaults (``features: normalized``), both with albedo demodulation as ``torchpt render
---denoise`` runs them, and Intel Open Image Denoise 2 at HIGH quality on the colour
-alone (``pip install pyoidn``; skipped if it does not import). Score: PSNR of sRGB
-after clamping to [0, 1]; time: median wall seconds of 3 calls.
+--denoise`` runs them, the learned À-Trous (``model: learned``, the shipped weights:
+per-pixel φ's and level blend from a small network trained on torchpt's procedural
+scenes only), and Intel Open Image Denoise 2 at HIGH quality on the colour alone (``pip
+install pyoidn``; skipped if it does not import). Score: PSNR of sRGB after clamping to
+[0, 1]; time: median wall seconds of 3 calls.
+
+Timing at full size (``timing_size``, default 1920×1080): the first scene's 4-spp data
+tiled to that size, each method's median wall seconds of ``timing_repeat`` calls on
+``device`` (OIDN on the CPU), as the issue's 1/10-of-OIDN goal is stated.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-__all__ = ["DEFAULT_SCENES", "mitsuba_data", "score_psnr", "run_denoise_quality"]
+__all__ = ["DEFAULT_SCENES", "mitsuba_data", "score_psnr", "run_denoise_quality", "time_full_size"]
 
 DEFAULT_SCENES = ("../shared/scenes/cornell.txt", "../shared/scenes/cornell_spheres.txt")
 SCALES = (1.0, 0.04, 25.0)
@@ -112,16 +118,55 @@ def _timed(fn: Callable[[], np.ndarray], repeat: int = 3) -> tuple[np.ndarray, f
     return out, statistics.median(times)
 
 
+def time_full_size(data: dict[str, np.ndarray], size: tuple[int, int], device: str, repeat: int,
+                   log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Median seconds per call of each method on ``data``'s 4-spp image (or its lowest
+    spp) tiled to ``size`` = (W, H)."""
+    from torchpt.denoise import DenoiseSettings, denoise_image
+    from torchpt.denoise.learned import PRETRAINED
+
+    w, h = size
+    spp = 4 if "color4" in data else min(int(k[5:]) for k in data if k.startswith("color") and k[5:].isdigit())
+
+    def tile(a: np.ndarray) -> np.ndarray:
+        reps = (-(-h // a.shape[0]), -(-w // a.shape[1]), 1)
+        return np.ascontiguousarray(np.tile(a, reps)[:h, :w])
+
+    img = {k: tile(data[k]) for k in ("albedo", "normal", "position")}
+    img["color"] = tile(data[f"color{spp}"])
+    t = {k: torch.from_numpy(v).to(device) for k, v in img.items()}
+    rows = []
+    oidn = _oidn()
+    if oidn is not None:
+        _, dt = _timed(lambda: oidn(img["color"]), repeat)
+        rows.append({"method": "OIDN HIGH (colour), CPU", "seconds": dt})
+    methods = {"defaults": DenoiseSettings()}
+    if PRETRAINED.is_file():
+        methods["learned"] = DenoiseSettings(model="learned")
+    for name, settings in methods.items():
+        denoise_image(t["color"], t["normal"], t["position"], t["albedo"], settings=settings)  # warm-up
+        _, dt = _timed(lambda: denoise_image(t["color"], t["normal"], t["position"], t["albedo"],
+                                             settings=settings).cpu(), repeat)
+        rows.append({"method": f"{name}, {device}", "seconds": dt})
+    for r in rows:
+        log(f"  {w}x{h}: {r['method']} {r['seconds']:.3f} s")
+    return rows
+
+
 def run_denoise_quality(scenes: list[str], resolution: int, spps: tuple[int, ...], ref_spp: int, cache: Path,
                         device: str = "cpu", out_dir: Path | None = None,
-                        log: Callable[[str], None] = print) -> dict[str, Any]:
+                        log: Callable[[str], None] = print, timing_size: tuple[int, int] | None = (1920, 1080),
+                        timing_repeat: int = 3) -> dict[str, Any]:
     """Score raw / the raw-φ defaults / the defaults / OIDN on every scene, scale and spp
     (see the module doc); returns rows, a markdown table and the machine, and writes
     ``denoise_quality.json`` to ``out_dir``."""
     from torchpt.bench.error import machine_info
     from torchpt.denoise import DenoiseSettings, denoise_image
+    from torchpt.denoise.learned import PRETRAINED
 
     methods = {"raw-phi defaults": DenoiseSettings(features="raw"), "defaults": DenoiseSettings()}
+    if PRETRAINED.is_file():
+        methods["learned"] = DenoiseSettings(model="learned")
     oidn = _oidn()
     if oidn is None:
         log("OIDN skipped: `pip install pyoidn` (Intel Open Image Denoise 2) does not import")
@@ -148,8 +193,16 @@ def run_denoise_quality(scenes: list[str], resolution: int, spps: tuple[int, ...
             log(f"  {Path(scene).stem} {spp} spp: " + ", ".join(
                 f"{r['method']}{_scale_tag(r['scale'])} "
                 f"{r['psnr']:.2f}" for r in rows if r["scene"] == base["scene"] and r["spp"] == spp))
+    timing = []
+    if timing_size is not None and scenes:
+        timing = time_full_size(mitsuba_data(scenes[0], resolution, spps, ref_spp, cache, log), timing_size, device,
+                                timing_repeat, log)
+    markdown = quality_markdown(rows, spps)
+    if timing:
+        markdown += (f"\n\n| method at {timing_size[0]}x{timing_size[1]} | s per image |\n|---|---:|\n"
+                     + "\n".join(f"| {r['method']} | {r['seconds']:.3f} |" for r in timing))
     result = {"machine": machine_info(torch.device(device)), "resolution": resolution, "ref_spp": ref_spp,
-              "scenes": scenes, "rows": rows, "markdown": quality_markdown(rows, spps)}
+              "scenes": scenes, "rows": rows, "timing_size": timing_size, "timing": timing, "markdown": markdown}
     if out_dir is not None:
         from torchpt.io.atomic import write_text_atomic
 

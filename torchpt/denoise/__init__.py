@@ -2,7 +2,8 @@
 
 Nothing here imports the tracer; ``from torchpt.denoise import ATrous`` pulls in torch
 and this package alone. :class:`DenoiseSettings` is the one settings schema;
-:func:`denoise_image` is the call every command makes.
+:func:`denoise_image` is the call every command makes; :class:`LearnedATrous` is the
+same filter with per-pixel parameters from a small network (``model: learned``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from torchpt.denoise.functional import NonFiniteInputWarning, atrous, atrous_lev
 from torchpt.denoise.graph import AtrousGraph, atrous_graph
 from torchpt.denoise.image import denoise_image
 from torchpt.denoise.layout import bchw_to_hwc, hwc_to_bchw
+from torchpt.denoise.learned import LearnedATrous, WeightsError
 from torchpt.denoise.module import ATrous
 from torchpt.denoise.params import (
     DEFAULT_PHI_COLOR,
@@ -26,6 +28,8 @@ __all__ = [
     "ATrous",
     "AtrousGraph",
     "DenoiseSettings",
+    "LearnedATrous",
+    "WeightsError",
     "NonFiniteInputWarning",
     "atrous",
     "atrous_graph",

@@ -65,6 +65,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="phi_c at level i is phi_c * decay^i; finite and > 0 (default 0.5)")
     p.add_argument("--sigma-luminance", type=float, help="SVGF sigma_l with --variance; finite and > 0 (default 4)")
     p.add_argument("--no-demodulate", action="store_true", help="ignore --albedo for demodulation")
+    p.add_argument("--model", choices=("atrous", "learned"),
+                   help="atrous (default): the filter with the phi's; learned: the same filter with per-pixel "
+                        "phi's from the shipped network (docs/denoiser.md)")
+    p.add_argument("--weights", metavar="FILE", help="weights file of --model learned (default: the shipped one)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...; default: cpu)")
     p.add_argument("--backend", choices=BACKENDS, help="default: auto")
     p.add_argument("--half", action="store_true", help="write the EXR as half floats")
@@ -134,7 +138,8 @@ def _load(name: str, path: str | None, shape_hw: tuple[int, int] | None):
 # options say it better.
 _OPTION_OF_KEY = {
     f"denoise.{k}": "--" + k.replace("_", "-")
-    for k in ("levels", "filter_size", "phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance")
+    for k in ("levels", "filter_size", "phi_color", "phi_normal", "phi_position", "color_decay", "sigma_luminance",
+              "model", "weights")
 }
 
 
@@ -158,7 +163,8 @@ def _settings(args: argparse.Namespace):
     from torchpt.denoise.settings import DenoiseSettings
 
     given = {k: getattr(args, k) for k in ("levels", "filter_size", "features", "phi_color", "phi_normal",
-                                           "phi_position", "color_decay", "sigma_luminance", "backend")
+                                           "phi_position", "color_decay", "sigma_luminance", "backend", "model",
+                                           "weights")
              if getattr(args, k) is not None}
     if args.settings:
         file_data = _settings_file(args.settings)

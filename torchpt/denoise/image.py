@@ -46,7 +46,9 @@ def denoise_image(
     """Denoise one H×W×C image (numpy array or tensor); returns the same kind, H×W×C.
 
     ``albedo`` is used only if ``settings.demodulate_albedo``, ``variance`` only if
-    ``settings.use_variance`` (:meth:`DenoiseSettings.inputs`). ``dtype``: the dtype the
+    ``settings.use_variance`` (:meth:`DenoiseSettings.inputs`). With ``settings.model ==
+    "learned"`` the :class:`~torchpt.denoise.LearnedATrous` of ``settings.weights``
+    (default: the shipped weights) filters instead. ``dtype``: the dtype the
     inputs are handed to the filter in (default: as given; the output has the colour's).
     """
     settings = settings or DenoiseSettings()
@@ -61,6 +63,11 @@ def denoise_image(
     a = _to_bchw("albedo", albedo, device, h, w, dtype) if albedo is not None else None
     v = _to_bchw("variance", variance, device, h, w, dtype) if variance is not None else None
     with torch.no_grad():
-        out = atrous(c, n, x, albedo=a, variance=v, settings=settings)
+        if settings.model == "learned":
+            from torchpt.denoise.learned import learned_model
+
+            out = learned_model(settings.weights, c.device)(c, n, x, a)
+        else:
+            out = atrous(c, n, x, albedo=a, variance=v, settings=settings)
     out = out[0].permute(1, 2, 0)
     return out.cpu().numpy() if is_np else out

@@ -17,6 +17,7 @@ from torchpt.errors import ConfigError
 
 if TYPE_CHECKING:
     from torchpt.denoise.graph import AtrousGraph
+    from torchpt.denoise.learned import LearnedATrous
 
 __all__ = ["ATrous"]
 
@@ -110,6 +111,15 @@ class ATrous(nn.Module):
             v = settings.phi(name)
             phis[name] = (list(v) if isinstance(v, tuple) else [v] * settings.levels) if per_level else v
         return cls(settings=settings, per_level=per_level, learnable=learnable, **phis)
+
+    @staticmethod
+    def pretrained(map_location: str | torch.device = "cpu") -> "LearnedATrous":
+        """The learned À-Trous: this filter with per-pixel φ's and a per-pixel blend of
+        its levels predicted by the shipped network (:class:`~torchpt.denoise.LearnedATrous`,
+        ``model: learned`` in :class:`DenoiseSettings`)."""
+        from torchpt.denoise.learned import LearnedATrous
+
+        return LearnedATrous.pretrained(map_location)
 
     def to_settings(self, base: DenoiseSettings | None = None) -> DenoiseSettings:
         """``base`` (default: :class:`DenoiseSettings`' defaults) with this Module's levels,

@@ -27,8 +27,10 @@ from torchpt.denoise.params import (
 )
 from torchpt.errors import ConfigError
 
-__all__ = ["DenoiseSettings", "PER_LEVEL_FIELDS", "RAW_DEFAULTS"]
+__all__ = ["DenoiseSettings", "MODELS", "PER_LEVEL_FIELDS", "RAW_DEFAULTS"]
 
+#: What ``model`` may name: the filter with its φ's, or with per-pixel φ's from the network.
+MODELS = ("atrous", "learned")
 # The settings that may hold one value per level.
 PER_LEVEL_FIELDS = ("phi_color", "phi_normal", "phi_position", "sigma_luminance")
 #: φ defaults of ``features="raw"`` (the original formula, φ's in the inputs' units).
@@ -72,6 +74,14 @@ class DenoiseSettings:
         sigma_luminance: σ_l of that weight. None: the default (4).
         albedo_eps: ε of the demodulation c / max(albedo, ε). Default 1e-3.
         backend: 'auto' | 'torch' | 'triton' (see :func:`~torchpt.denoise.atrous`).
+        model: 'atrous' (default: the filter with the φ's above) or 'learned': the same
+            filter with per-pixel φ's and level blend predicted by a small network
+            (:class:`~torchpt.denoise.LearnedATrous`; it always runs the torch path and
+            the normalized features, and uses ``levels`` and the switches of the weights
+            file and these settings' ``demodulate_albedo``; the φ's, ``features``,
+            ``color_decay``, ``use_variance`` and ``backend`` are not used).
+        weights: the learned model's weights file (None: the shipped weights,
+            :data:`~torchpt.denoise.learned.PRETRAINED`). Only with ``model: learned``.
     """
 
     levels: int | None = None
@@ -86,8 +96,16 @@ class DenoiseSettings:
     sigma_luminance: float | tuple[float, ...] | None = None
     albedo_eps: float = 1e-3
     backend: str = "auto"
+    model: str = "atrous"
+    weights: str | None = None
 
     def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ConfigError(f"denoise.model must be one of {MODELS}, got {self.model!r}")
+        if self.weights is not None and (self.model != "learned" or not isinstance(self.weights, str)
+                                         or not self.weights):
+            raise ConfigError(f"denoise.weights: a weights file name, only with model: learned; got "
+                              f"{self.weights!r} with model {self.model!r}")
         if self.features not in FEATURES:
             raise ConfigError(f"denoise.features must be one of {FEATURES}, got {self.features!r}")
         check_positive("denoise.color_decay", self.color_decay)

@@ -91,7 +91,12 @@ def run_train_denoiser(args: argparse.Namespace) -> int:
             print(f"torchpt: interrupted; finished and kept: {', '.join(done)}; the same command goes on from "
                   "them (--resume continues a checkpoint)", file=sys.stderr)
         return 130
-    print(score_table(result))
+    if cfg.model == "learned":
+        from torchpt.training.learned import score_table as learned_table
+
+        print(learned_table(result))
+    else:
+        print(score_table(result))
     print(f"torchpt: {result.step} steps, {result.seconds['data']:.1f} s rendering, "
           f"{result.seconds['train']:.1f} s training")
     _print_files(result.files)

@@ -42,7 +42,7 @@ from torchpt.errors import ConfigError, TorchptError
 from torchpt.training.jobs import LOSSES, check_loss, load_job, strip_png
 
 __all__ = ["TrainData", "TrainSchedule", "TrainDenoiserConfig", "Example", "TrainResult", "DENOISER_LOSSES",
-           "load_train_config", "validate_train_config", "load_scenes", "build_examples", "train_denoiser"]
+           "load_train_config", "validate_train_config", "load_scenes", "scene_lists", "build_examples", "train_denoiser"]
 
 CHECKPOINT_FORMAT = "torchpt-train-denoiser"
 CHECKPOINT_VERSION = 1
@@ -60,6 +60,12 @@ class TrainData:
     reference_spp: the converged target (NEE), cached under ``cache`` (None:
     ``<out>/cache``). integrator: of the noisy renders ('nee' | 'naive').
     max_depth: None = each scene's DEPTH.
+    input_spps: several input spp at once (one render per spp and input; replaces
+    ``input_spp``), as the learned model is trained on.
+    procedural_train, procedural_validation: that many random scenes
+    (:mod:`torchpt.training.procedural`) added to ``scenes`` / ``validation``: training
+    seeds ``procedural_seed`` …, validation seeds 1000 + ``procedural_seed`` … (never
+    the same scene), written under the cache folder at ``resolution`` (default 64²).
     """
 
     scenes: list[str] = field(default_factory=lambda: ["cornell-spheres"])
@@ -72,6 +78,14 @@ class TrainData:
     max_depth: int | None = None
     seed: int = 1
     cache: str | None = None
+    input_spps: list[int] | None = None
+    procedural_train: int = 0
+    procedural_validation: int = 0
+    procedural_seed: int = 0
+
+    @property
+    def spps(self) -> list[int]:
+        return list(self.input_spps) if self.input_spps else [self.input_spp]
 
 
 @dataclass
@@ -101,13 +115,22 @@ class TrainSchedule:
 class TrainDenoiserConfig:
     """A training job, as in ``configs/train/denoiser.yaml``. ``denoise``: the starting
     settings (keys of :class:`~torchpt.denoise.DenoiseSettings`; None: the defaults);
-    their ``demodulate_albedo`` and ``use_variance`` choose the inputs the filter gets."""
+    their ``demodulate_albedo`` and ``use_variance`` choose the inputs the filter gets.
+    ``model``: 'phis' (fit the φ's of :class:`~torchpt.denoise.ATrous`) or 'learned'
+    (train the parameter network of :class:`~torchpt.denoise.LearnedATrous`, see
+    :mod:`torchpt.training.learned`); ``network``: its shape (``width``, ``downsample``;
+    the levels are ``denoise.levels``). ``threads``: torch CPU threads for the learned
+    model's training (None: torch's default; on a shared 2-core machine one thread ran
+    its small crops 9× faster than two)."""
 
     device: str = "auto"
     out: str = "out/train-denoiser"
     data: TrainData = field(default_factory=TrainData)
     train: TrainSchedule = field(default_factory=TrainSchedule)
     denoise: dict[str, Any] | None = None
+    model: str = "phis"
+    network: dict[str, Any] | None = None
+    threads: int | None = None
 
     @property
     def cache_dir(self) -> Path:
@@ -128,14 +151,26 @@ def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
         names = getattr(d, key)
         if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
             raise ConfigError(f"data.{key}: expected a list of scene names or files, got {names!r}")
-    if not d.scenes:
-        raise ConfigError("data.scenes: needs at least one scene to train on")
+    for key in ("procedural_train", "procedural_validation", "procedural_seed"):
+        if getattr(d, key) < 0:
+            raise ConfigError(f"data.{key}: must be 0 or more, got {getattr(d, key)}")
+    if not d.scenes and not d.procedural_train:
+        raise ConfigError("data.scenes: needs at least one scene to train on (or data.procedural_train)")
     for key in ("input_spp", "inputs_per_scene", "reference_spp"):
         if getattr(d, key) < 1:
             raise ConfigError(f"data.{key}: must be at least 1, got {getattr(d, key)}")
-    if d.reference_spp <= d.input_spp:
-        raise ConfigError(f"data.reference_spp ({d.reference_spp}) must exceed data.input_spp ({d.input_spp}): "
+    if d.input_spps is not None and (not d.input_spps or min(d.input_spps) < 1):
+        raise ConfigError(f"data.input_spps: a non-empty list of spp, each at least 1 (or null), got {d.input_spps}")
+    if d.reference_spp <= max(d.spps):
+        raise ConfigError(f"data.reference_spp ({d.reference_spp}) must exceed the input spp ({max(d.spps)}): "
                           "the reference is the converged image the filter learns to reach")
+    if cfg.model not in ("phis", "learned"):
+        raise ConfigError(f"model: expected phis or learned, got {cfg.model!r}")
+    if cfg.threads is not None and cfg.threads < 1:
+        raise ConfigError(f"threads: must be at least 1 (or null), got {cfg.threads}")
+    net = cfg.network or {}
+    if not isinstance(net, dict) or set(net) - {"width", "downsample"}:
+        raise ConfigError(f"network: a mapping with keys width, downsample, got {cfg.network!r}")
     if d.integrator not in ("nee", "naive"):
         raise ConfigError(f"data.integrator: expected nee or naive, got {d.integrator!r}")
     if d.max_depth is not None and d.max_depth < 1:
@@ -149,7 +184,7 @@ def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
         raise ConfigError(f"train.steps: must be 0 or more, got {t.steps}")
     if not (math.isfinite(t.lr) and t.lr > 0):
         raise ConfigError(f"train.lr: must be a positive finite number, got {t.lr}")
-    check_loss(t.loss, "train.loss", DENOISER_LOSSES)
+    check_loss(t.loss, "train.loss", DENOISER_LOSSES + (("srgb",) if cfg.model == "learned" else ()))
     if t.crop is not None and t.crop < 4:
         raise ConfigError(f"train.crop: must be at least 4 pixels (or null for whole images), got {t.crop}")
     for key in ("batch", "checkpoint_every", "log_every"):
@@ -210,6 +245,7 @@ class Example:
     albedo: torch.Tensor
     variance: torch.Tensor
     reference: torch.Tensor
+    spp: int = 0
 
     def crop(self, y: int, x: int, size: int) -> "Example":
         sl = (slice(None), slice(None), slice(y, y + size), slice(x, x + size))
@@ -223,6 +259,21 @@ def _bchw(img: torch.Tensor, device: torch.device) -> torch.Tensor:
     from torchpt.denoise.layout import hwc_to_bchw
 
     return hwc_to_bchw(img.detach().float()).to(device)
+
+
+def scene_lists(cfg: TrainDenoiserConfig) -> tuple[list[str], list[str]]:
+    """(training, validation) scene names or files: ``data.scenes`` / ``data.validation``
+    and the procedural scenes asked for, written under the cache folder."""
+    from torchpt.training.procedural import scene_files
+
+    d = cfg.data
+    res = d.resolution or (64, 64)
+    folder = cfg.cache_dir / "scenes"
+    train = list(d.scenes) + scene_files(list(range(d.procedural_seed, d.procedural_seed + d.procedural_train)),
+                                         folder, res)
+    base = 1000 + d.procedural_seed
+    val = list(d.validation) + scene_files(list(range(base, base + d.procedural_validation)), folder, res)
+    return train, val
 
 
 def load_scenes(cfg: TrainDenoiserConfig, names: list[str], key: str = "data.scenes") -> list[Any]:
@@ -261,12 +312,14 @@ def build_examples(cfg: TrainDenoiserConfig, scenes: list[Any], device: torch.de
         if not meta["cache_hit"]:
             log(f"  reference {scene.name}: {d.reference_spp} spp in {meta['seconds']:.1f} s")
         reference = _bchw(ref, device)
-        for i in range(d.inputs_per_scene):
-            res = render(scene, spp=d.input_spp, seed=d.seed + i, device=device, settings=settings)
-            if res.interrupted:
-                raise KeyboardInterrupt
-            inp = {k: _bchw(v, device) for k, v in denoise_inputs(res).items()}
-            examples.append(Example(scene=scene.name, seed=d.seed + i, reference=reference, **inp))
+        for k, spp in enumerate(d.spps):
+            for i in range(d.inputs_per_scene):
+                seed = d.seed + i + 1000 * k
+                res = render(scene, spp=spp, seed=seed, device=device, settings=settings)
+                if res.interrupted:
+                    raise KeyboardInterrupt
+                inp = {k: _bchw(v, device) for k, v in denoise_inputs(res).items()}
+                examples.append(Example(scene=scene.name, seed=seed, reference=reference, spp=spp, **inp))
     return examples
 
 
@@ -401,6 +454,10 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
     from torchpt.io.images import prepare_output_folder
 
     validate_train_config(cfg)
+    if cfg.model == "learned":
+        from torchpt.training.learned import train_learned
+
+        return train_learned(cfg, resume=resume, fresh=fresh, log=log, on_step=on_step)
     ckpt = _checkpoint_path(cfg)
     if ckpt.exists() and not (resume or fresh):
         raise ConfigError(f"{ckpt}: a training checkpoint is already there; pass --resume to continue it "
@@ -415,10 +472,11 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
 
     t0 = time.perf_counter()
     log(f"torchpt: rendering {len(cfg.data.scenes) + len(cfg.data.validation)} scene(s), "
-        f"{cfg.data.inputs_per_scene} x {cfg.data.input_spp} spp each, on {device}")
-    train_scenes, val_scenes = load_scenes(cfg, cfg.data.scenes), load_scenes(cfg, cfg.data.validation, "data.validation")
+        f"{cfg.data.inputs_per_scene} x {cfg.data.spps} spp each, on {device}")
+    train_names, val_names = scene_lists(cfg)
+    train_scenes, val_scenes = load_scenes(cfg, train_names), load_scenes(cfg, val_names, "data.validation")
     seen: dict[str, str] = {}
-    for entry, scene in zip(cfg.data.scenes + cfg.data.validation, train_scenes + val_scenes):
+    for entry, scene in zip(train_names + val_names, train_scenes + val_scenes):
         if scene.name in seen:  # scores are kept by scene name, and a scene is trained on or held out
             raise ConfigError(f"data.scenes / data.validation: {entry!r} and {seen[scene.name]!r} are both the "
                               f"scene {scene.name!r}; list each scene once, in one of the two")

@@ -1,0 +1,259 @@
+"""The learned À-Trous: per-pixel φ maps in the filter, the parameter network, its weights files."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from torchpt.denoise import ATrous, DenoiseSettings, LearnedATrous, WeightsError, atrous, denoise_image
+from torchpt.denoise.learned import AMPLITUDE, N_FEATURES, PRETRAINED, ParamNet, learned_model, net_features
+from torchpt.errors import ConfigError, ShapeError
+
+K = [1 / 16, 1 / 4, 3 / 8, 1 / 4, 1 / 16]
+
+
+def _inputs(b=1, h=12, w=10, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.rand(b, 3, h, w, generator=g, dtype=dtype)
+    n = torch.nn.functional.normalize(torch.randn(b, 3, h, w, generator=g, dtype=dtype), dim=1)
+    x = torch.randn(b, 3, h, w, generator=g, dtype=dtype)
+    a = torch.rand(b, 3, h, w, generator=g, dtype=dtype) * 0.8 + 0.1
+    return c, n, x, a
+
+
+def naive_per_pixel(c, n, x, levels, pc, pn, px, decay=0.5):
+    """Per tap and level from the formula, with p's own φ's weighing p's taps (raw form)."""
+    B, C, H, W = c.shape
+    ys = torch.arange(H).view(H, 1).expand(H, W)
+    xs = torch.arange(W).view(1, W).expand(H, W)
+    for i in range(levels):
+        s = 2**i
+        num = torch.zeros_like(c)
+        den = torch.zeros(B, 1, H, W, dtype=c.dtype)
+        for a in range(5):
+            for b in range(5):
+                qy = (ys + (a - 2) * s).clamp(0, H - 1)
+                qx = (xs + (b - 2) * s).clamp(0, W - 1)
+                cq, nq, xq = c[:, :, qy, qx], n[:, :, qy, qx], x[:, :, qy, qx]
+                e = (((c - cq) ** 2).sum(1, keepdim=True) / (pc[:, i : i + 1] * decay**i)
+                     + ((n - nq) ** 2).sum(1, keepdim=True) / s**2 / pn[:, i : i + 1]
+                     + ((x - xq) ** 2).sum(1, keepdim=True) / px[:, i : i + 1])
+                w = K[a] * K[b] * torch.exp(-e)
+                num += w * cq
+                den += w
+        c = num / den
+    return c
+
+
+# ------------------------------------------------------------------- per-pixel φ maps
+def test_per_pixel_maps_match_a_naive_reference():
+    c, n, x, _ = _inputs(b=2, h=11, w=9)
+    g = torch.Generator().manual_seed(3)
+    pc, pn, px = (torch.rand(2, 3, 11, 9, generator=g, dtype=torch.float64) * k + 0.05 for k in (2.0, 0.5, 3.0))
+    got = atrous(c, n, x, levels=3, features="raw", phi_color=pc, phi_normal=pn, phi_position=px)
+    want = naive_per_pixel(c, n, x, 3, pc, pn, px)
+    assert torch.allclose(got, want, atol=1e-10, rtol=1e-10)
+    # ... and the maps matter: the mean φ's give another image
+    flat = atrous(c, n, x, levels=3, features="raw", phi_color=pc.mean(), phi_normal=pn.mean(), phi_position=px.mean())
+    assert (flat - got).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("features", ["raw", "normalized"])
+@pytest.mark.parametrize("with_variance", [False, True])
+def test_constant_maps_equal_per_level_phis(features, with_variance):
+    c, n, x, a = _inputs(b=2, h=14, w=13)
+    var = torch.rand(2, 1, 14, 13, dtype=torch.float64) if with_variance else None
+    per = dict(phi_color=torch.tensor([3.0, 2, 1, 0.5], dtype=torch.float64),
+               phi_normal=torch.tensor([0.1, 0.2, 0.3, 0.4], dtype=torch.float64),
+               phi_position=torch.tensor([1.0, 2, 3, 4], dtype=torch.float64),
+               sigma_luminance=torch.tensor([4.0, 3, 2, 1], dtype=torch.float64))
+    maps = {k: v.view(1, 4, 1, 1).expand(2, 4, 14, 13).clone() for k, v in per.items()}
+    ref = atrous(c, n, x, albedo=a, variance=var, features=features, levels=4, **per)
+    got = atrous(c, n, x, albedo=a, variance=var, features=features, levels=4, **maps)
+    assert torch.allclose(got, ref, atol=1e-12, rtol=1e-12)
+
+
+def test_maps_with_nonfinite_colour_match_scalars():
+    c, n, x, _ = _inputs(h=10, w=10)
+    c[0, :, 3, 4] = float("nan")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = atrous(c, n, x, phi_color=2.0, levels=3)
+        got = atrous(c, n, x, phi_color=torch.full((1, 3, 10, 10), 2.0, dtype=torch.float64), levels=3)
+    assert torch.isfinite(got).all() and torch.allclose(got, ref, atol=1e-12)
+
+
+def test_map_shapes_and_backend_are_checked():
+    c, n, x, _ = _inputs(h=8, w=8)
+    with pytest.raises(ShapeError, match="phi_color"):
+        atrous(c, n, x, levels=3, phi_color=torch.ones(1, 2, 8, 8, dtype=torch.float64))  # 2 planes < 3 levels
+    with pytest.raises(ShapeError, match="phi_normal"):
+        atrous(c, n, x, levels=2, phi_normal=torch.ones(1, 2, 8, 7, dtype=torch.float64))  # W differs
+    with pytest.raises(ConfigError, match="positive"):
+        atrous(c, n, x, levels=2, phi_color=-torch.ones(1, 2, 8, 8, dtype=torch.float64))
+    with pytest.raises(ConfigError):  # the fused kernel takes per-level φ's only (or needs CUDA)
+        atrous(c.float(), n.float(), x.float(), levels=2, backend="triton", phi_color=torch.ones(1, 2, 8, 8))
+
+
+def test_gradcheck_through_per_pixel_maps():
+    c, n, x, a = _inputs(h=6, w=5)
+    pc = torch.rand(1, 2, 6, 5, dtype=torch.float64) + 0.5
+    pc.requires_grad_(True)
+    c.requires_grad_(True)
+    px = torch.rand(1, 2, 6, 5, dtype=torch.float64, requires_grad=True)
+
+    def f(c_, pc_, px_):
+        return atrous(c_, n, x, albedo=a, levels=2, features="raw", phi_color=pc_, phi_position=px_ + 0.5)
+
+    assert torch.autograd.gradcheck(f, (c, pc, px), eps=1e-6, atol=1e-5)
+
+
+# ------------------------------------------------------------------- the network
+def test_paramnet_shapes_and_ranges():
+    net = ParamNet(levels=4, width=8, downsample=2)
+    torch.nn.init.normal_(net.head.weight, std=3.0)  # far from the zero start, to see the bounds
+    f = torch.randn(2, N_FEATURES, 37, 29) * 10
+    logm, blend = net(f)
+    assert logm.shape == (2, 12, 37, 29) and blend.shape == (2, 5, 37, 29)
+    assert float(logm.abs().max()) <= AMPLITUDE + 1e-6 and float(logm.abs().max()) > 1.0
+    assert (blend >= 0).all() and torch.allclose(blend.sum(1), torch.ones(2, 37, 29), atol=1e-5)
+
+
+def test_features_are_scale_free():
+    c, n, x, a = _inputs(h=16, w=16, dtype=torch.float32)
+    f = net_features(c, n, x, a)
+    assert f.shape == (1, N_FEATURES, 16, 16) and torch.isfinite(f).all()
+    # a scene scaled by 25 and lit 3x brighter has the same features
+    assert torch.allclose(net_features(3 * c, n, 25 * x, a), f, atol=1e-4)
+
+
+def test_untrained_model_is_the_default_filter_blended():
+    c, n, x, a = _inputs(h=16, w=14, dtype=torch.float32)
+    m = LearnedATrous(levels=3, width=8)
+    maps = m.parameter_maps(c, n, x, a)
+    for k in ("phi_color", "phi_normal", "phi_position"):
+        assert torch.allclose(maps[k], torch.full_like(maps[k], maps[k].flatten()[0].item()))
+    w_last = math.exp(4.0) / (math.exp(4.0) + 3)
+    assert torch.allclose(maps["blend"][:, -1], torch.full_like(maps["blend"][:, -1], w_last), atol=1e-6)
+
+
+def test_module_equals_the_function_it_composes():
+    c, n, x, a = _inputs(h=18, w=15, dtype=torch.float32)
+    m = LearnedATrous(levels=3, width=8)
+    torch.nn.init.normal_(m.net.head.weight, std=0.5)
+    maps = m.parameter_maps(c, n, x, a)
+    blend = maps.pop("blend")
+    res = atrous(c, n, x, albedo=a, levels=3, return_levels=True, backend="torch", **maps)
+    want = blend[:, :1] * c + sum(blend[:, i + 1 : i + 2] * lv for i, lv in enumerate(res.levels))
+    assert torch.allclose(m(c, n, x, a), want, atol=1e-6)
+
+
+def test_gradcheck_of_the_model_float64():
+    """Through the features, the network, the maps and the filter: to the colour and to
+    the head's weights (the ones training moves first)."""
+    c, n, x, a = _inputs(h=6, w=6)
+    m = LearnedATrous(levels=2, width=4, downsample=1).double()
+    torch.nn.init.normal_(m.net.head.weight, std=0.3)
+    weight = m.net.head.weight.detach().clone().requires_grad_(True)
+    c = c.requires_grad_(True)
+
+    def f(c_, w_):
+        return torch.func.functional_call(m, {"net.head.weight": w_}, (c_, n, x, a))
+
+    assert torch.autograd.gradcheck(f, (c, weight), eps=1e-6, atol=1e-5)
+
+
+# ------------------------------------------------------------------- weights files
+def test_pretrained_loads_from_both_constructors():
+    m = LearnedATrous.pretrained()
+    assert not m.training and m.levels >= 1
+    assert ATrous.pretrained().state()["config"] == m.state()["config"]
+    assert PRETRAINED.stat().st_size < 200_000  # a small file in the package
+
+
+def test_save_load_roundtrip(tmp_path):
+    m = LearnedATrous(levels=3, width=6)
+    torch.nn.init.normal_(m.net.head.weight)
+    p = m.save(tmp_path / "w.pt")
+    m2 = LearnedATrous.load(p)
+    c, n, x, a = _inputs(h=10, w=10, dtype=torch.float32)
+    assert torch.equal(m(c, n, x, a), m2(c, n, x, a))
+
+
+def test_bad_weight_files_are_refused(tmp_path):
+    with pytest.raises(WeightsError, match="not found"):
+        LearnedATrous.load(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a torch file")
+    with pytest.raises(WeightsError, match="junk.pt.*not a readable"):
+        LearnedATrous.load(junk)
+    good = LearnedATrous(levels=3, width=6).state()
+    cases = {
+        "format": {**good, "format": "something-else"},
+        "version": {**good, "version": 99},
+        "config": {**good, "config": {"levels": 3}},
+        "fit": {**good, "config": {**good["config"], "width": 7}},
+        "finite": {**good, "state_dict": {k: v.clone().fill_(float("nan")) if k == "head.bias" else v
+                                          for k, v in good["state_dict"].items()}},
+        "levels": {**good, "config": {**good["config"], "levels": 99}},
+    }
+    messages = {"format": "not a learned", "version": "version 99", "config": "config", "fit": "do not fit",
+                "finite": "non-finite", "levels": "levels"}
+    for name, state in cases.items():
+        p = tmp_path / f"{name}.pt"
+        torch.save(state, p)
+        with pytest.raises(WeightsError, match=messages[name]) as e:
+            LearnedATrous.load(p)
+        assert str(p) in str(e.value)
+    # a pickled object that is not plain data is refused by weights_only
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "torchpt-learned-atrous", "obj": ShapeError("x")}, evil)
+    with pytest.raises(WeightsError, match="not a readable"):
+        LearnedATrous.load(evil)
+
+
+def test_settings_select_the_learned_model(tmp_path):
+    with pytest.raises(ConfigError, match="denoise.model"):
+        DenoiseSettings(model="unet")
+    with pytest.raises(ConfigError, match="denoise.weights"):
+        DenoiseSettings(weights="w.pt")  # only with model: learned
+    c, n, x, a = (t[0].permute(1, 2, 0).float() for t in _inputs(h=16, w=16))
+    out = denoise_image(c, n, x, a, settings=DenoiseSettings(model="learned"))
+    bchw = [t.permute(2, 0, 1).unsqueeze(0) for t in (c, n, x, a)]
+    with torch.no_grad():
+        want = learned_model()(*bchw)[0].permute(1, 2, 0)
+    assert torch.equal(out, want)
+    with pytest.raises(WeightsError, match="nope.pt"):
+        denoise_image(c, n, x, a, settings=DenoiseSettings(model="learned", weights=str(tmp_path / "nope.pt")))
+
+
+# ------------------------------------------------------------------- it denoises
+def _psnr(img, ref):
+    from torchpt.bench.denoise_quality import score_psnr
+
+    return score_psnr(img.numpy(), ref.numpy())
+
+
+def test_pretrained_beats_noisy_and_the_defaults_on_a_held_out_procedural_scene(tmp_path):
+    """A procedural scene of a seed range never trained on (training uses 0 … 999,
+    validation 1000 …), rendered at 2 spp against 128 spp."""
+    from torchpt.api import denoise_inputs, render
+    from torchpt.io.loaders import load_scene
+    from torchpt.training.procedural import write_scene
+
+    torch.manual_seed(0)
+    scene = load_scene(write_scene(5003, tmp_path, (32, 32)))
+    res = render(scene, spp=2, seed=1, device="cpu")
+    ref = render(scene, spp=128, seed=2, device="cpu").color
+    inp = denoise_inputs(res)
+    learned = denoise_image(inp["color"], inp["normal"], inp["position"], inp["albedo"],
+                            settings=DenoiseSettings(model="learned"))
+    default = denoise_image(inp["color"], inp["normal"], inp["position"], inp["albedo"])
+    p_noisy, p_default, p_learned = _psnr(inp["color"], ref), _psnr(default, ref), _psnr(learned, ref)
+    assert p_learned > p_noisy + 3.0, (p_noisy, p_default, p_learned)
+    assert p_learned > p_default, (p_noisy, p_default, p_learned)
+    assert np.isfinite(learned.numpy()).all()
