@@ -49,13 +49,14 @@ def main() -> None:
 
 
 def learned_strip(tmp: str, path: Path, device: str) -> None:
-    """cornell-spheres at 4 spp, 128²: noisy | À-Trous defaults | learned À-Trous | 512 spp."""
+    """cornell-spheres at 4 spp, 128²: noisy | À-Trous defaults | learned À-Trous | 256 spp."""
     common = ["--resolution", "128x128", "--device", device]
     torchpt("render", "cornell-spheres", "--spp", "4", "--out", tmp, "--name", "noisy", "--denoise", *common)
     exr = {k: str(Path(tmp) / f"noisy.{k}.exr") for k in ("normal", "position", "albedo")}
-    torchpt("denoise", str(Path(tmp) / "noisy.exr"), "--normal", exr["normal"], "--position", exr["position"],
-            "--albedo", exr["albedo"], "--model", "learned", "--out", str(Path(tmp) / "learned.exr"))
-    torchpt("render", "cornell-spheres", "--spp", "512", "--out", tmp, "--name", "reference", "--no-aovs", *common)
+    subprocess.run([sys.executable, "-m", "torchpt", "denoise", str(Path(tmp) / "noisy.exr"), "--normal",
+                    exr["normal"], "--position", exr["position"], "--albedo", exr["albedo"], "--model", "learned",
+                    "--out", str(Path(tmp) / "learned.exr")], check=True, cwd=ROOT)
+    torchpt("render", "cornell-spheres", "--spp", "256", "--out", tmp, "--name", "reference", "--no-aovs", *common)
     panels = [read_image(Path(tmp) / f"{n}.png")[..., :3] for n in ("noisy", "noisy.denoised", "learned", "reference")]
     gap = np.ones((panels[0].shape[0], 4, 3), np.float32)
     write_image(path, np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=1))

@@ -13,7 +13,7 @@ data:
   scenes: []                 # no named scenes: only procedural ones
   validation: []
   procedural_train: 32       # random scenes, seeds 0..31 (torchpt.training.procedural)
-  procedural_validation: 2   # held out, seeds 1000..1001, never trained on
+  procedural_validation: 4   # held out, seeds 1000..1003, never trained on (they pick the weights)
   procedural_seed: 0
   resolution: 64x64
   input_spps: [1, 4, 16]     # one noisy render per spp
@@ -23,13 +23,14 @@ data:
   seed: 1
   cache: out/train-learned/cache
 train:
-  steps: 2000
+  steps: 1000
   lr: 0.002                  # Adam, on the network's weights
   loss: srgb                 # squared error of sRGB after clamp, what the bench scores
   crop: 64                   # whole 64x64 images
   batch: 6
   checkpoint_every: 200
   log_every: 50
+  validate_every: 100        # keep the weights with the lowest loss on the validation scenes
   seed: 0
 denoise:
   levels: 5

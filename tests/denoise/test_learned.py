@@ -257,3 +257,14 @@ def test_pretrained_beats_noisy_and_the_defaults_on_a_held_out_procedural_scene(
     assert p_learned > p_noisy + 3.0, (p_noisy, p_default, p_learned)
     assert p_learned > p_default, (p_noisy, p_default, p_learned)
     assert np.isfinite(learned.numpy()).all()
+
+
+def test_bench_timing_tiles_the_data_and_times_each_method():
+    from torchpt.bench.denoise_quality import time_full_size
+
+    c, n, x, a = (t[0].permute(1, 2, 0).float().numpy() for t in _inputs(h=16, w=16))
+    data = {"color4": c, "normal": n, "position": x, "albedo": a}
+    rows = time_full_size(data, (40, 30), "cpu", 1, log=lambda m: None)
+    methods = [r["method"] for r in rows]
+    assert "defaults, cpu" in methods and "learned, cpu" in methods
+    assert all(r["seconds"] > 0 for r in rows)

@@ -31,6 +31,10 @@ def test_config_checks(tmp_path):
     cfg = load_train_config("configs/train/denoiser-learned.yaml")
     assert cfg.model == "learned" and cfg.train.loss == "srgb" and cfg.data.spps == [1, 4, 16]
     bad = {"model": "unet", "network": {"depth": 3}, "threads": 0}
+    c = TrainDenoiserConfig()
+    c.train.validate_every = 10  # selects the learned model's weights only
+    with pytest.raises(ConfigError, match="validate_every"):
+        validate_train_config(c)
     for key, value in bad.items():
         c = TrainDenoiserConfig()
         setattr(c, key, value)
@@ -84,6 +88,14 @@ def test_tiny_job_end_to_end(tmp_path):
     roles = {v["role"] for v in doc["scores"].values()}
     assert roles == {"train", "validation"}
     assert result.settings.model == "learned" and result.settings.weights.endswith("learned_atrous.pt")
+    assert doc["weights_step"] == 3  # no validate_every: the last weights
+    # with validate_every the written weights are those of the lowest validation loss
+    best_cfg = _tiny(tmp_path / "best", validate_every=1)
+    best = train_denoiser(best_cfg, log=lambda m: None)
+    vals = json.loads((tmp_path / "best" / "out" / "metrics.json").read_text())
+    steps, losses = zip(*vals["validation_history"])
+    assert list(steps) == [1, 2, 3] and vals["weights_step"] == steps[losses.index(min(losses))]
+    assert best.step == 3
     # an existing checkpoint is not replaced by accident; --resume continues it
     with pytest.raises(ConfigError, match="checkpoint"):
         train_denoiser(_tiny(tmp_path), log=lambda m: None)

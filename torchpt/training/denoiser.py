@@ -60,12 +60,10 @@ class TrainData:
     reference_spp: the converged target (NEE), cached under ``cache`` (None:
     ``<out>/cache``). integrator: of the noisy renders ('nee' | 'naive').
     max_depth: None = each scene's DEPTH.
-    input_spps: several input spp at once (one render per spp and input; replaces
-    ``input_spp``), as the learned model is trained on.
+    input_spps: several spp (one render each per input; replaces ``input_spp``).
     procedural_train, procedural_validation: that many random scenes
-    (:mod:`torchpt.training.procedural`) added to ``scenes`` / ``validation``: training
-    seeds ``procedural_seed`` …, validation seeds 1000 + ``procedural_seed`` … (never
-    the same scene), written under the cache folder at ``resolution`` (default 64²).
+    (:mod:`torchpt.training.procedural`) added to ``scenes`` / ``validation``, seeds
+    ``procedural_seed`` … and 1000 + ``procedural_seed`` …, written under the cache.
     """
 
     scenes: list[str] = field(default_factory=lambda: ["cornell-spheres"])
@@ -97,7 +95,10 @@ class TrainSchedule:
     crop: the side of the square crops a step takes (None: whole images, every
     training render each step, and ``batch`` is unused). batch: crops per step.
     per_level: one φ set per level rather than one for all. checkpoint_every,
-    log_every: in steps. seed: of the crop choice.
+    log_every: in steps. seed: of the crop choice. validate_every (learned model
+    only): every that many steps the loss on the validation scenes is measured and the
+    weights with the lowest one are what the job writes (early stopping on scenes never
+    trained on); None: the last weights.
     """
 
     steps: int = 200
@@ -109,6 +110,7 @@ class TrainSchedule:
     checkpoint_every: int = 50
     log_every: int = 10
     seed: int = 0
+    validate_every: int | None = None
 
 
 @dataclass
@@ -187,6 +189,8 @@ def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
     check_loss(t.loss, "train.loss", DENOISER_LOSSES + (("srgb",) if cfg.model == "learned" else ()))
     if t.crop is not None and t.crop < 4:
         raise ConfigError(f"train.crop: must be at least 4 pixels (or null for whole images), got {t.crop}")
+    if t.validate_every is not None and (t.validate_every < 1 or cfg.model != "learned"):
+        raise ConfigError(f"train.validate_every: at least 1, with model: learned only; got {t.validate_every}")
     for key in ("batch", "checkpoint_every", "log_every"):
         if getattr(t, key) < 1:
             raise ConfigError(f"train.{key}: must be at least 1, got {getattr(t, key)}")

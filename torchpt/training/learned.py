@@ -199,6 +199,13 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
                         "config": config_dict(cfg)}, tmp)
         return ckpt
 
+    def validation_loss() -> float:
+        with torch.no_grad():
+            return float(np.mean([float(loss_fn(model(e.color, e.normal, e.position, e.albedo), e.reference))
+                                  for e in val_ex]))
+
+    best: dict[str, Any] | None = None  # {"step", "loss", "net"}: the weights the job writes
+    val_history: list[tuple[int, float]] = []
     t1 = time.perf_counter()
     interrupted = False
     model.train()
@@ -219,6 +226,13 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
             if step % t.log_every == 0 or step == t.steps:
                 recent = float(np.mean(history[-t.log_every:]))
                 log(f"step {step:5d}/{t.steps}  {t.loss} {recent:.5g}  {time.perf_counter() - t1:.1f} s")
+            if t.validate_every and val_ex and (step % t.validate_every == 0 or step == t.steps):
+                v = validation_loss()
+                val_history.append((step, v))
+                if best is None or v < best["loss"]:
+                    best = {"step": step, "loss": v,
+                            "net": {k: x.detach().clone() for k, x in model.net.state_dict().items()}}
+                log(f"  validation {t.loss} {v:.5g} at step {step} (best: step {best['step']})")
             if step % t.checkpoint_every == 0:
                 save_checkpoint()
             if on_step is not None:
@@ -228,7 +242,11 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
         log(f"torchpt: interrupted at step {step}/{t.steps}; saving the checkpoint and the outputs")
     train_s = time.perf_counter() - t1
     model.eval()
-    files = [save_checkpoint(), model.save(out / "learned_atrous.pt")]
+    files = [save_checkpoint()]
+    if best is not None:
+        model.net.load_state_dict(best["net"])
+        log(f"torchpt: writing the weights of step {best['step']} (lowest validation loss)")
+    files.append(model.save(out / "learned_atrous.pt"))
     # Scored from the file as written, so that the figures are the file's.
     model = LearnedATrous.load(out / "learned_atrous.pt", device).to(device).eval()
     scores: dict[str, Any] = {}
@@ -247,7 +265,8 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
     doc = {"date": when, "machine": machine_info(device), "config": config_dict(cfg), "step": step,
            "interrupted": interrupted, "seconds": result.seconds,
            "ms_per_step": train_s * 1e3 / max(len(history), 1), "network": model.net.config(),
-           "parameters": sum(p.numel() for p in model.parameters()), "scores": scores, "history": history}
+           "parameters": sum(p.numel() for p in model.parameters()), "scores": scores, "history": history,
+           "validation_history": val_history, "weights_step": best["step"] if best is not None else step}
     files.append(write_text_atomic(out / "metrics.json", json.dumps(doc, indent=2) + "\n"))
     shown = val_ex or train_ex
     ex = min(shown, key=lambda e: (e.scene != shown[0].scene, e.spp))
