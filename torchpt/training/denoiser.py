@@ -164,7 +164,8 @@ def validate_train_config(cfg: TrainDenoiserConfig) -> TrainDenoiserConfig:
     if d.input_spps is not None and (not d.input_spps or min(d.input_spps) < 1):
         raise ConfigError(f"data.input_spps: a non-empty list of spp, each at least 1 (or null), got {d.input_spps}")
     if d.reference_spp <= max(d.spps):
-        raise ConfigError(f"data.reference_spp ({d.reference_spp}) must exceed the input spp ({max(d.spps)}): "
+        spp_key = "data.input_spps" if d.input_spps else "data.input_spp"
+        raise ConfigError(f"data.reference_spp ({d.reference_spp}) must exceed {spp_key} ({max(d.spps)}): "
                           "the reference is the converged image the filter learns to reach")
     if cfg.model not in ("phis", "learned"):
         raise ConfigError(f"model: expected phis or learned, got {cfg.model!r}")
