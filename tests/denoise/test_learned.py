@@ -117,7 +117,8 @@ def test_paramnet_shapes_and_ranges():
     net = ParamNet(levels=4, width=8, downsample=2)
     torch.nn.init.normal_(net.head.weight, std=3.0)  # far from the zero start, to see the bounds
     f = torch.randn(2, N_FEATURES, 37, 29) * 10
-    logm, blend = net(f)
+    with torch.no_grad():
+        logm, blend = net(f)
     assert logm.shape == (2, 12, 37, 29) and blend.shape == (2, 5, 37, 29)
     assert float(logm.abs().max()) <= AMPLITUDE + 1e-6 and float(logm.abs().max()) > 1.0
     assert (blend >= 0).all() and torch.allclose(blend.sum(1), torch.ones(2, 37, 29), atol=1e-5)
