@@ -172,9 +172,7 @@ def atrous_level(
         dens.append(den)
         if vnum is not None:
             vars_.append(normalised_variance(vnum, den))
-    if len(outs) == 1:
-        return outs[0], dens[0], (vars_[0] if vars_ else None)
-    return torch.cat(outs, 2), torch.cat(dens, 2), (torch.cat(vars_, 2) if vars_ else None)
+    return _joined(outs, dens, vars_)
 
 
 def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, variance, mask, grad):
@@ -244,10 +242,15 @@ def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, vari
         dens.append(den)
         if vnum is not None:
             vars_.append(normalised_variance(vnum, den))
+    return _joined(outs, dens, vars_)
+
+
+
+def _joined(outs: list, dens: list, vars_: list):
+    """The groups' (output, weight sum, variance) joined along the channel groups' axis."""
     if len(outs) == 1:
         return outs[0], dens[0], (vars_[0] if vars_ else None)
     return torch.cat(outs, 2), torch.cat(dens, 2), (torch.cat(vars_, 2) if vars_ else None)
-
 
 def normalised_variance(vnum: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
     """Σ w²·Var / (Σ w)² from its numerator and Σ w (both B×1×H×W).
