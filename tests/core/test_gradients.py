@@ -64,7 +64,7 @@ def _with_grads(scene, names=None):
 
 def _loss(color: torch.Tensor) -> torch.Tensor:
     # Not linear in the image, so dL/dI differs per pixel and channel.
-    w = torch.linspace(0.5, 1.5, color.numel(), dtype=color.dtype).reshape(color.shape)
+    w = torch.linspace(0.5, 1.5, color.numel(), dtype=color.dtype, device=color.device).reshape(color.shape)
     return (w * color * color).sum()
 
 

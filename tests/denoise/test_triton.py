@@ -230,13 +230,14 @@ def test_cuda_graph_replays_the_fused_call_on_refilled_inputs():
         out = g()
         assert out.data_ptr() == g.output.data_ptr()
         with pytest.warns(Warning):
-            want = atrous(c, n, x, albedo=a, backend="triton", return_levels=True, **kw)
+            want = atrous(c, n, x, albedo=a, backend="triton", features="raw", return_levels=True, **kw)
         for got, ref in zip(g.levels, want.levels):
             torch.testing.assert_close(got, ref, rtol=0, atol=0)  # the same kernels
         assert int(g.nonfinite) == 1
     kw["phi_normal"].mul_(4.0)  # a tensor φ is read at replay
     with pytest.warns(Warning):
-        torch.testing.assert_close(g(), atrous(c, n, x, albedo=a, backend="triton", **kw), rtol=0, atol=0)
+        want = atrous(c, n, x, albedo=a, backend="triton", features="raw", **kw)
+        torch.testing.assert_close(g(), want, rtol=0, atol=0)
     # the Module's graph follows its parameters
     m = ATrous(levels=3, per_level=True, features="raw").cuda()
     gm = m.graph(c, n, x)
