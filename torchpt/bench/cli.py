@@ -88,6 +88,7 @@ def _add_triton_compile(sub: Any) -> None:
     p.add_argument("--arch", type=int, default=90, help="CUDA compute capability, e.g. 90 (H100, H200)")
     p.add_argument("--repeat", type=int, default=3, help="compiles per kernel (median)")
     p.add_argument("--out", default="bench_out/triton_compile")
+    p.add_argument("--no-denoise", action="store_true", help="only the BVH kernel, not the denoiser's fused kernels")
 
 
 def _add_render(sub: Any) -> None:
@@ -195,7 +196,7 @@ def _add_denoise(sub: Any) -> None:
 def _run_triton_compile(args: argparse.Namespace) -> int:
     from torchpt.bench.triton_compile import run_triton_compile
 
-    res = run_triton_compile(args.arch, args.repeat, Path(args.out))
+    res = run_triton_compile(args.arch, args.repeat, Path(args.out), denoise=not args.no_denoise)
     print(res["markdown"])
     return 0
 

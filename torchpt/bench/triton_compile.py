@@ -8,7 +8,10 @@ registers and its SASS size can be measured and compared on any machine. The ker
 are compiled as a render's launches compile them (the same signature, constants,
 16-byte-aligned pointers and options, from
 :func:`~torchpt.geometry.bvh_triton.trace_kernel_arguments`), into an empty cache each
-time, with the seconds per stage from Triton's compilation listener. What a fresh
+time, with the seconds per stage from Triton's compilation listener. The denoiser's
+fused kernels are compiled as a default denoised render's call launches them (recorded
+from :func:`~torchpt.denoise.triton_atrous.atrous_fused`, specialised by Triton's own
+launcher code for the target), one row per distinct compile. What a fresh
 process pays on a GPU besides: Triton's CUDA helper module (a C compile, cached with
 the kernels) and loading the binary.
 """
@@ -67,14 +70,84 @@ def ast_source(fn, args: tuple, kwargs: dict):
     return ASTSource(fn, signature, constexprs, attrs), options
 
 
+def denoise_launches(h: int = 512, w: int = 512, albedo: bool = True, levels: int | None = None):
+    """(name, JIT function, args, kwargs) of each Triton launch of one fused denoiser call
+    on a 1×3×h×w float32 frame as ``render --denoise`` makes it (features="normalized":
+    per-level φ_x, so the level kernel multiplies by r_x; albedo demodulation; the
+    non-finite count), recorded from :func:`~torchpt.denoise.triton_atrous.atrous_fused`
+    on CPU tensors with the kernels swapped for recorders (nothing runs)."""
+    from unittest import mock
+
+    from torchpt.denoise import triton_atrous
+    from torchpt.denoise import triton_kernels as K
+    from torchpt.denoise.params import DEFAULT_LEVELS
+
+    levels = DEFAULT_LEVELS if levels is None else levels
+    launches = []
+
+    class Recorder:
+        def __init__(self, name, fn):
+            self.name, self.fn = name, fn
+
+        def __getitem__(self, grid):
+            return lambda *a, **kw: launches.append((self.name, self.fn, a, kw))
+
+    img = torch.zeros(1, 3, h, w)
+    coef = triton_atrous.coefficients(4.0, 0.1, torch.full((levels,), 0.1), 2.0, levels, "cpu")
+    with mock.patch.object(K, "pack_kernel", Recorder("pack_kernel", K.pack_kernel)), \
+            mock.patch.object(K, "level_kernel", Recorder("level_kernel", K.level_kernel)):
+        triton_atrous.atrous_fused(img, img.clone(), img.clone(), img.clone() if albedo else None, coef,
+                                   albedo_eps=1e-3, count=True)
+    return launches
+
+
+def specialised_source(fn, args: tuple, kwargs: dict, arch: int = 90):
+    """(``ASTSource``, options, key) of a launch of ``fn`` with real ``args`` as Triton's
+    launcher specialises it for ``sm_<arch>`` (ints equal to 1 become constants, ints and
+    pointers divisible by 16 get the divisibility attribute, ``do_not_specialize`` ones
+    neither); two launches with the same key share one compile."""
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource, make_backend
+    from triton.runtime.jit import create_function_from_signature
+
+    backend = make_backend(GPUTarget("cuda", arch, 32))
+    binder = create_function_from_signature(fn.signature, fn.params, backend)
+    bound, spec, opts = binder(*args, **kwargs)
+    options, signature, constexprs, attrs = fn._pack_args(backend, kwargs, bound, spec, opts)
+    compile_options = {k: v for k, v in kwargs.items() if k not in fn.arg_names}
+    key = (fn.__name__, tuple(signature.items()), tuple(sorted(constexprs.items())),
+           tuple(sorted((k, str(v)) for k, v in attrs.items())), tuple(sorted(compile_options.items())))
+    return ASTSource(fn, signature, constexprs, attrs), compile_options, key
+
+
+def denoise_variants(h: int = 512, w: int = 512) -> list[tuple[str, object, dict, int, list]]:
+    """The distinct compiles of a default denoised render (with and without albedo):
+    (name, ``ASTSource``, options, launches sharing it, {constexpr: value} of the first)."""
+    out: dict = {}
+    for albedo in (True, False):
+        for i, (name, fn, args, kwargs) in enumerate(denoise_launches(h, w, albedo)):
+            src, options, key = specialised_source(fn, args, kwargs)
+            label = f"{name} ({'albedo' if albedo else 'no albedo'}, launch {i})"
+            if key in out:
+                out[key][3] += 1
+            else:
+                shown = {k: v for k, v in kwargs.items() if k in ("HAS_MASK", "WORK", "FINAL", "HAS_ALBEDO", "RP_GOFF")}
+                out[key] = [label, src, options, 1, shown]
+    return [tuple(v) for v in out.values()]
+
+
 def compile_once(fn, args: tuple, kwargs: dict, arch: int = 90) -> dict:
     """Compile one launch of ``fn`` for ``sm_<arch>`` into an empty cache: total seconds,
     seconds per stage, and from the cubin its registers, local memory and SASS lines."""
+    return compile_source(*ast_source(fn, args, kwargs), arch)
+
+
+def compile_source(src, options: dict, arch: int = 90) -> dict:
+    """:func:`compile_once` of an ``ASTSource`` and its compile options."""
     import triton
     from triton import knobs
     from triton.backends.compiler import GPUTarget
 
-    src, options = ast_source(fn, args, kwargs)
     stages = []
     with tempfile.TemporaryDirectory() as cache, knobs.cache.scope(), knobs.compilation.scope():
         knobs.cache.dir = cache
@@ -148,33 +221,43 @@ def fresh_process_costs() -> dict:
     return out
 
 
-def run_triton_compile(arch: int = 90, repeat: int = 3, out_dir: Path | None = None) -> dict:
-    """Each render kernel compiled ``repeat`` times (median seconds), and
-    :func:`fresh_process_costs`; a markdown table, and ``triton_compile.json`` in
-    ``out_dir`` if given."""
+def run_triton_compile(arch: int = 90, repeat: int = 3, out_dir: Path | None = None, denoise: bool = True) -> dict:
+    """Each render kernel, and with ``denoise`` each distinct compile of a default
+    denoised render (:func:`denoise_variants`), compiled ``repeat`` times (median
+    seconds), and :func:`fresh_process_costs`; a markdown table, and
+    ``triton_compile.json`` in ``out_dir`` if given."""
     import platform
 
     import triton
 
+    jobs = [(name, *ast_source(fn, args, kwargs), 1, dict(kwargs)) for name, fn, args, kwargs in render_kernels()]
+    if denoise:
+        jobs += [(name, src, options, n, shown) for name, src, options, n, shown in denoise_variants()]
     rows = []
-    for name, fn, args, kwargs in render_kernels():
-        runs = [compile_once(fn, args, kwargs, arch) for _ in range(repeat)]
-        row = {"kernel": name, "constexprs": {k: v for k, v in kwargs.items()}, "runs": runs,
-               "median_s": statistics.median(r["seconds"] for r in runs),
-               "median_cpu_s": statistics.median(r["cpu_s"] for r in runs)}
-        rows.append(row)
+    for name, src, options, n, shown in jobs:
+        runs = [compile_source(src, options, arch) for _ in range(repeat)]
+        rows.append({"kernel": name, "constexprs": shown, "launches": n, "runs": runs,
+                     "median_s": statistics.median(r["seconds"] for r in runs),
+                     "median_cpu_s": statistics.median(r["cpu_s"] for r in runs)})
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     meta = {"cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "load_1min": load,
             "triton": triton.__version__, "arch": f"sm_{arch}", "date": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     lines = [f"Triton {meta['triton']} for {meta['arch']} on the CPU ({meta['cpus']} cores, load {load:.1f}); "
              f"median of {repeat}, {meta['date']}.", "",
-             "| kernel | compile s | CPU s | frontend s | ttir | ttgir | llir | ptx | cubin | registers | SASS lines |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| kernel | launches | compile s | CPU s | frontend s | ttir | ttgir | llir | ptx | cubin | registers "
+             "| SASS lines |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         best = min(r["runs"], key=lambda x: abs(x["seconds"] - r["median_s"]))
         cells = [f"{best.get(k + '_s', 0):.2f}" for k in ("frontend", "ttir", "ttgir", "llir", "ptx", "cubin")]
-        lines.append(f"| {r['kernel']} | {r['median_s']:.2f} | {r['median_cpu_s']:.2f} | " + " | ".join(cells)
-                     + f" | {best.get('registers', '–')} | {best.get('sass_lines', '–')} |")
+        lines.append(f"| {r['kernel']} | {r['launches']} | {r['median_s']:.2f} | {r['median_cpu_s']:.2f} | "
+                     + " | ".join(cells) + f" | {best.get('registers', '–')} | {best.get('sass_lines', '–')} |")
+    if denoise:
+        dn = [r for r in rows if r["kernel"].startswith(("pack_kernel", "level_kernel"))]
+        per_call = [r for r in dn if "(albedo" in r["kernel"]]
+        lines += ["", f"A default denoise call (with albedo) compiles {len(per_call)} kernels for "
+                      f"{sum(r['launches'] for r in per_call)} launches: "
+                      f"{sum(r['median_s'] for r in per_call):.1f} s here."]
     fresh = fresh_process_costs()
     lines += ["", "Besides, once per fresh process: " + ", ".join(f"{k} {v:.2f}" for k, v in fresh.items()) + "."]
     res = {"meta": meta, "kernels": rows, "fresh_process": fresh, "markdown": "\n".join(lines)}

@@ -158,6 +158,9 @@ def _level(cw, gw, coef: Coefficients, level: int, *, work=None, out=None, albed
     b, _, h, w = cw.shape
     wt = work if work is not None else cw  # dummy pointer when WORK is off
     o = out if out is not None else cw
+    # the albedo is read by the output store only: the levels before share one compile
+    # with and without it
+    albedo = albedo if out is not None else None
     a = albedo if albedo is not None else cw
     sac = 0 if a.shape[1] == 1 else a.stride(1)
     step = 2**level
