@@ -37,3 +37,8 @@ class SceneError(TorchptError):
 
 class ConfigError(TorchptError):
     """A settings file or command-line override is invalid (unknown key, bad value)."""
+
+
+class TensorFileError(TorchptError):
+    """A tensor file (safetensors) that is missing, malformed or inconsistent with its
+    header. The message names the file and the offending tensor or key."""

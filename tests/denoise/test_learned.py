@@ -11,6 +11,7 @@ import torch
 
 from torchpt.denoise import ATrous, DenoiseSettings, LearnedATrous, WeightsError, atrous, denoise_image
 from torchpt.denoise.learned import AMPLITUDE, N_FEATURES, PRETRAINED, ParamNet, learned_model, net_features
+from torchpt.denoise.safetensors_file import read_safetensors, write_safetensors
 from torchpt.errors import ConfigError, ShapeError
 
 K = [1 / 16, 1 / 4, 3 / 8, 1 / 4, 1 / 16]
@@ -173,63 +174,110 @@ def test_pretrained_loads_from_both_constructors():
     m = LearnedATrous.pretrained()
     assert not m.training and m.levels >= 1
     assert ATrous.pretrained().state()["config"] == m.state()["config"]
+    assert PRETRAINED.suffix == ".safetensors"
     assert PRETRAINED.stat().st_size < 200_000  # a small file in the package
 
 
+#: Sums (float64) of the shipped tensors and the shipped model's float64 output on
+#: _golden_inputs(): figures of the weights as first trained (saved then by torch.save).
+GOLDEN_SUMS = {"body.0.weight": -43.798914835628, "body.0.bias": 0.478666758514, "body.2.weight": 55.290678920668,
+               "body.2.bias": 0.208344179206, "body.4.weight": 95.15004908849, "body.4.bias": 2.12296148017,
+               "head.weight": -0.9977601664, "head.bias": 4.191893515177}
+GOLDEN_OUT = {"sum": 749.2363042256607, "sum_sq": 1167.5903032207627,
+              (3, 5): [2.192410330408, 2.071390050958, 2.118992702291],
+              (10, 2): [0.567822151196, 3.303135859567, 1.268123564957]}
+
+
+def _golden_inputs():
+    g = torch.Generator().manual_seed(1234)
+    c = torch.rand(1, 3, 16, 12, generator=g, dtype=torch.float64) * 2
+    n = torch.nn.functional.normalize(torch.randn(1, 3, 16, 12, generator=g, dtype=torch.float64), dim=1)
+    x = torch.randn(1, 3, 16, 12, generator=g, dtype=torch.float64)
+    a = torch.rand(1, 3, 16, 12, generator=g, dtype=torch.float64) * 0.8 + 0.1
+    return c, n, x, a
+
+
+def test_pretrained_gives_the_golden_output():
+    m = ATrous.pretrained()
+    assert m.state()["config"] == {"levels": 5, "width": 24, "downsample": 2}
+    sd = m.net.state_dict()
+    assert set(sd) == set(GOLDEN_SUMS) and all(v.dtype == torch.float32 for v in sd.values())
+    for k, want in GOLDEN_SUMS.items():
+        assert abs(sd[k].double().sum().item() - want) < 1e-9, k
+    with torch.no_grad():
+        out = m.double()(*_golden_inputs())
+    assert abs(out.sum().item() - GOLDEN_OUT["sum"]) < 1e-6
+    assert abs(out.square().sum().item() - GOLDEN_OUT["sum_sq"]) < 1e-6
+    for (y, x), want in ((k, v) for k, v in GOLDEN_OUT.items() if isinstance(k, tuple)):
+        assert torch.allclose(out[0, :, y, x], torch.tensor(want, dtype=torch.float64), rtol=0, atol=1e-6)
+
+
 def test_save_load_roundtrip(tmp_path):
-    m = LearnedATrous(levels=3, width=6)
+    m = LearnedATrous(levels=3, width=6, downsample=1)
     torch.nn.init.normal_(m.net.head.weight)
-    p = m.save(tmp_path / "w.pt")
+    p = m.save(tmp_path / "w.safetensors")
     m2 = LearnedATrous.load(p)
+    assert m2.state()["config"] == {"levels": 3, "width": 6, "downsample": 1}
+    assert read_safetensors(p).metadata == {"format": "torchpt-learned-atrous", "version": "1", "levels": "3",
+                                            "width": "6", "downsample": "1"}
     c, n, x, a = _inputs(h=10, w=10, dtype=torch.float32)
     assert torch.equal(m(c, n, x, a), m2(c, n, x, a))
 
 
+def _weights(tmp_path, name, tensors, metadata):
+    p = tmp_path / f"{name}.safetensors"
+    write_safetensors(p, tensors, metadata)
+    return p
+
+
 def test_bad_weight_files_are_refused(tmp_path):
     with pytest.raises(WeightsError, match="not found"):
-        LearnedATrous.load(tmp_path / "missing.pt")
-    junk = tmp_path / "junk.pt"
-    junk.write_bytes(b"not a torch file")
-    with pytest.raises(WeightsError, match="junk.pt.*not a readable"):
+        LearnedATrous.load(tmp_path / "missing.safetensors")
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"not a weights file at all")
+    with pytest.raises(WeightsError, match="junk.safetensors: not a safetensors file"):
         LearnedATrous.load(junk)
-    good = LearnedATrous(levels=3, width=6).state()
+    good = LearnedATrous(levels=3, width=6)
+    sd, meta = good.state()["state_dict"], good.metadata()
     cases = {
-        "format": {**good, "format": "something-else"},
-        "version": {**good, "version": 99},
-        "config": {**good, "config": {"levels": 3}},
-        "fit": {**good, "config": {**good["config"], "width": 7}},
-        "finite": {**good, "state_dict": {k: v.clone().fill_(float("nan")) if k == "head.bias" else v
-                                          for k, v in good["state_dict"].items()}},
-        "levels": {**good, "config": {**good["config"], "levels": 99}},
+        "format": (sd, {**meta, "format": "something-else"}, "not a learned"),
+        "nometa": (sd, None, "not a learned"),
+        "version": (sd, {**meta, "version": "99"}, "version '99'"),
+        "extra": (sd, {**meta, "step": "3"}, "metadata 'step' is not one of"),
+        "missing": (sd, {k: v for k, v in meta.items() if k != "width"}, "'width'.*missing"),
+        "number": (sd, {**meta, "width": "6.0"}, "'width' must be a whole number"),
+        "fit": (sd, {**meta, "width": "7"}, "do not fit"),
+        "finite": ({k: v.clone().fill_(float("nan")) if k == "head.bias" else v for k, v in sd.items()}, meta,
+                   "non-finite values in head.bias"),
+        "levels": (sd, {**meta, "levels": "99"}, "levels"),
+        "unknown": ({**sd, "head.extra": torch.zeros(2)}, meta, "do not fit"),
     }
-    messages = {"format": "not a learned", "version": "version 99", "config": "config", "fit": "do not fit",
-                "finite": "non-finite", "levels": "levels"}
-    for name, state in cases.items():
-        p = tmp_path / f"{name}.pt"
-        torch.save(state, p)
-        with pytest.raises(WeightsError, match=messages[name]) as e:
+    for name, (tensors, metadata, message) in cases.items():
+        p = _weights(tmp_path, name, tensors, metadata)
+        with pytest.raises(WeightsError, match=message) as e:
             LearnedATrous.load(p)
-        assert str(p) in str(e.value)
-    # a pickled object that is not plain data is refused by weights_only
-    evil = tmp_path / "evil.pt"
-    torch.save({"format": "torchpt-learned-atrous", "obj": ShapeError("x")}, evil)
-    with pytest.raises(WeightsError, match="not a readable"):
-        LearnedATrous.load(evil)
+        assert str(e.value).startswith(str(p)), name
+    # a torch.save (pickle) file is never unpickled: refused, with a hint
+    pickled = tmp_path / "old.pt"
+    torch.save(good.state(), pickled)
+    with pytest.raises(WeightsError, match="old.pt: not a safetensors file.*torch.save file") as e:
+        LearnedATrous.load(pickled)
+    assert "Traceback" not in str(e.value)
 
 
 def test_settings_select_the_learned_model(tmp_path):
     with pytest.raises(ConfigError, match="denoise.model"):
         DenoiseSettings(model="unet")
     with pytest.raises(ConfigError, match="denoise.weights"):
-        DenoiseSettings(weights="w.pt")  # only with model: learned
+        DenoiseSettings(weights="w.safetensors")  # only with model: learned
     c, n, x, a = (t[0].permute(1, 2, 0).float() for t in _inputs(h=16, w=16))
     out = denoise_image(c, n, x, a, settings=DenoiseSettings(model="learned"))
     bchw = [t.permute(2, 0, 1).unsqueeze(0) for t in (c, n, x, a)]
     with torch.no_grad():
         want = learned_model()(*bchw)[0].permute(1, 2, 0)
     assert torch.equal(out, want)
-    with pytest.raises(WeightsError, match="nope.pt"):
-        denoise_image(c, n, x, a, settings=DenoiseSettings(model="learned", weights=str(tmp_path / "nope.pt")))
+    with pytest.raises(WeightsError, match="nope.safetensors"):
+        denoise_image(c, n, x, a, settings=DenoiseSettings(model="learned", weights=str(tmp_path / "nope.safetensors")))
 
 
 # ------------------------------------------------------------------- it denoises

@@ -17,14 +17,18 @@ network runs at half resolution (its maps are upsampled bilinearly), which keeps
 fraction of the filter's own cost. Its last layer starts at zero, with the blend on c_L,
 so an untrained model is close to the default filter (92 % of its weight on c_L).
 
-Shipped weights: ``torchpt/denoise/weights/learned_atrous.pt`` (:meth:`LearnedATrous.pretrained`),
-trained by ``torchpt train-denoiser --config configs/train/denoiser-learned.yaml`` on
-procedural scenes (:mod:`torchpt.training.procedural`). Weight files are loaded with
-``torch.load(weights_only=True)``; anything else is refused with a :class:`WeightsError`.
+Shipped weights: ``torchpt/denoise/weights/learned_atrous.safetensors``
+(:meth:`LearnedATrous.pretrained`), trained by ``torchpt train-denoiser --config
+configs/train/denoiser-net.yaml`` on procedural scenes (:mod:`torchpt.training.procedural`).
+A weights file is a safetensors file (:mod:`torchpt.denoise.safetensors_file`: plain
+tensors and strings, nothing in it is executed): the network's ``state_dict`` as tensors,
+and as metadata the ``format`` tag, the ``version`` and the network's shape (``levels``,
+``width``, ``downsample``). Anything else is refused with a :class:`WeightsError`.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +40,11 @@ from torchpt.denoise import features as feat
 from torchpt.denoise.functional import atrous
 from torchpt.denoise.level import luminance
 from torchpt.denoise.params import check_levels
-from torchpt.errors import ConfigError
+from torchpt.denoise.safetensors_file import read_safetensors, write_safetensors
+from torchpt.errors import ConfigError, TensorFileError
 
 __all__ = ["ParamNet", "LearnedATrous", "WeightsError", "learned_model", "net_features", "PRETRAINED", "AMPLITUDE", "FORMAT",
-           "N_FEATURES"]
+           "METADATA_KEYS", "N_FEATURES"]
 
 #: A φ moves at most a factor exp(AMPLITUDE) from its default, either way.
 AMPLITUDE = 3.0
@@ -47,13 +52,20 @@ AMPLITUDE = 3.0
 FORMAT = "torchpt-learned-atrous"
 VERSION = 1
 #: The shipped weights.
-PRETRAINED = Path(__file__).with_name("weights") / "learned_atrous.pt"
+PRETRAINED = Path(__file__).with_name("weights") / "learned_atrous.safetensors"
+#: The metadata keys of a weights file (every one required, no other allowed).
+METADATA_KEYS = ("format", "version", "levels", "width", "downsample")
 #: Channels of :func:`net_features`.
 N_FEATURES = 14
 
 
 class WeightsError(ConfigError):
     """A weights file that is missing, unreadable or not a learned À-Trous model."""
+
+
+def _short(v: object) -> str:
+    """A value from a weights file, quoted and shortened for a message."""
+    return repr(v if not isinstance(v, str) or len(v) <= 20 else v[:20] + "…")
 
 
 def _box3(t: torch.Tensor) -> torch.Tensor:
@@ -186,50 +198,66 @@ class LearnedATrous(nn.Module):
         return {"format": FORMAT, "version": VERSION, "config": self.net.config(),
                 "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()}}
 
-    def save(self, path: str | Path) -> Path:
-        """Write the weights file (atomically)."""
-        from torchpt.io.atomic import atomic_path
+    def metadata(self) -> dict[str, str]:
+        """The weights file's metadata (strings, as safetensors stores them): the keys
+        :data:`METADATA_KEYS`."""
+        return {"format": FORMAT, "version": str(VERSION),
+                **{k: str(v) for k, v in self.net.config().items()}}
 
+    def save(self, path: str | Path) -> Path:
+        """Write the weights file (safetensors, atomically)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            torch.save(self.state(), tmp)
-        return path
+        try:
+            return write_safetensors(path, self.state()["state_dict"], self.metadata())
+        except TensorFileError as e:
+            raise WeightsError(str(e)) from None
 
     @classmethod
     def load(cls, path: str | Path, map_location: str | torch.device = "cpu") -> "LearnedATrous":
-        """A model from a weights file written by :meth:`save`. A missing or unreadable
+        """A model from a weights file written by :meth:`save`. A missing or malformed
         file, another format or version, or tensors that do not fit raise
         :class:`WeightsError` naming the file."""
         path = Path(path)
         if not path.is_file():
             raise WeightsError(f"{path}: weights file not found")
         try:
-            state = torch.load(path, map_location=map_location, weights_only=True)
-        except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
-            raise WeightsError(f"{path}: not a readable weights file ({type(e).__name__}: {e})") from None
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
-            raise WeightsError(f"{path}: not a learned À-Trous weights file (format {FORMAT!r} expected)")
-        if state.get("version") != VERSION:
-            raise WeightsError(f"{path}: weights version {state.get('version')!r}; this torchpt reads {VERSION}")
-        cfg = state.get("config")
-        if not isinstance(cfg, dict) or set(cfg) != {"levels", "width", "downsample"}:
-            raise WeightsError(f"{path}: 'config' must hold levels, width and downsample, got {cfg!r}")
+            content = read_safetensors(path)
+        except TensorFileError as e:
+            hint = ""
+            with open(path, "rb") as f:
+                if f.read(2) == b"PK":  # torch.save's zip container
+                    hint = (" (it looks like a torch.save file: weights files are safetensors; write one with "
+                            "LearnedATrous.save)")
+            raise WeightsError(f"{e}{hint}") from None
+        meta = content.metadata
+        if meta.get("format") != FORMAT:
+            raise WeightsError(f"{path}: not a learned À-Trous weights file (metadata format {FORMAT!r} expected)")
+        if meta.get("version") != str(VERSION):
+            raise WeightsError(f"{path}: weights version {_short(meta.get('version'))}; this torchpt reads {VERSION}")
+        extra = sorted(set(meta) - set(METADATA_KEYS))
+        if extra:
+            raise WeightsError(f"{path}: metadata {_short(extra[0])} is not one of {', '.join(METADATA_KEYS)}")
+        cfg = {}
+        for k in ("levels", "width", "downsample"):
+            if k not in meta:
+                raise WeightsError(f"{path}: metadata {k!r} (the network's shape) is missing")
+            if not re.fullmatch(r"[0-9]{1,4}", meta[k]):
+                raise WeightsError(f"{path}: metadata {k!r} must be a whole number, got {_short(meta[k])}")
+            cfg[k] = int(meta[k])
         try:
             model = cls(**cfg)
         except ConfigError as e:
             raise WeightsError(f"{path}: {e}") from None
-        sd = state.get("state_dict")
-        if not isinstance(sd, dict):
-            raise WeightsError(f"{path}: no 'state_dict' mapping")
+        sd = content.tensors
         try:
             model.net.load_state_dict(sd)
         except RuntimeError as e:
             raise WeightsError(f"{path}: the tensors do not fit the network {cfg}: {e}") from None
-        bad = [k for k, v in sd.items() if not bool(torch.isfinite(v).all())]
+        bad = [k for k, v in sd.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
         if bad:
             raise WeightsError(f"{path}: non-finite values in {', '.join(bad)}")
-        return model
+        return model.to(map_location)
 
     @classmethod
     def pretrained(cls, map_location: str | torch.device = "cpu") -> "LearnedATrous":
