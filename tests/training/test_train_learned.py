@@ -74,20 +74,23 @@ def test_srgb_loss_is_the_bench_metric():
 @pytest.mark.slow
 def test_tiny_job_end_to_end(tmp_path):
     from torchpt.denoise import LearnedATrous
+    from torchpt.denoise.safetensors_file import read_safetensors
     from torchpt.training.denoiser import train_denoiser
 
     cfg = _tiny(tmp_path)
     result = train_denoiser(cfg, log=lambda m: None)
     out = tmp_path / "out"
     assert result.step == 3 and len(result.history) == 3
-    for name in ("learned_atrous.pt", "metrics.json", "comparison.png", "checkpoint.pt"):
-        assert (out / name).is_file(), name
-    m = LearnedATrous.load(out / "learned_atrous.pt")
+    assert {p.name for p in out.iterdir() if p.is_file()} >= {"learned_atrous.safetensors", "metrics.json",
+                                                              "comparison.png", "checkpoint.pt"}
+    assert [p.name for p in out.glob("*.pt")] == ["checkpoint.pt"]  # the weights are not a pickle
+    assert read_safetensors(out / "learned_atrous.safetensors").metadata["width"] == "4"
+    m = LearnedATrous.load(out / "learned_atrous.safetensors")
     assert m.levels == 2 and m.net.width == 4
     doc = json.loads((out / "metrics.json").read_text())
     roles = {v["role"] for v in doc["scores"].values()}
     assert roles == {"train", "validation"}
-    assert result.settings.model == "learned" and result.settings.weights.endswith("learned_atrous.pt")
+    assert result.settings.model == "learned" and result.settings.weights.endswith("learned_atrous.safetensors")
     assert doc["weights_step"] == 3  # no validate_every: the last weights
     # with validate_every the written weights are those of the lowest validation loss
     best_cfg = _tiny(tmp_path / "best", validate_every=1)

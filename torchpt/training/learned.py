@@ -15,11 +15,13 @@ The reference of a procedural scene is itself a finite-spp render: with a square
 its noise raises the loss but not the minimiser (its noise has mean zero), so a moderate
 ``reference_spp`` suffices.
 
-Outputs in ``out``: ``learned_atrous.pt`` (the weights file :meth:`LearnedATrous.load`
-reads; ship it as ``torchpt/denoise/weights/learned_atrous.pt``), ``metrics.json`` (PSNR
-and relMSE per scene and spp for the noisy input, the default filter and the learned
-one; loss per step; timings), ``comparison.png`` (first validation scene, lowest spp:
-noisy | default | learned | reference) and ``checkpoint.pt`` (``--resume`` continues it).
+Outputs in ``out``: ``learned_atrous.safetensors`` (the weights file
+:meth:`LearnedATrous.load` reads; ship it as
+``torchpt/denoise/weights/learned_atrous.safetensors``), ``metrics.json`` (PSNR and relMSE
+per scene and spp for the noisy input, the default filter and the learned one; loss per
+step; timings), ``comparison.png`` (first validation scene, lowest spp: noisy | default |
+learned | reference) and ``checkpoint.pt`` (the optimiser and generator state besides the
+weights, which ``--resume`` continues; read with ``torch.load(weights_only=True)``).
 """
 
 from __future__ import annotations
@@ -37,9 +39,11 @@ import torch
 
 from torchpt.errors import ConfigError, TorchptError
 
-__all__ = ["train_learned", "srgb_loss", "cached_examples", "CHECKPOINT_FORMAT"]
+__all__ = ["train_learned", "srgb_loss", "cached_examples", "CHECKPOINT_FORMAT", "WEIGHTS_NAME"]
 
 CHECKPOINT_FORMAT = "torchpt-train-learned-denoiser"
+#: The weights file a job writes in its ``out`` folder.
+WEIGHTS_NAME = "learned_atrous.safetensors"
 
 
 def _srgb(x: torch.Tensor) -> torch.Tensor:
@@ -246,14 +250,15 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
     if best is not None:
         model.net.load_state_dict(best["net"])
         log(f"torchpt: writing the weights of step {best['step']} (lowest validation loss)")
-    files.append(model.save(out / "learned_atrous.pt"))
+    weights = model.save(out / WEIGHTS_NAME)
+    files.append(weights)
     # Scored from the file as written, so that the figures are the file's.
-    model = LearnedATrous.load(out / "learned_atrous.pt", device).to(device).eval()
+    model = LearnedATrous.load(weights, device).to(device).eval()
     scores: dict[str, Any] = {}
     for role, exs in (("train", train_ex), ("validation", val_ex)):
         for scene, per in _scores(model, exs, start).items():
             scores[scene] = {"role": role, **per}
-    settings = dataclasses.replace(start, model="learned", weights=str(out / "learned_atrous.pt"))
+    settings = dataclasses.replace(start, model="learned", weights=str(weights))
     result = TrainResult(settings=settings, start=start, scores=scores, history=history, step=step,
                          interrupted=interrupted, files=files, seconds={"data": data_s, "train": train_s})
 
