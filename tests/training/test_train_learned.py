@@ -28,7 +28,7 @@ def _tiny(tmp_path, **train) -> TrainDenoiserConfig:
 
 
 def test_config_checks(tmp_path):
-    cfg = load_train_config("configs/train/denoiser-learned.yaml")
+    cfg = load_train_config("configs/train/denoiser-net.yaml")
     assert cfg.model == "learned" and cfg.train.loss == "srgb" and cfg.data.spps == [1, 4, 16]
     bad = {"model": "unet", "network": {"depth": 3}, "threads": 0}
     c = TrainDenoiserConfig()

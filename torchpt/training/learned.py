@@ -1,5 +1,5 @@
 """Train the parameter network of :class:`~torchpt.denoise.LearnedATrous`
-(``torchpt train-denoiser`` with ``model: learned``, e.g. ``configs/train/denoiser-learned.yaml``).
+(``torchpt train-denoiser`` with ``model: learned``, e.g. ``configs/train/denoiser-net.yaml``).
 
 The job's data are those of the φ fit (:mod:`torchpt.training.denoiser`): the training
 and validation scenes (usually procedural, :mod:`torchpt.training.procedural`), rendered
