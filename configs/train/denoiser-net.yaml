@@ -1,8 +1,8 @@
 # Train the learned A-Trous (a small network predicting the filter's per-pixel phi's and
 # level blend) on procedural scenes rendered by torchpt, sized for a 2-core CPU:
 #   torchpt train-denoiser --config configs/train/denoiser-net.yaml
-# The weights land in <out>/learned_atrous.pt (copy it to torchpt/denoise/weights/ to ship
-# it), with metrics.json, comparison.png and checkpoint.pt. Every key maps onto
+# The weights land in <out>/learned_atrous.safetensors (copy it to torchpt/denoise/weights/
+# to ship it), with metrics.json, comparison.png and checkpoint.pt. Every key maps onto
 # torchpt.training.denoiser.TrainDenoiserConfig.
 device: cpu
 out: out/train-learned
