@@ -18,7 +18,8 @@ defaults (``features: normalized``), both with albedo demodulation as ``torchpt 
 --denoise`` runs them, the learned À-Trous (``model: learned``, the shipped weights:
 per-pixel φ's and level blend from a small network trained on torchpt's procedural
 scenes only), and Intel Open Image Denoise 2 at HIGH quality on the colour alone (``pip
-install pyoidn``; skipped if it does not import). Score: PSNR of sRGB after clamping to
+install pyoidn``, part of the ``bench`` extra where a wheel exists; skipped if it does not
+import). Score: PSNR of sRGB after clamping to
 [0, 1]; time: median wall seconds of 3 calls.
 
 Timing at full size (``timing_size``, default 1920×1080): the first scene's 4-spp data
