@@ -63,6 +63,17 @@ class WeightsError(ConfigError):
     """A weights file that is missing, unreadable or not a learned À-Trous model."""
 
 
+def _pickle_hint(path: Path) -> str:
+    """A hint for a refused file that starts like torch.save's zip container."""
+    try:
+        with open(path, "rb") as f:
+            if f.read(2) != b"PK":
+                return ""
+    except OSError:
+        return ""
+    return " (it looks like a torch.save file: weights files are safetensors; write one with LearnedATrous.save)"
+
+
 def _short(v: object) -> str:
     """A value from a weights file, quoted and shortened for a message."""
     return repr(v if not isinstance(v, str) or len(v) <= 20 else v[:20] + "…")
@@ -224,12 +235,7 @@ class LearnedATrous(nn.Module):
         try:
             content = read_safetensors(path)
         except TensorFileError as e:
-            hint = ""
-            with open(path, "rb") as f:
-                if f.read(2) == b"PK":  # torch.save's zip container
-                    hint = (" (it looks like a torch.save file: weights files are safetensors; write one with "
-                            "LearnedATrous.save)")
-            raise WeightsError(f"{e}{hint}") from None
+            raise WeightsError(f"{e}{_pickle_hint(path)}") from None
         meta = content.metadata
         if meta.get("format") != FORMAT:
             raise WeightsError(f"{path}: not a learned À-Trous weights file (metadata format {FORMAT!r} expected)")

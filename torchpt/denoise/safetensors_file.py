@@ -115,7 +115,7 @@ def encode_safetensors(tensors: Mapping[str, torch.Tensor], metadata: Mapping[st
         header[_METADATA] = dict(metadata)
     chunks, offset = [], 0
     for key, t in entries:
-        t = t.detach().to("cpu").contiguous()
+        t = t.detach().to("cpu").resolve_neg().contiguous()
         raw = _little_endian(t.reshape(-1).view(torch.uint8), t.element_size())
         data = raw.numpy().tobytes()
         header[key] = {"dtype": _NAMES[t.dtype], "shape": list(t.shape), "data_offsets": [offset, offset + len(data)]}
@@ -241,7 +241,7 @@ def decode_safetensors(data: bytes, *, name: str = "<bytes>", max_header_bytes: 
     """The tensors and metadata of the safetensors bytes ``data`` (``name`` labels errors),
     checked as the module doc describes."""
     header, payload = _split(data, name, max_header_bytes)
-    return _tensors(header, payload, name)
+    return _tensors(*_parse_header(header, len(payload), name), payload, name)
 
 
 def _split(data: bytes, name: str, max_header_bytes: int = MAX_HEADER_BYTES) -> tuple[bytes, bytes]:
@@ -263,8 +263,9 @@ def _header_length(first: bytes, size: int, name: str, max_header_bytes: int = M
     return n
 
 
-def _tensors(header: bytes, payload: bytes, name: str) -> TensorFile:
-    infos, metadata = _parse_header(header, len(payload), name)
+def _tensors(infos: dict[str, tuple[str, list[int], int, int]], metadata: dict[str, str], payload: bytes,
+             name: str) -> TensorFile:
+    """The tensors of the data ``payload`` that the checked header ``infos`` describes."""
     out = {}
     for key, (dtype, shape, begin, end) in infos.items():
         dt = DTYPES[dtype]
@@ -289,7 +290,9 @@ def read_safetensors(path: str | os.PathLike, *, max_header_bytes: int = MAX_HEA
             size = os.fstat(f.fileno()).st_size
             n = _header_length(f.read(8), size, name, max_header_bytes)
             header = f.read(n)
-            _parse_header(header, size - 8 - n, name)  # fail on a bad header before reading the data
+            if len(header) != n:
+                raise TensorFileError(f"{name}: truncated while reading (the file changed)")
+            infos, metadata = _parse_header(header, size - 8 - n, name)  # before reading the data
             payload = f.read()
     except FileNotFoundError:
         raise TensorFileError(f"{name}: file not found") from None
@@ -297,6 +300,6 @@ def read_safetensors(path: str | os.PathLike, *, max_header_bytes: int = MAX_HEA
         raise TensorFileError(f"{name}: is a folder, not a file") from None
     except OSError as e:
         raise TensorFileError(f"{name}: cannot read: {e.strerror}") from None
-    if len(header) != n or len(payload) != size - 8 - n:
+    if len(payload) != size - 8 - n:
         raise TensorFileError(f"{name}: truncated while reading (the file changed)")
-    return _tensors(header, payload, name)
+    return _tensors(infos, metadata, payload, name)
