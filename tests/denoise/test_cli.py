@@ -346,4 +346,4 @@ def test_cli_model_learned(tmp_path):
     ref = denoise_image(c, n, x, np.full_like(c, 0.5), settings=DenoiseSettings(model="learned"))
     np.testing.assert_allclose(read_image(out), ref, rtol=1e-5, atol=1e-6)
     with pytest.raises(ConfigError, match="--weights"):  # weights only with the learned model
-        run(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(args[1:] + ["--weights", "w.pt"]))
+        run(add_parser(argparse.ArgumentParser().add_subparsers()).parse_args(args[1:] + ["--weights", "w.safetensors"]))
