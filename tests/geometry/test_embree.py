@@ -59,3 +59,32 @@ def test_spheres_merged():
     assert torch.allclose(h.t[:2], torch.tensor([2.5, 0.5]))
     hit = EmbreeIntersector.from_scene(sc).any_hit(o, d, torch.tensor([2.4, 0.6, 10.0]))
     assert hit.tolist() == [False, True, False]
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threaded_queries_equal_one_call(threads):
+    """A query split over threads gives, ray for ray, what one embreex call over all the
+    rays gives (hits, distances, barycentrics and occlusion), including the chunk edges."""
+    from torchpt.geometry.embree import MIN_RAYS_PER_THREAD, EmbreeTriangles
+
+    g = torch.Generator().manual_seed(3)
+    tris = torch.rand(200, 3, 3, generator=g)
+    n = threads * MIN_RAYS_PER_THREAD + 17  # an uneven split
+    o = torch.rand(n, 3, generator=g) * 1.4 - 0.2
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=1)
+    t_max = torch.rand(n, generator=g)
+    emb = EmbreeTriangles(tris)
+    o32, d32, t32 = (x.numpy().astype("float32") for x in (o, d, t_max))
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        assert emb.chunks(n) is not None and len(emb.chunks(n)) == threads + 1  # it does split
+        got, occ = emb.closest(o32, d32), emb.occluded(o32, d32, t32)
+    finally:
+        torch.set_num_threads(before)
+    ref = emb.scene.run(o32, d32, output=1)
+    for key in ("tfar", "primID", "u", "v"):
+        assert (got[key] == ref[key]).all(), key
+    assert (ref["primID"] >= 0).mean() > 0.2  # the rays do hit something
+    ref_occ = emb.scene.run(o32, d32, dists=t32, query="OCCLUDED") != -1
+    assert (occ == ref_occ).all() and 0 < occ.mean() < 1

@@ -9,6 +9,9 @@ the rays' dtype. A miss comes back as ``tfar = 1e37`` / ``primID = -1`` and is m
 
 from __future__ import annotations
 
+import functools
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import torch
 
@@ -25,22 +28,58 @@ def available() -> bool:
     return True
 
 
+# Rays per thread below which a query runs on the calling thread: a thread hand-off
+# costs tens of microseconds, about what Embree needs for ten thousand rays.
+MIN_RAYS_PER_THREAD = 1 << 14
+
+
+@functools.cache
+def _query_pool(workers: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(workers, thread_name_prefix="torchpt-embree")
+
+
 class EmbreeTriangles:
-    """An Embree scene over triangles ``vertices`` (T, 3, 3); numpy float32 in and out."""
+    """An Embree scene over triangles ``vertices`` (T, 3, 3); numpy float32 in and out.
+
+    embreex traces a call's rays one after another on the calling thread, releasing the
+    GIL while it does, so a large query is split into contiguous chunks run on as many
+    threads as torch uses (``torch.get_num_threads()``, the intra-op threads of the
+    render): the CPU's other cores would otherwise idle while Embree works. Results do
+    not depend on the split (each ray is traced alone).
+    """
 
     def __init__(self, vertices: torch.Tensor) -> None:
         from embreex import mesh_construction, rtcore_scene
         self.scene = rtcore_scene.EmbreeScene()
         v = np.ascontiguousarray(vertices.detach().cpu().numpy(), dtype=np.float32)
         self.mesh = mesh_construction.TriangleMesh(self.scene, v)
+        # The first query commits (builds) the scene; done here, once, so that threads
+        # never race to build it.
+        self.scene.run(np.zeros((1, 3), np.float32), np.array([[0.0, 0.0, 1.0]], np.float32))
+
+    def chunks(self, n: int) -> np.ndarray | None:
+        """Chunk boundaries (k + 1,) for n rays, or None to run on this thread."""
+        k = min(torch.get_num_threads(), n // MIN_RAYS_PER_THREAD)
+        return np.linspace(0, n, k + 1).astype(np.int64) if k > 1 else None
 
     def closest(self, o: np.ndarray, d: np.ndarray) -> dict:
         """o, d (N, 3) float32 -> embreex's dict: tfar, primID, u, v (each (N,))."""
-        return self.scene.run(o, d, output=1)
+        b = self.chunks(o.shape[0])
+        if b is None:
+            return self.scene.run(o, d, output=1)
+        parts = list(_query_pool(len(b) - 1).map(
+            lambda i: self.scene.run(o[b[i]:b[i + 1]], d[b[i]:b[i + 1]], output=1), range(len(b) - 1)))
+        return {key: np.concatenate([p[key] for p in parts]) for key in ("tfar", "primID", "u", "v")}
 
     def occluded(self, o: np.ndarray, d: np.ndarray, t_max: np.ndarray) -> np.ndarray:
         """(N,) bool: some triangle lies within [0, t_max]."""
-        return self.scene.run(o, d, dists=t_max, query="OCCLUDED") != -1
+        b = self.chunks(o.shape[0])
+        if b is None:
+            return self.scene.run(o, d, dists=t_max, query="OCCLUDED") != -1
+        parts = _query_pool(len(b) - 1).map(
+            lambda i: self.scene.run(o[b[i]:b[i + 1]], d[b[i]:b[i + 1]], dists=t_max[b[i]:b[i + 1]],
+                                     query="OCCLUDED"), range(len(b) - 1))
+        return np.concatenate(list(parts)) != -1
 
 
 def _np32(x: torch.Tensor) -> np.ndarray:
