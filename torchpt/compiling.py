@@ -15,15 +15,15 @@ def compiles_ray_query(query: str, device: torch.device | str) -> bool:
     """Whether ``compile: true`` compiles ray query ``query`` (one of :data:`RAY_QUERIES`:
     the sphere test, the dense triangle test of small scenes, the torch BVH's slab test,
     the surface evaluation at hits)
-    on ``device``. It does on GPUs. On CPUs it compiles only the dense test: there
-    inductor's code is slower than eager for the sphere test (4.7×) and the BVH slab test
-    (1.5×), while the dense test takes about half the time of the culled brute force it
-    replaces. A compiled surface evaluation is faster on its own (1.9×) but makes no
-    render measurably faster and costs 1–4 s to compile. Shading compiles everywhere.
-    (Measured alternatives table in docs/PERFORMANCE.md.)"""
+    on ``device``. It does on GPUs. On CPUs it compiles the dense test (about half the
+    time of the culled brute force it replaces) and the sphere test (its unrolled
+    one-kernel form, 3–4× faster than eager), not the BVH slab test (inductor's code
+    is 1.5× slower there). A compiled surface evaluation is faster on its own (1.9×)
+    but makes no render measurably faster and costs 1–4 s to compile. Shading compiles
+    everywhere. (Measured alternatives table in docs/PERFORMANCE.md.)"""
     if query not in RAY_QUERIES:
         raise ValueError(f"unknown ray query {query!r}; known: {', '.join(RAY_QUERIES)}")
-    return torch.device(device).type != "cpu" or query == "dense"
+    return torch.device(device).type != "cpu" or query in ("dense", "spheres")
 
 
 def compiled_or_eager(fn, what: str = "shading", dynamic: bool | None = True):

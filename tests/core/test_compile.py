@@ -59,14 +59,15 @@ def test_ray_queries_compile_only_where_measured_faster():
 
     for query in ("spheres", "dense", "slab", "surfaces"):
         assert compiles_ray_query(query, "cuda")
-    assert [compiles_ray_query(q, "cpu") for q in ("spheres", "dense", "slab", "surfaces")] == [False, True, False, False]
+    assert [compiles_ray_query(q, "cpu") for q in ("spheres", "dense", "slab", "surfaces")] == [True, True, False, False]
     with pytest.raises(ValueError, match="unknown ray query 'bvh'"):
         compiles_ray_query("bvh", "cpu")
 
     scene = torchpt.load_scene("cornell-spheres")  # 84 triangles and 2 spheres, on the CPU
     for accel in ("brute", "torch"):
         acc = make_intersector(scene, accel, compiled=True)
-        assert not acc.spheres.compiled  # not compiled on a CPU
+        assert acc.spheres.compiled  # the one-kernel unrolled test, on a CPU too
+        assert not make_intersector(scene, accel, compiled=False).spheres.compiled
         if accel == "torch":
             assert acc.tris.compiled is False
     from torchpt.integrator import PathTracer
