@@ -13,3 +13,4 @@ versus:
   spp: 16
   ref_spp: 512
   ref_pass_spp: 512
+  rounds: 2

@@ -31,4 +31,17 @@ def test_cpu_smoke_table(tmp_path, monkeypatch):
         # Both images are the scene: nearer the reference than a black image is (a flipped
         # camera, a lost light or a wrong conversion would not be).
         assert t["relmse"] < m["black_relmse"] and m["relmse"] < m["black_relmse"]
+        # Steady times are the fastest of the rounds in which the renderers took turns.
+        assert r["rounds"] == 2 and len(t["round_s"]) == len(m["round_s"]) == 2
+        assert t["render_s"] == min(t["round_s"]) and m["render_s"] == min(m["round_s"])
     assert "efficiency ratio" in (tmp_path / "versus" / "versus_mitsuba.md").read_text()
+
+
+@pytest.mark.parametrize("rounds", [0, -1, 1.5, True, "3"])
+def test_rounds_must_be_a_positive_integer(rounds):
+    pytest.importorskip("mitsuba")
+    from torchpt.bench.versus import run_versus
+    from torchpt.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="versus.rounds must be a positive integer"):
+        run_versus(["cornell"], resolution=(8, 8), spp=1, ref_spp=1, device="cpu", rounds=rounds)

@@ -1,14 +1,17 @@
 """torchpt against Mitsuba 3 at equal error: the efficiency table.
 
-For each scene, in one process: torchpt renders it twice per variant (eager,
-``compile: true``...), the first render showing what a process pays once (kernel
-compiles, allocation, BVH build), the second the steady rate; Mitsuba 3 renders it
-twice through the project's converter (``cuda_ad_rgb`` on a GPU, ``scalar_rgb`` on a
-CPU); a Mitsuba render of ``ref_spp`` samples (in passes) is the reference.
+For each scene, in one process: Mitsuba 3 (through the project's converter,
+``cuda_ad_rgb`` on a GPU, ``scalar_rgb`` on a CPU) and torchpt, once per variant
+(eager, ``compile: true``...), each render the scene once, which shows what a process
+pays once (kernel compiles, allocation, BVH build). Then ``rounds`` rounds in which
+Mitsuba and every variant take turns; a renderer's steady time is the fastest of its
+rounds, so that on a shared machine a burst of someone else's work during one render
+does not decide the ratio (all round times are kept in the JSON). A Mitsuba render of
+``ref_spp`` samples (in passes) is the reference.
 
     relMSE     = mean((x - ref)² / (ref² + 0.01))        (torchpt.bench.error.relmse)
     per sample = relMSE · spp                          (the error of a 1-spp image)
-    efficiency = 1 / (relMSE · seconds)                (seconds of the second render)
+    efficiency = 1 / (relMSE · seconds)                (seconds: the fastest round)
     ratio      = efficiency of torchpt / efficiency of Mitsuba
 
 The reference's own noise adds about relMSE_ref = per-sample / ref_spp to both
@@ -45,44 +48,43 @@ def _scene_path(name: str, scene_dir: str | None) -> str:
     return str(path)
 
 
-def _torchpt_runs(scene, spp: int, device: str, settings: RenderSettings, ref: np.ndarray, seed: int):
-    """First and second render of ``scene``; the second's image, time and peak memory."""
+def _torchpt_render(scene, spp: int, device: str, settings: RenderSettings, seed: int):
+    """(wall seconds with the tracer's setup, RenderResult, peak bytes on CUDA or None)."""
     import torchpt
 
     cuda = torch.device(device).type == "cuda"
-    out: dict[str, Any] = {}
-    for run in ("first", "second"):
-        if cuda:
-            torch.cuda.reset_peak_memory_stats(device)
-        synchronize(device)
-        t0 = time.perf_counter()
-        res = torchpt.render(scene, spp=spp, seed=seed + (run == "second"), device=device, settings=settings)
-        synchronize(device)
-        out[f"{run}_s"] = time.perf_counter() - t0  # wall, with the tracer's setup
-        out[f"{run}_warmup_s"] = res.stage_seconds.get("warmup", 0.0)
-    W, H = scene.camera.width, scene.camera.height
-    out["render_s"] = res.time_seconds
-    out["msamples_per_s"] = spp * W * H / res.time_seconds / 1e6
-    out["relmse"] = relmse(res.color, torch.from_numpy(ref))
     if cuda:
+        torch.cuda.reset_peak_memory_stats(device)
+    synchronize(device)
+    t0 = time.perf_counter()
+    res = torchpt.render(scene, spp=spp, seed=seed, device=device, settings=settings)
+    synchronize(device)
+    return time.perf_counter() - t0, res, (torch.cuda.max_memory_allocated(device) if cuda else None)
+
+
+def _torchpt_summary(scene, spp: int, first, rounds: list, ref: np.ndarray) -> dict[str, Any]:
+    """A variant's row: its first render (``first``) and the fastest of its ``rounds``
+    (each a :func:`_torchpt_render` tuple): time, rate, error and peak memory."""
+    first_s, first_res, _ = first
+    wall, res, peak = min(rounds, key=lambda r: r[1].time_seconds)
+    W, H = scene.camera.width, scene.camera.height
+    out: dict[str, Any] = {"first_s": first_s, "first_warmup_s": first_res.stage_seconds.get("warmup", 0.0),
+                           "second_s": wall, "second_warmup_s": res.stage_seconds.get("warmup", 0.0),
+                           "render_s": res.time_seconds, "round_s": [r[1].time_seconds for r in rounds],
+                           "msamples_per_s": spp * W * H / res.time_seconds / 1e6,
+                           "relmse": relmse(res.color, torch.from_numpy(ref))}
+    if peak is not None:
         batch_paths = min(int(res.settings["batch_spp"]), spp) * W * H
-        out["peak_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
-        out["batch_paths"] = batch_paths
-        out["peak_bytes_per_path"] = torch.cuda.max_memory_allocated(device) / batch_paths
+        out.update(peak_gb=peak / 2**30, batch_paths=batch_paths, peak_bytes_per_path=peak / batch_paths)
     return out
 
 
-def _mitsuba_runs(mscene, spp: int, ref: np.ndarray | None, seed: int):
+def _mitsuba_render(mscene, spp: int, seed: int) -> tuple[float, np.ndarray]:
     from torchpt.bench.mitsuba_export import render_mitsuba
 
-    out: dict[str, Any] = {}
-    for run in ("first", "second"):
-        t0 = time.perf_counter()
-        img = render_mitsuba(mscene, spp, seed=seed + (run == "second"))  # to numpy: synchronised
-        out[f"{run}_s"] = time.perf_counter() - t0
-    out["render_s"] = out["second_s"]
-    out["image"] = img
-    return out
+    t0 = time.perf_counter()
+    img = render_mitsuba(mscene, spp, seed=seed)  # to numpy: synchronised
+    return time.perf_counter() - t0, img
 
 
 def _reference(mscene, ref_spp: int, pass_spp: int, seed: int = 777_777) -> tuple[np.ndarray, float]:
@@ -99,7 +101,7 @@ def _reference(mscene, ref_spp: int, pass_spp: int, seed: int = 777_777) -> tupl
 
 
 def run_versus(scenes: list[str], resolution: tuple[int, int] = (512, 512), spp: int = 64, ref_spp: int = 4096,
-               ref_pass_spp: int = 256, device: str = "cuda", scene_dir: str | None = None,
+               ref_pass_spp: int = 256, device: str = "cuda", scene_dir: str | None = None, rounds: int = 3,
                variants: dict[str, dict[str, Any]] | None = None, seed: int = 0, out_dir: Path | None = None,
                log: Callable[[str], None] = print) -> dict[str, Any]:
     """The table of the module doc for ``scenes`` (names, or files in ``scene_dir``);
@@ -108,6 +110,8 @@ def run_versus(scenes: list[str], resolution: tuple[int, int] = (512, 512), spp:
 
     from torchpt.bench.mitsuba_export import load_mitsuba_scene
 
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 1:
+        raise ConfigError(f"versus.rounds must be a positive integer, got {rounds!r}")
     variants = variants or {"eager": {}}
     settings = {}
     for name, spec in variants.items():
@@ -124,21 +128,29 @@ def run_versus(scenes: list[str], resolution: tuple[int, int] = (512, 512), spp:
         mscene = load_mitsuba_scene(scene, spp=spp, max_depth=depth, variant=mitsuba_variant(device))
         m_load = time.perf_counter() - t0
         ref, ref_s = _reference(mscene, ref_spp, ref_pass_spp)
-        m = _mitsuba_runs(mscene, spp, ref, seed=1000 + seed)
-        m_rel = relmse(torch.from_numpy(m.pop("image")), torch.from_numpy(ref))
-        m.update(relmse=m_rel, msamples_per_s=spp * W * H / m["render_s"] / 1e6, load_s=m_load, ref_s=ref_s,
-                 black_relmse=relmse(torch.zeros(ref.shape), torch.from_numpy(ref)))
+        m_first = _mitsuba_render(mscene, spp, seed=1000 + seed)
+        firsts = {v: _torchpt_render(scene, spp, device, st, seed) for v, st in settings.items()}
+        m_rounds, t_rounds = [], {v: [] for v in settings}
+        for k in range(rounds):  # the renderers take turns
+            m_rounds.append(_mitsuba_render(mscene, spp, seed=1001 + seed + k))
+            for v, st in settings.items():
+                t_rounds[v].append(_torchpt_render(scene, spp, device, st, seed + 1 + k))
+        m_s, m_img = min(m_rounds, key=lambda r: r[0])
+        m_rel = relmse(torch.from_numpy(m_img), torch.from_numpy(ref))
+        m = {"first_s": m_first[0], "second_s": m_s, "render_s": m_s, "round_s": [r[0] for r in m_rounds],
+             "relmse": m_rel, "msamples_per_s": spp * W * H / m_s / 1e6, "load_s": m_load, "ref_s": ref_s,
+             "black_relmse": relmse(torch.zeros(ref.shape), torch.from_numpy(ref))}
         log(f"  mitsuba {mi.variant()} {scene.name}: {m['msamples_per_s']:.3g} Msamples/s, first {m['first_s']:.2f} s, "
             f"relMSE {m_rel:.3e}")
-        for vname, st in settings.items():
-            t = _torchpt_runs(scene, spp, device, st, ref, seed)
+        for vname in settings:
+            t = _torchpt_summary(scene, spp, firsts[vname], t_rounds[vname], ref)
             eff_t, eff_m = 1 / (t["relmse"] * t["render_s"]), 1 / (m_rel * m["render_s"])
             row = {"scene": scene.name, "variant": vname, "resolution": [W, H], "spp": spp, "max_depth": depth,
-                   "torchpt": t, "mitsuba": m, "relmse_per_sample_ratio": m_rel / t["relmse"],
+                   "rounds": rounds, "torchpt": t, "mitsuba": m, "relmse_per_sample_ratio": m_rel / t["relmse"],
                    "efficiency_ratio": eff_t / eff_m}
             rows.append(row)
             log(f"  torchpt {vname} {scene.name}: {t['msamples_per_s']:.3g} Msamples/s, first {t['first_s']:.2f} s "
-                f"(warm-up {t['first_warmup_s']:.2f}), second {t['second_s']:.2f} s, relMSE {t['relmse']:.3e}, "
+                f"(warm-up {t['first_warmup_s']:.2f}), fastest round {t['render_s']:.2f} s, relMSE {t['relmse']:.3e}, "
                 f"efficiency ratio {row['efficiency_ratio']:.2f}")
             result = _write(rows, device, spp, ref_spp, out_dir)  # after every row: a cut-off run keeps them
     return result
@@ -164,7 +176,7 @@ def versus_markdown(result: dict[str, Any]) -> str:
              f"{mc['mitsuba_version']} `{mc['mitsuba_variant']}`, {mc['date']}; {result['spp']} spp, reference "
              f"Mitsuba {result['ref_spp']} spp.", "",
              "| scene | variant | torchpt Msamples/s | Mitsuba Msamples/s | relMSE/sample Mitsuba÷torchpt | "
-             "efficiency ratio | torchpt first / second s (warm-up) | Mitsuba first / second s | "
+             "efficiency ratio | torchpt first / fastest round s (warm-up) | Mitsuba first / fastest round s | "
              "peak GB (bytes/path) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         t, m = r["torchpt"], r["mitsuba"]
