@@ -213,7 +213,14 @@ def _reverse_bits32_arith(x: torch.Tensor) -> torch.Tensor:
     return ((x >> 16) & 0xFFFF) | ((x & 0xFFFF) << 16)
 
 
-_REV16 = (_reverse_bits32_arith(torch.arange(1 << 16, dtype=torch.int64)) >> 16).to(torch.int32)
+def _lookup_table(t: torch.Tensor) -> torch.Tensor:
+    # One entry past the indices ever read: a table of 2^k entries would share a size
+    # with batches of 2^k rows, which compile's dynamic shapes then assume equal (duck
+    # sizing) and recompile for at the next batch size.
+    return torch.cat([t.reshape(-1), t.new_zeros(1)])
+
+
+_REV16 = _lookup_table((_reverse_bits32_arith(torch.arange(1 << 16, dtype=torch.int64)) >> 16).to(torch.int32))
 
 
 def _rev32(x: torch.Tensor) -> torch.Tensor:
@@ -265,8 +272,8 @@ def _sobol1_tables(reversed_bits: bool = False) -> torch.Tensor:
     return torch.tensor(t, dtype=torch.int32)
 
 
-_SOBOL1 = _sobol1_tables()
-_SOBOL1_REV = _sobol1_tables(reversed_bits=True)
+_SOBOL1 = _lookup_table(_sobol1_tables())
+_SOBOL1_REV = _lookup_table(_sobol1_tables(reversed_bits=True))
 
 
 def sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:

@@ -116,3 +116,24 @@ def test_sobol_sampler_is_unbiased_and_less_noisy_than_independent():
 def test_unknown_sampler_is_a_config_error():
     with pytest.raises(ConfigError, match="sampler"):
         RenderSettings(sampler="halton").validate()
+
+
+def test_stratified_pairs_compile_once_across_batch_sizes():
+    """A batch of exactly 2^16 rows (the CPU's first batch) must not be taken for the
+    size of a lookup table by compile's dynamic shapes: one graph serves every size."""
+    from torchpt.sampling import stratified_pixel_pairs
+
+    graphs = []
+
+    def counting_backend(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    torch._dynamo.reset()
+    seed, salts = torch.tensor([3], dtype=torch.int32), torch.tensor([11, 22, 33], dtype=torch.int32)
+    fused = torch.compile(stratified_pixel_pairs, backend=counting_backend, dynamic=True)
+    for n in (1 << 16, 1 << 17, 70001):
+        sample, pixel = torch.arange(n) % 7, torch.arange(n) // 7
+        stratified_pixel_pairs(sample, pixel, seed, salts)  # the tables exist before tracing
+        assert torch.equal(fused(sample, pixel, seed, salts), stratified_pixel_pairs(sample, pixel, seed, salts))
+    assert len(graphs) == 1
