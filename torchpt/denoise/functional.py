@@ -19,7 +19,8 @@ One reference and one fast path per device:
 
 * :func:`atrous_level` is the reference (plain torch, differentiable, any device). On
   the CPU it is also the fast path: without autograd it runs in L2-sized bands of rows.
-* On CUDA, without autograd, the fused Triton kernel (:mod:`.triton_atrous`) runs.
+* On CUDA, without autograd, the fused Triton kernel (:mod:`.triton_atrous`) runs, for
+  per-level and per-pixel φ's alike (and the per-pixel ``blend`` across the levels).
 
 Half-precision inputs are filtered in float32 (exp of a large negative exponent
 underflows cleanly to 0 there, never to NaN) and cast back at the end.
@@ -34,6 +35,7 @@ from typing import NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from torchpt.denoise import features as feat
 from torchpt.denoise.params import (
@@ -261,7 +263,8 @@ def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: 
 
     for i in range(levels):
         s = 2**i
-        c, var = _torch_level(c, n, x, at(pc, i), at(pn, i), at(px, i), at(sl, i), var, mask, s, _tap_step(s, h, w))
+        with record_function("atrous:level"):
+            c, var = _torch_level(c, n, x, at(pc, i), at(pn, i), at(px, i), at(sl, i), var, mask, s, _tap_step(s, h, w))
         mask = None  # after level 0 every pixel holds a finite (possibly 0) value
         if return_levels:
             results.append(c)
@@ -314,6 +317,7 @@ def atrous(
     backend: str | None = None,
     return_levels: bool = False,
     warn_nonfinite: bool = True,
+    blend: torch.Tensor | None = None,
 ):
     """Edge-avoiding À-Trous wavelet filter.
 
@@ -339,15 +343,22 @@ def atrous(
             with squared weights per level; φ_c and color_decay are then unused.
         features: "normalized" (scale-free distances, see :mod:`torchpt.denoise.features`)
             or "raw" (the formula of the module doc on the inputs as they are).
-        phi_color, phi_normal, phi_position: φ_c, φ_n, φ_x > 0; a float, a 0-d tensor or an
-            (L,) tensor with one value per level (φ_c,i = phi_color[i] · color_decay^i).
+        phi_color, phi_normal, phi_position: φ_c, φ_n, φ_x > 0; a float, a 0-d tensor, an
+            (L,) tensor with one value per level (φ_c,i = phi_color[i] · color_decay^i) or a
+            B×(≥ L)×H×W per-pixel map (plane i: level i; pixel p weighs its taps with its
+            own φ's).
         color_decay: φ_c,i = φ_c · color_decay^i (0.5 as in the original; 1 keeps φ_c fixed).
         sigma_luminance: σ_l of the variance-guided weight (SVGF uses 4).
         albedo_eps: ε of the demodulation.
         return_levels: also return the list [c_1, …, c_L] (each B×C×H×W, remodulated).
+        blend: optional B×(L+1)×H×W per-pixel weights w_0 … w_L: the output is then
+            w_0·c_0 + Σ_i w_i·c_i, c_0 the input colour with NaN/Inf → 0 and c_i the level-i
+            output (remodulated); the weights are used as given (the learned model's are a
+            softmax). Not with ``return_levels``.
         backend: 'auto' (the fused Triton kernel on CUDA when importable and no gradient
             is needed, else the torch reference), 'torch' (always the reference) or
-            'triton' (the fused kernel or an error).
+            'triton' (the fused kernel or an error). Both take per-level and per-pixel
+            φ's and ``blend``.
         warn_nonfinite: emit :class:`NonFiniteInputWarning` with the count of non-finite
             colour pixels (eager mode only; it needs a device sync).
 
@@ -373,10 +384,14 @@ def atrous(
     check_positive("albedo_eps", albedo_eps)
     if backend not in BACKENDS:
         raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if blend is not None:
+        _check_image("blend", blend, color, (levels + 1,))
+        if return_levels:
+            raise ConfigError("pass blend or return_levels, not both")
     run = dict(levels=levels, color_decay=color_decay, backend=backend, warn_nonfinite=warn_nonfinite)
     if features == "raw" or levels == 0:
         return _filter(color, normal, position, albedo, variance, albedo_eps=albedo_eps, return_levels=return_levels,
-                       **phis, **run)
+                       blend=blend, blend_base=color, **phis, **run)
 
     wdt = torch.float64 if color.dtype == torch.float64 else torch.float32
     c = color.to(wdt)
@@ -391,7 +406,8 @@ def atrous(
                    **{**run, "levels": pre, "color_decay": 1.0, "warn_nonfinite": False}, **guides)
     c = feat.clamp_fireflies(c, mean)
     out = _filter(c, nz.normal, nz.position, variance=variance, phi_color=phis["phi_color"], phi_position=nz.phi_position,
-                  sigma_luminance=phis["sigma_luminance"], return_levels=return_levels, **run, **guides)
+                  sigma_luminance=phis["sigma_luminance"], return_levels=return_levels, blend=blend, blend_base=color,
+                  **run, **guides)
     if return_levels:
         return _Result(out.output.to(color.dtype), [t.to(color.dtype) for t in out.levels])
     return out.to(color.dtype)
@@ -399,25 +415,28 @@ def atrous(
 
 def _filter(color, normal, position, albedo, variance, *, levels: int, phi_color, phi_normal, phi_position,
             color_decay: float, sigma_luminance, albedo_eps: float, return_levels: bool, backend: str,
-            warn_nonfinite: bool):
-    """The formula of the module doc on checked arguments: the fused path or the reference."""
+            warn_nonfinite: bool, blend=None, blend_base=None):
+    """The formula of the module doc on checked arguments: the fused path or the reference.
+    ``blend``: B×(L+1)×H×W weights of ``blend_base`` (c_0, NaN/Inf → 0) and the levels."""
     three = color.shape[1] == 3 and normal.shape[1] == 3 and position.shape[1] == 3
     if backend == "triton" and (variance is not None or not three):
         raise ConfigError("backend='triton' covers 3-channel colour/normal/position without variance; use 'auto' or 'torch'")
     phis = (phi_color, phi_normal, phi_position)
-    maps = any(isinstance(p, torch.Tensor) and p.dim() == 4 for p in (*phis, sigma_luminance))
-    if backend == "triton" and maps:
-        raise ConfigError("backend='triton' takes per-level φ's only; per-pixel φ maps run on backend='torch' "
-                          "(or 'auto')")
+    images = (color, normal, position, albedo, blend, blend_base)
     # The φ's count for the gradient check: a learnable ATrous must not silently lose them.
-    if levels > 0 and variance is None and three and not maps and triton_wanted(backend, (color, normal, position, albedo), phis):
+    if levels > 0 and variance is None and three and triton_wanted(backend, images, phis):
         from torchpt.denoise import triton_atrous
 
-        coef = triton_atrous.coefficients(*phis, color_decay, levels, color.device)
-        outs, bad = triton_atrous.atrous_fused(
-            color, normal, position, albedo, coef,
-            albedo_eps=albedo_eps, return_levels=return_levels, count=warn_nonfinite and not _is_tracing(),
-        )  # fmt: skip
+        b, _, h, w = color.shape
+        if any(isinstance(p, torch.Tensor) and p.dim() == 4 for p in phis):
+            coef = triton_atrous.pixel_factors(*phis, color_decay, levels, b, h, w, color.device)
+        else:
+            coef = triton_atrous.coefficients(*phis, color_decay, levels, color.device)
+        with record_function("atrous:fused"):
+            outs, bad = triton_atrous.atrous_fused(
+                color, normal, position, albedo, coef, albedo_eps=albedo_eps, return_levels=return_levels,
+                count=warn_nonfinite and not _is_tracing(), blend=blend, blend_base=blend_base,
+            )  # fmt: skip
         if bad is not None:
             n_bad = int(bad)  # the one host sync: on CUDA it waits for the pack kernel only
             if n_bad:
@@ -459,21 +478,30 @@ def _filter(color, normal, position, albedo, variance, *, levels: int, phi_color
         if mask is not None:
             var = var * mask
 
-    if levels == 0:
-        out = c * a if a is not None else c
-        out = out.to(out_dtype)
-        return _Result(out, []) if return_levels else out
-
-    pc = _per_level("phi_color", phi_color, levels, dev, wdt)
-    pn = _per_level("phi_normal", phi_normal, levels, dev, wdt)
-    px = _per_level("phi_position", phi_position, levels, dev, wdt)
-    sl = _per_level("sigma_luminance", sigma_luminance, levels, dev, wdt)
-    results = _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels, color_decay, return_levels)
+    def remodulated(t: torch.Tensor) -> torch.Tensor:
+        return t * a if a is not None else t
 
     def finish(t: torch.Tensor) -> torch.Tensor:
-        t = t * a if a is not None else t
-        return t.to(out_dtype)
+        return remodulated(t).to(out_dtype)
 
+    if levels == 0:
+        results = []
+    else:
+        pc = _per_level("phi_color", phi_color, levels, dev, wdt)
+        pn = _per_level("phi_normal", phi_normal, levels, dev, wdt)
+        px = _per_level("phi_position", phi_position, levels, dev, wdt)
+        sl = _per_level("sigma_luminance", sigma_luminance, levels, dev, wdt)
+        results = _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels, color_decay,
+                                return_levels or blend is not None)
+    if blend is not None:
+        wb = blend.to(wdt)
+        out = wb[:, :1] * torch.nan_to_num(blend_base.to(wdt), nan=0.0, posinf=0.0, neginf=0.0)
+        for i, t in enumerate(results):
+            out = out + wb[:, i + 1 : i + 2] * remodulated(t)
+        return out.to(out_dtype)
+    if levels == 0:
+        out = finish(c)
+        return _Result(out, []) if return_levels else out
     if return_levels:
         lv = [finish(t) for t in results]
         return _Result(lv[-1], lv)

@@ -11,9 +11,10 @@ returns, per pixel, for every level i of the filter:
   input and c_i the filter's level-i image, so a pixel may stop at the level that suits
   it (kernel-predicting denoisers blend their scales the same way).
 
-:class:`LearnedATrous` runs the network, hands the maps to :func:`atrous` (per-pixel φ
-maps, torch path: the fused CUDA kernel takes per-level φ's only) and blends. The
-network runs at half resolution (its maps are upsampled bilinearly), which keeps it a
+:class:`LearnedATrous` runs the network and hands the maps and the blend weights to
+:func:`atrous`: on CUDA without autograd the fused kernels filter with the per-pixel
+φ's and sum the blend inside the level kernels; elsewhere the torch reference does both.
+The network runs at half resolution (its maps are upsampled bilinearly), which keeps it a
 fraction of the filter's own cost. Its last layer starts at zero, with the blend on c_L,
 so an untrained model is close to the default filter (92 % of its weight on c_L).
 
@@ -35,11 +36,12 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.profiler import record_function
 
 from torchpt.denoise import features as feat
 from torchpt.denoise.functional import atrous
 from torchpt.denoise.level import luminance
-from torchpt.denoise.params import check_levels
+from torchpt.denoise.params import BACKENDS, check_levels
 from torchpt.denoise.safetensors_file import read_safetensors, write_safetensors
 from torchpt.errors import ConfigError, TensorFileError
 
@@ -162,12 +164,17 @@ class LearnedATrous(nn.Module):
     ``variance`` is accepted for a uniform call but not used: the network estimates the
     noise from the colour itself. The φ's are in the units of ``features="normalized"``
     (the filter runs in that form), with its defaults as the centre of each range.
+    ``backend``: the filter's, as in :func:`atrous` ("auto": the fused kernels on CUDA
+    when nothing needs a gradient).
     """
 
-    def __init__(self, levels: int = 5, width: int = 24, downsample: int = 2) -> None:
+    def __init__(self, levels: int = 5, width: int = 24, downsample: int = 2, *, backend: str = "auto") -> None:
         super().__init__()
+        if backend not in BACKENDS:
+            raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.net = ParamNet(levels, width, downsample)
         self.levels = self.net.levels
+        self.backend = backend
         d = feat.NORMALIZED_DEFAULTS
         self.base = (d["phi_color"], d["phi_normal"], d["phi_position"])
 
@@ -179,7 +186,8 @@ class LearnedATrous(nn.Module):
         wdt = torch.float64 if color.dtype == torch.float64 else torch.float32
         c, n, x = color.to(wdt), normal.to(wdt), position.to(wdt)
         a = None if albedo is None else albedo.to(wdt)
-        logm, blend = self.net(net_features(c, n, x, a).to(next(self.parameters()).dtype))
+        with record_function("learned:network"):
+            logm, blend = self.net(net_features(c, n, x, a).to(next(self.parameters()).dtype))
         logm, blend = logm.to(wdt), blend.to(wdt)
         L = self.levels
         return {"phi_color": self.base[0] * torch.exp(logm[:, 0:L]),
@@ -194,14 +202,8 @@ class LearnedATrous(nn.Module):
             raise ShapeError(f"color: the learned denoiser takes B×3×H×W, got "
                              f"{tuple(color.shape) if isinstance(color, torch.Tensor) else type(color).__name__}")
         maps = self.parameter_maps(color, normal, position, albedo)
-        blend = maps.pop("blend")
-        res = atrous(color, normal, position, albedo=albedo, levels=self.levels, features="normalized",
-                     backend="torch", return_levels=True, **maps)
-        c0 = torch.nan_to_num(color.to(blend.dtype), nan=0.0, posinf=0.0, neginf=0.0)
-        out = blend[:, :1] * c0
-        for i, ci in enumerate(res.levels):
-            out = out + blend[:, i + 1 : i + 2] * ci.to(blend.dtype)
-        return out.to(color.dtype)
+        return atrous(color, normal, position, albedo=albedo, levels=self.levels, features="normalized",
+                      backend=self.backend, **maps)
 
     # ------------------------------------------------------------------ weights files
     def state(self) -> dict[str, Any]:
@@ -225,10 +227,11 @@ class LearnedATrous(nn.Module):
             raise WeightsError(str(e)) from None
 
     @classmethod
-    def load(cls, path: str | Path, map_location: str | torch.device = "cpu") -> "LearnedATrous":
-        """A model from a weights file written by :meth:`save`. A missing or malformed
-        file, another format or version, or tensors that do not fit raise
-        :class:`WeightsError` naming the file."""
+    def load(cls, path: str | Path, map_location: str | torch.device = "cpu", *,
+             backend: str = "auto") -> "LearnedATrous":
+        """A model from a weights file written by :meth:`save` (``backend`` as in the
+        constructor). A missing or malformed file, another format or version, or tensors
+        that do not fit raise :class:`WeightsError` naming the file."""
         path = Path(path)
         if not path.is_file():
             raise WeightsError(f"{path}: weights file not found")
@@ -251,8 +254,10 @@ class LearnedATrous(nn.Module):
             if not re.fullmatch(r"[0-9]{1,4}", meta[k]):
                 raise WeightsError(f"{path}: metadata {k!r} must be a whole number, got {_short(meta[k])}")
             cfg[k] = int(meta[k])
+        if backend not in BACKENDS:
+            raise ConfigError(f"backend must be one of {BACKENDS}, got {backend!r}")
         try:
-            model = cls(**cfg)
+            model = cls(**cfg, backend=backend)
         except ConfigError as e:
             raise WeightsError(f"{path}: {e}") from None
         sd = content.tensors
@@ -266,12 +271,12 @@ class LearnedATrous(nn.Module):
         return model.to(map_location)
 
     @classmethod
-    def pretrained(cls, map_location: str | torch.device = "cpu") -> "LearnedATrous":
+    def pretrained(cls, map_location: str | torch.device = "cpu", *, backend: str = "auto") -> "LearnedATrous":
         """The shipped model (:data:`PRETRAINED`), in eval mode."""
-        return cls.load(PRETRAINED, map_location).eval()
+        return cls.load(PRETRAINED, map_location, backend=backend).eval()
 
     def extra_repr(self) -> str:
-        return f"levels={self.levels}, features='normalized', backend='torch'"
+        return f"levels={self.levels}, features='normalized', backend={self.backend!r}"
 
 
 _LOADED: dict[tuple[str, str, float], LearnedATrous] = {}

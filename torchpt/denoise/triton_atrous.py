@@ -9,6 +9,11 @@ log2 h − ‖Δx̂‖² − r_n·‖Δn̂‖² − ‖Δĉ‖², one FFMA per c
 guide by level 0's √(log2 e/φ), the colour by √(log2 e/φ_c,i), each level writing its
 output already scaled for the next (the table of :func:`coefficients`).
 
+Per-pixel φ maps (the learned model's, :mod:`.learned`) take the same kernels with
+``PIXEL_PHI`` on: the features stay unscaled and each pixel reads its own factors
+log2 e/φ of the level (:func:`pixel_factors`), and a per-pixel blend across the levels
+(``blend``) is summed inside the level kernels.
+
 The torch path in :mod:`torchpt.denoise.functional` is the reference; this one must
 match it to 1e-4 relative (``tests/denoise/test_triton.py`` through
 ``TRITON_INTERPRET=1`` on CPU, ``scripts/check_denoise_cuda.py`` on CUDA). Variance
@@ -24,9 +29,10 @@ from typing import NamedTuple
 import torch
 
 from torchpt.denoise import triton_kernels as K
-from torchpt.denoise.params import MAX_VALUE, PHI_MAX, PHI_MIN, decay_factors, decay_factors_on
+from torchpt.denoise.params import MAX_VALUE, PHI_MAX, PHI_MIN, decay_factors, decay_factors_on, decayed_phi_color
 
-__all__ = ["available", "Coefficients", "coefficients", "atrous_fused", "stack_base_rows", "NonFiniteCount"]
+__all__ = ["available", "Coefficients", "coefficients", "PixelFactors", "pixel_factors", "atrous_fused",
+           "stack_base_rows", "NonFiniteCount"]
 
 _LOG2E = 1.4426950408889634
 # Tiles: the pack kernel is one pass over the inputs (its shape hardly matters); a level
@@ -96,10 +102,64 @@ def coefficients(phi_color, phi_normal, phi_position, color_decay: float, levels
     return Coefficients(torch.cat([rows, last[None]]).contiguous(), x_ratio)
 
 
+class PixelFactors(NamedTuple):
+    """Per-pixel constants of the fused path (see :func:`pixel_factors`)."""
+
+    maps: torch.Tensor  #: B×L×3×H×W float32 on the device, contiguous
+    table: torch.Tensor  #: (L+1)×4 float32: :func:`coefficients`' table for unscaled features
+
+    @property
+    def levels(self) -> int:
+        return self.maps.shape[1]
+
+    @property
+    def x_ratio(self) -> bool:
+        return False
+
+
+def pixel_factors(phi_color, phi_normal, phi_position, color_decay: float, levels: int, batch: int, height: int,
+                  width: int, device) -> PixelFactors:
+    """The fused path's constants for per-pixel φ's.
+
+    Each φ is a number, a () or (L,) tensor or a B×(≥ L)×H×W map (the maps of
+    :class:`~torchpt.denoise.LearnedATrous`); φ_c,i(p) = φ_c,i(p)·decay^i, and every φ
+    is clamped to [PHI_MIN, PHI_MAX] as on the torch path. ``maps[:, i]`` holds, per
+    pixel p, [log2 e/φ_c,i(p), log2 e/(4^i φ_n,i(p)), log2 e/φ_x,i(p)]: with the features
+    unscaled (the table's scales are 1) a tap's exponent (base 2) is
+    log2 h − Σ_g k_g(p)·‖Δf_g‖², with p's own factors. Every factor is finite and > 0
+    (≥ log2 e / (4^15 PHI_MAX) ≈ 1e-29, a normal float32). Plain torch on the device:
+    no host sync.
+    """
+
+    def planes(p) -> torch.Tensor:  # B×L×H×W or 1×L×1×1
+        if isinstance(p, torch.Tensor):
+            t = p.to(device=device, dtype=torch.float32)
+            if t.dim() == 4:
+                t = t[:, :levels]
+            else:
+                t = t.reshape(-1)
+                t = (t.expand(levels) if t.numel() == 1 else t[:levels]).view(1, levels, 1, 1)
+        else:
+            t = torch.full((1, levels, 1, 1), float(p), device=device, dtype=torch.float32)
+        return t.clamp(PHI_MIN, PHI_MAX)
+
+    pc = decayed_phi_color(planes(phi_color), float(color_decay))
+    pn, px = planes(phi_normal), planes(phi_position)
+    # the normal term's 1/s² = 4^-i, exact in float32
+    inv_s2 = torch.exp2(-2.0 * torch.arange(levels, device=device, dtype=torch.float32)).view(1, levels, 1, 1)
+    f = torch.stack(torch.broadcast_tensors(_LOG2E / pc, (_LOG2E / pn) * inv_s2, _LOG2E / px), dim=2)
+    maps = f.expand(batch, levels, 3, height, width).contiguous()
+    return PixelFactors(maps, _host_table(1.0, 1.0, 1.0, 1.0, levels, torch.device(device), unit=True))
+
+
 @functools.lru_cache(maxsize=32)
-def _host_table(pc: float, pn: float, px: float, decay: float, levels: int, device: torch.device) -> torch.Tensor:
+def _host_table(pc: float, pn: float, px: float, decay: float, levels: int, device: torch.device,
+                unit: bool = False) -> torch.Tensor:
     """The table for numeric φ's, cached per device (saves a host→device copy per call;
-    nothing writes to it)."""
+    nothing writes to it). ``unit``: the table of :func:`pixel_factors` (every scale and
+    ratio 1: features unscaled, the factors in the per-pixel map)."""
+    if unit:
+        return torch.tensor([[1.0, 1.0, 1.0, 1.0]] * levels + [[1.0, 1.0, 1.0, 0.0]], dtype=torch.float32).to(device)
 
     def clamp(v: float) -> float:
         return min(max(v, PHI_MIN), PHI_MAX)
@@ -152,9 +212,12 @@ def _cdiv(a: int, b: int) -> int:
     return -(-a // b)
 
 
-def _level(cw, gw, coef: Coefficients, level: int, *, work=None, out=None, albedo=None, albedo_eps=1e-3):
+def _level(cw, gw, coef: "Coefficients | PixelFactors", level: int, *, work=None, out=None, albedo=None,
+           albedo_eps=1e-3, blend=None):
     """One level from working colour ``cw`` (set A or B of the workspace) and guide ``gw``:
-    writes ``work`` (the other set) and/or ``out`` (B×3×H×W, × albedo)."""
+    writes ``work`` (the other set) and/or ``out`` (B×3×H×W, × albedo). ``blend``:
+    (weights B×(L+1)×H×W, running sum B×3×H×W float32 with ``out``'s strides, the
+    caller's colour) to add this level to the blend (``out`` then gets the blend)."""
     b, _, h, w = cw.shape
     wt = work if work is not None else cw  # dummy pointer when WORK is off
     o = out if out is not None else cw
@@ -163,17 +226,30 @@ def _level(cw, gw, coef: Coefficients, level: int, *, work=None, out=None, albed
     albedo = albedo if out is not None else None
     a = albedo if albedo is not None else cw
     sac = 0 if a.shape[1] == 1 else a.stride(1)
+    pixel = isinstance(coef, PixelFactors)
+    f = coef.maps if pixel else cw  # dummy pointer when PIXEL_PHI is off
+    sf = f.stride() if pixel else (0,) * 5
+    bl, acc, g = blend if blend is not None else (cw, cw, cw)
+    sb = bl.stride() if blend is not None else (0,) * 4
+    sg = g.stride() if blend is not None else (0,) * 4
+    if blend is not None:
+        if out is not None and out.stride() != acc.stride():
+            raise ValueError("the blend's running sum must have the output's strides")
+        so = acc.stride()
+    else:
+        so = o.stride()
     step = 2**level
     n_base = stack_base_rows(h, step)
     pitch, row = cw.stride(1), cw.stride(2)
     goff = (gw.storage_offset() - cw.storage_offset()) // pitch
     bh, bw, nw = _LEVEL_BLOCK
     K.level_kernel[(_cdiv(n_base, bh) * _cdiv(w, bw), b)](
-        cw, wt, o, a, coef.table,
+        cw, wt, o, a, coef.table, f, bl, acc, g,
         h, w, level, step, n_base, float(albedo_eps),
-        *cw.stride(), *o.stride(),
+        *cw.stride(), *so,
         a.stride(0), sac, a.stride(2), a.stride(3),
-        HAS_MASK=level == 0, X_RATIO=coef.x_ratio,
+        *sf, *sb, *sg,
+        HAS_MASK=level == 0, X_RATIO=coef.x_ratio, PIXEL_PHI=pixel, BLEND=blend is not None,
         WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
         ROWS=K.ROWS, BLOCK_H=bh, BLOCK_W=bw, RP_ROW=row, RP_PITCH=pitch, RP_GOFF=goff,
         num_warps=nw,
@@ -185,23 +261,31 @@ def atrous_fused(
     normal: torch.Tensor,
     position: torch.Tensor,
     albedo: torch.Tensor | None,
-    coef: Coefficients,
+    coef: "Coefficients | PixelFactors",
     *,
     albedo_eps: float,
     return_levels: bool = False,
     count: bool = True,
+    blend: torch.Tensor | None = None,
+    blend_base: torch.Tensor | None = None,
 ) -> tuple[list[torch.Tensor], "NonFiniteCount | None"]:
     """The whole filter with the fused kernels.
 
     Args:
         color, normal, position: B×3×H×W, any float dtype and strides.
         albedo: None, B×1×H×W or B×3×H×W (demodulation as in :func:`~torchpt.denoise.atrous`).
-        coef: from :func:`coefficients`; L ≥ 1.
+        coef: from :func:`coefficients` (per-level φ's) or :func:`pixel_factors`
+            (per-pixel φ's); L ≥ 1.
         return_levels: return every level's output, not just the last.
         count: also count the non-finite colour pixels (a :class:`NonFiniteCount`; its
             ``tensor`` is an int32 device tensor of shape (1,), ``int()`` reads it).
+        blend: B×(L+1)×H×W per-pixel weights (any float dtype and strides): the output
+            is w_0·c_0 + Σ_i w_i·c_i, c_i the level-i image (remodulated) and c_0
+            ``blend_base`` (default ``color``; B×3×H×W, NaN/Inf → 0), summed inside the
+            level kernels. Not with ``return_levels``.
     Returns:
-        ([c_L] or [c_1 … c_L], each B×3×H×W in color's dtype, remodulated), count or None.
+        ([c_L] or [c_1 … c_L], each B×3×H×W in color's dtype, remodulated; with
+        ``blend``, [the blend]), count or None.
     """
     if not K.HAVE_TRITON:
         raise RuntimeError("triton is not importable")
@@ -209,6 +293,16 @@ def atrous_fused(
     b, nc, h, w = color.shape
     if nc != 3 or normal.shape[1] != 3 or position.shape[1] != 3 or levels < 1:
         raise ValueError("the fused path needs 3-channel colour, normal and position and L >= 1")
+    if isinstance(coef, PixelFactors) and tuple(coef.maps.shape) != (b, levels, 3, h, w):
+        raise ValueError(f"pixel factors of shape {tuple(coef.maps.shape)} for a {b}×3×{h}×{w} colour")
+    run = None
+    if blend is not None:
+        base = color if blend_base is None else blend_base
+        if return_levels or tuple(blend.shape) != (b, levels + 1, h, w) or tuple(base.shape) != (b, 3, h, w):
+            raise ValueError(f"blend: B×(L+1)×H×W = {(b, levels + 1, h, w)} weights and a B×3×H×W base, "
+                             f"without return_levels; got {tuple(blend.shape)}, {tuple(base.shape)}")
+        # the running sum Σ w_j·c_j (demodulated), in the output's (contiguous) strides
+        run = (blend, torch.empty((b, 3, h, w), device=color.device, dtype=torch.float32), base)
     ca, cb, gw, cnt = _pack(color, normal, position, albedo, coef, albedo_eps, count)
     packed = None
     if cnt is not None and cnt.is_cuda and not torch.cuda.is_current_stream_capturing():
@@ -219,7 +313,7 @@ def atrous_fused(
     for i in range(levels):
         last = i == levels - 1
         out = torch.empty((b, 3, h, w), device=color.device, dtype=color.dtype) if (last or return_levels) else None
-        _level(cur, gw, coef, i, work=None if last else nxt, out=out, albedo=albedo, albedo_eps=albedo_eps)
+        _level(cur, gw, coef, i, work=None if last else nxt, out=out, albedo=albedo, albedo_eps=albedo_eps, blend=run)
         if out is not None:
             outs.append(out)
         cur, nxt = nxt, cur

@@ -16,6 +16,13 @@ launches them is :mod:`torchpt.denoise.triton_atrous`.
   exp. The last level writes the caller's B×3×H×W output directly, unscaled,
   remodulated by the albedo and cast to the output dtype.
 
+  Two switches (constexprs) of the same kernel serve the learned model: PIXEL_PHI
+  (per-pixel φ's: each stacked pixel reads its own three factors of the exponent, on
+  unscaled features; the dx = 0 shortcut above needs symmetric weights, so it takes all
+  25 taps in the loop, as level 0 does) and BLEND (a per-pixel blend of the levels:
+  each level adds w_{i+1}·c_{i+1} to a running sum, and the last level stores
+  albedo × the sum + w_0·c_0, so no level image is written).
+
 Workspace layout ("row-planar"): one B×H×14×pitch float32 buffer whose image rows hold
 each channel's values in turn (colour sets A and B, the ping-pong partners, 4 channels
 each, then the 6 guide channels), so a neighbour's 9–10 loads share one 64-bit address
@@ -101,11 +108,13 @@ if HAVE_TRITON:
     @triton.jit
     def _weight(
         c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, rn, rx,
-        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, kc, rn, rx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr, PIXEL_PHI: tl.constexpr,
     ):  # fmt: skip
         """Weight h·w of neighbour (d, p, q) for centre (c, n, x): 2 to the power
-        log2 h − ‖Δx‖² − rn·‖Δn‖² − ‖Δc‖² (see _row)."""
+        log2 h − ‖Δx‖² − rn·‖Δn‖² − ‖Δc‖² (see _row). PIXEL_PHI: the features are
+        unscaled and (kc, rn, rx) are the centre's own factors log2 e/φ of its level, so
+        the power is log2 h − rx·‖Δx‖² − rn·‖Δn‖² − kc·‖Δc‖²."""
         e0 = d0 - c0
         e1 = d1 - c1
         e2 = d2 - c2
@@ -115,29 +124,40 @@ if HAVE_TRITON:
         g0 = q0 - x0
         g1 = q1 - x1
         g2 = q2 - x2
-        if X_RATIO:
-            t = log2h - rx * (g0 * g0 + g1 * g1 + g2 * g2)
+        if PIXEL_PHI:
+            # every factor is ≥ log2 e/PHI_MAX > 0, so an overflowed ‖Δ‖² = inf gives
+            # weight 0, never 0·inf
+            t = log2h - rx * (g0 * g0 + g1 * g1 + g2 * g2) - rn * (f0 * f0 + f1 * f1 + f2 * f2)
+            ec = kc * (e0 * e0 + e1 * e1 + e2 * e2)
+            if HAS_MASK:
+                w = tl.exp2(t - tl.where(mc > 0, ec, 0.0)) * mq
+            else:
+                w = tl.exp2(t - ec)
         else:
-            t = log2h - g0 * g0 - g1 * g1 - g2 * g2
-        t = t - rn * (f0 * f0 + f1 * f1 + f2 * f2)
-        if HAS_MASK:
-            # invalid centre: no colour term (a where: the sum may be inf, and 0·inf is NaN);
-            # invalid neighbour: weight 0
-            w = tl.exp2(t - tl.where(mc > 0, e0 * e0 + e1 * e1 + e2 * e2, 0.0)) * mq
-        else:
-            w = tl.exp2(t - e0 * e0 - e1 * e1 - e2 * e2)
+            if X_RATIO:
+                t = log2h - rx * (g0 * g0 + g1 * g1 + g2 * g2)
+            else:
+                t = log2h - g0 * g0 - g1 * g1 - g2 * g2
+            t = t - rn * (f0 * f0 + f1 * f1 + f2 * f2)
+            if HAS_MASK:
+                # invalid centre: no colour term (a where: the sum may be inf, and 0·inf is NaN);
+                # invalid neighbour: weight 0
+                w = tl.exp2(t - tl.where(mc > 0, e0 * e0 + e1 * e1 + e2 * e2, 0.0)) * mq
+            else:
+                w = tl.exp2(t - e0 * e0 - e1 * e1 - e2 * e2)
         return w
 
 
     @triton.jit
     def _tap(
         a0, a1, a2, den, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, rn, rx,
-        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, kc, rn, rx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr, PIXEL_PHI: tl.constexpr,
     ):  # fmt: skip
         """Add one tap (neighbour d, p, q with log2 of its B3 weight) to the sums of the
         centre (c, n, x)."""
-        w = _weight(c0, c1, c2, mc, n0, n1, n2, x0, x1, x2, d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, rn, rx, HAS_MASK, X_RATIO)
+        w = _weight(c0, c1, c2, mc, n0, n1, n2, x0, x1, x2, d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, log2h, kc, rn, rx,
+                    HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
         return a0 + w * d0, a1 + w * d1, a2 + w * d2, den + w
 
 
@@ -152,7 +172,7 @@ if HAVE_TRITON:
         and −dy): without the validity mask their weight is symmetric, so it is computed
         once and added to both sums."""
         w = _weight(k0, k1, k2, k0, kn0, kn1, kn2, kx0, kx1, kx2, j0, j1, j2, j0, jn0, jn1, jn2, jx0, jx1, jx2,
-                    _log2_b3(0) + _log2_b3(dy), rn, rx, False, X_RATIO)  # fmt: skip
+                    _log2_b3(0) + _log2_b3(dy), rn, rn, rx, False, X_RATIO, False)  # fmt: skip
         return ka0 + w * j0, ka1 + w * j1, ka2 + w * j2, kd + w, ja0 + w * k0, ja1 + w * k1, ja2 + w * k2, jd + w
 
 
@@ -160,14 +180,15 @@ if HAVE_TRITON:
     def _stack_tap(
         m: tl.constexpr, k: tl.constexpr, ROWS: tl.constexpr, lx,
         a0, a1, a2, den, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, rn, rx,
-        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, kc, rn, rx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr, PIXEL_PHI: tl.constexpr,
     ):  # fmt: skip
         """Stacked pixel k's use of loaded row m (row m is k's tap row m − k, if in 0 … 4)."""
         if k < ROWS and m - k >= 0 and m - k <= 4:
             a0, a1, a2, den = _tap(
                 a0, a1, a2, den, c0, c1, c2, mc, n0, n1, n2, x0, x1, x2,
-                d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, lx + _log2_b3(m - k - 2), rn, rx, HAS_MASK, X_RATIO,
+                d0, d1, d2, mq, p0, p1, p2, q0, q1, q2, lx + _log2_b3(m - k - 2), kc, rn, rx, HAS_MASK, X_RATIO,
+                PIXEL_PHI,
             )  # fmt: skip
         return a0, a1, a2, den
 
@@ -177,20 +198,22 @@ if HAVE_TRITON:
         m: tl.constexpr, ROWS: tl.constexpr, lx, cb, yq, xq,
         a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
         A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
-        rn, rx, HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr, PIXEL_PHI: tl.constexpr,
         RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
     ):  # fmt: skip
         """Load tap row m of the stack (image row yq, column xq) once and add it to the sums of every
-        stacked pixel it is a tap of (A … H, sums a … u)."""
+        stacked pixel it is a tap of (A … H, sums a … u; factors Akc, Akn, Akx … of each:
+        see _factors)."""
         e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel(cb, yq, xq, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-        b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-        c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-        d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-        r0, r1, r2, rd = _stack_tap(m, 4, ROWS, lx, r0, r1, r2, rd, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-        s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-        t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
-        u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, rn, rx, HAS_MASK, X_RATIO)  # fmt: skip
+        a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Akc, Akn, Akx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
+        b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Bkc, Bkn, Bkx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
+        c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Ckc, Ckn, Ckx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
+        d0, d1, d2, dd = _stack_tap(m, 3, ROWS, lx, d0, d1, d2, dd, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Dkc, Dkn, Dkx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
+        r0, r1, r2, rd = _stack_tap(m, 4, ROWS, lx, r0, r1, r2, rd, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Ekc, Ekn, Ekx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
+        s0, s1, s2, sd = _stack_tap(m, 5, ROWS, lx, s0, s1, s2, sd, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Fkc, Fkn, Fkx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
+        t0, t1, t2, td = _stack_tap(m, 6, ROWS, lx, t0, t1, t2, td, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Gkc, Gkn, Gkx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
+        u0, u1, u2, ud = _stack_tap(m, 7, ROWS, lx, u0, u1, u2, ud, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Hkc, Hkn, Hkx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
         return a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud
 
 
@@ -206,14 +229,33 @@ if HAVE_TRITON:
         return cb, to_next, unscale, rn, rx
 
     @triton.jit
+    def _factors(fb, y, x, sfg, sfy, sfx, rn, rx, PIXEL_PHI: tl.constexpr):
+        """A stacked pixel's factors (kc, kn, kx) of the exponent: with PIXEL_PHI its own
+        log2 e/φ_c,i, log2 e/(4^i φ_n,i), log2 e/φ_x,i at in-range (y, x) of the level's
+        plane group fb of the factor map, else the level's shared (unused, r_n, r_x)."""
+        if PIXEL_PHI:
+            p = fb + y * sfy + x * sfx
+            kc = tl.load(p)
+            kn = tl.load(p + sfg)
+            kx = tl.load(p + 2 * sfg)
+        else:
+            kc = rn
+            kn = rn
+            kx = rx
+        return kc, kn, kx
+
+    @triton.jit
     def _epilogue(
-        a0, a1, a2, den, ys, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale,
-        albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax,
-        WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
+        a0, a1, a2, den, ys, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale,
+        albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx,
+        WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr, BLEND: tl.constexpr,
     ):  # fmt: skip
         """Normalise the sums of pixels (ys, xs) and store those inside the image: WORK →
         the next level's working colour (scaled by to_next), FINAL → the caller's output
-        (unscaled, × albedo, its dtype)."""
+        (unscaled, × albedo, its dtype). BLEND: the level's image c_{i+1} joins the
+        running blend Σ_j w_j·c_j (weights: plane j of bl; sum: s, B×3×H×W float32 with
+        the output's strides, demodulated), and FINAL stores albedo × the blend plus
+        w_0·c_0, c_0 the caller's colour g with NaN/Inf → 0."""
         inside = (ys < H) & (xs < W)
         yc = tl.minimum(ys, H - 1)
         xc = tl.minimum(xs, W - 1)
@@ -226,15 +268,40 @@ if HAVE_TRITON:
             tl.store(wb + off, a0 * inv * to_next, mask=inside)
             tl.store(wb + off + scc, a1 * inv * to_next, mask=inside)
             tl.store(wb + off + 2 * scc, a2 * inv * to_next, mask=inside)
-        if FINAL:
+        if FINAL or BLEND:
             r0 = a0 * inv * unscale
             r1 = a1 * inv * unscale
             r2 = a2 * inv * unscale
+        if BLEND:
+            bb = bl_ptr + b * sbb + yc * sby + xc * sbx
+            wq = tl.load(bb + (level + 1) * sbc).to(tl.float32)
+            sb = s_ptr + b * sob + ys * soy + xs * sox
+            r0 = wq * r0
+            r1 = wq * r1
+            r2 = wq * r2
+            if level > 0:  # level 0 starts the sum
+                r0 = r0 + tl.load(sb, mask=inside, other=0.0)
+                r1 = r1 + tl.load(sb + soc, mask=inside, other=0.0)
+                r2 = r2 + tl.load(sb + 2 * soc, mask=inside, other=0.0)
+            if not FINAL:
+                tl.store(sb, r0, mask=inside)
+                tl.store(sb + soc, r1, mask=inside)
+                tl.store(sb + 2 * soc, r2, mask=inside)
+        if FINAL:
             if HAS_ALBEDO:
                 f0, f1, f2 = _albedo(a_ptr + b * sab, yc * say + xc * sax, sac, albedo_eps)
                 r0 = r0 * f0
                 r1 = r1 * f1
                 r2 = r2 * f2
+            if BLEND:
+                w0 = tl.load(bb).to(tl.float32)
+                gb = g_ptr + b * sgb + yc * sgy + xc * sgx
+                g0 = tl.load(gb).to(tl.float32)
+                g1 = tl.load(gb + sgc).to(tl.float32)
+                g2 = tl.load(gb + 2 * sgc).to(tl.float32)
+                r0 = r0 + w0 * tl.where(_finite(g0), g0, 0.0)
+                r1 = r1 + w0 * tl.where(_finite(g1), g1, 0.0)
+                r2 = r2 + w0 * tl.where(_finite(g2), g2, 0.0)
             ob = o_ptr + b * sob
             off = ys * soy + xs * sox
             dt = o_ptr.dtype.element_ty
@@ -244,12 +311,15 @@ if HAVE_TRITON:
 
     @triton.jit(do_not_specialize=["level", "step", "n_base"])
     def level_kernel(
-        c_ptr, w_ptr, o_ptr, a_ptr, coef_ptr,
+        c_ptr, w_ptr, o_ptr, a_ptr, coef_ptr, f_ptr, bl_ptr, s_ptr, g_ptr,
         H, W, level, step, n_base, albedo_eps,
         scb, scc, scy, scx,
         sob, soc, soy, sox,
         sab, sac, say, sax,
-        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr,
+        sfb, sfl, sfg, sfy, sfx,
+        sbb, sbc, sby, sbx,
+        sgb, sgc, sgy, sgx,
+        HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr, PIXEL_PHI: tl.constexpr, BLEND: tl.constexpr,
         WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         ROWS: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
         RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
@@ -262,6 +332,12 @@ if HAVE_TRITON:
         w (the partner colour set, scaled for level i+1), FINAL writes the caller's
         output o (unscaled, × albedo, in o's dtype). coef: the (L+1)×4 table of
         ``triton_atrous.coefficients``. Strides are in elements.
+
+        PIXEL_PHI: each pixel weighs its taps with its own φ's, the factors of plane
+        group ``level`` of f (B×L×3×H×W, strides sfb, sfl, sfg, sfy, sfx; see
+        ``triton_atrous.pixel_factors``), on unscaled features. BLEND: the per-pixel
+        blend across levels of ``_epilogue`` (weights bl, B×(L+1)×H×W; running sum s;
+        the caller's colour g for w_0).
 
         Base rows t = 0 … n_base − 1 map to y(t) = (t // s)·ROWS·s + t % s, so the stacks
         tile the image: super-rows of ROWS·s rows, each with s stacks. A tile is BLOCK_H
@@ -289,6 +365,16 @@ if HAVE_TRITON:
         F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2 = _pixel(cb, tl.minimum(y5, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
         G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = _pixel(cb, tl.minimum(y6, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
         H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = _pixel(cb, tl.minimum(y7, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
+        # each stacked pixel's factors of the exponent (the centre's own with PIXEL_PHI)
+        fb = f_ptr + b * sfb + level * sfl
+        Akc, Akn, Akx = _factors(fb, tl.minimum(y0, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
+        Bkc, Bkn, Bkx = _factors(fb, tl.minimum(y1, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
+        Ckc, Ckn, Ckx = _factors(fb, tl.minimum(y2, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
+        Dkc, Dkn, Dkx = _factors(fb, tl.minimum(y3, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
+        Ekc, Ekn, Ekx = _factors(fb, tl.minimum(y4, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
+        Fkc, Fkn, Fkx = _factors(fb, tl.minimum(y5, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
+        Gkc, Gkn, Gkx = _factors(fb, tl.minimum(y6, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
+        Hkc, Hkn, Hkx = _factors(fb, tl.minimum(y7, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
 
         z = tl.zeros((BLOCK_H, BLOCK_W), dtype=tl.float32)
         a0, a1, a2, ad = z, z, z, z
@@ -299,9 +385,11 @@ if HAVE_TRITON:
         s0, s1, s2, sd = z, z, z, z
         t0, t1, t2, td = z, z, z, z
         u0, u1, u2, ud = z, z, z, z
-        # without the mask the dx = 0 column is done after the loop, from the stacked pixels themselves
-        for jx in tl.range(0, 5 if HAS_MASK else 4):
-            if HAS_MASK:
+        # Without the mask and with shared φ's the dx = 0 column is done after the loop,
+        # from the stacked pixels themselves (a weight is then symmetric: w(p, q) = w(q, p)).
+        # Per-pixel φ's break that symmetry, so they take all 25 taps in the loop.
+        for jx in tl.range(0, 5 if (HAS_MASK or PIXEL_PHI) else 4):
+            if HAS_MASK or PIXEL_PHI:
                 ix = jx
             else:
                 ix = jx + jx // 2  # 0, 1, 3, 4
@@ -312,13 +400,14 @@ if HAVE_TRITON:
                 a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud = _row_taps(
                     m, ROWS, lx, cb, yq, xq, a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
                     A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
-                    rn, rx, HAS_MASK, X_RATIO, RP_ROW, RP_PITCH, RP_GOFF,
+                    Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx, HAS_MASK, X_RATIO, PIXEL_PHI, RP_ROW, RP_PITCH, RP_GOFF,
                 )  # fmt: skip
 
-        if not HAS_MASK:
-            # dx = 0 without the mask (levels ≥ 1): the centre tap (h = 9/64, w = 1), the
-            # pairs of stacked pixels 1 or 2 rows of the stack apart (one weight for two
-            # taps), and the 4 rows above and below the stack, which are loaded.
+        if not (HAS_MASK or PIXEL_PHI):
+            # dx = 0 without the mask (levels ≥ 1) and with shared φ's: the centre tap
+            # (h = 9/64, w = 1), the pairs of stacked pixels 1 or 2 rows of the stack apart
+            # (one weight for two taps), and the 4 rows above and below the stack, which
+            # are loaded.
             a0, a1, a2, ad = a0 + 0.140625 * A0, a1 + 0.140625 * A1, a2 + 0.140625 * A2, ad + 0.140625
             b0, b1, b2, bd = b0 + 0.140625 * B0, b1 + 0.140625 * B1, b2 + 0.140625 * B2, bd + 0.140625
             c0, c1, c2, cd = c0 + 0.140625 * C0, c1 + 0.140625 * C1, c2 + 0.140625 * C2, cd + 0.140625
@@ -347,18 +436,18 @@ if HAVE_TRITON:
                     a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud = _row_taps(
                         m, ROWS, lx, cb, yq, xc, a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
                         A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
-                        rn, rx, HAS_MASK, X_RATIO, RP_ROW, RP_PITCH, RP_GOFF,
+                        Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx, HAS_MASK, X_RATIO, PIXEL_PHI, RP_ROW, RP_PITCH, RP_GOFF,
                     )  # fmt: skip
 
         # one store per stacked pixel (triton has no lists of tiles to loop over)
-        _epilogue(a0, a1, a2, ad, y0, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
-        _epilogue(b0, b1, b2, bd, y1, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
-        _epilogue(c0, c1, c2, cd, y2, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
-        _epilogue(d0, d1, d2, dd, y3, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
-        _epilogue(r0, r1, r2, rd, y4, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
-        _epilogue(s0, s1, s2, sd, y5, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
-        _epilogue(t0, t1, t2, td, y6, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
-        _epilogue(u0, u1, u2, ud, y7, xs, b, H, W, w_ptr, o_ptr, a_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, WORK, FINAL, HAS_ALBEDO)  # fmt: skip
+        _epilogue(a0, a1, a2, ad, y0, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
+        _epilogue(b0, b1, b2, bd, y1, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
+        _epilogue(c0, c1, c2, cd, y2, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
+        _epilogue(d0, d1, d2, dd, y3, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
+        _epilogue(r0, r1, r2, rd, y4, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
+        _epilogue(s0, s1, s2, sd, y5, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
+        _epilogue(t0, t1, t2, td, y6, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
+        _epilogue(u0, u1, u2, ud, y7, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
 
 
     @triton.jit
