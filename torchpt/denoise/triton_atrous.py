@@ -139,8 +139,8 @@ def pixel_factors(phi_color, phi_normal, phi_position, color_decay: float, level
             else:
                 t = t.reshape(-1)
                 t = (t.expand(levels) if t.numel() == 1 else t[:levels]).view(1, levels, 1, 1)
-        else:
-            t = torch.full((1, levels, 1, 1), float(p), device=device, dtype=torch.float32)
+        else:  # clamped first: float32 cannot hold every float
+            t = torch.full((1, levels, 1, 1), min(max(float(p), PHI_MIN), PHI_MAX), device=device, dtype=torch.float32)
         return t.clamp(PHI_MIN, PHI_MAX)
 
     pc = decayed_phi_color(planes(phi_color), float(color_decay))
