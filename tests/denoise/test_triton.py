@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-import os
-import subprocess
-import sys
-
 import pytest
 import torch
+from triton_interpreter import needs_triton, run_interpreted
 
 from torchpt.denoise import triton_atrous as T
 from torchpt.errors import ConfigError
-
-needs_triton = pytest.mark.skipif(importlib.util.find_spec("triton") is None, reason="triton not installed")
 
 _CODE = r"""
 import sys, warnings, torch
@@ -89,18 +83,11 @@ if True:
 """
 
 
-def _interpret(code: str, *args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, TRITON_INTERPRET="1")
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, timeout=600)
-
-
 @needs_triton
 def test_fused_matches_torch_in_interpreter_smoke():
     """The kernel on the first two cases (NaN/Inf colour, B = 2, odd sizes, 3 levels, a
     partial super-row; extreme values): ~30 s on 2 cores."""
-    r = _interpret(_CODE, "--smoke")
+    r = run_interpreted(_CODE, "--smoke")
     assert r.returncode == 0, r.stdout + r.stderr[-4000:]
     assert r.stdout.count("PASS") == 1, r.stdout
 
@@ -109,7 +96,7 @@ def test_fused_matches_torch_in_interpreter_smoke():
 @pytest.mark.slow
 def test_fused_matches_torch_in_interpreter():
     # every case: albedo (1 and 3 channels), channels-last colour, fp16, normalized features
-    r = _interpret(_CODE, "--all")
+    r = run_interpreted(_CODE, "--all")
     assert r.returncode == 0, r.stdout + r.stderr[-4000:]
     assert r.stdout.count("PASS") == 1, r.stdout
 
