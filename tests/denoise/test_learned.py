@@ -96,7 +96,7 @@ def test_map_shapes_and_backend_are_checked():
         atrous(c, n, x, levels=2, phi_normal=torch.ones(1, 2, 8, 7, dtype=torch.float64))  # W differs
     with pytest.raises(ConfigError, match="positive"):
         atrous(c, n, x, levels=2, phi_color=-torch.ones(1, 2, 8, 8, dtype=torch.float64))
-    with pytest.raises(ConfigError):  # the fused kernel takes per-level φ's only (or needs CUDA)
+    with pytest.raises(ConfigError, match="needs CUDA"):  # the fused kernels take maps, on CUDA
         atrous(c.float(), n.float(), x.float(), levels=2, backend="triton", phi_color=torch.ones(1, 2, 8, 8))
 
 

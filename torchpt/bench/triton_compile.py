@@ -70,12 +70,14 @@ def ast_source(fn, args: tuple, kwargs: dict):
     return ASTSource(fn, signature, constexprs, attrs), options
 
 
-def denoise_launches(h: int = 512, w: int = 512, albedo: bool = True, levels: int | None = None):
+def denoise_launches(h: int = 512, w: int = 512, albedo: bool = True, levels: int | None = None,
+                     learned: bool = False):
     """(name, JIT function, args, kwargs) of each Triton launch of one fused denoiser call
     on a 1×3×h×w float32 frame as ``render --denoise`` makes it (features="normalized":
     per-level φ_x, so the level kernel multiplies by r_x; albedo demodulation; the
     non-finite count), recorded from :func:`~torchpt.denoise.triton_atrous.atrous_fused`
-    on CPU tensors with the kernels swapped for recorders (nothing runs)."""
+    on CPU tensors with the kernels swapped for recorders (nothing runs). ``learned``:
+    the learned model's main pass instead (per-pixel φ maps and the blend)."""
     from unittest import mock
 
     from torchpt.denoise import triton_atrous
@@ -93,11 +95,17 @@ def denoise_launches(h: int = 512, w: int = 512, albedo: bool = True, levels: in
             return lambda *a, **kw: launches.append((self.name, self.fn, a, kw))
 
     img = torch.zeros(1, 3, h, w)
-    coef = triton_atrous.coefficients(4.0, 0.1, torch.full((levels,), 0.1), 2.0, levels, "cpu")
+    extra = {}
+    if learned:
+        maps = torch.ones(1, levels, h, w)
+        coef = triton_atrous.pixel_factors(maps, maps, maps, 0.5, levels, 1, h, w, "cpu")
+        extra["blend"] = torch.ones(1, levels + 1, h, w)
+    else:
+        coef = triton_atrous.coefficients(4.0, 0.1, torch.full((levels,), 0.1), 2.0, levels, "cpu")
     with mock.patch.object(K, "pack_kernel", Recorder("pack_kernel", K.pack_kernel)), \
             mock.patch.object(K, "level_kernel", Recorder("level_kernel", K.level_kernel)):
         triton_atrous.atrous_fused(img, img.clone(), img.clone(), img.clone() if albedo else None, coef,
-                                   albedo_eps=1e-3, count=True)
+                                   albedo_eps=1e-3, count=True, **extra)
     return launches
 
 
