@@ -4,9 +4,10 @@ relative, through the public API only, and time it.
 
 Random inputs over several shapes (odd sizes, batch > 1, 4K), non-contiguous and
 channels-last layouts, fp32/fp16/bf16, per-level φ's, non-finite pixels, both feature
-forms (raw and normalized), the Module + albedo demodulation and a CUDA-graph replay.
-Prints one PASS/FAIL line per case, then a table of ms per call at 1080p, and exits 1
-on failure.
+forms (raw and normalized), the Module + albedo demodulation, a CUDA-graph replay, and
+the learned model (per-pixel φ maps and the blend across levels in the fused kernels;
+"auto" must give the fused path's output bit for bit). Prints one PASS/FAIL line per
+case, then a table of ms per call at 1080p, and exits 1 on failure.
 
     PYTHONPATH=. python scripts/check_denoise_cuda.py
 """
@@ -24,7 +25,7 @@ import importlib.util
 
 import torch
 
-from torchpt.denoise import ATrous, atrous, atrous_graph  # noqa: E402
+from torchpt.denoise import ATrous, LearnedATrous, atrous, atrous_graph  # noqa: E402
 
 RTOL = 1e-4
 DEV = "cuda"
@@ -121,6 +122,8 @@ def main() -> int:
         failed += e > RTOL
         print(f"{'PASS' if e <= RTOL else 'FAIL'}: ATrous module (auto) + albedo max rel err {e:.2e}")
 
+        failed += learned_cases(interpret)
+
         # variance mode and autograd fall back to torch on CUDA and must still run
         v = torch.rand(1, 1, 128, 128, device=DEV) * 0.1
         ok = bool(torch.isfinite(m_auto(c, n, x, variance=v)).all())
@@ -134,6 +137,34 @@ def main() -> int:
         failed += timing_table()
     print("PASS" if failed == 0 else f"FAIL ({failed} case(s))")
     return 0 if failed == 0 else 1
+
+
+def learned_cases(interpret: bool) -> int:
+    """The learned model (shipped weights): per-pixel φ maps and the blend on the fused path
+    against the torch reference, and "auto" equal to the fused path on CUDA. Returns the
+    number of failed cases."""
+    failed = 0
+    fused = LearnedATrous.pretrained(DEV, backend="triton")
+    ref = LearnedATrous.pretrained(DEV, backend="torch")
+    auto = LearnedATrous.pretrained(DEV)
+    shapes = [((1, 9, 11), True)] if interpret else [((2, 67, 131), True), ((1, 97, 203), False), ((1, 270, 480), True)]
+    with torch.no_grad():
+        for j, (shape, with_albedo) in enumerate(shapes):
+            for dtype in (torch.float32,) if interpret else (torch.float32, torch.float16):
+                ins = list(make(shape, dtype, 110 + j))
+                ins[0][0, :, 3, 4] = float("nan")
+                ins.append((torch.rand(ins[0].shape, device=DEV) * 0.9 + 0.05).to(dtype) if with_albedo else None)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    got, want = fused(*ins), ref(*ins)
+                    same = interpret or torch.equal(auto(*ins), got)  # "auto" is the fused path on CUDA
+                tol = RTOL if dtype == torch.float32 else 1e-3
+                e = rel_err(got.float(), want.float())
+                ok = e <= tol and same and got.dtype == dtype and bool(torch.isfinite(got).all())
+                failed += not ok
+                print(f"{'PASS' if ok else 'FAIL'}: learned shape={shape} dtype={str(dtype)[6:]} albedo={with_albedo} "
+                      f"max rel err {e:.2e} (tol {tol:.0e}), auto == fused: {same}")
+    return failed
 
 
 def _ms(fn, repeat: int = 25) -> float:
@@ -152,7 +183,8 @@ def _ms(fn, repeat: int = 25) -> float:
 
 
 def timing_table() -> int:
-    """ms per call (median of 25, CUDA events), 5 levels at 1080p, fp32, with albedo."""
+    """ms per call (median of 25, or 10 for the learned model; CUDA events), 5 levels at
+    1080p, fp32, with albedo."""
     c, n, x = make((1, 1080, 1920), torch.float32, 200)
     a = torch.rand_like(c) * 0.9 + 0.05
     rows = []
@@ -164,7 +196,13 @@ def timing_table() -> int:
         g = atrous_graph(c, n, x, albedo=a, levels=5)
         rows.append(("atrous_graph raw", "triton (graph)", _ms(g)))
         torch.testing.assert_close(g(), atrous(c, n, x, albedo=a, levels=5, features="raw"), rtol=0, atol=0)
-    print(f"\n{'call':24} {'path':16} {'ms (1080p, L=5)':>16}   {torch.cuda.get_device_name()}")
+        # the learned model: the whole call, and its network alone (features + ParamNet + maps)
+        for backend in ("triton", "torch"):
+            m = LearnedATrous.pretrained(DEV, backend=backend)
+            rows.append((f"learned (L={m.levels})", backend, _ms(lambda: m(c, n, x, a), repeat=10)))
+        net = LearnedATrous.pretrained(DEV)
+        rows.append(("learned: network only", "torch", _ms(lambda: net.parameter_maps(c, n, x, a), repeat=10)))
+    print(f"\n{'call':24} {'path':16} {'ms (1080p)':>16}   {torch.cuda.get_device_name()}")
     for name, path, ms in rows:
         print(f"{name:24} {path:16} {ms:16.3f}")
     return 0
