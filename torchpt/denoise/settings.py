@@ -76,10 +76,11 @@ class DenoiseSettings:
         backend: 'auto' | 'torch' | 'triton' (see :func:`~torchpt.denoise.atrous`).
         model: 'atrous' (default: the filter with the φ's above) or 'learned': the same
             filter with per-pixel φ's and level blend predicted by a small network
-            (:class:`~torchpt.denoise.LearnedATrous`; it always runs the torch path and
-            the normalized features, and uses ``levels`` and the switches of the weights
-            file and these settings' ``demodulate_albedo``; the φ's, ``features``,
-            ``color_decay``, ``use_variance`` and ``backend`` are not used).
+            (:class:`~torchpt.denoise.LearnedATrous`; it always runs the normalized
+            features with its own backend "auto", the fused kernels on CUDA, and uses
+            ``levels`` and the switches of the weights file and these settings'
+            ``demodulate_albedo``; the φ's, ``features``, ``color_decay``,
+            ``use_variance`` and ``backend`` are not used).
         weights: the learned model's weights file (None: the shipped weights,
             :data:`~torchpt.denoise.learned.PRETRAINED`). Only with ``model: learned``.
     """
