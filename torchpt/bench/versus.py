@@ -131,10 +131,12 @@ def run_versus(scenes: list[str], resolution: tuple[int, int] = (512, 512), spp:
         m_first = _mitsuba_render(mscene, spp, seed=1000 + seed)
         firsts = {v: _torchpt_render(scene, spp, device, st, seed) for v, st in settings.items()}
         m_rounds, t_rounds = [], {v: [] for v in settings}
-        for k in range(rounds):  # the renderers take turns
-            m_rounds.append(_mitsuba_render(mscene, spp, seed=1001 + seed + k))
+        # The renderers take turns, each with one seed for all its rounds: the same image
+        # every round, so the error does not depend on which round was fastest.
+        for _ in range(rounds):
+            m_rounds.append(_mitsuba_render(mscene, spp, seed=1001 + seed))
             for v, st in settings.items():
-                t_rounds[v].append(_torchpt_render(scene, spp, device, st, seed + 1 + k))
+                t_rounds[v].append(_torchpt_render(scene, spp, device, st, seed + 1))
         m_s, m_img = min(m_rounds, key=lambda r: r[0])
         m_rel = relmse(torch.from_numpy(m_img), torch.from_numpy(ref))
         m = {"first_s": m_first[0], "second_s": m_s, "render_s": m_s, "round_s": [r[0] for r in m_rounds],
