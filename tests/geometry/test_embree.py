@@ -88,3 +88,40 @@ def test_threaded_queries_equal_one_call(threads):
     assert (ref["primID"] >= 0).mean() > 0.2  # the rays do hit something
     ref_occ = emb.scene.run(o32, d32, dists=t32, query="OCCLUDED") != -1
     assert (occ == ref_occ).all() and 0 < occ.mean() < 1
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
+def test_threaded_queries_work_in_a_forked_child():
+    """A child forked after the pool started has none of its threads: it must get its own
+    pool, not wait for ever on the parent's."""
+    import multiprocessing as mp
+
+    from torchpt.geometry.embree import MIN_RAYS_PER_THREAD, EmbreeTriangles
+
+    emb = EmbreeTriangles(torch.rand(50, 3, 3, generator=torch.Generator().manual_seed(5)))
+    n = 2 * MIN_RAYS_PER_THREAD
+    o = (torch.rand(n, 3) * 1.4 - 0.2).numpy()
+    d = torch.nn.functional.normalize(torch.randn(n, 3), dim=1).numpy()
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        parent = emb.closest(o, d)["primID"]  # starts the pool in this process
+        ctx = mp.get_context("fork")
+        q = ctx.Queue()
+
+        def child_query():
+            torch.set_num_threads(2)  # a forked child may start with one
+            assert emb.chunks(n) is not None
+            q.put(emb.closest(o, d)["primID"].tolist())
+
+        p = ctx.Process(target=child_query)
+        p.start()
+        try:
+            child = q.get(timeout=60)
+        finally:
+            p.join(10)
+            if p.is_alive():
+                p.kill()
+    finally:
+        torch.set_num_threads(before)
+    assert child == parent.tolist()

@@ -10,6 +10,7 @@ the rays' dtype. A miss comes back as ``tfar = 1e37`` / ``primID = -1`` and is m
 from __future__ import annotations
 
 import functools
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -33,8 +34,14 @@ def available() -> bool:
 MIN_RAYS_PER_THREAD = 1 << 14
 
 
-@functools.cache
 def _query_pool(workers: int) -> ThreadPoolExecutor:
+    # Per process: a forked child inherits the pool object but none of its threads, and
+    # would wait on it for ever.
+    return _pool_of(os.getpid(), workers)
+
+
+@functools.cache
+def _pool_of(pid: int, workers: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(workers, thread_name_prefix="torchpt-embree")
 
 
