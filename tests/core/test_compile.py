@@ -18,13 +18,16 @@ pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is dep
 def test_compiled_shading_matches_eager():
     from torch._dynamo.utils import counters
 
+    # The independent sampler: the stratified pairs' graph alone compiles for about a
+    # minute on a 2-core CPU with empty caches; its numbers are checked on their own below.
     scene = cornell(16, 16)
-    eager = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee"))
+    eager = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee", sampler="independent"))
     torch._dynamo.reset()
     counters.clear()
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)  # a fallback to eager would warn
-        fused = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee", compile=True))
+        fused = torchpt.render(scene, spp=4, settings=RenderSettings(integrator="nee", sampler="independent",
+                                                                     compile=True))
     assert counters["stats"]["unique_graphs"] >= 2  # the shading graphs were really compiled
     assert torch.isfinite(fused.color).all()
     # Fused arithmetic may round differently; the same paths are traced.
@@ -81,10 +84,12 @@ def test_ray_queries_compile_only_where_measured_faster():
     assert not make_intersector(b.build(), "auto", compiled=False).dense
 
 
-def test_compiled_random_numbers_are_the_same_numbers():
+@pytest.mark.parametrize("compiled", ["hash", pytest.param("pairs", marks=pytest.mark.slow)])
+def test_compiled_random_numbers_are_the_same_numbers(compiled):
     # compile: true runs the per-bounce hash and the stratified (Sobol) pairs compiled;
     # int32 products must wrap exactly as eager ones do, and the tables' lookups must be
-    # the same, or every path would change.
+    # the same, or every path would change. (The pairs' graph compiles for about a minute
+    # on a 2-core CPU with empty caches: slow.)
     from torchpt.compiling import compiled_or_eager
     from torchpt.sampling import EAGER, SampleFunctions, SampleStream
 
@@ -92,7 +97,8 @@ def test_compiled_random_numbers_are_the_same_numbers():
     n = 5000
     sample, pixel = torch.randint(0, 4096, (n,), generator=gen), torch.randint(0, 1 << 20, (n,), generator=gen)
     strata = {0: ((0, 1), (2, 3)), 1: ((1, 2), (5, 6), (0, 4))}
-    fused = SampleFunctions(hash=compiled_or_eager(EAGER.hash), pairs=compiled_or_eager(EAGER.pairs))
+    fused = SampleFunctions(hash=compiled_or_eager(EAGER.hash) if compiled == "hash" else EAGER.hash,
+                            pairs=compiled_or_eager(EAGER.pairs) if compiled == "pairs" else EAGER.pairs)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         for seed in (0, 7, 2**31 + 5):
