@@ -76,23 +76,16 @@ def denoise_launches(h: int = 512, w: int = 512, albedo: bool = True, levels: in
     on a 1×3×h×w float32 frame as ``render --denoise`` makes it (features="normalized":
     per-level φ_x, so the level kernel multiplies by r_x; albedo demodulation; the
     non-finite count), recorded from :func:`~torchpt.denoise.triton_atrous.atrous_fused`
-    on CPU tensors with the kernels swapped for recorders (nothing runs). ``learned``:
+    on CPU tensors with a ``launch`` that records (nothing runs). ``learned``:
     the learned model's main pass instead (per-pixel φ maps and the blend)."""
-    from unittest import mock
-
     from torchpt.denoise import triton_atrous
-    from torchpt.denoise import triton_kernels as K
     from torchpt.denoise.params import DEFAULT_LEVELS
 
     levels = DEFAULT_LEVELS if levels is None else levels
     launches = []
 
-    class Recorder:
-        def __init__(self, name, fn):
-            self.name, self.fn = name, fn
-
-        def __getitem__(self, grid):
-            return lambda *a, **kw: launches.append((self.name, self.fn, a, kw))
+    def record(name, kernel, grid, args, kwargs):
+        launches.append((name, kernel, args, kwargs))
 
     img = torch.zeros(1, 3, h, w)
     extra = {}
@@ -102,10 +95,8 @@ def denoise_launches(h: int = 512, w: int = 512, albedo: bool = True, levels: in
         extra["blend"] = torch.ones(1, levels + 1, h, w)
     else:
         coef = triton_atrous.coefficients(4.0, 0.1, torch.full((levels,), 0.1), 2.0, levels, "cpu")
-    with mock.patch.object(K, "pack_kernel", Recorder("pack_kernel", K.pack_kernel)), \
-            mock.patch.object(K, "level_kernel", Recorder("level_kernel", K.level_kernel)):
-        triton_atrous.atrous_fused(img, img.clone(), img.clone(), img.clone() if albedo else None, coef,
-                                   albedo_eps=1e-3, count=True, **extra)
+    triton_atrous.atrous_fused(img, img.clone(), img.clone(), img.clone() if albedo else None, coef,
+                               albedo_eps=1e-3, count=True, launch=record, **extra)
     return launches
 
 

@@ -31,7 +31,7 @@ import torch
 from torchpt.denoise import triton_kernels as K
 from torchpt.denoise.params import MAX_VALUE, PHI_MAX, PHI_MIN, decay_factors, decay_factors_on, decayed_phi_color
 
-__all__ = ["available", "Coefficients", "coefficients", "PixelFactors", "pixel_factors", "atrous_fused",
+__all__ = ["available", "Coefficients", "coefficients", "PixelFactors", "pixel_factors", "atrous_fused", "launch_now",
            "stack_base_rows", "NonFiniteCount"]
 
 _LOG2E = 1.4426950408889634
@@ -188,7 +188,14 @@ def stack_base_rows(h: int, step: int, rows: int = K.ROWS) -> int:
     return last * step + min(step, h - last * rows * step)
 
 
-def _pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float, count: bool):
+def launch_now(name: str, kernel, grid: tuple, args: tuple, kwargs: dict) -> None:
+    """How :func:`atrous_fused` starts a kernel (``launch`` argument): at once. Another
+    ``launch`` with this signature receives every launch instead (a benchmark records
+    them to compile them for a target without running them)."""
+    kernel[grid](*args, **kwargs)
+
+
+def _pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float, count: bool, launch=launch_now):
     """Run ``pack_kernel``: returns (colour set A, set B, guide, non-finite count or None)."""
     b, _, h, w = color.shape
     ca, cb, gw = _workspace(b, h, w, color.device)
@@ -196,15 +203,13 @@ def _pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float
     a = albedo if albedo is not None else color
     sac = 0 if a.shape[1] == 1 else a.stride(1)
     bh, bw, nw = _PACK_BLOCK
-    K.pack_kernel[(_cdiv(h, bh) * _cdiv(w, bw), b)](
+    launch("pack_kernel", K.pack_kernel, (_cdiv(h, bh) * _cdiv(w, bw), b), (
         color, normal, position, a, ca, gw, cnt, coef.table[coef.levels],
         h, w, float(albedo_eps), MAX_VALUE,
         *color.stride(), *normal.stride(), *position.stride(),
         a.stride(0), sac, a.stride(2), a.stride(3),
         *ca.stride(), *gw.stride(),
-        HAS_ALBEDO=albedo is not None, COUNT=count,
-        BLOCK_H=bh, BLOCK_W=bw, num_warps=nw,
-    )  # fmt: skip
+    ), dict(HAS_ALBEDO=albedo is not None, COUNT=count, BLOCK_H=bh, BLOCK_W=bw, num_warps=nw))  # fmt: skip
     return ca, cb, gw, (cnt if count else None)
 
 
@@ -213,7 +218,7 @@ def _cdiv(a: int, b: int) -> int:
 
 
 def _level(cw, gw, coef: "Coefficients | PixelFactors", level: int, *, work=None, out=None, albedo=None,
-           albedo_eps=1e-3, blend=None):
+           albedo_eps=1e-3, blend=None, launch=launch_now):
     """One level from working colour ``cw`` (set A or B of the workspace) and guide ``gw``:
     writes ``work`` (the other set) and/or ``out`` (B×3×H×W, × albedo). ``blend``:
     (weights B×(L+1)×H×W, running sum B×3×H×W float32 with ``out``'s strides, the
@@ -243,17 +248,16 @@ def _level(cw, gw, coef: "Coefficients | PixelFactors", level: int, *, work=None
     pitch, row = cw.stride(1), cw.stride(2)
     goff = (gw.storage_offset() - cw.storage_offset()) // pitch
     bh, bw, nw = _LEVEL_BLOCK
-    K.level_kernel[(_cdiv(n_base, bh) * _cdiv(w, bw), b)](
+    launch("level_kernel", K.level_kernel, (_cdiv(n_base, bh) * _cdiv(w, bw), b), (
         cw, wt, o, a, coef.table, f, bl, acc, g,
         h, w, level, step, n_base, float(albedo_eps),
         *cw.stride(), *so,
         a.stride(0), sac, a.stride(2), a.stride(3),
         *sf, *sb, *sg,
-        HAS_MASK=level == 0, X_RATIO=coef.x_ratio, PIXEL_PHI=pixel, BLEND=blend is not None,
-        WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
-        ROWS=K.ROWS, BLOCK_H=bh, BLOCK_W=bw, RP_ROW=row, RP_PITCH=pitch, RP_GOFF=goff,
-        num_warps=nw,
-    )  # fmt: skip
+    ), dict(HAS_MASK=level == 0, X_RATIO=coef.x_ratio, PIXEL_PHI=pixel, BLEND=blend is not None,
+            WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
+            ROWS=K.ROWS, BLOCK_H=bh, BLOCK_W=bw, RP_ROW=row, RP_PITCH=pitch, RP_GOFF=goff,
+            num_warps=nw))  # fmt: skip
 
 
 def atrous_fused(
@@ -268,6 +272,7 @@ def atrous_fused(
     count: bool = True,
     blend: torch.Tensor | None = None,
     blend_base: torch.Tensor | None = None,
+    launch=launch_now,
 ) -> tuple[list[torch.Tensor], "NonFiniteCount | None"]:
     """The whole filter with the fused kernels.
 
@@ -283,6 +288,8 @@ def atrous_fused(
             is w_0·c_0 + Σ_i w_i·c_i, c_i the level-i image (remodulated) and c_0
             ``blend_base`` (default ``color``; B×3×H×W, NaN/Inf → 0), summed inside the
             level kernels. Not with ``return_levels``.
+        launch: starts each kernel, ``launch(name, kernel, grid, args, kwargs)``
+            (default :func:`launch_now`).
     Returns:
         ([c_L] or [c_1 … c_L], each B×3×H×W in color's dtype, remodulated; with
         ``blend``, [the blend]), count or None.
@@ -303,7 +310,7 @@ def atrous_fused(
                              f"without return_levels; got {tuple(blend.shape)}, {tuple(base.shape)}")
         # the running sum Σ w_j·c_j (demodulated), in the output's (contiguous) strides
         run = (blend, torch.empty((b, 3, h, w), device=color.device, dtype=torch.float32), base)
-    ca, cb, gw, cnt = _pack(color, normal, position, albedo, coef, albedo_eps, count)
+    ca, cb, gw, cnt = _pack(color, normal, position, albedo, coef, albedo_eps, count, launch)
     packed = None
     if cnt is not None and cnt.is_cuda and not torch.cuda.is_current_stream_capturing():
         packed = torch.cuda.Event()
@@ -313,7 +320,8 @@ def atrous_fused(
     for i in range(levels):
         last = i == levels - 1
         out = torch.empty((b, 3, h, w), device=color.device, dtype=color.dtype) if (last or return_levels) else None
-        _level(cur, gw, coef, i, work=None if last else nxt, out=out, albedo=albedo, albedo_eps=albedo_eps, blend=run)
+        _level(cur, gw, coef, i, work=None if last else nxt, out=out, albedo=albedo, albedo_eps=albedo_eps, blend=run,
+               launch=launch)
         if out is not None:
             outs.append(out)
         cur, nxt = nxt, cur
