@@ -104,3 +104,6 @@ def test_tiny_job_end_to_end(tmp_path):
         train_denoiser(_tiny(tmp_path), log=lambda m: None)
     again = train_denoiser(_tiny(tmp_path, steps=4), resume=True, log=lambda m: None)
     assert again.step == 4 and again.history[:3] == result.history
+    # a setting that changes what a step computes cannot be resumed under the old steps
+    with pytest.raises(ConfigError, match=r"train\.lr: 0\.01 in the checkpoint, 0\.02 now"):
+        train_denoiser(_tiny(tmp_path, steps=5, lr=0.02), resume=True, log=lambda m: None)

@@ -39,13 +39,13 @@ import numpy as np
 import torch
 
 from torchpt.errors import ConfigError, TorchptError
-from torchpt.training.jobs import LOSSES, check_loss, load_job, strip_png
+from torchpt.training.jobs import (LOSSES, check_loss, checkpoint_to_resume, load_checkpoint, load_job,
+                                   save_checkpoint, strip_png)
 
 __all__ = ["TrainData", "TrainSchedule", "TrainDenoiserConfig", "Example", "TrainResult", "DENOISER_LOSSES",
            "load_train_config", "validate_train_config", "load_scenes", "scene_lists", "build_examples", "train_denoiser"]
 
 CHECKPOINT_FORMAT = "torchpt-train-denoiser"
-CHECKPOINT_VERSION = 1
 DENOISER_LOSSES = ("relmse", "smape", "l1")
 
 
@@ -216,23 +216,6 @@ def config_dict(cfg: TrainDenoiserConfig) -> dict[str, Any]:
     return d
 
 
-# Settings a resumed job may change: they do not alter the φ's a step reaches.
-_RESUMABLE = {("train", "steps"), ("train", "checkpoint_every"), ("train", "log_every"), ("device",), ("out",),
-              ("data", "cache")}
-
-
-def _differences(a: dict[str, Any], b: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[str]:
-    out = []
-    for key in sorted(set(a) | set(b)):
-        path = prefix + (key,)
-        va, vb = a.get(key), b.get(key)
-        if isinstance(va, dict) and isinstance(vb, dict) and path != ("denoise",):
-            out += _differences(va, vb, path)
-        elif va != vb and path not in _RESUMABLE:
-            out.append(f"{'.'.join(path)}: {va!r} in the checkpoint, {vb!r} now")
-    return out
-
-
 # ---------------------------------------------------------------------------- data
 @dataclass
 class Example:
@@ -386,40 +369,10 @@ def _score(model, examples: list[Example], settings) -> dict[str, dict[str, floa
     return {s: {k: float(np.mean(v)) for k, v in d.items()} for s, d in per.items()}
 
 
-def _checkpoint_path(cfg: TrainDenoiserConfig) -> Path:
-    return cfg.checkpoint_path
-
-
 def _save_checkpoint(cfg, model, opt, gen, step: int, history: list[float]) -> Path:
-    from torchpt.io.atomic import atomic_path
-    from torchpt.io.images import prepare_output_folder
-
-    prepare_output_folder(cfg.out, "out")
-    path = _checkpoint_path(cfg)
-    state = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "step": step,
-             "model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-             "history": list(history), "config": config_dict(cfg)}
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-    return path
-
-
-def _load_checkpoint(cfg: TrainDenoiserConfig) -> dict[str, Any]:
-    path = _checkpoint_path(cfg)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
-        raise ConfigError(f"{path}: not a readable torchpt training checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{path}: not a torchpt train-denoiser checkpoint")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise ConfigError(f"{path}: checkpoint version {state.get('version')!r}; this torchpt reads "
-                          f"version {CHECKPOINT_VERSION}")
-    diffs = _differences(state["config"], config_dict(cfg))
-    if diffs:
-        raise ConfigError(f"{path}: was made with other settings, so resuming would not continue it: "
-                          + "; ".join(diffs) + " (start over with --fresh, or use another out folder)")
-    return state
+    return save_checkpoint(cfg.checkpoint_path, cfg.out, CHECKPOINT_FORMAT, config_dict(cfg),
+                           {"step": step, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                            "generator": gen.get_state(), "history": list(history)})
 
 
 def _as_written(learned, start):
@@ -463,11 +416,9 @@ def train_denoiser(cfg: TrainDenoiserConfig, *, resume: bool = False, fresh: boo
         from torchpt.training.learned import train_learned
 
         return train_learned(cfg, resume=resume, fresh=fresh, log=log, on_step=on_step)
-    ckpt = _checkpoint_path(cfg)
-    if ckpt.exists() and not (resume or fresh):
-        raise ConfigError(f"{ckpt}: a training checkpoint is already there; pass --resume to continue it "
-                          "or --fresh to start over (it is replaced at the first checkpoint)")
-    state = _load_checkpoint(cfg) if (resume and ckpt.exists()) else None
+    ckpt = cfg.checkpoint_path
+    state = (load_checkpoint(ckpt, CHECKPOINT_FORMAT, config_dict(cfg))
+             if checkpoint_to_resume(ckpt, resume, fresh) else None)
     if resume and state is None:
         log(f"torchpt: no checkpoint at {ckpt}: starting from step 0")
     prepare_output_folder(cfg.out, "out", keep=False)  # made with the first file written

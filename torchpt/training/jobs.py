@@ -1,4 +1,4 @@
-"""What the training jobs share: loading a job config, the losses, strip images."""
+"""What the training jobs share: loading a job config, the losses, checkpoints, strip images."""
 
 from __future__ import annotations
 
@@ -59,6 +59,71 @@ def check_loss(name: Any, key: str, allowed: tuple[str, ...] | None = None) -> N
     allowed = allowed or tuple(LOSSES)
     if name not in allowed:
         raise ConfigError(f"{key}: expected one of {', '.join(allowed)}, got {name!r}")
+
+
+#: The checkpoint layout both training jobs write; a file of another version is refused.
+CHECKPOINT_VERSION = 1
+
+# Settings a resumed job may change: they do not alter what a step computes.
+RESUMABLE = frozenset({("train", "steps"), ("train", "checkpoint_every"), ("train", "log_every"),
+                       ("train", "validate_every"), ("device",), ("out",), ("threads",), ("data", "cache")})
+
+
+def config_differences(a: dict[str, Any], b: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[str]:
+    """``key: old in the checkpoint, new now`` for each setting outside RESUMABLE that
+    differs between the job configs ``a`` (checkpoint) and ``b`` (now); ``denoise`` is
+    compared whole."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        path = prefix + (key,)
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict) and path != ("denoise",):
+            out += config_differences(va, vb, path)
+        elif va != vb and path not in RESUMABLE:
+            out.append(f"{'.'.join(path)}: {va!r} in the checkpoint, {vb!r} now")
+    return out
+
+
+def checkpoint_to_resume(path: Path, resume: bool, fresh: bool) -> bool:
+    """Whether the job continues the checkpoint at ``path``: a ConfigError when one is
+    there and neither ``resume`` nor ``fresh`` says what to do with it, so that a
+    finished job is not overwritten by accident."""
+    if path.exists() and not (resume or fresh):
+        raise ConfigError(f"{path}: a training checkpoint is already there; pass --resume to continue it "
+                          "or --fresh to start over (it is replaced at the first checkpoint)")
+    return resume and path.exists()
+
+
+def save_checkpoint(path: Path, out: str | Path, fmt: str, config: dict[str, Any], state: dict[str, Any]) -> Path:
+    """Write ``state`` (tensors, numbers, lists) with the format tag, the version and the
+    job's ``config`` to ``path`` atomically, making ``out`` if needed."""
+    from torchpt.io.atomic import atomic_path
+    from torchpt.io.images import prepare_output_folder
+
+    prepare_output_folder(out, "out")
+    with atomic_path(path) as tmp:
+        torch.save({"format": fmt, "version": CHECKPOINT_VERSION, "config": config, **state}, tmp)
+    return path
+
+
+def load_checkpoint(path: Path, fmt: str, config: dict[str, Any]) -> dict[str, Any]:
+    """The checkpoint at ``path`` as :func:`save_checkpoint` wrote it; a ConfigError
+    naming the file when it is unreadable, of another job or version, or made with
+    settings (``config``) that would make resuming it a different job."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same clear message
+        raise ConfigError(f"{path}: not a readable torchpt training checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict) or state.get("format") != fmt:
+        raise ConfigError(f"{path}: not a {fmt} checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ConfigError(f"{path}: checkpoint version {state.get('version')!r}; this torchpt reads "
+                          f"version {CHECKPOINT_VERSION} (start over with --fresh)")
+    diffs = config_differences(state.get("config") or {}, config)
+    if diffs:
+        raise ConfigError(f"{path}: was made with other settings, so resuming would not continue it: "
+                          + "; ".join(diffs) + " (start over with --fresh, or use another out folder)")
+    return state
 
 
 def strip_png(path: Path, images: list[torch.Tensor], tonemap_mode: str = "clamp") -> Path:

@@ -153,16 +153,12 @@ def train_learned(cfg, *, resume: bool = False, fresh: bool = False, log: Callab
 def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: Callable[[int], None] | None):
     from torchpt.api import denoise_settings, resolve_device
     from torchpt.denoise.learned import LearnedATrous
-    from torchpt.io.atomic import atomic_path
-    from torchpt.io.images import prepare_output_folder
     from torchpt.training.denoiser import TrainResult, config_dict, load_scenes, scene_lists
-    from torchpt.training.jobs import LOSSES, strip_png
+    from torchpt.training.jobs import LOSSES, checkpoint_to_resume, load_checkpoint, save_checkpoint, strip_png
 
     out = Path(cfg.out)
     ckpt = cfg.checkpoint_path
-    if ckpt.exists() and not (resume or fresh):
-        raise ConfigError(f"{ckpt}: a training checkpoint is already there; pass --resume to continue it "
-                          "or --fresh to start over")
+    resuming = checkpoint_to_resume(ckpt, resume, fresh)
     t = cfg.train
     loss_fn = srgb_loss if t.loss == "srgb" else LOSSES[t.loss]
     device = resolve_device(cfg.device)
@@ -182,26 +178,18 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
     gen = torch.Generator().manual_seed(t.seed)
     history: list[float] = []
     step = 0
-    if resume and ckpt.exists():
-        try:
-            state = torch.load(ckpt, map_location="cpu", weights_only=True)
-        except Exception as e:  # noqa: BLE001
-            raise ConfigError(f"{ckpt}: not a readable checkpoint ({type(e).__name__}: {e})") from None
-        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-            raise ConfigError(f"{ckpt}: not a learned-denoiser checkpoint")
+    if resuming:
+        state = load_checkpoint(ckpt, CHECKPOINT_FORMAT, config_dict(cfg))
         model.net.load_state_dict(state["net"])
         opt.load_state_dict(state["optimizer"])
         gen.set_state(state["generator"])
         history, step = list(state["history"]), int(state["step"])
         log(f"torchpt: resuming {ckpt} at step {step}")
 
-    def save_checkpoint() -> Path:
-        prepare_output_folder(cfg.out, "out")
-        with atomic_path(ckpt) as tmp:
-            torch.save({"format": CHECKPOINT_FORMAT, "step": step, "net": model.net.state_dict(),
-                        "optimizer": opt.state_dict(), "generator": gen.get_state(), "history": history,
-                        "config": config_dict(cfg)}, tmp)
-        return ckpt
+    def checkpoint_now() -> Path:
+        return save_checkpoint(ckpt, out, CHECKPOINT_FORMAT, config_dict(cfg),
+                                {"step": step, "net": model.net.state_dict(), "optimizer": opt.state_dict(),
+                                 "generator": gen.get_state(), "history": history})
 
     def validation_loss() -> float:
         with torch.no_grad():
@@ -238,7 +226,7 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
                             "net": {k: x.detach().clone() for k, x in model.net.state_dict().items()}}
                 log(f"  validation {t.loss} {v:.5g} at step {step} (best: step {best['step']})")
             if step % t.checkpoint_every == 0:
-                save_checkpoint()
+                checkpoint_now()
             if on_step is not None:
                 on_step(step)
     except KeyboardInterrupt:
@@ -246,7 +234,7 @@ def _train(cfg, resume: bool, fresh: bool, log: Callable[[str], None], on_step: 
         log(f"torchpt: interrupted at step {step}/{t.steps}; saving the checkpoint and the outputs")
     train_s = time.perf_counter() - t1
     model.eval()
-    files = [save_checkpoint()]
+    files = [checkpoint_now()]
     if best is not None:
         model.net.load_state_dict(best["net"])
         log(f"torchpt: writing the weights of step {best['step']} (lowest validation loss)")
