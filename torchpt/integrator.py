@@ -11,9 +11,9 @@ heuristic (multiple importance sampling). ``naive`` only gathers light that path
 happen to hit, like the original tracer.
 
 Textures (``scene.textures``) enter through one gathering step per shaded batch:
-:meth:`PathTracer._shading_inputs` reads each ray's material row, multiplies in the
+:func:`~torchpt.trace_plan.textured_rows` reads each ray's material row, multiplies in the
 texels at its uv and perturbs the shading normal by the normal map, and hands the
-BSDF a per-ray :class:`ShadingView` (with local ids ``arange(n)``), so every BSDF works
+BSDF a per-ray :class:`~torchpt.trace_plan.ShadingView` (with local ids ``arange(n)``), so every BSDF works
 unchanged. Scenes without textures never build one. Rays that miss take radiance
 from ``scene.background`` (an :class:`~torchpt.environment.Environment`), weighted
 by MIS against environment sampling in NEE.
@@ -48,9 +48,8 @@ from torchpt.lights import LightSampler
 from torchpt.sampling import EAGER, SampleFunctions, SampleStream, orthonormal_frame
 from torchpt.scene import Scene
 from torchpt.environment import Environment
-from torchpt.materials.registry import COLUMNS
-from torchpt.textures import apply_normal_map
-from torchpt.trace_plan import ShadingView, StageTimer, eager_below_two_rows, geometry_requires_grad, plan_scene
+from torchpt.trace_plan import (StageTimer, eager_below_two_rows, geometry_requires_grad, plan_scene,
+                                textured_rows)
 
 STRATIFIED_BOUNCES = 2  # the camera and the first vertex: deeper ones measured no better
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
@@ -130,7 +129,10 @@ class PathTracer:
             lo, hi = scene.bounds()
             self._park = ((0.5 * (lo + hi)).to(device=scene.device, dtype=scene.materials.base_color.dtype),
                           2.0 * float((hi - lo).norm()) + 1.0)
-        self._flat_texel = None  # the normal map's neutral texel, on the device
+        # The normal map's neutral texel, made once: a new small tensor per bounce would be
+        # a host-to-device copy inside a captured graph.
+        self._flat_texel = (torch.tensor([0.5, 0.5, 1.0], dtype=scene.materials.base_color.dtype,
+                                         device=scene.device) if self.plan.has_normal_maps else None)
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
@@ -493,7 +495,8 @@ class PathTracer:
         mat = self.scene.materials
         n = surf.shading_normal
         if self.plan.has_textures:
-            mat, mid, n = self._shading_inputs(mid, surf)
+            mat, n = textured_rows(self.scene, self.plan, mid, surf, self.fixed_shapes, self._flat_texel)
+            mid = torch.arange(mid.shape[0], device=mid.device)
         light = self.lights is not None and bsdf.has_smooth
         out = self._scatter_rows(bsdf, light, mat, mid, rays.direction, rays.throughput, surf.position, n,
                                  surf.geo_normal, u, valid)
@@ -579,32 +582,6 @@ class PathTracer:
             contrib = torch.where(usable[:, None], contrib, 0.0)
             usable = None  # read by nobody: an output less for the compiled graph
         return origin, wl, t_max, contrib, usable
-
-    def _shading_inputs(self, mid, surf):
-        """(ShadingView, arange(n), shading normal): the table rows of ``mid`` with textures applied."""
-        mat, tex = self.scene.materials, self.scene.textures
-        uv = surf.uv
-        # Which texture kinds exist is decided once per scene (the plan); rows without a
-        # texture get the lookup's neutral default, so no per-batch presence check (a
-        # host sync) is needed here.
-        cols = {k: rows(getattr(mat, k), mid) for k in COLUMNS}
-        if self.plan.has_color_textures:
-            cols["base_color"] = cols["base_color"] * tex.lookup(rows(mat.tex_base_color, mid), uv,
-                                                                 masked=self.fixed_shapes)
-        if self.plan.has_rm_textures:
-            # glTF: G = roughness, B = metallic
-            rm = tex.lookup(rows(mat.tex_roughness_metallic, mid), uv, masked=self.fixed_shapes)
-            cols["roughness"] = cols["roughness"] * rm[:, 1]
-            cols["metallic"] = cols["metallic"] * rm[:, 2]
-        n = surf.shading_normal
-        if self.plan.has_normal_maps and surf.tangent is not None:
-            tn = rows(mat.tex_normal, mid)
-            if self._flat_texel is None:
-                self._flat_texel = torch.tensor([0.5, 0.5, 1.0], dtype=n.dtype, device=n.device)
-            texel = tex.lookup(tn, uv, default=self._flat_texel, masked=self.fixed_shapes)
-            n = torch.where((tn >= 0)[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
-        view = ShadingView(kind=rows(mat.kind, mid), **cols)
-        return view, torch.arange(mid.shape[0], device=mid.device), n
 
     def _trace_shadows(self, shadows, radiance):
         origin, direction, t_max, path, contrib = (shadows[0] if len(shadows) == 1 else

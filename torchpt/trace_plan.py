@@ -15,7 +15,10 @@ from torch.profiler import record_function
 from torchpt.camera import camera_frame
 from torchpt.config import RenderSettings
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
+from torchpt.materials.registry import COLUMNS
+from torchpt.rays import rows
 from torchpt.scene import Scene
+from torchpt.textures import apply_normal_map
 
 class StageTimer:
     """Wall time per stage; synchronises the device around each stage only when enabled."""
@@ -141,3 +144,28 @@ class ShadingView:
     schlick: torch.Tensor
     roughness: torch.Tensor
     metallic: torch.Tensor
+
+
+def textured_rows(scene: Scene, plan: ScenePlan, mid: torch.Tensor, surf, masked: bool,
+                  flat_texel: torch.Tensor | None) -> tuple[ShadingView, torch.Tensor]:
+    """The material rows ``mid`` (n,) with the textures at ``surf.uv`` applied, as a
+    :class:`ShadingView` (index it with ``arange(n)``), and the shading normal (n, 3)
+    with the normal map applied. ``masked`` looks every row up (the fixed-shape loop);
+    ``flat_texel`` (3,) is the normal map's neutral texel, needed with normal maps."""
+    mat, tex, uv = scene.materials, scene.textures, surf.uv
+    # Which texture kinds exist is decided once per scene (the plan); rows without a
+    # texture get the lookup's neutral default, so no per-batch presence check (a host
+    # sync) is needed here.
+    cols = {k: rows(getattr(mat, k), mid) for k in COLUMNS}
+    if plan.has_color_textures:
+        cols["base_color"] = cols["base_color"] * tex.lookup(rows(mat.tex_base_color, mid), uv, masked=masked)
+    if plan.has_rm_textures:
+        rm = tex.lookup(rows(mat.tex_roughness_metallic, mid), uv, masked=masked)  # glTF: G roughness, B metallic
+        cols["roughness"] = cols["roughness"] * rm[:, 1]
+        cols["metallic"] = cols["metallic"] * rm[:, 2]
+    n = surf.shading_normal
+    if plan.has_normal_maps and surf.tangent is not None:
+        tn = rows(mat.tex_normal, mid)
+        texel = tex.lookup(tn, uv, default=flat_texel, masked=masked)
+        n = torch.where((tn >= 0)[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
+    return ShadingView(kind=rows(mat.kind, mid), **cols), n
