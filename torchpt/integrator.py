@@ -48,6 +48,7 @@ from torchpt.lights import LightSampler
 from torchpt.sampling import EAGER, SampleFunctions, SampleStream, orthonormal_frame
 from torchpt.scene import Scene
 from torchpt.environment import Environment
+from torchpt.vector import dot, matvec, matvec_transposed
 from torchpt.trace_plan import (StageTimer, eager_below_two_rows, geometry_requires_grad, plan_scene,
                                 textured_rows)
 
@@ -515,11 +516,11 @@ class PathTracer:
         shapes, so ``compile: true`` can fuse it (one graph per BSDF type). With
         ``light``, ``out['light']`` = the shadow rays' (origin (n, 3), direction (n, 3),
         t_max (n,), unoccluded contribution (n, 3)) and usable (n,) (None with masked shadows)."""
-        # Rows s, t, n: a product and a sum take a vector into the frame or out of it.
+        # Rows s, t, n: frame @ v takes a vector into the frame, frame.T @ v out of it.
         frame = orthonormal_frame(n)
         wi_w = -direction
-        wi = (frame * wi_w[:, None]).sum(-1)
-        cos_i_geo = (wi_w * ng).sum(-1)
+        wi = matvec(frame, wi_w)
+        cos_i_geo = dot(wi_w, ng)
         # Where the shading frame or the incoming direction carry gradients (normal maps,
         # vertices, the camera), the sampled direction is fixed in the world, as the lobe's
         # parameters are for its sampling (see pbr_sample): a smooth lobe's weight is then
@@ -529,16 +530,16 @@ class PathTracer:
         # differentiated. Values are the same either way, to the bit.
         moving = torch.is_grad_enabled() and (frame.requires_grad or wi.requires_grad)
         bs = bsdf.sample(mat, mid, wi.detach() if moving else wi, u)
-        wo = ((frame.detach() if moving else frame) * bs.wo[:, :, None]).sum(1)
+        wo = matvec_transposed(frame.detach() if moving else frame, bs.wo)
         wo = wo / wo.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         if moving and bsdf.has_smooth:
-            f = bsdf.eval(mat, mid, wi, (frame * wo[:, None]).sum(-1))
+            f = bsdf.eval(mat, mid, wi, matvec(frame, wo))
             smooth = ~bs.delta[:, None]  # a Dirac lobe's sample keeps its weight as sampled
             bs = dataclasses.replace(bs, weight=torch.where(
                 smooth, bs.weight.detach() + (f - f.detach()) / bs.pdf.clamp_min(1e-30)[:, None], bs.weight))
         # The shading frame may disagree with the true surface about which side wo is on;
         # such samples would leak light through the surface, so they carry no weight.
-        cos_o_geo = (wo * ng).sum(-1)
+        cos_o_geo = dot(wo, ng)
         ok = ((bs.wo[:, 2] * wi[:, 2] < 0) == (cos_o_geo * cos_i_geo < 0)) & (cos_o_geo != 0)
         weight = torch.where(ok[:, None], bs.weight, 0.0)
         side = torch.where(cos_o_geo >= 0, 1.0, -1.0).to(ng.dtype)[:, None]
@@ -556,14 +557,14 @@ class PathTracer:
         and usable is None."""
         ls = self.lights.sample(position, u)
         wl = ls.direction
-        wo = (frame * wl[:, None]).sum(-1)
+        wo = matvec(frame, wl)
         f = bsdf.eval(mat, mid, wi, wo)
         p_bsdf = bsdf.pdf(mat, mid, wi, wo)
         # Detached, as the BSDF's sampling is (see pbr_sample): weights that sum to 1 over
         # the two strategies keep the derivative unbiased without being differentiated.
         l2, b2 = ls.pdf * ls.pdf, (p_bsdf * p_bsdf).detach()
         w_mis = l2 / (l2 + b2).clamp_min(1e-30)
-        cos_l_geo = (wl * ng).sum(-1)
+        cos_l_geo = dot(wl, ng)
         # Same leak guard as for BSDF samples: reflection must stay on the incoming side.
         geo_ok = (cos_l_geo * cos_i_geo > 0) == (wo[:, 2] * wi[:, 2] > 0)
         usable = (ls.pdf > 0) & geo_ok

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from torchpt.environment import Environment
-from torchpt.geometry.kernels import dot_spelled
+from torchpt.vector import dot, matvec, matvec_transposed
 from torchpt.geometry.transforms import det3
 from torchpt.rays import rows
 
@@ -485,7 +485,7 @@ class LightSampler:
             col = rows(self.prim_col, pc).clamp_min(0)
             p_face = rows(self.face_pmf.reshape(-1), row * self.cull_prim.shape[1] + col)
             pmf = torch.where(culled, rows(self.prim_group_pmf, pc) * p_face, pmf)
-        cos_l = dot_spelled(direction, hit_normal).abs()
+        cos_l = dot(direction, hit_normal).abs()
         if self.tri_lights:
             # Without sphere lights a (non-emitting) sphere's row may read a triangle's
             # area: its pmf is 0, so no mask is needed.
@@ -516,7 +516,7 @@ class LightSampler:
         d = q - p
         dist = d.norm(dim=-1)
         d = d / dist.clamp_min(1e-30)[:, None]
-        cos_l = (d * ng).sum(-1).abs()
+        cos_l = dot(d, ng).abs()
         pdf = dist * dist / (area.clamp_min(1e-30) * cos_l.clamp_min(1e-30))
         pdf = torch.where(cos_l > 1e-7, pdf, 0.0)
         m = rows(self.tri_mat, tri)
@@ -534,7 +534,8 @@ class LightSampler:
     def _cap_pdf(self, p, s):
         """Cone pdf from p towards sphere s, and where the cone sampler does not apply."""
         c, r = rows(self.s_c, s), rows(self.s_radius, s)
-        D2 = ((c - p) ** 2).sum(-1)
+        cp = c - p
+        D2 = dot(cp, cp)
         sin2 = (r * r / D2.clamp_min(1e-30)).clamp(max=1.0)
         cos_max = (1 - sin2).sqrt()
         one_minus = sin2 / (1 + cos_max)  # 1 - cos_max without cancellation
@@ -544,10 +545,10 @@ class LightSampler:
 
     def _sphere_area_pdf(self, q, s):
         """Area density at world point q on ellipsoid s for uniform object-space sampling."""
-        po = torch.einsum("nij,nj->ni", rows(self.s_Ainv, s), q - rows(self.s_c, s))
+        po = matvec(rows(self.s_Ainv, s), q - rows(self.s_c, s))
         n_obj = po / po.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         # dA_world = |det A| |A^{-T} n| dA_obj; object sphere area = pi (radius 0.5).
-        scale = rows(self.s_det, s) * torch.einsum("nji,nj->ni", rows(self.s_Ainv, s), n_obj).norm(dim=-1)
+        scale = rows(self.s_det, s) * matvec_transposed(rows(self.s_Ainv, s), n_obj).norm(dim=-1)
         return 1.0 / (math.pi * scale.clamp_min(1e-30))
 
     def _sample_sph(self, p, prim, u):
@@ -572,13 +573,13 @@ class LightSampler:
         z = 1 - 2 * u[:, 1]
         rr = (1 - z * z).clamp_min(0).sqrt()
         po = 0.5 * torch.stack([rr * torch.cos(phi), rr * torch.sin(phi), z], -1)
-        q = torch.einsum("nij,nj->ni", rows(self.s_W, s), po) + c
+        q = matvec(rows(self.s_W, s), po) + c
         dq = q - p
         dist_a = dq.norm(dim=-1)
         d_a = dq / dist_a.clamp_min(1e-30)[:, None]
-        n_w = torch.einsum("nji,nj->ni", rows(self.s_Ainv, s), po)
+        n_w = matvec_transposed(rows(self.s_Ainv, s), po)
         n_w = n_w / n_w.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-        cos_l = (d_a * n_w).sum(-1).abs()
+        cos_l = dot(d_a, n_w).abs()
         pdf_a = self._sphere_area_pdf(q, s) * dist_a * dist_a / cos_l.clamp_min(1e-30)
         pdf_a = torch.where(cos_l > 1e-7, pdf_a, 0.0)
         fb = fallback[:, None]
@@ -588,7 +589,7 @@ class LightSampler:
         le = self.emission[self.sph_mat[s]]
         if self.tex_emission is not None:  # lat-long uv of the sampled point, as in geometry.surface
             q = p + d * dist[:, None]
-            po = torch.einsum("nij,nj->ni", self.s_Ainv[s], q - c)
+            po = matvec(self.s_Ainv[s], q - c)
             po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))
             uv = torch.stack([0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi),
                               0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi], -1)

@@ -331,7 +331,7 @@ def concentric_disk(u: torch.Tensor) -> torch.Tensor:
 def cosine_hemisphere(u: torch.Tensor) -> torch.Tensor:
     """Cosine-weighted directions (N, 3) about +z; pdf = z / pi."""
     d = concentric_disk(u)
-    z = (1.0 - (d * d).sum(-1)).clamp_min(0.0).sqrt()
+    z = (1.0 - torch.addcmul(d[:, 0] * d[:, 0], d[:, 1], d[:, 1])).clamp_min(0.0).sqrt()
     return torch.cat([d, z[:, None]], dim=-1)
 
 

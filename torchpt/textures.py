@@ -34,6 +34,7 @@ import torch
 
 from torchpt.errors import ShapeError, TorchptError
 from torchpt.tonemap import srgb_to_linear
+from torchpt.vector import dot
 
 WRAP, CLAMP = "wrap", "clamp"
 MODES = (WRAP, CLAMP)
@@ -257,14 +258,14 @@ def apply_normal_map(n: torch.Tensor, ng: torch.Tensor, tangent: torch.Tensor, t
     m = 2.0 * texel - 1.0
     m = torch.where(m.abs() < NORMAL_SNAP, 0.0, m)
     t = tangent[:, :3]
-    t = t - n * (n * t).sum(-1, keepdim=True)
+    t = t - n * dot(n, t)[:, None]
     tl = t.norm(dim=-1, keepdim=True)
     fb, _ = orthonormal_basis(n)
     t = torch.where(tl > 1e-6, t / tl.clamp_min(1e-30), fb)
     b = tangent[:, 3:4] * torch.linalg.cross(n, t)
     p = m[:, 0:1] * t + m[:, 1:2] * b + m[:, 2:3] * n
     p = p / p.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    c = (p * ng).sum(-1, keepdim=True)
+    c = dot(p, ng)[:, None]
     fixed = p + (HORIZON_COS - c) * ng
     fixed = fixed / fixed.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     p = torch.where(c < HORIZON_COS, fixed, p)

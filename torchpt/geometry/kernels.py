@@ -8,17 +8,7 @@ from __future__ import annotations
 
 import torch
 
-
-def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a * b).sum(-1)
-
-
-def dot_spelled(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Dot product of 3-vectors (..., 3), written out per component. Compiled with
-    dynamic shapes, a ``sum(-1)`` over the 3 is a reduction over a symbolic length, and
-    inductor's GPU code for that reduction in the sphere test is about 17x slower than
-    the products written out."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+from torchpt.vector import dot
 
 
 def _cross(ax, ay, az, bx, by, bz):
@@ -71,14 +61,13 @@ def ray_triangle_rows(o: torch.Tensor, d: torch.Tensor, tri_rows: torch.Tensor, 
     return test(o, d, r[..., 0:3], r[..., 3:6], r[..., 6:9])
 
 
-def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor, dot=dot) -> torch.Tensor:
+def ray_unit_sphere(o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
     """Nearest t > 0 where o + t d meets the sphere |x| = 0.5 (object space), else inf.
 
     ``d`` need not be unit length (it is the world direction mapped to object space,
     so t is the world distance). Uses the stable form of Ray Tracing Gems ch. 7:
     the discriminant from the ray's closest approach, and the root that avoids
-    cancellation. Rays starting inside return the exit distance. ``dot``:
-    :func:`dot_spelled` where it is compiled.
+    cancellation. Rays starting inside return the exit distance.
     """
     a = dot(d, d)
     b = dot(o, d)  # half of the usual b

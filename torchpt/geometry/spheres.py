@@ -13,8 +13,8 @@ import torch
 
 from torchpt.compiling import compiled_or_eager
 from torchpt.geometry import kernels
-from torchpt.geometry.transforms import matvec_spelled
 from torchpt.rays import HitBatch
+from torchpt.vector import matvec
 
 if TYPE_CHECKING:
     from torchpt.scene import Scene
@@ -27,7 +27,7 @@ def to_objects(A, v, spelled: bool):
     is faster."""
     if not spelled:
         return torch.einsum("sij,nj->nsi", A, v)
-    return matvec_spelled(A[None], v[:, None])
+    return matvec(A[None], v[:, None])
 
 
 #: Up to this many spheres the compiled test is unrolled, one sphere after another.
@@ -39,7 +39,7 @@ UNROLL_SPHERES = 16
 
 def _sphere_t(A, b, o, d, s: int):
     """t (n,) of rays o, d (n, 3) against sphere s alone, elementwise (see below)."""
-    return kernels.ray_unit_sphere(matvec_spelled(A[s], o) + b[s], matvec_spelled(A[s], d), kernels.dot_spelled)
+    return kernels.ray_unit_sphere(matvec(A[s], o) + b[s], matvec(A[s], d))
 
 
 def spheres_closest(A, b, o, d, spelled: bool = False, unroll: int = UNROLL_SPHERES):
@@ -56,7 +56,7 @@ def spheres_closest(A, b, o, d, spelled: bool = False, unroll: int = UNROLL_SPHE
         return best, arg
     o_obj = to_objects(A, o, spelled) + b
     d_obj = to_objects(A, d, spelled)
-    t = kernels.ray_unit_sphere(o_obj, d_obj, kernels.dot_spelled if spelled else kernels.dot)  # (n, S)
+    t = kernels.ray_unit_sphere(o_obj, d_obj)  # (n, S)
     tmin, arg = t.min(dim=1)
     return tmin, torch.where(torch.isfinite(tmin), arg, torch.full_like(arg, -1))
 

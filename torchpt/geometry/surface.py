@@ -13,9 +13,10 @@ import math
 import torch
 
 from torchpt.compiling import compiled_or_eager
-from torchpt.geometry.transforms import det3, face_normals, matvec_spelled
+from torchpt.geometry.transforms import det3, face_normals
 from torchpt.rays import rows, HitBatch, SurfaceBatch
 from torchpt.scene import Scene
+from torchpt.vector import dot, matvec
 
 
 def _normalize(v: torch.Tensor) -> torch.Tensor:
@@ -33,7 +34,7 @@ def _shading(ng, normals, uvs, b1, b2):
     if normals is not None:
         ns = _normalize(_lerp(normals, b1, b2))
         # An interpolated normal pointing into the surface would leak light: fall back.
-        ns = torch.where(((ns * ng).sum(-1, keepdim=True) > 0), ns, ng)
+        ns = torch.where((dot(ns, ng) > 0)[..., None], ns, ng)
     uv = torch.cat([b1, b2], dim=-1) if uvs is None else _lerp(uvs, b1, b2)
     return ns, uv
 
@@ -101,7 +102,7 @@ class SurfaceEvaluator:
             p, ng, ns, mat, uv, tan = self._with_instances(origin, direction, hit)
         else:
             p, ng, ns, mat, uv, tan = self._flat(origin, direction, hit)
-        front = (direction * ng).sum(-1) < 0
+        front = dot(direction, ng) < 0
         return SurfaceBatch(position=p, geo_normal=ng, shading_normal=ns, front_face=front, material=mat, uv=uv,
                             tangent=tan)
 
@@ -114,12 +115,12 @@ class SurfaceEvaluator:
         tri = hit.prim.clamp(0, self.num_triangles - 1)
         v0, e1, e2 = rows(self.v0, tri), rows(self.e1, tri), rows(self.e2, tri)
         pvec = torch.linalg.cross(direction, e2, dim=-1)
-        det = (e1 * pvec).sum(-1)
+        det = dot(e1, pvec)
         ok = on & (det.detach().abs() > 1e-30)
         inv = 1.0 / torch.where(ok, det, 1.0)  # guarded: 0 * inf in the backward would be NaN
         tvec = origin - v0
         qvec = torch.linalg.cross(tvec, e1, dim=-1)
-        f = torch.stack([(tvec * pvec).sum(-1) * inv, (direction * qvec).sum(-1) * inv], -1)
+        f = torch.stack([dot(tvec, pvec) * inv, dot(direction, qvec) * inv], -1)
         ok = ok[:, None] & torch.isfinite(f.detach())
         return hit.bary.detach() + torch.where(ok, f - f.detach(), 0.0)
 
@@ -218,16 +219,16 @@ class SurfaceEvaluator:
         A, b = rows(self.s_A, s), rows(self.s_b, s)
         tt = torch.where(torch.isfinite(t), t, 0.0)
         # Products written out (not einsums) so that compile: true fuses them.
-        po = matvec_spelled(A, o + tt[:, None] * d) + b
+        po = matvec(A, o + tt[:, None] * d) + b
         po = po * (0.5 / po.norm(dim=-1, keepdim=True).clamp_min(1e-30))  # reproject onto the sphere
         W = rows(self.s_W, s)
-        p = matvec_spelled(W, po) + rows(self.s_c, s)
+        p = matvec(W, po) + rows(self.s_c, s)
         # Normals map by the inverse transpose of to_world, i.e. the transpose of to_object.
-        ng = _normalize(matvec_spelled(A.transpose(1, 2), po))
+        ng = _normalize(matvec(A.transpose(1, 2), po))
         u = 0.5 + torch.atan2(po[:, 0], po[:, 2]) / (2 * math.pi)
         v = 0.5 + torch.asin((2 * po[:, 1]).clamp(-1, 1)) / math.pi
         tan = None
         if self.want_tangents:  # dP/du of the lat-long map: along (z, 0, -x) in object space
             t_obj = torch.stack([po[:, 2], torch.zeros_like(po[:, 0]), -po[:, 0]], -1)
-            tan = torch.cat([matvec_spelled(W, t_obj), rows(self.s_sign, s)[:, None]], -1)
+            tan = torch.cat([matvec(W, t_obj), rows(self.s_sign, s)[:, None]], -1)
         return p, ng, ng, rows(self.s_mat, s), torch.stack([u, v], -1), tan

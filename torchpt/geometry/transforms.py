@@ -67,14 +67,6 @@ def transform_normals(m: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
     return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-30)
 
 
-def matvec_spelled(M: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``M v`` for matrices M (..., 3, 3) and vectors v (..., 3), broadcast, written out
-    per component. torch.compile fuses these products with the elementwise code around
-    them; an einsum or matmul of the same shapes stays a cuBLAS call that splits the
-    fused kernel in two and costs more than the whole elementwise pass."""
-    return M[..., 0] * v[..., 0:1] + M[..., 1] * v[..., 1:2] + M[..., 2] * v[..., 2:3]
-
-
 def det3(m: torch.Tensor) -> torch.Tensor:
     """Determinants (...) of 3x3 matrices (..., 3, 3), expanded along the first row:
     elementwise, differentiable, on any device. ``torch.linalg.det`` on CUDA goes through

@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchpt.vector import dot
+
 ALPHA_MIN = 1e-3
 
 
@@ -79,7 +81,7 @@ def sample_vndf(wi: torch.Tensor, alpha: torch.Tensor, u: torch.Tensor) -> torch
 
 
 def reflect(w: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-    return 2.0 * (w * h).sum(-1, keepdim=True) * h - w
+    return 2.0 * dot(w, h)[:, None] * h - w
 
 
 def half_vector(wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
@@ -90,7 +92,7 @@ def half_vector(wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
 def vndf_reflect_pdf(wi: torch.Tensor, h: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
     """Solid-angle pdf of wo = reflect(wi, h) for h from :func:`sample_vndf`."""
     p = smith_g1(wi, alpha) * ggx_d(h, alpha) / (4.0 * wi[:, 2].clamp_min(1e-30))
-    return torch.where((wi * h).sum(-1) > 0, p, 0.0)
+    return torch.where(dot(wi, h) > 0, p, 0.0)
 
 
 def schlick_weight(cos: torch.Tensor) -> torch.Tensor:

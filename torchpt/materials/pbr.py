@@ -34,6 +34,7 @@ from torchpt.materials.ggx import (ALPHA_MIN, ggx_d, half_vector, reflect, sampl
                                    smith_g2, specular_albedo, specular_albedo_avg, vndf_reflect_pdf)
 from torchpt.materials.registry import PBR as PBR_TYPE
 from torchpt.sampling import cosine_hemisphere
+from torchpt.vector import dot
 
 DIELECTRIC_F0 = 0.04
 
@@ -78,7 +79,7 @@ def pbr_eval(p: PBRParams, wi: torch.Tensor, wo: torch.Tensor) -> torch.Tensor:
     ok = (wo[:, 2] > 0) & (wi[:, 2] > 0)
     mu_i, mu_o = wi[:, 2].clamp(1e-6, 1), wo[:, 2].clamp(1e-6, 1)
     h = half_vector(wi, wo)
-    w = schlick_weight((wi * h).sum(-1))[:, None]
+    w = schlick_weight(dot(wi, h))[:, None]
     F = p.f0 + (1 - p.f0) * w
     spec = F * (ggx_d(h, p.alpha) * smith_g2(wi, wo, p.alpha) / (4 * mu_i))[:, None]
     e_i = specular_albedo(mu_i, p.roughness, DIELECTRIC_F0)

@@ -19,6 +19,7 @@ from torchpt.materials.base import BSDF, BSDFSample
 from torchpt.materials.fresnel import fresnel_dielectric
 from torchpt.materials.ggx import ALPHA_MIN, ggx_d, reflect, sample_vndf, smith_g1, smith_g2
 from torchpt.materials.registry import ROUGH_DIELECTRIC
+from torchpt.vector import dot
 
 
 def _flip(wi, wo, ior):
@@ -30,7 +31,7 @@ def _flip(wi, wo, ior):
 
 
 def _vndf_h_pdf(w, h, alpha):
-    return smith_g1(w, alpha) * (w * h).sum(-1).clamp_min(0) * ggx_d(h, alpha) / w[:, 2].clamp_min(1e-12)
+    return smith_g1(w, alpha) * dot(w, h).clamp_min(0) * ggx_d(h, alpha) / w[:, 2].clamp_min(1e-12)
 
 
 def rough_dielectric_eval_pdf(tint, ior, alpha, wi, wo):
@@ -43,7 +44,7 @@ def rough_dielectric_eval_pdf(tint, ior, alpha, wi, wo):
     wm = wm * torch.where(wm[:, 2] < 0, -1.0, 1.0).to(wm.dtype)[:, None]
     ok = (wm.norm(dim=-1) > 1e-9) & (cos_o != 0) & (cos_i > 0)
     wm = wm / wm.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    d_i, d_o = (wi * wm).sum(-1), (wo * wm).sum(-1)
+    d_i, d_o = dot(wi, wm), dot(wo, wm)
     ok = ok & (d_i > 0) & (d_o * cos_o > 0)  # no back-facing microfacets
     F, _ = fresnel_dielectric(d_i.clamp(0, 1), eta)
     D = ggx_d(wm, alpha)
@@ -70,7 +71,7 @@ def rough_dielectric_sample(tint, ior, alpha, wi, u) -> BSDFSample:
     ior_s, alpha_s = (ior.detach(), alpha.detach()) if grad else (ior, alpha)
     wi_u, _, flip, eta = _flip(wi, None, ior_s)
     h = sample_vndf(wi_u, alpha_s, u[:, 1:3])
-    c = (wi_u * h).sum(-1).clamp(0, 1)
+    c = dot(wi_u, h).clamp(0, 1)
     F, cos_t = fresnel_dielectric(c, eta)
     r = reflect(wi_u, h)
     t = -wi_u / eta[:, None] + (c / eta - cos_t)[:, None] * h
