@@ -17,7 +17,7 @@ from torchpt.distributed import all_reduce_sum, current_shard
 from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.gradients import GRAPH_BYTES_PER_PATH, RenderJob, batch_rays, differentiable_tensors, replayed_color
-from torchpt.graphs import graphed_trace
+from torchpt.graphs import fixed_shapes_pay, graphed_trace
 from torchpt.integrator import PathTracer
 from torchpt.limits import host_memory_available, over_limit
 from torchpt.scene import Scene
@@ -293,11 +293,16 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if replay:
         settings = replay_batches(W, H, total, settings, dev)
     t_setup = time.perf_counter()
+    batch_spp = choose_batch_spp(W, H, total, settings, dev, bytes_per_path)
+    batches = list(plan_batches(W, H, total, settings, dev, bytes_per_path))
+    tiled = any(p0 != 0 or p1 != W * H for _, _, p0, p1 in batches)
+    fixed = fixed_shapes_pay(dev, settings.tracer, tiled=tiled, replayed=replay, repeats=len(batches) - 1,
+                             autograd=bool(params) and not replay, profile_stages=profile_stages)
+    settings.tracer = dataclasses.replace(settings.tracer, fixed_shapes=fixed)
     # Built with grad mode as the replay's own tracer will be, so that both decide alike
     # (the first-hit cache, say); the batches of the forward then record no graph.
     tracer = PathTracer(scene, settings, profile_stages=profile_stages)
     film = Film(W, H, dev, dtype)
-    batch_spp = choose_batch_spp(W, H, total, settings, dev, bytes_per_path)
     shard = current_shard()
     t0 = time.perf_counter()
     setup_seconds = t0 - t_setup
@@ -306,12 +311,10 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                     make_tracer=lambda s, accel: PathTracer(s, settings, intersector=accel),
                     reduce=all_reduce_sum if shard.world_size > 1 else None)
 
-    batches = list(plan_batches(W, H, total, settings, dev, bytes_per_path))
     # With graphs the last batch is padded to the size of the ones before it (rows that
     # carry no weight), so that the render's batches come in two sizes, two graphs at most.
     pad_spp = max((n for _, n, _, _ in batches[1:]), default=0)
-    graphs = graphed_trace(tracer, tiled=any(p0 != 0 or p1 != W * H for _, _, p0, p1 in batches), replayed=replay,
-                           repeats=len(batches) - 1)
+    graphs = graphed_trace(tracer, tiled=tiled, replayed=replay, repeats=len(batches) - 1)
     trace = tracer.trace if graphs is None else graphs.trace
     pad_spp = pad_spp if graphs is not None else 0
 

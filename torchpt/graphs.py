@@ -58,9 +58,7 @@ def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool 
 
     Small batches are no reason: they are where issuing kernels costs the most.
     """
-    out = []
-    if tracer.scene.device.type != "cuda":
-        out.append(f"the render is on {tracer.scene.device.type}, not CUDA")
+    out = plan_blockers(tracer.scene.device, tiled=tiled, replayed=replayed, repeats=repeats)
     if not tracer.fixed_shapes:
         out.append("tracer.fixed_shapes is off (compaction and sorting sync with the host)")
     if not getattr(tracer.accel, "capturable", False):
@@ -69,6 +67,16 @@ def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool 
         out.append("profile_stages synchronises around every stage")
     if torch.is_grad_enabled() and differentiable_tensors(tracer.scene):
         out.append("autograd records the render (scene tensors require grad)")
+    return out
+
+
+def plan_blockers(device: torch.device, *, tiled: bool = False, replayed: bool = False,
+                  repeats: int | None = None) -> list[str]:
+    """The reasons of :func:`capture_blockers` that the render's device and batch plan
+    decide, before a tracer exists."""
+    out = []
+    if device.type != "cuda":
+        out.append(f"the render is on {device.type}, not CUDA")
     if replayed:
         out.append("a replayed render traces its batches again eagerly")
     if tiled:
@@ -76,6 +84,19 @@ def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool 
     if repeats is not None and repeats < MIN_REPEATS:
         out.append(f"{repeats} batch(es) of one size, fewer than the {MIN_REPEATS} a capture pays for")
     return out
+
+
+def fixed_shapes_pay(device: torch.device, options, *, tiled: bool, replayed: bool, repeats: int,
+                     autograd: bool, profile_stages: bool) -> bool:
+    """The default of ``tracer.fixed_shapes`` (``options``, a TracerOptions) for a
+    render: on where its batches will replay as CUDA graphs, off elsewhere. Traced
+    eagerly, the masked fixed-shape loop is slower than compaction (one 4M-path cornell
+    batch on an H200: 198 against 169 ms; as a graph 154 ms): it only pays for the
+    graphs it makes possible."""
+    if options.fixed_shapes is not None:
+        return options.fixed_shapes
+    return (options.cuda_graphs is not False and not autograd and not profile_stages
+            and not plan_blockers(device, tiled=tiled, replayed=replayed, repeats=repeats))
 
 
 @dataclass

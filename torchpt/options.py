@@ -43,9 +43,12 @@ class TracerOptions:
         shades each material kind present over all rows under a mask and merges by
         route, so no tensor's size depends on the data and nothing waits on the device
         from ray generation to the film (True); or it sorts by material and compacts
-        the dead away (False, the reference). The two give the same image. None: fixed on
-        GPUs, where each compaction or sort is a host sync and the syncs leave the GPU
-        idle; compacting on CPUs, where tracing dead rows would double the time.
+        the dead away (False, the reference). The two give the same image. None: in
+        ``torchpt.render``, fixed where the batches will replay as CUDA graphs (see
+        :func:`torchpt.graphs.fixed_shapes_pay`: traced eagerly, the masked loop is
+        slower than compaction on a GPU too) and compacting elsewhere; a tracer built
+        directly (the viewer, whose frames replay as graphs) is fixed on GPUs and
+        compacting on CPUs, where tracing dead rows would double the time.
     cuda_graphs: renders on CUDA with fixed shapes capture one batch's trace as a CUDA
         graph and replay it for every batch of that size (:mod:`torchpt.graphs`), so the
         host issues one launch per batch instead of ~1000. None: wherever capture is

@@ -11,7 +11,7 @@ import torchpt
 from tests.core.test_fixed_shapes import _every_kind
 from tests.scenes_for_tests import cornell
 from torchpt.config import RenderSettings
-from torchpt.graphs import GraphedTrace, capture_blockers, graphed_trace
+from torchpt.graphs import GraphedTrace, capture_blockers, fixed_shapes_pay, graphed_trace
 from torchpt.integrator import PathTracer
 from torchpt.options import TracerOptions
 
@@ -20,6 +20,30 @@ needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUD
 
 def _rows(hw: int, s0: int, n: int, device):
     return torch.arange(hw, device=device).repeat(n), s0 + torch.arange(n, device=device).repeat_interleave(hw)
+
+
+def test_fixed_shapes_default_to_where_batches_replay_as_graphs():
+    cuda, cpu = torch.device("cuda"), torch.device("cpu")
+    auto = TracerOptions()
+    plan = dict(tiled=False, replayed=False, repeats=3, autograd=False, profile_stages=False)
+    assert fixed_shapes_pay(cuda, auto, **plan)
+    assert not fixed_shapes_pay(cpu, auto, **plan)
+    for change in (dict(repeats=2), dict(tiled=True), dict(replayed=True), dict(autograd=True),
+                   dict(profile_stages=True)):
+        assert not fixed_shapes_pay(cuda, auto, **{**plan, **change}), change
+    assert not fixed_shapes_pay(cuda, TracerOptions(cuda_graphs=False), **plan)
+    # an explicit setting is kept either way
+    assert fixed_shapes_pay(cpu, TracerOptions(fixed_shapes=True), **plan)
+    assert not fixed_shapes_pay(cuda, TracerOptions(fixed_shapes=False), **plan)
+
+
+def test_a_render_reports_the_loop_it_ran():
+    res = torchpt.render(cornell(8, 8), spp=2, device="cpu")
+    assert res.settings["fixed_shapes"] is False
+    forced = torchpt.render(cornell(8, 8), spp=2, device="cpu",
+                            settings=RenderSettings(tracer=TracerOptions(fixed_shapes=True)))
+    assert forced.settings["fixed_shapes"] is True
+    assert torch.allclose(res.color, forced.color, rtol=1e-5, atol=1e-6)
 
 
 def test_blockers_name_why_a_render_is_not_captured():
@@ -106,6 +130,7 @@ def test_a_render_captures_at_most_twice(spp):
     res = torchpt.render(scene, spp=spp, device="cuda")
     g = res.settings["cuda_graphs"]
     assert g["captures"] <= 2 and res.spp == spp
-    assert res.settings["fixed_shapes"]
+    # fixed shapes only where the batches replay as graphs (eagerly compaction is faster)
+    assert res.settings["fixed_shapes"] == (spp >= 1024)
     if spp >= 1024:
         assert g["captures"] == 1 and g["replays"] >= 3, g
