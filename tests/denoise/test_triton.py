@@ -254,10 +254,10 @@ def test_cuda_graph_errors_on_cpu():
 @needs_triton
 def test_default_call_compiles_one_kernel_per_distinct_level():
     # Launch specialisations of a default 5-level call, as Triton's launcher keys them for
-    # sm_90: the pack kernel, level 0 (mask), the working levels reading set B (1, 3) and
-    # set A (2: another guide offset), and the last level (output store); level, step and
-    # n_base are not specialised on. The levels before the last are the same compile with
-    # and without albedo.
+    # sm_90: the pack kernel, level 0 (mask), the working levels 1-3 (whichever colour set
+    # they read: the guide's offset is a runtime argument), and the last level (output
+    # store); level, step and n_base are not specialised on. The levels before the last
+    # are the same compile with and without albedo.
     pytest.importorskip("triton.backends.nvidia")
     from torchpt.bench.triton_compile import denoise_launches, specialised_source
 
@@ -267,7 +267,7 @@ def test_default_call_compiles_one_kernel_per_distinct_level():
         assert [name for name, *_ in launches] == ["pack_kernel"] + ["level_kernel"] * 5
         keys[albedo] = [specialised_source(fn, args, kwargs)[2] for _, fn, args, kwargs in launches]
     with_albedo, without = keys[True], keys[False]
-    assert len(set(with_albedo)) == 5 and with_albedo[2] == with_albedo[4]
+    assert len(set(with_albedo)) == 4 and with_albedo[2] == with_albedo[3] == with_albedo[4]
     assert with_albedo[1:5] == without[1:5]
     assert with_albedo[0] != without[0] and with_albedo[5] != without[5]
 
@@ -276,14 +276,14 @@ def test_default_call_compiles_one_kernel_per_distinct_level():
 @pytest.mark.slow
 def test_level_kernel_compiles_for_sm90_on_the_cpu():
     # What `torchpt bench triton-compile` times for the denoiser: a working level (the
-    # launch levels 1 and 3 of a default call share, with and without albedo) compiles for sm_90 without a GPU and keeps
+    # launch levels 1-3 of a default call share, with and without albedo) compiles for sm_90 without a GPU and keeps
     # its sums in registers (no local-memory spills).
     from torchpt.bench.triton_compile import compile_source
 
     pytest.importorskip("triton.backends.nvidia")
     from torchpt.bench.triton_compile import denoise_variants
 
-    name, src, options, launches, _ = next(v for v in denoise_variants(96, 160) if v[3] == 4)
+    name, src, options, launches, _ = next(v for v in denoise_variants(96, 160) if v[3] == 6)
     try:
         out = compile_source(src, options, arch=90)
     except Exception as e:  # e.g. a Triton without the NVIDIA backend

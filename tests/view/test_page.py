@@ -4,6 +4,7 @@ set from Python as the browser would set them."""
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -38,6 +39,13 @@ def test_save_writes_what_render_writes(page, tmp_path):
     assert page.load_scene("cornell")
     assert page.loop.wait_for(lambda s: s["spp"] >= 2, 60)
     page.loop.set_paused(True)
+    # a batch already running when the pause came still finishes and replaces the
+    # snapshot: save once the snapshot has stopped changing, so both reads see one
+    for _ in range(100):
+        generation = page.loop.latest[1]
+        time.sleep(0.2)
+        if page.loop.latest[1] == generation:
+            break
     written = page.save_image_files()
     names = {p.name for p in written}
     assert {"cornell.exr", "cornell.png", "cornell.normal.exr", "cornell.variance.exr", "cornell.denoised.exr",

@@ -130,7 +130,7 @@ def denoise_variants(h: int = 512, w: int = 512) -> list[tuple[str, object, dict
             if key in out:
                 out[key][3] += 1
             else:
-                shown = {k: v for k, v in kwargs.items() if k in ("HAS_MASK", "WORK", "FINAL", "HAS_ALBEDO", "RP_GOFF")}
+                shown = {k: v for k, v in kwargs.items() if k in ("HAS_MASK", "WORK", "FINAL", "HAS_ALBEDO")}
                 out[key] = [label, src, options, 1, shown]
     return [tuple(v) for v in out.values()]
 

@@ -250,13 +250,13 @@ def _level(cw, gw, coef: "Coefficients | PixelFactors", level: int, *, work=None
     bh, bw, nw = _LEVEL_BLOCK
     launch("level_kernel", K.level_kernel, (_cdiv(n_base, bh) * _cdiv(w, bw), b), (
         cw, wt, o, a, coef.table, f, bl, acc, g,
-        h, w, level, step, n_base, float(albedo_eps),
+        h, w, level, step, n_base, goff * pitch, float(albedo_eps),
         *cw.stride(), *so,
         a.stride(0), sac, a.stride(2), a.stride(3),
         *sf, *sb, *sg,
     ), dict(HAS_MASK=level == 0, X_RATIO=coef.x_ratio, PIXEL_PHI=pixel, BLEND=blend is not None,
             WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
-            ROWS=K.ROWS, BLOCK_H=bh, BLOCK_W=bw, RP_ROW=row, RP_PITCH=pitch, RP_GOFF=goff,
+            ROWS=K.ROWS, BLOCK_H=bh, BLOCK_W=bw, RP_ROW=row, RP_PITCH=pitch,
             num_warps=nw))  # fmt: skip
 
 

@@ -86,9 +86,11 @@ if HAVE_TRITON:
         return -1.4150374992788437 - 0.5645364592624306 * u - 0.020426040458725576 * u * u
 
     @triton.jit
-    def _pixel(cb, y, x, RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr, HAS_MASK: tl.constexpr):
+    def _pixel(cb, y, x, g_off, RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, HAS_MASK: tl.constexpr):
         """A pixel's 10 features (colour, mask, normal, position) at in-range (y, x) of the
-        row-planar workspace: one 64-bit address, the channel offsets immediates."""
+        row-planar workspace: one 64-bit address for the colour set and one for the guide,
+        g_off elements on (which set a level reads is a runtime value, so the two
+        ping-pong directions share one compile), the channel offsets immediates."""
         p = cb + (y * RP_ROW + x).to(tl.int64)
         c0 = tl.load(p)
         c1 = tl.load(p + RP_PITCH)
@@ -97,12 +99,13 @@ if HAVE_TRITON:
             m = tl.load(p + 3 * RP_PITCH)
         else:
             m = c0
-        n0 = tl.load(p + RP_GOFF * RP_PITCH)
-        n1 = tl.load(p + (RP_GOFF + 1) * RP_PITCH)
-        n2 = tl.load(p + (RP_GOFF + 2) * RP_PITCH)
-        x0 = tl.load(p + (RP_GOFF + 3) * RP_PITCH)
-        x1 = tl.load(p + (RP_GOFF + 4) * RP_PITCH)
-        x2 = tl.load(p + (RP_GOFF + 5) * RP_PITCH)
+        g = p + g_off
+        n0 = tl.load(g)
+        n1 = tl.load(g + RP_PITCH)
+        n2 = tl.load(g + 2 * RP_PITCH)
+        x0 = tl.load(g + 3 * RP_PITCH)
+        x1 = tl.load(g + 4 * RP_PITCH)
+        x2 = tl.load(g + 5 * RP_PITCH)
         return c0, c1, c2, m, n0, n1, n2, x0, x1, x2
 
     @triton.jit
@@ -200,12 +203,12 @@ if HAVE_TRITON:
         A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
         Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx,
         HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr, PIXEL_PHI: tl.constexpr,
-        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
+        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, g_off,
     ):  # fmt: skip
         """Load tap row m of the stack (image row yq, column xq) once and add it to the sums of every
         stacked pixel it is a tap of (A … H, sums a … u; factors Akc, Akn, Akx … of each:
         see _factors)."""
-        e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel(cb, yq, xq, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
+        e0, e1, e2, eq, p0, p1, p2, q0, q1, q2 = _pixel(cb, yq, xq, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
         a0, a1, a2, ad = _stack_tap(m, 0, ROWS, lx, a0, a1, a2, ad, A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Akc, Akn, Akx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
         b0, b1, b2, bd = _stack_tap(m, 1, ROWS, lx, b0, b1, b2, bd, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Bkc, Bkn, Bkx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
         c0, c1, c2, cd = _stack_tap(m, 2, ROWS, lx, c0, c1, c2, cd, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, e0, e1, e2, eq, p0, p1, p2, q0, q1, q2, Ckc, Ckn, Ckx, HAS_MASK, X_RATIO, PIXEL_PHI)  # fmt: skip
@@ -309,10 +312,10 @@ if HAVE_TRITON:
             tl.store(ob + off + soc, r1.to(dt), mask=inside)
             tl.store(ob + off + 2 * soc, r2.to(dt), mask=inside)
 
-    @triton.jit(do_not_specialize=["level", "step", "n_base"])
+    @triton.jit(do_not_specialize=["level", "step", "n_base", "g_off"])
     def level_kernel(
         c_ptr, w_ptr, o_ptr, a_ptr, coef_ptr, f_ptr, bl_ptr, s_ptr, g_ptr,
-        H, W, level, step, n_base, albedo_eps,
+        H, W, level, step, n_base, g_off, albedo_eps,
         scb, scc, scy, scx,
         sob, soc, soy, sox,
         sab, sac, say, sax,
@@ -322,7 +325,7 @@ if HAVE_TRITON:
         HAS_MASK: tl.constexpr, X_RATIO: tl.constexpr, PIXEL_PHI: tl.constexpr, BLEND: tl.constexpr,
         WORK: tl.constexpr, FINAL: tl.constexpr, HAS_ALBEDO: tl.constexpr,
         ROWS: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr,
-        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr, RP_GOFF: tl.constexpr,
+        RP_ROW: tl.constexpr, RP_PITCH: tl.constexpr,
     ):  # fmt: skip
         """One level, each thread owning ROWS = 8 pixels of a column at rows y, y + s, …
         (s = step): their 5 tap rows overlap, so the ROWS + 4 distinct rows of each tap
@@ -357,14 +360,14 @@ if HAVE_TRITON:
         y5 = y0 + 5 * step
         y6 = y0 + 6 * step
         y7 = y0 + 7 * step
-        A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2 = _pixel(cb, tl.minimum(y0, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = _pixel(cb, tl.minimum(y1, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = _pixel(cb, tl.minimum(y2, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = _pixel(cb, tl.minimum(y3, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2 = _pixel(cb, tl.minimum(y4, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2 = _pixel(cb, tl.minimum(y5, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = _pixel(cb, tl.minimum(y6, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
-        H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = _pixel(cb, tl.minimum(y7, H - 1), xc, RP_ROW, RP_PITCH, RP_GOFF, HAS_MASK)  # fmt: skip
+        A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2 = _pixel(cb, tl.minimum(y0, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
+        B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2 = _pixel(cb, tl.minimum(y1, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
+        C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2 = _pixel(cb, tl.minimum(y2, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
+        D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2 = _pixel(cb, tl.minimum(y3, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
+        E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2 = _pixel(cb, tl.minimum(y4, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
+        F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2 = _pixel(cb, tl.minimum(y5, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
+        G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2 = _pixel(cb, tl.minimum(y6, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
+        H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2 = _pixel(cb, tl.minimum(y7, H - 1), xc, g_off, RP_ROW, RP_PITCH, HAS_MASK)  # fmt: skip
         # each stacked pixel's factors of the exponent (the centre's own with PIXEL_PHI)
         fb = f_ptr + b * sfb + level * sfl
         Akc, Akn, Akx = _factors(fb, tl.minimum(y0, H - 1), xc, sfg, sfy, sfx, rn, rx, PIXEL_PHI)
@@ -400,7 +403,7 @@ if HAVE_TRITON:
                 a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud = _row_taps(
                     m, ROWS, lx, cb, yq, xq, a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
                     A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
-                    Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx, HAS_MASK, X_RATIO, PIXEL_PHI, RP_ROW, RP_PITCH, RP_GOFF,
+                    Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx, HAS_MASK, X_RATIO, PIXEL_PHI, RP_ROW, RP_PITCH, g_off,
                 )  # fmt: skip
 
         if not (HAS_MASK or PIXEL_PHI):
@@ -436,7 +439,7 @@ if HAVE_TRITON:
                     a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud = _row_taps(
                         m, ROWS, lx, cb, yq, xc, a0, a1, a2, ad, b0, b1, b2, bd, c0, c1, c2, cd, d0, d1, d2, dd, r0, r1, r2, rd, s0, s1, s2, sd, t0, t1, t2, td, u0, u1, u2, ud,
                         A0, A1, A2, Am, An0, An1, An2, Ax0, Ax1, Ax2, B0, B1, B2, Bm, Bn0, Bn1, Bn2, Bx0, Bx1, Bx2, C0, C1, C2, Cm, Cn0, Cn1, Cn2, Cx0, Cx1, Cx2, D0, D1, D2, Dm, Dn0, Dn1, Dn2, Dx0, Dx1, Dx2, E0, E1, E2, Em, En0, En1, En2, Ex0, Ex1, Ex2, F0, F1, F2, Fm, Fn0, Fn1, Fn2, Fx0, Fx1, Fx2, G0, G1, G2, Gm, Gn0, Gn1, Gn2, Gx0, Gx1, Gx2, H0, H1, H2, Hm, Hn0, Hn1, Hn2, Hx0, Hx1, Hx2,
-                        Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx, HAS_MASK, X_RATIO, PIXEL_PHI, RP_ROW, RP_PITCH, RP_GOFF,
+                        Akc, Akn, Akx, Bkc, Bkn, Bkx, Ckc, Ckn, Ckx, Dkc, Dkn, Dkx, Ekc, Ekn, Ekx, Fkc, Fkn, Fkx, Gkc, Gkn, Gkx, Hkc, Hkn, Hkx, HAS_MASK, X_RATIO, PIXEL_PHI, RP_ROW, RP_PITCH, g_off,
                     )  # fmt: skip
 
         # one store per stacked pixel (triton has no lists of tiles to loop over)
