@@ -291,3 +291,27 @@ def test_level_kernel_compiles_for_sm90_on_the_cpu():
     assert name.startswith("level_kernel") and out["seconds"] > 0 and out["ttgir_s"] > 0
     if "registers" in out:
         assert 0 < out["registers"] <= 255 and out["local_bytes"] == 0
+
+
+@needs_triton
+def test_a_default_call_has_four_distinct_compiles_to_make_ahead():
+    # What the first CUDA call compiles at once, one thread each: the pack kernel, level 0,
+    # the working levels 1-3 (one compile) and the last level; recorded on the CPU
+    # (nothing runs), in the call's launch order.
+    from torchpt.denoise import triton_atrous as T
+    from torchpt.denoise import triton_kernels as K
+
+    img = torch.rand(1, 3, 40, 56)
+    coef = T.coefficients(4.0, 0.1, torch.full((5,), 0.1), 2.0, 5, "cpu")
+    calls = []
+
+    def call(launch):
+        calls.append(1)
+        return T.atrous_fused(img, img.clone(), img.clone(), img.clone(), coef, albedo_eps=1e-3, launch=launch)
+
+    launches = T.distinct_launches(call)
+    assert len(calls) == 1 and len(launches) == 4
+    assert [k for k, *_ in launches] == [K.pack_kernel] + [K.level_kernel] * 3
+    masks = [kw.get("HAS_MASK") for *_, kw in launches[1:]]
+    finals = [kw.get("FINAL") for *_, kw in launches[1:]]
+    assert masks == [True, False, False] and finals == [False, False, True]

@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import torch
@@ -195,6 +198,55 @@ def launch_now(name: str, kernel, grid: tuple, args: tuple, kwargs: dict) -> Non
     kernel[grid](*args, **kwargs)
 
 
+def distinct_launches(record_call) -> list[tuple]:
+    """The launches ``(kernel, grid, args, kwargs)`` of one fused call, one per distinct
+    compile: ``record_call(launch)`` runs the call's host side with ``launch`` in place of
+    :func:`launch_now` (nothing runs on the device). Launches are told apart by kernel,
+    constexprs and options and the dtypes of the tensors, which is what separates the
+    compiles of one call (its ints all share one specialisation)."""
+    out: dict = {}
+
+    def record(name, kernel, grid, args, kwargs):
+        dtypes = tuple(a.dtype if isinstance(a, torch.Tensor) else None for a in args)
+        out.setdefault((id(kernel), tuple(sorted(kwargs.items())), dtypes), (kernel, grid, args, kwargs))
+
+    record_call(record)
+    return list(out.values())
+
+
+_COMPILED_AHEAD: set = set()
+_AHEAD_LOCK = threading.Lock()
+
+
+def _compile_ahead(key: tuple, device: torch.device, record_call) -> None:
+    """Compile the kernels of a fused call all at once, one thread each, the first time a
+    process makes a call of this ``key``: a default call needs 4 compiles of 0.4–16 CPU-s
+    (``torchpt bench triton-compile``), nearly all of it in MLIR and LLVM, which release
+    the GIL, so on a machine with the cores the first call waits for the slowest compile
+    instead of their sum. The launches then find the kernels compiled. A failed compile
+    is left to the launch, which compiles again and raises where it belongs."""
+    with _AHEAD_LOCK:
+        if key in _COMPILED_AHEAD:
+            return
+        _COMPILED_AHEAD.add(key)
+    launches = distinct_launches(record_call)
+    if len(launches) < 2:
+        return
+    index = device.index if device.index is not None else torch.cuda.current_device()
+
+    def compile_one(launch) -> None:
+        kernel, grid, args, kwargs = launch
+        try:
+            with torch.cuda.device(index):
+                kernel.warmup(*args, grid=grid, **kwargs)
+        except Exception:  # noqa: BLE001 - see the docstring
+            pass
+
+    with ThreadPoolExecutor(max_workers=min(len(launches), os.cpu_count() or 1),
+                            thread_name_prefix="torchpt-denoise-compile") as pool:
+        list(pool.map(compile_one, launches))
+
+
 def _pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float, count: bool, launch=launch_now):
     """Run ``pack_kernel``: returns (colour set A, set B, guide, non-finite count or None)."""
     b, _, h, w = color.shape
@@ -302,6 +354,13 @@ def atrous_fused(
         raise ValueError("the fused path needs 3-channel colour, normal and position and L >= 1")
     if isinstance(coef, PixelFactors) and tuple(coef.maps.shape) != (b, levels, 3, h, w):
         raise ValueError(f"pixel factors of shape {tuple(coef.maps.shape)} for a {b}×3×{h}×{w} colour")
+    if launch is launch_now and color.is_cuda and not torch.cuda.is_current_stream_capturing():
+        key = (color.device, color.dtype, normal.dtype, position.dtype,
+               None if albedo is None else (albedo.dtype, albedo.shape[1]), levels, -(-w // 128),
+               isinstance(coef, PixelFactors), coef.x_ratio, blend is not None, return_levels, count)
+        _compile_ahead(key, color.device, lambda record: atrous_fused(
+            color, normal, position, albedo, coef, albedo_eps=albedo_eps, return_levels=return_levels, count=count,
+            blend=blend, blend_base=blend_base, launch=record))
     run = None
     if blend is not None:
         base = color if blend_base is None else blend_base
