@@ -15,10 +15,20 @@
 #            16384-spp reference, which is cached in bench_out/reference_cache)
 #   trace    torchpt bench trace of one 4M-path cornell batch per integrator, compiled:
 #            the compacting loop, the fixed-shape loop and its CUDA graph
+#   first    the first render of a fresh process against its second, with empty and then
+#            warm kernel caches (cornell, cornell_dragon, cornell with accel: brute), and
+#            the first fused denoiser call with empty caches; a table at the end
+#   versus   torchpt against Mitsuba 3 at equal error (configs/bench/gpu-vs-mitsuba.yaml;
+#            needs mitsuba importable)
+#   view     the viewer's frames per second at 512² (beauty, denoised, orbit)
+#   gradients scripts/bench_gradients.py at 256²: replay against autograd (and Mitsuba's
+#            prb where mitsuba imports), two replay batch bounds
 #   checks   accel and denoise without their pytest part (for after `tests`)
 #   bench    render, nee and trace
-#   all      tests, checks, bench
+#   perf     first, versus, view, gradients
+#   all      tests, checks, bench, perf
 #
+# SCENES=DIR: the .txt scenes (default ../shared/scenes beside the checkout).
 # Logs go to $OUT (default gpu_out), one file per step; a table of the steps' exit status
 # and seconds is printed at the end, and the script exits 1 if a step failed. DEADLINE=S
 # (seconds from the start) skips steps that would not finish in time and shortens the
@@ -27,7 +37,7 @@
 set -u
 if [ $# = 0 ]; then sed -n '2,/^set -u/p' "$0" | grep '^#' | sed 's/^# \{0,1\}//'; exit 2; fi
 for s in "$@"; do
-  case " tests accel denoise render nee trace checks bench all " in
+  case " tests accel denoise render nee trace first versus view gradients checks bench perf all " in
     *" $s "*) ;;
     *) echo "gpu.sh: unknown suite '$s'; run it without arguments for the list" >&2; exit 2 ;;
   esac
@@ -88,8 +98,64 @@ suite_trace() {
     grep -E "^(cornell|\[|device|stages|\|)" "$OUT/trace-$integ.txt" 2>/dev/null
   done
 }
+SCENES=${SCENES:-../shared/scenes}
+# first_run LABEL CACHE SCENE [args]: one fresh process with its kernel caches in CACHE.
+first_run() {
+  local label=$1 dir=$2 scene=$3; shift 3
+  TRITON_CACHE_DIR=$dir/triton TORCHINDUCTOR_CACHE_DIR=$dir/inductor \
+    step "first-$label-$(basename "$scene" .txt)" 120 python -m torchpt.bench.first_render "$scene" --device cuda \
+    --label "$label" "$@"
+  tail -1 "$OUT/first-$label-$(basename "$scene" .txt).txt" >> "$OUT/first_render.jsonl"
+}
+suite_first() {
+  rm -f "$OUT/first_render.jsonl"
+  local c
+  for scene in "$SCENES/cornell.txt" "$SCENES/cornell_dragon.txt"; do
+    [ -f "$scene" ] || { echo "no $scene: SCENES=DIR"; continue; }
+    c=$(mktemp -d); first_run cold "$c" "$scene"; first_run warm "$c" "$scene"
+  done
+  c=$(mktemp -d); first_run cold-brute "$c" "$SCENES/cornell.txt" --accel brute
+  c=$(mktemp -d)
+  TRITON_CACHE_DIR=$c step first-denoise 300 python -c "
+import time, torch
+from torchpt.denoise import atrous
+x = torch.rand(1, 3, 1080, 1920, device='cuda')
+for label in ('first', 'second'):
+    t0 = time.perf_counter(); atrous(x, x, x, albedo=x); torch.cuda.synchronize()
+    print(f'denoise {label} call, 1080p, empty Triton cache: {time.perf_counter() - t0:.2f} s')"
+  show first-denoise 2
+  python - "$OUT/first_render.jsonl" <<'PY'
+import json, sys
+print("| run | scene | accel | first s | second s | penalty s | setup s (first / second) | Msamples/s 2nd |")
+print("|---|---|---|---|---|---|---|---|")
+for line in open(sys.argv[1]):
+    try:
+        r = json.loads(line)
+    except ValueError:
+        continue
+    print(f"| {r['label']} | {r['scene']} | {r['accel']} | {r['first_s']:.2f} | {r['second_s']:.2f} | "
+          f"{r['penalty_s']:.2f} | {r['first_stages']['setup']:.2f} / {r['second_stages']['setup']:.2f} | "
+          f"{r['second_msamples_per_s']:.1f} |")
+PY
+}
+suite_versus() {
+  step versus 540 python -m torchpt bench --config configs/bench/gpu-vs-mitsuba.yaml --scene-dir "$SCENES" \
+    --out "$OUT/versus"
+  cat "$OUT/versus/versus/versus_mitsuba.md" 2>/dev/null || show versus 10
+}
+suite_view() {
+  step view 240 python -m torchpt view cornell --device cuda --benchmark-frames 30 --resolution 512x512 \
+    --benchmark-json "$OUT/view.json"
+  show view 6
+}
+suite_gradients() {
+  step gradients 400 python scripts/bench_gradients.py --device cuda --resolution 256 --mitsuba \
+    --replay-paths 65536,1048576 --out "$OUT/gradients.json"
+  show gradients 8
+}
 suite_bench() { suite_render; suite_nee; suite_trace; }
-suite_all() { suite_tests; suite_checks; suite_bench; }
+suite_perf() { suite_first; suite_versus; suite_view; suite_gradients; }
+suite_all() { suite_tests; suite_checks; suite_bench; suite_perf; }
 
 for s in "$@"; do "suite_$s"; done
 
