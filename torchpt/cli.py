@@ -202,6 +202,13 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
             if line:
                 (bar.write if bar is not None else print)(line, file=sys.stderr)
 
+    warming = None
+    if cfg.denoise is not None and not quiet:
+        from torchpt.api import denoise_settings
+        from torchpt.denoise.image import warm_denoiser
+
+        # On a GPU the denoiser's kernels compile (seconds, the first time) while the render runs.
+        warming = warm_denoiser(W, H, device, denoise_settings(cfg.denoise))
     t0 = time.perf_counter()
     try:
         result = torchpt.render(scene, device=device, settings=cfg.render, progress=progress)
@@ -224,6 +231,9 @@ def _render_and_save(args, cfg, scene, device, shard) -> int:
                                exposure=cfg.output.exposure, aovs=cfg.output.aovs)
         if cfg.denoise is not None:
             from torchpt.api import denoise_result
+
+            if warming is not None:
+                warming.join()
 
             written += denoise_result(result, cfg.output.out, name, cfg.denoise, tonemap=cfg.output.tonemap,
                                       exposure=cfg.output.exposure)

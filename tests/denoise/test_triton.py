@@ -315,3 +315,32 @@ def test_a_default_call_has_four_distinct_compiles_to_make_ahead():
     masks = [kw.get("HAS_MASK") for *_, kw in launches[1:]]
     finals = [kw.get("FINAL") for *_, kw in launches[1:]]
     assert masks == [True, False, False] and finals == [False, False, True]
+
+
+def test_a_call_of_a_key_being_compiled_waits_for_it():
+    # A warm-up started beside a render holds the key; the real call that comes meanwhile
+    # waits for those compiles instead of compiling the same kernels again.
+    import threading
+    import time
+
+    from torchpt.denoise import triton_atrous as T
+    from torchpt.denoise.image import warm_denoiser
+
+    key = ("test-key", time.perf_counter())
+    started, finished = threading.Event(), []
+
+    def slow_record(launch):
+        started.set()
+        time.sleep(0.3)
+        finished.append(time.perf_counter())
+
+    def must_not_record(launch):
+        raise AssertionError("the second call recorded its launches again")
+
+    first = threading.Thread(target=T.compile_ahead, args=(key, torch.device("cpu"), slow_record))
+    first.start()
+    assert started.wait(5)
+    T.compile_ahead(key, torch.device("cpu"), must_not_record)
+    assert finished and time.perf_counter() >= finished[0]
+    first.join()
+    assert warm_denoiser(64, 48, "cpu") is None  # nothing compiles off CUDA

@@ -8,6 +8,8 @@ same defaults.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import torch
 
@@ -15,7 +17,7 @@ from torchpt.denoise.functional import atrous
 from torchpt.denoise.settings import DenoiseSettings
 from torchpt.errors import ShapeError
 
-__all__ = ["denoise_image"]
+__all__ = ["denoise_image", "warm_denoiser"]
 
 
 def _to_bchw(name: str, a, device, h: int | None, w: int | None, dtype: torch.dtype | None) -> torch.Tensor:
@@ -71,3 +73,30 @@ def denoise_image(
             out = atrous(c, n, x, albedo=a, variance=v, settings=settings)
     out = out[0].permute(1, 2, 0)
     return out.cpu().numpy() if is_np else out
+
+
+def warm_denoiser(width: int, height: int, device: str | torch.device,
+                  settings: DenoiseSettings | None = None) -> threading.Thread | None:
+    """Start, on a thread of its own, the first :func:`denoise_image` call of a
+    ``width`` × ``height`` render on ``device`` (zero images in the film's float32 with
+    ``settings``), so that the fused kernels compile while the render runs; the thread,
+    to join before the real call, or None where nothing compiles (not CUDA). A real
+    call that comes first waits for the kernels this one is compiling. Any failure is
+    left to the real call, which meets it again where it belongs."""
+    dev = torch.device(device)
+    if dev.type != "cuda":
+        return None
+    settings = settings or DenoiseSettings()
+
+    def run() -> None:
+        try:
+            with torch.cuda.device(dev):
+                zeros = torch.zeros(height, width, 3, device=dev)
+                denoise_image(zeros, zeros, zeros, albedo=zeros, variance=zeros[..., :1], settings=settings)
+                torch.cuda.synchronize(dev)
+        except Exception:  # noqa: BLE001 - see the docstring
+            pass
+
+    thread = threading.Thread(target=run, name="torchpt-denoise-warmup")
+    thread.start()
+    return thread

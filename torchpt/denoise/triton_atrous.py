@@ -26,7 +26,7 @@ import functools
 import math
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import NamedTuple
 
 import torch
@@ -214,37 +214,46 @@ def distinct_launches(record_call) -> list[tuple]:
     return list(out.values())
 
 
-_COMPILED_AHEAD: set = set()
+_COMPILED_AHEAD: dict[tuple, Future] = {}
 _AHEAD_LOCK = threading.Lock()
 
 
-def _compile_ahead(key: tuple, device: torch.device, record_call) -> None:
+def compile_ahead(key: tuple, device: torch.device, record_call) -> None:
     """Compile the kernels of a fused call all at once, one thread each, the first time a
     process makes a call of this ``key``: a default call needs 4 compiles of 0.4–16 CPU-s
     (``torchpt bench triton-compile``), nearly all of it in MLIR and LLVM, which release
     the GIL, so on a machine with the cores the first call waits for the slowest compile
-    instead of their sum. The launches then find the kernels compiled. A failed compile
-    is left to the launch, which compiles again and raises where it belongs."""
+    instead of their sum. A call of a key another thread is compiling (a warm-up started
+    beside a render: :func:`torchpt.denoise.image.warm_denoiser`) waits for it rather
+    than compiling the same kernels again. A failed compile is left to the launch, which
+    compiles again and raises where it belongs."""
     with _AHEAD_LOCK:
-        if key in _COMPILED_AHEAD:
-            return
-        _COMPILED_AHEAD.add(key)
-    launches = distinct_launches(record_call)
-    if len(launches) < 2:
+        fut = _COMPILED_AHEAD.get(key)
+        mine = fut is None
+        if mine:
+            fut = _COMPILED_AHEAD[key] = Future()
+    if not mine:
+        fut.result()
         return
-    index = device.index if device.index is not None else torch.cuda.current_device()
+    try:
+        launches = distinct_launches(record_call)
+        if len(launches) < 2:
+            return
+        index = device.index if device.index is not None else torch.cuda.current_device()
 
-    def compile_one(launch) -> None:
-        kernel, grid, args, kwargs = launch
-        try:
-            with torch.cuda.device(index):
-                kernel.warmup(*args, grid=grid, **kwargs)
-        except Exception:  # noqa: BLE001 - see the docstring
-            pass
+        def compile_one(launch) -> None:
+            kernel, grid, args, kwargs = launch
+            try:
+                with torch.cuda.device(index):
+                    kernel.warmup(*args, grid=grid, **kwargs)
+            except Exception:  # noqa: BLE001 - see the docstring
+                pass
 
-    with ThreadPoolExecutor(max_workers=min(len(launches), os.cpu_count() or 1),
-                            thread_name_prefix="torchpt-denoise-compile") as pool:
-        list(pool.map(compile_one, launches))
+        with ThreadPoolExecutor(max_workers=min(len(launches), os.cpu_count() or 1),
+                                thread_name_prefix="torchpt-denoise-compile") as pool:
+            list(pool.map(compile_one, launches))
+    finally:
+        fut.set_result(None)
 
 
 def _pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float, count: bool, launch=launch_now):
@@ -358,7 +367,7 @@ def atrous_fused(
         key = (color.device, color.dtype, normal.dtype, position.dtype,
                None if albedo is None else (albedo.dtype, albedo.shape[1]), levels, -(-w // 128),
                isinstance(coef, PixelFactors), coef.x_ratio, blend is not None, return_levels, count)
-        _compile_ahead(key, color.device, lambda record: atrous_fused(
+        compile_ahead(key, color.device, lambda record: atrous_fused(
             color, normal, position, albedo, coef, albedo_eps=albedo_eps, return_levels=return_levels, count=count,
             blend=blend, blend_base=blend_base, launch=record))
     run = None

@@ -18,6 +18,7 @@ from typing import Callable
 
 from torchpt.api import RenderResult
 from torchpt.denoise import DenoiseSettings
+from torchpt.denoise.image import warm_denoiser
 from torchpt.errors import TorchptError
 from torchpt.view.display import Compositor, DisplaySettings, Frame
 from torchpt.view.state import Accumulator, CameraPose
@@ -74,6 +75,9 @@ class ViewerLoop:
 
     # ---- life -------------------------------------------------------------------------------
     def start(self) -> "ViewerLoop":
+        # On a GPU the denoised views' kernels compile meanwhile (seconds, the first time),
+        # not when the view is first switched to.
+        warm_denoiser(self.acc.width, self.acc.height, self.acc.device, self.denoise)
         for target, name in ((self._render_loop, "torchpt-view-render"), (self._present_loop, "torchpt-view-present")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
