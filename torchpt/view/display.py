@@ -69,8 +69,8 @@ class Compositor:
             return self._cache[3], 0.0
         t0 = time.perf_counter()
         out = denoise_image(**denoise_inputs(result), settings=settings)
-        if out.device.type == "cuda":
-            torch.cuda.synchronize(out.device)
+        if out.device.type == "cuda":  # this stream only: the render's batch runs on another
+            torch.cuda.current_stream(out.device).synchronize()
         self._cache = (*key, out)
         return out, time.perf_counter() - t0
 

@@ -16,6 +16,8 @@ import threading
 import time
 from typing import Callable
 
+import torch
+
 from torchpt.api import RenderResult
 from torchpt.denoise import DenoiseSettings
 from torchpt.denoise.image import warm_denoiser
@@ -62,6 +64,13 @@ class ViewerLoop:
         self._lock = threading.Lock()
         self._edits: dict[str, Callable[[Accumulator], object]] = {}
         self._latest: tuple[RenderResult, int] | None = None
+        # On CUDA the presenter draws on a stream of its own, at high priority, so that its
+        # few small kernels and copies run beside the render's batch instead of queueing
+        # behind it (on one stream each of a frame's waits would last a batch); it starts
+        # once the event recorded after the newest snapshot has passed.
+        self._ready = None  # torch.cuda.Event of the newest snapshot, written before _latest
+        self._present_stream = (torch.cuda.Stream(acc.device, priority=-1)
+                                if acc.device.type == "cuda" else None)
         self._published = 0       # snapshots the render thread put in the slot
         self._drawn = 0           # of those, the ones the presenter drew
         self._frames = 0          # frames handed to the sink (a redraw counts too)
@@ -201,9 +210,23 @@ class ViewerLoop:
                 acc.batch_spp = min(MAX_BATCH_SPP, acc.batch_spp * 2)
             elif dt > BATCH_SECONDS * 2:
                 acc.batch_spp = max(1, acc.batch_spp // 2)
+            if self._present_stream is not None:
+                ready = torch.cuda.Event()
+                ready.record()
+                self._ready = ready
             self._latest = snapshot
             self._published += 1
             self._wake_present.set()
+
+    def _draw(self, latest: tuple[RenderResult, int]) -> Frame:
+        if self._present_stream is None:
+            return self._compositor.draw(latest[0], latest[1], self.display, self.denoise)
+        # _ready was written before _latest: it is this snapshot's event or a later one
+        ready = self._ready
+        with torch.cuda.stream(self._present_stream):
+            if ready is not None:
+                self._present_stream.wait_event(ready)
+            return self._compositor.draw(latest[0], latest[1], self.display, self.denoise)
 
     def _present_loop(self) -> None:
         last_drawn: tuple[RenderResult, int] | None = None
@@ -221,7 +244,7 @@ class ViewerLoop:
             if latest is None:
                 continue
             try:
-                frame = self._compositor.draw(latest[0], latest[1], self.display, self.denoise)
+                frame = self._draw(latest)
             except (TorchptError, RuntimeError) as e:  # e.g. a denoiser setting the filter refuses
                 self.on_error(f"cannot draw the frame: {one_line(e)}")
                 continue
