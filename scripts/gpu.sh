@@ -3,7 +3,8 @@
 #
 #   bash scripts/gpu.sh SUITE...
 #
-#   tests    pytest -m cuda: every CUDA test (CPU == CUDA images, Triton kernels, graphs)
+#   tests    pytest -m "cuda and not slow": the CUDA tests (CPU == CUDA images, Triton
+#            kernels, graphs)
 #   accel    the CUDA tests of geometry/, then scripts/check_accel_cuda.py (Triton, torch
 #            and brute force agree; throughput)
 #   denoise  the CUDA tests of denoise/, then scripts/check_denoise_cuda.py (the fused
@@ -65,7 +66,9 @@ step() {
   SUMMARY+=("$name|$rc|$((SECONDS - t0))")
 }
 show() { tail -n "${2:-6}" "$OUT/$1.txt" 2>/dev/null; }
-PYTEST=(python -m pytest -q -m cuda -p no:cacheprovider)  # -m cuda overrides the default "not cuda"
+# -m overrides the default "not slow and not cuda"; the slow CUDA cases (compiled graph
+# replays, a cold inductor compile each) run with: python -m pytest -m "cuda and slow" tests
+PYTEST=(python -m pytest -q -m "cuda and not slow" -p no:cacheprovider --durations=10)
 
 suite_tests() { step pytest-cuda 420 "${PYTEST[@]}" tests; show pytest-cuda 4; }
 check_accel() { step check-accel 240 python scripts/check_accel_cuda.py; grep -E "PASS|FAIL|Mrays" "$OUT/check-accel.txt" 2>/dev/null | tail -20; }

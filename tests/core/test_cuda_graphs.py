@@ -67,11 +67,17 @@ def test_blockers_name_why_a_render_is_not_captured():
     assert any("autograd" in r for r in capture_blockers(PathTracer(scene, RenderSettings())))
 
 
+# Compiled, each case is a cold inductor compile of tens of seconds on a GPU host: one of
+# them runs with `-m cuda`, the others with `-m "cuda and slow"`.
+_COMPILED_CASES = [("cornell", "nee", True)] + [
+    pytest.param(n, i, True, marks=pytest.mark.slow) for n, i in
+    (("cornell", "naive"), ("every-kind", "nee"), ("every-kind", "naive"))]
+
+
 @pytest.mark.cuda
 @needs_cuda
-@pytest.mark.parametrize("compile", [False, True])
-@pytest.mark.parametrize("integrator", ["nee", "naive"])
-@pytest.mark.parametrize("name", ["cornell", "every-kind"])
+@pytest.mark.parametrize("name, integrator, compile", [
+    (n, i, False) for n in ("cornell", "every-kind") for i in ("nee", "naive")] + _COMPILED_CASES)
 def test_replay_is_the_eager_trace(name, integrator, compile):
     """Four batches of different samples: the first warms up, the second is captured,
     all later ones replay; each equals an eager trace of the same rows."""
