@@ -157,6 +157,7 @@ def test_compiled_sphere_test_gives_the_same_hits():
     assert torch.equal(small.occluded(o, d, t_max), blocked) and torch.equal(small.closest(o, d)[1], i0)
 
 
+@pytest.mark.slow  # a GPU path; 14 s of compile with empty caches on 2 cores
 def test_compiled_surfaces_match_eager_ones():
     # On GPUs compile: true evaluates surfaces at hits compiled (triangle gathers and
     # interpolation, the sphere transforms spelled out per component). CPUs don't compile

@@ -220,6 +220,10 @@ def test_compiled_dense_brute_force_equals_the_culled_one(watertight):
     assert torch.equal(ref.any_hit(o, d, t_max), dense.any_hit(o, d, t_max))
 
 
+# The compiled torch BVH is a GPU path (CPUs trace with Embree), which the GPU's
+# check_accel_cuda.py also checks; with empty compile caches its first case here costs
+# ~27 s on 2 cores, so the test waits for -m slow.
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
 @pytest.mark.parametrize("probe,dense", [(True, False), (False, False), (False, True)])
 def test_compiled_slab_and_triangle_tests_give_the_same_hits(soup_scene, probe, dense):
