@@ -212,7 +212,7 @@ class ViewerLoop:
                 acc.batch_spp = max(1, acc.batch_spp // 2)
             if self._present_stream is not None:
                 ready = torch.cuda.Event()
-                ready.record()
+                ready.record(torch.cuda.current_stream(acc.device))  # the snapshot's stream, on its device
                 self._ready = ready
             self._latest = snapshot
             self._published += 1
