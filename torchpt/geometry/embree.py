@@ -69,24 +69,27 @@ class EmbreeTriangles:
         k = min(torch.get_num_threads(), n // MIN_RAYS_PER_THREAD)
         return np.linspace(0, n, k + 1).astype(np.int64) if k > 1 else None
 
+    def _run(self, arrays: tuple[np.ndarray, ...], **kw) -> list:
+        """``scene.run(*arrays, **kw)`` (with ``dists`` the third array, if any) per chunk,
+        in order: one result for a small query."""
+        def run(parts):
+            return self.scene.run(parts[0], parts[1], **({"dists": parts[2]} if len(parts) > 2 else {}), **kw)
+
+        b = self.chunks(arrays[0].shape[0])
+        if b is None:
+            return [run(arrays)]
+        return list(_query_pool(len(b) - 1).map(
+            lambda i: run(tuple(a[b[i]:b[i + 1]] for a in arrays)), range(len(b) - 1)))
+
     def closest(self, o: np.ndarray, d: np.ndarray) -> dict:
         """o, d (N, 3) float32 -> embreex's dict: tfar, primID, u, v (each (N,))."""
-        b = self.chunks(o.shape[0])
-        if b is None:
-            return self.scene.run(o, d, output=1)
-        parts = list(_query_pool(len(b) - 1).map(
-            lambda i: self.scene.run(o[b[i]:b[i + 1]], d[b[i]:b[i + 1]], output=1), range(len(b) - 1)))
-        return {key: np.concatenate([p[key] for p in parts]) for key in ("tfar", "primID", "u", "v")}
+        parts = self._run((o, d), output=1)
+        return parts[0] if len(parts) == 1 else {key: np.concatenate([p[key] for p in parts])
+                                                 for key in ("tfar", "primID", "u", "v")}
 
     def occluded(self, o: np.ndarray, d: np.ndarray, t_max: np.ndarray) -> np.ndarray:
         """(N,) bool: some triangle lies within [0, t_max]."""
-        b = self.chunks(o.shape[0])
-        if b is None:
-            return self.scene.run(o, d, dists=t_max, query="OCCLUDED") != -1
-        parts = _query_pool(len(b) - 1).map(
-            lambda i: self.scene.run(o[b[i]:b[i + 1]], d[b[i]:b[i + 1]], dists=t_max[b[i]:b[i + 1]],
-                                     query="OCCLUDED"), range(len(b) - 1))
-        return np.concatenate(list(parts)) != -1
+        return np.concatenate(self._run((o, d, t_max), query="OCCLUDED")) != -1
 
 
 def _np32(x: torch.Tensor) -> np.ndarray:
