@@ -35,7 +35,7 @@ from torchpt.denoise import triton_kernels as K
 from torchpt.denoise.params import MAX_VALUE, PHI_MAX, PHI_MIN, decay_factors, decay_factors_on, decayed_phi_color
 
 __all__ = ["available", "Coefficients", "coefficients", "PixelFactors", "pixel_factors", "atrous_fused", "launch_now",
-           "stack_base_rows", "NonFiniteCount"]
+           "distinct_launches", "compile_ahead", "stack_base_rows", "NonFiniteCount"]
 
 _LOG2E = 1.4426950408889634
 # Tiles: the pack kernel is one pass over the inputs (its shape hardly matters); a level
