@@ -128,6 +128,40 @@ def camera_constants(cam: Camera, device, dtype=torch.float32) -> tuple[torch.Te
     return view, right, up, torch.tensor(cam.eye, device=device, dtype=dtype)
 
 
+def camera_layout(cam: Camera) -> tuple:
+    """What :func:`generate_rays` reads of ``cam`` besides its placement (eye, lookat,
+    up): image size, field of view, lens, and the pose tensor by storage and version
+    counter (an in-place edit of it is seen)."""
+    pose = None if cam.pose is None else (cam.pose.data_ptr(), cam.pose._version)
+    focus = cam.focus if cam.aperture > 0 else None  # the eye-lookat distance, by default
+    return (cam.width, cam.height, cam.fov_y, cam.aperture, focus, pose)
+
+
+class CameraConstants:
+    """:func:`camera_constants` of a camera, kept in one place on ``device``: a new
+    placement of a camera of the same :func:`camera_layout` is written into the same
+    tensors, so that what reads them in place (a CUDA graph of a batch) traces from the
+    moved camera. ``rebuilt`` counts the times they were made anew (a new layout)."""
+
+    def __init__(self, device, dtype) -> None:
+        self.device, self.dtype = device, dtype
+        self.rebuilt = 0
+        self._key: tuple | None = None
+        self._tensors: tuple[torch.Tensor, ...] = ()
+
+    def of(self, cam: Camera) -> tuple[torch.Tensor, ...]:
+        """(view, right, up, eye) of ``cam``, each (3,)."""
+        layout, placement = camera_layout(cam), (cam.eye, cam.lookat, cam.up)
+        if self._key is None or self._key[0] != layout:
+            self._tensors = camera_constants(cam, self.device, self.dtype)
+            self.rebuilt += 1
+        elif self._key[1] != placement:
+            for t, new in zip(self._tensors, camera_constants(cam, self.device, self.dtype)):
+                t.copy_(new)
+        self._key = (layout, placement)
+        return self._tensors
+
+
 def generate_rays(cam: Camera, pixel: torch.Tensor, rng: SampleStream, *, antialias: bool = True,
                   dtype: torch.dtype = torch.float32, constants: tuple[torch.Tensor, ...] | None = None
                   ) -> tuple[torch.Tensor, torch.Tensor]:

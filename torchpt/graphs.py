@@ -17,7 +17,9 @@ than :data:`MIN_REPEATS` batches of one size captures nothing.
 
 What the graph reads besides its static inputs (the scene's tensors, the tracer's
 caches) is read from the same memory at every replay: an in-place edit of a material
-is seen, a new camera pose drops the graphs and captures again. Where capture is
+is seen, and so is a moved camera (:meth:`PathTracer.set_camera
+<torchpt.integrator.PathTracer.set_camera>`); a camera of another size, field of view
+or lens drops the graphs and captures again. Where capture is
 impossible, :func:`capture_blockers` says why, and the render calls ``trace`` itself.
 """
 
@@ -127,9 +129,12 @@ class GraphedTrace:
               pixels: tuple[int, int] | None = None, live: torch.Tensor | None = None) -> BatchResult:
         cam = self.tracer.scene.camera
         pixels = pixels if pixels is not None else (0, cam.width * cam.height)
-        # The graphs read the tracer's cached tensors (first hits, camera constants): a
-        # new camera, or caches rebuilt by a call outside this object, drop them.
-        state = (self.tracer.camera_key(), self.tracer.cache_version)
+        # The graphs read the tracer's cached tensors in place: a moved camera is written
+        # into its constants here, before any replay; a camera of another layout, first
+        # hits of another placement, or caches rebuilt by a call outside this object
+        # drop the graphs.
+        self.tracer.camera_constants(pixel.device, self.tracer.scene.materials.base_color.dtype)
+        state = self.tracer.graph_key()
         if state != self._state:
             self.graphs.clear()
             self.seen.clear()
@@ -150,7 +155,7 @@ class GraphedTrace:
                 self.graphs.clear()
                 return self.tracer.trace(pixel, sample, holds_sample0, pixels, live)
             result = self._replay(self.graphs[key], pixel, sample, live, pixels)
-        self._state = (self.tracer.camera_key(), self.tracer.cache_version)
+        self._state = self.tracer.graph_key()
         return result
 
     def _warm_up(self, pixel, sample, holds_sample0, pixels, live) -> BatchResult:

@@ -36,9 +36,10 @@ from dataclasses import dataclass
 import torch
 from torch.profiler import record_function
 
-from torchpt.camera import camera_constants, generate_rays
+from torchpt.camera import Camera, CameraConstants, camera_layout, generate_rays
 from torchpt.compiling import compiled_or_eager, compiles_ray_query
 from torchpt.config import RenderSettings
+from torchpt.errors import ConfigError
 from torchpt.geometry.intersect import make_intersector
 from torchpt.geometry.queries import Intersector, add_unoccluded
 from torchpt.geometry.surface import SurfaceEvaluator
@@ -120,7 +121,7 @@ class PathTracer:
         # Shadow rays of every row under a mask instead of the usable rows compacted: on
         # GPUs, where a compaction is a host sync and ~6 launches; CPUs compact.
         self.masked_shadows = self.fixed_shapes or tracer.masked_shadows_on(scene.device)
-        self._camera = None  # (key, camera_constants): made once, so a batch copies nothing from the host
+        self._camera: CameraConstants | None = None  # made once, so a batch copies nothing from the host
         # Counts rebuilds of the cached tensors (camera constants, first hits), which a
         # captured CUDA graph reads in place (torchpt.graphs).
         self.cache_version = 0
@@ -189,7 +190,7 @@ class PathTracer:
         with stage("generate"):
             rng = SampleStream(st.seed, sample, pixel, strata=self.strata, functions=self._sampling)
             origin, direction = generate_rays(cam, pixel, rng, antialias=st.antialias, dtype=dtype,
-                                              constants=self._camera_constants(device, dtype))
+                                              constants=self.camera_constants(device, dtype))
             ones = torch.ones(P, device=device, dtype=dtype)
             throughput = (torch.ones(P, 3, device=device, dtype=dtype) if live is None else
                           live[:, None].to(dtype).expand(P, 3).contiguous())
@@ -247,7 +248,7 @@ class PathTracer:
             rng = SampleStream(self.settings.seed, torch.zeros_like(pix), pix, functions=self._sampling)
             dtype = self.scene.materials.base_color.dtype
             o, d = generate_rays(cam, pix, rng, antialias=False, dtype=dtype,
-                                 constants=self._camera_constants(pixel.device, dtype))
+                                 constants=self.camera_constants(pixel.device, dtype))
             hit = self.accel.closest_hit(o, d)
             self._first_hits = (key, hit, self.surfaces(o, d, hit))
             self.cache_version += 1
@@ -257,18 +258,34 @@ class PathTracer:
 
     def camera_key(self) -> tuple:
         """The camera's values, which the tracer's cached tensors (camera constants, first
-        hits) and a captured graph depend on. A pose tensor is keyed by its storage and
-        version counter, so an in-place edit is seen."""
+        hits) depend on: its placement and :func:`~torchpt.camera.camera_layout`."""
         cam = self.scene.camera
-        pose = None if cam.pose is None else (cam.pose.data_ptr(), cam.pose._version)
-        return (cam.eye, cam.lookat, cam.up, cam.fov_y, cam.width, cam.height, cam.aperture, cam.focal_distance, pose)
+        return (cam.eye, cam.lookat, cam.up, camera_layout(cam))
 
-    def _camera_constants(self, device, dtype) -> tuple[torch.Tensor, ...]:
-        key = (self.camera_key(), device, dtype)
-        if self._camera is None or self._camera[0] != key:
-            self._camera = (key, camera_constants(self.scene.camera, device, dtype))
-            self.cache_version += 1
-        return self._camera[1]
+    def graph_key(self) -> tuple:
+        """What a CUDA graph of :meth:`trace` bakes in beyond tensors read in place: the
+        camera's layout (its placement is written into the camera constants, unless the
+        first hits it is cached with), and :attr:`cache_version`."""
+        key = self.camera_key() if self.cache_first_hit else camera_layout(self.scene.camera)
+        return key, self.cache_version
+
+    def set_camera(self, camera: Camera) -> None:
+        """Trace from ``camera`` (of this image size) from now on. The acceleration
+        structure, lights and caches stay: a moved camera costs no set-up."""
+        cam = self.scene.camera
+        if (camera.width, camera.height) != (cam.width, cam.height):
+            raise ConfigError(f"set_camera: the image is {cam.width}x{cam.height}, the camera's "
+                              f"{camera.width}x{camera.height}; build a tracer for another size")
+        self.scene = dataclasses.replace(self.scene, camera=camera)
+
+    def camera_constants(self, device, dtype) -> tuple[torch.Tensor, ...]:
+        """:class:`~torchpt.camera.CameraConstants` of the current camera, updated in place."""
+        if self._camera is None or (self._camera.device, self._camera.dtype) != (device, dtype):
+            self._camera = CameraConstants(device, dtype)
+        before = self._camera.rebuilt
+        out = self._camera.of(self.scene.camera)
+        self.cache_version += self._camera.rebuilt - before
+        return out
 
     def _stream(self, rays: RayBatch) -> SampleStream:
         return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata, self._sampling)
@@ -340,7 +357,8 @@ class PathTracer:
             if live is not None:
                 is_hit = is_hit & live
             w = is_hit[:, None].to(surf.position.dtype)
-            depth = hit.t.nan_to_num(posinf=0.0)[:, None] * (rays.direction @ self.plan.view)[:, None]
+            view = self.camera_constants(w.device, w.dtype)[0]
+            depth = hit.t.nan_to_num(posinf=0.0)[:, None] * (rays.direction @ view)[:, None]
             vals = {"position": surf.position * w, "normal": surf.shading_normal * w,
                     "albedo": rows(self.plan.albedo, mid) * w, "depth": depth * w}
             sums = {k: torch.zeros(n_pix, v.shape[1], device=v.device, dtype=v.dtype).index_add_(0, local, v)

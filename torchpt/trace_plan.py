@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 import torch
 from torch.profiler import record_function
 
-from torchpt.camera import camera_frame
 from torchpt.config import RenderSettings
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
 from torchpt.materials.registry import COLUMNS
@@ -57,7 +56,6 @@ class ScenePlan:
     use_sort: bool
     kind_of: torch.Tensor      # (M,) material id -> route code (emitters -> terminate)
     albedo: torch.Tensor       # (M, 3) G-buffer albedo per material
-    view: torch.Tensor         # (3,) camera view direction, for z-depth
     has_emission: bool = False  # emitters, emissive pbr materials or emission textures
     has_textures: bool = False
     has_normal_maps: bool = False
@@ -82,7 +80,6 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
             sel = mat.kind == k
             a = mat.emission.clamp(0, 1) if k == EMITTER_KIND else BSDFS[k].albedo(mat, mid)
             albedo = torch.where(sel[:, None], a, albedo)
-    view, _, _ = camera_frame(scene.camera, mat.kind.device, mat.base_color.dtype)
     feats = scene.features()
     has_tex = feats["textures"] and scene.textures is not None
     em_tex = has_tex and bool((mat.tex_emission >= 0).any())
@@ -95,7 +92,7 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
     return ScenePlan(bsdf_kinds=bsdf_kinds, has_emitters=EMITTER_KIND in kinds,
                      has_background=scene.background is not None, route_terminate=terminate,
                      use_sort=settings.sort_materials and len(bsdf_kinds) > 1, kind_of=kind_of,
-                     albedo=albedo, view=view, has_emission=has_emission, has_textures=has_tex,
+                     albedo=albedo, has_emission=has_emission, has_textures=has_tex,
                      has_normal_maps=has_tex and feats["normal_maps"], has_emission_textures=em_tex,
                      has_color_textures=has_tex and bool((mat.tex_base_color >= 0).any()),
                      has_rm_textures=has_tex and bool((mat.tex_roughness_metallic >= 0).any()),

@@ -11,6 +11,7 @@ import torch
 
 import torchpt
 from torchpt.api import denoise_inputs
+from torchpt.camera import camera_constants
 from torchpt.config import RenderSettings
 from torchpt.denoise import DenoiseSettings, denoise_image
 from torchpt.errors import ConfigError, SceneError
@@ -237,3 +238,50 @@ def test_graphed_batches_on_cuda_accumulate_what_torchpt_render_gives():
     assert acc.graph_counts["captures"] == 1 and acc.graph_counts["replays"] >= 4
     ref = torchpt.render(scene(64, 48), spp=6, device="cuda")
     torch.testing.assert_close(acc.snapshot().color, ref.color, rtol=1e-4, atol=1e-5)
+    # A moved camera replays the same graph: its placement is written into the tracer's
+    # camera constants, and the image is the render from there.
+    moved = CameraPose((2.0, 6.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), acc.pose.fov_y)
+    replays = acc.graph_counts["replays"]
+    assert acc.set_camera(moved)
+    accumulate(acc, 3)
+    assert acc.graph_counts == {"captures": 1, "replays": replays + 3}
+    ref = torchpt.render(scene(64, 48, eye=moved.eye, lookat=moved.lookat), spp=3, device="cuda")
+    torch.testing.assert_close(acc.snapshot().color, ref.color, rtol=1e-4, atol=1e-5)
+
+
+def test_a_moved_camera_keeps_the_tracer_and_writes_its_constants_in_place():
+    """What lets a camera being dragged replay captured batches (CUDA graphs read the
+    constants in place); a new field of view makes new constants, and with them new graphs."""
+    acc = Accumulator(scene(), device="cpu")
+    accumulate(acc, 1)
+    tracer = acc.tracer
+    before = [t.clone() for t in tracer.camera_constants(torch.device("cpu"), acc.dtype)]
+    ptrs = [t.data_ptr() for t in tracer.camera_constants(torch.device("cpu"), acc.dtype)]
+    key = tracer.graph_key()
+    assert acc.set_camera(CameraPose((2.0, 6.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), acc.pose.fov_y))
+    assert acc.tracer is tracer
+    now = tracer.camera_constants(torch.device("cpu"), acc.dtype)
+    assert [t.data_ptr() for t in now] == ptrs and not torch.equal(now[3], before[3])
+    fresh = camera_constants(tracer.scene.camera, "cpu", acc.dtype)
+    for a, b in zip(now, fresh):
+        torch.testing.assert_close(a, b)
+    assert tracer.graph_key() == key  # the graphs stay
+    assert acc.set_camera(CameraPose((2.0, 6.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), 50.0))
+    tracer.camera_constants(torch.device("cpu"), acc.dtype)
+    assert tracer.graph_key() != key  # another field of view: generate_rays bakes it in
+    with pytest.raises(ConfigError, match="set_camera"):
+        tracer.set_camera(dataclasses.replace(tracer.scene.camera, width=W + 1))
+
+
+def test_a_moved_camera_drops_graphs_where_first_hits_are_cached():
+    """Without anti-aliasing the first hits are cached per camera placement, and a graph
+    gathers from them: there the placement is part of the graph's key."""
+    acc = Accumulator(scene(), RenderSettings(antialias=False), device="cpu")
+    accumulate(acc, 1)
+    key = acc.tracer.graph_key()
+    assert acc.set_camera(CameraPose((2.0, 6.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), acc.pose.fov_y))
+    assert acc.tracer.graph_key() != key
+    accumulate(acc, 1)
+    ref = torchpt.render(scene(eye=(2.0, 6.0, 9.0), lookat=(0.0, 4.0, 0.0)), spp=1, device="cpu",
+                         settings=RenderSettings(antialias=False))
+    torch.testing.assert_close(acc.snapshot().color, ref.color, rtol=1e-5, atol=1e-6)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 import time
 from typing import Callable
 
@@ -42,8 +43,9 @@ def orbit_camera(pose: CameraPose, degrees: float) -> CameraPose:
 def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, settings: RenderSettings | None = None,
               cases=("beauty", "denoised", "orbit"), send: Callable[[Frame], None] | None = None,
               max_fps: float = 1000.0, timeout: float = 300.0) -> list[dict]:
-    """One row per case: frames drawn per second after :data:`WARMUP_FRAMES`, and the
-    render's rate meanwhile."""
+    """One row per case: frames drawn per second after :data:`WARMUP_FRAMES`, the
+    render's rate meanwhile, and the median milliseconds the presenter took to draw a
+    frame (``draw_ms``) and, of that, to denoise it (``denoise_ms``)."""
     acc = Accumulator(scene, settings, device, resolution=resolution)
     start_pose = acc.pose
     rows = []
@@ -52,6 +54,7 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
         acc.reset()
         times: list[float] = []
         spp_at: list[int] = []
+        denoise_s: list[float] = []
         loop: ViewerLoop | None = None
 
         def sink(frame: Frame, stats: dict, case=case) -> None:
@@ -59,6 +62,8 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
                 send(frame)
             times.append(time.perf_counter())
             spp_at.append(stats["spp"])
+            if len(times) > WARMUP_FRAMES and frame.denoise_seconds > 0:
+                denoise_s.append(frame.denoise_seconds)
             if case == "orbit":
                 loop.set_camera(orbit_camera(start_pose, len(times)))
 
@@ -72,7 +77,9 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
         rows.append({"case": case, "width": acc.width, "height": acc.height, "frames": max(n, 0),
                      "seconds": seconds, "fps": n / seconds if n > 0 else 0.0, "spp": acc.spp,
                      "msamples_per_s": acc.samples_per_second / 1e6, "batch_spp": acc.batch_spp,
-                     "dropped": loop.stats()["dropped"], "graph_replays": acc.graph_counts["replays"]})
+                     "dropped": loop.stats()["dropped"], "graph_replays": acc.graph_counts["replays"],
+                     "draw_ms": 1e3 * loop.stats()["draw_seconds"],
+                     "denoise_ms": 1e3 * statistics.median(denoise_s) if denoise_s else 0.0})
     return rows
 
 
@@ -87,10 +94,11 @@ def machine(device) -> str:
 def format_table(rows: list[dict], device) -> str:
     lines = [f"torchpt view frame rate on {machine(device)} (torch {torch.__version__})",
              f"{'case':10} {'size':>9} {'frames':>6} {'fps':>7} {'Msamples/s':>10} {'spp':>6} {'batch spp':>9} "
-             f"{'dropped':>7} {'graphs':>6}"]
+             f"{'dropped':>7} {'graphs':>6} {'draw ms':>7} {'denoise ms':>10}"]
     for r in rows:
         lines.append(f"{r['case']:10} {r['width']:>4}x{r['height']:<4} {r['frames']:>6} {r['fps']:>7.1f} "
-                     f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7} {r['graph_replays']:>6}")
+                     f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7} {r['graph_replays']:>6} "
+                     f"{r.get('draw_ms', 0.0):>7.1f} {r.get('denoise_ms', 0.0):>10.1f}")
     return "\n".join(lines)
 
 

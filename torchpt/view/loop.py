@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import statistics
 import threading
 import time
 from typing import Callable
@@ -75,6 +76,7 @@ class ViewerLoop:
         self._drawn = 0           # of those, the ones the presenter drew
         self._frames = 0          # frames handed to the sink (a redraw counts too)
         self._frame_times: collections.deque[float] = collections.deque(maxlen=64)
+        self._draw_seconds: collections.deque[float] = collections.deque(maxlen=64)
         self._batches = 0
         self._wake_render = threading.Event()
         self._wake_present = threading.Event()
@@ -164,6 +166,7 @@ class ViewerLoop:
         return {"spp": acc.spp, "spp_target": self.spp_target, "seconds": acc.render_seconds,
                 "samples_per_second": acc.samples_per_second, "batches": self._batches, "batch_spp": acc.batch_spp,
                 "frames": self._frames, "dropped": self._published - self._drawn, "fps": float(len(recent)),
+                "draw_seconds": statistics.median(self._draw_seconds) if self._draw_seconds else 0.0,
                 "paused": self.paused, "done": self.done(), "error": self.error, "width": acc.width,
                 "height": acc.height, "integrator": acc.settings.integrator}
 
@@ -243,11 +246,13 @@ class ViewerLoop:
             latest = self._latest  # the newest after the wait: older ones are dropped
             if latest is None:
                 continue
+            t0 = time.perf_counter()
             try:
                 frame = self._draw(latest)
             except (TorchptError, RuntimeError) as e:  # e.g. a denoiser setting the filter refuses
                 self.on_error(f"cannot draw the frame: {one_line(e)}")
                 continue
+            self._draw_seconds.append(time.perf_counter() - t0)
             if latest is not last_drawn:
                 self._drawn += 1
                 last_drawn = latest

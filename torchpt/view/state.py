@@ -109,6 +109,12 @@ class Accumulator:
         return self._scene.camera.height
 
     @property
+    def tracer(self) -> PathTracer:
+        """The library tracer the batches are traced with (a new one after an edit other
+        than a camera move)."""
+        return self._tracer
+
+    @property
     def materials(self):
         """The current material table (names, base colours, emission), on the device."""
         return self._scene.materials
@@ -158,7 +164,10 @@ class Accumulator:
             raise ConfigError(f"camera: {e}") from None
         self.pose = pose
         self._scene = dataclasses.replace(self._scene, camera=cam)
-        self._rebuild()
+        # The same tracer and graphs: a camera being dragged replays the captured batches
+        # with the new placement written into the tracer's camera constants.
+        self._tracer.set_camera(cam)
+        self.reset()
         return True
 
     def set_resolution(self, width: int, height: int) -> bool:
@@ -209,9 +218,8 @@ class Accumulator:
         self._tracer = PathTracer(self._scene, self.settings, intersector=self.accel)
         # Whole-image batches of one size repeat while nothing is edited: on CUDA they
         # replay as graphs (torchpt.graphs), one launch a batch instead of ~1000, which
-        # is what keeps small batches from being bound by the host. An edit builds a new
-        # tracer, and with it new graphs; a camera being dragged never captures, as each
-        # of its batches is a first of its size.
+        # is what keeps small batches from being bound by the host. An edit other than a
+        # camera move builds a new tracer, and with it new graphs.
         self._graphs = graphed_trace(self._tracer)
         self.reset()
 
