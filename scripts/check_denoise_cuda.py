@@ -9,7 +9,7 @@ the learned model (per-pixel φ maps and the blend across levels in the fused ke
 "auto" must give the fused path's output bit for bit). Prints one PASS/FAIL line per
 case, then a table of ms per call at 1080p, and exits 1 on failure.
 
-    PYTHONPATH=. python scripts/check_denoise_cuda.py
+    PYTHONPATH=. python scripts/check_denoise_cuda.py [--timings]   (--timings: the table alone)
 """
 
 from __future__ import annotations
@@ -65,6 +65,8 @@ def main() -> int:
         print("FAIL: triton is not importable")
         return 1
     print(f"device: {torch.cuda.get_device_name() if not interpret else 'cpu (triton interpreter)'}  torch {torch.__version__}")
+    if "--timings" in sys.argv:  # the timing table alone (the checks compile for minutes)
+        return timing_table()
     cases = []
     shapes = [(1, 64, 64), (2, 67, 131), (1, 1080, 1920), (1, 2160, 3840)]
     for shape in shapes[:2] if interpret else shapes:
