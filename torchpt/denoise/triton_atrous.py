@@ -41,6 +41,8 @@ _LOG2E = 1.4426950408889634
 # Tiles: the pack kernel is one pass over the inputs (its shape hardly matters); a level
 # program is one row of 128 base columns, 4 warps, 8 stacked pixels per thread
 # (docs/denoiser.md has the tiles it was measured against).
+# FMA contraction is asked for explicitly (Triton's default changes in 3.10): the fused
+# path is checked against the torch reference to 1e-4 with it.
 _PACK_BLOCK = (8, 64, 4)
 _LEVEL_BLOCK = (1, 128, 4)
 
@@ -270,7 +272,8 @@ def _pack(color, normal, position, albedo, coef: Coefficients, albedo_eps: float
         *color.stride(), *normal.stride(), *position.stride(),
         a.stride(0), sac, a.stride(2), a.stride(3),
         *ca.stride(), *gw.stride(),
-    ), dict(HAS_ALBEDO=albedo is not None, COUNT=count, BLOCK_H=bh, BLOCK_W=bw, num_warps=nw))  # fmt: skip
+    ), dict(HAS_ALBEDO=albedo is not None, COUNT=count, BLOCK_H=bh, BLOCK_W=bw, num_warps=nw,
+            enable_fp_fusion=True))  # fmt: skip
     return ca, cb, gw, (cnt if count else None)
 
 
@@ -318,7 +321,7 @@ def _level(cw, gw, coef: "Coefficients | PixelFactors", level: int, *, work=None
     ), dict(HAS_MASK=level == 0, X_RATIO=coef.x_ratio, PIXEL_PHI=pixel, BLEND=blend is not None,
             WORK=work is not None, FINAL=out is not None, HAS_ALBEDO=albedo is not None,
             ROWS=K.ROWS, BLOCK_H=bh, BLOCK_W=bw, RP_ROW=row, RP_PITCH=pitch,
-            num_warps=nw))  # fmt: skip
+            num_warps=nw, enable_fp_fusion=True))  # fmt: skip
 
 
 def atrous_fused(
