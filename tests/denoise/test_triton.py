@@ -273,6 +273,24 @@ def test_default_call_compiles_one_kernel_per_distinct_level():
 
 
 @needs_triton
+def test_image_sizes_of_one_workspace_pitch_share_every_compile():
+    # Heights, widths and the caller's outer strides are runtime values: a new image size
+    # (a viewer's window resized, odd crops) compiles nothing new unless its width moves
+    # the workspace to another pitch (a multiple of 128 columns, a constexpr of the level
+    # kernel's addressing).
+    pytest.importorskip("triton.backends.nvidia")
+    from torchpt.bench.triton_compile import denoise_launches, specialised_source
+
+    def keys(h, w):
+        return [specialised_source(fn, args, kwargs)[2] for _, fn, args, kwargs in denoise_launches(h, w, True)]
+
+    base = keys(96, 160)
+    for h, w in ((97, 131), (1080, 256), (1, 129), (45, 255)):
+        assert keys(h, w) == base, (h, w)
+    assert keys(96, 300)[1:] != base[1:]  # pitch 384: the level kernels compile again
+
+
+@needs_triton
 @pytest.mark.slow
 def test_level_kernel_compiles_for_sm90_on_the_cpu():
     # What `torchpt bench triton-compile` times for the denoiser: a working level (the

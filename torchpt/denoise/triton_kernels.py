@@ -312,7 +312,13 @@ if HAVE_TRITON:
             tl.store(ob + off + soc, r1.to(dt), mask=inside)
             tl.store(ob + off + 2 * soc, r2.to(dt), mask=inside)
 
-    @triton.jit(do_not_specialize=["level", "step", "n_base", "g_off"])
+    # Image sizes and the outer strides of the caller's tensors are runtime values, not
+    # specialisations: a new image size or layout reuses the compile (seconds of MLIR
+    # each); the innermost strides stay specialised, as a stride of 1 is what makes a row
+    # contiguous. The workspace's strides are multiples of 128 whatever the size.
+    @triton.jit(do_not_specialize=["level", "step", "n_base", "g_off", "H", "W", "sob", "soc", "soy",
+                                   "sab", "sac", "say", "sfb", "sfl", "sfg", "sfy", "sbb", "sbc", "sby",
+                                   "sgb", "sgc", "sgy"])
     def level_kernel(
         c_ptr, w_ptr, o_ptr, a_ptr, coef_ptr, f_ptr, bl_ptr, s_ptr, g_ptr,
         H, W, level, step, n_base, g_off, albedo_eps,
@@ -453,7 +459,8 @@ if HAVE_TRITON:
         _epilogue(u0, u1, u2, ud, y7, xs, b, H, W, level, w_ptr, o_ptr, a_ptr, s_ptr, bl_ptr, g_ptr, to_next, unscale, albedo_eps, scb, scc, scy, scx, sob, soc, soy, sox, sab, sac, say, sax, sbb, sbc, sby, sbx, sgb, sgc, sgy, sgx, WORK, FINAL, HAS_ALBEDO, BLEND)  # fmt: skip
 
 
-    @triton.jit
+    @triton.jit(do_not_specialize=["H", "W", "scb", "scc", "scy", "snb", "snc", "sny", "sxb", "sxc", "sxy",
+                                   "sab", "sac", "say"])
     def pack_kernel(
         c_ptr, n_ptr, x_ptr, a_ptr, cw_ptr, gw_ptr, cnt_ptr, scale_ptr,
         H, W, albedo_eps, max_value,
