@@ -26,6 +26,10 @@ def test_benchmark_rows(tmp_path):
     # halves at most once after its batch), however many frames went by.
     assert rows[2]["spp"] <= 2 * rows[2]["batch_spp"]
     assert rows[0]["spp"] >= rows[0]["frames"]  # accumulating: at least a sample per frame
+    # Where a frame's time goes: only the denoised case filters, within its draw time.
+    assert all(r["draw_ms"] > 0 for r in rows)
+    assert rows[0]["denoise_ms"] == 0 == rows[2]["denoise_ms"]
+    assert 0 < rows[1]["denoise_ms"] <= rows[1]["draw_ms"] * 1.5 + 1
     assert "orbit" in format_table(rows, "cpu")
     write_json(tmp_path / "fps.json", rows, "cpu")
     assert json.loads((tmp_path / "fps.json").read_text())["rows"][0]["case"] == "beauty"
