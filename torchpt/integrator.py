@@ -50,8 +50,8 @@ from torchpt.sampling import EAGER, SampleFunctions, SampleStream, orthonormal_f
 from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.vector import dot, matvec, matvec_transposed
-from torchpt.trace_plan import (StageTimer, eager_below_two_rows, geometry_requires_grad, plan_scene,
-                                textured_rows)
+from torchpt.trace_plan import (StageTimer, eager_below_two_rows, first_hit_aovs, geometry_requires_grad,
+                                plan_scene, textured_rows)
 
 STRATIFIED_BOUNCES = 2  # the camera and the first vertex: deeper ones measured no better
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
@@ -146,8 +146,12 @@ class PathTracer:
             # With fixed shapes every call has the batch's rows (and lit is None).
             self._mis_weight_of_hit = (mis if self.fixed_shapes else
                                        eager_below_two_rows(mis, self._mis_weight_of_hit, 0))
+            # On a CPU the stratified pairs stay eager: their graph took 137 s of a cold
+            # compiled render's 187 s (2 cores) for ~9 % of its steady state.
+            pairs = (EAGER.pairs if scene.device.type == "cpu" else
+                     compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
             self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash", dyn),
-                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
+                                             pairs=pairs)
         else:
             self._sampling = EAGER
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
@@ -224,7 +228,9 @@ class PathTracer:
                 if self.env is not None:
                     radiance = self._add_environment(rays, is_hit, radiance)
                 if bounce == 0:
-                    aov_sums, first_material = self._first_hit_aovs(rays, hit, surf, mid, is_hit, p0, p1, live)
+                    aov_sums, first_material = first_hit_aovs(rays, hit, surf, rows(plan.albedo, mid), mid, is_hit,
+                                                                self.camera_constants(device, dtype)[0], p0, p1,
+                                                                self._holds_sample0, live)
                 if bounce == self.max_depth - 1:
                     break
                 route = torch.where(is_hit, rows(plan.kind_of, mid), torch.full_like(mid, plan.route_terminate))
@@ -348,29 +354,6 @@ class PathTracer:
         b2, l2 = (pdf * pdf).detach(), p_light * p_light  # detached, as in _light_rows
         w = b2 / (b2 + l2).clamp_min(1e-30)
         return torch.where(delta | (p_light <= 0), 1.0, w)
-
-    def _first_hit_aovs(self, rays, hit, surf, mid, is_hit, p0: int, p1: int, live=None):
-        """Sums over samples of first-hit position, normal, albedo and z-depth, by pixel
-        of the range p0 … p1 - 1 (rows: pixel - p0), of the ``live`` rows (None: all)."""
-        with torch.no_grad():
-            n_pix, local = p1 - p0, (rays.pixel - p0 if p0 else rays.pixel)
-            if live is not None:
-                is_hit = is_hit & live
-            w = is_hit[:, None].to(surf.position.dtype)
-            view = self.camera_constants(w.device, w.dtype)[0]
-            depth = hit.t.nan_to_num(posinf=0.0)[:, None] * (rays.direction @ view)[:, None]
-            vals = {"position": surf.position * w, "normal": surf.shading_normal * w,
-                    "albedo": rows(self.plan.albedo, mid) * w, "depth": depth * w}
-            sums = {k: torch.zeros(n_pix, v.shape[1], device=v.device, dtype=v.dtype).index_add_(0, local, v)
-                    for k, v in vals.items()}
-            material = None
-            if self._holds_sample0:
-                # Sample 0 is one row per pixel; ids are >= 0, so the largest is that row's
-                # id, or -1 (a miss, a padding row, or no sample-0 row): no host sync.
-                ids = torch.where((rays.sample == 0) & is_hit, mid, -1)
-                material = torch.full((n_pix,), -1, device=mid.device, dtype=torch.int64).scatter_reduce(
-                    0, local, ids, "amax")
-            return sums, material
 
     def _shade_and_compact(self, rays: RayBatch, surf, mid, route, bounce: int, radiance: torch.Tensor):
         plan, st, stage = self.plan, self.settings, self.timer

@@ -166,3 +166,28 @@ def textured_rows(scene: Scene, plan: ScenePlan, mid: torch.Tensor, surf, masked
         texel = tex.lookup(tn, uv, default=flat_texel, masked=masked)
         n = torch.where((tn >= 0)[:, None], apply_normal_map(n, surf.geo_normal, surf.tangent, texel), n)
     return ShadingView(kind=rows(mat.kind, mid), **cols), n
+
+
+def first_hit_aovs(rays, hit, surf, albedo, mid, is_hit, view, p0: int, p1: int, holds_sample0: bool, live=None):
+    """Sums over samples of first-hit position, normal, ``albedo`` (n, 3) and z-depth along
+    ``view`` (3,), by pixel of the range p0 … p1 - 1 (rows: pixel - p0), of the ``live``
+    rows (None: all); and, where the batch holds sample 0, each pixel's material id there
+    (None otherwise)."""
+    with torch.no_grad():
+        n_pix, local = p1 - p0, (rays.pixel - p0 if p0 else rays.pixel)
+        if live is not None:
+            is_hit = is_hit & live
+        w = is_hit[:, None].to(surf.position.dtype)
+        depth = hit.t.nan_to_num(posinf=0.0)[:, None] * (rays.direction @ view)[:, None]
+        vals = {"position": surf.position * w, "normal": surf.shading_normal * w, "albedo": albedo * w,
+                "depth": depth * w}
+        sums = {k: torch.zeros(n_pix, v.shape[1], device=v.device, dtype=v.dtype).index_add_(0, local, v)
+                for k, v in vals.items()}
+        material = None
+        if holds_sample0:
+            # Sample 0 is one row per pixel; ids are >= 0, so the largest is that row's
+            # id, or -1 (a miss, a padding row, or no sample-0 row): no host sync.
+            ids = torch.where((rays.sample == 0) & is_hit, mid, -1)
+            material = torch.full((n_pix,), -1, device=mid.device, dtype=torch.int64).scatter_reduce(
+                0, local, ids, "amax")
+        return sums, material

@@ -97,8 +97,8 @@ def format_table(rows: list[dict], device) -> str:
              f"{'dropped':>7} {'graphs':>6} {'draw ms':>7} {'denoise ms':>10}"]
     for r in rows:
         lines.append(f"{r['case']:10} {r['width']:>4}x{r['height']:<4} {r['frames']:>6} {r['fps']:>7.1f} "
-                     f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7} {r['graph_replays']:>6} "
-                     f"{r.get('draw_ms', 0.0):>7.1f} {r.get('denoise_ms', 0.0):>10.1f}")
+                     f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7} "
+                     f"{r['graph_replays']:>6} {r.get('draw_ms', 0.0):>7.1f} {r.get('denoise_ms', 0.0):>10.1f}")
     return "\n".join(lines)
 
 
