@@ -147,7 +147,7 @@ class PathTracer:
             self._mis_weight_of_hit = (mis if self.fixed_shapes else
                                        eager_below_two_rows(mis, self._mis_weight_of_hit, 0))
             # On a CPU the stratified pairs stay eager: their graph took 137 s of a cold
-            # compiled render's 187 s (2 cores) for ~9 % of its steady state.
+            # compiled render's 187 s (2 cores) for no measurable steady-state gain.
             pairs = (EAGER.pairs if scene.device.type == "cpu" else
                      compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
             self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash", dyn),
