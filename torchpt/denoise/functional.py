@@ -17,8 +17,10 @@ of three), which is also what the fused CUDA kernel does. With ``features="norma
 
 One reference and one fast path per device:
 
-* :func:`atrous_level` is the reference (plain torch, differentiable, any device). On
-  the CPU it is also the fast path: without autograd it runs in L2-sized bands of rows.
+* :func:`atrous_level` is the reference (plain torch, differentiable, any device).
+* On the CPU, without autograd, in float32 (``backend="auto"``), each level's sums run
+  in C (:mod:`.cpu_level`, built with the system's compiler on first use; where none
+  works, the reference runs).
 * On CUDA, without autograd, the fused Triton kernel (:mod:`.triton_atrous`) runs, for
   per-level and per-pixel φ's alike (and the per-pixel ``blend`` across the levels).
 
@@ -193,31 +195,33 @@ def triton_wanted(
     return on_cuda and not needs_grad and not _is_tracing() and triton_atrous.available()
 
 
-def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int):
+def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int, fast: bool):
     """One level of the torch path: (c_{i+1}, propagated variance or None).
 
     pc_i: φ_c,i (decay applied), pn_i/px_i/sl_i: φ's of the level, each 0-d or a
     B×1×H×W per-pixel map (any map puts the level on the per-pixel form of
     :func:`atrous_level`, where p's own φ's weigh its taps); step: s = 2^i (it scales
     the normal term); tap_step: the spacing the taps are read at (see
-    :func:`_tap_step`); the rest as in :func:`_filter_torch`.
+    :func:`_tap_step`); fast: the C level where it applies (:func:`atrous_level`); the
+    rest as in :func:`_filter_torch`.
     """
     if any(t.dim() == 4 for t in (pc_i, pn_i, px_i, sl_i)):
-        return _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step, tap_step)
+        return _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step, tap_step, fast)
     geom = torch.cat([n * (torch.rsqrt(pn_i) / step), x * torch.rsqrt(px_i)], dim=1)
     if var is None:
-        c, _, _ = atrous_level(c, geom, tap_step, color_scale=torch.rsqrt(pc_i), mask=mask)
+        c, _, _ = atrous_level(c, geom, tap_step, color_scale=torch.rsqrt(pc_i), mask=mask, fast=fast)
     else:
         g = _gauss3(var)
         # √0 has an infinite derivative, and a propagated variance of 0 has a zero one:
         # their product would be a NaN gradient. The where makes it 0; values are unchanged.
         pos = g > 0
         lis = 1.0 / (sl_i * torch.where(pos, torch.sqrt(torch.where(pos, g, 1.0)), 0.0) + 1e-6)
-        c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask)
+        c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask,
+                                 fast=fast)
     return c, var
 
 
-def _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int):
+def _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int, fast: bool):
     """:func:`_torch_level` with per-pixel φ maps (0-d φ's broadcast)."""
     b, _, h, w = c.shape
 
@@ -232,7 +236,7 @@ def _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap
         pos = g > 0
         lis = 1.0 / (full(sl_i) * torch.where(pos, torch.sqrt(torch.where(pos, g, 1.0)), 0.0) + 1e-6)
     c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask,
-                             pixel_inv_phi=inv, geometry_groups=(n.shape[1], x.shape[1]))
+                             pixel_inv_phi=inv, geometry_groups=(n.shape[1], x.shape[1]), fast=fast)
     return c, var
 
 
@@ -247,12 +251,14 @@ def _tap_step(step: int, h: int, w: int) -> int:
     return min(step, max(h, w))
 
 
-def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool):
+def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: float, return_levels: bool,
+                  fast: bool = False):
     """The torch path's level loop on prepared inputs; returns [c_L] or [c_1 … c_L].
 
     c: B×C×H×W (finite, demodulated), n/x: guides (finite), pc/pn/px/sl: (L,) φ's or
     B×L×H×W per-pixel maps in [PHI_MIN, PHI_MAX] (φ_c,i = pc[i]·color_decay^i is formed by :func:`decayed_phi_color`),
-    var: B×1×H×W luminance variance or None, mask: B×1×H×W validity of c or None.
+    var: B×1×H×W luminance variance or None, mask: B×1×H×W validity of c or None; fast:
+    the C level on the CPU where it applies.
     """
     results = []
     pc = decayed_phi_color(pc, color_decay)
@@ -264,7 +270,8 @@ def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: 
     for i in range(levels):
         s = 2**i
         with record_function("atrous:level"):
-            c, var = _torch_level(c, n, x, at(pc, i), at(pn, i), at(px, i), at(sl, i), var, mask, s, _tap_step(s, h, w))
+            c, var = _torch_level(c, n, x, at(pc, i), at(pn, i), at(px, i), at(sl, i), var, mask, s, _tap_step(s, h, w),
+                                  fast)
         mask = None  # after level 0 every pixel holds a finite (possibly 0) value
         if return_levels:
             results.append(c)
@@ -492,7 +499,7 @@ def _filter(color, normal, position, albedo, variance, *, levels: int, phi_color
         px = _per_level("phi_position", phi_position, levels, dev, wdt)
         sl = _per_level("sigma_luminance", sigma_luminance, levels, dev, wdt)
         results = _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels, color_decay,
-                                return_levels or blend is not None)
+                                return_levels or blend is not None, fast=backend == "auto")
     if blend is not None:
         wb = blend.to(wdt)
         out = wb[:, :1] * torch.nan_to_num(blend_base.to(wdt), nan=0.0, posinf=0.0, neginf=0.0)

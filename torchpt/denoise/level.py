@@ -4,7 +4,9 @@ against (plain torch, differentiable, any device), and the small colour helpers 
 
 A level takes scalar φ's (folded into the pre-scaled features) or per-pixel ones
 (``pixel_inv_phi``: each pixel weighs its own taps with its own φ's), which is what the
-learned parameter network (:mod:`.learned`) hands it.
+learned parameter network (:mod:`.learned`) hands it. With ``fast=True``, a float32 call
+on the CPU that needs no gradient runs the same sums in C (:mod:`.cpu_level`) where a
+compiler is available.
 """
 
 from __future__ import annotations
@@ -12,15 +14,13 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from torchpt.denoise import cpu_level
 from torchpt.denoise.params import TAPS
 from torchpt.errors import ShapeError
 
-__all__ = ["atrous_level", "luminance", "luminance_variance", "gauss3", "normalised_variance", "BAND_PIXELS", "REC709"]
+__all__ = ["atrous_level", "luminance", "luminance_variance", "gauss3", "normalised_variance", "REC709"]
 
 REC709 = (0.2126, 0.7152, 0.0722)
-# Rows per band in the no-grad CPU path are chosen so one band of one channel is about
-# this many pixels: per-tap temporaries (≈ 12 channels) then fit in a 2 MiB L2.
-BAND_PIXELS = 24 * 1024
 
 def luminance(c: torch.Tensor) -> torch.Tensor:
     if c.shape[1] == 3:
@@ -63,10 +63,12 @@ def atrous_level(
     mask: torch.Tensor | None = None,
     pixel_inv_phi: torch.Tensor | None = None,
     geometry_groups: tuple[int, int] | None = None,
+    fast: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One edge-avoiding À-Trous level on pre-scaled features: the reference (plain torch,
     differentiable, any device; taps are accumulated from shifted views of one
-    replicate-padded tensor, and without autograd on the CPU in L2-sized bands of rows).
+    replicate-padded tensor). ``fast``: run the C level instead where it applies (float32
+    on the CPU, no gradient, a working compiler).
 
     Args:
         color: B×C×H×W colour c_i (finite; non-finite pixels already zeroed and masked).
@@ -94,6 +96,9 @@ def atrous_level(
         t is not None and t.requires_grad
         for t in (color, geometry, color_scale, lum_inv_scale, variance, pixel_inv_phi)
     )
+    if fast and not grad and _c_level_applies(color, geometry, pixel_inv_phi, lum_inv_scale, variance, mask):
+        return _c_level(color, geometry, step, color_scale, lum_inv_scale, variance, mask, pixel_inv_phi,
+                        geometry_groups)
     if pixel_inv_phi is not None:
         return _level_per_pixel(color, geometry, step, pixel_inv_phi, geometry_groups, lum_inv_scale, variance,
                                 mask, grad)
@@ -118,73 +123,47 @@ def atrous_level(
     mp = F.pad(mask, (pad, pad, pad, pad), mode="replicate") if mask is not None else None
     vp = F.pad(variance, (pad, pad, pad, pad), mode="replicate") if variance is not None else None
 
-    if grad or color.device.type != "cpu":
-        rows = h  # one band: autograd wants a simple graph, GPUs want big kernels
-    else:
-        rows = max(1, min(h, BAND_PIXELS // max(1, w * b)))
+    def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
+        y = pad + dy * step
+        x = pad + dx * step
+        return t[:, :, y : y + h, x : x + w]
 
-    outs, dens, vars_ = [], [], []
-    for r0 in range(0, h, rows):
-        r1 = min(h, r0 + rows)
-        th = r1 - r0
-
-        def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
-            y = r0 + pad + dy * step
-            x = pad + dx * step
-            return t[:, :, y : y + th, x : x + w]
-
-        f_c = view(fp, 0, 0)
-        cf_c = view(cfp, 0, 0) if cfp is not None else None
-        m_c = view(mp, 0, 0) if mp is not None else None
-        li_c = lum_inv_scale[:, :, r0:r1, :] if use_var else None
-
-        num = torch.zeros((b, nc, th, w), device=color.device, dtype=color.dtype)
-        den = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype)
-        vnum = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype) if vp is not None else None
-        for dy, dx, hq in TAPS:
-            d = view(fp, dy, dx) - f_c
-            e = (d * d).sum(dim=1, keepdim=True)
-            if cf_c is not None:
-                dc = view(cfp, dy, dx) - cf_c
-                ec = dc.abs() * li_c if use_var else (dc * dc).sum(dim=1, keepdim=True)
-                if m_c is not None:
-                    # An invalid centre has no colour to compare; valid neighbours are
-                    # then weighted by geometry alone. (A where, not ec·m: ec may be inf.)
-                    ec = torch.where(m_c > 0, ec, 0.0)
-                e = e + ec
-            wq = torch.exp(-e) * hq
-            if mp is not None:
-                wq = wq * view(mp, dy, dx)  # invalid neighbours get weight 0
-            if grad:
-                den = den + wq
-                num = num + wq * view(cp, dy, dx)
-            else:
-                den += wq
-                num.addcmul_(wq, view(cp, dy, dx))
-            if vnum is not None:
-                assert vp is not None
-                vq = wq * wq * view(vp, dy, dx)
-                vnum = vnum + vq if grad else vnum.add_(vq)
-        # den ≥ 9/64 whenever the centre is valid; only an invalid centre with no valid
-        # neighbour reaches 0, and its numerator is 0 too, so the output is 0 there.
-        safe = den.clamp_min(1e-30)
-        outs.append(num / safe)
-        dens.append(den)
+    f_c = view(fp, 0, 0)
+    cf_c = view(cfp, 0, 0) if cfp is not None else None
+    m_c = view(mp, 0, 0) if mp is not None else None
+    num = torch.zeros((b, nc, h, w), device=color.device, dtype=color.dtype)
+    den = torch.zeros((b, 1, h, w), device=color.device, dtype=color.dtype)
+    vnum = torch.zeros((b, 1, h, w), device=color.device, dtype=color.dtype) if vp is not None else None
+    for dy, dx, hq in TAPS:
+        d = view(fp, dy, dx) - f_c
+        e = (d * d).sum(dim=1, keepdim=True)
+        if cf_c is not None:
+            dc = view(cfp, dy, dx) - cf_c
+            ec = dc.abs() * lum_inv_scale if use_var else (dc * dc).sum(dim=1, keepdim=True)
+            if m_c is not None:
+                # An invalid centre has no colour to compare; valid neighbours are
+                # then weighted by geometry alone. (A where, not ec·m: ec may be inf.)
+                ec = torch.where(m_c > 0, ec, 0.0)
+            e = e + ec
+        wq = torch.exp(-e) * hq
+        if mp is not None:
+            wq = wq * view(mp, dy, dx)  # invalid neighbours get weight 0
+        den = den + wq
+        num = num + wq * view(cp, dy, dx)
         if vnum is not None:
-            vars_.append(normalised_variance(vnum, den))
-    return _joined(outs, dens, vars_)
+            assert vp is not None
+            vnum = vnum + wq * wq * view(vp, dy, dx)
+    # den ≥ 9/64 whenever the centre is valid; only an invalid centre with no valid
+    # neighbour reaches 0, and its numerator is 0 too, so the output is 0 there.
+    return num / den.clamp_min(1e-30), den, (normalised_variance(vnum, den) if vnum is not None else None)
 
 
 def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, variance, mask, grad):
     """:func:`atrous_level` with per-pixel φ's (``pixel_inv_phi``): the exponent is
     Σ_g a_g(p)·‖f_g(q) − f_g(p)‖² over the colour group (or the SVGF term) and the two
-    geometry groups, with the factors a_g of the centre pixel p. Banded like the scalar
-    form without autograd on the CPU."""
+    geometry groups, with the factors a_g of the centre pixel p."""
     b, nc, h, w = color.shape
-    if groups is None or sum(groups) != geometry.shape[1]:
-        raise ShapeError(f"geometry_groups {groups} must split the {geometry.shape[1]} geometry channels")
-    if inv_phi.dim() != 4 or inv_phi.shape[1] != 3 or inv_phi.shape[0] != b or inv_phi.shape[2:] != color.shape[2:]:
-        raise ShapeError(f"pixel_inv_phi: expected shape ({b}, 3, {h}, {w}), got {tuple(inv_phi.shape)}")
+    _check_groups(geometry, inv_phi, groups, color)
     pad = 2 * step
     use_var = lum_inv_scale is not None
     g0 = groups[0]
@@ -202,55 +181,75 @@ def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, vari
         factors = torch.repeat_interleave(inv_phi, reps, dim=1)
     gp, cp, mp, vp = padded(geometry), padded(color), padded(mask), padded(variance)
     cfp = None if stacked else padded(cfeat)
-    rows = h if (grad or color.device.type != "cpu") else max(1, min(h, BAND_PIXELS // max(1, w * b)))
-    outs, dens, vars_ = [], [], []
-    for r0 in range(0, h, rows):
-        th = min(h, r0 + rows) - r0
 
-        def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
-            y, x = r0 + pad + dy * step, pad + dx * step
-            return t[:, :, y : y + th, x : x + w]
+    def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
+        y, x = pad + dy * step, pad + dx * step
+        return t[:, :, y : y + h, x : x + w]
 
-        g_c, m_c = view(gp, 0, 0), (view(mp, 0, 0) if mp is not None else None)
-        cf_c = view(cfp, 0, 0) if cfp is not None else None
-        fb = factors[:, :, r0 : r0 + th] if stacked else None
-        band = inv_phi[:, :, r0 : r0 + th]
-        a_c, a_n, a_x = band[:, 0:1], band[:, 1:2], band[:, 2:3]
-        li = lum_inv_scale[:, :, r0 : r0 + th] if use_var else None
-        num = torch.zeros((b, nc, th, w), device=color.device, dtype=color.dtype)
-        den = torch.zeros((b, 1, th, w), device=color.device, dtype=color.dtype)
-        vnum = torch.zeros_like(den) if vp is not None else None
-        for dy, dx, hq in TAPS:
-            dg = view(gp, dy, dx) - g_c
-            if stacked:
-                wq = torch.exp(-(fb * dg * dg).sum(1, keepdim=True)) * hq
-            else:
-                dg = dg * dg
-                e = a_n * dg[:, :g0].sum(1, keepdim=True) + a_x * dg[:, g0:].sum(1, keepdim=True)
-                dc = view(cfp, dy, dx) - cf_c
-                ec = dc.abs() * li if use_var else a_c * (dc * dc).sum(1, keepdim=True)
-                if m_c is not None:
-                    ec = torch.where(m_c > 0, ec, 0.0)
-                wq = torch.exp(-(e + ec)) * hq
-            if mp is not None:
-                wq = wq * view(mp, dy, dx)
-            den = den + wq
-            num = num + wq * view(cp, dy, dx)
-            if vnum is not None:
-                vnum = vnum + wq * wq * view(vp, dy, dx)
-        outs.append(num / den.clamp_min(1e-30))
-        dens.append(den)
+    g_c, m_c = view(gp, 0, 0), (view(mp, 0, 0) if mp is not None else None)
+    cf_c = view(cfp, 0, 0) if cfp is not None else None
+    a_c, a_n, a_x = inv_phi[:, 0:1], inv_phi[:, 1:2], inv_phi[:, 2:3]
+    num = torch.zeros((b, nc, h, w), device=color.device, dtype=color.dtype)
+    den = torch.zeros((b, 1, h, w), device=color.device, dtype=color.dtype)
+    vnum = torch.zeros_like(den) if vp is not None else None
+    for dy, dx, hq in TAPS:
+        dg = view(gp, dy, dx) - g_c
+        if stacked:
+            wq = torch.exp(-(factors * dg * dg).sum(1, keepdim=True)) * hq
+        else:
+            dg = dg * dg
+            e = a_n * dg[:, :g0].sum(1, keepdim=True) + a_x * dg[:, g0:].sum(1, keepdim=True)
+            dc = view(cfp, dy, dx) - cf_c
+            ec = dc.abs() * lum_inv_scale if use_var else a_c * (dc * dc).sum(1, keepdim=True)
+            if m_c is not None:
+                ec = torch.where(m_c > 0, ec, 0.0)
+            wq = torch.exp(-(e + ec)) * hq
+        if mp is not None:
+            wq = wq * view(mp, dy, dx)
+        den = den + wq
+        num = num + wq * view(cp, dy, dx)
         if vnum is not None:
-            vars_.append(normalised_variance(vnum, den))
-    return _joined(outs, dens, vars_)
+            vnum = vnum + wq * wq * view(vp, dy, dx)
+    return num / den.clamp_min(1e-30), den, (normalised_variance(vnum, den) if vnum is not None else None)
 
 
+def _check_groups(geometry, inv_phi, groups, color) -> None:
+    b, _, h, w = color.shape
+    if groups is None or len(groups) != 2 or sum(groups) != geometry.shape[1]:
+        raise ShapeError(f"geometry_groups {groups} must split the {geometry.shape[1]} geometry channels in two")
+    if inv_phi.dim() != 4 or inv_phi.shape[1] != 3 or inv_phi.shape[0] != b or inv_phi.shape[2:] != color.shape[2:]:
+        raise ShapeError(f"pixel_inv_phi: expected shape ({b}, 3, {h}, {w}), got {tuple(inv_phi.shape)}")
 
-def _joined(outs: list, dens: list, vars_: list):
-    """The groups' (output, weight sum, variance) joined along the channel groups' axis."""
-    if len(outs) == 1:
-        return outs[0], dens[0], (vars_[0] if vars_ else None)
-    return torch.cat(outs, 2), torch.cat(dens, 2), (torch.cat(vars_, 2) if vars_ else None)
+
+def _c_level_applies(color, geometry, inv_phi, lum_inv_scale, variance, mask) -> bool:
+    ts = [t for t in (color, geometry, inv_phi, lum_inv_scale, variance, mask) if t is not None]
+    return (all(t.device.type == "cpu" and t.dtype == torch.float32 for t in ts) and color.shape[1] <= 4
+            and cpu_level.available())
+
+
+def _c_level(color, geometry, step, color_scale, lum_inv_scale, variance, mask, inv_phi, groups):
+    """:func:`atrous_level`'s sums by :func:`.cpu_level.level`: the same features, laid
+    out as the C level takes them."""
+    use_var = lum_inv_scale is not None
+    if inv_phi is None:
+        if use_var:
+            return cpu_level.level(color, geometry, step, cmode=2, cfeat=luminance(color), cfactor=lum_inv_scale,
+                                   mask=mask, variance=variance)
+        cfeat = color * color_scale
+        if mask is None:
+            return cpu_level.level(color, torch.cat([cfeat, geometry], 1), step)
+        return cpu_level.level(color, geometry, step, cmode=1, cfeat=cfeat, mask=mask)
+    _check_groups(geometry, inv_phi, groups, color)
+    inv_phi = inv_phi.contiguous()
+    if not use_var and mask is None:
+        return cpu_level.level(color, torch.cat([color, geometry], 1), step,
+                               groups=(color.shape[1], *groups), factor=inv_phi)
+    if use_var:
+        return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=2,
+                               cfeat=luminance(color), cfactor=lum_inv_scale, mask=mask, variance=variance)
+    return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=1, cfeat=color,
+                           cfactor=inv_phi[:, 0:1], mask=mask)
+
 
 def normalised_variance(vnum: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
     """Σ w²·Var / (Σ w)² from its numerator and Σ w (both B×1×H×W).
