@@ -6,7 +6,7 @@
  * padding) the weight is h(dy, dx)·exp(−e) with
  *
  *     e = Σ_ch a_ch(p)·(f_ch(q) − f_ch(p))²            (squared feature distance)
- *       + colour term (mode 1: a_c(p)·Σ (g(q) − g(p))², mode 2: lis(p)·|g(q) − g(p)|)
+ *       + colour term (mode 1: k·a_c(p)·Σ (g(q) − g(p))², mode 2: k·lis(p)·|g(q) − g(p)|)
  *
  * a_ch(p) = 1 without a factor map, else the map's plane group_of[ch] at p. A mask
  * switches the colour term off at an invalid centre and multiplies each tap by the
@@ -58,7 +58,7 @@ static void pad_row(float *restrict dst, const float *restrict src, int w, int p
 /* Rows [row0, row1) of the B·H rows. feat's channels form NG contiguous groups of
  * gsize[g] channels, group g weighed by factor plane gplane[g] (factor: B×NGF×H×W, or
  * NULL: weight 1). cmode 0: no separate colour term; 1: squared distance of cfeat's NCF
- * channels; 2: its L1 distance; either times cfactor (B×1×H×W) where given. Each row
+ * channels; 2: its L1 distance; either times cscale and cfactor (B×1×H×W) where given. Each row
  * first copies its five source rows of every input into replicate-padded scratch rows
  * (channel order: colour, features, colour features, mask, variance), so every tap
  * then streams contiguous memory through loops over x that the compiler vectorises.
@@ -67,7 +67,7 @@ int atrous_level_rows(
     int B, int H, int W, int step, int row0, int row1,
     int NC, const float *color,
     int NF, const float *feat, int NG, const int32_t *gsize, const float *factor, int NGF, const int32_t *gplane,
-    int cmode, int NCF, const float *cfeat, const float *cfactor,
+    int cmode, int NCF, const float *cfeat, const float *cfactor, float cscale,
     const float *mask, const float *var,
     float *out, float *den_out, float *var_out)
 {
@@ -143,7 +143,9 @@ int atrous_level_rows(
                             for (int x = 0; x < W; ++x) ec[x] += fabsf(gq[x] - gp[x]);
                     }
                     if (cfac)
-                        for (int x = 0; x < W; ++x) ec[x] *= cfac[x];
+                        for (int x = 0; x < W; ++x) ec[x] *= cscale * cfac[x];
+                    else if (cscale != 1.0f)
+                        for (int x = 0; x < W; ++x) ec[x] *= cscale;
                     if (m_c)  /* an invalid centre has no colour to compare */
                         for (int x = 0; x < W; ++x) e[x] += m_c[x] > 0.0f ? ec[x] : 0.0f;
                     else

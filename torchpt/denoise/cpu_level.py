@@ -91,7 +91,7 @@ def _build() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(out))
     fn = lib.atrous_level_rows
     i, p = ctypes.c_int, ctypes.c_void_p
-    fn.argtypes = [i, i, i, i, i, i, i, p, i, p, i, p, p, i, p, i, i, p, p, p, p, p, p, p]
+    fn.argtypes = [i, i, i, i, i, i, i, p, i, p, i, p, p, i, p, i, i, p, p, ctypes.c_float, p, p, p, p, p]
     fn.restype = ctypes.c_int
     return lib
 
@@ -130,15 +130,16 @@ def _ptr(t: torch.Tensor | None) -> int | None:
 
 def level(color: torch.Tensor, feat: torch.Tensor, step: int, *, groups: tuple[int, ...] | None = None,
           factor: torch.Tensor | None = None, planes: tuple[int, ...] | None = None, cmode: int = 0,
-          cfeat: torch.Tensor | None = None, cfactor: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+          cfeat: torch.Tensor | None = None, cfactor: torch.Tensor | None = None, cscale: float = 1.0,
+          mask: torch.Tensor | None = None,
           variance: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One level (the formula of ``cpu_level.c``'s header) on float32 CPU tensors.
 
     color B×C×H×W (C ≤ 4); feat B×F×H×W, its channels in contiguous ``groups`` (sizes,
     at most 3; default one group); factor B×P×H×W or None, group g weighed by its plane
     ``planes[g]`` (default g); cmode 0 (no separate colour term), 1 (squared distance of
-    ``cfeat``) or 2 (L1 distance of ``cfeat``, one channel), times ``cfactor`` B×1×H×W
-    where given; mask and variance B×1×H×W or None. Returns (c_{i+1}, Σ w, propagated
+    ``cfeat``) or 2 (L1 distance of ``cfeat``, one channel), times ``cscale`` and
+    ``cfactor`` B×1×H×W where given; mask and variance B×1×H×W or None. Returns (c_{i+1}, Σ w, propagated
     variance or None), as :func:`~torchpt.denoise.level.atrous_level`.
     """
     lib = _library()
@@ -162,7 +163,8 @@ def level(color: torch.Tensor, feat: torch.Tensor, step: int, *, groups: tuple[i
     bounds = [rows * k // n for k in range(n + 1)]
     head = (b, h, w, int(step))
     tail = (nc, _ptr(color), nf, _ptr(feat), len(groups), ctypes.cast(gs, ctypes.c_void_p), _ptr(factor), ngf,
-            ctypes.cast(gp, ctypes.c_void_p), cmode, ncf, _ptr(cfeat), _ptr(cfactor), _ptr(mask), _ptr(variance),
+            ctypes.cast(gp, ctypes.c_void_p), cmode, ncf, _ptr(cfeat), _ptr(cfactor), float(cscale), _ptr(mask),
+            _ptr(variance),
             _ptr(out), _ptr(den), _ptr(vout))
 
     def run(k: int) -> int:

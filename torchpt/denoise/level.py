@@ -228,23 +228,18 @@ def _c_level_applies(color, geometry, inv_phi, lum_inv_scale, variance, mask) ->
 
 
 def _c_level(color, geometry, step, color_scale, lum_inv_scale, variance, mask, inv_phi, groups):
-    """:func:`atrous_level`'s sums by :func:`.cpu_level.level`: the same features, laid
-    out as the C level takes them."""
-    use_var = lum_inv_scale is not None
+    """:func:`atrous_level`'s sums by :func:`.cpu_level.level`: the colour term is the C
+    level's separate one (squared distance times φ_c's factor, or the SVGF term), so no
+    stacked copy of the features is made."""
     if inv_phi is None:
-        if use_var:
+        if lum_inv_scale is not None:
             return cpu_level.level(color, geometry, step, cmode=2, cfeat=luminance(color), cfactor=lum_inv_scale,
                                    mask=mask, variance=variance)
-        cfeat = color * color_scale
-        if mask is None:
-            return cpu_level.level(color, torch.cat([cfeat, geometry], 1), step)
-        return cpu_level.level(color, geometry, step, cmode=1, cfeat=cfeat, mask=mask)
+        return cpu_level.level(color, geometry, step, cmode=1, cfeat=color, cscale=float(color_scale) ** 2,
+                               mask=mask)
     _check_groups(geometry, inv_phi, groups, color)
     inv_phi = inv_phi.contiguous()
-    if not use_var and mask is None:
-        return cpu_level.level(color, torch.cat([color, geometry], 1), step,
-                               groups=(color.shape[1], *groups), factor=inv_phi)
-    if use_var:
+    if lum_inv_scale is not None:
         return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=2,
                                cfeat=luminance(color), cfactor=lum_inv_scale, mask=mask, variance=variance)
     return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=1, cfeat=color,
