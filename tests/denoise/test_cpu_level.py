@@ -137,3 +137,4 @@ def test_without_a_compiler_the_reference_runs(tmp_path):
     lines = out.stdout.splitlines()
     assert lines[0] == "False" and "compiler" in lines[1]
     assert float(lines[2]) == 0.0
+    assert out.stderr.count("C level is unavailable") == 1, out.stderr  # said once, with the reason

@@ -164,10 +164,12 @@ def _add_mitsuba(sub: Any) -> None:
 
 
 def _add_denoise(sub: Any) -> None:
-    p = sub.add_parser("denoise", help="the denoiser's ms per call (both feature forms, fused and reference)",
-                       description="ms per call of torchpt.denoise.atrous on random inputs: both feature forms, "
-                                   "the fused kernel and the torch reference (CUDA), the raw form as a CUDA graph. "
-                                   "Writes OUT/denoise_speed.json.")
+    p = sub.add_parser("denoise", help="the denoiser's ms per call (feature forms and the learned model; fast "
+                                       "path and reference)",
+                       description="ms per call of torchpt.denoise.atrous on random inputs: both feature forms and "
+                                   "the learned model, the device's fast path (fused Triton kernels on CUDA, the C "
+                                   "level on the CPU) and the torch reference, and on CUDA the raw form as a CUDA "
+                                   "graph. Writes OUT/denoise_speed.json.")
     p.add_argument("--device", default="cpu")
     p.add_argument("--sizes", nargs="+", type=_resolution, default=[(256, 256), (1920, 1080)], metavar="WxH")
     p.add_argument("--levels", type=int, default=5)

@@ -1,6 +1,7 @@
 """``torchpt bench denoise``: ms per call of the denoiser, as a user calls it.
 
-For each image size and feature form, the fused path (on CUDA) and the torch reference
+For each image size and feature form (and the shipped learned model), the device's fast
+path (the fused Triton kernels on CUDA, the C level on the CPU) and the torch reference
 run :func:`torchpt.denoise.atrous` on random fp32 inputs with an albedo; on CUDA also
 the raw form replayed as a CUDA graph (:func:`torchpt.denoise.atrous_graph`). Prints a
 table and writes ``denoise_speed.json``.
@@ -46,18 +47,27 @@ def run_denoise_speed(sizes: list[tuple[int, int]], levels: int, device: str, re
                       log: Callable[[str], None] = print) -> dict[str, Any]:
     from torchpt.bench.error import machine_info
     from torchpt.denoise import atrous, atrous_graph
+    from torchpt.denoise.learned import LearnedATrous
 
     rows = []
     cuda = device.startswith("cuda")
+    # "auto" is the fast path of the device: the fused Triton kernels on CUDA, the C
+    # level on the CPU; "torch" the reference.
+    paths = {"triton": "auto", "torch": "torch"} if cuda else {"C": "auto", "torch": "torch"}
+    learned = {name: LearnedATrous.pretrained(device, backend=b) for name, b in paths.items()}
     with torch.no_grad():
         for w, h in sizes:
             c, n, x, a = _inputs(h, w, device)
-            for features in ("normalized", "raw"):
-                for backend in (("triton", "torch") if cuda else ("torch",)):
-                    ms = _time(lambda: atrous(c, n, x, albedo=a, levels=levels, features=features, backend=backend),
-                               device, repeat)
-                    rows.append({"size": f"{w}x{h}", "features": features, "path": backend, "ms": ms})
-                    log(f"  {w}x{h} {features:10} {backend:6} {ms:9.3f} ms")
+            for features in ("normalized", "raw", "learned"):
+                for path, backend in paths.items():
+                    if features == "learned":
+                        fn = lambda m=learned[path]: m(c, n, x, a)  # noqa: E731
+                    else:
+                        fn = lambda f=features, b=backend: atrous(c, n, x, albedo=a, levels=levels, features=f,  # noqa: E731
+                                                                   backend=b)
+                    ms = _time(fn, device, repeat)
+                    rows.append({"size": f"{w}x{h}", "features": features, "path": path, "ms": ms})
+                    log(f"  {w}x{h} {features:10} {path:6} {ms:9.3f} ms")
             if cuda:
                 g = atrous_graph(c, n, x, albedo=a, levels=levels)
                 rows.append({"size": f"{w}x{h}", "features": "raw", "path": "triton graph", "ms": _time(g, device, repeat)})

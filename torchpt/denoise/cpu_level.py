@@ -26,6 +26,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -108,8 +109,14 @@ def _library() -> ctypes.CDLL | None:
 
 
 def available() -> bool:
-    """Whether the C level can run here (builds it on the first call)."""
-    return _library() is not None
+    """Whether the C level can run here (builds it on the first call; where it cannot,
+    the first call warns once, naming the reason)."""
+    ok = _library() is not None
+    if not ok and not _STATE.get("warned"):
+        _STATE["warned"] = True
+        warnings.warn(f"torchpt: the denoiser's C level is unavailable ({_STATE.get('why')}); the torch reference "
+                      "filters on the CPU instead, several times slower", RuntimeWarning, stacklevel=2)
+    return ok
 
 
 def unavailable_reason() -> str | None:
