@@ -31,5 +31,10 @@ def test_benchmark_rows(tmp_path):
     assert rows[0]["denoise_ms"] == 0 == rows[2]["denoise_ms"]
     assert 0 < rows[1]["denoise_ms"] <= rows[1]["draw_ms"] * 1.5 + 1
     assert "orbit" in format_table(rows, "cpu")
+    # No graphs on a CPU: nothing captured, nothing failed, and the table says nothing of it.
+    assert all(r["graph_captures"] == 0 and r["graph_failure"] is None for r in rows)
+    assert "capture failed" not in format_table(rows, "cpu")
+    failed = [dict(rows[0], graph_failure="operation not permitted when stream is capturing")] * 2
+    assert format_table(failed, "cpu").count("CUDA graph capture failed (operation not permitted") == 1
     write_json(tmp_path / "fps.json", rows, "cpu")
     assert json.loads((tmp_path / "fps.json").read_text())["rows"][0]["case"] == "beauty"

@@ -238,14 +238,22 @@ def test_graphed_batches_on_cuda_accumulate_what_torchpt_render_gives():
     assert acc.graph_counts["captures"] == 1 and acc.graph_counts["replays"] >= 4
     ref = torchpt.render(scene(64, 48), spp=6, device="cuda")
     torch.testing.assert_close(acc.snapshot().color, ref.color, rtol=1e-4, atol=1e-5)
-    # A moved camera replays the same graph: its placement is written into the tracer's
-    # camera constants, and the image is the render from there.
+    # A moved camera keeps the graphs: its placement is written into the tracer's camera
+    # constants, and the image is the render from there. A film's first batch (it holds
+    # sample 0, which adds the material AOV) is a size of its own: seen once before, it is
+    # captured after the first move and replayed after the next.
     moved = CameraPose((2.0, 6.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), acc.pose.fov_y)
     replays = acc.graph_counts["replays"]
     assert acc.set_camera(moved)
     accumulate(acc, 3)
-    assert acc.graph_counts == {"captures": 1, "replays": replays + 3}
+    assert acc.graph_counts == {"captures": 2, "replays": replays + 3}
     ref = torchpt.render(scene(64, 48, eye=moved.eye, lookat=moved.lookat), spp=3, device="cuda")
+    torch.testing.assert_close(acc.snapshot().color, ref.color, rtol=1e-4, atol=1e-5)
+    again = CameraPose((-3.0, 5.0, 9.0), (0.0, 4.0, 0.0), (0.0, 1.0, 0.0), acc.pose.fov_y)
+    assert acc.set_camera(again)
+    accumulate(acc, 3)
+    assert acc.graph_counts == {"captures": 2, "replays": replays + 6}
+    ref = torchpt.render(scene(64, 48, eye=again.eye, lookat=again.lookat), spp=3, device="cuda")
     torch.testing.assert_close(acc.snapshot().color, ref.color, rtol=1e-4, atol=1e-5)
 
 

@@ -78,6 +78,7 @@ def benchmark(scene, *, device=None, resolution=(512, 512), frames: int = 60, se
                      "seconds": seconds, "fps": n / seconds if n > 0 else 0.0, "spp": acc.spp,
                      "msamples_per_s": acc.samples_per_second / 1e6, "batch_spp": acc.batch_spp,
                      "dropped": loop.stats()["dropped"], "graph_replays": acc.graph_counts["replays"],
+                     "graph_captures": acc.graph_counts["captures"], "graph_failure": acc.graph_failure,
                      "draw_ms": 1e3 * loop.stats()["draw_seconds"],
                      "denoise_ms": 1e3 * statistics.median(denoise_s) if denoise_s else 0.0})
     return rows
@@ -99,6 +100,8 @@ def format_table(rows: list[dict], device) -> str:
         lines.append(f"{r['case']:10} {r['width']:>4}x{r['height']:<4} {r['frames']:>6} {r['fps']:>7.1f} "
                      f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7} "
                      f"{r['graph_replays']:>6} {r.get('draw_ms', 0.0):>7.1f} {r.get('denoise_ms', 0.0):>10.1f}")
+    failures = sorted({r["graph_failure"] for r in rows if r.get("graph_failure")})
+    lines += [f"CUDA graph capture failed ({f}): later batches were traced eagerly" for f in failures]
     return "\n".join(lines)
 
 

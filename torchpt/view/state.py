@@ -136,6 +136,12 @@ class Accumulator:
         return {"captures": g.captures if g else 0, "replays": g.replays if g else 0}
 
     @property
+    def graph_failure(self) -> str | None:
+        """Why a CUDA graph capture failed, after which every batch is traced eagerly (None
+        while graphs work, or where there are none)."""
+        return self._graphs.failed if self._graphs is not None else None
+
+    @property
     def samples_per_second(self) -> float:
         return self._samples / self._seconds if self._seconds > 0 else 0.0
 
