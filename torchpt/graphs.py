@@ -25,6 +25,8 @@ impossible, :func:`capture_blockers` says why, and the render calls ``trace`` it
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -113,16 +115,24 @@ class _Captured:
 class GraphedTrace:
     """``tracer.trace`` through CUDA graphs (see the module doc); the same arguments and
     results, bit for bit. ``captures`` and ``replays`` count what it did. Should a
-    capture fail all the same, it warns once and traces every later batch eagerly."""
+    capture fail all the same, it warns once (``failed`` keeps the first reason) and
+    traces the batches of that key eagerly from then on; other keys keep their graphs.
 
-    def __init__(self, tracer: PathTracer) -> None:
+    ``capture_lock``: held while capturing, so that another thread using the same GPU
+    (the viewer's presenter) can hold it around its own work: some of a thread's CUDA
+    calls (work on the legacy default stream, a device-wide synchronisation) spoil a
+    capture in progress on another thread whatever the capture mode."""
+
+    def __init__(self, tracer: PathTracer, capture_lock: threading.Lock | None = None) -> None:
         self.tracer = tracer
+        self.capture_lock = capture_lock
         self.seen: set[tuple] = set()
         self.graphs: dict[tuple, _Captured] = {}
         self.captures = 0
         self.replays = 0
         self._pool = None  # one memory pool for all graphs: they never run at once
-        self.failed: str | None = None  # why a capture failed; then every batch is traced eagerly
+        self.failed: str | None = None  # why the first failed capture failed
+        self.uncapturable: set[tuple] = set()  # keys whose capture failed: traced eagerly
         self._state = None
 
     def trace(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False,
@@ -141,18 +151,22 @@ class GraphedTrace:
         key = (pixel.shape[0], bool(holds_sample0), pixels)
         if key in self.graphs:
             return self._replay(self.graphs[key], pixel, sample, live, pixels)
-        if self.failed is not None:
+        if key in self.uncapturable:
             return self.tracer.trace(pixel, sample, holds_sample0, pixels, live)
         if key not in self.seen:
             self.seen.add(key)
             result = self._warm_up(pixel, sample, holds_sample0, pixels, live)
         else:
             try:
-                self.graphs[key] = self._capture(pixel, sample, holds_sample0, pixels, live)
-            except RuntimeError as e:  # an operator capture_blockers did not foresee
-                self.failed = str(e).splitlines()[0] if str(e) else type(e).__name__
-                warnings.warn(f"CUDA graph capture failed ({self.failed}); tracing without graphs", stacklevel=2)
-                self.graphs.clear()
+                with self.capture_lock or contextlib.nullcontext():
+                    self.graphs[key] = self._capture(pixel, sample, holds_sample0, pixels, live)
+            except RuntimeError as e:  # an operator capture_blockers did not foresee, another thread
+                why = str(e).splitlines()[0] if str(e) else type(e).__name__
+                if self.failed is None:
+                    warnings.warn(f"CUDA graph capture failed ({why}); batches of {key[0]} rows are traced "
+                                  "without graphs", stacklevel=2)
+                    self.failed = why
+                self.uncapturable.add(key)
                 return self.tracer.trace(pixel, sample, holds_sample0, pixels, live)
             result = self._replay(self.graphs[key], pixel, sample, live, pixels)
         self._state = self.tracer.graph_key()
@@ -178,8 +192,8 @@ class GraphedTrace:
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
         graph = torch.cuda.CUDAGraph()
-        # thread_local: another thread's CUDA calls during the capture (the viewer's
-        # presenter copying a frame to the host) neither fail nor spoil it.
+        # thread_local: another thread's potentially unsafe calls (allocations) are allowed
+        # meanwhile; the caller's capture_lock keeps out what would still spoil it.
         with torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"):
             out = self.tracer.trace(static_pixel, static_sample, holds_sample0, pixels, static_live)
         self.captures += 1
@@ -202,10 +216,11 @@ class GraphedTrace:
 
 
 def graphed_trace(tracer: PathTracer, *, tiled: bool = False, replayed: bool = False,
-                  repeats: int | None = None) -> GraphedTrace | None:
+                  repeats: int | None = None, capture_lock: threading.Lock | None = None) -> GraphedTrace | None:
     """A :class:`GraphedTrace` of ``tracer`` as ``tracer.settings.tracer.cuda_graphs``
     asks (None: where :func:`capture_blockers` finds nothing; True: the same, with a
-    warning naming the blockers; False: never), or None for plain calls."""
+    warning naming the blockers; False: never), or None for plain calls. ``capture_lock``
+    as in :class:`GraphedTrace`."""
     wanted = tracer.settings.tracer.cuda_graphs
     if wanted is False:
         return None
@@ -215,4 +230,4 @@ def graphed_trace(tracer: PathTracer, *, tiled: bool = False, replayed: bool = F
             warnings.warn("tracer.cuda_graphs is on, but this render cannot be captured: " + "; ".join(blockers),
                           stacklevel=2)
         return None
-    return GraphedTrace(tracer)
+    return GraphedTrace(tracer, capture_lock)

@@ -140,3 +140,54 @@ def test_a_render_captures_at_most_twice(spp):
     assert res.settings["fixed_shapes"] == (spp >= 1024)
     if spp >= 1024:
         assert g["captures"] == 1 and g["replays"] >= 3, g
+
+
+class _EagerGraphs(GraphedTrace):
+    """GraphedTrace's bookkeeping on the CPU: a 'capture' records nothing (or fails for the
+    keys in ``fail``, as a spoiled CUDA capture raises), a 'replay' traces eagerly."""
+
+    def __init__(self, tracer, fail=(), lock=None):
+        super().__init__(tracer, capture_lock=lock)
+        self.fail, self.locked_during_capture = set(fail), []
+
+    def _warm_up(self, pixel, sample, holds_sample0, pixels, live):
+        return self.tracer.trace(pixel, sample, holds_sample0, pixels, live)
+
+    def _capture(self, pixel, sample, holds_sample0, pixels, live):
+        if self.capture_lock is not None:
+            self.locked_during_capture.append(self.capture_lock.locked())
+        if (pixel.shape[0], bool(holds_sample0)) in self.fail:
+            raise RuntimeError("CUDA error: operation failed due to a previous error during capture")
+        self.captures += 1
+        return (pixel.shape[0], bool(holds_sample0))
+
+    def _replay(self, g, pixel, sample, live, pixels):
+        self.replays += 1
+        return self.tracer.trace(pixel, sample, g[1], pixels, live)
+
+
+def test_a_failed_capture_leaves_the_other_batch_sizes_replaying():
+    import threading
+
+    scene = cornell(16, 12)
+    tracer = PathTracer(scene, RenderSettings().validate())
+    lock = threading.Lock()
+    g = _EagerGraphs(tracer, fail={(192, True)}, lock=lock)
+    hw = 192
+
+    def batch(n, s0):
+        pixel, sample = _rows(hw, s0, n, "cpu")
+        return g.trace(pixel, sample, holds_sample0=s0 == 0)
+
+    with pytest.warns(UserWarning, match="capture failed"):
+        for _ in range(3):
+            batch(1, 0)  # a film's first batch: seen, then its capture fails, then eager
+    assert g.failed.startswith("CUDA error") and g.uncapturable == {(192, True, (0, hw))}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once
+        for s0 in range(1, 5):
+            batch(1, s0)  # another key: warm-up, capture, replays
+        batch(1, 0)
+    assert g.captures == 1 and g.replays == 3
+    assert g.locked_during_capture == [True, True]  # the capture ran under the caller's lock
+    assert not lock.locked()

@@ -90,10 +90,15 @@ def warm_denoiser(width: int, height: int, device: str | torch.device,
 
     def run() -> None:
         try:
+            # A stream of its own and no device-wide synchronisation: work on the legacy
+            # default stream, or a device sync, would spoil a CUDA graph that the render
+            # thread may be capturing meanwhile.
             with torch.cuda.device(dev):
-                zeros = torch.zeros(height, width, 3, device=dev)
-                denoise_image(zeros, zeros, zeros, albedo=zeros, variance=zeros[..., :1], settings=settings)
-                torch.cuda.synchronize(dev)
+                stream = torch.cuda.Stream(dev)
+                with torch.cuda.stream(stream):
+                    zeros = torch.zeros(height, width, 3, device=dev)
+                    denoise_image(zeros, zeros, zeros, albedo=zeros, variance=zeros[..., :1], settings=settings)
+                stream.synchronize()
         except Exception:  # noqa: BLE001 - see the docstring
             pass
 

@@ -226,7 +226,9 @@ class ViewerLoop:
             return self._compositor.draw(latest[0], latest[1], self.display, self.denoise)
         # _ready was written before _latest: it is this snapshot's event or a later one
         ready = self._ready
-        with torch.cuda.stream(self._present_stream):
+        # Not while the render thread captures a CUDA graph, which a frame's copy to the
+        # host or its synchronisation would spoil (captures are rare: once per batch size).
+        with self.acc.device_lock, torch.cuda.stream(self._present_stream):
             if ready is not None:
                 self._present_stream.wait_event(ready)
             return self._compositor.draw(latest[0], latest[1], self.display, self.denoise)

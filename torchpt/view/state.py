@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -96,6 +97,9 @@ class Accumulator:
         w, h = resolution or (cam.width, cam.height)
         self._tracer: PathTracer | None = None
         self._graphs: GraphedTrace | None = None
+        # Held while a CUDA graph is captured; a thread drawing frames on the same GPU
+        # holds it around its device work (torchpt.graphs.GraphedTrace).
+        self.device_lock = threading.Lock()
         self._set_size(int(w), int(h))
         self._rebuild()
 
@@ -226,7 +230,7 @@ class Accumulator:
         # replay as graphs (torchpt.graphs), one launch a batch instead of ~1000, which
         # is what keeps small batches from being bound by the host. An edit other than a
         # camera move builds a new tracer, and with it new graphs.
-        self._graphs = graphed_trace(self._tracer)
+        self._graphs = graphed_trace(self._tracer, capture_lock=self.device_lock)
         self.reset()
 
     # ---- rendering ----------------------------------------------------------------------------
