@@ -24,7 +24,7 @@
 static const float B3[5] = {1.0f / 16.0f, 1.0f / 4.0f, 3.0f / 8.0f, 1.0f / 4.0f, 1.0f / 16.0f};
 
 /* exp(−e) for e ≥ 0 (or +inf): 2^n·p(r) with r = x − n·ln2 in two parts and a
- * degree-6 Taylor polynomial; relative error below 2e-7. 0 beyond e = 87 (the float32
+ * degree-6 Taylor polynomial; relative error below 2.5e-7. 0 beyond e = 87 (the float32
  * weight is below 2^-125 there). Branch-free, so the loops calling it vectorise. */
 static inline float exp_neg(float e) {
     float x = -e;
