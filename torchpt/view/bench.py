@@ -101,7 +101,7 @@ def format_table(rows: list[dict], device) -> str:
                      f"{r['msamples_per_s']:>10.2f} {r['spp']:>6} {r['batch_spp']:>9} {r['dropped']:>7} "
                      f"{r['graph_replays']:>6} {r.get('draw_ms', 0.0):>7.1f} {r.get('denoise_ms', 0.0):>10.1f}")
     failures = sorted({r["graph_failure"] for r in rows if r.get("graph_failure")})
-    lines += [f"CUDA graph capture failed ({f}): later batches were traced eagerly" for f in failures]
+    lines += [f"CUDA graph capture failed ({f}): batches of that size were traced eagerly" for f in failures]
     return "\n".join(lines)
 
 
