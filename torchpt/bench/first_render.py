@@ -6,6 +6,9 @@ Run it in fresh processes, once with empty kernel caches (``TRITON_CACHE_DIR`` a
 ``TORCHINDUCTOR_CACHE_DIR`` pointing at new folders) and once with the same folders
 again: the cold and the warm first render. Both renders of the process are timed
 end to end (the tracer's setup included), with the warm-up split of ``stage_seconds``.
+Importing the renderer's modules (``import_s``: torch, torchpt's API and the Triton
+package it loads) and the CUDA context (``context_s``) come before either, as in any
+program that renders twice.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     import torchpt
     from torchpt.config import RenderSettings
 
+    render = torchpt.render  # the renderer's modules (and Triton with them) load here, in import_s
+
     dev = torch.device(a.device)
     t0 = time.perf_counter()
     import_s = t0 - t_start
@@ -55,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t0 = time.perf_counter()
-        res = torchpt.render(scene, spp=a.spp, seed=1, settings=settings, profile_stages=a.profile)
+        res = render(scene, spp=a.spp, seed=1, settings=settings, profile_stages=a.profile)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         out[f"{run}_s"] = time.perf_counter() - t0
