@@ -22,6 +22,7 @@ if "--interpret" in sys.argv:  # must precede the first triton import
     os.environ["TRITON_INTERPRET"] = "1"
 
 import importlib.util
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
@@ -80,9 +81,10 @@ def main() -> int:
 
     failed = 0
     with torch.no_grad():
+        fused = fused_outputs(cases)
         for i, (shape, dtype, layout, levels, features) in enumerate(cases):
             c, n, x = make(shape, dtype, i, layout)
-            a = atrous(c, n, x, levels=levels, backend="triton", features=features)
+            a = fused[i]
             b = atrous(c, n, x, levels=levels, backend="torch", features=features)
             e = rel_err(a, b) if dtype == torch.float32 else rel_err(a.float(), b.float())
             # fp16/bf16 outputs are rounded from the same fp32 result: allow one ulp of the format
@@ -139,6 +141,25 @@ def main() -> int:
         failed += timing_table()
     print("PASS" if failed == 0 else f"FAIL ({failed} case(s))")
     return 0 if failed == 0 else 1
+
+
+def fused_outputs(cases) -> list[torch.Tensor]:
+    """The fused path's output of every case, the calls made from a thread each: each
+    distinct shape class, dtype and layout compiles its kernels, which takes seconds of
+    CPU in MLIR and LLVM (they release the GIL), so on a machine with the cores the
+    compiles overlap instead of adding up. Triton's interpreter patches its language
+    module while it runs a kernel, so there the calls take turns."""
+
+    def fused(i):
+        shape, dtype, layout, levels, features = cases[i]
+        with torch.no_grad():
+            out = atrous(*make(shape, dtype, i, layout), levels=levels, backend="triton", features=features)
+        if out.is_cuda:
+            torch.cuda.current_stream().synchronize()
+        return out
+
+    with ThreadPoolExecutor(max_workers=1 if DEV == "cpu" else max(1, min(len(cases), os.cpu_count() or 1))) as pool:
+        return list(pool.map(fused, range(len(cases))))
 
 
 def learned_cases(interpret: bool) -> int:

@@ -4,7 +4,7 @@
 #   bash scripts/gpu.sh SUITE...
 #
 #   tests    pytest -m "cuda and not slow": the CUDA tests (CPU == CUDA images, Triton
-#            kernels, graphs)
+#            kernels, graphs), in three groups of files run side by side
 #   accel    the CUDA tests of geometry/, then scripts/check_accel_cuda.py (Triton, torch
 #            and brute force agree; throughput)
 #   denoise  the CUDA tests of denoise/, then scripts/check_denoise_cuda.py (the fused
@@ -70,7 +70,30 @@ show() { tail -n "${2:-6}" "$OUT/$1.txt" 2>/dev/null; }
 # replays, a cold inductor compile each) run with: python -m pytest -m "cuda and slow" tests
 PYTEST=(python -m pytest -q -m "cuda and not slow" -p no:cacheprovider --durations=10)
 
-suite_tests() { step pytest-cuda 420 "${PYTEST[@]}" tests; show pytest-cuda 4; }
+# The CUDA tests are bound by compiles on the host (Triton kernels, inductor graphs), one
+# core each, so three pytest processes split the files and run side by side; the kernel
+# caches on disk are shared, and what one group compiled the others find there.
+# The last group is every other file, so a CUDA test added anywhere runs.
+CUDA_GROUPS=("tests/core/test_cuda.py tests/core/test_gradients.py"
+             "tests/core/test_cuda_graphs.py tests/core/test_first_render.py tests/view")
+CUDA_GROUPS+=("tests $(for g in "${CUDA_GROUPS[@]}"; do for f in $g; do printf -- '--ignore=%s ' "$f"; done; done)")
+suite_tests() {
+  local i pids=() t0=$SECONDS limit=420
+  if [ -n "${DEADLINE:-}" ] && [ $((DEADLINE - SECONDS)) -lt $limit ]; then limit=$((DEADLINE - SECONDS)); fi
+  echo "=== pytest-cuda (${#CUDA_GROUPS[@]} groups side by side)"
+  for i in "${!CUDA_GROUPS[@]}"; do
+    # shellcheck disable=SC2086  # each group is a list of paths
+    timeout "$limit" "${PYTEST[@]}" ${CUDA_GROUPS[$i]} > "$OUT/pytest-cuda-$i.txt" 2>&1 &
+    pids+=($!)
+  done
+  for i in "${!pids[@]}"; do
+    wait "${pids[$i]}"; local rc=$?
+    [ $rc = 124 ] && rc="124 (timeout ${limit} s)"
+    [ $rc = 5 ] && rc=0  # no test collected in this group (a CPU-only checkout, say)
+    SUMMARY+=("pytest-cuda-$i|$rc|$((SECONDS - t0))")
+    echo "--- group $i: ${CUDA_GROUPS[$i]}"; show "pytest-cuda-$i" 3
+  done
+}
 check_accel() { step check-accel 240 python scripts/check_accel_cuda.py; grep -E "PASS|FAIL|Mrays" "$OUT/check-accel.txt" 2>/dev/null | tail -20; }
 check_denoise() { step check-denoise 300 python scripts/check_denoise_cuda.py; show check-denoise 20; }
 suite_accel() { step pytest-cuda-geometry 240 "${PYTEST[@]}" tests/geometry; show pytest-cuda-geometry 3; check_accel; }
