@@ -98,25 +98,24 @@ def _unit_color(v: Any) -> tuple[float, float, float]:
     return vals
 
 
-def _probability(v: Any) -> float:
+def _number(v: Any) -> float:
     try:
-        x = float(v)
+        return float(v)
     except OverflowError:
         raise ValueError("expected a number within the float range, got an integer beyond it") from None
     except (TypeError, ValueError):
         raise ValueError(f"expected a number, got {_shown(v)}") from None
+
+
+def _probability(v: Any) -> float:
+    x = _number(v)
     if not 0.0 <= x <= 1.0:
         raise ValueError(f"expected a probability in [0, 1], got {x}")
     return x
 
 
 def _ior(v: Any) -> float:
-    try:
-        x = float(v)
-    except OverflowError:
-        raise ValueError("expected a number within the float range, got an integer beyond it") from None
-    except (TypeError, ValueError):
-        raise ValueError(f"expected a number, got {_shown(v)}") from None
+    x = _number(v)
     # > 0 after rounding to the table's float32 (1e-50 would become 0)
     if not (x <= FLOAT32_MAX and x * 2.0**149 >= 0.5):
         raise ValueError(f"index of refraction must be finite and > 0 (and fit in float32), got {x}")
