@@ -16,7 +16,7 @@ For the bunny and dragon_48k, with incoherent rays and camera rays:
 - instanced against flattened copies of dragon_11k through each accelerator.
 
 Prints PASS/FAIL per check, the throughput of each backend, and exits non-zero on any
-FAIL. ``--device cpu`` under ``TRITON_INTERPRET=1`` runs it on tiny sizes (a smoke test).
+FAIL; a mesh missing from the assets folder is a SKIP line (a FAIL when none is there). ``--device cpu`` under ``TRITON_INTERPRET=1`` runs it on tiny sizes (a smoke test).
 
     python scripts/check_accel_cuda.py      # about a minute on an H100, most of it compiling
 """
@@ -170,17 +170,22 @@ def main(argv=None) -> int:
         return 1
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     start = time.perf_counter()
+    checked = 0
     for mesh in filter(None, args.meshes.split(",")):
         if not (ASSETS / mesh).is_file():
-            report(f"{mesh} present", False, str(ASSETS / mesh))
+            print(f"SKIP  {mesh}: not found at {ASSETS / mesh} (TORCHPT_ASSETS=DIR points elsewhere)")
             continue
         check_mesh(ASSETS / mesh, dev, args, sync)
+        checked += 1
     if args.instanced:
         path = ASSETS / args.instanced
         if path.is_file():
             check_instancing(path, dev, args, sync)
+            checked += 1
         else:
-            report(f"{args.instanced} present", False, str(path))
+            print(f"SKIP  instancing: {args.instanced} not found at {path}")
+    if not checked:
+        report("at least one mesh found to check", False, f"none of the meshes under {ASSETS}")
     print("\n| rays | Mrays/s |\n|---|---:|")
     for name, rate in timings:
         print(f"| {name} | {rate:.1f} |")
