@@ -46,6 +46,7 @@ from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
+from torchpt import sampling_cpu
 from torchpt.sampling import EAGER, SampleFunctions, SampleStream, orthonormal_frame
 from torchpt.scene import Scene
 from torchpt.environment import Environment
@@ -146,12 +147,14 @@ class PathTracer:
             # With fixed shapes every call has the batch's rows (and lit is None).
             self._mis_weight_of_hit = (mis if self.fixed_shapes else
                                        eager_below_two_rows(mis, self._mis_weight_of_hit, 0))
-            # On a CPU the stratified pairs stay eager: their graph took 137 s of a cold
-            # compiled render's 187 s (2 cores) for no measurable steady-state gain.
-            pairs = (EAGER.pairs if scene.device.type == "cpu" else
-                     compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
+        # The sampler's integer work: in C on a CPU (compiled or not; the same numbers as
+        # the torch reference), through inductor on a GPU with compile: true.
+        if scene.device.type == "cpu" and sampling_cpu.available():
+            self._sampling = sampling_cpu.FUNCTIONS
+        elif settings.compile and scene.device.type != "cpu":
+            dyn = tracer.compile_dynamic
             self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash", dyn),
-                                             pairs=pairs)
+                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
         else:
             self._sampling = EAGER
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and

@@ -276,6 +276,12 @@ _SOBOL1 = _lookup_table(_sobol1_tables())
 _SOBOL1_REV = _lookup_table(_sobol1_tables(reversed_bits=True))
 
 
+def sobol1_table(reversed_bits: bool = False) -> torch.Tensor:
+    """The (4·256 + 1,) int32 CPU tables behind :func:`sobol1`: entry 256·b + j XORs the
+    direction numbers of byte b's set bits j (bit-reversed numbers if asked)."""
+    return _SOBOL1_REV if reversed_bits else _SOBOL1
+
+
 def sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:
     """Sobol dimension 1 at indices i (any shape, int32 patterns); bit-reversed if asked."""
     tab = _on_device("sobol1_rev", _SOBOL1_REV, i.device) if reversed_bits else _on_device("sobol1", _SOBOL1, i.device)

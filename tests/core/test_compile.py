@@ -86,10 +86,12 @@ def test_ray_queries_compile_only_where_measured_faster():
 
 @pytest.mark.parametrize("compiled", ["hash", pytest.param("pairs", marks=pytest.mark.slow)])
 def test_compiled_random_numbers_are_the_same_numbers(compiled):
-    # compile: true runs the per-bounce hash and the stratified (Sobol) pairs compiled;
-    # int32 products must wrap exactly as eager ones do, and the tables' lookups must be
-    # the same, or every path would change. (The pairs' graph compiles for about a minute
-    # on a 2-core CPU with empty caches: slow.)
+    # compile: true on a GPU runs the per-bounce hash and the stratified (Sobol) pairs
+    # compiled (on a CPU they run in C, tests/core/test_sampling_cpu.py); int32 products
+    # must wrap exactly as eager ones do, and the tables' lookups must be the same, or
+    # every path would change. Checked here through inductor's CPU code, on the GPU by
+    # tests/core/test_cuda.py. (The pairs' graph compiles for about a minute on a 2-core
+    # CPU with empty caches: slow.)
     from torchpt.compiling import compiled_or_eager
     from torchpt.sampling import EAGER, SampleFunctions, SampleStream
 

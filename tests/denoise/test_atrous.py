@@ -587,7 +587,7 @@ def test_import_pulls_in_nothing_of_the_tracer():
     code = (
         "import sys\n"
         "from torchpt.denoise import ATrous\n"
-        "bad = [m for m in sys.modules if m.startswith('torchpt.') and not m.startswith(('torchpt.denoise', 'torchpt.errors'))]\n"
+        "bad = [m for m in sys.modules if m.startswith('torchpt.') and not m.startswith(('torchpt.denoise', 'torchpt.errors', 'torchpt.native'))]\n"
         "assert not bad, bad\n"
         "print('ok')\n"
     )

@@ -1,0 +1,90 @@
+"""The sampler's C kernels (torchpt/sampling_cpu.c) give the torch reference's numbers
+bit for bit, and a render on the CPU is the same image with or without them."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import torchpt
+from torchpt import sampling, sampling_cpu
+from torchpt.sampling import SampleStream
+
+pytestmark = pytest.mark.skipif(not sampling_cpu.available(), reason="no C compiler for the sampler's kernels")
+
+def _ints(n, lo, hi, seed, dtype=torch.int64):
+    return torch.randint(lo, hi, (n,), generator=torch.Generator().manual_seed(seed), dtype=dtype)
+
+
+@pytest.mark.parametrize("n", [0, 1, 37, 70000])  # 70 000 rows: split over threads
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("dims", [1, 4, 7])
+def test_the_hash_is_the_references(n, dtype, dims):
+    # Keys, salts and the dimensions' salts are any int32 patterns.
+    key = _ints(n, -2**31, 2**31 - 1, n + dims, torch.int32)
+    for trial in range(3):
+        salt = _ints(1, -2**31, 2**31 - 1, 10 + trial, torch.int32)
+        ds = _ints(dims, -2**31, 2**31 - 1, 20 + trial, torch.int32)
+        want = sampling.uniform_from_key(key, salt, ds, dtype)
+        got = sampling_cpu.uniform_from_key(key, salt, ds, dtype)
+        assert got.dtype == dtype and got.shape == (n, dims)
+        assert torch.equal(got, want), (trial, (got != want).sum())
+
+
+@pytest.mark.parametrize("n", [0, 1, 37, 70000])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("index_dtype", [torch.int64, torch.int32])
+def test_the_stratified_pairs_are_the_references(n, dtype, index_dtype):
+    # Sample indices past 2^31 and pixels past 2^32 keep their low 32 bits, as the
+    # reference's int32 cast does.
+    sample = _ints(n, 0, 2**31 - 1 if index_dtype == torch.int32 else 2**40, 1 + n, index_dtype)
+    pixel = _ints(n, 0, 2**31 - 1 if index_dtype == torch.int32 else 2**36, 2 + n, index_dtype)
+    for seed in (0, 7, -2**31):
+        for salts in ([5], [0x68E31DA4, -1, 3]):
+            sb, pb = torch.tensor([seed], dtype=torch.int32), torch.tensor(salts, dtype=torch.int32)
+            want = sampling.stratified_pixel_pairs(sample, pixel, sb, pb, dtype)
+            got = sampling_cpu.stratified_pixel_pairs(sample, pixel, sb, pb, dtype)
+            assert got.dtype == dtype and got.shape == (n, len(salts), 2)
+            assert torch.equal(got, want), (seed, salts, (got != want).sum())
+
+
+def test_a_stream_draws_the_same_numbers_and_they_are_uniform():
+    sample, pixel = _ints(20000, 0, 4096, 3), _ints(20000, 0, 1 << 20, 4)
+    strata = {0: ((0, 1), (2, 3)), 1: ((1, 2), (5, 6), (0, 4))}
+    for seed in (0, 2**31 + 5):
+        ref = SampleStream(seed, sample, pixel, strata=strata)
+        fast = SampleStream(seed, sample, pixel, strata=strata, functions=sampling_cpu.FUNCTIONS)
+        for bounce, dims in ((0, 4), (1, 7), (3, 7)):
+            u = fast.uniform(bounce, dims)
+            assert torch.equal(u, ref.uniform(bounce, dims)), (seed, bounce, dims)
+    assert 0.0 <= float(u.min()) and float(u.max()) < 1.0 and abs(float(u.mean()) - 0.5) < 0.01
+
+
+def test_other_dtypes_go_to_the_reference():
+    key = _ints(10, 0, 1000, 5, torch.int32)
+    salt, ds = torch.tensor([9], dtype=torch.int32), torch.tensor([1, -7, 123456], dtype=torch.int32)
+    got = sampling_cpu.uniform_from_key(key, salt, ds, torch.float16)
+    assert got.dtype == torch.float16 and torch.equal(got, sampling.uniform_from_key(key, salt, ds, torch.float16))
+
+
+def _image_sum_code() -> str:
+    return ("import torch, torchpt\n"
+            "from torchpt import sampling_cpu\n"
+            "s = torchpt.load_scene('cornell-spheres'); s.camera.width = s.camera.height = 24\n"
+            "r = torchpt.render(s, spp=8, seed=3, device='cpu')\n"
+            "print(sampling_cpu.available()); print(repr(float(r.color.double().sum())))\n")
+
+
+def test_without_a_compiler_the_tracer_draws_with_the_reference_and_renders_the_same_image(tmp_path):
+    here = subprocess.run([sys.executable, "-c", _image_sum_code()], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "XDG_CACHE_HOME": str(tmp_path / "with")})
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "without"), "PATH": str(tmp_path), "CC": ""}
+    none = subprocess.run([sys.executable, "-c", _image_sum_code()], capture_output=True, text=True, timeout=300,
+                          env=env)
+    assert here.returncode == 0 and none.returncode == 0, here.stderr + none.stderr
+    (ok_here, sum_here), (ok_none, sum_none) = here.stdout.split(), none.stdout.split()
+    assert ok_here == "True" and ok_none == "False"
+    assert sum_here == sum_none and float(sum_here) > 0
+    assert none.stderr.count("sampler's C kernel library is unavailable") == 1, none.stderr
