@@ -37,7 +37,7 @@ __all__ = ["CLibrary", "cache_dir", "run_row_ranges"]
 # -O3 vectorises the loops (-fno-trapping-math lets float selects be if-converted); FMA
 # contraction is allowed; no -ffast-math, which would drop inf and NaN handling.
 FLAGS = ("-O3", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC")
-_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
 _POOL_LOCK = threading.Lock()
 
 
@@ -133,10 +133,13 @@ class CLibrary:
 
 
 def _pool(n: int) -> ThreadPoolExecutor:
+    # Per process: a forked child inherits the pool objects but none of their threads,
+    # and would wait on them for ever.
+    key = (os.getpid(), n)
     with _POOL_LOCK:
-        if n not in _POOLS:
-            _POOLS[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="torchpt-native")
-        return _POOLS[n]
+        if key not in _POOLS:
+            _POOLS[key] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="torchpt-native")
+        return _POOLS[key]
 
 
 def run_row_ranges(run: Callable[[int, int], int], rows: int, min_rows: int = 1) -> list[int]:

@@ -88,3 +88,30 @@ def test_without_a_compiler_the_tracer_draws_with_the_reference_and_renders_the_
     assert ok_here == "True" and ok_none == "False"
     assert sum_here == sum_none and float(sum_here) > 0
     assert none.stderr.count("sampler's C kernel library is unavailable") == 1, none.stderr
+
+
+def test_a_forked_child_draws_on_its_own_threads():
+    # The parent's thread pool has no threads in a forked child: the child must not wait
+    # on it. The child does no torch work of its own (a multi-threaded torch op in a
+    # forked child can hang in OpenMP, which is torch's, not this module's); the
+    # numbers come back as bytes.
+    import multiprocessing
+
+    key = _ints(70000, -2**31, 2**31 - 1, 9, torch.int32)
+    salt, ds = torch.tensor([3], dtype=torch.int32), torch.tensor([1, 2, 3], dtype=torch.int32)
+    want = sampling_cpu.uniform_from_key(key, salt, ds)  # the parent's pool now has threads
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+
+    def child():
+        queue.put(sampling_cpu.uniform_from_key(key, salt, ds).numpy().tobytes())
+
+    proc = ctx.Process(target=child)
+    proc.start()
+    try:
+        got = queue.get(timeout=60)
+    finally:
+        proc.join(10)
+        if proc.is_alive():
+            proc.kill()
+    assert got == want.numpy().tobytes()
