@@ -6,8 +6,9 @@
  *                  pixel stream h32(h32(seed) ^ pixel[i] ^ 0x5BD1E995), salted by salt[p]
  *
  * unit(b) = (b >> 8) * 2^-24, exact in float32 and float64 (out_f64 picks which).
- * Integers arrive as int32 (keys, salts) or int64 (sample indices, pixels: their low 32
- * bits count, as torch's int32 cast keeps them).
+ * Integers arrive as int32 (keys, salts; the bounce's salt and the seed as one-element
+ * arrays, so the caller reads nothing back) or int64 (sample indices, pixels: their low
+ * 32 bits count, as torch's int32 cast keeps them).
  */
 #include <stdint.h>
 
@@ -56,12 +57,12 @@ static inline void store_block(void *out, int64_t first, int64_t stride, const u
     }
 }
 
-int uniform_rows(int64_t r0, int64_t r1, const int32_t *key, int32_t salt, const int32_t *dim_salt, int dims,
+int uniform_rows(int64_t r0, int64_t r1, const int32_t *key, const int32_t *salt, const int32_t *dim_salt, int dims,
                  int out_f64, void *out) {
     uint32_t base[BLOCK], bits[BLOCK];
     for (int64_t i0 = r0; i0 < r1; i0 += BLOCK) {
         int n = (int)(r1 - i0 < BLOCK ? r1 - i0 : BLOCK);
-        for (int j = 0; j < n; ++j) base[j] = h32((uint32_t)key[i0 + j] ^ (uint32_t)salt);
+        for (int j = 0; j < n; ++j) base[j] = h32((uint32_t)key[i0 + j] ^ (uint32_t)salt[0]);
         for (int d = 0; d < dims; ++d) {
             uint32_t ds = (uint32_t)dim_salt[d];
             for (int j = 0; j < n; ++j) bits[j] = h32(base[j] ^ ds);
@@ -71,9 +72,9 @@ int uniform_rows(int64_t r0, int64_t r1, const int32_t *key, int32_t salt, const
     return 0;
 }
 
-int pairs_rows(int64_t r0, int64_t r1, const int64_t *index, const int64_t *pixel, int32_t seed_bits,
+int pairs_rows(int64_t r0, int64_t r1, const int64_t *index, const int64_t *pixel, const int32_t *seed_bits,
                const int32_t *salt, int npairs, const int32_t *sobol1_rev, int out_f64, void *out) {
-    uint32_t seed = h32((uint32_t)seed_bits);
+    uint32_t seed = h32((uint32_t)seed_bits[0]);
     uint32_t key[BLOCK], idx[BLOCK], sh[BLOCK], x0[BLOCK], x1[BLOCK];
     for (int64_t i0 = r0; i0 < r1; i0 += BLOCK) {
         int n = (int)(r1 - i0 < BLOCK ? r1 - i0 : BLOCK);

@@ -30,9 +30,9 @@ _FLOATS = (torch.float32, torch.float64)
 
 
 def _declare(lib: ctypes.CDLL) -> None:
-    i64, i32, p = ctypes.c_int64, ctypes.c_int32, ctypes.c_void_p
-    lib.uniform_rows.argtypes = [i64, i64, p, i32, p, ctypes.c_int, ctypes.c_int, p]
-    lib.pairs_rows.argtypes = [i64, i64, p, p, i32, p, ctypes.c_int, p, ctypes.c_int, p]
+    i64, p = ctypes.c_int64, ctypes.c_void_p
+    lib.uniform_rows.argtypes = [i64, i64, p, p, p, ctypes.c_int, ctypes.c_int, p]
+    lib.pairs_rows.argtypes = [i64, i64, p, p, p, p, ctypes.c_int, p, ctypes.c_int, p]
     lib.uniform_rows.restype = lib.pairs_rows.restype = ctypes.c_int
 
 
@@ -57,10 +57,12 @@ def uniform_from_key(key: torch.Tensor, salt: torch.Tensor, dim_salts: torch.Ten
     lib = _LIBRARY.lib()
     key = key.to(torch.int32).contiguous()
     dims = dim_salts.to(torch.int32).contiguous()
+    s = salt.to(torch.int32).contiguous()
     out = torch.empty(key.shape[0], dims.shape[0], dtype=dtype)
-    s, f64 = int(salt.reshape(-1)[0]), int(dtype == torch.float64)
-    run_row_ranges(lambda r0, r1: lib.uniform_rows(r0, r1, key.data_ptr(), s, dims.data_ptr(), dims.shape[0], f64,
-                                                   out.data_ptr()), key.shape[0], MIN_ROWS_PER_THREAD)
+    f64 = int(dtype == torch.float64)
+    run_row_ranges(lambda r0, r1: lib.uniform_rows(r0, r1, key.data_ptr(), s.data_ptr(), dims.data_ptr(),
+                                                   dims.shape[0], f64, out.data_ptr()), key.shape[0],
+                   MIN_ROWS_PER_THREAD)
     return out
 
 
@@ -74,9 +76,11 @@ def stratified_pixel_pairs(sample: torch.Tensor, pixel: torch.Tensor, seed_bits:
     pix = pixel.to(torch.int64).contiguous()
     salts = salt_bits.to(torch.int32).contiguous()
     table = sampling.sobol1_table(reversed_bits=True)
+    seed = seed_bits.to(torch.int32).contiguous()
     out = torch.empty(index.shape[0], salts.shape[0], 2, dtype=dtype)
-    seed, f64 = int(seed_bits.reshape(-1)[0]), int(dtype == torch.float64)
-    run_row_ranges(lambda r0, r1: lib.pairs_rows(r0, r1, index.data_ptr(), pix.data_ptr(), seed, salts.data_ptr(),
+    f64 = int(dtype == torch.float64)
+    run_row_ranges(lambda r0, r1: lib.pairs_rows(r0, r1, index.data_ptr(), pix.data_ptr(), seed.data_ptr(),
+                                                 salts.data_ptr(),
                                                  salts.shape[0], table.data_ptr(), f64, out.data_ptr()),
                    index.shape[0], MIN_ROWS_PER_THREAD)
     return out
