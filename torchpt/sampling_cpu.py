@@ -80,9 +80,8 @@ def stratified_pixel_pairs(sample: torch.Tensor, pixel: torch.Tensor, seed_bits:
     out = torch.empty(index.shape[0], salts.shape[0], 2, dtype=dtype)
     f64 = int(dtype == torch.float64)
     run_row_ranges(lambda r0, r1: lib.pairs_rows(r0, r1, index.data_ptr(), pix.data_ptr(), seed.data_ptr(),
-                                                 salts.data_ptr(),
-                                                 salts.shape[0], table.data_ptr(), f64, out.data_ptr()),
-                   index.shape[0], MIN_ROWS_PER_THREAD)
+                                                 salts.data_ptr(), salts.shape[0], table.data_ptr(), f64,
+                                                 out.data_ptr()), index.shape[0], MIN_ROWS_PER_THREAD)
     return out
 
 
