@@ -32,7 +32,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["CLibrary", "cache_dir", "run_row_ranges"]
+__all__ = ["CLibrary", "cache_dir", "run_row_ranges", "thread_pool"]
 
 # -O3 vectorises the loops (-fno-trapping-math lets float selects be if-converted); FMA
 # contraction is allowed; no -ffast-math, which would drop inf and NaN handling.
@@ -132,9 +132,10 @@ class CLibrary:
         return None if self.available() else self._why
 
 
-def _pool(n: int) -> ThreadPoolExecutor:
-    # Per process: a forked child inherits the pool objects but none of their threads,
-    # and would wait on them for ever.
+def thread_pool(n: int) -> ThreadPoolExecutor:
+    """A pool of ``n`` threads for work that releases the GIL (C through ctypes, Embree),
+    one per size and process: a forked child inherits the parent's pool objects but none
+    of their threads, and would wait on them for ever."""
     key = (os.getpid(), n)
     with _POOL_LOCK:
         if key not in _POOLS:
@@ -150,4 +151,4 @@ def run_row_ranges(run: Callable[[int, int], int], rows: int, min_rows: int = 1)
     if n == 1:
         return [run(0, rows)]
     bounds = [rows * k // n for k in range(n + 1)]
-    return list(_pool(n).map(lambda k: run(bounds[k], bounds[k + 1]), range(n)))
+    return list(thread_pool(n).map(lambda k: run(bounds[k], bounds[k + 1]), range(n)))

@@ -11,6 +11,7 @@ import torch
 import torchpt
 from torchpt import sampling, sampling_cpu
 from torchpt.sampling import SampleStream
+from tests.forking import in_forked_child
 
 pytestmark = pytest.mark.skipif(not sampling_cpu.available(), reason="no C compiler for the sampler's kernels")
 
@@ -95,23 +96,8 @@ def test_a_forked_child_draws_on_its_own_threads():
     # on it. The child does no torch work of its own (a multi-threaded torch op in a
     # forked child can hang in OpenMP, which is torch's, not this module's); the
     # numbers come back as bytes.
-    import multiprocessing
-
     key = _ints(70000, -2**31, 2**31 - 1, 9, torch.int32)
     salt, ds = torch.tensor([3], dtype=torch.int32), torch.tensor([1, 2, 3], dtype=torch.int32)
     want = sampling_cpu.uniform_from_key(key, salt, ds)  # the parent's pool now has threads
-    ctx = multiprocessing.get_context("fork")
-    queue = ctx.Queue()
-
-    def child():
-        queue.put(sampling_cpu.uniform_from_key(key, salt, ds).numpy().tobytes())
-
-    proc = ctx.Process(target=child)
-    proc.start()
-    try:
-        got = queue.get(timeout=60)
-    finally:
-        proc.join(10)
-        if proc.is_alive():
-            proc.kill()
+    got = in_forked_child(lambda: sampling_cpu.uniform_from_key(key, salt, ds).numpy().tobytes())
     assert got == want.numpy().tobytes()

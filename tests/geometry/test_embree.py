@@ -9,6 +9,7 @@ from torchpt.geometry.accel_testing import camera_rays, compare_hits, load_mesh_
 from torchpt.geometry.bvh import BVHIntersector
 from torchpt.geometry.transforms import trs
 from torchpt.scene_builder import SceneBuilder
+from tests.forking import in_forked_child
 
 pytest.importorskip("embreex")
 from torchpt.geometry.embree import EmbreeIntersector  # noqa: E402
@@ -94,8 +95,6 @@ def test_threaded_queries_equal_one_call(threads):
 def test_threaded_queries_work_in_a_forked_child():
     """A child forked after the pool started has none of its threads: it must get its own
     pool, not wait for ever on the parent's."""
-    import multiprocessing as mp
-
     from torchpt.geometry.embree import MIN_RAYS_PER_THREAD, EmbreeTriangles
 
     emb = EmbreeTriangles(torch.rand(50, 3, 3, generator=torch.Generator().manual_seed(5)))
@@ -106,22 +105,13 @@ def test_threaded_queries_work_in_a_forked_child():
     torch.set_num_threads(2)
     try:
         parent = emb.closest(o, d)["primID"]  # starts the pool in this process
-        ctx = mp.get_context("fork")
-        q = ctx.Queue()
 
         def child_query():
             torch.set_num_threads(2)  # a forked child may start with one
             assert emb.chunks(n) is not None
-            q.put(emb.closest(o, d)["primID"].tolist())
+            return emb.closest(o, d)["primID"].tolist()
 
-        p = ctx.Process(target=child_query)
-        p.start()
-        try:
-            child = q.get(timeout=60)
-        finally:
-            p.join(10)
-            if p.is_alive():
-                p.kill()
+        child = in_forked_child(child_query)
     finally:
         torch.set_num_threads(before)
     assert child == parent.tolist()

@@ -9,14 +9,11 @@ the rays' dtype. A miss comes back as ``tfar = 1e37`` / ``primID = -1`` and is m
 
 from __future__ import annotations
 
-import functools
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 import torch
 
 from torchpt.geometry.spheres import SphereSet
+from torchpt.native import thread_pool
 from torchpt.rays import HitBatch
 
 
@@ -32,17 +29,6 @@ def available() -> bool:
 # Rays per thread below which a query runs on the calling thread: a thread hand-off
 # costs tens of microseconds, about what Embree needs for ten thousand rays.
 MIN_RAYS_PER_THREAD = 1 << 14
-
-
-def _query_pool(workers: int) -> ThreadPoolExecutor:
-    # Per process: a forked child inherits the pool object but none of its threads, and
-    # would wait on it for ever.
-    return _pool_of(os.getpid(), workers)
-
-
-@functools.cache
-def _pool_of(pid: int, workers: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(workers, thread_name_prefix="torchpt-embree")
 
 
 class EmbreeTriangles:
@@ -78,7 +64,7 @@ class EmbreeTriangles:
         b = self.chunks(arrays[0].shape[0])
         if b is None:
             return [run(arrays)]
-        return list(_query_pool(len(b) - 1).map(
+        return list(thread_pool(len(b) - 1).map(
             lambda i: run(tuple(a[b[i]:b[i + 1]] for a in arrays)), range(len(b) - 1)))
 
     def closest(self, o: np.ndarray, d: np.ndarray) -> dict:
