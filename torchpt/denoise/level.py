@@ -101,7 +101,7 @@ def atrous_level(
                         geometry_groups)
     if pixel_inv_phi is not None:
         return _level_per_pixel(color, geometry, step, pixel_inv_phi, geometry_groups, lum_inv_scale, variance,
-                                mask, grad)
+                                mask)
 
     # What the colour term of the exponent compares: scaled colour (plain) or luminance (SVGF).
     if use_var:
@@ -124,9 +124,7 @@ def atrous_level(
     vp = F.pad(variance, (pad, pad, pad, pad), mode="replicate") if variance is not None else None
 
     def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
-        y = pad + dy * step
-        x = pad + dx * step
-        return t[:, :, y : y + h, x : x + w]
+        return _tap_view(t, pad, step, dy, dx, h, w)
 
     f_c = view(fp, 0, 0)
     cf_c = view(cfp, 0, 0) if cfp is not None else None
@@ -158,7 +156,7 @@ def atrous_level(
     return num / den.clamp_min(1e-30), den, (normalised_variance(vnum, den) if vnum is not None else None)
 
 
-def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, variance, mask, grad):
+def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, variance, mask):
     """:func:`atrous_level` with per-pixel φ's (``pixel_inv_phi``): the exponent is
     Σ_g a_g(p)·‖f_g(q) − f_g(p)‖² over the colour group (or the SVGF term) and the two
     geometry groups, with the factors a_g of the centre pixel p."""
@@ -183,8 +181,7 @@ def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, vari
     cfp = None if stacked else padded(cfeat)
 
     def view(t: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
-        y, x = pad + dy * step, pad + dx * step
-        return t[:, :, y : y + h, x : x + w]
+        return _tap_view(t, pad, step, dy, dx, h, w)
 
     g_c, m_c = view(gp, 0, 0), (view(mp, 0, 0) if mp is not None else None)
     cf_c = view(cfp, 0, 0) if cfp is not None else None
@@ -211,6 +208,12 @@ def _level_per_pixel(color, geometry, step, inv_phi, groups, lum_inv_scale, vari
         if vnum is not None:
             vnum = vnum + wq * wq * view(vp, dy, dx)
     return num / den.clamp_min(1e-30), den, (normalised_variance(vnum, den) if vnum is not None else None)
+
+
+def _tap_view(t: torch.Tensor, pad: int, step: int, dy: int, dx: int, h: int, w: int) -> torch.Tensor:
+    """Tap (dy, dx) at ``step`` of ``t``, replicate-padded by ``pad``: an H×W view."""
+    y, x = pad + dy * step, pad + dx * step
+    return t[:, :, y : y + h, x : x + w]
 
 
 def _check_groups(geometry, inv_phi, groups, color) -> None:

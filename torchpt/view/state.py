@@ -141,8 +141,8 @@ class Accumulator:
 
     @property
     def graph_failure(self) -> str | None:
-        """Why a CUDA graph capture failed, after which every batch is traced eagerly (None
-        while graphs work, or where there are none)."""
+        """Why the first failed CUDA graph capture failed, after which the batches of that
+        size are traced eagerly (None while graphs work, or where there are none)."""
         return self._graphs.failed if self._graphs is not None else None
 
     @property
