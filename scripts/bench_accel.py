@@ -3,9 +3,9 @@
 
 Backends: brute (small meshes only, on a ray subsample), the torch BVH (``torch``;
 ``torch_compile`` with the traversal's slab and triangle tests compiled, as
-``compile: true`` does; ``--width`` sets the wide tree's width), embree (CPU, through
-the torchpt intersector) and raw embreex (the same Embree scene called directly on numpy
-arrays, to show the torch-side overhead), triton (CUDA; ``--launch BLOCKxWARPS`` sets
+``compile: true`` does; ``--width`` sets the wide tree's width), embree (CPU, torchpt's
+own Embree queries through the intersector) and embreex (the same Embree library through
+the embreex package's robust scene, called on numpy arrays: another binding to compare with), triton (CUDA; ``--launch BLOCKxWARPS`` sets
 the kernel's launch shape). Ray sets: primary rays (a pinhole camera framing the mesh,
 RES x RES) and incoherent rays (origins uniform in the mesh's box, uniform directions).
 Closest hit throughout. Every option is a ``TracerOptions`` field, passed as a render
@@ -134,10 +134,14 @@ def main(argv=None):
         from torchpt.geometry import bvh_triton
         if not bvh_triton.available():
             backends.remove("triton")
-    if "embree" in backends or "embreex" in backends:
+    if "embree" in backends:
         from torchpt.geometry import embree
         if not embree.available():
-            backends = [b for b in backends if b not in ("embree", "embreex")]
+            backends.remove("embree")
+    if "embreex" in backends:
+        import importlib.util
+        if importlib.util.find_spec("embreex") is None:
+            backends.remove("embreex")
 
     from torchpt.geometry.brute import BruteForce
     from torchpt.geometry.bvh import BVHIntersector, TriangleBVH
@@ -185,18 +189,21 @@ def main(argv=None):
                     acc = BVHIntersector(tris, None)
                     extra.update(width=tris.width, compile=tris.compiled)
                 query = acc.closest_hit
-            elif backend in ("embree", "embreex"):
-                import numpy as np
+            elif backend == "embree":
                 from torchpt.geometry.embree import EmbreeIntersector
                 t0 = time.perf_counter()
                 acc = EmbreeIntersector.from_scene(sc)
-                acc.closest_hit(lo[None].cpu(), torch.tensor([[0.0, 0.0, 1.0]]))  # Embree commits lazily
                 build_s = time.perf_counter() - t0
-                if backend == "embree":
-                    query = acc.closest_hit
-                else:
-                    raw = acc.tris
-                    query = None
+                query = acc.closest_hit
+            elif backend == "embreex":
+                import numpy as np
+                from embreex import mesh_construction, rtcore_scene
+                t0 = time.perf_counter()
+                acc = rtcore_scene.EmbreeScene(robust=True)
+                mesh_construction.TriangleMesh(acc, sc.triangles.vertices.float().numpy())
+                acc.run(np.zeros((1, 3), np.float32), np.array([[0.0, 0.0, 1.0]], np.float32))  # commits
+                build_s = time.perf_counter() - t0
+                query = None
             for kind, (o, d) in ray_sets.items():
                 n = o.shape[0]
                 if backend == "brute":
@@ -208,7 +215,7 @@ def main(argv=None):
                 if backend == "embreex":
                     on = np.ascontiguousarray(o.cpu().numpy(), dtype=np.float32)
                     dn = np.ascontiguousarray(d.cpu().numpy(), dtype=np.float32)
-                    secs, cpu_s = timed(lambda: raw.closest(on, dn), dev, reps)
+                    secs, cpu_s = timed(lambda: acc.run(on, dn, output=1), dev, reps)
                 else:
                     secs, cpu_s = timed(lambda: query(o, d), dev, reps)
                 row = {"mesh": name, "triangles": T, "backend": backend, "rays": kind, "n_rays": n,

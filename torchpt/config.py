@@ -46,10 +46,10 @@ class RenderSettings:
         None: 1024 on the CPU, a quarter of the GPU's memory (at most 32768) on CUDA.
     accel: ray-query accelerator: 'auto' | 'brute' | 'torch' | 'embree' | 'triton'.
         'brute' tests every triangle (reference); 'torch' is the binned-SAH BVH with torch
-        traversal (any device); 'embree' uses Embree through embreex (CPU only);
+        traversal (any device); 'embree' is Embree 4 (CPU only; the library the embreex wheel ships);
         'triton' is the BVH with a Triton traversal kernel (CUDA). 'auto': brute force
-        below 64 triangles, else triton on CUDA if triton imports, embree on CPU if
-        embreex imports, else torch. See docs/accel.md.
+        below 64 triangles, else triton on CUDA if triton imports, embree on CPU where
+        it runs (libembree4 found, a C compiler for its queries), else torch. See docs/accel.md.
     dtype: 'float32' or 'float64' tracing; None (the default): the scene's own, so a
         scene made float64 (``scene.to(device, torch.float64)``) renders in float64 and
         every other one (scene files load as float32) in float32. See :meth:`tracing_dtype`.

@@ -67,12 +67,15 @@ class CLibrary:
 
     ``name``: the cached file's prefix; ``what``: how the warning names it ("the
     denoiser's C level"); ``fallback``: what runs instead, for the same warning;
-    ``declare(lib)`` sets the ctypes signatures of its functions.
+    ``declare(lib)`` sets the ctypes signatures of its functions. ``link()``: the shared
+    libraries to link against (paths; raises RuntimeError, saying why, where one is
+    missing), found at the first use; each library's directory goes on the rpath.
     """
 
     def __init__(self, source: Path, name: str, what: str, fallback: str,
-                 declare: Callable[[ctypes.CDLL], None]) -> None:
+                 declare: Callable[[ctypes.CDLL], None], link: Callable[[], list[str]] | None = None) -> None:
         self.source, self.name, self.what, self.fallback, self.declare = Path(source), name, what, fallback, declare
+        self.link = link
         self._lib: ctypes.CDLL | None = None
         self._why: str | None = None
         self._tried = self._warned = False
@@ -87,14 +90,16 @@ class CLibrary:
         except (OSError, subprocess.SubprocessError) as e:
             raise RuntimeError(f"{cc} --version failed: {e}") from None
         src = self.source.read_bytes()
-        key = hashlib.sha256(src + repr((FLAGS, version, _cpu_signature())).encode()).hexdigest()[:20]
+        libs = [str(Path(p).resolve()) for p in (self.link() if self.link else [])]
+        link = [a for p in libs for a in (p, f"-Wl,-rpath,{Path(p).parent}")]
+        key = hashlib.sha256(src + repr((FLAGS, version, _cpu_signature(), libs)).encode()).hexdigest()[:20]
         out = cache_dir() / f"{self.name}_{key}.so"
         if not out.is_file():
             out.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent)
             os.close(fd)
             try:
-                r = subprocess.run([cc, *FLAGS, "-o", tmp, str(self.source), "-lm"], capture_output=True, text=True,
+                r = subprocess.run([cc, *FLAGS, "-o", tmp, str(self.source), *link, "-lm"], capture_output=True, text=True,
                                    timeout=300)
                 if r.returncode != 0:
                     raise RuntimeError(f"{cc} failed on {self.source.name}: {r.stderr.strip()[-400:]}")

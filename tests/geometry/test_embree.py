@@ -1,4 +1,5 @@
-"""Embree backend against the torch BVH (skipped without embreex)."""
+"""Embree backend against the torch BVH and embreex's own queries (skipped where Embree
+does not run)."""
 
 from pathlib import Path
 
@@ -11,8 +12,10 @@ from torchpt.geometry.transforms import trs
 from torchpt.scene_builder import SceneBuilder
 from tests.forking import in_forked_child
 
-pytest.importorskip("embreex")
-from torchpt.geometry.embree import EmbreeIntersector  # noqa: E402
+from torchpt.geometry import embree
+from torchpt.geometry.embree import MIN_RAYS_PER_THREAD, EmbreeIntersector, EmbreeTriangles
+
+pytestmark = pytest.mark.skipif(not embree.available(), reason="Embree does not run here")
 
 BUNNY = Path(__file__).resolve().parents[2].parent / "shared" / "assets" / "bunny.obj"
 
@@ -62,56 +65,101 @@ def test_spheres_merged():
     assert hit.tolist() == [False, True, False]
 
 
-@pytest.mark.parametrize("threads", [2, 3])
-def test_threaded_queries_equal_one_call(threads):
-    """A query split over threads gives, ray for ray, what one embreex call over all the
-    rays gives (hits, distances, barycentrics and occlusion), including the chunk edges."""
-    from torchpt.geometry.embree import MIN_RAYS_PER_THREAD, EmbreeTriangles
-
-    g = torch.Generator().manual_seed(3)
-    tris = torch.rand(200, 3, 3, generator=g)
-    n = threads * MIN_RAYS_PER_THREAD + 17  # an uneven split
+def _rays(n: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
     o = torch.rand(n, 3, generator=g) * 1.4 - 0.2
     d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=1)
-    t_max = torch.rand(n, generator=g)
+    return o, d, torch.rand(n, generator=g)
+
+
+def test_queries_equal_embreex_calls_on_the_same_triangles():
+    """The C queries against embreex's own (an independent binding of the same library):
+    the same hits, distances and barycentrics bit for bit, and the same occlusion."""
+    np = pytest.importorskip("numpy")
+    rtcore_scene = pytest.importorskip("embreex.rtcore_scene")
+    mesh_construction = pytest.importorskip("embreex.mesh_construction")
+    tris = torch.rand(300, 3, 3, generator=torch.Generator().manual_seed(3))
+    o, d, t_max = _rays(20000, 4)
+    ref_scene = rtcore_scene.EmbreeScene(robust=True)
+    mesh_construction.TriangleMesh(ref_scene, tris.numpy())
+    o32, d32 = o.numpy(), d.numpy()
+    ref = ref_scene.run(o32, d32, output=1)
+    t, prim, bary = EmbreeTriangles(tris).closest(o, d)
+    hit = ref["primID"] >= 0
+    assert 0.2 < hit.mean() < 0.95  # the rays hit something, not everything
+    assert (prim.numpy() == ref["primID"]).all()
+    assert (t.numpy()[hit] == ref["tfar"][hit]).all() and np.isinf(t.numpy()[~hit]).all()
+    assert (bary.numpy()[hit] == np.stack([ref["u"], ref["v"]], 1)[hit]).all() and (bary.numpy()[~hit] == 0).all()
+    tm = np.nextafter(t_max.numpy(), np.float32(0)).astype(np.float32)
+    ref_occ = ref_scene.run(o32, d32, dists=tm, query="OCCLUDED") != -1
+    occ = EmbreeTriangles(tris).occluded(o, d, t_max).numpy()
+    assert (occ == ref_occ).all() and 0 < occ.mean() < 1
+
+
+def test_occlusion_bounds_and_odd_values():
+    """A blocker just past t_max does not occlude, one just before it does; an infinite
+    or NaN t_max tests the whole ray; a negative one nothing."""
+    v = torch.tensor([[[-1.0, -1, 0], [1, -1, 0], [0, 1, 0]]])
+    emb = EmbreeTriangles(v)
+    o = torch.tensor([[0.0, 0, 2]]).expand(5, 3)
+    d = torch.tensor([[0.0, 0, -1]]).expand(5, 3)
+    t_max = torch.tensor([1.9999, 2.0001, float("inf"), float("nan"), -1.0])
+    assert emb.occluded(o, d, t_max).tolist() == [False, True, True, True, False]
+    t, prim, _ = emb.closest(o[:1], d[:1])
+    assert t.tolist() == [pytest.approx(2.0, rel=1e-6)] and prim.tolist() == [0]
+
+
+def test_float64_rays_and_empty_queries():
+    b = SceneBuilder()
+    m = b.add_material("diffuse", color=0.5)
+    b.add_cube(trs((0, 0, 0), (0, 0, 0), (1, 1, 1)), m)
+    acc = EmbreeIntersector.from_scene(b.build().to("cpu"))
+    o = torch.tensor([[0.0, 0, 5]], dtype=torch.float64)
+    d = torch.tensor([[0.0, 0, -1]], dtype=torch.float64)
+    h = acc.closest_hit(o, d)
+    assert h.t.dtype == torch.float64 and h.t.tolist() == [pytest.approx(4.5, rel=1e-6)] and 0 <= h.prim.item() < 12
+    e = acc.closest_hit(o[:0], d[:0])
+    assert e.t.shape == (0,) and acc.any_hit(o[:0], d[:0], o[:0, 0]).shape == (0,)
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threaded_queries_equal_one_thread(threads):
+    """A query split over threads gives, ray for ray, what one thread gives (hits,
+    distances, barycentrics and occlusion), including the range edges."""
+    tris = torch.rand(200, 3, 3, generator=torch.Generator().manual_seed(3))
+    n = threads * MIN_RAYS_PER_THREAD + 17  # an uneven split into `threads` ranges
+    o, d, t_max = _rays(n, 5)
     emb = EmbreeTriangles(tris)
-    o32, d32, t32 = (x.numpy().astype("float32") for x in (o, d, t_max))
     before = torch.get_num_threads()
-    torch.set_num_threads(threads)
     try:
-        assert emb.chunks(n) is not None and len(emb.chunks(n)) == threads + 1  # it does split
-        got, occ = emb.closest(o32, d32), emb.occluded(o32, d32, t32)
+        torch.set_num_threads(1)
+        one = (*emb.closest(o, d), emb.occluded(o, d, t_max))
+        torch.set_num_threads(threads)
+        split = (*emb.closest(o, d), emb.occluded(o, d, t_max))
     finally:
         torch.set_num_threads(before)
-    ref = emb.scene.run(o32, d32, output=1)
-    for key in ("tfar", "primID", "u", "v"):
-        assert (got[key] == ref[key]).all(), key
-    assert (ref["primID"] >= 0).mean() > 0.2  # the rays do hit something
-    ref_occ = emb.scene.run(o32, d32, dists=t32, query="OCCLUDED") != -1
-    assert (occ == ref_occ).all() and 0 < occ.mean() < 1
+    for a, b in zip(one, split):
+        assert torch.equal(a, b)
+    assert (one[1] >= 0).float().mean() > 0.2 and 0 < one[3].float().mean() < 1
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork")
 def test_threaded_queries_work_in_a_forked_child():
     """A child forked after the pool started has none of its threads: it must get its own
-    pool, not wait for ever on the parent's."""
-    from torchpt.geometry.embree import MIN_RAYS_PER_THREAD, EmbreeTriangles
-
+    pool, not wait for ever on the parent's. The child does no multi-threaded torch work
+    (torch's OpenMP can hang in a forked child); the hits come back as bytes."""
     emb = EmbreeTriangles(torch.rand(50, 3, 3, generator=torch.Generator().manual_seed(5)))
-    n = 2 * MIN_RAYS_PER_THREAD
-    o = (torch.rand(n, 3) * 1.4 - 0.2).numpy()
-    d = torch.nn.functional.normalize(torch.randn(n, 3), dim=1).numpy()
+    o, d, _ = _rays(2 * MIN_RAYS_PER_THREAD, 6)
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        parent = emb.closest(o, d)["primID"]  # starts the pool in this process
+        parent = emb.closest(o, d)[1]  # starts the pool in this process
 
         def child_query():
             torch.set_num_threads(2)  # a forked child may start with one
-            assert emb.chunks(n) is not None
-            return emb.closest(o, d)["primID"].tolist()
+            return emb.closest(o, d)[1].numpy().tobytes()
 
         child = in_forked_child(child_query)
     finally:
         torch.set_num_threads(before)
-    assert child == parent.tolist()
+    assert child == parent.numpy().tobytes()

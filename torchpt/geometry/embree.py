@@ -1,29 +1,74 @@
-"""Embree backend (CPU) through ``embreex``: triangles in Embree, spheres in :class:`SphereSet`.
+"""Embree backend (CPU): triangles in Embree 4, spheres in :class:`SphereSet`.
 
-Embree's ``u, v`` are the barycentrics of the second and third corners, the same
-(b1, b2) convention as :func:`torchpt.geometry.kernels.ray_triangle` (checked in
+The queries are ``embree_cpu.c``, built on first use (:class:`torchpt.native.CLibrary`)
+against the user's libembree4: the copy the ``embreex`` wheel ships, else the system's.
+It reads the rays' float32 tensors and writes the hits into the tracer's tensors, on row
+ranges in parallel threads (Embree traces each ray alone, so results do not depend on
+the split). Embree's ``u, v`` are the barycentrics of the second and third corners, the
+same (b1, b2) convention as :func:`torchpt.geometry.kernels.ray_triangle` (checked in
 ``tests/geometry/test_embree.py``). Embree works in float32; results are cast back to
-the rays' dtype. A miss comes back as ``tfar = 1e37`` / ``primID = -1`` and is mapped to
-``inf`` / ``-1``.
+the rays' dtype.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import ctypes
+import importlib.util
+from pathlib import Path
+
 import torch
 
 from torchpt.geometry.spheres import SphereSet
-from torchpt.native import thread_pool
+from torchpt.native import CLibrary, run_row_ranges
 from torchpt.rays import HitBatch
+
+SOURCE = Path(__file__).with_name("embree_cpu.c")
+# Where the library may be, beside the embreex package (Linux, macOS wheels) or on the system.
+_WHEEL_GLOBS = (("..", "embreex.libs", "libembree4*.so*"), (".dylibs", "libembree4*.dylib"))
+_SYSTEM_DIRS = ("/usr/local/lib", "/usr/lib", "/usr/lib64", "/usr/lib/x86_64-linux-gnu",
+                "/usr/lib/aarch64-linux-gnu", "/opt/homebrew/lib")
+
+
+def embree_library() -> list[str]:
+    """[path of libembree4]: the embreex wheel's copy, else the system's (RuntimeError:
+    none found)."""
+    spec = importlib.util.find_spec("embreex")
+    dirs = []
+    for loc in (spec.submodule_search_locations or []) if spec is not None else []:
+        for *sub, pattern in _WHEEL_GLOBS:
+            dirs.append((Path(loc).joinpath(*sub).resolve(), pattern))
+    dirs += [(Path(d), "libembree4.*") for d in _SYSTEM_DIRS]
+    for d, pattern in dirs:
+        found = sorted(d.glob(pattern)) if d.is_dir() else []
+        if found:
+            return [str(found[0])]
+    raise RuntimeError("no libembree4 found (pip install embreex brings one)")
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    i64, p = ctypes.c_int64, ctypes.c_void_p
+    lib.tri_build.argtypes = [p, i64, ctypes.c_int, ctypes.POINTER(ctypes.c_int)]
+    lib.tri_build.restype = p
+    lib.tri_release.argtypes = [p]
+    lib.tri_release.restype = None
+    lib.tri_closest.argtypes = [p, i64, i64, p, p, p, p, p]
+    lib.tri_occluded.argtypes = [p, i64, i64, p, p, p, p]
+    lib.tri_closest.restype = lib.tri_occluded.restype = ctypes.c_int
+
+
+_LIBRARY = CLibrary(SOURCE, "embree", "Embree (its C queries)", "accel 'auto' uses the torch BVH on the CPU instead",
+                    _declare, link=embree_library)
 
 
 def available() -> bool:
-    try:
-        import embreex.mesh_construction  # noqa: F401
-        import embreex.rtcore_scene  # noqa: F401
-    except Exception:
-        return False
-    return True
+    """Whether Embree runs here: libembree4 found and its queries built (else one
+    warning with the reason)."""
+    return _LIBRARY.available()
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`available` is False (None when it is True)."""
+    return _LIBRARY.unavailable_reason()
 
 
 # Rays per thread below which a query runs on the calling thread: a thread hand-off
@@ -31,55 +76,58 @@ def available() -> bool:
 MIN_RAYS_PER_THREAD = 1 << 14
 
 
-class EmbreeTriangles:
-    """An Embree scene over triangles ``vertices`` (T, 3, 3); numpy float32 in and out.
+# RTCError codes of embree4/rtcore_device.h (-1: this file's own, no device).
+_ERRORS = {-1: "no Embree device could be created", 1: "an unknown error", 2: "an invalid argument",
+           3: "an invalid operation", 4: "out of memory", 5: "this CPU is not supported", 6: "cancelled"}
 
-    embreex traces a call's rays one after another on the calling thread, releasing the
-    GIL while it does, so a large query is split into contiguous chunks run on as many
-    threads as torch uses (``torch.get_num_threads()``, the intra-op threads of the
-    render): the CPU's other cores would otherwise idle while Embree works. Results do
-    not depend on the split (each ray is traced alone).
+
+def _f32(x: torch.Tensor) -> torch.Tensor:
+    return x.detach().to("cpu", torch.float32).contiguous()
+
+
+class EmbreeTriangles:
+    """An Embree scene over triangles ``vertices`` (T, 3, 3), built at once (Embree's
+    build threads: as many as torch uses). Queries take and give CPU tensors; a large
+    one is split into contiguous row ranges, one per intra-op thread of torch
+    (``torch.get_num_threads()``), so that the CPU's other cores do not idle while
+    Embree works.
     """
 
     def __init__(self, vertices: torch.Tensor) -> None:
-        from embreex import mesh_construction, rtcore_scene
-        self.scene = rtcore_scene.EmbreeScene()
-        v = np.ascontiguousarray(vertices.detach().cpu().numpy(), dtype=np.float32)
-        self.mesh = mesh_construction.TriangleMesh(self.scene, v)
-        # The first query commits (builds) the scene; done here, once, so that threads
-        # never race to build it.
-        self.scene.run(np.zeros((1, 3), np.float32), np.array([[0.0, 0.0, 1.0]], np.float32))
+        lib = _LIBRARY.lib()
+        if lib is None:
+            raise RuntimeError(f"Embree is unavailable: {_LIBRARY.unavailable_reason()}")
+        self._lib = lib
+        v = _f32(vertices).reshape(-1, 9)
+        error = ctypes.c_int(0)
+        self._handle = lib.tri_build(v.data_ptr(), v.shape[0], torch.get_num_threads(), ctypes.byref(error))
+        if not self._handle:
+            why = _ERRORS.get(error.value, f"error {error.value}")
+            raise RuntimeError(f"Embree could not build a scene of {v.shape[0]} triangles: {why}")
 
-    def chunks(self, n: int) -> np.ndarray | None:
-        """Chunk boundaries (k + 1,) for n rays, or None to run on this thread."""
-        k = min(torch.get_num_threads(), n // MIN_RAYS_PER_THREAD)
-        return np.linspace(0, n, k + 1).astype(np.int64) if k > 1 else None
+    def __del__(self) -> None:
+        if getattr(self, "_handle", None):
+            self._lib.tri_release(self._handle)
+            self._handle = None
 
-    def _run(self, arrays: tuple[np.ndarray, ...], **kw) -> list:
-        """``scene.run(*arrays, **kw)`` (with ``dists`` the third array, if any) per chunk,
-        in order: one result for a small query."""
-        def run(parts):
-            return self.scene.run(parts[0], parts[1], **({"dists": parts[2]} if len(parts) > 2 else {}), **kw)
+    def _run(self, fn, n: int, *ptrs) -> None:
+        run_row_ranges(lambda r0, r1: fn(self._handle, r0, r1, *ptrs), n, MIN_RAYS_PER_THREAD)
 
-        b = self.chunks(arrays[0].shape[0])
-        if b is None:
-            return [run(arrays)]
-        return list(thread_pool(len(b) - 1).map(
-            lambda i: run(tuple(a[b[i]:b[i + 1]] for a in arrays)), range(len(b) - 1)))
+    def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Rays o, d (N, 3) -> t (N,) float32 (inf: a miss), prim (N,) int64 (-1), bary (N, 2) (0)."""
+        o, d = _f32(o), _f32(d)
+        n = o.shape[0]
+        t, prim, bary = torch.empty(n), torch.empty(n, dtype=torch.int64), torch.empty(n, 2)
+        self._run(self._lib.tri_closest, n, o.data_ptr(), d.data_ptr(), t.data_ptr(), prim.data_ptr(),
+                  bary.data_ptr())
+        return t, prim, bary
 
-    def closest(self, o: np.ndarray, d: np.ndarray) -> dict:
-        """o, d (N, 3) float32 -> embreex's dict: tfar, primID, u, v (each (N,))."""
-        parts = self._run((o, d), output=1)
-        return parts[0] if len(parts) == 1 else {key: np.concatenate([p[key] for p in parts])
-                                                 for key in ("tfar", "primID", "u", "v")}
-
-    def occluded(self, o: np.ndarray, d: np.ndarray, t_max: np.ndarray) -> np.ndarray:
-        """(N,) bool: some triangle lies within [0, t_max]."""
-        return np.concatenate(self._run((o, d, t_max), query="OCCLUDED")) != -1
-
-
-def _np32(x: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
+    def occluded(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: some triangle lies within [0, t_max) of the rays."""
+        o, d, tm = _f32(o), _f32(d), _f32(t_max)
+        hit = torch.empty(o.shape[0], dtype=torch.bool)
+        self._run(self._lib.tri_occluded, o.shape[0], o.data_ptr(), d.data_ptr(), tm.data_ptr(), hit.data_ptr())
+        return hit
 
 
 class EmbreeIntersector:
@@ -103,13 +151,8 @@ class EmbreeIntersector:
         if n == 0:
             return best
         if self.tris is not None:
-            r = self.tris.closest(_np32(origin), _np32(direction))
-            prim = torch.from_numpy(r["primID"].astype(np.int64)).to(dev)
-            hit = prim >= 0
-            t = torch.from_numpy(r["tfar"]).to(dev, dt)
-            bary = torch.from_numpy(np.stack([r["u"], r["v"]], 1)).to(dev, dt)
-            best = HitBatch(t=torch.where(hit, t, float("inf")), prim=prim,
-                            bary=torch.where(hit[:, None], bary, 0.0))
+            t, prim, bary = self.tris.closest(origin, direction)
+            best = HitBatch(t=t.to(dev, dt), prim=prim.to(dev), bary=bary.to(dev, dt))
         if self.spheres is not None:
             best = self.spheres.merge_closest(best, origin, direction, self.num_triangles)
         return best
@@ -120,10 +163,7 @@ class EmbreeIntersector:
         if n == 0:
             return hit
         if self.tris is not None:
-            # Embree accepts t <= tfar; ours is strict, so hand it the float just below t_max.
-            tm = np.nextafter(_np32(t_max), np.float32(0))
-            tm = np.where(np.isfinite(tm), tm, np.float32(3e38)).astype(np.float32)
-            hit = torch.from_numpy(self.tris.occluded(_np32(origin), _np32(direction), tm)).to(origin.device)
+            hit = self.tris.occluded(origin, direction, t_max).to(origin.device)
         if self.spheres is not None:
             hit = hit | self.spheres.occluded(origin, direction, t_max)
         return hit

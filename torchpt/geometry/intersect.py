@@ -34,7 +34,8 @@ def resolve_accel(accel: str, num_triangles: int, device: torch.device | str,
     """The concrete backend ``accel`` means for a scene of ``num_triangles`` on ``device``.
 
     ``auto``: brute force under :data:`BRUTE_FORCE_BELOW` triangles; else Triton on CUDA
-    when ``triton`` imports; else Embree on CPU when ``embreex`` imports; else the torch BVH.
+    when ``triton`` imports; else Embree on CPU where it runs (:func:`embree.available`);
+    else the torch BVH.
     Embree and the Triton kernel trace in float32, so float64 scenes use the torch BVH
     (their float32 hits would undo float64's tiny spawn offsets: self-intersections).
     ``triton`` elsewhere than on CUDA runs only in Triton's interpreter (how the tests
@@ -54,8 +55,8 @@ def resolve_accel(accel: str, num_triangles: int, device: torch.device | str,
         if not bvh_triton.available():
             raise ConfigError("accel 'triton' needs the triton package, which does not import here")
     if accel == "embree" and not embree.available():
-        raise ConfigError("accel 'embree' needs the embreex package (pip install embreex), "
-                          "which does not import here")
+        raise ConfigError(f"accel 'embree' does not run here: {embree.unavailable_reason()}; "
+                          "use accel 'auto' or 'torch'")
     if accel != "auto":
         return accel
     if num_triangles < BRUTE_FORCE_BELOW:
