@@ -74,7 +74,8 @@ def _image_sum_code() -> str:
     return ("import torch, torchpt\n"
             "from torchpt import sampling_cpu\n"
             "s = torchpt.load_scene('cornell-spheres'); s.camera.width = s.camera.height = 24\n"
-            "r = torchpt.render(s, spp=8, seed=3, device='cpu')\n"
+            # One accelerator in both runs (Embree's queries need the compiler too).
+            "r = torchpt.render(s, spp=8, seed=3, device='cpu', settings={'accel': 'torch'})\n"
             "print(sampling_cpu.available()); print(repr(float(r.color.double().sum())))\n")
 
 
