@@ -1,18 +1,23 @@
 """Analytic spheres against rays: the brute-force test every intersector shares.
 
 A sphere is the unit-diameter sphere at the origin under an affine map; a ray is mapped
-into each sphere's object space and tested there (scenes hold few spheres).
+into each sphere's object space and tested there (scenes hold few spheres). On the CPU
+the tests run in C (``spheres_cpu.c``, :class:`torchpt.native.CLibrary`): a ray against
+every sphere in registers; elsewhere, and where no C compiler works, in torch.
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 
 from torchpt.compiling import compiled_or_eager
 from torchpt.geometry import kernels
+from torchpt.native import CLibrary, run_row_ranges
 from torchpt.rays import HitBatch
 from torchpt.vector import matvec
 
@@ -72,6 +77,23 @@ def spheres_occluded(A, b, o, d, t_max, spelled: bool = False, unroll: int = UNR
     return spheres_closest(A, b, o, d, spelled, unroll)[0] < t_max
 
 
+def _declare(lib: ctypes.CDLL) -> None:
+    i64, p = ctypes.c_int64, ctypes.c_void_p
+    for suffix in ("f32", "f64"):
+        closest, occluded = getattr(lib, f"spheres_closest_{suffix}"), getattr(lib, f"spheres_occluded_{suffix}")
+        closest.argtypes = [i64, i64, p, p, ctypes.c_int, p, p, p, p]
+        occluded.argtypes = [i64, i64, p, p, p, ctypes.c_int, p, p, p]
+        closest.restype = occluded.restype = ctypes.c_int
+
+
+_LIBRARY = CLibrary(Path(__file__).with_name("spheres_cpu.c"), "spheres", "the sphere tests' C kernel library",
+                    "the CPU tests spheres in torch instead, more slowly", _declare)
+_SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
+# Rays per thread below which a test stays on the calling thread (a hand-off costs tens
+# of microseconds, about what this many rays take).
+MIN_RAYS_PER_THREAD = 1 << 14
+
+
 class SphereSet:
     """The analytic spheres of a scene, tested against every ray (scenes hold few).
 
@@ -83,6 +105,7 @@ class SphereSet:
         self.A, self.b = to_object[:, :, :3], to_object[:, :, 3]  # (S, 3, 3), (S, 3)
         self.pair_budget = int(pair_budget)
         self.compiled = False  # the tests through torch.compile (:meth:`compile`)
+        self._c_params: dict[torch.dtype, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @classmethod
     def from_scene(cls, scene: Scene, pair_budget: int = 1 << 23) -> "SphereSet | None":
@@ -100,12 +123,35 @@ class SphereSet:
                                            "the sphere shadow test", dynamic)
         self.compiled = True
 
+    def _c_call(self, o: torch.Tensor):
+        """(the C function suffix, A, b) for rays ``o`` where the C tests take them, else None."""
+        if o.device.type != "cpu" or o.dtype not in _SUFFIX or self.A.device.type != "cpu":
+            return None
+        if torch.is_grad_enabled() and (self.A.requires_grad or self.b.requires_grad or o.requires_grad):
+            return None
+        lib = _LIBRARY.lib()
+        if lib is None:
+            _LIBRARY.available()  # warns once, with the reason
+            return None
+        if o.dtype not in self._c_params:
+            self._c_params[o.dtype] = (self.A.detach().to(o.dtype).contiguous(), self.b.detach().to(o.dtype).contiguous())
+        return (lib, _SUFFIX[o.dtype], *self._c_params[o.dtype])
+
     def _chunks(self, n: int):
         step = max(1, self.pair_budget // self.A.shape[0])
         return [slice(i, i + step) for i in range(0, n, step)] if n > step else None
 
     def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rays (N, 3) -> (t (N,), local sphere index (N,) int64, -1 on a miss)."""
+        c = self._c_call(o)
+        if c is not None:
+            lib, suffix, A, b = c
+            o, d = o.contiguous(), d.to(o.dtype).contiguous()
+            t, idx = torch.empty(o.shape[0], dtype=o.dtype), torch.empty(o.shape[0], dtype=torch.int64)
+            fn = getattr(lib, f"spheres_closest_{suffix}")
+            run_row_ranges(lambda r0, r1: fn(r0, r1, o.data_ptr(), d.data_ptr(), A.shape[0], A.data_ptr(), b.data_ptr(),
+                                             t.data_ptr(), idx.data_ptr()), o.shape[0], MIN_RAYS_PER_THREAD)
+            return t, idx
         chunks = self._chunks(o.shape[0])
         if chunks is None:
             return self._test(self.A, self.b, o, d)
@@ -114,6 +160,16 @@ class SphereSet:
 
     def occluded(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         """Rays (N, 3), t_max (N,) -> (N,) bool: a sphere lies strictly before t_max."""
+        c = self._c_call(o)
+        if c is not None:
+            lib, suffix, A, b = c
+            o, d, tm = o.contiguous(), d.to(o.dtype).contiguous(), t_max.to(o.dtype).contiguous()
+            hit = torch.empty(o.shape[0], dtype=torch.bool)
+            fn = getattr(lib, f"spheres_occluded_{suffix}")
+            run_row_ranges(lambda r0, r1: fn(r0, r1, o.data_ptr(), d.data_ptr(), tm.data_ptr(), A.shape[0],
+                                             A.data_ptr(), b.data_ptr(), hit.data_ptr()), o.shape[0],
+                           MIN_RAYS_PER_THREAD)
+            return hit
         chunks = self._chunks(o.shape[0])
         if chunks is None:
             return self._occluded(self.A, self.b, o, d, t_max)
