@@ -78,9 +78,11 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
 
 # Paths per batch below which a device is mostly waiting on per-launch overheads: a
 # bounce costs about the same on an H100 from 65k to 1M paths, and cornell at 512²
-# rendered 30 Msamples/s in batches of 16 spp (4M paths), 49 at 32 and 61 at 64 (H100,
-# 2026-12-23), so CUDA batches aim at 64 spp of 512².
-MIN_BATCH_PATHS = {"cpu": 1 << 18, "cuda": 1 << 24}
+# rendered 30 Msamples/s in batches of 16 spp (4M paths), 49 at 32 and 61 at 64 (H100),
+# so CUDA batches aim at 64 spp of 512². On the CPU each batch pays ~1000 tensor ops a
+# bounce whatever its size: cornell_spheres at 128², 64 spp (compile: true) took 1.72 s
+# in batches of 4-16 spp and 1.54 s in one batch of 1M paths (~770 bytes each).
+MIN_BATCH_PATHS = {"cpu": 1 << 20, "cuda": 1 << 24}
 
 
 def memory_budget_mb(settings: RenderSettings, device: torch.device | str = "cpu") -> int:
@@ -113,12 +115,12 @@ def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings
     return int(max(1, min(by_memory, wanted, spp)))
 
 
-# Paths in a render's first batch. On a CPU a second or so, so an early Ctrl-C already
-# keeps something, and later batches double from it. On a GPU the first batch pays the
+# Paths in a render's first batch. On a CPU half a second or so, so an early Ctrl-C
+# already keeps something, and later batches double from it. On a GPU the first batch pays the
 # kernel compiles and first allocations: a small one, tens of milliseconds of tracing,
 # separates that warm-up from the steady state (``stage_seconds``), and the next batch
 # goes straight to the cap, as small batches run at half the rate there.
-FIRST_BATCH_PATHS = {"cpu": 1 << 16, "cuda": 1 << 20}
+FIRST_BATCH_PATHS = {"cpu": 1 << 18, "cuda": 1 << 20}
 
 
 def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,

@@ -86,15 +86,23 @@ def _count_calls(monkeypatch):
     import torchpt.integrator as integrator
     import torchpt.materials.dielectric as dielectric
 
+    from torchpt.geometry.spheres import SphereSet
+
     counters = {
-        "sphere": (kernels, "ray_unit_sphere"), "triangle": (kernels, "ray_triangle"),
+        # The sphere tests' entry point: on the CPU they run in C, not through the kernels.
+        "sphere": (SphereSet, "closest"), "triangle": (kernels, "ray_triangle"),
         "refraction": (dielectric, "fresnel_dielectric"), "lens": (camera, "concentric_disk"),
         "sort": (integrator.torch, "argsort"),
     }
     out = {}
     for key, (mod, name) in counters.items():
         c = _Counter(getattr(mod, name))
-        monkeypatch.setattr(mod, name, c)
+        if isinstance(mod, type):  # a method: the wrapper must bind like one
+            def method(self, *a, _c=c, **k):
+                return _c(self, *a, **k)
+            monkeypatch.setattr(mod, name, method)
+        else:
+            monkeypatch.setattr(mod, name, c)
         out[key] = c
     return out
 

@@ -88,7 +88,9 @@ def test_without_a_compiler_the_tracer_draws_with_the_reference_and_renders_the_
     assert here.returncode == 0 and none.returncode == 0, here.stderr + none.stderr
     (ok_here, sum_here), (ok_none, sum_none) = here.stdout.split(), none.stdout.split()
     assert ok_here == "True" and ok_none == "False"
-    assert sum_here == sum_none and float(sum_here) > 0
+    # The same random numbers, so the same image but for the sphere tests' rounding (C
+    # here, torch without a compiler); other seeds move the sum by 0.6-2.4 %.
+    assert float(sum_here) > 0 and abs(float(sum_here) / float(sum_none) - 1) < 1e-5
     assert none.stderr.count("sampler's C kernel library is unavailable") == 1, none.stderr
 
 

@@ -12,7 +12,7 @@ from torchpt.geometry.accel_testing import random_rays
 from torchpt.geometry.spheres import MIN_RAYS_PER_THREAD, SphereSet, spheres_closest, spheres_occluded
 from torchpt.geometry.transforms import trs
 
-pytestmark = pytest.mark.skipif(spheres._LIBRARY.lib() is None, reason="no C compiler for the sphere tests")
+pytestmark = pytest.mark.skipif(not spheres.available(), reason="no C compiler for the sphere tests")
 
 
 def _ellipsoids(dtype=torch.float32) -> SphereSet:

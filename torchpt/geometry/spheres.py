@@ -94,6 +94,11 @@ _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 MIN_RAYS_PER_THREAD = 1 << 14
 
 
+def available() -> bool:
+    """Whether the C sphere tests run here (built on the first call; else one warning)."""
+    return _LIBRARY.available()
+
+
 class SphereSet:
     """The analytic spheres of a scene, tested against every ray (scenes hold few).
 
