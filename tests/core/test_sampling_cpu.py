@@ -1,17 +1,14 @@
 """The sampler's C kernels (torchpt/sampling_cpu.c) give the torch reference's numbers
-bit for bit, and a render on the CPU is the same image with or without them."""
-
-import os
-import subprocess
-import sys
+bit for bit, and a render on the CPU is the same image with or without them (to the
+rounding of the sphere tests, which are in C too)."""
 
 import pytest
 import torch
 
-import torchpt
 from torchpt import sampling, sampling_cpu
 from torchpt.sampling import SampleStream
 from tests.forking import in_forked_child
+from tests.no_compiler import run_python
 
 pytestmark = pytest.mark.skipif(not sampling_cpu.available(), reason="no C compiler for the sampler's kernels")
 
@@ -80,18 +77,13 @@ def _image_sum_code() -> str:
 
 
 def test_without_a_compiler_the_tracer_draws_with_the_reference_and_renders_the_same_image(tmp_path):
-    here = subprocess.run([sys.executable, "-c", _image_sum_code()], capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "XDG_CACHE_HOME": str(tmp_path / "with")})
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "without"), "PATH": str(tmp_path), "CC": ""}
-    none = subprocess.run([sys.executable, "-c", _image_sum_code()], capture_output=True, text=True, timeout=300,
-                          env=env)
-    assert here.returncode == 0 and none.returncode == 0, here.stderr + none.stderr
-    (ok_here, sum_here), (ok_none, sum_none) = here.stdout.split(), none.stdout.split()
+    (ok_here, sum_here), _ = run_python(_image_sum_code(), tmp_path / "with", compiler=True)
+    (ok_none, sum_none), stderr = run_python(_image_sum_code(), tmp_path / "without")
     assert ok_here == "True" and ok_none == "False"
     # The same random numbers, so the same image but for the sphere tests' rounding (C
     # here, torch without a compiler); other seeds move the sum by 0.6-2.4 %.
     assert float(sum_here) > 0 and abs(float(sum_here) / float(sum_none) - 1) < 1e-5
-    assert none.stderr.count("sampler's C kernel library is unavailable") == 1, none.stderr
+    assert stderr.count("sampler's C kernel library is unavailable") == 1, stderr
 
 
 def test_a_forked_child_draws_on_its_own_threads():

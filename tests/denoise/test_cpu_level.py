@@ -1,9 +1,6 @@
 """The C level (torchpt.denoise.cpu_level) against the torch reference, every form the
 filter calls, and the filter falling back to the reference where no compiler works."""
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +9,7 @@ import torch
 from torchpt.denoise import atrous, cpu_level
 from torchpt.denoise.learned import LearnedATrous
 from torchpt.denoise.level import atrous_level
+from tests.no_compiler import run_python
 
 pytestmark = pytest.mark.skipif(not cpu_level.available(), reason=f"no C level: {cpu_level.unavailable_reason()}")
 
@@ -112,12 +110,9 @@ def test_a_gradient_still_runs_the_reference():
 
 
 def test_the_library_is_cached_by_source_and_built_atomically(tmp_path):
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path)}
     code = ("from torchpt.denoise import cpu_level; print(cpu_level.available()); "
             "print(cpu_level.cache_dir())")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    ok, folder = out.stdout.split()
+    (ok, folder), _ = run_python(code, tmp_path, compiler=True)
     assert ok == "True" and Path(folder) == tmp_path / "torchpt" / "kernels"
     built = sorted(p.name for p in Path(folder).iterdir())
     assert len(built) == 1 and built[0].startswith("atrous_level_") and built[0].endswith(".so"), built
@@ -126,15 +121,12 @@ def test_the_library_is_cached_by_source_and_built_atomically(tmp_path):
 def test_without_a_compiler_the_reference_runs(tmp_path):
     # No cc/gcc/clang on PATH and an empty cache: the C level is unavailable, says why,
     # and atrous gives the reference's image.
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path), "PATH": str(tmp_path), "CC": ""}
     code = ("import torch; from torchpt.denoise import atrous, cpu_level\n"
             "print(cpu_level.available()); print(cpu_level.unavailable_reason())\n"
             "g = torch.Generator().manual_seed(0); c = torch.rand(1, 3, 12, 12, generator=g)\n"
             "n = torch.nn.functional.normalize(torch.randn(1, 3, 12, 12, generator=g), dim=1); x = torch.rand(1, 3, 12, 12, generator=g)\n"
             "with torch.no_grad(): print(float((atrous(c, n, x) - atrous(c, n, x, backend='torch')).abs().max()))")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    lines = out.stdout.splitlines()
+    lines, stderr = run_python(code, tmp_path)
     assert lines[0] == "False" and "compiler" in lines[1]
     assert float(lines[2]) == 0.0
-    assert out.stderr.count("C level is unavailable") == 1, out.stderr  # said once, with the reason
+    assert stderr.count("C level is unavailable") == 1, stderr  # said once, with the reason

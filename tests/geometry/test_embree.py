@@ -11,6 +11,7 @@ from torchpt.geometry.bvh import BVHIntersector
 from torchpt.geometry.transforms import trs
 from torchpt.scene_builder import SceneBuilder
 from tests.forking import in_forked_child
+from tests.no_compiler import run_python
 
 from torchpt.geometry import embree
 from torchpt.geometry.embree import MIN_RAYS_PER_THREAD, EmbreeIntersector, EmbreeTriangles
@@ -166,19 +167,12 @@ def test_threaded_queries_work_in_a_forked_child():
 
 
 def test_without_a_compiler_auto_takes_the_torch_bvh_and_embree_says_why(tmp_path):
-    import os
-    import subprocess
-    import sys
-
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path), "PATH": str(tmp_path), "CC": ""}
     code = ("from torchpt.geometry import embree\n"
             "from torchpt.geometry.intersect import resolve_accel\n"
             "from torchpt.errors import ConfigError\n"
             "print(embree.available()); print(resolve_accel('auto', 1000, 'cpu'))\n"
             "try:\n    resolve_accel('embree', 1000, 'cpu')\nexcept ConfigError as e:\n    print(e)\n")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    ok, auto, message = out.stdout.splitlines()
+    (ok, auto, message), stderr = run_python(code, tmp_path)
     assert ok == "False" and auto == "torch"
     assert "accel 'embree' does not run here" in message and "compiler" in message
-    assert out.stderr.count("Embree (its C queries) is unavailable") == 1, out.stderr
+    assert stderr.count("Embree (its C queries) is unavailable") == 1, stderr

@@ -1,9 +1,5 @@
 """The sphere tests in C on the CPU against the torch reference, closed forms and float64."""
 
-import os
-import subprocess
-import sys
-
 import pytest
 import torch
 
@@ -11,6 +7,7 @@ from torchpt.geometry import spheres
 from torchpt.geometry.accel_testing import random_rays
 from torchpt.geometry.spheres import MIN_RAYS_PER_THREAD, SphereSet, spheres_closest, spheres_occluded
 from torchpt.geometry.transforms import trs
+from tests.no_compiler import run_python
 
 pytestmark = pytest.mark.skipif(not spheres.available(), reason="no C compiler for the sphere tests")
 
@@ -91,13 +88,11 @@ def test_inputs_that_need_a_gradient_go_through_torch():
 
 
 def test_without_a_compiler_the_torch_tests_run(tmp_path):
-    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path), "PATH": str(tmp_path), "CC": ""}
     code = ("import torch\n"
             "from torchpt.geometry.spheres import SphereSet, spheres_closest\n"
             "a = torch.eye(3).repeat(1, 1, 1) * 0.5; s = SphereSet(torch.cat([a, torch.zeros(1, 3, 1)], 2))\n"
             "o = torch.tensor([[0.0, 0, -3]]).repeat(50, 1); d = torch.tensor([[0.0, 0, 1]]).repeat(50, 1)\n"
             "print(s.closest(o, d)[0].unique().tolist(), s.occluded(o, d, torch.full((50,), 2.5)).all().item())\n")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["[2.0]", "True"]
-    assert out.stderr.count("sphere tests' C kernel library is unavailable") == 1, out.stderr
+    lines, stderr = run_python(code, tmp_path)
+    assert lines == ["[2.0] True"]
+    assert stderr.count("sphere tests' C kernel library is unavailable") == 1, stderr
