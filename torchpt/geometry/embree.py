@@ -103,7 +103,9 @@ class EmbreeTriangles:
         self._handle = lib.tri_build(v.data_ptr(), v.shape[0], torch.get_num_threads(), ctypes.byref(error))
         if not self._handle:
             why = _ERRORS.get(error.value, f"error {error.value}")
-            raise RuntimeError(f"Embree could not build a scene of {v.shape[0]} triangles: {why}")
+            # Out of memory as MemoryError, which the CLI reports as such (lower the scene).
+            raise (MemoryError if error.value == 4 else RuntimeError)(
+                f"Embree could not build a scene of {v.shape[0]} triangles: {why}")
 
     def __del__(self) -> None:
         if getattr(self, "_handle", None):
