@@ -64,6 +64,21 @@ def test_closed_forms_inside_ties_misses_and_strict_shadows():
         False, True, False]
 
 
+def test_the_cpu_runs_the_c_tests_not_tensor_ops():
+    # The comparisons above would pass if the C path were never taken: check that the
+    # tests of a CPU batch issue none of the reference's per-ray tensor operations.
+    sph = _ellipsoids()
+    o, d = random_rays(torch.tensor([-1.5, -1, -1]), torch.tensor([1.5, 1, 1]), 1000, seed=9)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        sph.closest(o, d)
+        sph.occluded(o, d, torch.ones(1000))
+    names = {e.name for e in prof.events()}
+    assert not names & {"aten::sqrt", "aten::mm", "aten::matmul", "aten::min", "aten::minimum"}, names
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        spheres_closest(sph.A, sph.b, o, d)
+    assert "aten::sqrt" in {e.name for e in prof.events()}  # the check sees the reference's ops
+
+
 def test_threaded_tests_equal_one_thread():
     sph = _ellipsoids()
     o, d = random_rays(torch.tensor([-3.0, -2, -2]), torch.tensor([3.0, 2, 2]), 3 * MIN_RAYS_PER_THREAD + 5, seed=6)

@@ -110,7 +110,6 @@ class SphereSet:
         self.A, self.b = to_object[:, :, :3], to_object[:, :, 3]  # (S, 3, 3), (S, 3)
         self.pair_budget = int(pair_budget)
         self.compiled = False  # the tests through torch.compile (:meth:`compile`)
-        self._c_params: dict[torch.dtype, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @classmethod
     def from_scene(cls, scene: Scene, pair_budget: int = 1 << 23) -> "SphereSet | None":
@@ -128,8 +127,10 @@ class SphereSet:
                                            "the sphere shadow test", dynamic)
         self.compiled = True
 
-    def _c_call(self, o: torch.Tensor):
-        """(the C function suffix, A, b) for rays ``o`` where the C tests take them, else None."""
+    def _in_c(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor | None = None):
+        """The C test where it takes the rays (CPU, float32/64, nothing needing a gradient),
+        else None: (t, sphere index) of :meth:`closest`, or with ``t_max`` the hits of
+        :meth:`occluded`."""
         if o.device.type != "cpu" or o.dtype not in _SUFFIX or self.A.device.type != "cpu":
             return None
         if torch.is_grad_enabled() and (self.A.requires_grad or self.b.requires_grad or o.requires_grad):
@@ -138,9 +139,19 @@ class SphereSet:
         if lib is None:
             _LIBRARY.available()  # warns once, with the reason
             return None
-        if o.dtype not in self._c_params:
-            self._c_params[o.dtype] = (self.A.detach().to(o.dtype).contiguous(), self.b.detach().to(o.dtype).contiguous())
-        return (lib, _SUFFIX[o.dtype], *self._c_params[o.dtype])
+        A, b = (x.detach().to(o.dtype).contiguous() for x in (self.A, self.b))  # (S, 3, 3), (S, 3): a few floats
+        o, d = o.contiguous(), d.to(o.dtype).contiguous()
+        n, S = o.shape[0], A.shape[0]
+        if t_max is None:
+            out = (torch.empty(n, dtype=o.dtype), torch.empty(n, dtype=torch.int64))
+            fn = getattr(lib, f"spheres_closest_{_SUFFIX[o.dtype]}")
+            args = (o.data_ptr(), d.data_ptr(), S, A.data_ptr(), b.data_ptr(), out[0].data_ptr(), out[1].data_ptr())
+        else:
+            t_max, out = t_max.to(o.dtype).contiguous(), torch.empty(n, dtype=torch.bool)
+            fn = getattr(lib, f"spheres_occluded_{_SUFFIX[o.dtype]}")
+            args = (o.data_ptr(), d.data_ptr(), t_max.data_ptr(), S, A.data_ptr(), b.data_ptr(), out.data_ptr())
+        run_row_ranges(lambda r0, r1: fn(r0, r1, *args), n, MIN_RAYS_PER_THREAD)
+        return out
 
     def _chunks(self, n: int):
         step = max(1, self.pair_budget // self.A.shape[0])
@@ -148,15 +159,9 @@ class SphereSet:
 
     def closest(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Rays (N, 3) -> (t (N,), local sphere index (N,) int64, -1 on a miss)."""
-        c = self._c_call(o)
+        c = self._in_c(o, d)
         if c is not None:
-            lib, suffix, A, b = c
-            o, d = o.contiguous(), d.to(o.dtype).contiguous()
-            t, idx = torch.empty(o.shape[0], dtype=o.dtype), torch.empty(o.shape[0], dtype=torch.int64)
-            fn = getattr(lib, f"spheres_closest_{suffix}")
-            run_row_ranges(lambda r0, r1: fn(r0, r1, o.data_ptr(), d.data_ptr(), A.shape[0], A.data_ptr(), b.data_ptr(),
-                                             t.data_ptr(), idx.data_ptr()), o.shape[0], MIN_RAYS_PER_THREAD)
-            return t, idx
+            return c
         chunks = self._chunks(o.shape[0])
         if chunks is None:
             return self._test(self.A, self.b, o, d)
@@ -165,16 +170,9 @@ class SphereSet:
 
     def occluded(self, o: torch.Tensor, d: torch.Tensor, t_max: torch.Tensor) -> torch.Tensor:
         """Rays (N, 3), t_max (N,) -> (N,) bool: a sphere lies strictly before t_max."""
-        c = self._c_call(o)
+        c = self._in_c(o, d, t_max)
         if c is not None:
-            lib, suffix, A, b = c
-            o, d, tm = o.contiguous(), d.to(o.dtype).contiguous(), t_max.to(o.dtype).contiguous()
-            hit = torch.empty(o.shape[0], dtype=torch.bool)
-            fn = getattr(lib, f"spheres_occluded_{suffix}")
-            run_row_ranges(lambda r0, r1: fn(r0, r1, o.data_ptr(), d.data_ptr(), tm.data_ptr(), A.shape[0],
-                                             A.data_ptr(), b.data_ptr(), hit.data_ptr()), o.shape[0],
-                           MIN_RAYS_PER_THREAD)
-            return hit
+            return c
         chunks = self._chunks(o.shape[0])
         if chunks is None:
             return self._occluded(self.A, self.b, o, d, t_max)
