@@ -139,6 +139,11 @@ class CLibrary:
         return None if self.available() else self._why
 
 
+# Ranges per thread in run_row_ranges: enough to even out rows of unequal cost, few
+# enough that the per-call cost (~10 us) stays small.
+RANGES_PER_THREAD = 8
+
+
 def thread_pool(n: int) -> ThreadPoolExecutor:
     """A pool of ``n`` threads for work that releases the GIL (C through ctypes, Embree),
     one per size and process: a forked child inherits the parent's pool objects but none
@@ -151,11 +156,16 @@ def thread_pool(n: int) -> ThreadPoolExecutor:
 
 
 def run_row_ranges(run: Callable[[int, int], int], rows: int, min_rows: int = 1) -> list[int]:
-    """``run(r0, r1)`` over ``[0, rows)`` split into contiguous ranges, one per intra-op
-    thread of torch (``torch.get_num_threads()``) and at least ``min_rows`` each; ctypes
-    releases the GIL, so the ranges run at once. The return codes, in order."""
-    n = max(1, min(torch.get_num_threads(), rows // max(1, min_rows)))
-    if n == 1:
+    """``run(r0, r1)`` over ``[0, rows)`` split into contiguous ranges, on as many threads
+    as torch uses (``torch.get_num_threads()``) but at least ``min_rows`` rows a thread;
+    ctypes releases the GIL, so the ranges run at once. There are several ranges per thread,
+    taken in turn as threads come free: rows differ in cost (a ray that misses against
+    one that enters a dense mesh) and a core may be busy with another process, so one
+    fixed range per thread would leave the others idle at the end. The return codes,
+    in row order."""
+    threads = max(1, min(torch.get_num_threads(), rows // max(1, min_rows)))
+    if threads == 1:
         return [run(0, rows)]
+    n = RANGES_PER_THREAD * threads
     bounds = [rows * k // n for k in range(n + 1)]
-    return list(thread_pool(n).map(lambda k: run(bounds[k], bounds[k + 1]), range(n)))
+    return list(thread_pool(threads).map(lambda k: run(bounds[k], bounds[k + 1]), range(n)))
