@@ -367,11 +367,13 @@ class PathTracer:
                 # One sort puts each material type in a contiguous run and the dead last.
                 order = torch.argsort(route)
                 counts = torch.bincount(route, minlength=terminate + 1).tolist()
-                rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)
-                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 starts = [0]
                 for c in counts:
                     starts.append(starts[-1] + c)
+                if st.compact:  # the paths that end are gathered no further
+                    order = order[:starts[terminate]]
+                rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)
+                u = self._stream(rays).uniform(bounce + 1, self.dims, rays.origin.dtype)
                 outs = []
                 for k in plan.bsdf_kinds:
                     sl = slice(starts[k], starts[k + 1])
