@@ -21,9 +21,9 @@ def test_batches_start_small_and_double_to_the_cap():
     s = RenderSettings()
     plan = list(plan_batches(64, 64, 4096, s, "cpu"))
     sizes = [n for _, n, _, _ in plan]
-    # 2^18 paths first (64 spp of 64x64), then doubling to the cap (256 spp of 1 KiB
+    # 2^19 paths first (128 spp of 64x64), then doubling to the cap (256 spp of 1 KiB
     # paths in the 1 GiB budget).
-    assert sizes[:4] == [64, 128, 256, 256] and max(sizes) == 256
+    assert sizes[:3] == [128, 256, 256] and max(sizes) == 256
     assert sum(sizes) == 4096 and all(p0 == 0 and p1 == 64 * 64 for _, _, p0, p1 in plan)
     assert [s0 for s0, *_ in plan] == [sum(sizes[:i]) for i in range(len(sizes))]
     fixed = [n for _, n, _, _ in plan_batches(64, 64, 10, RenderSettings(batch_spp=4), "cpu")]

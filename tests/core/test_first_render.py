@@ -40,7 +40,7 @@ class TestBatchPlan:
         plan = list(plan_batches(512, 512, 256, RenderSettings(memory_budget_mb=20000), "cuda"))
         assert [n for _, n, _, _ in plan] == [4, 64, 64, 64, 60]
         # The CPU still doubles: an interrupted render keeps something early.
-        assert [n for _, n, _, _ in plan_batches(64, 64, 256, RenderSettings(), "cpu")] == [64, 128, 64]
+        assert [n for _, n, _, _ in plan_batches(64, 64, 512, RenderSettings(), "cpu")] == [128, 256, 128]
 
 
 class TestWarmup:
