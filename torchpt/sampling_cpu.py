@@ -20,7 +20,7 @@ import torch
 from torchpt import sampling
 from torchpt.native import CLibrary, run_row_ranges
 
-__all__ = ["available", "uniform_from_key", "stratified_pixel_pairs", "FUNCTIONS"]
+__all__ = ["available", "unavailable_reason", "uniform_from_key", "stratified_pixel_pairs", "FUNCTIONS"]
 
 SOURCE = Path(__file__).with_name("sampling_cpu.c")
 # Rows per thread below which a call stays on the calling thread (a hand-off costs tens
@@ -43,6 +43,11 @@ _LIBRARY = CLibrary(SOURCE, "sampling", "the sampler's C kernel library",
 def available() -> bool:
     """Whether the C kernels run here (built on the first call; else one warning)."""
     return _LIBRARY.available()
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`available` is False (None when it is True)."""
+    return _LIBRARY.unavailable_reason()
 
 
 def _takes(dtype: torch.dtype, *tensors: torch.Tensor) -> bool:

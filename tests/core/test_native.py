@@ -1,10 +1,16 @@
-"""torchpt.native's row ranges: every row once, and ranges taken as threads come free."""
+"""torchpt.native: row ranges (every row once, taken as threads come free), and the C fast
+paths build wherever a compiler is."""
 
+import os
+import shutil
 import threading
 
 import pytest
 import torch
 
+from torchpt import sampling_cpu
+from torchpt.denoise import cpu_level
+from torchpt.geometry import embree, spheres
 from torchpt.native import RANGES_PER_THREAD, run_row_ranges
 
 
@@ -55,3 +61,25 @@ def test_a_slow_range_does_not_hold_back_the_others(two_threads):
         return 1
 
     assert run_row_ranges(run, n * 10) == [1] * n
+
+
+def _compiler_on_path() -> bool:
+    return any(name and shutil.which(name) for name in (os.environ.get("CC"), "cc", "gcc", "clang"))
+
+
+def _libembree4() -> bool:
+    try:
+        return bool(embree.embree_library())
+    except RuntimeError:
+        return False
+
+
+@pytest.mark.skipif(not _compiler_on_path(), reason="no C compiler on PATH: the torch references run")
+def test_with_a_compiler_every_c_fast_path_builds():
+    # Each C path's tests skip where it is unavailable, so a C file that stopped
+    # compiling would only show as skips; here it fails, with the compiler's message.
+    libraries = {"sampler": sampling_cpu, "sphere tests": spheres, "denoiser level": cpu_level}
+    if _libembree4():
+        libraries["Embree queries"] = embree
+    broken = {name: m.unavailable_reason() for name, m in libraries.items() if not m.available()}
+    assert not broken, broken

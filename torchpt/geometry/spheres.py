@@ -99,6 +99,11 @@ def available() -> bool:
     return _LIBRARY.available()
 
 
+def unavailable_reason() -> str | None:
+    """Why :func:`available` is False (None when it is True)."""
+    return _LIBRARY.unavailable_reason()
+
+
 class SphereSet:
     """The analytic spheres of a scene, tested against every ray (scenes hold few).
 
