@@ -77,8 +77,10 @@ MIN_RAYS_PER_THREAD = 1 << 14
 
 
 # RTCError codes of embree4/rtcore_device.h (-1: this file's own, no device).
-_ERRORS = {-1: "no Embree device could be created", 1: "an unknown error", 2: "an invalid argument",
-           3: "an invalid operation", 4: "out of memory", 5: "this CPU is not supported", 6: "cancelled"}
+_ERRORS = {-1: "no Embree device could be created",
+           -2: "this libembree4 was built without ray packets (EMBREE_RAY_PACKETS)",
+           1: "an unknown error", 2: "an invalid argument", 3: "an invalid operation", 4: "out of memory",
+           5: "this CPU is not supported", 6: "cancelled"}
 
 
 def _f32(x: torch.Tensor) -> torch.Tensor:

@@ -56,8 +56,12 @@ typedef struct {
     RTCScene scene;
 } Triangles;
 
+static void load_packet(struct RTCRayHit8 *rh, int *valid, const float *o, const float *d, const float *t_max,
+                        int64_t i0, int n);
+
 /* A committed scene of T triangles (vertices (T, 3, 3) float32), or NULL with the
- * device's error code in *error (-1: the device could not be created). threads: the
+ * device's error code in *error (-1: the device could not be created; -2: the library
+ * has no ray packets). threads: the
  * build's worker threads (0: Embree's default). Robust traversal: a ray through the edge
  * two triangles share hits one of them, so that closed rooms stay closed. */
 void *tri_build(const float *vertices, int64_t T, int threads, int *error) {
@@ -83,6 +87,16 @@ void *tri_build(const float *vertices, int64_t T, int threads, int *error) {
     }
     if (g) rtcReleaseGeometry(g);
     *error = rtcGetDeviceError(device);
+    if (scene && vb && ib && !*error) {
+        /* The queries take packets; a library built without them (EMBREE_RAY_PACKETS
+         * off) would fail each one with an error and no hits, so find out here. */
+        struct RTCRayHit8 probe;
+        int __attribute__((aligned(32))) valid[8];
+        const float origin[3] = {0.0f, 0.0f, 0.0f}, up[3] = {0.0f, 0.0f, 1.0f};
+        load_packet(&probe, valid, origin, up, NULL, 0, 1);
+        rtcIntersect8(valid, scene, &probe, NULL);
+        if (rtcGetDeviceError(device)) *error = -2;
+    }
     if (!scene || !vb || !ib || *error) {
         if (!*error) *error = -1;
         if (scene) rtcReleaseScene(scene);
