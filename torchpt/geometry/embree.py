@@ -76,7 +76,7 @@ def unavailable_reason() -> str | None:
 MIN_RAYS_PER_THREAD = 1 << 14
 
 
-# RTCError codes of embree4/rtcore_device.h (-1: this file's own, no device).
+# RTCError codes of embree4/rtcore_device.h (-1 and -2: embree_cpu.c's own).
 _ERRORS = {-1: "no Embree device could be created",
            -2: "this libembree4 was built without ray packets (EMBREE_RAY_PACKETS)",
            1: "an unknown error", 2: "an invalid argument", 3: "an invalid operation", 4: "out of memory",
@@ -90,8 +90,8 @@ def _f32(x: torch.Tensor) -> torch.Tensor:
 class EmbreeTriangles:
     """An Embree scene over triangles ``vertices`` (T, 3, 3), built at once (Embree's
     build threads: as many as torch uses). Queries take and give CPU tensors; a large
-    one is split into contiguous row ranges, one per intra-op thread of torch
-    (``torch.get_num_threads()``), so that the CPU's other cores do not idle while
+    one is split into row ranges that torch's intra-op threads (``torch.get_num_threads()``)
+    take in turn (:func:`torchpt.native.run_row_ranges`), so that no core idles while
     Embree works.
     """
 
