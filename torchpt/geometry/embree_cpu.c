@@ -61,9 +61,9 @@ static void load_packet(struct RTCRayHit8 *rh, int *valid, const float *o, const
 
 /* A committed scene of T triangles (vertices (T, 3, 3) float32), or NULL with the
  * device's error code in *error (-1: the device could not be created; -2: the library
- * has no ray packets). threads: the
- * build's worker threads (0: Embree's default). Robust traversal: a ray through the edge
- * two triangles share hits one of them, so that closed rooms stay closed. */
+ * has no ray packets). threads: the build's worker threads (0: Embree's default).
+ * Robust traversal: a ray through the edge two triangles share hits one of them, so
+ * that closed rooms stay closed. */
 void *tri_build(const float *vertices, int64_t T, int threads, int *error) {
     char config[64];
     snprintf(config, sizeof config, "threads=%d", threads > 0 ? threads : 0);
