@@ -176,3 +176,21 @@ def test_without_a_compiler_auto_takes_the_torch_bvh_and_embree_says_why(tmp_pat
     assert ok == "False" and auto == "torch"
     assert "accel 'embree' does not run here" in message and "compiler" in message
     assert stderr.count("Embree (its C queries) is unavailable") == 1, stderr
+
+
+def test_a_library_that_refuses_a_scene_is_unavailable_and_auto_takes_the_torch_bvh(tmp_path):
+    # As a libembree4 built without ray packets does: the queries' library builds, but
+    # the probe scene's build fails. Then Embree is unavailable, with the reason, once.
+    code = ("from torchpt.geometry import embree\n"
+            "from torchpt.geometry.intersect import resolve_accel\n"
+            "from torchpt.errors import ConfigError\n"
+            "def refuse(self, vertices):\n"
+            "    raise RuntimeError('Embree could not build a scene of 1 triangles: this libembree4 was built '\n"
+            "                       'without ray packets (EMBREE_RAY_PACKETS)')\n"
+            "embree.EmbreeTriangles.__init__ = refuse\n"
+            "print(embree.available()); print(resolve_accel('auto', 1000, 'cpu')); print(embree.available())\n"
+            "try:\n    resolve_accel('embree', 1000, 'cpu')\nexcept ConfigError as e:\n    print(e)\n")
+    (ok, auto, again, message), stderr = run_python(code, tmp_path, compiler=True)
+    assert ok == again == "False" and auto == "torch"
+    assert "accel 'embree' does not run here" in message and "without ray packets" in message
+    assert stderr.count("without ray packets") == 1, stderr

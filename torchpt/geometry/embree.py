@@ -13,7 +13,9 @@ the rays' dtype.
 from __future__ import annotations
 
 import ctypes
+import functools
 import importlib.util
+import warnings
 from pathlib import Path
 
 import torch
@@ -61,14 +63,28 @@ _LIBRARY = CLibrary(SOURCE, "embree", "Embree (its C queries)", "accel 'auto' us
 
 
 def available() -> bool:
-    """Whether Embree runs here: libembree4 found and its queries built (else one
-    warning with the reason)."""
-    return _LIBRARY.available()
+    """Whether Embree runs here: libembree4 found, its queries built, and a scene of one
+    triangle built and queried with them (else one warning with the reason)."""
+    return unavailable_reason() is None
 
 
 def unavailable_reason() -> str | None:
     """Why :func:`available` is False (None when it is True)."""
-    return _LIBRARY.unavailable_reason()
+    if not _LIBRARY.available():
+        return _LIBRARY.unavailable_reason()
+    return _scene_probe()
+
+
+@functools.lru_cache(maxsize=None)
+def _scene_probe() -> str | None:
+    """None where a one-triangle scene builds (its build traces a packet); else why not,
+    warned once: a library that loads may still refuse what the queries need."""
+    try:
+        EmbreeTriangles(torch.tensor([[[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]]))
+    except RuntimeError as e:
+        warnings.warn(f"{e}; accel 'auto' uses the torch BVH on the CPU instead", RuntimeWarning, stacklevel=3)
+        return str(e)
+    return None
 
 
 # Rays per thread below which a query runs on the calling thread: a thread hand-off
