@@ -117,10 +117,11 @@ def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings
 
 # Paths in a render's first batch. On a CPU about a second, so an early Ctrl-C already
 # keeps something, and later batches double from it (each batch pays ~1000 tensor ops a
-# bounce whatever its size, so a smaller first batch costs throughput). On a GPU the first batch pays the
-# kernel compiles and first allocations: a small one, tens of milliseconds of tracing,
-# separates that warm-up from the steady state (``stage_seconds``), and the next batch
-# goes straight to the cap, as small batches run at half the rate there.
+# bounce whatever its size, so a smaller first batch costs throughput). On a GPU the
+# first batch pays the kernel compiles and first allocations: a small one, tens of
+# milliseconds of tracing, separates that warm-up from the steady state
+# (``stage_seconds``), and the next batch goes straight to the cap, as small batches run
+# at half the rate there.
 FIRST_BATCH_PATHS = {"cpu": 1 << 19, "cuda": 1 << 20}
 
 

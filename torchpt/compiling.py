@@ -18,8 +18,8 @@ def compiles_ray_query(query: str, device: torch.device | str) -> bool:
     on ``device``. It does on GPUs. On CPUs it compiles the dense test (about half the
     time of the culled brute force it replaces) and the sphere test (its unrolled
     one-kernel form, 3–4× faster than eager; where a C compiler works the sphere tests
-    run in C instead, faster still, and the compiled form is never called), not the BVH slab test (inductor's code
-    is 1.5× slower there). A compiled surface evaluation is faster on its own (1.9×)
+    run in C instead, faster still, and the compiled form is never called), not the BVH
+    slab test (inductor's code is 1.5× slower there). A compiled surface evaluation is faster on its own (1.9×)
     but makes no render measurably faster and costs 1–4 s to compile. Shading compiles
     everywhere. (Measured alternatives table in docs/PERFORMANCE.md.)"""
     if query not in RAY_QUERIES:

@@ -57,7 +57,8 @@ def _cpu_signature() -> str:
     return platform.machine() + "\n" + "\n".join(keep)
 
 
-def _compiler() -> str | None:
+def c_compiler() -> str | None:
+    """The C compiler the kernels are built with ($CC, cc, gcc or clang on PATH), or None."""
     for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
         if name and shutil.which(name):
             return shutil.which(name)
@@ -84,7 +85,7 @@ class CLibrary:
         self._lock = threading.Lock()
 
     def _build(self) -> ctypes.CDLL:
-        cc = _compiler()
+        cc = c_compiler()
         if cc is None:
             raise RuntimeError("no C compiler (cc, gcc or clang) on PATH")
         try:

@@ -1,8 +1,6 @@
 """torchpt.native: row ranges (every row once, taken as threads come free), and the C fast
 paths build wherever a compiler is."""
 
-import os
-import shutil
 import threading
 
 import pytest
@@ -11,7 +9,7 @@ import torch
 from torchpt import sampling_cpu
 from torchpt.denoise import cpu_level
 from torchpt.geometry import embree, spheres
-from torchpt.native import RANGES_PER_THREAD, run_row_ranges
+from torchpt.native import RANGES_PER_THREAD, c_compiler, run_row_ranges
 
 
 @pytest.fixture
@@ -63,10 +61,6 @@ def test_a_slow_range_does_not_hold_back_the_others(two_threads):
     assert run_row_ranges(run, n * 10) == [1] * n
 
 
-def _compiler_on_path() -> bool:
-    return any(name and shutil.which(name) for name in (os.environ.get("CC"), "cc", "gcc", "clang"))
-
-
 def _libembree4() -> bool:
     try:
         return bool(embree.embree_library())
@@ -74,7 +68,7 @@ def _libembree4() -> bool:
         return False
 
 
-@pytest.mark.skipif(not _compiler_on_path(), reason="no C compiler on PATH: the torch references run")
+@pytest.mark.skipif(c_compiler() is None, reason="no C compiler on PATH: the torch references run")
 def test_with_a_compiler_every_c_fast_path_builds():
     # Each C path's tests skip where it is unavailable, so a C file that stopped
     # compiling would only show as skips; here it fails, with the compiler's message.
