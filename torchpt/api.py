@@ -118,20 +118,38 @@ def choose_batch_spp(width: int, height: int, spp: int, settings: RenderSettings
 # Paths in a render's first batch. On a CPU about a second, so an early Ctrl-C already
 # keeps something, and later batches double from it (each batch pays ~1000 tensor ops a
 # bounce whatever its size, so a smaller first batch costs throughput). On a GPU the
-# first batch pays the kernel compiles and first allocations: a small one, tens of
-# milliseconds of tracing, separates that warm-up from the steady state
-# (``stage_seconds``), and the next batch goes straight to the cap, as small batches run
-# at half the rate there.
+# first batch of a process pays the kernel compiles and first allocations: a small one
+# separates that warm-up from the steady state (``stage_seconds``), and the next batch
+# goes straight to the cap. Once the kernels are warm (:func:`kernels_warm`) a GPU render
+# starts at the cap: a small batch is bound by the host issuing its ~1000 kernels a
+# bounce (2^20 paths of cornell took 76 ms where the steady rate gives 8 ms).
 FIRST_BATCH_PATHS = {"cpu": 1 << 19, "cuda": 1 << 20}
+
+#: What this process has rendered to the end: :func:`kernel_key` of each render.
+_rendered_kernels: set[tuple] = set()
+
+
+def kernel_key(scene: Scene, settings: RenderSettings, device: torch.device) -> tuple:
+    """What decides the kernels a render runs (and so compiles the first time): the
+    device, the integrator, the accelerator, ``compile`` and the scene's features."""
+    return (str(device), settings.integrator, settings.accel, bool(settings.compile), settings.tracer.fixed_shapes,
+            tuple(sorted(scene.features().items())))
+
+
+def kernels_warm(key: tuple) -> bool:
+    """Whether a render of :func:`kernel_key` ``key`` has finished in this process, so
+    that its kernels are compiled and loaded."""
+    return key in _rendered_kernels
 
 
 def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
-                 device: torch.device | str = "cpu", bytes_per_path: int | None = None):
+                 device: torch.device | str = "cpu", bytes_per_path: int | None = None, warm: bool = False):
     """The render's batches, in order, as (first sample, samples, first pixel, end pixel).
 
     Batches start at :data:`FIRST_BATCH_PATHS` paths and double up to
     :func:`choose_batch_spp` (on CUDA: go to it at once), so an interrupted render has
-    finished something soon and its progress shows early. When one sample of every pixel is over the memory budget,
+    finished something soon and its progress shows early. ``warm`` (the render's kernels
+    already ran in this process): on CUDA every batch takes the cap, the first too. When one sample of every pixel is over the memory budget,
     each pass of one sample is split into tiles of consecutive pixels that fit it. The
     boundaries depend on the settings, never on the number of processes.
     """
@@ -146,7 +164,8 @@ def plan_batches(width: int, height: int, spp: int, settings: RenderSettings,
         return
     kind = torch.device(device).type
     first = FIRST_BATCH_PATHS.get(kind, FIRST_BATCH_PATHS["cpu"])
-    n = cap if settings.batch_spp is not None else max(1, min(cap, math.ceil(first / hw)))
+    n = (cap if settings.batch_spp is not None or (warm and kind == "cuda") else
+         max(1, min(cap, math.ceil(first / hw))))
     done = 0
     while done < spp:
         n = min(n, spp - done)
@@ -298,7 +317,8 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
         settings = replay_batches(W, H, total, settings, dev)
     t_setup = time.perf_counter()
     batch_spp = choose_batch_spp(W, H, total, settings, dev, bytes_per_path)
-    batches = list(plan_batches(W, H, total, settings, dev, bytes_per_path))
+    kernels = kernel_key(scene, settings, dev)
+    batches = list(plan_batches(W, H, total, settings, dev, bytes_per_path, warm=kernels_warm(kernels)))
     tiled = any(p0 != 0 or p1 != W * H for _, _, p0, p1 in batches)
     fixed = fixed_shapes_pay(dev, settings.tracer, tiled=tiled, replayed=replay, repeats=len(batches) - 1,
                              autograd=bool(params) and not replay, profile_stages=profile_stages)
@@ -361,6 +381,8 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     elapsed = time.perf_counter() - t0
+    if not interrupted:
+        _rendered_kernels.add(kernels)
     stage_seconds = {**tracer.timer.seconds, "setup": setup_seconds, **warm.split(elapsed)}
     nonfinite = int(film.nonfinite)
     if nonfinite:

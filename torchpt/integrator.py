@@ -139,6 +139,8 @@ class PathTracer:
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
+        # Where each route code's run starts in the sorted rows, and where they end.
+        self._route_codes = torch.arange(self.plan.route_terminate + 2, dtype=torch.uint8, device=scene.device)
         if settings.compile:
             dyn = tracer.compile_dynamic
             self._scatter_rows = eager_below_two_rows(compiled_or_eager(self._scatter_rows, dynamic=dyn),
@@ -365,13 +367,13 @@ class PathTracer:
         with stage("shade"):
             if plan.use_sort:
                 # One sort puts each material type in a contiguous run and the dead last.
-                # Route codes are below 256 (plan_scene), so the key is one byte: a radix
-                # sort then makes one pass instead of eight (~9x faster on a CPU).
-                order = torch.argsort(route.to(torch.uint8), stable=True)
-                counts = torch.bincount(route, minlength=terminate + 1).tolist()
-                starts = [0]
-                for c in counts:
-                    starts.append(starts[-1] + c)
+                # Route codes are below 255 (plan_scene), so the key is one byte: a radix
+                # sort then makes one pass instead of eight (~9x faster on a CPU). The
+                # runs' starts come from the sorted keys: a histogram's atomics on a few
+                # bins cost a GPU more than the sort.
+                keys, order = torch.sort(route.to(torch.uint8), stable=True)
+                starts = torch.searchsorted(keys, self._route_codes).tolist()
+                counts = [b - a for a, b in zip(starts, starts[1:])]
                 if st.compact:  # the paths that end are gathered no further
                     order = order[:starts[terminate]]
                 rays, surf, mid = rays.select(order), surf.select(order), mid.index_select(0, order)

@@ -72,7 +72,7 @@ def plan_scene(scene: Scene, settings: RenderSettings) -> ScenePlan:
     kinds = mat.kinds_present()
     bsdf_kinds = [k for k in kinds if k != EMITTER_KIND]
     terminate = max(KIND_NAMES) + 1
-    assert terminate < 256, "route codes are sorted as one byte (PathTracer._shade_and_compact)"
+    assert terminate < 255, "route codes and the end of their runs are one byte (PathTracer._shade_and_compact)"
     kind_of = torch.where(mat.kind == EMITTER_KIND, torch.full_like(mat.kind, terminate), mat.kind)
     with torch.no_grad():
         mid = torch.arange(len(mat), device=mat.kind.device)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import torchpt
-from torchpt.api import WarmupClock, plan_batches
+from torchpt.api import WarmupClock, kernel_key, kernels_warm, plan_batches
 from torchpt.config import RenderSettings
 from torchpt.integrator import PathTracer
 from scenes_for_tests import cornell
@@ -41,6 +41,24 @@ class TestBatchPlan:
         assert [n for _, n, _, _ in plan] == [4, 64, 64, 64, 60]
         # The CPU still doubles: an interrupted render keeps something early.
         assert [n for _, n, _, _ in plan_batches(64, 64, 512, RenderSettings(), "cpu")] == [128, 256, 128]
+
+    def test_warm_cuda_batches_all_take_the_cap(self):
+        # Kernels already loaded: no warm-up to separate, and a small batch would be
+        # bound by the host's launches. The CPU plan does not change.
+        s = RenderSettings(memory_budget_mb=20000)
+        assert [n for _, n, _, _ in plan_batches(512, 512, 64, s, "cuda", warm=True)] == [64]
+        assert [n for _, n, _, _ in plan_batches(512, 512, 256, s, "cuda", warm=True)] == [64, 64, 64, 64]
+        assert [n for _, n, _, _ in plan_batches(64, 64, 512, RenderSettings(), "cpu", warm=True)] == [128, 256, 128]
+
+    def test_a_finished_render_warms_its_kernel_key_only(self, monkeypatch):
+        monkeypatch.setattr(torchpt.api, "_rendered_kernels", set())  # a fresh process
+        scene = cornell(8, 8, depth=2)
+        st = RenderSettings(integrator="naive", max_depth=2)
+        key = kernel_key(scene, st, torch.device("cpu"))
+        other = kernel_key(scene, dataclasses.replace(st, integrator="nee"), torch.device("cpu"))
+        assert key != other and not kernels_warm(key)
+        torchpt.render(scene, spp=1, seed=1, device="cpu", settings=st)
+        assert kernels_warm(key) and not kernels_warm(other)
 
 
 class TestWarmup:
