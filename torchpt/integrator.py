@@ -46,8 +46,8 @@ from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.materials import BSDFS, KIND_NAMES
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
-from torchpt import sampling_cpu
-from torchpt.sampling import EAGER, SampleFunctions, SampleStream, orthonormal_frame
+from torchpt import sampling_cpu, sampling_cuda
+from torchpt.sampling import EAGER, SampleStream, orthonormal_frame
 from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.vector import dot, matvec, matvec_transposed
@@ -149,16 +149,15 @@ class PathTracer:
             # With fixed shapes every call has the batch's rows (and lit is None).
             self._mis_weight_of_hit = (mis if self.fixed_shapes else
                                        eager_below_two_rows(mis, self._mis_weight_of_hit, 0))
-        # The sampler's integer work: in C on a CPU (compiled or not; the same numbers as
-        # the torch reference), through inductor on a GPU with compile: true.
+        # The sampler's integer work (``sampling``, a SampleFunctions): in C on a CPU, in
+        # Triton on CUDA (compiled or not; the same numbers as the torch reference, which
+        # serves everywhere else).
         if scene.device.type == "cpu" and sampling_cpu.available():
-            self._sampling = sampling_cpu.FUNCTIONS
-        elif settings.compile and scene.device.type != "cpu":
-            dyn = tracer.compile_dynamic
-            self._sampling = SampleFunctions(hash=compiled_or_eager(EAGER.hash, "the random-number hash", dyn),
-                                             pairs=compiled_or_eager(EAGER.pairs, "the stratified samples", dyn))
+            self.sampling = sampling_cpu.FUNCTIONS
+        elif scene.device.type == "cuda" and sampling_cuda.available():
+            self.sampling = sampling_cuda.FUNCTIONS
         else:
-            self._sampling = EAGER
+            self.sampling = EAGER
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.
@@ -197,7 +196,7 @@ class PathTracer:
 
         # ---- generate --------------------------------------------------------------------------
         with stage("generate"):
-            rng = SampleStream(st.seed, sample, pixel, strata=self.strata, functions=self._sampling)
+            rng = SampleStream(st.seed, sample, pixel, strata=self.strata, functions=self.sampling)
             origin, direction = generate_rays(cam, pixel, rng, antialias=st.antialias, dtype=dtype,
                                               constants=self.camera_constants(device, dtype))
             ones = torch.ones(P, device=device, dtype=dtype)
@@ -256,7 +255,7 @@ class PathTracer:
         if self._first_hits is None or self._first_hits[0] != key:
             self._first_hits = None  # the previous range's tensors go before the new ones come
             pix = torch.arange(p0, p1, device=pixel.device)
-            rng = SampleStream(self.settings.seed, torch.zeros_like(pix), pix, functions=self._sampling)
+            rng = SampleStream(self.settings.seed, torch.zeros_like(pix), pix, functions=self.sampling)
             dtype = self.scene.materials.base_color.dtype
             o, d = generate_rays(cam, pix, rng, antialias=False, dtype=dtype,
                                  constants=self.camera_constants(pixel.device, dtype))
@@ -299,7 +298,7 @@ class PathTracer:
         return out
 
     def _stream(self, rays: RayBatch) -> SampleStream:
-        return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata, self._sampling)
+        return SampleStream.from_key(rays.key, self.settings.seed, rays.sample, rays.pixel, self.strata, self.sampling)
 
     # ------------------------------------------------------------------------------------------
     def _add_emitted(self, rays, hit, surf, mid, is_hit, bounce: int, radiance):

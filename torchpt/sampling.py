@@ -77,9 +77,10 @@ def _unit_float(bits: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 
 
 class SampleFunctions(NamedTuple):
-    """The tensor work behind :meth:`SampleStream.uniform`, replaceable as a whole:
-    ``compile: true`` passes both through ``torch.compile``, so ~30 integer passes per
-    hash and ~100 per set of stratified pairs become one kernel each."""
+    """The tensor work behind :meth:`SampleStream.uniform`, replaceable as a whole: the
+    tracer takes the C kernels on a CPU (:mod:`torchpt.sampling_cpu`) and the Triton
+    kernels on CUDA (:mod:`torchpt.sampling_cuda`), so ~30 integer passes per hash and
+    ~100 per set of stratified pairs become one pass each."""
 
     hash: Callable  # (key, salt, dim_salts, dtype) -> (N, D): uniform_from_key
     pairs: Callable  # (sample, pixel, seed_bits, salts, dtype) -> (N, P, 2): stratified_pixel_pairs
@@ -280,6 +281,11 @@ def sobol1_table(reversed_bits: bool = False) -> torch.Tensor:
     """The (4·256 + 1,) int32 CPU tables behind :func:`sobol1`: entry 256·b + j XORs the
     direction numbers of byte b's set bits j (bit-reversed numbers if asked)."""
     return _SOBOL1_REV if reversed_bits else _SOBOL1
+
+
+def sobol_table_on(device: torch.device) -> torch.Tensor:
+    """:func:`sobol1_table` of bit-reversed numbers on ``device``, copied there once."""
+    return _on_device("sobol1_rev", _SOBOL1_REV, device)
 
 
 def sobol1(i: torch.Tensor, reversed_bits: bool = False) -> torch.Tensor:

@@ -84,39 +84,6 @@ def test_ray_queries_compile_only_where_measured_faster():
     assert not make_intersector(b.build(), "auto", compiled=False).dense
 
 
-@pytest.mark.parametrize("compiled", ["hash", pytest.param("pairs", marks=pytest.mark.slow)])
-def test_compiled_random_numbers_are_the_same_numbers(compiled):
-    # compile: true on a GPU runs the per-bounce hash and the stratified (Sobol) pairs
-    # compiled (on a CPU they run in C, tests/core/test_sampling_cpu.py); int32 products
-    # must wrap exactly as eager ones do, and the tables' lookups must be the same, or
-    # every path would change. Checked here through inductor's CPU code, on the GPU by
-    # tests/core/test_cuda.py. (The pairs' graph compiles for about a minute on a 2-core
-    # CPU with empty caches: slow.)
-    from torchpt.compiling import compiled_or_eager
-    from torchpt.sampling import EAGER, SampleFunctions, SampleStream
-
-    gen = torch.Generator().manual_seed(3)
-    n = 5000
-    sample, pixel = torch.randint(0, 4096, (n,), generator=gen), torch.randint(0, 1 << 20, (n,), generator=gen)
-    strata = {0: ((0, 1), (2, 3)), 1: ((1, 2), (5, 6), (0, 4))}
-    fused = SampleFunctions(hash=compiled_or_eager(EAGER.hash) if compiled == "hash" else EAGER.hash,
-                            pairs=compiled_or_eager(EAGER.pairs) if compiled == "pairs" else EAGER.pairs)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", UserWarning)
-        for seed in (0, 7, 2**31 + 5):
-            eager = SampleStream(seed, sample, pixel, strata=strata)
-            compiled = SampleStream(seed, sample, pixel, strata=strata, functions=fused)
-            assert torch.equal(compiled.key, eager.key)
-            for bounce, dims in ((0, 4), (1, 7), (1, 4), (5, 4), (2, 7)):
-                assert torch.equal(compiled.uniform(bounce, dims), eager.uniform(bounce, dims)), (seed, bounce, dims)
-            half = torch.arange(0, n, 2)
-            assert torch.equal(compiled.select(half).uniform(1, 7), eager.uniform(1, 7)[half])
-    u = eager.uniform(3, 7)
-    assert 0.0 <= float(u.min()) and float(u.max()) < 1.0 and abs(float(u.mean()) - 0.5) < 0.01
-    s = eager.uniform(1, 7)  # stratified columns differ from the hashed ones they replace
-    assert not torch.equal(s[:, 1], SampleStream(2**31 + 5, sample, pixel).uniform(1, 7)[:, 1])
-
-
 def test_compiled_sphere_test_gives_the_same_hits():
     # On GPUs compile: true runs the sphere tests compiled: elementwise, one sphere after
     # another up to UNROLL_SPHERES (a nearest-of-S reduction over a symbolic S is a slow

@@ -37,24 +37,24 @@ def test_gradients_on_cuda():
     assert torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
 
 
-def test_compiled_random_numbers_on_cuda_are_the_cpus():
-    # compile: true hashes and stratifies through inductor's GPU code: int32 products
-    # must wrap and the Sobol tables' lookups must land as on the CPU, bit for bit.
-    import warnings
-
-    from torchpt.compiling import compiled_or_eager
-    from torchpt.sampling import EAGER, SampleFunctions, SampleStream
+def test_random_numbers_on_cuda_are_the_cpus():
+    # A CUDA tracer hashes and stratifies in Triton (torchpt/sampling_cuda.py): uint32
+    # products must wrap and the Sobol tables' lookups must land as on the CPU, bit for
+    # bit, whether the render is compiled or not.
+    from torchpt import sampling_cuda
+    from torchpt.integrator import PathTracer
+    from torchpt.sampling import SampleStream
 
     gen = torch.Generator().manual_seed(4)
     sample, pixel = torch.randint(0, 4096, (20000,), generator=gen), torch.randint(0, 1 << 20, (20000,), generator=gen)
     strata = {0: ((0, 1), (2, 3)), 1: ((1, 2), (5, 6), (0, 4))}
-    fused = SampleFunctions(hash=compiled_or_eager(EAGER.hash), pairs=compiled_or_eager(EAGER.pairs))
     cpu = SampleStream(9, sample, pixel, strata=strata)
-    gpu = SampleStream(9, sample.cuda(), pixel.cuda(), strata=strata, functions=fused)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", UserWarning)  # a fallback to eager warns
-        for bounce, dims in ((0, 4), (1, 7), (1, 4), (3, 7)):
-            assert torch.equal(gpu.uniform(bounce, dims).cpu(), cpu.uniform(bounce, dims)), (bounce, dims)
+    gpu = SampleStream(9, sample.cuda(), pixel.cuda(), strata=strata, functions=sampling_cuda.FUNCTIONS)
+    for bounce, dims in ((0, 4), (1, 7), (1, 4), (3, 7)):
+        assert torch.equal(gpu.uniform(bounce, dims).cpu(), cpu.uniform(bounce, dims)), (bounce, dims)
+    for compile in (False, True):
+        tracer = PathTracer(torchpt.load_scene("cornell").to("cuda"), RenderSettings(compile=compile))
+        assert tracer.sampling is sampling_cuda.FUNCTIONS
 
 
 @pytest.mark.parametrize("dynamic", [True, None])
