@@ -43,7 +43,10 @@ from torchpt.errors import ConfigError
 from torchpt.geometry.intersect import make_intersector
 from torchpt.geometry.queries import Intersector, add_unoccluded
 from torchpt.geometry.surface import SurfaceEvaluator
+from torchpt.fused.diffuse_nee import DiffuseNEE
+from torchpt.gradients import differentiable_tensors
 from torchpt.materials import BSDFS, KIND_NAMES
+from torchpt.materials.registry import DIFFUSE
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
 from torchpt import sampling_cpu, sampling_cuda
@@ -54,6 +57,7 @@ from torchpt.vector import dot, matvec, matvec_transposed
 from torchpt.trace_plan import (StageTimer, eager_below_two_rows, first_hit_aovs, geometry_requires_grad,
                                 plan_scene, textured_rows)
 
+DIFFUSE_KIND = DIFFUSE.kind
 STRATIFIED_BOUNCES = 2  # the camera and the first vertex: deeper ones measured no better
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
 
@@ -139,6 +143,14 @@ class PathTracer:
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
+        # The diffuse bounce with light sampling fused into one kernel, where it takes the
+        # scene; never where a scene tensor is differentiated (the kernel has no backward).
+        self._fused_diffuse = None
+        if (tracer.fused_shading is not False and DIFFUSE_KIND in self.plan.bsdf_kinds
+                and DiffuseNEE.takes(self.lights, self.plan, scene.device, scene.materials.base_color.dtype,
+                                     self.masked_shadows, interpreter_ok=tracer.fused_shading is True)
+                and not differentiable_tensors(scene)):
+            self._fused_diffuse = DiffuseNEE(self.lights, self.extent)
         # Where each route code's run starts in the sorted rows, and where they end.
         self._route_codes = torch.arange(self.plan.route_terminate + 2, dtype=torch.uint8, device=scene.device)
         if settings.compile:
@@ -508,8 +520,12 @@ class PathTracer:
             mat, n = textured_rows(self.scene, self.plan, mid, surf, self.fixed_shapes, self._flat_texel)
             mid = torch.arange(mid.shape[0], device=mid.device)
         light = self.lights is not None and bsdf.has_smooth
-        out = self._scatter_rows(bsdf, light, mat, mid, rays.direction, rays.throughput, surf.position, n,
-                                 surf.geo_normal, u, valid)
+        if kind == DIFFUSE_KIND and self._fused_diffuse is not None and not rays.throughput.requires_grad:
+            out = self._fused_diffuse(mat.base_color, mid, rays.direction, rays.throughput, surf.position, n,
+                                      surf.geo_normal, u, valid)
+        else:
+            out = self._scatter_rows(bsdf, light, mat, mid, rays.direction, rays.throughput, surf.position, n,
+                                     surf.geo_normal, u, valid)
         if light:
             origin, wl, t_max, contrib, usable = out.pop("light")
             if self.masked_shadows:  # every row; the unusable ones were zeroed in _light_rows

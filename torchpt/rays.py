@@ -128,6 +128,12 @@ _FLOAT_SCALE = 1.0 / 65536.0
 _INT_SCALE = 256.0
 
 
+def offset_constants(extent: float = 1.0) -> tuple[float, float, float]:
+    """(absolute step, radius of the absolute region, integer ulps per unit normal) of
+    :func:`offset_origin` in float32 for a scene of size ``extent``."""
+    return _FLOAT_SCALE * extent, _ORIGIN * extent, _INT_SCALE
+
+
 def offset_origin(p: torch.Tensor, n: torch.Tensor, extent: float = 1.0) -> torch.Tensor:
     """Spawn point for a ray leaving ``p`` (N, 3) to the side of ``n`` (N, 3).
 
