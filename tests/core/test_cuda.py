@@ -28,6 +28,25 @@ def test_cuda_matches_cpu(name, integrator):
         assert torch.allclose(gpu.aovs[k].cpu(), cpu.aovs[k], atol=1e-3), k
 
 
+@pytest.mark.parametrize("name", ["cornell", "cornell-spheres"])
+@pytest.mark.parametrize("fixed", [False, True])
+def test_fused_diffuse_bounce_is_the_references(name, fixed):
+    # The fused diffuse bounce (on by default where it takes the scene) against the torch
+    # reference on the same device and random numbers: the same image to rounding.
+    from torchpt.integrator import PathTracer
+    from torchpt.options import TracerOptions
+
+    scene = torchpt.load_scene(name).to("cuda")
+    scene.camera.width = scene.camera.height = 32
+    on = RenderSettings(max_depth=5, tracer=TracerOptions(fixed_shapes=fixed))
+    off = RenderSettings(max_depth=5, tracer=TracerOptions(fixed_shapes=fixed, fused_shading=False))
+    assert PathTracer(scene, on)._fused_diffuse is not None
+    a = torchpt.render(scene, spp=16, seed=2, settings=on).color.cpu()
+    b = torchpt.render(scene, spp=16, seed=2, settings=off).color.cpu()
+    assert torch.isclose(a, b, rtol=1e-3, atol=1e-4).all(-1).float().mean() > 0.99
+    assert abs(float(a.mean() - b.mean())) < 2e-3 * float(b.mean())
+
+
 def test_gradients_on_cuda():
     scene = torchpt.load_scene("cornell").to("cuda")
     scene.camera.width = scene.camera.height = 16
