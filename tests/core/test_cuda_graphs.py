@@ -129,8 +129,10 @@ def test_render_with_graphs_is_the_render_without(integrator):
 @needs_cuda
 @pytest.mark.parametrize("spp", [64, 1024, 1100])
 def test_a_render_captures_at_most_twice(spp):
-    """The default plan at 256²: a first batch of 16 spp, then up to 256 at a time; 1100
-    spp ends with 60 padded to 256. A size met once is never captured."""
+    """The default plan at 256²: a first batch of 16 spp, then up to 256 at a time (256
+    from the first once the process has run these kernels: the earlier parameters); 1100
+    spp ends with the rest padded to 256. A size met once is never captured, and the
+    batch that holds sample 0 is a key of its own."""
     scene = torchpt.load_scene("cornell")
     scene.camera.width = scene.camera.height = 256
     res = torchpt.render(scene, spp=spp, device="cuda")
@@ -139,7 +141,7 @@ def test_a_render_captures_at_most_twice(spp):
     # fixed shapes only where the batches replay as graphs (eagerly compaction is faster)
     assert res.settings["fixed_shapes"] == (spp >= 1024)
     if spp >= 1024:
-        assert g["captures"] == 1 and g["replays"] >= 3, g
+        assert g["captures"] == 1 and g["replays"] >= 2, g
 
 
 class _EagerGraphs(GraphedTrace):

@@ -92,7 +92,7 @@ def _count_calls(monkeypatch):
         # The sphere tests' entry point: on the CPU they run in C, not through the kernels.
         "sphere": (SphereSet, "closest"), "triangle": (kernels, "ray_triangle"),
         "refraction": (dielectric, "fresnel_dielectric"), "lens": (camera, "concentric_disk"),
-        "sort": (integrator.torch, "argsort"),
+        "sort": (integrator.torch, "sort"),
     }
     out = {}
     for key, (mod, name) in counters.items():
