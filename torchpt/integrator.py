@@ -43,21 +43,17 @@ from torchpt.errors import ConfigError
 from torchpt.geometry.intersect import make_intersector
 from torchpt.geometry.queries import Intersector, add_unoccluded
 from torchpt.geometry.surface import SurfaceEvaluator
-from torchpt.fused.diffuse_nee import DiffuseNEE
-from torchpt.gradients import differentiable_tensors
 from torchpt.materials import BSDFS, KIND_NAMES
-from torchpt.materials.registry import DIFFUSE
 from torchpt.rays import rows, RayBatch, offset_origin
 from torchpt.lights import LightSampler
-from torchpt import sampling_cpu, sampling_cuda
-from torchpt.sampling import EAGER, SampleStream, orthonormal_frame
+from torchpt import sampling_cuda
+from torchpt.sampling import SampleStream, orthonormal_frame
 from torchpt.scene import Scene
 from torchpt.environment import Environment
 from torchpt.vector import dot, matvec, matvec_transposed
-from torchpt.trace_plan import (StageTimer, eager_below_two_rows, first_hit_aovs, geometry_requires_grad,
-                                plan_scene, textured_rows)
+from torchpt.trace_plan import (DIFFUSE_KIND, StageTimer, eager_below_two_rows, first_hit_aovs, fused_diffuse,
+                                geometry_requires_grad, plan_scene, sample_functions, textured_rows)
 
-DIFFUSE_KIND = DIFFUSE.kind
 STRATIFIED_BOUNCES = 2  # the camera and the first vertex: deeper ones measured no better
 STAGES = ("generate", "intersect", "route", "shade", "shadow", "compact", "accumulate")
 
@@ -93,6 +89,8 @@ class PathTracer:
         self.settings = settings.validate()
         self.max_depth = int(settings.max_depth or scene.max_depth)
         tracer = settings.tracer
+        # The sampler's kernels compile in the background while the rest is built.
+        sampling_cuda.precompile(scene.device)
         # Without a graph: hit distances and barycentrics are not differentiated (no
         # visibility term), the same whether autograd records the render or it is replayed.
         with torch.no_grad():
@@ -143,14 +141,8 @@ class PathTracer:
         # Random numbers per bounce: 0-2 BSDF sampling, 3 Russian roulette, 4-6 the light
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
-        # The diffuse bounce with light sampling fused into one kernel, where it takes the
-        # scene; never where a scene tensor is differentiated (the kernel has no backward).
-        self._fused_diffuse = None
-        if (tracer.fused_shading is not False and DIFFUSE_KIND in self.plan.bsdf_kinds
-                and DiffuseNEE.takes(self.lights, self.plan, scene.device, scene.materials.base_color.dtype,
-                                     self.masked_shadows, interpreter_ok=tracer.fused_shading is True)
-                and not differentiable_tensors(scene)):
-            self._fused_diffuse = DiffuseNEE(self.lights, self.extent)
+        self._fused_diffuse = fused_diffuse(scene, self.plan, self.lights, self.masked_shadows, self.fixed_shapes,
+                                            self.extent, tracer.fused_shading)
         # Where each route code's run starts in the sorted rows, and where they end.
         self._route_codes = torch.arange(self.plan.route_terminate + 2, dtype=torch.uint8, device=scene.device)
         if settings.compile:
@@ -161,15 +153,7 @@ class PathTracer:
             # With fixed shapes every call has the batch's rows (and lit is None).
             self._mis_weight_of_hit = (mis if self.fixed_shapes else
                                        eager_below_two_rows(mis, self._mis_weight_of_hit, 0))
-        # The sampler's integer work (``sampling``, a SampleFunctions): in C on a CPU, in
-        # Triton on CUDA (compiled or not; the same numbers as the torch reference, which
-        # serves everywhere else).
-        if scene.device.type == "cpu" and sampling_cpu.available():
-            self.sampling = sampling_cpu.FUNCTIONS
-        elif scene.device.type == "cuda" and sampling_cuda.available():
-            self.sampling = sampling_cuda.FUNCTIONS
-        else:
-            self.sampling = EAGER
+        self.sampling = sample_functions(scene.device)  # a SampleFunctions
         # sampler 'sobol': pairs stratified over each pixel's samples: the pixel jitter and
         # lens (bounce 0), then at the first vertex BSDF direction, light point, and lobe
         # with light choice. Deeper vertices gain little for the cost of the scrambles.

@@ -12,9 +12,13 @@ from dataclasses import dataclass, field
 import torch
 from torch.profiler import record_function
 
+from torchpt import sampling_cpu, sampling_cuda
 from torchpt.config import RenderSettings
+from torchpt.fused.diffuse_nee import DiffuseNEE
+from torchpt.gradients import differentiable_tensors
 from torchpt.materials import BSDFS, EMITTER_KIND, KIND_NAMES
-from torchpt.materials.registry import COLUMNS
+from torchpt.materials.registry import COLUMNS, DIFFUSE
+from torchpt.sampling import EAGER, SampleFunctions
 from torchpt.rays import rows
 from torchpt.scene import Scene
 from torchpt.textures import apply_normal_map
@@ -192,3 +196,30 @@ def first_hit_aovs(rays, hit, surf, albedo, mid, is_hit, view, p0: int, p1: int,
             material = torch.full((n_pix,), -1, device=mid.device, dtype=torch.int64).scatter_reduce(
                 0, local, ids, "amax")
         return sums, material
+
+
+DIFFUSE_KIND = DIFFUSE.kind
+
+
+def sample_functions(device: torch.device) -> SampleFunctions:
+    """The sampler's integer work for a tracer on ``device``: in C on a CPU, in Triton on
+    CUDA (compiled or not; the same numbers as the torch reference, which serves
+    everywhere else)."""
+    if device.type == "cpu" and sampling_cpu.available():
+        return sampling_cpu.FUNCTIONS
+    if device.type == "cuda" and sampling_cuda.available():
+        return sampling_cuda.FUNCTIONS
+    return EAGER
+
+
+def fused_diffuse(scene: Scene, plan: ScenePlan, lights, masked_shadows: bool, fixed_shapes: bool, extent: float,
+                  option: bool | None) -> DiffuseNEE | None:
+    """The diffuse bounce with light sampling as one kernel, where it takes the scene
+    (``option``: ``TracerOptions.fused_shading``); never where a scene tensor is
+    differentiated, as the kernel has no backward."""
+    if (option is False or DIFFUSE_KIND not in plan.bsdf_kinds
+            or not DiffuseNEE.takes(lights, plan, scene.device, scene.materials.base_color.dtype, masked_shadows,
+                                    interpreter_ok=option is True)
+            or differentiable_tensors(scene)):
+        return None
+    return DiffuseNEE(lights, extent, masked_rows=fixed_shapes)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from torchpt import triton_warmup
 from torchpt.rays import offset_constants
 
 try:
@@ -55,7 +56,7 @@ if triton is not None:
         p_i = tl.where(p < 0, bits - of_i, bits + of_i).to(tl.float32, bitcast=True)
         return tl.where(tl.abs(p) < near, p + absolute * n, p_i)
 
-    @triton.jit(do_not_specialize=["n", "groups", "steps", "planes", "faces"])
+    @triton.jit(do_not_specialize=["n", "groups", "steps", "planes", "faces", "u_stride"])
     def diffuse_nee_kernel(
             # per row
             dir_ptr, thr_ptr, pos_ptr, nrm_ptr, geo_ptr, mid_ptr, u_ptr, valid_ptr,
@@ -227,7 +228,7 @@ class DiffuseNEE:
     :class:`~torchpt.lights.LightSampler` once. Call it as the tracer's ``_scatter_rows``
     for the diffuse kind with light sampling and masked shadow rays."""
 
-    def __init__(self, lights, extent: float) -> None:
+    def __init__(self, lights, extent: float, masked_rows: bool = False) -> None:
         self.lights = lights
         self.absolute, self.near, self.int_scale = offset_constants(extent)
         self.groups = int(lights.group_prim.shape[0])
@@ -247,6 +248,30 @@ class DiffuseNEE:
         else:  # never read
             self.planes, self.faces = 0, 1
             self.cull = (self.local, self.pmf, self.pmf, self.local, self.pmf, self.local, self.local, self.pmf)
+        self._compiling = self._precompile(masked_rows)
+
+    def _tables(self) -> tuple:
+        return (self.cdf, self.group_prim, self.pmf, self.local, self.pack, self.tri_mat,
+                self.lights.emission.contiguous(), self.group_pmf, *self.cull)
+
+    def _precompile(self, masked_rows: bool):
+        """The kernel's compile for the tracer's launches (``masked_rows``: with a valid
+        mask, as the fixed-shape loop calls it), in the background on CUDA."""
+        dev = self.pmf.device
+        from torchpt.geometry.bvh_triton import interpreted
+
+        if dev.type != "cuda" or interpreted():
+            return None
+        index = dev.index if dev.index is not None else torch.cuda.current_device()
+        f32 = torch.float32
+        per_row = (f32, f32, f32, f32, f32, torch.int64, f32, torch.bool if masked_rows else torch.int64, f32)
+        tables = tuple(t.dtype for t in self._tables())
+        args = (*per_row, *tables, *(f32,) * 8, 1 << 20, self.groups, self.groups.bit_length(), self.planes,
+                self.faces, self.absolute, self.near, 7)
+        kwargs = dict(CULLED=self.culled, HAS_VALID=masked_rows, INT_SCALE=self.int_scale, BLOCK=BLOCK,
+                      num_warps=WARPS)
+        return triton_warmup.precompile(("diffuse-nee", index, self.culled, masked_rows), index,
+                                        lambda: diffuse_nee_kernel.warmup(*args, grid=(1,), **kwargs))
 
     @staticmethod
     def takes(lights, plan, device: torch.device, dtype: torch.dtype, masked_shadows: bool,
@@ -272,12 +297,14 @@ class DiffuseNEE:
         sh = (torch.empty(rows, 3, device=dev, dtype=dt), torch.empty(rows, 3, device=dev, dtype=dt),
               torch.empty(rows, device=dev, dtype=dt), torch.empty(rows, 3, device=dev, dtype=dt))
         if rows:
+            if self._compiling is not None:
+                triton_warmup.wait(self._compiling)
+                self._compiling = None
             u = u if u.stride(1) == 1 else u.contiguous()
             diffuse_nee_kernel[(triton.cdiv(rows, BLOCK),)](
                 direction.contiguous(), throughput.contiguous(), position.contiguous(), n.contiguous(),
                 ng.contiguous(), mid.contiguous(), u, valid if valid is not None else mid,
-                base_color.contiguous(), self.cdf, self.group_prim, self.pmf, self.local, self.pack, self.tri_mat,
-                self.lights.emission.contiguous(), self.group_pmf, *self.cull,
+                base_color.contiguous(), *self._tables(),
                 out["direction"], out["origin"], out["weight"], out["pdf"], *sh,
                 rows, self.groups, self.groups.bit_length(), self.planes, self.faces, self.absolute, self.near,
                 u.stride(0), CULLED=self.culled, HAS_VALID=valid is not None, INT_SCALE=self.int_scale, BLOCK=BLOCK, num_warps=WARPS)

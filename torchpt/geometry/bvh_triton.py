@@ -21,8 +21,6 @@ falls back to the torch traversal (see ``TritonBVHIntersector``).
 from __future__ import annotations
 
 import os
-import threading
-import time
 from concurrent.futures import Future
 
 import torch
@@ -33,6 +31,7 @@ from torchpt.geometry.kernels import degenerate_triangles
 from torchpt.geometry.queries import add_unoccluded_by_mask
 from torchpt.geometry.spheres import SphereSet
 from torchpt.options import TracerOptions
+from torchpt import triton_warmup
 
 try:  # Triton is optional: CUDA fast path, or the CPU interpreter under TRITON_INTERPRET=1.
     import triton
@@ -267,82 +266,23 @@ def trace_kernel_arguments(max_leaf: int = 4, block: int = 32, warps: int = 1) -
     return args, {"MAX_LEAF": int(max_leaf), "BLOCK": int(block), "num_warps": int(warps), "enable_fp_fusion": True}
 
 
-_precompiled: dict[tuple, Future] = {}
-_precompile_lock = threading.Lock()
-
-
 def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Future | None:
-    """Compile :func:`trace_kernel` for ``device`` (CUDA) in a background thread, once per
-    process and shape; the future of its completion (its result: the seconds of its
-    steps, see :func:`precompile_times`), or None where nothing is compiled (the
-    interpreter, other devices).
-
-    What a fresh process pays before its first launch, none of which depends on the
-    tree: Triton's hash of its own installation (it keys every cache lookup: ~0.5 GB of
-    libtriton read and hashed, ~0.9 s of CPU, also with a warm cache), its CUDA helper
-    module (a C compile where the cache lacks it, in a second thread meanwhile) and the
-    compile itself (about a second of CPU, mostly MLIR and LLVM). Hashing, MLIR and LLVM
-    release the GIL, so the tracer's setup (BVH build, light tables) and the first
-    batch's camera rays go on meanwhile; the first launch waits for the compile
-    (:meth:`TritonTriangles.wait_compiled`) rather than compiling the kernel again. The
-    threads are not daemons: a process that ends meanwhile waits for the compile rather
-    than tearing the compiler's libraries down under it.
-    """
+    """Compile :func:`trace_kernel` for ``device`` (CUDA) in the background
+    (:func:`torchpt.triton_warmup.precompile`), once per process and shape; the future of
+    its completion, or None where nothing is compiled (the interpreter, other devices).
+    None of it depends on the tree, so it overlaps the BVH build."""
     dev = torch.device(device)
     if triton is None or dev.type != "cuda" or interpreted():
         return None
     index = dev.index if dev.index is not None else torch.cuda.current_device()
-    key = (index, int(max_leaf), int(block), int(warps))
-    with _precompile_lock:
-        fut = _precompiled.get(key)
-        if fut is None:
-            fut = _precompiled[key] = Future()
-            threading.Thread(target=_compile_into, args=(fut, index, key[1:]),
-                             name="torchpt-triton-compile").start()
-    return fut
+    args, kwargs = trace_kernel_arguments(max_leaf, block, warps)
+    return triton_warmup.precompile(("trace", index, int(max_leaf), int(block), int(warps)), index,
+                                    lambda: trace_kernel.warmup(*args, grid=(1,), **kwargs))
 
 
 def precompile_times() -> list[dict]:
-    """For each finished :func:`precompile` of this process: seconds from its start to
-    Triton's installation hash (``hash_s``) and to its CUDA helper module (``helper_s``,
-    in parallel), of the compile after both (``compile_s``), and how long launches then
-    waited for it (``waited_s``; 0 where the tracer's setup covered it all)."""
-    with _precompile_lock:
-        futs = list(_precompiled.values())
-    return [f.result() for f in futs if f.done() and f.exception() is None]
-
-
-def _compile_into(fut: Future, index: int, shape: tuple) -> None:
-    try:
-        t0 = time.perf_counter()
-        times = {}
-
-        def helper_module():
-            try:
-                triton.runtime.driver.active.utils
-            except Exception:  # (no C compiler, say): the warmup below meets it again and reports it
-                return
-            times["helper_s"] = time.perf_counter() - t0
-
-        helper = threading.Thread(target=helper_module, name="torchpt-triton-driver")
-        helper.start()
-        try:
-            from triton.runtime.cache import triton_key
-        except ImportError:  # another Triton: warmup hashes it itself
-            pass
-        else:
-            triton_key()  # memoised by Triton
-        times["hash_s"] = time.perf_counter() - t0
-        helper.join()
-        t1 = time.perf_counter()
-        with torch.cuda.device(index):
-            args, kwargs = trace_kernel_arguments(*shape)
-            trace_kernel.warmup(*args, grid=(1,), **kwargs)
-        times["compile_s"] = time.perf_counter() - t1
-        times["waited_s"] = 0.0
-        fut.set_result(times)
-    except BaseException as e:  # the launch compiles again and raises it where it belongs
-        fut.set_exception(e)
+    """:func:`torchpt.triton_warmup.times`: every kernel compiled ahead in this process."""
+    return triton_warmup.times()
 
 
 class TritonTriangles:
@@ -418,9 +358,7 @@ class TritonTriangles:
         """Block until the background compile of :func:`precompile` has finished (a
         failed one is left to the launch, which compiles again and raises)."""
         if self._compiling is not None:
-            t0 = time.perf_counter()
-            if self._compiling.exception() is None:
-                self._compiling.result()["waited_s"] += time.perf_counter() - t0
+            triton_warmup.wait(self._compiling)
             self._compiling = None
 
     def _run(self, mode, o, d, t_max, out_t, out_j, out_b, path, contrib, radiance, spheres, S) -> None:

@@ -1,0 +1,97 @@
+"""Triton kernels compiled ahead of their first launch, on background threads.
+
+What a fresh process pays before a kernel's first launch does not depend on the data:
+Triton's hash of its own installation (it keys every cache lookup: ~0.5 GB of libtriton
+read and hashed, ~0.9 s of CPU, also with a warm cache), its CUDA helper module (a C
+compile where the cache lacks it, in a second thread meanwhile) and the compile itself
+(about a second of CPU per kernel, mostly MLIR and LLVM, or a load from the disk cache).
+Hashing, MLIR and LLVM release the GIL, so the tracer's setup (BVH build, light tables)
+and the first batch's camera rays go on meanwhile, and several kernels compile at once.
+A launch first waits for its kernel's compile (:func:`wait`) rather than compiling it
+again. The threads are not daemons: a process that ends meanwhile waits for the compile
+rather than tearing the compiler's libraries down under it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import Future
+from typing import Callable
+
+try:
+    import triton
+except ImportError:  # pragma: no cover
+    triton = None
+
+_futures: dict[tuple, Future] = {}
+_lock = threading.Lock()
+
+
+def precompile(key: tuple, device_index: int, warmup: Callable[[], None]) -> Future:
+    """Run ``warmup`` (a kernel's ``warmup(...)`` call with the arguments of its launches)
+    on a background thread with CUDA device ``device_index`` current, once per process
+    and ``key``; the future of its completion (its result: the seconds of its steps, see
+    :func:`times`)."""
+    with _lock:
+        fut = _futures.get(key)
+        if fut is None:
+            fut = _futures[key] = Future()
+            threading.Thread(target=_compile_into, args=(fut, key, device_index, warmup),
+                             name=f"torchpt-triton-compile-{key[0]}").start()
+    return fut
+
+
+def wait(fut: Future | None) -> None:
+    """Block until ``fut``'s compile has finished, adding the wait to its ``waited_s``
+    (a failed one is left to the launch, which compiles again and raises)."""
+    if fut is None:
+        return
+    t0 = time.perf_counter()
+    if fut.exception() is None:
+        fut.result()["waited_s"] += time.perf_counter() - t0
+
+
+def times() -> list[dict]:
+    """For each finished :func:`precompile` of this process: its kernel (``kernel``, the
+    key's first item), seconds from its start to Triton's installation hash
+    (``hash_s``) and to its CUDA helper module (``helper_s``, in parallel), of the
+    compile after both (``compile_s``), and how long launches then waited for it
+    (``waited_s``; 0 where the setup covered it all)."""
+    with _lock:
+        futs = list(_futures.values())
+    return [f.result() for f in futs if f.done() and f.exception() is None]
+
+
+def _compile_into(fut: Future, key: tuple, index: int, warmup: Callable[[], None]) -> None:
+    try:
+        import torch
+
+        t0 = time.perf_counter()
+        times = {"kernel": key[0]}
+
+        def helper_module():
+            try:
+                triton.runtime.driver.active.utils
+            except Exception:  # (no C compiler, say): the warmup below meets it again and reports it
+                return
+            times["helper_s"] = time.perf_counter() - t0
+
+        helper = threading.Thread(target=helper_module, name="torchpt-triton-driver")
+        helper.start()
+        try:
+            from triton.runtime.cache import triton_key
+        except ImportError:  # another Triton: warmup hashes it itself
+            pass
+        else:
+            triton_key()  # memoised by Triton
+        times["hash_s"] = time.perf_counter() - t0
+        helper.join()
+        t1 = time.perf_counter()
+        with torch.cuda.device(index):
+            warmup()
+        times["compile_s"] = time.perf_counter() - t1
+        times["waited_s"] = 0.0
+        fut.set_result(times)
+    except BaseException as e:  # the launch compiles again and raises it where it belongs
+        fut.set_exception(e)
