@@ -71,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # The Triton kernel's background compile (seconds of its steps; waited_s: what the
     # first launch still waited for it).
-    out["triton_precompile"] = [{k: round(v, 3) for k, v in t.items()} for t in bvh_triton.precompile_times()]
+    out["triton_precompile"] = [{k: round(v, 3) if isinstance(v, float) else v for k, v in t.items()}
+                                for t in bvh_triton.precompile_times()]
     print(json.dumps(out))
     return 0
 
