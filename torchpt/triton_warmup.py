@@ -26,6 +26,7 @@ except ImportError:  # pragma: no cover
 
 _futures: dict[tuple, Future] = {}
 _lock = threading.Lock()
+_hash_lock = threading.Lock()
 
 
 def precompile(key: tuple, device_index: int, warmup: Callable[[], None]) -> Future:
@@ -84,7 +85,8 @@ def _compile_into(fut: Future, key: tuple, index: int, warmup: Callable[[], None
         except ImportError:  # another Triton: warmup hashes it itself
             pass
         else:
-            triton_key()  # memoised by Triton
+            with _hash_lock:  # one thread hashes; the others then find Triton's memo
+                triton_key()
         times["hash_s"] = time.perf_counter() - t0
         helper.join()
         t1 = time.perf_counter()
