@@ -222,4 +222,7 @@ def fused_diffuse(scene: Scene, plan: ScenePlan, lights, masked_shadows: bool, f
                                     interpreter_ok=option is True)
             or differentiable_tensors(scene)):
         return None
-    return DiffuseNEE(lights, extent, masked_rows=fixed_shapes)
+    # The loops that call it with a mask of valid rows: the fixed-shape one, and the
+    # compacting one when a single scattering kind shades every row unsorted.
+    masked = fixed_shapes or (not plan.use_sort and len(plan.bsdf_kinds) == 1)
+    return DiffuseNEE(lights, extent, masked_rows=masked)
