@@ -104,8 +104,7 @@ class PathTracer:
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
                                          track_rays=pose is not None and pose.requires_grad,
                                          compiled=settings.compile and compiles_ray_query("surfaces", scene.device),
-                                         dynamic=tracer.compile_dynamic, fixed_shapes=self.fixed_shapes,
-                                         fused=tracer.fused)
+                                         dynamic=tracer.compile_dynamic, fixed_shapes=self.fixed_shapes)
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.extent = scene.extent()
@@ -143,7 +142,7 @@ class PathTracer:
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
         self._fused_diffuse = fused_diffuse(scene, self.plan, self.lights, self.masked_shadows, self.fixed_shapes,
-                                            self.extent, tracer.fused)
+                                            self.extent, tracer.fused_shading)
         # Where each route code's run starts in the sorted rows, and where they end.
         self._route_codes = torch.arange(self.plan.route_terminate + 2, dtype=torch.uint8, device=scene.device)
         if settings.compile:

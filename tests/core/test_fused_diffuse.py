@@ -43,7 +43,7 @@ def lamps():
     nrm = (nrm / nrm.norm(dim=-1, keepdim=True)).reshape(-1, 3)
     f = [[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)]
     f += [[i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)]
-    b.add_mesh(v, torch.tensor(f), None, white, normals=nrm, uvs=torch.stack([xx, zz], -1).reshape(-1, 2) * 0.1)
+    b.add_mesh(v, torch.tensor(f), None, white, normals=nrm)
     b.add_sphere(trs((1, 2, 0), (0, 0, 0), (2, 2, 2)), white)
     b.camera = Camera(eye=(0, 5, 10.5), lookat=(0, 3, 0), up=(0, 1, 0), fov_y=80, width=20, height=20)
     b.max_depth = 4
@@ -56,8 +56,8 @@ for name, sc in scenes.items():
     for fixed in (False, True):
         for integrator in ("nee",):
             opts = dict(masked_shadows=True, fixed_shapes=fixed)
-            on = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused=True, **opts))
-            off = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused=False, **opts))
+            on = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused_shading=True, **opts))
+            off = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused_shading=False, **opts))
             assert PathTracer(sc, on)._fused_diffuse is not None, name
             assert PathTracer(sc, off)._fused_diffuse is None
             groups = PathTracer(sc, on).lights.group_prim.shape[0]
@@ -69,22 +69,6 @@ for name, sc in scenes.items():
             # Rounding may send a rare path down another branch, nothing more.
             assert close > 0.99, (name, fixed, float(close))
             assert abs(float(a.color.mean() - b.color.mean())) < 1e-3 * float(b.color.mean()), name
-# The surfaces at triangle hits, field by field (uvs and smooth normals included).
-from torchpt.geometry.accel_testing import random_rays, scene_bounds
-from torchpt.geometry.surface import SurfaceEvaluator
-sc = lamps()
-fast, ref = SurfaceEvaluator(sc, fused=True), SurfaceEvaluator(sc, fused=False)
-assert fast.fused_triangles is not None and ref.fused_triangles is None
-lo, hi = scene_bounds(sc)
-o, d = random_rays(lo, hi, 3000, seed=2)
-hit = PathTracer(sc, off).accel.closest_hit(o, d)
-keep = hit.prim >= 0
-o, d, hit = o[keep], d[keep], hit.select(keep.nonzero().squeeze(1))
-a, b = fast(o, d, hit), ref(o, d, hit)
-for k in ("position", "geo_normal", "shading_normal", "uv"):
-    torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-5, msg=k)
-assert torch.equal(a.material, b.material) and torch.equal(a.front_face, b.front_face)
-assert (hit.prim >= sc.triangles.vertices.shape[0]).any() and (hit.prim < sc.triangles.vertices.shape[0]).any()
 # A differentiated material keeps the reference: the kernel has no backward.
 sc = torchpt.load_scene("cornell")
 sc.materials.base_color = sc.materials.base_color.clone().requires_grad_(True)
@@ -102,6 +86,6 @@ def test_the_kernel_renders_the_references_image():
 def test_it_stays_off_where_it_does_not_apply():
     # The CPU without the interpreter (asked for or not).
     sc = torchpt.load_scene("cornell")
-    on = RenderSettings(tracer=TracerOptions(masked_shadows=True, fused=True))
+    on = RenderSettings(tracer=TracerOptions(masked_shadows=True, fused_shading=True))
     assert PathTracer(sc, on)._fused_diffuse is None  # no interpreter in this process
     assert PathTracer(sc, RenderSettings())._fused_diffuse is None
