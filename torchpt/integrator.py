@@ -142,7 +142,7 @@ class PathTracer:
         # sample. Dimensions nobody reads are not hashed.
         self.dims = 7 if self.lights is not None else 4
         self._fused_diffuse = fused_diffuse(scene, self.plan, self.lights, self.masked_shadows, self.fixed_shapes,
-                                            self.extent, tracer.fused_shading)
+                                            self.extent, tracer.fused)
         # Where each route code's run starts in the sorted rows, and where they end.
         self._route_codes = torch.arange(self.plan.route_terminate + 2, dtype=torch.uint8, device=scene.device)
         if settings.compile:

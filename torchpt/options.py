@@ -61,11 +61,11 @@ class TracerOptions:
         default, one pass of 256², keeps a 256-spp step at the peak of a 1-spp one at
         that size; on a GPU a larger value buys speed (fewer batches, each paying the
         per-batch launches) with memory (docs/inverse_rendering.md).
-    fused_shading: the diffuse bounce with light sampling as one Triton kernel
-        (:mod:`torchpt.fused.diffuse_nee`) wherever it takes the scene (CUDA, float32,
-        masked shadow rays, triangle lights, no textures, no parameter requiring grad);
-        False: the torch reference. None: on where it takes the scene. (True also runs
-        it on CPU tensors under Triton's interpreter, for the tests.)
+    fused: the fused CUDA stages (:mod:`torchpt.fused`): the diffuse bounce with light
+        sampling as one Triton kernel, wherever it takes the scene (float32, masked
+        shadow rays, triangle lights, no textures, no parameter requiring grad); False:
+        the torch reference. None: on where it takes the scene. (True also runs it on CPU
+        tensors under Triton's interpreter, for the tests.)
     """
 
     masked_shadows: bool | None = None
@@ -78,10 +78,10 @@ class TracerOptions:
     fixed_shapes: bool | None = None
     cuda_graphs: bool | None = None
     replay_paths: int = 1 << 16
-    fused_shading: bool | None = None
+    fused: bool | None = None
 
     def __post_init__(self) -> None:
-        for key in ("masked_shadows", "compile_dynamic", "fixed_shapes", "cuda_graphs", "fused_shading"):
+        for key in ("masked_shadows", "compile_dynamic", "fixed_shapes", "cuda_graphs", "fused"):
             value = getattr(self, key)
             if value is not None and not isinstance(value, bool):
                 raise ConfigError(f"tracer.{key} must be true, false or null, got {value!r}")

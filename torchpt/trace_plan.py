@@ -215,7 +215,7 @@ def sample_functions(device: torch.device) -> SampleFunctions:
 def fused_diffuse(scene: Scene, plan: ScenePlan, lights, masked_shadows: bool, fixed_shapes: bool, extent: float,
                   option: bool | None) -> DiffuseNEE | None:
     """The diffuse bounce with light sampling as one kernel, where it takes the scene
-    (``option``: ``TracerOptions.fused_shading``); never where a scene tensor is
+    (``option``: ``TracerOptions.fused``); never where a scene tensor is
     differentiated, as the kernel has no backward."""
     if (option is False or DIFFUSE_KIND not in plan.bsdf_kinds
             or not DiffuseNEE.takes(lights, plan, scene.device, scene.materials.base_color.dtype, masked_shadows,

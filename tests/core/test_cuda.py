@@ -39,7 +39,7 @@ def test_fused_diffuse_bounce_is_the_references(name, fixed):
     scene = torchpt.load_scene(name).to("cuda")
     scene.camera.width = scene.camera.height = 32
     on = RenderSettings(max_depth=5, tracer=TracerOptions(fixed_shapes=fixed))
-    off = RenderSettings(max_depth=5, tracer=TracerOptions(fixed_shapes=fixed, fused_shading=False))
+    off = RenderSettings(max_depth=5, tracer=TracerOptions(fixed_shapes=fixed, fused=False))
     assert PathTracer(scene, on)._fused_diffuse is not None
     a = torchpt.render(scene, spp=16, seed=2, settings=on).color.cpu()
     b = torchpt.render(scene, spp=16, seed=2, settings=off).color.cpu()

@@ -56,8 +56,8 @@ for name, sc in scenes.items():
     for fixed in (False, True):
         for integrator in ("nee",):
             opts = dict(masked_shadows=True, fixed_shapes=fixed)
-            on = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused_shading=True, **opts))
-            off = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused_shading=False, **opts))
+            on = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused=True, **opts))
+            off = RenderSettings(max_depth=4, integrator=integrator, tracer=TracerOptions(fused=False, **opts))
             assert PathTracer(sc, on)._fused_diffuse is not None, name
             assert PathTracer(sc, off)._fused_diffuse is None
             groups = PathTracer(sc, on).lights.group_prim.shape[0]
@@ -86,6 +86,6 @@ def test_the_kernel_renders_the_references_image():
 def test_it_stays_off_where_it_does_not_apply():
     # The CPU without the interpreter (asked for or not).
     sc = torchpt.load_scene("cornell")
-    on = RenderSettings(tracer=TracerOptions(masked_shadows=True, fused_shading=True))
+    on = RenderSettings(tracer=TracerOptions(masked_shadows=True, fused=True))
     assert PathTracer(sc, on)._fused_diffuse is None  # no interpreter in this process
     assert PathTracer(sc, RenderSettings())._fused_diffuse is None
