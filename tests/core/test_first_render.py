@@ -2,15 +2,20 @@
 first-hit caching (pixel-centre camera rays traced once per pixel)."""
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
 
 import torchpt
-from torchpt.api import WarmupClock, kernel_key, kernels_warm, plan_batches
+from torchpt.api import WarmupClock, plan_batches
 from torchpt.config import RenderSettings
 from torchpt.integrator import PathTracer
 from scenes_for_tests import cornell
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _render(scene, spp, **kw):
@@ -50,15 +55,25 @@ class TestBatchPlan:
         assert [n for _, n, _, _ in plan_batches(512, 512, 256, s, "cuda", warm=True)] == [64, 64, 64, 64]
         assert [n for _, n, _, _ in plan_batches(64, 64, 512, RenderSettings(), "cpu", warm=True)] == [128, 256, 128]
 
-    def test_a_finished_render_warms_its_kernel_key_only(self, monkeypatch):
-        monkeypatch.setattr(torchpt.api, "_rendered_kernels", set())  # a fresh process
-        scene = cornell(8, 8, depth=2)
-        st = RenderSettings(integrator="naive", max_depth=2)
-        key = kernel_key(scene, st, torch.device("cpu"))
-        other = kernel_key(scene, dataclasses.replace(st, integrator="nee"), torch.device("cpu"))
-        assert key != other and not kernels_warm(key)
-        torchpt.render(scene, spp=1, seed=1, device="cpu", settings=st)
-        assert kernels_warm(key) and not kernels_warm(other)
+    def test_a_finished_render_warms_its_kernel_key_only(self):
+        # In a fresh process: nothing is warm before its first render.
+        code = """
+import dataclasses, torch, torchpt
+from torchpt.api import kernel_key, kernels_warm
+from torchpt.config import RenderSettings
+scene = torchpt.load_scene("cornell")
+scene.camera.width = scene.camera.height = 8
+st = RenderSettings(integrator="naive", max_depth=2)
+key = kernel_key(scene, st, torch.device("cpu"))
+other = kernel_key(scene, dataclasses.replace(st, integrator="nee"), torch.device("cpu"))
+before = kernels_warm(key)
+torchpt.render(scene, spp=1, seed=1, device="cpu", settings=st)
+print(key != other, before, kernels_warm(key), kernels_warm(other))
+"""
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                           env=dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")))
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert r.stdout.split() == ["True", "False", "True", "False"]
 
 
 class TestWarmup:
