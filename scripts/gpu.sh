@@ -9,7 +9,8 @@
 #            and brute force agree; throughput)
 #   denoise  the CUDA tests of denoise/, then scripts/check_denoise_cuda.py (the fused
 #            path against the torch path; timings)
-#   render   torchpt bench render at 512², 16 spp; cornell against cornell_dragon through
+#   render   torchpt bench render at 512², 16 spp (the defaults against the unfused torch
+#            stages, the sort, compaction, fixed shapes); cornell against cornell_dragon through
 #            the CLI where ../shared/scenes has them
 #   nee      the matched pair: NEE against naive on cornell, both compile: true, read off
 #            against naive-compile (about 5 minutes on a fresh machine, most of it the

@@ -1,6 +1,6 @@
-"""``torchpt bench render``: render throughput and time per stage, with material sorting
-and compaction on and off, and the fixed-shape loop (the CUDA default) with and without
-CUDA graphs.
+"""``torchpt bench render``: render throughput and time per stage: the defaults with and
+without the fused CUDA stages, material sorting and compaction on and off, and the
+fixed-shape loop with and without CUDA graphs.
 
 Each (scene, variant) is rendered once to warm up, then ``repeats`` times (the median
 is reported), then once more with a device synchronisation around every stage
@@ -23,6 +23,10 @@ _COMPACTING = TracerOptions(fixed_shapes=False)
 #: The compared variants: RenderSettings fields over the defaults. A render only
 #: captures a graph for a batch size it meets twice: give it several batches (spp).
 VARIANTS: dict[str, dict[str, Any]] = {
+    # What torchpt.render picks on the device, and the same without the fused CUDA
+    # stages (torchpt.fused): the two sides of that choice in one process.
+    "default": {},
+    "unfused": {"tracer": TracerOptions(fused=False)},
     "sort+compact": {"tracer": _COMPACTING},
     "nosort+compact": {"sort_materials": False, "tracer": _COMPACTING},
     "sort+nocompact": {"compact": False, "tracer": _COMPACTING},
