@@ -61,11 +61,11 @@ class TracerOptions:
         default, one pass of 256², keeps a 256-spp step at the peak of a 1-spp one at
         that size; on a GPU a larger value buys speed (fewer batches, each paying the
         per-batch launches) with memory (docs/inverse_rendering.md).
-    fused: the fused CUDA stages (:mod:`torchpt.fused`): the diffuse bounce with light
-        sampling as one Triton kernel, wherever it takes the scene (float32, masked
-        shadow rays, triangle lights, no textures, no parameter requiring grad); False:
-        the torch reference. None: on where it takes the scene. (True also runs it on CPU
-        tensors under Triton's interpreter, for the tests.)
+    fused: the fused stages (:mod:`torchpt.fused`): the diffuse bounce with light sampling
+        as one kernel (Triton on CUDA, C on the CPU), wherever it takes the scene (float32,
+        triangle lights, no textures, no parameter requiring grad; on CUDA masked shadow
+        rays); False: the torch reference. None: on where it takes the scene. (True also
+        runs the Triton kernel on CPU tensors under Triton's interpreter, for the tests.)
     """
 
     masked_shadows: bool | None = None

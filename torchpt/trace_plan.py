@@ -214,15 +214,16 @@ def sample_functions(device: torch.device) -> SampleFunctions:
 
 def fused_diffuse(scene: Scene, plan: ScenePlan, lights, masked_shadows: bool, fixed_shapes: bool, extent: float,
                   option: bool | None) -> DiffuseNEE | None:
-    """The diffuse bounce with light sampling as one kernel, where it takes the scene
-    (``option``: ``TracerOptions.fused``); never where a scene tensor is
-    differentiated, as the kernel has no backward."""
-    if (option is False or DIFFUSE_KIND not in plan.bsdf_kinds
-            or not DiffuseNEE.takes(lights, plan, scene.device, scene.materials.base_color.dtype, masked_shadows,
-                                    interpreter_ok=option is True)
-            or differentiable_tensors(scene)):
+    """The diffuse bounce with light sampling as one kernel (Triton on CUDA, C on the
+    CPU), where one takes the scene (``option``: ``TracerOptions.fused``); never where a
+    scene tensor is differentiated, as the kernels have no backward."""
+    if option is False or DIFFUSE_KIND not in plan.bsdf_kinds or differentiable_tensors(scene):
+        return None
+    backend = DiffuseNEE.takes(lights, plan, scene.device, scene.materials.base_color.dtype, masked_shadows,
+                               interpreter_ok=option is True)
+    if backend is None:
         return None
     # The loops that call it with a mask of valid rows: the fixed-shape one, and the
     # compacting one when a single scattering kind shades every row unsorted.
     masked = fixed_shapes or (not plan.use_sort and len(plan.bsdf_kinds) == 1)
-    return DiffuseNEE(lights, extent, masked_rows=masked)
+    return DiffuseNEE(lights, extent, masked_rows=masked, backend=backend)

@@ -1,28 +1,24 @@
 """The fused diffuse bounce (torchpt/fused/diffuse_nee.py) against the torch reference:
 the same random numbers give the same image to float rounding, on the compacting and
 the fixed-shape loop, with one or several lights, culled groups or single faces, and
-smooth shading normals. Through Triton's CPU interpreter in a fresh process; on a GPU
-the CUDA tests render the same scenes with the kernel against the CPU."""
+smooth shading normals. The C kernel in this process; the Triton kernel through
+Triton's CPU interpreter in a fresh one (on a GPU the CUDA tests render with it)."""
 
 import pytest
 import torch
 
 import torchpt
-from torchpt.config import RenderSettings
-from torchpt.integrator import PathTracer
-from torchpt.options import TracerOptions
-from tests.triton_interpreter import needs_triton, run_interpreted
-
-SCRIPT = r"""
-import math, sys
-import torch, torchpt
 from torchpt.camera import Camera
 from torchpt.config import RenderSettings
+from torchpt.environment import Environment
+from torchpt.fused import diffuse_nee
 from torchpt.geometry.transforms import trs
 from torchpt.integrator import PathTracer
 from torchpt.options import TracerOptions
 from torchpt.scene_builder import SceneBuilder
+from tests.triton_interpreter import needs_triton, run_interpreted
 
+LAMPS = r"""
 def lamps():
     # A box lit by a closed cube (a culled group) and three single quads of other
     # colours (groups of their own: a choice by power among four), over a bumpy floor
@@ -49,6 +45,18 @@ def lamps():
     b.max_depth = 4
     return b.build()
 
+"""
+
+SCRIPT = r"""
+import math, sys
+import torch, torchpt
+from torchpt.camera import Camera
+from torchpt.config import RenderSettings
+from torchpt.geometry.transforms import trs
+from torchpt.integrator import PathTracer
+from torchpt.options import TracerOptions
+from torchpt.scene_builder import SceneBuilder
+""" + LAMPS + r"""
 scenes = {"cornell": torchpt.load_scene("cornell"), "cornell-spheres": torchpt.load_scene("cornell-spheres"),
           "lamps": lamps()}
 for name, sc in scenes.items():
@@ -83,9 +91,38 @@ def test_the_kernel_renders_the_references_image():
     assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stdout[-3000:] + r.stderr[-4000:]
 
 
+def _lamps():
+    space = {"torch": torch, "SceneBuilder": SceneBuilder, "trs": trs, "Camera": Camera}
+    exec(LAMPS, space)
+    return space["lamps"]()
+
+
+@pytest.mark.skipif(not diffuse_nee.available(), reason="no C compiler for the fused bounce's kernel")
+@pytest.mark.parametrize("name", ["cornell", "cornell-spheres", "lamps"])
+@pytest.mark.parametrize("tracer", [{}, {"masked_shadows": True}, {"fixed_shapes": True}])
+def test_the_c_kernel_renders_the_references_image(name, tracer):
+    # The CPU's own loop (compacted shadow rays, their usable mask from the kernel),
+    # masked shadows, and the fixed-shape loop (a valid mask per row).
+    sc = _lamps() if name == "lamps" else torchpt.load_scene(name)
+    sc.camera.width = sc.camera.height = 20
+    on = RenderSettings(max_depth=4, tracer=TracerOptions(**tracer))
+    off = RenderSettings(max_depth=4, tracer=TracerOptions(fused=False, **tracer))
+    fused = PathTracer(sc, on)._fused_diffuse
+    assert fused is not None and fused.backend == "c" and PathTracer(sc, off)._fused_diffuse is None
+    a = torchpt.render(sc, spp=8, seed=5, device="cpu", settings=on).color
+    b = torchpt.render(sc, spp=8, seed=5, device="cpu", settings=off).color
+    assert float(b.mean()) > 0.01
+    assert torch.isclose(a, b, rtol=1e-3, atol=1e-4).all(-1).float().mean() > 0.99
+    assert abs(float(a.mean() - b.mean())) < 1e-3 * float(b.mean())
+
+
 def test_it_stays_off_where_it_does_not_apply():
-    # The CPU without the interpreter (asked for or not).
+    # Differentiated materials (the kernels have no backward), an environment light.
     sc = torchpt.load_scene("cornell")
-    on = RenderSettings(tracer=TracerOptions(masked_shadows=True, fused=True))
-    assert PathTracer(sc, on)._fused_diffuse is None  # no interpreter in this process
+    sc.materials.base_color = sc.materials.base_color.clone().requires_grad_(True)
     assert PathTracer(sc, RenderSettings())._fused_diffuse is None
+    env = torchpt.load_scene("cornell")
+    env.background = Environment.constant((0.2, 0.3, 0.4))
+    assert PathTracer(env, RenderSettings())._fused_diffuse is None
+    plain = PathTracer(torchpt.load_scene("cornell"), RenderSettings())._fused_diffuse
+    assert (plain is not None) == diffuse_nee.available()  # the C kernel, where it builds

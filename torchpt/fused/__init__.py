@@ -1,2 +1,3 @@
-"""Fused CUDA stages of the bounce: one Triton kernel in place of a stage's whole-batch
-tensor operations, for the scenes it takes; the torch code stays the reference."""
+"""Fused stages of the bounce: one kernel (Triton on CUDA, C on the CPU) in place of a
+stage's whole-batch tensor operations, for the scenes it takes; the torch code stays the
+reference."""

@@ -1,24 +1,29 @@
-"""The diffuse bounce with next-event estimation in one Triton kernel (CUDA).
+"""The diffuse bounce with next-event estimation in one kernel: Triton on CUDA, C on the CPU.
 
 :meth:`PathTracer._scatter_rows <torchpt.integrator.PathTracer._scatter_rows>` for the
 ``diffuse`` kind with light sampling, eagerly, is ~150 whole-batch tensor operations:
 the shading frame, cosine sampling, the leak guards, the ray offset, the light choice
 and its triangle point, the BSDF's value and density there, the power-heuristic weight
 and the shadow ray. Each reads and writes every row. Here each row is done in registers
-and written once: the new ray, its weight and density, and its shadow ray.
+and written once: the new ray, its weight and density, and its shadow ray (on the CPU
+with its usable mask, for the compacted shadow rays there).
 
-The same formulas in the same order as the torch reference (which stays the path on the
-CPU, for gradients and for every scene this kernel does not take), so the outputs agree
-to float rounding (tests/core/test_fused_diffuse.py). It takes the scenes whose lights
-are triangles (no environment, sphere lights or emission textures:
-:meth:`DiffuseNEE.takes`), with masked shadow rays.
+The same formulas in the same order as the torch reference (which stays the path for
+gradients and for every scene these kernels do not take), so the outputs agree to float
+rounding (tests/core/test_fused_diffuse.py). They take the scenes whose lights are
+triangles (no environment, sphere lights or emission textures), without textures:
+:meth:`DiffuseNEE.takes`; the Triton kernel with masked shadow rays.
 """
 
 from __future__ import annotations
 
+import ctypes
+from pathlib import Path
+
 import torch
 
 from torchpt import triton_warmup
+from torchpt.native import CLibrary, run_row_ranges
 from torchpt.rays import offset_constants
 
 try:
@@ -29,10 +34,37 @@ except ImportError:  # pragma: no cover - the torch reference serves
 
 BLOCK = 128
 WARPS = 4
+# Rows per thread below which the C kernel stays on the calling thread.
+MIN_ROWS_PER_THREAD = 1 << 13
+
+
+class _Lights(ctypes.Structure):
+    """The C kernel's light tables (diffuse_nee_cpu.c, ``Lights``): pointers and sizes."""
+    _fields_ = ([(k, ctypes.c_void_p) for k in ("cdf", "pmf", "pack", "emission", "group_pmf", "plane_n", "plane_off",
+                                                 "alias_prob", "face_pmf", "group_prim", "local", "tri_mat", "slot",
+                                                 "code_base", "alias_col", "cull_prim")]
+                + [(k, ctypes.c_int64) for k in ("groups", "planes", "faces")] + [("culled", ctypes.c_int)])
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i64, f = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
+    lib.diffuse_nee_rows.argtypes = [i64, i64, p, p, p, p, p, p, p, i64, p, p, p, f, f, f, p, p, p, p, p, p, p, p, p]
+    lib.diffuse_nee_rows.restype = ctypes.c_int
+
+
+_LIBRARY = CLibrary(Path(__file__).with_name("diffuse_nee_cpu.c"), "diffuse_nee", "the fused diffuse bounce's C kernel",
+                    "the CPU shades diffuse rows through the torch path instead, more slowly", _declare)
 
 
 def available() -> bool:
-    return triton is not None
+    """Whether the C kernel runs here (built on the first call; else one warning). The
+    Triton kernel needs only Triton."""
+    return _LIBRARY.available()
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`available` is False (None when it is True)."""
+    return _LIBRARY.unavailable_reason()
 
 
 if triton is not None:
@@ -228,8 +260,9 @@ class DiffuseNEE:
     :class:`~torchpt.lights.LightSampler` once. Call it as the tracer's ``_scatter_rows``
     for the diffuse kind with light sampling and masked shadow rays."""
 
-    def __init__(self, lights, extent: float, masked_rows: bool = False) -> None:
+    def __init__(self, lights, extent: float, masked_rows: bool = False, backend: str = "triton") -> None:
         self.lights = lights
+        self.backend = backend
         self.absolute, self.near, self.int_scale = offset_constants(extent)
         self.groups = int(lights.group_prim.shape[0])
         self.cdf = lights.cdf.contiguous()
@@ -248,7 +281,16 @@ class DiffuseNEE:
         else:  # never read
             self.planes, self.faces = 0, 1
             self.cull = (self.local, self.pmf, self.pmf, self.local, self.pmf, self.local, self.local, self.pmf)
-        self._compiling = self._precompile(masked_rows)
+        self._compiling = self._precompile(masked_rows) if backend == "triton" else None
+        if backend == "c":
+            t = dict(zip(("cdf", "group_prim", "pmf", "local", "pack", "tri_mat", "emission", "group_pmf", "slot",
+                          "plane_n", "plane_off", "code_base", "alias_prob", "alias_col", "cull_prim", "face_pmf"),
+                         self._tables()))
+            t = {k: v.detach().to(torch.int64 if k in _INDEX_TABLES else torch.float32).contiguous()
+                 for k, v in t.items()}
+            self._c_tables = t  # kept alive: the struct holds their addresses
+            self._c_lights = _Lights(**{k: v.data_ptr() for k, v in t.items()}, groups=self.groups,
+                                     planes=self.planes, faces=self.faces, culled=int(self.culled))
 
     def _tables(self) -> tuple:
         return (self.cdf, self.group_prim, self.pmf, self.local, self.pack, self.tri_mat,
@@ -275,18 +317,23 @@ class DiffuseNEE:
 
     @staticmethod
     def takes(lights, plan, device: torch.device, dtype: torch.dtype, masked_shadows: bool,
-              interpreter_ok: bool = False) -> bool:
-        """Whether the kernel serves this tracer: CUDA (with ``interpreter_ok``, also the
-        CPU under Triton's interpreter), float32, masked shadows, triangle lights chosen
-        by power and nothing else that changes a diffuse vertex (textures, normal maps)."""
-        if triton is None or lights is None or dtype != torch.float32 or not masked_shadows:
-            return False
+              interpreter_ok: bool = False) -> str | None:
+        """Which kernel serves this tracer, if one does: ``"triton"`` on CUDA with masked
+        shadows (with ``interpreter_ok``, also on the CPU under Triton's interpreter),
+        ``"c"`` on the CPU where its library builds; in float32, for triangle lights and
+        nothing else that changes a diffuse vertex (textures, normal maps)."""
+        if lights is None or dtype != torch.float32 or not (
+                lights.env is None and lights.tri_lights and not lights.sphere_lights
+                and lights.tex_emission is None and lights.num_area_lights > 0 and not plan.has_textures):
+            return None
         from torchpt.geometry.bvh_triton import interpreted
 
-        if not (device.type == "cuda" or (interpreter_ok and device.type == "cpu" and interpreted())):
-            return False
-        return (lights.env is None and lights.tri_lights and not lights.sphere_lights
-                and lights.tex_emission is None and lights.num_area_lights > 0 and not plan.has_textures)
+        if triton is not None and masked_shadows and (
+                device.type == "cuda" or (interpreter_ok and device.type == "cpu" and interpreted())):
+            return "triton"
+        if device.type == "cpu" and _LIBRARY.available():
+            return "c"
+        return None
 
     def __call__(self, base_color, mid, direction, throughput, position, n, ng, u, valid) -> dict:
         rows = direction.shape[0]
@@ -296,6 +343,8 @@ class DiffuseNEE:
                "delta": torch.zeros(rows, device=dev, dtype=torch.bool)}
         sh = (torch.empty(rows, 3, device=dev, dtype=dt), torch.empty(rows, 3, device=dev, dtype=dt),
               torch.empty(rows, device=dev, dtype=dt), torch.empty(rows, 3, device=dev, dtype=dt))
+        if rows and self.backend == "c":
+            return self._in_c(out, sh, base_color, mid, direction, throughput, position, n, ng, u, valid)
         if rows:
             if self._compiling is not None:
                 triton_warmup.wait(self._compiling)
@@ -311,5 +360,27 @@ class DiffuseNEE:
         out["light"] = (sh[0], sh[1], sh[2], sh[3], None)
         return out
 
+    def _in_c(self, out, sh, base_color, mid, direction, throughput, position, n, ng, u, valid) -> dict:
+        """:meth:`__call__` on the CPU: the C kernel on row ranges in threads; the shadow
+        rays come with their usable mask (unusable ones have t_max 0 and no contribution)."""
+        lib = _LIBRARY.lib()
+        rows = direction.shape[0]
+        u = u if u.stride(1) == 1 else u.contiguous()
+        ins = [t.detach().contiguous() for t in (direction, throughput, position, n, ng)]
+        mid, color = mid.contiguous(), base_color.detach().to(torch.float32).contiguous()
+        mask = None if valid is None else valid.contiguous().view(torch.uint8)
+        usable = torch.empty(rows, dtype=torch.bool)
+        ptrs = [t.data_ptr() for t in ins] + [mid.data_ptr(), u.data_ptr(), u.stride(0),
+                                              None if mask is None else mask.data_ptr(), color.data_ptr(),
+                                              ctypes.addressof(self._c_lights), self.absolute, self.near,
+                                              self.int_scale]
+        outs = [out["direction"], out["origin"], out["weight"], out["pdf"], *sh, usable]
+        ptrs += [t.data_ptr() for t in outs]
+        run_row_ranges(lambda r0, r1: lib.diffuse_nee_rows(r0, r1, *ptrs), rows, MIN_ROWS_PER_THREAD)
+        out["light"] = (sh[0], sh[1], sh[2], sh[3], usable)
+        return out
 
-__all__ = ["available", "DiffuseNEE"]
+
+_INDEX_TABLES = ("group_prim", "local", "tri_mat", "slot", "code_base", "alias_col", "cull_prim")
+
+__all__ = ["available", "unavailable_reason", "DiffuseNEE"]
