@@ -3,8 +3,9 @@ once with the system's compiler and called through ctypes on row ranges in threa
 
 The CPU fast paths that torch cannot fuse cheaply use it: the denoiser's level
 (:mod:`torchpt.denoise.cpu_level`), the sampler's integer hashing
-(:mod:`torchpt.sampling_cpu`), the sphere tests (:mod:`torchpt.geometry.spheres`) and the
-Embree queries (:mod:`torchpt.geometry.embree`, linked against libembree4).
+(:mod:`torchpt.sampling_cpu`), the sphere tests (:mod:`torchpt.geometry.spheres`), the
+diffuse bounce with light sampling (:mod:`torchpt.fused.diffuse_nee`) and the Embree
+queries (:mod:`torchpt.geometry.embree`, linked against libembree4).
 Why C and not ``torch.compile``: inductor takes seconds to minutes of CPU to compile what
 these files build in about a second, and eager torch pays a whole pass over memory per
 operation.
