@@ -105,7 +105,8 @@ class PathTracer:
         self.surfaces = SurfaceEvaluator(scene, tangents=self.plan.has_normal_maps,
                                          track_rays=pose is not None and pose.requires_grad,
                                          compiled=settings.compile and compiles_ray_query("surfaces", scene.device),
-                                         dynamic=tracer.compile_dynamic, fixed_shapes=self.fixed_shapes)
+                                         dynamic=tracer.compile_dynamic, fixed_shapes=self.fixed_shapes,
+                                         fused=tracer.fused)
         self.env = scene.background if isinstance(scene.background, Environment) else None
         self.timer = StageTimer(profile_stages, scene.device)
         self.extent = scene.extent()

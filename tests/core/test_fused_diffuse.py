@@ -11,7 +11,9 @@ import torchpt
 from torchpt.camera import Camera
 from torchpt.config import RenderSettings
 from torchpt.environment import Environment
-from torchpt.fused import diffuse_nee
+from torchpt.fused import diffuse_nee, triangle_surfaces
+from torchpt.geometry.accel_testing import random_rays, scene_bounds
+from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import trs
 from torchpt.integrator import PathTracer
 from torchpt.options import TracerOptions
@@ -39,7 +41,7 @@ def lamps():
     nrm = (nrm / nrm.norm(dim=-1, keepdim=True)).reshape(-1, 3)
     f = [[i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)]
     f += [[i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j] for i in range(8) for j in range(8)]
-    b.add_mesh(v, torch.tensor(f), None, white, normals=nrm)
+    b.add_mesh(v, torch.tensor(f), None, white, normals=nrm, uvs=torch.stack([xx, zz], -1).reshape(-1, 2) * 0.1)
     b.add_sphere(trs((1, 2, 0), (0, 0, 0), (2, 2, 2)), white)
     b.camera = Camera(eye=(0, 5, 10.5), lookat=(0, 3, 0), up=(0, 1, 0), fov_y=80, width=20, height=20)
     b.max_depth = 4
@@ -114,6 +116,31 @@ def test_the_c_kernel_renders_the_references_image(name, tracer):
     assert float(b.mean()) > 0.01
     assert torch.isclose(a, b, rtol=1e-3, atol=1e-4).all(-1).float().mean() > 0.99
     assert abs(float(a.mean() - b.mean())) < 1e-3 * float(b.mean())
+
+
+@pytest.mark.skipif(not triangle_surfaces.available(), reason="no C compiler for the surfaces' kernel")
+def test_the_c_surfaces_are_the_references():
+    # Field by field at random rays' hits: smooth normals (some tilted past the face,
+    # where the face normal must win), uvs, spheres beside the triangles.
+    sc = _lamps()
+    fast, ref = SurfaceEvaluator(sc), SurfaceEvaluator(sc, fused=False)
+    assert fast.fused_triangles is not None and ref.fused_triangles is None
+    lo, hi = scene_bounds(sc)
+    o, d = random_rays(lo, hi, 4000, seed=2)
+    hit = PathTracer(sc, RenderSettings()).accel.closest_hit(o, d)
+    keep = (hit.prim >= 0).nonzero().squeeze(1)
+    o, d, hit = o[keep], d[keep], hit.select(keep)
+    a, b = fast(o, d, hit), ref(o, d, hit)
+    for k in ("position", "geo_normal", "shading_normal", "uv"):
+        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-5, msg=k)
+    assert torch.equal(a.material, b.material) and torch.equal(a.front_face, b.front_face)
+    T = sc.triangles.vertices.shape[0]
+    assert (hit.prim >= T).any() and (hit.prim < T).any()
+    # Smooth normals are in use: they differ from the face normal somewhere.
+    assert (a.shading_normal != a.geo_normal).any(-1).any()
+    # A moving mesh keeps the reference (its hits carry the derivative of the intersection).
+    sc.triangles.vertices = sc.triangles.vertices.clone().requires_grad_(True)
+    assert SurfaceEvaluator(sc).fused_triangles is None
 
 
 def test_it_stays_off_where_it_does_not_apply():

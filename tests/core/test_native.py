@@ -8,7 +8,7 @@ import torch
 
 from torchpt import sampling_cpu
 from torchpt.denoise import cpu_level
-from torchpt.fused import diffuse_nee
+from torchpt.fused import diffuse_nee, triangle_surfaces
 from torchpt.geometry import embree, spheres
 from torchpt.native import RANGES_PER_THREAD, c_compiler, run_row_ranges
 
@@ -74,7 +74,7 @@ def test_with_a_compiler_every_c_fast_path_builds():
     # Each C path's tests skip where it is unavailable, so a C file that stopped
     # compiling would only show as skips; here it fails, with the compiler's message.
     libraries = {"sampler": sampling_cpu, "sphere tests": spheres, "denoiser level": cpu_level,
-                 "fused diffuse bounce": diffuse_nee}
+                 "fused diffuse bounce": diffuse_nee, "triangle surfaces": triangle_surfaces}
     if _libembree4():
         libraries["Embree queries"] = embree
     broken = {name: m.unavailable_reason() for name, m in libraries.items() if not m.available()}

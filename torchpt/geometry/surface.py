@@ -13,6 +13,7 @@ import math
 import torch
 
 from torchpt.compiling import compiled_or_eager
+from torchpt.fused.triangle_surfaces import TriangleSurfaces
 from torchpt.geometry.transforms import det3, face_normals
 from torchpt.rays import rows, HitBatch, SurfaceBatch
 from torchpt.scene import Scene
@@ -49,7 +50,8 @@ class SurfaceEvaluator:
     host sync (the tracer's CUDA path); instanced scenes still gather their rows."""
 
     def __init__(self, scene: Scene, tangents: bool = False, compiled: bool = False,
-                 track_rays: bool = False, dynamic: bool | None = True, fixed_shapes: bool = False) -> None:
+                 track_rays: bool = False, dynamic: bool | None = True, fixed_shapes: bool = False,
+                 fused: bool | None = None) -> None:
         self.want_tangents = tangents
         self.fixed_shapes = bool(fixed_shapes)
         self.compiled = bool(compiled)
@@ -78,6 +80,15 @@ class SurfaceEvaluator:
         # barycentrics get the derivative of the ray-triangle intersection, so the hit
         # point moves as the intersection of the same ray with the moved triangle does.
         self.tracks_hits = self.has_triangles and (tri.vertices.requires_grad or bool(track_rays))
+        # Triangle hits in one C pass per row (``fused``: TracerOptions.fused), where no
+        # tangent or derivative is wanted.
+        self.fused_triangles = None
+        if (self.has_triangles and fused is not False and not tangents and not self.tracks_hits
+                and TriangleSurfaces.takes(tri.vertices.device, tri.vertices.dtype)
+                and not any(t is not None and t.requires_grad for t in (tri.vertices, tri.normals, tri.uvs))):
+            self.fused_triangles = TriangleSurfaces(self.v0, self.e1, self.e2, self.tri_ng, self.tri_n,
+                                                    self.tri_uv, self.tri_mat)
+            self._triangles = self.fused_triangles
         inst = scene.instances
         self.base = scene.num_flat_prims
         self.has_instances = inst is not None and len(inst) > 0
