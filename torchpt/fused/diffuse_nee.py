@@ -123,8 +123,7 @@ if triton is not None:
         sx, sy, sz = 1.0 + sign * nx * nx * a, sign * b, -sign * nx
         tx, ty, tz = b, sign + ny * ny * a, -ny
         wwx, wwy, wwz = -dx, -dy, -dz
-        wix = sx * wwx + sy * wwy + sz * wwz
-        wiy = tx * wwx + ty * wwy + tz * wwz
+        # Only wi's normal component is read: the diffuse lobe does not depend on the rest.
         wiz = nx * wwx + ny * wwy + nz * wwz
         cos_i_geo = wwx * gx + wwy * gy + wwz * gz
 
@@ -229,8 +228,6 @@ if triton is not None:
         er, eg, eb = _ld3(emission_ptr, tm, m)
 
         # The BSDF at the light's direction, and the power-heuristic weight.
-        wox = sx * ex + sy * ey + sz * ez
-        woy = tx * ex + ty * ey + tz * ez
         woz = nx * ex + ny * ey + nz * ez
         same = wiz * woz > 0
         cos_o = tl.abs(woz) * 0.3183098861837907

@@ -45,11 +45,8 @@ int diffuse_nee_rows(int64_t r0, int64_t r1, const float *dir, const float *thr,
         float s[3] = {1.0f + sign * n[0] * n[0] * fa, sign * fb, -sign * n[0]};
         float t[3] = {fb, sign + n[1] * n[1] * fa, -n[1]};
         float ww[3] = {-d[0], -d[1], -d[2]};
-        float wix = s[0] * ww[0] + s[1] * ww[1] + s[2] * ww[2];
-        float wiy = t[0] * ww[0] + t[1] * ww[1] + t[2] * ww[2];
+        /* Only wi's normal component is read: the diffuse lobe does not depend on the rest. */
         float wiz = n[0] * ww[0] + n[1] * ww[1] + n[2] * ww[2];
-        (void)wix;
-        (void)wiy;
         float cos_i_geo = ww[0] * g[0] + ww[1] * g[1] + ww[2] * g[2];
 
         /* cosine sample: sampling.concentric_disk, cosine_hemisphere */
