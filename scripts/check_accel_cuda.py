@@ -119,6 +119,7 @@ def check_instancing(path: Path, dev: torch.device, args, sync) -> None:
     up to the rounding of rays mapped into object space (float32)."""
     import trimesh
 
+    from torchpt import triton_warmup
     from torchpt.geometry import bvh_triton
     m = trimesh.load(str(path), force="mesh", process=False)
     inst = mesh_grid_scene(m.vertices, m.faces, args.copies, True, dev)
@@ -126,7 +127,7 @@ def check_instancing(path: Path, dev: torch.device, args, sync) -> None:
     lo, hi = (x.to(dev, torch.float32) for x in flat.bounds())
     extent = float((hi - lo).max())
     for accel in ("triton", "torch", "brute"):
-        if accel == "triton" and dev.type != "cuda" and not bvh_triton.interpreted():
+        if accel == "triton" and dev.type != "cuda" and not triton_warmup.interpreted():
             continue
         a, b = make_intersector(inst, accel), make_intersector(flat, accel)
         for kind, (o, d) in {"camera": camera_rays(lo, hi, args.res // 2),
@@ -163,8 +164,9 @@ def main(argv=None) -> int:
     if dev.type == "cuda" and not torch.cuda.is_available():
         print("FAIL  CUDA is not available")
         return 1
+    from torchpt import triton_warmup
     from torchpt.geometry import bvh_triton
-    if not bvh_triton.available() or (cpu and not bvh_triton.interpreted()):
+    if not bvh_triton.available() or (cpu and not triton_warmup.interpreted()):
         print("FAIL  triton is not importable" if not bvh_triton.available() else
               "FAIL  --device cpu needs TRITON_INTERPRET=1")
         return 1

@@ -506,7 +506,7 @@ class PathTracer:
             mat, n = textured_rows(self.scene, self.plan, mid, surf, self.fixed_shapes, self._flat_texel)
             mid = torch.arange(mid.shape[0], device=mid.device)
         light = self.lights is not None and bsdf.has_smooth
-        if kind == DIFFUSE_KIND and self._fused_diffuse is not None and not rays.throughput.requires_grad:
+        if kind == DIFFUSE_KIND and self._fused_diffuse is not None:
             out = self._fused_diffuse(mat.base_color, mid, rays.direction, rays.throughput, surf.position, n,
                                       surf.geo_normal, u, valid)
         else:

@@ -111,39 +111,30 @@ if triton is not None:
             tl.store(out_ptr + at + 1, _unit(x1, F64), mask=ok)
 
 
-def precompile(device: torch.device) -> None:
-    """Compile both kernels for ``device`` (CUDA) in the background, as a tracer is built
-    (:mod:`torchpt.triton_warmup`); nothing elsewhere."""
-    if triton is None or torch.device(device).type != "cuda":
-        return
-    from torchpt.geometry.bvh_triton import interpreted
+def precompile(device) -> None:
+    """Start both kernels' background compiles for ``device``
+    (:func:`torchpt.triton_warmup.precompile`, once per process) as a tracer is built;
+    the first launches wait for them."""
+    _hash_compile(device)
+    _pairs_compile(device)
 
-    if interpreted():
-        return
-    index = device.index if device.index is not None else torch.cuda.current_device()
-    i32, i64, f32 = torch.int32, torch.int64, torch.float32
-    _compiling[(index, 0)] = triton_warmup.precompile(("sampler-hash", index), index, lambda: uniform_kernel.warmup(
+
+def _hash_compile(device):
+    i32, f32 = torch.int32, torch.float32
+    return triton_warmup.precompile(("sampler-hash",), device, lambda: uniform_kernel.warmup(
         i32, i32, i32, f32, 1 << 20, 7, F64=False, BLOCK=BLOCK, DIMS_STEP=8, grid=(1,)))
-    _compiling[(index, 1)] = triton_warmup.precompile(("sampler-pairs", index), index, lambda: pairs_kernel.warmup(
+
+
+def _pairs_compile(device):
+    i32, i64, f32 = torch.int32, torch.int64, torch.float32
+    return triton_warmup.precompile(("sampler-pairs",), device, lambda: pairs_kernel.warmup(
         i64, i64, i32, i32, i32, f32, 1 << 20, 3, F64=False, BLOCK=BLOCK, grid=(1,)))
-
-
-#: (device index, kernel) -> the future of its background compile, until a launch waited.
-_compiling: dict[tuple[int, int], object] = {}
-
-
-def _wait(device: torch.device, which: int) -> None:
-    if _compiling:
-        index = device.index if device.index is not None else torch.cuda.current_device()
-        triton_warmup.wait(_compiling.pop((index, which), None))
 
 
 def _takes(dtype: torch.dtype, *tensors: torch.Tensor) -> bool:
     if triton is None or dtype not in _FLOATS:
         return False
-    from torchpt.geometry.bvh_triton import interpreted
-
-    return all(t.device.type == "cuda" or (interpreted() and t.device.type == "cpu") for t in tensors)
+    return all(t.device.type == "cuda" or (triton_warmup.interpreted() and t.device.type == "cpu") for t in tensors)
 
 
 def uniform_from_key(key: torch.Tensor, salt: torch.Tensor, dim_salts: torch.Tensor,
@@ -156,8 +147,7 @@ def uniform_from_key(key: torch.Tensor, salt: torch.Tensor, dim_salts: torch.Ten
     n, d = key.shape[0], dims.shape[0]
     out = torch.empty(n, d, dtype=dtype, device=key.device)
     if n:
-        if key.is_cuda:
-            _wait(key.device, 0)
+        triton_warmup.wait(_hash_compile(key.device))
         uniform_kernel[(triton.cdiv(n, BLOCK),)](key, salt.to(torch.int32), dims, out, n, d,
                                                   F64=dtype == torch.float64, BLOCK=BLOCK, DIMS_STEP=8)
     return out
@@ -175,8 +165,7 @@ def stratified_pixel_pairs(sample: torch.Tensor, pixel: torch.Tensor, seed_bits:
     n, p = index.shape[0], salts.shape[0]
     out = torch.empty(n, p, 2, dtype=dtype, device=sample.device)
     if n and p:
-        if index.is_cuda:
-            _wait(index.device, 1)
+        triton_warmup.wait(_pairs_compile(index.device))
         pairs_kernel[(triton.cdiv(n, BLOCK),)](index, pix, seed_bits.to(torch.int32), salts, table, out, n, p,
                                                 F64=dtype == torch.float64, BLOCK=BLOCK)
     return out

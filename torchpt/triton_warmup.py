@@ -14,10 +14,13 @@ rather than tearing the compiler's libraries down under it.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from concurrent.futures import Future
 from typing import Callable
+
+import torch
 
 try:
     import triton
@@ -29,24 +32,39 @@ _lock = threading.Lock()
 _hash_lock = threading.Lock()
 
 
-def precompile(key: tuple, device_index: int, warmup: Callable[[], None]) -> Future:
+def interpreted() -> bool:
+    """Whether Triton runs kernels in its CPU interpreter (its own ``TRITON_INTERPRET``
+    knob, as Triton reads it): how the tests check the kernels without a GPU."""
+    knobs = getattr(triton, "knobs", None)
+    if knobs is None:  # Triton before 3.4 reads the variable itself, at each launch
+        return triton is not None and os.environ.get("TRITON_INTERPRET") == "1"
+    return bool(knobs.runtime.interpret)
+
+
+def precompile(key: tuple, device, warmup: Callable[[], None]) -> Future | None:
     """Run ``warmup`` (a kernel's ``warmup(...)`` call with the arguments of its launches)
-    on a background thread with CUDA device ``device_index`` current, once per process
-    and ``key``; the future of its completion (its result: the seconds of its steps, see
-    :func:`times`)."""
+    on a background thread with CUDA ``device`` current, once per process, ``key`` (the
+    kernel's name first, then what selects its variant) and device; the future of its
+    completion (its result: the seconds of its steps, see :func:`times`), or None where
+    nothing is compiled (no Triton, not CUDA, the interpreter)."""
+    dev = torch.device(device)
+    if triton is None or dev.type != "cuda" or interpreted():
+        return None
+    index = dev.index if dev.index is not None else torch.cuda.current_device()
+    key = (*key, index)
     with _lock:
         fut = _futures.get(key)
         if fut is None:
             fut = _futures[key] = Future()
-            threading.Thread(target=_compile_into, args=(fut, key, device_index, warmup),
+            threading.Thread(target=_compile_into, args=(fut, key, index, warmup),
                              name=f"torchpt-triton-compile-{key[0]}").start()
     return fut
 
 
 def wait(fut: Future | None) -> None:
-    """Block until ``fut``'s compile has finished, adding the wait to its ``waited_s``
-    (a failed one is left to the launch, which compiles again and raises)."""
-    if fut is None:
+    """Block until ``fut``'s compile has finished, adding what that took to its
+    ``waited_s`` (a failed one is left to the launch, which compiles again and raises)."""
+    if fut is None or fut.done():
         return
     t0 = time.perf_counter()
     if fut.exception() is None:
@@ -66,8 +84,6 @@ def times() -> list[dict]:
 
 def _compile_into(fut: Future, key: tuple, index: int, warmup: Callable[[], None]) -> None:
     try:
-        import torch
-
         t0 = time.perf_counter()
         times = {"kernel": key[0]}
 

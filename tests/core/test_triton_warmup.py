@@ -1,36 +1,28 @@
-"""The background compiles of torchpt/triton_warmup.py: one per key and process, and a
-failed one left to the launch (which compiles again and raises where it belongs)."""
-
-import threading
+"""The background compiles of torchpt/triton_warmup.py: nothing off CUDA, one per key and
+device on it, and what each took."""
 
 import pytest
+import torch
 
 from torchpt import triton_warmup
 
 
-def test_one_compile_per_key_and_a_failure_is_left_to_the_launch():
-    started = threading.Event()
+def test_nothing_compiles_off_cuda():
     calls = []
-
-    def warmup():
-        calls.append(1)
-        started.set()
-        raise RuntimeError("no such kernel")
-
-    key = ("test-kernel", 0, id(calls))
-    fut = triton_warmup.precompile(key, 0, warmup)
-    assert triton_warmup.precompile(key, 0, warmup) is fut  # the same future: no second compile
-    triton_warmup.wait(fut)  # returns: the failure is the launch's to report
-    assert fut.exception() is not None
-    assert len(calls) <= 1  # (0 where the device step before it failed first)
-    assert all(t.get("kernel") != "test-kernel" for t in triton_warmup.times())
+    assert triton_warmup.precompile(("test-kernel",), "cpu", lambda: calls.append(1)) is None
+    triton_warmup.wait(None)  # a launch off CUDA waits for nothing
+    assert calls == []
 
 
-@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs CUDA")
 @pytest.mark.cuda
-def test_a_compile_reports_its_steps():
-    key = ("test-ok", 0)
-    fut = triton_warmup.precompile(key, 0, lambda: None)
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_one_compile_per_key_and_device_and_its_steps():
+    calls = []
+    fut = triton_warmup.precompile(("test-ok",), "cuda", lambda: calls.append(1))
+    assert triton_warmup.precompile(("test-ok",), "cuda", lambda: calls.append(1)) is fut
     triton_warmup.wait(fut)
     t = fut.result()
-    assert t["kernel"] == "test-ok" and t["compile_s"] >= 0 and t["waited_s"] >= 0
+    assert calls == [1] and t["kernel"] == "test-ok" and t["compile_s"] >= 0 and t["waited_s"] >= 0
+    failed = triton_warmup.precompile(("test-fails",), "cuda", lambda: 1 / 0)
+    triton_warmup.wait(failed)  # returns: the failure is the launch's to report
+    assert isinstance(failed.exception(), ZeroDivisionError)

@@ -21,7 +21,8 @@ SUB, NR, RES = [int(x) for x in sys.argv[1:4]]
 import torch, trimesh, numpy as np
 from torchpt.geometry.accel_testing import mesh_scene, random_rays, camera_rays, scene_bounds, compare_hits
 from torchpt.geometry.bvh import BVHIntersector
-from torchpt.geometry.bvh_triton import TritonBVHIntersector, interpreted
+from torchpt.geometry.bvh_triton import TritonBVHIntersector
+from torchpt.triton_warmup import interpreted
 from torchpt.geometry.intersect import make_intersector
 from torchpt.geometry.queries import add_unoccluded, add_unoccluded_by_mask
 from torchpt.geometry.transforms import trs

@@ -67,12 +67,12 @@ def main(argv: list[str] | None = None) -> int:
         out[f"{run}_stages"] = {k: round(v, 4) for k, v in res.stage_seconds.items()}
         out[f"{run}_msamples_per_s"] = a.spp * a.resolution ** 2 / res.time_seconds / 1e6
     out["penalty_s"] = out["first_s"] - out["second_s"]
-    from torchpt.geometry import bvh_triton
+    from torchpt import triton_warmup
 
-    # The Triton kernel's background compile (seconds of its steps; waited_s: what the
-    # first launch still waited for it).
+    # The Triton kernels' background compiles (seconds of their steps; waited_s: what the
+    # first launch still waited for each).
     out["triton_precompile"] = [{k: round(v, 3) if isinstance(v, float) else v for k, v in t.items()}
-                                for t in bvh_triton.precompile_times()]
+                                for t in triton_warmup.times()]
     print(json.dumps(out))
     return 0
 

@@ -46,6 +46,10 @@ class _Lights(ctypes.Structure):
                 + [(k, ctypes.c_int64) for k in ("groups", "planes", "faces")] + [("culled", ctypes.c_int)])
 
 
+#: The light tables that hold indices (int64 for the C kernel); the rest are float32.
+_INDEX_TABLES = ("group_prim", "local", "tri_mat", "slot", "code_base", "alias_col", "cull_prim")
+
+
 def _declare(lib: ctypes.CDLL) -> None:
     p, i64, f = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
     lib.diffuse_nee_rows.argtypes = [i64, i64, p, p, p, p, p, p, p, i64, p, p, p, f, f, f, p, p, p, p, p, p, p, p, p]
@@ -294,14 +298,8 @@ class DiffuseNEE:
                 self.lights.emission.contiguous(), self.group_pmf, *self.cull)
 
     def _precompile(self, masked_rows: bool):
-        """The kernel's compile for the tracer's launches (``masked_rows``: with a valid
-        mask, as the fixed-shape loop calls it), in the background on CUDA."""
-        dev = self.pmf.device
-        from torchpt.geometry.bvh_triton import interpreted
-
-        if dev.type != "cuda" or interpreted():
-            return None
-        index = dev.index if dev.index is not None else torch.cuda.current_device()
+        """The kernel's background compile for the tracer's launches (``masked_rows``: with
+        a valid mask, as the fixed-shape loop calls it); None off CUDA."""
         f32 = torch.float32
         per_row = (f32, f32, f32, f32, f32, torch.int64, f32, torch.bool if masked_rows else torch.int64, f32)
         tables = tuple(t.dtype for t in self._tables())
@@ -309,7 +307,7 @@ class DiffuseNEE:
                 self.faces, self.absolute, self.near, 7)
         kwargs = dict(CULLED=self.culled, HAS_VALID=masked_rows, INT_SCALE=self.int_scale, BLOCK=BLOCK,
                       num_warps=WARPS)
-        return triton_warmup.precompile(("diffuse-nee", index, self.culled, masked_rows), index,
+        return triton_warmup.precompile(("diffuse-nee", self.culled, masked_rows), self.pmf.device,
                                         lambda: diffuse_nee_kernel.warmup(*args, grid=(1,), **kwargs))
 
     @staticmethod
@@ -323,10 +321,8 @@ class DiffuseNEE:
                 lights.env is None and lights.tri_lights and not lights.sphere_lights
                 and lights.tex_emission is None and lights.num_area_lights > 0 and not plan.has_textures):
             return None
-        from torchpt.geometry.bvh_triton import interpreted
-
         if triton is not None and masked_shadows and (
-                device.type == "cuda" or (interpreter_ok and device.type == "cpu" and interpreted())):
+                device.type == "cuda" or (interpreter_ok and device.type == "cpu" and triton_warmup.interpreted())):
             return "triton"
         if device.type == "cpu" and _LIBRARY.available():
             return "c"
@@ -343,9 +339,7 @@ class DiffuseNEE:
         if rows and self.backend == "c":
             return self._in_c(out, sh, base_color, mid, direction, throughput, position, n, ng, u, valid)
         if rows:
-            if self._compiling is not None:
-                triton_warmup.wait(self._compiling)
-                self._compiling = None
+            triton_warmup.wait(self._compiling)
             u = u if u.stride(1) == 1 else u.contiguous()
             diffuse_nee_kernel[(triton.cdiv(rows, BLOCK),)](
                 direction.contiguous(), throughput.contiguous(), position.contiguous(), n.contiguous(),
@@ -377,7 +371,5 @@ class DiffuseNEE:
         out["light"] = (sh[0], sh[1], sh[2], sh[3], usable)
         return out
 
-
-_INDEX_TABLES = ("group_prim", "local", "tri_mat", "slot", "code_base", "alias_col", "cull_prim")
 
 __all__ = ["available", "unavailable_reason", "DiffuseNEE"]

@@ -20,7 +20,6 @@ falls back to the torch traversal (see ``TritonBVHIntersector``).
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import Future
 
 import torch
@@ -50,15 +49,6 @@ LEAF_SIZE = 4
 
 def available() -> bool:
     return triton is not None
-
-
-def interpreted() -> bool:
-    """Whether Triton runs kernels in its CPU interpreter (its own ``TRITON_INTERPRET``
-    knob, as Triton reads it): how the tests check the kernels without a GPU."""
-    knobs = getattr(triton, "knobs", None)
-    if knobs is None:  # Triton before 3.4 reads the variable itself, at each launch
-        return triton is not None and os.environ.get("TRITON_INTERPRET") == "1"
-    return bool(knobs.runtime.interpret)
 
 
 if triton is not None:
@@ -267,22 +257,13 @@ def trace_kernel_arguments(max_leaf: int = 4, block: int = 32, warps: int = 1) -
 
 
 def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Future | None:
-    """Compile :func:`trace_kernel` for ``device`` (CUDA) in the background
+    """Compile :func:`trace_kernel` for ``device`` in the background
     (:func:`torchpt.triton_warmup.precompile`), once per process and shape; the future of
-    its completion, or None where nothing is compiled (the interpreter, other devices).
-    None of it depends on the tree, so it overlaps the BVH build."""
-    dev = torch.device(device)
-    if triton is None or dev.type != "cuda" or interpreted():
-        return None
-    index = dev.index if dev.index is not None else torch.cuda.current_device()
+    its completion, or None where nothing is compiled. None of it depends on the tree,
+    so it overlaps the BVH build."""
     args, kwargs = trace_kernel_arguments(max_leaf, block, warps)
-    return triton_warmup.precompile(("trace", index, int(max_leaf), int(block), int(warps)), index,
+    return triton_warmup.precompile(("trace", int(max_leaf), int(block), int(warps)), device,
                                     lambda: trace_kernel.warmup(*args, grid=(1,), **kwargs))
-
-
-def precompile_times() -> list[dict]:
-    """:func:`torchpt.triton_warmup.times`: every kernel compiled ahead in this process."""
-    return triton_warmup.times()
 
 
 class TritonTriangles:

@@ -15,6 +15,7 @@ import torch
 
 from torchpt.compiling import compiles_ray_query
 from torchpt.errors import ConfigError
+from torchpt import triton_warmup
 from torchpt.geometry import bvh_triton, embree
 from torchpt.geometry.brute import BruteForce
 from torchpt.geometry.bvh import BVHIntersector
@@ -49,7 +50,7 @@ def resolve_accel(accel: str, num_triangles: int, device: torch.device | str,
         raise ConfigError(f"accel {accel!r} traces in float32; use accel 'torch' or 'brute' for {dtype}")
     dev = torch.device(device)
     if accel == "triton":
-        if dev.type != "cuda" and not bvh_triton.interpreted():
+        if dev.type != "cuda" and not triton_warmup.interpreted():
             raise ConfigError(f"accel 'triton' runs on CUDA only, and this render is on {dev.type}; "
                               "use accel 'auto', 'torch' or 'embree' there")
         if not bvh_triton.available():
