@@ -120,7 +120,6 @@ def check_instancing(path: Path, dev: torch.device, args, sync) -> None:
     import trimesh
 
     from torchpt import triton_warmup
-    from torchpt.geometry import bvh_triton
     m = trimesh.load(str(path), force="mesh", process=False)
     inst = mesh_grid_scene(m.vertices, m.faces, args.copies, True, dev)
     flat = mesh_grid_scene(m.vertices, m.faces, args.copies, False, dev)
