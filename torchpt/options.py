@@ -64,8 +64,8 @@ class TracerOptions:
     fused: the fused stages (:mod:`torchpt.fused`): the diffuse bounce with light sampling
         as one kernel (Triton on CUDA, C on the CPU), wherever it takes the scene (float32,
         triangle lights, no textures, no parameter requiring grad; on CUDA masked shadow
-        rays), and on the CPU the surface at triangle hits in C (float32, no normal maps,
-        no moving mesh or camera); False: the torch reference. None: on where they take
+        rays), and the surface at triangle hits (Triton on CUDA, C on the CPU; float32,
+        no normal maps, no moving mesh or camera); False: the torch reference. None: on where they take
         the scene. (True also runs the Triton kernel on CPU tensors under Triton's
         interpreter, for the tests.)
     """

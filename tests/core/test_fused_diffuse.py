@@ -79,6 +79,21 @@ for name, sc in scenes.items():
             # Rounding may send a rare path down another branch, nothing more.
             assert close > 0.99, (name, fixed, float(close))
             assert abs(float(a.color.mean() - b.color.mean())) < 1e-3 * float(b.color.mean()), name
+# The Triton surfaces at triangle hits, field by field (uvs and smooth normals included).
+from torchpt.geometry.accel_testing import random_rays, scene_bounds
+from torchpt.geometry.surface import SurfaceEvaluator
+sc = lamps()
+fast, ref = SurfaceEvaluator(sc, fused=True), SurfaceEvaluator(sc, fused=False)
+assert fast.fused_triangles is not None and fast.fused_triangles.backend == "triton"
+lo, hi = scene_bounds(sc)
+o, d = random_rays(lo, hi, 3000, seed=2)
+hit = PathTracer(sc, off).accel.closest_hit(o, d)
+keep = (hit.prim >= 0).nonzero().squeeze(1)
+o, d, hit = o[keep], d[keep], hit.select(keep)
+a, b = fast(o, d, hit), ref(o, d, hit)
+for k in ("position", "geo_normal", "shading_normal", "uv"):
+    torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-5, msg=k)
+assert torch.equal(a.material, b.material) and torch.equal(a.front_face, b.front_face)
 # A differentiated material keeps the reference: the kernel has no backward.
 sc = torchpt.load_scene("cornell")
 sc.materials.base_color = sc.materials.base_color.clone().requires_grad_(True)

@@ -80,14 +80,15 @@ class SurfaceEvaluator:
         # barycentrics get the derivative of the ray-triangle intersection, so the hit
         # point moves as the intersection of the same ray with the moved triangle does.
         self.tracks_hits = self.has_triangles and (tri.vertices.requires_grad or bool(track_rays))
-        # Triangle hits in one C pass per row (``fused``: TracerOptions.fused), where no
-        # tangent or derivative is wanted.
+        # Triangle hits in one pass per row (``fused``: TracerOptions.fused; Triton on
+        # CUDA, compiled or not, C on the CPU), where no tangent or derivative is wanted.
         self.fused_triangles = None
-        if (self.has_triangles and fused is not False and not tangents and not self.tracks_hits
-                and TriangleSurfaces.takes(tri.vertices.device, tri.vertices.dtype)
+        backend = (TriangleSurfaces.takes(tri.vertices.device, tri.vertices.dtype, interpreter_ok=fused is True)
+                   if self.has_triangles and fused is not False else None)
+        if (backend is not None and not tangents and not self.tracks_hits
                 and not any(t is not None and t.requires_grad for t in (tri.vertices, tri.normals, tri.uvs))):
             self.fused_triangles = TriangleSurfaces(self.v0, self.e1, self.e2, self.tri_ng, self.tri_n,
-                                                    self.tri_uv, self.tri_mat)
+                                                    self.tri_uv, self.tri_mat, backend=backend)
             self._triangles = self.fused_triangles
         inst = scene.instances
         self.base = scene.num_flat_prims
