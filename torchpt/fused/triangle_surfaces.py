@@ -118,16 +118,12 @@ class TriangleSurfaces:
         self.uvs = None if uvs is None else uvs.detach().to(f32).contiguous()
         self.material = material.to(torch.int64).contiguous()
         self._compiling = None
-        dev = v0.device
-        from torchpt.geometry.bvh_triton import interpreted
-
-        if backend == "triton" and dev.type == "cuda" and not interpreted():
-            index = dev.index if dev.index is not None else torch.cuda.current_device()
+        if backend == "triton":
             i64 = torch.int64
             flags = dict(NORMALS=self.normals is not None, UVS=self.uvs is not None)
             args = (i64, f32, f32, f32, f32, f32, f32, f32, i64, f32, f32, f32, i64, f32, 1 << 20)
             self._compiling = triton_warmup.precompile(
-                ("triangle-surface", index, *flags.values()), index,
+                ("triangle-surface", *flags.values()), v0.device,
                 lambda: triangle_surface_kernel.warmup(*args, BLOCK=BLOCK, num_warps=WARPS, grid=(1,), **flags))
 
     @staticmethod
@@ -137,10 +133,8 @@ class TriangleSurfaces:
         where the library builds; None elsewhere."""
         if dtype != torch.float32:
             return None
-        from torchpt.geometry.bvh_triton import interpreted
-
         if triton is not None and (device.type == "cuda" or (interpreter_ok and device.type == "cpu"
-                                                               and interpreted())):
+                                                               and triton_warmup.interpreted())):
             return "triton"
         return "c" if device.type == "cpu" and available() else None
 
@@ -155,9 +149,7 @@ class TriangleSurfaces:
         tri, bary = tri.contiguous(), bary.detach().to(torch.float32).contiguous()
         v0 = self.tables[0]
         if self.backend == "triton":
-            if self._compiling is not None:
-                triton_warmup.wait(self._compiling)
-                self._compiling = None
+            triton_warmup.wait(self._compiling)
             triangle_surface_kernel[(triton.cdiv(n, BLOCK),)](
                 tri, bary, *self.tables, v0 if self.normals is None else self.normals,
                 v0 if self.uvs is None else self.uvs, self.material, p, ng, ns, mat, uv, n,
