@@ -90,7 +90,7 @@ suite_tests() {
   for i in "${!pids[@]}"; do
     wait "${pids[$i]}"; local rc=$?
     [ $rc = 124 ] && rc="124 (timeout ${limit} s)"
-    [ $rc = 5 ] && rc=0  # no test collected in this group (a CPU-only checkout, say)
+    [ "$rc" = 5 ] && rc=0  # no test collected in this group (a CPU-only checkout, say)
     SUMMARY+=("pytest-cuda-$i|$rc|$((SECONDS - t0))")
     echo "--- group $i: ${CUDA_GROUPS[$i]}"; show "pytest-cuda-$i" 3
   done

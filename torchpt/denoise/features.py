@@ -36,7 +36,9 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-__all__ = ["NORMALIZED_DEFAULTS", "FIREFLY_LEVELS", "FIREFLY_RATIO", "SPECULAR_ALBEDO", "Normalized",
+from torchpt.errors import ConfigError
+
+__all__ = ["NORMALIZED_DEFAULTS", "nanmedian_rows", "FIREFLY_LEVELS", "FIREFLY_RATIO", "SPECULAR_ALBEDO", "Normalized",
            "normalize", "neighbour_clamp", "clamp_fireflies", "footprint"]
 
 #: φ defaults of ``features="normalized"``: colour in units of the image's mean
@@ -81,16 +83,30 @@ def footprint(position: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     xp = F.pad(position, (1, 1, 1, 1), mode="replicate")
     vp = F.pad(valid, (1, 1, 1, 1), mode="constant", value=0.0)
     h, w = position.shape[-2:]
-    inf = torch.tensor(float("inf"), device=position.device, dtype=position.dtype)
     best = None
     for dy, dx in ((0, 1), (1, 0), (1, 2), (2, 1)):
         d = (xp[:, :, dy : dy + h, dx : dx + w] - position).square().sum(1, keepdim=True)
-        d = torch.where((vp[:, :, dy : dy + h, dx : dx + w] > 0) & (d > 0), d, inf)
+        d = torch.where((vp[:, :, dy : dy + h, dx : dx + w] > 0) & (d > 0), d, float("inf"))
         best = d if best is None else torch.minimum(best, d)
     f = torch.where((valid > 0) & torch.isfinite(best), best, torch.nan).flatten(1)
-    med = torch.nanmedian(f, dim=1).values  # NaN if no pixel has a hit with a neighbour
+    med = nanmedian_rows(f)  # NaN if no pixel has a hit with a neighbour
     scale = torch.sqrt(torch.nan_to_num(med, nan=1.0)).clamp_min(1e-30)
     return scale.view(-1, 1, 1, 1)
+
+
+def nanmedian_rows(f: torch.Tensor, method: str = "auto") -> torch.Tensor:
+    """``torch.nanmedian(f, dim=1).values`` of a B×N tensor: the lower median of each row's
+    non-NaN values, NaN for a row of NaNs. ``method``: "select" (nanmedian), "sort" (the
+    same value from a sort, which puts NaNs last) or "auto": the sort on CUDA, where
+    nanmedian reduces a row in one thread block (about 10 ms for a 1080p image), and the
+    selection elsewhere, where it beats a sort."""
+    if method not in ("auto", "select", "sort"):
+        raise ConfigError(f"nanmedian_rows: method must be 'auto', 'select' or 'sort', got {method!r}")
+    if method == "select" or (method == "auto" and f.device.type != "cuda"):
+        return torch.nanmedian(f, dim=1).values
+    k = (~torch.isnan(f)).sum(1, keepdim=True)
+    lower = torch.sort(f, dim=1).values.gather(1, ((k - 1) // 2).clamp_min(0)).squeeze(1)
+    return torch.where(k.squeeze(1) > 0, lower, torch.nan)
 
 
 def normalize(color, normal, position, albedo, phi_position: torch.Tensor, *, albedo_eps: float) -> Normalized:
