@@ -6,6 +6,7 @@ path), and the host-side pieces (:func:`pixel_factors`, ``blend`` in :func:`atro
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
 
 import pytest
@@ -293,13 +294,27 @@ def test_learned_model_cuda_fused_matches_torch():
     n = torch.nn.functional.normalize(torch.randn(2, 3, 67, 131, device="cuda", generator=g), dim=1)
     x = torch.rand(2, 3, 67, 131, device="cuda", generator=g) * 5
     a = torch.rand(2, 3, 67, 131, device="cuda", generator=g) * 0.9 + 0.05
-    for albedo in (a, None):
-        for dtype, tol in ((torch.float32, 1e-4), (torch.float16, 1e-3)):
-            ins = (c.to(dtype), n.to(dtype), x.to(dtype), None if albedo is None else albedo.to(dtype))
-            with torch.no_grad(), pytest.warns(Warning):
-                want = ref(*ins)
-                on = _labels(lambda: fused(*ins))
-                got = fused(*ins)
-            assert on == {"learned:network": 1, "atrous:fused": 2, "atrous:level": 0}, on
-            assert got.dtype == dtype and torch.isfinite(got).all()
-            torch.testing.assert_close(got.float(), want.float(), rtol=tol, atol=1e-5)
+    cases = [(albedo, dtype, tol) for albedo in (a, None) for dtype, tol in ((torch.float32, 1e-4), (torch.float16, 1e-3))]
+
+    def inputs(albedo, dtype):
+        return c.to(dtype), n.to(dtype), x.to(dtype), None if albedo is None else albedo.to(dtype)
+
+    def warm(albedo, dtype, tol):  # (its non-finite warnings are the test's warnings)
+        with torch.no_grad():
+            fused(*inputs(albedo, dtype))
+        torch.cuda.synchronize()
+
+    # The cases' kernels compile side by side (Triton's compiler releases the GIL): the
+    # test is bound by compiles, one core each.
+    with concurrent.futures.ThreadPoolExecutor(len(cases)) as pool:
+        for f in [pool.submit(warm, *case) for case in cases]:
+            f.result()
+    for albedo, dtype, tol in cases:
+        ins = inputs(albedo, dtype)
+        with torch.no_grad(), pytest.warns(Warning):
+            want = ref(*ins)
+            on = _labels(lambda: fused(*ins))
+            got = fused(*ins)
+        assert on == {"learned:network": 1, "atrous:fused": 2, "atrous:level": 0}, on
+        assert got.dtype == dtype and torch.isfinite(got).all()
+        torch.testing.assert_close(got.float(), want.float(), rtol=tol, atol=1e-5)
