@@ -233,7 +233,7 @@ def test_every_query_launches_the_kernel_the_background_compile_builds(monkeypat
     k.occluded(o.float(), d, torch.ones(5))
     path = torch.arange(5, dtype=torch.int32)  # (cast to the int64 the compile assumes)
     k.add_unoccluded(o.float(), d, torch.ones(5), path, torch.ones(5, 3), torch.zeros(5, 3), torch.zeros(2, 12))
-    args, kwargs = bvh_triton.trace_kernel_arguments(bvh_triton.LEAF_SIZE, 32, 1)
+    args, kwargs = bvh_triton.trace_kernel_arguments(32, 1)
     want = tuple(type(a) if isinstance(a, int) else a for a in args)
     assert len(rec.launches) == 4
     for got, got_kw in rec.launches:

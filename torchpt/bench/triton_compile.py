@@ -40,7 +40,7 @@ def render_kernels() -> list[tuple[str, object, tuple, dict]]:
     from torchpt.options import TracerOptions
 
     opt = TracerOptions()
-    args, kwargs = bvh_triton.trace_kernel_arguments(bvh_triton.LEAF_SIZE, opt.triton_block, opt.triton_warps)
+    args, kwargs = bvh_triton.trace_kernel_arguments(opt.triton_block, opt.triton_warps)
     return [("trace_kernel", bvh_triton.trace_kernel, args, kwargs)]
 
 

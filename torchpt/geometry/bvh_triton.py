@@ -77,7 +77,7 @@ if triton is not None:
 
     @triton.jit
     def _traverse(ox, oy, oz, dx, dy, dz, best_t, live, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr,
-                  stk_ptr, stkt_ptr, row, any_hit, MAX_LEAF: tl.constexpr, BLOCK: tl.constexpr):
+                  stk_ptr, stkt_ptr, row, any_hit, BLOCK: tl.constexpr):
         """The lanes' rays through the tree from the root: (best_t, triangle j (leaf order,
         -1: none), b1, b2) of the nearest hit before ``best_t``, or where ``any_hit`` (a
         runtime int: one compiled kernel serves both) is not 0 of the first one found. ``row``:
@@ -104,8 +104,11 @@ if triton is not None:
             cnt = tl.load(lcount_ptr + node, mask=leaf, other=0)
             # A loop, not unrolled: Triton's coalescing pass costs about (memory ops) x (ops
             # of the kernel), so four copies of the test's nine loads made the compile
-            # ~2.3x longer (docs/accel.md, "Compile time").
-            for k in range(MAX_LEAF):
+            # ~2.3x longer (docs/accel.md, "Compile time"). It runs to the largest leaf
+            # among the lanes: they step through the tree together, and at most steps no
+            # lane is at a leaf. (So the leaf size is no constexpr either: one compile
+            # serves every tree.)
+            for k in range(tl.max(cnt, axis=0)):
                 mk = leaf & (k < cnt)
                 j = start + k
                 vb = v_ptr + j.to(tl.int64) * 9
@@ -215,7 +218,7 @@ if triton is not None:
     @triton.jit(do_not_specialize=["N", "S", "D", "mode"])
     def trace_kernel(o_ptr, d_ptr, tmax_ptr, n_ptr, left_ptr, lstart_ptr, lcount_ptr, v_ptr, stk_ptr, stkt_ptr,
                      out_t_ptr, out_j_ptr, out_b_ptr, path_ptr, c_ptr, rad_ptr, s_ptr, N, S, D, mode,
-                     MAX_LEAF: tl.constexpr, BLOCK: tl.constexpr):
+                     BLOCK: tl.constexpr):
         """Rays (o, d (N, 3), t_max (N,)) through the tree; ``mode`` :data:`CLOSEST` (0) or
         :data:`ANY` (1) writes (t, leaf-order triangle or -1, b1 b2) of the nearest or of a hit
         within (0, t_max) to ``out_t``, ``out_j``, ``out_b``; :data:`SHADOW` adds the row's
@@ -232,7 +235,7 @@ if triton is not None:
             blocked = blocked | (live & (_unit_sphere_t(ox, oy, oz, dx, dy, dz, s_ptr + s * 12) < t_max))
         best_t, j, u, v = _traverse(ox, oy, oz, dx, dy, dz, t_max, live & ~blocked, n_ptr, left_ptr, lstart_ptr,
                                     lcount_ptr, v_ptr, stk_ptr, stkt_ptr, ray.to(tl.int64) * D, mode,
-                                    MAX_LEAF, BLOCK)
+                                    BLOCK)
         if mode == 2:  # SHADOW
             lit = inside & ~blocked & (j < 0)
             p = tl.load(path_ptr + ray, mask=lit, other=0)
@@ -246,23 +249,23 @@ if triton is not None:
             tl.store(out_b_ptr + ray * 2 + 1, v, mask=inside)
 
 
-def trace_kernel_arguments(max_leaf: int = 4, block: int = 32, warps: int = 1) -> tuple[tuple, dict]:
+def trace_kernel_arguments(block: int = 32, warps: int = 1) -> tuple[tuple, dict]:
     """(args, kwargs) of a :func:`trace_kernel` launch as Triton's ``warmup`` takes them
-    (a torch dtype for each tensor): every launch of a tree with leaves of at most
-    ``max_leaf`` triangles runs the kernel these compile. FMA contraction is asked for
+    (a torch dtype for each tensor): every launch, whatever the tree, runs the kernel
+    these compile. FMA contraction is asked for
     explicitly: the rounding docs/accel.md describes, whatever Triton's default."""
     f, i32, i64 = torch.float32, torch.int32, torch.int64
     args = (f, f, f, f, i32, i32, i32, f, i32, f, f, i32, f, i64, f, f, f, 1, 1, 1, CLOSEST)
-    return args, {"MAX_LEAF": int(max_leaf), "BLOCK": int(block), "num_warps": int(warps), "enable_fp_fusion": True}
+    return args, {"BLOCK": int(block), "num_warps": int(warps), "enable_fp_fusion": True}
 
 
-def precompile(device, max_leaf: int = 4, block: int = 32, warps: int = 1) -> Future | None:
+def precompile(device, block: int = 32, warps: int = 1) -> Future | None:
     """Compile :func:`trace_kernel` for ``device`` in the background
     (:func:`torchpt.triton_warmup.precompile`), once per process and shape; the future of
     its completion, or None where nothing is compiled. None of it depends on the tree,
     so it overlaps the BVH build."""
-    args, kwargs = trace_kernel_arguments(max_leaf, block, warps)
-    return triton_warmup.precompile(("trace", int(max_leaf), int(block), int(warps)), device,
+    args, kwargs = trace_kernel_arguments(block, warps)
+    return triton_warmup.precompile(("trace", int(block), int(warps)), device,
                                     lambda: trace_kernel.warmup(*args, grid=(1,), **kwargs))
 
 
@@ -278,8 +281,8 @@ class TritonTriangles:
             raise RuntimeError("triton is not importable")
         self.bvh = bvh
         self.block, self.warps = int(block), int(warps)
-        self._compiling = precompile(vertices.device, bvh.max_leaf, self.block, self.warps)
-        self._options = trace_kernel_arguments(bvh.max_leaf, self.block, self.warps)[1]
+        self._compiling = precompile(vertices.device, self.block, self.warps)
+        self._options = trace_kernel_arguments(self.block, self.warps)[1]
         f32 = torch.float32
         self.nodes = torch.cat([bvh.node_min, bvh.node_max], 1).to(f32).contiguous()  # (Nn, 6)
         self.left = bvh.left.to(torch.int32).contiguous()
@@ -390,9 +393,9 @@ class TritonBVHIntersector(BVHIntersector):
             if watertight:
                 tris = TriangleBVH(tri.vertices, watertight=True, options=options)
             else:
-                # The kernel does not depend on the tree (but for its leaf size): its compile
-                # starts before the build, which it then overlaps.
-                precompile(tri.vertices.device, LEAF_SIZE, options.triton_block, options.triton_warps)
+                # The kernel does not depend on the tree: its compile starts before the
+                # build, which it then overlaps.
+                precompile(tri.vertices.device, options.triton_block, options.triton_warps)
                 tris = TritonTriangles(tri.vertices, build_bvh(tri.vertices, max_leaf=LEAF_SIZE),
                                        options.triton_block, options.triton_warps)
         return cls(tris, SphereSet.from_scene(scene), chunk)
