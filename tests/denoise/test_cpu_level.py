@@ -36,6 +36,12 @@ FORMS = {
     "per-pixel+mask": dict(color_scale=None, pixel_inv_phi="inv", geometry_groups=(3, 3), mask="mask"),
     "per-pixel+svgf": dict(color_scale=None, lum_inv_scale="lis", variance="var", pixel_inv_phi="inv",
                            geometry_groups=(3, 3)),
+    # unscaled guides, the groups' scales passed (what the filter's levels hand it)
+    "scalar+scales": dict(color_scale=torch.tensor(0.7), geometry_groups=(3, 3), geometry_scales=(0.3, 2.5)),
+    "svgf+mask+scales": dict(color_scale=None, lum_inv_scale="lis", variance="var", mask="mask",
+                             geometry_groups=(2, 4), geometry_scales=(torch.tensor(4.0), 0.01)),
+    "per-pixel+scales": dict(color_scale=None, pixel_inv_phi="inv", geometry_groups=(3, 3),
+                             geometry_scales=(1 / 16, 1.0)),
 }
 
 
@@ -54,6 +60,28 @@ def test_the_c_level_gives_the_reference_sums(form, step):
             continue
         assert f.shape == r.shape and f.dtype == torch.float32
         torch.testing.assert_close(f, r, rtol=2e-5, atol=2e-6, msg=f"{form}, step {step}: {what}")
+
+
+def test_geometry_scales_weigh_each_groups_squared_distance():
+    # the reference with scales is the reference on features scaled by √k (scalar form) or
+    # with its per-pixel factors times k, and the scales get their gradient
+    color, geom, mask, var, lis, inv = _inputs(3)
+    k0, k1 = torch.tensor(0.3, requires_grad=True), 2.5
+    got = atrous_level(color, geom, 2, color_scale=torch.tensor(0.7), geometry_groups=(3, 3),
+                       geometry_scales=(k0, k1))
+    scaled = torch.cat([geom[:, :3] * 0.3 ** 0.5, geom[:, 3:] * 2.5 ** 0.5], 1)
+    want = atrous_level(color, scaled, 2, color_scale=torch.tensor(0.7))
+    for a, b in zip(got[:2], want[:2]):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+    got[0].sum().backward()
+    assert k0.grad is not None and float(k0.grad.abs()) > 0
+    got = atrous_level(color, geom, 2, color_scale=None, pixel_inv_phi=inv, geometry_groups=(3, 3),
+                       geometry_scales=(0.25, 3.0))
+    want = atrous_level(color, geom, 2, color_scale=None, geometry_groups=(3, 3),
+                        pixel_inv_phi=inv * torch.tensor([1.0, 0.25, 3.0]).view(1, 3, 1, 1))
+    torch.testing.assert_close(got[0], want[0], rtol=0, atol=0)
+    with pytest.raises(Exception, match="geometry_scales"):
+        atrous_level(color, geom, 2, color_scale=torch.tensor(0.7), geometry_scales=(1.0, 1.0))
 
 
 def test_the_c_level_is_not_the_identity_and_depends_on_each_feature():

@@ -8,7 +8,8 @@
  *     e = Σ_ch a_ch(p)·(f_ch(q) − f_ch(p))²            (squared feature distance)
  *       + colour term (mode 1: k·a_c(p)·Σ (g(q) − g(p))², mode 2: k·lis(p)·|g(q) − g(p)|)
  *
- * a_ch(p) = 1 without a factor map, else the map's plane group_of[ch] at p. A mask
+ * a_ch(p) = k_g·m_g(p) for the group g of channel ch: k_g its scale (1 without a scale
+ * array) and m_g(p) the factor map's plane for g at p (1 without a map). A mask
  * switches the colour term off at an invalid centre and multiplies each tap by the
  * neighbour's mask. Outputs: Σ w·c(q) / Σ w (Σ w clamped to 1e-30), Σ w, and with a
  * variance Σ w²·v(q) / (Σ w)² (0 where Σ w ≤ 1e-15).
@@ -56,8 +57,8 @@ static void pad_row(float *restrict dst, const float *restrict src, int w, int p
 #define MAX_GROUPS 3
 
 /* Rows [row0, row1) of the B·H rows. feat's channels form NG contiguous groups of
- * gsize[g] channels, group g weighed by factor plane gplane[g] (factor: B×NGF×H×W, or
- * NULL: weight 1). cmode 0: no separate colour term; 1: squared distance of cfeat's NCF
+ * gsize[g] channels, group g weighed by gscale[g] (NULL: 1) and by factor plane gplane[g]
+ * (factor: B×NGF×H×W, or NULL: 1). cmode 0: no separate colour term; 1: squared distance of cfeat's NCF
  * channels; 2: its L1 distance; either times cscale and cfactor (B×1×H×W) where given. Each row
  * first copies its five source rows of every input into replicate-padded scratch rows
  * (channel order: colour, features, colour features, mask, variance), so every tap
@@ -66,18 +67,20 @@ static void pad_row(float *restrict dst, const float *restrict src, int w, int p
 int atrous_level_rows(
     int B, int H, int W, int step, int row0, int row1,
     int NC, const float *color,
-    int NF, const float *feat, int NG, const int32_t *gsize, const float *factor, int NGF, const int32_t *gplane,
+    int NF, const float *feat, int NG, const int32_t *gsize, const float *gscale, const float *factor, int NGF,
+    const int32_t *gplane,
     int cmode, int NCF, const float *cfeat, const float *cfactor, float cscale,
     const float *mask, const float *var,
     float *out, float *den_out, float *var_out)
 {
     (void)B;
-    int group_of[64];
+    int group_of[64], gindex[64];
     if (NC < 1 || NF > 64 || NG < 1 || NG > MAX_GROUPS || (cmode == 2 && NCF != 1) || (cmode && NCF < 1)) return 2;
     for (int g = 0, c = 0; g < NG; ++g)
         for (int m = 0; m < gsize[g]; ++m, ++c) {
             if (c >= NF) return 2;
             group_of[c] = gplane ? gplane[g] : g;
+            gindex[c] = g;
         }
     {
         int total = 0;
@@ -125,11 +128,12 @@ int atrous_level_rows(
                 for (int c = 0; c < NF; ++c) {
                     const float *restrict fq = src + (size_t)(o_feat + c) * wp + ox;
                     const float *restrict fp = centre + (size_t)(o_feat + c) * wp;
+                    const float k = gscale ? gscale[gindex[c]] : 1.0f;
                     if (factor) {
                         const float *restrict a = factor + ((size_t)b * NGF + group_of[c]) * plane + (size_t)y * W;
-                        for (int x = 0; x < W; ++x) { float d = fq[x] - fp[x]; e[x] += a[x] * (d * d); }
+                        for (int x = 0; x < W; ++x) { float d = fq[x] - fp[x]; e[x] += (k * a[x]) * (d * d); }
                     } else {
-                        for (int x = 0; x < W; ++x) { float d = fq[x] - fp[x]; e[x] += d * d; }
+                        for (int x = 0; x < W; ++x) { float d = fq[x] - fp[x]; e[x] += k * (d * d); }
                     }
                 }
                 if (NCF) {

@@ -29,7 +29,7 @@ SOURCE = Path(__file__).with_name("cpu_level.c")
 def _declare(lib: ctypes.CDLL) -> None:
     fn = lib.atrous_level_rows
     i, p = ctypes.c_int, ctypes.c_void_p
-    fn.argtypes = [i, i, i, i, i, i, i, p, i, p, i, p, p, i, p, i, i, p, p, ctypes.c_float, p, p, p, p, p]
+    fn.argtypes = [i, i, i, i, i, i, i, p, i, p, i, p, p, p, i, p, i, i, p, p, ctypes.c_float, p, p, p, p, p]
     fn.restype = ctypes.c_int
 
 
@@ -53,15 +53,15 @@ def _ptr(t: torch.Tensor | None) -> int | None:
 
 
 def level(color: torch.Tensor, feat: torch.Tensor, step: int, *, groups: tuple[int, ...] | None = None,
-          factor: torch.Tensor | None = None, planes: tuple[int, ...] | None = None, cmode: int = 0,
+          scales: tuple[float, ...] | None = None, factor: torch.Tensor | None = None, planes: tuple[int, ...] | None = None, cmode: int = 0,
           cfeat: torch.Tensor | None = None, cfactor: torch.Tensor | None = None, cscale: float = 1.0,
           mask: torch.Tensor | None = None,
           variance: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One level (the formula of ``cpu_level.c``'s header) on float32 CPU tensors.
 
     color B×C×H×W (C ≤ 4); feat B×F×H×W, its channels in contiguous ``groups`` (sizes,
-    at most 3; default one group); factor B×P×H×W or None, group g weighed by its plane
-    ``planes[g]`` (default g); cmode 0 (no separate colour term), 1 (squared distance of
+    at most 3; default one group), group g's squared distance times ``scales[g]`` (default
+    1) and, with factor B×P×H×W, by its plane ``planes[g]`` (default g); cmode 0 (no separate colour term), 1 (squared distance of
     ``cfeat``) or 2 (L1 distance of ``cfeat``, one channel), times ``cscale`` and
     ``cfactor`` B×1×H×W where given; mask and variance B×1×H×W or None. Returns (c_{i+1}, Σ w, propagated
     variance or None), as :func:`~torchpt.denoise.level.atrous_level`.
@@ -77,13 +77,17 @@ def level(color: torch.Tensor, feat: torch.Tensor, step: int, *, groups: tuple[i
     planes = tuple(planes or range(len(groups)))
     gs = (ctypes.c_int32 * len(groups))(*groups)
     gp = (ctypes.c_int32 * len(planes))(*planes)
+    gk = (ctypes.c_float * len(groups))(*scales) if scales is not None else None
+    if scales is not None and len(scales) != len(groups):
+        raise ValueError(f"the C À-Trous level takes one scale per feature group; got {len(scales)} for {groups}")
     ngf = factor.shape[1] if factor is not None else 0
     ncf = cfeat.shape[1] if cfeat is not None else 0
     out = torch.empty_like(color)
     den = torch.empty(b, 1, h, w, dtype=color.dtype)
     vout = torch.empty(b, 1, h, w, dtype=color.dtype) if variance is not None else None
     head = (b, h, w, int(step))
-    tail = (nc, _ptr(color), nf, _ptr(feat), len(groups), ctypes.cast(gs, ctypes.c_void_p), _ptr(factor), ngf,
+    tail = (nc, _ptr(color), nf, _ptr(feat), len(groups), ctypes.cast(gs, ctypes.c_void_p),
+            ctypes.cast(gk, ctypes.c_void_p) if gk is not None else None, _ptr(factor), ngf,
             ctypes.cast(gp, ctypes.c_void_p), cmode, ncf, _ptr(cfeat), _ptr(cfactor), float(cscale), _ptr(mask),
             _ptr(variance),
             _ptr(out), _ptr(den), _ptr(vout))

@@ -195,8 +195,11 @@ def triton_wanted(
     return on_cuda and not needs_grad and not _is_tracing() and triton_atrous.available()
 
 
-def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int, fast: bool):
+def _torch_level(c, nx, groups, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int, fast: bool):
     """One level of the torch path: (c_{i+1}, propagated variance or None).
+
+    nx: the guides [n, x] stacked once for every level, ``groups`` their channel counts;
+    each level weighs the groups' squared distances by its own scales.
 
     pc_i: φ_c,i (decay applied), pn_i/px_i/sl_i: φ's of the level, each 0-d or a
     B×1×H×W per-pixel map (any map puts the level on the per-pixel form of
@@ -206,22 +209,22 @@ def _torch_level(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step
     rest as in :func:`_filter_torch`.
     """
     if any(t.dim() == 4 for t in (pc_i, pn_i, px_i, sl_i)):
-        return _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step, tap_step, fast)
-    geom = torch.cat([n * (torch.rsqrt(pn_i) / step), x * torch.rsqrt(px_i)], dim=1)
+        return _torch_level_maps(c, nx, groups, pc_i, pn_i, px_i, sl_i, var, mask, step, tap_step, fast)
+    geo = dict(geometry_groups=groups, geometry_scales=(1.0 / (pn_i * step * step), 1.0 / px_i))
     if var is None:
-        c, _, _ = atrous_level(c, geom, tap_step, color_scale=torch.rsqrt(pc_i), mask=mask, fast=fast)
+        c, _, _ = atrous_level(c, nx, tap_step, color_scale=torch.rsqrt(pc_i), mask=mask, fast=fast, **geo)
     else:
         g = _gauss3(var)
         # √0 has an infinite derivative, and a propagated variance of 0 has a zero one:
         # their product would be a NaN gradient. The where makes it 0; values are unchanged.
         pos = g > 0
         lis = 1.0 / (sl_i * torch.where(pos, torch.sqrt(torch.where(pos, g, 1.0)), 0.0) + 1e-6)
-        c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask,
-                                 fast=fast)
+        c, _, var = atrous_level(c, nx, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask,
+                                 fast=fast, **geo)
     return c, var
 
 
-def _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int, fast: bool):
+def _torch_level_maps(c, nx, groups, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap_step: int, fast: bool):
     """:func:`_torch_level` with per-pixel φ maps (0-d φ's broadcast)."""
     b, _, h, w = c.shape
 
@@ -229,14 +232,14 @@ def _torch_level_maps(c, n, x, pc_i, pn_i, px_i, sl_i, var, mask, step: int, tap
         return t.expand(b, 1, h, w) if t.dim() == 4 else t.reshape(1, 1, 1, 1).expand(b, 1, h, w)
 
     inv = torch.cat([1.0 / full(pc_i), 1.0 / full(pn_i), 1.0 / full(px_i)], dim=1)
-    geom = torch.cat([n / step, x], dim=1)
     lis = None
     if var is not None:
         g = _gauss3(var)
         pos = g > 0
         lis = 1.0 / (full(sl_i) * torch.where(pos, torch.sqrt(torch.where(pos, g, 1.0)), 0.0) + 1e-6)
-    c, _, var = atrous_level(c, geom, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask,
-                             pixel_inv_phi=inv, geometry_groups=(n.shape[1], x.shape[1]), fast=fast)
+    c, _, var = atrous_level(c, nx, tap_step, color_scale=None, lum_inv_scale=lis, variance=var, mask=mask,
+                             pixel_inv_phi=inv, geometry_groups=groups, geometry_scales=(1.0 / (step * step), 1.0),
+                             fast=fast)
     return c, var
 
 
@@ -263,6 +266,7 @@ def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: 
     results = []
     pc = decayed_phi_color(pc, color_decay)
     h, w = c.shape[-2:]
+    nx, groups = torch.cat([n, x], dim=1), (n.shape[1], x.shape[1])
 
     def at(p: torch.Tensor, i: int) -> torch.Tensor:
         return p[:, i : i + 1] if p.dim() == 4 else p[i]
@@ -270,8 +274,8 @@ def _filter_torch(c, n, x, pc, pn, px, sl, var, mask, levels: int, color_decay: 
     for i in range(levels):
         s = 2**i
         with record_function("atrous:level"):
-            c, var = _torch_level(c, n, x, at(pc, i), at(pn, i), at(px, i), at(sl, i), var, mask, s, _tap_step(s, h, w),
-                                  fast)
+            c, var = _torch_level(c, nx, groups, at(pc, i), at(pn, i), at(px, i), at(sl, i), var, mask, s,
+                                  _tap_step(s, h, w), fast)
         mask = None  # after level 0 every pixel holds a finite (possibly 0) value
         if return_levels:
             results.append(c)

@@ -11,6 +11,8 @@ compiler is available.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -63,6 +65,7 @@ def atrous_level(
     mask: torch.Tensor | None = None,
     pixel_inv_phi: torch.Tensor | None = None,
     geometry_groups: tuple[int, int] | None = None,
+    geometry_scales: tuple[torch.Tensor | float, torch.Tensor | float] | None = None,
     fast: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """One edge-avoiding À-Trous level on pre-scaled features: the reference (plain torch,
@@ -85,6 +88,11 @@ def atrous_level(
             it, ``geometry`` is unscaled ([n/s, x]) and split into ``geometry_groups``
             (channel counts), and ``color_scale`` must be None (plain colour term) or the
             variance term is used as without it. None: the scalar form above.
+        geometry_scales: (k_0, k_1), numbers or 0-d tensors > 0: ``geometry`` is then
+            unscaled, split into ``geometry_groups``, and group g's squared distance is
+            multiplied by k_g (a caller can then build [n, x] once for every level). The
+            C level takes them as they are; the reference scales the features by √k_g
+            (scalar form) or the per-pixel factors by k_g.
 
     Returns:
         (c_{i+1}: B×C×H×W, Σ h·w: B×1×H×W, propagated variance B×1×H×W or None)
@@ -92,13 +100,23 @@ def atrous_level(
     b, nc, h, w = color.shape
     pad = 2 * step
     use_var = lum_inv_scale is not None
+    scales = tuple(geometry_scales) if geometry_scales is not None else ()
+    if scales and (len(scales) != 2 or geometry_groups is None):
+        raise ShapeError("geometry_scales needs two scales and the geometry_groups they apply to")
     grad = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad
-        for t in (color, geometry, color_scale, lum_inv_scale, variance, pixel_inv_phi)
+        isinstance(t, torch.Tensor) and t.requires_grad
+        for t in (color, geometry, color_scale, lum_inv_scale, variance, pixel_inv_phi, *scales)
     )
     if fast and not grad and _c_level_applies(color, geometry, pixel_inv_phi, lum_inv_scale, variance, mask):
         return _c_level(color, geometry, step, color_scale, lum_inv_scale, variance, mask, pixel_inv_phi,
-                        geometry_groups)
+                        geometry_groups, scales)
+    if scales:
+        k0, k1 = scales
+        if pixel_inv_phi is not None:
+            pixel_inv_phi = torch.cat([pixel_inv_phi[:, :1], pixel_inv_phi[:, 1:2] * k0, pixel_inv_phi[:, 2:3] * k1], 1)
+        else:
+            g0 = geometry_groups[0]
+            geometry = torch.cat([geometry[:, :g0] * _sqrt(k0), geometry[:, g0:] * _sqrt(k1)], 1)
     if pixel_inv_phi is not None:
         return _level_per_pixel(color, geometry, step, pixel_inv_phi, geometry_groups, lum_inv_scale, variance,
                                 mask)
@@ -230,23 +248,30 @@ def _c_level_applies(color, geometry, inv_phi, lum_inv_scale, variance, mask) ->
             and cpu_level.available())
 
 
-def _c_level(color, geometry, step, color_scale, lum_inv_scale, variance, mask, inv_phi, groups):
+def _sqrt(k: torch.Tensor | float) -> torch.Tensor | float:
+    return torch.sqrt(k) if isinstance(k, torch.Tensor) else math.sqrt(k)
+
+
+def _c_level(color, geometry, step, color_scale, lum_inv_scale, variance, mask, inv_phi, groups, scales):
     """:func:`atrous_level`'s sums by :func:`.cpu_level.level`: the colour term is the C
-    level's separate one (squared distance times φ_c's factor, or the SVGF term), so no
-    stacked copy of the features is made."""
+    level's separate one (squared distance times φ_c's factor, or the SVGF term), and
+    the geometry groups' scales are the C level's own, so no stacked or scaled copy of
+    the features is made."""
+    k = dict(groups=groups, scales=tuple(float(v) for v in scales)) if scales else {}
     if inv_phi is None:
         if lum_inv_scale is not None:
             return cpu_level.level(color, geometry, step, cmode=2, cfeat=luminance(color), cfactor=lum_inv_scale,
-                                   mask=mask, variance=variance)
+                                   mask=mask, variance=variance, **k)
         return cpu_level.level(color, geometry, step, cmode=1, cfeat=color, cscale=float(color_scale) ** 2,
-                               mask=mask)
+                               mask=mask, **k)
     _check_groups(geometry, inv_phi, groups, color)
     inv_phi = inv_phi.contiguous()
+    k = dict(scales=tuple(float(v) for v in scales)) if scales else {}
     if lum_inv_scale is not None:
         return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=2,
-                               cfeat=luminance(color), cfactor=lum_inv_scale, mask=mask, variance=variance)
+                               cfeat=luminance(color), cfactor=lum_inv_scale, mask=mask, variance=variance, **k)
     return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=1, cfeat=color,
-                           cfactor=inv_phi[:, 0:1], mask=mask)
+                           cfactor=inv_phi[:, 0:1], mask=mask, **k)
 
 
 def normalised_variance(vnum: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
