@@ -12,7 +12,6 @@ from torchpt.camera import Camera
 from torchpt.config import RenderSettings
 from torchpt.environment import Environment
 from torchpt.fused import diffuse_nee, triangle_surfaces
-from torchpt.geometry.accel_testing import random_rays, scene_bounds
 from torchpt.geometry.surface import SurfaceEvaluator
 from torchpt.geometry.transforms import trs
 from torchpt.integrator import PathTracer
@@ -49,6 +48,23 @@ def lamps():
 
 """
 
+COMPARE = r"""
+def compare_surfaces(sc, fast, ref, n, tracer):
+    # fast and ref surfaces, field by field, at the hits of n random rays: (fast's, hits)
+    from torchpt.geometry.accel_testing import random_rays, scene_bounds
+    lo, hi = scene_bounds(sc)
+    o, d = random_rays(lo, hi, n, seed=2)
+    hit = tracer.accel.closest_hit(o, d)
+    keep = (hit.prim >= 0).nonzero().squeeze(1)
+    o, d, hit = o[keep], d[keep], hit.select(keep)
+    a, b = fast(o, d, hit), ref(o, d, hit)
+    for k in ("position", "geo_normal", "shading_normal", "uv"):
+        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-5, msg=k)
+    assert torch.equal(a.material, b.material) and torch.equal(a.front_face, b.front_face)
+    return a, hit
+
+"""
+
 SCRIPT = r"""
 import math, sys
 import torch, torchpt
@@ -58,7 +74,7 @@ from torchpt.geometry.transforms import trs
 from torchpt.integrator import PathTracer
 from torchpt.options import TracerOptions
 from torchpt.scene_builder import SceneBuilder
-""" + LAMPS + r"""
+""" + LAMPS + COMPARE + r"""
 scenes = {"cornell": torchpt.load_scene("cornell"), "cornell-spheres": torchpt.load_scene("cornell-spheres"),
           "lamps": lamps()}
 for name, sc in scenes.items():
@@ -80,20 +96,11 @@ for name, sc in scenes.items():
             assert close > 0.99, (name, fixed, float(close))
             assert abs(float(a.color.mean() - b.color.mean())) < 1e-3 * float(b.color.mean()), name
 # The Triton surfaces at triangle hits, field by field (uvs and smooth normals included).
-from torchpt.geometry.accel_testing import random_rays, scene_bounds
 from torchpt.geometry.surface import SurfaceEvaluator
 sc = lamps()
 fast, ref = SurfaceEvaluator(sc, fused=True), SurfaceEvaluator(sc, fused=False)
 assert fast.fused_triangles is not None and fast.fused_triangles.backend == "triton"
-lo, hi = scene_bounds(sc)
-o, d = random_rays(lo, hi, 3000, seed=2)
-hit = PathTracer(sc, off).accel.closest_hit(o, d)
-keep = (hit.prim >= 0).nonzero().squeeze(1)
-o, d, hit = o[keep], d[keep], hit.select(keep)
-a, b = fast(o, d, hit), ref(o, d, hit)
-for k in ("position", "geo_normal", "shading_normal", "uv"):
-    torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-5, msg=k)
-assert torch.equal(a.material, b.material) and torch.equal(a.front_face, b.front_face)
+compare_surfaces(sc, fast, ref, 3000, PathTracer(sc, off))
 # A differentiated material keeps the reference: the kernel has no backward.
 sc = torchpt.load_scene("cornell")
 sc.materials.base_color = sc.materials.base_color.clone().requires_grad_(True)
@@ -108,10 +115,14 @@ def test_the_kernel_renders_the_references_image():
     assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stdout[-3000:] + r.stderr[-4000:]
 
 
-def _lamps():
+def _exec(code: str) -> dict:
     space = {"torch": torch, "SceneBuilder": SceneBuilder, "trs": trs, "Camera": Camera}
-    exec(LAMPS, space)
-    return space["lamps"]()
+    exec(code, space)
+    return space
+
+
+def _lamps():
+    return _exec(LAMPS)["lamps"]()
 
 
 @pytest.mark.skipif(not diffuse_nee.available(), reason="no C compiler for the fused bounce's kernel")
@@ -140,15 +151,7 @@ def test_the_c_surfaces_are_the_references():
     sc = _lamps()
     fast, ref = SurfaceEvaluator(sc), SurfaceEvaluator(sc, fused=False)
     assert fast.fused_triangles is not None and ref.fused_triangles is None
-    lo, hi = scene_bounds(sc)
-    o, d = random_rays(lo, hi, 4000, seed=2)
-    hit = PathTracer(sc, RenderSettings()).accel.closest_hit(o, d)
-    keep = (hit.prim >= 0).nonzero().squeeze(1)
-    o, d, hit = o[keep], d[keep], hit.select(keep)
-    a, b = fast(o, d, hit), ref(o, d, hit)
-    for k in ("position", "geo_normal", "shading_normal", "uv"):
-        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-5, msg=k)
-    assert torch.equal(a.material, b.material) and torch.equal(a.front_face, b.front_face)
+    a, hit = _exec(COMPARE)["compare_surfaces"](sc, fast, ref, 4000, PathTracer(sc, RenderSettings()))
     T = sc.triangles.vertices.shape[0]
     assert (hit.prim >= T).any() and (hit.prim < T).any()
     # Smooth normals are in use: they differ from the face normal somewhere.
