@@ -72,10 +72,7 @@ def unavailable_reason() -> str | None:
 
 
 if triton is not None:
-    @triton.jit
-    def _ld3(ptr, row, m):
-        return (tl.load(ptr + row * 3, mask=m, other=0.0), tl.load(ptr + row * 3 + 1, mask=m, other=0.0),
-                tl.load(ptr + row * 3 + 2, mask=m, other=0.0))
+    from torchpt.fused.triton_loads import load3
 
     @triton.jit
     def _st3(ptr, row, m, x, y, z):
@@ -108,12 +105,12 @@ if triton is not None:
             CULLED: tl.constexpr, HAS_VALID: tl.constexpr, INT_SCALE: tl.constexpr, BLOCK: tl.constexpr):
         row = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
         m = row < n
-        dx, dy, dz = _ld3(dir_ptr, row, m)
-        nx, ny, nz = _ld3(nrm_ptr, row, m)
-        gx, gy, gz = _ld3(geo_ptr, row, m)
-        px, py, pz = _ld3(pos_ptr, row, m)
+        dx, dy, dz = load3(dir_ptr, row * 3, m)
+        nx, ny, nz = load3(nrm_ptr, row * 3, m)
+        gx, gy, gz = load3(geo_ptr, row * 3, m)
+        px, py, pz = load3(pos_ptr, row * 3, m)
         mid = tl.load(mid_ptr + row, mask=m, other=0)
-        ar, ag, ab = _ld3(color_ptr, mid, m)
+        ar, ag, ab = load3(color_ptr, mid * 3, m)
         u1 = tl.load(u_ptr + row * u_stride + 1, mask=m, other=0.5)
         u2 = tl.load(u_ptr + row * u_stride + 2, mask=m, other=0.5)
         u4 = tl.load(u_ptr + row * u_stride + 4, mask=m, other=0.5)
@@ -229,7 +226,7 @@ if triton is not None:
         l_pdf = tl.where(lit, l_pdf, 0.0)
         dist = tl.where(lit, dist, 0.0)
         tm = tl.load(tri_mat_ptr + prim, mask=m, other=0)
-        er, eg, eb = _ld3(emission_ptr, tm, m)
+        er, eg, eb = load3(emission_ptr, tm * 3, m)
 
         # The BSDF at the light's direction, and the power-heuristic weight.
         woz = nx * ex + ny * ey + nz * ez
@@ -243,7 +240,7 @@ if triton is not None:
         if HAS_VALID:
             usable = usable & (tl.load(valid_ptr + row, mask=m, other=0) != 0)
         scale = w_mis / tl.maximum(l_pdf, 1e-30)
-        t_r, t_g, t_b = _ld3(thr_ptr, row, m)
+        t_r, t_g, t_b = load3(thr_ptr, row * 3, m)
         c_r = t_r * tl.where(same, ar * cos_o, 0.0) * tl.where(lit, er, 0.0) * scale
         c_g = t_g * tl.where(same, ag * cos_o, 0.0) * tl.where(lit, eg, 0.0) * scale
         c_b = t_b * tl.where(same, ab * cos_o, 0.0) * tl.where(lit, eb, 0.0) * scale

@@ -53,10 +53,7 @@ def unavailable_reason() -> str | None:
 
 
 if triton is not None:
-    @triton.jit
-    def _row3(ptr, at, m):
-        return (tl.load(ptr + at, mask=m, other=0.0), tl.load(ptr + at + 1, mask=m, other=0.0),
-                tl.load(ptr + at + 2, mask=m, other=0.0))
+    from torchpt.fused.triton_loads import load3
 
     @triton.jit(do_not_specialize=["n"])
     def triangle_surface_kernel(tri_ptr, bary_ptr, v0_ptr, e1_ptr, e2_ptr, ng_ptr, nrm_ptr, uv_ptr, mat_ptr,
@@ -68,17 +65,17 @@ if triton is not None:
         b1 = tl.load(bary_ptr + row * 2, mask=m, other=0.0)
         b2 = tl.load(bary_ptr + row * 2 + 1, mask=m, other=0.0)
         b0 = 1 - b1 - b2
-        vx, vy, vz = _row3(v0_ptr, tri * 3, m)
-        ax, ay, az = _row3(e1_ptr, tri * 3, m)
-        cx, cy, cz = _row3(e2_ptr, tri * 3, m)
+        vx, vy, vz = load3(v0_ptr, tri * 3, m)
+        ax, ay, az = load3(e1_ptr, tri * 3, m)
+        cx, cy, cz = load3(e2_ptr, tri * 3, m)
         # From barycentrics, not o + t d: the error then scales with the vertices only.
         px, py, pz = vx + b1 * ax + b2 * cx, vy + b1 * ay + b2 * cy, vz + b1 * az + b2 * cz
-        gx, gy, gz = _row3(ng_ptr, tri * 3, m)
+        gx, gy, gz = load3(ng_ptr, tri * 3, m)
         sx, sy, sz = gx, gy, gz
         if NORMALS:
-            n0x, n0y, n0z = _row3(nrm_ptr, tri * 9, m)
-            n1x, n1y, n1z = _row3(nrm_ptr, tri * 9 + 3, m)
-            n2x, n2y, n2z = _row3(nrm_ptr, tri * 9 + 6, m)
+            n0x, n0y, n0z = load3(nrm_ptr, tri * 9, m)
+            n1x, n1y, n1z = load3(nrm_ptr, tri * 9 + 3, m)
+            n2x, n2y, n2z = load3(nrm_ptr, tri * 9 + 6, m)
             lx, ly, lz = b0 * n0x + b1 * n1x + b2 * n2x, b0 * n0y + b1 * n1y + b2 * n2y, b0 * n0z + b1 * n1z + b2 * n2z
             norm = tl.maximum(tl.sqrt_rn(lx * lx + ly * ly + lz * lz), 1e-30)
             lx, ly, lz = lx / norm, ly / norm, lz / norm
