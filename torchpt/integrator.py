@@ -25,8 +25,8 @@ such primitives, no sort with one material type, no lens sampling for a pinhole 
 Two versions of the bounce loop give the same image (``TracerOptions.fixed_shapes``):
 the CPU's sorts rays by material and compacts the dead away; the GPU's keeps every row
 at a fixed shape and masks instead, with no host sync, so that :mod:`torchpt.graphs`
-can capture a batch as a CUDA graph (docs/cuda_graphs.md). On CUDA the diffuse bounce
-with its light sample is one Triton kernel where it takes the scene (:mod:`torchpt.fused`).
+can capture a batch as a CUDA graph (docs/cuda_graphs.md). Where it takes the scene, the diffuse
+bounce with its light sample is one kernel of :mod:`torchpt.fused` (Triton on CUDA, C on the CPU).
 """
 
 from __future__ import annotations

@@ -134,7 +134,7 @@ def _pairs_compile(device):
 def _takes(dtype: torch.dtype, *tensors: torch.Tensor) -> bool:
     if triton is None or dtype not in _FLOATS:
         return False
-    return all(t.device.type == "cuda" or (triton_warmup.interpreted() and t.device.type == "cpu") for t in tensors)
+    return all(triton_warmup.launches_on(t.device) for t in tensors)
 
 
 def uniform_from_key(key: torch.Tensor, salt: torch.Tensor, dim_salts: torch.Tensor,

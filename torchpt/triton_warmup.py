@@ -41,6 +41,14 @@ def interpreted() -> bool:
     return bool(knobs.runtime.interpret)
 
 
+def launches_on(device: torch.device, interpreter_ok: bool = True) -> bool:
+    """Whether Triton kernels run on tensors of ``device``: CUDA, or (``interpreter_ok``)
+    the CPU under Triton's interpreter."""
+    if triton is None:
+        return False
+    return device.type == "cuda" or (interpreter_ok and device.type == "cpu" and interpreted())
+
+
 def precompile(key: tuple, device, warmup: Callable[[], None]) -> Future | None:
     """Run ``warmup`` (a kernel's ``warmup(...)`` call with the arguments of its launches)
     on a background thread with CUDA ``device`` current, once per process, ``key`` (the

@@ -53,7 +53,8 @@ def _ptr(t: torch.Tensor | None) -> int | None:
 
 
 def level(color: torch.Tensor, feat: torch.Tensor, step: int, *, groups: tuple[int, ...] | None = None,
-          scales: tuple[float, ...] | None = None, factor: torch.Tensor | None = None, planes: tuple[int, ...] | None = None, cmode: int = 0,
+          scales: tuple[float, ...] | None = None, factor: torch.Tensor | None = None,
+          planes: tuple[int, ...] | None = None, cmode: int = 0,
           cfeat: torch.Tensor | None = None, cfactor: torch.Tensor | None = None, cscale: float = 1.0,
           mask: torch.Tensor | None = None,
           variance: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -61,8 +62,8 @@ def level(color: torch.Tensor, feat: torch.Tensor, step: int, *, groups: tuple[i
 
     color B×C×H×W (C ≤ 4); feat B×F×H×W, its channels in contiguous ``groups`` (sizes,
     at most 3; default one group), group g's squared distance times ``scales[g]`` (default
-    1) and, with factor B×P×H×W, by its plane ``planes[g]`` (default g); cmode 0 (no separate colour term), 1 (squared distance of
-    ``cfeat``) or 2 (L1 distance of ``cfeat``, one channel), times ``cscale`` and
+    1) and, with factor B×P×H×W, by its plane ``planes[g]`` (default g); cmode 0 (no
+    separate colour term), 1 (squared distance of ``cfeat``) or 2 (L1 distance of ``cfeat``, one channel), times ``cscale`` and
     ``cfactor`` B×1×H×W where given; mask and variance B×1×H×W or None. Returns (c_{i+1}, Σ w, propagated
     variance or None), as :func:`~torchpt.denoise.level.atrous_level`.
     """

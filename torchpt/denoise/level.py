@@ -257,21 +257,21 @@ def _c_level(color, geometry, step, color_scale, lum_inv_scale, variance, mask, 
     level's separate one (squared distance times φ_c's factor, or the SVGF term), and
     the geometry groups' scales are the C level's own, so no stacked or scaled copy of
     the features is made."""
-    k = dict(groups=groups, scales=tuple(float(v) for v in scales)) if scales else {}
+    ks = tuple(float(v) for v in scales) or None
     if inv_phi is None:
+        one = dict(groups=groups if ks else None, scales=ks)
         if lum_inv_scale is not None:
             return cpu_level.level(color, geometry, step, cmode=2, cfeat=luminance(color), cfactor=lum_inv_scale,
-                                   mask=mask, variance=variance, **k)
+                                   mask=mask, variance=variance, **one)
         return cpu_level.level(color, geometry, step, cmode=1, cfeat=color, cscale=float(color_scale) ** 2,
-                               mask=mask, **k)
+                               mask=mask, **one)
     _check_groups(geometry, inv_phi, groups, color)
     inv_phi = inv_phi.contiguous()
-    k = dict(scales=tuple(float(v) for v in scales)) if scales else {}
+    per = dict(groups=groups, scales=ks, factor=inv_phi, planes=(1, 2), mask=mask)
     if lum_inv_scale is not None:
-        return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=2,
-                               cfeat=luminance(color), cfactor=lum_inv_scale, mask=mask, variance=variance, **k)
-    return cpu_level.level(color, geometry, step, groups=groups, factor=inv_phi, planes=(1, 2), cmode=1, cfeat=color,
-                           cfactor=inv_phi[:, 0:1], mask=mask, **k)
+        return cpu_level.level(color, geometry, step, cmode=2, cfeat=luminance(color), cfactor=lum_inv_scale,
+                               variance=variance, **per)
+    return cpu_level.level(color, geometry, step, cmode=1, cfeat=color, cfactor=inv_phi[:, 0:1], **per)
 
 
 def normalised_variance(vnum: torch.Tensor, den: torch.Tensor) -> torch.Tensor:

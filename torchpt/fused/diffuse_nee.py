@@ -72,13 +72,7 @@ def unavailable_reason() -> str | None:
 
 
 if triton is not None:
-    from torchpt.fused.triton_loads import load3
-
-    @triton.jit
-    def _st3(ptr, row, m, x, y, z):
-        tl.store(ptr + row * 3, x, mask=m)
-        tl.store(ptr + row * 3 + 1, y, mask=m)
-        tl.store(ptr + row * 3 + 2, z, mask=m)
+    from torchpt.fused.triton_rows import load3, store3
 
     @triton.jit
     def _offset1(p, n, absolute, near, INT_SCALE: tl.constexpr):
@@ -151,10 +145,10 @@ if triton is not None:
         cos_o_geo = ox * gx + oy * gy + oz * gz
         ok = ((lz * wiz < 0) == (cos_o_geo * cos_i_geo < 0)) & (cos_o_geo != 0) & (pdf > 0)
         side = tl.where(cos_o_geo >= 0, 1.0, -1.0)
-        _st3(out_dir_ptr, row, m, ox, oy, oz)
-        _st3(out_org_ptr, row, m, _offset1(px, gx * side, absolute, near, INT_SCALE),
+        store3(out_dir_ptr, row * 3, m, ox, oy, oz)
+        store3(out_org_ptr, row * 3, m, _offset1(px, gx * side, absolute, near, INT_SCALE),
              _offset1(py, gy * side, absolute, near, INT_SCALE), _offset1(pz, gz * side, absolute, near, INT_SCALE))
-        _st3(out_w_ptr, row, m, tl.where(ok, ar, 0.0), tl.where(ok, ag, 0.0), tl.where(ok, ab, 0.0))
+        store3(out_w_ptr, row * 3, m, tl.where(ok, ar, 0.0), tl.where(ok, ag, 0.0), tl.where(ok, ab, 0.0))
         tl.store(out_pdf_ptr + row, pdf, mask=m)
 
         # The light: a group by power (lights.LightSampler._sample_area), then its triangle's point.
@@ -246,11 +240,11 @@ if triton is not None:
         c_b = t_b * tl.where(same, ab * cos_o, 0.0) * tl.where(lit, eb, 0.0) * scale
         usable = usable & (tl.maximum(tl.maximum(tl.abs(c_r), tl.abs(c_g)), tl.abs(c_b)) > 0)
         side_l = tl.where(cos_l_geo >= 0, 1.0, -1.0)
-        _st3(sh_org_ptr, row, m, _offset1(px, gx * side_l, absolute, near, INT_SCALE),
+        store3(sh_org_ptr, row * 3, m, _offset1(px, gx * side_l, absolute, near, INT_SCALE),
              _offset1(py, gy * side_l, absolute, near, INT_SCALE), _offset1(pz, gz * side_l, absolute, near, INT_SCALE))
-        _st3(sh_dir_ptr, row, m, ex, ey, ez)
+        store3(sh_dir_ptr, row * 3, m, ex, ey, ez)
         tl.store(sh_tmax_ptr + row, tl.where(usable, dist * (1.0 - 1e-4), 0.0), mask=m)
-        _st3(sh_c_ptr, row, m, tl.where(usable, c_r, 0.0), tl.where(usable, c_g, 0.0), tl.where(usable, c_b, 0.0))
+        store3(sh_c_ptr, row * 3, m, tl.where(usable, c_r, 0.0), tl.where(usable, c_g, 0.0), tl.where(usable, c_b, 0.0))
 
 
 class DiffuseNEE:
@@ -318,8 +312,7 @@ class DiffuseNEE:
                 lights.env is None and lights.tri_lights and not lights.sphere_lights
                 and lights.tex_emission is None and lights.num_area_lights > 0 and not plan.has_textures):
             return None
-        if triton is not None and masked_shadows and (
-                device.type == "cuda" or (interpreter_ok and device.type == "cpu" and triton_warmup.interpreted())):
+        if masked_shadows and triton_warmup.launches_on(device, interpreter_ok):
             return "triton"
         if device.type == "cpu" and _LIBRARY.available():
             return "c"

@@ -53,7 +53,7 @@ def unavailable_reason() -> str | None:
 
 
 if triton is not None:
-    from torchpt.fused.triton_loads import load3
+    from torchpt.fused.triton_rows import load3, store3
 
     @triton.jit(do_not_specialize=["n"])
     def triangle_surface_kernel(tri_ptr, bary_ptr, v0_ptr, e1_ptr, e2_ptr, ng_ptr, nrm_ptr, uv_ptr, mat_ptr,
@@ -89,15 +89,9 @@ if triton is not None:
                 + b2 * tl.load(uv_ptr + tri * 6 + 5, mask=m, other=0.0)
         else:
             u, v = b1, b2
-        tl.store(out_p_ptr + row * 3, px, mask=m)
-        tl.store(out_p_ptr + row * 3 + 1, py, mask=m)
-        tl.store(out_p_ptr + row * 3 + 2, pz, mask=m)
-        tl.store(out_ng_ptr + row * 3, gx, mask=m)
-        tl.store(out_ng_ptr + row * 3 + 1, gy, mask=m)
-        tl.store(out_ng_ptr + row * 3 + 2, gz, mask=m)
-        tl.store(out_ns_ptr + row * 3, sx, mask=m)
-        tl.store(out_ns_ptr + row * 3 + 1, sy, mask=m)
-        tl.store(out_ns_ptr + row * 3 + 2, sz, mask=m)
+        store3(out_p_ptr, row * 3, m, px, py, pz)
+        store3(out_ng_ptr, row * 3, m, gx, gy, gz)
+        store3(out_ns_ptr, row * 3, m, sx, sy, sz)
         tl.store(out_mat_ptr + row, tl.load(mat_ptr + tri, mask=m, other=0), mask=m)
         tl.store(out_uv_ptr + row * 2, u, mask=m)
         tl.store(out_uv_ptr + row * 2 + 1, v, mask=m)
@@ -130,8 +124,7 @@ class TriangleSurfaces:
         where the library builds; None elsewhere."""
         if dtype != torch.float32:
             return None
-        if triton is not None and (device.type == "cuda" or (interpreter_ok and device.type == "cpu"
-                                                               and triton_warmup.interpreted())):
+        if triton_warmup.launches_on(device, interpreter_ok):
             return "triton"
         return "c" if device.type == "cpu" and available() else None
 
