@@ -318,3 +318,41 @@ def test_learned_model_cuda_fused_matches_torch():
         assert on == {"learned:network": 1, "atrous:fused": 2, "atrous:level": 0}, on
         assert got.dtype == dtype and torch.isfinite(got).all()
         torch.testing.assert_close(got.float(), want.float(), rtol=tol, atol=1e-5)
+
+
+def test_learned_graph_needs_cuda_tensors():
+    m = LearnedATrous.pretrained("cpu")
+    c = torch.rand(1, 3, 8, 8)
+    with pytest.raises(ConfigError, match="CUDA tensors"):
+        m.graph(c, c, c)
+    with pytest.raises(ConfigError, match="fused kernels"):
+        LearnedATrous.pretrained("cpu", backend="torch").graph(c, c, c)
+
+
+@pytest.mark.cuda
+def test_learned_graph_replays_the_call_on_refilled_inputs():
+    # The captured call (network, maps, pre-pass, levels, blend) gives the eager call's
+    # image for each frame written into its inputs, and follows the network's weights.
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA")
+
+    def frame(seed):
+        g = torch.Generator(device="cuda").manual_seed(seed)
+        c = torch.rand(1, 3, 45, 70, device="cuda", generator=g) * 2
+        n = torch.nn.functional.normalize(torch.randn(1, 3, 45, 70, device="cuda", generator=g), dim=1)
+        x = torch.rand(1, 3, 45, 70, device="cuda", generator=g) * 5
+        return c, n, x, torch.rand(1, 3, 45, 70, device="cuda", generator=g) * 0.9 + 0.05
+
+    m = LearnedATrous.pretrained("cuda")
+    c, n, x, a = frame(0)
+    g = m.graph(c, n, x, a)
+    assert g.nonfinite is None
+    with torch.no_grad():
+        for seed in (0, 1, 2):
+            for src, dst in zip(frame(seed), (c, n, x, a)):
+                dst.copy_(src)
+            out = g()
+            assert out.data_ptr() == g.output.data_ptr()
+            torch.testing.assert_close(out, m(c, n, x, a), rtol=1e-5, atol=1e-6)
+        m.net.head.bias.add_(0.5)  # weights are read at replay
+        torch.testing.assert_close(g(), m(c, n, x, a), rtol=1e-5, atol=1e-6)

@@ -25,7 +25,8 @@ class AtrousGraph:
     """One :func:`~torchpt.denoise.atrous` call on fixed CUDA tensors, replayed as a graph.
 
     Build it with :func:`atrous_graph` (or :meth:`ATrous.graph
-    <torchpt.denoise.ATrous.graph>`). Calling it re-runs the filter on whatever
+    <torchpt.denoise.ATrous.graph>`, :meth:`LearnedATrous.graph
+    <torchpt.denoise.LearnedATrous.graph>`). Calling it re-runs the filter on whatever
     :attr:`color`, :attr:`normal`, :attr:`position` (and :attr:`albedo`) hold now and
     returns :attr:`output` (B×3×H×W in the colour's dtype): the same tensor each time,
     so ``clone()`` it to keep a frame. Nothing syncs with the host; the count of
@@ -38,7 +39,7 @@ class AtrousGraph:
     """
 
     def __init__(self, graph: "torch.cuda.CUDAGraph", inputs: dict[str, torch.Tensor | None],
-                 outputs: list[torch.Tensor], nonfinite: torch.Tensor, keep: tuple) -> None:
+                 outputs: list[torch.Tensor], nonfinite: torch.Tensor | None, keep: tuple) -> None:
         self._graph = graph
         self.color: torch.Tensor = inputs["color"]  # type: ignore[assignment]
         self.normal: torch.Tensor = inputs["normal"]  # type: ignore[assignment]
@@ -46,7 +47,8 @@ class AtrousGraph:
         self.albedo: torch.Tensor | None = inputs["albedo"]
         #: [c_1 … c_L] with ``return_levels``, else [c_L]; overwritten by each replay.
         self.levels: list[torch.Tensor] = outputs
-        #: int32 device tensor of shape (1,): non-finite colour pixels of the last replay.
+        #: int32 device tensor of shape (1,): non-finite colour pixels of the last replay
+        #: (None for a learned model's graph, which does not count them).
         self.nonfinite = nonfinite
         self._keep = keep  # tensors the captured kernels read (φ tables)
 
@@ -134,18 +136,25 @@ def capture(color, normal, position, albedo, phis, levels: int, color_decay: flo
         coef = T.coefficients(*phis(), color_decay, levels, color.device)
         outs, cnt = T.atrous_fused(color, normal, position, albedo, coef, albedo_eps=albedo_eps,
                                    return_levels=return_levels, count=True)
-        return outs, cnt, coef
+        return outs, cnt.tensor, (coef.table,)
 
+    return capture_run(run, color, normal, position, albedo)
+
+
+def capture_run(run, color, normal, position, albedo) -> AtrousGraph:
+    """Capture ``run()`` — (outputs [c_1 … c_L] or [c_L], the non-finite count as a device
+    tensor or None, tensors the kernels read) — as a CUDA graph on these input tensors. It
+    runs twice first on a side stream (compiling the kernels, settling the allocator)."""
     with torch.no_grad(), torch.cuda.device(color.device):
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side):
-            for _ in range(2):  # compiles the kernels, fills the host φ-table cache
+            for _ in range(2):
                 run()
         torch.cuda.current_stream().wait_stream(side)
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph):
-            outs, cnt, coef = run()
+            outs, cnt, keep = run()
         graph.replay()
     inputs = {"color": color, "normal": normal, "position": position, "albedo": albedo}
-    return AtrousGraph(graph, inputs, outs, cnt.tensor, keep=(coef.table,))
+    return AtrousGraph(graph, inputs, outs, cnt, keep=keep)

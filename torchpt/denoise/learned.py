@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +44,9 @@ from torchpt.denoise.level import luminance
 from torchpt.denoise.params import BACKENDS, check_levels
 from torchpt.denoise.safetensors_file import read_safetensors, write_safetensors
 from torchpt.errors import ConfigError, TensorFileError
+
+if TYPE_CHECKING:
+    from torchpt.denoise.graph import AtrousGraph
 
 __all__ = ["ParamNet", "LearnedATrous", "WeightsError", "learned_model", "net_features", "PRETRAINED", "AMPLITUDE", "FORMAT",
            "METADATA_KEYS", "N_FEATURES"]
@@ -204,6 +207,36 @@ class LearnedATrous(nn.Module):
         maps = self.parameter_maps(color, normal, position, albedo)
         return atrous(color, normal, position, albedo=albedo, levels=self.levels, features="normalized",
                       backend=self.backend, **maps)
+
+    def graph(self, color: torch.Tensor, normal: torch.Tensor, position: torch.Tensor,
+              albedo: torch.Tensor | None = None) -> "AtrousGraph":
+        """The whole call — the network, its φ maps and the fused filter — on these CUDA
+        tensors, captured as one CUDA graph (:class:`~torchpt.denoise.AtrousGraph`: write
+        each frame into the tensors in place, call it, read its output). The network's
+        weights are read at every replay, so the graph follows an optimiser; there is no
+        gradient through it, and non-finite colour pixels are not counted."""
+        from torchpt.denoise.graph import capture_run, check_fused
+
+        if not isinstance(color, torch.Tensor) or color.dim() != 4 or color.shape[1] != 3:
+            from torchpt.errors import ShapeError
+
+            raise ShapeError(f"color: the learned denoiser takes B×3×H×W, got "
+                             f"{tuple(color.shape) if isinstance(color, torch.Tensor) else type(color).__name__}")
+        if self.backend == "torch":
+            raise ConfigError("LearnedATrous.graph captures the fused kernels: build the model with backend 'auto' "
+                              "or 'triton'")
+        check_fused(color, normal, position, albedo, self.levels, {})
+        if next(self.parameters()).device != color.device:
+            raise ConfigError(f"LearnedATrous.graph: the model is on {next(self.parameters()).device}, "
+                              f"the images on {color.device}; move it with .to(device)")
+
+        def run():
+            maps = self.parameter_maps(color, normal, position, albedo)
+            out = atrous(color, normal, position, albedo=albedo, levels=self.levels, features="normalized",
+                         backend="triton", warn_nonfinite=False, **maps)
+            return [out], None, ()
+
+        return capture_run(run, color, normal, position, albedo)
 
     # ------------------------------------------------------------------ weights files
     def state(self) -> dict[str, Any]:
