@@ -224,6 +224,9 @@ def timing_table() -> int:
             m = LearnedATrous.pretrained(DEV, backend=backend)
             rows.append((f"learned (L={m.levels})", backend, _ms(lambda: m(c, n, x, a), repeat=10)))
         net = LearnedATrous.pretrained(DEV)
+        lg = net.graph(c, n, x, a)
+        rows.append(("learned (L=%d) graph" % net.levels, "triton (graph)", _ms(lg, repeat=10)))
+        torch.testing.assert_close(lg(), net(c, n, x, a), rtol=0, atol=0)
         rows.append(("learned: network only", "torch", _ms(lambda: net.parameter_maps(c, n, x, a), repeat=10)))
     print(f"\n{'call':24} {'path':16} {'ms (1080p)':>16}   {torch.cuda.get_device_name()}")
     for name, path, ms in rows:
