@@ -10,6 +10,11 @@ and the first batch's camera rays go on meanwhile, and several kernels compile a
 A launch first waits for its kernel's compile (:func:`wait`) rather than compiling it
 again. The threads are not daemons: a process that ends meanwhile waits for the compile
 rather than tearing the compiler's libraries down under it.
+
+The installation hash needs neither a GPU nor a kernel, so where torch is a CUDA build
+it starts when this module is imported (with the renderer), on a daemon thread: it then
+overlaps the rest of the import, the scene's loading and the CUDA context's creation
+instead of the first render.
 """
 
 from __future__ import annotations
@@ -90,6 +95,21 @@ def times() -> list[dict]:
     return [f.result() for f in futs if f.done() and f.exception() is None]
 
 
+def _hash_installation() -> None:
+    """Triton's hash of its installation, once per process (Triton memoizes it); a
+    Triton without it hashes at its first compile instead."""
+    try:
+        from triton.runtime.cache import triton_key
+    except ImportError:
+        return
+    with _hash_lock:  # one thread hashes; the others then find Triton's memo
+        triton_key()
+
+
+if triton is not None and torch.version.cuda is not None and not interpreted():
+    threading.Thread(target=_hash_installation, name="torchpt-triton-hash", daemon=True).start()
+
+
 def _compile_into(fut: Future, key: tuple, index: int, warmup: Callable[[], None]) -> None:
     try:
         t0 = time.perf_counter()
@@ -104,13 +124,7 @@ def _compile_into(fut: Future, key: tuple, index: int, warmup: Callable[[], None
 
         helper = threading.Thread(target=helper_module, name="torchpt-triton-driver")
         helper.start()
-        try:
-            from triton.runtime.cache import triton_key
-        except ImportError:  # another Triton: warmup hashes it itself
-            pass
-        else:
-            with _hash_lock:  # one thread hashes; the others then find Triton's memo
-                triton_key()
+        _hash_installation()
         times["hash_s"] = time.perf_counter() - t0
         helper.join()
         t1 = time.perf_counter()

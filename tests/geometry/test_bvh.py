@@ -53,6 +53,27 @@ class TestBuild:
         with pytest.raises(ValueError):
             build_bvh(torch.zeros(0, 3, 3))
 
+    def test_boxes_carry_no_gradient(self):
+        v, f = soup(50)
+        tri = v[f].float().requires_grad_(True)
+        bvh = build_bvh(tri)
+        assert not bvh.node_min.requires_grad and not bvh.node_max.requires_grad
+
+    @pytest.mark.cuda
+    @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+    @pytest.mark.parametrize("n", [300, 5000])
+    def test_cuda_builds_small_trees_on_the_cpu_and_large_ones_on_the_gpu(self, n):
+        from torchpt.geometry.bvh_build import CPU_BUILD_MAX_TRIANGLES
+        v, f = soup(n)
+        tri = v[f].float()
+        assert (tri.shape[0] <= CPU_BUILD_MAX_TRIANGLES) == (n == 300)
+        bvh = build_bvh(tri.cuda(), check=True)
+        assert bvh.left.device.type == "cuda" and bvh.prim_index.device.type == "cuda"
+        if n == 300:  # the CPU's tree, moved
+            cpu = build_bvh(tri)
+            assert all(torch.equal(getattr(bvh, k).cpu(), getattr(cpu, k)) for k in
+                       ("node_min", "node_max", "left", "leaf_start", "leaf_count", "prim_index"))
+
 
 def _check(scene, o, d, watertight=False):
     ref = BruteForce.from_scene(scene, watertight=watertight).closest_hit(o, d)

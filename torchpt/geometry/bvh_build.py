@@ -30,6 +30,12 @@ import torch
 # SAH constants (pbrt-v4): intersecting a triangle costs 1, a traversal step 1/2.
 TRAVERSAL_COST = 0.5
 
+# Trees of at most this many triangles are built on the CPU whatever the triangles'
+# device, then moved. A build is ~30 kinds of small kernels and a host sync per level:
+# the first one in a process spent 0.44 s in them on an H200 (the kernels' first loads,
+# first allocations) where the CPU builds 36 triangles in ~20 ms and 3674 in ~60 ms.
+CPU_BUILD_MAX_TRIANGLES = 4096
+
 
 @dataclass
 class BVH:
@@ -49,6 +55,12 @@ class BVH:
     prim_index: torch.Tensor
     depth: int
     max_leaf: int
+
+    def to(self, device: torch.device | str) -> "BVH":
+        """The same tree with its tensors on ``device``."""
+        move = {name: getattr(self, name).to(device) for name in
+                ("node_min", "node_max", "left", "leaf_start", "leaf_count", "prim_index")}
+        return BVH(**move, depth=self.depth, max_leaf=self.max_leaf)
 
     @property
     def num_nodes(self) -> int:
@@ -79,12 +91,20 @@ def build_bvh(vertices: torch.Tensor, bins: int = 16, max_leaf: int = 4, all_axe
     at its middle instead, so leaves still never exceed ``max_leaf``). ``all_axes`` bins
     on all three axes instead of only the widest centroid extent (pbrt's choice): a
     slightly lower SAH cost for about twice the build time. ``check`` runs
-    :func:`check_invariants` after the build.
+    :func:`check_invariants` after the build. Up to :data:`CPU_BUILD_MAX_TRIANGLES`
+    the tree is built on the CPU and moved to the triangles' device. The boxes are not
+    differentiated (ray queries are not).
     """
+    vertices = vertices.detach()
     dev = vertices.device
     T = int(vertices.shape[0])
     if T == 0:
         raise ValueError("build_bvh needs at least one triangle")
+    if dev.type != "cpu" and T <= CPU_BUILD_MAX_TRIANGLES:
+        bvh = build_bvh(vertices.cpu(), bins, max_leaf, all_axes).to(dev)
+        if check:
+            check_invariants(bvh, vertices)
+        return bvh
     # Boxes are min/max of the vertices themselves (exact, any dtype); binning needs no precision.
     tmin = vertices.amin(1)
     tmax = vertices.amax(1)
