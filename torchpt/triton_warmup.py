@@ -37,6 +37,16 @@ _lock = threading.Lock()
 _hash_lock = threading.Lock()
 
 
+def _forget_threads_in_child() -> None:
+    """A forked child has none of its parent's threads: their futures would never
+    complete and their locks never be released, so the child starts afresh."""
+    global _futures, _lock, _hash_lock
+    _futures, _lock, _hash_lock = {}, threading.Lock(), threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_threads_in_child)
+
+
 def interpreted() -> bool:
     """Whether Triton runs kernels in its CPU interpreter (its own ``TRITON_INTERPRET``
     knob, as Triton reads it): how the tests check the kernels without a GPU."""
