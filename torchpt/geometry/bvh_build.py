@@ -33,8 +33,10 @@ TRAVERSAL_COST = 0.5
 # Trees of at most this many triangles are built on the CPU whatever the triangles'
 # device, then moved. A build is ~30 kinds of small kernels and a host sync per level:
 # the first one in a process spent 0.44 s in them on an H200 (the kernels' first loads,
-# first allocations) where the CPU builds 36 triangles in ~20 ms and 3674 in ~60 ms.
-CPU_BUILD_MAX_TRIANGLES = 4096
+# first allocations; cornell's 36 triangles) where 2 CPU cores build 36 triangles in
+# ~20 ms and 992 in ~30 ms. Larger trees stay on the GPU, whose warm build is cheaper
+# there (3674 triangles: ~60 ms on the 2 cores).
+CPU_BUILD_MAX_TRIANGLES = 1024
 
 
 @dataclass
