@@ -139,7 +139,7 @@ suite_first() {
   local c
   for scene in "$SCENES/cornell.txt" "$SCENES/cornell_dragon.txt"; do
     [ -f "$scene" ] || { echo "no $scene: SCENES=DIR"; continue; }
-    c=$(mktemp -d); first_run cold "$c" "$scene"; first_run warm "$c" "$scene"
+    c=$(mktemp -d); first_run cold "$c" "$scene"; first_run warm "$c" "$scene" --sample-main-thread
   done
   c=$(mktemp -d); first_run cold-brute "$c" "$SCENES/cornell.txt" --accel brute
   c=$(mktemp -d)
@@ -153,16 +153,22 @@ for label in ('first', 'second'):
   show first-denoise 2
   python - "$OUT/first_render.jsonl" <<'PY'
 import json, sys
-print("| run | scene | accel | first s | second s | penalty s | setup s (first / second) | Msamples/s 2nd |")
-print("|---|---|---|---|---|---|---|---|")
+samples = []
+print("| run | scene | accel | import s | first s | second s | penalty s | setup s (first / second) | Msamples/s 2nd |")
+print("|---|---|---|---|---|---|---|---|---|")
 for line in open(sys.argv[1]):
     try:
         r = json.loads(line)
     except ValueError:
         continue
-    print(f"| {r['label']} | {r['scene']} | {r['accel']} | {r['first_s']:.2f} | {r['second_s']:.2f} | "
+    print(f"| {r['label']} | {r['scene']} | {r['accel']} | {r['import_s']:.2f} | {r['first_s']:.2f} | {r['second_s']:.2f} | "
           f"{r['penalty_s']:.2f} | {r['first_stages']['setup']:.2f} / {r['second_stages']['setup']:.2f} | "
           f"{r['second_msamples_per_s']:.1f} |")
+    samples.append(r)
+for r in samples:
+    for name, on_stack, innermost in r.get("first_main_thread", [])[:20]:
+        print(f"{r['label']} {r['scene']}, main thread in the first render: {on_stack:6.3f} s on the stack, "
+              f"{innermost:6.3f} s innermost  {name}")
 PY
 }
 suite_versus() {
