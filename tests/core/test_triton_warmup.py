@@ -30,25 +30,38 @@ def test_one_compile_per_key_and_device_and_its_steps():
     assert isinstance(failed.exception(), ZeroDivisionError)
 
 
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
-def test_a_forked_child_waits_on_none_of_its_parents_threads():
-    # A parent's compile (a future its thread would complete) and its installation hash
-    # (a held lock) are gone in a child: the child must compile and hash afresh rather
-    # than wait forever.
-    from concurrent.futures import Future
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available() or not hasattr(os, "fork"), reason="needs CUDA and fork")
+def test_a_forked_child_waits_on_none_of_its_parents_compiles():
+    # The parent's compile is still running when it forks; the child has no such thread,
+    # so it must get a compile of its own (which fails there: a forked child cannot use
+    # CUDA) rather than wait forever on the parent's.
+    import threading
+    import time
 
-    pending = Future()
-    with triton_warmup._lock:
-        triton_warmup._futures[("test-pending", 0)] = pending
+    release = threading.Event()
+    parents = triton_warmup.precompile(("test-fork",), "cuda:0", lambda: release.wait(30))
     try:
-        with triton_warmup._hash_lock:
-            pid = os.fork()
-            if pid == 0:  # the child
-                ok = (triton_warmup._futures == {} and triton_warmup._hash_lock.acquire(timeout=2)
-                      and triton_warmup._lock.acquire(timeout=2))
-                os._exit(0 if ok else 1)
-            _, status = os.waitpid(pid, 0)
+        pid = os.fork()
+        if pid == 0:  # the child: its own future, and wait() returns
+            code = 1
+            try:
+                fut = triton_warmup.precompile(("test-fork",), "cuda:0", lambda: None)
+                triton_warmup.wait(fut)
+                code = 0 if fut is not parents and fut.done() else 1
+            finally:
+                os._exit(code)
+        deadline = time.monotonic() + 20
+        while True:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            if time.monotonic() > deadline:
+                os.kill(pid, 9)
+                os.waitpid(pid, 0)
+                pytest.fail("the forked child waited on its parent's compile")
+            time.sleep(0.05)
         assert os.waitstatus_to_exitcode(status) == 0
     finally:
-        with triton_warmup._lock:
-            triton_warmup._futures.pop(("test-pending", 0), None)
+        release.set()
+        triton_warmup.wait(parents)
