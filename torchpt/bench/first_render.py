@@ -10,9 +10,9 @@ end to end (the tracer's setup included), with the warm-up split of ``stage_seco
 Importing the renderer's modules (``import_s``: torch, torchpt's API and the Triton
 package it loads) and the CUDA context (``context_s``) come before either, as in any
 program that renders twice. ``--sample-main-thread`` adds where the main thread was
-during the first render (``first_main_thread``: the functions on its stack in most of
-some 2-ms samples, with their share in seconds): the tracer's setup and the first batch
-run there, while the Triton kernels compile on threads of their own.
+during the first render (``first_main_thread``: the functions longest on its stack, in
+seconds, from a sample every 2 ms): the tracer's setup and the first batch run there,
+while the Triton kernels compile on threads of their own.
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ The traversals are :mod:`torchpt.geometry.bvh` (torch) and
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -61,9 +62,8 @@ class BVH:
 
     def to(self, device: torch.device | str) -> "BVH":
         """The same tree with its tensors on ``device``."""
-        move = {name: getattr(self, name).to(device) for name in
-                ("node_min", "node_max", "left", "leaf_start", "leaf_count", "prim_index")}
-        return BVH(**move, depth=self.depth, max_leaf=self.max_leaf)
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)
+                                            if isinstance(getattr(self, f.name), torch.Tensor)})
 
     @property
     def num_nodes(self) -> int:
