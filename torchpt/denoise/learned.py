@@ -43,7 +43,7 @@ from torchpt.denoise.functional import atrous
 from torchpt.denoise.level import luminance
 from torchpt.denoise.params import BACKENDS, check_levels
 from torchpt.denoise.safetensors_file import read_safetensors, write_safetensors
-from torchpt.errors import ConfigError, TensorFileError
+from torchpt.errors import ConfigError, ShapeError, TensorFileError
 
 if TYPE_CHECKING:
     from torchpt.denoise.graph import AtrousGraph
@@ -159,6 +159,12 @@ class ParamNet(nn.Module):
         return AMPLITUDE * torch.tanh(out[:, :n]), torch.softmax(out[:, n:], dim=1)
 
 
+def _check_color(color) -> None:
+    if not isinstance(color, torch.Tensor) or color.dim() != 4 or color.shape[1] != 3:
+        raise ShapeError(f"color: the learned denoiser takes B×3×H×W, got "
+                         f"{tuple(color.shape) if isinstance(color, torch.Tensor) else type(color).__name__}")
+
+
 class LearnedATrous(nn.Module):
     """The À-Trous filter with per-pixel parameters predicted by a :class:`ParamNet`.
 
@@ -199,14 +205,14 @@ class LearnedATrous(nn.Module):
 
     def forward(self, color: torch.Tensor, normal: torch.Tensor, position: torch.Tensor,
                 albedo: torch.Tensor | None = None, variance: torch.Tensor | None = None) -> torch.Tensor:
-        if not isinstance(color, torch.Tensor) or color.dim() != 4 or color.shape[1] != 3:
-            from torchpt.errors import ShapeError
+        _check_color(color)
+        return self._filter(color, normal, position, albedo, backend=self.backend)
 
-            raise ShapeError(f"color: the learned denoiser takes B×3×H×W, got "
-                             f"{tuple(color.shape) if isinstance(color, torch.Tensor) else type(color).__name__}")
+    def _filter(self, color, normal, position, albedo, **atrous_options) -> torch.Tensor:
+        """The network's maps, then the filter they parameterise."""
         maps = self.parameter_maps(color, normal, position, albedo)
         return atrous(color, normal, position, albedo=albedo, levels=self.levels, features="normalized",
-                      backend=self.backend, **maps)
+                      **atrous_options, **maps)
 
     def graph(self, color: torch.Tensor, normal: torch.Tensor, position: torch.Tensor,
               albedo: torch.Tensor | None = None) -> "AtrousGraph":
@@ -217,11 +223,7 @@ class LearnedATrous(nn.Module):
         gradient through it, and non-finite colour pixels are not counted."""
         from torchpt.denoise.graph import capture_run, check_fused
 
-        if not isinstance(color, torch.Tensor) or color.dim() != 4 or color.shape[1] != 3:
-            from torchpt.errors import ShapeError
-
-            raise ShapeError(f"color: the learned denoiser takes B×3×H×W, got "
-                             f"{tuple(color.shape) if isinstance(color, torch.Tensor) else type(color).__name__}")
+        _check_color(color)
         if self.backend == "torch":
             raise ConfigError("LearnedATrous.graph captures the fused kernels: build the model with backend 'auto' "
                               "or 'triton'")
@@ -231,10 +233,7 @@ class LearnedATrous(nn.Module):
                               f"the images on {color.device}; move it with .to(device)")
 
         def run():
-            maps = self.parameter_maps(color, normal, position, albedo)
-            out = atrous(color, normal, position, albedo=albedo, levels=self.levels, features="normalized",
-                         backend="triton", warn_nonfinite=False, **maps)
-            return [out], None, ()
+            return [self._filter(color, normal, position, albedo, backend="triton", warn_nonfinite=False)], None, ()
 
         return capture_run(run, color, normal, position, albedo)
 
