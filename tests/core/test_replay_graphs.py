@@ -45,11 +45,11 @@ def test_a_graphed_batch_gradient_is_the_eager_one():
         assert float((got[0] - want[0]).abs().max()) <= 1e-5 * scale, s0
 
 
-@pytest.mark.parametrize("names", [{"materials.base_color", "materials.emission"}, {"triangles.vertices"}])
+@pytest.mark.parametrize("names", [{"materials.base_color"}, {"materials.emission"}])
 def test_a_replayed_render_with_graphs_has_the_gradient_without(names, monkeypatch):
-    """Eight batches of 2 spp: materials replay as one graph; moving vertices leave
-    tables derived from them in the tracer, so each batch gets a tracer of its own,
-    eagerly. Both give autograd's gradient."""
+    """Eight batches of 2 spp: base colours replay as one graph; an emission feeds the
+    light tables, so each batch gets a tracer of its own, eagerly. Both give autograd's
+    gradient."""
     replays = []
     run = torch.cuda.CUDAGraph.replay
     monkeypatch.setattr(torch.cuda.CUDAGraph, "replay", lambda self: (replays.append(1), run(self))[1])
@@ -66,7 +66,7 @@ def test_a_replayed_render_with_graphs_has_the_gradient_without(names, monkeypat
         if (mode, graphs) == ("replay", True):
             # the forward's batches replay as graphs; the backward's only for base colours
             assert r.settings["cuda_graphs"]["replays"] >= 5
-            assert (backward_replays >= 5) == ("triangles.vertices" not in names), backward_replays
+            assert (backward_replays >= 5) == (names == {"materials.base_color"}), backward_replays
         out[(mode, graphs)] = {k: v.grad for k, v in leaves.items()}
         images[(mode, graphs)] = r.color.detach()
     _assert_same(out[("replay", False)], out[("replay", True)], rtol=1e-4)
