@@ -361,8 +361,6 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                     # (the other ranks are taking batches like it meanwhile).
                     end, size = (s0 + n, n) if p0 == 0 and p1 == W * H else (s0 + p1 / (W * H), (p1 - p0) / (W * H))
                     progress(min(total, end + size * (shard.world_size - 1)), total)
-        if replay and graphs is not None:
-            graphs.release()  # the backward's own graphs need the memory
         if shard.world_size > 1:
             film.reduce_across_ranks()
 

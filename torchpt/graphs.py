@@ -169,13 +169,6 @@ class GraphedTrace:
         self._state = self.tracer.graph_key()
         return result
 
-    def release(self) -> None:
-        """Drops the graphs and their memory (the counts stay): a replayed render's
-        forward is done before its backward captures graphs of its own."""
-        self.graphs.clear()
-        self.seen.clear()
-        self._pool = None
-
     def _warm_up(self, pixel, sample, holds_sample0, pixels, live) -> BatchResult:
         return _on_side_stream(pixel.device, lambda: self.tracer.trace(pixel, sample, holds_sample0, pixels, live))
 
