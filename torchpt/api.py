@@ -17,7 +17,7 @@ from torchpt.distributed import all_reduce_sum, current_shard
 from torchpt.errors import ConfigError
 from torchpt.film import Film
 from torchpt.gradients import GRAPH_BYTES_PER_PATH, RenderJob, batch_rays, differentiable_tensors, replayed_color
-from torchpt.graphs import fixed_shapes_pay, graphed_batch_gradient, graphed_trace
+from torchpt.graphs import fixed_shapes_pay, graphed_trace
 from torchpt.integrator import PathTracer
 from torchpt.limits import host_memory_available, over_limit
 from torchpt.scene import Scene
@@ -320,7 +320,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     kernels = kernel_key(scene, settings, dev)
     batches = list(plan_batches(W, H, total, settings, dev, bytes_per_path, warm=kernels_warm(kernels)))
     tiled = any(p0 != 0 or p1 != W * H for _, _, p0, p1 in batches)
-    fixed = fixed_shapes_pay(dev, settings.tracer, tiled=tiled, repeats=len(batches) - 1,
+    fixed = fixed_shapes_pay(dev, settings.tracer, tiled=tiled, replayed=replay, repeats=len(batches) - 1,
                              autograd=bool(params) and not replay, profile_stages=profile_stages)
     settings.tracer = dataclasses.replace(settings.tracer, fixed_shapes=fixed)
     # Built with grad mode as the replay's own tracer will be, so that both decide alike
@@ -333,7 +333,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
     warm = WarmupClock(dev)
     job = RenderJob(scene=scene, tracer=tracer, film=film, run=lambda: None,
                     make_tracer=lambda s, accel: PathTracer(s, settings, intersector=accel),
-                    reduce=all_reduce_sum if shard.world_size > 1 else None, graphed=graphed_batch_gradient)
+                    reduce=all_reduce_sum if shard.world_size > 1 else None)
 
     # With graphs the last batch is padded to the size of the ones before it (rows that
     # carry no weight), so that the render's batches come in two sizes, two graphs at most.
@@ -354,7 +354,7 @@ def render(scene: Scene, spp: int | None = None, seed: int | None = None, device
                     batch = dataclasses.replace(batch, radiance=batch.radiance[:rows], pixel=batch.pixel[:rows])
                 with tracer.timer("accumulate"):
                     film.add(batch, n)
-                job.done.append((s0, n, p0, p1, m))
+                job.done.append((s0, n, p0, p1))
                 warm.batch_done(n * (p1 - p0))
                 if progress is not None:
                     # In samples of the whole image: where this batch ends, and its size

@@ -97,67 +97,14 @@ def substitute(obj: Any, replacement: dict[int, torch.Tensor]) -> Any:
 
 
 # ---------------------------------------------------------------------------- the replay
-def holds_graph(obj: Any) -> bool:
-    """Whether ``obj`` (a tracer, or any torchpt object) keeps a tensor that autograd
-    computed, one with a ``grad_fn``: a table derived from the parameters (light powers
-    from an emission, the sky's from its texels, a moved camera's constants). A replayed
-    batch's backward frees that tensor's graph, so the next batch needs a tracer of its own."""
-    seen: set[int] = set()
-    todo = [obj]
-    while todo:
-        o = todo.pop()
-        if id(o) in seen:
-            continue
-        seen.add(id(o))
-        if isinstance(o, torch.Tensor):
-            if o.grad_fn is not None:
-                return True
-        elif isinstance(o, (list, tuple)):
-            todo.extend(o)
-        elif isinstance(o, dict):
-            todo.extend(o.values())
-        elif type(o).__module__.startswith("torchpt") and hasattr(o, "__dict__"):
-            todo.extend(vars(o).values())
-    return False
-
-
-@dataclass
-class BatchGradient:
-    """d⟨weight, radiance⟩ / d(``leaves``) of one batch, traced again under autograd.
-
-    ``weight`` (W·H, 3): dL/d(image) over each pixel's sample count, so that a path's
-    radiance weighs as it does in the film's mean. Called as ``tracer.trace`` is, it
-    returns one gradient (or None: unused) per leaf, or None where nothing of the batch
-    depends on them. Rows ``live`` marks False (a batch padded to its graph's size)
-    start with zero throughput and add nothing."""
-
-    tracer: Any
-    leaves: list[torch.Tensor]
-    weight: torch.Tensor
-
-    def __call__(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False,
-                 pixels: tuple[int, int] | None = None, live: torch.Tensor | None = None):
-        with torch.enable_grad(), torch.profiler.record_function("replay"):
-            batch = self.tracer.trace(pixel, sample, holds_sample0=holds_sample0, pixels=pixels, live=live)
-            L = batch.radiance
-            L = torch.where(torch.isfinite(L.detach()).all(-1, keepdim=True), L, 0.0)  # as the film drops them
-            inner = (L * self.weight.index_select(0, pixel)).sum()
-            if not inner.requires_grad:
-                return None
-            return torch.autograd.grad(inner, self.leaves, allow_unused=True)
-
-
 @dataclass
 class RenderJob:
     """One render as the replay needs it.
 
     ``run()`` traces the batches into ``film`` (no graph) and appends each finished
-    batch's (first sample, samples, first pixel, end pixel, samples traced) to ``done``,
-    the last more than the samples where the batch was padded to a graph's size;
+    batch's (first sample, samples, first pixel, end pixel) to ``done``;
     ``make_tracer(scene, intersector)`` builds a tracer like the render's for ``scene``;
-    ``reduce(tensors)`` sums gradients over processes (None: one process);
-    ``graphed(step, repeats)`` gives a :class:`BatchGradient` as CUDA graphs (None:
-    eager; see :class:`torchpt.graphs.GraphedBatchGradient`).
+    ``reduce(tensors)`` sums gradients over processes (None: one process).
     """
 
     scene: Any
@@ -165,9 +112,8 @@ class RenderJob:
     film: Any
     run: Callable[[], None]
     make_tracer: Callable[[Any, Any], Any]
-    done: list[tuple[int, int, int, int, int]] = field(default_factory=list)
+    done: list[tuple[int, int, int, int]] = field(default_factory=list)
     reduce: Callable[[list[torch.Tensor]], list[torch.Tensor]] | None = None
-    graphed: Callable[[BatchGradient, int], Callable | None] | None = None
 
     def replay(self, grad_color: torch.Tensor, params: list[torch.Tensor]) -> list[torch.Tensor | None]:
         """d⟨grad_color, image⟩ / d(each of ``params``), traced again batch by batch."""
@@ -176,40 +122,31 @@ class RenderJob:
         # divided by that pixel's count.
         weight = grad_color.detach().reshape(-1, 3).to(film.sum.dtype) / film.counts.clamp_min(1)[:, None]
         leaves = [p.detach().requires_grad_(True) for p in params]
-        with torch.enable_grad():  # the tracers' tables as well: they may derive from the leaves
+        totals: list[torch.Tensor | None] = [None] * len(leaves)
+        with torch.enable_grad():
             scene = substitute(self.scene, {id(p): q for p, q in zip(params, leaves)})
-            totals = self._replay_batches(scene, leaves, weight)
+            for s0, n, p0, p1 in self.done:
+                # A tracer per batch: the tables it derives from the parameters (light
+                # powers, the sky's) are then part of this batch's graph, which goes
+                # whole with the batch's backward. Retaining a shared part instead is
+                # refused by compiled backwards (compile: true), whose buffers are donated.
+                tracer = self.make_tracer(scene, self.tracer.accel)
+                pixel, sample = batch_rays(s0, n, p0, p1, weight.device)
+                with torch.profiler.record_function("replay"):
+                    batch = tracer.trace(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1))
+                    L = batch.radiance
+                    L = torch.where(torch.isfinite(L.detach()).all(-1, keepdim=True), L, 0.0)  # as the film drops them
+                    inner = (L * weight.index_select(0, pixel)).sum()
+                    if not inner.requires_grad:
+                        continue  # nothing of this batch depends on the parameters
+                    grads = torch.autograd.grad(inner, leaves, allow_unused=True)
+                del tracer, batch, L, inner
+                totals = [t if g is None else (g if t is None else t + g) for t, g in zip(totals, grads)]
         if self.reduce is not None:
             present = [i for i, t in enumerate(totals) if t is not None]
             summed = self.reduce([totals[i] for i in present]) if present else []
             for i, t in zip(present, summed):
                 totals[i] = t
-        return totals
-
-    def _replay_batches(self, scene: Any, leaves: list[torch.Tensor], weight: torch.Tensor) -> list[torch.Tensor | None]:
-        totals: list[torch.Tensor | None] = [None] * len(leaves)
-        step = BatchGradient(self.make_tracer(scene, self.tracer.accel), leaves, weight)
-        # One tracer serves every batch, and the batches of one size can replay as one
-        # CUDA graph, unless the first batch finds that the tracer keeps tables derived
-        # from the parameters: they are part of that batch's graph, which its backward
-        # frees, so from then on each batch gets a tracer of its own (whose graph goes
-        # whole with the batch's backward; retaining a shared part instead is refused by
-        # compiled backwards, compile: true, whose buffers are donated).
-        sizes = [m * (p1 - p0) for _, _, p0, p1, m in self.done]
-        graphed = None if self.graphed is None else self.graphed(step, max(map(sizes.count, sizes), default=0))
-        shared = True
-        for i, (s0, n, p0, p1, m) in enumerate(self.done):
-            if not shared:
-                step = BatchGradient(self.make_tracer(scene, self.tracer.accel), leaves, weight)
-            pixel, sample = batch_rays(s0, m, p0, p1, weight.device)
-            live = None if m == n else torch.arange(pixel.shape[0], device=pixel.device) < n * (p1 - p0)
-            run = graphed if shared and graphed is not None else step
-            grads = run(pixel, sample, holds_sample0=(s0 == 0), pixels=(p0, p1), live=live)
-            if i == 0:
-                shared = not holds_graph(step.tracer)
-            if grads is not None:
-                totals = [t if g is None else (g.clone() if t is None else t + g) for t, g in zip(totals, grads)]
-            del grads
         return totals
 
 

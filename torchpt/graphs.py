@@ -53,8 +53,8 @@ def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool 
     - ``profile_stages``: the stage timer synchronises around every stage;
     - autograd recording a scene tensor that requires grad: a replayed graph keeps no
       autograd graph, so the image would have no gradient;
-    - not a replayed render (``gradients: replay``, ``replayed``), whose forward records
-      no graph (its backward is :class:`GraphedBatchGradient`'s);
+    - a replayed render (``gradients: replay``): its backward traces each batch again,
+      unpadded and eagerly, and must meet the forward's paths bit for bit;
     - tiled batches (an image larger than one batch): every tile would be a graph of
       its own, each holding a batch's working set;
     - fewer than :data:`MIN_REPEATS` batches of the render's most common size
@@ -62,24 +62,27 @@ def capture_blockers(tracer: PathTracer, *, tiled: bool = False, replayed: bool 
 
     Small batches are no reason: they are where issuing kernels costs the most.
     """
-    out = plan_blockers(tracer.scene.device, tiled=tiled, repeats=repeats)
+    out = plan_blockers(tracer.scene.device, tiled=tiled, replayed=replayed, repeats=repeats)
     if not tracer.fixed_shapes:
         out.append("tracer.fixed_shapes is off (compaction and sorting sync with the host)")
     if not getattr(tracer.accel, "capturable", False):
         out.append(f"the {type(tracer.accel).__name__} queries sync with the host")
     if tracer.timer.enabled:
         out.append("profile_stages synchronises around every stage")
-    if torch.is_grad_enabled() and differentiable_tensors(tracer.scene) and not replayed:
+    if torch.is_grad_enabled() and differentiable_tensors(tracer.scene):
         out.append("autograd records the render (scene tensors require grad)")
     return out
 
 
-def plan_blockers(device: torch.device, *, tiled: bool = False, repeats: int | None = None) -> list[str]:
+def plan_blockers(device: torch.device, *, tiled: bool = False, replayed: bool = False,
+                  repeats: int | None = None) -> list[str]:
     """The reasons of :func:`capture_blockers` that the render's device and batch plan
     decide, before a tracer exists."""
     out = []
     if device.type != "cuda":
         out.append(f"the render is on {device.type}, not CUDA")
+    if replayed:
+        out.append("a replayed render traces its batches again eagerly")
     if tiled:
         out.append("the render is tiled (one graph per tile)")
     if repeats is not None and repeats < MIN_REPEATS:
@@ -87,7 +90,7 @@ def plan_blockers(device: torch.device, *, tiled: bool = False, repeats: int | N
     return out
 
 
-def fixed_shapes_pay(device: torch.device, options, *, tiled: bool, repeats: int,
+def fixed_shapes_pay(device: torch.device, options, *, tiled: bool, replayed: bool, repeats: int,
                      autograd: bool, profile_stages: bool) -> bool:
     """The default of ``tracer.fixed_shapes`` (``options``, a TracerOptions) for a
     render: on where its batches will replay as CUDA graphs, off elsewhere. Traced
@@ -97,7 +100,7 @@ def fixed_shapes_pay(device: torch.device, options, *, tiled: bool, repeats: int
     if options.fixed_shapes is not None:
         return options.fixed_shapes
     return (options.cuda_graphs is not False and not autograd and not profile_stages
-            and not plan_blockers(device, tiled=tiled, repeats=repeats))
+            and not plan_blockers(device, tiled=tiled, replayed=replayed, repeats=repeats))
 
 
 @dataclass
@@ -170,7 +173,18 @@ class GraphedTrace:
         return result
 
     def _warm_up(self, pixel, sample, holds_sample0, pixels, live) -> BatchResult:
-        return _on_side_stream(pixel.device, lambda: self.tracer.trace(pixel, sample, holds_sample0, pixels, live))
+        """An eager trace on a side stream: compiles, first allocations and caches happen
+        outside any capture, as torch.cuda.graph requires."""
+        main = torch.cuda.current_stream(pixel.device)
+        side = torch.cuda.Stream(pixel.device)
+        side.wait_stream(main)
+        with torch.cuda.stream(side):
+            result = self.tracer.trace(pixel, sample, holds_sample0, pixels, live)
+        main.wait_stream(side)
+        for t in (result.radiance, result.material, *result.aov_sums.values()):
+            if t is not None:
+                t.record_stream(main)  # made on the side stream, read on the main one
+        return result
 
     def _capture(self, pixel, sample, holds_sample0, pixels, live) -> _Captured:
         static_live = torch.ones_like(pixel, dtype=torch.bool) if live is None else live.clone()
@@ -199,104 +213,6 @@ class GraphedTrace:
                            aov_sums={k: v.clone() for k, v in out.aov_sums.items()},
                            material=None if out.material is None else out.material.clone(),
                            pixel_start=pixels[0], pixel_count=pixels[1] - pixels[0])
-
-
-class GraphedBatchGradient:
-    """A replayed render's backward (:class:`~torchpt.gradients.BatchGradient`: a batch
-    traced again under autograd, and its backward into the parameters) as CUDA graphs:
-    the first batch of a size runs eagerly on a side stream, the second is captured, the
-    rest replay. Called as the step is; the gradients it returns are its static outputs,
-    valid until the next call. The leaves and the weight are read in place. A failed
-    capture warns and leaves that size eager, as :class:`GraphedTrace` does."""
-
-    def __init__(self, step, capture_lock: threading.Lock | None = None) -> None:
-        self.step = step
-        self.capture_lock = capture_lock
-        self.seen: set[tuple] = set()
-        self.graphs: dict[tuple, tuple] = {}  # key: (graph, static pixel, sample, live, grads)
-        self.uncapturable: set[tuple] = set()
-        self.captures = 0
-        self.replays = 0
-        self.failed: str | None = None
-        self._pool = None
-
-    def __call__(self, pixel: torch.Tensor, sample: torch.Tensor, holds_sample0: bool = False,
-                 pixels: tuple[int, int] | None = None, live: torch.Tensor | None = None):
-        key = (pixel.shape[0], bool(holds_sample0), pixels)
-        if key in self.uncapturable:
-            return self.step(pixel, sample, holds_sample0, pixels, live)
-        if key not in self.graphs:
-            if key not in self.seen:
-                self.seen.add(key)
-                return _on_side_stream(pixel.device, lambda: self.step(pixel, sample, holds_sample0, pixels, live))
-            try:
-                with self.capture_lock or contextlib.nullcontext():
-                    self.graphs[key] = self._capture(pixel, sample, holds_sample0, pixels, live)
-            except RuntimeError as e:
-                why = str(e).splitlines()[0] if str(e) else type(e).__name__
-                if self.failed is None:
-                    warnings.warn(f"CUDA graph capture of a replayed batch failed ({why}); batches of "
-                                  f"{key[0]} rows are replayed without graphs", stacklevel=2)
-                    self.failed = why
-                self.uncapturable.add(key)
-                return self.step(pixel, sample, holds_sample0, pixels, live)
-        graph, s_pixel, s_sample, s_live, grads = self.graphs[key]
-        s_pixel.copy_(pixel)
-        s_sample.copy_(sample)
-        if live is None:
-            s_live.fill_(True)
-        else:
-            s_live.copy_(live)
-        graph.replay()
-        self.replays += 1
-        return grads
-
-    def _capture(self, pixel, sample, holds_sample0, pixels, live) -> tuple:
-        s_live = torch.ones_like(pixel, dtype=torch.bool) if live is None else live.clone()
-        s_pixel, s_sample = pixel.clone(), sample.clone()
-        if self._pool is None:
-            self._pool = torch.cuda.graph_pool_handle()
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph, pool=self._pool, capture_error_mode="thread_local"):
-            grads = self.step(s_pixel, s_sample, holds_sample0, pixels, s_live)
-        self.captures += 1
-        return graph, s_pixel, s_sample, s_live, grads
-
-
-def _on_side_stream(device: torch.device, call):
-    """``call()`` on a side stream, its tensors handed back to the current one: the
-    eager warm-up torch.cuda.graph asks for before a capture (compiles, first
-    allocations and caches happen outside it)."""
-    main = torch.cuda.current_stream(device)
-    side = torch.cuda.Stream(device)
-    side.wait_stream(main)
-    with torch.cuda.stream(side):
-        result = call()
-    main.wait_stream(side)
-    for t in _tensors(result):
-        t.record_stream(main)  # made on the side stream, read on the main one
-    return result
-
-
-def _tensors(obj) -> list[torch.Tensor]:
-    if isinstance(obj, torch.Tensor):
-        return [obj]
-    if isinstance(obj, (list, tuple)):
-        return [t for o in obj for t in _tensors(o)]
-    if isinstance(obj, BatchResult):
-        return [t for t in (obj.radiance, obj.material, *obj.aov_sums.values()) if t is not None]
-    return []
-
-
-def graphed_batch_gradient(step, repeats: int) -> GraphedBatchGradient | None:
-    """``step`` (a BatchGradient) as CUDA graphs where its tracer's batches can be
-    captured (:func:`capture_blockers`, as ``tracer.cuda_graphs`` asks), else None."""
-    tracer = step.tracer
-    if tracer.settings.tracer.cuda_graphs is False:
-        return None
-    if capture_blockers(tracer, replayed=True, repeats=repeats):
-        return None
-    return GraphedBatchGradient(step)
 
 
 def graphed_trace(tracer: PathTracer, *, tiled: bool = False, replayed: bool = False,

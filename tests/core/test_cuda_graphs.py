@@ -25,10 +25,10 @@ def _rows(hw: int, s0: int, n: int, device):
 def test_fixed_shapes_default_to_where_batches_replay_as_graphs():
     cuda, cpu = torch.device("cuda"), torch.device("cpu")
     auto = TracerOptions()
-    plan = dict(tiled=False, repeats=3, autograd=False, profile_stages=False)
+    plan = dict(tiled=False, replayed=False, repeats=3, autograd=False, profile_stages=False)
     assert fixed_shapes_pay(cuda, auto, **plan)
     assert not fixed_shapes_pay(cpu, auto, **plan)
-    for change in (dict(repeats=2), dict(tiled=True), dict(autograd=True),
+    for change in (dict(repeats=2), dict(tiled=True), dict(replayed=True), dict(autograd=True),
                    dict(profile_stages=True)):
         assert not fixed_shapes_pay(cuda, auto, **{**plan, **change}), change
     assert not fixed_shapes_pay(cuda, TracerOptions(cuda_graphs=False), **plan)
@@ -49,9 +49,9 @@ def test_a_render_reports_the_loop_it_ran():
 def test_blockers_name_why_a_render_is_not_captured():
     scene = cornell(8, 8)
     cpu = PathTracer(scene, RenderSettings())
-    reasons = capture_blockers(cpu, tiled=True, repeats=2)
+    reasons = capture_blockers(cpu, tiled=True, replayed=True, repeats=2)
     assert any("not CUDA" in r for r in reasons) and any("fixed_shapes" in r for r in reasons)
-    assert any("tiled" in r for r in reasons)
+    assert any("tiled" in r for r in reasons) and any("replayed" in r for r in reasons)
     assert any("fewer than the 3" in r for r in reasons)
     assert not any("fewer" in r for r in capture_blockers(cpu, repeats=3))
     assert graphed_trace(cpu) is None
@@ -64,10 +64,7 @@ def test_blockers_name_why_a_render_is_not_captured():
     assert not any("fixed_shapes" in r for r in capture_blockers(fixed))
     p = scene.materials.base_color.clone().requires_grad_(True)
     scene.materials.base_color = p
-    graded = PathTracer(scene, RenderSettings())
-    assert any("autograd" in r for r in capture_blockers(graded))
-    # a replayed render's forward records no graph, so the gradient is no reason there
-    assert not any("autograd" in r for r in capture_blockers(graded, replayed=True))
+    assert any("autograd" in r for r in capture_blockers(PathTracer(scene, RenderSettings())))
 
 
 # Compiled, each case is a cold inductor compile of tens of seconds on a GPU host: one of
