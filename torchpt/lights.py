@@ -383,13 +383,13 @@ class LightSampler:
         n, off = self.plane_n, self.plane_off  # (C, P, 3), (C, P)
         if C > 1:
             n, off = n.index_select(0, slot), off.index_select(0, slot)  # (N, P, 3), (N, P)
-        # The signed distance to each plane and its facing bit, plane by plane: elementwise
-        # work that compile: true fuses (two matmuls here would be cuBLAS calls plus a slow
-        # reduction kernel on a GPU; a sum over the P planes would be a reduction too).
-        code = torch.zeros_like(slot)
-        for j in range(P):
-            dist = p[:, 0] * n[:, j, 0] + p[:, 1] * n[:, j, 1] + p[:, 2] * n[:, j, 2] - off[:, j]  # (N,)
-            code = code + (dist > 0).long() * (1 << j)
+        # The signed distance to every plane at once, (N, P), its terms added in the order
+        # the fused kernels add them (a matmul would be a cuBLAS call, and round otherwise);
+        # then the facing bits summed into the code: a dozen kernels whatever P is.
+        px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+        dist = px * n[..., 0] + py * n[..., 1] + pz * n[..., 2] - off
+        bit = torch.ones((), dtype=torch.long, device=p.device) << torch.arange(P, device=p.device)
+        code = ((dist > 0).long() * bit).sum(1)
         return rows(self.code_base, slot) + code
 
     def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:
