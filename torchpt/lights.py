@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from torchpt.environment import Environment
-from torchpt.vector import dot, matvec, matvec_transposed
+from torchpt.vector import dot, matvec, matvec_transposed, sqrt_clamped
 from torchpt.geometry.transforms import det3
 from torchpt.rays import rows
 
@@ -517,8 +517,11 @@ class LightSampler:
         dist = d.norm(dim=-1)
         d = d / dist.clamp_min(1e-30)[:, None]
         cos_l = dot(d, ng).abs()
-        pdf = dist * dist / (area.clamp_min(1e-30) * cos_l.clamp_min(1e-30))
-        pdf = torch.where(cos_l > 1e-7, pdf, 0.0)
+        # Grazing rows divide by 1 and are then zeroed: a division by a clamped 1e-30
+        # would overflow its derivative, and 0 × inf in the backward is NaN.
+        seen = cos_l > 1e-7
+        pdf = dist * dist / (area.clamp_min(1e-30) * torch.where(seen, cos_l, 1.0))
+        pdf = torch.where(seen, pdf, 0.0)
         m = rows(self.tri_mat, tri)
         le = rows(self.emission, m)
         if self.tex_emission is not None:
@@ -537,7 +540,7 @@ class LightSampler:
         cp = c - p
         D2 = dot(cp, cp)
         sin2 = (r * r / D2.clamp_min(1e-30)).clamp(max=1.0)
-        cos_max = (1 - sin2).sqrt()
+        cos_max = sqrt_clamped(1 - sin2)
         one_minus = sin2 / (1 + cos_max)  # 1 - cos_max without cancellation
         pdf = 1.0 / (2 * math.pi * one_minus.clamp_min(1e-30))
         fallback = (~rows(self.s_uniform, s)) | (D2 <= r * r * (1 + 1e-4))
@@ -560,15 +563,15 @@ class LightSampler:
         D = to_c.norm(dim=-1)
         w = to_c / D.clamp_min(1e-30)[:, None]
         sin2max = (r * r / (D * D).clamp_min(1e-30)).clamp(max=1.0)
-        cos_max = (1 - sin2max).sqrt()
+        cos_max = sqrt_clamped(1 - sin2max)
         one_minus = sin2max / (1 + cos_max)
         cos_t = 1 - u[:, 1] * one_minus
         sin2_t = (1 - cos_t * cos_t).clamp_min(0)
         phi = 2 * math.pi * u[:, 2]
         tx, ty = orthonormal_basis(w)
-        sin_t = sin2_t.sqrt()
+        sin_t = sqrt_clamped(sin2_t)
         d_cap = (sin_t * torch.cos(phi))[:, None] * tx + (sin_t * torch.sin(phi))[:, None] * ty + cos_t[:, None] * w
-        dist_cap = D * cos_t - (r * r - D * D * sin2_t).clamp_min(0).sqrt()
+        dist_cap = D * cos_t - sqrt_clamped(r * r - D * D * sin2_t)
         # Object-space area sampling (ellipsoids, or p inside the sphere).
         z = 1 - 2 * u[:, 1]
         rr = (1 - z * z).clamp_min(0).sqrt()

@@ -14,6 +14,7 @@ import torch
 import torchpt
 from scenes_for_tests import trs
 from torchpt.config import RenderSettings
+from torchpt.options import TracerOptions
 from torchpt.environment import Environment
 from torchpt.errors import ConfigError
 from torchpt.gradients import differentiable_tensors, substitute
@@ -109,6 +110,26 @@ class TestReplayMatchesAutograd:
                             ("pbr", "emission"), ("frosted", "roughness"), ("light", "emission"),
                             ("floor", "base_color")):
             assert float(ga[f"materials.{column}"][names.index(mat)].abs().max()) > 0, (mat, column)
+
+    @pytest.mark.parametrize("mode", ["autograd", "replay"])
+    def test_the_fixed_shape_loop_has_the_compacting_loops_gradient(self, scene, mode):
+        """Every parameter, vertices and pose included: the masked loop also shades its
+        finished and grazing rows, whose terms (a light sample's 1/cos at cos = 0) must
+        not turn the gradient of the rows they are masked out of into NaN."""
+        _, compact = _gradients(scene, mode)
+        _, fixed = _gradients(scene, mode, tracer=TracerOptions(fixed_shapes=True))
+        assert {"triangles.vertices", "camera.pose"} <= fixed.keys()
+        for k, g in fixed.items():
+            assert bool(torch.isfinite(g).all()), k
+        _assert_same(compact, fixed, rtol=1e-7)
+
+    def test_gradients_stay_finite_where_paths_graze(self):
+        """Deeper paths through the glass and past the sphere light: rows at total
+        internal reflection, on a light's cone edge or grazing a light must add a zero
+        gradient, not NaN (√ and 1/cos at 0 have infinite derivatives)."""
+        _, grads = _gradients(every_material_scene(width=48, height=36, depth=6), "autograd", spp=8)
+        for k, g in grads.items():
+            assert bool(torch.isfinite(g).all()), k
 
     @pytest.mark.parametrize("variant", [
         dict(russian_roulette=True, rr_depth=1),

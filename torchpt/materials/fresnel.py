@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from torchpt.vector import sqrt_clamped
+
 
 def fresnel_dielectric(cos_i: torch.Tensor, eta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact unpolarised Fresnel reflectance.
@@ -15,7 +17,9 @@ def fresnel_dielectric(cos_i: torch.Tensor, eta: torch.Tensor) -> tuple[torch.Te
     cos_i = cos_i.clamp(0.0, 1.0)
     sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
     tir = sin2_t >= 1.0
-    cos_t = (1.0 - sin2_t).clamp_min(0.0).sqrt()
+    # Total internal reflection's rows are replaced below: their zero gradient must not
+    # meet √'s infinite derivative at 0.
+    cos_t = sqrt_clamped(1.0 - sin2_t)
     r_s = (cos_i - eta * cos_t) / (cos_i + eta * cos_t).clamp_min(1e-30)
     r_p = (eta * cos_i - cos_t) / (eta * cos_i + cos_t).clamp_min(1e-30)
     f = 0.5 * (r_s * r_s + r_p * r_p)
@@ -31,7 +35,7 @@ def fresnel_schlick(cos_i: torch.Tensor, eta: torch.Tensor) -> tuple[torch.Tenso
     cos_i = cos_i.clamp(0.0, 1.0)
     sin2_t = (1.0 - cos_i * cos_i) / (eta * eta)
     tir = sin2_t >= 1.0
-    cos_t = (1.0 - sin2_t).clamp_min(0.0).sqrt()
+    cos_t = sqrt_clamped(1.0 - sin2_t)
     r0 = ((eta - 1.0) / (eta + 1.0)) ** 2
     c = torch.where(eta >= 1.0, cos_i, cos_t)
     f = r0 + (1.0 - r0) * (1.0 - c) ** 5
