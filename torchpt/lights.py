@@ -583,8 +583,9 @@ class LightSampler:
         n_w = matvec_transposed(rows(self.s_Ainv, s), po)
         n_w = n_w / n_w.norm(dim=-1, keepdim=True).clamp_min(1e-30)
         cos_l = dot(d_a, n_w).abs()
-        pdf_a = self._sphere_area_pdf(q, s) * dist_a * dist_a / cos_l.clamp_min(1e-30)
-        pdf_a = torch.where(cos_l > 1e-7, pdf_a, 0.0)
+        seen = cos_l > 1e-7  # grazing rows divide by 1, as in _sample_tri
+        pdf_a = self._sphere_area_pdf(q, s) * dist_a * dist_a / torch.where(seen, cos_l, 1.0)
+        pdf_a = torch.where(seen, pdf_a, 0.0)
         fb = fallback[:, None]
         d = torch.where(fb, d_a, d_cap)
         dist = torch.where(fallback, dist_a, dist_cap)
