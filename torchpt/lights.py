@@ -388,8 +388,7 @@ class LightSampler:
         # then the facing bits summed into the code: a dozen kernels whatever P is.
         px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
         dist = px * n[..., 0] + py * n[..., 1] + pz * n[..., 2] - off
-        bit = torch.ones((), dtype=torch.long, device=p.device) << torch.arange(P, device=p.device)
-        code = ((dist > 0).long() * bit).sum(1)
+        code = ((dist > 0).long() << torch.arange(P, device=p.device)).sum(1)
         return rows(self.code_base, slot) + code
 
     def env_pdf(self, direction: torch.Tensor) -> torch.Tensor:

@@ -32,12 +32,11 @@ import torch
 TRAVERSAL_COST = 0.5
 
 # Trees of at most this many triangles are built on the CPU whatever the triangles'
-# device, then moved. A build is ~30 kinds of small kernels and a host sync per level:
-# the first one in a process spent 0.44 s in them on an H200 (the kernels' first loads,
-# first allocations; cornell's 36 triangles) where 2 CPU cores build 36 triangles in
-# ~20 ms and 992 in ~30 ms. Larger trees stay on the GPU: every render builds its tree,
-# and the CPU's time grows with it (3674 triangles ~60 ms, 11k ~80 ms on the 2 cores)
-# where a warm GPU build's is mostly its per-level syncs (not compared on a GPU yet).
+# device, then moved. A build is ~30 kinds of small kernels and a host sync per level,
+# which a process's first render pays as first kernel loads and allocations on a GPU,
+# where 2 CPU cores build 36 triangles in ~20 ms and 992 in ~30 ms. Larger trees stay
+# on the GPU: every render builds its tree, and the CPU's time grows with it (3674
+# triangles ~60 ms, 11k ~80 ms on 2 cores). docs/PERFORMANCE.md has the first renders.
 CPU_BUILD_MAX_TRIANGLES = 1024
 
 
