@@ -523,6 +523,9 @@ class TestModule:
 
 
 class TestTracing:
+    # ~26 s of tracing on 2 cores; test_torch_export checks the same full-graph trace
+    # in the default run.
+    @pytest.mark.slow
     def test_torch_compile(self):
         c, n, x = inputs(H=8, W=8)
         m = ATrous(levels=2)
